@@ -1,0 +1,61 @@
+"""The ``wmr-hil`` console command: one verb per process or tool, each a module with ``main(argv)``.
+
+Verbs are imported lazily so that a missing optional dependency of one (a camera SDK, a CAN adapter
+library) breaks only that verb.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import sys
+
+#: verb -> (module with main(argv) -> int, one-line help)
+VERBS: dict[str, tuple[str, str]] = {
+    "sim": ("wmr_hil.sim.cli", "closed-loop simulation in one process (no transport)"),
+    "demo": ("wmr_hil.nodes.demo", "the whole stack as separate processes on the simulated robot"),
+    "router": ("wmr_hil.nodes.router", "a Zenoh router session for the robot"),
+    "camera": ("wmr_hil.nodes.camera", "camera grabber: frames -> target points -> tracks"),
+    "servo": ("wmr_hil.nodes.servo", "servo: tracks + taught points -> velocity commands"),
+    "base": ("wmr_hil.nodes.base", "motor driver: velocity commands -> CAN wheel commands, odometry"),
+    "sim-base": ("sim_backends.sim_base_node", "simulated base speaking the CAN protocol"),
+    "teach": ("wmr_hil.nodes.teach", "record the desired image at the goal pose"),
+    "record": ("wmr_hil.nodes.record", "record a robot's topics to MCAP"),
+    "replay": ("wmr_hil.nodes.replay", "replay or check a recorded MCAP run"),
+    "calibrate": ("wmr_hil.nodes.calibrate", "camera intrinsics from chessboard / ChArUco images"),
+    "bench": ("wmr_hil.nodes.bench", "benchmarks and the CAN bench test"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: wmr-hil VERB [options]   (wmr-hil VERB --help for a verb's options)", "", "verbs:"]
+    lines += [f"  {verb:<10} {help_}" for verb, (_, help_) in VERBS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if argv else 2
+    verb, rest = argv[0], argv[1:]
+    if verb not in VERBS:
+        print(f"wmr-hil: unknown verb {verb!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    logging.basicConfig(
+        level=os.environ.get("WMR_HIL_LOG", "INFO").upper(),
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+    module_name, _ = VERBS[verb]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        print(f"wmr-hil {verb}: not available ({err})", file=sys.stderr)
+        return 2
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

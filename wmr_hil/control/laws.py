@@ -1,0 +1,103 @@
+"""Control laws behind one interface, looked up by name (``controller.law`` in a scenario or config).
+
+A law maps one ``ServoMeasurement`` (only what the homography gives: no depth, no external pose) to a
+raw twist (v_c, w_c); the servo saturates it. Laws may keep state between calls and are reset when a
+task starts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
+from wmr_hil.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class ServoMeasurement:
+    """Everything measurable at one image: the decomposition, eq. (28) and the image points.
+
+    theta: rad; q_over_d_star, n_star: (3,); depth_ratio: x_i/x_i* (eq. 28) for the law's point i;
+    e_tx, e_ty: e_t/x_i* (eq. 27's brackets); m, m_star: matched normalized points (N, 3) in use;
+    point: row of m that is O_i; t: seconds since the task started.
+    """
+
+    theta: float
+    q_over_d_star: NDArray[np.float64]
+    n_star: NDArray[np.float64]
+    depth_ratio: float
+    e_tx: float
+    e_ty: float
+    m: NDArray[np.float64]
+    m_star: NDArray[np.float64]
+    point: int
+    t: float
+
+
+class ControlLaw(Protocol):
+    """A kinematic regulator computed from measurable signals only."""
+
+    name: str
+
+    def reset(self) -> None: ...
+
+    def __call__(self, meas: ServoMeasurement) -> tuple[float, float]: ...
+
+
+class Fang2002Law:
+    """Eq. (27)-(28) exactly as written (see ``wmr_hil.control.fang2002``)."""
+
+    name = "fang2002"
+
+    def __init__(self, gains: Fang2002Gains) -> None:
+        self.gains = gains
+
+    def reset(self) -> None:
+        """Stateless: t comes with the measurement."""
+
+    def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
+        i = meas.point
+        return fang2002_velocity(
+            meas.theta, meas.depth_ratio, float(meas.m[i, 1]), float(meas.m_star[i, 1]), meas.t, self.gains
+        )
+
+
+def _fang2002(params: Mapping[str, Any]) -> ControlLaw:
+    return Fang2002Law(Fang2002Gains(**{k: float(v) for k, v in params.items()}))
+
+
+@dataclass(frozen=True)
+class LawEntry:
+    """How to build a law, and the parameter names it accepts (the scenario's [controller] keys)."""
+
+    factory: Callable[[Mapping[str, Any]], ControlLaw]
+    parameters: tuple[str, ...]
+
+
+def _registry() -> dict[str, LawEntry]:
+    return {"fang2002": LawEntry(_fang2002, ("k_v", "k_w1", "k_w2"))}
+
+
+def law_names() -> tuple[str, ...]:
+    return tuple(_registry())
+
+
+def law_parameters(name: str) -> tuple[str, ...]:
+    """The gain names law ``name`` accepts."""
+    return _registry()[name].parameters
+
+
+def make_law(name: str, params: Mapping[str, Any] | None = None) -> ControlLaw:
+    """The law called ``name`` with its gains from ``params``; ConfigError for an unknown name or gain."""
+    registry = _registry()
+    if name not in registry:
+        raise ConfigError(f"unknown control law {name!r}; known: {', '.join(registry)}")
+    try:
+        return registry[name].factory(params or {})
+    except TypeError as err:
+        raise ConfigError(f"bad parameters for law {name!r}: {err}") from err

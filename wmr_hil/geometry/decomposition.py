@@ -1,0 +1,175 @@
+"""Decomposing the planar-motion homography into theta, q/d* and n*, Fang et al. 2002, eqs. (10)-(11).
+
+Write H's top two rows as H_t = [G | h3] (G 2x2, h3 2x1). Eq. (11) says H_t = R_t(theta) + t n*^T with
+R_t = [[cos, sin, 0], [-sin, cos, 0]] and t = [q_x, q_y]/d*. So H_t - R_t(theta) has rank one, and in
+particular det(G - R_2(theta)) = 0, which expands to
+
+    cos(theta) (G11 + G22) + sin(theta) (G12 - G21) = det(G) + 1.
+
+That gives two candidate angles theta = psi +- acos((det G + 1)/rho). For each, the rank-one factor of
+H_t - R_t gives t and n*, and a closed-form least-squares refit of theta given n* polishes it
+(``decomposition_with_normal``).
+
+* Tilted target (n_z* != 0): h3 = t n_z* is non-zero and only the true candidate makes the whole 2x3
+  matrix rank one; the other has a large residual.
+* Target on a wall (n_z* = 0): h3 = 0 carries nothing and both candidates fit H exactly. Visibility
+  (n*^T m_i* > 0, (R n*)^T m_i > 0), a prior on n* and the fact that n* is a constant of the task
+  choose between them (``wmr_hil.geometry.estimate``).
+* Near H = I (t -> 0) H_t - R_t -> 0 and n* is unobservable: its direction is noise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from wmr_hil.errors import DegenerateHomographyError
+from wmr_hil.geometry.planar import rotation_from_theta
+
+#: Alternations between the rank-one factor and the closed-form theta refit.
+REFINE_ITERATIONS = 2
+
+
+@dataclass(frozen=True)
+class PlanarDecomposition:
+    """One solution of H = R(theta) + (q/d*) n*^T.
+
+    theta: rad, eq. (6). q_over_d_star: (3,), [q_x, q_y, 0]/d*. n_star: unit (3,), sign chosen so that
+    the target is in front (n*^T m_i* > 0 on average). residual: Frobenius norm of the misfit of H's
+    top two rows.
+    """
+
+    theta: float
+    q_over_d_star: NDArray[np.float64]
+    n_star: NDArray[np.float64]
+    residual: float
+
+    @property
+    def R(self) -> NDArray[np.float64]:
+        return rotation_from_theta(self.theta)
+
+    @property
+    def translation_norm(self) -> float:
+        """|q|/d*: how far from the goal, scaled; n* is unobservable as it goes to 0."""
+        return float(np.linalg.norm(self.q_over_d_star))
+
+
+def _top_rows(H: ArrayLike) -> tuple[float, float, float, float, float, float]:
+    H = np.asarray(H, dtype=float)
+    if H.shape != (3, 3) or not np.isfinite(H).all():
+        raise DegenerateHomographyError(f"H must be a finite 3x3 matrix, got shape {H.shape}")
+    return (float(H[0, 0]), float(H[0, 1]), float(H[0, 2]), float(H[1, 0]), float(H[1, 1]), float(H[1, 2]))
+
+
+# The matrices here are 2x3: plain float arithmetic is several times faster than numpy calls on them,
+# and this runs once per camera frame.
+_Top = tuple[float, float, float, float, float, float]
+
+
+def _fit_with_normal(h: _Top, n0: float, n1: float, n2: float) -> tuple[float, float, float, float]:
+    """(theta, t_x, t_y, residual) of min ||H_t - R_t(theta) - t n^T||_F for a unit n."""
+    h00, h01, h02, h10, h11, h12 = h
+    hn0 = h00 * n0 + h01 * n1 + h02 * n2
+    hn1 = h10 * n0 + h11 * n1 + h12 * n2
+    # B = H_t (I - n n^T); only its 2x2 block enters theta.
+    b00, b01 = h00 - hn0 * n0, h01 - hn0 * n1
+    b10, b11 = h10 - hn1 * n0, h11 - hn1 * n1
+    theta = math.atan2(b01 - b10, b00 + b11)
+    c, s = math.cos(theta), math.sin(theta)
+    d00, d01, d02, d10, d11, d12 = h00 - c, h01 - s, h02, h10 + s, h11 - c, h12
+    t0 = d00 * n0 + d01 * n1 + d02 * n2
+    t1 = d10 * n0 + d11 * n1 + d12 * n2
+    # ||D - t n^T||^2 = ||D||^2 - |D n|^2 for unit n.
+    r2 = d00 * d00 + d01 * d01 + d02 * d02 + d10 * d10 + d11 * d11 + d12 * d12 - t0 * t0 - t1 * t1
+    return theta, t0, t1, math.sqrt(max(r2, 0.0))
+
+
+def _dominant_right_vector(h: _Top, theta: float) -> tuple[float, float, float]:
+    """Unit v of the rank-one factor sigma u v^T of D = H_t - R_t(theta), via the 2x2 D D^T."""
+    c, s = math.cos(theta), math.sin(theta)
+    h00, h01, h02, h10, h11, h12 = h
+    d0 = (h00 - c, h01 - s, h02)
+    d1 = (h10 + s, h11 - c, h12)
+    a = d0[0] * d0[0] + d0[1] * d0[1] + d0[2] * d0[2]
+    b = d0[0] * d1[0] + d0[1] * d1[1] + d0[2] * d1[2]
+    d = d1[0] * d1[0] + d1[1] * d1[1] + d1[2] * d1[2]
+    lam = 0.5 * (a + d) + math.sqrt(0.25 * (a - d) ** 2 + b * b)
+    if abs(b) > 1e-300:
+        u0, u1 = lam - d, b
+    elif a >= d:
+        u0, u1 = 1.0, 0.0
+    else:
+        u0, u1 = 0.0, 1.0
+    v = (u0 * d0[0] + u1 * d1[0], u0 * d0[1] + u1 * d1[1], u0 * d0[2] + u1 * d1[2])
+    norm = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if norm < 1e-300:
+        return (1.0, 0.0, 0.0)  # D = 0 exactly (H = I): any direction fits, n* is unobservable
+    return (v[0] / norm, v[1] / norm, v[2] / norm)
+
+
+def _decomposition(theta: float, t0: float, t1: float, n: tuple[float, float, float], r: float, sign: float):
+    return PlanarDecomposition(
+        theta, np.array([sign * t0, sign * t1, 0.0]), np.array([sign * n[0], sign * n[1], sign * n[2]]), r
+    )
+
+
+def decomposition_with_normal(H: ArrayLike, n_star: ArrayLike) -> PlanarDecomposition:
+    """Least-squares theta and q/d* for a known unit normal n*: min ||H_t - R_t(theta) - t n*^T||_F.
+
+    For fixed theta the best t is (H_t - R_t) n*. Substituting, with B = H_t (I - n* n*^T), the cost
+    is constant minus 2 [cos(theta) (B11 + B22) + sin(theta) (B12 - B21)], so
+
+        theta = atan2(B12 - B21, B11 + B22),  q/d* = (H_t - R_t(theta)) n*.
+
+    This is how a held n* (a constant of the task) is used once it is known.
+    """
+    h = _top_rows(H)
+    n = np.asarray(n_star, dtype=float).reshape(3)
+    norm = float(np.linalg.norm(n))
+    if not math.isfinite(norm) or norm < 1e-9:
+        raise DegenerateHomographyError(f"n* must be a finite non-zero vector, got {n}")
+    nu = (float(n[0]) / norm, float(n[1]) / norm, float(n[2]) / norm)
+    theta, t0, t1, r = _fit_with_normal(h, *nu)
+    return _decomposition(theta, t0, t1, nu, r, 1.0)
+
+
+def _candidate(h: _Top, theta: float, m_star: NDArray[np.float64]) -> PlanarDecomposition:
+    fit = (theta, 0.0, 0.0, 0.0)
+    n = (1.0, 0.0, 0.0)
+    for _ in range(REFINE_ITERATIONS):
+        n = _dominant_right_vector(h, theta)
+        fit = _fit_with_normal(h, *n)
+        theta = fit[0]
+    # Sign that puts the target in front of the desired camera (d* > 0, eq. 8).
+    sign = 1.0 if float(np.sum(m_star @ np.asarray(n))) >= 0.0 else -1.0
+    return _decomposition(fit[0], fit[1], fit[2], n, fit[3], sign)
+
+
+def decompose_planar_homography(H: ArrayLike, m_star: ArrayLike) -> tuple[PlanarDecomposition, ...]:
+    """The two candidate solutions (theta, q/d*, n*) of eq. (10) for a planar-motion H, best fit first.
+
+    Args:
+        H: 3x3 Euclidean homography with third row [0, 0, 1] (eq. 11).
+        m_star: desired normalized points (N, 3); they fix the sign of n* (target in front, d* > 0).
+
+    Returns two candidates sorted by residual. Near H = I they coincide and n* is noise; for a wall
+    target (n_z* = 0) both fit exactly. Raises DegenerateHomographyError when G has no rotation part.
+    """
+    h = _top_rows(H)
+    m_star = np.asarray(m_star, dtype=float).reshape(-1, 3)
+    g00, g01, _, g10, g11, _ = h
+    P = g00 + g11
+    Q = g01 - g10
+    rho = math.hypot(P, Q)
+    if rho < 1e-9:
+        raise DegenerateHomographyError(f"H has no rotation part (G11+G22 = G12-G21 = 0): {H}")
+    psi = math.atan2(Q, P)
+    det_plus_one = g00 * g11 - g01 * g10 + 1.0
+    # Noise can push the cosine just past 1 near H = I, where both roots merge: clip.
+    delta = math.acos(max(-1.0, min(1.0, det_plus_one / rho)))
+    candidates = [_candidate(h, psi + delta, m_star), _candidate(h, psi - delta, m_star)]
+    candidates.sort(key=lambda c: c.residual)
+    return tuple(candidates)

@@ -1,0 +1,1 @@
+"""One module per process: thin loops of decode -> math -> act -> publish."""

@@ -1,0 +1,198 @@
+"""The closed loop in one process: unicycle robot, camera, the full measurement chain and a law.
+
+At each control period: the target's points are projected through the camera model to pixels (with
+optional Gaussian noise and quantization; points outside the image or behind the camera are not seen),
+turned back into normalized points with the (possibly mis-calibrated) estimator intrinsics, and given
+to ``VisualServo``; the twist it returns is held for one period while the unicycle is integrated
+exactly (a circular arc) or by RK4.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wmr_hil.control.visual_servo import ServoMode, VisualServo
+from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels, pixels_from_m
+from wmr_hil.geometry.planar import points_in_current_frame, q_from_pose, wrap_angle
+from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact, integrate_unicycle_rk4
+from wmr_hil.sim.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class ImagePoints:
+    """Where the target's points land in one image: pixels (N, 2) and which of them are seen."""
+
+    uv: NDArray[np.float64]
+    visible: NDArray[np.bool_]
+
+
+def project_target(
+    points_star: NDArray[np.float64], pose: Pose2D, camera: Intrinsics, field_of_view: bool = True
+) -> ImagePoints:
+    """Exact pixels of the target points (given in F*) seen from ``pose``; NaN for points behind.
+
+    With ``field_of_view`` False the sensor is unbounded: every point in front of the camera is seen.
+    """
+    m_bar = points_in_current_frame(points_star, pose.x, pose.y, pose.theta)
+    in_front = m_bar[:, 0] > 1e-6
+    uv = np.full((m_bar.shape[0], 2), np.nan)
+    if in_front.any():
+        uv[in_front] = pixels_from_m(m_bar[in_front] / m_bar[in_front, :1], camera)
+    if not field_of_view:
+        return ImagePoints(uv, in_front)
+    return ImagePoints(uv, in_front & inside_image(uv, camera))
+
+
+@dataclass(frozen=True)
+class SimTrace:
+    """Time series of one run, one row per control update plus the final state."""
+
+    t: NDArray[np.float64]
+    x: NDArray[np.float64]
+    y: NDArray[np.float64]
+    theta: NDArray[np.float64]
+    v: NDArray[np.float64]
+    w: NDArray[np.float64]
+    e_t: NDArray[np.float64]
+    e_o: NDArray[np.float64]
+    n_visible: NDArray[np.int64]
+    modes: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class SimResult:
+    scenario: Scenario
+    trace: SimTrace
+    final_mode: str
+    converged: bool
+    steps: int
+
+
+def _measure(
+    points: NDArray[np.float64],
+    pose: Pose2D,
+    scenario: Scenario,
+    estimator_camera: Intrinsics,
+    rng: np.random.Generator,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], int]:
+    sim = scenario.sim
+    img = project_target(points, pose, scenario.camera, sim.field_of_view)
+    uv = img.uv.copy()
+    if sim.pixel_noise > 0:
+        uv += rng.normal(0.0, sim.pixel_noise, uv.shape)
+    if sim.quantize:
+        uv = np.round(uv)
+    visible = img.visible & (inside_image(uv, scenario.camera) if sim.field_of_view else np.isfinite(uv).all(axis=1))
+    ids = np.flatnonzero(visible)
+    m = m_from_pixels(uv[visible], estimator_camera) if ids.size else np.empty((0, 3))
+    return ids, m, int(img.visible.sum())
+
+
+def taught_image(scenario: Scenario) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The desired image m*: the target seen from the goal (F* itself), noise-free as if averaged."""
+    goal = Pose2D(0.0, 0.0, 0.0)
+    img = project_target(scenario.target_points, goal, scenario.camera)
+    uv = np.round(img.uv) if scenario.sim.quantize else img.uv
+    estimator_camera = scenario.camera.scaled(1.0 + scenario.sim.intrinsics_error)
+    ids = np.flatnonzero(img.visible)
+    return ids, m_from_pixels(uv[img.visible], estimator_camera)
+
+
+def run_closed_loop(scenario: Scenario) -> SimResult:
+    """Simulate the servo from ``scenario.start`` for ``sim.duration`` seconds (or until converged)."""
+    sim = scenario.sim
+    rng = np.random.default_rng(sim.seed)
+    estimator_camera = scenario.camera.scaled(1.0 + sim.intrinsics_error)
+    ids_star, m_star = taught_image(scenario)
+    servo = VisualServo(ids_star.tolist(), m_star, scenario.servo)
+    servo.start(0.0)
+    n_steps = round(sim.duration / sim.control_period)
+    rows: list[tuple[float, ...]] = []
+    modes: list[str] = []
+    pose = scenario.start
+    t = 0.0
+    mode = ServoMode.IDLE
+    step = 0
+    for step in range(n_steps):
+        t = step * sim.control_period
+        ids, m, n_true_visible = _measure(scenario.target_points, pose, scenario, estimator_camera, rng)
+        out = servo.update(ids.tolist(), m, t)
+        mode = out.mode
+        q = q_from_pose(pose.x, pose.y, pose.theta)
+        rows.append(
+            (
+                t,
+                pose.x,
+                pose.y,
+                pose.theta,
+                out.v_c,
+                out.w_c,
+                math.hypot(q[0], q[1]),
+                wrap_angle(pose.theta),
+                n_true_visible,
+            )
+        )
+        modes.append(mode.value)
+        if sim.integrator == "rk4":
+            pose = integrate_unicycle_rk4(pose, out.v_c, out.w_c, sim.control_period)
+        else:
+            pose = integrate_unicycle_exact(pose, out.v_c, out.w_c, sim.control_period)
+        if mode is ServoMode.CONVERGED and sim.stop_at_convergence:
+            break
+    t_end = (step + 1) * sim.control_period
+    q = q_from_pose(pose.x, pose.y, pose.theta)
+    n_final = int(project_target(scenario.target_points, pose, scenario.camera, sim.field_of_view).visible.sum())
+    rows.append((t_end, pose.x, pose.y, pose.theta, 0.0, 0.0, math.hypot(q[0], q[1]), wrap_angle(pose.theta), n_final))
+    modes.append(mode.value)
+    a = np.array(rows)
+    trace = SimTrace(
+        t=a[:, 0],
+        x=a[:, 1],
+        y=a[:, 2],
+        theta=a[:, 3],
+        v=a[:, 4],
+        w=a[:, 5],
+        e_t=a[:, 6],
+        e_o=a[:, 7],
+        n_visible=a[:, 8].astype(np.int64),
+        modes=tuple(modes),
+    )
+    return SimResult(scenario, trace, mode.value, servo.converged, step + 1)
+
+
+def time_to_tolerance(trace: SimTrace, tol_position: float, tol_angle: float) -> float | None:
+    """First time after which |e_t| <= tol_position and |e_o| <= tol_angle hold to the end, else None."""
+    inside = (trace.e_t <= tol_position) & (np.abs(trace.e_o) <= tol_angle)
+    if not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    return float(trace.t[outside[-1] + 1]) if outside.size else 0.0
+
+
+def summary(result: SimResult) -> dict[str, Any]:
+    """The ``wmr-hil sim --json`` object (keys documented in README)."""
+    tr, sc = result.trace, result.scenario
+    n_points = len(sc.target_points)
+    return {
+        "law": sc.servo.law,
+        "start": {"x": sc.start.x, "y": sc.start.y, "theta": sc.start.theta},
+        "final_pose": {"x": float(tr.x[-1]), "y": float(tr.y[-1]), "theta": float(tr.theta[-1])},
+        "e_t_norm": float(tr.e_t[-1]),
+        "e_o": float(tr.e_o[-1]),
+        "time_to_tolerance": time_to_tolerance(tr, sc.sim.tol_position, sc.sim.tol_angle),
+        "tol_position": sc.sim.tol_position,
+        "tol_angle": sc.sim.tol_angle,
+        "target_visible": bool((tr.n_visible == n_points).all()),
+        "min_points_visible": int(tr.n_visible.min()),
+        "converged": result.converged,
+        "final_mode": result.final_mode,
+        "peak_v": float(np.abs(tr.v).max()),
+        "peak_w": float(np.abs(tr.w).max()),
+        "steps": result.steps,
+        "duration": float(tr.t[-1]),
+    }

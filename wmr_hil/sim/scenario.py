@@ -1,0 +1,224 @@
+"""Scenario files (TOML): the camera, the target, the start pose, the controller and the simulation.
+
+Every table and key is optional except ``target.points``; unknown keys, wrong types and degenerate
+targets raise ConfigError with the offending key named. Units: metres, radians, seconds, pixels. The
+world frame is the desired camera frame F*, in the paper's convention (X forward, Y left, Z up).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wmr_hil.control.convergence import ConvergenceCriterion
+from wmr_hil.control.laws import law_names, law_parameters
+from wmr_hil.control.visual_servo import ServoConfig
+from wmr_hil.errors import ConfigError
+from wmr_hil.geometry.camera import Intrinsics
+from wmr_hil.geometry.estimate import NormalPolicy
+from wmr_hil.geometry.planar import plane_from_points
+from wmr_hil.kinematics.unicycle import Pose2D
+
+DEFAULT_POINTS = ((2.0, 0.3, 0.2), (2.0, -0.3, 0.25), (2.0, 0.05, -0.3), (2.0, -0.2, -0.2))
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    duration: float = 60.0
+    control_period: float = 0.001
+    pixel_noise: float = 0.0
+    quantize: bool = False
+    intrinsics_error: float = 0.0
+    integrator: str = "exact"
+    seed: int = 0
+    tol_position: float = 0.01
+    tol_angle: float = 0.00873
+    stop_at_convergence: bool = True
+    field_of_view: bool = True
+
+
+@dataclass(frozen=True)
+class Scenario:
+    camera: Intrinsics
+    target_points: NDArray[np.float64]
+    start: Pose2D
+    servo: ServoConfig
+    sim: SimSettings
+    extra: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+
+_CAMERA_KEYS = {"fx": float, "fy": float, "cx": float, "cy": float, "width": int, "height": int, "skew": float}
+_START_KEYS = {"x": float, "y": float, "theta": float}
+_CONTROLLER_KEYS = {
+    "law": str,
+    "point": int,
+    "v_max": float,
+    "w_max": float,
+    "stop_translation": float,
+    "stop_angle": float,
+    "stop_hold": float,
+    "max_depth_ratio_disagreement": float,
+}
+_SIM_KEYS = {
+    "duration": float,
+    "control_period": float,
+    "pixel_noise": float,
+    "quantize": bool,
+    "intrinsics_error": float,
+    "integrator": str,
+    "seed": int,
+    "tol_position": float,
+    "tol_angle": float,
+    "stop_at_convergence": bool,
+    "field_of_view": bool,
+}
+#: Sections that belong to the multi-process run (``wmr-hil demo``); passed through unparsed here.
+PROCESS_SECTIONS = ("demo", "camera_node", "servo_node", "base", "sim_base", "zenoh")
+
+
+def _typed(section: str, key: str, value: Any, kind: type) -> Any:
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+        raise ConfigError(f"[{section}] {key} must be {kind.__name__}, got {value!r}")
+    if kind is float and not math.isfinite(value):
+        raise ConfigError(f"[{section}] {key} must be finite, got {value!r}")
+    return value
+
+
+def _section(data: Mapping[str, Any], name: str, keys: Mapping[str, type]) -> dict[str, Any]:
+    raw = data.get(name, {})
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"[{name}] must be a table")
+    unknown = sorted(set(raw) - set(keys))
+    if unknown:
+        raise ConfigError(f"[{name}] has unknown keys {unknown}; known: {sorted(keys)}")
+    return {k: _typed(name, k, v, keys[k]) for k, v in raw.items()}
+
+
+def _vector(section: str, key: str, value: Any, n: int) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) != n:
+        raise ConfigError(f"[{section}] {key} must be a list of {n} numbers, got {value!r}")
+    return tuple(_typed(section, key, v, float) for v in value)
+
+
+def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
+    """Validate a parsed TOML document into a Scenario (ConfigError naming the key on any problem)."""
+    known = {"camera", "target", "start", "controller", "sim", *PROCESS_SECTIONS}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"unknown tables {unknown}; known: {sorted(known)}")
+
+    cam_raw = dict(data.get("camera", {})) if isinstance(data.get("camera", {}), Mapping) else None
+    if cam_raw is None:
+        raise ConfigError("[camera] must be a table")
+    dist = cam_raw.pop("dist", [])
+    cam = _section({"camera": cam_raw}, "camera", _CAMERA_KEYS)
+    if not isinstance(dist, list):
+        raise ConfigError(f"[camera] dist must be a list of numbers, got {dist!r}")
+    camera = Intrinsics(
+        fx=cam.get("fx", 600.0),
+        fy=cam.get("fy", 600.0),
+        cx=cam.get("cx", 320.0),
+        cy=cam.get("cy", 240.0),
+        width=cam.get("width", 640),
+        height=cam.get("height", 480),
+        skew=cam.get("skew", 0.0),
+        dist=tuple(_typed("camera", "dist", d, float) for d in dist),
+    )
+
+    target = data.get("target")
+    if not isinstance(target, Mapping) or "points" not in target:
+        raise ConfigError("[target] points is required: a list of [x, y, z] in F* (metres)")
+    unknown = sorted(set(target) - {"points"})
+    if unknown:
+        raise ConfigError(f"[target] has unknown keys {unknown}; known: ['points']")
+    raw_points = target["points"]
+    if not isinstance(raw_points, list) or len(raw_points) < 3:
+        raise ConfigError("[target] points must list at least 3 points [x, y, z]")
+    points = np.array([_vector("target", "points", p, 3) for p in raw_points])
+    try:
+        _, d_star = plane_from_points(points)
+    except ValueError as err:
+        raise ConfigError(f"[target] points: {err}") from err
+    planarity = float(np.linalg.svd(points - points.mean(axis=0), compute_uv=False)[-1])
+    if planarity > 1e-6 * max(1.0, d_star):
+        raise ConfigError(f"[target] points are not coplanar (out-of-plane singular value {planarity:.3g})")
+    if (points[:, 0] <= 0).any():
+        raise ConfigError("[target] every point must be in front of the goal camera (x > 0)")
+
+    start = _section(data, "start", _START_KEYS)
+    start_pose = Pose2D(start.get("x", -1.0), start.get("y", 0.3), start.get("theta", 0.3))
+
+    ctrl_raw = data.get("controller", {})
+    if not isinstance(ctrl_raw, Mapping):
+        raise ConfigError("[controller] must be a table")
+    ctrl_raw = dict(ctrl_raw)
+    prior = ctrl_raw.pop("n_star_prior", [1.0, 0.0, 0.0])
+    all_params = {p for name in law_names() for p in law_parameters(name)}
+    gains = {k: ctrl_raw.pop(k) for k in list(ctrl_raw) if k in all_params}
+    ctrl = _section({"controller": ctrl_raw}, "controller", _CONTROLLER_KEYS)
+    law = ctrl.get("law", "fang2002")
+    if law not in law_names():
+        raise ConfigError(f"[controller] law {law!r} is unknown; known: {list(law_names())}")
+    own = set(law_parameters(law))
+    law_params = {k: _typed("controller", k, v, float) for k, v in gains.items() if k in own}
+    n_prior = None if prior == [] else _vector("controller", "n_star_prior", prior, 3)
+    if n_prior is not None and math.hypot(*n_prior) < 1e-9:
+        raise ConfigError("[controller] n_star_prior must be non-zero (or [] for none)")
+    point = ctrl.get("point", 0)
+    if not 0 <= point < len(points):
+        raise ConfigError(f"[controller] point {point} is not an index of target.points (0..{len(points) - 1})")
+    servo = ServoConfig(
+        law=law,
+        law_params=law_params,
+        point=point,
+        v_max=ctrl.get("v_max", 1.0),
+        w_max=ctrl.get("w_max", 2.0),
+        convergence=ConvergenceCriterion(
+            translation=ctrl.get("stop_translation", ConvergenceCriterion.translation),
+            angle=ctrl.get("stop_angle", ConvergenceCriterion.angle),
+            hold_time=ctrl.get("stop_hold", ConvergenceCriterion.hold_time),
+        ),
+        normal=NormalPolicy(prior=n_prior),
+        max_depth_ratio_disagreement=ctrl.get("max_depth_ratio_disagreement", 0.25),
+    )
+
+    sim_raw = _section(data, "sim", _SIM_KEYS)
+    sim = SimSettings(**sim_raw)
+    if sim.duration <= 0 or sim.control_period <= 0 or sim.control_period > sim.duration:
+        raise ConfigError("[sim] needs 0 < control_period <= duration")
+    if sim.pixel_noise < 0 or sim.tol_position <= 0 or sim.tol_angle <= 0:
+        raise ConfigError("[sim] pixel_noise must be >= 0 and the tolerances > 0")
+    if sim.integrator not in ("exact", "rk4"):
+        raise ConfigError(f"[sim] integrator must be 'exact' or 'rk4', got {sim.integrator!r}")
+    if not -0.5 < sim.intrinsics_error < 0.5:
+        raise ConfigError("[sim] intrinsics_error is a relative focal-length error in (-0.5, 0.5)")
+    extra = {k: dict(v) for k, v in data.items() if k in PROCESS_SECTIONS and isinstance(v, Mapping)}
+    return Scenario(camera, points, start_pose, servo, sim, extra)
+
+
+def default_scenario_dict() -> dict[str, Any]:
+    """The built-in scenario: 4 points on a wall 2 m ahead, start 1 m behind and 0.3 m to the left."""
+    return {"target": {"points": [list(p) for p in DEFAULT_POINTS]}}
+
+
+def load_scenario(path: str | Path | None) -> Scenario:
+    """Read and validate a scenario file; None gives the built-in default."""
+    if path is None:
+        return scenario_from_dict(default_scenario_dict())
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except OSError as err:
+        raise ConfigError(f"cannot read scenario {path}: {err.strerror}") from err
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"scenario {path} is not valid TOML: {err}") from err
+    return scenario_from_dict(data)
