@@ -105,12 +105,17 @@ def _update_belief(belief: NormalBelief, valid: list[PlanarDecomposition], polic
         return belief
     if len(valid) == 1:
         return _merge(belief, valid[0].n_star, weight)
+    pair = tuple(c.n_star for c in valid)
     if not belief.reference:
-        return replace(belief, reference=tuple(c.n_star for c in valid))
+        return replace(belief, reference=pair)
     pairs = sorted((_angle_deg(c.n_star, r), i) for i, c in enumerate(valid) for r in belief.reference)
     (best, i_best), (second, _) = pairs[0], pairs[1]
     if best < policy.agree_deg and second > policy.separate_deg:
         return _merge(belief, valid[i_best].n_star, weight)
+    # Keep the better separated pair as the reference: a reference whose two normals are closer than
+    # separate_deg can never be told apart by a later view, and would leave n* unresolved for good.
+    if len(pair) == 2 and _angle_deg(*pair) > _angle_deg(*belief.reference[:2]):
+        return replace(belief, reference=pair)
     return belief
 
 
