@@ -1,0 +1,437 @@
+"""Every message the processes exchange, with its versioned binary wire codec.
+
+Each payload starts with a 2-byte header ``<BB``: message type, codec version. The body is a fixed
+little-endian ``struct`` layout (plus a counted array for tracks, frames and images). ``decode``
+checks type, version, exact size, finiteness and ranges, and raises MessageError naming the first
+problem; a node counts and logs the reason with ``RejectCounter`` and never acts on the payload.
+
+Stamps are integer nanoseconds of CLOCK_REALTIME (``time.time_ns()``): all processes of a robot
+share the host clock, so a command's ``frame_stamp_ns`` traces frame-to-wheel latency directly.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from collections import Counter
+from dataclasses import dataclass, field, fields
+from enum import IntEnum
+from typing import ClassVar, Self, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wmr_hil.errors import MessageError
+
+_HEADER = struct.Struct("<BB")
+
+#: Largest speeds a command may carry at all; the driver applies the robot's own, tighter limits.
+MAX_ABS_V = 20.0  # m/s
+MAX_ABS_W = 50.0  # rad/s
+MAX_POINTS = 4096
+MAX_PIXEL = 1e5
+
+
+class MessageType(IntEnum):
+    TRACKS = 1
+    COMMAND = 2
+    ODOMETRY = 3
+    SERVO_STATE = 4
+    HEALTH = 5
+    TRUE_POSE = 6
+    IMAGE = 7
+    CAN_FRAME = 8
+
+
+def _check_header(payload: bytes | bytearray | memoryview, kind: MessageType, version: int, cls: str) -> None:
+    if len(payload) < _HEADER.size:
+        raise MessageError(f"{cls}: payload of {len(payload)} bytes is shorter than the header")
+    got_kind, got_version = _HEADER.unpack_from(payload)
+    if got_kind != kind:
+        raise MessageError(f"{cls}: message type {got_kind} is not {int(kind)} ({kind.name})")
+    if got_version != version:
+        raise MessageError(f"{cls}: codec version {got_version}, this build reads version {version}")
+
+
+def _check_size(payload: bytes | bytearray | memoryview, expected: int, cls: str) -> None:
+    if len(payload) != expected:
+        raise MessageError(f"{cls}: payload is {len(payload)} bytes, expected {expected}")
+
+
+def _check_finite(cls: str, **values: float) -> None:
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise MessageError(f"{cls}: {name} is not finite ({value})")
+
+
+def _check_stamp(cls: str, **stamps: int) -> None:
+    for name, value in stamps.items():
+        if value < 0:
+            raise MessageError(f"{cls}: {name} is negative ({value})")
+
+
+@dataclass(frozen=True)
+class PointTracks:
+    """Target points seen in one frame: ids and pixel coordinates (OpenCV convention, u right, v down)."""
+
+    stamp_ns: int  # capture time of the frame
+    seq: int  # frame sequence number
+    camera_id: int
+    ids: tuple[int, ...]
+    uv: NDArray[np.float64] = field(repr=False)  # (N, 2) pixels
+
+    KIND: ClassVar[MessageType] = MessageType.TRACKS
+    VERSION: ClassVar[int] = 1
+    _HEAD: ClassVar[struct.Struct] = struct.Struct("<qQHH")
+    _POINT: ClassVar[np.dtype] = np.dtype([("id", "<u4"), ("u", "<f8"), ("v", "<f8")])
+
+    def encode(self) -> bytes:
+        self.validate()
+        rec = np.empty(len(self.ids), dtype=self._POINT)
+        rec["id"] = self.ids
+        rec["u"] = self.uv[:, 0] if len(self.ids) else []
+        rec["v"] = self.uv[:, 1] if len(self.ids) else []
+        head = _HEADER.pack(self.KIND, self.VERSION) + self._HEAD.pack(
+            self.stamp_ns, self.seq, self.camera_id, len(self.ids)
+        )
+        return head + rec.tobytes()
+
+    def validate(self) -> None:
+        uv = np.asarray(self.uv, dtype=float).reshape(-1, 2)
+        if uv.shape[0] != len(self.ids):
+            raise MessageError(f"PointTracks: {len(self.ids)} ids but {uv.shape[0]} pixel pairs")
+        if len(self.ids) > MAX_POINTS:
+            raise MessageError(f"PointTracks: {len(self.ids)} points, at most {MAX_POINTS}")
+        if len(set(self.ids)) != len(self.ids):
+            raise MessageError("PointTracks: point ids are not unique")
+        if not np.isfinite(uv).all():
+            raise MessageError("PointTracks: a pixel coordinate is NaN or infinite")
+        if (np.abs(uv) > MAX_PIXEL).any():
+            raise MessageError(f"PointTracks: a pixel coordinate is beyond +-{MAX_PIXEL:g}")
+        _check_stamp("PointTracks", stamp_ns=self.stamp_ns)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
+        _check_header(payload, cls.KIND, cls.VERSION, cls.__name__)
+        if len(payload) < _HEADER.size + cls._HEAD.size:
+            raise MessageError(f"PointTracks: payload of {len(payload)} bytes is shorter than its head")
+        stamp, seq, cam, n = cls._HEAD.unpack_from(payload, _HEADER.size)
+        _check_size(payload, _HEADER.size + cls._HEAD.size + n * cls._POINT.itemsize, cls.__name__)
+        rec = np.frombuffer(payload, dtype=cls._POINT, count=n, offset=_HEADER.size + cls._HEAD.size)
+        uv = np.stack([rec["u"], rec["v"]], axis=1) if n else np.empty((0, 2))
+        msg = cls(stamp, seq, cam, tuple(int(i) for i in rec["id"]), uv)
+        msg.validate()
+        return msg
+
+
+class FixedMessage:
+    """Base of the fixed-size messages: scalar dataclass fields packed in declaration order.
+
+    A subclass sets KIND, VERSION and BODY (the struct of its fields) and implements ``check``.
+    """
+
+    KIND: ClassVar[MessageType]
+    VERSION: ClassVar[int]
+    BODY: ClassVar[struct.Struct]
+
+    def check(self) -> None:
+        raise NotImplementedError
+
+    def encode(self) -> bytes:
+        self.check()
+        values = [getattr(self, f.name) for f in fields(self)]  # type: ignore[arg-type]
+        return _HEADER.pack(self.KIND, self.VERSION) + self.BODY.pack(*values)
+
+    @classmethod
+    def size(cls) -> int:
+        return _HEADER.size + cls.BODY.size
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
+        _check_header(payload, cls.KIND, cls.VERSION, cls.__name__)
+        _check_size(payload, cls.size(), cls.__name__)
+        try:
+            msg = cls(*cls.BODY.unpack_from(payload, _HEADER.size))
+        except (ValueError, TypeError) as err:
+            raise MessageError(f"{cls.__name__}: {err}") from err
+        msg.check()
+        return msg
+
+
+@dataclass(frozen=True)
+class VelocityCommand(FixedMessage):
+    """The servo's twist for the robot: v_c (m/s, forward), w_c (rad/s, counter-clockwise)."""
+
+    KIND: ClassVar[MessageType] = MessageType.COMMAND
+    VERSION: ClassVar[int] = 1
+    BODY: ClassVar[struct.Struct] = struct.Struct("<qQddqQ")
+
+    stamp_ns: int
+    seq: int
+    v_c: float
+    w_c: float
+    frame_stamp_ns: int  # capture stamp of the frame this command answers (latency tracing)
+    frame_seq: int
+
+    def check(self) -> None:
+        _check_finite("VelocityCommand", v_c=self.v_c, w_c=self.w_c)
+        if abs(self.v_c) > MAX_ABS_V or abs(self.w_c) > MAX_ABS_W:
+            raise MessageError(
+                f"VelocityCommand: ({self.v_c:g} m/s, {self.w_c:g} rad/s) is beyond "
+                f"+-{MAX_ABS_V} m/s, +-{MAX_ABS_W} rad/s"
+            )
+        _check_stamp("VelocityCommand", stamp_ns=self.stamp_ns, frame_stamp_ns=self.frame_stamp_ns)
+
+
+@dataclass(frozen=True)
+class Odometry(FixedMessage):
+    """Dead-reckoned pose of the base from its feedback frames, and its measured twist."""
+
+    KIND: ClassVar[MessageType] = MessageType.ODOMETRY
+    VERSION: ClassVar[int] = 1
+    BODY: ClassVar[struct.Struct] = struct.Struct("<qQddddd")
+
+    stamp_ns: int
+    seq: int
+    x: float
+    y: float
+    theta: float
+    v: float
+    w: float
+
+    def check(self) -> None:
+        _check_finite("Odometry", x=self.x, y=self.y, theta=self.theta, v=self.v, w=self.w)
+        _check_stamp("Odometry", stamp_ns=self.stamp_ns)
+
+
+@dataclass(frozen=True)
+class TruePose(FixedMessage):
+    """The simulated base's true pose in F* (metres, radians): what the simulated camera renders from."""
+
+    KIND: ClassVar[MessageType] = MessageType.TRUE_POSE
+    VERSION: ClassVar[int] = 1
+    BODY: ClassVar[struct.Struct] = struct.Struct("<qQddd")
+
+    stamp_ns: int
+    seq: int
+    x: float
+    y: float
+    theta: float
+
+    def check(self) -> None:
+        _check_finite("TruePose", x=self.x, y=self.y, theta=self.theta)
+        _check_stamp("TruePose", stamp_ns=self.stamp_ns)
+
+
+class ServoModeCode(IntEnum):
+    IDLE = 0
+    RUNNING = 1
+    CONVERGED = 2
+    LOST = 3
+    DEGENERATE = 4
+    INCONSISTENT = 5
+
+
+class NormalSourceCode(IntEnum):
+    NONE = 0
+    HELD = 1
+    UNIQUE = 2
+    PRIOR = 3
+    BEST_FIT = 4
+
+
+@dataclass(frozen=True)
+class ServoState(FixedMessage):
+    """What the servo measured and decided for one frame. Without an estimate the values are 0."""
+
+    KIND: ClassVar[MessageType] = MessageType.SERVO_STATE
+    VERSION: ClassVar[int] = 1
+    BODY: ClassVar[struct.Struct] = struct.Struct("<qQqBB?HHdddddddddd")
+
+    stamp_ns: int
+    seq: int
+    frame_stamp_ns: int
+    mode: int  # ServoModeCode
+    normal_source: int  # NormalSourceCode
+    has_estimate: bool
+    n_points: int
+    point: int  # id of O_i
+    t: float  # s since the task started
+    theta: float
+    e_tx: float  # e_t/x_i*
+    e_ty: float
+    n_x: float
+    n_y: float
+    n_z: float
+    depth_ratio: float  # eq. (28)
+    depth_ratio_eq15: float  # eq. (15), 0 when O_i is at camera height
+    disagreement: float
+
+    def check(self) -> None:
+        _check_finite(
+            "ServoState",
+            **{
+                k: getattr(self, k)
+                for k in (
+                    "t",
+                    "theta",
+                    "e_tx",
+                    "e_ty",
+                    "n_x",
+                    "n_y",
+                    "n_z",
+                    "depth_ratio",
+                    "depth_ratio_eq15",
+                    "disagreement",
+                )
+            },
+        )
+        if self.mode not in ServoModeCode._value2member_map_:
+            raise MessageError(f"ServoState: mode {self.mode} is not a ServoModeCode")
+        if self.normal_source not in NormalSourceCode._value2member_map_:
+            raise MessageError(f"ServoState: normal_source {self.normal_source} is not a NormalSourceCode")
+        _check_stamp("ServoState", stamp_ns=self.stamp_ns, frame_stamp_ns=self.frame_stamp_ns)
+
+
+class HealthLevel(IntEnum):
+    OK = 0
+    WARN = 1
+    ERROR = 2
+
+
+@dataclass(frozen=True)
+class Health(FixedMessage):
+    """A process's periodic health: level, counters and its main-loop rate."""
+
+    KIND: ClassVar[MessageType] = MessageType.HEALTH
+    VERSION: ClassVar[int] = 1
+    BODY: ClassVar[struct.Struct] = struct.Struct("<qQB15sQQQQd")
+
+    stamp_ns: int
+    seq: int
+    level: int  # HealthLevel
+    process: bytes  # up to 15 ASCII bytes, NUL padded
+    received: int
+    sent: int
+    rejected: int
+    dropped: int
+    rate_hz: float
+
+    def check(self) -> None:
+        if self.level not in HealthLevel._value2member_map_:
+            raise MessageError(f"Health: level {self.level} is not a HealthLevel")
+        _check_finite("Health", rate_hz=self.rate_hz)
+        _check_stamp("Health", stamp_ns=self.stamp_ns)
+
+    @property
+    def process_name(self) -> str:
+        return self.process.rstrip(b"\0").decode("ascii", "replace")
+
+
+@dataclass(frozen=True)
+class CanFrameMsg:
+    """One CAN frame carried over Zenoh (the ``zenoh`` python-can interface, where SocketCAN is missing)."""
+
+    stamp_ns: int
+    arbitration_id: int
+    is_extended_id: bool
+    is_remote_frame: bool
+    is_error_frame: bool
+    data: bytes
+    sender: int  # random per bus instance, so a bus does not read back its own frames
+
+    KIND: ClassVar[MessageType] = MessageType.CAN_FRAME
+    VERSION: ClassVar[int] = 1
+    _BODY: ClassVar[struct.Struct] = struct.Struct("<qIBBQ")
+
+    def encode(self) -> bytes:
+        if len(self.data) > 64:
+            raise MessageError(f"CanFrameMsg: {len(self.data)} data bytes, at most 64")
+        limit = 1 << (29 if self.is_extended_id else 11)
+        if not 0 <= self.arbitration_id < limit:
+            raise MessageError(f"CanFrameMsg: arbitration id {self.arbitration_id:#x} out of range")
+        flags = int(self.is_extended_id) | int(self.is_remote_frame) << 1 | int(self.is_error_frame) << 2
+        return (
+            _HEADER.pack(self.KIND, self.VERSION)
+            + self._BODY.pack(self.stamp_ns, self.arbitration_id, flags, len(self.data), self.sender)
+            + bytes(self.data)
+        )
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
+        _check_header(payload, cls.KIND, cls.VERSION, cls.__name__)
+        if len(payload) < _HEADER.size + cls._BODY.size:
+            raise MessageError(f"CanFrameMsg: payload of {len(payload)} bytes is too short")
+        stamp, arb, flags, dlc, sender = cls._BODY.unpack_from(payload, _HEADER.size)
+        _check_size(payload, _HEADER.size + cls._BODY.size + dlc, cls.__name__)
+        if dlc > 64 or flags > 7:
+            raise MessageError(f"CanFrameMsg: bad length {dlc} or flags {flags:#x}")
+        data = bytes(payload[_HEADER.size + cls._BODY.size :])
+        extended = bool(flags & 1)
+        if not 0 <= arb < (1 << (29 if extended else 11)):
+            raise MessageError(f"CanFrameMsg: arbitration id {arb:#x} out of range")
+        return cls(stamp, arb, extended, bool(flags & 2), bool(flags & 4), data, sender)
+
+
+@dataclass(frozen=True)
+class ImageMsg:
+    """One mono8 camera frame (row-major, ``width`` x ``height`` bytes)."""
+
+    stamp_ns: int
+    seq: int
+    camera_id: int
+    width: int
+    height: int
+    pixels: bytes = field(repr=False)
+
+    KIND: ClassVar[MessageType] = MessageType.IMAGE
+    VERSION: ClassVar[int] = 1
+    _BODY: ClassVar[struct.Struct] = struct.Struct("<qQHHH")
+
+    def encode(self) -> bytes:
+        if len(self.pixels) != self.width * self.height:
+            raise MessageError(f"ImageMsg: {len(self.pixels)} bytes for {self.width}x{self.height} mono8")
+        head = _HEADER.pack(self.KIND, self.VERSION) + self._BODY.pack(
+            self.stamp_ns, self.seq, self.camera_id, self.width, self.height
+        )
+        return head + bytes(self.pixels)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
+        _check_header(payload, cls.KIND, cls.VERSION, cls.__name__)
+        if len(payload) < _HEADER.size + cls._BODY.size:
+            raise MessageError(f"ImageMsg: payload of {len(payload)} bytes is too short")
+        stamp, seq, cam, w, h = cls._BODY.unpack_from(payload, _HEADER.size)
+        _check_size(payload, _HEADER.size + cls._BODY.size + w * h, cls.__name__)
+        return cls(stamp, seq, cam, w, h, bytes(payload[_HEADER.size + cls._BODY.size :]))
+
+    def as_array(self) -> NDArray[np.uint8]:
+        return np.frombuffer(self.pixels, dtype=np.uint8).reshape(self.height, self.width)
+
+
+_M = TypeVar("_M", PointTracks, FixedMessage, CanFrameMsg, "ImageMsg")
+
+
+class RejectCounter:
+    """Counts payloads that failed validation, by reason, and logs each reason's first few."""
+
+    def __init__(self, logger: logging.Logger, log_first: int = 5) -> None:
+        self._log = logger
+        self._log_first = log_first
+        self.by_reason: Counter[str] = Counter()
+
+    @property
+    def total(self) -> int:
+        return sum(self.by_reason.values())
+
+    def decode(self, cls: type[_M], payload: bytes | bytearray | memoryview, topic: str = "") -> _M | None:
+        """``cls.decode(payload)``, or None after counting and logging why it was rejected."""
+        try:
+            return cls.decode(payload)
+        except MessageError as err:
+            reason = str(err)
+            self.by_reason[reason] += 1
+            if self.by_reason[reason] <= self._log_first:
+                self._log.warning("rejected %s payload on %s: %s", cls.__name__, topic or "?", reason)
+            return None

@@ -1,0 +1,174 @@
+"""The lifecycle every process shares: a Zenoh session, a liveliness token, clean stop on signals.
+
+    with Node("servo", robot, zenoh_settings) as node:
+        node.subscribe(key, on_sample)
+        while not node.stopping.wait(period):
+            ...
+
+SIGINT and SIGTERM set ``node.stopping``; leaving the block undeclares the token and closes the
+session (an unclosed session with a callback subscriber would keep the process alive). Subscriber
+callbacks run in Zenoh's threads: ``subscribe`` wraps them so that one exception is logged and
+counted instead of silently ending the subscriber.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import FrameType, TracebackType
+from typing import Any
+
+import zenoh
+
+from wmr_hil import topics
+from wmr_hil.errors import DeviceError
+from wmr_hil.messages import Health, HealthLevel
+from wmr_hil.transport import ZenohSettings, open_session
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Counters:
+    """Per-process message counters reported in Health."""
+
+    received: int = 0
+    sent: int = 0
+    rejected: int = 0
+    dropped: int = 0
+
+
+class Node:
+    """One process's session, token and stop flag. Not reentrant; use as a context manager."""
+
+    def __init__(
+        self,
+        process: str,
+        robot: str,
+        zenoh_settings: ZenohSettings,
+        *,
+        open_timeout: float = 30.0,
+        handle_signals: bool = True,
+    ) -> None:
+        self.process = process
+        self.robot = robot
+        self.settings = zenoh_settings
+        self.open_timeout = open_timeout
+        self.stopping = threading.Event()
+        self.counters = Counters()
+        self.callback_errors = 0
+        self._handle_signals = handle_signals
+        self._session: zenoh.Session | None = None
+        self._token: Any = None
+        self._declared: list[Any] = []
+        self._previous_handlers: dict[int, Any] = {}
+        self._health_pub: zenoh.Publisher | None = None
+        self._health_seq = 0
+        self._log = logging.getLogger(f"wmr_hil.{process}")
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise DeviceError(f"{self.process}: the Zenoh session is not open")
+        return self._session
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        self._log.info("%s received, stopping", signal.Signals(signum).name)
+        self.stopping.set()
+
+    def __enter__(self) -> Node:
+        if self._handle_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous_handlers[sig] = signal.signal(sig, self._on_signal)
+        deadline = time.monotonic() + self.open_timeout
+        delay = 0.05
+        while True:
+            try:
+                self._session = open_session(self.settings)
+                break
+            except DeviceError as err:
+                if time.monotonic() + delay > deadline or self.stopping.is_set():
+                    self._restore_signals()
+                    raise
+                self._log.info("waiting for the Zenoh router: %s", err)
+                self.stopping.wait(delay)
+                delay = min(delay * 2, 1.0)
+        self._token = self.session.liveliness().declare_token(topics.alive(self.robot, self.process))
+        self._health_pub = self.session.declare_publisher(topics.health(self.robot, self.process))
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Undeclare everything and close the session; safe to call twice."""
+        session, self._session = self._session, None
+        try:
+            for entity in reversed(self._declared):
+                try:
+                    entity.undeclare()
+                except Exception:  # already gone with a failing session: nothing left to release
+                    log.debug("undeclare failed", exc_info=True)
+            self._declared.clear()
+            if self._token is not None:
+                self._token.undeclare()
+                self._token = None
+        finally:
+            if session is not None:
+                session.close()
+            self._restore_signals()
+
+    def _restore_signals(self) -> None:
+        for sig, handler in self._previous_handlers.items():
+            signal.signal(sig, handler)
+        self._previous_handlers.clear()
+
+    def publisher(self, key: str, *, express: bool = False, block: bool = False) -> zenoh.Publisher:
+        """A publisher on ``key``. DROP congestion control by default: a slow reader never stalls us."""
+        pub = self.session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            express=express,
+        )
+        self._declared.append(pub)
+        return pub
+
+    def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> Any:
+        """Subscribe with a callback that may raise: the error is logged and counted, never lost."""
+
+        def guarded(sample: zenoh.Sample) -> None:
+            try:
+                callback(sample)
+            except Exception:
+                self.callback_errors += 1
+                if self.callback_errors <= 5:
+                    self._log.exception("callback for %s failed", key)
+
+        sub = self.session.declare_subscriber(key, guarded)
+        self._declared.append(sub)
+        return sub
+
+    def publish_health(self, level: HealthLevel = HealthLevel.OK, rate_hz: float = 0.0) -> None:
+        """Publish this process's counters on its health key."""
+        if self._health_pub is None:
+            return
+        self._health_seq += 1
+        c = self.counters
+        msg = Health(
+            time.time_ns(),
+            self._health_seq,
+            int(level),
+            self.process.encode("ascii")[:15],
+            c.received,
+            c.sent,
+            c.rejected,
+            c.dropped,
+            float(rate_hz),
+        )
+        self._health_pub.put(msg.encode())
