@@ -64,28 +64,41 @@ class Intrinsics:
         )
 
 
+#: Iteration limit and tolerance (normalized units) of the iterative undistortion. OpenCV's default is a
+#: fixed 5 iterations, which leaves ~0.1 px errors towards the corners of a strongly distorted image.
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+
+
 def normalized_from_pixels(uv: ArrayLike, intrinsics: Intrinsics) -> NDArray[np.float64]:
     """OpenCV normalized coordinates (x/z, y/z), shape (N, 2), from pixels (N, 2); undistorts if needed.
 
-    Without distortion this is the exact inverse of K: y = (v - cy)/fy, x = (u - cx - skew*y)/fx.
-    With distortion it is ``cv2.undistortPoints`` (iterative inverse of OpenCV's model).
+    First the exact inverse of K: y_d = (v - cy)/fy, x_d = (u - cx - skew*y_d)/fx. With distortion,
+    (x_d, y_d) is then undistorted by ``cv2.undistortPoints`` with an identity camera matrix (OpenCV
+    ignores K's skew entry, so K is applied here) iterated to convergence (``UNDISTORT_CRITERIA``).
     """
     uv = np.asarray(uv, dtype=float).reshape(-1, 2)
-    if intrinsics.has_distortion:
-        out = cv2.undistortPoints(uv.reshape(-1, 1, 2), intrinsics.K, np.asarray(intrinsics.dist, float))
-        return out.reshape(-1, 2)
     y = (uv[:, 1] - intrinsics.cy) / intrinsics.fy
     x = (uv[:, 0] - intrinsics.cx - intrinsics.skew * y) / intrinsics.fx
-    return np.stack([x, y], axis=-1)
+    xy = np.stack([x, y], axis=-1)
+    if intrinsics.has_distortion:
+        out = cv2.undistortPoints(
+            xy.reshape(-1, 1, 2), np.eye(3), np.asarray(intrinsics.dist, float), criteria=UNDISTORT_CRITERIA
+        )
+        return out.reshape(-1, 2)
+    return xy
 
 
 def pixels_from_normalized(xy: ArrayLike, intrinsics: Intrinsics) -> NDArray[np.float64]:
-    """Pixels (N, 2) from OpenCV normalized coordinates (N, 2), applying distortion if any."""
+    """Pixels (N, 2) from OpenCV normalized coordinates (N, 2), applying distortion if any.
+
+    Distortion acts on normalized coordinates (``cv2.projectPoints`` with an identity camera matrix);
+    K, skew included, is applied after it: u = fx x_d + skew y_d + cx, v = fy y_d + cy.
+    """
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     if intrinsics.has_distortion:
         pts = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
-        uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), intrinsics.K, np.asarray(intrinsics.dist, float))
-        return uv.reshape(-1, 2)
+        xy_d, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), np.eye(3), np.asarray(intrinsics.dist, float))
+        xy = xy_d.reshape(-1, 2)
     u = intrinsics.fx * xy[:, 0] + intrinsics.skew * xy[:, 1] + intrinsics.cx
     v = intrinsics.fy * xy[:, 1] + intrinsics.cy
     return np.stack([u, v], axis=-1)
