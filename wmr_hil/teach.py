@@ -1,0 +1,161 @@
+"""Teach files: the desired image (ids and pixels of the target's points at the goal pose).
+
+A teach file also records the intrinsics and the target it was taken with, because the desired
+normalized points m_i* (eq. 2) are only meaningful for that camera. JSON, versioned::
+
+    {"format": "wmr-hil-teach", "version": 1, "ids": [...], "uv": [[u, v], ...],
+     "intrinsics": {"fx": ..., "fy": ..., "cx": ..., "cy": ..., "width": ..., "height": ..., "skew": 0,
+                    "dist": []},
+     "target": {"kind": "dots", ...}, "frames": N, "pixel_std": s, "created": "ISO time"}
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wmr_hil.errors import ConfigError
+from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+
+FORMAT = "wmr-hil-teach"
+VERSION = 1
+
+
+@dataclass(frozen=True)
+class TeachFile:
+    """The desired image: point ids, their pixels (N, 2), and the camera and target they belong to."""
+
+    ids: tuple[int, ...]
+    uv: NDArray[np.float64]
+    intrinsics: Intrinsics
+    target: Mapping[str, Any] = field(default_factory=dict)
+    frames: int = 1
+    pixel_std: float = 0.0
+    created: str = ""
+
+    def __post_init__(self) -> None:
+        uv = np.asarray(self.uv, dtype=float)
+        if uv.ndim != 2 or uv.shape != (len(self.ids), 2):
+            raise ConfigError(f"teach: {len(self.ids)} ids need a ({len(self.ids)}, 2) pixel array, got {uv.shape}")
+        if len(self.ids) < 3:
+            raise ConfigError(f"teach: {len(self.ids)} points taught, at least 3 are needed")
+        if len(set(self.ids)) != len(self.ids):
+            raise ConfigError("teach: point ids are not unique")
+        if not np.isfinite(uv).all():
+            raise ConfigError("teach: a taught pixel is NaN or infinite")
+
+    def m_star(self, intrinsics: Intrinsics | None = None) -> NDArray[np.float64]:
+        """m_i* (N, 3) through the teach file's intrinsics (or others, e.g. a newer calibration)."""
+        return m_from_pixels(self.uv, intrinsics or self.intrinsics)
+
+    def to_json(self) -> dict[str, Any]:
+        k = self.intrinsics
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "ids": list(self.ids),
+            "uv": np.asarray(self.uv, float).tolist(),
+            "intrinsics": {
+                "fx": k.fx,
+                "fy": k.fy,
+                "cx": k.cx,
+                "cy": k.cy,
+                "width": k.width,
+                "height": k.height,
+                "skew": k.skew,
+                "dist": list(k.dist),
+            },
+            "target": dict(self.target),
+            "frames": self.frames,
+            "pixel_std": self.pixel_std,
+            "created": self.created or dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        }
+
+
+def teach_from_json(data: Mapping[str, Any], source: str = "teach file") -> TeachFile:
+    """Validate a parsed teach document; ConfigError naming what is wrong."""
+    if data.get("format") != FORMAT:
+        raise ConfigError(f"{source} is not a wmr-hil teach file (format {data.get('format')!r})")
+    if data.get("version") != VERSION:
+        raise ConfigError(f"{source} has teach version {data.get('version')!r}; this build reads {VERSION}")
+    try:
+        k = data["intrinsics"]
+        intrinsics = Intrinsics(
+            fx=float(k["fx"]),
+            fy=float(k["fy"]),
+            cx=float(k["cx"]),
+            cy=float(k["cy"]),
+            width=int(k["width"]),
+            height=int(k["height"]),
+            skew=float(k.get("skew", 0.0)),
+            dist=tuple(float(d) for d in k.get("dist", ())),
+        )
+        return TeachFile(
+            ids=tuple(int(i) for i in data["ids"]),
+            uv=np.asarray(data["uv"], dtype=float).reshape(-1, 2),
+            intrinsics=intrinsics,
+            target=dict(data.get("target", {})),
+            frames=int(data.get("frames", 1)),
+            pixel_std=float(data.get("pixel_std", 0.0)),
+            created=str(data.get("created", "")),
+        )
+    except (KeyError, TypeError, ValueError) as err:
+        if isinstance(err, ConfigError):
+            raise
+        raise ConfigError(f"{source}: malformed ({err!r})") from err
+
+
+def load_teach(path: str | Path) -> TeachFile:
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+    except OSError as err:
+        raise ConfigError(f"cannot read teach file {path}: {err.strerror}") from err
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"teach file {path} is not JSON: {err}") from err
+    return teach_from_json(data, str(path))
+
+
+def save_teach(teach: TeachFile, path: str | Path) -> None:
+    """Write atomically (temp file + rename), so a crash never leaves half a teach file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        json.dump(teach.to_json(), f, indent=1)
+    os.replace(tmp, path)
+
+
+def average_detections(
+    frames: Sequence[tuple[Sequence[int], NDArray[np.float64]]], max_std: float, required: Sequence[int] | None = None
+) -> tuple[tuple[int, ...], NDArray[np.float64], float]:
+    """Average per-id pixels over frames; refuse a partial or noisy view.
+
+    Returns (ids, mean uv, worst per-point std). ConfigError when an id (of ``required``, or of the
+    first frame) is missing from some frame, or when a point's std exceeds ``max_std`` pixels.
+    """
+    if not frames:
+        raise ConfigError("teach: no frames to average")
+    ids = tuple(required) if required is not None else tuple(frames[0][0])
+    stacks: dict[int, list[NDArray[np.float64]]] = {i: [] for i in ids}
+    for k, (frame_ids, uv) in enumerate(frames):
+        seen = {int(i): np.asarray(uv[j], float) for j, i in enumerate(frame_ids)}
+        missing = [i for i in ids if i not in seen]
+        if missing:
+            raise ConfigError(f"teach: frame {k} misses points {missing}: the view is partial")
+        for i in ids:
+            stacks[i].append(seen[i])
+    mean = np.array([np.mean(stacks[i], axis=0) for i in ids])
+    std = max(float(np.linalg.norm(np.std(stacks[i], axis=0))) for i in ids)
+    if std > max_std:
+        raise ConfigError(f"teach: the points move by {std:.2f} px (std) over the frames, above {max_std} px")
+    return ids, mean, std
