@@ -109,3 +109,22 @@ class RobotSettings:
     """[robot]: the robot's name, the first chunk of every key expression after ``wmr/``."""
 
     name: str = "wmr1"
+
+
+def intrinsics_from_config(data: Mapping[str, Any]) -> Any:
+    """[camera] -> Intrinsics (fx fy cx cy width height skew dist), with the scenario's defaults."""
+    from wmr_hil.geometry.camera import Intrinsics
+
+    @dataclasses.dataclass(frozen=True)
+    class _CameraTable:
+        fx: float = 600.0
+        fy: float = 600.0
+        cx: float = 320.0
+        cy: float = 240.0
+        width: int = 640
+        height: int = 480
+        skew: float = 0.0
+        dist: tuple[float, ...] = ()
+
+    t = section(_CameraTable, data, "camera")
+    return Intrinsics(t.fx, t.fy, t.cx, t.cy, t.width, t.height, t.skew, t.dist)

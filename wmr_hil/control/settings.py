@@ -1,0 +1,75 @@
+"""The [controller] table of a config or scenario -> ServoConfig (law, gains, limits, stop, n* prior)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from wmr_hil.config import section
+from wmr_hil.control.convergence import ConvergenceCriterion
+from wmr_hil.control.laws import law_names, law_parameters
+from wmr_hil.control.visual_servo import ServoConfig
+from wmr_hil.errors import ConfigError
+from wmr_hil.geometry.estimate import NormalPolicy
+
+
+@dataclass(frozen=True)
+class _ControllerTable:
+    """The law-independent keys of [controller]; None means "not given", so ServoConfig's default holds."""
+
+    law: str | None = None
+    point: int | None = None
+    v_max: float | None = None
+    w_max: float | None = None
+    stop_translation: float | None = None
+    stop_angle: float | None = None
+    stop_hold: float | None = None
+    max_depth_ratio_disagreement: float | None = None
+
+
+def servo_config_from_table(table: Mapping[str, Any]) -> ServoConfig:
+    """Validate a [controller] table. Any gain a registered law declares is accepted; the chosen law
+    gets its own. ``n_star_prior = []`` means no prior."""
+    raw = dict(table)
+    gains_all = {p for name in law_names() for p in law_parameters(name)}
+    gains = {k: raw.pop(k) for k in list(raw) if k in gains_all}
+    prior_raw = raw.pop("n_star_prior", [1.0, 0.0, 0.0])
+    c = section(_ControllerTable, {"controller": raw}, "controller")
+    law = c.law or "fang2002"
+    if law not in law_names():
+        raise ConfigError(f"[controller] law {law!r} is unknown; known: {list(law_names())}")
+    own = set(law_parameters(law))
+    params = {}
+    for k, v in gains.items():
+        if k in own:
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ConfigError(f"[controller] {k} must be a finite number, got {v!r}")
+            params[k] = float(v)
+    if not isinstance(prior_raw, list) or len(prior_raw) not in (0, 3):
+        raise ConfigError(f"[controller] n_star_prior must be [x, y, z] or [], got {prior_raw!r}")
+    prior = None
+    if prior_raw:
+        if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in prior_raw):
+            raise ConfigError(f"[controller] n_star_prior must be numbers, got {prior_raw!r}")
+        prior = tuple(float(v) for v in prior_raw)
+        if math.hypot(*prior) < 1e-9:
+            raise ConfigError("[controller] n_star_prior must be non-zero (or [] for none)")
+    d = ConvergenceCriterion()
+    return ServoConfig(
+        law=law,
+        law_params=params,
+        point=c.point if c.point is not None else 0,
+        v_max=c.v_max if c.v_max is not None else 1.0,
+        w_max=c.w_max if c.w_max is not None else 2.0,
+        convergence=ConvergenceCriterion(
+            translation=c.stop_translation if c.stop_translation is not None else d.translation,
+            angle=c.stop_angle if c.stop_angle is not None else d.angle,
+            hold_time=c.stop_hold if c.stop_hold is not None else d.hold_time,
+        ),
+        normal=NormalPolicy(prior=prior),  # type: ignore[arg-type]
+        max_depth_ratio_disagreement=(
+            c.max_depth_ratio_disagreement if c.max_depth_ratio_disagreement is not None else 0.25
+        ),
+    )

@@ -1,0 +1,182 @@
+"""``wmr-hil servo``: point tracks + the taught desired image -> velocity commands and servo state.
+
+Each PointTracks message is decoded, validated, turned into normalized points (eq. 4) and handed to
+``VisualServo``; the command and the state are published at once from the subscriber callback, so a
+frame's answer leaves within one hop. Time for the law (eq. 27's sin(t)) is the frames' capture
+stamps, so a replayed stream gives the same commands. A missing target, degenerate geometry or an
+inconsistent depth ratio publishes a zero command and a state that says why; no tracks at all
+publishes nothing, and the motor driver's watchdog stops the robot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from wmr_hil import sdnotify, topics
+from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
+from wmr_hil.control.settings import servo_config_from_table
+from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
+from wmr_hil.errors import ConfigError, WmrError
+from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+from wmr_hil.messages import (
+    HealthLevel,
+    NormalSourceCode,
+    PointTracks,
+    RejectCounter,
+    ServoModeCode,
+    ServoState,
+    VelocityCommand,
+)
+from wmr_hil.runtime import Node
+from wmr_hil.teach import TeachFile, load_teach
+from wmr_hil.transport import ZenohSettings
+
+log = logging.getLogger("wmr_hil.servo")
+
+_SOURCE_CODES = {
+    "": NormalSourceCode.NONE,
+    "held": NormalSourceCode.HELD,
+    "unique": NormalSourceCode.UNIQUE,
+    "prior": NormalSourceCode.PRIOR,
+    "best-fit": NormalSourceCode.BEST_FIT,
+}
+
+
+@dataclass(frozen=True)
+class ServoSettings:
+    """[servo]: where the taught image is, which camera to follow, and whether to use [camera]."""
+
+    teach_file: str = "/var/lib/wmr-hil/teach.json"
+    camera: str = "cam0"
+    use_config_intrinsics: bool = False  # True: [camera] (a newer calibration) instead of the teach file's
+
+
+def state_message(out: ServoOutput, seq: int, frame_stamp_ns: int) -> ServoState:
+    """The ServoState for one servo output (zeros where nothing was measured)."""
+    has = out.mode in (ServoMode.RUNNING, ServoMode.CONVERGED, ServoMode.INCONSISTENT) and not math.isnan(out.theta)
+
+    def val(x: float) -> float:
+        return float(x) if has and not math.isnan(x) else 0.0
+
+    return ServoState(
+        stamp_ns=time.time_ns(),
+        seq=seq,
+        frame_stamp_ns=frame_stamp_ns,
+        mode=int(ServoModeCode[out.mode.name]),
+        normal_source=int(_SOURCE_CODES.get(out.normal_source, NormalSourceCode.NONE)),
+        has_estimate=bool(has),
+        n_points=out.n_points,
+        point=max(out.point, 0),
+        t=float(out.t),
+        theta=val(out.theta),
+        e_tx=val(out.e_tx),
+        e_ty=val(out.e_ty),
+        n_x=val(out.n_star[0]),
+        n_y=val(out.n_star[1]),
+        n_z=val(out.n_star[2]),
+        depth_ratio=val(out.depth_ratio),
+        depth_ratio_eq15=val(out.depth_ratio_eq15),
+        disagreement=val(out.disagreement),
+    )
+
+
+class ServoProcess:
+    """The servo's callback-driven core, separate from main() so tests can drive it directly."""
+
+    def __init__(self, node: Node, servo: VisualServo, intrinsics: Intrinsics, camera: str) -> None:
+        self.node = node
+        self.servo = servo
+        self.intrinsics = intrinsics
+        self.rejects = RejectCounter(log)
+        self._cmd = node.publisher(topics.cmd_vel(node.robot), express=True)
+        self._state = node.publisher(topics.servo_state(node.robot))
+        self._seq = 0
+        self._last_mode: ServoMode | None = None
+        self._lock = threading.Lock()
+        self.last_output: ServoOutput | None = None
+        node.subscribe(topics.tracks(node.robot, camera), self.on_tracks)
+
+    def on_tracks(self, sample: zenoh.Sample) -> None:
+        self.node.counters.received += 1
+        msg = self.rejects.decode(PointTracks, sample.payload.to_bytes(), str(sample.key_expr))
+        if msg is None:
+            self.node.counters.rejected = self.rejects.total
+            return
+        with self._lock:
+            self.handle(msg)
+
+    def handle(self, msg: PointTracks) -> ServoOutput:
+        m = m_from_pixels(msg.uv, self.intrinsics) if msg.ids else msg.uv.reshape(0, 2)
+        out = self.servo.update(msg.ids, m.reshape(-1, 3), msg.stamp_ns * 1e-9)
+        self._seq += 1
+        now = time.time_ns()
+        self._cmd.put(VelocityCommand(now, self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq).encode())
+        self._state.put(state_message(out, self._seq, msg.stamp_ns).encode())
+        self.node.counters.sent += 1
+        if out.mode is not self._last_mode:
+            log.info("mode %s%s", out.mode.value, f": {out.reason}" if out.reason else "")
+            self._last_mode = out.mode
+        self.last_output = out
+        return out
+
+
+@dataclass(frozen=True)
+class ServoSetup:
+    servo: VisualServo
+    intrinsics: Intrinsics
+    settings: ServoSettings
+    teach: TeachFile
+
+
+def build_servo(data: dict[str, Any], teach_override: str | None = None) -> ServoSetup:
+    """The servo from a config document: [servo], the teach file, [controller] and maybe [camera]."""
+    settings = section(ServoSettings, data, "servo", {"teach_file": teach_override})
+    teach = load_teach(settings.teach_file)
+    intrinsics = intrinsics_from_config(data) if settings.use_config_intrinsics else teach.intrinsics
+    config = servo_config_from_table(data.get("controller", {}))
+    if config.point not in teach.ids:
+        raise ConfigError(f"[controller] point {config.point} is not a taught point id {list(teach.ids)}")
+    return ServoSetup(VisualServo(teach.ids, teach.m_star(intrinsics), config), intrinsics, settings, teach)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="wmr-hil servo", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", help="TOML config ([robot], [zenoh], [servo], [controller], [camera])")
+    parser.add_argument("--teach", help="teach file (overrides [servo] teach_file)")
+    args = parser.parse_args(argv)
+    try:
+        data = load_toml(args.config) if args.config else {}
+        robot = section(RobotSettings, data, "robot")
+        zenoh_settings = section(ZenohSettings, data, "zenoh")
+        setup = build_servo(data, args.teach)
+    except ConfigError as err:
+        print(f"wmr-hil servo: {err}", file=sys.stderr)
+        return 2
+    try:
+        with Node("servo", robot.name, zenoh_settings) as node:
+            process = ServoProcess(node, setup.servo, setup.intrinsics, setup.settings.camera)
+            watchdog = sdnotify.Watchdog.from_env()
+            sdnotify.ready()
+            log.info("servo up: %d taught points, law %s", len(setup.teach.ids), setup.servo.config.law)
+            last_health = 0.0
+            while not node.stopping.wait(0.1):
+                watchdog.kick()
+                now = time.monotonic()
+                if now - last_health >= 1.0:
+                    level = HealthLevel.OK if process.rejects.total == 0 else HealthLevel.WARN
+                    node.publish_health(level)
+                    last_health = now
+            sdnotify.stopping()
+    except WmrError as err:
+        print(f"wmr-hil servo: {err}", file=sys.stderr)
+        return 1
+    return 0
