@@ -82,9 +82,16 @@ def _fit_with_normal(h: _Top, n0: float, n1: float, n2: float) -> tuple[float, f
     d00, d01, d02, d10, d11, d12 = h00 - c, h01 - s, h02, h10 + s, h11 - c, h12
     t0 = d00 * n0 + d01 * n1 + d02 * n2
     t1 = d10 * n0 + d11 * n1 + d12 * n2
-    # ||D - t n^T||^2 = ||D||^2 - |D n|^2 for unit n.
-    r2 = d00 * d00 + d01 * d01 + d02 * d02 + d10 * d10 + d11 * d11 + d12 * d12 - t0 * t0 - t1 * t1
-    return theta, t0, t1, math.sqrt(max(r2, 0.0))
+    # ||D - t n^T||_F summed term by term: ||D||^2 - |D n|^2 would cancel down to a sqrt(eps) floor.
+    r2 = (
+        (d00 - t0 * n0) ** 2
+        + (d01 - t0 * n1) ** 2
+        + (d02 - t0 * n2) ** 2
+        + (d10 - t1 * n0) ** 2
+        + (d11 - t1 * n1) ** 2
+        + (d12 - t1 * n2) ** 2
+    )
+    return theta, t0, t1, math.sqrt(r2)
 
 
 def _dominant_right_vector(h: _Top, theta: float) -> tuple[float, float, float]:
@@ -96,13 +103,15 @@ def _dominant_right_vector(h: _Top, theta: float) -> tuple[float, float, float]:
     a = d0[0] * d0[0] + d0[1] * d0[1] + d0[2] * d0[2]
     b = d0[0] * d1[0] + d0[1] * d1[1] + d0[2] * d1[2]
     d = d1[0] * d1[0] + d1[1] * d1[1] + d1[2] * d1[2]
-    lam = 0.5 * (a + d) + math.sqrt(0.25 * (a - d) ** 2 + b * b)
-    if abs(b) > 1e-300:
-        u0, u1 = lam - d, b
-    elif a >= d:
-        u0, u1 = 1.0, 0.0
+    # Dominant eigenvector u of [[a, b], [b, d]] (eigenvalue lam = (a + d)/2 + root): (lam - d, b) or
+    # (b, lam - a), whichever has no cancellation. lam - d with a < d would lose all digits when b is
+    # tiny (a row of D near zero, e.g. theta ~ 0 and q_x ~ 0) and point u the wrong way.
+    half = 0.5 * (a - d)
+    root = math.sqrt(half * half + b * b)
+    if a >= d:
+        u0, u1 = half + root, b
     else:
-        u0, u1 = 0.0, 1.0
+        u0, u1 = b, root - half
     v = (u0 * d0[0] + u1 * d1[0], u0 * d0[1] + u1 * d1[1], u0 * d0[2] + u1 * d1[2])
     norm = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     if norm < 1e-300:
