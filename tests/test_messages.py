@@ -1,0 +1,135 @@
+"""Wire codecs: round trips, and every malformed payload rejected with a reason."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from wmr_hil.errors import MessageError
+from wmr_hil.messages import (
+    CanFrameMsg,
+    Health,
+    ImageMsg,
+    Odometry,
+    PointTracks,
+    RejectCounter,
+    ServoState,
+    TruePose,
+    VelocityCommand,
+)
+
+stamps = st.integers(min_value=0, max_value=2**63 - 1)
+seqs = st.integers(min_value=0, max_value=2**64 - 1)
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64, min_value=-1e6, max_value=1e6)
+
+
+@settings(derandomize=True, max_examples=200, deadline=None)
+@given(stamps, seqs, st.floats(-20, 20), st.floats(-50, 50), stamps, seqs)
+def test_velocity_command_round_trip(stamp, seq, v, w, fstamp, fseq) -> None:
+    msg = VelocityCommand(stamp, seq, v, w, fstamp, fseq)
+    assert VelocityCommand.decode(msg.encode()) == msg
+
+
+@settings(derandomize=True, max_examples=100, deadline=None)
+@given(
+    stamps,
+    seqs,
+    st.integers(0, 65535),
+    st.lists(st.integers(0, 2**32 - 1), unique=True, max_size=40),
+    st.data(),
+)
+def test_point_tracks_round_trip(stamp, seq, cam, ids, data) -> None:
+    uv = np.array([[data.draw(st.floats(-1e5, 1e5)), data.draw(st.floats(-1e5, 1e5))] for _ in ids]).reshape(-1, 2)
+    msg = PointTracks(stamp, seq, cam, tuple(ids), uv)
+    back = PointTracks.decode(msg.encode())
+    assert (back.stamp_ns, back.seq, back.camera_id, back.ids) == (stamp, seq, cam, tuple(ids))
+    np.testing.assert_array_equal(back.uv, uv)
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(st.binary(max_size=200))
+def test_random_bytes_never_decode_to_a_command(blob) -> None:
+    # Any payload either decodes to a fully valid command or raises MessageError: nothing else.
+    try:
+        msg = VelocityCommand.decode(blob)
+    except MessageError:
+        return
+    assert math.isfinite(msg.v_c) and abs(msg.v_c) <= 20 and abs(msg.w_c) <= 50
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_never_crash_the_decoders(blob) -> None:
+    for cls in (PointTracks, Odometry, ServoState, Health, TruePose, CanFrameMsg, ImageMsg):
+        with contextlib.suppress(MessageError):
+            cls.decode(blob)
+
+
+def _command_bytes(v: float, w: float, version: int = 1) -> bytes:
+    return struct.pack("<BBqQddqQ", 2, version, 1, 2, v, w, 3, 4)
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (_command_bytes(math.nan, 0.0), "v_c is not finite"),
+        (_command_bytes(0.0, math.inf), "w_c is not finite"),
+        (_command_bytes(25.0, 0.0), "beyond"),
+        (_command_bytes(0.0, 0.0, version=9), "codec version 9"),
+        (_command_bytes(0.0, 0.0)[:-1], "expected 50"),
+        (_command_bytes(0.0, 0.0) + b"\0", "expected 50"),
+        (b"\x03\x01" + _command_bytes(0, 0)[2:], "message type 3"),
+        (b"", "shorter than the header"),
+    ],
+)
+def test_bad_commands_are_rejected_with_a_reason(payload: bytes, reason: str) -> None:
+    with pytest.raises(MessageError, match=reason):
+        VelocityCommand.decode(payload)
+
+
+def test_tracks_validation() -> None:
+    with pytest.raises(MessageError, match="not unique"):
+        PointTracks(0, 0, 0, (1, 1), np.zeros((2, 2))).encode()
+    with pytest.raises(MessageError, match="NaN"):
+        PointTracks(0, 0, 0, (1,), np.array([[np.nan, 0.0]])).encode()
+    good = PointTracks(0, 0, 0, (1, 2), np.zeros((2, 2))).encode()
+    with pytest.raises(MessageError, match="bytes, expected"):
+        PointTracks.decode(good[:-3])
+    # A NaN smuggled into a well-formed payload is caught on decode too.
+    bad = bytearray(good)
+    bad[-8:] = struct.pack("<d", math.nan)
+    with pytest.raises(MessageError, match="NaN"):
+        PointTracks.decode(bytes(bad))
+
+
+def test_servo_state_rejects_unknown_mode() -> None:
+    state = ServoState(1, 2, 3, 1, 1, True, 4, 0, *[0.0] * 10)
+    raw = bytearray(state.encode())
+    raw[2 + 24] = 99  # mode byte after stamp, seq, frame stamp
+    with pytest.raises(MessageError, match="mode 99"):
+        ServoState.decode(bytes(raw))
+
+
+def test_can_frame_round_trip_and_id_range() -> None:
+    msg = CanFrameMsg(5, 0x123, False, False, False, b"\x01\x02", 77)
+    assert CanFrameMsg.decode(msg.encode()) == msg
+    with pytest.raises(MessageError, match="out of range"):
+        CanFrameMsg(5, 0x800, False, False, False, b"", 1).encode()
+
+
+def test_reject_counter_counts_and_logs(caplog: pytest.LogCaptureFixture) -> None:
+    counter = RejectCounter(logging.getLogger("test"), log_first=2)
+    with caplog.at_level(logging.WARNING):
+        for _ in range(4):
+            assert counter.decode(VelocityCommand, b"\x02\x01", "wmr/x/servo/cmd_vel") is None
+    assert counter.total == 4
+    assert len([r for r in caplog.records if "rejected" in r.message]) == 2
+    ok = counter.decode(VelocityCommand, VelocityCommand(1, 1, 0.1, 0.2, 1, 1).encode())
+    assert ok is not None and ok.v_c == 0.1
