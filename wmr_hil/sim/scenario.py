@@ -80,7 +80,7 @@ _SIM_KEYS = {
     "field_of_view": bool,
 }
 #: Sections that belong to the multi-process run (``wmr-hil demo``); passed through unparsed here.
-PROCESS_SECTIONS = ("demo", "camera_node", "servo_node", "base", "sim_base", "zenoh")
+PROCESS_SECTIONS = ("robot", "zenoh", "grabber", "servo", "base", "sim_base", "demo", "record")
 
 
 def _typed(section: str, key: str, value: Any, kind: type) -> Any:
