@@ -5,7 +5,7 @@ The host kernel here has no AF_CAN, so tests that need vcan0 run in a VM with a 
 (software emulation, TCG: /dev/kvm on this machine is PVM and a stock kernel hangs under it)::
 
     python tests/vm/run_in_vm.py -- .venv/bin/python -m pytest -m socketcan
-    python tests/vm/run_in_vm.py --check        # can a VM start here? (exit 0 yes, 3 no, else broken)
+    python tests/vm/run_in_vm.py --check        # can a VM start here? (exit 0 yes, 77 no, else broken)
 
 The guest sees the host's ``/`` read-only over 9p with a tmpfs overlay on top (so the host's Python and
 the project's venv work unchanged), the project folder read-write over a second 9p share, and the run
@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 PROJECT_DIR = Path(__file__).resolve().parents[2]
-CANNOT_START = 3  # exit status of --check (and of a run) when a VM cannot start on this machine
+CANNOT_START = 77  # exit status when a VM cannot start on this machine (automake's "skipped")
 SETUP_FAILED = 125  # guest-side failure before the command ran (no vcan0, bad project dir)
 INITRAMFS_MODULES = ("virtio_pci", "9pnet_virtio", "9p", "overlay")
 ENV_PASSED = ("PATH", "HOME", "LANG", "LC_ALL", "CI", "PYTEST_ADDOPTS", "WMR_HIL_LOG")
@@ -345,7 +345,7 @@ def _show_console(run_dir: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="see tests/vm/README.md")
-    parser.add_argument("--check", action="store_true", help="boot once with `true`: exit 0 ok, 3 cannot start")
+    parser.add_argument("--check", action="store_true", help="boot once with `true`: exit 0 ok, 77 cannot start")
     parser.add_argument("--cache-dir", type=Path, default=default_cache_dir(), help="kernel and initramfs cache")
     parser.add_argument("--project", type=Path, default=PROJECT_DIR, help="folder shared read-write, the cwd")
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds before the VM is killed (exit 124)")

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# CI: the tests that need a real SocketCAN interface (pytest -m socketcan), run inside a QEMU VM with vcan0
+# (this machine's kernel has no AF_CAN). Run after .ci/run has made .venv. Prints "skipped: <reason>" and
+# exits 0 only where a VM cannot start here; a VM that starts and fails, fails. See tests/vm/README.md.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+packages=(qemu-system-x86 busybox-static kmod cpio can-utils)
+skip() { echo "== vm-tests skipped: $*"; exit 0; }
+
+echo "== vm-tests: pytest -m socketcan in a VM"
+[ -x .venv/bin/python ] || { echo "vm-tests: no .venv (run .ci/run first)" >&2; exit 2; }
+missing=()
+for p in "${packages[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ] || ! apt-cache show linux-image-amd64 >/dev/null 2>&1; then
+    [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null || skip "missing ${missing[*]:-package lists} and not root with apt-get"
+    apt-get update -qq >/dev/null 2>&1 || skip "apt-get update failed (no Debian mirror reachable)"
+    if [ ${#missing[@]} -gt 0 ]; then
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null 2>&1 \
+            || skip "apt-get install ${missing[*]} failed"
+    fi
+fi
+
+log=$(mktemp)
+trap 'rm -f "$log"' EXIT
+status=0
+python3 tests/vm/run_in_vm.py -- .venv/bin/python -m pytest -m socketcan -q -rs -p no:cacheprovider \
+    2> >(tee "$log" >&2) || status=$?
+wait  # for tee
+if [ "$status" = 77 ] && grep -q "cannot start a VM here" "$log"; then
+    skip "$(sed -n 's/^run_in_vm: cannot start a VM here: //p' "$log")"
+fi
+exit "$status"
