@@ -87,5 +87,7 @@ def test_rotation_conversion_commutes_with_points(a, b, c, p):
     R = rotation_from_theta(a) @ ry(b) @ rx(c)
     R_cv = frames.rotation_opencv_from_paper(R)
     np.testing.assert_allclose(R_cv.T @ R_cv, np.eye(3), atol=1e-12)
-    np.testing.assert_allclose(frames.opencv_from_paper(R @ np.asarray(p)), R_cv @ frames.opencv_from_paper(p), atol=1e-9)
+    np.testing.assert_allclose(
+        frames.opencv_from_paper(R @ np.asarray(p)), R_cv @ frames.opencv_from_paper(p), atol=1e-9
+    )
     np.testing.assert_allclose(frames.rotation_paper_from_opencv(R_cv), R, atol=1e-12)

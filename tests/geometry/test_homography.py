@@ -26,7 +26,7 @@ def test_hand_derived_pure_translation():
     # A wall at d* = 2 (n* = [1, 0, 0]), robot 0.5 m behind the goal (x = -0.5, theta = 0):
     # q = -R [x, y, 0] = [0.5, 0, 0], so eq. (10) H = I + [0.25, 0, 0]^T [1, 0, 0] = diag(1.25, 1, 1).
     P_star = np.array([[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3]])
-    P = P_star + [0.5, 0.0, 0.0]
+    P = P_star + np.array([0.5, 0.0, 0.0])
     est = planar_homography_from_points(normalized_points(P), normalized_points(P_star))
     np.testing.assert_allclose(est.H, np.diag([1.25, 1.0, 1.0]), atol=1e-14)
     assert est.used.all() and est.rms_residual == pytest.approx(0.0, abs=1e-15)
@@ -115,7 +115,7 @@ def test_fewer_than_three_points():
 def test_collinear_points():
     # Three points on one line of the wall: [1, m_iy*, m_iz*] has rank 2.
     P_star = np.array([[2.0, -0.3, -0.2], [2.0, 0.0, 0.1], [2.0, 0.3, 0.4], [2.0, 0.6, 0.7]])
-    P = P_star + [0.4, 0.1, 0.0]
+    P = P_star + np.array([0.4, 0.1, 0.0])
     with pytest.raises(CollinearPointsError, match="collinear"):
         planar_homography_from_points(normalized_points(P), normalized_points(P_star))
     with pytest.raises(CollinearPointsError, match="unique"):
@@ -125,7 +125,7 @@ def test_collinear_points():
 def test_point_at_camera_height():
     # Point 2 at z = 0 (camera height): m_iz* = 0 and eq. (15) is 0/0. With 4 points it is left out ...
     P_star = np.array([[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, 0.0], [2.0, -0.2, -0.2]])
-    P = P_star + [0.4, 0.1, 0.0]
+    P = P_star + np.array([0.4, 0.1, 0.0])
     est = planar_homography_from_points(normalized_points(P), normalized_points(P_star))
     assert est.used.tolist() == [True, True, False, True]
     np.testing.assert_allclose(est.H, euclidean_homography(0.0, [0.2, 0.05, 0.0], [1.0, 0.0, 0.0]), atol=1e-12)
