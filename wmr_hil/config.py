@@ -128,3 +128,27 @@ def intrinsics_from_config(data: Mapping[str, Any]) -> Any:
 
     t = section(_CameraTable, data, "camera")
     return Intrinsics(t.fx, t.fy, t.cx, t.cy, t.width, t.height, t.skew, t.dist)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"cannot write non-finite {value!r} to TOML")
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise ConfigError(f"cannot write {type(value).__name__} to TOML")
+
+
+def dump_toml(data: Mapping[str, Mapping[str, Any]]) -> str:
+    """TOML text for a document of flat tables (what the processes' configs are)."""
+    lines: list[str] = []
+    for name, table in data.items():
+        lines.append(f"[{name}]")
+        lines += [f"{key} = {_toml_value(value)}" for key, value in table.items()]
+        lines.append("")
+    return "\n".join(lines)
