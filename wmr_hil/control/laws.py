@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
+from wmr_hil.control.polar_fov import PolarFovGains, PolarFovLaw
 from wmr_hil.errors import ConfigError
 
 
@@ -79,8 +80,35 @@ class LawEntry:
     parameters: tuple[str, ...]
 
 
+#: Consumed by the scenario, not the law: pixels kept free at the left and right image borders.
+FOV_MARGIN_PARAMETER = "fov_margin"
+
+
+def _polar_fov(params: Mapping[str, Any]) -> ControlLaw:
+    gains = {k: float(v) for k, v in params.items() if k != FOV_MARGIN_PARAMETER}
+    return PolarFovLaw(PolarFovGains(**gains))
+
+
 def _registry() -> dict[str, LawEntry]:
-    return {"fang2002": LawEntry(_fang2002, ("k_v", "k_w1", "k_w2"))}
+    return {
+        "fang2002": LawEntry(_fang2002, ("k_v", "k_w1", "k_w2")),
+        "polar_fov": LawEntry(
+            _polar_fov,
+            (
+                "k_u",
+                "k_delta",
+                FOV_MARGIN_PARAMETER,
+                "fov_y_min",
+                "fov_y_max",
+                "fov_cushion",
+                "z_align",
+                "z_resume",
+                "z_min",
+                "align_gate",
+                "tau",
+            ),
+        ),
+    }
 
 
 def law_names() -> tuple[str, ...]:

@@ -7,6 +7,7 @@ world frame is the desired camera frame F*, in the paper's convention (X forward
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from collections.abc import Mapping
@@ -18,7 +19,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmr_hil.control.convergence import ConvergenceCriterion
-from wmr_hil.control.laws import law_names, law_parameters
+from wmr_hil.control.laws import FOV_MARGIN_PARAMETER, law_names, law_parameters
+from wmr_hil.control.polar_fov import normalized_y_bounds
 from wmr_hil.control.visual_servo import ServoConfig
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
@@ -26,6 +28,8 @@ from wmr_hil.geometry.estimate import NormalPolicy
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.unicycle import Pose2D
 
+#: Pixels kept free at the image borders by a law that declares ``fov_margin`` and sets none.
+DEFAULT_FOV_MARGIN = 20.0
 DEFAULT_POINTS = ((2.0, 0.3, 0.2), (2.0, -0.3, 0.25), (2.0, 0.05, -0.3), (2.0, -0.2, -0.2))
 
 
@@ -202,7 +206,30 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     if not -0.5 < sim.intrinsics_error < 0.5:
         raise ConfigError("[sim] intrinsics_error is a relative focal-length error in (-0.5, 0.5)")
     extra = {k: dict(v) for k, v in data.items() if k in PROCESS_SECTIONS and isinstance(v, Mapping)}
+    servo = dataclasses.replace(servo, law_params=law_params_with_fov(law, law_params, camera, sim))
     return Scenario(camera, points, start_pose, servo, sim, extra)
+
+
+def law_params_with_fov(
+    law: str, law_params: Mapping[str, Any], camera: Intrinsics, sim: SimSettings
+) -> dict[str, Any]:
+    """``law_params`` plus fov_y_min/fov_y_max from the camera, for a law that declares them.
+
+    The bounds are the normalized m_y of points ``fov_margin`` pixels (default DEFAULT_FOV_MARGIN)
+    inside the left and right borders, computed with the intrinsics the estimator believes
+    (``sim.intrinsics_error`` applied), as the law sees only those. Given bounds are kept.
+    """
+    params = dict(law_params)
+    declared = law_parameters(law)
+    if "fov_y_min" not in declared or ("fov_y_min" in params and "fov_y_max" in params):
+        return params
+    margin = float(params.get(FOV_MARGIN_PARAMETER, DEFAULT_FOV_MARGIN))
+    if margin < 0:
+        raise ConfigError(f"[controller] {FOV_MARGIN_PARAMETER} must be >= 0 pixels, got {margin}")
+    y_min, y_max = normalized_y_bounds(camera.scaled(1.0 + sim.intrinsics_error), margin)
+    params.setdefault("fov_y_min", y_min)
+    params.setdefault("fov_y_max", y_max)
+    return params
 
 
 def default_scenario_dict() -> dict[str, Any]:

@@ -1,0 +1,254 @@
+"""A fast, visibility-keeping regulator: log-polar coordinates about the target, heading as FOV-bounded input.
+
+Beyond Fang et al. 2002: the same measurable signals (theta, the depth ratio x_i/x_i* of eq. 28 and the
+image points m_i, m_i*), a different law. Polar-coordinate regulation of the unicycle follows Aicardi,
+Casalino, Bicchi & Balestrino, "Closed loop steering of unicycle-like vehicles via Lyapunov techniques"
+(IEEE RAM 1995) and Siegwart & Nourbakhsh (2004, Sec. 3.6.2), but the pole is the target point O_i,
+not the goal, so the heading coordinate is the image bearing of O_i and the field of view becomes a
+box on it. Moving along straight lines in log-polar coordinates (logarithmic spirals at a constant
+bearing), cusps where the bearing budget runs out, and a final turn on the spot is the structure of
+the shortest paths under a field-of-view constraint (Bhattacharya, Murrieta-Cid & Hutchinson, IEEE
+T-RO 2007) used by Lopez-Nicolas, Gans, Bhattacharya, Sagues, Guerrero & Hutchinson, "Homography-based
+control scheme for mobile robots with nonholonomic and field-of-view constraints" (IEEE T-SMC-B 2010);
+here the legs come from feedback, not a plan.
+
+Coordinates (all measurable, no depth; r is the range to O_i, r* its value at the goal):
+
+    delta = atan(m_iy)                          bearing of O_i in the image (rad)
+    s     = ln(r / r*) = ln(x_i/x_i* sqrt(1 + m_iy^2) / sqrt(1 + m_iy*^2))
+    eps   = wrap(theta + atan(m_iy) - atan(m_iy*))   azimuth of the robot about O_i, minus the goal's
+
+With u = v / r (the unknown constant 1/x_i* times the v we send, see below) the unicycle (22) reads
+
+    ds/dt = -u cos(delta),   deps/dt = u sin(delta),   ddelta/dt = u sin(delta) - w_c.
+
+(s, eps) is the position only, so the goal is s = eps = 0 plus delta = delta* (theta = 0), and the
+field of view is delta_lo <= delta <= delta_hi (every point's bearing inside the image bounds less a
+margin). The law:
+
+    v_c = rho k_u a (s cos(delta) - eps sin(delta)),   rho = x_i/x_i* sqrt(1 + m_iy^2) = r/x_i*
+    w_c = k_delta (delta - delta_ref)
+
+in three modes: APPROACH (the straight line to the origin, delta_ref = atan(-eps/s), fits the
+bearing box: the robot rides a logarithmic spiral into the goal), REPOSITION (it does not: back away
+from the target at the box edge that shrinks |eps|, v_c = -rho k_u a max(|(s, eps)|, z_min)) and ALIGN
+(|(s, eps)| < z_align: turn on the spot to delta_ref = delta*). a in [0, 1] holds v_c back until the
+bearing is within ``align_gate`` of delta_ref; hysteresis separates the modes.
+
+Stability: V = (s^2 + eps^2)/2 gives dV/dt = -(k_u a / x_i*) (s cos(delta) - eps sin(delta))^2 <= 0
+in APPROACH and ALIGN for any x_i* > 0 and whatever w_c does, since v_c is built from the measured
+delta (the unknown depth only scales the rate). In APPROACH with delta = delta_ref the bracket is
+|(s, eps)|, so V decays exponentially at rate 2 k_u / x_i*, and the line, hence delta_ref, stays
+constant. REPOSITION moves away from the goal at a speed bounded below, so |s| grows and |eps| shrinks
+until the line fits the box: it ends in finite time. ALIGN leaves (s, eps) where it is (V does not
+grow) and w_c makes delta -> delta* exponentially. Visibility: delta_ref always lies in the box shrunk
+by ``fov_cushion``; w_c tracks it with an error below |u sin(delta)|/k_delta, which the cushion
+covers. The vertical extent of the target is not controllable by w_c; it stays in view when the path
+keeps r >= r* roughly (REPOSITION only backs away).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from enum import StrEnum
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from wmr_hil.errors import ConfigError
+from wmr_hil.geometry.camera import Intrinsics
+
+if TYPE_CHECKING:
+    from wmr_hil.control.laws import ServoMeasurement
+
+
+class PolarFovMode(StrEnum):
+    APPROACH = "approach"
+    REPOSITION = "reposition"
+    ALIGN = "align"
+
+
+@dataclass(frozen=True)
+class PolarFovGains:
+    """Gains and bounds of the log-polar field-of-view law.
+
+    k_u: m/s per unit of log-polar error (rate 2 k_u/x_i* on V); k_delta: 1/s, bearing loop;
+    fov_y_min, fov_y_max: the normalized m_y range every image point must keep (image bounds less the
+    margin; see ``normalized_y_bounds``); fov_cushion: rad kept between delta_ref and that range for the
+    tracking error; z_align, z_resume: log-polar error at which ALIGN starts and is abandoned;
+    z_min: the least REPOSITION speed's error scale; align_gate: rad of bearing error at which v_c is zero;
+    tau: s, time constant of the low-pass filter on (s, eps) (0: none).
+    """
+
+    k_u: float = 2.5
+    k_delta: float = 5.0
+    fov_y_min: float = -0.5
+    fov_y_max: float = 0.5
+    fov_cushion: float = 0.04
+    z_align: float = 0.003
+    z_resume: float = 0.03
+    z_min: float = 0.05
+    align_gate: float = 0.15
+    tau: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("k_u", "k_delta", "z_align", "z_resume", "z_min", "align_gate"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a positive finite number, got {value}")
+        for name in ("fov_cushion", "tau"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be >= 0, got {value}")
+        if not self.fov_y_min < 0 < self.fov_y_max:
+            raise ConfigError(f"need fov_y_min < 0 < fov_y_max, got {self.fov_y_min}, {self.fov_y_max}")
+        if self.z_resume <= self.z_align:
+            raise ConfigError("z_resume must exceed z_align (hysteresis)")
+
+
+def normalized_y_bounds(camera: Intrinsics, margin: float) -> tuple[float, float]:
+    """(m_y min, m_y max) of a point ``margin`` pixels inside the image's left and right borders.
+
+    Paper m_y = -x_cv (``frames``), and u = fx x_cv + cx for a point on the horizon row (skew and
+    distortion ignored), so m_y = (cx - u)/fx with u in [-0.5 + margin, width - 0.5 - margin].
+    """
+    u_lo, u_hi = -0.5 + margin, camera.width - 0.5 - margin
+    if u_hi <= camera.cx or u_lo >= camera.cx:
+        raise ConfigError(f"fov_margin {margin} px leaves no image around the principal point")
+    return (camera.cx - u_hi) / camera.fx, (camera.cx - u_lo) / camera.fx
+
+
+@dataclass(frozen=True)
+class LogPolarState:
+    """The law's coordinates for one image: s, eps, delta, delta* (rad) and the bearing box (rad)."""
+
+    s: float
+    eps: float
+    delta: float
+    delta_star: float
+    rho: float
+    delta_lo: float
+    delta_hi: float
+
+    @property
+    def z(self) -> float:
+        """|(s, eps)|, the log-polar position error (about |p|/r* near the goal)."""
+        return math.hypot(self.s, self.eps)
+
+    @property
+    def lyapunov(self) -> float:
+        """V = (s^2 + eps^2)/2."""
+        return 0.5 * (self.s * self.s + self.eps * self.eps)
+
+
+def log_polar_state(
+    theta: float,
+    depth_ratio: float,
+    m_y: np.ndarray,
+    m_y_star: np.ndarray,
+    point: int,
+    gains: PolarFovGains,
+) -> LogPolarState:
+    """s, eps, delta and the bearing box for O_i = row ``point`` (module docstring's formulas).
+
+    theta: rad (decomposition); depth_ratio: x_i/x_i* (eq. 28); m_y, m_y_star: (N,) current and desired
+    normalized y of the visible points. The box is the range of delta that keeps every point's bearing
+    atan(m_jy) inside [atan(fov_y_min), atan(fov_y_max)], given the offsets between the points now and
+    at the goal.
+    """
+    if not (math.isfinite(depth_ratio) and depth_ratio > 0):
+        raise ValueError(f"depth ratio must be positive, got {depth_ratio}")
+    bearings = np.arctan(np.asarray(m_y, dtype=float))
+    bearings_star = np.arctan(np.asarray(m_y_star, dtype=float))
+    delta = float(bearings[point])
+    delta_star = float(bearings_star[point])
+    rho = depth_ratio * math.sqrt(1.0 + float(m_y[point]) ** 2)
+    s = math.log(rho / math.sqrt(1.0 + float(m_y_star[point]) ** 2))
+    eps = (theta + delta - delta_star + math.pi) % (2.0 * math.pi) - math.pi
+    # Offsets between the points' bearings grow as the robot closes in, so the box is the one seen now
+    # intersected with the one at the goal (from m*): an APPROACH spiral then fits all the way in.
+    offsets = np.concatenate([bearings - delta, bearings_star - delta_star])
+    delta_lo = math.atan(gains.fov_y_min) - float(offsets.min())
+    delta_hi = math.atan(gains.fov_y_max) - float(offsets.max())
+    return LogPolarState(s, eps, delta, delta_star, rho, delta_lo, delta_hi)
+
+
+def _line_bearing(st: LogPolarState) -> float:
+    """Bearing whose straight log-polar line passes through the origin: tan(delta) = -eps/s."""
+    if st.s == 0.0:
+        return math.copysign(0.5 * math.pi, -st.eps)
+    return math.atan(-st.eps / st.s)
+
+
+class PolarFovLaw:
+    """The log-polar field-of-view regulator (module docstring); keeps its mode between calls."""
+
+    name = "polar_fov"
+
+    def __init__(self, gains: PolarFovGains = PolarFovGains()) -> None:
+        self.gains = gains
+        self.mode = PolarFovMode.REPOSITION
+        self.last_state: LogPolarState | None = None
+        self._t_last: float | None = None
+        self._line = 0.0
+
+    def reset(self) -> None:
+        self.mode = PolarFovMode.REPOSITION
+        self.last_state = None
+        self._t_last = None
+        self._line = 0.0
+
+    def filtered(self, st: LogPolarState, t: float) -> LogPolarState:
+        """``st`` with (s, eps) low-passed (time constant tau): both are unchanged by turning on the spot,
+        so the filter lags only the slow translation, while delta, the precise image bearing, is used raw.
+        A single image fixes theta, hence eps, poorly for a small flat target (0.5 px of noise gives
+        about 0.03 rad at 2 m), which is what the filter is for."""
+        prev, t_prev = self.last_state, self._t_last
+        self._t_last = t
+        if prev is None or t_prev is None or self.gains.tau == 0.0 or t <= t_prev:
+            return st
+        a = min(1.0, (t - t_prev) / self.gains.tau)
+        eps_err = (st.eps - prev.eps + math.pi) % (2.0 * math.pi) - math.pi
+        return replace(st, s=prev.s + a * (st.s - prev.s), eps=prev.eps + a * eps_err)
+
+    def _next_mode(self, st: LogPolarState, gradient: float, lo: float, hi: float) -> PolarFovMode:
+        g, mode = self.gains, self.mode
+        if mode is PolarFovMode.ALIGN:
+            return PolarFovMode.ALIGN if st.z <= g.z_resume else PolarFovMode.REPOSITION
+        if st.z < g.z_align:
+            return PolarFovMode.ALIGN
+        if mode is PolarFovMode.APPROACH:
+            if abs(gradient) >= 0.5 * st.z:
+                return mode
+            # The latched spiral no longer leads in (it passed the goal): stop, or plan again.
+            return PolarFovMode.ALIGN if st.z <= g.z_resume else PolarFovMode.REPOSITION
+        line = _line_bearing(st)
+        enter = min(0.02, 0.5 * (hi - lo))  # rad: enter well inside the box
+        if lo + enter <= line <= hi - enter:
+            self._line = line
+            return PolarFovMode.APPROACH
+        return PolarFovMode.REPOSITION
+
+    def command(self, st: LogPolarState) -> tuple[float, float]:
+        """(v_c, w_c) for the coordinates ``st``, advancing the mode."""
+        g = self.gains
+        lo, hi = st.delta_lo + g.fov_cushion, st.delta_hi - g.fov_cushion
+        if lo > hi:  # target wider than the box: aim at its middle
+            lo = hi = 0.5 * (lo + hi)
+        gradient = st.s * math.cos(st.delta) - st.eps * math.sin(st.delta)
+        self.mode = self._next_mode(st, gradient, lo, hi)
+        if self.mode is PolarFovMode.ALIGN:
+            delta_ref, u = st.delta_star, 0.0
+        else:
+            if self.mode is PolarFovMode.APPROACH:
+                delta_ref, u = min(max(self._line, lo), hi), g.k_u * gradient
+            else:
+                delta_ref, u = (hi if st.eps > 0 else lo), -g.k_u * max(st.z, g.z_min)
+            u *= max(0.0, 1.0 - abs(st.delta - delta_ref) / g.align_gate)
+        self.last_state = st
+        return st.rho * u, g.k_delta * (st.delta - delta_ref)
+
+    def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
+        st = log_polar_state(meas.theta, meas.depth_ratio, meas.m[:, 1], meas.m_star[:, 1], meas.point, self.gains)
+        return self.command(self.filtered(st, meas.t))
