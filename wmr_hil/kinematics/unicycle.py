@@ -19,15 +19,18 @@ class Pose2D:
 
 
 def integrate_unicycle_exact(pose: Pose2D, v: float, w: float, dt: float) -> Pose2D:
-    """Exact pose after dt seconds at constant (v, w): a circular arc, or a straight line if w ~ 0."""
-    th = pose.theta
-    if abs(w * dt) < 1e-9:
-        # Second-order expansion of the arc: exact to rounding for tiny turns.
-        mid = th + 0.5 * w * dt
-        return Pose2D(pose.x + v * dt * math.cos(mid), pose.y + v * dt * math.sin(mid), th + w * dt)
-    th1 = th + w * dt
-    r = v / w
-    return Pose2D(pose.x + r * (math.sin(th1) - math.sin(th)), pose.y - r * (math.cos(th1) - math.cos(th)), th1)
+    """Exact pose after dt seconds at constant (v, w): a circular arc (a straight line when w = 0).
+
+    The arc's chord has length v dt sinc(w dt / 2) and the direction of the mid-arc heading
+    theta + w dt / 2. Written this way it is exact for every w, with no r = v/w that would lose digits
+    as w -> 0 (r (sin(theta_1) - sin(theta)) cancels to ~eps v/w).
+    """
+    half = 0.5 * w * dt
+    # sin(x)/x, by its series where the quotient would lose digits (error < x^4/120 < 1e-18 there).
+    sinc = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
+    chord = v * dt * sinc
+    mid = pose.theta + half
+    return Pose2D(pose.x + chord * math.cos(mid), pose.y + chord * math.sin(mid), pose.theta + w * dt)
 
 
 def integrate_unicycle_rk4(pose: Pose2D, v: float, w: float, dt: float, substeps: int = 1) -> Pose2D:
