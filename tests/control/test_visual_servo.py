@@ -1,0 +1,117 @@
+"""One servo step: image points in, a saturated eq. (27) twist and a mode out."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tests.geometry.scenes import Scene
+from wmr_hil.control.convergence import ConvergenceCriterion
+from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
+from wmr_hil.control.visual_servo import ServoConfig, ServoMode, VisualServo
+from wmr_hil.errors import ConfigError
+
+POINTS = np.array([[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3], [2.0, -0.2, -0.2]])
+WALL = np.array([1.0, 0.0, 0.0])
+WIDE = ServoConfig(v_max=100.0, w_max=1000.0)
+
+
+def scene(x, y, theta) -> Scene:
+    return Scene(WALL, 2.0, POINTS, x, y, theta)
+
+
+def servo(config=WIDE) -> VisualServo:
+    s = scene(0.0, 0.0, 0.0)
+    v = VisualServo([0, 1, 2, 3], s.m_star, config)
+    v.start(0.0)
+    return v
+
+
+def test_running_step_is_eq25_of_the_true_pose():
+    s = scene(-0.8, -0.4, -0.2)
+    out = servo().update([0, 1, 2, 3], s.m, t_now=1.3)
+    assert out.mode is ServoMode.RUNNING and out.reason == ""
+    e_tx, e_ty = s.q_over_d_star[:2] * s.d_star
+    x_star = POINTS[0, 0]
+    g = Fang2002Gains()
+    assert out.theta == pytest.approx(-0.2, abs=1e-9)
+    assert (out.e_tx, out.e_ty) == pytest.approx((e_tx / x_star, e_ty / x_star), abs=1e-9)
+    assert out.depth_ratio == pytest.approx(s.points[0, 0] / x_star, rel=1e-9)
+    assert out.disagreement == pytest.approx(0.0, abs=1e-9)
+    v = g.k_v * e_tx / x_star
+    w = -g.k_w1 * s.theta + g.k_w2 * (e_ty / x_star) ** 2 * math.sin(1.3)
+    assert (out.v_c, out.w_c) == pytest.approx((v, w), abs=1e-8)
+    assert out.normal_source == "prior" and out.n_points == 4 and out.point == 0
+
+
+def test_saturation_keeps_the_direction():
+    s = scene(-0.8, -0.4, -0.2)
+    out = servo(ServoConfig(v_max=0.05, w_max=0.1)).update([0, 1, 2, 3], s.m, t_now=1.3)
+    assert abs(out.v_c) <= 0.05 and abs(out.w_c) <= 0.1 + 1e-12
+    assert out.v_c * out.w_raw == pytest.approx(out.w_c * out.v_raw, abs=1e-12)
+    assert math.copysign(1, out.v_c) == math.copysign(1, out.v_raw)
+
+
+def test_ids_select_and_reorder_points():
+    s = scene(-0.5, 0.2, 0.1)
+    order = [3, 1, 0, 2]
+    a = servo().update([0, 1, 2, 3], s.m, 0.5)
+    b = servo().update(order, s.m[order], 0.5)
+    assert (b.v_c, b.w_c) == pytest.approx((a.v_c, a.w_c), abs=1e-12)
+    # Untaught ids are ignored.
+    c = servo().update([0, 1, 2, 3, 99], np.vstack([s.m, [1.0, 0.0, 0.1]]), 0.5)
+    assert (c.v_c, c.w_c) == pytest.approx((a.v_c, a.w_c), abs=1e-12)
+
+
+def test_other_point_when_o_i_is_hidden():
+    s = scene(-0.5, 0.2, 0.1)
+    out = servo().update([1, 2, 3], s.m[1:], 0.5)
+    assert out.mode is ServoMode.RUNNING and out.point == 1
+    ratio = s.points[1, 0] / POINTS[1, 0]
+    expected = fang2002_velocity(s.theta, ratio, s.m[1, 1], s.m_star[1, 1], 0.5, Fang2002Gains())
+    assert (out.v_c, out.w_c) == pytest.approx(expected, abs=1e-8)
+
+
+def test_lost_and_degenerate_give_zero_twist():
+    s = scene(-0.5, 0.2, 0.1)
+    lost = servo().update([0, 1], s.m[:2], 0.1)
+    assert lost.mode is ServoMode.LOST and (lost.v_c, lost.w_c) == (0.0, 0.0)
+    assert "2 taught points in view, 3 needed" in lost.reason
+    bad = s.m.copy()
+    bad[2, 1] = np.nan
+    deg = servo().update([0, 1, 2, 3], bad, 0.1)
+    assert deg.mode is ServoMode.DEGENERATE and (deg.v_c, deg.w_c) == (0.0, 0.0)
+    assert "NaN" in deg.reason
+
+
+def test_inconsistent_depth_ratios_stop_the_robot():
+    # A non-planar motion (the camera rose 0.1 m): the points' heights change, eq. (15) no longer holds.
+    s = scene(-0.5, 0.2, 0.1)
+    P = s.points - [0.0, 0.0, 0.1]
+    out = servo(ServoConfig(max_depth_ratio_disagreement=0.01)).update([0, 1, 2, 3], P / P[:, :1], 0.1)
+    assert out.mode is ServoMode.INCONSISTENT and (out.v_c, out.w_c) == (0.0, 0.0)
+    assert "depth ratios disagree" in out.reason
+
+
+def test_converges_at_the_goal_and_latches():
+    s = scene(0.0, 0.0, 0.0)
+    v = servo(ServoConfig(convergence=ConvergenceCriterion(hold_time=0.2)))
+    modes = [v.update([0, 1, 2, 3], s.m_star, t).mode for t in (0.0, 0.1, 0.2, 0.3)]
+    assert modes == [ServoMode.RUNNING, ServoMode.RUNNING, ServoMode.CONVERGED, ServoMode.CONVERGED]
+    far = scene(-0.5, 0.2, 0.1)
+    out = v.update([0, 1, 2, 3], far.m, 0.4)
+    assert out.mode is ServoMode.CONVERGED and (out.v_c, out.w_c) == (0.0, 0.0) and v.converged
+    v.start(1.0)  # a new task clears it
+    assert v.update([0, 1, 2, 3], far.m, 1.0).mode is ServoMode.RUNNING
+
+
+def test_bad_configuration():
+    m_star = scene(0.0, 0.0, 0.0).m_star
+    with pytest.raises(ConfigError, match="unique"):
+        VisualServo([0, 0, 1, 2], m_star)
+    with pytest.raises(ConfigError, match=r"controller\.point 7"):
+        VisualServo([0, 1, 2, 3], m_star, ServoConfig(point=7))
+    with pytest.raises(ConfigError, match="v_max"):
+        ServoConfig(v_max=0.0)
