@@ -1,0 +1,80 @@
+"""Scenario validation: defaults, and a ConfigError naming the key for every kind of bad input."""
+
+from __future__ import annotations
+
+import pytest
+
+from wmr_hil.errors import ConfigError
+from wmr_hil.sim.scenario import DEFAULT_POINTS, default_scenario_dict, load_scenario, scenario_from_dict
+
+POINTS = [list(p) for p in DEFAULT_POINTS]
+
+
+def test_defaults():
+    sc = load_scenario(None)
+    assert sc.servo.law == "fang2002" and sc.sim.field_of_view
+    assert (sc.start.x, sc.start.y, sc.start.theta) == (-1.0, 0.3, 0.3)
+    assert sc.target_points.shape == (4, 3)
+    assert scenario_from_dict(default_scenario_dict()).camera == sc.camera
+
+
+def test_values_are_read_and_ints_widen_to_floats():
+    sc = scenario_from_dict(
+        {
+            "target": {"points": POINTS},
+            "start": {"x": -1, "y": 0.2, "theta": 0},
+            "sim": {"field_of_view": False, "control_period": 0.005, "duration": 3},
+            "controller": {"k_v": 2, "v_max": 0.5},
+            "camera": {"fx": 500, "dist": [-0.1, 0.01, 0, 0]},
+        }
+    )
+    assert not sc.sim.field_of_view and sc.sim.duration == 3.0 and isinstance(sc.start.x, float)
+    assert sc.servo.law_params == {"k_v": 2.0} and sc.servo.v_max == 0.5
+    assert sc.camera.fx == 500.0 and sc.camera.dist == (-0.1, 0.01, 0.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        ({"sim": {"field_of_vew": False}}, r"\[sim\] has unknown keys \['field_of_vew'\]"),
+        ({"simulation": {}}, r"unknown tables \['simulation'\]"),
+        ({"sim": {"duration": "long"}}, r"\[sim\] duration must be float, got 'long'"),
+        ({"sim": {"field_of_view": 1}}, r"\[sim\] field_of_view must be bool"),
+        ({"start": {"x": True}}, r"\[start\] x must be float"),
+        ({"camera": {"width": 640.5}}, r"\[camera\] width must be int"),
+        ({"controller": {"law": "pid"}}, r"law 'pid' is unknown"),
+        ({"controller": {"point": 9}}, r"point 9 is not an index"),
+        ({"sim": {"integrator": "euler"}}, r"integrator must be 'exact' or 'rk4'"),
+        ({"sim": {"control_period": 0.0}}, r"0 < control_period <= duration"),
+        ({"sim": {"duration": float("nan")}}, r"duration must be finite"),
+    ],
+)
+def test_bad_values(data, message):
+    with pytest.raises(ConfigError, match=message):
+        scenario_from_dict({"target": {"points": POINTS}, **data})
+
+
+@pytest.mark.parametrize(
+    "points, message",
+    [
+        (None, r"\[target\] points is required"),
+        ([[2.0, 0.0, 0.1], [2.0, 0.1, 0.2]], r"at least 3 points"),
+        ([[2.0, 0.0, 0.0], [2.0, 0.1, 0.1], [2.0, 0.2, 0.2]], r"collinear"),
+        ([[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3], [2.5, 0.0, 0.0]], r"not coplanar"),
+        ([[-1.0, 0.3, 0.2], [-1.0, -0.3, 0.25], [-1.0, 0.05, -0.3]], r"in front of the goal camera"),
+        ([[2.0, 0.3], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3]], r"list of 3 numbers"),
+    ],
+)
+def test_degenerate_targets(points, message):
+    data = {"target": {} if points is None else {"points": points}}
+    with pytest.raises(ConfigError, match=message):
+        scenario_from_dict(data)
+
+
+def test_unreadable_files(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read scenario"):
+        load_scenario(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sim\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_scenario(bad)
