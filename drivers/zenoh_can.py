@@ -1,0 +1,159 @@
+"""A python-can interface that carries CAN frames between processes over Zenoh.
+
+Where SocketCAN is missing (this kernel has no AF_CAN) the driver and the simulated base still talk
+CAN: each frame is a ``messages.CanFrameMsg`` put on ``topics.can_bus(robot, channel)``. Registered as
+the ``zenoh`` entry point of ``can.interface``, so::
+
+    bus = can.Bus(interface="zenoh", channel="can0", robot="wmr1")                    # client of the robot router
+    bus = can.Bus(interface="zenoh", channel="can0", zenoh_connect=["tcp/127.0.0.1:7447"])
+    bus = ZenohCanBus("can0", session=node.session)                                  # share a session
+
+Like a SocketCAN socket: a bus never receives its own frames (each instance has a random sender id),
+every other bus on the channel receives them, and the receive queue is bounded (the oldest frame is
+dropped when it is full, and counted in ``dropped``). Only classic CAN (up to 8 data bytes) is carried.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import random
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import can
+import zenoh
+
+from wmr_hil import topics
+from wmr_hil.errors import DeviceError, MessageError
+from wmr_hil.messages import CanFrameMsg
+from wmr_hil.transport import ZenohSettings, open_session
+
+log = logging.getLogger(__name__)
+
+
+class ZenohCanBus(can.BusABC):
+    """CAN over Zenoh. ``zenoh_*`` kwargs are ZenohSettings fields (loopback client defaults)."""
+
+    def __init__(
+        self,
+        channel: Any = "can0",
+        can_filters: can.typechecking.CanFilters | None = None,
+        *,
+        robot: str = "wmr1",
+        session: zenoh.Session | None = None,
+        zenoh_settings: ZenohSettings | None = None,
+        zenoh_mode: str | None = None,
+        zenoh_connect: Sequence[str] | None = None,
+        zenoh_listen: Sequence[str] | None = None,
+        zenoh_lease_ms: int | None = None,
+        zenoh_config_file: str | None = None,
+        receive_own_messages: bool = False,
+        rx_queue_size: int = 1000,
+        **kwargs: Any,
+    ) -> None:
+        if rx_queue_size < 1:
+            raise ValueError("rx_queue_size must be at least 1")
+        self.channel = str(channel)
+        self.channel_info = f"Zenoh CAN {robot}/{self.channel}"
+        self.key = topics.can_bus(robot, self.channel)
+        self.receive_own_messages = receive_own_messages
+        self.dropped = 0
+        self.rejected = 0
+        self._sender = random.getrandbits(63)
+        self._queue: queue.Queue[can.Message] = queue.Queue(rx_queue_size)
+        self._queue_lock = threading.Lock()
+        self._owns_session = session is None
+        if session is None:
+            base = zenoh_settings or ZenohSettings()
+            settings = ZenohSettings(
+                mode=zenoh_mode or base.mode,
+                connect=tuple(zenoh_connect) if zenoh_connect is not None else base.connect,
+                listen=tuple(zenoh_listen) if zenoh_listen is not None else base.listen,
+                lease_ms=zenoh_lease_ms or base.lease_ms,
+                config_file=zenoh_config_file if zenoh_config_file is not None else base.config_file,
+            )
+            try:
+                session = open_session(settings)
+            except DeviceError as err:
+                raise can.CanInitializationError(f"{self.channel_info}: {err}") from err
+        self._session = session
+        self._publisher = session.declare_publisher(self.key)
+        self._subscriber = session.declare_subscriber(self.key, self._on_sample)
+        super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            frame = CanFrameMsg.decode(sample.payload.to_bytes())
+        except MessageError as err:
+            self.rejected += 1
+            if self.rejected <= 5:
+                log.warning("%s: rejected a frame: %s", self.channel_info, err)
+            return
+        if frame.sender == self._sender and not self.receive_own_messages:
+            return
+        msg = can.Message(
+            timestamp=frame.stamp_ns / 1e9,
+            arbitration_id=frame.arbitration_id,
+            is_extended_id=frame.is_extended_id,
+            is_remote_frame=frame.is_remote_frame,
+            is_error_frame=frame.is_error_frame,
+            dlc=len(frame.data),
+            data=frame.data,
+            channel=self.channel,
+            is_rx=True,
+        )
+        with self._queue_lock:
+            while True:
+                try:
+                    self._queue.put_nowait(msg)
+                    return
+                except queue.Full:
+                    try:
+                        self._queue.get_nowait()
+                        self.dropped += 1
+                    except queue.Empty:
+                        pass
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._is_shutdown:
+            raise can.CanOperationError(f"{self.channel_info} is shut down")
+        try:
+            return self._queue.get(timeout=timeout), False
+        except queue.Empty:
+            return None, False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._is_shutdown:
+            raise can.CanOperationError(f"{self.channel_info} is shut down")
+        if msg.is_fd or len(msg.data) > 8:
+            raise can.CanOperationError(f"{self.channel_info} carries classic CAN only ({len(msg.data)} bytes)")
+        frame = CanFrameMsg(
+            time.time_ns(),  # like SocketCAN: the frame is stamped when it goes on the bus
+            msg.arbitration_id,
+            msg.is_extended_id,
+            msg.is_remote_frame,
+            msg.is_error_frame,
+            bytes(msg.data),
+            self._sender,
+        )
+        try:
+            self._publisher.put(frame.encode())
+        except MessageError as err:
+            raise can.CanOperationError(f"{self.channel_info}: {err}") from err
+        except Exception as err:  # zenoh.ZError: the session is closed or broken
+            raise can.CanOperationError(f"{self.channel_info}: put failed: {err}") from err
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        for entity in (self._subscriber, self._publisher):
+            try:
+                entity.undeclare()
+            except Exception:  # the session may already be closed
+                log.debug("undeclare failed", exc_info=True)
+        if self._owns_session:
+            self._session.close()

@@ -1,0 +1,241 @@
+"""A simulated base that speaks drivers/wmr_base.dbc on a python-can bus, like the real drive electronics.
+
+Each ``step(dt)``:
+
+1. reads the command frames queued on the bus; a frame with a bad checksum, or whose rolling counter
+   does not advance by 1..max_counter_jump, is rejected and counted (``RejectedCmds`` in BASE_STATUS);
+2. without a valid command for ``cmd_timeout`` it stops (state TIMEOUT, CmdTimeout set), as a real
+   drive does when the host goes silent; Enable = 0 stops and disables it;
+3. moves each axis with a first-order motor lag (time constant ``motor_tau``), integrated exactly
+   over the step: y(t+dt) = u + (y - u) exp(-dt/tau);
+4. integrates its true pose from the realised twist (exact arc), and the encoders, quantised to
+   ``encoder_counts_per_unit`` counts per metre (drive) or radian (steer, wheel);
+5. sends the feedback frames at ``feedback_rate_hz`` and BASE_STATUS at ``status_rate_hz``.
+
+No I/O but its bus and no clock of its own: time is the sum of the steps.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import can
+
+from drivers.can_protocol import BaseProtocol, DriveState, counter_accepted
+from wmr_hil.errors import MessageError
+from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
+from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SimBaseSettings:
+    """[sim_base]: the simulated base. Times in seconds, rates in Hz."""
+
+    can: str = "zenoh:can0"
+    kinematics: str = "synchro"
+    wheel_radius: float = 0.1
+    track_width: float = 0.5
+    motor_tau: float = 0.05
+    encoder_counts_per_unit: float = 5000.0  # per m (drive) or rad (steer, wheel)
+    cmd_timeout: float = 0.2
+    max_counter_jump: int = 3
+    feedback_rate_hz: float = 100.0
+    status_rate_hz: float = 10.0
+    step_hz: float = 500.0  # the node's step rate
+    pose_rate_hz: float = 100.0  # TruePose publishing rate of the node
+
+    def __post_init__(self) -> None:
+        if self.kinematics not in tuple(DriveKind):
+            raise ValueError(f"kinematics must be one of {[k.value for k in DriveKind]}, got {self.kinematics!r}")
+        for name in (
+            "motor_tau",
+            "encoder_counts_per_unit",
+            "cmd_timeout",
+            "feedback_rate_hz",
+            "status_rate_hz",
+            "step_hz",
+            "pose_rate_hz",
+        ):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if not 1 <= self.max_counter_jump <= 15:
+            raise ValueError("max_counter_jump must be in 1..15")
+        self.drive_kinematics()
+
+    def drive_kinematics(self) -> DriveKinematics:
+        return DriveKinematics(DriveKind(self.kinematics), self.wheel_radius, self.track_width)
+
+
+@dataclass
+class SimBaseStats:
+    accepted: int = 0
+    rejected_checksum: int = 0
+    rejected_counter: int = 0
+    rejected_other: int = 0
+    timeouts: int = 0
+    feedback_sent: int = 0
+    send_errors: int = 0
+
+    @property
+    def rejected(self) -> int:
+        return self.rejected_checksum + self.rejected_counter + self.rejected_other
+
+
+class SimBase:
+    """The simulated drive on ``bus``; ``pose`` is the true pose in F*, ``twist`` the realised twist."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        settings: SimBaseSettings,
+        start: Pose2D = Pose2D(0.0, 0.0, 0.0),
+        protocol: BaseProtocol | None = None,
+    ) -> None:
+        self.bus = bus
+        self.settings = settings
+        self.kinematics = settings.drive_kinematics()
+        self.protocol = protocol or BaseProtocol(self.kinematics.kind)
+        self.stats = SimBaseStats()
+        self.t = 0.0
+        self.pose = start
+        self.twist = Twist(0.0, 0.0)
+        self.state = DriveState.DISABLED
+        self.faults: tuple[str, ...] = ()
+        self._target = (0.0, 0.0)
+        self._speed = [0.0, 0.0]
+        self._position = [0.0, 0.0]  # true axis positions, m or rad
+        self._last_counter: int | None = None
+        self._last_command_t: float | None = None
+        self._timed_out = True
+        self._fb_counter = 0
+        self._status_counter = 0
+        self._next_feedback = 0.0
+        self._next_status = 0.0
+
+    @property
+    def timed_out(self) -> bool:
+        return self._timed_out
+
+    @property
+    def axis_speeds(self) -> tuple[float, float]:
+        return self._speed[0], self._speed[1]
+
+    def step(self, dt: float) -> None:
+        """Advance the simulation by ``dt`` seconds."""
+        if not (math.isfinite(dt) and dt >= 0):
+            raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
+        self._receive()
+        self._check_timeout()
+        self._move(dt)
+        self.t += dt
+        self._report()
+
+    def _receive(self) -> None:
+        while True:
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanError as err:
+                log.warning("CAN receive failed: %s", err)
+                return
+            if msg is None:
+                return
+            if msg.arbitration_id == self.protocol.command_id and not msg.is_error_frame:
+                self._on_command(msg)
+
+    def _reject(self, why: str) -> None:
+        if self.stats.rejected <= 10:
+            log.warning("rejected command frame: %s", why)
+
+    def _on_command(self, msg: can.Message) -> None:
+        try:
+            cmd = self.protocol.decode_command(msg)
+        except MessageError as err:
+            if "checksum" in str(err):
+                self.stats.rejected_checksum += 1
+            else:
+                self.stats.rejected_other += 1
+            self._reject(str(err))
+            return
+        if not counter_accepted(self._last_counter, cmd.counter, self.settings.max_counter_jump):
+            self.stats.rejected_counter += 1
+            self._reject(f"counter {cmd.counter} after {self._last_counter}")
+            self._last_counter = cmd.counter  # resynchronise: the next in sequence is accepted
+            return
+        self._last_counter = cmd.counter
+        self.stats.accepted += 1
+        self._last_command_t = self.t
+        if cmd.clear_fault:
+            self.faults = ()
+        if not cmd.enable or self.faults:
+            self._target = (0.0, 0.0)
+            self.state = DriveState.FAULT if self.faults else DriveState.DISABLED
+        else:
+            self._target = (cmd.a, cmd.b)
+            self.state = DriveState.ENABLED
+        self._timed_out = False
+
+    def _check_timeout(self) -> None:
+        last = self._last_command_t
+        if self._timed_out or (last is not None and self.t - last <= self.settings.cmd_timeout):
+            return
+        self._timed_out = True
+        self.stats.timeouts += 1
+        self._target = (0.0, 0.0)
+        self._last_counter = None  # the next host frame starts a new sequence
+        if self.state is DriveState.ENABLED:
+            self.state = DriveState.TIMEOUT
+        log.warning("no valid command for %.3f s: stopping", self.settings.cmd_timeout)
+
+    def _move(self, dt: float) -> None:
+        if dt == 0:
+            return
+        decay = math.exp(-dt / self.settings.motor_tau)
+        mean = []
+        for i, u in enumerate(self._target):
+            y0 = self._speed[i]
+            # integral of u + (y0 - u) exp(-t/tau) over [0, dt]
+            travelled = u * dt + (y0 - u) * self.settings.motor_tau * (1.0 - decay)
+            self._position[i] += travelled
+            self._speed[i] = u + (y0 - u) * decay
+            mean.append(travelled / dt)
+        realised = self.kinematics.twist_from_axes(mean[0], mean[1])
+        self.pose = integrate_unicycle_exact(self.pose, realised.v, realised.w, dt)
+        self.twist = self.kinematics.twist_from_axes(self._speed[0], self._speed[1])
+
+    def encoder_counts(self) -> tuple[int, int]:
+        """The encoders' readings: true positions quantised to whole counts."""
+        cpu = self.settings.encoder_counts_per_unit
+        return math.floor(self._position[0] * cpu), math.floor(self._position[1] * cpu)
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except can.CanError as err:
+            self.stats.send_errors += 1
+            if self.stats.send_errors <= 10:
+                log.warning("CAN send failed: %s", err)
+
+    def _report(self) -> None:
+        if self.t >= self._next_feedback:
+            self._next_feedback = max(self._next_feedback + 1.0 / self.settings.feedback_rate_hz, self.t)
+            cpu = self.settings.encoder_counts_per_unit
+            for axis, speed, counts in zip("ab", self._speed, self.encoder_counts(), strict=True):
+                raw = round(counts / cpu / self.protocol.position_scale(axis))
+                self._send(self.protocol.encode_feedback(axis, speed, raw, self._fb_counter))
+            self._fb_counter = (self._fb_counter + 1) % 16
+            self.stats.feedback_sent += 1
+        if self.t >= self._next_status:
+            self._next_status = max(self._next_status + 1.0 / self.settings.status_rate_hz, self.t)
+            msg = self.protocol.encode_status(
+                self.state,
+                cmd_timeout=self._timed_out,
+                faults=self.faults,
+                rejected_cmds=self.stats.rejected,
+                counter=self._status_counter,
+            )
+            self._status_counter = (self._status_counter + 1) % 16
+            self._send(msg)
