@@ -30,13 +30,15 @@ from types import TracebackType
 
 import can
 
-from drivers.can_protocol import BaseProtocol, BaseStatus, DriveState
+from drivers.can_protocol import BaseProtocol, BaseStatus
 from wmr_hil.errors import DeviceError, LifecycleError, MessageError, WmrError
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
 from wmr_hil.kinematics.odometry import OdometryState, odometry_update
 from wmr_hil.kinematics.unicycle import Pose2D
 
 log = logging.getLogger(__name__)
+
+ORIGIN = Pose2D(0.0, 0.0, 0.0)
 
 
 class CommandError(WmrError, ValueError):
@@ -162,7 +164,7 @@ class BaseDriver:
         self,
         settings: BaseSettings,
         *,
-        start: Pose2D = Pose2D(0.0, 0.0, 0.0),
+        start: Pose2D = ORIGIN,
         clock: Callable[[], float] = time.monotonic,
         wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
@@ -413,7 +415,7 @@ class CanBase(BaseDriver):
         *,
         reopen: Callable[[], can.BusABC] | None = None,
         protocol: BaseProtocol | None = None,
-        start: Pose2D = Pose2D(0.0, 0.0, 0.0),
+        start: Pose2D = ORIGIN,
         clock: Callable[[], float] = time.monotonic,
         wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:

@@ -202,7 +202,9 @@ class BaseProtocol:
             raise MessageError(f"{message.name}: checksum {data[7]:#04x}, expected {expected:#04x}")
         return message.decode(data, decode_choices=False, scaling=False)  # type: ignore[return-value]
 
-    def encode_command(self, a: float, b: float, *, enable: bool, counter: int, clear_fault: bool = False) -> can.Message:
+    def encode_command(
+        self, a: float, b: float, *, enable: bool, counter: int, clear_fault: bool = False
+    ) -> can.Message:
         m = self.command_message
         sa, sb = self._cmd_signals
         raw = {

@@ -30,6 +30,8 @@ from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
 
 log = logging.getLogger(__name__)
 
+ORIGIN = Pose2D(0.0, 0.0, 0.0)
+
 
 @dataclass(frozen=True)
 class SimBaseSettings:
@@ -92,7 +94,7 @@ class SimBase:
         self,
         bus: can.BusABC,
         settings: SimBaseSettings,
-        start: Pose2D = Pose2D(0.0, 0.0, 0.0),
+        start: Pose2D = ORIGIN,
         protocol: BaseProtocol | None = None,
     ) -> None:
         self.bus = bus
