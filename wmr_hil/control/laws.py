@@ -106,6 +106,7 @@ def _registry() -> dict[str, LawEntry]:
                 "z_min",
                 "align_gate",
                 "tau",
+                "z_latch",
             ),
         ),
     }

@@ -78,7 +78,8 @@ class PolarFovGains:
     margin; see ``normalized_y_bounds``); fov_cushion: rad kept between delta_ref and that range for the
     tracking error; z_align, z_resume: log-polar error at which ALIGN starts and is abandoned;
     z_min: the least REPOSITION speed's error scale; align_gate: rad of bearing error at which v_c is zero;
-    tau: s, time constant of the low-pass filter on (s, eps) (0: none).
+    tau: s, time constant of the low-pass filter on (s, eps) (0: none); z_latch: below this |(s, eps)|
+    APPROACH holds its spiral's bearing instead of recomputing it from the noisy, ill-conditioned -eps/s.
     """
 
     k_u: float = 2.5
@@ -91,9 +92,10 @@ class PolarFovGains:
     z_min: float = 0.05
     align_gate: float = 0.15
     tau: float = 0.5
+    z_latch: float = 0.05
 
     def __post_init__(self) -> None:
-        for name in ("k_u", "k_delta", "z_align", "z_resume", "z_min", "align_gate"):
+        for name in ("k_u", "k_delta", "z_align", "z_resume", "z_min", "align_gate", "z_latch"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"{name} must be a positive finite number, got {value}")
@@ -219,10 +221,16 @@ class PolarFovLaw:
         if st.z < g.z_align:
             return PolarFovMode.ALIGN
         if mode is PolarFovMode.APPROACH:
+            if st.z > g.z_latch:  # far out the line is well conditioned: follow it as it moves
+                line = _line_bearing(st)
+                if lo - 0.1 <= line <= hi + 0.1:
+                    self._line = line
+                    return mode
+                return PolarFovMode.REPOSITION
             if abs(gradient) >= 0.5 * st.z:
                 return mode
-            # The latched spiral no longer leads in (it passed the goal): stop, or plan again.
-            return PolarFovMode.ALIGN if st.z <= g.z_resume else PolarFovMode.REPOSITION
+            # The latched spiral no longer leads in (it passes beside the goal): plan again.
+            mode = PolarFovMode.REPOSITION
         line = _line_bearing(st)
         enter = min(0.02, 0.5 * (hi - lo))  # rad: enter well inside the box
         if lo + enter <= line <= hi - enter:

@@ -53,9 +53,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.add_argument("--starts", help="run each start pose 'x,y,theta;...' and print a markdown table")
     parser.add_argument("--plot", help="write a PNG plot of the run (path, errors, v_c, w_c)")
+    parser.add_argument(
+        "--compare",
+        action="store_true",
+        help="run fang2002 and polar_fov from the same starts (--starts, or a built-in set) at 30 Hz with "
+        "0.5 px noise and 5%% intrinsics error; print a markdown table (--plot: both paths from the first start)",
+    )
     args = parser.parse_args(argv)
     try:
         scenario = load_scenario(args.scenario)
+        if args.compare:
+            from wmr_hil.sim.compare import COMPARE_STARTS, compare_laws, markdown_table, plot_comparison, realistic
+
+            starts = _parse_starts(args.starts) if args.starts else list(COMPARE_STARTS)
+            rows = compare_laws(realistic(scenario), starts)
+            print(markdown_table(rows))
+            if args.plot:
+                plot_comparison(rows, args.plot)
+            return 0
         if args.starts:
             print(_table(scenario, _parse_starts(args.starts), (0.05, 0.0349066)))
             return 0

@@ -1,0 +1,35 @@
+"""``wmr-hil sim --compare``: both laws on the same starts, one markdown row each."""
+
+from __future__ import annotations
+
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.sim.cli import main
+from wmr_hil.sim.compare import compare_laws, markdown_table, realistic
+from wmr_hil.sim.scenario import load_scenario
+
+
+def test_table_has_a_row_per_start_and_law() -> None:
+    sc = realistic(load_scenario(None), duration=3.0)
+    rows = compare_laws(sc, [Pose2D(-0.5, 0.0, 0.0), Pose2D(-1.0, 0.3, 0.1)])
+    assert [r.law for r in rows] == ["fang2002", "polar_fov"] * 2
+    table = markdown_table(rows).splitlines()
+    assert len(table) == 2 + 4
+    assert table[0].startswith("| start (x, y, theta) | law | time to 1 cm")
+    assert all(line.count("|") == 9 for line in table)
+    assert all(r.result.scenario.sim.pixel_noise == 0.5 for r in rows)
+
+
+def test_polar_fov_keeps_the_target_where_fang2002_loses_it() -> None:
+    sc = realistic(load_scenario(None), duration=6.0)
+    fang, polar = compare_laws(sc, [Pose2D(-1.0, 0.3, 0.1)])
+    assert not fang.summary["target_visible"]
+    assert polar.summary["target_visible"]
+    assert polar.summary["e_t_norm"] < 0.05
+
+
+def test_cli_prints_the_table_and_plots(tmp_path, capsys) -> None:
+    png = tmp_path / "compare.png"
+    assert main(["--compare", "--starts=-0.5,0,0", "--plot", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "| fang2002 |" in out and "| polar_fov |" in out
+    assert png.stat().st_size > 0

@@ -1,0 +1,119 @@
+"""``wmr-hil sim --compare``: the faithful law (27) against ``polar_fov`` on the same start poses.
+
+Both laws run the whole measurement chain under the same realistic settings (``realistic``: a 30 Hz
+control period, 0.5 px pixel noise, 5 % focal-length error, the scenario's v/w saturation) and the
+same seed, so the rows differ only by the law.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from wmr_hil.geometry.estimate import NormalPolicy
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.sim.closed_loop import SimResult, run_closed_loop, summary
+from wmr_hil.sim.scenario import Scenario, law_params_with_fov
+
+#: 0.5-1.6 m from the goal, behind-left and behind-right, one with a 0.45 rad heading; all see the
+#: whole target with the default 20 px margin at t = 0 (the built-in start (-1, 0.3, 0.3) does not:
+#: one point is at u = 646 px, outside a 640 px image).
+COMPARE_STARTS = (
+    Pose2D(-0.5, 0.0, 0.0),
+    Pose2D(-1.0, 0.3, 0.1),
+    Pose2D(-1.5, 0.5, 0.0),
+    Pose2D(-1.2, -0.6, 0.2),
+    Pose2D(-0.8, 0.8, -0.3),
+    Pose2D(-1.0, -0.8, 0.3),
+    Pose2D(-1.4, -0.5, 0.45),
+)
+COMPARE_LAWS = ("fang2002", "polar_fov")
+
+
+def realistic(scenario: Scenario, duration: float = 20.0, known_normal: bool = True) -> Scenario:
+    """``scenario`` at 30 Hz with 0.5 px noise and 5 % intrinsics error, for ``duration`` seconds.
+
+    known_normal: hold n* at the scenario's prior instead of re-estimating it from views. With 0.5 px
+    of noise the held-n* belief of ``geometry.estimate`` can settle on a wrong normal (about 20 deg off
+    for the default wall), which biases theta by ~0.2 rad for either law; this isolates the laws.
+    """
+    sim = dataclasses.replace(
+        scenario.sim, control_period=1.0 / 30.0, pixel_noise=0.5, intrinsics_error=0.05, duration=duration
+    )
+    servo = scenario.servo
+    if known_normal:
+        servo = dataclasses.replace(servo, normal=dataclasses.replace(servo.normal, min_translation=math.inf))
+        assert isinstance(servo.normal, NormalPolicy)
+    return dataclasses.replace(scenario, sim=sim, servo=servo)
+
+
+def with_law(scenario: Scenario, law: str) -> Scenario:
+    """``scenario`` driven by ``law``: its own gains if it is the scenario's law, else the defaults."""
+    params = scenario.servo.law_params if law == scenario.servo.law else {}
+    params = law_params_with_fov(law, params, scenario.camera, scenario.sim)
+    return dataclasses.replace(scenario, servo=dataclasses.replace(scenario.servo, law=law, law_params=params))
+
+
+@dataclass(frozen=True)
+class CompareRow:
+    law: str
+    start: Pose2D
+    result: SimResult
+
+    @property
+    def summary(self) -> dict[str, object]:
+        return summary(self.result)
+
+
+def compare_laws(
+    scenario: Scenario, starts: Sequence[Pose2D] = COMPARE_STARTS, laws: Sequence[str] = COMPARE_LAWS
+) -> list[CompareRow]:
+    """Run every law from every start (``scenario`` as given: apply ``realistic`` first if wanted)."""
+    rows = []
+    for pose in starts:
+        for law in laws:
+            run = dataclasses.replace(with_law(scenario, law), start=pose)
+            rows.append(CompareRow(law, pose, run_closed_loop(run)))
+    return rows
+
+
+def markdown_table(rows: Sequence[CompareRow]) -> str:
+    """One line per (start, law): time to tolerance, final errors, visibility, peak |v| and |w|."""
+    if not rows:
+        return ""
+    sim = rows[0].result.scenario.sim
+    head = (
+        f"| start (x, y, theta) | law | time to {sim.tol_position * 100:g} cm / "
+        f"{math.degrees(sim.tol_angle):.2g} deg | final e_t (mm) | final e_o (deg) | "
+        "target visible throughout | peak abs v (m/s) | peak abs w (rad/s) |"
+    )
+    lines = [head, "|" + "---|" * 8]
+    for row in rows:
+        s = row.summary
+        t = s["time_to_tolerance"]
+        visible = "yes" if s["target_visible"] else f"no (min {s['min_points_visible']} points)"
+        lines.append(
+            f"| ({row.start.x:g}, {row.start.y:g}, {row.start.theta:g}) | {row.law} | "
+            f"{'not within ' + format(s['duration'], '.0f') + ' s' if t is None else format(t, '.1f') + ' s'} | "
+            f"{float(s['e_t_norm']) * 1000:.1f} | {math.degrees(abs(float(s['e_o']))):.2f} | {visible} | "
+            f"{float(s['peak_v']):.2f} | {float(s['peak_w']):.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_comparison(rows: Sequence[CompareRow], path: str | Path, start: Pose2D | None = None) -> None:
+    """PNG of both laws' runs from ``start`` (default: the first start in ``rows``)."""
+    from wmr_hil.sim.plot import plot_trace
+
+    start = start if start is not None else rows[0].start
+    chosen = [r for r in rows if r.start == start]
+    plot_trace(
+        [r.result.trace for r in chosen],
+        chosen[0].result.scenario.target_points,
+        path,
+        title=f"start ({start.x:g}, {start.y:g}, {start.theta:g}): 30 Hz, 0.5 px noise, 5 % intrinsics error",
+        labels=[r.law for r in chosen],
+    )
