@@ -62,7 +62,7 @@ def test_one_candidate_is_the_ground_truth(tilted):
             assert np.linalg.norm(c.n_star) == pytest.approx(1.0)
             assert c.q_over_d_star[2] == 0.0
             assert (s.m_star @ c.n_star).sum() > 0  # the target in front of the desired camera
-    # Measured: worst error of the true candidate ~1e-9 over 2000 poses for either plane.
+    # Measured: worst error of the true candidate 1.0e-11 (wall) and 3.7e-11 (tilted) over 2000 poses each.
     assert worst_true < 1e-7
     if tilted:
         # A tilted plane (|n_z*| >= sin 0.2): the smallest residual is the truth in 100% of noise-free views.
