@@ -1,0 +1,240 @@
+"""Exact-as-a-warp rendering of a planar board of dark dots, seen from a robot pose.
+
+The board is a plane in F* (paper frame, X forward, Y left, Z up) through the target's points, with
+unit normal n* and distance d* (``plane_from_points``). It carries a texture: dark discs of radius
+``radius`` metres centred on the target points, on a white rectangle extending ``margin`` metres past
+the outermost dots. The texture is built once, at ``TEXELS_PER_RADIUS`` texels per dot radius, with
+each texel holding the disc's exact area coverage (supersampled), and prefiltered into a pyramid of
+halvings (``cv2.resize`` INTER_AREA, box filters).
+
+A texel (a, b) of level 0 is the plane point P* = M [a, b, 1]^T with M = [h e1, h e2, o] (h metres
+per texel, e1/e2 in-plane axes, o the texel (0, 0)). With the robot at (x, y, theta), eq. (10)'s
+H = R + (q/d*) n*^T maps every plane point to the current frame: m_bar = H m_bar* (Fang et al. 2002,
+eqs. (5), (8), (10)). So a texel's pixel is
+
+    p ~ K C^T H M [a, b, 1]^T
+
+(C^T: paper -> OpenCV, ``frames.opencv_from_paper``), i.e. the plane-induced homography
+K C^T H C K^-1 composed with the goal image of the texture, K C^T M. Each frame picks the pyramid
+level whose texels are closest to one output sample, warps it (``cv2.warpPerspective``, bilinear,
+inverse map) into an image ``supersample`` times finer than the sensor over the board's bounding box
+only, and box-filters it down (INTER_AREA): every sensor pixel integrates the texture over its area.
+
+Accuracy: a disc's image is an ellipse whose intensity centroid is not exactly the projection of the
+disc's centre (projective bias, ~ (r/Z)^2 times the in-image tilt, tiny for small dots); sampling and
+the 8-bit output add a few hundredths of a pixel. ``tests/sim_backends/test_sim_camera.py`` measures
+both. Lens distortion is not rendered (the warp is a pure homography): a distorted [camera] raises.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from wmr_hil.errors import ConfigError
+from wmr_hil.geometry.camera import Intrinsics
+from wmr_hil.geometry.frames import opencv_from_paper
+from wmr_hil.geometry.planar import euclidean_homography, plane_from_points, q_from_pose
+from wmr_hil.kinematics.unicycle import Pose2D
+
+#: Texels per dot radius at the finest pyramid level (a dot is ~128 texels across).
+TEXELS_PER_RADIUS = 64
+#: Largest side of the finest texture level; a board much larger than its dots is coarser per radius.
+MAX_TEXTURE_SIDE = 4096
+#: Subsamples per texel side when computing a texel's disc coverage.
+COVERAGE_SUBSAMPLES = 4
+#: Depth (m) under which a board corner counts as behind the camera.
+NEAR = 1e-3
+
+
+@dataclass(frozen=True)
+class BoardLook:
+    """Grey levels (0-255) of the dots, the board, and everything off the board."""
+
+    dot: float = 20.0
+    board: float = 220.0
+    background: float = 110.0
+
+    def __post_init__(self) -> None:
+        for name in ("dot", "board", "background"):
+            if not 0.0 <= getattr(self, name) <= 255.0:
+                raise ConfigError(f"grey level {name} must be in [0, 255], got {getattr(self, name)}")
+        if self.dot >= self.board:
+            raise ConfigError("dots must be darker than the board")
+
+
+def _in_plane_axes(n: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """In-plane unit axes e1 (image-right at the goal for a wall: -Y) and e2 (image-down: -Z when vertical)."""
+    up = np.array([0.0, 0.0, 1.0])
+    e1 = np.cross(n, up)
+    if np.linalg.norm(e1) < 1e-6:  # a floor or ceiling board: use -Y as "right"
+        e1 = np.array([0.0, -1.0, 0.0]) - n * (-n[1])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    return e1, e2 / np.linalg.norm(e2)
+
+
+class DotBoardRenderer:
+    """Renders mono8 images of the dot board from planar robot poses. Build once, ``render`` per frame.
+
+    ``points_star`` (N, 3) are the dot centres in F* (paper frame, metres), coplanar; ``radius`` is the
+    dots' radius (m) and ``margin`` the white border past the outermost dots (m).
+    """
+
+    def __init__(
+        self,
+        intrinsics: Intrinsics,
+        points_star: ArrayLike,
+        radius: float,
+        margin: float | None = None,
+        look: BoardLook | None = None,
+        supersample: int = 2,
+    ) -> None:
+        if intrinsics.has_distortion:
+            raise ConfigError("the simulated camera renders no lens distortion: set [camera] dist = []")
+        if not radius > 0:
+            raise ConfigError(f"dot radius must be positive, got {radius}")
+        if not 1 <= supersample <= 8:
+            raise ConfigError(f"supersample must be 1..8, got {supersample}")
+        self.intrinsics = intrinsics
+        self.points_star = np.asarray(points_star, dtype=float).reshape(-1, 3)
+        self.radius = float(radius)
+        self.margin = 2.0 * radius if margin is None else float(margin)
+        self.look = look or BoardLook()
+        self.supersample = int(supersample)
+        self.n_star, self.d_star = plane_from_points(self.points_star)
+        e1, e2 = _in_plane_axes(self.n_star)
+        centroid = self.points_star.mean(axis=0)
+        rel = self.points_star - centroid
+        s, t = rel @ e1, rel @ e2
+        s0, t0 = s.min() - self.margin, t.min() - self.margin
+        extent = max(s.max() + self.margin - s0, t.max() + self.margin - t0)
+        self.texel = max(self.radius / TEXELS_PER_RADIUS, extent / MAX_TEXTURE_SIDE)
+        n_levels = max(1, int(math.log2(max(extent / self.texel, 2.0) / 8.0)))
+        block = 2 ** (n_levels - 1)
+        width = math.ceil((s.max() + self.margin - s0) / self.texel / block) * block
+        height = math.ceil((t.max() + self.margin - t0) / self.texel / block) * block
+        self.texture_size = (width, height)
+        # M: texel (a, b) of level 0 -> plane point in F*, P* = M [a, b, 1]^T.
+        self.M = np.column_stack([self.texel * e1, self.texel * e2, centroid + s0 * e1 + t0 * e2])
+        self.dot_texels = np.stack([(s - s0) / self.texel, (t - t0) / self.texel], axis=1)
+        master = self._master_texture()
+        self.levels: list[NDArray[np.uint8]] = []
+        level = master
+        for k in range(n_levels):
+            if k:
+                level = cv2.resize(level, (level.shape[1] // 2, level.shape[0] // 2), interpolation=cv2.INTER_AREA)
+            self.levels.append(np.clip(np.rint(level), 0, 255).astype(np.uint8))
+        h, w = self.intrinsics.height, self.intrinsics.width
+        self._corners_texel = np.array(
+            [[-0.5, -0.5, 1.0], [width - 0.5, -0.5, 1.0], [width - 0.5, height - 0.5, 1.0], [-0.5, height - 0.5, 1.0]]
+        )
+        self._corners_star = self._corners_texel @ self.M.T  # (4, 3) the board's corners in F*
+        self._super = np.empty((h * self.supersample, w * self.supersample), np.uint8)
+
+    def _master_texture(self) -> NDArray[np.float32]:
+        """Level 0 in float32: board grey everywhere, minus each dot's exact disc coverage (supersampled)."""
+        width, height = self.texture_size
+        look = self.look
+        tex = np.full((height, width), look.board, np.float32)
+        r = self.radius / self.texel
+        k = COVERAGE_SUBSAMPLES
+        offsets = (np.arange(k) + 0.5) / k - 0.5
+        for a_c, b_c in self.dot_texels:
+            a0, a1 = max(math.floor(a_c - r - 1), 0), min(math.ceil(a_c + r + 1) + 1, width)
+            b0, b1 = max(math.floor(b_c - r - 1), 0), min(math.ceil(b_c + r + 1) + 1, height)
+            da = (np.arange(a0, a1)[:, None] + offsets[None, :]).ravel() - a_c
+            db = (np.arange(b0, b1)[:, None] + offsets[None, :]).ravel() - b_c
+            inside = (db[:, None] ** 2 + da[None, :] ** 2 <= r * r).astype(np.float32)
+            coverage = inside.reshape(b1 - b0, k, a1 - a0, k).mean(axis=(1, 3))
+            roi = tex[b0:b1, a0:a1]
+            np.minimum(roi, look.board - (look.board - look.dot) * coverage, out=roi)
+        return tex
+
+    def _homography(self, pose: Pose2D) -> NDArray[np.float64]:
+        """Eq. (10)'s H for the robot at ``pose``: plane points of F* -> the current frame F (paper frame)."""
+        q = q_from_pose(pose.x, pose.y, pose.theta)
+        return euclidean_homography(pose.theta, q / self.d_star, self.n_star)
+
+    def homography_texture_to_image(self, pose: Pose2D) -> NDArray[np.float64]:
+        """G (3x3): level-0 texel [a, b, 1] -> sensor pixel, G = K C^T H(pose) M.
+
+        G [a, b, 1]^T is the texel's pixel times its depth (K's last row is [0, 0, 1]), so the last
+        component of G^-1 [u, v, 1]^T has the sign of the depth at which that pixel's ray meets the plane.
+        """
+        cols_cv = opencv_from_paper((self._homography(pose) @ self.M).T).T  # each column to OpenCV's frame
+        return self.intrinsics.K @ cols_cv
+
+    def _board_roi(self, pose: Pose2D, G: NDArray[np.float64]) -> tuple[tuple[int, int, int, int] | None, bool]:
+        """Sensor-pixel box [u0, u1) x [v0, v1) holding the board (None: not in view); does it cross z = 0?"""
+        depth = (self._corners_star @ self._homography(pose).T)[:, 0]  # X in F: along the optical axis
+        w, h = self.intrinsics.width, self.intrinsics.height
+        if (depth <= NEAR).all():
+            return None, False
+        if (depth <= NEAR).any():  # the board crosses the camera's plane: bound by the whole image
+            return (0, w, 0, h), True
+        corners = self._corners_texel @ G.T
+        uv = corners[:, :2] / corners[:, 2:]
+        u0, v0 = np.floor(uv.min(axis=0) - 1.0)
+        u1, v1 = np.ceil(uv.max(axis=0) + 2.0)
+        u0, v0, u1, v1 = max(int(u0), 0), max(int(v0), 0), min(int(u1), w), min(int(v1), h)
+        if u0 >= u1 or v0 >= v1:
+            return None, False
+        return (u0, u1, v0, v1), False
+
+    def _level_for(self, G: NDArray[np.float64]) -> int:
+        """Pyramid level whose texels map closest to one supersampled pixel at the board's centre."""
+        width, height = self.texture_size
+        c = np.array([width / 2.0, height / 2.0, 1.0])
+        w = G[2] @ c
+        p = (G @ c) / w
+        J = (G[:2, :2] - np.outer(p[:2], G[2, :2])) / w  # d(u, v)/d(a, b)
+        scale = math.sqrt(abs(np.linalg.det(J))) * self.supersample  # supersampled pixels per texel
+        if not 0 < scale < 1:
+            return 0 if scale >= 1 else len(self.levels) - 1
+        return int(min(math.floor(math.log2(1.0 / scale)), len(self.levels) - 1))
+
+    def render(self, pose: Pose2D, out: NDArray[np.uint8] | None = None) -> NDArray[np.uint8]:
+        """The noise-free mono8 image (height, width) of the board from ``pose`` (x, y, theta in F*)."""
+        w, h = self.intrinsics.width, self.intrinsics.height
+        frame = np.empty((h, w), np.uint8) if out is None else out
+        background = round(self.look.background)
+        frame.fill(background)
+        G = self.homography_texture_to_image(pose)
+        roi, crosses = self._board_roi(pose, G)
+        if roi is None:
+            return frame
+        u0, u1, v0, v1 = roi
+        k = self._level_for(G)
+        S = self.supersample
+        f = 2**k
+        # level-k texel -> level-0 texel: a0 = f a_k + (f - 1)/2 (INTER_AREA halvings average 2x2 blocks)
+        L = np.array([[f, 0.0, (f - 1) / 2.0], [0.0, f, (f - 1) / 2.0], [0.0, 0.0, 1.0]])
+        # supersampled ROI sample (j, i) -> sensor pixel: u = u0 + (j + 0.5)/S - 0.5
+        A = np.array([[1.0 / S, 0.0, u0 + 0.5 / S - 0.5], [0.0, 1.0 / S, v0 + 0.5 / S - 0.5], [0.0, 0.0, 1.0]])
+        try:
+            to_texture = np.linalg.solve(G @ L, A)
+        except np.linalg.LinAlgError:
+            return frame
+        sup = self._super[: (v1 - v0) * S, : (u1 - u0) * S]
+        cv2.warpPerspective(
+            self.levels[k],
+            to_texture,
+            (sup.shape[1], sup.shape[0]),
+            dst=sup,
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=background,
+        )
+        if crosses:  # blank the samples whose ray meets the plane behind the camera (a warp cannot tell)
+            jj, ii = np.meshgrid(np.arange(sup.shape[1]), np.arange(sup.shape[0]))
+            sup[to_texture[2, 0] * jj + to_texture[2, 1] * ii + to_texture[2, 2] <= 0] = background
+        if S == 1:
+            frame[v0:v1, u0:u1] = sup
+        else:
+            frame[v0:v1, u0:u1] = cv2.resize(sup, (u1 - u0, v1 - v0), interpolation=cv2.INTER_AREA)
+        return frame

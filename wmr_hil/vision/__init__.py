@@ -1,0 +1,1 @@
+"""Image processing on camera frames: target point detection, identification and tracking."""

@@ -1,0 +1,440 @@
+"""Dark dots on a bright board: subpixel centroids, and ids that stay those of the taught points.
+
+Detection (``detect_dots``): threshold (Otsu per frame, or a fixed grey level), 8-connected blobs
+(their outer contours: ~0.1 ms on 640x480 where ``connectedComponentsWithStats`` takes ~2.5 ms), gates
+on area, bounding-box aspect, fill (area over box) and distance to the image border (a clipped dot has
+a biased centroid, so it is dropped); then, over each blob's box padded by a few pixels, the
+intensity-weighted centroid with weights max(0, b - 3 s - I) where b and s are the median and
+MAD-sigma of the box's board (below-threshold) pixels. Pixels of other blobs are excluded. A
+symmetric blurred dot keeps its centroid under any monotonic weight, so the threshold only decides
+which pixels count, not where the centre is.
+
+Identification (``identify_dots``): which detection is which taught point. The robot moves in a plane
+and the camera only yaws, so the Euclidean homography has H's Z row = [0, 0, 1] (Fang et al. 2002,
+eq. (11)): with m = [1, m_y, m_z] (eq. 2) of the current image and m* of the taught image,
+
+    m_y (H_X . m*) - H_Y . m* = 0,        m_z (H_X . m*) = m_z*          (x_i / x_i* = H_X . m*)
+
+are linear in the six unknowns H_X, H_Y (3 each): three correspondences fix them. Every ordered
+triple of detections is tried against a few well-spread triples of taught points (all candidates
+solved at once as a batch of 6x6 systems); each candidate predicts every taught point, and scores the
+taught points that land within ``tol_px`` of a detection. Candidates must be physical: every taught
+point in front (x_i/x_i* > 0) and det H > 0 (det H = d/d*: the camera stays on the board's front
+side; a mirrored assignment has det H < 0). The best candidate is refitted to all its inliers.
+
+Limits: it needs calibrated intrinsics (the model lives in normalized coordinates) and at least 4
+visible points (3 always fit exactly). A pattern with a symmetry reachable by planar motion (e.g. a
+row of evenly spaced dots at one height, shifted by one spacing) is ambiguous: when a second,
+different assignment explains as many points, identification refuses (returns nothing) instead of
+guessing, and the tracker retries on the next frame. Targets with all points at camera height
+(m_z* = 0) leave the scale of H unfixed and are refused too.
+
+Tracking (``DotTracker``): after identification, each frame predicts every track at constant velocity
+and matches detections to tracks greedily by distance within a gate of at most ``gate_px`` and 0.45x
+the smallest distance between two predicted tracks, so one detection can fall inside one gate only
+and two ids never swap. Unmatched tracks are dropped; the model fitted to the matched tracks then
+re-identifies missing ids among the unmatched detections and rejects a track that stopped fitting.
+With fewer than 3 matched tracks everything is re-identified from scratch.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from wmr_hil.errors import ConfigError
+from wmr_hil.geometry.camera import Intrinsics, m_from_pixels, pixels_from_m
+
+
+@dataclass(frozen=True)
+class DotDetectorSettings:
+    """Thresholding and gates of ``detect_dots``. Areas in pixels, the threshold in grey levels."""
+
+    threshold: int = 0  # 0: Otsu per frame; else dots are the pixels darker than this
+    min_area: int = 5
+    max_area_fraction: float = 0.02  # of the image
+    max_aspect: float = 4.0  # longer over shorter bounding-box side
+    min_fill: float = 0.4  # area over bounding-box area (a disc: pi/4)
+    border: int = 1  # blobs whose box comes this close to the image border are dropped
+    pad: int = 2  # pixels around a blob's box for its weighted centroid
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.threshold <= 255:
+            raise ConfigError(f"threshold must be 0 (Otsu) or a grey level 1..255, got {self.threshold}")
+        if self.min_area < 1 or not 0 < self.max_area_fraction <= 1:
+            raise ConfigError("min_area must be >= 1 and max_area_fraction in (0, 1]")
+        if self.max_aspect < 1 or not 0 <= self.min_fill <= 1 or self.border < 0 or self.pad < 0:
+            raise ConfigError("max_aspect >= 1, min_fill in [0, 1], border >= 0 and pad >= 0 are required")
+
+
+@dataclass(frozen=True)
+class Dots:
+    """Detected dots of one frame: subpixel centroids (K, 2) in pixels (u right, v down) and areas."""
+
+    uv: NDArray[np.float64]
+    area: NDArray[np.int64]
+
+    def __len__(self) -> int:
+        return int(self.uv.shape[0])
+
+
+def detect_dots(image: NDArray[np.uint8], settings: DotDetectorSettings | None = None) -> Dots:
+    """Subpixel centroids of the dark, dot-shaped blobs of a mono8 image (see the module docstring)."""
+    s = settings or DotDetectorSettings()
+    img = np.asarray(image)
+    if img.ndim != 2 or img.dtype != np.uint8:
+        raise ValueError(f"detect_dots needs a mono8 (H, W) uint8 image, got {img.dtype} {img.shape}")
+    h, w = img.shape
+    if s.threshold:
+        _, binary = cv2.threshold(img, s.threshold - 1, 255, cv2.THRESH_BINARY_INV)
+    else:
+        _, binary = cv2.threshold(img, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
+    # Outer contours (8-connected blobs) cost ~0.1 ms on 640x480 where connectedComponentsWithStats
+    # takes ~2.5 ms: the blobs are then measured on their boxes only.
+    # RETR_CCOMP puts every blob's outer boundary at the top level, also a dot inside a hole of a
+    # larger blob (the board is a hole in the dark surroundings when the threshold falls between them).
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    b = s.border
+    max_area = s.max_area_fraction * h * w
+    uv = []
+    kept_area = []
+    for contour, (_, _, _, parent) in zip(contours, hierarchy[0] if contours else (), strict=True):
+        if parent >= 0:  # the boundary of a hole
+            continue
+        x, y, bw, bh = cv2.boundingRect(contour)
+        if (
+            bw * bh < s.min_area
+            or bw * bh * s.min_fill > max_area
+            or max(bw, bh) > s.max_aspect * min(bw, bh)
+            or x < b
+            or y < b
+            or x + bw > w - b
+            or y + bh > h - b
+        ):
+            continue
+        x0, y0 = max(x - s.pad, 0), max(y - s.pad, 0)
+        x1, y1 = min(x + bw + s.pad, w), min(y + bh + s.pad, h)
+        mine = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.drawContours(mine, [contour], 0, 255, thickness=cv2.FILLED, offset=(-x0, -y0))
+        blob = binary[y0:y1, x0:x1]
+        own = (mine > 0) & (blob > 0)
+        area = int(own.sum())
+        if area < s.min_area or area > max_area or area < s.min_fill * bw * bh:
+            continue
+        roi = img[y0:y1, x0:x1].astype(np.float32)
+        board = roi[blob == 0]
+        if board.size >= 8:
+            level = float(np.median(board))
+            sigma = 1.4826 * float(np.median(np.abs(board - level)))
+        else:  # no board pixels around: weigh by the blob's own brightest pixel
+            level, sigma = float(roi.max()), 0.0
+        weights = np.maximum(level - 3.0 * sigma - roi, 0.0)
+        weights[(blob > 0) & (mine == 0)] = 0.0  # pixels of a neighbouring blob
+        total = float(weights.sum())
+        if total <= 0.0:
+            continue
+        cols = np.arange(x0, x1, dtype=np.float64)
+        rows = np.arange(y0, y1, dtype=np.float64)
+        uv.append((float(weights.sum(axis=0) @ cols) / total, float(weights.sum(axis=1) @ rows) / total))
+        kept_area.append(area)
+    return Dots(np.array(uv, dtype=float).reshape(-1, 2), np.array(kept_area, dtype=np.int64))
+
+
+# --- the planar-motion model ---------------------------------------------------------------------
+
+
+def _model_rows(m_star: NDArray[np.float64], m: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+    """The two linear equations per correspondence in h = [H_X, H_Y]: A (..., 2P, 6), b (..., 2P)."""
+    zeros = np.zeros_like(m_star)
+    eq1 = np.concatenate([m[..., 1:2] * m_star, -m_star], axis=-1)
+    eq2 = np.concatenate([m[..., 2:3] * m_star, zeros], axis=-1)
+    A = np.stack([eq1, eq2], axis=-2).reshape(*m_star.shape[:-2], -1, 6)
+    b = np.stack([np.zeros(m_star.shape[:-1]), m_star[..., 2]], axis=-1).reshape(*m_star.shape[:-2], -1)
+    return A, b
+
+
+def _predict(h: NDArray[np.float64], m_star: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+    """Predicted m (..., N, 3) of the taught m* (N, 3) under models h (..., 6); and x_i/x_i* (..., N)."""
+    ratio = np.einsum("...j,nj->...n", h[..., :3], m_star)  # H_X . m* = x_i / x_i*
+    y = np.einsum("...j,nj->...n", h[..., 3:], m_star)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = np.stack([np.ones_like(ratio), y / ratio, m_star[:, 2] / ratio], axis=-1)
+    return m, ratio
+
+
+def _physical(h: NDArray[np.float64], ratio: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Every taught point in front, and det H = H_XX H_YY - H_XY H_YX > 0 (camera on the front side)."""
+    det = h[..., 0] * h[..., 4] - h[..., 1] * h[..., 3]
+    return (ratio > 1e-6).all(axis=-1) & (det > 1e-9)
+
+
+def fit_planar_motion_model(m_star: ArrayLike, m: ArrayLike) -> NDArray[np.float64] | None:
+    """Least-squares h = [H_X, H_Y] from >= 3 correspondences (rows of m*, m); None if degenerate."""
+    m_star = np.asarray(m_star, float).reshape(-1, 3)
+    m = np.asarray(m, float).reshape(-1, 3)
+    if m_star.shape[0] < 3:
+        return None
+    A, b = _model_rows(m_star, m)
+    h, _, rank, _ = np.linalg.lstsq(A, b, rcond=None)
+    return h if rank == 6 else None
+
+
+#: Best-scoring candidates compared with the best one for a different, equally good assignment.
+AMBIGUITY_CHECKS = 64
+
+
+@dataclass(frozen=True)
+class Identification:
+    """Taught ids of some detections: ``det_index[j]`` is the detection showing taught id ``ids[j]``."""
+
+    ids: tuple[int, ...]
+    det_index: tuple[int, ...]
+    rms_px: float
+
+
+@dataclass(frozen=True)
+class IdentifySettings:
+    tol_px: float = 3.0  # a predicted taught point this close to a detection explains it
+    min_points: int = 4  # identified points needed (3 always fit exactly)
+    max_detections: int = 16  # only the first this many detections are tried
+    basis_triples: int = 6  # taught triples (largest triangles first) tried as the minimal set
+
+    def __post_init__(self) -> None:
+        if self.tol_px <= 0 or self.min_points < 4 or self.max_detections < 4 or self.basis_triples < 1:
+            raise ConfigError("identify: tol_px > 0, min_points >= 4, max_detections >= 4, basis_triples >= 1")
+
+
+def _basis_triples(m_star: NDArray[np.float64], count: int) -> list[tuple[int, int, int]]:
+    """Taught point triples with the largest triangles in (m_y*, m_z*) (well-conditioned minimal sets)."""
+    triples = list(itertools.combinations(range(m_star.shape[0]), 3))
+    p = m_star[:, 1:]
+
+    def area(t: tuple[int, int, int]) -> float:
+        a, b, c = p[list(t)]
+        return abs(float(np.cross(b - a, c - a)))
+
+    triples.sort(key=area, reverse=True)
+    return [t for t in triples[:count] if area(t) > 1e-9]
+
+
+def _assign(pred_uv: NDArray[np.float64], det_uv: NDArray[np.float64], tol: float) -> NDArray[np.int64]:
+    """For each predicted point (N, 2) the detection within ``tol``, nearest first, one each; -1 if none."""
+    dist = np.linalg.norm(pred_uv[:, None, :] - det_uv[None, :, :], axis=-1)
+    dist[~np.isfinite(dist)] = np.inf
+    out = np.full(pred_uv.shape[0], -1, dtype=np.int64)
+    used = np.zeros(det_uv.shape[0], dtype=bool)
+    for flat in np.argsort(dist, axis=None):
+        i, j = divmod(int(flat), det_uv.shape[0])
+        if dist[i, j] > tol:
+            break
+        if out[i] < 0 and not used[j]:
+            out[i], used[j] = j, True
+    return out
+
+
+def identify_dots(
+    det_uv: ArrayLike,
+    taught_ids: tuple[int, ...],
+    taught_uv: ArrayLike,
+    intrinsics: Intrinsics,
+    settings: IdentifySettings | None = None,
+) -> Identification | None:
+    """Which detections (K, 2) are which taught points (N, 2); None when too few or ambiguous."""
+    s = settings or IdentifySettings()
+    det_uv = np.asarray(det_uv, float).reshape(-1, 2)
+    taught_uv = np.asarray(taught_uv, float).reshape(-1, 2)
+    k_det = min(det_uv.shape[0], s.max_detections)
+    if k_det < s.min_points or taught_uv.shape[0] < s.min_points:
+        return None
+    det_uv = det_uv[:k_det]
+    m_star = m_from_pixels(taught_uv, intrinsics)
+    m_det = m_from_pixels(det_uv, intrinsics)
+    bases = _basis_triples(m_star, s.basis_triples)
+    perms = np.array(list(itertools.permutations(range(k_det), 3)), dtype=np.int64)  # (P, 3)
+    if not bases or perms.size == 0:
+        return None
+    basis = np.array(bases, dtype=np.int64)  # (B, 3)
+    # candidates: every basis triple x every ordered detection triple -> (C, 3) index pairs
+    b_idx = np.repeat(basis, perms.shape[0], axis=0)
+    d_idx = np.tile(perms, (basis.shape[0], 1))
+    A, b = _model_rows(m_star[b_idx], m_det[d_idx])  # (C, 6, 6), (C, 6)
+    ok = np.abs(np.linalg.det(A)) > 1e-12
+    if not ok.any():
+        return None
+    h = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
+    m_pred, ratio = _predict(h, m_star)
+    phys = _physical(h, ratio)
+    if not phys.any():
+        return None
+    h, m_pred = h[phys], m_pred[phys]
+    c, n = m_pred.shape[:2]
+    pred_uv = pixels_from_m(m_pred.reshape(-1, 3), intrinsics).reshape(c, n, 2)
+    dist = np.linalg.norm(pred_uv[:, :, None, :] - det_uv[None, None, :, :], axis=-1)  # (C, N, K)
+    dist = np.where(np.isfinite(dist), dist, np.inf)
+    nearest = dist.min(axis=2)
+    inliers = (nearest <= s.tol_px).sum(axis=1)
+    cost = np.minimum(nearest, s.tol_px) ** 2
+    score = inliers - cost.sum(axis=1) / (s.tol_px**2 * (n + 1))  # inliers first, then residuals
+    order = np.argsort(-score)
+    best = int(order[0])
+    if inliers[best] < s.min_points:
+        return None
+    assignment = _assign(pred_uv[best], det_uv, s.tol_px)
+    # ambiguity: another candidate explaining as many points with a different assignment
+    for other in order[1:AMBIGUITY_CHECKS]:
+        if inliers[other] < inliers[best]:
+            break
+        alt = _assign(pred_uv[other], det_uv, s.tol_px)
+        if (alt >= 0).sum() >= (assignment >= 0).sum() and not np.array_equal(alt, assignment):
+            return None
+    return _refine(assignment, taught_ids, m_star, m_det, det_uv, intrinsics, s)
+
+
+def _refine(
+    assignment: NDArray[np.int64],
+    taught_ids: tuple[int, ...],
+    m_star: NDArray[np.float64],
+    m_det: NDArray[np.float64],
+    det_uv: NDArray[np.float64],
+    intrinsics: Intrinsics,
+    s: IdentifySettings,
+) -> Identification | None:
+    """Refit the model to every matched pair, reassign once, and report the pixel rms."""
+    for _ in range(2):
+        sel = np.flatnonzero(assignment >= 0)
+        h = fit_planar_motion_model(m_star[sel], m_det[assignment[sel]])
+        if h is None:
+            return None
+        m_pred, ratio = _predict(h, m_star)
+        if not _physical(h, ratio):
+            return None
+        pred_uv = pixels_from_m(m_pred, intrinsics)
+        assignment = _assign(pred_uv, det_uv, s.tol_px)
+    sel = np.flatnonzero(assignment >= 0)
+    if sel.size < s.min_points:
+        return None
+    rms = float(np.sqrt(np.mean(np.sum((pred_uv[sel] - det_uv[assignment[sel]]) ** 2, axis=1))))
+    return Identification(tuple(taught_ids[i] for i in sel), tuple(int(j) for j in assignment[sel]), rms)
+
+
+# --- tracking ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    gate_px: float = 20.0  # largest frame-to-frame jump (after constant-velocity prediction)
+    identify: IdentifySettings = field(default_factory=IdentifySettings)
+
+    def __post_init__(self) -> None:
+        if self.gate_px <= 0:
+            raise ConfigError(f"gate_px must be positive, got {self.gate_px}")
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Identified points of one frame, ids ascending: ``uv[j]`` is taught point ``ids[j]``."""
+
+    ids: tuple[int, ...]
+    uv: NDArray[np.float64]
+    reidentified: bool = False  # True when ids came from (re)identification rather than tracking alone
+
+
+class DotTracker:
+    """Stable taught ids for detections, frame after frame. ``update(dots.uv)`` once per frame."""
+
+    def __init__(
+        self,
+        taught_ids: tuple[int, ...] | list[int],
+        taught_uv: ArrayLike,
+        intrinsics: Intrinsics,
+        settings: TrackerSettings | None = None,
+    ) -> None:
+        self.taught_ids = tuple(int(i) for i in taught_ids)
+        self.taught_uv = np.asarray(taught_uv, float).reshape(-1, 2)
+        if len(self.taught_ids) != self.taught_uv.shape[0]:
+            raise ConfigError("tracker: taught ids and pixels differ in number")
+        self.intrinsics = intrinsics
+        self.settings = settings or TrackerSettings()
+        self._m_star = m_from_pixels(self.taught_uv, intrinsics)
+        self._index = {i: k for k, i in enumerate(self.taught_ids)}
+        self._uv: dict[int, NDArray[np.float64]] = {}
+        self._vel: dict[int, NDArray[np.float64]] = {}
+        self.identifications = 0  # full (re)identifications that succeeded
+
+    def reset(self) -> None:
+        self._uv.clear()
+        self._vel.clear()
+
+    def update(self, det_uv: ArrayLike) -> Tracks:
+        det_uv = np.asarray(det_uv, float).reshape(-1, 2)
+        matched = self._match(det_uv) if self._uv else {}
+        reidentified = False
+        if len(matched) < 3:
+            matched = self._identify(det_uv)
+            reidentified = bool(matched)
+        else:
+            matched, reidentified = self._complete(matched, det_uv)
+        new_uv = {i: det_uv[j] for i, j in matched.items()}
+        self._vel = {
+            i: (uv - self._uv[i]) if i in self._uv and not reidentified else np.zeros(2) for i, uv in new_uv.items()
+        }
+        self._uv = new_uv
+        ids = tuple(sorted(new_uv))
+        uv = np.array([new_uv[i] for i in ids], dtype=float).reshape(-1, 2)
+        return Tracks(ids, uv, reidentified)
+
+    def _identify(self, det_uv: NDArray[np.float64]) -> dict[int, int]:
+        found = identify_dots(det_uv, self.taught_ids, self.taught_uv, self.intrinsics, self.settings.identify)
+        if found is None:
+            return {}
+        self.identifications += 1
+        return dict(zip(found.ids, found.det_index, strict=True))
+
+    def _match(self, det_uv: NDArray[np.float64]) -> dict[int, int]:
+        """Greedy nearest matches of predicted tracks to detections inside non-overlapping gates."""
+        ids = list(self._uv)
+        pred = np.array([self._uv[i] + self._vel.get(i, 0.0) for i in ids])
+        gate = self.settings.gate_px
+        if len(ids) > 1:
+            gaps = np.linalg.norm(pred[:, None] - pred[None, :], axis=-1)
+            gaps[np.diag_indices(len(ids))] = np.inf
+            gate = min(gate, 0.45 * float(gaps.min()))
+        assignment = _assign(pred, det_uv, gate) if det_uv.size else np.full(len(ids), -1)
+        return {ids[k]: int(j) for k, j in enumerate(assignment) if j >= 0}
+
+    def _complete(self, matched: dict[int, int], det_uv: NDArray[np.float64]) -> tuple[dict[int, int], bool]:
+        """Reject tracks that left the model, and re-identify missing ids among unmatched detections."""
+        tol = self.settings.identify.tol_px
+        matched = dict(matched)
+        while True:
+            ids = list(matched)
+            rows = [self._index[i] for i in ids]
+            h = fit_planar_motion_model(
+                self._m_star[rows], m_from_pixels(det_uv[list(matched.values())], self.intrinsics)
+            )
+            if h is None:
+                return matched, False
+            m_pred, ratio = _predict(h, self._m_star)
+            if not _physical(h, ratio):
+                return matched, False
+            pred_uv = pixels_from_m(m_pred, self.intrinsics)
+            resid = np.linalg.norm(pred_uv[rows] - det_uv[list(matched.values())], axis=1)
+            worst = int(np.argmax(resid))
+            if resid[worst] <= tol or len(matched) <= 4:
+                break
+            del matched[ids[worst]]
+        missing = [k for k, i in enumerate(self.taught_ids) if i not in matched]
+        free = np.setdiff1d(np.arange(det_uv.shape[0]), list(matched.values()))
+        if not missing or free.size == 0:
+            return matched, False
+        extra = _assign(pred_uv[missing], det_uv[free], tol)
+        added = False
+        for k, j in zip(missing, extra, strict=True):
+            if j >= 0:
+                matched[self.taught_ids[k]] = int(free[j])
+                added = True
+        return matched, added
