@@ -1,0 +1,118 @@
+"""The ``sim`` camera backend: mono8 frames of the dot board at the simulated base's true pose.
+
+The pose comes from ``set_pose`` (the camera process feeds it the simulated base's TruePose
+messages); until one arrives it is the scene's start pose. The frame clock is ``fps``: ``grab`` sleeps
+to the next tick and renders the newest pose then, so frames never queue; a tick missed because the
+caller was late is skipped and shows as a sequence gap (``Camera.dropped``). ``fps`` 0 renders at once,
+as fast as it is asked. After the warp (``DotBoardRenderer``) come an optional Gaussian blur (sigma in
+pixels) and Gaussian noise (sigma in grey levels, seeded), then the 8-bit rounding a sensor does.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.camera import Camera, CameraScene, GrabberSettings
+from sim_backends.target_render import DotBoardRenderer
+from wmr_hil.errors import ConfigError
+from wmr_hil.kinematics.unicycle import Pose2D
+
+
+class SimCamera(Camera):
+    """Renders the board from the newest pose at ``fps`` frames per second (0: immediately)."""
+
+    follows_pose = True
+
+    def __init__(
+        self,
+        renderer: DotBoardRenderer,
+        start: Pose2D,
+        fps: float = 30.0,
+        blur: float = 0.0,
+        noise: float = 0.0,
+        seed: int = 0,
+        stop: threading.Event | None = None,
+    ) -> None:
+        super().__init__()
+        if fps < 0 or blur < 0 or noise < 0:
+            raise ConfigError("sim camera: fps, blur and noise must be >= 0")
+        self.renderer = renderer
+        self.fps = float(fps)
+        self.blur = float(blur)
+        self.noise = float(noise)
+        self._pose = start
+        self._rng = np.random.default_rng(seed)
+        self._stop = stop or threading.Event()
+        self._t0_ns = 0
+        self._tick = -1
+        h, w = renderer.intrinsics.height, renderer.intrinsics.width
+        self._clean = np.empty((h, w), np.uint8)
+        self._ksize = 2 * math.ceil(3.0 * self.blur) + 1 if self.blur > 0 else 0
+
+    @classmethod
+    def from_settings(cls, settings: GrabberSettings, scene: CameraScene) -> SimCamera:
+        renderer = DotBoardRenderer(
+            scene.intrinsics,
+            scene.points_star,
+            settings.dot_radius,
+            settings.board_margin,
+            supersample=settings.supersample,
+        )
+        return cls(renderer, scene.start, settings.fps, settings.blur, settings.noise, settings.seed)
+
+    @property
+    def pose(self) -> Pose2D:
+        return self._pose
+
+    def set_pose(self, pose: Pose2D) -> None:
+        """The base's newest true pose (thread-safe: one reference assignment); the next frame uses it."""
+        self._pose = pose
+
+    def stop_waiting(self) -> None:
+        """Wake a ``grab`` sleeping for its tick (e.g. on shutdown); later grabs do not sleep."""
+        self._stop.set()
+
+    def _open(self) -> None:
+        pass
+
+    def _activate(self) -> None:
+        self._t0_ns = time.monotonic_ns()
+        self._tick = -1
+
+    def _wait_for_tick(self) -> int:
+        if self.fps <= 0:
+            return self._tick + 1
+        period = 1e9 / self.fps
+        now = time.monotonic_ns()
+        tick = max(self._tick + 1, math.floor((now - self._t0_ns) / period))
+        delay = self._t0_ns + tick * period - now
+        if delay > 0:
+            self._stop.wait(delay * 1e-9)
+        return tick
+
+    def render(self, pose: Pose2D) -> NDArray[np.uint8]:
+        """One frame from ``pose``: warp, blur, noise, 8-bit rounding (no clock involved)."""
+        frame = self.renderer.render(pose, out=self._clean)
+        if self._ksize:
+            frame = cv2.GaussianBlur(frame, (self._ksize, self._ksize), self.blur)
+        if self.noise > 0:
+            noisy = frame.astype(np.float32)
+            noisy += self._rng.standard_normal(frame.shape, dtype=np.float32) * np.float32(self.noise)
+            frame = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+        elif frame is self._clean:
+            frame = frame.copy()
+        return frame
+
+    def _grab(self) -> tuple[NDArray[np.uint8], int, int]:
+        self._tick = self._wait_for_tick()
+        stamp = time.time_ns()  # the exposure: the pose now is what the sensor sees
+        return self.render(self._pose), stamp, self._tick
+
+    def _close(self) -> None:
+        self._stop.set()

@@ -1,0 +1,142 @@
+"""``wmr-hil teach``: record the desired image (the taught points) at the goal pose into a teach file.
+
+From a camera (``--config``, [grabber] backend ``sim`` or ``opencv``): ``--frames`` frames are grabbed
+(after ``--warmup`` discarded ones), their dots detected and identified with the [target] points as
+the camera should see them from ``--pose`` (the goal F* by default; ``start`` for [start]; a real
+camera is assumed to stand at the goal), and averaged per point (``wmr_hil.teach.average_detections``).
+A frame missing a point that should be in view, or a point moving more than ``--max-std`` pixels,
+refuses the teach. The sim backend renders at ``--pose`` itself.
+
+From a scenario (``--from-scenario FILE``): no camera; the points are projected exactly at the goal
+through [camera] (rounded when [sim] quantize), and the teach file records the intrinsics the robot
+believes ([camera] with [sim] intrinsics_error applied), as the in-process simulator does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import Any
+
+import numpy as np
+
+from drivers.camera import CameraScene, GrabberSettings, camera_backend
+from wmr_hil.config import load_toml, section
+from wmr_hil.errors import ConfigError, WmrError
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.nodes.camera import GOAL, add_grabber_arguments, nominal_image, scene_from_config, tracker_settings
+from wmr_hil.sim.closed_loop import project_target
+from wmr_hil.sim.scenario import load_scenario
+from wmr_hil.teach import TeachFile, average_detections, save_teach
+from wmr_hil.vision.dots import DotTracker, detect_dots
+
+log = logging.getLogger("wmr_hil.teach")
+
+
+def teach_from_scenario(path: str, dot_radius: float | None = None) -> TeachFile:
+    """The teach file of a scenario: its points projected exactly at F* (no camera involved)."""
+    scenario = load_scenario(path)
+    img = project_target(scenario.target_points, GOAL, scenario.camera)
+    uv = np.round(img.uv) if scenario.sim.quantize else img.uv
+    ids = tuple(int(i) for i in np.flatnonzero(img.visible))
+    hidden = sorted(set(range(len(scenario.target_points))) - set(ids))
+    if hidden:
+        log.warning("target points %s are not in view from F*: not taught", hidden)
+    grabber = scenario.extra.get("grabber", {})
+    target = {
+        "kind": "dots",
+        "points": scenario.target_points.tolist(),
+        "radius": float(dot_radius or grabber.get("dot_radius", GrabberSettings.dot_radius)),
+        "pose": [0.0, 0.0, 0.0],
+        "source": f"scenario {path}",
+    }
+    believed = scenario.camera.scaled(1.0 + scenario.sim.intrinsics_error)
+    return TeachFile(ids, uv[img.visible], believed, target, frames=0, pixel_std=0.0)
+
+
+def teach_from_camera(
+    settings: GrabberSettings,
+    scene: CameraScene,
+    pose: Pose2D,
+    frames: int,
+    max_std: float,
+    warmup: int = 0,
+) -> TeachFile:
+    """Grab, detect, identify and average ``frames`` frames; ConfigError for a partial or noisy view."""
+    if frames < 1:
+        raise ConfigError("teach: --frames must be at least 1")
+    ids, uv = nominal_image(scene, pose)
+    if len(ids) < 4:
+        raise ConfigError(f"teach: only {len(ids)} [target] points should be in view from {pose}; 4 are needed")
+    detector, tracking = tracker_settings(settings)
+    tracker = DotTracker(ids, uv, scene.intrinsics, tracking)
+    start_scene = CameraScene(scene.intrinsics, scene.points_star, pose)
+    camera = camera_backend(settings.backend).from_settings(settings, start_scene)
+    samples: list[tuple[tuple[int, ...], np.ndarray]] = []
+    with camera:
+        for k in range(warmup + frames):
+            frame = camera.grab()
+            tracks = tracker.update(detect_dots(frame.image, detector).uv)
+            if k >= warmup:
+                samples.append((tracks.ids, tracks.uv))
+    taught_ids, mean, std = average_detections(samples, max_std, required=ids)
+    log.info("taught %d points over %d frames, worst std %.3f px", len(taught_ids), frames, std)
+    target = {
+        "kind": "dots",
+        "points": scene.points_star.tolist(),
+        "radius": settings.dot_radius,
+        "pose": [pose.x, pose.y, pose.theta],
+        "source": f"{settings.backend} {settings.source}" if settings.backend == "opencv" else "sim",
+    }
+    return TeachFile(taught_ids, mean, scene.intrinsics, target, frames=frames, pixel_std=std)
+
+
+def _pose(text: str, scene_start: Pose2D) -> Pose2D:
+    if text == "goal":
+        return GOAL
+    if text == "start":
+        return scene_start
+    try:
+        x, y, theta = (float(v) for v in text.split(","))
+    except ValueError as err:
+        raise ConfigError(f"--pose must be 'goal', 'start' or X,Y,THETA, got {text!r}") from err
+    return Pose2D(x, y, theta)
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    keys = ("backend", "source", "fps", "camera", "blur", "noise", "dot_radius", "seed")
+    return {k: getattr(args, k) for k in keys}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="wmr-hil teach", description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True, help="teach file to write (JSON)")
+    parser.add_argument("--from-scenario", metavar="FILE", help="project the scenario's points at F* (no camera)")
+    parser.add_argument("--config", help="TOML config ([camera], [target], [start], [grabber])")
+    add_grabber_arguments(parser)
+    parser.add_argument("--pose", default="goal", help="where the camera is: goal (F*), start, or X,Y,THETA")
+    parser.add_argument("--frames", type=int, default=30, help="frames to average")
+    parser.add_argument("--warmup", type=int, default=3, help="frames discarded first (exposure settling)")
+    parser.add_argument("--max-std", type=float, default=0.5, help="refuse if a point's std exceeds this (px)")
+    args = parser.parse_args(argv)
+    try:
+        if args.from_scenario:
+            teach = teach_from_scenario(args.from_scenario, args.dot_radius)
+        else:
+            data = load_toml(args.config) if args.config else {}
+            settings = section(GrabberSettings, data, "grabber", _overrides(args))
+            scene = scene_from_config(data)
+            pose = _pose(args.pose, scene.start)
+            if settings.backend == "sim" and settings.fps == GrabberSettings.fps and args.fps is None:
+                settings = section(GrabberSettings, data, "grabber", {**_overrides(args), "fps": 0.0})
+            teach = teach_from_camera(settings, scene, pose, args.frames, args.max_std, args.warmup)
+        save_teach(teach, args.out)
+    except ConfigError as err:
+        print(f"wmr-hil teach: {err}", file=sys.stderr)
+        return 2
+    except WmrError as err:
+        print(f"wmr-hil teach: {err}", file=sys.stderr)
+        return 1
+    log.info("wrote %s: %d points", args.out, len(teach.ids))
+    return 0
