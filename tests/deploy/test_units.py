@@ -1,0 +1,149 @@
+"""The systemd units, networkd files and default config in deploy/: valid, hardened, consistent."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+from deploy_helpers import DEPLOY, SERVICES, UNIT_FILES, UNITS, systemd_analyze
+
+from wmr_hil.cli import VERBS
+
+MAX_EXPOSURE = 2.5
+EXEC_START = re.compile(r"^/opt/wmr-hil/venv/bin/wmr-hil (?P<verb>[a-z-]+) --config /etc/wmr-hil/wmr-hil\.toml$")
+
+
+def parse_unit(path: Path) -> dict[str, list[tuple[str, str]]]:
+    """Sections of a systemd-style INI file -> (key, value) in order; keys may repeat, as in systemd."""
+    sections: dict[str, list[tuple[str, str]]] = {}
+    current = None
+    for raw in path.read_text().splitlines():
+        line = raw.strip()
+        if not line or line.startswith(("#", ";")):
+            continue
+        if line.startswith("["):
+            current = sections.setdefault(line.strip("[]"), [])
+            continue
+        key, _, value = line.partition("=")
+        assert current is not None, f"{path}: {line!r} before any section"
+        current.append((key.strip(), value.strip()))
+    return sections
+
+
+def values(unit: dict[str, list[tuple[str, str]]], section: str, key: str) -> list[str]:
+    return [v for k, v in unit.get(section, []) if k == key]
+
+
+def one(unit: dict[str, list[tuple[str, str]]], section: str, key: str) -> str:
+    found = values(unit, section, key)
+    assert len(found) == 1, f"[{section}] {key}= given {len(found)} times"
+    return found[0]
+
+
+@pytest.mark.parametrize("unit", UNITS)
+def test_systemd_analyze_verify_says_nothing(unit: str, installed_root: Path) -> None:
+    """verify exits 0 on unknown keys and typos ("Unknown key 'Restrat'"), so any output at all fails."""
+    done = subprocess.run(
+        [systemd_analyze(), "verify", f"--root={installed_root}", "--man=no", unit],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert (done.returncode, done.stdout, done.stderr) == (0, "", "")
+
+
+@pytest.mark.parametrize("unit", SERVICES)
+def test_security_exposure_at_most_2_5(unit: str, installed_root: Path) -> None:
+    done = subprocess.run(
+        [systemd_analyze(), "security", "--offline=yes", f"--root={installed_root}", "--no-pager", unit],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    found = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", done.stdout)
+    assert found, done.stdout + done.stderr
+    exposure = float(found.group(1))
+    print(f"{unit}: exposure {exposure}")
+    assert exposure <= MAX_EXPOSURE, done.stdout
+
+
+@pytest.mark.parametrize("name", [u for u in UNIT_FILES if u.endswith(".service")])
+def test_service_contract(name: str) -> None:
+    unit = parse_unit(DEPLOY / name)
+    service = "Service"
+    verb = EXEC_START.match(one(unit, service, "ExecStart"))
+    assert verb, one(unit, service, "ExecStart")
+    assert verb["verb"] in VERBS
+    assert one(unit, service, "Type") == "notify"
+    assert one(unit, service, "NotifyAccess") == "main"
+    assert one(unit, service, "WatchdogSec") == "2s"
+    assert one(unit, service, "Restart") == "on-failure"
+    assert one(unit, service, "NoNewPrivileges") == "yes"
+    assert one(unit, service, "ProtectSystem") == "strict"
+    assert one(unit, service, "CapabilityBoundingSet") == ""
+    assert one(unit, service, "User") == "wmr-hil"
+    assert one(unit, "Unit", "PartOf") == "wmr-hil.target"
+    assert one(unit, "Install", "WantedBy") == "wmr-hil.target"
+    families = set(one(unit, service, "RestrictAddressFamilies").split())
+    speaks_can = verb["verb"] in ("base", "sim-base")
+    assert families == {"AF_UNIX", "AF_INET", "AF_INET6", "AF_NETLINK"} | ({"AF_CAN"} if speaks_can else set())
+
+
+@pytest.mark.parametrize("name", ["wmr-hil-base@.service", "wmr-hil-sim-base@.service"])
+def test_base_units_are_bound_to_their_can_interface(name: str) -> None:
+    unit = parse_unit(DEPLOY / name)
+    device = "sys-subsystem-net-devices-%i.device"
+    assert values(unit, "Unit", "BindsTo") == [device]
+    assert device in " ".join(values(unit, "Unit", "After")).split()
+
+
+def test_clients_start_after_the_router() -> None:
+    for name in UNIT_FILES:
+        if name.endswith(".service") and name != "wmr-hil-router.service":
+            unit = parse_unit(DEPLOY / name)
+            assert "wmr-hil-router.service" in values(unit, "Unit", "Wants"), name
+            assert "wmr-hil-router.service" in " ".join(values(unit, "Unit", "After")).split(), name
+
+
+def test_target_is_wanted_at_boot() -> None:
+    assert one(parse_unit(DEPLOY / "wmr-hil.target"), "Install", "WantedBy") == "multi-user.target"
+
+
+def test_can0_link_set_up() -> None:
+    network = parse_unit(DEPLOY / "network/80-can0.network")
+    assert one(network, "Match", "Name") == "can0"
+    assert one(network, "CAN", "BitRate") == "500K"
+    assert one(network, "CAN", "SamplePoint") == "87.5%"
+    assert one(network, "CAN", "RestartSec") == "100ms"  # bus-off recovery
+    assert one(network, "Link", "RequiredForOnline") == "no"  # else wait-online holds the boot
+
+
+def test_vcan0_and_tx_queue() -> None:
+    netdev = parse_unit(DEPLOY / "network/80-vcan0.netdev")
+    assert (one(netdev, "NetDev", "Name"), one(netdev, "NetDev", "Kind")) == ("vcan0", "vcan")
+    assert one(parse_unit(DEPLOY / "network/80-vcan0.network"), "Match", "Name") == "vcan0"
+    link = parse_unit(DEPLOY / "network/80-can.link")
+    assert one(link, "Match", "Type") == "can"
+    assert int(one(link, "Link", "TxQueueLength")) >= 1000  # the default 10 gives python-can ENOBUFS
+
+
+def test_default_config_is_accepted_by_every_process() -> None:
+    """deploy/wmr-hil.toml through the same validation the processes run at start-up."""
+    from drivers.base_driver import BaseSettings
+    from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
+    from wmr_hil.control.settings import servo_config_from_table
+    from wmr_hil.nodes.servo import ServoSettings
+    from wmr_hil.transport import ZenohSettings
+
+    data = load_toml(DEPLOY / "wmr-hil.toml")
+    assert section(RobotSettings, data, "robot").name == "wmr1"
+    zenoh = section(ZenohSettings, data, "zenoh")
+    assert all("127.0.0.1" in e for e in zenoh.connect)  # loopback only
+    intrinsics_from_config(data)
+    assert section(ServoSettings, data, "servo").teach_file.startswith("/var/lib/wmr-hil/")  # StateDirectory=
+    servo_config_from_table(data["controller"])
+    base = section(BaseSettings, data, "base")
+    assert (base.can, base.cmd_timeout) == ("socketcan:can0", 0.1)
+    assert section(BaseSettings, {"base": data["sim_base"]}, "base").can == "socketcan:vcan0"
