@@ -445,10 +445,10 @@ class CanBase(BaseDriver):
         last_err: can.CanError | None = None
         for attempt in range(1 + self.settings.send_retries):
             try:
-                self.bus.send(msg, timeout=self._period)
+                self.bus.send(msg, timeout=self._period / 4)
             except can.CanError as err:
                 last_err = err
-                log.warning("CAN send failed (attempt %d): %s", attempt + 1, err)
+                log.debug("CAN send failed (attempt %d): %s", attempt + 1, err)  # the caller logs the failure
                 continue
             self._counter = (self._counter + 1) % 16
             self._failures = 0

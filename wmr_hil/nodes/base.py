@@ -1,0 +1,189 @@
+"""``wmr-hil base``: the motor driver process. VelocityCommand in, CAN wheel commands out, odometry back.
+
+    wmr-hil base --config deploy/wmr-hil.toml [--can socketcan:can0] [--robot wmr1]
+
+Tables: [robot] name, [zenoh] (ZenohSettings), [base] (drivers.base_driver.BaseSettings). Each valid
+command is sent on the bus at once (then at [base] rate_hz); its frame_stamp_ns -> CAN send time is
+logged as p50/p99 every ``--stats-period`` s and at exit, and with ``--latency-log PATH`` written per
+command as CSV (frame_stamp_ns,arrival_ns,sent_ns).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+import zenoh
+
+from drivers.base_driver import BaseDriver, BaseSettings, CanBase, CommandError
+from drivers.can_bus import open_bus
+from wmr_hil import topics
+from wmr_hil.config import RobotSettings, load_toml, section
+from wmr_hil.errors import WmrError
+from wmr_hil.messages import Health, HealthLevel, Odometry, RejectCounter, VelocityCommand
+from wmr_hil.runtime import Node
+from wmr_hil.transport import ZenohSettings, payload_bytes
+
+log = logging.getLogger("wmr_hil.base")
+PROCESS = "base"
+#: GIL switch interval (default 5 ms): a command callback waits at most this long for the loop thread.
+SWITCH_INTERVAL = 0.0005
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="wmr-hil base", description=__doc__.split("\n")[0])
+    p.add_argument("--config", type=Path, help="TOML with [robot], [zenoh], [base]")
+    p.add_argument("--robot", help="override [robot] name")
+    p.add_argument(
+        "--can", help="override [base] can: socketcan:can0, slcan:/dev/ttyUSB0@500000, virtual:X, zenoh:can0"
+    )
+    p.add_argument("--kinematics", choices=("synchro", "differential"), help="override [base] kinematics")
+    p.add_argument("--cmd-timeout", type=float, help="override [base] cmd_timeout (s)")
+    p.add_argument("--rate", type=float, dest="rate_hz", help="override [base] rate_hz")
+    p.add_argument("--stats-period", type=float, default=10.0, help="seconds between status logs (default 10)")
+    p.add_argument("--latency-log", type=Path, help="write frame_stamp_ns,arrival_ns,sent_ns per command (CSV)")
+    return p.parse_args(argv)
+
+
+class CommandInput:
+    """Decodes VelocityCommand samples into the driver: invalid ones are counted, logged and dropped."""
+
+    def __init__(self, node: Node, driver: BaseDriver, latency_log: TextIO | None) -> None:
+        self.node = node
+        self.driver = driver
+        self.rejects = RejectCounter(log)
+        self.latency_log = latency_log
+        self._key = topics.cmd_vel(node.robot)
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        arrival_ns = time.time_ns()
+        self.node.counters.received += 1
+        cmd = self.rejects.decode(VelocityCommand, payload_bytes(sample), self._key)
+        if cmd is None:
+            self.node.counters.rejected += 1
+            return
+        try:
+            self.driver.command(cmd.v_c, cmd.w_c, frame_stamp_ns=cmd.frame_stamp_ns, arrival_ns=arrival_ns)
+        except (CommandError, WmrError) as err:  # CommandError, or LifecycleError while stopping
+            self.node.counters.rejected += 1
+            self.rejects.by_reason[str(err)] += 1
+            if self.rejects.by_reason[str(err)] <= 5:
+                log.warning("command seq %d dropped: %s", cmd.seq, err)
+            return
+        if self.latency_log is not None and self.driver.latency.from_arrival_ns:
+            sent_ns = arrival_ns + self.driver.latency.from_arrival_ns[-1]
+            self.latency_log.write(f"{cmd.frame_stamp_ns},{arrival_ns},{sent_ns}\n")
+
+
+def _health_level(driver: BaseDriver) -> HealthLevel:
+    if driver.stats.send_errors or (driver.status is not None and driver.status.faults):
+        return HealthLevel.ERROR
+    if driver.timed_out or driver.feedback_stale():
+        return HealthLevel.WARN
+    return HealthLevel.OK
+
+
+def _status(driver: BaseDriver, seq: int, rate_hz: float, rejected_messages: int) -> Health:
+    s = driver.stats
+    return Health(
+        time.time_ns(),
+        seq,
+        int(_health_level(driver)),
+        PROCESS.encode("ascii"),
+        s.commands,
+        s.frames_sent,
+        s.rejected + s.feedback_rejected + rejected_messages,
+        s.send_errors + s.feedback_lost,
+        rate_hz,
+    )
+
+
+def _log_latency(driver: BaseDriver) -> None:
+    summary = driver.latency.summary()
+    if summary["samples"]:
+        log.info(
+            "command -> CAN latency over %d commands: arrival p50 %.0f us p99 %.0f us; "
+            "camera frame p50 %.0f us p99 %.0f us",
+            summary["samples"],
+            summary["arrival_to_can_p50_us"],
+            summary["arrival_to_can_p99_us"],
+            summary["frame_to_can_p50_us"],
+            summary["frame_to_can_p99_us"],
+        )
+
+
+def run(node: Node, driver: BaseDriver, stats_period: float, latency_log: TextIO | None) -> None:
+    """The loop: feedback -> odometry -> publish; commands arrive in Zenoh's thread."""
+    robot = node.robot
+    odom_pub = node.publisher(topics.odometry(robot))
+    status_pub = node.publisher(topics.base_status(robot))
+    commands = CommandInput(node, driver, latency_log)
+    driver.configure()
+    driver.activate()
+    node.subscribe(topics.cmd_vel(robot), commands)
+    odom_seq = status_seq = 0
+    next_status = next_log = time.monotonic()
+    sent_before = 0
+    while not node.stopping.is_set():
+        sample = driver.spin_once(max_wait=0.05)
+        if sample is not None:
+            odom_seq += 1
+            p, tw = sample.pose, sample.twist
+            odom_pub.put(Odometry(time.time_ns(), odom_seq, p.x, p.y, p.theta, tw.v, tw.w).encode())
+            node.counters.sent += 1
+        now = time.monotonic()
+        if now >= next_status:
+            status_seq += 1
+            rate = (driver.stats.frames_sent - sent_before) / 1.0 if status_seq > 1 else 0.0
+            sent_before = driver.stats.frames_sent
+            health = _status(driver, status_seq, rate, commands.rejects.total)
+            status_pub.put(health.encode())
+            node.counters.dropped = driver.stats.send_errors
+            node.publish_health(HealthLevel(health.level), rate)
+            next_status = now + 1.0
+        if now >= next_log:
+            log.info("driver %s", driver.stats)
+            _log_latency(driver)
+            next_log = now + stats_period
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    sys.setswitchinterval(SWITCH_INTERVAL)
+    try:
+        data: dict[str, Any] = load_toml(args.config) if args.config else {}
+        robot = section(RobotSettings, data, "robot", {"name": args.robot}).name
+        zenoh_settings = section(ZenohSettings, data, "zenoh")
+        overrides = {
+            "can": args.can,
+            "kinematics": args.kinematics,
+            "cmd_timeout": args.cmd_timeout,
+            "rate_hz": args.rate_hz,
+        }
+        settings = section(BaseSettings, data, "base", overrides)
+    except WmrError as err:
+        log.error("%s", err)
+        return 2
+    latency_log = open(args.latency_log, "w", buffering=1) if args.latency_log else None  # noqa: SIM115
+    try:
+        with Node(PROCESS, robot, zenoh_settings) as node:
+            kwargs = {"robot": robot, "session": node.session} if settings.can.startswith("zenoh:") else {}
+            bus = open_bus(settings.can, **kwargs)
+            with CanBase(bus, settings, reopen=lambda: open_bus(settings.can, **kwargs)) as driver:
+                log.info("driving %s base on %s at %.0f Hz", settings.kinematics, settings.can, settings.rate_hz)
+                try:
+                    run(node, driver, args.stats_period, latency_log)
+                finally:
+                    _log_latency(driver)
+                    log.info("driver %s", driver.stats)
+    except WmrError as err:
+        log.error("%s", err)
+        return 1
+    finally:
+        if latency_log is not None:
+            latency_log.close()
+    return 0
