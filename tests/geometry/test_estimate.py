@@ -9,8 +9,10 @@ in front of both cameras, |m_iz| >= 0.02, |q|/d* >= 0.05, not collinear):
   bounded by the separation instead.
 * wall (n_z* = 0, both candidates fit exactly): a single view is ambiguous by construction, so two
   views are used; they are well-conditioned when each view's two normals are > 7 deg apart and the two
-  false normals are > 7 deg apart (``NormalPolicy.separate_deg`` = 6 with a margin): then exactly one
-  normal is common to both views.
+  false normals are > 7 deg apart: then exactly one normal is common to both views.
+
+These views are exact, so the tests use ``EXACT`` (one view's worth of votes holds n*); the default
+policy asks for more views because noisy normals scatter by degrees.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from wmr_hil.geometry.planar import wrap_angle
 
 ROOT_SEPARATION = 0.01  # rad
 WALL_SEPARATION = 7.0  # deg
+#: Noise-free views decide at once: hold n* from the first view (or pair) that tells the candidates apart.
+EXACT = NormalPolicy(min_votes=1.0, dominance=2.0, cluster_deg=2.0, separate_deg=6.0)
 
 
 def angle_deg(a, b) -> float:
@@ -54,7 +58,7 @@ def test_tilted_plane_residual_alone_resolves():
     n, well, near_merged, worst_merged_ratio = 3000, 0, 0, 0.0
     for _ in range(n):
         s = random_scene(rng, tilted=True)
-        est = estimate_planar_pose(s.m, s.m_star)  # no belief, default prior: one view only
+        est = estimate_planar_pose(s.m, s.m_star, policy=EXACT)  # no belief, default prior: one view only
         sep = root_separation(s.H)
         if sep >= ROOT_SEPARATION:
             well += 1
@@ -74,7 +78,7 @@ def test_wall_single_view_is_ambiguous():
     ambiguous = 0
     for _ in range(500):
         s = random_scene(rng, tilted=False)
-        est = estimate_planar_pose(s.m, s.m_star)
+        est = estimate_planar_pose(s.m, s.m_star, policy=EXACT)
         if est.n_valid == 2:
             ambiguous += 1
             assert est.source == "prior" and not est.belief.resolved
@@ -107,8 +111,8 @@ def test_wall_two_views_resolve_every_well_conditioned_pair():
             and angle_deg(f2.n_star, s2.n_star) > WALL_SEPARATION
             and angle_deg(f1.n_star, f2.n_star) > WALL_SEPARATION
         )
-        e1 = estimate_planar_pose(s1.m, s1.m_star)
-        e2 = estimate_planar_pose(s2.m, s2.m_star, e1.belief)
+        e1 = estimate_planar_pose(s1.m, s1.m_star, policy=EXACT)
+        e2 = estimate_planar_pose(s2.m, s2.m_star, e1.belief, EXACT)
         if e2.belief.resolved:  # never resolved to the wrong normal, conditioned or not
             assert angle_deg(e2.belief.n_star, s1.n_star) < 1e-6
         if conditioned or not both_valid:
@@ -128,7 +132,7 @@ def test_wall_view_sequence_resolves_and_then_holds():
         s = random_scene(rng, tilted=False)
         belief = NormalBelief()
         for _ in range(6):
-            est = estimate_planar_pose(s.m, s.m_star, belief)
+            est = estimate_planar_pose(s.m, s.m_star, belief, EXACT)
             belief = est.belief
             if belief.resolved:
                 break
@@ -137,7 +141,7 @@ def test_wall_view_sequence_resolves_and_then_holds():
             resolved += 1
             assert angle_deg(belief.n_star, s.n_star) < 1e-6
             later = moved(rng, s)
-            est = estimate_planar_pose(later.m, later.m_star, belief)
+            est = estimate_planar_pose(later.m, later.m_star, belief, EXACT)
             assert est.source == "held" and pose_error(est, later) < 1e-7
     assert resolved >= 0.99 * n
 
@@ -149,14 +153,14 @@ def test_poorly_separated_first_view_does_not_block_resolution():
     found = 0
     while found < 20:
         s = random_scene(rng, tilted=False)
-        est = estimate_planar_pose(s.m, s.m_star)
-        if est.n_valid != 2 or angle_deg(*est.belief.reference) >= NormalPolicy().separate_deg:
+        est = estimate_planar_pose(s.m, s.m_star, policy=EXACT)
+        if est.n_valid != 2 or angle_deg(*est.belief.reference[:2]) >= 6.0:
             continue
         found += 1
         belief = est.belief
         for _ in range(8):
             s = moved(rng, s)
-            belief = estimate_planar_pose(s.m, s.m_star, belief).belief
+            belief = estimate_planar_pose(s.m, s.m_star, belief, EXACT).belief
             if belief.resolved:
                 break
         assert belief.resolved and angle_deg(belief.n_star, s.n_star) < 1e-6

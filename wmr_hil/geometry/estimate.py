@@ -17,6 +17,7 @@ and is not re-estimated at all.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -40,27 +41,44 @@ class NormalPolicy:
 
     prior: unit normal expected in F*, or None. min_translation: |q|/d* below which n* is unobservable.
     residual_gate: absolute slack on a candidate's residual beyond the best one's (times 4).
-    agree_deg: two views' normals closer than this agree; separate_deg: the false pair must differ by more.
+    cluster_deg: candidate normals of different views closer than this count as the same normal.
+    min_votes: views' worth of support the leading normal needs before it is held (a view with one
+    valid candidate gives it 1 vote, a view with two gives each 1/2). dominance: how many times the
+    runner-up's support the leader needs. separate_deg: the deciding view's other candidate must be
+    at least this far from the leader, else the two are too close to tell apart. Noise-free, min_votes = 1 holds n* from the first view
+    that decides it. With pixel noise single views scatter by several degrees: measured with 0.5 px on
+    the default 4-dot wall, min_votes = 8 and dominance = 2 held a normal 13-22 deg wrong in 3 of 20
+    approaches, while 30 and 3 held none (the prior stays in use), hence these defaults.
     """
 
     prior: tuple[float, float, float] | None = (1.0, 0.0, 0.0)
     min_translation: float = 0.05
     residual_gate: float = 2e-3
-    agree_deg: float = 2.0
-    separate_deg: float = 6.0
+    cluster_deg: float = 5.0
+    separate_deg: float = 10.0
+    min_votes: float = 30.0
+    dominance: float = 3.0
 
 
 @dataclass(frozen=True)
 class NormalBelief:
-    """What is known of the constant n*: nothing yet, the candidate pair of a reference view, or held."""
+    """What is known of the constant n*: votes for candidate normals, then the held normal.
+
+    clusters: (sum of member unit normals, votes) per candidate normal seen so far, leader first.
+    """
 
     n_star: NDArray[np.float64] | None = None
     weight: float = 0.0
-    reference: tuple[NDArray[np.float64], ...] = field(default=())
+    clusters: tuple[tuple[NDArray[np.float64], float], ...] = field(default=())
 
     @property
     def resolved(self) -> bool:
         return self.n_star is not None
+
+    @property
+    def reference(self) -> tuple[NDArray[np.float64], ...]:
+        """The candidate normals voted for so far (cluster means), leader first."""
+        return tuple(total / np.linalg.norm(total) for total, _ in self.clusters)
 
 
 @dataclass(frozen=True)
@@ -82,41 +100,56 @@ def is_physically_valid(c: PlanarDecomposition, m: NDArray[np.float64], m_star: 
     return bool((m_star @ c.n_star > 0).all() and (m @ (c.R @ c.n_star) > 0).all())
 
 
-def _angle_deg(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
-    return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
-
-
 def _merge(belief: NormalBelief, n: NDArray[np.float64], weight: float) -> NormalBelief:
     if belief.n_star is None:
-        return NormalBelief(n_star=n / np.linalg.norm(n), weight=weight, reference=belief.reference)
+        return replace(belief, n_star=n / np.linalg.norm(n), weight=weight)
     total = belief.weight + weight
     mean = (belief.n_star * belief.weight + n * weight) / total
     return replace(belief, n_star=mean / np.linalg.norm(mean), weight=min(total, 1e6))
 
 
+#: Candidate normals remembered while n* is unresolved (the weakest are forgotten first).
+MAX_CLUSTERS = 8
+
+
 def _update_belief(belief: NormalBelief, valid: list[PlanarDecomposition], policy: NormalPolicy) -> NormalBelief:
     """Fold one observable view's valid candidates into the belief (rules 1 and 2 of the module)."""
     weight = valid[0].translation_norm ** 2 if valid else 0.0
+    cos_gate = math.cos(math.radians(policy.cluster_deg))
     if belief.resolved:
         assert belief.n_star is not None
         near = max(valid, key=lambda c: float(c.n_star @ belief.n_star))
-        if _angle_deg(near.n_star, belief.n_star) < policy.agree_deg * 2:
+        if float(near.n_star @ belief.n_star) > cos_gate:
             return _merge(belief, near.n_star, weight)
         return belief
-    if len(valid) == 1:
-        return _merge(belief, valid[0].n_star, weight)
-    pair = tuple(c.n_star for c in valid)
-    if not belief.reference:
-        return replace(belief, reference=pair)
-    pairs = sorted((_angle_deg(c.n_star, r), i) for i, c in enumerate(valid) for r in belief.reference)
-    (best, i_best), (second, _) = pairs[0], pairs[1]
-    if best < policy.agree_deg and second > policy.separate_deg:
-        return _merge(belief, valid[i_best].n_star, weight)
-    # Keep the better separated pair as the reference: a reference whose two normals are closer than
-    # separate_deg can never be told apart by a later view, and would leave n* unresolved for good.
-    if len(pair) == 2 and _angle_deg(*pair) > _angle_deg(*belief.reference[:2]):
-        return replace(belief, reference=pair)
-    return belief
+    # Each view spreads one vote over its valid candidates: the true normal collects a vote from every
+    # view, a false one only from the views whose false candidates happen to coincide.
+    clusters = [(total.copy(), votes) for total, votes in belief.clusters]
+    share = 1.0 / len(valid)
+    used: set[int] = set()  # one view's two candidates are different normals: never the same cluster
+    for c in valid:
+        for k, (total, votes) in enumerate(clusters):
+            if k not in used and float(c.n_star @ total) > cos_gate * float(np.linalg.norm(total)):
+                clusters[k] = (total + share * c.n_star, votes + share)
+                used.add(k)
+                break
+        else:
+            clusters.append((share * c.n_star, share))
+            used.add(len(clusters) - 1)
+    clusters.sort(key=lambda kv: -kv[1])
+    clusters = clusters[:MAX_CLUSTERS]
+    belief = replace(belief, clusters=tuple(clusters))
+    leader_total, leader_votes = clusters[0]
+    runner_votes = clusters[1][1] if len(clusters) > 1 else 0.0
+    if leader_votes < policy.min_votes or leader_votes < policy.dominance * runner_votes:
+        return belief
+    # Hold this view's candidate nearest the leader (exact when views are), not the cluster mean, which
+    # may have absorbed a false normal within the gate; later views refine it.
+    ranked = sorted(valid, key=lambda c: -float(c.n_star @ leader_total))
+    leader = leader_total / np.linalg.norm(leader_total)
+    if len(ranked) > 1 and float(ranked[1].n_star @ leader) > math.cos(math.radians(policy.separate_deg)):
+        return belief
+    return _merge(belief, ranked[0].n_star, weight * leader_votes)
 
 
 def estimate_planar_pose(
