@@ -45,10 +45,11 @@ class NormalPolicy:
     min_votes: views' worth of support the leading normal needs before it is held (a view with one
     valid candidate gives it 1 vote, a view with two gives each 1/2). dominance: how many times the
     runner-up's support the leader needs. separate_deg: the deciding view's other candidate must be
-    at least this far from the leader, else the two are too close to tell apart. Noise-free, min_votes = 1 holds n* from the first view
-    that decides it. With pixel noise single views scatter by several degrees: measured with 0.5 px on
-    the default 4-dot wall, min_votes = 8 and dominance = 2 held a normal 13-22 deg wrong in 3 of 20
-    approaches, while 30 and 3 held none (the prior stays in use), hence these defaults.
+    at least this far from the leader, else the two are too close to tell apart. Noise-free,
+    min_votes = 1 holds n* from the first view that decides it. With pixel noise single views scatter
+    by several degrees: measured with 0.5 px on the default 4-dot wall, min_votes = 8 and
+    dominance = 2 held a normal 13-22 deg wrong in 3 of 20 approaches, while 30 and 3 held none (the
+    prior stays in use), hence these defaults.
     """
 
     prior: tuple[float, float, float] | None = (1.0, 0.0, 0.0)
