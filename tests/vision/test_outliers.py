@@ -1,0 +1,87 @@
+"""Outlier rejection against the planar-motion homography of a known scene (Fang et al. 2002, eq. 10)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from wmr_hil.errors import ConfigError, TooFewPointsError
+from wmr_hil.geometry.camera import Intrinsics, pixels_from_m
+from wmr_hil.geometry.planar import normalized_points, points_in_current_frame
+from wmr_hil.vision.outliers import OutlierSettings, planar_inliers, reject_outliers
+from wmr_hil.vision.points import ImagePoints
+
+CAMERA = Intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480, dist=(-0.1, 0.02, 0.0, 0.0, 0.0))
+
+
+def _scene(n: int, seed: int = 0) -> tuple[ImagePoints, ImagePoints]:
+    """Taught and current pixels of n points on a wall 2 m ahead (F*: X forward, Y left, Z up),
+    the robot 0.8 m back, 0.3 m to the side, turned 0.2 rad."""
+    rng = np.random.default_rng(seed)
+    points_star = np.column_stack([np.full(n, 2.0), rng.uniform(-0.5, 0.5, n), rng.uniform(-0.4, 0.4, n)])
+    points_star[:, 2] += np.sign(points_star[:, 2]) * 0.05  # off camera height (eq. 15)
+    current = points_in_current_frame(points_star, -0.8, 0.3, 0.2)
+    ids = tuple(range(100, 100 + n))
+    taught = ImagePoints(ids, pixels_from_m(normalized_points(points_star), CAMERA))
+    seen = ImagePoints(ids, pixels_from_m(normalized_points(current), CAMERA))
+    return taught, seen
+
+
+def _displaced(points: ImagePoints, which: list[int], by: float) -> ImagePoints:
+    uv = points.uv.copy()
+    uv[which] += [by * 0.6, by * 0.8]
+    return ImagePoints(points.ids, uv)
+
+
+@pytest.mark.parametrize(
+    ("model", "n", "by"),
+    [
+        ("planar", 8, 4.0),  # 4 px, twice the threshold, among 8 points (two markers)
+        # The 8-dof model bends to absorb the same 4 px displacement among 8 points (all residuals
+        # < 0.6 px): it needs more points and a larger error to single one out.
+        ("projective", 16, 8.0),
+    ],
+)
+def test_a_displaced_point_is_dropped(model: str, n: int, by: float):
+    taught, seen = _scene(n)
+    bad = _displaced(seen, [3], by)
+    kept, result = reject_outliers(bad, taught, CAMERA, OutlierSettings(threshold_px=2.0, model=model))
+    assert result.identifiable
+    assert result.inliers.tolist() == [k != 3 for k in range(n)]
+    assert 103 not in kept.ids and len(kept) == n - 1
+    assert result.errors_px[3] > by - 1.0 and result.errors_px[np.arange(n) != 3].max() < 1e-6
+
+
+def test_several_outliers_and_noise():
+    taught, seen = _scene(16, seed=1)
+    rng = np.random.default_rng(2)
+    noisy = ImagePoints(seen.ids, seen.uv + rng.normal(0.0, 0.2, seen.uv.shape))
+    bad = _displaced(noisy, [0, 5, 11], 15.0)
+    kept, result = reject_outliers(bad, taught, CAMERA, OutlierSettings(threshold_px=1.5))
+    assert set(np.flatnonzero(~result.inliers)) == {0, 5, 11}
+    assert len(kept) == 13
+
+
+def test_points_without_a_taught_counterpart_are_dropped():
+    taught, seen = _scene(8)
+    extra = ImagePoints((*seen.ids, 999), np.vstack([seen.uv, [[10.0, 10.0]]]))
+    kept, result = reject_outliers(extra, taught, CAMERA, OutlierSettings())
+    assert kept.ids == taught.ids and result.inliers.all()
+
+
+def test_four_points_cannot_outvote_one():
+    taught, seen = _scene(4)
+    _, result = reject_outliers(_displaced(seen, [0], 10.0), taught, CAMERA, OutlierSettings())
+    assert not result.identifiable and result.inliers.all()
+
+
+def test_too_few_points_and_bad_settings():
+    taught, seen = _scene(3)
+    with pytest.raises(TooFewPointsError):
+        planar_inliers(np.ones((2, 3)), np.ones((2, 3)), CAMERA, OutlierSettings())
+    with pytest.raises(TooFewPointsError):
+        reject_outliers(seen, taught, CAMERA, OutlierSettings(model="projective"))
+    with pytest.raises(ConfigError):
+        OutlierSettings(threshold_px=0.0)
+    with pytest.raises(ConfigError):
+        OutlierSettings(model="affine")

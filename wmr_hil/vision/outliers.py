@@ -1,0 +1,173 @@
+"""Outlier rejection: a point that breaks the planar homography with the taught image is dropped.
+
+All the target's points lie on one plane, so under planar motion the current and desired normalized
+points satisfy m_i ~ H m_i* with H's third row [0, 0, 1] (Fang et al. 2002, eqs. 10-11, 15-17). A
+misidentified point, a reflection or a KLT track that slid onto another edge does not. The law must
+never see it: one such point biases the least-squares H and hence e_t, theta and the depth ratio (28).
+
+``planar_inliers`` is RANSAC over that model: minimal sets of 3 points give H exactly
+(``planar_homography_from_points``); a point is an inlier when H m_i* lands within ``threshold_px``
+of the measured m_i, measured in (undistorted) pixels: |K (pi(H m_i*) - pi(m_i))| with pi the
+projection to the image plane. Hypotheses are scored by MSAC, sum(min(e_i, threshold)^2), not by
+inlier count: a minimal set that contains a moderately displaced point bends H just enough to keep
+every point under the threshold and would win a count. The best consensus is refitted on all its
+inliers (least squares) and the inliers recomputed once. All minimal sets are tried when there are
+few points, else a seeded random sample (deterministic).
+
+``model="projective"`` runs the same loop over the 8-dof homography (``homography_from_points_dlt``,
+4-point sets), for a camera whose motion is not quite planar (a tilted mount). It is weaker: among
+8 points it bends to absorb a 4 px displacement with every residual under 0.6 px, which the 6-dof
+planar model cannot. Use "planar" whenever the planar-motion assumption of the law holds anyway.
+
+Identifiability: with N points and a 3-point model, k outliers can be told apart only if the
+N - k >= 4 inliers outvote them; with N = 4 any 3 fit exactly, so a single outlier is ambiguous
+and ``planar_inliers`` returns all points as inliers with ``identifiable=False`` (N = 5 for
+"projective"). A marker gives 4 points: two markers (8 points) are the least for rejection to work.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from wmr_hil.errors import ConfigError, GeometryError, TooFewPointsError
+from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+from wmr_hil.geometry.homography import (
+    as_normalized_points,
+    homography_from_points_dlt,
+    planar_homography_from_points,
+)
+from wmr_hil.vision.points import ImagePoints
+
+
+@dataclass(frozen=True)
+class OutlierSettings:
+    """[outliers]: RANSAC threshold (px), model (planar or projective), sample budget and seed."""
+
+    threshold_px: float = 2.0
+    model: str = "planar"
+    max_iterations: int = 200
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.threshold_px <= 0:
+            raise ConfigError("[outliers] threshold_px must be positive")
+        if self.model not in ("planar", "projective"):
+            raise ConfigError(f"[outliers] model must be planar or projective, got {self.model!r}")
+        if self.max_iterations < 1:
+            raise ConfigError("[outliers] max_iterations must be at least 1")
+
+
+@dataclass(frozen=True)
+class InlierResult:
+    """Which of the matched points agree with one homography (``inliers`` (N,)), the homography
+    (paper normalized coordinates, m ~ H m*), and each point's
+    transfer error in pixels (N,). ``identifiable`` is False when there are too few points to tell."""
+
+    inliers: NDArray[np.bool_]
+    H: NDArray[np.float64]
+    errors_px: NDArray[np.float64]
+    identifiable: bool
+
+
+def _undistorted_pixels(m: NDArray[np.float64], K: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Pixels of an ideal (distortion-free) camera K for paper normalized points m (N, 3)."""
+    xy = np.stack([-m[:, 1] / m[:, 0], -m[:, 2] / m[:, 0]], axis=1)  # OpenCV normalized (frames.py)
+    return xy @ K[:2, :2].T + K[:2, 2]
+
+
+def _transfer_errors(H: NDArray[np.float64], m: NDArray[np.float64], m_star: NDArray[np.float64], K) -> NDArray:
+    pred = m_star @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.linalg.norm(_undistorted_pixels(pred, K) - _undistorted_pixels(m, K), axis=1)
+    err[~np.isfinite(err) | (pred[:, 0] <= 0)] = np.inf
+    return err
+
+
+def _planar_fit(m: NDArray[np.float64], m_star: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """Eqs. (16)-(17): H with third row [0, 0, 1], or None for a degenerate set."""
+    try:
+        return planar_homography_from_points(m, m_star).H
+    except GeometryError:
+        return None
+
+
+def _projective_fit(m: NDArray[np.float64], m_star: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """The 8-dof homography m ~ H m* (DLT), or None for a degenerate set."""
+    try:
+        return homography_from_points_dlt(m, m_star)
+    except GeometryError:
+        return None
+
+
+def planar_inliers(m: ArrayLike, m_star: ArrayLike, intrinsics: Intrinsics, settings: OutlierSettings) -> InlierResult:
+    """MSAC-RANSAC over the planar-motion homography (or a projective one) between matched points.
+
+    Args:
+        m, m_star: current and desired paper normalized points (N, 3), rows matched.
+        intrinsics: the camera, for the pixel threshold (K only: the points are already undistorted).
+    Raises TooFewPointsError for fewer points than a minimal set (3 planar, 4 projective), or when no
+    minimal set leaves 3 points (4) within the threshold.
+    """
+    m = as_normalized_points(m, "m")
+    m_star = as_normalized_points(m_star, "m_star")
+    n = m.shape[0]
+    if m_star.shape[0] != n:
+        raise TooFewPointsError(f"{n} current points but {m_star.shape[0]} desired ones")
+    K = intrinsics.K
+    fit, size = (_planar_fit, 3) if settings.model == "planar" else (_projective_fit, 4)
+    if n < size:
+        raise TooFewPointsError(f"{settings.model} outlier rejection needs at least {size} points, got {n}")
+    if n <= size + 1:  # every minimal set fits exactly: one bad point cannot be outvoted
+        H = fit(m, m_star)
+        if H is None:
+            raise TooFewPointsError(f"the {n} points are degenerate (collinear or at camera height)")
+        errors = _transfer_errors(H, m, m_star, K)
+        return InlierResult(np.ones(n, dtype=bool), H, errors, identifiable=False)
+
+    samples = list(itertools.combinations(range(n), size))
+    if len(samples) > settings.max_iterations:
+        rng = np.random.default_rng(settings.seed)
+        samples = [tuple(rng.choice(n, size, replace=False)) for _ in range(settings.max_iterations)]
+    best_cost = np.inf
+    best_mask = np.zeros(n, dtype=bool)
+    for sample in samples:
+        H = fit(m[list(sample)], m_star[list(sample)])
+        if H is None:
+            continue
+        err = _transfer_errors(H, m, m_star, K)
+        cost = float(np.sum(np.minimum(err, settings.threshold_px) ** 2))
+        if cost < best_cost:
+            best_cost, best_mask = cost, err <= settings.threshold_px
+    H = fit(m[best_mask], m_star[best_mask]) if best_mask.sum() >= size else None
+    if H is None:
+        raise TooFewPointsError(
+            f"no {size} of the {n} points agree on a {settings.model} homography within {settings.threshold_px} px"
+        )
+    errors = _transfer_errors(H, m, m_star, K)
+    inliers = errors <= settings.threshold_px
+    if inliers.sum() >= size:
+        refit = fit(m[inliers], m_star[inliers])
+        if refit is not None:
+            H, errors = refit, _transfer_errors(refit, m, m_star, K)
+            inliers = errors <= settings.threshold_px
+    return InlierResult(inliers, H, errors, identifiable=True)
+
+
+def reject_outliers(
+    current: ImagePoints, desired: ImagePoints, intrinsics: Intrinsics, settings: OutlierSettings
+) -> tuple[ImagePoints, InlierResult]:
+    """The points of ``current`` that have a desired (taught) counterpart and agree with the
+    homography between the two views; the points without a counterpart are dropped too.
+
+    ``desired`` holds the taught ids and pixels; both are in the same camera (``intrinsics``).
+    """
+    found, uv_star = desired.lookup(current.ids)
+    matched = current.subset(found)
+    m = m_from_pixels(matched.uv, intrinsics)
+    m_star = m_from_pixels(uv_star[found], intrinsics)
+    result = planar_inliers(m, m_star, intrinsics, settings)
+    return matched.subset(result.inliers), result
