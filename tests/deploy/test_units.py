@@ -132,6 +132,8 @@ def test_vcan0_and_tx_queue() -> None:
 def test_default_config_is_accepted_by_every_process() -> None:
     """deploy/wmr-hil.toml through the same validation the processes run at start-up."""
     from drivers.base_driver import BaseSettings
+    from drivers.camera import GrabberSettings
+    from sim_backends.sim_base import SimBaseSettings
     from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
     from wmr_hil.control.settings import servo_config_from_table
     from wmr_hil.nodes.servo import ServoSettings
@@ -146,4 +148,6 @@ def test_default_config_is_accepted_by_every_process() -> None:
     servo_config_from_table(data["controller"])
     base = section(BaseSettings, data, "base")
     assert (base.can, base.cmd_timeout) == ("socketcan:can0", 0.1)
-    assert section(BaseSettings, {"base": data["sim_base"]}, "base").can == "socketcan:vcan0"
+    assert section(SimBaseSettings, data, "sim_base").can == "socketcan:vcan0"
+    grabber = section(GrabberSettings, data, "grabber")
+    assert grabber.teach_file == section(ServoSettings, data, "servo").teach_file
