@@ -310,7 +310,9 @@ class BaseDriver:
             now = self._clock()
             self._watchdog(now)
             if now >= self._next_send:
+                next_send = max(self._next_send + self._period, now)  # keep the phase: no drift at 1/rate
                 self._emit(now)
+                self._next_send = next_send
 
     def _watchdog(self, now: float) -> None:
         last = self._last_command_time
@@ -541,6 +543,7 @@ class LoopbackBase(BaseDriver):
     def __init__(self, settings: BaseSettings, **kwargs: object) -> None:
         super().__init__(settings, **kwargs)  # type: ignore[arg-type]
         self.sent: list[tuple[float, float, bool]] = []
+        self._axis_limits = BaseProtocol(self.kinematics.kind).command_limits()  # the same base as on CAN
         self._position = [0.0, 0.0]
         self._speeds = (0.0, 0.0)
         self._last_read: float | None = None

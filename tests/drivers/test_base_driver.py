@@ -1,0 +1,272 @@
+"""The motor driver: one contract run against every backend, then the CAN backend's frames byte by byte."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import replace
+
+import can
+import pytest
+from can.interfaces.virtual import VirtualBus
+
+from drivers.base_driver import BaseDriver, BaseSettings, CanBase, CommandError, Lifecycle, LoopbackBase
+from drivers.can_protocol import BaseProtocol, load_database
+from tests.drivers.conftest import FakeClock
+from wmr_hil.errors import DeviceError, LifecycleError
+from wmr_hil.kinematics.drive import DriveKind
+
+SETTINGS = BaseSettings(can="virtual:test", v_max=1.0, w_max=2.0, a_max=1.0, alpha_max=4.0, cmd_timeout=0.1)
+PERIOD = 1.0 / SETTINGS.rate_hz
+
+LastSent = Callable[[], tuple[float, float, bool] | None]
+
+
+def _can_backend(
+    settings: BaseSettings, clock: FakeClock, pair: tuple[can.BusABC, can.BusABC]
+) -> tuple[BaseDriver, LastSent]:
+    host, base = pair
+    proto = BaseProtocol(DriveKind(settings.kinematics))
+
+    def last_sent() -> tuple[float, float, bool] | None:
+        last = None
+        while (msg := base.recv(timeout=0)) is not None:
+            cmd = proto.decode_command(msg)
+            last = (cmd.a, cmd.b, cmd.enable)
+        return last
+
+    return CanBase(host, settings, clock=clock), last_sent
+
+
+def _loopback_backend(
+    settings: BaseSettings, clock: FakeClock, pair: tuple[can.BusABC, can.BusABC]
+) -> tuple[BaseDriver, LastSent]:
+    driver = LoopbackBase(settings, clock=clock)
+    seen = [0]
+
+    def last_sent() -> tuple[float, float, bool] | None:
+        new = driver.sent[seen[0] :]
+        seen[0] = len(driver.sent)
+        return new[-1] if new else None
+
+    return driver, last_sent
+
+
+@pytest.fixture(params=[_can_backend, _loopback_backend], ids=["can", "loopback"])
+def make(
+    request: pytest.FixtureRequest, clock: FakeClock, bus_pair: tuple[can.BusABC, can.BusABC]
+) -> Iterator[Callable[[BaseSettings], tuple[BaseDriver, LastSent]]]:
+    made: list[BaseDriver] = []
+
+    def factory(settings: BaseSettings = SETTINGS) -> tuple[BaseDriver, LastSent]:
+        driver, last = request.param(settings, clock, bus_pair)
+        made.append(driver)
+        return driver, last
+
+    yield factory
+    for driver in made:
+        driver.close()
+
+
+def _active(make: Callable[..., tuple[BaseDriver, LastSent]], settings: BaseSettings = SETTINGS):
+    driver, last = make(settings)
+    driver.configure()
+    driver.activate()
+    return driver, last
+
+
+def _run(driver: BaseDriver, clock: FakeClock, seconds: float, command: tuple[float, float] | None = None) -> None:
+    """Advance in 2 ms steps, commanding every 20 ms if ``command`` is given."""
+    steps = round(seconds / 0.002)
+    for i in range(steps):
+        clock.advance(0.002)
+        if command is not None and i % 10 == 0:
+            driver.command(*command)
+        driver.update()
+
+
+class TestContract:
+    def test_commands_refused_unless_active(self, make) -> None:
+        driver, _ = make()
+        with pytest.raises(LifecycleError):
+            driver.command(0.1, 0.0)
+        driver.configure()
+        with pytest.raises(LifecycleError):
+            driver.command(0.1, 0.0)
+        with pytest.raises(LifecycleError):
+            driver.configure()
+        driver.activate()
+        driver.command(0.1, 0.0)
+        driver.deactivate()
+        with pytest.raises(LifecycleError):
+            driver.command(0.1, 0.0)
+
+    def test_close_is_idempotent_and_context_managed(self, make) -> None:
+        driver, _ = make()
+        with driver as d:
+            d.configure()
+            d.activate()
+        assert driver.state is Lifecycle.CLOSED
+        driver.close()
+        with pytest.raises(LifecycleError):
+            driver.activate()
+
+    def test_deactivate_sends_a_disabled_stop(self, make, clock) -> None:
+        driver, last = _active(make)
+        _run(driver, clock, 0.5, (0.5, 0.0))
+        driver.deactivate()
+        assert last() == (0.0, 0.0, False)
+
+    @pytest.mark.parametrize(("v", "w"), [(math.nan, 0.0), (0.0, math.inf), (-math.inf, 0.0), (50.0, 0.0)])
+    def test_invalid_commands_never_reach_a_motor(self, make, clock, v: float, w: float) -> None:
+        driver, last = _active(make)
+        last()
+        with pytest.raises(CommandError):
+            driver.command(v, w)
+        assert driver.stats.rejected == 1
+        _run(driver, clock, 0.1)
+        sent = last()
+        assert sent is not None and sent[:2] == (0.0, 0.0)
+
+    def test_velocity_limits(self, make, clock) -> None:
+        driver, _ = _active(make)
+        _run(driver, clock, 3.0, (3.0, -9.0))  # within the protocol, beyond v_max and w_max
+        assert driver.output.v == pytest.approx(SETTINGS.v_max)
+        assert driver.output.w == pytest.approx(-SETTINGS.w_max)
+        assert driver.stats.saturated > 0
+
+    def test_acceleration_ramp(self, make, clock) -> None:
+        driver, _ = _active(make)
+        start = clock.t
+        _run(driver, clock, 0.2, (1.0, 2.0))
+        # From rest at a_max 1 m/s^2 and alpha_max 4 rad/s^2: the last frame (at most one period ago) carries
+        # v = a_max (t_send - t_activate) and w = alpha_max (t_send - t_activate).
+        elapsed = clock.t - start
+        assert elapsed - PERIOD - 1e-9 <= driver.output.v <= elapsed + 1e-9
+        assert driver.output.w == pytest.approx(4.0 * driver.output.v)
+        _run(driver, clock, 1.0, (1.0, 2.0))
+        assert (driver.output.v, driver.output.w) == pytest.approx((1.0, 2.0))
+
+    def test_watchdog_zeroes_the_wheels(self, make, clock) -> None:
+        driver, last = _active(make, replace(SETTINGS, a_max=100.0, alpha_max=100.0))
+        _run(driver, clock, 0.3, (0.5, 0.5))
+        assert driver.output.v == pytest.approx(0.5)
+        driver.command(0.5, 0.5)
+        last()
+        clock.advance(SETTINGS.cmd_timeout * 0.9)
+        driver.update()
+        assert not driver.timed_out and driver.output.v == pytest.approx(0.5)
+        clock.advance(SETTINGS.cmd_timeout * 0.2)
+        driver.update()
+        assert driver.timed_out and driver.stats.watchdog_trips == 1
+        assert last() == (0.0, 0.0, True)  # the host stays alive: zero command, still enabled
+        _run(driver, clock, 0.1, (0.2, 0.0))
+        assert not driver.timed_out and driver.output.v > 0
+
+    def test_periodic_sending_at_the_rate(self, make, clock) -> None:
+        driver, _ = _active(make)
+        sent0 = driver.stats.frames_sent
+        _run(driver, clock, 1.0)
+        assert driver.stats.frames_sent - sent0 == pytest.approx(SETTINGS.rate_hz, abs=1)
+
+    def test_new_command_is_sent_at_once(self, make, clock) -> None:
+        driver, last = _active(make)
+        clock.advance(0.001)
+        driver.update()
+        last()
+        sent0 = driver.stats.frames_sent
+        driver.command(0.3, 0.0, arrival_ns=1)
+        assert driver.stats.frames_sent == sent0 + 1
+        assert last() is not None
+        assert driver.latency.summary()["samples"] == 1
+
+
+class TestCanBase:
+    def test_first_command_frame_bytes(self, clock, bus_pair) -> None:
+        host, base = bus_pair
+        driver = CanBase(host, replace(SETTINGS, a_max=100.0, alpha_max=100.0), clock=clock)
+        driver.configure()
+        driver.activate()  # frame 0: zero command, counter 0
+        assert bytes(base.recv(timeout=0).data) == bytes.fromhex("0000000001000085")
+        clock.advance(PERIOD)
+        driver.command(0.5, -0.1)  # frame 1, ramp fully open
+        # F4 01 = 500 mm/s, 9C FF = -100 mrad/s, 01 = Enable, 00, 01 = Counter, B7 = CRC-8/SAE-J1850 of the 7.
+        msg = base.recv(timeout=0)
+        assert (msg.arbitration_id, bytes(msg.data)) == (0x100, bytes.fromhex("f4019cff010001b7"))
+        decoded = load_database().decode_message(msg.arbitration_id, msg.data)
+        assert decoded["DriveSpeed"] == pytest.approx(0.5) and decoded["SteerRate"] == pytest.approx(-0.1)
+        driver.close()
+
+    def test_counter_rolls_over(self, clock, bus_pair) -> None:
+        host, base = bus_pair
+        driver = CanBase(host, SETTINGS, clock=clock)
+        driver.configure()
+        driver.activate()
+        for _ in range(19):
+            clock.advance(PERIOD)
+            driver.update()
+        counters = [base.recv(timeout=0).data[6] for _ in range(20)]
+        assert counters == [i % 16 for i in range(20)]
+        driver.close()
+
+    def test_differential_wheel_speeds_and_limit(self, clock, bus_pair) -> None:
+        host, base = bus_pair
+        settings = replace(
+            SETTINGS,
+            kinematics="differential",
+            wheel_radius=0.1,
+            track_width=0.5,
+            wheel_speed_max=10.0,
+            a_max=100.0,
+            alpha_max=100.0,
+        )
+        driver = CanBase(host, settings, clock=clock)
+        driver.configure()
+        driver.activate()
+        clock.advance(PERIOD)
+        driver.command(1.0, 0.0)  # 10 rad/s per wheel: at the limit
+        proto = BaseProtocol(DriveKind.DIFFERENTIAL)
+        base.recv(timeout=0)
+        cmd = proto.decode_command(base.recv(timeout=0))
+        assert (cmd.a, cmd.b) == pytest.approx((10.0, 10.0))
+        clock.advance(PERIOD)
+        driver.command(1.0, 2.0)  # right wheel would need 15 rad/s: both scale by 10/15, keeping the curvature
+        cmd = proto.decode_command(base.recv(timeout=0))
+        assert cmd.b == pytest.approx(10.0, abs=1e-3) and cmd.a == pytest.approx(10.0 / 3, abs=1e-3)
+        driver.close()
+
+    def test_send_errors_are_counted_logged_and_the_bus_reopened(self, clock, caplog) -> None:
+        class BrokenBus(VirtualBus):
+            def send(self, msg: can.Message, timeout: float | None = None) -> None:
+                raise can.CanOperationError("No buffer space available")
+
+        reopened: list[can.BusABC] = []
+
+        def reopen() -> can.BusABC:
+            bus = can.Bus(interface="virtual", channel="reopened")
+            reopened.append(bus)
+            return bus
+
+        driver = CanBase(BrokenBus(channel="broken"), replace(SETTINGS, reopen_after=3), reopen=reopen, clock=clock)
+        driver.configure()
+        with caplog.at_level(logging.ERROR, logger="drivers.base_driver"):
+            driver.activate()
+            for _ in range(2):
+                clock.advance(PERIOD)
+                driver.update()
+        assert driver.stats.send_errors == 3
+        assert "No buffer space available" in caplog.text
+        assert driver.stats.reopens == 1 and driver.bus is reopened[0]
+        clock.advance(PERIOD)
+        driver.update()
+        assert driver.stats.frames_sent >= 1
+        driver.close()
+
+    def test_missing_device_is_a_device_error(self) -> None:
+        from drivers.can_bus import open_bus
+
+        with pytest.raises(DeviceError, match="ttyNOPE"):
+            open_bus("slcan:/dev/ttyNOPE@500000")
+        with pytest.raises(DeviceError, match="can9"):
+            open_bus("socketcan:can9")
