@@ -1,0 +1,119 @@
+"""wmr-hil record: subscribe to a robot's topics and write them to an MCAP file.
+
+    wmr-hil record --config deploy/wmr-hil.toml --out run.mcap [--duration 60] [--topics tracks,cmd_vel]
+
+Images are published by the camera only while somebody subscribes: recording them costs the camera
+nothing when no recorder runs (``--no-images`` records everything else). The file is flushed every
+``--flush-period`` seconds, so a crash loses at most that much; SIGINT / SIGTERM or the end of
+``--duration`` finish the file (summary and footer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from wmr_hil import topics
+from wmr_hil.config import RobotSettings, load_toml, section
+from wmr_hil.errors import ConfigError, WmrError
+from wmr_hil.recording.mcap_writer import McapRecorder
+from wmr_hil.runtime import Node
+from wmr_hil.transport import ZenohSettings, payload_bytes
+
+log = logging.getLogger(__name__)
+
+
+def _health_all(robot: str) -> str:
+    """Every process's health key. (topics.py has alive_all but no health_all: derived from health().)"""
+    return topics.health(robot, "x").rsplit("/", 1)[0] + "/*"
+
+
+#: topic name on the command line -> key expression for (robot, camera)
+TOPICS: dict[str, Callable[[str, str], str]] = {
+    "tracks": lambda robot, camera: topics.tracks(robot, camera),
+    "image": lambda robot, camera: topics.image(robot, camera),
+    "cmd_vel": lambda robot, _camera: topics.cmd_vel(robot),
+    "servo_state": lambda robot, _camera: topics.servo_state(robot),
+    "odom": lambda robot, _camera: topics.odometry(robot),
+    "base_status": lambda robot, _camera: topics.base_status(robot),
+    "true_pose": lambda robot, _camera: topics.true_pose(robot),
+    "health": lambda robot, _camera: _health_all(robot),
+}
+
+
+def selected_keys(robot: str, camera: str, names: list[str]) -> list[str]:
+    """Key expressions for topic ``names``; ConfigError naming an unknown one."""
+    unknown = sorted(set(names) - set(TOPICS))
+    if unknown:
+        raise ConfigError(f"unknown topics {unknown}; known: {sorted(TOPICS)}")
+    return [TOPICS[name](robot, camera) for name in names]
+
+
+def record(node: Node, recorder: McapRecorder, keys: list[str], duration: float, flush_period: float) -> None:
+    """Subscribe to ``keys`` and record until ``node.stopping`` or ``duration`` s (0: no limit)."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        received = time.time_ns()
+        recorder.write(str(sample.key_expr), payload_bytes(sample), received)
+        node.counters.received += 1
+
+    for key in keys:
+        node.subscribe(key, on_sample)
+    log.info("recording %s", ", ".join(keys))
+    end = time.monotonic() + duration if duration > 0 else float("inf")
+    last_health = time.monotonic()
+    while not node.stopping.wait(min(flush_period, max(end - time.monotonic(), 0.0))):
+        recorder.flush()
+        now = time.monotonic()
+        if now >= end:
+            break
+        if now - last_health >= 1.0:
+            node.counters.rejected = recorder.stats.rejected
+            node.publish_health()
+            last_health = now
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="wmr-hil record", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", help="TOML config ([robot] name, [zenoh] session)")
+    parser.add_argument("--out", required=True, help="MCAP file to write (replaced if it exists)")
+    parser.add_argument("--duration", type=float, default=0.0, help="seconds to record (default: until SIGINT)")
+    parser.add_argument(
+        "--topics", default=",".join(TOPICS), help=f"comma-separated topics (default all: {','.join(TOPICS)})"
+    )
+    parser.add_argument("--no-images", action="store_true", help="leave out the camera images")
+    parser.add_argument("--camera", default="cam0", help="camera name in the tracks and image keys")
+    parser.add_argument("--flush-period", type=float, default=1.0, help="seconds between flushes (crash loss)")
+    args = parser.parse_args(argv)
+    try:
+        data = load_toml(args.config) if args.config else {}
+        robot = section(RobotSettings, data, "robot")
+        zenoh_settings = section(ZenohSettings, data, "zenoh")
+        names = [n.strip() for n in args.topics.split(",") if n.strip()]
+        if args.no_images:
+            names = [n for n in names if n != "image"]
+        keys = selected_keys(robot.name, args.camera, names)
+        if args.flush_period <= 0 or args.duration < 0:
+            raise ConfigError("--flush-period must be positive and --duration not negative")
+    except ConfigError as err:
+        print(f"wmr-hil record: {err}", file=sys.stderr)
+        return 2
+    try:
+        recorder = McapRecorder(args.out)
+    except OSError as err:
+        print(f"wmr-hil record: cannot write {args.out}: {err.strerror}", file=sys.stderr)
+        return 2
+    try:
+        with recorder, Node("record", robot.name, zenoh_settings) as node:
+            record(node, recorder, keys, args.duration, args.flush_period)
+    except WmrError as err:
+        print(f"wmr-hil record: {err}", file=sys.stderr)
+        return 1
+    stats = recorder.stats
+    log.info("wrote %s: %d messages, %d invalid payloads kept raw", args.out, stats.messages, stats.rejected)
+    return 0
