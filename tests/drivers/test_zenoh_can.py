@@ -1,0 +1,178 @@
+"""The ``zenoh`` python-can interface between sessions on loopback, and the closed loop over it.
+
+A router session listens on tcp/127.0.0.1:<free port>; every bus is a client of it (multicast scouting
+off, as wmr_hil.transport sets). No timing assertions: waits only bound how long a test may hang.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from drivers.base_driver import BaseSettings, CanBase
+from drivers.can_bus import open_bus
+from drivers.zenoh_can import ZenohCanBus
+from sim_backends.sim_base import SimBase, SimBaseSettings
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.transport import ZenohSettings, open_session
+
+ROBOT = "zcan"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def endpoint() -> Iterator[str]:
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    router = open_session(ZenohSettings(mode="router", connect=(), listen=(ep,)))
+    yield ep
+    router.close()
+
+
+def _bus(endpoint: str, channel: str = "can0", **kwargs: object) -> can.BusABC:
+    return can.Bus(interface="zenoh", channel=channel, robot=ROBOT, zenoh_connect=[endpoint], **kwargs)
+
+
+def _linked(tx: can.BusABC, rx: can.BusABC, deadline: float = 5.0) -> None:
+    """Send probes until ``rx`` hears ``tx`` (declarations reach the router asynchronously), then drain."""
+    end = time.monotonic() + deadline
+    while time.monotonic() < end:
+        tx.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
+        if rx.recv(timeout=0.05) is not None:
+            break
+    else:
+        pytest.fail("the two Zenoh CAN buses never linked")
+    while rx.recv(timeout=0.05) is not None:
+        pass
+
+
+@pytest.fixture
+def pair(endpoint: str) -> Iterator[tuple[can.BusABC, can.BusABC]]:
+    a, b = _bus(endpoint), _bus(endpoint)
+    _linked(a, b)
+    _linked(b, a)
+    yield a, b
+    a.shutdown()
+    b.shutdown()
+
+
+def test_entry_point_gives_a_zenoh_bus(pair) -> None:
+    assert all(isinstance(bus, ZenohCanBus) for bus in pair)
+
+
+def test_round_trip_and_not_own_frames(pair) -> None:
+    a, b = pair
+    a.send(can.Message(arbitration_id=0x123, data=bytes([0xDE, 0xAD, 0xBE, 0xEF]), is_extended_id=False))
+    a.send(can.Message(arbitration_id=0x18FF50E5, data=b"\x07", is_extended_id=True))
+    got = [b.recv(timeout=5), b.recv(timeout=5)]
+    assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in got] == [
+        (0x123, False, b"\xde\xad\xbe\xef"),
+        (0x18FF50E5, True, b"\x07"),
+    ]
+    assert got[0].channel == "can0" and got[0].timestamp > 0
+    assert a.recv(timeout=0.2) is None
+
+
+def test_filters_apply(pair) -> None:
+    a, b = pair
+    b.set_filters([{"can_id": 0x200, "can_mask": 0x7F0, "extended": False}])
+    for arbitration_id in (0x100, 0x201, 0x300, 0x20F):
+        a.send(can.Message(arbitration_id=arbitration_id, data=b"\x00", is_extended_id=False))
+    got = [b.recv(timeout=5), b.recv(timeout=5)]
+    assert [m.arbitration_id for m in got if m is not None] == [0x201, 0x20F]
+
+
+def test_channels_are_separate(endpoint: str) -> None:
+    with _bus(endpoint, "can0") as a, _bus(endpoint, "can1") as other, _bus(endpoint, "can0") as b:
+        _linked(a, b)
+        a.send(can.Message(arbitration_id=0x42, data=b"", is_extended_id=False))
+        assert b.recv(timeout=5) is not None
+        assert other.recv(timeout=0.2) is None
+
+
+def test_receive_queue_is_bounded(endpoint: str) -> None:
+    with _bus(endpoint) as a, _bus(endpoint, rx_queue_size=5) as b:
+        _linked(a, b)
+        for i in range(50):
+            a.send(can.Message(arbitration_id=0x10, data=bytes([i]), is_extended_id=False))
+        end = time.monotonic() + 5
+        while b.dropped < 45 and time.monotonic() < end:
+            time.sleep(0.01)
+        got = [b.recv(timeout=0.5) for _ in range(5)]
+        assert [m.data[0] for m in got if m is not None] == [45, 46, 47, 48, 49]  # the newest kept
+        assert b.dropped == 45
+
+
+def test_shutdown_is_idempotent_and_final(endpoint: str) -> None:
+    bus = _bus(endpoint)
+    bus.shutdown()
+    bus.shutdown()
+    with pytest.raises(can.CanOperationError):
+        bus.send(can.Message(arbitration_id=0x1, data=b"", is_extended_id=False))
+
+
+def test_unreachable_router_is_a_device_error() -> None:
+    from wmr_hil.errors import DeviceError
+
+    with pytest.raises(DeviceError, match="zenoh:can0"):
+        open_bus("zenoh:can0", robot=ROBOT, zenoh_connect=[f"tcp/127.0.0.1:{_free_port()}"])
+
+
+def test_driver_and_sim_base_over_zenoh(endpoint: str) -> None:
+    """Two processes' worth of buses: the driver's odometry ends where the simulated base truly is."""
+    start = Pose2D(-1.0, 0.3, 0.3)
+    host = open_bus("zenoh:base-loop", robot=ROBOT, zenoh_connect=[endpoint])
+    base = open_bus("zenoh:base-loop", robot=ROBOT, zenoh_connect=[endpoint])
+    _linked(host, base)
+    _linked(base, host)
+    sim = SimBase(base, SimBaseSettings(cmd_timeout=0.3), start)
+    stop = threading.Event()
+
+    def run_sim() -> None:
+        last = time.monotonic()
+        while not stop.wait(0.002):
+            now = time.monotonic()
+            sim.step(now - last)
+            last = now
+
+    thread = threading.Thread(target=run_sim, daemon=True)
+    thread.start()
+    try:
+        with CanBase(host, BaseSettings(cmd_timeout=0.1), start=start) as driver:
+            driver.configure()
+            driver.activate()
+            end = time.monotonic() + 1.5
+            next_command = 0.0
+            while time.monotonic() < end:
+                if time.monotonic() >= next_command:
+                    driver.command(0.4, 0.5, arrival_ns=time.time_ns())
+                    next_command = time.monotonic() + 0.02
+                driver.spin_once(max_wait=0.005)
+            moving = driver.odometry
+            assert moving is not None and moving.twist.v > 0.1  # it moved as commanded
+            end = time.monotonic() + 1.0  # watchdog: zero command; the base stops, feedback goes on
+            while time.monotonic() < end:
+                driver.spin_once(max_wait=0.005)
+            odom = driver.odometry
+            assert odom is not None and abs(odom.twist.v) < 1e-3
+            assert sim.stats.accepted > 0 and sim.stats.rejected == 0
+            assert driver.stats.watchdog_trips == 1 and driver.stats.send_errors == 0
+            travelled = abs(sim.pose.x - start.x) + abs(sim.pose.y - start.y)
+            assert travelled > 0.2
+            # the base rests: odometry equals the true pose up to encoder quantisation (0.2 mm, 0.2 mrad)
+            assert (odom.pose.x, odom.pose.y) == pytest.approx((sim.pose.x, sim.pose.y), abs=5e-3)
+            assert odom.pose.theta == pytest.approx(sim.pose.theta, abs=5e-3)
+            assert driver.latency.summary()["samples"] > 10
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        base.shutdown()
