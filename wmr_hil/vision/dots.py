@@ -16,25 +16,33 @@ eq. (11)): with m = [1, m_y, m_z] (eq. 2) of the current image and m* of the tau
     m_y (H_X . m*) - H_Y . m* = 0,        m_z (H_X . m*) = m_z*          (x_i / x_i* = H_X . m*)
 
 are linear in the six unknowns H_X, H_Y (3 each): three correspondences fix them. Every ordered
-triple of detections is tried against a few well-spread triples of taught points (all candidates
-solved at once as a batch of 6x6 systems); each candidate predicts every taught point, and scores the
-taught points that land within ``tol_px`` of a detection. Candidates must be physical: every taught
-point in front (x_i/x_i* > 0) and det H > 0 (det H = d/d*: the camera stays on the board's front
-side; a mirrored assignment has det H < 0). The best candidate is refitted to all its inliers.
+triple of detections is tried against the triples of taught points, largest triangles first (pairs
+that break the sign of m_z or a triangle's orientation, both kept by planar motion in front of the
+board, are skipped; the rest solved at once as a batch of 6x6 systems); each candidate predicts every
+taught point and scores those landing within ``tol_px`` of a detection, then their rms residual.
+Candidates must be physical: every taught point in front (x_i/x_i* > 0) and det H > 0 (det H = d/d*:
+the camera stays on the board's front side; a mirrored assignment has det H < 0). The best candidate
+is refitted to all its inliers.
 
 Limits: it needs calibrated intrinsics (the model lives in normalized coordinates) and at least 4
-visible points (3 always fit exactly). A pattern with a symmetry reachable by planar motion (e.g. a
-row of evenly spaced dots at one height, shifted by one spacing) is ambiguous: when a second,
-different assignment explains as many points, identification refuses (returns nothing) instead of
-guessing, and the tracker retries on the next frame. Targets with all points at camera height
-(m_z* = 0) leave the scale of H unfixed and are refused too.
+visible points (3 always fit exactly). With only 4 points the fourth is the only check, so clutter
+near the board can, rarely, fit a wrong assignment within ``tol_px``: more dots make it robust. The
+six-parameter model is looser than a planar motion (it does not force H - R to rank one), so a
+pattern with a symmetry (a grid seen with one column out of view: a sideways shift by one spacing
+explains it as well) is ambiguous: when a second, different assignment explains as many points
+about as well (rms within max(3x the best's, 0.3 px)), identification refuses (returns None)
+instead of guessing, and the tracker retries on the next frame. Targets with every point at camera
+height (m_z* = 0) leave the scale of H unfixed and are refused too.
 
 Tracking (``DotTracker``): after identification, each frame predicts every track at constant velocity
 and matches detections to tracks greedily by distance within a gate of at most ``gate_px`` and 0.45x
 the smallest distance between two predicted tracks, so one detection can fall inside one gate only
 and two ids never swap. Unmatched tracks are dropped; the model fitted to the matched tracks then
 re-identifies missing ids among the unmatched detections and rejects a track that stopped fitting.
-With fewer than 3 matched tracks everything is re-identified from scratch.
+With fewer than 3 matched tracks everything is identified from scratch, and failing that the
+remaining tracks are followed by their gates alone until identification succeeds again (retried when
+the number of detections changes, else every ``retry_frames`` frames: an attempt costs ~1.5 ms for 4
+taught points, ~30-50 ms for 9).
 """
 
 from __future__ import annotations
@@ -183,8 +191,12 @@ def fit_planar_motion_model(m_star: ArrayLike, m: ArrayLike) -> NDArray[np.float
     return h if rank == 6 else None
 
 
-#: Best-scoring candidates compared with the best one for a different, equally good assignment.
-AMBIGUITY_CHECKS = 64
+#: Candidate (basis triple, detection triple) pairs solved at most, the largest taught triangles first.
+MAX_CANDIDATES = 8000
+#: |m_z| (normalized) under which a point counts as at camera height, either side of the horizon.
+HORIZON_BAND = 0.02
+#: A rival fitting its points within max(3x the best's rms, this) pixels rms is as good as the best.
+AMBIGUOUS_RMS_PX = 0.3
 
 
 @dataclass(frozen=True)
@@ -201,24 +213,25 @@ class IdentifySettings:
     tol_px: float = 3.0  # a predicted taught point this close to a detection explains it
     min_points: int = 4  # identified points needed (3 always fit exactly)
     max_detections: int = 16  # only the first this many detections are tried
-    basis_triples: int = 6  # taught triples (largest triangles first) tried as the minimal set
+    basis_triples: int = 84  # taught triples (largest triangles first) tried as minimal sets: all of 9
 
     def __post_init__(self) -> None:
         if self.tol_px <= 0 or self.min_points < 4 or self.max_detections < 4 or self.basis_triples < 1:
             raise ConfigError("identify: tol_px > 0, min_points >= 4, max_detections >= 4, basis_triples >= 1")
 
 
+def _turn(tri: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Twice the signed area of triangles (..., 3, >=2) in their last two coordinates (m_y, m_z)."""
+    y, z = tri[..., -2], tri[..., -1]
+    return (y[..., 1] - y[..., 0]) * (z[..., 2] - z[..., 0]) - (z[..., 1] - z[..., 0]) * (y[..., 2] - y[..., 0])
+
+
 def _basis_triples(m_star: NDArray[np.float64], count: int) -> list[tuple[int, int, int]]:
     """Taught point triples with the largest triangles in (m_y*, m_z*) (well-conditioned minimal sets)."""
     triples = list(itertools.combinations(range(m_star.shape[0]), 3))
-    p = m_star[:, 1:]
-
-    def area(t: tuple[int, int, int]) -> float:
-        a, b, c = p[list(t)]
-        return abs(float(np.cross(b - a, c - a)))
-
-    triples.sort(key=area, reverse=True)
-    return [t for t in triples[:count] if area(t) > 1e-9]
+    areas = np.abs(_turn(m_star[np.array(triples)]))
+    order = np.argsort(-areas, kind="stable")[:count]
+    return [triples[k] for k in order if areas[k] > 1e-9]
 
 
 def _assign(pred_uv: NDArray[np.float64], det_uv: NDArray[np.float64], tol: float) -> NDArray[np.int64]:
@@ -257,11 +270,17 @@ def identify_dots(
     perms = np.array(list(itertools.permutations(range(k_det), 3)), dtype=np.int64)  # (P, 3)
     if not bases or perms.size == 0:
         return None
-    basis = np.array(bases, dtype=np.int64)  # (B, 3)
-    # candidates: every basis triple x every ordered detection triple -> (C, 3) index pairs
-    b_idx = np.repeat(basis, perms.shape[0], axis=0)
-    d_idx = np.tile(perms, (basis.shape[0], 1))
-    A, b = _model_rows(m_star[b_idx], m_det[d_idx])  # (C, 6, 6), (C, 6)
+    basis = np.array(bases, dtype=np.int64)  # (B, 3), largest triangles first
+    # Cheap necessary conditions before solving: z_i = z_i* with x_i/x_i* > 0 keeps the sign of m_z
+    # (a band around the horizon may go either way), and det H > 0 keeps a triangle's orientation.
+    band = HORIZON_BAND
+    sz_t = np.where(np.abs(m_star[:, 2]) < band, 0.0, np.sign(m_star[:, 2]))
+    sz_d = np.where(np.abs(m_det[:, 2]) < band, 0.0, np.sign(m_det[:, 2]))
+    heights_agree = (sz_t[basis][:, None, :] * sz_d[perms][None, :, :] >= 0).all(axis=-1)
+    same_turn = _turn(m_star[basis])[:, None] * _turn(m_det[perms])[None, :] > 0
+    b_sel, p_sel = np.nonzero(heights_agree & same_turn)
+    b_sel, p_sel = b_sel[:MAX_CANDIDATES], p_sel[:MAX_CANDIDATES]  # row-major: the largest bases first
+    A, b = _model_rows(m_star[basis[b_sel]], m_det[perms[p_sel]])  # (C, 6, 6), (C, 6)
     ok = np.abs(np.linalg.det(A)) > 1e-12
     if not ok.any():
         return None
@@ -270,27 +289,27 @@ def identify_dots(
     phys = _physical(h, ratio)
     if not phys.any():
         return None
-    h, m_pred = h[phys], m_pred[phys]
+    m_pred = m_pred[phys]
     c, n = m_pred.shape[:2]
     pred_uv = pixels_from_m(m_pred.reshape(-1, 3), intrinsics).reshape(c, n, 2)
     dist = np.linalg.norm(pred_uv[:, :, None, :] - det_uv[None, None, :, :], axis=-1)  # (C, N, K)
     dist = np.where(np.isfinite(dist), dist, np.inf)
     nearest = dist.min(axis=2)
-    inliers = (nearest <= s.tol_px).sum(axis=1)
-    cost = np.minimum(nearest, s.tol_px) ** 2
-    score = inliers - cost.sum(axis=1) / (s.tol_px**2 * (n + 1))  # inliers first, then residuals
-    order = np.argsort(-score)
-    best = int(order[0])
+    hit = nearest <= s.tol_px
+    nearest_det = np.where(hit, dist.argmin(axis=2), -1)  # (C, N)
+    # inliers: detections explained, each once (a squashed model may pile taught points onto one)
+    ranked = np.sort(nearest_det, axis=1)
+    inliers = (ranked[:, :1] >= 0).sum(axis=1) + ((ranked[:, 1:] != ranked[:, :-1]) & (ranked[:, 1:] >= 0)).sum(axis=1)
+    rms = np.sqrt(np.where(hit, nearest**2, 0.0).sum(axis=1) / np.maximum(inliers, 1))
+    score = inliers - np.minimum(rms / s.tol_px, 1.0)  # inliers first, then residuals
+    best = int(np.argmax(score))
     if inliers[best] < s.min_points:
         return None
+    # ambiguity: another candidate explaining as many points, about as well, with a different assignment
+    rivals = (inliers == inliers[best]) & (rms <= max(3.0 * rms[best], AMBIGUOUS_RMS_PX))
+    if (rivals & (nearest_det != nearest_det[best]).any(axis=1)).any():
+        return None
     assignment = _assign(pred_uv[best], det_uv, s.tol_px)
-    # ambiguity: another candidate explaining as many points with a different assignment
-    for other in order[1:AMBIGUITY_CHECKS]:
-        if inliers[other] < inliers[best]:
-            break
-        alt = _assign(pred_uv[other], det_uv, s.tol_px)
-        if (alt >= 0).sum() >= (assignment >= 0).sum() and not np.array_equal(alt, assignment):
-            return None
     return _refine(assignment, taught_ids, m_star, m_det, det_uv, intrinsics, s)
 
 
@@ -327,11 +346,14 @@ def _refine(
 @dataclass(frozen=True)
 class TrackerSettings:
     gate_px: float = 20.0  # largest frame-to-frame jump (after constant-velocity prediction)
+    retry_frames: int = 10  # a failed identification is retried after this many frames (or new detections)
     identify: IdentifySettings = field(default_factory=IdentifySettings)
 
     def __post_init__(self) -> None:
-        if self.gate_px <= 0:
-            raise ConfigError(f"gate_px must be positive, got {self.gate_px}")
+        if self.gate_px <= 0 or self.retry_frames < 1:
+            raise ConfigError(
+                f"gate_px must be positive and retry_frames >= 1, got {self.gate_px}, {self.retry_frames}"
+            )
 
 
 @dataclass(frozen=True)
@@ -364,6 +386,8 @@ class DotTracker:
         self._uv: dict[int, NDArray[np.float64]] = {}
         self._vel: dict[int, NDArray[np.float64]] = {}
         self.identifications = 0  # full (re)identifications that succeeded
+        self._frame = 0
+        self._failed: tuple[int, int] | None = None  # (frame, detection count) of the last failed attempt
 
     def reset(self) -> None:
         self._uv.clear()
@@ -373,9 +397,11 @@ class DotTracker:
         det_uv = np.asarray(det_uv, float).reshape(-1, 2)
         matched = self._match(det_uv) if self._uv else {}
         reidentified = False
-        if len(matched) < 3:
-            matched = self._identify(det_uv)
-            reidentified = bool(matched)
+        self._frame += 1
+        if len(matched) < 3:  # no model: identify afresh, else keep following what is left
+            found = self._identify(det_uv) if self._may_retry(det_uv.shape[0]) else {}
+            reidentified = bool(found)
+            matched = found or matched
         else:
             matched, reidentified = self._complete(matched, det_uv)
         new_uv = {i: det_uv[j] for i, j in matched.items()}
@@ -387,10 +413,19 @@ class DotTracker:
         uv = np.array([new_uv[i] for i in ids], dtype=float).reshape(-1, 2)
         return Tracks(ids, uv, reidentified)
 
+    def _may_retry(self, n_det: int) -> bool:
+        """After a failed identification, retry when the detection count changes or every few frames."""
+        if self._failed is None:
+            return True
+        frame, count = self._failed
+        return n_det != count or self._frame - frame >= self.settings.retry_frames
+
     def _identify(self, det_uv: NDArray[np.float64]) -> dict[int, int]:
         found = identify_dots(det_uv, self.taught_ids, self.taught_uv, self.intrinsics, self.settings.identify)
         if found is None:
+            self._failed = (self._frame, det_uv.shape[0])
             return {}
+        self._failed = None
         self.identifications += 1
         return dict(zip(found.ids, found.det_index, strict=True))
 

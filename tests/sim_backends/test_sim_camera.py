@@ -1,0 +1,166 @@
+"""The simulated camera: dot centroids land on the exact projections; lifecycle, clock, noise, pose input.
+
+Reference for "where a dot should be": ``project_target`` (eq. 5 through the pinhole model), which
+shares no code with the renderer's texture warp. The centroid measured here is a plain intensity-
+weighted mean over a window on the board (the board is given the background's grey, so the window
+never sees an edge), independent of ``wmr_hil.vision``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from sim_backends.sim_camera import SimCamera
+from sim_backends.target_render import BoardLook, DotBoardRenderer
+from tests.sim_backends.scenes import POINTS, POINTS_9, RADIUS, SMALL, VGA
+from wmr_hil.errors import LifecycleError
+from wmr_hil.geometry.camera import inside_image, pixels_from_m
+from wmr_hil.geometry.planar import normalized_points, points_in_current_frame
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.sim.closed_loop import project_target
+
+FLAT = BoardLook(dot=20.0, board=220.0, background=220.0)
+
+
+def _poses(n: int, seed: int = 0) -> list[Pose2D]:
+    rng = np.random.default_rng(seed)
+    return [Pose2D(rng.uniform(-1.2, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3)) for _ in range(n)]
+
+
+def _window_centroid(img: np.ndarray, uv: np.ndarray, half: int) -> np.ndarray:
+    u0, v0 = round(uv[0]) - half, round(uv[1]) - half
+    sub = 220.0 - img[v0 : v0 + 2 * half + 1, u0 : u0 + 2 * half + 1].astype(float)
+    rows, cols = np.mgrid[v0 : v0 + sub.shape[0], u0 : u0 + sub.shape[1]]
+    return np.array([(sub * cols).sum(), (sub * rows).sum()]) / sub.sum()
+
+
+def _area_centroid_of_projected_disc(points: np.ndarray, i: int, pose: Pose2D, camera, n_star) -> np.ndarray:
+    """Exact area centroid of dot i's image: the projected circle as a 2000-gon (shoelace formula)."""
+    e1 = np.cross(n_star, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n_star, e1)
+    phi = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
+    rim = points[i] + RADIUS * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+    uv = pixels_from_m(normalized_points(points_in_current_frame(rim, pose.x, pose.y, pose.theta)), camera)
+    x, y = uv[:, 0], uv[:, 1]
+    x1, y1 = np.roll(x, -1), np.roll(y, -1)
+    cross = x * y1 - x1 * y
+    area = cross.sum() / 2
+    return np.array([((x + x1) * cross).sum(), ((y + y1) * cross).sum()]) / (6 * area)
+
+
+@pytest.mark.parametrize("camera", [VGA, SMALL], ids=["640x480", "260x260"])
+@pytest.mark.parametrize("points", [POINTS, POINTS_9], ids=["wall4", "tilted9"])
+def test_dot_centroids_land_on_the_projected_centres(camera, points) -> None:
+    renderer = DotBoardRenderer(camera, points, RADIUS, look=FLAT)
+    render_err, bias = [], []
+    for pose in _poses(12):
+        img = renderer.render(pose)
+        true = project_target(points, pose, camera)
+        half = int(np.ceil(RADIUS / 1.0 * camera.fx / 1.2)) + 3  # dot radius at >= 1.2 m, plus 3 px
+        for i in np.flatnonzero(true.visible & inside_image(true.uv, camera, margin=half + 1)):
+            exact = _area_centroid_of_projected_disc(points, i, pose, camera, renderer.n_star)
+            got = _window_centroid(img, true.uv[i], half)
+            render_err.append(got - exact)
+            bias.append(exact - true.uv[i])
+    render_err, bias = np.array(render_err), np.array(bias)
+    total = render_err + bias
+    print(
+        f"\n{camera.width}x{camera.height} {len(points)} dots, {len(total)} samples: "
+        f"projective bias max {np.abs(bias).max():.4f} px; rendering max {np.abs(render_err).max():.4f} "
+        f"rms {np.sqrt((render_err**2).mean()):.4f} px; centroid - projection max {np.abs(total).max():.4f} px"
+    )
+    assert len(total) >= 20
+    # Measured: the warp and 8-bit output put the centroid within 0.03 px (rms 0.005-0.008 px) of the
+    # projected disc's exact area centroid. That centroid is off the projected centre by up to 0.06 px
+    # (wall) / 0.11 px (tilted board) at 640x480 for 3 cm dots 1-3 m away: geometry, a real camera too.
+    assert np.abs(render_err).max() < 0.05
+    assert np.abs(bias).max() < 0.2
+    assert np.abs(total).max() < 0.25
+
+
+def test_goal_view_matches_the_projection_exactly_enough() -> None:
+    renderer = DotBoardRenderer(VGA, POINTS, RADIUS, look=FLAT, supersample=4)
+    img = renderer.render(Pose2D(0.0, 0.0, 0.0))
+    true = project_target(POINTS, Pose2D(0.0, 0.0, 0.0), VGA)
+    for uv in true.uv:  # fronto-parallel: no projective bias at all
+        assert np.linalg.norm(_window_centroid(img, uv, 14) - uv) < 0.02
+
+
+def test_board_out_of_view_is_plain_background() -> None:
+    renderer = DotBoardRenderer(VGA, POINTS, RADIUS)
+    img = renderer.render(Pose2D(0.0, 0.0, np.pi))  # facing away
+    assert (img == round(renderer.look.background)).all()
+
+
+def test_board_crossing_the_camera_plane_shows_no_ghost() -> None:
+    # Next to the wall, turned left along it: the board spans both sides of the camera's image plane.
+    renderer = DotBoardRenderer(SMALL, POINTS_9, RADIUS, margin=0.5)
+    pose = Pose2D(1.7, 0.0, 1.2)
+    img = renderer.render(pose)
+    changed = np.argwhere(img != round(renderer.look.background))
+    assert changed.size > 0
+    # every non-background pixel's ray must meet the plane in front of the camera
+    from wmr_hil.geometry.camera import m_from_pixels
+    from wmr_hil.geometry.planar import q_from_pose, rotation_from_theta
+
+    n = rotation_from_theta(pose.theta) @ renderer.n_star
+    d = renderer.d_star + n @ q_from_pose(pose.x, pose.y, pose.theta)
+    m = m_from_pixels(changed[:, ::-1].astype(float), SMALL)
+    depth = d / (m @ n)
+    assert (depth > 0).mean() > 0.99  # antialiased edge pixels of the near-plane cut may straddle
+
+
+def _camera(fps: float = 0.0, noise: float = 0.0, seed: int = 0) -> SimCamera:
+    return SimCamera(DotBoardRenderer(SMALL, POINTS, RADIUS), Pose2D(-0.5, 0.1, 0.1), fps, 0.8, noise, seed)
+
+
+def test_lifecycle_and_frames() -> None:
+    camera = _camera()
+    with pytest.raises(LifecycleError):
+        camera.grab()
+    with camera:
+        frames = [camera.grab() for _ in range(3)]
+    assert [f.seq for f in frames] == [0, 1, 2]
+    assert all(f.image.shape == (260, 260) and f.image.dtype == np.uint8 for f in frames)
+    assert frames[0].stamp_ns <= frames[1].stamp_ns <= frames[2].stamp_ns
+    camera.close()
+    camera.close()
+    assert camera.state == "closed"
+    with pytest.raises(LifecycleError):
+        camera.grab()
+
+
+def test_pose_input_moves_the_picture_and_noise_is_seeded() -> None:
+    a, b = _camera(noise=3.0, seed=7), _camera(noise=3.0, seed=7)
+    with a, b:
+        fa, fb = a.grab(), b.grab()
+        assert np.array_equal(fa.image, fb.image)
+        a.set_pose(Pose2D(0.0, 0.0, 0.0))
+        moved = a.grab()
+    diff = np.abs(moved.image.astype(int) - fb.image.astype(int))
+    assert (diff > 50).sum() > 100
+
+
+def test_frame_clock_skips_missed_ticks_instead_of_queueing() -> None:
+    camera = _camera(fps=200.0)
+    with camera:
+        first = camera.grab()
+        time.sleep(0.05)  # ten periods
+        late = camera.grab()
+        nxt = camera.grab()
+    assert late.seq - first.seq >= 5
+    assert nxt.seq == late.seq + 1
+    assert camera.dropped == late.seq - first.seq - 1
+
+
+def test_stop_waiting_wakes_a_slow_clock() -> None:
+    camera = _camera(fps=0.2)  # a 5 s period
+    with camera:
+        camera.grab()
+        threading.Timer(0.05, camera.stop_waiting).start()
+        camera.grab()  # returns once woken, not after 5 s
