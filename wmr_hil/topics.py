@@ -57,6 +57,10 @@ def health(robot: str, process: str) -> str:
     return f"{root(robot)}/health/{_checked(process, 'process name')}"
 
 
+def health_all(robot: str) -> str:
+    return f"{root(robot)}/health/*"
+
+
 def alive(robot: str, process: str) -> str:
     """Liveliness token of a process."""
     return f"{root(robot)}/alive/{_checked(process, 'process name')}"

@@ -221,11 +221,16 @@ class Demo:
         self.robot = f"demo{os.getpid()}"
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
 
+    def _extra_args(self, verb: str) -> list[str]:
+        if verb == "base":
+            return ["--latency-log", str(self.run_dir / "frame_to_can.csv")]
+        return []
+
     def _spawn(self, verb: str, config: Path) -> Child:
         log_path = self.run_dir / "logs" / f"{verb}.log"
         out = open(log_path, "wb")  # noqa: SIM115 - handed to the child, closed with it
         proc = subprocess.Popen(
-            [sys.executable, "-m", "wmr_hil.cli", verb, "--config", str(config)],
+            [sys.executable, "-m", "wmr_hil.cli", verb, "--config", str(config), *self._extra_args(verb)],
             stdout=out,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -277,7 +282,7 @@ class Demo:
                     topics.servo_state(self.robot), monitor.subscriber("servo_state", monitor.on_state)
                 ),
                 session.declare_subscriber(
-                    topics.health(self.robot, "*"), monitor.subscriber("health", monitor.on_health)
+                    topics.health_all(self.robot), monitor.subscriber("health", monitor.on_health)
                 ),
             ]
             outcome = self._watch(monitor, t_start)

@@ -28,11 +28,6 @@ from wmr_hil.transport import ZenohSettings, payload_bytes
 log = logging.getLogger(__name__)
 
 
-def _health_all(robot: str) -> str:
-    """Every process's health key. (topics.py has alive_all but no health_all: derived from health().)"""
-    return topics.health(robot, "x").rsplit("/", 1)[0] + "/*"
-
-
 #: topic name on the command line -> key expression for (robot, camera)
 TOPICS: dict[str, Callable[[str, str], str]] = {
     "tracks": lambda robot, camera: topics.tracks(robot, camera),
@@ -42,7 +37,7 @@ TOPICS: dict[str, Callable[[str, str], str]] = {
     "odom": lambda robot, _camera: topics.odometry(robot),
     "base_status": lambda robot, _camera: topics.base_status(robot),
     "true_pose": lambda robot, _camera: topics.true_pose(robot),
-    "health": lambda robot, _camera: _health_all(robot),
+    "health": lambda robot, _camera: topics.health_all(robot),
 }
 
 
