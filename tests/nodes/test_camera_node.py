@@ -1,0 +1,87 @@
+"""The camera process over Zenoh: tracks with the taught ids, TruePose moves the picture, images on demand."""
+
+from __future__ import annotations
+
+import queue
+import time
+
+import numpy as np
+
+from drivers.camera import GrabberSettings, camera_backend
+from tests.sim_backends.scenes import POINTS, SMALL
+from wmr_hil import topics
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.messages import ImageMsg, PointTracks, TruePose
+from wmr_hil.nodes.camera import CameraProcess, CameraScene, build_tracker, main, tracker_settings
+from wmr_hil.runtime import Node
+from wmr_hil.sim.closed_loop import project_target
+from wmr_hil.transport import ZenohSettings, open_session
+
+SCENE = CameraScene(SMALL, POINTS, Pose2D(-0.5, 0.1, 0.1))
+
+
+def _wait(condition, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return condition()
+
+
+def test_camera_process_publishes_tracks_and_images_only_when_watched(zenoh_router: ZenohSettings) -> None:
+    settings = GrabberSettings(fps=0.0, noise=1.0)
+    detector, _ = tracker_settings(settings)
+    tracks: queue.Queue[PointTracks] = queue.Queue()
+    probe = open_session(zenoh_router)
+    try:
+        probe.declare_subscriber(
+            topics.tracks("t3", "cam0"), lambda s: tracks.put(PointTracks.decode(s.payload.to_bytes()))
+        )
+        pose_pub = probe.declare_publisher(topics.true_pose("t3"))
+        camera = camera_backend("sim").from_settings(settings, SCENE)
+        with Node("camera", "t3", zenoh_router, handle_signals=False) as node, camera:
+            process = CameraProcess(node, camera, build_tracker(settings, SCENE), settings, detector)
+            assert _wait(lambda: pose_pub.matching_status.matching)
+            first = process.step()
+            assert first.ids == (0, 1, 2, 3)
+            np.testing.assert_allclose(first.uv, project_target(POINTS, SCENE.start, SMALL).uv, atol=0.2)
+            got = tracks.get(timeout=5)
+            assert got.seq == first.seq and got.ids == first.ids
+            assert process.images_sent == 0  # nobody asked for images
+
+            goal = Pose2D(0.0, 0.0, 0.0)
+            pose_pub.put(TruePose(time.time_ns(), 1, goal.x, goal.y, goal.theta).encode())
+            assert _wait(lambda: camera.pose == goal)
+            at_goal = process.step()
+            np.testing.assert_allclose(at_goal.uv, project_target(POINTS, goal, SMALL).uv, atol=0.1)
+            assert at_goal.seq > first.seq and at_goal.stamp_ns >= first.stamp_ns
+
+            images: queue.Queue[ImageMsg] = queue.Queue()
+            sub = probe.declare_subscriber(
+                topics.image("t3", "cam0"), lambda s: images.put(ImageMsg.decode(s.payload.to_bytes()))
+            )
+            assert _wait(lambda: process._image_wanted.is_set())
+            shown = process.step()
+            image = images.get(timeout=5)
+            assert (image.seq, image.width, image.height) == (shown.seq, SMALL.width, SMALL.height)
+            sub.undeclare()
+            assert _wait(lambda: not process._image_wanted.is_set())
+            sent = process.images_sent
+            process.step()
+            assert process.images_sent == sent
+            process.close()
+    finally:
+        probe.close()
+
+
+def test_main_runs_a_few_frames_and_reports_bad_config(tmp_path, zenoh_router: ZenohSettings, capsys) -> None:
+    config = tmp_path / "camera.toml"
+    endpoint = zenoh_router.connect[0]
+    config.write_text(
+        f'[robot]\nname = "t4"\n[zenoh]\nconnect = ["{endpoint}"]\n'
+        "[camera]\nfx = 250.0\nfy = 250.0\ncx = 130.0\ncy = 130.0\nwidth = 260\nheight = 260\n"
+        "[target]\npoints = [[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3], [2.0, -0.2, -0.2]]\n"
+        '[grabber]\nbackend = "sim"\nfps = 200.0\n'
+    )
+    assert main(["--config", str(config), "--frames", "20"]) == 0
+    assert main(["--config", str(config), "--fps", "-1"]) == 2
+    assert "fps" in capsys.readouterr().err

@@ -1,0 +1,101 @@
+"""``wmr-hil teach``: from a scenario (exact projection at F*) and from a camera (averaged, refused when bad)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.camera import GrabberSettings
+from tests.sim_backends.scenes import POINTS, SMALL
+from wmr_hil.errors import ConfigError
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.nodes.camera import CameraScene
+from wmr_hil.nodes.teach import main, teach_from_camera, teach_from_scenario
+from wmr_hil.sim.closed_loop import project_target
+from wmr_hil.teach import load_teach
+
+SCENARIO = """
+[camera]
+fx = 250.0
+fy = 250.0
+cx = 130.0
+cy = 130.0
+width = 260
+height = 260
+[target]
+points = [[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3], [2.0, -0.2, -0.2]]
+[start]
+x = -0.5
+y = 0.1
+theta = 0.1
+[grabber]
+backend = "sim"
+noise = 2.0
+blur = 0.7
+dot_radius = 0.03
+"""
+
+GOAL = Pose2D(0.0, 0.0, 0.0)
+SCENE = CameraScene(SMALL, POINTS, Pose2D(-0.5, 0.1, 0.1))
+
+
+@pytest.fixture
+def scenario(tmp_path: Path) -> Path:
+    path = tmp_path / "scenario.toml"
+    path.write_text(SCENARIO)
+    return path
+
+
+def test_from_scenario_is_the_exact_projection_at_the_goal(scenario: Path, tmp_path: Path) -> None:
+    out = tmp_path / "teach.json"
+    assert main(["--from-scenario", str(scenario), "--out", str(out)]) == 0
+    teach = load_teach(out)
+    true = project_target(POINTS, GOAL, SMALL)
+    assert teach.ids == (0, 1, 2, 3)
+    np.testing.assert_allclose(teach.uv, true.uv, atol=1e-12)
+    assert teach.intrinsics == SMALL
+    assert teach.target["kind"] == "dots" and teach.target["radius"] == 0.03
+    assert teach_from_scenario(str(scenario)).ids == teach.ids
+
+
+def test_from_a_sim_camera_averages_to_the_projection(scenario: Path, tmp_path: Path) -> None:
+    out = tmp_path / "teach.json"
+    assert main(["--config", str(scenario), "--out", str(out), "--frames", "12"]) == 0
+    teach = load_teach(out)
+    exact = project_target(POINTS, GOAL, SMALL).uv
+    err = np.linalg.norm(teach.uv - exact, axis=1)
+    print(
+        f"\nteach from sim camera (noise 2, blur 0.7, 12 frames): worst {err.max():.4f} px, std {teach.pixel_std:.4f}"
+    )
+    assert teach.ids == (0, 1, 2, 3)
+    assert err.max() < 0.05  # fronto-parallel at the goal: no projective bias
+    assert teach.frames == 12 and 0 < teach.pixel_std < 0.5
+
+
+def test_teach_at_another_pose() -> None:
+    pose = Pose2D(-0.3, 0.05, 0.05)
+    teach = teach_from_camera(GrabberSettings(fps=0.0), SCENE, pose, frames=3, max_std=0.5)
+    exact = project_target(POINTS, pose, SMALL).uv
+    assert np.abs(teach.uv - exact).max() < 0.1
+    assert teach.target["pose"] == [pose.x, pose.y, pose.theta]
+
+
+def test_refuses_a_noisy_view() -> None:
+    with pytest.raises(ConfigError, match="std"):
+        teach_from_camera(GrabberSettings(fps=0.0, noise=6.0), SCENE, GOAL, frames=8, max_std=0.001)
+
+
+def test_refuses_a_partial_view() -> None:
+    # A fifth dot whose centre is in the image but whose disc is cut by the border: never detected.
+    points = np.vstack([POINTS, [[2.0, 1.035, 0.0]]])  # u = 130 + 250 * 1.035 / 2 = 259.4
+    scene = CameraScene(SMALL, points, SCENE.start)
+    with pytest.raises(ConfigError, match="partial"):
+        teach_from_camera(GrabberSettings(fps=0.0), scene, GOAL, frames=3, max_std=0.5)
+
+
+def test_cli_errors_are_reported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--from-scenario", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "t.json")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+    assert not (tmp_path / "t.json").exists()
