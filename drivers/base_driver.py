@@ -31,7 +31,7 @@ from types import TracebackType
 import can
 
 from drivers.can_protocol import BaseProtocol, BaseStatus
-from wmr_hil.errors import DeviceError, LifecycleError, MessageError, WmrError
+from wmr_hil.errors import CommandError, DeviceError, LifecycleError, MessageError
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
 from wmr_hil.kinematics.odometry import OdometryState, odometry_update
 from wmr_hil.kinematics.unicycle import Pose2D
@@ -39,10 +39,6 @@ from wmr_hil.kinematics.unicycle import Pose2D
 log = logging.getLogger(__name__)
 
 ORIGIN = Pose2D(0.0, 0.0, 0.0)
-
-
-class CommandError(WmrError, ValueError):
-    """A velocity command is not finite or is beyond what the protocol can carry; it was dropped."""
 
 
 class Lifecycle(Enum):

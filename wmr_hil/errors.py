@@ -11,6 +11,8 @@ Each class also inherits the builtin it refines, so callers that only know the b
     │   ├── PointAtCameraHeightError        m_iz* ~ 0: eq. (15) gives no depth ratio
     │   ├── PointBehindCameraError          x_i <= 0 or the two views disagree on the side
     │   └── DegenerateHomographyError       decomposition impossible or ambiguous
+    ├── CalibrationError(ValueError)        camera calibration views too few or a bad fit
+    ├── CommandError(ValueError)            a velocity command not finite or beyond the protocol
     ├── MessageError(ValueError)            a wire payload failed validation
     ├── DeviceError(OSError)                a camera / CAN device is missing, busy or failed
     └── LifecycleError(RuntimeError)        a command given in the wrong lifecycle state
@@ -51,6 +53,14 @@ class PointBehindCameraError(GeometryError):
 
 class DegenerateHomographyError(GeometryError):
     """The homography admits no physically valid decomposition, or several that cannot be told apart."""
+
+
+class CalibrationError(WmrError, ValueError):
+    """The views do not determine the intrinsics well enough (too few, or a bad fit)."""
+
+
+class CommandError(WmrError, ValueError):
+    """A velocity command is not finite or is beyond what the protocol can carry; it was dropped."""
 
 
 class MessageError(WmrError, ValueError):

@@ -17,13 +17,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from wmr_hil.errors import ConfigError, WmrError
+from wmr_hil.errors import CalibrationError, ConfigError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.vision.aruco import dictionary_from_name
-
-
-class CalibrationError(WmrError, ValueError):
-    """The views do not determine the intrinsics well enough (too few, or a bad fit)."""
 
 
 @dataclass(frozen=True)
