@@ -5,7 +5,8 @@ messages); until one arrives it is the scene's start pose. The frame clock is ``
 to the next tick and renders the newest pose then, so frames never queue; a tick missed because the
 caller was late is skipped and shows as a sequence gap (``Camera.dropped``). ``fps`` 0 renders at once,
 as fast as it is asked. After the warp (``DotBoardRenderer``) come an optional Gaussian blur (sigma in
-pixels) and Gaussian noise (sigma in grey levels, seeded), then the 8-bit rounding a sensor does.
+pixels) and Gaussian noise (sigma in grey levels, seeded; rounded to integers and added with
+saturation, from a field drawn once and shifted per frame), then the 8-bit rounding a sensor does.
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ from drivers.camera import Camera, CameraScene, GrabberSettings
 from sim_backends.target_render import DotBoardRenderer
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
+
+#: Extra rows and columns of the precomputed noise field, the range of its per-frame offsets.
+NOISE_PAD = 64
 
 
 class SimCamera(Camera):
@@ -54,6 +58,10 @@ class SimCamera(Camera):
         h, w = renderer.intrinsics.height, renderer.intrinsics.width
         self._clean = np.empty((h, w), np.uint8)
         self._ksize = 2 * math.ceil(3.0 * self.blur) + 1 if self.blur > 0 else 0
+        # Gaussian noise, drawn once: each frame adds a window at a random offset and sign (2 x 64^2
+        # variants; drawing 300k normals per frame would cost ~6 ms at 640x480, this ~0.2 ms).
+        bank = self._rng.standard_normal((h + NOISE_PAD, w + NOISE_PAD)) * self.noise if self.noise > 0 else None
+        self._noise_bank = np.rint(bank).astype(np.int16) if bank is not None else np.zeros((0, 0), np.int16)
 
     @classmethod
     def from_settings(cls, settings: GrabberSettings, scene: CameraScene) -> SimCamera:
@@ -102,9 +110,10 @@ class SimCamera(Camera):
         if self._ksize:
             frame = cv2.GaussianBlur(frame, (self._ksize, self._ksize), self.blur)
         if self.noise > 0:
-            noisy = frame.astype(np.float32)
-            noisy += self._rng.standard_normal(frame.shape, dtype=np.float32) * np.float32(self.noise)
-            frame = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+            h, w = frame.shape
+            dy, dx, sign = self._rng.integers(0, (NOISE_PAD, NOISE_PAD, 2)).tolist()
+            window = self._noise_bank[dy : dy + h, dx : dx + w]
+            frame = (cv2.add if sign else cv2.subtract)(frame, window, dtype=cv2.CV_8U)  # saturating
         elif frame is self._clean:
             frame = frame.copy()
         return frame

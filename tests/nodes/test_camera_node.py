@@ -60,9 +60,14 @@ def test_camera_process_publishes_tracks_and_images_only_when_watched(zenoh_rout
                 topics.image("t3", "cam0"), lambda s: images.put(ImageMsg.decode(s.payload.to_bytes()))
             )
             assert _wait(lambda: process._image_wanted.is_set())
-            shown = process.step()
-            image = images.get(timeout=5)
-            assert (image.seq, image.width, image.height) == (shown.seq, SMALL.width, SMALL.height)
+            shown: dict[int, PointTracks] = {}
+            deadline = time.monotonic() + 5
+            while images.empty() and time.monotonic() < deadline:  # a stream: the first put may race routing
+                msg = process.step()
+                shown[msg.seq] = msg
+                time.sleep(0.01)
+            image = images.get(timeout=1)
+            assert image.seq in shown and (image.width, image.height) == (SMALL.width, SMALL.height)
             sub.undeclare()
             assert _wait(lambda: not process._image_wanted.is_set())
             sent = process.images_sent
