@@ -77,7 +77,6 @@ def _scenario(start: Pose2D, noise: float = 0.0, intrinsics: float = 0.0, durati
         Pose2D(0.4, -0.4, 0.2),  # in front of the goal, beside the target's axis
     ],
 )
-@pytest.mark.xfail(reason="some starts end 2-7 cm off: the latched spiral can pass beside the goal", strict=False)
 def test_converges_with_the_target_in_view(start: Pose2D) -> None:
     s = summary(run_closed_loop(_scenario(start)))
     assert s["target_visible"]

@@ -7,6 +7,7 @@ task starts.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -16,6 +17,7 @@ from numpy.typing import NDArray
 
 from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
 from wmr_hil.control.polar_fov import PolarFovGains, PolarFovLaw
+from wmr_hil.control.twist_filter import TwistFilterSettings
 from wmr_hil.errors import ConfigError
 
 
@@ -84,9 +86,14 @@ class LawEntry:
 FOV_MARGIN_PARAMETER = "fov_margin"
 
 
+#: polar_fov parameters that belong to its filter (``twist_filter.TwistFilterSettings``).
+_TWIST_FILTER_PARAMETERS = tuple(f.name for f in dataclasses.fields(TwistFilterSettings))
+
+
 def _polar_fov(params: Mapping[str, Any]) -> ControlLaw:
     gains = {k: float(v) for k, v in params.items() if k != FOV_MARGIN_PARAMETER}
-    return PolarFovLaw(PolarFovGains(**gains))
+    noise = {k: gains.pop(k) for k in list(gains) if k in _TWIST_FILTER_PARAMETERS}
+    return PolarFovLaw(PolarFovGains(**gains), TwistFilterSettings(**noise))
 
 
 def _registry() -> dict[str, LawEntry]:
@@ -105,8 +112,10 @@ def _registry() -> dict[str, LawEntry]:
                 "z_resume",
                 "z_min",
                 "align_gate",
-                "tau",
                 "z_latch",
+                "v_limit",
+                "w_limit",
+                *_TWIST_FILTER_PARAMETERS,
             ),
         ),
     }

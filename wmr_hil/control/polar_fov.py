@@ -56,6 +56,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from wmr_hil.control.saturation import saturate_twist
+from wmr_hil.control.twist_filter import TwistFilter, TwistFilterSettings
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
 
@@ -78,8 +80,10 @@ class PolarFovGains:
     margin; see ``normalized_y_bounds``); fov_cushion: rad kept between delta_ref and that range for the
     tracking error; z_align, z_resume: log-polar error at which ALIGN starts and is abandoned;
     z_min: the least REPOSITION speed's error scale; align_gate: rad of bearing error at which v_c is zero;
-    tau: s, time constant of the low-pass filter on (s, eps) (0: none); z_latch: below this |(s, eps)|
-    APPROACH holds its spiral's bearing instead of recomputing it from the noisy, ill-conditioned -eps/s.
+    z_latch: below this |(s, eps)| APPROACH holds its spiral's bearing instead of recomputing it from
+    the noisy, ill-conditioned -eps/s; v_limit, w_limit: m/s and rad/s, the law saturates its own twist
+    (``saturate_twist``) so that the twist its filter predicts with is the one the robot gets: keep them
+    at or below the servo's controller.v_max and w_max.
     """
 
     k_u: float = 2.5
@@ -87,22 +91,21 @@ class PolarFovGains:
     fov_y_min: float = -0.5
     fov_y_max: float = 0.5
     fov_cushion: float = 0.04
-    z_align: float = 0.003
-    z_resume: float = 0.03
+    z_align: float = 0.002
+    z_resume: float = 0.004
     z_min: float = 0.05
     align_gate: float = 0.15
-    tau: float = 0.5
     z_latch: float = 0.05
+    v_limit: float = 1.0
+    w_limit: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("k_u", "k_delta", "z_align", "z_resume", "z_min", "align_gate", "z_latch"):
+        for name in ("k_u", "k_delta", "z_align", "z_resume", "z_min", "align_gate", "z_latch", "v_limit", "w_limit"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"{name} must be a positive finite number, got {value}")
-        for name in ("fov_cushion", "tau"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ConfigError(f"{name} must be >= 0, got {value}")
+        if not (math.isfinite(self.fov_cushion) and self.fov_cushion >= 0):
+            raise ConfigError(f"fov_cushion must be >= 0, got {self.fov_cushion}")
         if not self.fov_y_min < 0 < self.fov_y_max:
             raise ConfigError(f"need fov_y_min < 0 < fov_y_max, got {self.fov_y_min}, {self.fov_y_max}")
         if self.z_resume <= self.z_align:
@@ -184,41 +187,46 @@ def _line_bearing(st: LogPolarState) -> float:
 
 
 class PolarFovLaw:
-    """The log-polar field-of-view regulator (module docstring); keeps its mode between calls."""
+    """The log-polar field-of-view regulator (module docstring); keeps its mode and filter between calls."""
 
     name = "polar_fov"
 
-    def __init__(self, gains: PolarFovGains = PolarFovGains()) -> None:
+    def __init__(
+        self, gains: PolarFovGains = PolarFovGains(), filter_settings: TwistFilterSettings | None = None
+    ) -> None:
         self.gains = gains
+        self.filter = TwistFilter(filter_settings or TwistFilterSettings())
         self.mode = PolarFovMode.REPOSITION
         self.last_state: LogPolarState | None = None
-        self._t_last: float | None = None
         self._line = 0.0
 
     def reset(self) -> None:
         self.mode = PolarFovMode.REPOSITION
         self.last_state = None
-        self._t_last = None
         self._line = 0.0
+        self.filter.reset()
 
-    def filtered(self, st: LogPolarState, t: float) -> LogPolarState:
-        """``st`` with (s, eps) low-passed (time constant tau): both are unchanged by turning on the spot,
-        so the filter lags only the slow translation, while delta, the precise image bearing, is used raw.
-        A single image fixes theta, hence eps, poorly for a small flat target (0.5 px of noise gives
-        about 0.03 rad at 2 m), which is what the filter is for."""
-        prev, t_prev = self.last_state, self._t_last
-        self._t_last = t
-        if prev is None or t_prev is None or self.gains.tau == 0.0 or t <= t_prev:
-            return st
-        a = min(1.0, (t - t_prev) / self.gains.tau)
-        eps_err = (st.eps - prev.eps + math.pi) % (2.0 * math.pi) - math.pi
-        return replace(st, s=prev.s + a * (st.s - prev.s), eps=prev.eps + a * eps_err)
+    def filtered(self, st: LogPolarState, theta: float, t: float) -> LogPolarState:
+        """``st`` with s from the filter, every bearing b mapped to atan(lambda_hat tan(b)) (the focal
+        error the filter learns) and eps = theta_hat + delta - delta* (``twist_filter``); delta, the
+        precise image bearing, and rho are otherwise used raw."""
+        theta_hat, s_hat = self.filter.step(t, theta, st.s, st.delta, st.rho)
+        k = self.filter.scale
+        delta, delta_star, lo, hi = (
+            math.atan(k * math.tan(b)) for b in (st.delta, st.delta_star, st.delta_lo, st.delta_hi)
+        )
+        eps = (theta_hat + delta - delta_star + math.pi) % (2.0 * math.pi) - math.pi
+        return replace(st, s=s_hat, eps=eps, delta=delta, delta_star=delta_star, delta_lo=lo, delta_hi=hi)
 
     def _next_mode(self, st: LogPolarState, gradient: float, lo: float, hi: float) -> PolarFovMode:
         g, mode = self.gains, self.mode
         if mode is PolarFovMode.ALIGN:
-            return PolarFovMode.ALIGN if st.z <= g.z_resume else PolarFovMode.REPOSITION
-        if st.z < g.z_align:
+            # Decide only once turned: eps is best measured at delta = delta* (any focal error left
+            # biases it in proportion to delta - delta*, see ``twist_filter``).
+            if st.z <= g.z_resume or abs(st.delta - st.delta_star) > 0.1 * g.align_gate:
+                return PolarFovMode.ALIGN
+            mode = PolarFovMode.REPOSITION
+        elif st.z < g.z_align:
             return PolarFovMode.ALIGN
         if mode is PolarFovMode.APPROACH:
             if st.z > g.z_latch:  # far out the line is well conditioned: follow it as it moves
@@ -259,4 +267,7 @@ class PolarFovLaw:
 
     def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
         st = log_polar_state(meas.theta, meas.depth_ratio, meas.m[:, 1], meas.m_star[:, 1], meas.point, self.gains)
-        return self.command(self.filtered(st, meas.t))
+        v, w = self.command(self.filtered(st, meas.theta, meas.t))
+        v, w = saturate_twist(v, w, self.gains.v_limit, self.gains.w_limit)
+        self.filter.commanded(v, w)
+        return v, w

@@ -1,0 +1,205 @@
+"""Kalman filters of theta and s = ln(r/r*) driven by the twist the law sent, for ``polar_fov``.
+
+One view of a small flat target fixes theta poorly: rotating by theta and translating sideways by
+about x* theta move the image almost alike (a bas-relief-like ambiguity), so 0.5 px of pixel noise
+gives theta a standard deviation of about 0.03 rad on the default 4-dot wall at 2 m. The image
+bearing delta = atan(m_iy) is 40 times more precise (0.5 px / f). The law therefore filters theta and
+s only, and forms eps = theta_hat + delta - delta* with the raw bearing.
+
+Both filters predict with the twist (v, w) the law commanded over the last period dt, which is what
+the robot did when the servo's saturation did not bite (the law saturates itself to its own limits).
+Each is a two-state linear Kalman filter (y, g) of a measured y driven by a known input u through an
+unknown constant gain g:
+
+    y_k+1 = y_k + g u,   g_k+1 = g_k,   y measured
+
+    theta_m:  u = w dt,                      g = lambda (measured theta per executed rad)
+    s:        u = -v cos(delta) dt / rho,    g = kappa = 1/x_i*
+
+with rho = r/x_i* measured (``log_polar_state``). kappa is the unknown depth of eq. (28); lambda is
+the focal-length error: with the estimator's focal length k times the true one, the decomposition
+reports theta about k times the true rotation (measured 1.047-1.050 for k = 1.05 over the test poses)
+and every image bearing shrinks to atan(tan(delta)/k). Uncorrected, eps = theta + delta - delta* is
+then off by about 2 (k - 1) theta, 0.028 rad (6 cm at 2 m) for a 0.28 rad bearing offset, whatever the
+distance to the goal. The law divides theta by lambda_hat and maps bearings by atan(lambda_hat tan(.)),
+which left about 0.001 rad over those poses; lambda is learnt from the robot's own turns (so a wrong
+wheel base would be read as a focal error).
+
+Process noise is a relative error of each prediction (``turn_error``, ``speed_error``) plus a small
+random walk, so the filters follow the measurements when the robot moves fast and average more and
+more of them when it moves slowly or stands: at rest the variance falls as sigma^2 / N until the
+random walk balances it. An innovation beyond ``gate`` standard deviations is skipped (a
+decomposition that flipped, say); a run of them re-initialises that filter.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from wmr_hil.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class TwistFilterSettings:
+    """Noise model of the filters.
+
+    theta_noise: rad, standard deviation of one view's theta; s_noise: same for s; turn_error,
+    speed_error: relative error of the predicted theta and s steps; theta_walk, s_walk: rad/sqrt(s)
+    and 1/sqrt(s) random walks; kappa0: 1/m, prior of 1/x_i* (standard deviation kappa0 as well);
+    scale_std: standard deviation of the prior lambda = 1 (relative focal-length error); gate:
+    innovations beyond this many standard deviations are skipped.
+    """
+
+    theta_noise: float = 0.035
+    s_noise: float = 0.007
+    turn_error: float = 0.02
+    speed_error: float = 0.1
+    theta_walk: float = 2e-4
+    s_walk: float = 2e-4
+    kappa0: float = 1.0
+    scale_std: float = 0.1
+    gate: float = 6.0
+
+    def __post_init__(self) -> None:
+        for name in ("theta_noise", "s_noise", "kappa0", "gate"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a positive finite number, got {value}")
+        for name in ("turn_error", "speed_error", "theta_walk", "s_walk", "scale_std"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be >= 0, got {value}")
+
+
+#: Consecutive gated-out measurements after which a filter starts again from the measurement.
+MAX_REJECTED = 10
+
+
+class GainIntegratorFilter:
+    """Kalman filter of (y, g) for y_k+1 = y_k + g u with y measured (module docstring).
+
+    noise: std of a measurement; rel_error: std of the step g u, relative; walk: random walk of y per
+    sqrt(s); g0, g_std: prior of g; g_min: g is clamped above it; angle: y is an angle (innovations
+    wrapped to (-pi, pi]).
+    """
+
+    def __init__(
+        self,
+        noise: float,
+        rel_error: float,
+        walk: float,
+        g0: float,
+        g_std: float,
+        g_min: float,
+        gate: float,
+        angle: bool,
+    ) -> None:
+        self.noise, self.rel_error, self.walk, self.gate, self.angle = noise, rel_error, walk, gate, angle
+        self.g_min = g_min
+        self.x = np.array([math.nan, g0])
+        self.p = np.diag([math.inf, g_std**2])
+        self._rejected = 0
+
+    @property
+    def ready(self) -> bool:
+        return math.isfinite(self.x[0])
+
+    @property
+    def y(self) -> float:
+        return float(self.x[0])
+
+    @property
+    def g(self) -> float:
+        return float(self.x[1])
+
+    @property
+    def y_std(self) -> float:
+        return math.sqrt(float(self.p[0, 0]))
+
+    def initialise(self, y: float) -> None:
+        """Start from the measurement y; g and its variance are kept."""
+        self.x = np.array([y, self.x[1]])
+        self.p = np.diag([self.noise**2, float(self.p[1, 1])])
+        self._rejected = 0
+
+    def predict(self, u: float, dt: float) -> None:
+        g = self.g
+        f = np.array([[1.0, u], [0.0, 1.0]])
+        self.x = np.array([self.x[0] + g * u, g])
+        self.p = f @ self.p @ f.T
+        self.p[0, 0] += (self.rel_error * g * u) ** 2 + self.walk**2 * dt
+
+    def update(self, y: float) -> None:
+        nu = y - self.y
+        if self.angle:
+            nu = (nu + math.pi) % (2.0 * math.pi) - math.pi
+        var = float(self.p[0, 0]) + self.noise**2
+        if nu * nu > self.gate**2 * var:
+            self._rejected += 1
+            if self._rejected > MAX_REJECTED:
+                self.initialise(y)
+            return
+        self._rejected = 0
+        gain = self.p[:, 0] / var
+        self.x = self.x + gain * nu
+        self.p = self.p - np.outer(gain, self.p[0, :])
+        self.p = 0.5 * (self.p + self.p.T)
+        self.x[1] = max(float(self.x[1]), self.g_min)
+
+
+class TwistFilter:
+    """theta, s, lambda and kappa = 1/x_i* from the measured theta, s and the commanded twist."""
+
+    def __init__(self, settings: TwistFilterSettings = TwistFilterSettings()) -> None:
+        self.settings = settings
+        self.reset()
+
+    def reset(self) -> None:
+        st = self.settings
+        self.theta_m = GainIntegratorFilter(
+            st.theta_noise, st.turn_error, st.theta_walk, 1.0, st.scale_std, 0.5, st.gate, angle=True
+        )
+        self.s = GainIntegratorFilter(st.s_noise, st.speed_error, st.s_walk, st.kappa0, st.kappa0, 1e-3, st.gate, False)
+        self._t: float | None = None
+        self._twist = (0.0, 0.0)
+        self._delta_rho = (0.0, 1.0)
+
+    @property
+    def scale(self) -> float:
+        """lambda: measured theta per executed radian (about the focal-length ratio estimator/true)."""
+        return self.theta_m.g
+
+    @property
+    def kappa(self) -> float:
+        """1/x_i* (1/m), as estimated so far."""
+        return self.s.g
+
+    @property
+    def theta_std(self) -> float:
+        return self.theta_m.y_std / self.scale
+
+    def commanded(self, v: float, w: float) -> None:
+        """The twist sent after the last measurement, held until the next one."""
+        self._twist = (v, w)
+
+    def step(self, t: float, theta: float, s: float, delta: float, rho: float) -> tuple[float, float]:
+        """Fold in one view (theta, s measured; delta, rho raw) taken at time t (s).
+
+        Returns (theta_hat, s_hat), theta_hat in executed radians (theta_m_hat / lambda_hat).
+        """
+        if self._t is not None and t > self._t and self.theta_m.ready:
+            dt = t - self._t
+            v, w = self._twist
+            delta_prev, rho_prev = self._delta_rho
+            self.theta_m.predict(w * dt, dt)
+            self.s.predict(-v * math.cos(0.5 * (delta + delta_prev)) * dt / (0.5 * (rho + rho_prev)), dt)
+            self.theta_m.update(theta)
+            self.s.update(s)
+        elif not self.theta_m.ready:
+            self.theta_m.initialise(theta)
+            self.s.initialise(s)
+        self._t, self._delta_rho = t, (delta, rho)
+        return self.theta_m.y / self.scale, self.s.y
