@@ -8,12 +8,20 @@ point,
     m_iz (H11 + H12 m_iy* + H13 m_iz*) = m_iz*            (16)
     m_iz (H21 + H22 m_iy* + H23 m_iz*) = m_iy m_iz*        (17)
 
-i.e. two systems A h_j = b_j sharing A = diag(m_iz) [1, m_iy*, m_iz*]. Three points give the exact
-solution, more points the least-squares one.
+i.e. two systems A h_j = b_j sharing A = diag(m_iz) M, M = [1, m_iy*, m_iz*]. Three points give the
+exact solution, more points the least-squares one; both are the solution of the 3x3 normal equations
+
+    (sum_i m_iz^2 v_i v_i^T) h_1 = sum_i m_iz m_iz* v_i,   (sum_i m_iz^2 v_i v_i^T) h_2 = sum_i m_iz m_iy m_iz* v_i
+
+with v_i = [1, m_iy*, m_iz*]^T, solved in closed form. Everything that depends on m* alone (the
+products of v_i, which points are usable, whether they are collinear) is prepared once per task in a
+``PlanarTarget``; a servo step then costs one pass over the current points in plain float arithmetic
+(numpy calls cost more than the arithmetic on arrays this small).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.errors import (
     CollinearPointsError,
+    GeometryError,
     NonFiniteInputError,
     PointAtCameraHeightError,
     PointBehindCameraError,
@@ -31,6 +40,9 @@ from wmr_hil.errors import (
 CAMERA_HEIGHT_TOL = 1e-3
 #: Smallest/largest singular value of [1, m_iy*, m_iz*] below this means the points are collinear.
 COLLINEAR_TOL = 1e-4
+
+#: H's top two rows (H11, H12, H13, H21, H22, H23); the third is [0, 0, 1] (eq. 11).
+TopRows = tuple[float, float, float, float, float, float]
 
 
 @dataclass(frozen=True)
@@ -62,6 +74,226 @@ def as_normalized_points(m: ArrayLike, name: str) -> NDArray[np.float64]:
     return a / a[:, :1]
 
 
+@dataclass(frozen=True)
+class PlanarTarget:
+    """The desired points m* of a task, prepared once for eqs. (15)-(17) and the checks around them.
+
+    m_star: (N, 3) normalized rows [1, m_iy*, m_iz*]. used: the points with |m_iz*| >= camera_height_tol,
+    the only ones eq. (15) gives a depth ratio for. terms: per used point (m_iy*, m_iz*, m_iy*^2,
+    m_iy* m_iz*, m_iz*^2), the m*-only factors of the normal equations. m_star_sum: sum of the used rows
+    (the sign of n*, d* > 0). bounds: (min, max) of m_iy* and of m_iz* over the used points.
+    unusable / collinear: the error the desired points alone make inevitable, raised by
+    ``planar_homography_top_rows`` in the order the checks have always run (after m's own checks).
+    """
+
+    m_star: NDArray[np.float64]
+    used: NDArray[np.bool_]
+    used_rows: tuple[int, ...]
+    terms: tuple[tuple[float, float, float, float, float, float], ...]
+    m_star_sum: tuple[float, float, float]
+    bounds: tuple[float, float, float, float]
+    unusable: GeometryError | None
+    collinear: str | None
+    frame: tuple[float, float, float, float]
+
+    @property
+    def all_used(self) -> bool:
+        return len(self.used_rows) == self.m_star.shape[0]
+
+
+def _singular_values_squared(g: tuple[float, float, float, float, float, float]) -> tuple[float, float]:
+    """(largest, smallest) eigenvalue of the symmetric 3x3 [[g0, g1, g2], [g1, g3, g4], [g2, g4, g5]].
+
+    Closed form (trigonometric solution of the characteristic cubic); its absolute error is a few eps
+    times the largest eigenvalue, far below the COLLINEAR_TOL**2 ratio it is compared with.
+    """
+    a00, a01, a02, a11, a12, a22 = g
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = math.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1) / 6.0)
+    if p == 0.0:
+        return q, q
+    b00, b11, b22, b01, b02, b12 = b00 / p, b11 / p, b22 / p, a01 / p, a02 / p, a12 / p
+    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+    phi = math.acos(max(-1.0, min(1.0, r))) / 3.0
+    return q + 2.0 * p * math.cos(phi), q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+
+
+def planar_target(
+    m_star: ArrayLike, *, camera_height_tol: float = CAMERA_HEIGHT_TOL, collinear_tol: float = COLLINEAR_TOL
+) -> PlanarTarget:
+    """Prepare the desired points m* (N, 3) (or (N, 2)) for ``planar_homography_top_rows``.
+
+    Raises the errors of ``as_normalized_points`` for m* itself; the errors that also depend on the
+    current points' checks coming first (too few points, camera height, collinear) are kept in the
+    target and raised when it is used.
+    """
+    ms = as_normalized_points(m_star, "m_star")
+    used = np.abs(ms[:, 2]) >= camera_height_tol
+    used_rows = tuple(np.flatnonzero(used).tolist())
+    rows = ms[used].tolist()
+    ys = [r[1] for r in rows] or [0.0]
+    zs = [r[2] for r in rows] or [0.0]
+    # The normal equations are formed in centred, scaled coordinates u = (m_iy* - c_y)/s_y,
+    # v = (m_iz* - c_z)/s_z: that keeps their condition number near that of the point spread instead of
+    # growing with the target's offset from the optical axis (it is squared by the normal equations).
+    c_y, c_z = math.fsum(ys) / len(ys), math.fsum(zs) / len(zs)
+    s_y = math.sqrt(math.fsum((y - c_y) ** 2 for y in ys) / len(ys)) or 1.0
+    s_z = math.sqrt(math.fsum((z - c_z) ** 2 for z in zs) / len(zs)) or 1.0
+    uv = [((y - c_y) / s_y, (z - c_z) / s_z, z) for _, y, z in rows]
+    terms = tuple((u, v, u * u, u * v, v * v, z) for u, v, z in uv)
+    n = ms.shape[0]
+    unusable: GeometryError | None = None
+    collinear = None
+    if n < 3:
+        unusable = TooFewPointsError(f"a planar homography needs at least 3 points, got {n}")
+    elif len(rows) < 3:
+        low = np.flatnonzero(~used).tolist()
+        unusable = PointAtCameraHeightError(
+            f"points {low} lie at camera height (|m_iz*| < {camera_height_tol}): eq. (15) gives no depth "
+            f"ratio for them, leaving {len(rows)} usable of the 3 needed"
+        )
+    else:
+        # M^T M of M = [1, m_iy*, m_iz*]: its eigenvalues are M's squared singular values.
+        g = (
+            float(len(rows)),
+            math.fsum(ys),
+            math.fsum(zs),
+            math.fsum(y * y for y in ys),
+            math.fsum(y * z for y, z in zip(ys, zs, strict=True)),
+            math.fsum(z * z for z in zs),
+        )
+        largest, smallest = _singular_values_squared(g)
+        if not smallest >= collinear_tol * collinear_tol * largest:
+            s = np.linalg.svd(ms[used], compute_uv=False)
+            collinear = (
+                f"the desired points are collinear in the image (singular values {s.round(6).tolist()}): "
+                "eqs. (16)-(17) do not determine H"
+            )
+    return PlanarTarget(
+        m_star=ms,
+        used=used,
+        used_rows=used_rows,
+        terms=terms,
+        m_star_sum=(float(len(rows)), math.fsum(ys) if rows else 0.0, math.fsum(zs) if rows else 0.0),
+        bounds=(min(ys), max(ys), min(zs), max(zs)),
+        frame=(c_y, s_y, c_z, s_z),
+        unusable=unusable,
+        collinear=collinear,
+    )
+
+
+def _raise_opposite_sides(target: PlanarTarget, m_iz: list[float]) -> None:
+    wrong = [k for k, mz, t in zip(target.used_rows, m_iz, target.terms, strict=True) if mz * t[5] <= 0.0]
+    raise PointBehindCameraError(
+        f"points {wrong}: m_iz and m_iz* have opposite signs, so "
+        "x_i*/x_i = m_iz/m_iz* <= 0 (a point behind a camera, or a wrong correspondence)"
+    )
+
+
+def planar_homography_top_rows(
+    target: PlanarTarget, m: ArrayLike
+) -> tuple[TopRows, list[float], list[float], list[list[float]]]:
+    """Eqs. (15)-(17) for the current points m (N, 3) against a prepared target, in one pass.
+
+    Returns (H's top rows, m_iy and m_iz of the used points, all rows of m normalized as lists).
+    Raises what ``planar_homography_from_points`` raises, in the same order.
+    """
+    a = np.asarray(m, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 3:
+        a = as_normalized_points(a, "m")  # raises for a wrong shape; (N, 2) becomes [1, m_iy, m_iz]
+    if a.shape[0] != target.m_star.shape[0]:
+        as_normalized_points(a, "m")  # m's own errors come first
+        raise TooFewPointsError(f"m has {a.shape[0]} points but m_star has {target.m_star.shape[0]}")
+    rows = a.tolist()
+    if not target.all_used:
+        rows = as_normalized_points(a, "m").tolist()  # the unused points are validated too
+        rows_used = [rows[k] for k in target.used_rows]
+    else:
+        rows_used = rows
+    s00 = s01 = s02 = s11 = s12 = s22 = r10 = r11 = r12 = r20 = r21 = r22 = 0.0
+    m_iy: list[float] = []
+    m_iz: list[float] = []
+    normalize = opposite = False
+    for (x, y, z), (ys, zs, yy, yz, zz, z_star) in zip(rows_used, target.terms, strict=True):
+        if x != 1.0:
+            if not 0.0 < x < math.inf:
+                as_normalized_points(a, "m")  # names the offending points
+            y /= x
+            z /= x
+            normalize = True
+        m_iy.append(y)
+        m_iz.append(z)
+        w = z * z
+        c1 = z * z_star
+        c2 = c1 * y
+        if c1 <= 0.0:
+            opposite = True
+        s00 += w
+        s01 += w * ys
+        s02 += w * zs
+        s11 += w * yy
+        s12 += w * yz
+        s22 += w * zz
+        r10 += c1
+        r11 += c1 * ys
+        r12 += c1 * zs
+        r20 += c2
+        r21 += c2 * ys
+        r22 += c2 * zs
+    if not math.isfinite(s00 + r10 + r20):
+        as_normalized_points(a, "m")  # a NaN or infinity reaches every sum its point enters
+    if normalize and target.all_used:
+        rows = (a / a[:, :1]).tolist()
+    if target.unusable is not None:
+        raise type(target.unusable)(str(target.unusable))
+    if opposite:
+        _raise_opposite_sides(target, m_iz)
+    if target.collinear is not None:
+        raise CollinearPointsError(target.collinear)
+    # Symmetric 3x3 normal equations, solved with the adjugate.
+    c00 = s11 * s22 - s12 * s12
+    c01 = s02 * s12 - s01 * s22
+    c02 = s01 * s12 - s02 * s11
+    c11 = s00 * s22 - s02 * s02
+    c12 = s01 * s02 - s00 * s12
+    c22 = s00 * s11 - s01 * s01
+    det = s00 * c00 + s01 * c01 + s02 * c02
+    if not det > 0.0:
+        raise CollinearPointsError(
+            "the normal equations of eqs. (16)-(17) are singular (weights m_iz^2 collapse the desired points "
+            "onto a line): eqs. (16)-(17) do not determine H"
+        )
+    inv = 1.0 / det
+    # Back from the centred, scaled basis [1, u, v] to [1, m_iy*, m_iz*].
+    c_y, s_y, c_z, s_z = target.frame
+    h01 = (c01 * r10 + c11 * r11 + c12 * r12) * inv / s_y
+    h02 = (c02 * r10 + c12 * r11 + c22 * r12) * inv / s_z
+    h11 = (c01 * r20 + c11 * r21 + c12 * r22) * inv / s_y
+    h12 = (c02 * r20 + c12 * r21 + c22 * r22) * inv / s_z
+    h00 = (c00 * r10 + c01 * r11 + c02 * r12) * inv - h01 * c_y - h02 * c_z
+    h10 = (c00 * r20 + c01 * r21 + c02 * r22) * inv - h11 * c_y - h12 * c_z
+    return (h00, h01, h02, h10, h11, h12), m_iy, m_iz, rows
+
+
+def homography_from_top_rows(h: TopRows) -> NDArray[np.float64]:
+    """The 3x3 H of eq. (10) from its top rows; the third row is [0, 0, 1] (eq. 11)."""
+    return np.array([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [0.0, 0.0, 1.0]])
+
+
+def _rms_residual(h: TopRows, target: PlanarTarget, m_iy: list[float], m_iz: list[float]) -> float:
+    """sqrt(mean((A h - b)^2)) over both systems (16)-(17), summed point by point (no cancellation)."""
+    h00, h01, h02, h10, h11, h12 = h
+    total = 0.0
+    rows_star = target.m_star[list(target.used_rows)].tolist()
+    for y, z, (_, ys, zs) in zip(m_iy, m_iz, rows_star, strict=True):
+        e1 = z * (h00 + h01 * ys + h02 * zs) - zs
+        e2 = z * (h10 + h11 * ys + h12 * zs) - y * zs
+        total += e1 * e1 + e2 * e2
+    return math.sqrt(total / (2 * len(m_iz)))
+
+
 def planar_homography_from_points(
     m: ArrayLike,
     m_star: ArrayLike,
@@ -85,46 +317,15 @@ def planar_homography_from_points(
 
     Fang et al. 2002, eqs. (15)-(17).
     """
-    m = as_normalized_points(m, "m")
-    m_star = as_normalized_points(m_star, "m_star")
-    if m.shape != m_star.shape:
-        raise TooFewPointsError(f"m has {m.shape[0]} points but m_star has {m_star.shape[0]}")
-    n = m.shape[0]
-    if n < 3:
-        raise TooFewPointsError(f"a planar homography needs at least 3 points, got {n}")
-
-    used = np.abs(m_star[:, 2]) >= camera_height_tol
-    if used.sum() < 3:
-        low = np.flatnonzero(~used).tolist()
-        raise PointAtCameraHeightError(
-            f"points {low} lie at camera height (|m_iz*| < {camera_height_tol}): eq. (15) gives no depth "
-            f"ratio for them, leaving {int(used.sum())} usable of the 3 needed"
-        )
-    ratio_sign = m[:, 2] * m_star[:, 2]
-    wrong_side = used & (ratio_sign <= 0)
-    if wrong_side.any():
-        raise PointBehindCameraError(
-            f"points {np.flatnonzero(wrong_side).tolist()}: m_iz and m_iz* have opposite signs, so "
-            "x_i*/x_i = m_iz/m_iz* <= 0 (a point behind a camera, or a wrong correspondence)"
-        )
-
-    mu, mus = m[used], m_star[used]
-    M = mus  # rows [1, m_iy*, m_iz*]
-    s = np.linalg.svd(M, compute_uv=False)
-    if s[-1] < collinear_tol * s[0]:
-        raise CollinearPointsError(
-            f"the desired points are collinear in the image (singular values {s.round(6).tolist()}): "
-            "eqs. (16)-(17) do not determine H"
-        )
-    A = M * mu[:, 2:3]
-    b = np.stack([mus[:, 2], mu[:, 1] * mus[:, 2]], axis=1)
-    h, *_ = np.linalg.lstsq(A, b, rcond=None)
-    H = np.empty((3, 3))
-    H[0] = h[:, 0]
-    H[1] = h[:, 1]
-    H[2] = (0.0, 0.0, 1.0)
-    rms = float(np.sqrt(np.mean((A @ h - b) ** 2)))
-    return PlanarHomographyEstimate(H=H, used=used, rms_residual=rms)
+    try:
+        target = planar_target(m_star, camera_height_tol=camera_height_tol, collinear_tol=collinear_tol)
+    except GeometryError:
+        as_normalized_points(m, "m")  # m's own errors come first
+        raise
+    h, m_iy, m_iz, _ = planar_homography_top_rows(target, m)
+    return PlanarHomographyEstimate(
+        H=homography_from_top_rows(h), used=target.used, rms_residual=_rms_residual(h, target, m_iy, m_iz)
+    )
 
 
 def homography_from_points_dlt(m: ArrayLike, m_star: ArrayLike) -> NDArray[np.float64]:
