@@ -91,8 +91,8 @@ class PolarFovGains:
     fov_y_min: float = -0.5
     fov_y_max: float = 0.5
     fov_cushion: float = 0.04
-    z_align: float = 0.002
-    z_resume: float = 0.004
+    z_align: float = 0.0025
+    z_resume: float = 0.006
     z_min: float = 0.05
     align_gate: float = 0.15
     z_latch: float = 0.05

@@ -46,7 +46,8 @@ from wmr_hil.errors import ConfigError
 class TwistFilterSettings:
     """Noise model of the filters.
 
-    theta_noise: rad, standard deviation of one view's theta; s_noise: same for s; turn_error,
+    theta_noise: rad, standard deviation of one view's theta at the goal (it grows as (r/r*)^2 = e^2s);
+    s_noise: same for s (growing as e^s); turn_error,
     speed_error: relative error of the predicted theta and s steps; theta_walk, s_walk: rad/sqrt(s)
     and 1/sqrt(s) random walks; kappa0: 1/m, prior of 1/x_i* (standard deviation kappa0 as well);
     scale_std: standard deviation of the prior lambda = 1 (relative focal-length error); gate:
@@ -132,11 +133,12 @@ class GainIntegratorFilter:
         self.p = f @ self.p @ f.T
         self.p[0, 0] += (self.rel_error * g * u) ** 2 + self.walk**2 * dt
 
-    def update(self, y: float) -> None:
+    def update(self, y: float, noise_scale: float = 1.0) -> None:
+        """Fold in a measurement y whose standard deviation is noise * noise_scale."""
         nu = y - self.y
         if self.angle:
             nu = (nu + math.pi) % (2.0 * math.pi) - math.pi
-        var = float(self.p[0, 0]) + self.noise**2
+        var = float(self.p[0, 0]) + (self.noise * noise_scale) ** 2
         if nu * nu > self.gate**2 * var:
             self._rejected += 1
             if self._rejected > MAX_REJECTED:
@@ -196,8 +198,11 @@ class TwistFilter:
             delta_prev, rho_prev = self._delta_rho
             self.theta_m.predict(w * dt, dt)
             self.s.predict(-v * math.cos(0.5 * (delta + delta_prev)) * dt / (0.5 * (rho + rho_prev)), dt)
-            self.theta_m.update(theta)
-            self.s.update(s)
+            # Measured on the default wall: the spread of one view's theta grows as (r/r*)^2, that of
+            # s as r/r* (0.032 and 0.0067 at the goal, 0.096 and 0.0117 at r = 1.75 r*).
+            r_ratio = math.exp(min(max(s, -2.0), 2.0))
+            self.theta_m.update(theta, r_ratio**2)
+            self.s.update(s, r_ratio)
         elif not self.theta_m.ready:
             self.theta_m.initialise(theta)
             self.s.initialise(s)

@@ -59,14 +59,32 @@ def main(argv: list[str] | None = None) -> int:
         help="run fang2002 and polar_fov from the same starts (--starts, or a built-in set) at 30 Hz with "
         "0.5 px noise and 5%% intrinsics error; print a markdown table (--plot: both paths from the first start)",
     )
+    parser.add_argument(
+        "--target",
+        default="scenario",
+        help="with --compare: 'scenario' (its own target), 'grid16' (16 dots over 0.8 m x 0.6 m) or 'both'",
+    )
+    parser.add_argument("--ideal", action="store_true", help="with --compare: no pixel noise, no intrinsics error")
     args = parser.parse_args(argv)
     try:
         scenario = load_scenario(args.scenario)
         if args.compare:
-            from wmr_hil.sim.compare import COMPARE_STARTS, compare_laws, markdown_table, plot_comparison, realistic
+            from wmr_hil.sim.compare import (
+                COMPARE_STARTS,
+                COMPARE_TARGETS,
+                compare_laws,
+                ideal,
+                markdown_table,
+                plot_comparison,
+                realistic,
+            )
 
             starts = _parse_starts(args.starts) if args.starts else list(COMPARE_STARTS)
-            rows = compare_laws(realistic(scenario), starts)
+            targets = list(COMPARE_TARGETS) if args.target == "both" else [args.target]
+            if not set(targets) <= set(COMPARE_TARGETS):
+                raise ConfigError(f"--target must be one of {[*COMPARE_TARGETS, 'both']}, got {args.target!r}")
+            run = ideal(scenario) if args.ideal else realistic(scenario)
+            rows = compare_laws(run, starts, targets=targets)
             print(markdown_table(rows))
             if args.plot:
                 plot_comparison(rows, args.plot)

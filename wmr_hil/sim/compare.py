@@ -2,7 +2,8 @@
 
 Both laws run the whole measurement chain under the same realistic settings (``realistic``: a 30 Hz
 control period, 0.5 px pixel noise, 5 % focal-length error, the scenario's v/w saturation) and the
-same seed, so the rows differ only by the law.
+same seed, so the rows differ only by the law. ``ideal`` is the same without noise or miscalibration.
+Each target of COMPARE_TARGETS can be run: the scenario's own and ``grid16``, a larger, denser one.
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from wmr_hil.geometry.estimate import NormalPolicy
 from wmr_hil.kinematics.unicycle import Pose2D
@@ -32,6 +35,17 @@ COMPARE_STARTS = (
 )
 COMPARE_LAWS = ("fang2002", "polar_fov")
 
+#: A larger, denser target for the precision the small default wall cannot give (docs/regulator.md):
+#: 16 dots in a 0.8 m x 0.6 m grid on the same wall, point 0 at its top left.
+GRID16_POINTS = tuple((2.0, y, z) for y in (0.4, 0.4 / 3, -0.4 / 3, -0.4) for z in (0.3, 0.1, -0.1, -0.3))
+
+#: Per target: its points (None: the scenario's own) and the polar_fov noise model measured at the goal
+#: with 0.5 px (standard deviation of one view's theta and s, ``twist_filter``).
+COMPARE_TARGETS: dict[str, tuple[tuple[tuple[float, float, float], ...] | None, dict[str, float]]] = {
+    "scenario": (None, {}),
+    "grid16": (GRID16_POINTS, {"theta_noise": 0.013, "s_noise": 0.003}),
+}
+
 
 def realistic(scenario: Scenario, duration: float = 20.0, known_normal: bool = True) -> Scenario:
     """``scenario`` at 30 Hz with 0.5 px noise and 5 % intrinsics error, for ``duration`` seconds.
@@ -50,9 +64,24 @@ def realistic(scenario: Scenario, duration: float = 20.0, known_normal: bool = T
     return dataclasses.replace(scenario, sim=sim, servo=servo)
 
 
-def with_law(scenario: Scenario, law: str) -> Scenario:
-    """``scenario`` driven by ``law``: its own gains if it is the scenario's law, else the defaults."""
-    params = scenario.servo.law_params if law == scenario.servo.law else {}
+def ideal(scenario: Scenario, duration: float = 20.0) -> Scenario:
+    """``scenario`` at 30 Hz without pixel noise or intrinsics error (saturation kept), for ``duration`` s."""
+    sim = dataclasses.replace(
+        scenario.sim, control_period=1.0 / 30.0, pixel_noise=0.0, intrinsics_error=0.0, duration=duration
+    )
+    return dataclasses.replace(scenario, sim=sim)
+
+
+def with_law(scenario: Scenario, law: str, target: str = "scenario") -> Scenario:
+    """``scenario`` driven by ``law``: its own gains if it is the scenario's law, else the defaults; with
+    ``target`` (a key of COMPARE_TARGETS) its points and, for polar_fov, its noise model."""
+    points, noise = COMPARE_TARGETS[target]
+    params = dict(scenario.servo.law_params) if law == scenario.servo.law else {}
+    if law == "polar_fov":
+        params.update(noise)
+    if points is not None:
+        scenario = dataclasses.replace(scenario, target_points=np.array(points))
+        params.pop("fov_y_min", None)  # the bounds come from the camera, not from the target
     params = law_params_with_fov(law, params, scenario.camera, scenario.sim)
     return dataclasses.replace(scenario, servo=dataclasses.replace(scenario.servo, law=law, law_params=params))
 
@@ -62,6 +91,7 @@ class CompareRow:
     law: str
     start: Pose2D
     result: SimResult
+    target: str = "scenario"
 
     @property
     def summary(self) -> dict[str, object]:
@@ -69,14 +99,19 @@ class CompareRow:
 
 
 def compare_laws(
-    scenario: Scenario, starts: Sequence[Pose2D] = COMPARE_STARTS, laws: Sequence[str] = COMPARE_LAWS
+    scenario: Scenario,
+    starts: Sequence[Pose2D] = COMPARE_STARTS,
+    laws: Sequence[str] = COMPARE_LAWS,
+    targets: Sequence[str] = ("scenario",),
 ) -> list[CompareRow]:
-    """Run every law from every start (``scenario`` as given: apply ``realistic`` first if wanted)."""
+    """Run every law from every start on every target (``scenario`` as given: apply ``realistic`` or
+    ``ideal`` first if wanted)."""
     rows = []
-    for pose in starts:
-        for law in laws:
-            run = dataclasses.replace(with_law(scenario, law), start=pose)
-            rows.append(CompareRow(law, pose, run_closed_loop(run)))
+    for target in targets:
+        for pose in starts:
+            for law in laws:
+                run = dataclasses.replace(with_law(scenario, law, target), start=pose)
+                rows.append(CompareRow(law, pose, run_closed_loop(run), target))
     return rows
 
 
@@ -86,17 +121,17 @@ def markdown_table(rows: Sequence[CompareRow]) -> str:
         return ""
     sim = rows[0].result.scenario.sim
     head = (
-        f"| start (x, y, theta) | law | time to {sim.tol_position * 100:g} cm / "
+        f"| target | start (x, y, theta) | law | time to {sim.tol_position * 100:g} cm / "
         f"{math.degrees(sim.tol_angle):.2g} deg | final e_t (mm) | final e_o (deg) | "
         "target visible throughout | peak abs v (m/s) | peak abs w (rad/s) |"
     )
-    lines = [head, "|" + "---|" * 8]
+    lines = [head, "|" + "---|" * 9]
     for row in rows:
         s = row.summary
         t = s["time_to_tolerance"]
         visible = "yes" if s["target_visible"] else f"no (min {s['min_points_visible']} points)"
         lines.append(
-            f"| ({row.start.x:g}, {row.start.y:g}, {row.start.theta:g}) | {row.law} | "
+            f"| {row.target} | ({row.start.x:g}, {row.start.y:g}, {row.start.theta:g}) | {row.law} | "
             f"{'not within ' + format(s['duration'], '.0f') + ' s' if t is None else format(t, '.1f') + ' s'} | "
             f"{float(s['e_t_norm']) * 1000:.1f} | {math.degrees(abs(float(s['e_o']))):.2f} | {visible} | "
             f"{float(s['peak_v']):.2f} | {float(s['peak_w']):.2f} |"
@@ -109,11 +144,13 @@ def plot_comparison(rows: Sequence[CompareRow], path: str | Path, start: Pose2D 
     from wmr_hil.sim.plot import plot_trace
 
     start = start if start is not None else rows[0].start
-    chosen = [r for r in rows if r.start == start]
+    chosen = [r for r in rows if r.start == start and r.target == rows[0].target]
+    sim = chosen[0].result.scenario.sim
     plot_trace(
         [r.result.trace for r in chosen],
         chosen[0].result.scenario.target_points,
         path,
-        title=f"start ({start.x:g}, {start.y:g}, {start.theta:g}): 30 Hz, 0.5 px noise, 5 % intrinsics error",
+        title=f"start ({start.x:g}, {start.y:g}, {start.theta:g}), target {rows[0].target}: "
+        f"{1 / sim.control_period:.0f} Hz, {sim.pixel_noise:g} px noise, {sim.intrinsics_error:.0%} intrinsics error",
         labels=[r.law for r in chosen],
     )
