@@ -10,9 +10,11 @@ import pytest
 
 from wmr_hil.control.laws import make_law
 from wmr_hil.control.polar_fov import LogPolarState, PolarFovGains, PolarFovLaw, PolarFovMode, log_polar_state
+from wmr_hil.control.twist_filter import TwistFilter, TwistFilterSettings
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.sim.closed_loop import run_closed_loop, summary
-from wmr_hil.sim.scenario import default_scenario_dict, scenario_from_dict
+from wmr_hil.sim.compare import realistic, with_law
+from wmr_hil.sim.scenario import default_scenario_dict, load_scenario, scenario_from_dict
 
 M_STAR_Y = np.array([0.15, -0.15, 0.025, -0.1])  # the default target seen from the goal (y/x at x = 2 m)
 
@@ -75,6 +77,8 @@ def _scenario(start: Pose2D, noise: float = 0.0, intrinsics: float = 0.0, durati
         Pose2D(-1.4, -0.5, 0.45),  # large heading
         Pose2D(-0.4, 0.3, 0.0),  # beside the goal, lateral error large for the distance
         Pose2D(0.4, -0.4, 0.2),  # in front of the goal, beside the target's axis
+        Pose2D(-0.8, 0.8, -0.3),  # far to the side, heading away from the target
+        Pose2D(-1.0, -0.8, 0.3),  # far to the other side
     ],
 )
 def test_converges_with_the_target_in_view(start: Pose2D) -> None:
@@ -84,6 +88,7 @@ def test_converges_with_the_target_in_view(start: Pose2D) -> None:
 
 
 def test_target_stays_in_view_under_noise_and_miscalibration() -> None:
+    # Only visibility: on this small target 0.5 px leaves the final error at about 1 cm (docs/regulator.md).
     sc = _scenario(Pose2D(-0.8, 0.8, -0.3), noise=0.5, intrinsics=0.05, duration=12.0)
     s = summary(run_closed_loop(sc))
     assert s["target_visible"]
@@ -96,3 +101,48 @@ def test_scenario_fills_the_image_bounds_from_the_camera() -> None:
     assert params["fov_y_min"] == pytest.approx((320 - 619.5) / 600)
     assert params["fov_y_max"] == pytest.approx((320.5 - 20) / 600)
     assert make_law("polar_fov", params).name == "polar_fov"
+
+
+@pytest.mark.parametrize("start", [Pose2D(-1.2, -0.6, 0.2), Pose2D(-1.0, -0.8, 0.3)])
+def test_a_large_target_reaches_tolerance_under_noise(start: Pose2D) -> None:
+    # 16 dots over 0.8 m x 0.6 m: one view's theta spreads 0.013 rad instead of 0.032 (docs/regulator.md).
+    sc = dataclasses.replace(realistic(load_scenario(None), duration=15.0), start=start)
+    s = summary(run_closed_loop(with_law(sc, "polar_fov", "grid16")))
+    assert s["target_visible"]
+    assert s["time_to_tolerance"] is not None  # 1 cm / 0.5 deg reached and held to the end of the 15 s
+
+
+def test_theta_filter_averages_at_rest_and_follows_turns() -> None:
+    # theta_k+1 = theta_k + w dt exactly; measured with 0.035 rad of noise. Turning then standing, the
+    # estimate follows the turn and then averages: its error ends well below one view's.
+    rng = np.random.default_rng(0)
+    f = TwistFilter(TwistFilterSettings(scale_std=0.0))
+    theta, dt = 0.1, 1.0 / 30.0
+    errors = []
+    for k in range(300):
+        theta_hat, _ = f.step(k * dt, theta + rng.normal(0.0, 0.035), 0.0, 0.0, 1.0)
+        errors.append(theta_hat - theta)
+        w = 0.5 if k < 60 else 0.0
+        f.commanded(0.0, w)
+        theta += w * dt
+    assert abs(np.mean(errors[-30:])) < 0.01
+    assert f.theta_std < 0.035 / 5
+
+
+def test_s_filter_learns_the_depth_from_the_commanded_speed() -> None:
+    # ds/dt = -kappa v cos(delta)/rho with kappa = 1/x_i* = 0.5 1/m; the prior says 1 1/m.
+    rng = np.random.default_rng(1)
+    f = TwistFilter()
+    s, dt, kappa = 0.5, 1.0 / 30.0, 0.5
+    for k in range(90):
+        rho = math.exp(s)
+        f.step(k * dt, 0.0, s + rng.normal(0.0, 0.007 * rho), 0.0, rho)
+        f.commanded(0.5, 0.0)
+        s -= kappa * 0.5 * dt / rho
+    assert f.kappa == pytest.approx(kappa, rel=0.1)
+
+
+def test_filter_parameters_are_law_parameters() -> None:
+    law = make_law("polar_fov", {"theta_noise": 0.01, "k_u": 2.0})
+    assert isinstance(law, PolarFovLaw)
+    assert law.filter.settings.theta_noise == 0.01 and law.gains.k_u == 2.0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.sim.cli import main
-from wmr_hil.sim.compare import compare_laws, markdown_table, realistic
+from wmr_hil.sim.compare import compare_laws, markdown_table, realistic, with_law
 from wmr_hil.sim.scenario import load_scenario
 
 
@@ -14,8 +14,8 @@ def test_table_has_a_row_per_start_and_law() -> None:
     assert [r.law for r in rows] == ["fang2002", "polar_fov"] * 2
     table = markdown_table(rows).splitlines()
     assert len(table) == 2 + 4
-    assert table[0].startswith("| start (x, y, theta) | law | time to 1 cm")
-    assert all(line.count("|") == 9 for line in table)
+    assert table[0].startswith("| target | start (x, y, theta) | law | time to 1 cm")
+    assert all(line.count("|") == 10 for line in table)
     assert all(r.result.scenario.sim.pixel_noise == 0.5 for r in rows)
 
 
@@ -33,3 +33,20 @@ def test_cli_prints_the_table_and_plots(tmp_path, capsys) -> None:
     out = capsys.readouterr().out
     assert "| fang2002 |" in out and "| polar_fov |" in out
     assert png.stat().st_size > 0
+
+
+def test_cli_runs_both_targets_ideal(capsys) -> None:
+    assert main(["--compare", "--ideal", "--target", "both", "--starts=-0.5,0,0"]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if "polar_fov" in line]
+    assert [line.split("|")[1].strip() for line in lines] == ["scenario", "grid16"]
+    assert "| 0 px" not in lines[0]
+
+
+def test_grid16_target_replaces_the_points() -> None:
+    sc = with_law(realistic(load_scenario(None)), "polar_fov", "grid16")
+    assert sc.target_points.shape == (16, 3)
+    assert sc.servo.law_params["theta_noise"] == 0.013
+
+
+def test_unknown_target_is_a_config_error(capsys) -> None:
+    assert main(["--compare", "--target", "nope", "--starts=-0.5,0,0"]) == 2
