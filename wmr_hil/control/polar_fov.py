@@ -32,8 +32,11 @@ margin). The law:
 in three modes: APPROACH (the straight line to the origin, delta_ref = atan(-eps/s), fits the
 bearing box: the robot rides a logarithmic spiral into the goal), REPOSITION (it does not: back away
 from the target at the box edge that shrinks |eps|, v_c = -rho k_u a max(|(s, eps)|, z_min)) and ALIGN
-(|(s, eps)| < z_align: turn on the spot to delta_ref = delta*). a in [0, 1] holds v_c back until the
-bearing is within ``align_gate`` of delta_ref; hysteresis separates the modes.
+(|(s, eps)| < z_align: turn on the spot to delta_ref = delta*, left only once turned and only if
+|(s, eps)| has grown past z_resume). a in [0, 1] holds v_c back until the bearing is within
+``align_gate`` of delta_ref; hysteresis separates the modes. The law is fed s from a Kalman filter
+and eps = theta_hat + delta - delta* with theta_hat filtered, both predicted with the twist the law
+sent, and with bearings corrected for the focal-length error the filter learns (``twist_filter``).
 
 Stability: V = (s^2 + eps^2)/2 gives dV/dt = -(k_u a / x_i*) (s cos(delta) - eps sin(delta))^2 <= 0
 in APPROACH and ALIGN for any x_i* > 0 and whatever w_c does, since v_c is built from the measured
