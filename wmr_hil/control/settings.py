@@ -9,9 +9,10 @@ from typing import Any
 
 from wmr_hil.config import section
 from wmr_hil.control.convergence import ConvergenceCriterion
-from wmr_hil.control.laws import law_names, law_parameters
+from wmr_hil.control.laws import FOV_MARGIN_PARAMETER, law_names, law_parameters
 from wmr_hil.control.visual_servo import ServoConfig
 from wmr_hil.errors import ConfigError
+from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.estimate import NormalPolicy
 
 
@@ -29,9 +30,42 @@ class _ControllerTable:
     max_depth_ratio_disagreement: float | None = None
 
 
-def servo_config_from_table(table: Mapping[str, Any]) -> ServoConfig:
+#: Pixels kept between the target and the image border by a field-of-view-aware law, by default.
+DEFAULT_FOV_MARGIN = 20.0
+
+
+def law_params_for_camera(
+    law: str, params: Mapping[str, Any], intrinsics: Intrinsics, v_max: float, w_max: float
+) -> dict[str, Any]:
+    """``params`` completed from the camera and the servo's limits, for the parameters ``law`` declares.
+
+    fov_y_min/fov_y_max: the normalized m_y of points ``fov_margin`` pixels inside the left and right
+    borders, through ``intrinsics`` (those the estimator believes: the law sees only those).
+    v_limit/w_limit: the servo's saturation, so a law that predicts with its own output predicts what
+    the robot is sent. Values given explicitly are kept.
+    """
+    out = dict(params)
+    declared = set(law_parameters(law))
+    if "fov_y_min" in declared and not ("fov_y_min" in out and "fov_y_max" in out):
+        margin = float(out.get(FOV_MARGIN_PARAMETER, DEFAULT_FOV_MARGIN))
+        if margin < 0:
+            raise ConfigError(f"[controller] {FOV_MARGIN_PARAMETER} must be >= 0 pixels, got {margin}")
+        from wmr_hil.control.polar_fov import normalized_y_bounds
+
+        y_min, y_max = normalized_y_bounds(intrinsics, margin)
+        out.setdefault("fov_y_min", y_min)
+        out.setdefault("fov_y_max", y_max)
+    if "v_limit" in declared:
+        out.setdefault("v_limit", v_max)
+    if "w_limit" in declared:
+        out.setdefault("w_limit", w_max)
+    return out
+
+
+def servo_config_from_table(table: Mapping[str, Any], intrinsics: Intrinsics | None = None) -> ServoConfig:
     """Validate a [controller] table. Any gain a registered law declares is accepted; the chosen law
-    gets its own. ``n_star_prior = []`` means no prior."""
+    gets its own, completed from ``intrinsics`` and the limits (``law_params_for_camera``).
+    ``n_star_prior = []`` means no prior."""
     raw = dict(table)
     gains_all = {p for name in law_names() for p in law_parameters(name)}
     gains = {k: raw.pop(k) for k in list(raw) if k in gains_all}
@@ -57,12 +91,16 @@ def servo_config_from_table(table: Mapping[str, Any]) -> ServoConfig:
         if math.hypot(*prior) < 1e-9:
             raise ConfigError("[controller] n_star_prior must be non-zero (or [] for none)")
     d = ConvergenceCriterion()
+    v_max = c.v_max if c.v_max is not None else 1.0
+    w_max = c.w_max if c.w_max is not None else 2.0
+    if intrinsics is not None:
+        params = law_params_for_camera(law, params, intrinsics, v_max, w_max)
     return ServoConfig(
         law=law,
         law_params=params,
         point=c.point if c.point is not None else 0,
-        v_max=c.v_max if c.v_max is not None else 1.0,
-        w_max=c.w_max if c.w_max is not None else 2.0,
+        v_max=v_max,
+        w_max=w_max,
         convergence=ConvergenceCriterion(
             translation=c.stop_translation if c.stop_translation is not None else d.translation,
             angle=c.stop_angle if c.stop_angle is not None else d.angle,

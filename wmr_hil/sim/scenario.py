@@ -7,7 +7,6 @@ world frame is the desired camera frame F*, in the paper's convention (X forward
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tomllib
 from collections.abc import Mapping
@@ -18,18 +17,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from wmr_hil.control.convergence import ConvergenceCriterion
-from wmr_hil.control.laws import FOV_MARGIN_PARAMETER, law_names, law_parameters
-from wmr_hil.control.polar_fov import normalized_y_bounds
+from wmr_hil.control.settings import servo_config_from_table
 from wmr_hil.control.visual_servo import ServoConfig
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
-from wmr_hil.geometry.estimate import NormalPolicy
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.unicycle import Pose2D
 
 #: Pixels kept free at the image borders by a law that declares ``fov_margin`` and sets none.
-DEFAULT_FOV_MARGIN = 20.0
 DEFAULT_POINTS = ((2.0, 0.3, 0.2), (2.0, -0.3, 0.25), (2.0, 0.05, -0.3), (2.0, -0.2, -0.2))
 
 
@@ -60,16 +55,6 @@ class Scenario:
 
 _CAMERA_KEYS = {"fx": float, "fy": float, "cx": float, "cy": float, "width": int, "height": int, "skew": float}
 _START_KEYS = {"x": float, "y": float, "theta": float}
-_CONTROLLER_KEYS = {
-    "law": str,
-    "point": int,
-    "v_max": float,
-    "w_max": float,
-    "stop_translation": float,
-    "stop_angle": float,
-    "stop_hold": float,
-    "max_depth_ratio_disagreement": float,
-}
 _SIM_KEYS = {
     "duration": float,
     "control_period": float,
@@ -161,40 +146,6 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     start = _section(data, "start", _START_KEYS)
     start_pose = Pose2D(start.get("x", -1.0), start.get("y", 0.3), start.get("theta", 0.3))
 
-    ctrl_raw = data.get("controller", {})
-    if not isinstance(ctrl_raw, Mapping):
-        raise ConfigError("[controller] must be a table")
-    ctrl_raw = dict(ctrl_raw)
-    prior = ctrl_raw.pop("n_star_prior", [1.0, 0.0, 0.0])
-    all_params = {p for name in law_names() for p in law_parameters(name)}
-    gains = {k: ctrl_raw.pop(k) for k in list(ctrl_raw) if k in all_params}
-    ctrl = _section({"controller": ctrl_raw}, "controller", _CONTROLLER_KEYS)
-    law = ctrl.get("law", "fang2002")
-    if law not in law_names():
-        raise ConfigError(f"[controller] law {law!r} is unknown; known: {list(law_names())}")
-    own = set(law_parameters(law))
-    law_params = {k: _typed("controller", k, v, float) for k, v in gains.items() if k in own}
-    n_prior = None if prior == [] else _vector("controller", "n_star_prior", prior, 3)
-    if n_prior is not None and math.hypot(*n_prior) < 1e-9:
-        raise ConfigError("[controller] n_star_prior must be non-zero (or [] for none)")
-    point = ctrl.get("point", 0)
-    if not 0 <= point < len(points):
-        raise ConfigError(f"[controller] point {point} is not an index of target.points (0..{len(points) - 1})")
-    servo = ServoConfig(
-        law=law,
-        law_params=law_params,
-        point=point,
-        v_max=ctrl.get("v_max", 1.0),
-        w_max=ctrl.get("w_max", 2.0),
-        convergence=ConvergenceCriterion(
-            translation=ctrl.get("stop_translation", ConvergenceCriterion.translation),
-            angle=ctrl.get("stop_angle", ConvergenceCriterion.angle),
-            hold_time=ctrl.get("stop_hold", ConvergenceCriterion.hold_time),
-        ),
-        normal=NormalPolicy(prior=n_prior),
-        max_depth_ratio_disagreement=ctrl.get("max_depth_ratio_disagreement", 0.25),
-    )
-
     sim_raw = _section(data, "sim", _SIM_KEYS)
     sim = SimSettings(**sim_raw)
     if sim.duration <= 0 or sim.control_period <= 0 or sim.control_period > sim.duration:
@@ -205,31 +156,14 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         raise ConfigError(f"[sim] integrator must be 'exact' or 'rk4', got {sim.integrator!r}")
     if not -0.5 < sim.intrinsics_error < 0.5:
         raise ConfigError("[sim] intrinsics_error is a relative focal-length error in (-0.5, 0.5)")
+    ctrl_raw = data.get("controller", {})
+    if not isinstance(ctrl_raw, Mapping):
+        raise ConfigError("[controller] must be a table")
+    servo = servo_config_from_table(ctrl_raw, camera.scaled(1.0 + sim.intrinsics_error))
+    if not 0 <= servo.point < len(points):
+        raise ConfigError(f"[controller] point {servo.point} is not an index of target.points (0..{len(points) - 1})")
     extra = {k: dict(v) for k, v in data.items() if k in PROCESS_SECTIONS and isinstance(v, Mapping)}
-    servo = dataclasses.replace(servo, law_params=law_params_with_fov(law, law_params, camera, sim))
     return Scenario(camera, points, start_pose, servo, sim, extra)
-
-
-def law_params_with_fov(
-    law: str, law_params: Mapping[str, Any], camera: Intrinsics, sim: SimSettings
-) -> dict[str, Any]:
-    """``law_params`` plus fov_y_min/fov_y_max from the camera, for a law that declares them.
-
-    The bounds are the normalized m_y of points ``fov_margin`` pixels (default DEFAULT_FOV_MARGIN)
-    inside the left and right borders, computed with the intrinsics the estimator believes
-    (``sim.intrinsics_error`` applied), as the law sees only those. Given bounds are kept.
-    """
-    params = dict(law_params)
-    declared = law_parameters(law)
-    if "fov_y_min" not in declared or ("fov_y_min" in params and "fov_y_max" in params):
-        return params
-    margin = float(params.get(FOV_MARGIN_PARAMETER, DEFAULT_FOV_MARGIN))
-    if margin < 0:
-        raise ConfigError(f"[controller] {FOV_MARGIN_PARAMETER} must be >= 0 pixels, got {margin}")
-    y_min, y_max = normalized_y_bounds(camera.scaled(1.0 + sim.intrinsics_error), margin)
-    params.setdefault("fov_y_min", y_min)
-    params.setdefault("fov_y_max", y_max)
-    return params
 
 
 def default_scenario_dict() -> dict[str, Any]:
