@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.errors import DegenerateHomographyError
+from wmr_hil.geometry.homography import TopRows
 from wmr_hil.geometry.planar import rotation_from_theta
 
 #: Alternations between the rank-one factor and the closed-form theta refit.
@@ -57,27 +58,32 @@ class PlanarDecomposition:
         return float(np.linalg.norm(self.q_over_d_star))
 
 
-def _top_rows(H: ArrayLike) -> tuple[float, float, float, float, float, float]:
+def _top_rows(H: ArrayLike) -> TopRows:
     H = np.asarray(H, dtype=float)
     if H.shape != (3, 3) or not np.isfinite(H).all():
         raise DegenerateHomographyError(f"H must be a finite 3x3 matrix, got shape {H.shape}")
-    return (float(H[0, 0]), float(H[0, 1]), float(H[0, 2]), float(H[1, 0]), float(H[1, 1]), float(H[1, 2]))
+    h00, h01, h02, h10, h11, h12 = H[:2].ravel().tolist()
+    return (h00, h01, h02, h10, h11, h12)
 
 
 # The matrices here are 2x3: plain float arithmetic is several times faster than numpy calls on them,
 # and this runs once per camera frame.
-_Top = tuple[float, float, float, float, float, float]
+_Top = TopRows
+
+
+def _theta_given_normal(h: _Top, n0: float, n1: float, n2: float) -> float:
+    """theta of min ||H_t - R_t(theta) - t n^T||_F for a unit n: atan2(B12 - B21, B11 + B22), B = H_t (I - n n^T)."""
+    h00, h01, h02, h10, h11, h12 = h
+    hn0 = h00 * n0 + h01 * n1 + h02 * n2
+    hn1 = h10 * n0 + h11 * n1 + h12 * n2
+    # Only B's 2x2 block enters theta.
+    return math.atan2((h01 - hn0 * n1) - (h10 - hn1 * n0), (h00 - hn0 * n0) + (h11 - hn1 * n1))
 
 
 def _fit_with_normal(h: _Top, n0: float, n1: float, n2: float) -> tuple[float, float, float, float]:
     """(theta, t_x, t_y, residual) of min ||H_t - R_t(theta) - t n^T||_F for a unit n."""
     h00, h01, h02, h10, h11, h12 = h
-    hn0 = h00 * n0 + h01 * n1 + h02 * n2
-    hn1 = h10 * n0 + h11 * n1 + h12 * n2
-    # B = H_t (I - n n^T); only its 2x2 block enters theta.
-    b00, b01 = h00 - hn0 * n0, h01 - hn0 * n1
-    b10, b11 = h10 - hn1 * n0, h11 - hn1 * n1
-    theta = math.atan2(b01 - b10, b00 + b11)
+    theta = _theta_given_normal(h, n0, n1, n2)
     c, s = math.cos(theta), math.sin(theta)
     d00, d01, d02, d10, d11, d12 = h00 - c, h01 - s, h02, h10 + s, h11 - c, h12
     t0 = d00 * n0 + d01 * n1 + d02 * n2
@@ -94,15 +100,14 @@ def _fit_with_normal(h: _Top, n0: float, n1: float, n2: float) -> tuple[float, f
     return theta, t0, t1, math.sqrt(r2)
 
 
-def _dominant_right_vector(h: _Top, theta: float) -> tuple[float, float, float]:
-    """Unit v of the rank-one factor sigma u v^T of D = H_t - R_t(theta), via the 2x2 D D^T."""
-    c, s = math.cos(theta), math.sin(theta)
+def _dominant_right_vector(h: _Top, c: float, s: float) -> tuple[float, float, float]:
+    """Unit v of the rank-one factor sigma u v^T of D = H_t - R_t(theta), c, s = cos, sin theta, via D D^T."""
     h00, h01, h02, h10, h11, h12 = h
-    d0 = (h00 - c, h01 - s, h02)
-    d1 = (h10 + s, h11 - c, h12)
-    a = d0[0] * d0[0] + d0[1] * d0[1] + d0[2] * d0[2]
-    b = d0[0] * d1[0] + d0[1] * d1[1] + d0[2] * d1[2]
-    d = d1[0] * d1[0] + d1[1] * d1[1] + d1[2] * d1[2]
+    d00, d01, d02 = h00 - c, h01 - s, h02
+    d10, d11, d12 = h10 + s, h11 - c, h12
+    a = d00 * d00 + d01 * d01 + d02 * d02
+    b = d00 * d10 + d01 * d11 + d02 * d12
+    d = d10 * d10 + d11 * d11 + d12 * d12
     # Dominant eigenvector u of [[a, b], [b, d]] (eigenvalue lam = (a + d)/2 + root): (lam - d, b) or
     # (b, lam - a), whichever has no cancellation. lam - d with a < d would lose all digits when b is
     # tiny (a row of D near zero, e.g. theta ~ 0 and q_x ~ 0) and point u the wrong way.
@@ -112,17 +117,31 @@ def _dominant_right_vector(h: _Top, theta: float) -> tuple[float, float, float]:
         u0, u1 = half + root, b
     else:
         u0, u1 = b, root - half
-    v = (u0 * d0[0] + u1 * d1[0], u0 * d0[1] + u1 * d1[1], u0 * d0[2] + u1 * d1[2])
-    norm = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    v0, v1, v2 = u0 * d00 + u1 * d10, u0 * d01 + u1 * d11, u0 * d02 + u1 * d12
+    norm = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
     if norm < 1e-300:
         return (1.0, 0.0, 0.0)  # D = 0 exactly (H = I): any direction fits, n* is unobservable
-    return (v[0] / norm, v[1] / norm, v[2] / norm)
+    return (v0 / norm, v1 / norm, v2 / norm)
 
 
-def _decomposition(theta: float, t0: float, t1: float, n: tuple[float, float, float], r: float, sign: float):
-    return PlanarDecomposition(
-        theta, np.array([sign * t0, sign * t1, 0.0]), np.array([sign * n[0], sign * n[1], sign * n[2]]), r
-    )
+#: One solution as plain floats, (theta, t_x, t_y, n_x, n_y, n_z, residual): what the servo's hot path
+#: passes around instead of a ``PlanarDecomposition`` with its two small arrays.
+Candidate = tuple[float, float, float, float, float, float, float]
+
+
+def as_decomposition(c: Candidate) -> PlanarDecomposition:
+    """The ``PlanarDecomposition`` of a float candidate."""
+    return PlanarDecomposition(c[0], np.array([c[1], c[2], 0.0]), np.array([c[3], c[4], c[5]]), c[6])
+
+
+def candidate_with_normal(h: _Top, n0: float, n1: float, n2: float) -> Candidate:
+    """``decomposition_with_normal`` on H's top rows, as floats."""
+    norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    if not math.isfinite(norm) or norm < 1e-9:
+        raise DegenerateHomographyError(f"n* must be a finite non-zero vector, got {[n0, n1, n2]}")
+    n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
+    theta, t0, t1, r = _fit_with_normal(h, n0, n1, n2)
+    return (theta, t0, t1, n0, n1, n2, r)
 
 
 def decomposition_with_normal(H: ArrayLike, n_star: ArrayLike) -> PlanarDecomposition:
@@ -135,26 +154,45 @@ def decomposition_with_normal(H: ArrayLike, n_star: ArrayLike) -> PlanarDecompos
 
     This is how a held n* (a constant of the task) is used once it is known.
     """
-    h = _top_rows(H)
-    n = np.asarray(n_star, dtype=float).reshape(3)
-    norm = float(np.linalg.norm(n))
-    if not math.isfinite(norm) or norm < 1e-9:
-        raise DegenerateHomographyError(f"n* must be a finite non-zero vector, got {n}")
-    nu = (float(n[0]) / norm, float(n[1]) / norm, float(n[2]) / norm)
-    theta, t0, t1, r = _fit_with_normal(h, *nu)
-    return _decomposition(theta, t0, t1, nu, r, 1.0)
+    n0, n1, n2 = np.asarray(n_star, dtype=float).reshape(3).tolist()
+    return as_decomposition(candidate_with_normal(_top_rows(H), n0, n1, n2))
 
 
-def _candidate(h: _Top, theta: float, m_star: NDArray[np.float64]) -> PlanarDecomposition:
-    fit = (theta, 0.0, 0.0, 0.0)
-    n = (1.0, 0.0, 0.0)
-    for _ in range(REFINE_ITERATIONS):
-        n = _dominant_right_vector(h, theta)
-        fit = _fit_with_normal(h, *n)
-        theta = fit[0]
-    # Sign that puts the target in front of the desired camera (d* > 0, eq. 8).
-    sign = 1.0 if float(np.sum(m_star @ np.asarray(n))) >= 0.0 else -1.0
-    return _decomposition(fit[0], fit[1], fit[2], n, fit[3], sign)
+def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candidate:
+    """Alternate the rank-one factor and the theta refit REFINE_ITERATIONS times from a root theta.
+
+    Only the last refit's t and residual are used, so the earlier ones compute theta alone.
+    """
+    c, s = math.cos(theta), math.sin(theta)
+    for _ in range(REFINE_ITERATIONS - 1):
+        theta = _theta_given_normal(h, *_dominant_right_vector(h, c, s))
+        c, s = math.cos(theta), math.sin(theta)
+    n0, n1, n2 = _dominant_right_vector(h, c, s)
+    theta, t0, t1, r = _fit_with_normal(h, n0, n1, n2)
+    # Sign that puts the target in front of the desired camera (d* > 0, eq. 8): sum_i n^T m_i* >= 0.
+    if n0 * s0 + n1 * s1 + n2 * s2 >= 0.0:
+        return (theta, t0, t1, n0, n1, n2, r)
+    return (theta, -t0, -t1, -n0, -n1, -n2, r)
+
+
+def candidate_pair(h: _Top, m_star_sum: tuple[float, float, float]) -> tuple[Candidate, Candidate]:
+    """``decompose_planar_homography`` on H's top rows, the desired points given by their sum, as floats."""
+    if not math.isfinite(h[0] + h[1] + h[2] + h[3] + h[4] + h[5]):
+        raise DegenerateHomographyError("H must be a finite 3x3 matrix, got shape (3, 3)")
+    g00, g01, _, g10, g11, _ = h
+    P = g00 + g11
+    Q = g01 - g10
+    rho = math.hypot(P, Q)
+    if rho < 1e-9:
+        H = np.array([h[:3], h[3:], (0.0, 0.0, 1.0)])
+        raise DegenerateHomographyError(f"H has no rotation part (G11+G22 = G12-G21 = 0): {H}")
+    psi = math.atan2(Q, P)
+    det_plus_one = g00 * g11 - g01 * g10 + 1.0
+    # Noise can push the cosine just past 1 near H = I, where both roots merge: clip.
+    delta = math.acos(max(-1.0, min(1.0, det_plus_one / rho)))
+    a = _candidate(h, psi + delta, *m_star_sum)
+    b = _candidate(h, psi - delta, *m_star_sum)
+    return (b, a) if b[6] < a[6] else (a, b)
 
 
 def decompose_planar_homography(H: ArrayLike, m_star: ArrayLike) -> tuple[PlanarDecomposition, ...]:
@@ -168,17 +206,5 @@ def decompose_planar_homography(H: ArrayLike, m_star: ArrayLike) -> tuple[Planar
     target (n_z* = 0) both fit exactly. Raises DegenerateHomographyError when G has no rotation part.
     """
     h = _top_rows(H)
-    m_star = np.asarray(m_star, dtype=float).reshape(-1, 3)
-    g00, g01, _, g10, g11, _ = h
-    P = g00 + g11
-    Q = g01 - g10
-    rho = math.hypot(P, Q)
-    if rho < 1e-9:
-        raise DegenerateHomographyError(f"H has no rotation part (G11+G22 = G12-G21 = 0): {H}")
-    psi = math.atan2(Q, P)
-    det_plus_one = g00 * g11 - g01 * g10 + 1.0
-    # Noise can push the cosine just past 1 near H = I, where both roots merge: clip.
-    delta = math.acos(max(-1.0, min(1.0, det_plus_one / rho)))
-    candidates = [_candidate(h, psi + delta, m_star), _candidate(h, psi - delta, m_star)]
-    candidates.sort(key=lambda c: c.residual)
-    return tuple(candidates)
+    m_star_sum = np.asarray(m_star, dtype=float).reshape(-1, 3).sum(axis=0).tolist()
+    return tuple(as_decomposition(c) for c in candidate_pair(h, (m_star_sum[0], m_star_sum[1], m_star_sum[2])))
