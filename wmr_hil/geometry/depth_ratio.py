@@ -14,7 +14,13 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from wmr_hil.errors import PointAtCameraHeightError, PointBehindCameraError
-from wmr_hil.geometry.planar import rotation_from_theta
+
+
+def _vec3(v: ArrayLike) -> tuple[float, float, float]:
+    if isinstance(v, tuple | list) and len(v) == 3:
+        return v[0], v[1], v[2]  # the servo's floats, as they are
+    a, b, c = np.asarray(v, dtype=float).reshape(3).tolist()
+    return a, b, c
 
 
 def depth_ratio_from_homography(
@@ -24,14 +30,19 @@ def depth_ratio_from_homography(
 
     m_i, m_i_star: normalized points [1, m_iy, m_iz]; theta: rad; n_star: unit normal in F*;
     q_over_d_star: [q_x, q_y, 0]/d*. Raises PointBehindCameraError when a denominator or the result is
-    not positive (the plane is not in front of the camera for this decomposition).
+    not positive (the plane is not in front of the camera for this decomposition). Any of the vectors
+    may be a tuple or list of three floats (the servo passes those; no array is built).
     """
-    n = np.asarray(n_star, dtype=float)
-    R = rotation_from_theta(theta)
-    n_current = R @ n  # n = R n*, so n*^T R^T v = n^T v
-    den = float(n_current @ np.asarray(m_i, dtype=float))
-    num = float(n @ np.asarray(m_i_star, dtype=float))
-    d_ratio = 1.0 + float(n_current @ np.asarray(q_over_d_star, dtype=float))  # d/d*, eq. (48)
+    m0, m1, m2 = _vec3(m_i)
+    s0, s1, s2 = _vec3(m_i_star)
+    n0, n1, n2 = _vec3(n_star)
+    q0, q1, q2 = _vec3(q_over_d_star)
+    c, s = math.cos(theta), math.sin(theta)
+    # n = R n* (eq. 6's R), so n*^T R^T v = n^T v.
+    r0, r1 = c * n0 + s * n1, c * n1 - s * n0
+    den = r0 * m0 + r1 * m1 + n2 * m2
+    num = n0 * s0 + n1 * s1 + n2 * s2
+    d_ratio = 1.0 + r0 * q0 + r1 * q1 + n2 * q2  # d/d*, eq. (48)
     if den <= 0.0 or num <= 0.0 or d_ratio <= 0.0:
         raise PointBehindCameraError(
             f"eq. (28) is not positive (n*^T m_i* = {num:.3g}, n*^T R^T m_i = {den:.3g}, d/d* = {d_ratio:.3g}):"
