@@ -18,19 +18,29 @@ and is not re-estimated at all.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
-from typing import Literal
+from dataclasses import dataclass, field
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from wmr_hil.errors import DegenerateHomographyError
+from wmr_hil.errors import DegenerateHomographyError, GeometryError
 from wmr_hil.geometry.decomposition import (
+    Candidate,
     PlanarDecomposition,
-    decompose_planar_homography,
-    decomposition_with_normal,
+    as_decomposition,
+    candidate_pair,
+    candidate_with_normal,
 )
-from wmr_hil.geometry.homography import planar_homography_from_points
+from wmr_hil.geometry.homography import (
+    PlanarTarget,
+    TopRows,
+    as_normalized_points,
+    homography_from_top_rows,
+    homography_rms_residual,
+    planar_homography_top_rows,
+    planar_target,
+)
 
 NormalSource = Literal["held", "unique", "prior", "best-fit"]
 
@@ -96,61 +106,167 @@ class PlanarPoseEstimate:
     homography_rms: float
 
 
+def _positive_on(
+    a: float, b: float, c: float, ys: list[float] | tuple[float, ...], zs: list[float] | tuple[float, ...], box
+) -> bool:
+    """a + b y_i + c z_i > 0 for every normalized point [1, y_i, z_i], given their bounding box.
+
+    The linear function's minimum over the box is a lower bound of its minimum over the points: when
+    that is positive (the usual case, a plane facing the camera) no point needs to be visited.
+    """
+    y_lo, y_hi, z_lo, z_hi = box
+    if a + (b * y_lo if b > 0.0 else b * y_hi) + (c * z_lo if c > 0.0 else c * z_hi) > 0.0:
+        return True
+    return all(a + b * y + c * z > 0.0 for y, z in zip(ys, zs, strict=True))
+
+
+def _in_front(c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[float], box) -> bool:
+    """The plane in front of both cameras for candidate c: n*^T m_i* > 0 and (R n*)^T m_i > 0 for every point."""
+    theta, _, _, n0, n1, n2, _ = c
+    if not _positive_on(n0, n1, n2, target.m_iy_star, target.m_iz_star, target.bounds):
+        return False
+    cs, sn = math.cos(theta), math.sin(theta)
+    return _positive_on(cs * n0 + sn * n1, cs * n1 - sn * n0, n2, m_iy, m_iz, box)  # R n*, eq. (6)
+
+
 def is_physically_valid(c: PlanarDecomposition, m: NDArray[np.float64], m_star: NDArray[np.float64]) -> bool:
-    """The plane is in front of both cameras: n*^T m_i* > 0 and (R n*)^T m_i > 0 for every point."""
-    return bool((m_star @ c.n_star > 0).all() and (m @ (c.R @ c.n_star) > 0).all())
+    """The plane is in front of both cameras: n*^T m_i* > 0 and (R n*)^T m_i > 0 for every point.
+
+    m, m_star: normalized points (N, 3) with positive first components.
+    """
+    target = planar_target(m_star, camera_height_tol=0.0)
+    mu = np.asarray(m, dtype=float)
+    mu = mu / mu[:, :1]
+    m_iy, m_iz = mu[:, 1].tolist(), mu[:, 2].tolist()
+    theta, (t0, t1, _), (n0, n1, n2) = c.theta, c.q_over_d_star.tolist(), c.n_star.tolist()
+    box = (min(m_iy), max(m_iy), min(m_iz), max(m_iz))
+    return _in_front((theta, t0, t1, n0, n1, n2, c.residual), target, m_iy, m_iz, box)
 
 
-def _merge(belief: NormalBelief, n: NDArray[np.float64], weight: float) -> NormalBelief:
-    if belief.n_star is None:
-        return replace(belief, n_star=n / np.linalg.norm(n), weight=weight)
-    total = belief.weight + weight
-    mean = (belief.n_star * belief.weight + n * weight) / total
-    return replace(belief, n_star=mean / np.linalg.norm(mean), weight=min(total, 1e6))
+def _merge(belief: NormalBelief, n: tuple[float, float, float], weight: float) -> NormalBelief:
+    n0, n1, n2 = n
+    if belief.n_star is not None:
+        total = belief.weight + weight
+        h0, h1, h2 = belief.n_star.tolist()
+        w = belief.weight
+        n0, n1, n2 = (h0 * w + n0 * weight) / total, (h1 * w + n1 * weight) / total, (h2 * w + n2 * weight) / total
+        weight = min(total, 1e6)
+    norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    return NormalBelief(np.array([n0 / norm, n1 / norm, n2 / norm]), weight, belief.clusters)
 
 
 #: Candidate normals remembered while n* is unresolved (the weakest are forgotten first).
 MAX_CLUSTERS = 8
 
 
-def _update_belief(belief: NormalBelief, valid: list[PlanarDecomposition], policy: NormalPolicy) -> NormalBelief:
+def _dot(c: Candidate, v) -> float:
+    return c[3] * v[0] + c[4] * v[1] + c[5] * v[2]
+
+
+def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalPolicy) -> NormalBelief:
     """Fold one observable view's valid candidates into the belief (rules 1 and 2 of the module)."""
-    weight = valid[0].translation_norm ** 2 if valid else 0.0
+    weight = valid[0][1] ** 2 + valid[0][2] ** 2 if valid else 0.0  # |q|/d* squared
     cos_gate = math.cos(math.radians(policy.cluster_deg))
-    if belief.resolved:
-        assert belief.n_star is not None
-        near = max(valid, key=lambda c: float(c.n_star @ belief.n_star))
-        if float(near.n_star @ belief.n_star) > cos_gate:
-            return _merge(belief, near.n_star, weight)
+    if belief.n_star is not None:
+        held = belief.n_star.tolist()
+        near = max(valid, key=lambda c: _dot(c, held))
+        if _dot(near, held) > cos_gate:
+            return _merge(belief, near[3:6], weight)
         return belief
     # Each view spreads one vote over its valid candidates: the true normal collects a vote from every
     # view, a false one only from the views whose false candidates happen to coincide.
-    clusters = [(total.copy(), votes) for total, votes in belief.clusters]
+    clusters = [(total.tolist(), votes) for total, votes in belief.clusters]
     share = 1.0 / len(valid)
     used: set[int] = set()  # one view's two candidates are different normals: never the same cluster
     for c in valid:
         for k, (total, votes) in enumerate(clusters):
-            if k not in used and float(c.n_star @ total) > cos_gate * float(np.linalg.norm(total)):
-                clusters[k] = (total + share * c.n_star, votes + share)
+            if k not in used and _dot(c, total) > cos_gate * math.sqrt(_dot3(total, total)):
+                clusters[k] = (
+                    [total[0] + share * c[3], total[1] + share * c[4], total[2] + share * c[5]],
+                    votes + share,
+                )
                 used.add(k)
                 break
         else:
-            clusters.append((share * c.n_star, share))
+            clusters.append(([share * c[3], share * c[4], share * c[5]], share))
             used.add(len(clusters) - 1)
     clusters.sort(key=lambda kv: -kv[1])
     clusters = clusters[:MAX_CLUSTERS]
-    belief = replace(belief, clusters=tuple(clusters))
+    belief = NormalBelief(belief.n_star, belief.weight, tuple((np.array(t), v) for t, v in clusters))
     leader_total, leader_votes = clusters[0]
     runner_votes = clusters[1][1] if len(clusters) > 1 else 0.0
     if leader_votes < policy.min_votes or leader_votes < policy.dominance * runner_votes:
         return belief
     # Hold this view's candidate nearest the leader (exact when views are), not the cluster mean, which
     # may have absorbed a false normal within the gate; later views refine it.
-    ranked = sorted(valid, key=lambda c: -float(c.n_star @ leader_total))
-    leader = leader_total / np.linalg.norm(leader_total)
-    if len(ranked) > 1 and float(ranked[1].n_star @ leader) > math.cos(math.radians(policy.separate_deg)):
+    ranked = sorted(valid, key=lambda c: -_dot(c, leader_total))
+    norm = math.sqrt(_dot3(leader_total, leader_total))
+    leader = [v / norm for v in leader_total]
+    if len(ranked) > 1 and _dot(ranked[1], leader) > math.cos(math.radians(policy.separate_deg)):
         return belief
-    return _merge(belief, ranked[0].n_star, weight * leader_votes)
+    return _merge(belief, ranked[0][3:6], weight * leader_votes)
+
+
+def _dot3(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+class PoseChoice(NamedTuple):
+    """``estimate_planar_pose``'s result as floats (see ``PlanarPoseEstimate``): the servo's hot path."""
+
+    chosen: Candidate
+    candidates: tuple[Candidate, Candidate]
+    n_valid: int
+    source: NormalSource
+    observable: bool
+    belief: NormalBelief
+
+
+def choose_decomposition(
+    h: TopRows,
+    target: PlanarTarget,
+    m_iy: list[float],
+    m_iz: list[float],
+    belief: NormalBelief,
+    policy: NormalPolicy,
+) -> PoseChoice:
+    """Decomposition (eq. 10) of H's top rows and the choice of n* (module docstring), for one view.
+
+    m_iy, m_iz: the current normalized points that entered H (``planar_homography_top_rows``).
+    Raises what ``estimate_planar_pose`` raises after the homography.
+    """
+    candidates = candidate_pair(h, target.m_star_sum)
+    best = candidates[0]
+    gate = best[6] * 4.0 + policy.residual_gate
+    box = (min(m_iy), max(m_iy), min(m_iz), max(m_iz))
+    valid = [c for c in candidates if c[6] <= gate and _in_front(c, target, m_iy, m_iz, box)]
+    observable = math.hypot(best[1], best[2]) >= policy.min_translation
+    if observable and not valid:
+        raise DegenerateHomographyError(
+            "no decomposition puts the target in front of both cameras: wrong correspondences or intrinsics?"
+        )
+    if observable:
+        belief = _update_belief(belief, valid, policy)
+
+    source: NormalSource
+    if belief.n_star is not None:
+        n0, n1, n2 = belief.n_star.tolist()
+        chosen, source = candidate_with_normal(h, n0, n1, n2), "held"
+    elif observable and len(valid) == 1:
+        chosen, source = valid[0], "unique"
+    elif policy.prior is not None:
+        prior = tuple(float(v) for v in policy.prior)
+        # The prior's scale changes no order, and candidate_with_normal normalizes it.
+        chosen = max(valid, key=lambda c: _dot(c, prior)) if observable else candidate_with_normal(h, *prior)
+        source = "prior"
+    elif not observable:
+        chosen, source = best, "best-fit"
+    else:
+        raise DegenerateHomographyError(
+            "two decompositions fit this view of a wall target and no prior on n* was given: "
+            "move the robot or set a prior"
+        )
+    return PoseChoice(chosen, candidates, len(valid), source, observable, belief)
 
 
 def estimate_planar_pose(
@@ -166,49 +282,20 @@ def estimate_planar_pose(
     DegenerateHomographyError when no candidate is physically valid, or two are and neither a held n*
     nor a prior tells them apart.
     """
-    est = planar_homography_from_points(m, m_star)
-    mu = np.asarray(m, float)[est.used]
-    mu = mu / mu[:, :1]
-    mus = np.asarray(m_star, float)[est.used]
-    mus = mus / mus[:, :1]
-    candidates = decompose_planar_homography(est.H, mus)
-    gate = candidates[0].residual * 4.0 + policy.residual_gate
-    valid = [c for c in candidates if c.residual <= gate and is_physically_valid(c, mu, mus)]
-    observable = candidates[0].translation_norm >= policy.min_translation
-    if observable and not valid:
-        raise DegenerateHomographyError(
-            "no decomposition puts the target in front of both cameras: wrong correspondences or intrinsics?"
-        )
-    if observable:
-        belief = _update_belief(belief, valid, policy)
-
-    source: NormalSource
-    if belief.n_star is not None:
-        chosen, source = decomposition_with_normal(est.H, belief.n_star), "held"
-    elif observable and len(valid) == 1:
-        chosen, source = valid[0], "unique"
-    elif policy.prior is not None:
-        prior = np.asarray(policy.prior, float)
-        prior = prior / np.linalg.norm(prior)
-        if observable:
-            chosen = max(valid, key=lambda c: float(c.n_star @ prior))
-        else:
-            chosen = decomposition_with_normal(est.H, prior)
-        source = "prior"
-    elif not observable:
-        chosen, source = candidates[0], "best-fit"
-    else:
-        raise DegenerateHomographyError(
-            "two decompositions fit this view of a wall target and no prior on n* was given: "
-            "move the robot or set a prior"
-        )
+    try:
+        target = planar_target(m_star)
+    except GeometryError:
+        as_normalized_points(m, "m")  # m's own errors come first
+        raise
+    h, m_iy, m_iz, _ = planar_homography_top_rows(target, m)
+    choice = choose_decomposition(h, target, m_iy, m_iz, belief, policy)
     return PlanarPoseEstimate(
-        H=est.H,
-        decomposition=chosen,
-        candidates=candidates,
-        n_valid=len(valid),
-        source=source,
-        observable=observable,
-        belief=belief,
-        homography_rms=est.rms_residual,
+        H=homography_from_top_rows(h),
+        decomposition=as_decomposition(choice.chosen),
+        candidates=tuple(as_decomposition(c) for c in choice.candidates),
+        n_valid=choice.n_valid,
+        source=choice.source,
+        observable=choice.observable,
+        belief=choice.belief,
+        homography_rms=homography_rms_residual(h, target, m_iy, m_iz),
     )
