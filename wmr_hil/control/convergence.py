@@ -37,6 +37,6 @@ def update_convergence(
     if state.converged:
         return state
     if not inside:
-        return ConvergenceState()
+        return state if state.inside_since is None else ConvergenceState()
     since = t if state.inside_since is None else state.inside_since
     return ConvergenceState(inside_since=since, converged=(t - since) >= criterion.hold_time)

@@ -15,7 +15,7 @@ from enum import StrEnum
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.control.convergence import (
     ConvergenceCriterion,
@@ -31,8 +31,8 @@ from wmr_hil.geometry.depth_ratio import (
     depth_ratio_from_heights,
     depth_ratio_from_homography,
 )
-from wmr_hil.geometry.estimate import NormalBelief, NormalPolicy, estimate_planar_pose
-from wmr_hil.geometry.homography import as_normalized_points
+from wmr_hil.geometry.estimate import NormalBelief, NormalPolicy, choose_decomposition
+from wmr_hil.geometry.homography import PlanarTarget, as_normalized_points, planar_homography_top_rows, planar_target
 
 
 class ServoMode(StrEnum):
@@ -87,6 +87,28 @@ class ServoOutput:
     w_raw: float = 0.0
 
 
+@dataclass(frozen=True)
+class _View:
+    """What one set of visible ids fixes, prepared the first time it is seen (it rarely changes).
+
+    rows: rows of m holding taught points, None when they are all taught and in order; point_ids: their
+    ids; i_point: row of O_i; target: their desired points prepared for eqs. (15)-(17) (None when fewer
+    than 3 are in view); m_star: those desired points (read-only), m_star_rows: the same as lists.
+    """
+
+    n_ids: int
+    rows: list[int] | None
+    point_ids: tuple[int, ...]
+    i_point: int
+    target: PlanarTarget | None
+    m_star: NDArray[np.float64] | None
+    m_star_rows: list[list[float]]
+
+
+#: Visible-id sets remembered per servo; past this many the memory starts afresh.
+MAX_VIEWS = 64
+
+
 class VisualServo:
     """Regulates the robot to the pose where the desired points were taught.
 
@@ -108,6 +130,7 @@ class VisualServo:
         if config.point not in ids_star:
             raise ConfigError(f"controller.point {config.point} is not a taught point id {list(ids_star)}")
         self._star = {int(i): m_star[k] for k, i in enumerate(ids_star)}
+        self._views: dict[tuple[int, ...], _View] = {}
         self.config = config
         self.law = law if law is not None else make_law(config.law, config.law_params)
         self._t0: float | None = None
@@ -129,6 +152,32 @@ class VisualServo:
         self._convergence = ConvergenceState()
         self.law.reset()
 
+    def _view(self, ids: tuple[int, ...]) -> _View:
+        known = [(k, int(i)) for k, i in enumerate(ids) if int(i) in self._star]
+        rows = [k for k, _ in known]
+        point_ids = tuple(i for _, i in known)
+        if len(known) < 3:
+            view = _View(len(ids), rows, point_ids, -1, None, None, [])
+        else:
+            m_star = np.array([self._star[i] for i in point_ids])
+            m_star.setflags(write=False)
+            # O_i is the configured point when in view, else the lowest visible id (e_t/x_i* rescales).
+            point = self.config.point if self.config.point in point_ids else min(point_ids)
+            in_order = rows == list(range(len(ids)))
+            view = _View(
+                len(ids),
+                None if in_order else rows,
+                point_ids,
+                point_ids.index(point),
+                planar_target(m_star),
+                m_star,
+                m_star.tolist(),
+            )
+        if len(self._views) >= MAX_VIEWS:
+            self._views.clear()
+        self._views[ids] = view
+        return view
+
     def update(self, ids: Sequence[int], m: ArrayLike, t_now: float) -> ServoOutput:
         """One servo step for the points ``ids`` seen at normalized positions ``m`` (N, 3) at t_now (s)."""
         if self._t0 is None:
@@ -137,74 +186,66 @@ class VisualServo:
         t = t_now - self._t0
         if self._convergence.converged:
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", t)
-        known = [(k, int(i)) for k, i in enumerate(ids) if int(i) in self._star]
-        if len(known) < 3:
+        key = tuple(ids)
+        view = self._views.get(key) or self._view(key)
+        n = len(view.point_ids)
+        if view.target is None:
+            return ServoOutput(0.0, 0.0, ServoMode.LOST, f"{n} taught points in view, 3 needed", t, n_points=n)
+        a = np.asarray(m, dtype=float)
+        if a.ndim != 2 or a.shape[1] != 3:
+            a = a.reshape(-1, 3)
+        if view.rows is not None:
+            a = a[view.rows]
+        elif a.shape[0] > view.n_ids:
+            a = a[: view.n_ids]
+        try:
+            h, m_iy, m_iz, a = planar_homography_top_rows(view.target, a)
+            choice = choose_decomposition(h, view.target, m_iy, m_iz, self._belief, self.config.normal)
+        except GeometryError as err:
+            return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, str(err), t, n_points=n)
+        self._belief = choice.belief
+        theta, t_x, t_y, n0, n1, n2, _ = choice.chosen
+        n_star = (n0, n1, n2)
+        source = choice.source
+        i = view.i_point
+        point = view.point_ids[i]
+        m_i, m_i_star = a[i].tolist(), view.m_star_rows[i]
+        try:
+            ratio = depth_ratio_from_homography(m_i, m_i_star, theta, n_star, (t_x, t_y, 0.0))
+        except GeometryError as err:
             return ServoOutput(
-                0.0, 0.0, ServoMode.LOST, f"{len(known)} taught points in view, 3 needed", t, n_points=len(known)
-            )
-        m = np.asarray(m, dtype=float).reshape(-1, 3)
-        rows = [k for k, _ in known]
-        point_ids = [i for _, i in known]
-        m_cur = m[rows]
-        m_des = np.array([self._star[i] for i in point_ids])
+                0.0, 0.0, ServoMode.DEGENERATE, str(err), t, theta, n_star=n_star, normal_source=source,
+                n_points=n, point=point,
+            )  # fmt: skip
         try:
-            m_cur = as_normalized_points(m_cur, "m")
-            est = estimate_planar_pose(m_cur, m_des, self._belief, self.config.normal)
-        except GeometryError as err:
-            return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, str(err), t, n_points=len(rows))
-        self._belief = est.belief
-        dec = est.decomposition
-        # O_i is the configured point when in view, else the lowest visible id (e_t/x_i* rescales).
-        i_point = point_ids.index(self.config.point) if self.config.point in point_ids else int(np.argmin(point_ids))
-        common = dict(
-            t=t,
-            theta=dec.theta,
-            n_star=tuple(float(x) for x in dec.n_star),
-            normal_source=est.source,
-            n_points=len(rows),
-            point=point_ids[i_point],
-        )
-        try:
-            ratio = depth_ratio_from_homography(
-                m_cur[i_point], m_des[i_point], dec.theta, dec.n_star, dec.q_over_d_star
-            )
-        except GeometryError as err:
-            return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, str(err), **common)
-        try:
-            ratio15 = depth_ratio_from_heights(m_cur[i_point, 2], m_des[i_point, 2])
+            ratio15 = depth_ratio_from_heights(m_i[2], m_i_star[2])
             disagreement = depth_ratio_disagreement(ratio, ratio15)
         except GeometryError:
             ratio15 = disagreement = math.nan  # O_i at camera height: eq. (15) says nothing
-        e_tx, e_ty = scaled_translation_error(dec.theta, ratio, m_cur[i_point, 1], m_des[i_point, 1])
-        common.update(e_tx=e_tx, e_ty=e_ty, depth_ratio=ratio, depth_ratio_eq15=ratio15, disagreement=disagreement)
+        e_tx, e_ty = scaled_translation_error(theta, ratio, m_i[1], m_i_star[1])
+        measured = (t, theta, e_tx, e_ty, n_star, ratio, ratio15, disagreement, source, n, point)
         if disagreement > self.config.max_depth_ratio_disagreement:
-            return ServoOutput(
-                0.0,
-                0.0,
-                ServoMode.INCONSISTENT,
-                f"depth ratios disagree by {disagreement:.1%} (eq. 28 {ratio:.4f}, eq. 15 {ratio15:.4f})",
-                **common,
-            )
+            reason = f"depth ratios disagree by {disagreement:.1%} (eq. 28 {ratio:.4f}, eq. 15 {ratio15:.4f})"
+            return ServoOutput(0.0, 0.0, ServoMode.INCONSISTENT, reason, *measured)
         cc = self.config.convergence
-        self._convergence = update_convergence(self._convergence, cc, cc.inside(e_tx, e_ty, dec.theta), t)
+        self._convergence = update_convergence(self._convergence, cc, cc.inside(e_tx, e_ty, theta), t)
         if self._convergence.converged:
-            return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", **common)
+            return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", *measured)
         meas = ServoMeasurement(
-            theta=dec.theta,
-            q_over_d_star=dec.q_over_d_star,
-            n_star=dec.n_star,
+            theta=theta,
+            q_over_d_star=np.array([t_x, t_y, 0.0]),
+            n_star=np.array(n_star),
             depth_ratio=ratio,
             e_tx=e_tx,
             e_ty=e_ty,
-            m=m_cur,
-            m_star=m_des,
-            point=i_point,
+            m=a,
+            m_star=view.m_star,
+            point=i,
             t=t,
         )
         v_raw, w_raw = self.law(meas)
         if not (math.isfinite(v_raw) and math.isfinite(w_raw)):
-            return ServoOutput(
-                0.0, 0.0, ServoMode.DEGENERATE, f"law gave a non-finite twist ({v_raw}, {w_raw})", **common
-            )
+            reason = f"law gave a non-finite twist ({v_raw}, {w_raw})"
+            return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, reason, *measured)
         v, w = saturate_twist(v_raw, w_raw, self.config.v_max, self.config.w_max)
-        return ServoOutput(v, w, ServoMode.RUNNING, "", v_raw=v_raw, w_raw=w_raw, **common)
+        return ServoOutput(v, w, ServoMode.RUNNING, "", *measured, v_raw, w_raw)
