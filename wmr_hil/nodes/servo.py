@@ -142,7 +142,7 @@ def build_servo(data: dict[str, Any], teach_override: str | None = None) -> Serv
     settings = section(ServoSettings, data, "servo", {"teach_file": teach_override})
     teach = load_teach(settings.teach_file)
     intrinsics = intrinsics_from_config(data) if settings.use_config_intrinsics else teach.intrinsics
-    config = servo_config_from_table(data.get("controller", {}))
+    config = servo_config_from_table(data.get("controller", {}), intrinsics)
     if config.point not in teach.ids:
         raise ConfigError(f"[controller] point {config.point} is not a taught point id {list(teach.ids)}")
     return ServoSetup(VisualServo(teach.ids, teach.m_star(intrinsics), config), intrinsics, settings, teach)
