@@ -2,12 +2,21 @@
 # CI: the tests that need a real SocketCAN interface (pytest -m socketcan), run inside a QEMU VM with vcan0
 # (this machine's kernel has no AF_CAN). Run after .ci/run has made .venv. Prints "skipped: <reason>" and
 # exits 0 only where a VM cannot start here; a VM that starts and fails, fails. See tests/vm/README.md.
+#
+#   .ci/vm-tests.sh                    pytest -m socketcan in the VM (~1 min)
+#   .ci/vm-tests.sh --systemd-bench    then also tests/vm/systemd_bench.sh: the deploy/ units under a real
+#                                      systemd in the VM, on vcan0 (~4 min; needs udev, installed here)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 packages=(qemu-system-x86 busybox-static kmod cpio can-utils)
+bench=0
+if [ "${1:-}" = --systemd-bench ]; then
+    bench=1
+    packages+=(udev)  # device units (BindsTo=sys-subsystem-net-devices-vcan0.device) need udev in the guest
+fi
 skip() { echo "== vm-tests skipped: $*"; exit 0; }
 
-echo "== vm-tests: pytest -m socketcan in a VM"
+echo "== vm-tests: pytest -m socketcan in a VM$([ "$bench" = 1 ] && echo ', then the systemd bench')"
 [ -x .venv/bin/python ] || { echo "vm-tests: no .venv (run .ci/run first)" >&2; exit 2; }
 missing=()
 for p in "${packages[@]}"; do
@@ -30,5 +39,9 @@ python3 tests/vm/run_in_vm.py -- .venv/bin/python -m pytest -m socketcan -q -rs 
 wait  # for tee
 if [ "$status" = 77 ] && grep -q "cannot start a VM here" "$log"; then
     skip "$(sed -n 's/^run_in_vm: cannot start a VM here: //p' "$log")"
+fi
+if [ "$status" = 0 ] && [ "$bench" = 1 ]; then
+    echo "== vm-tests: the systemd bench (deploy/ units on vcan0)"
+    python3 tests/vm/run_in_vm.py --systemd -- tests/vm/systemd_bench.sh || status=$?
 fi
 exit "$status"

@@ -192,11 +192,16 @@ if [ "$enable" = 1 ]; then
     if [ "$live" = 1 ]; then
         run systemctl daemon-reload
         run systemctl enable wmr-hil.target "${services[@]}"
-        run udevadm control --reload          # 80-can.link applies to interfaces that appear from now on
+        if command -v udevadm >/dev/null; then
+            run udevadm control --reload      # 80-can.link applies to interfaces that appear from now on
+        else
+            say "note: no udevadm (udev): 80-can.link is not applied; set txqueuelen by hand (README.md)"
+        fi
         if [ "$networkd" = 1 ]; then
             run systemctl enable --now systemd-networkd.service
         fi
-        if [ "$dry" = 1 ] || systemctl is-active --quiet systemd-networkd.service; then
+        if command -v networkctl >/dev/null \
+            && { [ "$dry" = 1 ] || systemctl is-active --quiet systemd-networkd.service; }; then
             run networkctl reload
         else
             say "note: systemd-networkd is not running: $iface is not configured by 80-$iface.network" \

@@ -90,7 +90,8 @@ fi
 
 if [ "$live" = 1 ]; then
     run systemctl daemon-reload
-    if [ "$dry" = 1 ] || systemctl is-active --quiet systemd-networkd.service; then
+    if command -v networkctl >/dev/null \
+        && { [ "$dry" = 1 ] || systemctl is-active --quiet systemd-networkd.service; }; then
         run networkctl reload
     fi
 fi

@@ -76,23 +76,46 @@ exec switch_root /newroot /bin/sh "$RUN_DIR/stage2.sh"
 die "switch_root failed"
 """
 
-# Stage 2, PID 1 in the host's / (overlay): vcan0, the command, its exit status, power off.
+# Stage 2, PID 1 in the host's / (overlay): vcan0, then the command (command.sh) directly or under systemd.
 STAGE2_TEMPLATE = r"""#!/bin/sh
-{exports}
 run={run_dir}
 cat /proc/uptime > "$run/booted"
+export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
+fail() {{
+    {{ cat "$run/setup.log"; echo "wmr-hil-vm: $*"; }} > "$run/output"
+    echo {setup_failed} > "$run/status"
+    sync
+    echo o > /proc/sysrq-trigger
+    sleep 30
+}}
+{{ modprobe vcan && modprobe can_raw && ip link add dev vcan0 type vcan && ip link set vcan0 txqueuelen 1000 \
+    && ip link set vcan0 up && ip link set lo up; }} > "$run/setup.log" 2>&1 || fail "could not set up vcan0"
+modprobe can_bcm 2>/dev/null
+if [ {init} = systemd ]; then
+    # Boot the host's systemd into a target that only runs the command (plus what sysinit.target pulls).
+    units=/etc/systemd/system
+    mkdir -p "$units"
+    printf '%s\n' '[Unit]' 'Description=run_in_vm: the command' 'After=basic.target' \
+        '[Service]' 'Type=oneshot' "ExecStart=/bin/sh $run/command.sh" 'TimeoutStartSec=infinity' \
+        'StandardOutput=journal+console' > "$units/wmr-hil-vm-command.service"
+    printf '%s\n' '[Unit]' 'Description=run_in_vm' 'Requires=basic.target' 'After=basic.target' \
+        'Wants=wmr-hil-vm-command.service' 'AllowIsolate=yes' > "$units/wmr-hil-vm.target"
+    ln -sfn "$units/wmr-hil-vm.target" "$units/default.target"
+    exec /lib/systemd/systemd
+fi
+exec /bin/sh "$run/command.sh"
+"""
+
+# The command: from the project folder, output and exit status into the run folder, then power off.
+COMMAND_TEMPLATE = r"""#!/bin/sh
+{exports}
+run={run_dir}
 status={setup_failed}
-if modprobe vcan && modprobe can_raw && ip link add dev vcan0 type vcan \
-        && ip link set vcan0 txqueuelen 1000 && ip link set vcan0 up && ip link set lo up; then
-    modprobe can_bcm 2>/dev/null
-    if cd {project_dir}; then
-        ( {command} ) > "$run/output" 2>&1 < /dev/null
-        status=$?
-    else
-        echo "wmr-hil-vm: cannot cd to {project_dir}" > "$run/output"
-    fi
+if cd {project_dir}; then
+    ( {command} ) > "$run/output" 2>&1 < /dev/null
+    status=$?
 else
-    echo "wmr-hil-vm: could not set up vcan0" > "$run/output"
+    echo "wmr-hil-vm: cannot cd to {project_dir}" > "$run/output"
 fi
 echo "$status" > "$run/status.tmp" && mv "$run/status.tmp" "$run/status"
 sync
@@ -252,7 +275,9 @@ def qemu_command(vmlinuz: Path, initramfs: Path, run_dir: Path, project: Path, m
     ]
 
 
-def write_run_files(run_dir: Path, project: Path, kernel_root: Path, version: str, command: list[str]) -> None:
+def write_run_files(
+    run_dir: Path, project: Path, kernel_root: Path, version: str, command: list[str], init: str
+) -> None:
     for path in (run_dir, project, kernel_root):
         if any(c.isspace() or c in "'\"\\$`" for c in str(path)):
             raise CannotStartError(f"path {path} has characters the guest's shell scripts do not quote")
@@ -261,24 +286,27 @@ def write_run_files(run_dir: Path, project: Path, kernel_root: Path, version: st
         f"MODULES_DIR={kernel_root / 'lib' / 'modules' / version}\n"
     )
     env = {k: os.environ[k] for k in ENV_PASSED if k in os.environ}
-    env.update({"TERM": "dumb", "PYTHONUNBUFFERED": "1", "WMR_HIL_IN_VM": "1"})
-    exports = "\n".join(f"export {k}={shlex.quote(v)}" for k, v in env.items())
-    stage2 = STAGE2_TEMPLATE.format(
-        exports=exports,
-        run_dir=shlex.quote(str(run_dir)),
-        project_dir=shlex.quote(str(project)),
-        command=shlex.join(command),
-        setup_failed=SETUP_FAILED,
-    )
-    (run_dir / "stage2.sh").write_text(stage2)
+    env.update({"TERM": "dumb", "PYTHONUNBUFFERED": "1", "WMR_HIL_IN_VM": init})
+    fields = {
+        "exports": "\n".join(f"export {k}={shlex.quote(v)}" for k, v in env.items()),
+        "run_dir": shlex.quote(str(run_dir)),
+        "project_dir": shlex.quote(str(project)),
+        "command": shlex.join(command),
+        "setup_failed": SETUP_FAILED,
+        "init": init,
+    }
+    (run_dir / "stage2.sh").write_text(STAGE2_TEMPLATE.format(**fields))
+    (run_dir / "command.sh").write_text(COMMAND_TEMPLATE.format(**fields))
 
 
-def boot_and_run(command: list[str], cache: Path, project: Path, timeout_s: float, memory_mb: int, cpus: int) -> int:
+def boot_and_run(
+    command: list[str], cache: Path, project: Path, timeout_s: float, memory_mb: int, cpus: int, init: str = "sh"
+) -> int:
     vmlinuz, initramfs, version = prepare(cache)
     (cache / "runs").mkdir(exist_ok=True)
     run_dir = Path(tempfile.mkdtemp(prefix="run-", dir=cache / "runs"))
     try:
-        write_run_files(run_dir, project, vmlinuz.parents[1], version, command)
+        write_run_files(run_dir, project, vmlinuz.parents[1], version, command, init)
         qemu = qemu_command(vmlinuz, initramfs, run_dir, project, memory_mb, cpus)
         return _supervise(qemu, run_dir, timeout_s)
     finally:
@@ -351,6 +379,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds before the VM is killed (exit 124)")
     parser.add_argument("--memory", type=int, default=1024, help="guest RAM in MiB")
     parser.add_argument("--cpus", type=int, default=2)
+    parser.add_argument(
+        "--systemd",
+        action="store_true",
+        help="boot the host's systemd as PID 1 and run the command as a service (for testing units)",
+    )
     parser.add_argument("command", nargs="*", help="after --: the command to run inside the VM")
     args = parser.parse_args(argv)
     if args.check == bool(args.command):
@@ -358,7 +391,13 @@ def main(argv: list[str] | None = None) -> int:
     command = ["true"] if args.check else args.command
     try:
         status = boot_and_run(
-            command, args.cache_dir.resolve(), args.project.resolve(), args.timeout, args.memory, args.cpus
+            command,
+            args.cache_dir.resolve(),
+            args.project.resolve(),
+            args.timeout,
+            args.memory,
+            args.cpus,
+            "systemd" if args.systemd else "sh",
         )
     except CannotStartError as err:
         print(f"run_in_vm: cannot start a VM here: {err}", file=sys.stderr)

@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# The bench under real systemd, in a VM: deploy/install.sh --bench, then the router, the base driver and the
+# simulated base as their units on vcan0, with all their hardening. Checks that each reports READY=1, keeps
+# its watchdog fed past several WatchdogSec periods without a restart, runs as the wmr-hil user, that CAN
+# frames flow on vcan0, and that stopping wmr-hil.target stops them all.
+#
+#   python3 tests/vm/run_in_vm.py --systemd -- tests/vm/systemd_bench.sh
+set -euo pipefail
+if [ "${WMR_HIL_IN_VM:-}" != systemd ]; then
+    echo "systemd_bench.sh installs into / and starts units: run it in the VM:" >&2
+    echo "  python3 tests/vm/run_in_vm.py --systemd -- tests/vm/systemd_bench.sh" >&2
+    exit 2
+fi
+units=(wmr-hil-router.service wmr-hil-base@vcan0.service wmr-hil-sim-base@vcan0.service)
+failed=0
+check() {  # check DESCRIPTION COMMAND...
+    if "${@:2}"; then echo "ok:   $1"; else echo "FAIL: $1"; failed=1; fi
+}
+t0=$(date +%s.%N)
+elapsed() { printf '%.1f s' "$(echo "$(date +%s.%N) - $t0" | bc)"; }
+
+# The venv is the project's own (editable install), reached through the prefix the units name.
+mkdir -p /opt/wmr-hil
+ln -sfn "$PWD/.venv" /opt/wmr-hil/venv
+deploy/install.sh --bench --no-venv
+# VM-only adaptations, in the guest's throw-away overlay: this Python lives under /root (pyenv), which the
+# wmr-hil user must traverse and ProtectHome= would hide. On a robot the venv's Python is /usr/bin/python3.
+chmod o+x /root
+mkdir -p /etc/systemd/system/wmr-hil-.service.d
+printf '[Service]\nProtectHome=read-only\n' > /etc/systemd/system/wmr-hil-.service.d/50-vm.conf
+systemctl daemon-reload
+
+echo "== starting ${units[*]} ($(elapsed))"
+# Type=notify: start returns once each has sent READY=1, and fails if it exits or times out first.
+check "start (READY=1 from each)" systemctl start "${units[@]}"
+echo "== started ($(elapsed)); letting 3 watchdog periods pass"
+sleep 6
+for unit in "${units[@]}"; do
+    check "$unit active" systemctl is-active --quiet "$unit"
+    check "$unit not restarted" test "$(systemctl show -p NRestarts --value "$unit")" = 0
+    check "$unit fed its watchdog" test "$(systemctl show -p WatchdogTimestampMonotonic --value "$unit")" -gt 0
+    pid=$(systemctl show -p MainPID --value "$unit")
+    check "$unit runs as wmr-hil" test "$(ps -o user= -p "$pid" 2>/dev/null)" = wmr-hil
+done
+check "CAN frames on vcan0" timeout 10 candump -n 5 vcan0
+echo "== exposure of the units as installed"
+for unit in "${units[@]}"; do
+    systemd-analyze security --no-pager "$unit" | tail -1
+done
+
+# The target stops first (it is ordered after what it wants), its PartOf= services right after it.
+inactive_within_15s() {
+    for _ in $(seq 30); do
+        [ "$(systemctl is-active "$1")" = inactive ] && return 0
+        sleep 0.5
+    done
+    return 1
+}
+check "stop wmr-hil.target" systemctl stop wmr-hil.target
+for unit in "${units[@]}"; do
+    check "$unit stopped with the target (PartOf=)" inactive_within_15s "$unit"
+done
+if [ "$failed" = 1 ]; then
+    systemctl status --no-pager -l "${units[@]}" || true
+    journalctl --no-pager -o short-monotonic -u 'wmr-hil*' | tail -80
+fi
+echo "== bench $([ "$failed" = 0 ] && echo passed || echo FAILED) ($(elapsed))"
+exit "$failed"
