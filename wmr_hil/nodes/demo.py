@@ -52,6 +52,16 @@ log = logging.getLogger("wmr_hil.demo")
 PROCESSES = ("router", "sim-base", "base", "camera", "servo")
 
 
+def demo_scenario_dict() -> dict[str, Any]:
+    """The built-in demo: the built-in scenario's wall target, started where the whole target is in view.
+
+    (The built-in ``wmr-hil sim`` start, (-1, 0.3, 0.3), has one dot outside the 640x480 image at t = 0.)
+    """
+    data = default_scenario_dict()
+    data["start"] = {"x": -1.2, "y": 0.0, "theta": 0.0}
+    return data
+
+
 @dataclass(frozen=True)
 class DemoSettings:
     """[demo]: how long to wait for convergence, and how long to linger after it."""
@@ -260,6 +270,7 @@ class Demo:
     def run(self) -> dict[str, Any]:
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
         write_teach_from_scenario(self.scenario, self.run_dir / "teach.json")
+        (self.run_dir / "scenario.toml").write_text(dump_toml(self.data))
         config = self.run_dir / "config.toml"
         config.write_text(dump_toml(process_config(self.data, self.scenario, self.run_dir, self.robot, self.endpoint)))
         monitor = Monitor((self.scenario.sim.tol_position, self.scenario.sim.tol_angle))
@@ -391,7 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print summary.json on stdout at the end")
     args = parser.parse_args(argv)
     try:
-        data = load_toml(args.scenario) if args.scenario else default_scenario_dict()
+        data = load_toml(args.scenario) if args.scenario else demo_scenario_dict()
         scenario = scenario_from_dict(data)
         from wmr_hil.config import section
 
