@@ -267,22 +267,34 @@ class Demo:
     def _dead_child(self) -> Child | None:
         return next((c for c in self.children if c.proc.poll() is not None), None)
 
-    def run(self) -> dict[str, Any]:
+    def prepare(self) -> Path:
+        """Write the run folder: scenario, teach file and the processes' config. Returns the config."""
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
         write_teach_from_scenario(self.scenario, self.run_dir / "teach.json")
         (self.run_dir / "scenario.toml").write_text(dump_toml(self.data))
         config = self.run_dir / "config.toml"
         config.write_text(dump_toml(process_config(self.data, self.scenario, self.run_dir, self.robot, self.endpoint)))
-        monitor = Monitor((self.scenario.sim.tol_position, self.scenario.sim.tol_angle))
-        t_start = time.monotonic()
-        outcome = "timeout"
+        return config
+
+    def start(self, config: Path) -> None:
+        """Start every process, the router first."""
         for verb in PROCESSES:
             self.children.append(self._spawn(verb, config))
             if verb == "router":
                 time.sleep(0.2)
+
+    def child(self, verb: str) -> Child:
+        return next(c for c in self.children if c.verb == verb)
+
+    def run(self) -> dict[str, Any]:
+        config = self.prepare()
+        monitor = Monitor((self.scenario.sim.tol_position, self.scenario.sim.tol_angle))
+        t_start = time.monotonic()
+        outcome = "timeout"
         session = None
         subs = []
         try:
+            self.start(config)
             session = self._open_monitor_session()
             subs = [
                 session.declare_subscriber(
@@ -340,6 +352,21 @@ class Demo:
                 last_print = now
         return "interrupted"
 
+    def _frame_to_can_ns(self) -> list[int]:
+        """Capture stamp of a frame -> the CAN command answering it left the driver (base's latency log)."""
+        path = self.run_dir / "frame_to_can.csv"
+        if not path.exists():
+            return []
+        out = []
+        for line in path.read_text().splitlines():
+            try:
+                frame, _arrival, sent = (int(v) for v in line.split(","))
+            except ValueError:
+                continue  # a header, or a line cut short when the driver was stopped
+            if frame > 0:
+                out.append(sent - frame)
+        return out
+
     def _summary(self, monitor: Monitor, outcome: str, wall: float) -> dict[str, Any]:
         trace = _trace(monitor.rows)
         sc = self.scenario
@@ -382,6 +409,7 @@ class Demo:
             "wall_time": wall,
             "rates_hz": rates,
             "frame_to_command_latency": _percentiles(monitor.cmd_latency_ns),
+            "frame_to_can_latency": _percentiles(self._frame_to_can_ns()),
             "health": health,
             "rejected_by_monitor": dict(monitor.errors),
             "run_dir": str(self.run_dir),
