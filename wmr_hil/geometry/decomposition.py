@@ -164,10 +164,10 @@ def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candid
     Only the last refit's t and residual are used, so the earlier ones compute theta alone.
     """
     c, s = math.cos(theta), math.sin(theta)
-    for _ in range(REFINE_ITERATIONS - 1):
-        theta = _theta_given_normal(h, *_dominant_right_vector(h, c, s))
-        c, s = math.cos(theta), math.sin(theta)
     n0, n1, n2 = _dominant_right_vector(h, c, s)
+    for _ in range(REFINE_ITERATIONS - 1):
+        theta = _theta_given_normal(h, n0, n1, n2)
+        n0, n1, n2 = _dominant_right_vector(h, math.cos(theta), math.sin(theta))
     theta, t0, t1, r = _fit_with_normal(h, n0, n1, n2)
     # Sign that puts the target in front of the desired camera (d* > 0, eq. 8): sum_i n^T m_i* >= 0.
     if n0 * s0 + n1 * s1 + n2 * s2 >= 0.0:
@@ -189,7 +189,8 @@ def candidate_pair(h: _Top, m_star_sum: tuple[float, float, float]) -> tuple[Can
     psi = math.atan2(Q, P)
     det_plus_one = g00 * g11 - g01 * g10 + 1.0
     # Noise can push the cosine just past 1 near H = I, where both roots merge: clip.
-    delta = math.acos(max(-1.0, min(1.0, det_plus_one / rho)))
+    cos_delta = det_plus_one / rho
+    delta = 0.0 if cos_delta >= 1.0 else math.pi if cos_delta <= -1.0 else math.acos(cos_delta)
     a = _candidate(h, psi + delta, *m_star_sum)
     b = _candidate(h, psi - delta, *m_star_sum)
     return (b, a) if b[6] < a[6] else (a, b)

@@ -163,38 +163,49 @@ def _dot(c: Candidate, v) -> float:
     return c[3] * v[0] + c[4] * v[1] + c[5] * v[2]
 
 
+def _cluster(x: float, y: float, z: float, votes: float, cos_gate: float) -> list:
+    return [np.array((x, y, z)), x, y, z, cos_gate * math.sqrt(x * x + y * y + z * z), votes]
+
+
 def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalPolicy) -> NormalBelief:
     """Fold one observable view's valid candidates into the belief (rules 1 and 2 of the module)."""
     weight = valid[0][1] ** 2 + valid[0][2] ** 2 if valid else 0.0  # |q|/d* squared
     cos_gate = math.cos(math.radians(policy.cluster_deg))
     if belief.n_star is not None:
         held = belief.n_star.tolist()
-        near = max(valid, key=lambda c: _dot(c, held))
-        if _dot(near, held) > cos_gate:
+        near, near_dot = valid[0], _dot(valid[0], held)
+        for c in valid[1:]:
+            if _dot(c, held) > near_dot:
+                near, near_dot = c, _dot(c, held)
+        if near_dot > cos_gate:
             return _merge(belief, near[3:6], weight)
         return belief
     # Each view spreads one vote over its valid candidates: the true normal collects a vote from every
-    # view, a false one only from the views whose false candidates happen to coincide.
-    clusters = [(total.tolist(), votes) for total, votes in belief.clusters]
+    # view, a false one only from the views whose false candidates happen to coincide. Here a cluster is
+    # [its array, total_x, total_y, total_z, cos_gate |total|, votes]; only those this view joins get a
+    # new array.
+    clusters = []
+    for total, votes in belief.clusters:
+        x, y, z = total.tolist()
+        clusters.append([total, x, y, z, cos_gate * math.sqrt(x * x + y * y + z * z), votes])
     share = 1.0 / len(valid)
     used: set[int] = set()  # one view's two candidates are different normals: never the same cluster
     for c in valid:
-        for k, (total, votes) in enumerate(clusters):
-            if k not in used and _dot(c, total) > cos_gate * math.sqrt(_dot3(total, total)):
-                clusters[k] = (
-                    [total[0] + share * c[3], total[1] + share * c[4], total[2] + share * c[5]],
-                    votes + share,
-                )
+        n0, n1, n2 = share * c[3], share * c[4], share * c[5]
+        for k, (_, x, y, z, gate, votes) in enumerate(clusters):
+            if k not in used and c[3] * x + c[4] * y + c[5] * z > gate:
+                x, y, z = x + n0, y + n1, z + n2
+                clusters[k] = _cluster(x, y, z, votes + share, cos_gate)
                 used.add(k)
                 break
         else:
-            clusters.append(([share * c[3], share * c[4], share * c[5]], share))
+            clusters.append(_cluster(n0, n1, n2, share, cos_gate))
             used.add(len(clusters) - 1)
-    clusters.sort(key=lambda kv: -kv[1])
+    clusters.sort(key=lambda kv: -kv[5])
     clusters = clusters[:MAX_CLUSTERS]
-    belief = NormalBelief(belief.n_star, belief.weight, tuple((np.array(t), v) for t, v in clusters))
-    leader_total, leader_votes = clusters[0]
-    runner_votes = clusters[1][1] if len(clusters) > 1 else 0.0
+    belief = NormalBelief(belief.n_star, belief.weight, tuple((kv[0], kv[5]) for kv in clusters))
+    leader_total, leader_votes = clusters[0][1:4], clusters[0][5]
+    runner_votes = clusters[1][5] if len(clusters) > 1 else 0.0
     if leader_votes < policy.min_votes or leader_votes < policy.dominance * runner_votes:
         return belief
     # Hold this view's candidate nearest the leader (exact when views are), not the cluster mean, which
