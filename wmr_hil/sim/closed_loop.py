@@ -5,11 +5,20 @@ optional Gaussian noise and quantization; points outside the image or behind the
 turned back into normalized points with the (possibly mis-calibrated) estimator intrinsics, and given
 to ``VisualServo``; the twist it returns is held for one period while the unicycle is integrated
 exactly (a circular arc) or by RK4.
+
+With an actuator model in [sim] (``SimSettings``: command delay, acceleration ramp, motor lag) the
+twist goes through ``Actuator`` instead, as on the robot: it reaches the ramp ``command_delay`` after
+its image, the ramp moves each axis toward it at a_max, alpha_max (``drivers.base_driver``) and the
+motors follow the ramp with a first-order lag motor_tau (``sim_backends.sim_base``). The period is
+then cut into sub-steps of at most ``ACTUATOR_SUBSTEP``, in each of which the lag is integrated
+exactly for the ramp's mean over the sub-step and the unicycle moves along an arc at the mean
+realised twist (an error of order of the sub-step squared).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,7 +29,60 @@ from wmr_hil.control.visual_servo import ServoMode, VisualServo
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels, pixels_from_m
 from wmr_hil.geometry.planar import points_in_current_frame, q_from_pose, wrap_angle
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact, integrate_unicycle_rk4
-from wmr_hil.sim.scenario import Scenario
+from wmr_hil.sim.scenario import Scenario, SimSettings
+
+#: s, the longest integration step of the actuator model (the delay is resolved to one sub-step).
+ACTUATOR_SUBSTEP = 0.001
+
+
+def _step_toward(value: float, target: float, max_step: float) -> float:
+    return value + min(max(target - value, -max_step), max_step)
+
+
+class Actuator:
+    """What the robot does with the twists it is sent: delay, ramp, lag (module docstring)."""
+
+    def __init__(self, sim: SimSettings) -> None:
+        self.sim = sim
+        self._pending: deque[tuple[float, float, float]] = deque()
+        self._target = (0.0, 0.0)
+        self._ramp = (0.0, 0.0)
+        self.realised = (0.0, 0.0)
+
+    def command(self, t: float, v: float, w: float) -> None:
+        """The twist computed from the image taken at t (s)."""
+        self._pending.append((t + self.sim.command_delay, v, w))
+
+    def advance(self, pose: Pose2D, t: float, dt: float) -> Pose2D:
+        """The pose dt seconds after t."""
+        sim = self.sim
+        n = max(1, math.ceil(dt / ACTUATOR_SUBSTEP - 1e-9))
+        h = dt / n
+        decay = math.exp(-h / sim.motor_tau) if sim.motor_tau > 0 else 0.0
+        for k in range(n):
+            t_k = t + k * h
+            while self._pending and self._pending[0][0] <= t_k + 1e-9:
+                _, v_c, w_c = self._pending.popleft()
+                self._target = (v_c, w_c)
+            ramp, mean_twist, realised = [], [], []
+            for y0, r0, target, rate in zip(
+                self.realised, self._ramp, self._target, (sim.a_max, sim.alpha_max), strict=True
+            ):
+                r1 = _step_toward(r0, target, rate * h)
+                # The ramp's mean over the sub-step: linear until it reaches the target at tau_r, then flat.
+                tau_r = min(abs(target - r0) / rate, h) if math.isfinite(rate) else 0.0
+                u = r0 + (r1 - r0) * (1.0 - 0.5 * tau_r / h)
+                ramp.append(r1)
+                if sim.motor_tau > 0:
+                    realised.append(u + (y0 - u) * decay)
+                    mean_twist.append(u + (y0 - u) * sim.motor_tau * (1.0 - decay) / h)
+                else:
+                    realised.append(r1)
+                    mean_twist.append(u)
+            self._ramp = (ramp[0], ramp[1])
+            self.realised = (realised[0], realised[1])
+            pose = integrate_unicycle_exact(pose, mean_twist[0], mean_twist[1], h)
+        return pose
 
 
 @dataclass(frozen=True)
@@ -62,6 +124,8 @@ class SimTrace:
     e_o: NDArray[np.float64]
     n_visible: NDArray[np.int64]
     modes: tuple[str, ...]
+    v_real: NDArray[np.float64] | None = None
+    w_real: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)
@@ -111,6 +175,7 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
     ids_star, m_star = taught_image(scenario)
     servo = VisualServo(ids_star.tolist(), m_star, scenario.servo)
     servo.start(0.0)
+    actuator = Actuator(sim) if sim.actuated else None
     n_steps = round(sim.duration / sim.control_period)
     rows: list[tuple[float, ...]] = []
     modes: list[str] = []
@@ -135,10 +200,14 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
                 math.hypot(q[0], q[1]),
                 wrap_angle(pose.theta),
                 n_true_visible,
+                *(actuator.realised if actuator is not None else (out.v_c, out.w_c)),
             )
         )
         modes.append(mode.value)
-        if sim.integrator == "rk4":
+        if actuator is not None:
+            actuator.command(t, out.v_c, out.w_c)
+            pose = actuator.advance(pose, t, sim.control_period)
+        elif sim.integrator == "rk4":
             pose = integrate_unicycle_rk4(pose, out.v_c, out.w_c, sim.control_period)
         else:
             pose = integrate_unicycle_exact(pose, out.v_c, out.w_c, sim.control_period)
@@ -147,7 +216,9 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
     t_end = (step + 1) * sim.control_period
     q = q_from_pose(pose.x, pose.y, pose.theta)
     n_final = int(project_target(scenario.target_points, pose, scenario.camera, sim.field_of_view).visible.sum())
-    rows.append((t_end, pose.x, pose.y, pose.theta, 0.0, 0.0, math.hypot(q[0], q[1]), wrap_angle(pose.theta), n_final))
+    real_end = actuator.realised if actuator is not None else (0.0, 0.0)
+    e_end = math.hypot(q[0], q[1])
+    rows.append((t_end, pose.x, pose.y, pose.theta, 0.0, 0.0, e_end, wrap_angle(pose.theta), n_final, *real_end))
     modes.append(mode.value)
     a = np.array(rows)
     trace = SimTrace(
@@ -161,6 +232,8 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
         e_o=a[:, 7],
         n_visible=a[:, 8].astype(np.int64),
         modes=tuple(modes),
+        v_real=a[:, 9],
+        w_real=a[:, 10],
     )
     return SimResult(scenario, trace, mode.value, servo.converged, step + 1)
 

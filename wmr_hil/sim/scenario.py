@@ -30,6 +30,12 @@ DEFAULT_POINTS = ((2.0, 0.3, 0.2), (2.0, -0.3, 0.25), (2.0, 0.05, -0.3), (2.0, -
 
 @dataclass(frozen=True)
 class SimSettings:
+    """[sim]: the in-process run. The actuator (``closed_loop``) is ideal by default; as on the robot,
+    the twist can reach the ramp ``latency`` s plus ``latency_periods`` control periods after its
+    image, ramp at a_max (m/s^2) and alpha_max (rad/s^2) per axis as ``drivers.base_driver`` does
+    (left out: no ramp), and follow with a first-order lag motor_tau (s) as ``sim_backends.sim_base``.
+    """
+
     duration: float = 60.0
     control_period: float = 0.001
     pixel_noise: float = 0.0
@@ -41,6 +47,22 @@ class SimSettings:
     tol_angle: float = 0.00873
     stop_at_convergence: bool = True
     field_of_view: bool = True
+    a_max: float = math.inf
+    alpha_max: float = math.inf
+    motor_tau: float = 0.0
+    latency: float = 0.0
+    latency_periods: int = 0
+
+    @property
+    def command_delay(self) -> float:
+        """Seconds from an image to its twist reaching the ramp: latency + latency_periods periods."""
+        return self.latency + self.latency_periods * self.control_period
+
+    @property
+    def actuated(self) -> bool:
+        """True when the robot does not realise the commanded twist at once (ramps, lag or delay)."""
+        ramped = math.isfinite(self.a_max) or math.isfinite(self.alpha_max)
+        return ramped or self.motor_tau > 0 or self.command_delay > 0
 
 
 @dataclass(frozen=True)
@@ -67,6 +89,11 @@ _SIM_KEYS = {
     "tol_angle": float,
     "stop_at_convergence": bool,
     "field_of_view": bool,
+    "a_max": float,
+    "alpha_max": float,
+    "motor_tau": float,
+    "latency": float,
+    "latency_periods": int,
 }
 #: Sections that belong to the multi-process run (``wmr-hil demo``); passed through unparsed here.
 PROCESS_SECTIONS = ("robot", "zenoh", "grabber", "servo", "base", "sim_base", "demo", "record")
@@ -154,6 +181,10 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         raise ConfigError("[sim] pixel_noise must be >= 0 and the tolerances > 0")
     if sim.integrator not in ("exact", "rk4"):
         raise ConfigError(f"[sim] integrator must be 'exact' or 'rk4', got {sim.integrator!r}")
+    if not (sim.a_max > 0 and sim.alpha_max > 0):
+        raise ConfigError("[sim] a_max and alpha_max must be > 0 (leave them out for no ramp)")
+    if sim.motor_tau < 0 or sim.latency < 0 or sim.latency_periods < 0:
+        raise ConfigError("[sim] motor_tau, latency and latency_periods must be >= 0")
     if not -0.5 < sim.intrinsics_error < 0.5:
         raise ConfigError("[sim] intrinsics_error is a relative focal-length error in (-0.5, 0.5)")
     ctrl_raw = data.get("controller", {})
