@@ -17,7 +17,7 @@ from typing import Any
 
 from drivers.can_bus import open_bus
 from sim_backends.sim_base import SimBase, SimBaseSettings
-from wmr_hil import topics
+from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.errors import WmrError
 from wmr_hil.kinematics.unicycle import Pose2D
@@ -53,10 +53,13 @@ def run(node: Node, sim: SimBase, settings: SimBaseSettings) -> None:
     period = 1.0 / settings.step_hz
     last = next_step = next_pose = next_health = time.monotonic()
     seq = 0
+    watchdog = sdnotify.Watchdog.from_env()
+    sdnotify.ready()  # the bus is open and the base is answering
     while not node.stopping.is_set():
         now = time.monotonic()
         sim.step(now - last)
         last = now
+        watchdog.kick()
         if now >= next_pose:
             seq += 1
             p = sim.pose

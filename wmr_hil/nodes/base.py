@@ -21,7 +21,7 @@ import zenoh
 
 from drivers.base_driver import BaseDriver, BaseSettings, CanBase, CommandError
 from drivers.can_bus import open_bus
-from wmr_hil import topics
+from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.errors import WmrError
 from wmr_hil.messages import Health, HealthLevel, Odometry, RejectCounter, VelocityCommand
@@ -128,8 +128,15 @@ def run(node: Node, driver: BaseDriver, stats_period: float, latency_log: TextIO
     odom_seq = status_seq = 0
     next_status = next_log = time.monotonic()
     sent_before = 0
+    watchdog = sdnotify.Watchdog.from_env()
+    ready = False
     while not node.stopping.is_set():
         sample = driver.spin_once(max_wait=0.05)
+        watchdog.kick()
+        if sample is not None and not ready:
+            sdnotify.ready()  # READY=1 only once the bus is open and the base has answered
+            log.info("first feedback from the base: ready")
+            ready = True
         if sample is not None:
             odom_seq += 1
             p, tw = sample.pose, sample.twist
