@@ -95,6 +95,8 @@ class PlanarTarget:
     unusable: GeometryError | None
     collinear: str | None
     frame: tuple[float, float, float, float]
+    m_iy_star: tuple[float, ...]
+    m_iz_star: tuple[float, ...]
 
     @property
     def all_used(self) -> bool:
@@ -179,6 +181,8 @@ def planar_target(
         m_star_sum=(float(len(rows)), math.fsum(ys) if rows else 0.0, math.fsum(zs) if rows else 0.0),
         bounds=(min(ys), max(ys), min(zs), max(zs)),
         frame=(c_y, s_y, c_z, s_z),
+        m_iy_star=tuple(r[1] for r in rows),
+        m_iz_star=tuple(r[2] for r in rows),
         unusable=unusable,
         collinear=collinear,
     )
@@ -194,11 +198,12 @@ def _raise_opposite_sides(target: PlanarTarget, m_iz: list[float]) -> None:
 
 def planar_homography_top_rows(
     target: PlanarTarget, m: ArrayLike
-) -> tuple[TopRows, list[float], list[float], list[list[float]]]:
+) -> tuple[TopRows, list[float], list[float], NDArray[np.float64]]:
     """Eqs. (15)-(17) for the current points m (N, 3) against a prepared target, in one pass.
 
-    Returns (H's top rows, m_iy and m_iz of the used points, all rows of m normalized as lists).
-    Raises what ``planar_homography_from_points`` raises, in the same order.
+    Returns (H's top rows, m_iy and m_iz of the used points, m normalized to rows [1, m_iy, m_iz]: m
+    itself, not a copy, when it already is). Raises what ``planar_homography_from_points`` raises, in
+    the same order.
     """
     a = np.asarray(m, dtype=float)
     if a.ndim != 2 or a.shape[1] != 3:
@@ -206,12 +211,12 @@ def planar_homography_top_rows(
     if a.shape[0] != target.m_star.shape[0]:
         as_normalized_points(a, "m")  # m's own errors come first
         raise TooFewPointsError(f"m has {a.shape[0]} points but m_star has {target.m_star.shape[0]}")
-    rows = a.tolist()
-    if not target.all_used:
-        rows = as_normalized_points(a, "m").tolist()  # the unused points are validated too
-        rows_used = [rows[k] for k in target.used_rows]
+    if target.all_used:
+        rows_used = a.tolist()
     else:
-        rows_used = rows
+        a = as_normalized_points(a, "m")  # the unused points are validated too
+        rows = a.tolist()
+        rows_used = [rows[k] for k in target.used_rows]
     s00 = s01 = s02 = s11 = s12 = s22 = r10 = r11 = r12 = r20 = r21 = r22 = 0.0
     m_iy: list[float] = []
     m_iz: list[float] = []
@@ -244,8 +249,8 @@ def planar_homography_top_rows(
         r22 += c2 * zs
     if not math.isfinite(s00 + r10 + r20):
         as_normalized_points(a, "m")  # a NaN or infinity reaches every sum its point enters
-    if normalize and target.all_used:
-        rows = (a / a[:, :1]).tolist()
+    if normalize:
+        a = a / a[:, :1]
     if target.unusable is not None:
         raise type(target.unusable)(str(target.unusable))
     if opposite:
@@ -274,7 +279,7 @@ def planar_homography_top_rows(
     h12 = (c02 * r20 + c12 * r21 + c22 * r22) * inv / s_z
     h00 = (c00 * r10 + c01 * r11 + c02 * r12) * inv - h01 * c_y - h02 * c_z
     h10 = (c00 * r20 + c01 * r21 + c02 * r22) * inv - h11 * c_y - h12 * c_z
-    return (h00, h01, h02, h10, h11, h12), m_iy, m_iz, rows
+    return (h00, h01, h02, h10, h11, h12), m_iy, m_iz, a
 
 
 def homography_from_top_rows(h: TopRows) -> NDArray[np.float64]:
@@ -282,12 +287,11 @@ def homography_from_top_rows(h: TopRows) -> NDArray[np.float64]:
     return np.array([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [0.0, 0.0, 1.0]])
 
 
-def _rms_residual(h: TopRows, target: PlanarTarget, m_iy: list[float], m_iz: list[float]) -> float:
+def homography_rms_residual(h: TopRows, target: PlanarTarget, m_iy: list[float], m_iz: list[float]) -> float:
     """sqrt(mean((A h - b)^2)) over both systems (16)-(17), summed point by point (no cancellation)."""
     h00, h01, h02, h10, h11, h12 = h
     total = 0.0
-    rows_star = target.m_star[list(target.used_rows)].tolist()
-    for y, z, (_, ys, zs) in zip(m_iy, m_iz, rows_star, strict=True):
+    for y, z, ys, zs in zip(m_iy, m_iz, target.m_iy_star, target.m_iz_star, strict=True):
         e1 = z * (h00 + h01 * ys + h02 * zs) - zs
         e2 = z * (h10 + h11 * ys + h12 * zs) - y * zs
         total += e1 * e1 + e2 * e2
@@ -324,7 +328,7 @@ def planar_homography_from_points(
         raise
     h, m_iy, m_iz, _ = planar_homography_top_rows(target, m)
     return PlanarHomographyEstimate(
-        H=homography_from_top_rows(h), used=target.used, rms_residual=_rms_residual(h, target, m_iy, m_iz)
+        H=homography_from_top_rows(h), used=target.used, rms_residual=homography_rms_residual(h, target, m_iy, m_iz)
     )
 
 
