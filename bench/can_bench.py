@@ -1,0 +1,363 @@
+"""The CAN bench test: the motor driver (and the simulated base) as processes, checked on the wire.
+
+``wmr-hil bench --can socketcan:vcan0`` starts a Zenoh router, ``wmr-hil sim-base`` and ``wmr-hil base``
+on the bus, drives a scripted command profile through Zenoh as the servo would, and checks what a
+technician would with an independent observer on the bus: ``candump`` (can-utils) writing a candump log
+on SocketCAN, else a second python-can bus of the same interface. Every frame of the log is decoded with
+cantools against the shipped DBC. With ``--no-sim-base`` the same run drives a real base on can0.
+
+Profile (seconds): forward 0.3 m/s for 2, arc 0.2 m/s + 0.5 rad/s for 2, an over-limit request of
+3 m/s and 6 rad/s for 1 (plus malformed payloads), then silence for 1.5 (the watchdog must stop the
+wheels within cmd_timeout plus one command period).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from drivers.base_driver import BaseSettings
+from drivers.can_protocol import COUNTER_MODULO, BaseProtocol, load_database
+from wmr_hil import topics
+from wmr_hil.config import dump_toml
+from wmr_hil.errors import MessageError
+from wmr_hil.kinematics.drive import DriveKind
+from wmr_hil.messages import Odometry, VelocityCommand
+from wmr_hil.transport import ZenohSettings, open_session
+
+#: (name, duration s, v, w) of the scripted profile; None = publish nothing.
+PROFILE: tuple[tuple[str, float, float | None, float | None], ...] = (
+    ("forward", 2.0, 0.3, 0.0),
+    ("arc", 2.0, 0.2, 0.5),
+    ("over-limit", 1.0, 3.0, 6.0),
+    ("silence", 1.5, None, None),
+)
+COMMAND_RATE = 30.0  # Hz, like the camera
+
+
+@dataclass
+class Check:
+    name: str
+    passed: bool
+    detail: str
+
+
+@dataclass
+class WireFrame:
+    t: float  # wall-clock seconds
+    arbitration_id: int
+    data: bytes
+
+
+@dataclass
+class BenchRun:
+    spec: str
+    sim_base: bool
+    base: BaseSettings
+    workdir: Path
+    robot: str = field(default_factory=lambda: f"bench{os.getpid()}")
+    endpoint: str = ""
+    procs: list[subprocess.Popen] = field(default_factory=list)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _spawn(run: BenchRun, verb: str, config: Path) -> subprocess.Popen:
+    log = open(run.workdir / f"{verb}.log", "wb")  # noqa: SIM115 - handed to the child
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "wmr_hil.cli", verb, "--config", str(config)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+    )
+    log.close()
+    run.procs.append(proc)
+    return proc
+
+
+class Observer:
+    """Frames on the bus, seen from outside the stack: candump on SocketCAN, else a python-can bus."""
+
+    def __init__(self, run: BenchRun) -> None:
+        self.run = run
+        self.frames: list[WireFrame] = []
+        self.log_path = run.workdir / "candump.log"
+        self._candump: subprocess.Popen | None = None
+        self._bus: can.BusABC | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        kind, _, channel = run.spec.partition(":")
+        self.kind, self.channel = kind, channel
+
+    def start(self) -> None:
+        if self.kind == "socketcan" and shutil.which("candump"):
+            out = open(self.log_path, "wb")  # noqa: SIM115 - candump's stdout
+            self._candump = subprocess.Popen(["candump", "-L", self.channel], stdout=out, stderr=subprocess.DEVNULL)
+            out.close()
+            return
+        if self.kind == "zenoh":
+            deadline = time.monotonic() + 20.0
+            while self._bus is None:  # the router may still be starting
+                try:
+                    self._bus = can.Bus(
+                        interface="zenoh", channel=self.channel, robot=self.run.robot, zenoh_connect=[self.run.endpoint]
+                    )
+                except Exception:  # zenoh's ZError, wrapped or not
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.1)
+        else:
+            self._bus = can.Bus(interface=self.kind, channel=self.channel)
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        assert self._bus is not None
+        with open(self.log_path, "w") as log:
+            while not self._stop.is_set():
+                msg = self._bus.recv(0.1)
+                if msg is None:
+                    continue
+                t = time.time()
+                self.frames.append(WireFrame(t, msg.arbitration_id, bytes(msg.data)))
+                log.write(f"({t:.6f}) {self.channel} {msg.arbitration_id:03X}#{bytes(msg.data).hex().upper()}\n")
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2)
+        if self._bus is not None:
+            self._bus.shutdown()
+        if self._candump is not None:
+            self._candump.send_signal(signal.SIGINT)
+            self._candump.wait(5)
+            self.frames = parse_candump_log(self.log_path)
+
+
+def parse_candump_log(path: Path) -> list[WireFrame]:
+    """Frames of a ``candump -L`` log: ``(1700000000.123456) vcan0 100#0011223344556677``."""
+    frames = []
+    for line in path.read_text().splitlines():
+        try:
+            stamp, _iface, frame = line.split()
+            ident, data = frame.split("#")
+            frames.append(WireFrame(float(stamp.strip("()")), int(ident, 16), bytes.fromhex(data)))
+        except ValueError:
+            continue
+    return frames
+
+
+def _publish_profile(run: BenchRun, odometry: list[Odometry]) -> dict[str, tuple[float, float]]:
+    """Drive the profile through Zenoh; returns each phase's (start, end) wall time."""
+    session = open_session(ZenohSettings(connect=(run.endpoint,)))
+    phases: dict[str, tuple[float, float]] = {}
+    try:
+
+        def on_odom(sample: Any) -> None:
+            with contextlib.suppress(MessageError):
+                odometry.append(Odometry.decode(sample.payload.to_bytes()))
+
+        sub = session.declare_subscriber(topics.odometry(run.robot), on_odom)
+        pub = session.declare_publisher(topics.cmd_vel(run.robot))
+        deadline = time.monotonic() + 20
+        while not (pub.matching_status.matching and odometry):
+            if time.monotonic() > deadline:
+                raise RuntimeError("the motor driver never subscribed, or the base never gave feedback")
+            time.sleep(0.05)
+        seq = 0
+        for name, duration, v, w in PROFILE:
+            t0 = time.time()
+            end = time.monotonic() + duration
+            while time.monotonic() < end:
+                if v is not None and w is not None:
+                    seq += 1
+                    now = time.time_ns()
+                    pub.put(VelocityCommand(now, seq, v, w, now, seq).encode())
+                    if name == "over-limit" and seq % 10 == 0:
+                        pub.put(b"\x02\x01" + b"\xff" * 48)  # right size, NaN speeds: must be dropped
+                time.sleep(1.0 / COMMAND_RATE)
+            phases[name] = (t0, time.time())
+        sub.undeclare()
+    finally:
+        session.close()
+    return phases
+
+
+def _check_frames(
+    run: BenchRun, frames: list[WireFrame], phases: dict[str, tuple[float, float]], odometry: list[Odometry]
+) -> list[Check]:
+    kind = DriveKind(run.base.kinematics)
+    protocol = BaseProtocol(kind)
+    db = load_database()
+    checks: list[Check] = []
+    cmd_frames = [f for f in frames if f.arbitration_id == protocol.command_id]
+    decoded, bad = [], []
+    for f in cmd_frames:
+        try:
+            msg = can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
+            decoded.append((f.t, protocol.decode_command(msg), db.decode_message(f.arbitration_id, f.data)))
+        except (MessageError, KeyError, ValueError) as err:
+            bad.append(str(err))
+    checks.append(
+        Check(
+            "frames decode with cantools against the DBC, checksums valid",
+            bool(decoded) and not bad,
+            f"{len(decoded)} command frames, {len(bad)} bad {bad[:2]}",
+        )
+    )
+    counters = [c.counter for _, c, _ in decoded]
+    jumps = [(b - a) % COUNTER_MODULO for a, b in itertools.pairwise(counters)]
+    checks.append(
+        Check(
+            "rolling counter +1 on every command frame",
+            bool(jumps) and all(j == 1 for j in jumps),
+            f"{sum(j != 1 for j in jumps)} irregular steps of {len(jumps)}",
+        )
+    )
+    t_active = [t for t, _, _ in decoded if phases["forward"][0] <= t <= phases["over-limit"][1]]
+    gaps = np.diff(t_active) if len(t_active) > 1 else np.array([math.inf])
+    period = 1.0 / run.base.rate_hz
+    rate = (len(t_active) - 1) / (t_active[-1] - t_active[0]) if len(t_active) > 1 else 0.0
+    checks.append(
+        Check(
+            f"command frames at >= {run.base.rate_hz:g} Hz, no gap > 2 periods",
+            rate >= 0.95 * run.base.rate_hz and float(gaps.max()) <= 2.0 * period + 0.02,
+            f"{rate:.1f} frames/s, largest gap {1e3 * float(gaps.max()):.1f} ms",
+        )
+    )
+    a_lim, b_lim = run.base.v_max, run.base.w_max
+    peak_a = max((abs(c.a) for _, c, _ in decoded), default=math.inf)
+    peak_b = max((abs(c.b) for _, c, _ in decoded), default=math.inf)
+    checks.append(
+        Check(
+            "speed limits honoured (over-limit request clipped)",
+            peak_a <= a_lim + 1e-3 and peak_b <= b_lim + 1e-3 and peak_a > 0.9 * a_lim,
+            f"peak |drive| {peak_a:.3f} <= {a_lim}, peak |turn| {peak_b:.3f} <= {b_lim}",
+        )
+    )
+    ramps = [
+        abs(c2.a - c1.a) / max(t2 - t1, 1e-3)
+        for (t1, c1, _), (t2, c2, _) in itertools.pairwise(decoded)
+        if t2 - t1 > 0.5 * period and t2 < phases["silence"][0]  # the watchdog stops at once, by design
+    ]
+    worst = max(ramps, default=0.0)
+    checks.append(
+        Check(
+            "acceleration limit honoured",
+            worst <= 1.5 * run.base.a_max + 0.2,
+            f"largest drive-speed slope {worst:.2f} m/s^2 (limit {run.base.a_max})",
+        )
+    )
+    silence_start = phases["silence"][0]
+    due = silence_start + run.base.cmd_timeout + period
+    late = [(t, c) for t, c, _ in decoded if t > due + 0.05]
+    stopped = bool(late) and all(c.a == 0.0 and c.b == 0.0 for _, c in late)
+    first_zero = next((t for t, c, _ in decoded if t > silence_start and c.a == 0.0 and c.b == 0.0), math.nan)
+    checks.append(
+        Check(
+            "watchdog: zero wheel command within cmd_timeout + 1 period of silence, and it stays",
+            stopped and first_zero - silence_start <= run.base.cmd_timeout + period + 0.05,
+            f"first zero frame {1e3 * (first_zero - silence_start):.0f} ms after the last command, "
+            f"{len(late)} zero frames after",
+        )
+    )
+    checks.append(_odometry_check(odometry, phases))
+    return checks
+
+
+def _odometry_check(odometry: list[Odometry], phases: dict[str, tuple[float, float]]) -> Check:
+    def at(t: float) -> Odometry | None:
+        return min(odometry, key=lambda o: abs(o.stamp_ns * 1e-9 - t), default=None)
+
+    f0, f1 = at(phases["forward"][0] + 0.7), at(phases["forward"][1])
+    a0, a1 = at(phases["arc"][0] + 0.7), at(phases["arc"][1])
+    if None in (f0, f1, a0, a1):
+        return Check("odometry matches the commanded motion", False, "no odometry received")
+    assert f0 and f1 and a0 and a1
+    dt_f = (f1.stamp_ns - f0.stamp_ns) * 1e-9
+    dist = math.hypot(f1.x - f0.x, f1.y - f0.y)
+    dt_a = (a1.stamp_ns - a0.stamp_ns) * 1e-9
+    turn = a1.theta - a0.theta
+    ok = abs(dist - 0.3 * dt_f) <= 0.1 * 0.3 * dt_f and abs(turn - 0.5 * dt_a) <= 0.1 * 0.5 * dt_a
+    return Check(
+        "odometry matches the commanded motion (10 %)",
+        ok,
+        f"forward {dist:.3f} m in {dt_f:.2f} s (expected {0.3 * dt_f:.3f}); "
+        f"arc turned {turn:.3f} rad in {dt_a:.2f} s (expected {0.5 * dt_a:.3f})",
+    )
+
+
+def run_can_bench(
+    spec: str, *, sim_base: bool = True, keep: str | None = None, printer: Callable[[str], None] = print
+) -> int:
+    """Run the bench on bus ``spec``; print the table; 0 when every check passed."""
+    workdir = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="wmr-hil-bench-"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    base = BaseSettings(can=spec)
+    run = BenchRun(spec, sim_base, base, workdir)
+    run.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    config = workdir / "config.toml"
+    config.write_text(
+        dump_toml(
+            {
+                "robot": {"name": run.robot},
+                "zenoh": {"mode": "client", "connect": [run.endpoint]},
+                "base": {"can": spec},
+                "sim_base": {"can": spec},
+            }
+        )
+    )
+    observer = Observer(run)
+    odometry: list[Odometry] = []
+    try:
+        _spawn(run, "router", config)
+        time.sleep(0.3)
+        if sim_base:
+            _spawn(run, "sim-base", config)
+        observer.start()
+        _spawn(run, "base", config)
+        phases = _publish_profile(run, odometry)
+        time.sleep(0.2)
+    finally:
+        for proc in reversed(run.procs):
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in run.procs:
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        observer.stop()
+    checks = _check_frames(run, observer.frames, phases, odometry)
+    printer(
+        f"CAN bench on {spec} ({'simulated' if sim_base else 'real'} base), observer: "
+        f"{'candump' if observer._candump else 'python-can'}, log {observer.log_path}"
+    )
+    printer("| check | result | detail |\n|---|---|---|")
+    for c in checks:
+        printer(f"| {c.name} | {'PASS' if c.passed else 'FAIL'} | {c.detail} |")
+    failed = sum(not c.passed for c in checks)
+    printer(f"bench: {len(checks) - failed} of {len(checks)} checks passed")
+    return 0 if failed == 0 else 1

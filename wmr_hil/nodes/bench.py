@@ -1,0 +1,36 @@
+"""``wmr-hil bench``: the CAN bench test (``--can SPEC``) or the speed benchmarks (``perf``).
+
+wmr-hil bench --can socketcan:vcan0          driver + simulated base on vcan0, checked on the wire
+wmr-hil bench --can socketcan:can0 --no-sim-base    the same against the real base
+wmr-hil bench --can zenoh:can0               where SocketCAN is missing (CAN frames over Zenoh)
+wmr-hil bench perf [--json FILE]             timing figures: median, p99, min-max
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="wmr-hil bench", description=__doc__.splitlines()[0])
+    parser.add_argument("what", nargs="?", default="perf", choices=("perf", "can"), help="which bench")
+    parser.add_argument("--can", help="CAN bench on this bus (socketcan:vcan0, socketcan:can0, zenoh:can0)")
+    parser.add_argument("--no-sim-base", action="store_true", help="a real base answers on the bus")
+    parser.add_argument("--keep", help="folder for the processes' logs and the candump log")
+    parser.add_argument("--json", help="perf: write the figures as JSON to this file")
+    parser.add_argument("--quick", action="store_true", help="perf: fewer samples")
+    args = parser.parse_args(argv)
+    if args.can or args.what == "can":
+        from bench.can_bench import run_can_bench
+
+        return run_can_bench(args.can or "socketcan:vcan0", sim_base=not args.no_sim_base, keep=args.keep)
+    from bench.perf import run_all
+
+    results = run_all(quick=args.quick)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+        print(f"figures written to {args.json}", file=sys.stderr)
+    return 0
