@@ -1,0 +1,72 @@
+"""Per-frame cost of the camera side: rendering, dot detection + tracking, ArUco detection, KLT."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from bench.stats import fmt, time_calls
+from sim_backends.render_targets import aruco_board_texture, look_at, warp_texture
+from sim_backends.target_render import DotBoardRenderer
+from wmr_hil.geometry.camera import Intrinsics
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.sim.closed_loop import project_target
+from wmr_hil.sim.scenario import DEFAULT_POINTS
+from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
+from wmr_hil.vision.dots import DotTracker, detect_dots
+from wmr_hil.vision.klt import KltSettings, Tracker
+
+CAMERAS = {
+    "260x260": Intrinsics(260.0, 260.0, 130.0, 130.0, 260, 260),
+    "640x480": Intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480),
+}
+
+
+def _poses(n: int) -> list[Pose2D]:
+    """A smooth approach: what a tracker sees frame after frame at a high rate."""
+    return [Pose2D(-1.0 + 0.6 * k / n, 0.1 * np.sin(k / n * 3), 0.05 * np.cos(k / n * 2)) for k in range(n)]
+
+
+def run(frames: int = 2000) -> dict[str, Any]:
+    results: dict[str, Any] = {}
+    points = np.array(DEFAULT_POINTS)
+    for name, camera in CAMERAS.items():
+        renderer = DotBoardRenderer(camera, points, 0.03)
+        poses = _poses(frames)
+        out = np.empty((camera.height, camera.width), np.uint8)
+        render = time_calls(lambda i, r=renderer, p=poses, o=out: r.render(p[i % len(p)], out=o), frames)
+        images = [renderer.render(p) for p in poses]
+        goal = project_target(points, Pose2D(0.0, 0.0, 0.0), camera)
+        tracker = DotTracker(list(range(len(points))), goal.uv, camera)
+        detect = time_calls(lambda i, im=images: detect_dots(im[i % len(im)]), frames)
+        track = time_calls(lambda i, im=images, t=tracker: t.update(detect_dots(im[i % len(im)]).uv), frames)
+        results[f"dots_{name}"] = {"render": render, "detect": detect, "detect_and_track": track}
+        print(fmt(f"render dot board, {name}", render))
+        print(fmt(f"detect dots, {name}", detect))
+        print(fmt(f"detect + track dots, {name}", track))
+        print(f"  -> {1e6 / (render['median_us'] + track['median_us']):.0f} frames/s for render + detect + track")
+    # ArUco at 640x480: a 2x2 board of 8 cm markers 1.5 m ahead, seen from a slowly moving camera.
+    camera = CAMERAS["640x480"]
+    texture = aruco_board_texture("DICT_4X4_50", [[0, 1], [2, 3]], marker_px=80, gap_px=40)
+    w, h = texture.size_m
+    images = []
+    for k in range(60):
+        R, t = look_at([w / 2 + 0.2 * np.sin(k / 10), h / 2, -1.5 + 0.005 * k], [w / 2, h / 2, 0.0])
+        images.append(warp_texture(texture, camera.K, R, t, (camera.width, camera.height), supersample=2))
+    n = min(frames, 600)
+    for refine in ("subpix", "edges"):
+        detector = MarkerDetector(ArucoSettings(dictionary="DICT_4X4_50", refine=refine))
+        s = time_calls(lambda i, d=detector: d.detect(images[i % len(images)]), n, warmup=10)
+        results[f"aruco_640x480_{refine}"] = s
+        print(fmt(f"ArUco detect ({refine}), 640x480", s))
+    detector = MarkerDetector(ArucoSettings(dictionary="DICT_4X4_50", refine="edges"))
+    klt = Tracker(detector.detect, KltSettings(detect_every=10))
+    s = time_calls(lambda i: klt.update(images[i % len(images)]), n, warmup=10)
+    results["aruco_640x480_klt_every_10"] = s
+    print(fmt("ArUco + KLT (detect every 10th), 640x480", s))
+    return results
+
+
+if __name__ == "__main__":
+    run()
