@@ -13,8 +13,19 @@ A backend implements ``_open``, ``_grab`` and ``_close`` (``_activate``/``_deact
 stream to start) and a ``from_settings(settings, scene)`` constructor; ``camera_backend(name)``
 imports it on first use, so a missing vendor library breaks only its own backend::
 
-    opencv   drivers.opencv_camera:OpenCvCamera     device index, file or URL through cv2.VideoCapture
-    sim      sim_backends.sim_camera:SimCamera      renders the dot board at the simulated base's pose
+    opencv   drivers.opencv_camera:OpenCvCamera     V4L2 device, video file, URL or GStreamer pipeline
+    sim      sim_backends.sim_camera:SimCamera      renders the target (dots or markers) at the simulated pose
+    replay   sim_backends.replay:ReplayCamera       the ImageMsg frames of an MCAP recording, at its timing
+
+A source that is over for good (a video file or a recording at its end) raises ``EndOfStreamError``; any
+other ``DeviceError`` from ``grab`` is a failure the caller may wait out (a backend that reconnects
+keeps trying behind it).
+
+Targets ([grabber] ``target``): ``dots`` (dark discs; [target] points are their centres, point id =
+row of [target] points), ``aruco`` and ``apriltag`` (square markers of ``dictionary``; [target]
+points are the markers' outer corners, four per marker in ``marker_ids`` order, each marker's corners
+clockwise from its top-left as printed, point id = 4 * marker id + corner index). The simulated
+camera draws exactly that board; a real one sees whatever is printed, and the same points say where.
 """
 
 from __future__ import annotations
@@ -38,15 +49,22 @@ log = logging.getLogger(__name__)
 BACKENDS: dict[str, str] = {
     "opencv": "drivers.opencv_camera:OpenCvCamera",
     "sim": "sim_backends.sim_camera:SimCamera",
+    "replay": "sim_backends.replay:ReplayCamera",
 }
+
+#: [grabber] target kinds, and the default dictionary of each marker kind.
+TARGET_KINDS = ("dots", "aruco", "apriltag")
+DEFAULT_DICTIONARY = {"aruco": "DICT_4X4_50", "apriltag": "DICT_APRILTAG_36h11"}
+#: ``source`` prefix naming an MCAP recording to replay (the ``replay`` backend).
+REPLAY_PREFIX = "replay:"
 
 
 @dataclass(frozen=True)
 class GrabberSettings:
     """[grabber]: which camera, how fast, and (simulated camera) what the picture looks like."""
 
-    backend: str = "sim"  # "sim" | "opencv"
-    source: str = "0"  # opencv: device index, video file or URL
+    backend: str = "sim"  # "sim" | "opencv" | "replay" (a source "replay:FILE.mcap" implies replay)
+    source: str = "0"  # opencv: device index, /dev/videoN, video file, URL or GStreamer pipeline
     fps: float = 30.0  # sim: the frame clock; opencv: requested from the device (0: leave it)
     camera: str = "cam0"  # camera name in the topics
     camera_id: int = 0  # carried in PointTracks and ImageMsg
@@ -62,16 +80,65 @@ class GrabberSettings:
     tol_px: float = 3.0  # identification: model residual that still explains a point
     width: int = 0  # opencv: requested frame size (0: leave it)
     height: int = 0
+    fourcc: str = ""  # opencv: pixel format requested from the device, e.g. "MJPG", "YUYV" ("": leave it)
+    exposure: float = 0.0  # opencv: manual exposure in the driver's units (V4L2: 100 us); 0: auto
+    reconnect_max: float = 5.0  # opencv: longest wait between reopen attempts of a lost live source (s)
+    replay_rate: float = 1.0  # replay / video file: speed-up of the recorded timing (0: as fast as possible)
+    target: str = "dots"  # "dots" | "aruco" | "apriltag"
+    dictionary: str = ""  # markers: cv2.aruco DICT_* name ("": DICT_4X4_50, or DICT_APRILTAG_36h11)
+    marker_ids: tuple[int, ...] = ()  # markers: the target's markers, their corners in [target] points
+    refine: str = "edges"  # markers: corner refinement (wmr_hil.vision.aruco)
+    detect_every: int = 1  # full detection every n-th frame, KLT in between (1: detect every frame)
+    outlier_px: float = 2.0  # reject points off the planar homography to the taught image by more (0: off)
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
             raise ConfigError(f"[grabber] backend {self.backend!r} is unknown; known: {sorted(BACKENDS)}")
+        if self.target not in TARGET_KINDS:
+            raise ConfigError(f"[grabber] target {self.target!r} is unknown; known: {list(TARGET_KINDS)}")
+        if self.target != "dots" and not self.marker_ids:
+            raise ConfigError(f"[grabber] target {self.target!r} needs marker_ids (the markers of [target])")
+        if len(set(self.marker_ids)) != len(self.marker_ids) or any(i < 0 for i in self.marker_ids):
+            raise ConfigError("[grabber] marker_ids must be distinct and >= 0")
+        if self.fourcc and len(self.fourcc) != 4:
+            raise ConfigError(f"[grabber] fourcc must be 4 characters (e.g. MJPG), got {self.fourcc!r}")
+        if self.exposure < 0 or self.reconnect_max <= 0 or self.replay_rate < 0 or self.outlier_px < 0:
+            raise ConfigError("[grabber] exposure, replay_rate, outlier_px must be >= 0 and reconnect_max > 0")
+        if self.detect_every < 1:
+            raise ConfigError("[grabber] detect_every must be at least 1")
         if self.fps < 0 or self.blur < 0 or self.noise < 0:
             raise ConfigError("[grabber] fps, blur and noise must be >= 0")
         if self.dot_radius <= 0 or self.board_margin < 0:
             raise ConfigError("[grabber] dot_radius must be > 0 and board_margin >= 0")
         if not 0 <= self.camera_id < 2**16:
             raise ConfigError(f"[grabber] camera_id must fit 16 bits, got {self.camera_id}")
+        if self.source.startswith(REPLAY_PREFIX) and self.backend != "replay":
+            object.__setattr__(self, "backend", "replay")
+
+    @property
+    def marker_dictionary(self) -> str:
+        """The markers' dictionary: ``dictionary``, else the target kind's default."""
+        return self.dictionary or DEFAULT_DICTIONARY.get(self.target, "")
+
+    def target_point_ids(self, n_points: int) -> tuple[int, ...]:
+        """Point ids of the [target] points' rows: the row index (dots), 4 * marker id + corner (markers)."""
+        if self.target == "dots":
+            return tuple(range(n_points))
+        if n_points != 4 * len(self.marker_ids):
+            raise ConfigError(
+                f"[target] lists {n_points} points for {len(self.marker_ids)} markers: give each marker's 4 corners"
+            )
+        return tuple(4 * m + c for m in self.marker_ids for c in range(4))
+
+    def target_description(self, points: NDArray[np.float64]) -> dict[str, object]:
+        """The target as a teach file records it ("target")."""
+        out: dict[str, object] = {"kind": self.target, "points": np.asarray(points, float).tolist()}
+        if self.target == "dots":
+            out["radius"] = self.dot_radius
+        else:
+            out["dictionary"] = self.marker_dictionary
+            out["marker_ids"] = list(self.marker_ids)
+        return out
 
 
 @dataclass(frozen=True)
@@ -81,6 +148,10 @@ class CameraScene:
     intrinsics: Intrinsics
     points_star: NDArray[np.float64]
     start: Pose2D
+
+
+class EndOfStreamError(DeviceError):
+    """The source has no more frames, for good: a video file or a recording played to its end."""
 
 
 class Frame(NamedTuple):

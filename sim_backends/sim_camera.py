@@ -1,4 +1,9 @@
-"""The ``sim`` camera backend: mono8 frames of the dot board at the simulated base's true pose.
+"""The ``sim`` camera backend: mono8 frames of the target at the simulated base's true pose.
+
+The target is [grabber] ``target``: the dot board (``DotBoardRenderer``: discs of ``dot_radius`` on
+the [target] points) or a marker board (``MarkerBoardRenderer``: ArUco / AprilTag markers of
+``dictionary`` whose outer corners are the [target] points, four per marker of ``marker_ids``), on
+white board extending ``board_margin`` past the outermost points.
 
 The pose comes from ``set_pose`` (the camera process feeds it the simulated base's TruePose
 messages); until one arrives it is the scene's start pose. The frame clock is ``fps``: ``grab`` sleeps
@@ -20,12 +25,33 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.camera import Camera, CameraScene, GrabberSettings
-from sim_backends.target_render import DotBoardRenderer
+from sim_backends.target_render import DotBoardRenderer, MarkerBoardRenderer, PlanarBoardRenderer
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
 
 #: Extra rows and columns of the precomputed noise field, the range of its per-frame offsets.
 NOISE_PAD = 64
+
+
+def board_renderer(settings: GrabberSettings, scene: CameraScene) -> PlanarBoardRenderer:
+    """The renderer of [grabber] ``target`` on the scene's [target] points."""
+    if settings.target == "dots":
+        return DotBoardRenderer(
+            scene.intrinsics,
+            scene.points_star,
+            settings.dot_radius,
+            settings.board_margin,
+            supersample=settings.supersample,
+        )
+    settings.target_point_ids(scene.points_star.shape[0])  # four corners per marker, or ConfigError
+    return MarkerBoardRenderer(
+        scene.intrinsics,
+        scene.points_star,
+        settings.marker_dictionary,
+        settings.marker_ids,
+        settings.board_margin,
+        supersample=settings.supersample,
+    )
 
 
 class SimCamera(Camera):
@@ -35,7 +61,7 @@ class SimCamera(Camera):
 
     def __init__(
         self,
-        renderer: DotBoardRenderer,
+        renderer: PlanarBoardRenderer,
         start: Pose2D,
         fps: float = 30.0,
         blur: float = 0.0,
@@ -65,13 +91,7 @@ class SimCamera(Camera):
 
     @classmethod
     def from_settings(cls, settings: GrabberSettings, scene: CameraScene) -> SimCamera:
-        renderer = DotBoardRenderer(
-            scene.intrinsics,
-            scene.points_star,
-            settings.dot_radius,
-            settings.board_margin,
-            supersample=settings.supersample,
-        )
+        renderer = board_renderer(settings, scene)
         return cls(renderer, scene.start, settings.fps, settings.blur, settings.noise, settings.seed)
 
     @property

@@ -1,9 +1,10 @@
-"""Exact-as-a-warp rendering of a planar board of dark dots, seen from a robot pose.
+"""Exact-as-a-warp rendering of a planar board (dark dots, or ArUco / AprilTag markers) from a robot pose.
 
 The board is a plane in F* (paper frame, X forward, Y left, Z up) through the target's points, with
 unit normal n* and distance d* (``plane_from_points``). It carries a texture: dark discs of radius
-``radius`` metres centred on the target points, on a white rectangle extending ``margin`` metres past
-the outermost dots. The texture is built once, at ``TEXELS_PER_RADIUS`` texels per dot radius, with
+``radius`` metres centred on the target points (``DotBoardRenderer``), or square markers whose outer
+corners are the target points (``MarkerBoardRenderer``), on a white rectangle extending ``margin``
+metres past the outermost points. The texture is built once, at ``TEXELS_PER_RADIUS`` texels per dot radius, with
 each texel holding the disc's exact area coverage (supersampled), and prefiltered into a pyramid of
 halvings (``cv2.resize`` INTER_AREA, box filters).
 
@@ -45,6 +46,8 @@ from wmr_hil.kinematics.unicycle import Pose2D
 TEXELS_PER_RADIUS = 64
 #: Largest side of the finest texture level; a board much larger than its dots is coarser per radius.
 MAX_TEXTURE_SIDE = 4096
+#: Texels per marker cell (bit) at the finest level.
+TEXELS_PER_CELL = 24
 #: Subsamples per texel side when computing a texel's disc coverage.
 COVERAGE_SUBSAMPLES = 4
 #: Depth (m) under which a board corner counts as behind the camera.
@@ -78,32 +81,33 @@ def _in_plane_axes(n: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray
     return e1, e2 / np.linalg.norm(e2)
 
 
-class DotBoardRenderer:
-    """Renders mono8 images of the dot board from planar robot poses. Build once, ``render`` per frame.
+class PlanarBoardRenderer:
+    """Renders mono8 images of a textured planar board from planar robot poses (build once, ``render``
+    per frame). A subclass draws the texture (``_master_texture``, level 0 in float32 grey levels).
 
-    ``points_star`` (N, 3) are the dot centres in F* (paper frame, metres), coplanar; ``radius`` is the
-    dots' radius (m) and ``margin`` the white border past the outermost dots (m).
+    ``points_star`` (N, 3) are the target's points in F* (paper frame, metres), coplanar: they fix the
+    plane and, with ``margin`` metres of white board past the outermost ones, its extent. ``texel`` is
+    the finest texel wanted (m); a board too large for ``MAX_TEXTURE_SIDE`` texels gets coarser ones.
     """
 
     def __init__(
         self,
         intrinsics: Intrinsics,
         points_star: ArrayLike,
-        radius: float,
-        margin: float | None = None,
+        margin: float,
+        texel: float,
         look: BoardLook | None = None,
         supersample: int = 2,
     ) -> None:
         if intrinsics.has_distortion:
             raise ConfigError("the simulated camera renders no lens distortion: set [camera] dist = []")
-        if not radius > 0:
-            raise ConfigError(f"dot radius must be positive, got {radius}")
         if not 1 <= supersample <= 8:
             raise ConfigError(f"supersample must be 1..8, got {supersample}")
+        if margin < 0 or not texel > 0:
+            raise ConfigError(f"board margin must be >= 0 and texel > 0, got {margin}, {texel}")
         self.intrinsics = intrinsics
         self.points_star = np.asarray(points_star, dtype=float).reshape(-1, 3)
-        self.radius = float(radius)
-        self.margin = 2.0 * radius if margin is None else float(margin)
+        self.margin = float(margin)
         self.look = look or BoardLook()
         self.supersample = int(supersample)
         self.n_star, self.d_star = plane_from_points(self.points_star)
@@ -113,7 +117,7 @@ class DotBoardRenderer:
         s, t = rel @ e1, rel @ e2
         s0, t0 = s.min() - self.margin, t.min() - self.margin
         extent = max(s.max() + self.margin - s0, t.max() + self.margin - t0)
-        self.texel = max(self.radius / TEXELS_PER_RADIUS, extent / MAX_TEXTURE_SIDE)
+        self.texel = max(float(texel), extent / MAX_TEXTURE_SIDE)
         n_levels = max(1, int(math.log2(max(extent / self.texel, 2.0) / 8.0)))
         block = 2 ** (n_levels - 1)
         width = math.ceil((s.max() + self.margin - s0) / self.texel / block) * block
@@ -121,7 +125,8 @@ class DotBoardRenderer:
         self.texture_size = (width, height)
         # M: texel (a, b) of level 0 -> plane point in F*, P* = M [a, b, 1]^T.
         self.M = np.column_stack([self.texel * e1, self.texel * e2, centroid + s0 * e1 + t0 * e2])
-        self.dot_texels = np.stack([(s - s0) / self.texel, (t - t0) / self.texel], axis=1)
+        #: the target points' level-0 texel coordinates (centre convention)
+        self.point_texels = np.stack([(s - s0) / self.texel, (t - t0) / self.texel], axis=1)
         master = self._master_texture()
         self.levels: list[NDArray[np.uint8]] = []
         level = master
@@ -137,23 +142,7 @@ class DotBoardRenderer:
         self._super = np.empty((h * self.supersample, w * self.supersample), np.uint8)
 
     def _master_texture(self) -> NDArray[np.float32]:
-        """Level 0 in float32: board grey everywhere, minus each dot's exact disc coverage (supersampled)."""
-        width, height = self.texture_size
-        look = self.look
-        tex = np.full((height, width), look.board, np.float32)
-        r = self.radius / self.texel
-        k = COVERAGE_SUBSAMPLES
-        offsets = (np.arange(k) + 0.5) / k - 0.5
-        for a_c, b_c in self.dot_texels:
-            a0, a1 = max(math.floor(a_c - r - 1), 0), min(math.ceil(a_c + r + 1) + 1, width)
-            b0, b1 = max(math.floor(b_c - r - 1), 0), min(math.ceil(b_c + r + 1) + 1, height)
-            da = (np.arange(a0, a1)[:, None] + offsets[None, :]).ravel() - a_c
-            db = (np.arange(b0, b1)[:, None] + offsets[None, :]).ravel() - b_c
-            inside = (db[:, None] ** 2 + da[None, :] ** 2 <= r * r).astype(np.float32)
-            coverage = inside.reshape(b1 - b0, k, a1 - a0, k).mean(axis=(1, 3))
-            roi = tex[b0:b1, a0:a1]
-            np.minimum(roi, look.board - (look.board - look.dot) * coverage, out=roi)
-        return tex
+        raise NotImplementedError
 
     def _homography(self, pose: Pose2D) -> NDArray[np.float64]:
         """Eq. (10)'s H for the robot at ``pose``: plane points of F* -> the current frame F (paper frame)."""
@@ -238,3 +227,130 @@ class DotBoardRenderer:
         else:
             frame[v0:v1, u0:u1] = cv2.resize(sup, (u1 - u0, v1 - v0), interpolation=cv2.INTER_AREA)
         return frame
+
+
+class DotBoardRenderer(PlanarBoardRenderer):
+    """The board of dark dots: discs of ``radius`` (m) centred on ``points_star``; ``margin`` (m,
+    default 2 radii) of white past the outermost dots."""
+
+    def __init__(
+        self,
+        intrinsics: Intrinsics,
+        points_star: ArrayLike,
+        radius: float,
+        margin: float | None = None,
+        look: BoardLook | None = None,
+        supersample: int = 2,
+    ) -> None:
+        if not radius > 0:
+            raise ConfigError(f"dot radius must be positive, got {radius}")
+        self.radius = float(radius)
+        margin = 2.0 * radius if margin is None else float(margin)
+        super().__init__(intrinsics, points_star, margin, self.radius / TEXELS_PER_RADIUS, look, supersample)
+
+    @property
+    def dot_texels(self) -> NDArray[np.float64]:
+        return self.point_texels
+
+    def _master_texture(self) -> NDArray[np.float32]:
+        """Level 0 in float32: board grey everywhere, minus each dot's exact disc coverage (supersampled)."""
+        width, height = self.texture_size
+        look = self.look
+        tex = np.full((height, width), look.board, np.float32)
+        r = self.radius / self.texel
+        k = COVERAGE_SUBSAMPLES
+        offsets = (np.arange(k) + 0.5) / k - 0.5
+        for a_c, b_c in self.point_texels:
+            a0, a1 = max(math.floor(a_c - r - 1), 0), min(math.ceil(a_c + r + 1) + 1, width)
+            b0, b1 = max(math.floor(b_c - r - 1), 0), min(math.ceil(b_c + r + 1) + 1, height)
+            da = (np.arange(a0, a1)[:, None] + offsets[None, :]).ravel() - a_c
+            db = (np.arange(b0, b1)[:, None] + offsets[None, :]).ravel() - b_c
+            inside = (db[:, None] ** 2 + da[None, :] ** 2 <= r * r).astype(np.float32)
+            coverage = inside.reshape(b1 - b0, k, a1 - a0, k).mean(axis=(1, 3))
+            roi = tex[b0:b1, a0:a1]
+            np.minimum(roi, look.board - (look.board - look.dot) * coverage, out=roi)
+        return tex
+
+
+class MarkerBoardRenderer(PlanarBoardRenderer):
+    """A board of ArUco / AprilTag markers whose outer corners are ``points_star``: four per marker,
+    marker k of ``marker_ids`` at rows 4k..4k+3, clockwise from its printed top-left (OpenCV's corner
+    order), so the detector's corner 4 * id + c is row 4k + c. Any convex quadrilateral works; the
+    marker is drawn into it by the homography from its cells, with each texel's ink coverage
+    (``COVERAGE_SUBSAMPLES`` per side). ``margin`` (m) is the white quiet zone past the outer corners.
+    """
+
+    def __init__(
+        self,
+        intrinsics: Intrinsics,
+        points_star: ArrayLike,
+        dictionary: str,
+        marker_ids: tuple[int, ...] | list[int],
+        margin: float = 0.03,
+        look: BoardLook | None = None,
+        supersample: int = 2,
+    ) -> None:
+        from wmr_hil.vision.aruco import dictionary_from_name  # cv2.aruco: only a marker board needs it
+
+        points = np.asarray(points_star, dtype=float).reshape(-1, 3)
+        self.marker_ids = tuple(int(i) for i in marker_ids)
+        if points.shape[0] != 4 * len(self.marker_ids) or not self.marker_ids:
+            raise ConfigError(f"{len(self.marker_ids)} markers need {4 * len(self.marker_ids)} corner points")
+        self._dictionary = dictionary_from_name(dictionary)
+        self.cells = int(self._dictionary.markerSize) + 2  # bits plus the one-bit black border
+        sides = np.linalg.norm(points.reshape(-1, 4, 3) - np.roll(points.reshape(-1, 4, 3), 1, axis=1), axis=2)
+        texel = float(sides.min()) / (self.cells * TEXELS_PER_CELL)
+        super().__init__(intrinsics, points, margin, texel, look, supersample)
+
+    def _master_texture(self) -> NDArray[np.float32]:
+        width, height = self.texture_size
+        look = self.look
+        tex = np.full((height, width), look.board, np.float32)
+        k = COVERAGE_SUBSAMPLES
+        n = self.cells
+        cell_edges = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], np.float32)
+        for j, marker_id in enumerate(self.marker_ids):
+            cells = cv2.aruco.generateImageMarker(self._dictionary, marker_id, n, borderBits=1)
+            quad = self.point_texels[4 * j : 4 * j + 4]
+            a0, b0 = np.floor(quad.min(axis=0)).astype(int) - 1
+            a1, b1 = np.ceil(quad.max(axis=0)).astype(int) + 2
+            a0, b0, a1, b1 = max(a0, 0), max(b0, 0), min(a1, width), min(b1, height)
+            # fine sample (x, y) of the ROI -> level-0 texel a = a0 + (x + 0.5)/k - 0.5
+            fine = (quad - [a0, b0] + 0.5) * k - 0.5
+            H = cv2.getPerspectiveTransform(cell_edges, fine.astype(np.float32))
+            ink = cv2.warpPerspective(
+                255 - cells, H, ((a1 - a0) * k, (b1 - b0) * k), flags=cv2.INTER_NEAREST, borderValue=0
+            )
+            coverage = cv2.resize(ink.astype(np.float32) / 255.0, (a1 - a0, b1 - b0), interpolation=cv2.INTER_AREA)
+            roi = tex[b0:b1, a0:a1]
+            np.minimum(roi, look.board - (look.board - look.dot) * coverage, out=roi)
+        return tex
+
+
+def marker_wall_points(
+    layout: list[list[int]] | tuple[tuple[int, ...], ...],
+    side: float,
+    gap: float,
+    distance: float = 2.0,
+    centre: tuple[float, float] = (0.0, 0.0),
+) -> tuple[NDArray[np.float64], tuple[int, ...]]:
+    """[target] points and [grabber] marker_ids of a grid of markers on a wall ``distance`` m ahead of F*.
+
+    ``layout[row][col]`` are the marker ids as seen from F* (row 0 on top, column 0 on the left of the
+    image); ``side`` is a marker's outer side (m), ``gap`` the white between markers (m), ``centre``
+    the grid's centre (Y left, Z up, m). Points are each marker's corners top-left, top-right,
+    bottom-right, bottom-left as seen from F* (image right is -Y, image down is -Z).
+    """
+    rows = len(layout)
+    cols = max(len(r) for r in layout)
+    width, height = cols * side + (cols - 1) * gap, rows * side + (rows - 1) * gap
+    y_left, z_top = centre[0] + width / 2.0, centre[1] + height / 2.0
+    points: list[tuple[float, float, float]] = []
+    ids: list[int] = []
+    for r, row in enumerate(layout):
+        for c, marker_id in enumerate(row):
+            y0, z0 = y_left - c * (side + gap), z_top - r * (side + gap)
+            points += [(distance, y0, z0), (distance, y0 - side, z0), (distance, y0 - side, z0 - side)]
+            points.append((distance, y0, z0 - side))
+            ids.append(int(marker_id))
+    return np.asarray(points, dtype=float), tuple(ids)

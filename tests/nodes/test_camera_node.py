@@ -12,7 +12,7 @@ from tests.sim_backends.scenes import POINTS, SMALL
 from wmr_hil import topics
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import ImageMsg, PointTracks, TruePose
-from wmr_hil.nodes.camera import CameraProcess, CameraScene, build_tracker, main, tracker_settings
+from wmr_hil.nodes.camera import CameraProcess, CameraScene, build_pipeline, main, taught_image
 from wmr_hil.runtime import Node
 from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.transport import ZenohSettings, open_session
@@ -29,7 +29,6 @@ def _wait(condition, timeout: float = 5.0) -> bool:
 
 def test_camera_process_publishes_tracks_and_images_only_when_watched(zenoh_router: ZenohSettings) -> None:
     settings = GrabberSettings(fps=0.0, noise=1.0)
-    detector, _ = tracker_settings(settings)
     tracks: queue.Queue[PointTracks] = queue.Queue()
     probe = open_session(zenoh_router)
     try:
@@ -39,7 +38,7 @@ def test_camera_process_publishes_tracks_and_images_only_when_watched(zenoh_rout
         pose_pub = probe.declare_publisher(topics.true_pose("t3"))
         camera = camera_backend("sim").from_settings(settings, SCENE)
         with Node("camera", "t3", zenoh_router, handle_signals=False) as node, camera:
-            process = CameraProcess(node, camera, build_tracker(settings, SCENE), settings, detector)
+            process = CameraProcess(node, camera, build_pipeline(settings, *taught_image(settings, SCENE)), settings)
             assert _wait(lambda: pose_pub.matching_status.matching)
             first = process.step()
             assert first.ids == (0, 1, 2, 3)

@@ -1,9 +1,16 @@
-"""``wmr-hil camera``: frames -> dots -> tracks carrying the taught points' ids.
+"""``wmr-hil camera``: frames -> target points -> tracks carrying the taught points' ids.
 
-Each frame of the [grabber] backend (``sim`` or ``opencv``) is searched for dots, the dots are
-identified with the taught points and tracked (``wmr_hil.vision.dots``), and the result goes out as
+    wmr-hil camera --config deploy/wmr-hil.toml                    # [grabber] says which camera, which target
+    wmr-hil camera --config run.toml --source replay:run.mcap --replay-rate 0
+
+Each frame of the [grabber] backend (``sim``, ``opencv`` or ``replay``) goes through the [grabber]
+target's pipeline (``wmr_hil.vision.targets``): dots identified with the taught points, or ArUco /
+AprilTag corners with their marker ids; a full detection every ``detect_every`` frames and pyramidal
+KLT in between; points off the planar homography to the taught image dropped. The result goes out as
 PointTracks on ``topics.tracks(robot, camera)``, stamped with the frame's capture time and sequence
-number; frames the source dropped are counted in Health. The mono8 frame itself goes out as ImageMsg
+number; frames the source dropped are counted in Health (``dropped``). A camera that fails (a
+device unplugged) is reported in Health at ERROR level while its backend reconnects; a source at its
+end (a video file, a recording) stops the process. The mono8 frame itself goes out as ImageMsg
 on ``topics.image`` only while somebody subscribes (a matching listener), so it costs nothing else.
 With the ``sim`` backend the camera renders at the simulated base's TruePose (``topics.true_pose``),
 the newest one winning, and at [start] until the first arrives.
@@ -23,10 +30,11 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from drivers.camera import Camera, CameraScene, GrabberSettings, camera_backend
+from drivers.camera import TARGET_KINDS, Camera, CameraScene, EndOfStreamError, GrabberSettings, camera_backend
 from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
-from wmr_hil.errors import ConfigError, WmrError
+from wmr_hil.errors import ConfigError, DeviceError, WmrError
+from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import HealthLevel, ImageMsg, PointTracks, RejectCounter, TruePose
@@ -34,7 +42,12 @@ from wmr_hil.runtime import Node
 from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.teach import load_teach
 from wmr_hil.transport import ZenohSettings
-from wmr_hil.vision.dots import DotDetectorSettings, DotTracker, IdentifySettings, TrackerSettings, detect_dots
+from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
+from wmr_hil.vision.dots import DotDetectorSettings, DotTracker, IdentifySettings, TrackerSettings
+from wmr_hil.vision.klt import KltSettings
+from wmr_hil.vision.outliers import OutlierSettings
+from wmr_hil.vision.points import ImagePoints
+from wmr_hil.vision.targets import DotTargetDetector, TargetDetector, TargetPipeline
 
 log = logging.getLogger("wmr_hil.camera")
 
@@ -69,47 +82,52 @@ def scene_from_config(data: dict[str, Any], need_target: bool = True) -> CameraS
     return CameraScene(intrinsics, points, Pose2D(start.x, start.y, start.theta))
 
 
-def nominal_image(scene: CameraScene, pose: Pose2D = GOAL) -> tuple[tuple[int, ...], NDArray[np.float64]]:
-    """Ids (indices of [target] points) and exact pixels of the points in view from ``pose``."""
+def nominal_image(
+    scene: CameraScene, pose: Pose2D = GOAL, point_ids: tuple[int, ...] | None = None
+) -> tuple[tuple[int, ...], NDArray[np.float64]]:
+    """Ids and exact pixels of the [target] points in view from ``pose``; ids are ``point_ids`` (one
+    per [target] row, ``GrabberSettings.target_point_ids``), by default the row indices."""
     img = project_target(scene.points_star, pose, scene.intrinsics)
-    ids = tuple(int(i) for i in np.flatnonzero(img.visible))
-    return ids, img.uv[img.visible]
+    ids = point_ids if point_ids is not None else tuple(range(scene.points_star.shape[0]))
+    return tuple(int(ids[i]) for i in np.flatnonzero(img.visible)), img.uv[img.visible]
 
 
-def tracker_settings(settings: GrabberSettings) -> tuple[DotDetectorSettings, TrackerSettings]:
-    return DotDetectorSettings(threshold=settings.threshold), TrackerSettings(
-        gate_px=settings.gate_px, identify=IdentifySettings(tol_px=settings.tol_px)
-    )
-
-
-def build_tracker(settings: GrabberSettings, scene: CameraScene) -> DotTracker:
-    """A tracker whose ids are the teach file's, or without one the [target] points seen from F*."""
-    _, tracking = tracker_settings(settings)
+def taught_image(settings: GrabberSettings, scene: CameraScene) -> tuple[ImagePoints, Intrinsics]:
+    """The image the tracks are identified with and checked against: the teach file's, or without one
+    the [target] points seen from F* through [camera]."""
     if settings.teach_file:
         teach = load_teach(settings.teach_file)
-        return DotTracker(teach.ids, teach.uv, teach.intrinsics, tracking)
-    ids, uv = nominal_image(scene)
-    if len(ids) < 4:
-        raise ConfigError(f"only {len(ids)} [target] points are in view from F*: identification needs 4")
-    return DotTracker(ids, uv, scene.intrinsics, tracking)
+        return ImagePoints(teach.ids, teach.uv), teach.intrinsics
+    ids, uv = nominal_image(scene, GOAL, settings.target_point_ids(scene.points_star.shape[0]))
+    return ImagePoints(ids, uv), scene.intrinsics
+
+
+def build_pipeline(
+    settings: GrabberSettings, taught: ImagePoints, intrinsics: Intrinsics, outliers: bool = True
+) -> TargetPipeline:
+    """The [grabber] target's detector, KLT every ``detect_every`` frames, and outlier rejection."""
+    detector: TargetDetector
+    if settings.target == "dots":
+        if len(taught) < 4:
+            raise ConfigError(f"only {len(taught)} dots are taught (or in view from F*): identification needs 4")
+        tracking = TrackerSettings(gate_px=settings.gate_px, identify=IdentifySettings(tol_px=settings.tol_px))
+        dots = DotDetectorSettings(threshold=settings.threshold)
+        detector = DotTargetDetector(dots, DotTracker(taught.ids, taught.uv, intrinsics, tracking))
+    else:
+        aruco = ArucoSettings(settings.marker_dictionary, tuple(settings.marker_ids), settings.refine)
+        detector = MarkerDetector(aruco)
+    rejection = OutlierSettings(threshold_px=settings.outlier_px) if outliers and settings.outlier_px > 0 else None
+    return TargetPipeline(detector, KltSettings(detect_every=settings.detect_every), taught, intrinsics, rejection)
 
 
 class CameraProcess:
-    """The grab -> detect -> track -> publish loop body, apart from main() so tests can drive it."""
+    """The grab -> detect/track -> publish loop body, apart from main() so tests can drive it."""
 
-    def __init__(
-        self,
-        node: Node,
-        camera: Camera,
-        tracker: DotTracker,
-        settings: GrabberSettings,
-        detector: DotDetectorSettings,
-    ) -> None:
+    def __init__(self, node: Node, camera: Camera, pipeline: TargetPipeline, settings: GrabberSettings) -> None:
         self.node = node
         self.camera = camera
-        self.tracker = tracker
+        self.pipeline = pipeline
         self.settings = settings
-        self.detector = detector
         self.rejects = RejectCounter(log)
         robot = node.robot
         self._tracks = node.publisher(topics.tracks(robot, settings.camera), express=True)
@@ -119,6 +137,7 @@ class CameraProcess:
             self._image_wanted.set()
         self._listener = self._image.declare_matching_listener(self._on_matching)
         self.images_sent = 0
+        self.detect_seconds = 0.0  # time spent in the pipeline, for the frame-rate figures
         if camera.follows_pose:
             node.subscribe(topics.true_pose(robot), self._on_pose)
 
@@ -139,10 +158,15 @@ class CameraProcess:
         self.camera.set_pose(Pose2D(msg.x, msg.y, msg.theta))
 
     def step(self) -> PointTracks:
+        """One frame: grab (DeviceError passes through), points, PointTracks (and the image if watched)."""
         frame = self.camera.grab()
-        dots = detect_dots(frame.image, self.detector)
-        tracks = self.tracker.update(dots.uv)
-        msg = PointTracks(frame.stamp_ns, frame.seq, self.settings.camera_id, tracks.ids, tracks.uv)
+        t0 = time.perf_counter()
+        out = self.pipeline.update(frame.image, frame.seq)
+        self.detect_seconds += time.perf_counter() - t0
+        points = out.points
+        order = np.argsort(points.ids, kind="stable")
+        ids = tuple(points.ids[k] for k in order)
+        msg = PointTracks(frame.stamp_ns, frame.seq, self.settings.camera_id, ids, points.uv[order])
         self._tracks.put(msg.encode())
         self.node.counters.sent += 1
         self.node.counters.dropped = self.camera.dropped
@@ -157,14 +181,42 @@ class CameraProcess:
         self._listener.undeclare()
 
 
-def _overrides(args: argparse.Namespace) -> dict[str, Any]:
-    keys = ("backend", "source", "fps", "camera", "teach_file", "blur", "noise", "dot_radius", "seed")
+def _marker_ids(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"marker ids must be comma-separated integers, got {text!r}") from err
+
+
+GRABBER_KEYS = (
+    "backend",
+    "source",
+    "fps",
+    "camera",
+    "teach_file",
+    "blur",
+    "noise",
+    "dot_radius",
+    "seed",
+    "target",
+    "dictionary",
+    "marker_ids",
+    "detect_every",
+    "replay_rate",
+)
+
+
+def grabber_overrides(args: argparse.Namespace, keys: tuple[str, ...] = GRABBER_KEYS) -> dict[str, Any]:
+    """[grabber] values given on the command line (None: not given)."""
     return {k: getattr(args, k) for k in keys}
 
 
 def add_grabber_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", choices=("sim", "opencv"), help="camera backend ([grabber] backend)")
-    parser.add_argument("--source", help="opencv: device index, video file or URL")
+    parser.add_argument("--backend", choices=("sim", "opencv", "replay"), help="camera backend ([grabber] backend)")
+    parser.add_argument(
+        "--source",
+        help="opencv: device index, /dev/videoN, video file, URL or GStreamer pipeline; replay:FILE.mcap",
+    )
     parser.add_argument("--fps", type=float, help="frame rate (sim: the frame clock; 0 = as fast as possible)")
     parser.add_argument("--camera", help="camera name in the topics")
     parser.add_argument("--teach", dest="teach_file", help="teach file whose ids the tracks carry")
@@ -172,6 +224,13 @@ def add_grabber_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise", type=float, help="sim: Gaussian noise sigma (grey levels)")
     parser.add_argument("--dot-radius", type=float, help="sim: dot radius (m)")
     parser.add_argument("--seed", type=int, help="sim: noise seed")
+    parser.add_argument("--target", choices=TARGET_KINDS, help="target kind ([grabber] target)")
+    parser.add_argument("--dictionary", help="markers: cv2.aruco dictionary, e.g. DICT_4X4_50")
+    parser.add_argument("--marker-ids", type=_marker_ids, help="markers: comma-separated marker ids")
+    parser.add_argument("--detect-every", type=int, help="full detection every n-th frame, KLT in between")
+    parser.add_argument(
+        "--replay-rate", type=float, help="replay / video file: speed-up of the recorded timing (0: at once)"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -184,10 +243,10 @@ def main(argv: list[str] | None = None) -> int:
         data = load_toml(args.config) if args.config else {}
         robot = section(RobotSettings, data, "robot")
         zenoh_settings = section(ZenohSettings, data, "zenoh")
-        settings = section(GrabberSettings, data, "grabber", _overrides(args))
+        settings = section(GrabberSettings, data, "grabber", grabber_overrides(args))
         scene = scene_from_config(data, need_target=settings.backend == "sim" or not settings.teach_file)
-        detector, _ = tracker_settings(settings)
-        tracker = build_tracker(settings, scene)
+        taught, intrinsics = taught_image(settings, scene)
+        pipeline = build_pipeline(settings, taught, intrinsics)
         camera = camera_backend(settings.backend).from_settings(settings, scene)
     except ConfigError as err:
         print(f"wmr-hil camera: {err}", file=sys.stderr)
@@ -198,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     process_name = "camera" if settings.camera == "cam0" else f"camera-{settings.camera}"
     try:
         with Node(process_name, robot.name, zenoh_settings) as node, camera:
-            process = CameraProcess(node, camera, tracker, settings, detector)
+            process = CameraProcess(node, camera, pipeline, settings)
             try:
                 _run(node, camera, process, args.frames)
             finally:
@@ -210,28 +269,51 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(node: Node, camera: Camera, process: CameraProcess, max_frames: int) -> None:
+    """Step until stopped: a failing camera is logged and reported (Health ERROR) while it recovers;
+    a source at its end (a file, a recording) ends the loop."""
     watchdog = sdnotify.Watchdog.from_env()
     sdnotify.ready()
     # wake a grab waiting for its frame as soon as we are asked to stop
     threading.Thread(target=lambda: (node.stopping.wait(), camera.stop_waiting()), daemon=True).start()
+    settings = process.settings
     log.info(
-        "camera %s up: %s backend, %d taught points",
-        process.settings.camera,
-        process.settings.backend,
-        len(process.tracker.taught_ids),
+        "camera %s up: %s backend, target %s, %d taught points, detection every %d frame(s)",
+        settings.camera,
+        settings.backend,
+        settings.target,
+        len(process.pipeline.taught),
+        settings.detect_every,
     )
     last_health = time.monotonic()
     frames_at_health = 0
     last_ids: tuple[int, ...] = ()
+    failing: str | None = None
     while not node.stopping.is_set():
-        msg = process.step()
-        if msg.ids != last_ids:
-            log.info("tracking ids %s", list(msg.ids))
-            last_ids = msg.ids
+        try:
+            msg = process.step()
+        except EndOfStreamError as err:
+            log.info("%s: stopping", err)
+            break
+        except DeviceError as err:
+            if failing is None:
+                log.warning("camera failing: %s (retrying)", err)
+            failing = str(err)
+            msg = None
+            node.stopping.wait(0.05)
+        else:
+            if failing is not None:
+                log.info("camera back after: %s", failing)
+                failing = None
+            if msg.ids != last_ids:
+                log.info("tracking ids %s", list(msg.ids))
+                last_ids = msg.ids
         now = time.monotonic()
         if now - last_health >= 1.0:
             rate = (camera.frames - frames_at_health) / (now - last_health)
-            level = HealthLevel.OK if msg.ids else HealthLevel.WARN
+            level = HealthLevel.OK if last_ids else HealthLevel.WARN
+            if failing is not None:
+                level = HealthLevel.ERROR
+            node.counters.dropped = camera.dropped
             node.publish_health(level, rate)
             watchdog.kick()
             last_health, frames_at_health = now, camera.frames

@@ -1,7 +1,14 @@
 """``wmr-hil teach``: record the desired image (the taught points) at the goal pose into a teach file.
 
-From a camera (``--config``, [grabber] backend ``sim`` or ``opencv``): ``--frames`` frames are grabbed
-(after ``--warmup`` discarded ones), their dots detected and identified with the [target] points as
+    wmr-hil teach --from-scenario examples/default.toml --out teach.json
+    wmr-hil teach --config robot.toml --target aruco --marker-ids 0,1,2,3 --out teach.json
+
+Every [grabber] target kind (dots, aruco, apriltag) is taught the same way, and the teach file's
+"target" records the kind, the [target] points and the dot radius or the dictionary and marker ids.
+
+From a camera (``--config``, [grabber] backend ``sim``, ``opencv`` or ``replay``): ``--frames`` frames
+are grabbed (after ``--warmup`` discarded ones), their points found by the camera process's pipeline
+(``wmr_hil.nodes.camera.build_pipeline``) and identified with the [target] points as
 the camera should see them from ``--pose`` (the goal F* by default; ``start`` for [start]; a real
 camera is assumed to stand at the goal), and averaged per point (``wmr_hil.teach.average_detections``).
 A frame missing a point that should be in view, or a point moving more than ``--max-std`` pixels,
@@ -17,7 +24,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from typing import Any
 
 import numpy as np
 
@@ -25,29 +31,41 @@ from drivers.camera import CameraScene, GrabberSettings, camera_backend
 from wmr_hil.config import load_toml, section
 from wmr_hil.errors import ConfigError, WmrError
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.nodes.camera import GOAL, add_grabber_arguments, nominal_image, scene_from_config, tracker_settings
+from wmr_hil.nodes.camera import (
+    GOAL,
+    GRABBER_KEYS,
+    add_grabber_arguments,
+    build_pipeline,
+    grabber_overrides,
+    nominal_image,
+    scene_from_config,
+)
 from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.sim.scenario import load_scenario
 from wmr_hil.teach import TeachFile, average_detections, save_teach
-from wmr_hil.vision.dots import DotTracker, detect_dots
+from wmr_hil.vision.points import ImagePoints
 
 log = logging.getLogger("wmr_hil.teach")
 
 
 def teach_from_scenario(path: str, dot_radius: float | None = None) -> TeachFile:
-    """The teach file of a scenario: its points projected exactly at F* (no camera involved)."""
+    """The teach file of a scenario: its points projected exactly at F* (no camera involved).
+
+    The ids are those of the scenario's [grabber] target (row indices for dots, 4 * marker id +
+    corner for markers) and its description goes into the teach file's "target".
+    """
     scenario = load_scenario(path)
+    overrides = {"dot_radius": dot_radius} if dot_radius else None
+    settings = section(GrabberSettings, scenario.extra, "grabber", overrides)
+    point_ids = settings.target_point_ids(len(scenario.target_points))
     img = project_target(scenario.target_points, GOAL, scenario.camera)
     uv = np.round(img.uv) if scenario.sim.quantize else img.uv
-    ids = tuple(int(i) for i in np.flatnonzero(img.visible))
-    hidden = sorted(set(range(len(scenario.target_points))) - set(ids))
+    ids = tuple(point_ids[i] for i in np.flatnonzero(img.visible))
+    hidden = sorted(set(point_ids) - set(ids))
     if hidden:
         log.warning("target points %s are not in view from F*: not taught", hidden)
-    grabber = scenario.extra.get("grabber", {})
     target = {
-        "kind": "dots",
-        "points": scenario.target_points.tolist(),
-        "radius": float(dot_radius or grabber.get("dot_radius", GrabberSettings.dot_radius)),
+        **settings.target_description(scenario.target_points),
         "pose": [0.0, 0.0, 0.0],
         "source": f"scenario {path}",
     }
@@ -63,31 +81,32 @@ def teach_from_camera(
     max_std: float,
     warmup: int = 0,
 ) -> TeachFile:
-    """Grab, detect, identify and average ``frames`` frames; ConfigError for a partial or noisy view."""
+    """Grab, detect, identify and average ``frames`` frames; ConfigError for a partial or noisy view.
+
+    The points are found by the camera process's own pipeline ([grabber] target, KLT, outlier
+    rejection), identified against the [target] points as they should look from ``pose``.
+    """
     if frames < 1:
         raise ConfigError("teach: --frames must be at least 1")
-    ids, uv = nominal_image(scene, pose)
+    ids, uv = nominal_image(scene, pose, settings.target_point_ids(scene.points_star.shape[0]))
     if len(ids) < 4:
         raise ConfigError(f"teach: only {len(ids)} [target] points should be in view from {pose}; 4 are needed")
-    detector, tracking = tracker_settings(settings)
-    tracker = DotTracker(ids, uv, scene.intrinsics, tracking)
+    pipeline = build_pipeline(settings, ImagePoints(ids, uv), scene.intrinsics)
     start_scene = CameraScene(scene.intrinsics, scene.points_star, pose)
     camera = camera_backend(settings.backend).from_settings(settings, start_scene)
     samples: list[tuple[tuple[int, ...], np.ndarray]] = []
     with camera:
         for k in range(warmup + frames):
             frame = camera.grab()
-            tracks = tracker.update(detect_dots(frame.image, detector).uv)
+            points = pipeline.update(frame.image, frame.seq).points
             if k >= warmup:
-                samples.append((tracks.ids, tracks.uv))
+                samples.append((points.ids, points.uv))
     taught_ids, mean, std = average_detections(samples, max_std, required=ids)
     log.info("taught %d points over %d frames, worst std %.3f px", len(taught_ids), frames, std)
     target = {
-        "kind": "dots",
-        "points": scene.points_star.tolist(),
-        "radius": settings.dot_radius,
+        **settings.target_description(scene.points_star),
         "pose": [pose.x, pose.y, pose.theta],
-        "source": f"{settings.backend} {settings.source}" if settings.backend == "opencv" else "sim",
+        "source": f"{settings.backend} {settings.source}" if settings.backend != "sim" else "sim",
     }
     return TeachFile(taught_ids, mean, scene.intrinsics, target, frames=frames, pixel_std=std)
 
@@ -104,9 +123,8 @@ def _pose(text: str, scene_start: Pose2D) -> Pose2D:
     return Pose2D(x, y, theta)
 
 
-def _overrides(args: argparse.Namespace) -> dict[str, Any]:
-    keys = ("backend", "source", "fps", "camera", "blur", "noise", "dot_radius", "seed")
-    return {k: getattr(args, k) for k in keys}
+#: the [grabber] keys teach takes from the command line (not the teach file it is writing)
+TEACH_KEYS = tuple(k for k in GRABBER_KEYS if k != "teach_file")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -125,11 +143,13 @@ def main(argv: list[str] | None = None) -> int:
             teach = teach_from_scenario(args.from_scenario, args.dot_radius)
         else:
             data = load_toml(args.config) if args.config else {}
-            settings = section(GrabberSettings, data, "grabber", _overrides(args))
+            settings = section(GrabberSettings, data, "grabber", grabber_overrides(args, TEACH_KEYS))
             scene = scene_from_config(data)
             pose = _pose(args.pose, scene.start)
             if settings.backend == "sim" and settings.fps == GrabberSettings.fps and args.fps is None:
-                settings = section(GrabberSettings, data, "grabber", {**_overrides(args), "fps": 0.0})
+                settings = section(
+                    GrabberSettings, data, "grabber", {**grabber_overrides(args, TEACH_KEYS), "fps": 0.0}
+                )
             teach = teach_from_camera(settings, scene, pose, args.frames, args.max_std, args.warmup)
         save_teach(teach, args.out)
     except ConfigError as err:

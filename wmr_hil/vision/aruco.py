@@ -96,6 +96,9 @@ class MarkerDetector:
         self._detector = cv2.aruco.ArucoDetector(dictionary_from_name(settings.dictionary), params)
         self._wanted = frozenset(settings.marker_ids)
 
+    def follow(self, points: ImagePoints) -> None:
+        """Nothing to keep: every marker carries its id (the ``TargetDetector`` interface)."""
+
     def detect(self, image: NDArray[np.uint8]) -> ImagePoints:
         """Corners of the wanted markers seen in ``image``, sorted by point id.
 

@@ -393,6 +393,12 @@ class DotTracker:
         self._uv.clear()
         self._vel.clear()
 
+    def follow(self, ids: tuple[int, ...], uv: ArrayLike) -> None:
+        """Set the tracks to where another tracker (KLT) followed them, at rest; unknown ids are ignored."""
+        uv = np.asarray(uv, float).reshape(-1, 2)
+        self._uv = {int(i): uv[k].copy() for k, i in enumerate(ids) if int(i) in self._index}
+        self._vel = {i: np.zeros(2) for i in self._uv}
+
     def update(self, det_uv: ArrayLike) -> Tracks:
         det_uv = np.asarray(det_uv, float).reshape(-1, 2)
         matched = self._match(det_uv) if self._uv else {}

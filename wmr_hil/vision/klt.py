@@ -97,6 +97,7 @@ class Tracker:
         self._points = ImagePoints.empty()
         self._detected_count = 0
         self._since_detection = 0
+        self._last_seq: int | None = None
         self.detections = 0
         self.frames = 0
 
@@ -105,10 +106,27 @@ class Tracker:
         self._previous = None
         self._points = ImagePoints.empty()
 
-    def update(self, image: NDArray[np.uint8]) -> TrackerOutput:
+    def keep(self, points: ImagePoints) -> None:
+        """Track only ``points`` from now on (e.g. after outliers were removed): a lost point counts
+        against ``min_kept_fraction`` and makes the next frame a detection."""
+        self._points = points
+
+    def _scheduled(self, seq: int | None) -> bool:
+        """Is a detection due? Every ``detect_every`` frames; with sequence numbers, whenever ``seq``
+        reaches or passes a multiple of ``detect_every`` (a replay started anywhere then detects on
+        the same frames as the live run did)."""
+        n = self.settings.detect_every
+        if seq is None:
+            return self._since_detection + 1 >= n
+        last, self._last_seq = self._last_seq, seq
+        return last is None or seq // n != last // n or seq <= last
+
+    def update(self, image: NDArray[np.uint8], seq: int | None = None) -> TrackerOutput:
+        """This frame's points; ``seq`` (the frame's sequence number) schedules the detections by it."""
         self.frames += 1
         s = self.settings
-        due = self._previous is None or len(self._points) == 0 or self._since_detection + 1 >= s.detect_every
+        scheduled = self._scheduled(seq)
+        due = self._previous is None or len(self._points) == 0 or scheduled
         if not due:
             tracked = track_points(self._previous, image, self._points, s)
             if len(tracked) >= max(1, s.min_kept_fraction * self._detected_count):
