@@ -64,7 +64,7 @@ class ServoConfig:
                 raise ConfigError(f"controller.{name} must be positive, got {value}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class ServoOutput:
     """The twist to send and the state behind it (NaN where a quantity was not measured)."""
 

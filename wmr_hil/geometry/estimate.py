@@ -71,7 +71,7 @@ class NormalPolicy:
     dominance: float = 3.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class NormalBelief:
     """What is known of the constant n*: votes for candidate normals, then the held normal.
 

@@ -212,45 +212,35 @@ def planar_homography_top_rows(
         as_normalized_points(a, "m")  # m's own errors come first
         raise TooFewPointsError(f"m has {a.shape[0]} points but m_star has {target.m_star.shape[0]}")
     if target.all_used:
-        rows_used = a.tolist()
+        xs, m_iy, m_iz = a.T.tolist()
+        if xs.count(1.0) != len(xs):  # not normalized, or x_i <= 0, NaN, infinite
+            a = as_normalized_points(a, "m")  # raises for the latter, naming the points
+            xs, m_iy, m_iz = a.T.tolist()
     else:
         a = as_normalized_points(a, "m")  # the unused points are validated too
-        rows = a.tolist()
-        rows_used = [rows[k] for k in target.used_rows]
+        xs, m_iy, m_iz = a[list(target.used_rows)].T.tolist()
     s00 = s01 = s02 = s11 = s12 = s22 = r10 = r11 = r12 = r20 = r21 = r22 = 0.0
-    m_iy: list[float] = []
-    m_iz: list[float] = []
-    normalize = opposite = False
-    for (x, y, z), (ys, zs, yy, yz, zz, z_star) in zip(rows_used, target.terms, strict=True):
-        if x != 1.0:
-            if not 0.0 < x < math.inf:
-                as_normalized_points(a, "m")  # names the offending points
-            y /= x
-            z /= x
-            normalize = True
-        m_iy.append(y)
-        m_iz.append(z)
+    opposite = False
+    for y, z, (u, v, uu, uv, vv, z_star) in zip(m_iy, m_iz, target.terms, strict=True):
         w = z * z
         c1 = z * z_star
         c2 = c1 * y
         if c1 <= 0.0:
             opposite = True
         s00 += w
-        s01 += w * ys
-        s02 += w * zs
-        s11 += w * yy
-        s12 += w * yz
-        s22 += w * zz
+        s01 += w * u
+        s02 += w * v
+        s11 += w * uu
+        s12 += w * uv
+        s22 += w * vv
         r10 += c1
-        r11 += c1 * ys
-        r12 += c1 * zs
+        r11 += c1 * u
+        r12 += c1 * v
         r20 += c2
-        r21 += c2 * ys
-        r22 += c2 * zs
+        r21 += c2 * u
+        r22 += c2 * v
     if not math.isfinite(s00 + r10 + r20):
-        as_normalized_points(a, "m")  # a NaN or infinity reaches every sum its point enters
-    if normalize:
-        a = a / a[:, :1]
+        as_normalized_points(a, "m")  # a NaN or infinity in m_iy or m_iz reaches one of these sums
     if target.unusable is not None:
         raise type(target.unusable)(str(target.unusable))
     if opposite:
