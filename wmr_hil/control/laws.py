@@ -43,9 +43,14 @@ class ServoMeasurement:
 
 
 class ControlLaw(Protocol):
-    """A kinematic regulator computed from measurable signals only."""
+    """A kinematic regulator computed from measurable signals only.
+
+    converged: the law's own stop, True once its (filtered) estimate says the goal is held; the servo
+    then stops as on its own criterion (a law without one keeps it False).
+    """
 
     name: str
+    converged: bool
 
     def reset(self) -> None: ...
 
@@ -56,6 +61,7 @@ class Fang2002Law:
     """Eq. (27)-(28) exactly as written (see ``wmr_hil.control.fang2002``)."""
 
     name = "fang2002"
+    converged = False  # the servo's ConvergenceCriterion stops this law
 
     def __init__(self, gains: Fang2002Gains) -> None:
         self.gains = gains
@@ -115,6 +121,13 @@ def _registry() -> dict[str, LawEntry]:
                 "z_latch",
                 "v_limit",
                 "w_limit",
+                "a_limit",
+                "alpha_limit",
+                "done_angle",
+                "done_hold",
+                "settle_time",
+                "still_w",
+                "side_hysteresis",
                 *_TWIST_FILTER_PARAMETERS,
             ),
         ),

@@ -101,12 +101,26 @@ class PolarFovGains:
     z_latch: float = 0.05
     v_limit: float = 1.0
     w_limit: float = 2.0
+    a_limit: float = 1.0
+    alpha_limit: float = 4.0
+    done_angle: float = 0.005
+    done_hold: float = 0.5
+    settle_time: float = 0.3
+    still_w: float = 0.05
+    side_hysteresis: float = 0.01
 
     def __post_init__(self) -> None:
-        for name in ("k_u", "k_delta", "z_align", "z_resume", "z_min", "align_gate", "z_latch", "v_limit", "w_limit"):
+        for name in (
+            "k_u", "k_delta", "z_align", "z_resume", "z_min", "align_gate", "z_latch", "v_limit", "w_limit",
+            "a_limit", "alpha_limit", "done_angle", "still_w", "side_hysteresis",
+        ):  # fmt: skip
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"{name} must be a positive finite number, got {value}")
+        for name in ("done_hold", "settle_time"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be >= 0, got {value}")
         if not (math.isfinite(self.fov_cushion) and self.fov_cushion >= 0):
             raise ConfigError(f"fov_cushion must be >= 0, got {self.fov_cushion}")
         if not self.fov_y_min < 0 < self.fov_y_max:
@@ -182,6 +196,23 @@ def log_polar_state(
     return LogPolarState(s, eps, delta, delta_star, rho, delta_lo, delta_hi)
 
 
+def _braked(gain: float, error: float, decel: float) -> float:
+    """gain * error, capped at sqrt(decel |error|): a speed from which braking at decel/2 covers the error.
+
+    The linear law alone asks for a deceleration gain * |speed|, which the ramp may not give; above
+    |error| = decel / gain^2 the square-root profile takes over (the two meet there).
+    """
+    return math.copysign(min(gain * abs(error), math.sqrt(decel * abs(error))), error)
+
+
+def _step_toward(value: float, target: float, max_step: float) -> float:
+    return value + min(max(target - value, -max_step), max_step)
+
+
+#: s, the longest gap between two images over which the law lets its twist change at its rates.
+MAX_RATE_DT = 0.1
+
+
 def _line_bearing(st: LogPolarState) -> float:
     """Bearing whose straight log-polar line passes through the origin: tan(delta) = -eps/s."""
     if st.s == 0.0:
@@ -199,14 +230,19 @@ class PolarFovLaw:
     ) -> None:
         self.gains = gains
         self.filter = TwistFilter(filter_settings or TwistFilterSettings())
-        self.mode = PolarFovMode.REPOSITION
-        self.last_state: LogPolarState | None = None
-        self._line = 0.0
+        self.reset()
 
     def reset(self) -> None:
         self.mode = PolarFovMode.REPOSITION
-        self.last_state = None
+        self.last_state: LogPolarState | None = None
         self._line = 0.0
+        self._side = 0  # REPOSITION's box edge: +1 the upper, -1 the lower, 0 not chosen yet
+        self._twist = (0.0, 0.0)  # the last twist sent (the robot starts at rest)
+        self._t: float | None = None
+        self._done_since: float | None = None
+        self._still_since: float | None = None
+        self._settled = False
+        self.converged = False
         self.filter.reset()
 
     def filtered(self, st: LogPolarState, theta: float, t: float) -> LogPolarState:
@@ -225,11 +261,15 @@ class PolarFovLaw:
         g, mode = self.gains, self.mode
         if mode is PolarFovMode.ALIGN:
             # Decide only once turned: eps is best measured at delta = delta* (any focal error left
-            # biases it in proportion to delta - delta*, see ``twist_filter``).
-            if st.z <= g.z_resume or abs(st.delta - st.delta_star) > 0.1 * g.align_gate:
+            # biases it in proportion to delta - delta*, see ``twist_filter``), and once the robot has
+            # stood still for settle_time: while it turns, theta_hat runs ahead or behind by w times
+            # the error of the filter's actuator lag, which would show as a change of eps.
+            turned = abs(st.delta - st.delta_star) <= 0.1 * g.align_gate
+            if st.z <= g.z_resume or not turned or not self._settled:
                 return PolarFovMode.ALIGN
             mode = PolarFovMode.REPOSITION
-        elif st.z < g.z_align:
+        elif st.z < g.z_align and (mode is PolarFovMode.APPROACH or self._settled):
+            # Not on the way out of REPOSITION's turns: eps is least trustworthy there (see above).
             return PolarFovMode.ALIGN
         if mode is PolarFovMode.APPROACH:
             if st.z > g.z_latch:  # far out the line is well conditioned: follow it as it moves
@@ -256,21 +296,71 @@ class PolarFovLaw:
         if lo > hi:  # target wider than the box: aim at its middle
             lo = hi = 0.5 * (lo + hi)
         gradient = st.s * math.cos(st.delta) - st.eps * math.sin(st.delta)
+        previous = self.mode
         self.mode = self._next_mode(st, gradient, lo, hi)
+        if self.mode is PolarFovMode.REPOSITION and (
+            previous is not PolarFovMode.REPOSITION or self._side == 0 or st.eps * self._side < -g.side_hysteresis
+        ):
+            # The edge that shrinks |eps|, chosen on entering REPOSITION and changed only when eps is
+            # clearly on the other side: a small |eps| flips sign with noise and with theta_hat's error.
+            self._side = 1 if st.eps > 0 else -1
+        v = 0.0
         if self.mode is PolarFovMode.ALIGN:
-            delta_ref, u = st.delta_star, 0.0
+            delta_ref = st.delta_star
         else:
             if self.mode is PolarFovMode.APPROACH:
                 delta_ref, u = min(max(self._line, lo), hi), g.k_u * gradient
             else:
-                delta_ref, u = (hi if st.eps > 0 else lo), -g.k_u * max(st.z, g.z_min)
-            u *= max(0.0, 1.0 - abs(st.delta - delta_ref) / g.align_gate)
+                delta_ref, u = (hi if self._side > 0 else lo), -g.k_u * max(st.z, g.z_min)
+            v = st.rho * u * max(0.0, 1.0 - abs(st.delta - delta_ref) / g.align_gate)
+            if self.mode is PolarFovMode.APPROACH:
+                # Brake in time for the goal: r* z is about the way left (r* = rho e^-s / kappa_hat).
+                way = st.z * st.rho * math.exp(-st.s) / self.filter.kappa
+                v = math.copysign(min(abs(v), math.sqrt(g.a_limit * way)), v)
         self.last_state = st
-        return st.rho * u, g.k_delta * (st.delta - delta_ref)
+        return v, _braked(g.k_delta, st.delta - delta_ref, g.alpha_limit)
+
+    def rate_limited(self, v: float, w: float, t: float) -> tuple[float, float]:
+        """(v, w) moved from the last twist sent by at most a_limit dt and alpha_limit dt (dt since the
+        last image, at most ``MAX_RATE_DT``): the ramp the motor driver would apply, done here so the
+        filters predict with what the robot does."""
+        g = self.gains
+        dt = 0.0 if self._t is None else min(max(t - self._t, 0.0), MAX_RATE_DT)
+        self._t = t
+        v0, w0 = self._twist
+        self._twist = (_step_toward(v0, v, g.a_limit * dt), _step_toward(w0, w, g.alpha_limit * dt))
+        if self._twist[0] == 0.0 and abs(self._twist[1]) < g.still_w:
+            self._still_since = t if self._still_since is None else self._still_since
+        else:
+            self._still_since = None
+        return self._twist
+
+    def _update_converged(self, t: float, v: float) -> None:
+        """Done once ALIGN has held the bearing within done_angle of delta*, standing, with the filters'
+        standard deviations of theta and s below z_align, for done_hold seconds."""
+        st = self.last_state
+        g = self.gains
+        holding = (
+            st is not None
+            and self.mode is PolarFovMode.ALIGN
+            and abs(st.delta - st.delta_star) < g.done_angle
+            and v == 0.0
+            and max(self.filter.theta_std, self.filter.s.y_std) < g.z_align
+        )
+        if not holding:
+            self._done_since = None
+            return
+        if self._done_since is None:
+            self._done_since = t
+        self.converged = self.converged or t - self._done_since >= g.done_hold
 
     def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
         st = log_polar_state(meas.theta, meas.depth_ratio, meas.m[:, 1], meas.m_star[:, 1], meas.point, self.gains)
+        since = self._still_since
+        self._settled = since is not None and meas.t - since >= self.gains.settle_time
         v, w = self.command(self.filtered(st, meas.theta, meas.t))
         v, w = saturate_twist(v, w, self.gains.v_limit, self.gains.w_limit)
+        v, w = self.rate_limited(v, w, meas.t)
         self.filter.commanded(v, w)
+        self._update_converged(meas.t, v)
         return v, w

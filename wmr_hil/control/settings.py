@@ -34,15 +34,33 @@ class _ControllerTable:
 DEFAULT_FOV_MARGIN = 20.0
 
 
+@dataclass(frozen=True)
+class ActuatorModel:
+    """What a law that predicts with its own twist should know of the robot's: a_max, alpha_max
+    (m/s^2, rad/s^2, inf for no ramp) and lag, s from an image to its twist being realised (command
+    latency plus the motors' time constant)."""
+
+    a_max: float = math.inf
+    alpha_max: float = math.inf
+    lag: float = 0.0
+
+
 def law_params_for_camera(
-    law: str, params: Mapping[str, Any], intrinsics: Intrinsics, v_max: float, w_max: float
+    law: str,
+    params: Mapping[str, Any],
+    intrinsics: Intrinsics,
+    v_max: float,
+    w_max: float,
+    actuator: ActuatorModel | None = None,
 ) -> dict[str, Any]:
     """``params`` completed from the camera and the servo's limits, for the parameters ``law`` declares.
 
     fov_y_min/fov_y_max: the normalized m_y of points ``fov_margin`` pixels inside the left and right
     borders, through ``intrinsics`` (those the estimator believes: the law sees only those).
     v_limit/w_limit: the servo's saturation, so a law that predicts with its own output predicts what
-    the robot is sent. Values given explicitly are kept.
+    the robot is sent. a_limit/alpha_limit and actuator_lag: from ``actuator`` when given (finite
+    ramps only), else the law's defaults (those of ``drivers.base_driver`` and the simulated base).
+    Values given explicitly are kept.
     """
     out = dict(params)
     declared = set(law_parameters(law))
@@ -59,10 +77,18 @@ def law_params_for_camera(
         out.setdefault("v_limit", v_max)
     if "w_limit" in declared:
         out.setdefault("w_limit", w_max)
+    if actuator is not None:
+        for name, value in (("a_limit", actuator.a_max), ("alpha_limit", actuator.alpha_max)):
+            if name in declared and math.isfinite(value):
+                out.setdefault(name, value)
+        if "actuator_lag" in declared:
+            out.setdefault("actuator_lag", actuator.lag)
     return out
 
 
-def servo_config_from_table(table: Mapping[str, Any], intrinsics: Intrinsics | None = None) -> ServoConfig:
+def servo_config_from_table(
+    table: Mapping[str, Any], intrinsics: Intrinsics | None = None, actuator: ActuatorModel | None = None
+) -> ServoConfig:
     """Validate a [controller] table. Any gain a registered law declares is accepted; the chosen law
     gets its own, completed from ``intrinsics`` and the limits (``law_params_for_camera``).
     ``n_star_prior = []`` means no prior."""
@@ -94,7 +120,7 @@ def servo_config_from_table(table: Mapping[str, Any], intrinsics: Intrinsics | N
     v_max = c.v_max if c.v_max is not None else 1.0
     w_max = c.w_max if c.w_max is not None else 2.0
     if intrinsics is not None:
-        params = law_params_for_camera(law, params, intrinsics, v_max, w_max)
+        params = law_params_for_camera(law, params, intrinsics, v_max, w_max, actuator)
     return ServoConfig(
         law=law,
         law_params=params,

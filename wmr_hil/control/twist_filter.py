@@ -6,8 +6,11 @@ gives theta a standard deviation of about 0.03 rad on the default 4-dot wall at 
 bearing delta = atan(m_iy) is 40 times more precise (0.5 px / f). The law therefore filters theta and
 s only, and forms eps = theta_hat + delta - delta* with the raw bearing.
 
-Both filters predict with the twist (v, w) the law commanded over the last period dt, which is what
-the robot did when the servo's saturation did not bite (the law saturates itself to its own limits).
+Both filters predict with the twist (v, w) the law commanded, which is what the robot does when the
+servo's saturation and the motor driver's acceleration ramp do not bite (the law saturates and
+rate-limits itself to its own limits, ``polar_fov``), ``actuator_lag`` seconds later: the twist
+sent after the image at t_k is taken to act over [t_k + lag, t_k+1 + lag], a pure delay standing in
+for the command latency plus the motors' first-order lag.
 Each is a two-state linear Kalman filter (y, g) of a measured y driven by a known input u through an
 unknown constant gain g:
 
@@ -51,7 +54,10 @@ class TwistFilterSettings:
     speed_error: relative error of the predicted theta and s steps; theta_walk, s_walk: rad/sqrt(s)
     and 1/sqrt(s) random walks; kappa0: 1/m, prior of 1/x_i* (standard deviation kappa0 as well);
     scale_std: standard deviation of the prior lambda = 1 (relative focal-length error); gate:
-    innovations beyond this many standard deviations are skipped.
+    innovations beyond this many standard deviations are skipped; actuator_lag: s from the image a
+    twist was computed from to the robot doing it (command latency plus the motors' time constant);
+    lag_std: s, its uncertainty: a step in which the twist changes by dv, dw predicts with an extra
+    error of lag_std dv, lag_std dw.
     """
 
     theta_noise: float = 0.035
@@ -63,13 +69,15 @@ class TwistFilterSettings:
     kappa0: float = 1.0
     scale_std: float = 0.1
     gate: float = 6.0
+    actuator_lag: float = 0.055
+    lag_std: float = 0.02
 
     def __post_init__(self) -> None:
         for name in ("theta_noise", "s_noise", "kappa0", "gate"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"{name} must be a positive finite number, got {value}")
-        for name in ("turn_error", "speed_error", "theta_walk", "s_walk", "scale_std"):
+        for name in ("turn_error", "speed_error", "theta_walk", "s_walk", "scale_std", "actuator_lag", "lag_std"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be >= 0, got {value}")
@@ -126,12 +134,13 @@ class GainIntegratorFilter:
         self.p = np.diag([self.noise**2, float(self.p[1, 1])])
         self._rejected = 0
 
-    def predict(self, u: float, dt: float) -> None:
+    def predict(self, u: float, dt: float, u_timing: float = 0.0) -> None:
+        """Step by g u over dt s; u_timing: standard deviation of u from the input's uncertain timing."""
         g = self.g
         f = np.array([[1.0, u], [0.0, 1.0]])
         self.x = np.array([self.x[0] + g * u, g])
         self.p = f @ self.p @ f.T
-        self.p[0, 0] += (self.rel_error * g * u) ** 2 + self.walk**2 * dt
+        self.p[0, 0] += (self.rel_error * g * u) ** 2 + (g * u_timing) ** 2 + self.walk**2 * dt
 
     def update(self, y: float, noise_scale: float = 1.0) -> None:
         """Fold in a measurement y whose standard deviation is noise * noise_scale."""
@@ -166,7 +175,7 @@ class TwistFilter:
         )
         self.s = GainIntegratorFilter(st.s_noise, st.speed_error, st.s_walk, st.kappa0, st.kappa0, 1e-3, st.gate, False)
         self._t: float | None = None
-        self._twist = (0.0, 0.0)
+        self._twists: list[tuple[float, float, float]] = [(-math.inf, 0.0, 0.0)]  # (from t, v, w)
         self._delta_rho = (0.0, 1.0)
 
     @property
@@ -184,8 +193,30 @@ class TwistFilter:
         return self.theta_m.y_std / self.scale
 
     def commanded(self, v: float, w: float) -> None:
-        """The twist sent after the last measurement, held until the next one."""
-        self._twist = (v, w)
+        """The twist sent after the last measurement, held until the next one; the robot does it
+        ``actuator_lag`` seconds after that measurement was taken."""
+        t = -math.inf if self._t is None else self._t + self.settings.actuator_lag
+        self._twists.append((t, v, w))
+
+    def _travelled(self, t0: float, t1: float) -> tuple[float, float, float, float]:
+        """(integral of v, integral of w) over [t0, t1] of the delayed piecewise-constant twist, and
+        how much v and w changed between t0 and t1."""
+        dist = turn = 0.0
+        ts = self._twists
+        first = last = None
+        for k, (start, v, w) in enumerate(ts):
+            end = ts[k + 1][0] if k + 1 < len(ts) else math.inf
+            lo, hi = max(start, t0), min(end, t1)
+            if hi > lo:
+                dist += v * (hi - lo)
+                turn += w * (hi - lo)
+                first = first or (v, w)
+                last = (v, w)
+        while len(ts) > 1 and ts[1][0] <= t1:  # what started before t1 will not be needed again
+            ts.pop(0)
+        if first is None or last is None:
+            return dist, turn, 0.0, 0.0
+        return dist, turn, last[0] - first[0], last[1] - first[1]
 
     def step(self, t: float, theta: float, s: float, delta: float, rho: float) -> tuple[float, float]:
         """Fold in one view (theta, s measured; delta, rho raw) taken at time t (s).
@@ -194,10 +225,12 @@ class TwistFilter:
         """
         if self._t is not None and t > self._t and self.theta_m.ready:
             dt = t - self._t
-            v, w = self._twist
+            dist, turn, dv, dw = self._travelled(self._t, t)
             delta_prev, rho_prev = self._delta_rho
-            self.theta_m.predict(w * dt, dt)
-            self.s.predict(-v * math.cos(0.5 * (delta + delta_prev)) * dt / (0.5 * (rho + rho_prev)), dt)
+            lag_std = self.settings.lag_std
+            gain_s = math.cos(0.5 * (delta + delta_prev)) / (0.5 * (rho + rho_prev))
+            self.theta_m.predict(turn, dt, lag_std * dw)
+            self.s.predict(-dist * gain_s, dt, lag_std * dv * gain_s)
             # Measured on the default wall: the spread of one view's theta grows as (r/r*)^2, that of
             # s as r/r* (0.032 and 0.0067 at the goal, 0.096 and 0.0117 at r = 1.75 r*).
             r_ratio = math.exp(min(max(s, -2.0), 2.0))

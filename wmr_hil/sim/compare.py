@@ -20,7 +20,7 @@ from wmr_hil.control.settings import law_params_for_camera
 from wmr_hil.geometry.estimate import NormalPolicy
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.sim.closed_loop import SimResult, run_closed_loop, summary
-from wmr_hil.sim.scenario import Scenario
+from wmr_hil.sim.scenario import Scenario, actuator_model
 
 #: 0.5-1.6 m from the goal, behind-left and behind-right, one with a 0.45 rad heading; all see the
 #: whole target with the default 20 px margin at t = 0 (the built-in start (-1, 0.3, 0.3) does not:
@@ -85,7 +85,7 @@ def with_law(scenario: Scenario, law: str, target: str = "scenario") -> Scenario
         params.pop("fov_y_min", None)  # the bounds come from the camera, not from the target
     sv = scenario.servo
     believed = scenario.camera.scaled(1.0 + scenario.sim.intrinsics_error)
-    params = law_params_for_camera(law, params, believed, sv.v_max, sv.w_max)
+    params = law_params_for_camera(law, params, believed, sv.v_max, sv.w_max, actuator_model(scenario.sim))
     return dataclasses.replace(scenario, servo=dataclasses.replace(scenario.servo, law=law, law_params=params))
 
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from wmr_hil.control.settings import servo_config_from_table
+from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
 from wmr_hil.control.visual_servo import ServoConfig
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
@@ -63,6 +63,11 @@ class SimSettings:
         """True when the robot does not realise the commanded twist at once (ramps, lag or delay)."""
         ramped = math.isfinite(self.a_max) or math.isfinite(self.alpha_max)
         return ramped or self.motor_tau > 0 or self.command_delay > 0
+
+
+def actuator_model(sim: SimSettings) -> ActuatorModel:
+    """The robot a law is told of: the sim's ramps, and its delay plus motor lag as the lag."""
+    return ActuatorModel(sim.a_max, sim.alpha_max, sim.command_delay + sim.motor_tau)
 
 
 @dataclass(frozen=True)
@@ -190,7 +195,7 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     ctrl_raw = data.get("controller", {})
     if not isinstance(ctrl_raw, Mapping):
         raise ConfigError("[controller] must be a table")
-    servo = servo_config_from_table(ctrl_raw, camera.scaled(1.0 + sim.intrinsics_error))
+    servo = servo_config_from_table(ctrl_raw, camera.scaled(1.0 + sim.intrinsics_error), actuator_model(sim))
     if not 0 <= servo.point < len(points):
         raise ConfigError(f"[controller] point {servo.point} is not an index of target.points (0..{len(points) - 1})")
     extra = {k: dict(v) for k, v in data.items() if k in PROCESS_SECTIONS and isinstance(v, Mapping)}
