@@ -244,6 +244,9 @@ class VisualServo:
             t=t,
         )
         v_raw, w_raw = self.law(meas)
+        if self.law.converged:  # the law's own stop, on its filtered estimate (polar_fov)
+            self._convergence = ConvergenceState(inside_since=t, converged=True)
+            return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached (law)", *measured)
         if not (math.isfinite(v_raw) and math.isfinite(w_raw)):
             reason = f"law gave a non-finite twist ({v_raw}, {w_raw})"
             return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, reason, *measured)
