@@ -80,11 +80,11 @@ def _theta_given_normal(h: _Top, n0: float, n1: float, n2: float) -> float:
     return math.atan2((h01 - hn0 * n1) - (h10 - hn1 * n0), (h00 - hn0 * n0) + (h11 - hn1 * n1))
 
 
-def _fit_with_normal(h: _Top, n0: float, n1: float, n2: float) -> tuple[float, float, float, float]:
-    """(theta, t_x, t_y, residual) of min ||H_t - R_t(theta) - t n^T||_F for a unit n."""
+def _translation_and_residual(
+    h: _Top, c: float, s: float, n0: float, n1: float, n2: float
+) -> tuple[float, float, float]:
+    """(t_x, t_y, residual): t = D n and ||D - t n^T||_F for D = H_t - R_t(theta), c, s = cos, sin theta."""
     h00, h01, h02, h10, h11, h12 = h
-    theta = _theta_given_normal(h, n0, n1, n2)
-    c, s = math.cos(theta), math.sin(theta)
     d00, d01, d02, d10, d11, d12 = h00 - c, h01 - s, h02, h10 + s, h11 - c, h12
     t0 = d00 * n0 + d01 * n1 + d02 * n2
     t1 = d10 * n0 + d11 * n1 + d12 * n2
@@ -97,31 +97,7 @@ def _fit_with_normal(h: _Top, n0: float, n1: float, n2: float) -> tuple[float, f
         + (d11 - t1 * n1) ** 2
         + (d12 - t1 * n2) ** 2
     )
-    return theta, t0, t1, math.sqrt(r2)
-
-
-def _dominant_right_vector(h: _Top, c: float, s: float) -> tuple[float, float, float]:
-    """Unit v of the rank-one factor sigma u v^T of D = H_t - R_t(theta), c, s = cos, sin theta, via D D^T."""
-    h00, h01, h02, h10, h11, h12 = h
-    d00, d01, d02 = h00 - c, h01 - s, h02
-    d10, d11, d12 = h10 + s, h11 - c, h12
-    a = d00 * d00 + d01 * d01 + d02 * d02
-    b = d00 * d10 + d01 * d11 + d02 * d12
-    d = d10 * d10 + d11 * d11 + d12 * d12
-    # Dominant eigenvector u of [[a, b], [b, d]] (eigenvalue lam = (a + d)/2 + root): (lam - d, b) or
-    # (b, lam - a), whichever has no cancellation. lam - d with a < d would lose all digits when b is
-    # tiny (a row of D near zero, e.g. theta ~ 0 and q_x ~ 0) and point u the wrong way.
-    half = 0.5 * (a - d)
-    root = math.sqrt(half * half + b * b)
-    if a >= d:
-        u0, u1 = half + root, b
-    else:
-        u0, u1 = b, root - half
-    v0, v1, v2 = u0 * d00 + u1 * d10, u0 * d01 + u1 * d11, u0 * d02 + u1 * d12
-    norm = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-    if norm < 1e-300:
-        return (1.0, 0.0, 0.0)  # D = 0 exactly (H = I): any direction fits, n* is unobservable
-    return (v0 / norm, v1 / norm, v2 / norm)
+    return t0, t1, math.sqrt(r2)
 
 
 #: One solution as plain floats, (theta, t_x, t_y, n_x, n_y, n_z, residual): what the servo's hot path
@@ -140,7 +116,8 @@ def candidate_with_normal(h: _Top, n0: float, n1: float, n2: float) -> Candidate
     if not math.isfinite(norm) or norm < 1e-9:
         raise DegenerateHomographyError(f"n* must be a finite non-zero vector, got {[n0, n1, n2]}")
     n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
-    theta, t0, t1, r = _fit_with_normal(h, n0, n1, n2)
+    theta = _theta_given_normal(h, n0, n1, n2)
+    t0, t1, r = _translation_and_residual(h, math.cos(theta), math.sin(theta), n0, n1, n2)
     return (theta, t0, t1, n0, n1, n2, r)
 
 
@@ -159,16 +136,36 @@ def decomposition_with_normal(H: ArrayLike, n_star: ArrayLike) -> PlanarDecompos
 
 
 def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candidate:
-    """Alternate the rank-one factor and the theta refit REFINE_ITERATIONS times from a root theta.
-
-    Only the last refit's t and residual are used, so the earlier ones compute theta alone.
-    """
+    """From a root theta, alternate REFINE_ITERATIONS times: n from the rank-one factor of
+    D = H_t - R_t(theta), then theta refitted given n (``decomposition_with_normal``)."""
+    h00, h01, h02, h10, h11, h12 = h
     c, s = math.cos(theta), math.sin(theta)
-    n0, n1, n2 = _dominant_right_vector(h, c, s)
-    for _ in range(REFINE_ITERATIONS - 1):
+    n0, n1, n2 = 1.0, 0.0, 0.0
+    for _ in range(REFINE_ITERATIONS):
+        # Unit right vector v of the rank-one factor sigma u v^T of D, via the 2x2 D D^T.
+        d00, d01, d02 = h00 - c, h01 - s, h02
+        d10, d11, d12 = h10 + s, h11 - c, h12
+        a = d00 * d00 + d01 * d01 + d02 * d02
+        b = d00 * d10 + d01 * d11 + d02 * d12
+        d = d10 * d10 + d11 * d11 + d12 * d12
+        # Dominant eigenvector u of [[a, b], [b, d]] (eigenvalue lam = (a + d)/2 + root): (lam - d, b) or
+        # (b, lam - a), whichever has no cancellation. lam - d with a < d would lose all digits when b is
+        # tiny (a row of D near zero, e.g. theta ~ 0 and q_x ~ 0) and point u the wrong way.
+        half = 0.5 * (a - d)
+        root = math.sqrt(half * half + b * b)
+        if a >= d:
+            u0, u1 = half + root, b
+        else:
+            u0, u1 = b, root - half
+        v0, v1, v2 = u0 * d00 + u1 * d10, u0 * d01 + u1 * d11, u0 * d02 + u1 * d12
+        norm = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        if norm < 1e-300:
+            n0, n1, n2 = 1.0, 0.0, 0.0  # D = 0 exactly (H = I): any direction fits, n* is unobservable
+        else:
+            n0, n1, n2 = v0 / norm, v1 / norm, v2 / norm
         theta = _theta_given_normal(h, n0, n1, n2)
-        n0, n1, n2 = _dominant_right_vector(h, math.cos(theta), math.sin(theta))
-    theta, t0, t1, r = _fit_with_normal(h, n0, n1, n2)
+        c, s = math.cos(theta), math.sin(theta)
+    t0, t1, r = _translation_and_residual(h, c, s, n0, n1, n2)
     # Sign that puts the target in front of the desired camera (d* > 0, eq. 8): sum_i n^T m_i* >= 0.
     if n0 * s0 + n1 * s1 + n2 * s2 >= 0.0:
         return (theta, t0, t1, n0, n1, n2, r)

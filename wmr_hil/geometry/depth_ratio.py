@@ -17,10 +17,11 @@ from wmr_hil.errors import PointAtCameraHeightError, PointBehindCameraError
 
 
 def _vec3(v: ArrayLike) -> tuple[float, float, float]:
-    if isinstance(v, tuple | list) and len(v) == 3:
-        return v[0], v[1], v[2]  # the servo's floats, as they are
     a, b, c = np.asarray(v, dtype=float).reshape(3).tolist()
     return a, b, c
+
+
+_FLOATS = (tuple, list)
 
 
 def depth_ratio_from_homography(
@@ -33,10 +34,10 @@ def depth_ratio_from_homography(
     not positive (the plane is not in front of the camera for this decomposition). Any of the vectors
     may be a tuple or list of three floats (the servo passes those; no array is built).
     """
-    m0, m1, m2 = _vec3(m_i)
-    s0, s1, s2 = _vec3(m_i_star)
-    n0, n1, n2 = _vec3(n_star)
-    q0, q1, q2 = _vec3(q_over_d_star)
+    m0, m1, m2 = m_i if type(m_i) in _FLOATS else _vec3(m_i)
+    s0, s1, s2 = m_i_star if type(m_i_star) in _FLOATS else _vec3(m_i_star)
+    n0, n1, n2 = n_star if type(n_star) in _FLOATS else _vec3(n_star)
+    q0, q1, q2 = q_over_d_star if type(q_over_d_star) in _FLOATS else _vec3(q_over_d_star)
     c, s = math.cos(theta), math.sin(theta)
     # n = R n* (eq. 6's R), so n*^T R^T v = n^T v.
     r0, r1 = c * n0 + s * n1, c * n1 - s * n0

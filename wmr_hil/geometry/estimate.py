@@ -143,11 +143,14 @@ def is_physically_valid(c: PlanarDecomposition, m: NDArray[np.float64], m_star: 
     return _in_front((theta, t0, t1, n0, n1, n2, c.residual), target, m_iy, m_iz, box)
 
 
-def _merge(belief: NormalBelief, n: tuple[float, float, float], weight: float) -> NormalBelief:
+def _merge(
+    belief: NormalBelief, n: tuple[float, float, float], weight: float, held: list[float] | None = None
+) -> NormalBelief:
+    """The belief with n folded into the held n* (a weighted mean), or n held; held: n* as floats."""
     n0, n1, n2 = n
     if belief.n_star is not None:
         total = belief.weight + weight
-        h0, h1, h2 = belief.n_star.tolist()
+        h0, h1, h2 = held if held is not None else belief.n_star.tolist()
         w = belief.weight
         n0, n1, n2 = (h0 * w + n0 * weight) / total, (h1 * w + n1 * weight) / total, (h2 * w + n2 * weight) / total
         weight = min(total, 1e6)
@@ -178,7 +181,7 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
             if _dot(c, held) > near_dot:
                 near, near_dot = c, _dot(c, held)
         if near_dot > cos_gate:
-            return _merge(belief, near[3:6], weight)
+            return _merge(belief, near[3:6], weight, held)
         return belief
     # Each view spreads one vote over its valid candidates: the true normal collects a vote from every
     # view, a false one only from the views whose false candidates happen to coincide. Here a cluster is
