@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import itertools
+import logging
+import threading
+import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from drivers.camera import Camera, CameraScene, GrabberSettings, camera_backend
-from drivers.opencv_camera import OpenCvCamera
+from drivers.camera import Camera, CameraScene, EndOfStreamError, GrabberSettings, camera_backend
+from drivers.opencv_camera import OpenCvCamera, backoff_delays, gstreamer_available, source_kind
 from sim_backends.target_render import DotBoardRenderer
 from tests.sim_backends.scenes import POINTS, RADIUS, SMALL
 from wmr_hil.errors import ConfigError, DeviceError, LifecycleError
@@ -38,7 +41,7 @@ def video(tmp_path: Path) -> Path:
 def test_reads_a_video_file_as_mono8_with_frame_indices(video: Path) -> None:
     with OpenCvCamera(str(video)) as camera:
         frames = [camera.grab() for _ in POSES]
-        with pytest.raises(DeviceError, match="no frame"):
+        with pytest.raises(EndOfStreamError, match="end of the video file"):
             camera.grab()
     assert [f.seq for f in frames] == list(range(len(POSES)))
     assert all(f.image.shape == (SMALL.height, SMALL.width) and f.image.dtype == np.uint8 for f in frames)
@@ -118,3 +121,186 @@ class TestCameraContract:
             with pytest.raises(LifecycleError):
                 camera.set_pose(Pose2D(0.0, 0.0, 0.0))
         camera.close()
+
+
+class FakeCapture:
+    """A cv2.VideoCapture stand-in: ``read`` hands out numbered frames the test releases one by one
+    (``release_frames``), fails after ``patience`` s without one (as V4L2's select timeout does), and
+    reports the source gone after ``lifetime`` frames."""
+
+    def __init__(self, opened: bool = True, lifetime: int | None = None, shape=(48, 64), patience=1.0) -> None:
+        self.patience = patience
+        self.opened = opened
+        self.lifetime = lifetime
+        self.shape = shape
+        self.released = threading.Semaphore(0)
+        self.served = 0
+        self.props: dict[int, float] = {}
+        self.calls: list[tuple[int, float]] = []
+        self.closed = False
+
+    def isOpened(self) -> bool:
+        return self.opened
+
+    def release_frames(self, n: int) -> None:
+        for _ in range(n):
+            self.released.release()
+
+    def read(self):
+        if self.lifetime is not None and self.served >= self.lifetime:
+            return False, None
+        if self.closed or not self.released.acquire(timeout=self.patience):
+            return False, None
+        frame = np.full(self.shape, self.served % 256, np.uint8)
+        self.served += 1
+        return True, cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+
+    def set(self, prop: int, value: float) -> bool:
+        self.calls.append((prop, value))
+        if prop != cv2.CAP_PROP_FPS:  # this "driver" ignores frame-rate requests
+            self.props[prop] = value
+        return True
+
+    def get(self, prop: int) -> float:
+        return self.props.get(prop, 0.0)
+
+    def release(self) -> None:
+        self.closed = True
+
+
+def _wait(condition, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.002)
+    return condition()
+
+
+def test_live_source_keeps_only_the_newest_frame_and_counts_the_dropped() -> None:
+    cap = FakeCapture()
+    camera = OpenCvCamera("rtsp://camera.local/stream", capture_factory=lambda source, api: cap)
+    with camera:
+        cap.release_frames(5)  # five frames arrive while nobody grabs
+        assert _wait(lambda: cap.served == 5)
+        assert _wait(lambda: camera._latest is not None and camera._latest[2] == 4)
+        first = camera.grab()
+        assert first.seq == 4 and int(first.image[0, 0]) == 4  # the newest wins
+        assert camera.dropped == 0  # the first frame sets the origin
+        cap.release_frames(3)
+        assert _wait(lambda: camera._latest[2] == 7)
+        second = camera.grab()
+        assert second.seq == 7 and int(second.image[0, 0]) == 7
+        assert camera.dropped == 2  # frames 5 and 6 were overwritten, never queued
+        assert second.stamp_ns >= first.stamp_ns
+        cap.release_frames(1)
+        assert camera.grab().seq == 8 and camera.dropped == 2
+
+
+def test_a_live_source_that_disappears_is_reopened_with_back_off(caplog) -> None:
+    captures = [FakeCapture(lifetime=3), FakeCapture(opened=False), FakeCapture(opened=False), FakeCapture()]
+    opened: list[FakeCapture] = []
+
+    def factory(source, api):
+        cap = captures[min(len(opened), len(captures) - 1)]
+        opened.append(cap)
+        return cap
+
+    camera = OpenCvCamera(
+        "rtsp://camera.local/stream", capture_factory=factory, reconnect_first=0.005, frame_timeout=0.05
+    )
+    caplog.set_level(logging.INFO, logger="drivers.opencv_camera")
+    with camera:
+        for k in range(3):
+            captures[0].release_frames(1)
+            assert camera.grab().image[0, 0] == k
+        failures = 0
+        while not camera.connected or len(opened) < 4:  # the source is gone: grab says so, and returns
+            with pytest.raises(DeviceError, match="no frame for"):
+                camera.grab()
+            failures += 1
+            assert failures < 200
+        captures[3].release_frames(1)
+        back = camera.grab()
+    assert int(back.image[0, 0]) == 0  # the new capture's first frame
+    assert camera.losses == 1 and camera.reconnects == 1 and len(opened) == 4
+    assert captures[0].closed and camera.state == "closed"
+    assert "reconnecting" in caplog.text and "back after 3 attempt(s)" in caplog.text
+
+
+def test_back_off_doubles_up_to_the_cap() -> None:
+    assert list(itertools.islice(backoff_delays(0.1, 1.0), 6)) == [0.1, 0.2, 0.4, 0.8, 1.0, 1.0]
+
+
+def test_device_settings_are_requested_in_order_and_checked(monkeypatch, caplog) -> None:
+    cap = FakeCapture()
+    cap.release_frames(1)  # the frame open() reads to prove the device streams
+    monkeypatch.setattr("drivers.opencv_camera.Path.exists", lambda self: True)
+    monkeypatch.setattr("drivers.opencv_camera.os.access", lambda path, mode: True)
+    apis = []
+    camera = OpenCvCamera(
+        "/dev/video7",
+        fps=60.0,
+        width=320,
+        height=240,
+        fourcc="MJPG",
+        exposure=150.0,
+        capture_factory=lambda source, api: apis.append((source, api)) or cap,
+    )
+    caplog.set_level(logging.INFO, logger="drivers.opencv_camera")
+    camera.open()
+    camera.close()
+    assert apis == [("/dev/video7", cv2.CAP_V4L2)]
+    props = [p for p, _ in cap.calls]
+    assert props == [
+        cv2.CAP_PROP_FOURCC,
+        cv2.CAP_PROP_FRAME_WIDTH,
+        cv2.CAP_PROP_FRAME_HEIGHT,
+        cv2.CAP_PROP_FPS,
+        cv2.CAP_PROP_AUTO_EXPOSURE,
+        cv2.CAP_PROP_EXPOSURE,
+    ]
+    assert cap.props[cv2.CAP_PROP_FOURCC] == cv2.VideoWriter_fourcc(*"MJPG")
+    assert "requested fps 60.0, the driver gives 0.0" in caplog.text  # the fake ignores fps
+
+
+def test_a_device_that_will_not_open_or_stream_is_a_clear_error(monkeypatch) -> None:
+    monkeypatch.setattr("drivers.opencv_camera.Path.exists", lambda self: True)
+    monkeypatch.setattr("drivers.opencv_camera.os.access", lambda path, mode: True)
+    busy = OpenCvCamera(3, capture_factory=lambda source, api: FakeCapture(opened=False))
+    with pytest.raises(DeviceError, match=r"cannot be opened.*busy.*fuser /dev/video3"):
+        busy.open()
+    silent = OpenCvCamera(3, capture_factory=lambda source, api: FakeCapture(lifetime=0))
+    with pytest.raises(DeviceError, match="opens but delivers no frame"):
+        silent.open()
+    monkeypatch.setattr("drivers.opencv_camera.os.access", lambda path, mode: False)
+    with pytest.raises(DeviceError, match="permission denied"):
+        OpenCvCamera(3).open()
+
+
+def test_source_kinds_and_gstreamer_support() -> None:
+    assert [source_kind(s) for s in (0, "2", "/dev/video1", "rtsp://h/s", "run.avi")] == [
+        "device",
+        "device",
+        "device",
+        "url",
+        "file",
+    ]
+    pipeline = "videotestsrc num-buffers=5 ! videoconvert ! appsink"
+    assert source_kind(pipeline) == "gstreamer"
+    camera = OpenCvCamera(pipeline)
+    if gstreamer_available():
+        with camera:
+            assert camera.grab().image.ndim == 2
+    else:
+        with pytest.raises(DeviceError, match="no GStreamer support"):
+            camera.open()
+
+
+def test_settings_reach_the_backend(video: Path) -> None:
+    settings = GrabberSettings(
+        backend="opencv", source=str(video), fourcc="MJPG", exposure=10.0, replay_rate=0.0, reconnect_max=2.0
+    )
+    camera = camera_backend("opencv").from_settings(settings, CameraScene(SMALL, POINTS, Pose2D(0, 0, 0)))
+    assert (camera.fourcc, camera.exposure, camera.rate, camera.reconnect_max) == ("MJPG", 10.0, 0.0, 2.0)
+    assert not camera.live
+    with pytest.raises(ConfigError, match="fourcc"):
+        GrabberSettings(fourcc="MJPEG")
