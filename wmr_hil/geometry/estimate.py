@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from operator import itemgetter
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -75,12 +76,13 @@ class NormalPolicy:
 class NormalBelief:
     """What is known of the constant n*: votes for candidate normals, then the held normal.
 
-    clusters: (sum of member unit normals, votes) per candidate normal seen so far, leader first.
+    clusters: (sum of member unit normals as three floats, votes) per candidate normal seen so far,
+    leader first (floats: they are updated every view, and arrays this small cost more than their math).
     """
 
     n_star: NDArray[np.float64] | None = None
     weight: float = 0.0
-    clusters: tuple[tuple[NDArray[np.float64], float], ...] = field(default=())
+    clusters: tuple[tuple[tuple[float, float, float], float], ...] = field(default=())
 
     @property
     def resolved(self) -> bool:
@@ -89,7 +91,7 @@ class NormalBelief:
     @property
     def reference(self) -> tuple[NDArray[np.float64], ...]:
         """The candidate normals voted for so far (cluster means), leader first."""
-        return tuple(total / np.linalg.norm(total) for total, _ in self.clusters)
+        return tuple(np.asarray(total) / math.sqrt(_dot3(total, total)) for total, _ in self.clusters)
 
 
 @dataclass(frozen=True)
@@ -166,10 +168,6 @@ def _dot(c: Candidate, v) -> float:
     return c[3] * v[0] + c[4] * v[1] + c[5] * v[2]
 
 
-def _cluster(x: float, y: float, z: float, votes: float, cos_gate: float) -> list:
-    return [np.array((x, y, z)), x, y, z, cos_gate * math.sqrt(x * x + y * y + z * z), votes]
-
-
 def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalPolicy) -> NormalBelief:
     """Fold one observable view's valid candidates into the belief (rules 1 and 2 of the module)."""
     weight = valid[0][1] ** 2 + valid[0][2] ** 2 if valid else 0.0  # |q|/d* squared
@@ -184,31 +182,25 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
             return _merge(belief, near[3:6], weight, held)
         return belief
     # Each view spreads one vote over its valid candidates: the true normal collects a vote from every
-    # view, a false one only from the views whose false candidates happen to coincide. Here a cluster is
-    # [its array, total_x, total_y, total_z, cos_gate |total|, votes]; only those this view joins get a
-    # new array.
-    clusters = []
-    for total, votes in belief.clusters:
-        x, y, z = total.tolist()
-        clusters.append([total, x, y, z, cos_gate * math.sqrt(x * x + y * y + z * z), votes])
+    # view, a false one only from the views whose false candidates happen to coincide.
+    clusters = list(belief.clusters)
     share = 1.0 / len(valid)
     used: set[int] = set()  # one view's two candidates are different normals: never the same cluster
     for c in valid:
-        n0, n1, n2 = share * c[3], share * c[4], share * c[5]
-        for k, (_, x, y, z, gate, votes) in enumerate(clusters):
-            if k not in used and c[3] * x + c[4] * y + c[5] * z > gate:
-                x, y, z = x + n0, y + n1, z + n2
-                clusters[k] = _cluster(x, y, z, votes + share, cos_gate)
+        n0, n1, n2 = c[3], c[4], c[5]
+        for k, ((x, y, z), votes) in enumerate(clusters):
+            if k not in used and n0 * x + n1 * y + n2 * z > cos_gate * math.sqrt(x * x + y * y + z * z):
+                clusters[k] = ((x + share * n0, y + share * n1, z + share * n2), votes + share)
                 used.add(k)
                 break
         else:
-            clusters.append(_cluster(n0, n1, n2, share, cos_gate))
+            clusters.append(((share * n0, share * n1, share * n2), share))
             used.add(len(clusters) - 1)
-    clusters.sort(key=lambda kv: -kv[5])
-    clusters = clusters[:MAX_CLUSTERS]
-    belief = NormalBelief(belief.n_star, belief.weight, tuple((kv[0], kv[5]) for kv in clusters))
-    leader_total, leader_votes = clusters[0][1:4], clusters[0][5]
-    runner_votes = clusters[1][5] if len(clusters) > 1 else 0.0
+    clusters.sort(key=itemgetter(1), reverse=True)  # stable: ties keep their order
+    del clusters[MAX_CLUSTERS:]
+    belief = NormalBelief(belief.n_star, belief.weight, tuple(clusters))
+    leader_total, leader_votes = clusters[0]
+    runner_votes = clusters[1][1] if len(clusters) > 1 else 0.0
     if leader_votes < policy.min_votes or leader_votes < policy.dominance * runner_votes:
         return belief
     # Hold this view's candidate nearest the leader (exact when views are), not the cluster mean, which
