@@ -13,7 +13,7 @@ from wmr_hil.control.polar_fov import LogPolarState, PolarFovGains, PolarFovLaw,
 from wmr_hil.control.twist_filter import TwistFilter, TwistFilterSettings
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.sim.closed_loop import run_closed_loop, summary
-from wmr_hil.sim.compare import realistic, with_law
+from wmr_hil.sim.compare import REALISTIC_ACTUATOR, realistic, with_law
 from wmr_hil.sim.scenario import default_scenario_dict, load_scenario, scenario_from_dict
 
 M_STAR_Y = np.array([0.15, -0.15, 0.025, -0.1])  # the default target seen from the goal (y/x at x = 2 m)
@@ -106,7 +106,7 @@ def test_scenario_fills_the_image_bounds_from_the_camera() -> None:
 @pytest.mark.parametrize("start", [Pose2D(-1.2, -0.6, 0.2), Pose2D(-1.0, -0.8, 0.3)])
 def test_a_large_target_reaches_tolerance_under_noise(start: Pose2D) -> None:
     # 16 dots over 0.8 m x 0.6 m: one view's theta spreads 0.013 rad instead of 0.032 (docs/regulator.md).
-    sc = dataclasses.replace(realistic(load_scenario(None), duration=15.0), start=start)
+    sc = dataclasses.replace(realistic(load_scenario(None), duration=15.0, actuator=False), start=start)
     s = summary(run_closed_loop(with_law(sc, "polar_fov", "grid16")))
     assert s["target_visible"]
     assert s["time_to_tolerance"] is not None  # 1 cm / 0.5 deg reached and held to the end of the 15 s
@@ -146,3 +146,75 @@ def test_filter_parameters_are_law_parameters() -> None:
     law = make_law("polar_fov", {"theta_noise": 0.01, "k_u": 2.0})
     assert isinstance(law, PolarFovLaw)
     assert law.filter.settings.theta_noise == 0.01 and law.gains.k_u == 2.0
+
+
+def _actuated(start: Pose2D, noise: float = 0.0, intrinsics: float = 0.0, duration: float = 15.0, target="scenario"):
+    # The robot's actuator (compare.REALISTIC_ACTUATOR): 1 m/s^2 and 4 rad/s^2 ramps, 0.05 s motor lag,
+    # one frame of latency; the scenario tells the law (a_limit, alpha_limit, actuator_lag = 1/30 + 0.05 s).
+    data = default_scenario_dict()
+    data["controller"] = {"law": "polar_fov"}
+    data["sim"] = {
+        "control_period": 1.0 / 30.0,
+        "duration": duration,
+        "pixel_noise": noise,
+        "intrinsics_error": intrinsics,
+        **REALISTIC_ACTUATOR,
+    }
+    sc = dataclasses.replace(scenario_from_dict(data), start=start)
+    if target == "scenario":
+        return sc
+    sc = dataclasses.replace(sc, servo=dataclasses.replace(sc.servo, law="fang2002", law_params={}))
+    normal = dataclasses.replace(sc.servo.normal, min_translation=math.inf)  # n* held, as compare.realistic
+    return with_law(dataclasses.replace(sc, servo=dataclasses.replace(sc.servo, normal=normal)), "polar_fov", target)
+
+
+def _sign_changes(v: np.ndarray) -> int:
+    moving = v[np.abs(v) > 0.02]
+    return int(np.count_nonzero(np.diff(np.sign(moving))))
+
+
+@pytest.mark.parametrize(
+    "start",
+    [
+        Pose2D(-0.5, 0.0, 0.0),
+        Pose2D(-1.0, 0.2, 0.1),
+        Pose2D(-1.5, 0.5, 0.0),
+        Pose2D(-1.2, -0.6, 0.2),
+        Pose2D(-1.2, -0.3, 0.2),
+        Pose2D(-0.6, 0.3, -0.1),
+        Pose2D(-0.8, 0.8, -0.3),
+        Pose2D(0.4, -0.4, 0.2),
+    ],
+)
+def test_converges_through_ramps_lag_and_latency(start: Pose2D) -> None:
+    # Before the law rate-limited itself and predicted with a delayed twist it backed away 5-20 m here.
+    res = run_closed_loop(_actuated(start, duration=20.0))
+    s, tr = summary(res), res.trace
+    assert s["target_visible"]
+    assert s["time_to_tolerance"] is not None  # 1 cm / 0.5 deg reached and held
+    assert float(np.max(np.hypot(tr.x, tr.y))) < 3.5  # REPOSITION backs off to 2.7 m from the side starts
+    assert _sign_changes(tr.v) <= 2  # forward, perhaps a back-up and forward again: no chattering
+
+
+def test_rate_limit_bounds_the_twist_changes() -> None:
+    res = run_closed_loop(_actuated(Pose2D(-1.4, -0.5, 0.45), duration=6.0))
+    dt = 1.0 / 30.0
+    assert np.abs(np.diff(res.trace.v[:-1])).max() <= 1.0 * dt + 1e-9
+    assert np.abs(np.diff(res.trace.w[:-1])).max() <= 4.0 * dt + 1e-9
+
+
+@pytest.mark.parametrize("start", [Pose2D(-1.5, 0.5, 0.0), Pose2D(-1.0, -0.8, 0.3)])
+def test_large_target_under_noise_and_actuator_keeps_view_and_settles(start: Pose2D) -> None:
+    # grid16, 0.5 px, 5 % focal error and the actuator (docs/regulator.md): bounded, no chattering.
+    res = run_closed_loop(_actuated(start, noise=0.5, intrinsics=0.05, duration=20.0, target="grid16"))
+    s = summary(res)
+    assert s["target_visible"]
+    assert s["e_t_norm"] < 0.03
+    assert _sign_changes(res.trace.v) <= 12
+
+
+def test_law_reports_convergence_and_the_servo_stops_on_it() -> None:
+    res = run_closed_loop(_actuated(Pose2D(-1.0, 0.2, 0.1)))
+    assert res.converged and res.final_mode == "converged"
+    law = make_law("polar_fov")
+    assert isinstance(law, PolarFovLaw) and not law.converged

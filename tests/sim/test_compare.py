@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.sim.cli import main
 from wmr_hil.sim.compare import compare_laws, markdown_table, realistic, with_law
@@ -20,7 +22,7 @@ def test_table_has_a_row_per_start_and_law() -> None:
 
 
 def test_polar_fov_keeps_the_target_where_fang2002_loses_it() -> None:
-    sc = realistic(load_scenario(None), duration=6.0)
+    sc = realistic(load_scenario(None), duration=6.0, actuator=False)
     fang, polar = compare_laws(sc, [Pose2D(-1.0, 0.3, 0.1)])
     assert not fang.summary["target_visible"]
     assert polar.summary["target_visible"]
@@ -50,3 +52,12 @@ def test_grid16_target_replaces_the_points() -> None:
 
 def test_unknown_target_is_a_config_error(capsys) -> None:
     assert main(["--compare", "--target", "nope", "--starts=-0.5,0,0"]) == 2
+
+
+def test_realistic_has_the_robots_actuator_and_the_law_is_told() -> None:
+    sc = with_law(realistic(load_scenario(None)), "polar_fov")
+    assert (sc.sim.a_max, sc.sim.alpha_max, sc.sim.motor_tau, sc.sim.latency_periods) == (1.0, 4.0, 0.05, 1)
+    p = sc.servo.law_params
+    assert (p["a_limit"], p["alpha_limit"]) == (1.0, 4.0)
+    assert p["actuator_lag"] == pytest.approx(1.0 / 30.0 + 0.05)
+    assert not realistic(load_scenario(None), actuator=False).sim.actuated

@@ -112,11 +112,15 @@ class PolarFovGains:
     def __post_init__(self) -> None:
         for name in (
             "k_u", "k_delta", "z_align", "z_resume", "z_min", "align_gate", "z_latch", "v_limit", "w_limit",
-            "a_limit", "alpha_limit", "done_angle", "still_w", "side_hysteresis",
+            "done_angle", "still_w", "side_hysteresis",
         ):  # fmt: skip
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"{name} must be a positive finite number, got {value}")
+        for name in ("a_limit", "alpha_limit"):  # inf: no ramp (an ideal actuator)
+            value = getattr(self, name)
+            if not value > 0:
+                raise ConfigError(f"{name} must be > 0 (inf for none), got {value}")
         for name in ("done_hold", "settle_time"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -202,11 +206,15 @@ def _braked(gain: float, error: float, decel: float) -> float:
     The linear law alone asks for a deceleration gain * |speed|, which the ramp may not give; above
     |error| = decel / gain^2 the square-root profile takes over (the two meet there).
     """
-    return math.copysign(min(gain * abs(error), math.sqrt(decel * abs(error))), error)
+    linear = gain * abs(error)
+    return math.copysign(linear if math.isinf(decel) else min(linear, math.sqrt(decel * abs(error))), error)
 
 
-def _step_toward(value: float, target: float, max_step: float) -> float:
-    return value + min(max(target - value, -max_step), max_step)
+def _step_toward(value: float, target: float, rate: float, dt: float) -> float:
+    """``value`` moved toward ``target`` by at most rate dt (rate inf: all the way)."""
+    if math.isinf(rate):
+        return target
+    return value + min(max(target - value, -rate * dt), rate * dt)
 
 
 #: s, the longest gap between two images over which the law lets its twist change at its rates.
@@ -316,7 +324,8 @@ class PolarFovLaw:
             if self.mode is PolarFovMode.APPROACH:
                 # Brake in time for the goal: r* z is about the way left (r* = rho e^-s / kappa_hat).
                 way = st.z * st.rho * math.exp(-st.s) / self.filter.kappa
-                v = math.copysign(min(abs(v), math.sqrt(g.a_limit * way)), v)
+                if math.isfinite(g.a_limit):
+                    v = math.copysign(min(abs(v), math.sqrt(g.a_limit * way)), v)
         self.last_state = st
         return v, _braked(g.k_delta, st.delta - delta_ref, g.alpha_limit)
 
@@ -328,7 +337,7 @@ class PolarFovLaw:
         dt = 0.0 if self._t is None else min(max(t - self._t, 0.0), MAX_RATE_DT)
         self._t = t
         v0, w0 = self._twist
-        self._twist = (_step_toward(v0, v, g.a_limit * dt), _step_toward(w0, w, g.alpha_limit * dt))
+        self._twist = (_step_toward(v0, v, g.a_limit, dt), _step_toward(w0, w, g.alpha_limit, dt))
         if self._twist[0] == 0.0 and abs(self._twist[1]) < g.still_w:
             self._still_since = t if self._still_since is None else self._still_since
         else:

@@ -58,8 +58,8 @@ def law_params_for_camera(
     fov_y_min/fov_y_max: the normalized m_y of points ``fov_margin`` pixels inside the left and right
     borders, through ``intrinsics`` (those the estimator believes: the law sees only those).
     v_limit/w_limit: the servo's saturation, so a law that predicts with its own output predicts what
-    the robot is sent. a_limit/alpha_limit and actuator_lag: from ``actuator`` when given (finite
-    ramps only), else the law's defaults (those of ``drivers.base_driver`` and the simulated base).
+    the robot is sent. a_limit/alpha_limit and actuator_lag: from ``actuator`` when given (inf: no
+    ramp), else the law's defaults (those of ``drivers.base_driver`` and the simulated base).
     Values given explicitly are kept.
     """
     out = dict(params)
@@ -79,7 +79,7 @@ def law_params_for_camera(
         out.setdefault("w_limit", w_max)
     if actuator is not None:
         for name, value in (("a_limit", actuator.a_max), ("alpha_limit", actuator.alpha_max)):
-            if name in declared and math.isfinite(value):
+            if name in declared:
                 out.setdefault(name, value)
         if "actuator_lag" in declared:
             out.setdefault("actuator_lag", actuator.lag)

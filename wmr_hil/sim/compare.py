@@ -1,8 +1,10 @@
 """``wmr-hil sim --compare``: the faithful law (27) against ``polar_fov`` on the same start poses.
 
 Both laws run the whole measurement chain under the same realistic settings (``realistic``: a 30 Hz
-control period, 0.5 px pixel noise, 5 % focal-length error, the scenario's v/w saturation) and the
-same seed, so the rows differ only by the law. ``ideal`` is the same without noise or miscalibration.
+control period, 0.5 px pixel noise, 5 % focal-length error, the scenario's v/w saturation, and the
+robot's actuator: 1 m/s^2 and 4 rad/s^2 ramps, 0.05 s motor lag, one frame of latency) and the same
+seed, so the rows differ only by the law. ``ideal`` is the same without noise, miscalibration or
+actuator (the scenario's own [sim] actuator is kept).
 Each target of COMPARE_TARGETS can be run: the scenario's own and ``grid16``, a larger, denser one.
 """
 
@@ -48,8 +50,14 @@ COMPARE_TARGETS: dict[str, tuple[tuple[tuple[float, float, float], ...] | None, 
 }
 
 
-def realistic(scenario: Scenario, duration: float = 20.0, known_normal: bool = True) -> Scenario:
-    """``scenario`` at 30 Hz with 0.5 px noise and 5 % intrinsics error, for ``duration`` seconds.
+#: The robot's actuator as the multi-process run has it: the driver's ramps (drivers.base_driver
+#: defaults), the simulated base's motor lag and one frame of command latency at 30 Hz.
+REALISTIC_ACTUATOR = {"a_max": 1.0, "alpha_max": 4.0, "motor_tau": 0.05, "latency_periods": 1}
+
+
+def realistic(scenario: Scenario, duration: float = 20.0, known_normal: bool = True, actuator: bool = True) -> Scenario:
+    """``scenario`` at 30 Hz with 0.5 px noise and 5 % intrinsics error, for ``duration`` seconds, and
+    (``actuator``) the ramps, motor lag and latency of ``REALISTIC_ACTUATOR``.
 
     known_normal: hold n* at the scenario's prior instead of re-estimating it from views. With 0.5 px
     of noise the held-n* belief of ``geometry.estimate`` can settle on a wrong normal (about 20 deg off
@@ -58,6 +66,8 @@ def realistic(scenario: Scenario, duration: float = 20.0, known_normal: bool = T
     sim = dataclasses.replace(
         scenario.sim, control_period=1.0 / 30.0, pixel_noise=0.5, intrinsics_error=0.05, duration=duration
     )
+    if actuator:
+        sim = dataclasses.replace(sim, **REALISTIC_ACTUATOR)  # type: ignore[arg-type]
     servo = scenario.servo
     if known_normal:
         servo = dataclasses.replace(servo, normal=dataclasses.replace(servo.normal, min_translation=math.inf))
