@@ -120,6 +120,12 @@ def build_pipeline(
     return TargetPipeline(detector, KltSettings(detect_every=settings.detect_every), taught, intrinsics, rejection)
 
 
+def tracks_message(points: ImagePoints, stamp_ns: int, seq: int, camera_id: int) -> PointTracks:
+    """The PointTracks of one frame's points, ids ascending."""
+    order = np.argsort(np.asarray(points.ids, dtype=np.int64), kind="stable")
+    return PointTracks(stamp_ns, seq, camera_id, tuple(points.ids[k] for k in order), points.uv[order])
+
+
 class CameraProcess:
     """The grab -> detect/track -> publish loop body, apart from main() so tests can drive it."""
 
@@ -163,10 +169,7 @@ class CameraProcess:
         t0 = time.perf_counter()
         out = self.pipeline.update(frame.image, frame.seq)
         self.detect_seconds += time.perf_counter() - t0
-        points = out.points
-        order = np.argsort(points.ids, kind="stable")
-        ids = tuple(points.ids[k] for k in order)
-        msg = PointTracks(frame.stamp_ns, frame.seq, self.settings.camera_id, ids, points.uv[order])
+        msg = tracks_message(out.points, frame.stamp_ns, frame.seq, self.settings.camera_id)
         self._tracks.put(msg.encode())
         self.node.counters.sent += 1
         self.node.counters.dropped = self.camera.dropped

@@ -3,7 +3,9 @@
     wmr-hil record --config deploy/wmr-hil.toml --out run.mcap [--duration 60] [--topics tracks,cmd_vel]
 
 Images are published by the camera only while somebody subscribes: recording them costs the camera
-nothing when no recorder runs (``--no-images`` records everything else). The file is flushed every
+nothing when no recorder runs (``--no-images`` records everything else). The ``--config`` file and
+the teach file its [servo] names are stored in the recording (attachments ``config.toml`` and
+``teach.json``), so ``wmr-hil replay FILE --check`` needs nothing else. The file is flushed every
 ``--flush-period`` seconds, so a crash loses at most that much; SIGINT / SIGTERM or the end of
 ``--duration`` finish the file (summary and footer).
 """
@@ -15,6 +17,7 @@ import logging
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import zenoh
 
@@ -73,6 +76,17 @@ def record(node: Node, recorder: McapRecorder, keys: list[str], duration: float,
             last_health = now
 
 
+def attach_run_files(recorder: McapRecorder, config: str | None, data: dict) -> None:
+    """Store the config file and the servo's teach file with the recording, for ``replay --check``."""
+    if config:
+        recorder.attach("config.toml", Path(config).read_bytes(), "application/toml")
+    teach = data.get("servo", {}).get("teach_file")
+    if teach and Path(teach).is_file():
+        recorder.attach("teach.json", Path(teach).read_bytes(), "application/json")
+    elif teach:
+        log.warning("teach file %s not readable: not stored with the recording", teach)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="wmr-hil record", description=__doc__.splitlines()[0])
     parser.add_argument("--config", help="TOML config ([robot] name, [zenoh] session)")
@@ -105,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         with recorder, Node("record", robot.name, zenoh_settings) as node:
+            attach_run_files(recorder, args.config, data)
             record(node, recorder, keys, args.duration, args.flush_period)
     except WmrError as err:
         print(f"wmr-hil record: {err}", file=sys.stderr)

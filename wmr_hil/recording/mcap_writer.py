@@ -13,6 +13,9 @@ Log time is the message's capture stamp (``stamp_ns``), publish time the recorde
 (both CLOCK_REALTIME ns); a payload that fails validation is kept on the raw channel only, logged at
 its receive time.
 
+Files can be stored with the recording (``attach``: ``wmr-hil record`` stores its config and the
+servo's teach file, which ``wmr-hil replay --check`` reuses); ``read_attachments`` reads them back.
+
 Crash safety: messages go into chunks (zstd); ``flush()`` closes the chunk in progress and flushes the
 file, so a recorder killed with SIGKILL leaves a file whose every flushed chunk is readable with a
 non-seeking reader (``read_messages(..., unfinished=True)``; a seeking reader needs the footer that
@@ -25,7 +28,8 @@ import base64
 import json
 import logging
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -251,6 +255,13 @@ class McapRecorder:
             self._writer.add_message(raw_channel, log_ns, payload, receive_ns, sequence=seq)
             self.stats.messages += 1
 
+    def attach(self, name: str, data: bytes, media_type: str = "application/octet-stream") -> None:
+        """Store a file with the recording (the config and teach file a replay check reuses)."""
+        now = time.time_ns()
+        with self._lock:
+            if not self._closed:
+                self._writer.add_attachment(now, now, name, media_type, bytes(data))
+
     def flush(self) -> None:
         """End the chunk in progress and flush the file: everything so far survives a crash."""
         with self._lock:
@@ -319,3 +330,21 @@ def iter_raw(path: str | Path, *, unfinished: bool = False) -> Iterator[tuple[st
             yield rec.key, rec.publish_time, decode_payload(rec.data)
         except MessageError:
             continue
+
+
+def read_attachments(path: str | Path) -> dict[str, bytes]:
+    """The files stored with a recording (``McapRecorder.attach``), by name; {} for none."""
+    with open(path, "rb") as f:
+        try:
+            return {a.name: bytes(a.data) for a in NonSeekingReader(f).iter_attachments()}
+        except Exception as err:  # a truncated tail: what came before it
+            log.info("%s: attachments unreadable past a truncated record: %s", path, err)
+            return {}
+
+
+def iter_recorded(path: str | Path, cls: type, key_suffix: str, *, unfinished: bool = True) -> Generator[Any]:
+    """The decoded ``cls`` messages recorded on keys ending in ``key_suffix`` (e.g. ``/camera/cam0/image``),
+    from the raw channels, in file order (any robot name: a recording replays on another robot)."""
+    for key, _receive_ns, msg in iter_raw(path, unfinished=unfinished):
+        if key.endswith(key_suffix) and isinstance(msg, cls):
+            yield msg

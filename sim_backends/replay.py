@@ -1,0 +1,88 @@
+"""The ``replay`` camera backend: the mono8 frames of an MCAP recording, at their recorded timing.
+
+    [grabber] source = "replay:run.mcap"     (or ``wmr-hil camera --source replay:run.mcap``)
+
+Frames are the ImageMsg payloads recorded on the raw channel of ``.../camera/<camera>/image``
+(``wmr_hil.recording``), any robot name, in file order. Frame k is handed out at t0 + (stamp_k -
+stamp_0) / ``rate`` on the monotonic clock (``rate`` 2.0: twice as fast; 0: as fast as asked), and
+keeps its recorded capture stamp and sequence number, so the tracks published from it carry them: the
+servo's law time (the frame stamps) and the recorded commands line up. Frames the recording lacks
+show as sequence gaps (``Camera.dropped``). At the end of the recording ``grab`` raises
+EndOfStreamError. The file is read as it is played (one frame in memory), and an unfinished
+recording (the recorder was killed) plays up to its last flushed chunk.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Generator
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.camera import REPLAY_PREFIX, Camera, CameraScene, EndOfStreamError, GrabberSettings
+from wmr_hil.errors import ConfigError, DeviceError
+from wmr_hil.messages import ImageMsg
+from wmr_hil.recording.mcap_writer import iter_recorded
+
+
+class ReplayCamera(Camera):
+    """Plays the recorded frames of ``camera`` from the MCAP file ``path`` at ``rate`` x their timing."""
+
+    def __init__(self, path: str | Path, camera: str = "cam0", rate: float = 1.0) -> None:
+        super().__init__()
+        if rate < 0:
+            raise ConfigError(f"replay rate must be >= 0, got {rate}")
+        self.path = Path(path)
+        self.camera = camera
+        self.rate = float(rate)
+        self._frames: Generator[ImageMsg, None, None] | None = None
+        self._next: ImageMsg | None = None
+        self._stop = threading.Event()
+        self._t0_ns = 0
+        self._stamp0 = 0
+
+    @classmethod
+    def from_settings(cls, settings: GrabberSettings, scene: CameraScene) -> ReplayCamera:
+        source = settings.source
+        path = source[len(REPLAY_PREFIX) :] if source.startswith(REPLAY_PREFIX) else source
+        return cls(path, settings.camera, settings.replay_rate)
+
+    def stop_waiting(self) -> None:
+        self._stop.set()
+
+    def _open(self) -> None:
+        if not self.path.is_file():
+            raise DeviceError(f"replay: no recording {self.path}")
+        self._frames = iter_recorded(self.path, ImageMsg, f"/camera/{self.camera}/image")
+        self._next = next(self._frames, None)
+        if self._next is None:
+            raise DeviceError(
+                f"replay: {self.path} holds no image of camera {self.camera!r} "
+                "(record with images: `wmr-hil record` without --no-images)"
+            )
+        self._stamp0 = self._next.stamp_ns
+
+    def _activate(self) -> None:
+        self._stop.clear()
+        self._t0_ns = time.monotonic_ns()
+
+    def _grab(self) -> tuple[NDArray[np.uint8], int, int]:
+        msg = self._next
+        if msg is None or self._frames is None:
+            raise EndOfStreamError(f"replay: end of {self.path}")
+        self._next = next(self._frames, None)
+        if self.rate > 0:
+            delay = self._t0_ns + (msg.stamp_ns - self._stamp0) / self.rate - time.monotonic_ns()
+            if delay > 0:
+                self._stop.wait(delay * 1e-9)
+        return msg.as_array(), msg.stamp_ns, msg.seq
+
+    def _close(self) -> None:
+        self._stop.set()
+        if self._frames is not None:
+            self._frames.close()  # closes the file
+        self._frames = None
+        self._next = None
