@@ -71,13 +71,20 @@ def _top_rows(H: ArrayLike) -> TopRows:
 _Top = TopRows
 
 
-def _theta_given_normal(h: _Top, n0: float, n1: float, n2: float) -> float:
-    """theta of min ||H_t - R_t(theta) - t n^T||_F for a unit n: atan2(B12 - B21, B11 + B22), B = H_t (I - n n^T)."""
+def _rotation_given_normal(h: _Top, n0: float, n1: float, n2: float) -> tuple[float, float]:
+    """(cos, sin) of the theta minimizing ||H_t - R_t(theta) - t n^T||_F for a unit n.
+
+    theta = atan2(B12 - B21, B11 + B22) with B = H_t (I - n n^T); its cosine and sine are the normalized
+    arguments, so theta itself (an atan2) is only computed where it is reported.
+    """
     h00, h01, h02, h10, h11, h12 = h
     hn0 = h00 * n0 + h01 * n1 + h02 * n2
     hn1 = h10 * n0 + h11 * n1 + h12 * n2
     # Only B's 2x2 block enters theta.
-    return math.atan2((h01 - hn0 * n1) - (h10 - hn1 * n0), (h00 - hn0 * n0) + (h11 - hn1 * n1))
+    y = (h01 - hn0 * n1) - (h10 - hn1 * n0)
+    x = (h00 - hn0 * n0) + (h11 - hn1 * n1)
+    r = math.hypot(x, y)
+    return (x / r, y / r) if r > 0.0 else (1.0, 0.0)  # atan2(0, 0) = 0
 
 
 def _translation_and_residual(
@@ -116,9 +123,9 @@ def candidate_with_normal(h: _Top, n0: float, n1: float, n2: float) -> Candidate
     if not math.isfinite(norm) or norm < 1e-9:
         raise DegenerateHomographyError(f"n* must be a finite non-zero vector, got {[n0, n1, n2]}")
     n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
-    theta = _theta_given_normal(h, n0, n1, n2)
-    t0, t1, r = _translation_and_residual(h, math.cos(theta), math.sin(theta), n0, n1, n2)
-    return (theta, t0, t1, n0, n1, n2, r)
+    c, s = _rotation_given_normal(h, n0, n1, n2)
+    t0, t1, r = _translation_and_residual(h, c, s, n0, n1, n2)
+    return (math.atan2(s, c), t0, t1, n0, n1, n2, r)
 
 
 def decomposition_with_normal(H: ArrayLike, n_star: ArrayLike) -> PlanarDecomposition:
@@ -163,8 +170,8 @@ def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candid
             n0, n1, n2 = 1.0, 0.0, 0.0  # D = 0 exactly (H = I): any direction fits, n* is unobservable
         else:
             n0, n1, n2 = v0 / norm, v1 / norm, v2 / norm
-        theta = _theta_given_normal(h, n0, n1, n2)
-        c, s = math.cos(theta), math.sin(theta)
+        c, s = _rotation_given_normal(h, n0, n1, n2)
+    theta = math.atan2(s, c)
     t0, t1, r = _translation_and_residual(h, c, s, n0, n1, n2)
     # Sign that puts the target in front of the desired camera (d* > 0, eq. 8): sum_i n^T m_i* >= 0.
     if n0 * s0 + n1 * s1 + n2 * s2 >= 0.0:
