@@ -48,6 +48,25 @@ grow) and w_c makes delta -> delta* exponentially. Visibility: delta_ref always 
 by ``fov_cushion``; w_c tracks it with an error below |u sin(delta)|/k_delta, which the cushion
 covers. The vertical extent of the target is not controllable by w_c; it stays in view when the path
 keeps r >= r* roughly (REPOSITION only backs away).
+
+The actuator (acceleration ramps, motor lag, latency). The law sends not (v_c, w_c) but that twist
+moved from the last one sent by at most a_limit dt and alpha_limit dt (the motor driver's ramps,
+``drivers.base_driver``), and its filters predict with exactly that twist, delayed by
+``actuator_lag`` (latency plus the motors' time constant): a filter fed the raw command, which the
+ramps do not realise, drifted by up to 0.13 rad in theta and the loop backed away for metres. To be
+stoppable by those ramps w_c is capped at sqrt(alpha_limit |delta - delta_ref|) and v_c in APPROACH at
+sqrt(a_limit r*_hat z) (braking at half the limit covers the way left). ALIGN is left only after the
+robot has stood still for ``settle_time`` (theta_hat is off by w times the lag error while it turns),
+ALIGN is entered from REPOSITION only then too, and REPOSITION keeps the box edge it chose until
+eps is beyond ``side_hysteresis`` on the other side. What this does to the argument above, honestly:
+the bounds on v_c only scale it by a factor in [0, 1], so dV/dt <= 0 still holds for the twist the
+law asks for; the rate-limited twist the robot does lags it, and while it catches up (at most
+2 v_limit / a_limit s after a mode switch) V may grow; so the decrease, hence convergence, is shown
+for the law's requested twist only and, with the actuator, measured (tests, docs/regulator.md), not
+proved. The same holds for the visibility cushion, which assumes w_c is realised within the bearing
+loop's time constant. With noise the law stops itself (``converged``: ALIGN, turned within
+``done_angle``, standing, filter standard deviations below z_align, for ``done_hold`` s); that is a
+statement about its estimate, which under 0.5 px on a small target is biased by about 1 cm.
 """
 
 from __future__ import annotations

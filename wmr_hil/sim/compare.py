@@ -164,6 +164,11 @@ def plot_comparison(rows: Sequence[CompareRow], path: str | Path, start: Pose2D 
         chosen[0].result.scenario.target_points,
         path,
         title=f"start ({start.x:g}, {start.y:g}, {start.theta:g}), target {rows[0].target}: "
-        f"{1 / sim.control_period:.0f} Hz, {sim.pixel_noise:g} px noise, {sim.intrinsics_error:.0%} intrinsics error",
+        f"{1 / sim.control_period:.0f} Hz, {sim.pixel_noise:g} px noise, {sim.intrinsics_error:.0%} intrinsics error"
+        + (
+            f", ramps {sim.a_max:g}/{sim.alpha_max:g}, lag {sim.motor_tau:g} s, delay {sim.command_delay:.3g} s"
+            if sim.actuated
+            else ""
+        ),
         labels=[r.law for r in chosen],
     )
