@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 from tests.geometry.scenes import Scene
 from wmr_hil.control.convergence import ConvergenceCriterion
 from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
-from wmr_hil.control.visual_servo import ServoConfig, ServoMode, VisualServo
+from wmr_hil.control.visual_servo import ServoConfig, ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import ConfigError
 
 POINTS = np.array([[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3], [2.0, -0.2, -0.2]])
@@ -115,3 +116,14 @@ def test_bad_configuration():
         VisualServo([0, 1, 2, 3], m_star, ServoConfig(point=7))
     with pytest.raises(ConfigError, match="v_max"):
         ServoConfig(v_max=0.0)
+
+
+def test_running_output_is_a_plain_frozen_servo_output():
+    # The running step builds its output without the dataclass __init__ (speed): it must be the same value.
+    s = scene(-0.8, -0.4, -0.2)
+    out = servo().update([0, 1, 2, 3], s.m, t_now=1.3)
+    rebuilt = ServoOutput(**{f.name: getattr(out, f.name) for f in dataclasses.fields(ServoOutput)})
+    assert out == rebuilt and repr(out) == repr(rebuilt) and hash(out) == hash(rebuilt)
+    assert all(type(x) is float for x in (out.v_c, out.w_c, out.theta, out.e_tx, out.e_ty, out.depth_ratio))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        out.v_c = 0.0  # type: ignore[misc]

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from enum import StrEnum
 from typing import Any
 
@@ -64,7 +64,7 @@ class ServoConfig:
                 raise ConfigError(f"controller.{name} must be positive, got {value}")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True)
 class ServoOutput:
     """The twist to send and the state behind it (NaN where a quantity was not measured)."""
 
@@ -85,6 +85,20 @@ class ServoOutput:
     point: int = -1
     v_raw: float = 0.0
     w_raw: float = 0.0
+
+
+_OUTPUT_FIELDS = tuple(f.name for f in fields(ServoOutput))
+
+
+def _running_output(*values: object) -> ServoOutput:
+    """ServoOutput(*values) for all 17 fields, built without the frozen ``__init__``.
+
+    That ``__init__`` sets each field through ``object.__setattr__``: ~2 us, a tenth of a servo step.
+    The result is the same frozen value (``__eq__``, ``__repr__``, ``__hash__`` read the fields).
+    """
+    out = object.__new__(ServoOutput)
+    out.__dict__.update(zip(_OUTPUT_FIELDS, values, strict=True))
+    return out
 
 
 @dataclass(frozen=True)
@@ -251,4 +265,4 @@ class VisualServo:
             reason = f"law gave a non-finite twist ({v_raw}, {w_raw})"
             return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, reason, *measured)
         v, w = saturate_twist(v_raw, w_raw, self.config.v_max, self.config.w_max)
-        return ServoOutput(v, w, ServoMode.RUNNING, "", *measured, v_raw, w_raw)
+        return _running_output(v, w, ServoMode.RUNNING, "", *measured, v_raw, w_raw)
