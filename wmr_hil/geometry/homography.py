@@ -78,11 +78,13 @@ def as_normalized_points(m: ArrayLike, name: str) -> NDArray[np.float64]:
 class PlanarTarget:
     """The desired points m* of a task, prepared once for eqs. (15)-(17) and the checks around them.
 
-    m_star: (N, 3) normalized rows [1, m_iy*, m_iz*]. used: the points with |m_iz*| >= camera_height_tol,
-    the only ones eq. (15) gives a depth ratio for. terms: per used point (m_iy*, m_iz*, m_iy*^2,
-    m_iy* m_iz*, m_iz*^2), the m*-only factors of the normal equations. m_star_sum: sum of the used rows
-    (the sign of n*, d* > 0). bounds: (min, max) of m_iy* and of m_iz* over the used points.
-    unusable / collinear: the error the desired points alone make inevitable, raised by
+    m_star: (N, 3) normalized rows [1, m_iy*, m_iz*]. used, used_rows, all_used: the points with
+    |m_iz*| >= camera_height_tol, the only ones eq. (15) gives a depth ratio for. terms: per used point
+    (u, v, u^2, u v, v^2, m_iz*) with u = (m_iy* - c_y)/s_y, v = (m_iz* - c_z)/s_z centred and scaled
+    by ``frame`` = (c_y, s_y, c_z, s_z): the m*-only factors of the normal equations. m_star_sum: sum of
+    the used rows (the sign of n*, d* > 0). bounds: (min, max) of m_iy* and of m_iz* over the used
+    points; m_iy_star, m_iz_star: their values (the validity checks of ``estimate``). unusable /
+    collinear: the error the desired points alone make inevitable, raised by
     ``planar_homography_top_rows`` in the order the checks have always run (after m's own checks).
     """
 
@@ -97,10 +99,7 @@ class PlanarTarget:
     frame: tuple[float, float, float, float]
     m_iy_star: tuple[float, ...]
     m_iz_star: tuple[float, ...]
-
-    @property
-    def all_used(self) -> bool:
-        return len(self.used_rows) == self.m_star.shape[0]
+    all_used: bool
 
 
 def _singular_values_squared(g: tuple[float, float, float, float, float, float]) -> tuple[float, float]:
@@ -183,6 +182,7 @@ def planar_target(
         frame=(c_y, s_y, c_z, s_z),
         m_iy_star=tuple(r[1] for r in rows),
         m_iz_star=tuple(r[2] for r in rows),
+        all_used=len(rows) == n,
         unusable=unusable,
         collinear=collinear,
     )
