@@ -20,16 +20,22 @@ pytestmark = pytest.mark.slow
 
 
 def _short_scenario() -> dict:
+    """The paper's law from straight behind, 0.6 m: converges in a few seconds."""
     data = demo_scenario_dict()
     data["start"] = {"x": -0.6, "y": 0.0, "theta": 0.0}
+    data["controller"] = {"law": "fang2002"}
     return data
 
 
-def test_demo_processes_converge(tmp_path) -> None:
-    scenario = tmp_path / "short.toml"
+@pytest.mark.parametrize("which", ["built-in (polar_fov)", "paper's law from behind"])
+def test_demo_processes_converge(tmp_path, which: str) -> None:
     from wmr_hil.config import dump_toml
 
-    scenario.write_text(dump_toml(_short_scenario()))
+    scenario_args: list[str] = []
+    if which != "built-in (polar_fov)":
+        scenario = tmp_path / "short.toml"
+        scenario.write_text(dump_toml(_short_scenario()))
+        scenario_args = ["--scenario", str(scenario)]
     run_dir = tmp_path / "run"
     proc = subprocess.run(
         [
@@ -37,8 +43,7 @@ def test_demo_processes_converge(tmp_path) -> None:
             "-m",
             "wmr_hil.cli",
             "demo",
-            "--scenario",
-            str(scenario),
+            *scenario_args,
             "--run-dir",
             str(run_dir),
             "--timeout",

@@ -53,12 +53,16 @@ PROCESSES = ("router", "sim-base", "base", "camera", "servo")
 
 
 def demo_scenario_dict() -> dict[str, Any]:
-    """The built-in demo: the built-in scenario's wall target, started where the whole target is in view.
+    """The built-in demo: the built-in scenario's wall target, 1 m behind and 0.2 m beside the goal,
+    driven by ``polar_fov``, the law that keeps the target in view under the motor driver's ramps.
 
-    (The built-in ``wmr-hil sim`` start, (-1, 0.3, 0.3), has one dot outside the 640x480 image at t = 0.)
+    (The built-in ``wmr-hil sim`` start, (-1, 0.3, 0.3), has one dot outside the 640x480 image at t = 0;
+    the paper's law from here turns the target out of view: examples/demo_fang2002.toml runs it from
+    straight behind, where it converges.)
     """
     data = default_scenario_dict()
-    data["start"] = {"x": -1.2, "y": 0.0, "theta": 0.0}
+    data["start"] = {"x": -1.0, "y": 0.2, "theta": 0.1}
+    data["controller"] = {"law": "polar_fov"}
     return data
 
 
