@@ -43,7 +43,7 @@ def run_config(tmp_path: Path, target: str = "dots", detect_every: int = 1) -> d
         "start": {"x": -0.5, "y": 0.08, "theta": 0.08},
         "grabber": grabber,
         "servo": {"teach_file": str(tmp_path / "teach.json")},
-        "controller": {"law": "polar_fov", "k_v": 1.0},
+        "controller": {"law": "polar_fov", "k_u": 2.5},
     }
 
 

@@ -11,8 +11,9 @@ of the measured m_i, measured in (undistorted) pixels: |K (pi(H m_i*) - pi(m_i))
 projection to the image plane. Hypotheses are scored by MSAC, sum(min(e_i, threshold)^2), not by
 inlier count: a minimal set that contains a moderately displaced point bends H just enough to keep
 every point under the threshold and would win a count. The best consensus is refitted on all its
-inliers (least squares) and the inliers recomputed once. All minimal sets are tried when there are
-few points, else a seeded random sample (deterministic).
+inliers (least squares) and the inliers recomputed once. A frame whose fit to all points leaves
+every point within half the threshold skips RANSAC (the common case: ~50x cheaper for 24 points).
+All minimal sets are tried when there are few points, else a seeded random sample (deterministic).
 
 ``model="projective"`` runs the same loop over the 8-dof homography (``homography_from_points_dlt``,
 4-point sets), for a camera whose motion is not quite planar (a tilted mount). It is weaker: among
@@ -128,6 +129,14 @@ def planar_inliers(m: ArrayLike, m_star: ArrayLike, intrinsics: Intrinsics, sett
         errors = _transfer_errors(H, m, m_star, K)
         return InlierResult(np.ones(n, dtype=bool), H, errors, identifiable=False)
 
+    # Fast path (the usual frame, no outlier): the fit to every point leaves each within half the
+    # threshold. A displaced point pulls that fit by ~1/N of its error only, so it shows a residual
+    # near its full displacement and sends the frame to RANSAC.
+    H = fit(m, m_star)
+    if H is not None:
+        errors = _transfer_errors(H, m, m_star, K)
+        if (errors <= 0.5 * settings.threshold_px).all():
+            return InlierResult(np.ones(n, dtype=bool), H, errors, identifiable=True)
     samples = list(itertools.combinations(range(n), size))
     if len(samples) > settings.max_iterations:
         rng = np.random.default_rng(settings.seed)
