@@ -38,11 +38,11 @@ DEFAULT_FOV_MARGIN = 20.0
 class ActuatorModel:
     """What a law that predicts with its own twist should know of the robot's: a_max, alpha_max
     (m/s^2, rad/s^2, inf for no ramp) and lag, s from an image to its twist being realised (command
-    latency plus the motors' time constant)."""
+    latency plus the motors' time constant; None keeps the law's default)."""
 
     a_max: float = math.inf
     alpha_max: float = math.inf
-    lag: float = 0.0
+    lag: float | None = 0.0
 
 
 def law_params_for_camera(
@@ -81,7 +81,7 @@ def law_params_for_camera(
         for name, value in (("a_limit", actuator.a_max), ("alpha_limit", actuator.alpha_max)):
             if name in declared:
                 out.setdefault(name, value)
-        if "actuator_lag" in declared:
+        if "actuator_lag" in declared and actuator.lag is not None:
             out.setdefault("actuator_lag", actuator.lag)
     return out
 

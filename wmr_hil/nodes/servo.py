@@ -23,7 +23,7 @@ import zenoh
 
 from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
-from wmr_hil.control.settings import servo_config_from_table
+from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import ConfigError, WmrError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
@@ -142,7 +142,14 @@ def build_servo(data: dict[str, Any], teach_override: str | None = None) -> Serv
     settings = section(ServoSettings, data, "servo", {"teach_file": teach_override})
     teach = load_teach(settings.teach_file)
     intrinsics = intrinsics_from_config(data) if settings.use_config_intrinsics else teach.intrinsics
-    config = servo_config_from_table(data.get("controller", {}), intrinsics)
+    actuator = None
+    if "base" in data:
+        # The motor driver's ramps on this robot: a law that predicts with its own twist must know them.
+        from drivers.base_driver import BaseSettings
+
+        base = section(BaseSettings, data, "base")
+        actuator = ActuatorModel(a_max=base.a_max, alpha_max=base.alpha_max, lag=None)
+    config = servo_config_from_table(data.get("controller", {}), intrinsics, actuator)
     if config.point not in teach.ids:
         raise ConfigError(f"[controller] point {config.point} is not a taught point id {list(teach.ids)}")
     return ServoSetup(VisualServo(teach.ids, teach.m_star(intrinsics), config), intrinsics, settings, teach)
