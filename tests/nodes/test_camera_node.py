@@ -89,3 +89,21 @@ def test_main_runs_a_few_frames_and_reports_bad_config(tmp_path, zenoh_router: Z
     assert main(["--config", str(config), "--frames", "20"]) == 0
     assert main(["--config", str(config), "--fps", "-1"]) == 2
     assert "fps" in capsys.readouterr().err
+
+
+def test_main_runs_every_marker_target_kind(tmp_path, zenoh_router: ZenohSettings) -> None:
+    from sim_backends.target_render import marker_wall_points
+
+    points, _ = marker_wall_points([[0, 1]], side=0.2, gap=0.1)
+    endpoint = zenoh_router.connect[0]
+    config = tmp_path / "markers.toml"
+    config.write_text(
+        f'[robot]\nname = "t5"\n[zenoh]\nconnect = ["{endpoint}"]\n'
+        "[camera]\nfx = 600.0\nfy = 600.0\ncx = 320.0\ncy = 240.0\nwidth = 640\nheight = 480\n"
+        f"[target]\npoints = {points.tolist()}\n"
+        '[grabber]\nbackend = "sim"\nfps = 0.0\n'
+    )
+    for kind in ("aruco", "apriltag"):
+        args = ["--config", str(config), "--target", kind, "--marker-ids", "0,1", "--detect-every", "3"]
+        assert main([*args, "--frames", "6"]) == 0
+    assert main(["--config", str(config), "--target", "aruco", "--frames", "1"]) == 2  # no marker ids

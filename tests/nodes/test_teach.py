@@ -99,3 +99,45 @@ def test_cli_errors_are_reported(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert main(["--from-scenario", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "t.json")]) == 2
     assert "cannot read" in capsys.readouterr().err
     assert not (tmp_path / "t.json").exists()
+
+
+MARKER_SCENARIO = """
+[camera]
+fx = 600.0
+fy = 600.0
+cx = 320.0
+cy = 240.0
+width = 640
+height = 480
+[target]
+points = {points}
+[start]
+x = -0.5
+y = 0.1
+theta = 0.1
+[grabber]
+backend = "sim"
+target = "{kind}"
+marker_ids = {ids}
+noise = 1.0
+"""
+
+
+@pytest.mark.parametrize("kind", ["aruco", "apriltag"])
+def test_marker_targets_are_taught_from_a_scenario_and_a_camera(kind: str, tmp_path: Path) -> None:
+    from sim_backends.target_render import marker_wall_points
+    from wmr_hil.geometry.camera import Intrinsics
+
+    points, ids = marker_wall_points([[3, 7]], side=0.2, gap=0.1)
+    scenario = tmp_path / "markers.toml"
+    scenario.write_text(MARKER_SCENARIO.format(points=points.tolist(), kind=kind, ids=list(ids)))
+    exact = project_target(points, GOAL, Intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)).uv
+    corner_ids = (12, 13, 14, 15, 28, 29, 30, 31)  # 4 * marker id + corner
+    for args in (["--from-scenario", str(scenario)], ["--config", str(scenario), "--frames", "3"]):
+        out = tmp_path / "teach.json"
+        assert main([*args, "--out", str(out)]) == 0
+        teach = load_teach(out)
+        assert teach.ids == corner_ids
+        assert np.abs(teach.uv - exact).max() < 0.1
+        assert teach.target["kind"] == kind and teach.target["marker_ids"] == [3, 7]
+        assert teach.target["dictionary"] == ("DICT_4X4_50" if kind == "aruco" else "DICT_APRILTAG_36h11")
