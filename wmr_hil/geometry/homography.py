@@ -133,56 +133,52 @@ def planar_target(
     ms = as_normalized_points(m_star, "m_star")
     used = np.abs(ms[:, 2]) >= camera_height_tol
     used_rows = tuple(np.flatnonzero(used).tolist())
-    rows = ms[used].tolist()
-    ys = [r[1] for r in rows] or [0.0]
-    zs = [r[2] for r in rows] or [0.0]
+    M = ms[used]  # rows [1, m_iy*, m_iz*] of eqs. (16)-(17)
+    n, k = ms.shape[0], M.shape[0]
+    _, ys, zs = M.T.tolist()
     # The normal equations are formed in centred, scaled coordinates u = (m_iy* - c_y)/s_y,
     # v = (m_iz* - c_z)/s_z: that keeps their condition number near that of the point spread instead of
     # growing with the target's offset from the optical axis (it is squared by the normal equations).
-    c_y, c_z = math.fsum(ys) / len(ys), math.fsum(zs) / len(zs)
-    s_y = math.sqrt(math.fsum((y - c_y) ** 2 for y in ys) / len(ys)) or 1.0
-    s_z = math.sqrt(math.fsum((z - c_z) ** 2 for z in zs) / len(zs)) or 1.0
-    uv = [((y - c_y) / s_y, (z - c_z) / s_z, z) for _, y, z in rows]
-    terms = tuple((u, v, u * u, u * v, v * v, z) for u, v, z in uv)
-    n = ms.shape[0]
+    c_y, c_z = (sum(ys) / k, sum(zs) / k) if k else (0.0, 0.0)
+    s_y = math.sqrt(sum([(y - c_y) ** 2 for y in ys]) / k) if k else 0.0
+    s_z = math.sqrt(sum([(z - c_z) ** 2 for z in zs]) / k) if k else 0.0
+    s_y, s_z = s_y or 1.0, s_z or 1.0
+    terms = tuple(
+        (u, v, u * u, u * v, v * v, z)
+        for u, v, z in [((y - c_y) / s_y, (z - c_z) / s_z, z) for y, z in zip(ys, zs, strict=True)]
+    )
     unusable: GeometryError | None = None
     collinear = None
     if n < 3:
         unusable = TooFewPointsError(f"a planar homography needs at least 3 points, got {n}")
-    elif len(rows) < 3:
+    elif k < 3:
         low = np.flatnonzero(~used).tolist()
         unusable = PointAtCameraHeightError(
             f"points {low} lie at camera height (|m_iz*| < {camera_height_tol}): eq. (15) gives no depth "
-            f"ratio for them, leaving {len(rows)} usable of the 3 needed"
+            f"ratio for them, leaving {k} usable of the 3 needed"
         )
     else:
-        # M^T M of M = [1, m_iy*, m_iz*]: its eigenvalues are M's squared singular values.
-        g = (
-            float(len(rows)),
-            math.fsum(ys),
-            math.fsum(zs),
-            math.fsum(y * y for y in ys),
-            math.fsum(y * z for y, z in zip(ys, zs, strict=True)),
-            math.fsum(z * z for z in zs),
-        )
-        largest, smallest = _singular_values_squared(g)
+        # M^T M: its eigenvalues are M's squared singular values.
+        (g00, g01, g02), (_, g11, g12), (_, _, g22) = (M.T @ M).tolist()
+        largest, smallest = _singular_values_squared((g00, g01, g02, g11, g12, g22))
         if not smallest >= collinear_tol * collinear_tol * largest:
-            s = np.linalg.svd(ms[used], compute_uv=False)
+            s = np.linalg.svd(M, compute_uv=False)
             collinear = (
                 f"the desired points are collinear in the image (singular values {s.round(6).tolist()}): "
                 "eqs. (16)-(17) do not determine H"
             )
+    ys, zs = ys or [0.0], zs or [0.0]
     return PlanarTarget(
         m_star=ms,
         used=used,
         used_rows=used_rows,
         terms=terms,
-        m_star_sum=(float(len(rows)), math.fsum(ys) if rows else 0.0, math.fsum(zs) if rows else 0.0),
+        m_star_sum=(float(k), sum(ys), sum(zs)),
         bounds=(min(ys), max(ys), min(zs), max(zs)),
         frame=(c_y, s_y, c_z, s_z),
-        m_iy_star=tuple(r[1] for r in rows),
-        m_iz_star=tuple(r[2] for r in rows),
-        all_used=len(rows) == n,
+        m_iy_star=tuple(ys) if k else (),
+        m_iz_star=tuple(zs) if k else (),
+        all_used=k == n,
         unusable=unusable,
         collinear=collinear,
     )
