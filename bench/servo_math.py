@@ -116,6 +116,14 @@ def run(frames: int = 3000) -> dict[str, Any]:
         results[f"{n}_points"] = _bench_points(n, frames, rng)
     results["machine"]["load_average_1min"] = [load_before[0], os.getloadavg()[0]]
     print(f"load average (1 min) before/after: {load_before[0]:.2f} / {os.getloadavg()[0]:.2f}")
+    print(f"\n{'points':>6} {'update median':>14} {'p99':>9} {'OpenCV median':>14} {'ratio':>6}   (us, target <= 20)")
+    for n in POINT_COUNTS:
+        line = results[f"{n}_points"]
+        cv = line.get("opencv_find_decompose")
+        cv_median = f"{cv['median_us']:14.2f}" if cv else f"{'-':>14}"
+        ratio = f"{line['ratio_ours_to_opencv']:6.2f}" if cv else f"{'-':>6}"
+        up = line["servo_update"]
+        print(f"{n:>6} {up['median_us']:14.2f} {up['p99_us']:9.2f} {cv_median} {ratio}")
     return results
 
 
