@@ -150,10 +150,6 @@ class CameraScene:
     start: Pose2D
 
 
-class EndOfStreamError(DeviceError):
-    """The source has no more frames, for good: a video file or a recording played to its end."""
-
-
 class Frame(NamedTuple):
     image: NDArray[np.uint8]
     stamp_ns: int

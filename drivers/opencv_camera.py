@@ -41,8 +41,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.camera import Camera, CameraScene, EndOfStreamError, GrabberSettings
-from wmr_hil.errors import ConfigError, DeviceError
+from drivers.camera import Camera, CameraScene, GrabberSettings
+from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
 
 log = logging.getLogger(__name__)
 

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.camera import REPLAY_PREFIX, Camera, CameraScene, EndOfStreamError, GrabberSettings
-from wmr_hil.errors import ConfigError, DeviceError
+from drivers.camera import REPLAY_PREFIX, Camera, CameraScene, GrabberSettings
+from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
 from wmr_hil.messages import ImageMsg
 from wmr_hil.recording.mcap_writer import iter_recorded
 

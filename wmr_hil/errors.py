@@ -15,6 +15,7 @@ Each class also inherits the builtin it refines, so callers that only know the b
     ├── CommandError(ValueError)            a velocity command not finite or beyond the protocol
     ├── MessageError(ValueError)            a wire payload failed validation
     ├── DeviceError(OSError)                a camera / CAN device is missing, busy or failed
+    │   └── EndOfStreamError                a video file or recording played to its end
     └── LifecycleError(RuntimeError)        a command given in the wrong lifecycle state
 """
 
@@ -69,6 +70,10 @@ class MessageError(WmrError, ValueError):
 
 class DeviceError(WmrError, OSError):
     """A hardware device is missing, busy or failed."""
+
+
+class EndOfStreamError(DeviceError):
+    """The source has no more frames, for good: a video file or a recording played to its end."""
 
 
 class LifecycleError(WmrError, RuntimeError):

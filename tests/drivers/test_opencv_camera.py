@@ -12,11 +12,11 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.camera import Camera, CameraScene, EndOfStreamError, GrabberSettings, camera_backend
+from drivers.camera import Camera, CameraScene, GrabberSettings, camera_backend
 from drivers.opencv_camera import OpenCvCamera, backoff_delays, gstreamer_available, source_kind
 from sim_backends.target_render import DotBoardRenderer
 from tests.sim_backends.scenes import POINTS, RADIUS, SMALL
-from wmr_hil.errors import ConfigError, DeviceError, LifecycleError
+from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, LifecycleError
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.vision.dots import detect_dots

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.camera import EndOfStreamError, GrabberSettings, camera_backend
+from drivers.camera import GrabberSettings, camera_backend
 from sim_backends.replay import ReplayCamera
 from tests.sim_backends.recorded_run import record_run, run_config
 from wmr_hil import topics
 from wmr_hil.config import dump_toml
-from wmr_hil.errors import DeviceError
+from wmr_hil.errors import DeviceError, EndOfStreamError
 from wmr_hil.messages import ImageMsg, PointTracks
 from wmr_hil.nodes.camera import main
 from wmr_hil.recording.mcap_writer import iter_recorded

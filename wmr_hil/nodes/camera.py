@@ -30,10 +30,10 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from drivers.camera import TARGET_KINDS, Camera, CameraScene, EndOfStreamError, GrabberSettings, camera_backend
+from drivers.camera import TARGET_KINDS, Camera, CameraScene, GrabberSettings, camera_backend
 from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
-from wmr_hil.errors import ConfigError, DeviceError, WmrError
+from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, WmrError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.unicycle import Pose2D
