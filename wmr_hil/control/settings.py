@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -14,6 +15,8 @@ from wmr_hil.control.visual_servo import ServoConfig
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.estimate import NormalPolicy
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,11 @@ def servo_config_from_table(
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ConfigError(f"[controller] {k} must be a finite number, got {v!r}")
             params[k] = float(v)
+    unused = sorted(set(gains) - own)
+    if unused:
+        # Gains of another law are allowed (switching law keeps the file valid) but say so: a typo of a
+        # law's name would otherwise run the default law's gains unnoticed.
+        log.warning("[controller] %s belong to other laws than %r and are not used", ", ".join(unused), law)
     if not isinstance(prior_raw, list) or len(prior_raw) not in (0, 3):
         raise ConfigError(f"[controller] n_star_prior must be [x, y, z] or [], got {prior_raw!r}")
     prior = None
