@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from wmr_hil import topics
 from wmr_hil.config import dump_toml
@@ -58,7 +59,11 @@ def _publish(session, n: int):
         "cmd": topics.cmd_vel(ROBOT),
         "odom": topics.odometry(ROBOT),
     }
-    pubs = {name: session.declare_publisher(key) for name, key in keys.items()}
+    # BLOCK, not the default DROP: under load a burst of 80 puts may otherwise lose some, by design.
+    pubs = {
+        name: session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        for name, key in keys.items()
+    }
     sent: list[tuple[str, bytes]] = []
 
     def send() -> None:
