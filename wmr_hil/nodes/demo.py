@@ -6,6 +6,11 @@ the motor driver, the simulated camera and the servo, shows a live progress line
 child on convergence, timeout, a child's failure or Ctrl-C. The run folder then holds
 ``summary.json`` (the keys of ``wmr-hil sim --json`` plus message rates and latencies), ``plot.png``
 and each process's log. Exit status 0 only when the robot converged.
+
+With ``--record`` (or ``[demo] record = true``) ``wmr-hil record`` runs too, right after the router,
+and writes every topic, images included, to ``run.mcap`` in the run folder; it is stopped first (so
+the file is finished while the robot still publishes), and the summary gains ``recording``: the
+file and its message counts per key. ``wmr-hil replay run.mcap --check`` then reproduces the run.
 """
 
 from __future__ import annotations
@@ -48,8 +53,11 @@ from wmr_hil.transport import ZenohSettings, open_session
 
 log = logging.getLogger("wmr_hil.demo")
 
-#: Start order; stopped in reverse.
+#: Start order; stopped in reverse (the recorder, when there is one, first).
 PROCESSES = ("router", "sim-base", "base", "camera", "servo")
+#: The recorder starts right after the router, to hear the camera's first frame.
+RECORDER = "record"
+RECORDING_FILE = "run.mcap"
 
 
 def demo_scenario_dict() -> dict[str, Any]:
@@ -73,6 +81,7 @@ class DemoSettings:
     timeout: float = 60.0
     settle: float = 0.5
     startup_timeout: float = 30.0
+    record: bool = False  # also run `wmr-hil record` into run.mcap
 
 
 def _free_port() -> int:
@@ -238,7 +247,20 @@ class Demo:
     def _extra_args(self, verb: str) -> list[str]:
         if verb == "base":
             return ["--latency-log", str(self.run_dir / "frame_to_can.csv")]
+        if verb == RECORDER:
+            return ["--out", str(self.recording_path)]
         return []
+
+    @property
+    def recording_path(self) -> Path:
+        return self.run_dir / RECORDING_FILE
+
+    @property
+    def processes(self) -> tuple[str, ...]:
+        """The processes this run starts, in start order."""
+        if not self.settings.record:
+            return PROCESSES
+        return (PROCESSES[0], RECORDER, *PROCESSES[1:])
 
     def _spawn(self, verb: str, config: Path) -> Child:
         log_path = self.run_dir / "logs" / f"{verb}.log"
@@ -256,6 +278,17 @@ class Demo:
         return Child(verb, proc, log_path)
 
     def stop_children(self) -> None:
+        """The recorder first and alone (it finishes its file while the rest still runs), then the
+        others in reverse start order."""
+        recorder = next((c for c in self.children if c.verb == RECORDER), None)
+        if recorder is not None and recorder.proc.poll() is None:
+            recorder.proc.send_signal(signal.SIGTERM)
+            try:
+                recorder.proc.wait(10.0)
+            except subprocess.TimeoutExpired:
+                log.warning("the recorder did not stop on SIGTERM: killing it (%s unfinished)", self.recording_path)
+                recorder.proc.kill()
+                recorder.proc.wait()
         for child in reversed(self.children):
             if child.proc.poll() is None:
                 child.proc.send_signal(signal.SIGTERM)
@@ -282,7 +315,7 @@ class Demo:
 
     def start(self, config: Path) -> None:
         """Start every process, the router first."""
-        for verb in PROCESSES:
+        for verb in self.processes:
             self.children.append(self._spawn(verb, config))
             if verb == "router":
                 time.sleep(0.2)
@@ -416,7 +449,23 @@ class Demo:
             "frame_to_can_latency": _percentiles(self._frame_to_can_ns()),
             "health": health,
             "rejected_by_monitor": dict(monitor.errors),
+            **({"recording": self._recording_summary()} if self.settings.record else {}),
             "run_dir": str(self.run_dir),
+        }
+
+
+    def _recording_summary(self) -> dict[str, Any]:
+        """The recording's file and its message counts per Zenoh key (read back from the file)."""
+        from wmr_hil.nodes.replay import recording_summary
+
+        if not self.recording_path.exists():
+            return {"path": str(self.recording_path), "error": "no recording was written"}
+        summary = recording_summary(self.recording_path)
+        return {
+            "path": str(self.recording_path),
+            "duration_s": summary["duration_s"],
+            "messages": summary["messages"],
+            "total": sum(summary["messages"].values()),
         }
 
 
@@ -432,13 +481,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--run-dir", help="run folder (default: runs/<date-time>)")
     parser.add_argument("--timeout", type=float, help="seconds of simulated driving before giving up")
     parser.add_argument("--json", action="store_true", help="print summary.json on stdout at the end")
+    parser.add_argument(
+        "--record", action="store_true", default=None, help=f"also record every topic to {RECORDING_FILE}"
+    )
     args = parser.parse_args(argv)
     try:
         data = load_toml(args.scenario) if args.scenario else demo_scenario_dict()
         scenario = scenario_from_dict(data)
         from wmr_hil.config import section
 
-        settings = section(DemoSettings, data, "demo", {"timeout": args.timeout})
+        settings = section(DemoSettings, data, "demo", {"timeout": args.timeout, "record": args.record})
     except ConfigError as err:
         print(f"wmr-hil demo: {err}", file=sys.stderr)
         return 2
