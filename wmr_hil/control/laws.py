@@ -25,14 +25,15 @@ from wmr_hil.errors import ConfigError
 class ServoMeasurement:
     """Everything measurable at one image: the decomposition, eq. (28) and the image points.
 
-    theta: rad; q_over_d_star, n_star: (3,); depth_ratio: x_i/x_i* (eq. 28) for the law's point i;
-    e_tx, e_ty: e_t/x_i* (eq. 27's brackets); m, m_star: matched normalized points (N, 3) in use;
-    point: row of m that is O_i; t: seconds since the task started.
+    theta: rad; q_over_d_star: [q_x, q_y, 0]/d*, n_star: unit normal in F*, both three floats (no law
+    here reads them, so the servo builds no array for them); depth_ratio: x_i/x_i* (eq. 28) for the
+    law's point i; e_tx, e_ty: e_t/x_i* (eq. 27's brackets); m, m_star: matched normalized points
+    (N, 3) in use; point: row of m that is O_i; t: seconds since the task started.
     """
 
     theta: float
-    q_over_d_star: NDArray[np.float64]
-    n_star: NDArray[np.float64]
+    q_over_d_star: tuple[float, float, float]
+    n_star: tuple[float, float, float]
     depth_ratio: float
     e_tx: float
     e_ty: float

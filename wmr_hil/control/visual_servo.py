@@ -12,7 +12,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from enum import StrEnum
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -33,6 +33,8 @@ from wmr_hil.geometry.depth_ratio import (
 )
 from wmr_hil.geometry.estimate import NormalBelief, NormalPolicy, choose_decomposition
 from wmr_hil.geometry.homography import PlanarTarget, as_normalized_points, planar_homography_top_rows, planar_target
+
+_T = TypeVar("_T")
 
 
 class ServoMode(StrEnum):
@@ -88,17 +90,25 @@ class ServoOutput:
 
 
 _OUTPUT_FIELDS = tuple(f.name for f in fields(ServoOutput))
+_MEASUREMENT_FIELDS = tuple(f.name for f in fields(ServoMeasurement))
+
+
+def _filled(cls: type[_T], names: tuple[str, ...], values: tuple[object, ...]) -> _T:
+    """cls(*values) for a frozen dataclass without defaults to fill, built without its ``__init__``.
+
+    That ``__init__`` sets each field through ``object.__setattr__``: ~2 us for ServoOutput's 17 and
+    ServoMeasurement's 10, a tenth of a servo step each. The result is the same frozen value
+    (``__eq__``, ``__repr__``, ``__hash__`` read the fields); only the running step, which sets every
+    field, uses this.
+    """
+    out = object.__new__(cls)
+    out.__dict__.update(zip(names, values, strict=True))
+    return out
 
 
 def _running_output(*values: object) -> ServoOutput:
-    """ServoOutput(*values) for all 17 fields, built without the frozen ``__init__``.
-
-    That ``__init__`` sets each field through ``object.__setattr__``: ~2 us, a tenth of a servo step.
-    The result is the same frozen value (``__eq__``, ``__repr__``, ``__hash__`` read the fields).
-    """
-    out = object.__new__(ServoOutput)
-    out.__dict__.update(zip(_OUTPUT_FIELDS, values, strict=True))
-    return out
+    """ServoOutput(*values) for all 17 fields (``_filled``)."""
+    return _filled(ServoOutput, _OUTPUT_FIELDS, values)
 
 
 @dataclass(frozen=True)
@@ -245,17 +255,10 @@ class VisualServo:
         self._convergence = update_convergence(self._convergence, cc, cc.inside(e_tx, e_ty, theta), t)
         if self._convergence.converged:
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", *measured)
-        meas = ServoMeasurement(
-            theta=theta,
-            q_over_d_star=np.array([t_x, t_y, 0.0]),
-            n_star=np.array(n_star),
-            depth_ratio=ratio,
-            e_tx=e_tx,
-            e_ty=e_ty,
-            m=a,
-            m_star=view.m_star,
-            point=i,
-            t=t,
+        meas: ServoMeasurement = _filled(
+            ServoMeasurement,
+            _MEASUREMENT_FIELDS,
+            (theta, (t_x, t_y, 0.0), n_star, ratio, e_tx, e_ty, a, view.m_star, i, t),
         )
         v_raw, w_raw = self.law(meas)
         if self.law.converged:  # the law's own stop, on its filtered estimate (polar_fov)
