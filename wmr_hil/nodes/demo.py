@@ -453,7 +453,6 @@ class Demo:
             "run_dir": str(self.run_dir),
         }
 
-
     def _recording_summary(self) -> dict[str, Any]:
         """The recording's file and its message counts per Zenoh key (read back from the file)."""
         from wmr_hil.nodes.replay import recording_summary
