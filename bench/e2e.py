@@ -1,13 +1,25 @@
-"""End to end in the real multi-process loop: a frame's capture stamp -> the CAN frame answering it.
+"""End to end in the real multi-process loop: a frame's capture stamp -> the CAN frame answering it, hop by hop.
 
 Runs ``wmr-hil demo``'s processes (router, simulated base, motor driver, simulated camera, servo) with
-a 260x260 camera at the paper's 955 frames/s for a few seconds and reads the motor driver's latency
-log (capture stamp, command arrival, CAN send, per command) and the camera's health (frames dropped).
+a 260x260 camera at the requested frame rate (the paper's 955 frames/s by default) for a few seconds.
+The camera, the servo and the motor driver each write a latency log (CLOCK_REALTIME stamps, one line
+per frame or command), joined here on the frame's capture stamp:
+
+    capture -> grabbed (render) -> tracks published (detect + track) -> servo received (Zenoh hop)
+    -> command published (servo) -> base received (Zenoh hop) -> CAN frame sent (driver)
+
+It prints each hop's median and p99, frame -> CAN, the sustained frame and command rates, the frames
+the camera's clock dropped (from its Health) and the frames that got no command, and each process's
+CPU share over the run.
+
+    python -m bench.e2e [FPS] [SECONDS]
 """
 
 from __future__ import annotations
 
+import os
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -16,44 +28,152 @@ import numpy as np
 from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
 from wmr_hil.sim.scenario import scenario_from_dict
 
+#: Hops in loop order: name, (log, column) it starts at, (log, column) it ends at.
+HOPS = (
+    ("render", ("camera", 0), ("camera", 1)),
+    ("detect + track + publish", ("camera", 1), ("camera", 2)),
+    ("tracks -> servo", ("camera", 2), ("servo", 1)),
+    ("servo", ("servo", 1), ("servo", 2)),
+    ("command -> base", ("servo", 2), ("base", 1)),
+    ("base -> CAN", ("base", 1), ("base", 2)),
+    ("frame -> tracks at servo", ("camera", 0), ("servo", 1)),
+    ("frame -> CAN", ("camera", 0), ("base", 2)),
+)
+
+
+class _LoggingDemo(Demo):
+    """The demo with the camera's and the servo's latency logs switched on as well as the driver's."""
+
+    def _extra_args(self, verb: str) -> list[str]:
+        if verb in ("camera", "servo"):
+            return ["--latency-log", str(self.run_dir / f"{verb}_latency.csv")]
+        return super()._extra_args(verb)
+
+
+def _read_log(path: Path) -> dict[int, tuple[int, ...]]:
+    """Rows keyed by their first column, the frame's capture stamp (a cut or empty line is skipped)."""
+    rows: dict[int, tuple[int, ...]] = {}
+    if not path.exists():
+        return rows
+    for line in path.read_text().splitlines():
+        try:
+            row = tuple(int(v) for v in line.split(","))
+        except ValueError:
+            continue
+        if row and row[0] > 0:
+            rows[row[0]] = row
+    return rows
+
+
+def _stats_us(values_ns: list[int]) -> dict[str, float | int | None]:
+    if not values_ns:
+        return {"median": None, "p99": None, "max": None, "n": 0}
+    a = np.asarray(values_ns, dtype=float) / 1e3
+    return {
+        "median": float(np.median(a)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+        "n": int(a.size),
+    }
+
+
+def _cpu_ticks(pid: int) -> int | None:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return int(fields[11]) + int(fields[12])  # utime + stime
+
+
+def _sample_cpu(demo: Demo, done: threading.Event, ticks: dict[str, tuple[int, int]]) -> None:
+    """Each child's CPU ticks, first and last seen while it ran (``ticks[verb] = (first, last)``)."""
+    while not done.wait(0.25):
+        for child in list(demo.children):
+            now = _cpu_ticks(child.proc.pid)
+            if now is not None and child.proc.poll() is None:
+                first = ticks.get(child.verb, (now, now))[0]
+                ticks[child.verb] = (first, now)
+
 
 def run(fps: float = 955.0, seconds: float = 6.0, run_dir: str | None = None) -> dict[str, Any]:
     data = demo_scenario_dict()
     data["camera"] = {"fx": 260.0, "fy": 260.0, "cx": 130.0, "cy": 130.0, "width": 260, "height": 260}
     data["grabber"] = {"fps": fps}
     folder = Path(run_dir or tempfile.mkdtemp(prefix="wmr-hil-e2e-"))
-    demo = Demo(scenario_from_dict(data), data, folder, DemoSettings(timeout=seconds, settle=0.0))
-    summary = demo.run()
-    lat = np.asarray(demo._frame_to_can_ns(), dtype=float) / 1e3
-    lines = [line.split(",") for line in (folder / "frame_to_can.csv").read_text().splitlines()]
-    arrivals = np.array([int(a) for _, a, _ in lines if _ != ""], dtype=float)
+    demo = _LoggingDemo(scenario_from_dict(data), data, folder, DemoSettings(timeout=seconds, settle=0.0))
+    done = threading.Event()
+    ticks: dict[str, tuple[int, int]] = {}
+    sampler = threading.Thread(target=_sample_cpu, args=(demo, done, ticks), daemon=True)
+    load_before = os.getloadavg()[0]
+    sampler.start()
+    try:
+        summary = demo.run()
+    finally:
+        done.set()
+        sampler.join()
+    logs = {
+        verb: _read_log(folder / name)
+        for verb, name in (
+            ("camera", "camera_latency.csv"),
+            ("servo", "servo_latency.csv"),
+            ("base", "frame_to_can.csv"),
+        )
+    }
+    hops = {}
+    for name, (log_a, col_a), (log_b, col_b) in HOPS:
+        a, b = logs[log_a], logs[log_b]
+        hops[name] = _stats_us([b[k][col_b] - a[k][col_a] for k in a.keys() & b.keys()])
+    camera_stamps = np.array(sorted(logs["camera"]), dtype=float)
+    base_sent = np.array(sorted(row[2] for row in logs["base"].values()), dtype=float)
+
+    def rate(stamps: np.ndarray) -> float:
+        return float((stamps.size - 1) / ((stamps[-1] - stamps[0]) * 1e-9)) if stamps.size > 1 else 0.0
+
     camera = summary.get("health", {}).get("camera", {})
-    duration = (arrivals[-1] - arrivals[0]) / 1e9 if arrivals.size > 1 else 0.0
+    wall = ticks_wall = seconds
+    if camera_stamps.size > 1:
+        ticks_wall = (camera_stamps[-1] - camera_stamps[0]) * 1e-9
+    hz = os.sysconf("SC_CLK_TCK")
+    cpu = {verb: (last - first) / hz / max(ticks_wall, 1e-9) for verb, (first, last) in ticks.items()}
     result = {
         "fps_requested": fps,
-        "commands": int(lat.size),
-        "command_rate_hz": float((arrivals.size - 1) / duration) if duration else 0.0,
+        "frames_rate_hz": rate(camera_stamps),
+        "command_rate_hz": rate(base_sent),
+        "camera_frames": int(camera_stamps.size),
         "camera_frames_dropped": camera.get("dropped"),
-        "camera_frames_sent": camera.get("sent"),
-        "frame_to_can_us": {
-            "median": float(np.median(lat)) if lat.size else None,
-            "p99": float(np.percentile(lat, 99)) if lat.size else None,
-            "min": float(lat.min()) if lat.size else None,
-            "max": float(lat.max()) if lat.size else None,
-        },
+        "frames_without_command": len(logs["camera"].keys() - logs["base"].keys()),
+        "commands": len(logs["base"]),
+        "hops_us": hops,
+        "frame_to_can_us": hops["frame -> CAN"],
+        "cpu_share": cpu,
+        "load_average_before": load_before,
+        "seconds": wall,
         "run_dir": str(folder),
     }
-    f = result["frame_to_can_us"]
-    if lat.size:
-        print(
-            f"end to end at {fps:g} frames/s requested: {result['command_rate_hz']:.0f} commands/s sustained, "
-            f"camera dropped {result['camera_frames_dropped']} of {result['camera_frames_sent']} frames; "
-            f"frame -> CAN median {f['median']:.0f} us, p99 {f['p99']:.0f} us (min {f['min']:.0f} - max {f['max']:.0f})"
-        )
+    _print(result)
     return result
+
+
+def _print(r: dict[str, Any]) -> None:
+    print(
+        f"end to end at {r['fps_requested']:g} frames/s requested "
+        f"(load average before {r['load_average_before']:.2f}): "
+        f"camera {r['frames_rate_hz']:.0f} frames/s sustained, dropped {r['camera_frames_dropped']} ticks; "
+        f"{r['command_rate_hz']:.0f} commands/s, {r['frames_without_command']} of {r['camera_frames']} frames "
+        "without a CAN frame"
+    )
+    print(f"  {'hop':<26} {'median us':>10} {'p99 us':>10} {'max us':>10} {'n':>7}")
+    for name, s in r["hops_us"].items():
+        if s["n"]:
+            print(f"  {name:<26} {s['median']:10.0f} {s['p99']:10.0f} {s['max']:10.0f} {s['n']:7d}")
+    shares = ", ".join(f"{verb} {share * 100:.0f}%" for verb, share in sorted(r["cpu_share"].items()))
+    print(f"  CPU (of one core): {shares}")
 
 
 if __name__ == "__main__":
     import sys
 
-    run(float(sys.argv[1]) if len(sys.argv) > 1 else 955.0)
+    run(
+        float(sys.argv[1]) if len(sys.argv) > 1 else 955.0,
+        float(sys.argv[2]) if len(sys.argv) > 2 else 6.0,
+    )

@@ -24,7 +24,8 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, TextIO
 
 import numpy as np
 import zenoh
@@ -129,8 +130,16 @@ def tracks_message(points: ImagePoints, stamp_ns: int, seq: int, camera_id: int)
 class CameraProcess:
     """The grab -> detect/track -> publish loop body, apart from main() so tests can drive it."""
 
-    def __init__(self, node: Node, camera: Camera, pipeline: TargetPipeline, settings: GrabberSettings) -> None:
+    def __init__(
+        self,
+        node: Node,
+        camera: Camera,
+        pipeline: TargetPipeline,
+        settings: GrabberSettings,
+        latency_log: TextIO | None = None,
+    ) -> None:
         self.node = node
+        self.latency_log = latency_log
         self.camera = camera
         self.pipeline = pipeline
         self.settings = settings
@@ -166,11 +175,14 @@ class CameraProcess:
     def step(self) -> PointTracks:
         """One frame: grab (DeviceError passes through), points, PointTracks (and the image if watched)."""
         frame = self.camera.grab()
+        grabbed_ns = time.time_ns()
         t0 = time.perf_counter()
         out = self.pipeline.update(frame.image, frame.seq)
         self.detect_seconds += time.perf_counter() - t0
         msg = tracks_message(out.points, frame.stamp_ns, frame.seq, self.settings.camera_id)
         self._tracks.put(msg.encode())
+        if self.latency_log is not None:
+            self.latency_log.write(f"{frame.stamp_ns},{grabbed_ns},{time.time_ns()}\n")
         self.node.counters.sent += 1
         self.node.counters.dropped = self.camera.dropped
         if self._image_wanted.is_set():
@@ -241,6 +253,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", help="TOML config ([robot], [zenoh], [camera], [target], [start], [grabber])")
     add_grabber_arguments(parser)
     parser.add_argument("--frames", type=int, default=0, help="stop after this many frames (0: run until stopped)")
+    parser.add_argument(
+        "--latency-log", type=Path, help="write stamp_ns,grabbed_ns,published_ns per frame (CSV, CLOCK_REALTIME)"
+    )
     args = parser.parse_args(argv)
     try:
         data = load_toml(args.config) if args.config else {}
@@ -258,9 +273,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wmr-hil camera: {err}", file=sys.stderr)
         return 1
     process_name = "camera" if settings.camera == "cam0" else f"camera-{settings.camera}"
+    latency_log = open(args.latency_log, "w") if args.latency_log else None  # noqa: SIM115
     try:
         with Node(process_name, robot.name, zenoh_settings) as node, camera:
-            process = CameraProcess(node, camera, pipeline, settings)
+            process = CameraProcess(node, camera, pipeline, settings, latency_log)
             try:
                 _run(node, camera, process, args.frames)
             finally:
@@ -268,6 +284,9 @@ def main(argv: list[str] | None = None) -> int:
     except WmrError as err:
         print(f"wmr-hil camera: {err}", file=sys.stderr)
         return 1
+    finally:
+        if latency_log is not None:
+            latency_log.close()
     return 0
 
 

@@ -17,7 +17,8 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, TextIO
 
 import zenoh
 
@@ -92,8 +93,16 @@ def state_message(out: ServoOutput, seq: int, frame_stamp_ns: int) -> ServoState
 class ServoProcess:
     """The servo's callback-driven core, separate from main() so tests can drive it directly."""
 
-    def __init__(self, node: Node, servo: VisualServo, intrinsics: Intrinsics, camera: str) -> None:
+    def __init__(
+        self,
+        node: Node,
+        servo: VisualServo,
+        intrinsics: Intrinsics,
+        camera: str,
+        latency_log: TextIO | None = None,
+    ) -> None:
         self.node = node
+        self.latency_log = latency_log
         self.servo = servo
         self.intrinsics = intrinsics
         self.rejects = RejectCounter(log)
@@ -101,11 +110,13 @@ class ServoProcess:
         self._state = node.publisher(topics.servo_state(node.robot))
         self._seq = 0
         self._last_mode: ServoMode | None = None
+        self._published_ns = 0  # when the last command went out
         self._lock = threading.Lock()
         self.last_output: ServoOutput | None = None
         node.subscribe(topics.tracks(node.robot, camera), self.on_tracks)
 
     def on_tracks(self, sample: zenoh.Sample) -> None:
+        received_ns = time.time_ns()
         self.node.counters.received += 1
         msg = self.rejects.decode(PointTracks, sample.payload.to_bytes(), str(sample.key_expr))
         if msg is None:
@@ -113,6 +124,8 @@ class ServoProcess:
             return
         with self._lock:
             self.handle(msg)
+            if self.latency_log is not None:
+                self.latency_log.write(f"{msg.stamp_ns},{received_ns},{self._published_ns}\n")
 
     def handle(self, msg: PointTracks) -> ServoOutput:
         m = m_from_pixels(msg.uv, self.intrinsics) if msg.ids else msg.uv.reshape(0, 2)
@@ -120,6 +133,7 @@ class ServoProcess:
         self._seq += 1
         now = time.time_ns()
         self._cmd.put(VelocityCommand(now, self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq).encode())
+        self._published_ns = time.time_ns()
         self._state.put(state_message(out, self._seq, msg.stamp_ns).encode())
         self.node.counters.sent += 1
         if out.mode is not self._last_mode:
@@ -159,6 +173,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="wmr-hil servo", description=__doc__.splitlines()[0])
     parser.add_argument("--config", help="TOML config ([robot], [zenoh], [servo], [controller], [camera])")
     parser.add_argument("--teach", help="teach file (overrides [servo] teach_file)")
+    parser.add_argument(
+        "--latency-log",
+        type=Path,
+        help="write frame_stamp_ns,received_ns,published_ns per command (CSV, CLOCK_REALTIME)",
+    )
     args = parser.parse_args(argv)
     try:
         data = load_toml(args.config) if args.config else {}
@@ -168,9 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"wmr-hil servo: {err}", file=sys.stderr)
         return 2
+    latency_log = open(args.latency_log, "w") if args.latency_log else None  # noqa: SIM115
     try:
         with Node("servo", robot.name, zenoh_settings) as node:
-            process = ServoProcess(node, setup.servo, setup.intrinsics, setup.settings.camera)
+            process = ServoProcess(node, setup.servo, setup.intrinsics, setup.settings.camera, latency_log)
             watchdog = sdnotify.Watchdog.from_env()
             sdnotify.ready()
             log.info("servo up: %d taught points, law %s", len(setup.teach.ids), setup.servo.config.law)
@@ -186,4 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     except WmrError as err:
         print(f"wmr-hil servo: {err}", file=sys.stderr)
         return 1
+    finally:
+        if latency_log is not None:
+            latency_log.close()
     return 0
