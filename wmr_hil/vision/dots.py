@@ -90,6 +90,16 @@ class Dots:
         return int(self.uv.shape[0])
 
 
+def _median(values: NDArray) -> float:
+    """``np.median`` of a non-empty 1-D array by one partition (np.median's overhead is ~25 us a call)."""
+    n = values.size
+    k = n // 2
+    if n % 2:
+        return float(np.partition(values, k)[k])
+    part = np.partition(values, (k - 1, k))
+    return (float(part[k - 1]) + float(part[k])) * 0.5
+
+
 def detect_dots(image: NDArray[np.uint8], settings: DotDetectorSettings | None = None) -> Dots:
     """Subpixel centroids of the dark, dot-shaped blobs of a mono8 image (see the module docstring)."""
     s = settings or DotDetectorSettings()
@@ -128,26 +138,28 @@ def detect_dots(image: NDArray[np.uint8], settings: DotDetectorSettings | None =
         x1, y1 = min(x + bw + s.pad, w), min(y + bh + s.pad, h)
         mine = np.zeros((y1 - y0, x1 - x0), np.uint8)
         cv2.drawContours(mine, [contour], 0, 255, thickness=cv2.FILLED, offset=(-x0, -y0))
-        blob = binary[y0:y1, x0:x1]
-        own = (mine > 0) & (blob > 0)
-        area = int(own.sum())
+        in_blob = binary[y0:y1, x0:x1] != 0
+        in_mine = mine != 0
+        area = cv2.countNonZero(mine & binary[y0:y1, x0:x1])
         if area < s.min_area or area > max_area or area < s.min_fill * bw * bh:
             continue
-        roi = img[y0:y1, x0:x1].astype(np.float32)
-        board = roi[blob == 0]
+        patch = img[y0:y1, x0:x1]
+        board = patch[~in_blob]
         if board.size >= 8:
-            level = float(np.median(board))
-            sigma = 1.4826 * float(np.median(np.abs(board - level)))
+            level = _median(board)
+            sigma = 1.4826 * _median(np.abs(board.astype(np.float32) - np.float32(level)))
         else:  # no board pixels around: weigh by the blob's own brightest pixel
-            level, sigma = float(roi.max()), 0.0
-        weights = np.maximum(level - 3.0 * sigma - roi, 0.0)
-        weights[(blob > 0) & (mine == 0)] = 0.0  # pixels of a neighbouring blob
-        total = float(weights.sum())
+            level, sigma = float(patch.max()), 0.0
+        weights = np.float32(level - 3.0 * sigma) - patch.astype(np.float32)
+        np.maximum(weights, 0.0, out=weights)
+        weights[in_blob & ~in_mine] = 0.0  # pixels of a neighbouring blob
+        col_sums = weights.sum(axis=0, dtype=np.float64)
+        total = float(col_sums.sum())
         if total <= 0.0:
             continue
-        cols = np.arange(x0, x1, dtype=np.float64)
-        rows = np.arange(y0, y1, dtype=np.float64)
-        uv.append((float(weights.sum(axis=0) @ cols) / total, float(weights.sum(axis=1) @ rows) / total))
+        u = float(col_sums @ np.arange(x0, x1, dtype=np.float64)) / total
+        v = float(weights.sum(axis=1, dtype=np.float64) @ np.arange(y0, y1, dtype=np.float64)) / total
+        uv.append((u, v))
         kept_area.append(area)
     return Dots(np.array(uv, dtype=float).reshape(-1, 2), np.array(kept_area, dtype=np.int64))
 
