@@ -31,7 +31,12 @@ from wmr_hil.geometry.depth_ratio import (
     depth_ratio_from_heights,
     depth_ratio_from_homography,
 )
-from wmr_hil.geometry.estimate import NormalBelief, NormalPolicy, choose_decomposition
+from wmr_hil.geometry.estimate import (
+    NormalBelief,
+    NormalPolicy,
+    candidate_with_held_normal,
+    choose_decomposition,
+)
 from wmr_hil.geometry.homography import PlanarTarget, as_normalized_points, planar_homography_top_rows, planar_target
 
 _T = TypeVar("_T")
@@ -158,6 +163,7 @@ class VisualServo:
         self.config = config
         self.law = law if law is not None else make_law(config.law, config.law_params)
         self._t0: float | None = None
+        self._held_steps = 0  # steps with n* held: every refine_every-th refines it
         self._belief = NormalBelief()
         self._convergence = ConvergenceState()
 
@@ -174,6 +180,7 @@ class VisualServo:
         self._t0 = t0
         self._belief = NormalBelief()
         self._convergence = ConvergenceState()
+        self._held_steps = 0
         self.law.reset()
 
     def _view(self, ids: tuple[int, ...]) -> _View:
@@ -222,15 +229,21 @@ class VisualServo:
             a = a[view.rows]
         elif a.shape[0] > view.n_ids:
             a = a[: view.n_ids]
+        policy = self.config.normal
+        belief = self._belief
         try:
             h, m_iy, m_iz, a = planar_homography_top_rows(view.target, a)
-            choice = choose_decomposition(h, view.target, m_iy, m_iz, self._belief, self.config.normal)
+            if belief.n_star is not None and self._held_steps % policy.refine_every:
+                self._held_steps += 1
+                chosen, source = candidate_with_held_normal(h, view.target, m_iy, m_iz, belief, policy), "held"
+            else:
+                self._held_steps += belief.n_star is not None
+                choice = choose_decomposition(h, view.target, m_iy, m_iz, belief, policy)
+                self._belief, chosen, source = choice.belief, choice.chosen, choice.source
         except GeometryError as err:
             return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, str(err), t, n_points=n)
-        self._belief = choice.belief
-        theta, t_x, t_y, n0, n1, n2, _ = choice.chosen
+        theta, t_x, t_y, n0, n1, n2, _ = chosen
         n_star = (n0, n1, n2)
-        source = choice.source
         i = view.i_point
         point = view.point_ids[i]
         m_i, m_i_star = a[i].tolist(), view.m_star_rows[i]

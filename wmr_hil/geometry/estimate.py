@@ -25,7 +25,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from wmr_hil.errors import DegenerateHomographyError, GeometryError
+from wmr_hil.errors import ConfigError, DegenerateHomographyError, GeometryError
 from wmr_hil.geometry.decomposition import (
     Candidate,
     PlanarDecomposition,
@@ -60,7 +60,10 @@ class NormalPolicy:
     min_votes = 1 holds n* from the first view that decides it. With pixel noise single views scatter
     by several degrees: measured with 0.5 px on the default 4-dot wall, min_votes = 8 and
     dominance = 2 held a normal 13-22 deg wrong in 3 of 20 approaches, while 30 and 3 held none (the
-    prior stays in use), hence these defaults.
+    prior stays in use), hence these defaults. refine_every: a servo refines the held n* with every
+    refine_every-th view only and fits the others with it directly (``candidate_with_held_normal``):
+    consecutive frames are nearly the same view, and refining costs the two-candidate decomposition
+    (the slower half of a held step). ``estimate_planar_pose`` (one view) always refines.
     """
 
     prior: tuple[float, float, float] | None = (1.0, 0.0, 0.0)
@@ -70,6 +73,11 @@ class NormalPolicy:
     separate_deg: float = 10.0
     min_votes: float = 30.0
     dominance: float = 3.0
+    refine_every: int = 4
+
+    def __post_init__(self) -> None:
+        if isinstance(self.refine_every, bool) or not isinstance(self.refine_every, int) or self.refine_every < 1:
+            raise ConfigError(f"normal.refine_every must be a positive integer, got {self.refine_every!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,6 +225,9 @@ def _dot3(a, b) -> float:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+_NOT_IN_FRONT = "no decomposition puts the target in front of both cameras: wrong correspondences or intrinsics?"
+
+
 class PoseChoice(NamedTuple):
     """``estimate_planar_pose``'s result as floats (see ``PlanarPoseEstimate``): the servo's hot path."""
 
@@ -248,9 +259,7 @@ def choose_decomposition(
     valid = [c for c in candidates if c[6] <= gate and _in_front(c, target, m_iy, m_iz, box)]
     observable = math.hypot(best[1], best[2]) >= policy.min_translation
     if observable and not valid:
-        raise DegenerateHomographyError(
-            "no decomposition puts the target in front of both cameras: wrong correspondences or intrinsics?"
-        )
+        raise DegenerateHomographyError(_NOT_IN_FRONT)
     if observable:
         belief = _update_belief(belief, valid, policy)
 
@@ -261,9 +270,13 @@ def choose_decomposition(
     elif observable and len(valid) == 1:
         chosen, source = valid[0], "unique"
     elif policy.prior is not None:
-        prior = tuple(float(v) for v in policy.prior)
-        # The prior's scale changes no order, and candidate_with_normal normalizes it.
-        chosen = max(valid, key=lambda c: _dot(c, prior)) if observable else candidate_with_normal(h, *prior)
+        prior = policy.prior
+        # The prior's scale changes no order, and candidate_with_normal normalizes it. Observable, not
+        # unique: both candidates are valid; the first wins a tie (as max would choose).
+        if observable:
+            chosen = valid[1] if _dot(valid[1], prior) > _dot(valid[0], prior) else valid[0]
+        else:
+            chosen = candidate_with_normal(h, float(prior[0]), float(prior[1]), float(prior[2]))
         source = "prior"
     elif not observable:
         chosen, source = best, "best-fit"
@@ -273,6 +286,33 @@ def choose_decomposition(
             "move the robot or set a prior"
         )
     return PoseChoice(chosen, candidates, len(valid), source, observable, belief)
+
+
+def candidate_with_held_normal(
+    h: TopRows,
+    target: PlanarTarget,
+    m_iy: list[float],
+    m_iz: list[float],
+    belief: NormalBelief,
+    policy: NormalPolicy,
+) -> Candidate:
+    """One view fitted with the held n* (``candidate_with_normal``), n* itself left as it is.
+
+    What ``choose_decomposition`` chooses as "held", without decomposing H into both candidates or
+    refining n*: a servo's step on the views it does not refine on (``NormalPolicy.refine_every``).
+    The validity check is made on this fit: when it is observable (|q|/d* >= min_translation) and
+    does not put the target in front of both cameras, raises DegenerateHomographyError as
+    ``choose_decomposition`` does. belief must hold n* (``belief.resolved``).
+    """
+    if belief.n_star is None:
+        raise ValueError("candidate_with_held_normal needs a belief that holds n*")
+    n0, n1, n2 = belief.n_star.tolist()
+    chosen = candidate_with_normal(h, n0, n1, n2)
+    if math.hypot(chosen[1], chosen[2]) >= policy.min_translation:
+        box = (min(m_iy), max(m_iy), min(m_iz), max(m_iz))
+        if not _in_front(chosen, target, m_iy, m_iz, box):
+            raise DegenerateHomographyError(_NOT_IN_FRONT)
+    return chosen
 
 
 def estimate_planar_pose(
