@@ -64,11 +64,13 @@ mount -t overlay -o lowerdir=/lower,upperdir=/upper/data,workdir=/upper/work ove
     || die "cannot mount the overlay"
 mkdir -p "/newroot/lib/modules/$KVER"
 mount -o bind "/newroot$MODULES_DIR" "/newroot/lib/modules/$KVER" || die "cannot bind the modules"
+# The fresh /tmp and /run first: a project (or CI clone) under /tmp is mounted on top of them, not hidden.
+mount -t tmpfs -o mode=1777 tmpfs /newroot/tmp
+mount -t tmpfs -o mode=0755 tmpfs /newroot/run
+mkdir -p "/newroot$PROJECT_DIR" "/newroot$RUN_DIR"
 mount -t 9p -o $opts,cache=none wmrproject "/newroot$PROJECT_DIR" || die "cannot mount the project"
 mount --move /share "/newroot$RUN_DIR"
 for d in proc sys dev; do mount --move /$d /newroot/$d; done
-mount -t tmpfs -o mode=1777 tmpfs /newroot/tmp
-mount -t tmpfs -o mode=0755 tmpfs /newroot/run
 mkdir -p /newroot/dev/pts /newroot/dev/shm
 mount -t devpts devpts /newroot/dev/pts
 mount -t tmpfs -o mode=1777 tmpfs /newroot/dev/shm
