@@ -169,12 +169,14 @@ def detect_dots(image: NDArray[np.uint8], settings: DotDetectorSettings | None =
 
 def _model_rows(m_star: NDArray[np.float64], m: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
     """The two linear equations per correspondence in h = [H_X, H_Y]: A (..., 2P, 6), b (..., 2P)."""
-    zeros = np.zeros_like(m_star)
-    eq1 = np.concatenate([m[..., 1:2] * m_star, -m_star], axis=-1)
-    eq2 = np.concatenate([m[..., 2:3] * m_star, zeros], axis=-1)
-    A = np.stack([eq1, eq2], axis=-2).reshape(*m_star.shape[:-2], -1, 6)
-    b = np.stack([np.zeros(m_star.shape[:-1]), m_star[..., 2]], axis=-1).reshape(*m_star.shape[:-2], -1)
-    return A, b
+    batch, p = m_star.shape[:-2], m_star.shape[-2]
+    A = np.zeros((*batch, p, 2, 6))
+    A[..., 0, :3] = m[..., 1:2] * m_star
+    A[..., 0, 3:] = -m_star
+    A[..., 1, :3] = m[..., 2:3] * m_star
+    b = np.zeros((*batch, p, 2))
+    b[..., 1] = m_star[..., 2]
+    return A.reshape(*batch, 2 * p, 6), b.reshape(*batch, 2 * p)
 
 
 def _predict(h: NDArray[np.float64], m_star: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
@@ -463,27 +465,29 @@ class DotTracker:
         """Reject tracks that left the model, and re-identify missing ids among unmatched detections."""
         tol = self.settings.identify.tol_px
         matched = dict(matched)
+        m_det = m_from_pixels(det_uv, self.intrinsics)
         while True:
             ids = list(matched)
             rows = [self._index[i] for i in ids]
-            h = fit_planar_motion_model(
-                self._m_star[rows], m_from_pixels(det_uv[list(matched.values())], self.intrinsics)
-            )
+            cols = list(matched.values())
+            h = fit_planar_motion_model(self._m_star[rows], m_det[cols])
             if h is None:
                 return matched, False
             m_pred, ratio = _predict(h, self._m_star)
             if not _physical(h, ratio):
                 return matched, False
             pred_uv = pixels_from_m(m_pred, self.intrinsics)
-            resid = np.linalg.norm(pred_uv[rows] - det_uv[list(matched.values())], axis=1)
+            resid = np.linalg.norm(pred_uv[rows] - det_uv[cols], axis=1)
             worst = int(np.argmax(resid))
             if resid[worst] <= tol or len(matched) <= 4:
                 break
             del matched[ids[worst]]
         missing = [k for k, i in enumerate(self.taught_ids) if i not in matched]
-        free = np.setdiff1d(np.arange(det_uv.shape[0]), list(matched.values()))
-        if not missing or free.size == 0:
+        if not missing or len(matched) == det_uv.shape[0]:
             return matched, False
+        unmatched = np.ones(det_uv.shape[0], dtype=bool)
+        unmatched[list(matched.values())] = False
+        free = np.flatnonzero(unmatched)
         extra = _assign(pred_uv[missing], det_uv[free], tol)
         added = False
         for k, j in zip(missing, extra, strict=True):
