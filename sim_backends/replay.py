@@ -6,7 +6,10 @@ Frames are the ImageMsg payloads recorded on the raw channel of ``.../camera/<ca
 (``wmr_hil.recording``), any robot name, in file order. Frame k is handed out at t0 + (stamp_k -
 stamp_0) / ``rate`` on the monotonic clock (``rate`` 2.0: twice as fast; 0: as fast as asked), and
 keeps its recorded capture stamp and sequence number, so the tracks published from it carry them: the
-servo's law time (the frame stamps) and the recorded commands line up. Frames the recording lacks
+servo's law time (the frame stamps) and the recorded commands line up. Play starts at the first frame
+the recorded servo answered (the lowest ``frame_seq`` on ``.../servo/cmd_vel``; from the first frame
+without recorded commands): frames the camera sent before the servo was up would otherwise start the
+replayed servo's task (eq. 27's t) earlier than the recorded one's. Frames the recording lacks
 show as sequence gaps (``Camera.dropped``). At the end of the recording ``grab`` raises
 EndOfStreamError. The file is read as it is played (one frame in memory), and an unfinished
 recording (the recorder was killed) plays up to its last flushed chunk.
@@ -14,6 +17,7 @@ recording (the recorder was killed) plays up to its last flushed chunk.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Generator
@@ -25,7 +29,26 @@ from numpy.typing import NDArray
 from drivers.camera import REPLAY_PREFIX, Camera, CameraScene, GrabberSettings
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
 from wmr_hil.messages import ImageMsg
-from wmr_hil.recording.mcap_writer import iter_recorded
+from wmr_hil.recording.mcap_writer import RAW_ENCODING, decode_payload, iter_recorded, read_messages
+
+#: Key suffix of the servo's commands (any robot name).
+CMD_SUFFIX = "/servo/cmd_vel"
+
+
+def first_answered_frame(path: Path) -> int | None:
+    """The lowest frame sequence number the recorded servo answered; None without recorded commands."""
+    first = None
+    for rec in read_messages(path, unfinished=True):
+        if rec.encoding == RAW_ENCODING and rec.key.endswith(CMD_SUFFIX):
+            try:
+                seq = decode_payload(rec.data).frame_seq
+            except (ValueError, AttributeError):
+                continue
+            first = seq if first is None else min(first, seq)
+    return first
+
+
+log = logging.getLogger(__name__)
 
 
 class ReplayCamera(Camera):
@@ -56,8 +79,13 @@ class ReplayCamera(Camera):
     def _open(self) -> None:
         if not self.path.is_file():
             raise DeviceError(f"replay: no recording {self.path}")
+        start = first_answered_frame(self.path) or 0
         self._frames = iter_recorded(self.path, ImageMsg, f"/camera/{self.camera}/image")
         self._next = next(self._frames, None)
+        while self._next is not None and self._next.seq < start:
+            self._next = next(self._frames, None)
+        if start:
+            log.info("replay: from frame %d, the first the recorded servo answered", start)
         if self._next is None:
             raise DeviceError(
                 f"replay: {self.path} holds no image of camera {self.camera!r} "

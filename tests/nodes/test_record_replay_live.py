@@ -26,7 +26,7 @@ from mcap.reader import make_reader
 from tests.nodes.test_demo import _short_scenario
 from wmr_hil import topics
 from wmr_hil.config import dump_toml
-from wmr_hil.messages import VelocityCommand
+from wmr_hil.messages import ImageMsg, PointTracks, VelocityCommand
 from wmr_hil.nodes.demo import Demo, DemoSettings
 from wmr_hil.recording.mcap_writer import RAW_ENCODING, RAW_PREFIX, decode_payload, iter_raw
 from wmr_hil.sim.scenario import scenario_from_dict
@@ -117,7 +117,8 @@ def test_replay_check_reproduces_the_live_run(recorded_demo) -> None:
     print(f"\nreplay --check of the live run: {result}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert result["passed"] and result["id_mismatches"] == 0
-    assert result["images"] > 100 and result["commands_compared"] >= result["images"]
+    commands = sum(1 for key, _t, _m in iter_raw(run_dir / "run.mcap") if key.endswith("/servo/cmd_vel"))
+    assert result["images"] > 100 and result["commands_compared"] == commands
 
 
 def test_replay_check_fails_with_another_gain(recorded_demo, tmp_path: Path) -> None:
@@ -161,13 +162,16 @@ def test_a_run_without_the_recorder_never_publishes_images(tmp_path: Path) -> No
     assert "tracking ids" in camera_log and "image subscriber present" not in camera_log
 
 
-def _wait(predicate, what: str, proc: subprocess.Popen | None = None) -> None:
+def _wait(predicate, what: str, proc: subprocess.Popen | None = None) -> bool:
+    """Until ``predicate()`` (True) or the deadline (False); AssertionError if ``proc`` exits first."""
     deadline = time.monotonic() + WAIT
     while not predicate():
         if proc is not None and proc.poll() is not None:
             raise AssertionError(f"{what}: the process exited with {proc.returncode}: {proc.stderr.read()}")
-        assert time.monotonic() < deadline, what
+        if time.monotonic() > deadline:
+            return False
         time.sleep(0.02)
+    return True
 
 
 @pytest.mark.parametrize("rate", ["0", "1"])
@@ -200,14 +204,15 @@ def test_the_replay_camera_drives_a_servo_to_the_recorded_commands(
         cmd = [sys.executable, "-m", "wmr_hil.cli"]
         servo = subprocess.Popen([*cmd, "servo", "--config", str(config)], stderr=subprocess.PIPE, text=True, env=env)
         procs.append(servo)
-        _wait(lambda: probe.matching_status.matching, "the servo never subscribed to the tracks", servo)
+        assert _wait(lambda: probe.matching_status.matching, "the servo never subscribed to the tracks", servo)
         probe.undeclare()
         camera_args = ["camera", "--config", str(config), "--source", f"replay:{recording}", "--replay-rate", rate]
         camera = subprocess.Popen([*cmd, *camera_args], stderr=subprocess.PIPE, text=True, env=env)
         procs.append(camera)
         assert camera.wait(WAIT + 30) == 0, camera.stderr.read() if camera.stderr else ""  # end of the recording
-        n_images = sum(1 for key, _t, _m in iter_raw(recording) if key.endswith("/camera/cam0/image"))
-        _wait(lambda: len(got) >= n_images, f"{len(got)} of {n_images} commands", servo)
+        start = min(recorded)  # the replay starts at the first frame the recorded servo answered
+        n_images = sum(1 for key, _t, m in iter_raw(recording) if key.endswith("/camera/cam0/image") and m.seq >= start)
+        _wait(lambda: len(got) >= n_images, "the servo's commands", servo)  # the assertions say which are missing
     finally:
         for p in procs:
             if p.poll() is None:
@@ -222,6 +227,43 @@ def test_the_replay_camera_drives_a_servo_to_the_recorded_commands(
     print(
         f"\nreplay camera at rate {rate}: {len(replayed)} commands, {len(common)} compared, |dv| {dv:.3g} |dw| {dw:.3g}"
     )
-    assert len(common) == n_images
+    missing = sorted(s for s in recorded if s >= start and s not in replayed)
+    assert len(common) == n_images, f"frames not answered: {missing}"
     assert all(replayed[s].frame_stamp_ns == recorded[s].frame_stamp_ns for s in common)
     assert dv <= CMD_TOL and dw <= CMD_TOL
+
+
+def _rewrite(src: Path, dst: Path, keep) -> None:
+    """Copy the raw messages of ``src`` that ``keep(key, msg)`` accepts, and its attachments, to ``dst``."""
+    from wmr_hil.recording.mcap_writer import McapRecorder, read_attachments
+
+    with McapRecorder(dst) as recorder:
+        for name, data in read_attachments(src).items():
+            recorder.attach(name, data)
+        for rec in _raw_records(src):
+            if keep(rec.key, decode_payload(rec.data)):
+                recorder.write(rec.key, rec.data, rec.publish_time)
+
+
+def test_a_recording_begun_mid_task_or_missing_images_still_checks(recorded_demo, tmp_path: Path) -> None:
+    """A recorder started after the servo (the law's clock resumes at the recorded ServoState t), and
+    one that lost every third image (those frames' recorded tracks feed the servo)."""
+    from wmr_hil.nodes.replay import check_recording
+
+    run_dir, _ = recorded_demo
+    data = tomllib.loads((run_dir / "config.toml").read_text())
+    late, sparse = tmp_path / "late.mcap", tmp_path / "sparse.mcap"
+
+    first_stamp = {}
+    for _key, _t, msg in iter_raw(run_dir / "run.mcap"):
+        if isinstance(msg, PointTracks):
+            first_stamp[msg.seq] = msg.stamp_ns
+    cut = first_stamp[60]
+    _rewrite(run_dir / "run.mcap", late, lambda _k, m: getattr(m, "frame_stamp_ns", m.stamp_ns) >= cut)
+    _rewrite(run_dir / "run.mcap", sparse, lambda _k, m: not (isinstance(m, ImageMsg) and m.seq % 3 == 0))
+    teach = str(run_dir / "teach.json")
+    for path in (late, sparse):
+        result = check_recording(path, data, teach)
+        print(f"\n{path.name}: {result.summary()}")
+        assert result.passed and result.frames_unrecorded == 0
+    assert check_recording(sparse, data, teach).images_missing > 50

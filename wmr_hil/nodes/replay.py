@@ -10,7 +10,12 @@ KLT, outlier rejection, identified against the same taught image), and the recom
 through a fresh ``VisualServo`` built as the servo process builds it (``build_servo``: [controller],
 the teach file), with the frames' recorded capture stamps as the law's time. The servo is started on
 the first frame the recorded servo answered, and fed every frame from there in sequence order (a frame
-whose image was not recorded gets its recorded tracks). Reported: per frame, the largest pixel
+whose image was not recorded gets its recorded tracks: a recorder that could not keep up with the
+images costs nothing but those frames' track comparison). A recording that begins in the middle of a
+task (the recorder was started after the servo) resumes the law's clock where the recorded ServoState
+says it was (its ``t``), since eq. (27) depends on it. Frames the servo answered whose image and tracks
+were both lost are counted (``frames_unrecorded``) and skipped: a law that remembers past frames may
+then differ. Reported: per frame, the largest pixel
 difference between recomputed and recorded tracks over the ids both have, and frames whose id sets
 differ; per command, |v_c - v_c,rec| and |w_c - w_c,rec|; max and median of each. Beyond
 ``--px-tol`` pixels, ``--cmd-tol`` (m/s, rad/s) or with any id mismatch the exit status is 1.
@@ -45,7 +50,7 @@ from wmr_hil.config import load_toml, section
 from wmr_hil.control.visual_servo import ServoOutput, VisualServo
 from wmr_hil.errors import ConfigError, WmrError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
-from wmr_hil.messages import ImageMsg, PointTracks, VelocityCommand
+from wmr_hil.messages import ImageMsg, PointTracks, ServoState, VelocityCommand
 from wmr_hil.nodes.camera import build_pipeline, scene_from_config, taught_image, tracks_message
 from wmr_hil.nodes.servo import build_servo
 from wmr_hil.recording.mcap_writer import iter_raw, iter_recorded, read_attachments
@@ -61,6 +66,8 @@ class ReplayCheck:
     """How far the recomputed tracks and commands are from the recorded ones."""
 
     images: int  # recorded frames run through the pipeline
+    images_missing: int  # frames the servo answered without a recorded image (their recorded tracks used)
+    frames_unrecorded: int  # frames the servo answered with neither image nor tracks recorded (skipped)
     frames_compared: int  # of them, with recorded tracks (and past the KLT alignment)
     id_mismatches: int  # frames whose recomputed and recorded id sets differ
     px_max: float
@@ -86,7 +93,8 @@ class ReplayCheck:
     def summary(self) -> str:
         verdict = "PASS" if self.passed else "FAIL"
         return (
-            f"replay check {verdict}: {self.images} images, tracks of {self.frames_compared} frames compared "
+            f"replay check {verdict}: {self.images} images ({self.images_missing} answered frames without "
+            f"an image, {self.frames_unrecorded} unrecorded), tracks of {self.frames_compared} frames compared "
             f"({self.id_mismatches} id mismatches): pixel difference max {self.px_max:.3g} median "
             f"{self.px_median:.3g} (tol {self.px_tol:g}); {self.commands_compared} commands: |dv| max "
             f"{self.v_max:.3g} median {self.v_median:.3g}, |dw| max {self.w_max:.3g} median {self.w_median:.3g} "
@@ -118,19 +126,34 @@ def check_recording(
     camera = setup.settings.camera
     tracks_key, image_key = f"/camera/{camera}/tracks", f"/camera/{camera}/image"
     cmd_key = topics.cmd_vel("x").removeprefix(topics.root("x"))
+    state_key = topics.servo_state("x").removeprefix(topics.root("x"))
 
     # pass 1: recorded tracks and commands (frame seq -> message), without keeping images
     recorded: dict[int, PointTracks] = {}
     commands: dict[int, VelocityCommand] = {}
+    states: dict[int, ServoState] = {}  # by frame stamp
+    image_seqs: set[int] = set()
     for key, _t, msg in iter_raw(path, unfinished=True):
         if key.endswith(tracks_key) and isinstance(msg, PointTracks):
             recorded.setdefault(msg.seq, msg)
         elif key.endswith(cmd_key) and isinstance(msg, VelocityCommand):
             commands.setdefault(msg.frame_seq, msg)
+        elif key.endswith(state_key) and isinstance(msg, ServoState):
+            states.setdefault(msg.frame_stamp_ns, msg)
+        elif key.endswith(image_key) and isinstance(msg, ImageMsg):
+            image_seqs.add(msg.seq)
     if not commands:
         raise ConfigError(f"{path}: no recorded commands on {cmd_key}: nothing to check")
     servo_start = min(commands)
     pending = sorted(s for s in recorded if s >= servo_start)  # frames the servo is fed, in order
+    answered = set(commands)
+    unrecorded = len(answered - set(recorded) - image_seqs)
+    images_missing = len(answered - image_seqs)
+    servo = setup.servo
+    first_state = states.get(commands[servo_start].frame_stamp_ns)
+    if first_state is not None and first_state.t > 0.0:  # recorded mid-task: the law's clock goes on
+        servo.start(commands[servo_start].frame_stamp_ns * 1e-9 - first_state.t)
+        log.info("%s begins %.3f s into the task: the law's time resumes there", path, first_state.t)
 
     px_diffs: list[float] = []
     dv: list[float] = []
@@ -138,7 +161,6 @@ def check_recording(
     mismatches = 0
     images = 0
     compare_from: int | None = None
-    servo = setup.servo
 
     def feed(msg: PointTracks) -> None:
         out = servo_step(servo, setup.intrinsics, msg)
@@ -172,6 +194,8 @@ def check_recording(
         feed(recorded[seq])
     return ReplayCheck(
         images=images,
+        images_missing=images_missing,
+        frames_unrecorded=unrecorded,
         frames_compared=len(px_diffs),
         id_mismatches=mismatches,
         px_max=max(px_diffs, default=0.0),
