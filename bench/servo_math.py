@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import platform
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -56,8 +57,17 @@ def _bench_points(n: int, frames: int, rng: np.random.Generator) -> dict[str, An
     servo.start(0.0)
     line: dict[str, Any] = {}
     # The whole update first, from a fresh task: n* unresolved, then held, as a servo sees it.
-    line["servo_update"] = time_calls(lambda i: servo.update(ids, ms[i % frames], i * 1e-3), frames, warmup=0)
+    sources: Counter[str] = Counter()
+
+    def update(i: int) -> None:
+        sources[servo.update(ids, ms[i % frames], i * 1e-3).normal_source] += 1
+
+    line["servo_update"] = time_calls(update, frames, warmup=0)
+    # Which n* path the steps took: "prior"/"unique" decompose into both candidates and vote; "held"
+    # refines on every refine_every-th step only and fits the others with the held n*.
+    line["normal_sources"] = dict(sources)
     print(fmt(f"servo update, {n} points", line["servo_update"]))
+    print(f"  n* source per step: {dict(sources)} (held n* refined every {servo.config.normal.refine_every}th)")
 
     target = planar_target(m_star)
     h, m_iy, m_iz, _ = planar_homography_top_rows(target, ms[0])
