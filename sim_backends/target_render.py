@@ -155,12 +155,19 @@ class PlanarBoardRenderer:
         G [a, b, 1]^T is the texel's pixel times its depth (K's last row is [0, 0, 1]), so the last
         component of G^-1 [u, v, 1]^T has the sign of the depth at which that pixel's ray meets the plane.
         """
-        cols_cv = opencv_from_paper((self._homography(pose) @ self.M).T).T  # each column to OpenCV's frame
+        return self._texture_to_image(self._homography(pose))
+
+    def _texture_to_image(self, H: NDArray[np.float64]) -> NDArray[np.float64]:
+        cols_cv = opencv_from_paper((H @ self.M).T).T  # each column to OpenCV's frame
         return self.intrinsics.K @ cols_cv
 
-    def _board_roi(self, pose: Pose2D, G: NDArray[np.float64]) -> tuple[tuple[int, int, int, int] | None, bool]:
-        """Sensor-pixel box [u0, u1) x [v0, v1) holding the board (None: not in view); does it cross z = 0?"""
-        depth = (self._corners_star @ self._homography(pose).T)[:, 0]  # X in F: along the optical axis
+    def _board_roi(
+        self, H: NDArray[np.float64], G: NDArray[np.float64]
+    ) -> tuple[tuple[int, int, int, int] | None, bool]:
+        """Sensor-pixel box [u0, u1) x [v0, v1) holding the board (None: not in view); does it cross z = 0?
+
+        ``H`` is eq. (10)'s homography of the pose, ``G`` its texel -> pixel map."""
+        depth = (self._corners_star @ H.T)[:, 0]  # X in F: along the optical axis
         w, h = self.intrinsics.width, self.intrinsics.height
         if (depth <= NEAR).all():
             return None, False
@@ -193,8 +200,9 @@ class PlanarBoardRenderer:
         frame = np.empty((h, w), np.uint8) if out is None else out
         background = round(self.look.background)
         frame.fill(background)
-        G = self.homography_texture_to_image(pose)
-        roi, crosses = self._board_roi(pose, G)
+        H = self._homography(pose)
+        G = self._texture_to_image(H)
+        roi, crosses = self._board_roi(H, G)
         if roi is None:
             return frame
         u0, u1, v0, v1 = roi
