@@ -153,13 +153,11 @@ def detect_dots(image: NDArray[np.uint8], settings: DotDetectorSettings | None =
         weights = np.float32(level - 3.0 * sigma) - patch.astype(np.float32)
         np.maximum(weights, 0.0, out=weights)
         weights[in_blob & ~in_mine] = 0.0  # pixels of a neighbouring blob
-        col_sums = weights.sum(axis=0, dtype=np.float64)
-        total = float(col_sums.sum())
+        moments = cv2.moments(weights)  # sums of w, w x, w y over the patch, in double precision
+        total = moments["m00"]
         if total <= 0.0:
             continue
-        u = float(col_sums @ np.arange(x0, x1, dtype=np.float64)) / total
-        v = float(weights.sum(axis=1, dtype=np.float64) @ np.arange(y0, y1, dtype=np.float64)) / total
-        uv.append((u, v))
+        uv.append((x0 + moments["m10"] / total, y0 + moments["m01"] / total))
         kept_area.append(area)
     return Dots(np.array(uv, dtype=float).reshape(-1, 2), np.array(kept_area, dtype=np.int64))
 
