@@ -72,8 +72,9 @@ class Fang2002Law:
 
     def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
         i = meas.point
+        # ndarray.item gives the Python float without building a numpy scalar first.
         return fang2002_velocity(
-            meas.theta, meas.depth_ratio, float(meas.m[i, 1]), float(meas.m_star[i, 1]), meas.t, self.gains
+            meas.theta, meas.depth_ratio, meas.m.item(i, 1), meas.m_star.item(i, 1), meas.t, self.gains
         )
 
 

@@ -107,7 +107,8 @@ def _filled(cls: type[_T], names: tuple[str, ...], values: tuple[object, ...]) -
     field, uses this.
     """
     out = object.__new__(cls)
-    out.__dict__.update(zip(names, values, strict=True))
+    # Not strict: the callers pass every field by construction (tested), and the check costs ~0.5 us.
+    out.__dict__.update(zip(names, values, strict=False))
     return out
 
 

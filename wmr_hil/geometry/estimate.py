@@ -193,17 +193,18 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
     # view, a false one only from the views whose false candidates happen to coincide.
     clusters = list(belief.clusters)
     share = 1.0 / len(valid)
-    used: set[int] = set()  # one view's two candidates are different normals: never the same cluster
-    for c in valid:
+    joined = -1  # one view's two candidates are different normals: never the same cluster
+    for c in valid:  # at most the two of candidate_pair
         n0, n1, n2 = c[3], c[4], c[5]
-        for k, ((x, y, z), votes) in enumerate(clusters):
-            if k not in used and n0 * x + n1 * y + n2 * z > cos_gate * math.sqrt(x * x + y * y + z * z):
+        k = 0
+        for (x, y, z), votes in clusters:
+            if k != joined and n0 * x + n1 * y + n2 * z > cos_gate * math.sqrt(x * x + y * y + z * z):
                 clusters[k] = ((x + share * n0, y + share * n1, z + share * n2), votes + share)
-                used.add(k)
                 break
+            k += 1
         else:
-            clusters.append(((share * n0, share * n1, share * n2), share))
-            used.add(len(clusters) - 1)
+            clusters.append(((share * n0, share * n1, share * n2), share))  # k is its index
+        joined = k
     clusters.sort(key=itemgetter(1), reverse=True)  # stable: ties keep their order
     del clusters[MAX_CLUSTERS:]
     belief = NormalBelief(belief.n_star, belief.weight, tuple(clusters))
