@@ -3,10 +3,12 @@
     python -m bench.servo_math [--frames N] [--json out.json]
 
 Every figure is a distribution of single calls (median, p99, min - max, in us). The whole
-``VisualServo.update`` is the figure that matters; its stages are timed both through the public API
-(which prepares the desired points on every call) and as the update runs them (prepared once per
-task). OpenCV's ``findHomography`` + ``decomposeHomographyMat`` on the same points (4 and 16; it needs
-4) is timed in the same run, so the ratio holds on a loaded machine too; the load average is recorded.
+``VisualServo.update`` from a fresh task is the figure that matters; the n* path each step took is
+printed with it (a mixed stream's median depends on it), and a second pass over the same views follows
+(n* held, if the first pass resolved it). The stages are timed both through the public API (which
+prepares the desired points on every call) and as the update runs them (prepared once per task).
+OpenCV's ``findHomography`` + ``decomposeHomographyMat`` on the same points (4 and 16; it needs 4) is
+timed in the same run, so the ratio holds on a loaded machine too; the load average is recorded.
 """
 
 from __future__ import annotations
@@ -57,17 +59,19 @@ def _bench_points(n: int, frames: int, rng: np.random.Generator) -> dict[str, An
     servo.start(0.0)
     line: dict[str, Any] = {}
     # The whole update first, from a fresh task: n* unresolved, then held, as a servo sees it.
-    sources: Counter[str] = Counter()
-
-    def update(i: int) -> None:
-        sources[servo.update(ids, ms[i % frames], i * 1e-3).normal_source] += 1
-
-    line["servo_update"] = time_calls(update, frames, warmup=0)
     # Which n* path the steps took: "prior"/"unique" decompose into both candidates and vote; "held"
     # refines on every refine_every-th step only and fits the others with the held n*.
-    line["normal_sources"] = dict(sources)
-    print(fmt(f"servo update, {n} points", line["servo_update"]))
-    print(f"  n* source per step: {dict(sources)} (held n* refined every {servo.config.normal.refine_every}th)")
+    every = servo.config.normal.refine_every
+    for key, label, t_offset in (("servo_update", "", 0.0), ("servo_update_second_pass", " (2nd pass)", frames)):
+        sources: Counter[str] = Counter()
+
+        def update(i: int, sources: Counter[str] = sources, t_offset: float = t_offset) -> None:
+            sources[servo.update(ids, ms[i % frames], (i + t_offset) * 1e-3).normal_source] += 1
+
+        line[key] = time_calls(update, frames, warmup=0)
+        line[key.replace("servo_update", "normal_sources")] = dict(sources)
+        print(fmt(f"servo update, {n} points{label}", line[key]))
+        print(f"  n* source per step: {dict(sources)} (held n* refined every {every}th step)")
 
     target = planar_target(m_star)
     h, m_iy, m_iz, _ = planar_homography_top_rows(target, ms[0])
@@ -126,14 +130,18 @@ def run(frames: int = 3000) -> dict[str, Any]:
         results[f"{n}_points"] = _bench_points(n, frames, rng)
     results["machine"]["load_average_1min"] = [load_before[0], os.getloadavg()[0]]
     print(f"load average (1 min) before/after: {load_before[0]:.2f} / {os.getloadavg()[0]:.2f}")
-    print(f"\n{'points':>6} {'update median':>14} {'p99':>9} {'OpenCV median':>14} {'ratio':>6}   (us, target <= 20)")
+    print(
+        f"\n{'points':>6} {'update median':>14} {'p99':>9} {'OpenCV median':>14} {'ratio':>6} {'2nd pass median':>16}"
+        "   (us, target <= 20)"
+    )
     for n in POINT_COUNTS:
         line = results[f"{n}_points"]
         cv = line.get("opencv_find_decompose")
         cv_median = f"{cv['median_us']:14.2f}" if cv else f"{'-':>14}"
         ratio = f"{line['ratio_ours_to_opencv']:6.2f}" if cv else f"{'-':>6}"
         up = line["servo_update"]
-        print(f"{n:>6} {up['median_us']:14.2f} {up['p99_us']:9.2f} {cv_median} {ratio}")
+        second = line["servo_update_second_pass"]["median_us"]
+        print(f"{n:>6} {up['median_us']:14.2f} {up['p99_us']:9.2f} {cv_median} {ratio} {second:16.2f}")
     return results
 
 
