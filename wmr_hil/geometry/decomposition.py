@@ -146,15 +146,17 @@ def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candid
     """From a root theta, alternate REFINE_ITERATIONS times: n from the rank-one factor of
     D = H_t - R_t(theta), then theta refitted given n (``decomposition_with_normal``)."""
     h00, h01, h02, h10, h11, h12 = h
+    # D's third column is h3 = (h02, h12) for every theta: its products are formed once.
+    h02h02, h02h12, h12h12 = h02 * h02, h02 * h12, h12 * h12
     c, s = math.cos(theta), math.sin(theta)
     n0, n1, n2 = 1.0, 0.0, 0.0
     for _ in range(REFINE_ITERATIONS):
         # Unit right vector v of the rank-one factor sigma u v^T of D, via the 2x2 D D^T.
-        d00, d01, d02 = h00 - c, h01 - s, h02
-        d10, d11, d12 = h10 + s, h11 - c, h12
-        a = d00 * d00 + d01 * d01 + d02 * d02
-        b = d00 * d10 + d01 * d11 + d02 * d12
-        d = d10 * d10 + d11 * d11 + d12 * d12
+        d00, d01 = h00 - c, h01 - s
+        d10, d11 = h10 + s, h11 - c
+        a = d00 * d00 + d01 * d01 + h02h02
+        b = d00 * d10 + d01 * d11 + h02h12
+        d = d10 * d10 + d11 * d11 + h12h12
         # Dominant eigenvector u of [[a, b], [b, d]] (eigenvalue lam = (a + d)/2 + root): (lam - d, b) or
         # (b, lam - a), whichever has no cancellation. lam - d with a < d would lose all digits when b is
         # tiny (a row of D near zero, e.g. theta ~ 0 and q_x ~ 0) and point u the wrong way.
@@ -164,7 +166,7 @@ def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candid
             u0, u1 = half + root, b
         else:
             u0, u1 = b, root - half
-        v0, v1, v2 = u0 * d00 + u1 * d10, u0 * d01 + u1 * d11, u0 * d02 + u1 * d12
+        v0, v1, v2 = u0 * d00 + u1 * d10, u0 * d01 + u1 * d11, u0 * h02 + u1 * h12
         norm = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
         if norm < 1e-300:
             n0, n1, n2 = 1.0, 0.0, 0.0  # D = 0 exactly (H = I): any direction fits, n* is unobservable
