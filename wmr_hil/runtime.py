@@ -8,7 +8,10 @@
 SIGINT and SIGTERM set ``node.stopping``; leaving the block undeclares the token and closes the
 session (an unclosed session with a callback subscriber would keep the process alive). Subscriber
 callbacks run in Zenoh's threads: ``subscribe`` wraps them so that one exception is logged and
-counted instead of silently ending the subscriber.
+counted instead of silently ending the subscriber. ``subscribe_latest`` is for a stream where only
+the newest sample matters (frames, velocity commands): the samples wait in a ring of two, so a
+callback slower than the stream skips to the newest instead of answering ever older ones from a
+growing queue (the caller counts what was skipped from the messages' sequence numbers).
 """
 
 from __future__ import annotations
@@ -30,6 +33,9 @@ from wmr_hil.messages import Health, HealthLevel
 from wmr_hil.transport import ZenohSettings, open_session
 
 log = logging.getLogger(__name__)
+
+#: Longest wait in ``close`` for a ``subscribe_latest`` thread to finish its callback (s).
+WORKER_JOIN_TIMEOUT = 2.0
 
 
 @dataclass
@@ -65,6 +71,7 @@ class Node:
         self._session: zenoh.Session | None = None
         self._token: Any = None
         self._declared: list[Any] = []
+        self._workers: dict[int, threading.Thread] = {}  # id(subscriber) -> its subscribe_latest thread
         self._previous_handlers: dict[int, Any] = {}
         self._health_pub: zenoh.Publisher | None = None
         self._health_seq = 0
@@ -115,6 +122,9 @@ class Node:
                     entity.undeclare()
                 except Exception:  # already gone with a failing session: nothing left to release
                     log.debug("undeclare failed", exc_info=True)
+                worker = self._workers.pop(id(entity), None)
+                if worker is not None:
+                    worker.join(WORKER_JOIN_TIMEOUT)  # its last callback ends before what it publishes on goes
             self._declared.clear()
             if self._token is not None:
                 self._token.undeclare()
@@ -139,9 +149,7 @@ class Node:
         self._declared.append(pub)
         return pub
 
-    def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> Any:
-        """Subscribe with a callback that may raise: the error is logged and counted, never lost."""
-
+    def _guarded(self, key: str, callback: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
         def guarded(sample: zenoh.Sample) -> None:
             try:
                 callback(sample)
@@ -150,8 +158,33 @@ class Node:
                 if self.callback_errors <= 5:
                     self._log.exception("callback for %s failed", key)
 
-        sub = self.session.declare_subscriber(key, guarded)
+        return guarded
+
+    def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> Any:
+        """Subscribe with a callback that may raise: the error is logged and counted, never lost."""
+        sub = self.session.declare_subscriber(key, self._guarded(key, callback))
         self._declared.append(sub)
+        return sub
+
+    def subscribe_latest(self, key: str, callback: Callable[[zenoh.Sample], None], depth: int = 2) -> Any:
+        """Subscribe keeping only the newest ``depth`` samples (a ring): one thread hands ``callback``
+        the oldest of them each time it is free; older samples are dropped uncounted. A depth of 2
+        keeps a sample that arrives right behind another one (a rejected message, then a good one)."""
+        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(depth))
+        guarded = self._guarded(key, callback)
+
+        def work() -> None:
+            while True:
+                try:
+                    sample = sub.recv()
+                except zenoh.ZError:  # undeclared, or the session closed
+                    return
+                guarded(sample)
+
+        worker = threading.Thread(target=work, name=f"{self.process} {key}", daemon=True)
+        self._declared.append(sub)
+        self._workers[id(sub)] = worker
+        worker.start()
         return sub
 
     def publish_health(self, level: HealthLevel = HealthLevel.OK, rate_hz: float = 0.0) -> None:

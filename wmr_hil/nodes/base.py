@@ -3,9 +3,11 @@
     wmr-hil base --config deploy/wmr-hil.toml [--can socketcan:can0] [--robot wmr1]
 
 Tables: [robot] name, [zenoh] (ZenohSettings), [base] (drivers.base_driver.BaseSettings). Each valid
-command is sent on the bus at once (then at [base] rate_hz); its frame_stamp_ns -> CAN send time is
-logged as p50/p99 every ``--stats-period`` s and at exit, and with ``--latency-log PATH`` written per
-command as CSV (frame_stamp_ns,arrival_ns,sent_ns).
+command is sent on the bus at once (then at [base] rate_hz); commands wait in a ring of two
+(``Node.subscribe_latest``), so a driver that falls behind applies the newest ones and counts the
+ones it skipped (sequence gaps) as ``dropped`` in its Health, with the failed sends. Each command's
+frame_stamp_ns -> CAN send time is logged as p50/p99 every ``--stats-period`` s and at exit, and with
+``--latency-log PATH`` written per command as CSV (frame_stamp_ns,arrival_ns,sent_ns).
 """
 
 from __future__ import annotations
@@ -57,6 +59,8 @@ class CommandInput:
         self.driver = driver
         self.rejects = RejectCounter(log)
         self.latency_log = latency_log
+        self.skipped = 0  # commands never applied: gaps in their sequence numbers
+        self._last_seq: int | None = None
         self._key = topics.cmd_vel(node.robot)
 
     def __call__(self, sample: zenoh.Sample) -> None:
@@ -66,6 +70,9 @@ class CommandInput:
         if cmd is None:
             self.node.counters.rejected += 1
             return
+        if self._last_seq is not None and cmd.seq > self._last_seq + 1:
+            self.skipped += cmd.seq - self._last_seq - 1
+        self._last_seq = cmd.seq
         try:
             self.driver.command(cmd.v_c, cmd.w_c, frame_stamp_ns=cmd.frame_stamp_ns, arrival_ns=arrival_ns)
         except (CommandError, WmrError) as err:  # CommandError, or LifecycleError while stopping
@@ -124,7 +131,7 @@ def run(node: Node, driver: BaseDriver, stats_period: float, latency_log: TextIO
     commands = CommandInput(node, driver, latency_log)
     driver.configure()
     driver.activate()
-    node.subscribe(topics.cmd_vel(robot), commands)
+    node.subscribe_latest(topics.cmd_vel(robot), commands)
     odom_seq = status_seq = 0
     next_status = next_log = time.monotonic()
     sent_before = 0
@@ -149,7 +156,7 @@ def run(node: Node, driver: BaseDriver, stats_period: float, latency_log: TextIO
             sent_before = driver.stats.frames_sent
             health = _status(driver, status_seq, rate, commands.rejects.total)
             status_pub.put(health.encode())
-            node.counters.dropped = driver.stats.send_errors
+            node.counters.dropped = driver.stats.send_errors + commands.skipped
             node.publish_health(HealthLevel(health.level), rate)
             next_status = now + 1.0
         if now >= next_log:

@@ -2,7 +2,10 @@
 
 Each PointTracks message is decoded, validated, turned into normalized points (eq. 4) and handed to
 ``VisualServo``; the command and the state are published at once from the subscriber callback, so a
-frame's answer leaves within one hop. Time for the law (eq. 27's sin(t)) is the frames' capture
+frame's answer leaves within one hop. The tracks wait in a ring of two (``Node.subscribe_latest``):
+a servo that falls behind answers the newest frames, never a growing backlog, and the frames it
+never answered (gaps in the tracks' sequence numbers: skipped here, lost on the way or never
+captured) are counted as ``dropped`` in its Health. Time for the law (eq. 27's sin(t)) is the frames' capture
 stamps, so a replayed stream gives the same commands. A missing target, degenerate geometry or an
 inconsistent depth ratio publishes a zero command and a state that says why; no tracks at all
 publishes nothing, and the motor driver's watchdog stops the robot.
@@ -113,7 +116,8 @@ class ServoProcess:
         self._published_ns = 0  # when the last command went out
         self._lock = threading.Lock()
         self.last_output: ServoOutput | None = None
-        node.subscribe(topics.tracks(node.robot, camera), self.on_tracks)
+        self._last_frame_seq: int | None = None
+        node.subscribe_latest(topics.tracks(node.robot, camera), self.on_tracks)
 
     def on_tracks(self, sample: zenoh.Sample) -> None:
         received_ns = time.time_ns()
@@ -123,6 +127,9 @@ class ServoProcess:
             self.node.counters.rejected = self.rejects.total
             return
         with self._lock:
+            if self._last_frame_seq is not None and msg.seq > self._last_frame_seq + 1:
+                self.node.counters.dropped += msg.seq - self._last_frame_seq - 1
+            self._last_frame_seq = msg.seq
             self.handle(msg)
             if self.latency_log is not None:
                 self.latency_log.write(f"{msg.stamp_ns},{received_ns},{self._published_ns}\n")
