@@ -127,3 +127,42 @@ def test_running_output_is_a_plain_frozen_servo_output():
     assert all(type(x) is float for x in (out.v_c, out.w_c, out.theta, out.e_tx, out.e_ty, out.depth_ratio))
     with pytest.raises(dataclasses.FrozenInstanceError):
         out.v_c = 0.0  # type: ignore[misc]
+
+
+def test_refine_every_must_be_a_positive_integer() -> None:
+    from wmr_hil.geometry.estimate import NormalPolicy
+
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ConfigError, match="refine_every"):
+            NormalPolicy(refine_every=bad)
+
+
+def test_held_normal_steps_without_refinement_give_the_refined_answer() -> None:
+    # Noise-free views of a tilted plane: once n* is held, fitting a view with it directly (the steps
+    # refine_every skips) must give the same twist as refining n* on every view.
+    from tests.geometry.scenes import moved, random_scene
+    from wmr_hil.geometry.estimate import NormalPolicy
+
+    rng = np.random.default_rng(11)
+    scene = random_scene(rng, tilted=True, n_points=5)
+    ids = list(range(len(scene.m_star)))
+    exact = NormalPolicy(min_votes=1.0, dominance=2.0, cluster_deg=2.0, separate_deg=6.0)
+    servos = [
+        VisualServo(
+            ids, scene.m_star, dataclasses.replace(ServoConfig(), normal=dataclasses.replace(exact, refine_every=k))
+        )
+        for k in (1, 4)
+    ]
+    for s in servos:
+        s.start(0.0)
+    compared = 0
+    for step in range(24):
+        outs = [s.update(ids, scene.m, 0.01 * step) for s in servos]
+        if all(o.normal_source == "held" for o in outs):
+            compared += 1
+            assert outs[0].mode == outs[1].mode
+            assert outs[1].theta == pytest.approx(outs[0].theta, abs=1e-9)
+            assert outs[1].v_raw == pytest.approx(outs[0].v_raw, abs=1e-9)
+            assert outs[1].w_raw == pytest.approx(outs[0].w_raw, abs=1e-9)
+        scene = moved(rng, scene)
+    assert compared >= 20
