@@ -1,16 +1,23 @@
-"""Per-frame cost of the camera side: rendering, dot detection + tracking, ArUco detection, KLT."""
+"""Per-frame cost of the camera side: rendering, dot detection + tracking, ArUco detection, KLT, and
+the camera process's whole step (sim render + the dots pipeline with outlier rejection + PointTracks
+encoding), with the load average it ran under (this machine is shared: compare medians of one run).
+"""
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
 
 from bench.stats import fmt, time_calls
+from drivers.camera import CameraScene, GrabberSettings
 from sim_backends.render_targets import aruco_board_texture, look_at, warp_texture
+from sim_backends.sim_camera import SimCamera
 from sim_backends.target_render import DotBoardRenderer
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.nodes.camera import build_pipeline, taught_image, tracks_message
 from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.sim.scenario import DEFAULT_POINTS
 from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
@@ -28,8 +35,28 @@ def _poses(n: int) -> list[Pose2D]:
     return [Pose2D(-1.0 + 0.6 * k / n, 0.1 * np.sin(k / n * 3), 0.05 * np.cos(k / n * 2)) for k in range(n)]
 
 
+def camera_step(camera: Intrinsics, frames: int) -> dict[str, float]:
+    """What the camera process does per frame with the sim backend: grab (render at the pose),
+    pipeline (detect, track, reject outliers), PointTracks encoded."""
+    points = np.array(DEFAULT_POINTS)
+    poses = _poses(frames)
+    settings = GrabberSettings(fps=0.0)
+    scene = CameraScene(camera, points, poses[0])
+    pipeline = build_pipeline(settings, *taught_image(settings, scene))
+    with SimCamera.from_settings(settings, scene) as sim:
+
+        def step(i: int) -> None:
+            sim.set_pose(poses[i % len(poses)])
+            frame = sim.grab()
+            out = pipeline.update(frame.image, frame.seq)
+            tracks_message(out.points, frame.stamp_ns, frame.seq, 0).encode()
+
+        return time_calls(step, frames)
+
+
 def run(frames: int = 2000) -> dict[str, Any]:
-    results: dict[str, Any] = {}
+    results: dict[str, Any] = {"load_average": os.getloadavg()[0]}
+    print(f"load average {results['load_average']:.2f} on {os.cpu_count()} CPUs")
     points = np.array(DEFAULT_POINTS)
     for name, camera in CAMERAS.items():
         renderer = DotBoardRenderer(camera, points, 0.03)
@@ -46,6 +73,10 @@ def run(frames: int = 2000) -> dict[str, Any]:
         print(fmt(f"detect dots, {name}", detect))
         print(fmt(f"detect + track dots, {name}", track))
         print(f"  -> {1e6 / (render['median_us'] + track['median_us']):.0f} frames/s for render + detect + track")
+        step = camera_step(camera, frames)
+        results[f"dots_{name}"]["camera_step"] = step
+        print(fmt(f"camera step (render + pipeline + encode), {name}", step))
+        print(f"  -> {1e6 / step['median_us']:.0f} frames/s for the camera process's step")
     # ArUco at 640x480: a 2x2 board of 8 cm markers 1.5 m ahead, seen from a slowly moving camera.
     camera = CAMERAS["640x480"]
     texture = aruco_board_texture("DICT_4X4_50", [[0, 1], [2, 3]], marker_px=80, gap_px=40)
