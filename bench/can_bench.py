@@ -36,7 +36,7 @@ from drivers.base_driver import BaseSettings
 from drivers.can_protocol import COUNTER_MODULO, BaseProtocol, load_database
 from wmr_hil import topics
 from wmr_hil.config import dump_toml
-from wmr_hil.errors import MessageError
+from wmr_hil.errors import MessageError, WmrError
 from wmr_hil.kinematics.drive import DriveKind
 from wmr_hil.messages import Odometry, VelocityCommand
 from wmr_hil.transport import ZenohSettings, open_session
@@ -118,7 +118,7 @@ class Observer:
             out.close()
             return
         if self.kind == "zenoh":
-            deadline = time.monotonic() + 20.0
+            deadline = time.monotonic() + STARTUP_TIMEOUT
             while self._bus is None:  # the router may still be starting
                 try:
                     self._bus = can.Bus(
@@ -169,9 +169,26 @@ def parse_candump_log(path: Path) -> list[WireFrame]:
     return frames
 
 
+#: Seconds for the processes to come up: generous, as the bench also runs in a software-emulated VM
+#: where importing python-can alone takes seconds.
+STARTUP_TIMEOUT = 90.0
+
+
+def _open_when_up(settings: ZenohSettings) -> Any:
+    """A session to the bench's router, retrying while the router process starts."""
+    deadline = time.monotonic() + STARTUP_TIMEOUT
+    while True:
+        try:
+            return open_session(settings)
+        except WmrError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
 def _publish_profile(run: BenchRun, odometry: list[Odometry]) -> dict[str, tuple[float, float]]:
     """Drive the profile through Zenoh; returns each phase's (start, end) wall time."""
-    session = open_session(ZenohSettings(connect=(run.endpoint,)))
+    session = _open_when_up(ZenohSettings(connect=(run.endpoint,)))
     phases: dict[str, tuple[float, float]] = {}
     try:
 
@@ -181,7 +198,7 @@ def _publish_profile(run: BenchRun, odometry: list[Odometry]) -> dict[str, tuple
 
         sub = session.declare_subscriber(topics.odometry(run.robot), on_odom)
         pub = session.declare_publisher(topics.cmd_vel(run.robot))
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + STARTUP_TIMEOUT
         while not (pub.matching_status.matching and odometry):
             if time.monotonic() > deadline:
                 raise RuntimeError("the motor driver never subscribed, or the base never gave feedback")
