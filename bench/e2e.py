@@ -99,6 +99,7 @@ def run(fps: float = 955.0, seconds: float = 6.0, run_dir: str | None = None) ->
     data = demo_scenario_dict()
     data["camera"] = {"fx": 260.0, "fy": 260.0, "cx": 130.0, "cy": 130.0, "width": 260, "height": 260}
     data["grabber"] = {"fps": fps}
+    data["servo"] = {"newest_only": True}  # live: a servo that falls behind answers the newest frame
     folder = Path(run_dir or tempfile.mkdtemp(prefix="wmr-hil-e2e-"))
     demo = _LoggingDemo(scenario_from_dict(data), data, folder, DemoSettings(timeout=seconds, settle=0.0))
     done = threading.Event()

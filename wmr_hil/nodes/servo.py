@@ -2,13 +2,15 @@
 
 Each PointTracks message is decoded, validated, turned into normalized points (eq. 4) and handed to
 ``VisualServo``; the command and the state are published at once from the subscriber callback, so a
-frame's answer leaves within one hop. The tracks wait in a ring of two (``Node.subscribe_latest``):
-a servo that falls behind answers the newest frames, never a growing backlog, and the frames it
-never answered (gaps in the tracks' sequence numbers: skipped here, lost on the way or never
-captured) are counted as ``dropped`` in its Health. Time for the law (eq. 27's sin(t)) is the frames' capture
-stamps, so a replayed stream gives the same commands. A missing target, degenerate geometry or an
-inconsistent depth ratio publishes a zero command and a state that says why; no tracks at all
-publishes nothing, and the motor driver's watchdog stops the robot.
+frame's answer leaves within one hop. Every frame is answered in order by default (``replay --check``
+and a replay at full speed need that); with [servo] ``newest_only`` the tracks wait in a ring of two
+(``Node.subscribe_latest``), so a servo that falls behind a live camera answers the newest frames
+instead of a growing backlog. The frames it never answered (gaps in the tracks' sequence numbers:
+skipped here, lost on the way or never captured) are counted as ``dropped`` in its Health. Time
+for the law (eq. 27's sin(t)) is the frames' capture stamps, so a replayed stream gives the same
+commands. A missing target, degenerate geometry or an inconsistent depth ratio publishes a zero
+command and a state that says why; no tracks at all publishes nothing, and the motor driver's
+watchdog stops the robot.
 """
 
 from __future__ import annotations
@@ -62,6 +64,7 @@ class ServoSettings:
     teach_file: str = "/var/lib/wmr-hil/teach.json"
     camera: str = "cam0"
     use_config_intrinsics: bool = False  # True: [camera] (a newer calibration) instead of the teach file's
+    newest_only: bool = False  # True: answer the newest tracks when behind (live), not every frame (replay)
 
 
 def state_message(out: ServoOutput, seq: int, frame_stamp_ns: int) -> ServoState:
@@ -103,6 +106,7 @@ class ServoProcess:
         intrinsics: Intrinsics,
         camera: str,
         latency_log: TextIO | None = None,
+        newest_only: bool = False,
     ) -> None:
         self.node = node
         self.latency_log = latency_log
@@ -117,7 +121,8 @@ class ServoProcess:
         self._lock = threading.Lock()
         self.last_output: ServoOutput | None = None
         self._last_frame_seq: int | None = None
-        node.subscribe_latest(topics.tracks(node.robot, camera), self.on_tracks)
+        subscribe = node.subscribe_latest if newest_only else node.subscribe
+        subscribe(topics.tracks(node.robot, camera), self.on_tracks)
 
     def on_tracks(self, sample: zenoh.Sample) -> None:
         received_ns = time.time_ns()
@@ -197,7 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     latency_log = open(args.latency_log, "w") if args.latency_log else None  # noqa: SIM115
     try:
         with Node("servo", robot.name, zenoh_settings) as node:
-            process = ServoProcess(node, setup.servo, setup.intrinsics, setup.settings.camera, latency_log)
+            process = ServoProcess(
+                node, setup.servo, setup.intrinsics, setup.settings.camera, latency_log, setup.settings.newest_only
+            )
             watchdog = sdnotify.Watchdog.from_env()
             sdnotify.ready()
             log.info("servo up: %d taught points, law %s", len(setup.teach.ids), setup.servo.config.law)
