@@ -39,7 +39,8 @@ def parse_bus_spec(spec: str) -> tuple[str, str, dict[str, Any]]:
     return interface, channel, {}
 
 
-def _socketcan_missing(channel: str) -> str | None:
+def socketcan_missing(channel: str) -> str | None:
+    """Why SocketCAN interface ``channel`` cannot be used here, or None if it can."""
     if not hasattr(socket, "AF_CAN"):
         return "this Python has no socket.AF_CAN"
     try:
@@ -48,6 +49,8 @@ def _socketcan_missing(channel: str) -> str | None:
         return f"the kernel has no SocketCAN ({err})"
     if not Path(f"/sys/class/net/{channel}").exists():
         return f"no network interface {channel} (ip link add dev {channel} type vcan; ip link set {channel} up)"
+    if Path(f"/sys/class/net/{channel}/operstate").read_text().strip() == "down":
+        return f"{channel} is down (ip link set {channel} up)"
     return None
 
 
@@ -58,7 +61,7 @@ def open_bus(spec: str, **kwargs: Any) -> can.BusABC:
     """
     interface, channel, extra = parse_bus_spec(spec)
     if interface == "socketcan":
-        reason = _socketcan_missing(channel)
+        reason = socketcan_missing(channel)
         if reason:
             raise DeviceError(f"CAN bus {spec}: {reason}")
     if interface == "slcan" and "://" not in channel and not Path(channel).exists():

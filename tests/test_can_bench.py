@@ -30,12 +30,12 @@ def test_candump_log_parsing(tmp_path) -> None:
 @pytest.mark.socketcan
 def test_bench_on_vcan0_with_candump(tmp_path) -> None:
     import shutil
-    import socket
 
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except OSError as err:
-        pytest.skip(f"the kernel has no SocketCAN ({err}); run in the VM: tests/vm/README.md")
+    from drivers.can_bus import socketcan_missing
+
+    reason = socketcan_missing("vcan0")
+    if reason:
+        pytest.skip(f"{reason}; run in the VM: tests/vm/README.md")
     if not shutil.which("candump"):
         pytest.skip("candump (can-utils) is not installed")
     lines: list[str] = []

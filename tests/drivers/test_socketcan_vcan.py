@@ -7,12 +7,12 @@ kernel has no AF_CAN, so these run in a VM: ``python tests/vm/run_in_vm.py -- .v
 
 from __future__ import annotations
 
-import socket
 from collections.abc import Iterator
-from pathlib import Path
 
 import can
 import pytest
+
+from drivers.can_bus import socketcan_missing
 
 CHANNEL = "vcan0"
 
@@ -21,17 +21,8 @@ pytestmark = pytest.mark.socketcan
 
 def vcan0_missing() -> str | None:
     """Why vcan0 cannot be used here, or None if it can."""
-    if not hasattr(socket, "AF_CAN"):
-        return "this Python has no socket.AF_CAN"
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except OSError as err:
-        return f"the kernel has no SocketCAN (socket(AF_CAN) failed: {err}); run in the VM: tests/vm/README.md"
-    if not Path(f"/sys/class/net/{CHANNEL}").exists():
-        return f"no {CHANNEL} interface (ip link add dev {CHANNEL} type vcan && ip link set {CHANNEL} up)"
-    if (Path(f"/sys/class/net/{CHANNEL}/operstate").read_text().strip()) == "down":
-        return f"{CHANNEL} is down (ip link set {CHANNEL} up)"
-    return None
+    reason = socketcan_missing(CHANNEL)
+    return f"{reason}; run in the VM: tests/vm/README.md" if reason else None
 
 
 @pytest.fixture
