@@ -26,8 +26,15 @@ deploy/install.sh --bench --no-venv
 # VM-only adaptations, in the guest's throw-away overlay: this Python lives under /root (pyenv), which the
 # wmr-hil user must traverse and ProtectHome= would hide. On a robot the venv's Python is /usr/bin/python3.
 chmod o+x /root
+# ... and the checkout's own folders must be traversable by that user (a CI clone may sit in a 0700 temp dir).
+d="$PWD"
+while [ "$d" != / ]; do chmod o+x "$d"; d=$(dirname "$d"); done
 mkdir -p /etc/systemd/system/wmr-hil-.service.d
 printf '[Service]\nProtectHome=read-only\n' > /etc/systemd/system/wmr-hil-.service.d/50-vm.conf
+# A checkout under /tmp (a CI clone) holds the venv the units run: PrivateTmp= would hide it from them.
+case "$PWD" in
+    /tmp/*|/var/tmp/*) printf 'PrivateTmp=no\n' >> /etc/systemd/system/wmr-hil-.service.d/50-vm.conf ;;
+esac
 systemctl daemon-reload
 
 echo "== starting ${units[*]} ($(elapsed))"
