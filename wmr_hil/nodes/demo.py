@@ -70,7 +70,10 @@ def demo_scenario_dict() -> dict[str, Any]:
     """
     data = default_scenario_dict()
     data["start"] = {"x": -1.0, "y": 0.2, "theta": 0.1}
-    data["controller"] = {"law": "polar_fov"}
+    # The bearing loop's gain halved from the law's default (5 /s, tuned in the ideal in-process loop):
+    # with the processes' ~0.1 s from capture to realised turn, 5 /s can limit-cycle in ALIGN (seen:
+    # +-0.25 rad at ~1 Hz for 50 s in one run of four); 2.5 /s settled in every run tried.
+    data["controller"] = {"law": "polar_fov", "k_delta": 2.5}
     return data
 
 
