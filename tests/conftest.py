@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import itertools
 import socket
 from collections.abc import Iterator
 
+import can
 import pytest
 
 from wmr_hil.transport import ZenohSettings, open_session
@@ -27,3 +29,17 @@ def zenoh_router() -> Iterator[ZenohSettings]:
         yield client
     finally:
         router.close()
+
+
+_channels = itertools.count()
+
+
+@pytest.fixture
+def bus_pair() -> Iterator[tuple[can.BusABC, can.BusABC]]:
+    """(host, base): two python-can virtual buses on a channel of their own."""
+    channel = f"test-{next(_channels)}"
+    host = can.Bus(interface="virtual", channel=channel)
+    base = can.Bus(interface="virtual", channel=channel)
+    yield host, base
+    host.shutdown()
+    base.shutdown()

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterator
 
-import can
 import pytest
 
 _channels = itertools.count()
@@ -27,14 +25,3 @@ class FakeClock:
 @pytest.fixture
 def clock() -> FakeClock:
     return FakeClock()
-
-
-@pytest.fixture
-def bus_pair() -> Iterator[tuple[can.BusABC, can.BusABC]]:
-    """(host, base): two virtual buses on a channel of their own."""
-    channel = f"test-{next(_channels)}"
-    host = can.Bus(interface="virtual", channel=channel)
-    base = can.Bus(interface="virtual", channel=channel)
-    yield host, base
-    host.shutdown()
-    base.shutdown()

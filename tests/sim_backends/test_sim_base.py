@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import itertools
 import math
-from collections.abc import Iterator
 
 import can
 import pytest
@@ -15,18 +13,7 @@ from sim_backends.sim_base import SimBase, SimBaseSettings
 from wmr_hil.kinematics.drive import DriveKind
 from wmr_hil.kinematics.unicycle import Pose2D
 
-_channels = itertools.count()
 DT = 0.002
-
-
-@pytest.fixture
-def buses() -> Iterator[tuple[can.BusABC, can.BusABC]]:
-    channel = f"sim-{next(_channels)}"
-    host = can.Bus(interface="virtual", channel=channel)
-    base = can.Bus(interface="virtual", channel=channel)
-    yield host, base
-    host.shutdown()
-    base.shutdown()
 
 
 def _drain(bus: can.BusABC) -> list[can.Message]:
@@ -36,8 +23,8 @@ def _drain(bus: can.BusABC) -> list[can.Message]:
     return out
 
 
-def test_accepts_a_good_sequence_and_drives(buses) -> None:
-    host, base = buses
+def test_accepts_a_good_sequence_and_drives(bus_pair) -> None:
+    host, base = bus_pair
     proto = BaseProtocol(DriveKind.SYNCHRO)
     sim = SimBase(base, SimBaseSettings(motor_tau=0.05, cmd_timeout=0.2))
     for i in range(100):  # 0.2 s, a frame every 2 ms
@@ -52,8 +39,8 @@ def test_accepts_a_good_sequence_and_drives(buses) -> None:
     assert sim.pose.x == pytest.approx(expected, rel=1e-9)
 
 
-def test_rejects_bad_checksum_and_counters(buses) -> None:
-    host, base = buses
+def test_rejects_bad_checksum_and_counters(bus_pair) -> None:
+    host, base = bus_pair
     proto = BaseProtocol(DriveKind.SYNCHRO)
     sim = SimBase(base, SimBaseSettings())
     host.send(proto.encode_command(0.1, 0.0, enable=True, counter=5))  # first: accepted, syncs
@@ -71,8 +58,8 @@ def test_rejects_bad_checksum_and_counters(buses) -> None:
     assert status[-1].rejected_cmds == 3
 
 
-def test_times_out_when_the_host_goes_silent(buses) -> None:
-    host, base = buses
+def test_times_out_when_the_host_goes_silent(bus_pair) -> None:
+    host, base = bus_pair
     proto = BaseProtocol(DriveKind.DIFFERENTIAL)
     sim = SimBase(base, SimBaseSettings(kinematics="differential", cmd_timeout=0.1, motor_tau=0.02))
     for i in range(50):
@@ -94,8 +81,8 @@ def test_times_out_when_the_host_goes_silent(buses) -> None:
     assert not sim.timed_out and sim.state is DriveState.ENABLED
 
 
-def test_enable_zero_disables(buses) -> None:
-    host, base = buses
+def test_enable_zero_disables(bus_pair) -> None:
+    host, base = bus_pair
     proto = BaseProtocol(DriveKind.SYNCHRO)
     sim = SimBase(base, SimBaseSettings())
     host.send(proto.encode_command(0.5, 0.0, enable=False, counter=0))
@@ -103,8 +90,8 @@ def test_enable_zero_disables(buses) -> None:
     assert sim.state is DriveState.DISABLED and sim.pose.x == 0.0
 
 
-def test_feedback_frames_and_encoder_quantisation(buses) -> None:
-    host, base = buses
+def test_feedback_frames_and_encoder_quantisation(bus_pair) -> None:
+    host, base = bus_pair
     proto = BaseProtocol(DriveKind.SYNCHRO)
     sim = SimBase(base, SimBaseSettings(encoder_counts_per_unit=100.0, feedback_rate_hz=100.0, motor_tau=0.01))
     for i in range(250):  # 0.5 s
@@ -119,9 +106,9 @@ def test_feedback_frames_and_encoder_quantisation(buses) -> None:
 
 
 @pytest.mark.parametrize("kind", ["synchro", "differential"])
-def test_driver_and_sim_base_agree(buses, kind: str) -> None:
+def test_driver_and_sim_base_agree(bus_pair, kind: str) -> None:
     """Driver and simulated base in lock step on a virtual bus: odometry follows the true pose."""
-    host, base = buses
+    host, base = bus_pair
 
     class Clock:
         t = 0.0
