@@ -27,12 +27,12 @@ def _short_scenario() -> dict:
     return data
 
 
-@pytest.mark.parametrize("which", ["built-in (polar_fov)", "paper's law from behind"])
+@pytest.mark.parametrize("which", ["built-in", "paper's law from 0.6 m"])
 def test_demo_processes_converge(tmp_path, which: str) -> None:
     from wmr_hil.config import dump_toml
 
     scenario_args: list[str] = []
-    if which != "built-in (polar_fov)":
+    if which != "built-in":
         scenario = tmp_path / "short.toml"
         scenario.write_text(dump_toml(_short_scenario()))
         scenario_args = ["--scenario", str(scenario)]

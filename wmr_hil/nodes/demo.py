@@ -61,19 +61,18 @@ RECORDING_FILE = "run.mcap"
 
 
 def demo_scenario_dict() -> dict[str, Any]:
-    """The built-in demo: the built-in scenario's wall target, 1 m behind and 0.2 m beside the goal,
-    driven by ``polar_fov``, the law that keeps the target in view under the motor driver's ramps.
+    """The built-in demo: the paper's law (27)-(28) on the built-in scenario's wall target, from 1.2 m
+    straight behind the goal, where it converges (about 11 s) with the whole target in view.
 
-    (The built-in ``wmr-hil sim`` start, (-1, 0.3, 0.3), has one dot outside the 640x480 image at t = 0;
-    the paper's law from here turns the target out of view: examples/demo_fang2002.toml runs it from
-    straight behind, where it converges.)
+    (The built-in ``wmr-hil sim`` start, (-1, 0.3, 0.3), has one dot outside the 640x480 image at t = 0,
+    and from a sideways offset the paper's law turns the target out of view. examples/demo_polar_fov.toml
+    runs ``polar_fov`` from 1 m behind and 0.2 m beside the goal: it reaches ~1 cm in 5-6 s, but its
+    final turn on the spot can oscillate for tens of seconds in the processes' loop, so it is not the
+    default.)
     """
     data = default_scenario_dict()
-    data["start"] = {"x": -1.0, "y": 0.2, "theta": 0.1}
-    # The bearing loop's gain halved from the law's default (5 /s, tuned in the ideal in-process loop):
-    # with the processes' ~0.1 s from capture to realised turn, 5 /s can limit-cycle in ALIGN (seen:
-    # +-0.25 rad at ~1 Hz for 50 s in one run of four); 2.5 /s settled in every run tried.
-    data["controller"] = {"law": "polar_fov", "k_delta": 2.5}
+    data["start"] = {"x": -1.2, "y": 0.0, "theta": 0.0}
+    data["controller"] = {"law": "fang2002"}
     return data
 
 
