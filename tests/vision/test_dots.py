@@ -22,7 +22,15 @@ from wmr_hil.geometry.planar import (
 )
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
 from wmr_hil.sim.closed_loop import project_target
-from wmr_hil.vision.dots import DotTracker, detect_dots, fit_planar_motion_model, identify_dots
+from wmr_hil.vision.dots import (
+    DotDetectorSettings,
+    DotTracker,
+    dark_level,
+    detect_dots,
+    dots_near,
+    fit_planar_motion_model,
+    identify_dots,
+)
 
 GOAL = Pose2D(0.0, 0.0, 0.0)
 
@@ -75,6 +83,76 @@ def test_gates_drop_clipped_elongated_and_tiny_blobs() -> None:
     dots = detect_dots(img)
     assert len(dots) == 1
     assert np.allclose(dots.uv[0], (40.0, 40.0), atol=0.05)
+
+
+def _approach(camera, n: int, noise: float, blur: float, seed: int) -> list[np.ndarray]:
+    """Frames of a slow approach with a turn (a few tenths of a pixel per frame), degraded."""
+    renderer = DotBoardRenderer(camera, POINTS_9, RADIUS)
+    rng = np.random.default_rng(seed)
+    poses = [Pose2D(-1.1 + 0.004 * k, 0.15 - 0.002 * k, 0.12 - 0.002 * k) for k in range(n)]
+    return [_degrade(renderer.render(p), noise, blur, rng) for p in poses]
+
+
+@pytest.mark.parametrize("camera", [VGA, SMALL], ids=["640x480", "260x260"])
+@pytest.mark.parametrize(("noise", "blur"), [(0.0, 0.0), (3.0, 0.8), (8.0, 1.5)])
+def test_dots_near_their_predictions_are_the_full_detections(camera, noise, blur) -> None:
+    """Windows around last frame's dots give this frame's full-detection centroids (same level, same
+    pixels: identical up to rounding), also with noise specks and the dark surroundings in a window."""
+    frames = _approach(camera, 30, noise, blur, seed=7)
+    previous = detect_dots(frames[0])
+    worst, compared = 0.0, 0
+    for image in frames[1:]:
+        full = detect_dots(image)
+        near = dots_near(image, previous.uv, previous.side)
+        assert len(near) == len(previous) and near.level == full.level == dark_level(image)
+        d = np.linalg.norm(previous.uv[:, None] - full.uv[None], axis=-1)
+        # a dot is found in its window exactly when the full detection finds it (at noise 8, blur 1.5 a
+        # dot near the board's edge merges with the dark surroundings now and then: lost by both)
+        there = d.min(axis=1) < 3.0
+        np.testing.assert_array_equal(np.isfinite(near.uv[:, 0]), there)
+        j = d.argmin(axis=1)[there]
+        worst = max(worst, float(np.abs(near.uv[there] - full.uv[j]).max(initial=0.0)))
+        np.testing.assert_array_equal(near.area[there], full.area[j])
+        np.testing.assert_array_equal(near.side[there], full.side[j])
+        compared += int(there.sum())
+        previous = full
+    print(f"\n{camera.width}x{camera.height} noise {noise} blur {blur}: {compared} dots, window - full {worst:.1e} px")
+    assert compared > 25 * 7
+    assert worst < 1e-9
+
+
+def test_dots_near_loses_a_dot_that_left_jumped_or_was_never_there() -> None:
+    img = np.full((120, 160), 220, np.uint8)
+    cv2.circle(img, (40, 40), 5, 20, -1)
+    cv2.circle(img, (100, 60), 5, 20, -1)
+    cv2.circle(img, (3, 100), 5, 20, -1)  # clipped by the border
+    full = detect_dots(img)
+    assert len(full) == 2
+    side = [11, 11, 11, 11, 11]
+    pred = [(40.4, 39.8), (100.0, 60.0), (3.0, 100.0), (130.0, 30.0), (100.0, 70.0)]
+    near = dots_near(img, pred, side)
+    np.testing.assert_allclose(near.uv[:2], full.uv[np.argsort(full.uv[:, 0])], atol=1e-9)
+    # clipped at the border, nothing there, and a dot 10 px from where it was predicted (margin 4 px)
+    assert np.isnan(near.uv[2:]).all() and (near.area[2:] == 0).all()
+    assert np.isfinite(dots_near(img, [(100.0, 70.0)], [11], margin_px=12.0).uv).all()
+
+
+def test_dots_near_refuses_bad_input() -> None:
+    img = np.full((50, 50), 220, np.uint8)
+    with pytest.raises(ValueError, match="mono8"):
+        dots_near(np.zeros((50, 50, 3), np.uint8), [(10.0, 10.0)], [5])
+    with pytest.raises(ValueError, match="sides"):
+        dots_near(img, [(10.0, 10.0)], [5, 5])
+    assert len(dots_near(img, np.empty((0, 2)), [])) == 0
+    assert np.isnan(dots_near(img, [(np.nan, 10.0)], [5]).uv).all()
+
+
+def test_the_dark_level_is_the_fixed_threshold_or_otsus_between_dots_and_board() -> None:
+    img = np.full((200, 200), 220, np.uint8)
+    for c in range(20, 200, 40):
+        cv2.circle(img, (c, 100), 8, 20, -1)
+    assert 20 <= dark_level(img) < 220
+    assert dark_level(img, DotDetectorSettings(threshold=90)) == 89  # darker than 90: at most 89
 
 
 def test_planar_motion_model_recovers_eq_10() -> None:

@@ -48,6 +48,7 @@ taught points, ~30-50 ms for 9).
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -85,6 +86,8 @@ class Dots:
 
     uv: NDArray[np.float64]
     area: NDArray[np.int64]
+    side: NDArray[np.int64]  # the longer side of each blob's bounding box (px): the next window's size
+    level: int  # grey level at or below which a pixel counted as dark (Otsu's, or the fixed threshold)
 
     def __len__(self) -> int:
         return int(self.uv.shape[0])
@@ -100,66 +103,202 @@ def _median(values: NDArray) -> float:
     return (float(part[k - 1]) + float(part[k])) * 0.5
 
 
+def _mono8(image: NDArray[np.uint8], who: str) -> NDArray[np.uint8]:
+    img = np.asarray(image)
+    if img.ndim != 2 or img.dtype != np.uint8:
+        raise ValueError(f"{who} needs a mono8 (H, W) uint8 image, got {img.dtype} {img.shape}")
+    return img
+
+
+#: Pixels (about) that Otsu's threshold is computed from: a regular grid of the image.
+OTSU_SAMPLES = 4096
+
+
+def dark_level(image: NDArray[np.uint8], settings: DotDetectorSettings | None = None) -> int:
+    """The grey level at or below which a pixel is dark: the fixed threshold's, or Otsu's of a grid.
+
+    Otsu's threshold is taken from every k-th row and column (about ``OTSU_SAMPLES`` pixels): the
+    histogram of the whole image costs 30-120 us, this 5-15 us, and the level decides only which
+    pixels count, not where a centre is. Computed from the frame alone, so a frame's dots do not
+    depend on the frames before it (``dots_near`` and ``detect_dots`` agree; a replay started
+    anywhere reproduces the live run)."""
+    s = settings or DotDetectorSettings()
+    if s.threshold:
+        return s.threshold - 1
+    img = _mono8(image, "dark_level")
+    k = max(1, math.isqrt(img.size // OTSU_SAMPLES))
+    grid = np.ascontiguousarray(img[::k, ::k]) if k > 1 else img
+    level, _ = cv2.threshold(grid, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
+    return int(level)
+
+
+def _box_passes(x: int, y: int, bw: int, bh: int, h: int, w: int, s: DotDetectorSettings, max_area: float) -> bool:
+    """The bounding-box gates: size, aspect, and distance to the image border (a clipped dot is biased)."""
+    b = s.border
+    return not (
+        bw * bh < s.min_area
+        or bw * bh * s.min_fill > max_area
+        or max(bw, bh) > s.max_aspect * min(bw, bh)
+        or x < b
+        or y < b
+        or x + bw > w - b
+        or y + bh > h - b
+    )
+
+
+def _blob_centroid(
+    img: NDArray[np.uint8],
+    binary: NDArray[np.uint8],
+    origin: tuple[int, int],
+    contour: NDArray[np.int32] | None,
+    box: tuple[int, int, int, int],
+    s: DotDetectorSettings,
+    max_area: float,
+) -> tuple[float, float, int] | None:
+    """The weighted centroid (u, v) and area of one blob, or None if it fails the area or fill gate.
+
+    ``box`` (x, y, w, h) is the blob's bounding box in image pixels; ``binary`` the dark mask of the
+    image or of a window of it whose top-left pixel is ``origin`` (x, y) and which holds the padded
+    box. ``contour`` (in ``binary``'s coordinates) tells the blob from others inside the padded box;
+    None when the window holds no other blob (then the whole mask is the blob's: no drawing needed).
+    """
+    h, w = img.shape
+    x, y, bw, bh = box
+    x0, y0 = max(x - s.pad, 0), max(y - s.pad, 0)
+    x1, y1 = min(x + bw + s.pad, w), min(y + bh + s.pad, h)
+    ox, oy = origin
+    dark = binary[y0 - oy : y1 - oy, x0 - ox : x1 - ox]
+    in_blob = dark != 0
+    if contour is None:
+        area = cv2.countNonZero(dark)
+    else:
+        mine = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.drawContours(mine, [contour], 0, 255, thickness=cv2.FILLED, offset=(ox - x0, oy - y0))
+        in_mine = mine != 0
+        area = cv2.countNonZero(mine & dark)
+    if area < s.min_area or area > max_area or area < s.min_fill * bw * bh:
+        return None
+    patch = img[y0:y1, x0:x1]
+    board = patch[~in_blob]
+    if board.size >= 8:
+        level = _median(board)
+        sigma = 1.4826 * _median(np.abs(board.astype(np.float32) - np.float32(level)))
+    else:  # no board pixels around: weigh by the blob's own brightest pixel
+        level, sigma = float(patch.max()), 0.0
+    weights = np.float32(level - 3.0 * sigma) - patch.astype(np.float32)
+    np.maximum(weights, 0.0, out=weights)
+    if contour is not None:
+        weights[in_blob & ~in_mine] = 0.0  # pixels of a neighbouring blob
+    moments = cv2.moments(weights)  # sums of w, w x, w y over the patch, in double precision
+    total = moments["m00"]
+    if total <= 0.0:
+        return None
+    return x0 + moments["m10"] / total, y0 + moments["m01"] / total, area
+
+
 def detect_dots(image: NDArray[np.uint8], settings: DotDetectorSettings | None = None) -> Dots:
     """Subpixel centroids of the dark, dot-shaped blobs of a mono8 image (see the module docstring)."""
     s = settings or DotDetectorSettings()
-    img = np.asarray(image)
-    if img.ndim != 2 or img.dtype != np.uint8:
-        raise ValueError(f"detect_dots needs a mono8 (H, W) uint8 image, got {img.dtype} {img.shape}")
+    img = _mono8(image, "detect_dots")
     h, w = img.shape
-    if s.threshold:
-        _, binary = cv2.threshold(img, s.threshold - 1, 255, cv2.THRESH_BINARY_INV)
-    else:
-        _, binary = cv2.threshold(img, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
+    level = dark_level(img, s)
+    _, binary = cv2.threshold(img, level, 255, cv2.THRESH_BINARY_INV)
     # Outer contours (8-connected blobs) cost ~0.1 ms on 640x480 where connectedComponentsWithStats
     # takes ~2.5 ms: the blobs are then measured on their boxes only.
     # RETR_CCOMP puts every blob's outer boundary at the top level, also a dot inside a hole of a
     # larger blob (the board is a hole in the dark surroundings when the threshold falls between them).
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-    b = s.border
     max_area = s.max_area_fraction * h * w
-    uv = []
-    kept_area = []
+    uv, area, side = [], [], []
     for contour, (_, _, _, parent) in zip(contours, hierarchy[0] if contours else (), strict=True):
         if parent >= 0:  # the boundary of a hole
             continue
-        x, y, bw, bh = cv2.boundingRect(contour)
+        box = cv2.boundingRect(contour)
+        if not _box_passes(*box, h, w, s, max_area):
+            continue
+        found = _blob_centroid(img, binary, (0, 0), contour, box, s, max_area)
+        if found is not None:
+            uv.append(found[:2])
+            area.append(found[2])
+            side.append(max(box[2], box[3]))
+    return Dots(np.array(uv, float).reshape(-1, 2), np.array(area, np.int64), np.array(side, np.int64), level)
+
+
+def _box_at(boxes: list[tuple[int, int, int, int]], u: float, v: float) -> int:
+    """Which box (x, y, w, h) is the dot predicted at (u, v): the smallest one holding it (a dark
+    background around the board can hold it too), else the one whose centre is nearest."""
+
+    def key(i: int) -> tuple[bool, float]:
+        x, y, bw, bh = boxes[i]
+        if x - 0.5 <= u <= x + bw - 0.5 and y - 0.5 <= v <= y + bh - 0.5:
+            return False, float(bw * bh)
+        return True, abs(x + 0.5 * (bw - 1) - u) + abs(y + 0.5 * (bh - 1) - v)
+
+    return min(range(len(boxes)), key=key)
+
+
+def dots_near(
+    image: NDArray[np.uint8],
+    predicted_uv: ArrayLike,
+    side: ArrayLike,
+    settings: DotDetectorSettings | None = None,
+    margin_px: float = 4.0,
+) -> Dots:
+    """Each predicted dot (K, 2) measured in a window around it: the centroid ``detect_dots`` gives,
+    at a fraction of its cost (no pass over the whole image); uv NaN (area, side 0) where not found.
+
+    ``side`` (K,) is each dot's last bounding-box side (``Dots.side``). The window is that box around
+    the prediction, padded by ``settings.pad`` and ``margin_px``; the blob taken is the smallest whose
+    box holds the prediction, else the nearest. A dot is not found when no blob passes the gates, or
+    when its padded box does not fit the window (it moved more than ``margin_px`` from the
+    prediction, or grew): a full detection must then measure it. Inside the window the blob is
+    measured as ``detect_dots`` measures it, with the frame's own ``dark_level``: the same centroid.
+    """
+    s = settings or DotDetectorSettings()
+    img = _mono8(image, "dots_near")
+    h, w = img.shape
+    pred = np.asarray(predicted_uv, dtype=float).reshape(-1, 2)
+    sides = np.asarray(side, dtype=float).reshape(-1)
+    if sides.shape[0] != pred.shape[0]:
+        raise ValueError(f"dots_near: {pred.shape[0]} predictions but {sides.shape[0]} sides")
+    level = dark_level(img, s)
+    max_area = s.max_area_fraction * h * w
+    keep = max(s.pad, 1)  # the padded box (and at least one pixel of board) inside the window
+    uv = np.full(pred.shape, np.nan)
+    area = np.zeros(pred.shape[0], np.int64)
+    found_side = np.zeros(pred.shape[0], np.int64)
+    for k, ((u, v), sd) in enumerate(zip(pred.tolist(), sides.tolist(), strict=True)):
+        if not (math.isfinite(u) and math.isfinite(v)):
+            continue
+        half = 0.5 * sd + keep + margin_px
+        wx0, wy0 = max(int(u - half), 0), max(int(v - half), 0)
+        wx1, wy1 = min(int(u + half) + 2, w), min(int(v + half) + 2, h)
+        if wx1 - wx0 < 3 or wy1 - wy0 < 3:
+            continue
+        _, window = cv2.threshold(img[wy0:wy1, wx0:wx1], level, 255, cv2.THRESH_BINARY_INV)
+        contours, hierarchy = cv2.findContours(window, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+        outer = [c for c, link in zip(contours, hierarchy[0] if contours else (), strict=True) if link[3] < 0]
+        if not outer:
+            continue
+        boxes = [cv2.boundingRect(c) for c in outer]
+        j = _box_at(boxes, u - wx0, v - wy0)
+        bx, by, bw, bh = boxes[j]
         if (
-            bw * bh < s.min_area
-            or bw * bh * s.min_fill > max_area
-            or max(bw, bh) > s.max_aspect * min(bw, bh)
-            or x < b
-            or y < b
-            or x + bw > w - b
-            or y + bh > h - b
+            (bx < keep and wx0 > 0)
+            or (by < keep and wy0 > 0)
+            or (bx + bw > wx1 - wx0 - keep and wx1 < w)
+            or (by + bh > wy1 - wy0 - keep and wy1 < h)
         ):
+            continue  # cut by the window: not where predicted, or larger than before
+        box = (bx + wx0, by + wy0, bw, bh)
+        if not _box_passes(*box, h, w, s, max_area):
             continue
-        x0, y0 = max(x - s.pad, 0), max(y - s.pad, 0)
-        x1, y1 = min(x + bw + s.pad, w), min(y + bh + s.pad, h)
-        mine = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        cv2.drawContours(mine, [contour], 0, 255, thickness=cv2.FILLED, offset=(-x0, -y0))
-        in_blob = binary[y0:y1, x0:x1] != 0
-        in_mine = mine != 0
-        area = cv2.countNonZero(mine & binary[y0:y1, x0:x1])
-        if area < s.min_area or area > max_area or area < s.min_fill * bw * bh:
-            continue
-        patch = img[y0:y1, x0:x1]
-        board = patch[~in_blob]
-        if board.size >= 8:
-            level = _median(board)
-            sigma = 1.4826 * _median(np.abs(board.astype(np.float32) - np.float32(level)))
-        else:  # no board pixels around: weigh by the blob's own brightest pixel
-            level, sigma = float(patch.max()), 0.0
-        weights = np.float32(level - 3.0 * sigma) - patch.astype(np.float32)
-        np.maximum(weights, 0.0, out=weights)
-        weights[in_blob & ~in_mine] = 0.0  # pixels of a neighbouring blob
-        moments = cv2.moments(weights)  # sums of w, w x, w y over the patch, in double precision
-        total = moments["m00"]
-        if total <= 0.0:
-            continue
-        uv.append((x0 + moments["m10"] / total, y0 + moments["m01"] / total))
-        kept_area.append(area)
-    return Dots(np.array(uv, dtype=float).reshape(-1, 2), np.array(kept_area, dtype=np.int64))
+        found = _blob_centroid(img, window, (wx0, wy0), None if len(outer) == 1 else outer[j], box, s, max_area)
+        if found is not None:
+            uv[k] = found[:2]
+            area[k] = found[2]
+            found_side[k] = max(bw, bh)
+    return Dots(uv, area, found_side, level)
 
 
 # --- the planar-motion model ---------------------------------------------------------------------
