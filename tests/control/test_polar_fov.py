@@ -13,7 +13,7 @@ from wmr_hil.control.polar_fov import LogPolarState, PolarFovGains, PolarFovLaw,
 from wmr_hil.control.twist_filter import TwistFilter, TwistFilterSettings
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.sim.closed_loop import run_closed_loop, summary
-from wmr_hil.sim.compare import REALISTIC_ACTUATOR, realistic, with_law
+from wmr_hil.sim.compare import COMPARE_STARTS, REALISTIC_ACTUATOR, realistic, with_law
 from wmr_hil.sim.scenario import default_scenario_dict, load_scenario, scenario_from_dict
 
 M_STAR_Y = np.array([0.15, -0.15, 0.025, -0.1])  # the default target seen from the goal (y/x at x = 2 m)
@@ -88,10 +88,20 @@ def test_converges_with_the_target_in_view(start: Pose2D) -> None:
 
 
 def test_target_stays_in_view_under_noise_and_miscalibration() -> None:
-    # Only visibility: on this small target 0.5 px leaves the final error at about 1 cm (docs/regulator.md).
     sc = _scenario(Pose2D(-0.8, 0.8, -0.3), noise=0.5, intrinsics=0.05, duration=12.0)
     s = summary(run_closed_loop(sc))
     assert s["target_visible"]
+
+
+@pytest.mark.parametrize("start", COMPARE_STARTS)
+def test_default_target_reaches_tolerance_within_15_s_under_noise(start: Pose2D) -> None:
+    # The robustness case on the small 4-dot wall: 30 Hz, 0.5 px, 5 % focal error, v and w
+    # saturated. One view's eps spreads 0.035 rad (7 cm at 2 m): the law stands short of the goal
+    # turned to delta* until the mean of its views is good to 0.003, then drives the last leg.
+    sc = dataclasses.replace(realistic(load_scenario(None), duration=15.0, actuator=False), start=start)
+    s = summary(run_closed_loop(with_law(sc, "polar_fov")))
+    assert s["target_visible"]
+    assert s["time_to_tolerance"] is not None  # 1 cm / 0.5 deg reached and held to the end of the 15 s
 
 
 def test_scenario_fills_the_image_bounds_from_the_camera() -> None:
@@ -120,13 +130,54 @@ def test_theta_filter_averages_at_rest_and_follows_turns() -> None:
     theta, dt = 0.1, 1.0 / 30.0
     errors = []
     for k in range(300):
-        theta_hat, _ = f.step(k * dt, theta + rng.normal(0.0, 0.035), 0.0, 0.0, 1.0)
+        theta_hat, _, _ = f.step(k * dt, theta + rng.normal(0.0, 0.035), 0.0, 0.0, 1.0)
         errors.append(theta_hat - theta)
         w = 0.5 if k < 60 else 0.0
         f.commanded(0.0, w)
         theta += w * dt
     assert abs(np.mean(errors[-30:])) < 0.01
     assert f.theta_std < 0.035 / 5
+
+
+def test_eps_filter_keeps_its_views_through_a_turn_on_the_spot() -> None:
+    # A turn on the spot moves theta by +w dt and the bearing delta by -w dt: eps = theta + delta -
+    # delta* stays. The eps filter predicts with the translation only, so after standing, turning by
+    # 0.5 rad with a 10 % turn error, and standing again its spread keeps shrinking, while theta's
+    # grows by the turn's uncertainty.
+    rng = np.random.default_rng(2)
+    f = TwistFilter(TwistFilterSettings(scale_std=0.0, turn_error=0.1))
+    theta, delta, dt, eps = 0.02, 0.0, 1.0 / 30.0, 0.02
+    stds = []
+    for k in range(240):
+        f.step(k * dt, theta + rng.normal(0.0, 0.035), 0.0, delta, 1.0)
+        stds.append((f.eps_std, f.theta_std))
+        w = 0.5 if 90 <= k < 120 else 0.0
+        f.commanded(0.0, w)
+        theta += w * dt
+        delta -= w * dt
+    assert stds[125][0] < stds[85][0]  # the turn did not cost eps anything
+    assert stds[125][1] > stds[85][1]  # but theta lost precision
+    assert abs(f.eps.y - eps) < 3 * f.eps_std
+    assert f.eps_std < 0.035 / math.sqrt(200)
+
+
+def test_survey_restarts_eps_and_s_from_the_views_taken_standing() -> None:
+    # A filter whose eps is off by 0.05 (views biased by a wrong lambda_hat while moving) and confident
+    # about it; standing 60 views at the true position, the survey's mean replaces it.
+    rng = np.random.default_rng(3)
+    f = TwistFilter()
+    f.step(0.0, 0.05, 0.01, 0.0, 1.0)
+    f.eps.p[0, 0] = 1e-6
+    f.begin_survey()
+    for k in range(1, 61):
+        f.step(k / 30.0, rng.normal(0.0, 0.035), 0.02 + rng.normal(0.0, 0.007), 0.0, 1.0)
+        f.commanded(0.0, 0.0)
+    se_eps, _ = f.survey_errors()
+    assert se_eps == pytest.approx(0.035 / math.sqrt(60), rel=0.3)
+    f.end_survey()
+    assert abs(f.eps.y) < 3 * 0.035 / math.sqrt(60)
+    assert f.s.y == pytest.approx(0.02, abs=3 * 0.007 / math.sqrt(60))
+    assert f.eps_std == pytest.approx(se_eps)
 
 
 def test_s_filter_learns_the_depth_from_the_commanded_speed() -> None:

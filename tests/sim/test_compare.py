@@ -22,11 +22,11 @@ def test_table_has_a_row_per_start_and_law() -> None:
 
 
 def test_polar_fov_keeps_the_target_where_fang2002_loses_it() -> None:
-    sc = realistic(load_scenario(None), duration=6.0, actuator=False)
+    sc = realistic(load_scenario(None), duration=15.0, actuator=False)
     fang, polar = compare_laws(sc, [Pose2D(-1.0, 0.3, 0.1)])
     assert not fang.summary["target_visible"]
     assert polar.summary["target_visible"]
-    assert polar.summary["e_t_norm"] < 0.05
+    assert polar.summary["time_to_tolerance"] is not None and fang.summary["time_to_tolerance"] is None
 
 
 def test_cli_prints_the_table_and_plots(tmp_path, capsys) -> None:

@@ -90,6 +90,7 @@ if TYPE_CHECKING:
 class PolarFovMode(StrEnum):
     APPROACH = "approach"
     REPOSITION = "reposition"
+    SURVEY = "survey"
     ALIGN = "align"
 
 
@@ -127,11 +128,16 @@ class PolarFovGains:
     settle_time: float = 0.3
     still_w: float = 0.05
     side_hysteresis: float = 0.01
+    survey_z: float = 0.05
+    survey_std: float = 0.003
+    survey_max: float = 6.0
+    survey_views: int = 10
+    leg_gain: float = 2.0
 
     def __post_init__(self) -> None:
         for name in (
             "k_u", "k_delta", "z_align", "z_resume", "z_min", "align_gate", "z_latch", "v_limit", "w_limit",
-            "done_angle", "still_w", "side_hysteresis",
+            "done_angle", "still_w", "side_hysteresis", "survey_z", "survey_std", "leg_gain",
         ):  # fmt: skip
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -140,7 +146,7 @@ class PolarFovGains:
             value = getattr(self, name)
             if not value > 0:
                 raise ConfigError(f"{name} must be > 0 (inf for none), got {value}")
-        for name in ("done_hold", "settle_time"):
+        for name in ("done_hold", "settle_time", "survey_max"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be >= 0, got {value}")
@@ -269,6 +275,8 @@ class PolarFovLaw:
         self._done_since: float | None = None
         self._still_since: float | None = None
         self._settled = False
+        self._survey_since: float | None = None
+        self._surveyed = False
         self.converged = False
         self.filter.reset()
 
@@ -276,16 +284,41 @@ class PolarFovLaw:
         """``st`` with s from the filter, every bearing b mapped to atan(lambda_hat tan(b)) (the focal
         error the filter learns) and eps = theta_hat + delta - delta* (``twist_filter``); delta, the
         precise image bearing, and rho are otherwise used raw."""
-        theta_hat, s_hat = self.filter.step(t, theta, st.s, st.delta, st.rho)
+        _, s_hat, eps_hat = self.filter.step(t, theta, st.s, st.delta, st.rho, st.delta_star)
         k = self.filter.scale
         delta, delta_star, lo, hi = (
             math.atan(k * math.tan(b)) for b in (st.delta, st.delta_star, st.delta_lo, st.delta_hi)
         )
-        eps = (theta_hat + delta - delta_star + math.pi) % (2.0 * math.pi) - math.pi
-        return replace(st, s=s_hat, eps=eps, delta=delta, delta_star=delta_star, delta_lo=lo, delta_hi=hi)
+        return replace(st, s=s_hat, eps=eps_hat, delta=delta, delta_star=delta_star, delta_lo=lo, delta_hi=hi)
 
-    def _next_mode(self, st: LogPolarState, gradient: float, lo: float, hi: float) -> PolarFovMode:
+    def _precise(self) -> bool:
+        return max(self.filter.eps_std, self.filter.s.y_std) <= self.gains.survey_std
+
+    def _next_mode(self, st: LogPolarState, gradient: float, lo: float, hi: float, t: float) -> PolarFovMode:
         g, mode = self.gains, self.mode
+        if mode is PolarFovMode.SURVEY:
+            # Standing short of the goal, where a view is about as good as at the goal, until the
+            # estimate of (s, eps) is precise enough to aim the last leg (or survey_max has passed).
+            turned = abs(st.delta - st.delta_star) <= 0.1 * g.align_gate
+            if self._survey_since is None:
+                if not (self._settled and turned):
+                    return mode
+                self._survey_since = t
+                self.filter.begin_survey()
+            precise = max(self.filter.survey_errors()) <= g.survey_std and self.filter.survey_views >= g.survey_views
+            if not precise and t - self._survey_since < g.survey_max:
+                return mode
+            self.filter.end_survey()
+            self._surveyed = True
+            mode = PolarFovMode.REPOSITION  # plan the last leg from the surveyed estimate
+        elif (
+            mode is PolarFovMode.APPROACH
+            and not self._surveyed
+            and g.z_align <= st.z < g.survey_z
+            and not self._precise()
+        ):
+            self._survey_since = None
+            return PolarFovMode.SURVEY
         if mode is PolarFovMode.ALIGN:
             # Decide only once turned: eps is best measured at delta = delta* (any focal error left
             # biases it in proportion to delta - delta*, see ``twist_filter``), and once the robot has
@@ -294,6 +327,7 @@ class PolarFovLaw:
             turned = abs(st.delta - st.delta_star) <= 0.1 * g.align_gate
             if st.z <= g.z_resume or not turned or not self._settled:
                 return PolarFovMode.ALIGN
+            self._surveyed = False
             mode = PolarFovMode.REPOSITION
         elif st.z < g.z_align and (mode is PolarFovMode.APPROACH or self._settled):
             # Not on the way out of REPOSITION's turns: eps is least trustworthy there (see above).
@@ -316,7 +350,7 @@ class PolarFovLaw:
             return PolarFovMode.APPROACH
         return PolarFovMode.REPOSITION
 
-    def command(self, st: LogPolarState) -> tuple[float, float]:
+    def command(self, st: LogPolarState, t: float = 0.0) -> tuple[float, float]:
         """(v_c, w_c) for the coordinates ``st``, advancing the mode."""
         g = self.gains
         lo, hi = st.delta_lo + g.fov_cushion, st.delta_hi - g.fov_cushion
@@ -324,7 +358,7 @@ class PolarFovLaw:
             lo = hi = 0.5 * (lo + hi)
         gradient = st.s * math.cos(st.delta) - st.eps * math.sin(st.delta)
         previous = self.mode
-        self.mode = self._next_mode(st, gradient, lo, hi)
+        self.mode = self._next_mode(st, gradient, lo, hi, t)
         if self.mode is PolarFovMode.REPOSITION and (
             previous is not PolarFovMode.REPOSITION or self._side == 0 or st.eps * self._side < -g.side_hysteresis
         ):
@@ -334,9 +368,14 @@ class PolarFovLaw:
         v = 0.0
         if self.mode is PolarFovMode.ALIGN:
             delta_ref = st.delta_star
+        elif self.mode is PolarFovMode.SURVEY:
+            # Stand facing as at the goal: there a view's eps does not depend on the focal error.
+            delta_ref = st.delta_star
         else:
             if self.mode is PolarFovMode.APPROACH:
-                delta_ref, u = min(max(self._line, lo), hi), g.k_u * gradient
+                # After a survey the line is aimed from a precise estimate: the last leg may go faster.
+                k_u = g.k_u * (g.leg_gain if self._surveyed else 1.0)
+                delta_ref, u = min(max(self._line, lo), hi), k_u * gradient
             else:
                 delta_ref, u = (hi if self._side > 0 else lo), -g.k_u * max(st.z, g.z_min)
             v = st.rho * u * max(0.0, 1.0 - abs(st.delta - delta_ref) / g.align_gate)
@@ -373,7 +412,7 @@ class PolarFovLaw:
             and self.mode is PolarFovMode.ALIGN
             and abs(st.delta - st.delta_star) < g.done_angle
             and v == 0.0
-            and max(self.filter.theta_std, self.filter.s.y_std) < g.z_align
+            and max(self.filter.eps_std, self.filter.s.y_std) < g.z_align
         )
         if not holding:
             self._done_since = None
@@ -386,7 +425,7 @@ class PolarFovLaw:
         st = log_polar_state(meas.theta, meas.depth_ratio, meas.m[:, 1], meas.m_star[:, 1], meas.point, self.gains)
         since = self._still_since
         self._settled = since is not None and meas.t - since >= self.gains.settle_time
-        v, w = self.command(self.filtered(st, meas.theta, meas.t))
+        v, w = self.command(self.filtered(st, meas.theta, meas.t), meas.t)
         v, w = saturate_twist(v, w, self.gains.v_limit, self.gains.w_limit)
         v, w = self.rate_limited(v, w, meas.t)
         self.filter.commanded(v, w)

@@ -174,6 +174,9 @@ class TwistFilter:
             st.theta_noise, st.turn_error, st.theta_walk, 1.0, st.scale_std, 0.5, st.gate, angle=True
         )
         self.s = GainIntegratorFilter(st.s_noise, st.speed_error, st.s_walk, st.kappa0, st.kappa0, 1e-3, st.gate, False)
+        # eps with a gain fixed at 1: its input is already kappa_hat times the way sideways.
+        self.eps = GainIntegratorFilter(st.theta_noise, st.speed_error, st.s_walk, 1.0, 0.0, 0.5, st.gate, angle=True)
+        self._survey: list[tuple[float, float]] | None = None  # (eps, s) of the views while surveying
         self._t: float | None = None
         self._twists: list[tuple[float, float, float]] = [(-math.inf, 0.0, 0.0)]  # (from t, v, w)
         self._delta_rho = (0.0, 1.0)
@@ -191,6 +194,10 @@ class TwistFilter:
     @property
     def theta_std(self) -> float:
         return self.theta_m.y_std / self.scale
+
+    @property
+    def eps_std(self) -> float:
+        return self.eps.y_std
 
     def commanded(self, v: float, w: float) -> None:
         """The twist sent after the last measurement, held until the next one; the robot does it
@@ -218,26 +225,111 @@ class TwistFilter:
             return dist, turn, 0.0, 0.0
         return dist, turn, last[0] - first[0], last[1] - first[1]
 
-    def step(self, t: float, theta: float, s: float, delta: float, rho: float) -> tuple[float, float]:
-        """Fold in one view (theta, s measured; delta, rho raw) taken at time t (s).
+    def step(
+        self, t: float, theta: float, s: float, delta: float, rho: float, delta_star: float = 0.0
+    ) -> tuple[float, float, float]:
+        """Fold in one view (theta, s measured; delta, rho raw; delta* the goal's raw bearing) taken at
+        time t (s).
 
-        Returns (theta_hat, s_hat), theta_hat in executed radians (theta_m_hat / lambda_hat).
+        Returns (theta_hat, s_hat, eps_hat): theta_hat in executed radians (theta_m_hat / lambda_hat),
+        eps_hat the azimuth about O_i with bearings corrected by lambda_hat (``polar_fov``). eps is
+        filtered on its own because a turn on the spot leaves it unchanged (theta and delta move by
+        opposite amounts): its prediction uses the translation only, so the views before a turn
+        still count after it, where theta_hat is set back by the turn's uncertainty (turn_error).
         """
         if self._t is not None and t > self._t and self.theta_m.ready:
             dt = t - self._t
             dist, turn, dv, dw = self._travelled(self._t, t)
             delta_prev, rho_prev = self._delta_rho
             lag_std = self.settings.lag_std
-            gain_s = math.cos(0.5 * (delta + delta_prev)) / (0.5 * (rho + rho_prev))
+            mid_delta, mid_rho = 0.5 * (delta + delta_prev), 0.5 * (rho + rho_prev)
+            gain_s = math.cos(mid_delta) / mid_rho
+            gain_eps = self.kappa * math.sin(mid_delta) / mid_rho
             self.theta_m.predict(turn, dt, lag_std * dw)
             self.s.predict(-dist * gain_s, dt, lag_std * dv * gain_s)
+            self.eps.predict(dist * gain_eps, dt, lag_std * dv * gain_eps)
             # Measured on the default wall: the spread of one view's theta grows as (r/r*)^2, that of
             # s as r/r* (0.032 and 0.0067 at the goal, 0.096 and 0.0117 at r = 1.75 r*).
             r_ratio = math.exp(min(max(s, -2.0), 2.0))
             self.theta_m.update(theta, r_ratio**2)
-            self.s.update(s, r_ratio)
+            s_m, eps_m = self._s_measured(s, delta, delta_star), self._eps_measured(theta, delta, delta_star)
+            self.s.update(s_m, self._s_noise_scale(delta, delta_star, r_ratio))
+            self.eps.update(eps_m, self._eps_noise_scale(theta, delta, delta_star, r_ratio))
+            if self._survey is not None:
+                self._survey.append((eps_m, s_m))
         elif not self.theta_m.ready:
             self.theta_m.initialise(theta)
-            self.s.initialise(s)
+            self.s.initialise(self._s_measured(s, delta, delta_star))
+            self.eps.initialise(self._eps_measured(theta, delta, delta_star))
         self._t, self._delta_rho = t, (delta, rho)
-        return self.theta_m.y / self.scale, self.s.y
+        return self.theta_m.y / self.scale, self.s.y, self.eps.y
+
+    # --- a survey: the robot stands still, so every view measures the same (eps, s) ---------------
+
+    def begin_survey(self) -> None:
+        """Collect the views from now on (the robot stands still, turned to delta*)."""
+        self._survey = []
+
+    @property
+    def survey_views(self) -> int:
+        return 0 if self._survey is None else len(self._survey)
+
+    def survey_errors(self) -> tuple[float, float]:
+        """Standard errors of the survey's means of eps and s (inf below 3 views)."""
+        views = self._survey or []
+        if len(views) < 3:
+            return math.inf, math.inf
+        a = np.asarray(views)
+        se = a.std(axis=0, ddof=1) / math.sqrt(len(views))
+        return float(se[0]), float(se[1])
+
+    def end_survey(self, floor: float = 5e-4) -> None:
+        """Restart eps and s from the survey's means, with the standard errors the views' spread gives
+        (at least ``floor``).
+
+        The filters' estimates before the survey are not folded in: they come from views taken while
+        moving and turned away from delta*, biased by lambda_hat's error (it has been seen 15 % off
+        under 0.5 px) beyond what their variance says. The spread, not the configured noise
+        (``theta_noise``, ``s_noise``: what 0.5 px gives), decides how long a survey lasts, so a
+        better camera stands for less time. The configured noise stays for the views that follow:
+        taken while moving, they are not as clean as the standing ones."""
+        views, self._survey = self._survey or [], None
+        if len(views) < 3:
+            return
+        a = np.asarray(views)
+        spread = a.std(axis=0, ddof=1)
+        for k, flt in enumerate((self.eps, self.s)):
+            flt.x[0] = float(a[:, k].mean())
+            flt.p[0, 0] = max(float(spread[k]) / math.sqrt(len(views)), floor) ** 2
+            flt.p[0, 1] = flt.p[1, 0] = 0.0
+
+    def _lambda_std(self) -> float:
+        """Relative uncertainty of lambda_hat, at least the prior's: the filter's own variance of g is
+        too confident (lambda is learnt from few turns, and 0.5 px of noise has pulled it 12 % off)."""
+        return max(math.sqrt(max(float(self.theta_m.p[1, 1]), 0.0)), self.settings.scale_std) / self.scale
+
+    def _s_measured(self, s: float, delta: float, delta_star: float) -> float:
+        """s with the bearings' sqrt(1 + m_y^2) factors (``log_polar_state``) taken at lambda_hat m_y."""
+        k2 = self.scale**2
+        t2, t2_star = math.tan(delta) ** 2, math.tan(delta_star) ** 2
+        return s + 0.5 * (math.log1p(k2 * t2) - math.log1p(t2) - math.log1p(k2 * t2_star) + math.log1p(t2_star))
+
+    def _s_noise_scale(self, delta: float, delta_star: float, r_ratio: float) -> float:
+        """One view's s standard deviation over s_noise: its noise and what lambda's uncertainty biases
+        (d s / d ln lambda = sin^2 delta - sin^2 delta*)."""
+        bias = self._lambda_std() * abs(math.sin(delta) ** 2 - math.sin(delta_star) ** 2)
+        return math.hypot(r_ratio, bias / self.settings.s_noise)
+
+    def _eps_noise_scale(self, theta: float, delta: float, delta_star: float, r_ratio: float) -> float:
+        """One view's eps standard deviation over theta_noise: theta's noise, and lambda_hat's
+        uncertainty times what it biases, theta_m/lambda - (delta - delta*) (each term scales by
+        the relative focal error): a view taken while turned away from delta* is worth less."""
+        k = self.scale
+        bias = self._lambda_std() * abs(theta / k - (delta - delta_star))
+        return math.hypot(r_ratio**2 / k, bias / self.settings.theta_noise)
+
+    def _eps_measured(self, theta: float, delta: float, delta_star: float) -> float:
+        """One view's eps = theta / lambda_hat + b(delta) - b(delta*), b(x) = atan(lambda_hat tan x)."""
+        k = self.scale
+        eps = theta / k + math.atan(k * math.tan(delta)) - math.atan(k * math.tan(delta_star))
+        return (eps + math.pi) % (2.0 * math.pi) - math.pi
