@@ -7,13 +7,32 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
 from wmr_hil import topics
 from wmr_hil.errors import ConfigError, DeviceError
 from wmr_hil.runtime import Node
-from wmr_hil.transport import ZenohSettings, open_session, zenoh_config
+from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session, zenoh_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _loopback(endpoint: str) -> bool:
+    proto, _, address = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return True
+    return proto in ("tcp", "udp", "quic", "tls") and (address.startswith(("127.0.0.1:", "[::1]:", "localhost:")))
+
+
+def _wait_for(condition, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
 
 
 def test_default_config_never_scouts_or_listens_wide() -> None:
@@ -24,6 +43,102 @@ def test_default_config_never_scouts_or_listens_wide() -> None:
     router = zenoh_config(ZenohSettings().as_router())
     assert json.loads(router.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(router.get_json("scouting/multicast/enabled")) is False
+
+
+def _shipped_zenoh_tables() -> dict[str, dict]:
+    """The [zenoh] of every config this project ships or writes: deploy, examples, the demo's children."""
+    from wmr_hil.config import load_toml
+    from wmr_hil.nodes.demo import demo_scenario_dict, process_config
+    from wmr_hil.sim.scenario import scenario_from_dict
+
+    tables = {}
+    for path in (ROOT / "deploy" / "wmr-hil.toml", *sorted((ROOT / "examples").glob("*.toml"))):
+        tables[str(path.relative_to(ROOT))] = load_toml(path).get("zenoh", {})
+    data = demo_scenario_dict()
+    doc = process_config(data, scenario_from_dict(data), Path("/tmp/run"), "demo1", "tcp/127.0.0.1:7447")
+    tables["demo children"] = doc["zenoh"]
+    return tables
+
+
+@pytest.mark.parametrize("name", sorted(_shipped_zenoh_tables()))
+def test_shipped_configs_stay_on_this_host(name: str) -> None:
+    from wmr_hil.config import section
+
+    settings = section(ZenohSettings, {"zenoh": _shipped_zenoh_tables()[name]}, "zenoh")
+    for s in (settings, settings.as_router()):
+        conf = zenoh_config(s)
+        assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+        endpoints = [*json.loads(conf.get_json("connect/endpoints")), *json.loads(conf.get_json("listen/endpoints"))]
+        assert endpoints and all(_loopback(e) for e in endpoints), endpoints
+        assert json.loads(conf.get_json("transport/link/tx/lease")) == 1000
+
+
+def test_robot_processes_are_peers_that_gossip() -> None:
+    from wmr_hil.config import load_toml, section
+
+    for table in (load_toml(ROOT / "deploy" / "wmr-hil.toml")["zenoh"], _shipped_zenoh_tables()["demo children"]):
+        settings = section(ZenohSettings, {"zenoh": table}, "zenoh")
+        assert settings.mode == "peer" and settings.listen == ROBOT_PEER_LISTEN
+        conf = zenoh_config(settings)
+        assert json.loads(conf.get_json("scouting/gossip/enabled")) is True
+        assert "peer" in json.loads(conf.get_json("scouting/gossip/autoconnect"))["peer"]
+
+
+def _peer(router: ZenohSettings) -> ZenohSettings:
+    return ZenohSettings("peer", router.connect, ROBOT_PEER_LISTEN)
+
+
+def _probe_pair(a, b) -> tuple[object, list[bytes]]:
+    got: list[bytes] = []
+    sub = b.declare_subscriber("t1/probe", lambda s: got.append(s.payload.to_bytes()))
+    pub = a.declare_publisher("t1/probe")
+    return (sub, pub), got
+
+
+def _reaches(pub, got: list[bytes], tag: bytes) -> bool:
+    def sent_and_seen() -> bool:
+        pub.put(tag)
+        return tag in got
+
+    return _wait_for(sent_and_seen)
+
+
+def test_peers_link_directly_and_outlive_their_router() -> None:
+    from tests.conftest import free_tcp_port
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = open_session(ZenohSettings("router", (), (endpoint,)))
+    a = open_session(_peer(ZenohSettings("client", (endpoint,))))
+    b = open_session(_peer(ZenohSettings("client", (endpoint,))))
+    try:
+        entities, got = _probe_pair(a, b)
+        assert _reaches(entities[1], got, b"through the router's gossip")
+        assert _wait_for(lambda: str(a.zid()) in {str(z) for z in b.info.peers_zid()})  # a direct link
+        router.close()
+        assert _reaches(entities[1], got, b"router gone")  # the direct link does not need it
+    finally:
+        a.close()
+        b.close()
+        if not router.is_closed():
+            router.close()
+
+
+def test_peers_started_before_their_router_find_each_other() -> None:
+    from tests.conftest import free_tcp_port
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    a = open_session(_peer(ZenohSettings("client", (endpoint,))))  # a peer opens without its router
+    b = open_session(_peer(ZenohSettings("client", (endpoint,))))
+    router = None
+    try:
+        entities, got = _probe_pair(a, b)
+        router = open_session(ZenohSettings("router", (), (endpoint,)))
+        assert _reaches(entities[1], got, b"late router")
+    finally:
+        a.close()
+        b.close()
+        if router is not None:
+            router.close()
 
 
 def test_bad_settings_are_config_errors() -> None:

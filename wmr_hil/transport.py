@@ -2,10 +2,17 @@
 
 Defaults: multicast scouting off, no listening anywhere but the explicit loopback (or unix-socket)
 endpoints, ``scouting/delay`` 0 (else a connecting session waits 500 ms), and a 1 s link lease so a
-hung peer is noticed in about a second. The robot layout is one router (``wmr-hil router``, listening
-on tcp/127.0.0.1:7447) and every process a client of it. A user's own Zenoh config file
-(``[zenoh] config_file``) replaces these settings entirely; the project then warns if it scouts by
-multicast.
+hung peer is noticed in about a second. A user's own Zenoh config file (``[zenoh] config_file``)
+replaces these settings entirely; the project then warns if it scouts by multicast.
+
+The robot's layout (deploy/wmr-hil.toml, ``wmr-hil demo``): one router (``wmr-hil router``, listening
+on tcp/127.0.0.1:7447) and every process a peer that connects to it and listens on a loopback port of
+its own (``tcp/127.0.0.1:0``, ``ROBOT_PEER_LISTEN``). Gossip scouting through the router tells the
+peers each other's (loopback) addresses, so they link directly and a message crosses one TCP hop
+instead of two and the router's CPU. A peer opens without the router and keeps retrying it (every
+``CONNECT_RETRY_MAX_MS`` at most); links made through it survive its restart. ``mode = "client"``
+(the dataclass default, used by tools such as the demo's monitor) routes everything through the
+router and fails fast when it is down.
 """
 
 from __future__ import annotations
@@ -21,6 +28,11 @@ from wmr_hil.errors import ConfigError, DeviceError
 log = logging.getLogger(__name__)
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+#: Where a robot process listens as a peer: a free loopback port, advertised to the others by gossip.
+ROBOT_PEER_LISTEN = ("tcp/127.0.0.1:0",)
+#: Longest pause between a peer's attempts to reach its router (ms): a late or restarted router is
+#: joined within about this long (Zenoh's default backs off to 4 s).
+CONNECT_RETRY_MAX_MS = 1000
 
 
 @dataclass(frozen=True)
@@ -66,6 +78,13 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     conf.insert_json5("transport/link/tx/lease", str(settings.lease_ms))
+    # Gossip (its default, written out because the robot's direct peer links depend on it): a peer
+    # learns the others' listen endpoints from the router and connects to them.
+    conf.insert_json5("scouting/gossip/enabled", "true")
+    conf.insert_json5("scouting/gossip/autoconnect", '{router: [], peer: ["router", "peer"]}')
+    conf.insert_json5(
+        "connect/retry", f"{{period_init_ms: 100, period_max_ms: {CONNECT_RETRY_MAX_MS}, period_increase_factor: 2}}"
+    )
     return conf
 
 

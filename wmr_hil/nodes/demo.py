@@ -49,7 +49,7 @@ from wmr_hil.messages import (
 from wmr_hil.sim.closed_loop import project_target, time_to_tolerance
 from wmr_hil.sim.scenario import Scenario, default_scenario_dict, scenario_from_dict
 from wmr_hil.teach import TeachFile, save_teach
-from wmr_hil.transport import ZenohSettings, open_session
+from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session
 
 log = logging.getLogger("wmr_hil.demo")
 
@@ -99,7 +99,8 @@ def process_config(data: dict[str, Any], scenario: Scenario, run_dir: Path, robo
     cam = scenario.camera
     doc: dict[str, dict[str, Any]] = {
         "robot": {"name": robot},
-        "zenoh": {"mode": "client", "connect": [endpoint]},
+        # Peers of the router that link to each other directly (gossip), as on the robot.
+        "zenoh": {"mode": "peer", "connect": [endpoint], "listen": list(ROBOT_PEER_LISTEN)},
         "camera": {
             "fx": cam.fx,
             "fy": cam.fy,
@@ -360,7 +361,8 @@ class Demo:
         deadline = time.monotonic() + self.settings.startup_timeout
         while True:
             try:
-                return open_session(ZenohSettings(connect=(self.endpoint,)))
+                # A client: it fails fast until the router is up, and the router fans out what it watches.
+                return open_session(ZenohSettings("client", (self.endpoint,)))
             except WmrError:
                 if time.monotonic() > deadline or self._dead_child():
                     raise
