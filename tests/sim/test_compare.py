@@ -61,3 +61,11 @@ def test_realistic_has_the_robots_actuator_and_the_law_is_told() -> None:
     assert (p["a_limit"], p["alpha_limit"]) == (1.0, 4.0)
     assert p["actuator_lag"] == pytest.approx(1.0 / 30.0 + 0.05)
     assert not realistic(load_scenario(None), actuator=False).sim.actuated
+
+
+def test_cli_without_the_actuator_reaches_tolerance_where_fang2002_does_not(capsys) -> None:
+    # The robustness case from one side start: 0.5 px, 5 % focal error, 30 Hz, saturation.
+    assert main(["--compare", "--no-actuator", "--starts=-1,0.3,0.1"]) == 0
+    rows = {line.split("|")[3].strip(): line for line in capsys.readouterr().out.splitlines() if "| scenario |" in line}
+    assert "not within" in rows["fang2002"].split("|")[4]
+    assert rows["polar_fov"].split("|")[4].strip().endswith(" s")  # a time to 1 cm / 0.5 deg

@@ -57,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
         "--compare",
         action="store_true",
         help="run fang2002 and polar_fov from the same starts (--starts, or a built-in set) at 30 Hz with "
-        "0.5 px noise and 5%% intrinsics error; print a markdown table (--plot: both paths from the first start)",
+        "0.5 px noise, 5%% intrinsics error and the robot's actuator; print a markdown table "
+        "(--plot: both paths from the first start)",
     )
     parser.add_argument(
         "--target",
@@ -65,6 +66,11 @@ def main(argv: list[str] | None = None) -> int:
         help="with --compare: 'scenario' (its own target), 'grid16' (16 dots over 0.8 m x 0.6 m) or 'both'",
     )
     parser.add_argument("--ideal", action="store_true", help="with --compare: no pixel noise, no intrinsics error")
+    parser.add_argument(
+        "--no-actuator",
+        action="store_true",
+        help="with --compare: without the robot's ramps, motor lag and latency (the twist is done as sent)",
+    )
     args = parser.parse_args(argv)
     try:
         scenario = load_scenario(args.scenario)
@@ -83,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
             targets = list(COMPARE_TARGETS) if args.target == "both" else [args.target]
             if not set(targets) <= set(COMPARE_TARGETS):
                 raise ConfigError(f"--target must be one of {[*COMPARE_TARGETS, 'both']}, got {args.target!r}")
-            run = ideal(scenario) if args.ideal else realistic(scenario)
+            run = ideal(scenario) if args.ideal else realistic(scenario, actuator=not args.no_actuator)
             rows = compare_laws(run, starts, targets=targets)
             print(markdown_table(rows))
             if args.plot:
