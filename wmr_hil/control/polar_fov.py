@@ -29,22 +29,34 @@ margin). The law:
     v_c = rho k_u a (s cos(delta) - eps sin(delta)),   rho = x_i/x_i* sqrt(1 + m_iy^2) = r/x_i*
     w_c = k_delta (delta - delta_ref)
 
-in three modes: APPROACH (the straight line to the origin, delta_ref = atan(-eps/s), fits the
+in four modes: APPROACH (the straight line to the origin, delta_ref = atan(-eps/s), fits the
 bearing box: the robot rides a logarithmic spiral into the goal), REPOSITION (it does not: back away
-from the target at the box edge that shrinks |eps|, v_c = -rho k_u a max(|(s, eps)|, z_min)) and ALIGN
-(|(s, eps)| < z_align: turn on the spot to delta_ref = delta*, left only once turned and only if
+from the target at the box edge that shrinks |eps|, v_c = -rho k_u a max(|(s, eps)|, z_min)), SURVEY
+(|(s, eps)| < survey_z for the first time: stop, turn on the spot to delta*, and stand until the mean
+of the views pins (s, eps) down to survey_std; then plan the last leg from it, at leg_gain k_u) and
+ALIGN (|(s, eps)| < z_align: turn on the spot to delta_ref = delta*, left only once turned and only if
 |(s, eps)| has grown past z_resume). a in [0, 1] holds v_c back until the bearing is within
-``align_gate`` of delta_ref; hysteresis separates the modes. The law is fed s from a Kalman filter
-and eps = theta_hat + delta - delta* with theta_hat filtered, both predicted with the twist the law
-sent, and with bearings corrected for the focal-length error the filter learns (``twist_filter``).
+``align_gate`` of delta_ref; hysteresis separates the modes. The law is fed s and eps from Kalman
+filters predicted with the twist the law sent, with bearings corrected for the focal-length error
+the filter learns (``twist_filter``).
+
+Why SURVEY: one view of a small flat target fixes eps poorly (0.035 rad, 7 cm at 2 m, on the default
+4-dot wall under 0.5 px), and views taken turned away from delta* are biased by what is left of the
+focal-length error (eps's error is about (k/lambda_hat - 1)(theta - (delta - delta*)), and lambda_hat
+has been seen 15 % off). Standing turned to delta*, every view measures the same eps with that bias
+gone, so their mean converges as 1/sqrt(n); short of the goal (survey_z) the last leg, a straight
+line, can still correct what the mean shows, which a nonholonomic robot standing at the goal could
+only do with a manoeuvre. The survey's length follows the views' actual spread: a precise camera
+stands for a second, a noisy one up to survey_max.
 
 Stability: V = (s^2 + eps^2)/2 gives dV/dt = -(k_u a / x_i*) (s cos(delta) - eps sin(delta))^2 <= 0
 in APPROACH and ALIGN for any x_i* > 0 and whatever w_c does, since v_c is built from the measured
 delta (the unknown depth only scales the rate). In APPROACH with delta = delta_ref the bracket is
 |(s, eps)|, so V decays exponentially at rate 2 k_u / x_i*, and the line, hence delta_ref, stays
 constant. REPOSITION moves away from the goal at a speed bounded below, so |s| grows and |eps| shrinks
-until the line fits the box: it ends in finite time. ALIGN leaves (s, eps) where it is (V does not
-grow) and w_c makes delta -> delta* exponentially. Visibility: delta_ref always lies in the box shrunk
+until the line fits the box: it ends in finite time. ALIGN and SURVEY leave (s, eps) where it is
+(v_c = 0: V does not grow) and w_c makes delta -> delta* exponentially; SURVEY ends within
+survey_max and happens once per approach. Visibility: delta_ref always lies in the box shrunk
 by ``fov_cushion``; w_c tracks it with an error below |u sin(delta)|/k_delta, which the cushion
 covers. The vertical extent of the target is not controllable by w_c; it stays in view when the path
 keeps r >= r* roughly (REPOSITION only backs away).
@@ -107,6 +119,10 @@ class PolarFovGains:
     the noisy, ill-conditioned -eps/s; v_limit, w_limit: m/s and rad/s, the law saturates its own twist
     (``saturate_twist``) so that the twist its filter predicts with is the one the robot gets: keep them
     at or below the servo's controller.v_max and w_max.
+    survey_z: APPROACH stops below this |(s, eps)| to survey (unless the estimate is already within
+    survey_std); survey_std: standard error of the survey's mean eps and s at which it ends, after at
+    least survey_views views and at most survey_max s; leg_gain: k_u's factor on the last leg after a
+    survey.
     """
 
     k_u: float = 2.5
@@ -131,7 +147,7 @@ class PolarFovGains:
     survey_z: float = 0.05
     survey_std: float = 0.003
     survey_max: float = 6.0
-    survey_views: int = 10
+    survey_views: int = 30
     leg_gain: float = 2.0
 
     def __post_init__(self) -> None:
@@ -146,6 +162,8 @@ class PolarFovGains:
             value = getattr(self, name)
             if not value > 0:
                 raise ConfigError(f"{name} must be > 0 (inf for none), got {value}")
+        if self.survey_views < 3:
+            raise ConfigError(f"survey_views must be at least 3, got {self.survey_views}")
         for name in ("done_hold", "settle_time", "survey_max"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
