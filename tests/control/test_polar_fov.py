@@ -97,7 +97,7 @@ def test_target_stays_in_view_under_noise_and_miscalibration() -> None:
 def test_default_target_reaches_tolerance_within_15_s_under_noise(start: Pose2D) -> None:
     # The robustness case on the small 4-dot wall: 30 Hz, 0.5 px, 5 % focal error, v and w
     # saturated. One view's eps spreads 0.035 rad (7 cm at 2 m): the law stands short of the goal
-    # turned to delta* until the mean of its views is good to 0.003, then drives the last leg.
+    # turned to delta* until the mean of its views is good to 0.002 (or 4.5 s), then drives the last leg.
     sc = dataclasses.replace(realistic(load_scenario(None), duration=15.0, actuator=False), start=start)
     s = summary(run_closed_loop(with_law(sc, "polar_fov")))
     assert s["target_visible"]

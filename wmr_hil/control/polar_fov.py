@@ -145,8 +145,8 @@ class PolarFovGains:
     still_w: float = 0.05
     side_hysteresis: float = 0.01
     survey_z: float = 0.05
-    survey_std: float = 0.003
-    survey_max: float = 6.0
+    survey_std: float = 0.002
+    survey_max: float = 4.5
     survey_views: int = 30
     leg_gain: float = 2.0
 
