@@ -18,7 +18,15 @@ from wmr_hil.errors import (
     PointBehindCameraError,
     TooFewPointsError,
 )
-from wmr_hil.geometry.homography import homography_from_points_dlt, planar_homography_from_points
+from wmr_hil.geometry.homography import (
+    PlanarTarget,
+    homography_from_points_dlt,
+    homography_from_top_rows,
+    normal_equations_top_rows,
+    planar_homography_from_points,
+    planar_homography_top_rows,
+    planar_target,
+)
 from wmr_hil.geometry.planar import euclidean_homography, normalized_points, rotation_from_theta
 
 
@@ -168,3 +176,89 @@ def test_two_column_input_means_m_y_m_z():
     m, m_star = _three_points()
     a = planar_homography_from_points(m[:, 1:], m_star[:, 1:]).H
     np.testing.assert_allclose(a, planar_homography_from_points(m, m_star).H, atol=0)
+
+
+def _noisy(rng: np.random.Generator, m: np.ndarray, sigma: float) -> np.ndarray:
+    return m + np.concatenate([np.zeros((len(m), 1)), rng.normal(0.0, sigma, (len(m), 2))], axis=1)
+
+
+def _reference_top_rows(target: PlanarTarget, m: np.ndarray) -> tuple[float, ...]:
+    """The pass over the points (``normal_equations_top_rows``) for a target the fast paths would take."""
+    a = m / m[:, :1]
+    used = a[list(target.used_rows)]
+    return normal_equations_top_rows(target, a, used[:, 1].tolist(), used[:, 2].tolist())
+
+
+@pytest.mark.parametrize("n_points", [3, 12, 16, 40])
+def test_fast_paths_equal_the_normal_equations(n_points):
+    # Three points take the exact solution M^{-1} [m_iz*/m_iz, ...], many the matrix-product sums: both
+    # must be the normal equations' solution, noise-free (and eq. 10) and with pixel noise.
+    rng = np.random.default_rng(n_points)
+    worst = 0.0
+    for k in range(300):
+        s = random_scene(rng, tilted=bool(k % 2), n_points=n_points)
+        target = planar_target(s.m_star)
+        if n_points == 3:
+            assert target.m_star_inverse is not None and target.features is None
+        else:
+            assert target.features is not None and target.m_star_inverse is None
+        for m in (s.m, _noisy(rng, s.m, 1e-3)):
+            fast, m_iy, m_iz, _ = planar_homography_top_rows(target, m)
+            reference = _reference_top_rows(target, m)
+            worst = max(worst, float(np.abs(np.subtract(fast, reference)).max()))
+            assert m_iy == m[:, 1].tolist() and m_iz == m[:, 2].tolist()
+        np.testing.assert_allclose(homography_from_top_rows(planar_homography_top_rows(target, s.m)[0]), s.H, atol=1e-9)
+    # Measured: 4.4e-11 for three points (the normal equations' own rounding: the exact form is within
+    # 2e-14 of eq. 10), 1.2e-14 for 12 to 40.
+    assert worst < 1e-9
+
+
+@pytest.mark.parametrize("n_points", [3, 16])
+def test_fast_paths_raise_the_reference_errors(n_points):
+    # Every degenerate input names the same error and points in the fast paths as in the pass over the points.
+    rng = np.random.default_rng(100 + n_points)
+    s = random_scene(rng, tilted=False, n_points=n_points)
+    target = planar_target(s.m_star)
+    cases = {}
+    nan = s.m.copy()
+    nan[1, 1] = np.nan
+    cases["nan"] = (nan, NonFiniteInputError, r"points \[1\]")
+    inf = s.m.copy()
+    inf[2, 2] = np.inf
+    cases["inf"] = (inf, NonFiniteInputError, r"points \[2\]")
+    flipped = s.m.copy()
+    flipped[0, 2] *= -1.0
+    cases["opposite"] = (flipped, PointBehindCameraError, r"points \[0\]: m_iz and m_iz\* have opposite signs")
+    at_height = s.m.copy()
+    at_height[1, 2] = 0.0  # m_iz = 0: x_i*/x_i = 0
+    cases["zero height"] = (at_height, PointBehindCameraError, r"points \[1\]")
+    tiny = s.m.copy()
+    tiny[:, 2] *= 1e-120  # the weighted normal equations' determinant underflows
+    cases["underflow"] = (tiny, CollinearPointsError, "singular")
+    for m, error, match in cases.values():
+        with pytest.raises(error, match=match):
+            planar_homography_top_rows(target, m)
+        with pytest.raises(error, match=match):
+            _reference_top_rows(target, m)
+
+
+def test_many_points_with_one_at_camera_height_use_the_others():
+    # 16 points, one at camera height: the matrix-product sums run over the 15 used ones.
+    rng = np.random.default_rng(7)
+    s = random_scene(rng, tilted=False, n_points=16)
+    m, m_star = s.m.copy(), s.m_star.copy()
+    m_star[5, 2], m[5, 2] = 1e-4, 1e-4
+    target = planar_target(m_star)
+    assert target.features is not None and not target.all_used and 5 not in target.used_rows
+    fast = planar_homography_top_rows(target, m)[0]
+    np.testing.assert_allclose(fast, _reference_top_rows(target, m), atol=1e-12)
+    np.testing.assert_allclose(homography_from_top_rows(fast), s.H, atol=1e-9)
+
+
+def test_many_collinear_points():
+    P_star = np.array([[2.0, -0.3 + 0.05 * k, -0.2 + 0.05 * k] for k in range(16)])
+    P = P_star + np.array([0.4, 0.1, 0.0])
+    target = planar_target(normalized_points(P_star))
+    assert target.features is not None
+    with pytest.raises(CollinearPointsError, match="collinear"):
+        planar_homography_top_rows(target, normalized_points(P))

@@ -16,12 +16,21 @@ exact solution, more points the least-squares one; both are the solution of the 
 with v_i = [1, m_iy*, m_iz*]^T, solved in closed form. Everything that depends on m* alone (the
 products of v_i, which points are usable, whether they are collinear) is prepared once per task in a
 ``PlanarTarget``; a servo step then costs one pass over the current points in plain float arithmetic
-(numpy calls cost more than the arithmetic on arrays this small).
+(numpy calls cost more than the arithmetic on arrays this small). Two cases are cheaper still:
+
+* three points: A is square, so the solution is exact, h_j = M^{-1} diag(1/m_iz) b_j, with M^{-1} of
+  the desired points prepared once: h_1 = M^{-1} [m_iz*/m_iz], h_2 = M^{-1} [m_iy m_iz*/m_iz]
+  (``three_point_top_rows``);
+* many points (``MATRIX_SUMS_MIN_POINTS``): the twelve sums of the normal equations come from one
+  matrix product, sum_i m_iz [1, m_iy, m_iz]_i^T f_i with the m*-only factors f_i prepared once.
+
+Both give the normal equations' solution up to rounding (tested against the pass over the points).
 """
 
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +49,11 @@ from wmr_hil.errors import (
 CAMERA_HEIGHT_TOL = 1e-3
 #: Smallest/largest singular value of [1, m_iy*, m_iz*] below this means the points are collinear.
 COLLINEAR_TOL = 1e-4
+#: From this many usable points on, the twelve sums of the normal equations are one matrix product
+#: (~4.5 us whatever N; the pass over the points costs ~2 us plus ~0.25 us a point).
+MATRIX_SUMS_MIN_POINTS = 12
+
+_FLOAT64 = np.dtype(np.float64)
 
 #: H's top two rows (H11, H12, H13, H21, H22, H23); the third is [0, 0, 1] (eq. 11).
 TopRows = tuple[float, float, float, float, float, float]
@@ -86,6 +100,11 @@ class PlanarTarget:
     points; m_iy_star, m_iz_star: their values (the validity checks of ``estimate``). unusable /
     collinear: the error the desired points alone make inevitable, raised by
     ``planar_homography_top_rows`` in the order the checks have always run (after m's own checks).
+    m_star_inverse: M^{-1} row by row for exactly three usable points (M rows [1, m_iy*, m_iz*]; None
+    otherwise, or when they are collinear); normal_det_unit: det of the normal equations' matrix with
+    unit weights, in the centred basis (with weights m_iz^2 and three points it is this times
+    prod m_iz^2). features: (N_used, 9) rows m_iz* [1, u, v] and [1, u, v, u^2, u v, v^2] for the
+    matrix-product sums (None below ``MATRIX_SUMS_MIN_POINTS`` usable points).
     """
 
     m_star: NDArray[np.float64]
@@ -100,6 +119,9 @@ class PlanarTarget:
     m_iy_star: tuple[float, ...]
     m_iz_star: tuple[float, ...]
     all_used: bool
+    m_star_inverse: tuple[float, float, float, float, float, float, float, float, float] | None = None
+    normal_det_unit: float = 0.0
+    features: NDArray[np.float64] | None = None
 
 
 def _singular_values_squared(g: tuple[float, float, float, float, float, float]) -> tuple[float, float]:
@@ -167,6 +189,18 @@ def planar_target(
                 f"the desired points are collinear in the image (singular values {s.round(6).tolist()}): "
                 "eqs. (16)-(17) do not determine H"
             )
+    m_star_inverse = None
+    normal_det_unit = 0.0
+    if n == 3 and k == 3 and collinear is None:
+        (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = np.linalg.inv(M).tolist()
+        m_star_inverse = (i00, i01, i02, i10, i11, i12, i20, i21, i22)
+        (u0, v0, *_), (u1, v1, *_), (u2, v2, *_) = terms
+        normal_det_unit = ((u1 - u0) * (v2 - v0) - (u2 - u0) * (v1 - v0)) ** 2  # det([1, u_i, v_i])^2
+    features = None
+    if k >= MATRIX_SUMS_MIN_POINTS:
+        t = np.array(terms)  # u, v, uu, uv, vv, m_iz*
+        features = np.column_stack([t[:, 5], t[:, 5] * t[:, 0], t[:, 5] * t[:, 1], np.ones(k), t[:, :5]])
+        features.setflags(write=False)
     ys, zs = ys or [0.0], zs or [0.0]
     return PlanarTarget(
         m_star=ms,
@@ -181,6 +215,9 @@ def planar_target(
         all_used=k == n,
         unusable=unusable,
         collinear=collinear,
+        m_star_inverse=m_star_inverse,
+        normal_det_unit=normal_det_unit,
+        features=features,
     )
 
 
@@ -192,6 +229,12 @@ def _raise_opposite_sides(target: PlanarTarget, m_iz: list[float]) -> None:
     )
 
 
+_SINGULAR_NORMAL_EQUATIONS = (
+    "the normal equations of eqs. (16)-(17) are singular (weights m_iz^2 collapse the desired points "
+    "onto a line): eqs. (16)-(17) do not determine H"
+)
+
+
 def planar_homography_top_rows(
     target: PlanarTarget, m: ArrayLike
 ) -> tuple[TopRows, list[float], list[float], NDArray[np.float64]]:
@@ -199,9 +242,10 @@ def planar_homography_top_rows(
 
     Returns (H's top rows, m_iy and m_iz of the used points, m normalized to rows [1, m_iy, m_iz]: m
     itself, not a copy, when it already is). Raises what ``planar_homography_from_points`` raises, in
-    the same order.
+    the same order. Three usable points take the exact solution (``three_point_top_rows``), many the
+    matrix-product sums; both equal ``normal_equations_top_rows``'s solution up to rounding.
     """
-    a = np.asarray(m, dtype=float)
+    a = m if type(m) is np.ndarray and m.dtype is _FLOAT64 else np.asarray(m, dtype=float)
     if a.ndim != 2 or a.shape[1] != 3:
         a = as_normalized_points(a, "m")  # raises for a wrong shape; (N, 2) becomes [1, m_iy, m_iz]
     if a.shape[0] != target.m_star.shape[0]:
@@ -212,9 +256,79 @@ def planar_homography_top_rows(
         if xs.count(1.0) != len(xs):  # not normalized, or x_i <= 0, NaN, infinite
             a = as_normalized_points(a, "m")  # raises for the latter, naming the points
             xs, m_iy, m_iz = a.T.tolist()
+        used = a
     else:
         a = as_normalized_points(a, "m")  # the unused points are validated too
-        xs, m_iy, m_iz = a[list(target.used_rows)].T.tolist()
+        used = a[list(target.used_rows)]
+        xs, m_iy, m_iz = used.T.tolist()
+    if target.m_star_inverse is not None:
+        return three_point_top_rows(target, a, m_iy, m_iz), m_iy, m_iz, a
+    if target.features is None:
+        return normal_equations_top_rows(target, a, m_iy, m_iz), m_iy, m_iz, a
+    # The twelve sums of normal_equations_top_rows as one product: rows m_iz [1, m_iy, m_iz] against
+    # the prepared m_iz* [1, u, v] (giving the right-hand sides) and [1, u, v, u^2, u v, v^2] (the matrix).
+    (
+        (r10, r11, r12, _, _, _, _, _, _),
+        (r20, r21, r22, _, _, _, _, _, _),
+        (_, _, _, s00, s01, s02, s11, s12, s22),
+    ) = np.dot((used * used[:, 2:]).T, target.features).tolist()
+    if not math.isfinite(s00 + r10 + r20):
+        as_normalized_points(a, "m")  # a NaN or infinity in m_iy or m_iz reaches one of these sums
+    if target.unusable is not None:
+        raise type(target.unusable)(str(target.unusable))
+    if min(map(operator.mul, m_iz, target.m_iz_star)) <= 0.0:
+        _raise_opposite_sides(target, m_iz)
+    if target.collinear is not None:
+        raise CollinearPointsError(target.collinear)
+    h = _solve_normal_equations(target.frame, s00, s01, s02, s11, s12, s22, r10, r11, r12, r20, r21, r22)
+    return h, m_iy, m_iz, a
+
+
+def three_point_top_rows(target: PlanarTarget, m: NDArray[np.float64], m_iy: list[float], m_iz: list[float]) -> TopRows:
+    """Eqs. (16)-(17) for exactly three points: h_1 = M^{-1} [m_iz*/m_iz], h_2 = M^{-1} [m_iy m_iz*/m_iz].
+
+    A = diag(m_iz) M is square, so the least-squares solution of ``normal_equations_top_rows`` is the
+    exact one; M^{-1} (rows [1, m_iy*, m_iz*]) is ``target.m_star_inverse``. m_iy, m_iz: the current
+    points (m, (3, 3), normalized, for the error message of a non-finite point). Raises as
+    ``normal_equations_top_rows`` does, in the same order: NonFiniteInputError, PointBehindCameraError
+    (m_iz and m_iz* of opposite signs), CollinearPointsError (the weighted normal equations' determinant,
+    normal_det_unit * prod m_iz^2, not positive: an m_iz at the edge of underflow).
+    """
+    inverse = target.m_star_inverse
+    if inverse is None:
+        raise ValueError("three_point_top_rows needs a target of three usable, non-collinear points")
+    y0, y1, y2 = m_iy
+    z0, z1, z2 = m_iz
+    if not math.isfinite(y0 + y1 + y2 + z0 + z1 + z2):
+        as_normalized_points(m, "m")  # names the point
+    zs0, zs1, zs2 = target.m_iz_star
+    if z0 * zs0 <= 0.0 or z1 * zs1 <= 0.0 or z2 * zs2 <= 0.0:
+        _raise_opposite_sides(target, m_iz)
+    zzz = z0 * z1 * z2
+    if not target.normal_det_unit * zzz * zzz > 0.0:
+        raise CollinearPointsError(_SINGULAR_NORMAL_EQUATIONS)
+    b0, b1, b2 = zs0 / z0, zs1 / z1, zs2 / z2  # eq. (15): x_i/x_i*
+    c0, c1, c2 = b0 * y0, b1 * y1, b2 * y2
+    i00, i01, i02, i10, i11, i12, i20, i21, i22 = inverse
+    return (
+        i00 * b0 + i01 * b1 + i02 * b2,
+        i10 * b0 + i11 * b1 + i12 * b2,
+        i20 * b0 + i21 * b1 + i22 * b2,
+        i00 * c0 + i01 * c1 + i02 * c2,
+        i10 * c0 + i11 * c1 + i12 * c2,
+        i20 * c0 + i21 * c1 + i22 * c2,
+    )
+
+
+def normal_equations_top_rows(
+    target: PlanarTarget, m: NDArray[np.float64], m_iy: list[float], m_iz: list[float]
+) -> TopRows:
+    """Eqs. (16)-(17) by the 3x3 normal equations (module docstring), summed in one pass over the points.
+
+    The reference form, for any number of points: m (N, 3) normalized, m_iy, m_iz of the used points.
+    Raises NonFiniteInputError, the target's own error (too few points, camera height),
+    PointBehindCameraError (m_iz and m_iz* of opposite signs), CollinearPointsError, in that order.
+    """
     s00 = s01 = s02 = s11 = s12 = s22 = r10 = r11 = r12 = r20 = r21 = r22 = 0.0
     opposite = False
     for y, z, (u, v, uu, uv, vv, z_star) in zip(m_iy, m_iz, target.terms, strict=True):
@@ -236,14 +350,33 @@ def planar_homography_top_rows(
         r21 += c2 * u
         r22 += c2 * v
     if not math.isfinite(s00 + r10 + r20):
-        as_normalized_points(a, "m")  # a NaN or infinity in m_iy or m_iz reaches one of these sums
+        as_normalized_points(m, "m")  # a NaN or infinity in m_iy or m_iz reaches one of these sums
     if target.unusable is not None:
         raise type(target.unusable)(str(target.unusable))
     if opposite:
         _raise_opposite_sides(target, m_iz)
     if target.collinear is not None:
         raise CollinearPointsError(target.collinear)
-    # Symmetric 3x3 normal equations, solved with the adjugate.
+    return _solve_normal_equations(target.frame, s00, s01, s02, s11, s12, s22, r10, r11, r12, r20, r21, r22)
+
+
+def _solve_normal_equations(
+    frame: tuple[float, float, float, float],
+    s00: float,
+    s01: float,
+    s02: float,
+    s11: float,
+    s12: float,
+    s22: float,
+    r10: float,
+    r11: float,
+    r12: float,
+    r20: float,
+    r21: float,
+    r22: float,
+) -> TopRows:
+    """H's top rows from the symmetric 3x3 normal equations S h_j = r_j in the centred, scaled basis."""
+    # Solved with the adjugate.
     c00 = s11 * s22 - s12 * s12
     c01 = s02 * s12 - s01 * s22
     c02 = s01 * s12 - s02 * s11
@@ -252,20 +385,17 @@ def planar_homography_top_rows(
     c22 = s00 * s11 - s01 * s01
     det = s00 * c00 + s01 * c01 + s02 * c02
     if not det > 0.0:
-        raise CollinearPointsError(
-            "the normal equations of eqs. (16)-(17) are singular (weights m_iz^2 collapse the desired points "
-            "onto a line): eqs. (16)-(17) do not determine H"
-        )
+        raise CollinearPointsError(_SINGULAR_NORMAL_EQUATIONS)
     inv = 1.0 / det
     # Back from the centred, scaled basis [1, u, v] to [1, m_iy*, m_iz*].
-    c_y, s_y, c_z, s_z = target.frame
+    c_y, s_y, c_z, s_z = frame
     h01 = (c01 * r10 + c11 * r11 + c12 * r12) * inv / s_y
     h02 = (c02 * r10 + c12 * r11 + c22 * r12) * inv / s_z
     h11 = (c01 * r20 + c11 * r21 + c12 * r22) * inv / s_y
     h12 = (c02 * r20 + c12 * r21 + c22 * r22) * inv / s_z
     h00 = (c00 * r10 + c01 * r11 + c02 * r12) * inv - h01 * c_y - h02 * c_z
     h10 = (c00 * r20 + c01 * r21 + c02 * r22) * inv - h11 * c_y - h12 * c_z
-    return (h00, h01, h02, h10, h11, h12), m_iy, m_iz, a
+    return (h00, h01, h02, h10, h11, h12)
 
 
 def homography_from_top_rows(h: TopRows) -> NDArray[np.float64]:
