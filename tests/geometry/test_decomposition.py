@@ -14,6 +14,7 @@ from tests.geometry.scenes import Scene, normal, plane_points, random_scene, wel
 from wmr_hil.errors import DegenerateHomographyError
 from wmr_hil.geometry import frames
 from wmr_hil.geometry.decomposition import (
+    REFINE_ITERATIONS,
     PlanarDecomposition,
     decompose_planar_homography,
     decomposition_with_normal,
@@ -192,3 +193,45 @@ def test_property_truth_among_candidates(theta, x, y, azimuth, elevation, d_star
         R = rotation_from_theta(c.theta)
         assert np.allclose(R.T @ R, np.eye(3))
         assert math.isfinite(c.residual)
+
+
+def _reference_candidates(H: np.ndarray, m_star: np.ndarray) -> list[tuple[float, ...]]:
+    """The decomposition as the module docstring states it, in numpy: for each root theta = psi +- delta,
+    REFINE_ITERATIONS times n = D's first right singular vector (np.linalg.svd), then theta refitted
+    given n (atan2(B12 - B21, B11 + B22), B = H_t (I - n n^T)); t = D n, residual ||D - t n^T||_F."""
+    Ht = H[:2]
+    P, Q = H[0, 0] + H[1, 1], H[0, 1] - H[1, 0]
+    rho = math.hypot(P, Q)
+    delta = math.acos(max(-1.0, min(1.0, (np.linalg.det(H[:2, :2]) + 1.0) / rho)))
+    out = []
+    for theta in (math.atan2(Q, P) + delta, math.atan2(Q, P) - delta):
+        for _ in range(REFINE_ITERATIONS):
+            n = np.linalg.svd(Ht - rotation_from_theta(theta)[:2])[2][0]
+            B = Ht @ (np.eye(3) - np.outer(n, n))
+            theta = math.atan2(B[0, 1] - B[1, 0], B[0, 0] + B[1, 1])
+        D = Ht - rotation_from_theta(theta)[:2]
+        t = D @ n
+        if n @ m_star.sum(axis=0) < 0:
+            n, t = -n, -t
+        out.append((theta, t[0], t[1], *n, float(np.linalg.norm(D - np.outer(t, n)))))
+    return out
+
+
+@pytest.mark.parametrize("tilted", [False, True], ids=["wall", "tilted"])
+def test_float_candidates_equal_the_numpy_reference(tilted):
+    # candidate_pair writes the iteration out in floats (the servo's hot path): it must be the same
+    # computation as the plain numpy statement of it, on measured (noisy) homographies of 3, 4 and 16 points.
+    rng = np.random.default_rng(20 + tilted)
+    worst = 0.0
+    for k in range(600):
+        s = random_scene(rng, tilted=tilted, n_points=(3, 4, 16)[k % 3])
+        m = s.m + np.concatenate([np.zeros((len(s.m), 1)), rng.normal(0, 1e-3, (len(s.m), 2))], axis=1)
+        H = planar_homography_from_points(m, s.m_star).H
+        fast = decompose_planar_homography(H, s.m_star)
+        for ref in _reference_candidates(H, s.m_star):
+            # Matched by pose: two wall candidates can fit equally well, so their order is not compared.
+            c = min(fast, key=lambda c: abs(wrap_angle(c.theta - ref[0])) + np.abs(c.n_star - ref[3:6]).sum())
+            got = (c.theta, *c.q_over_d_star[:2], *c.n_star, c.residual)
+            worst = max(worst, abs(wrap_angle(got[0] - ref[0])), float(np.abs(np.subtract(got[1:], ref[1:])).max()))
+    # Measured: 2e-13 (wall), 9e-13 (tilted): rounding, near-merged roots amplify it.
+    assert worst < 1e-10

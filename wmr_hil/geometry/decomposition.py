@@ -96,15 +96,9 @@ def _translation_and_residual(
     t0 = d00 * n0 + d01 * n1 + d02 * n2
     t1 = d10 * n0 + d11 * n1 + d12 * n2
     # ||D - t n^T||_F summed term by term: ||D||^2 - |D n|^2 would cancel down to a sqrt(eps) floor.
-    r2 = (
-        (d00 - t0 * n0) ** 2
-        + (d01 - t0 * n1) ** 2
-        + (d02 - t0 * n2) ** 2
-        + (d10 - t1 * n0) ** 2
-        + (d11 - t1 * n1) ** 2
-        + (d12 - t1 * n2) ** 2
-    )
-    return t0, t1, math.sqrt(r2)
+    e0, e1, e2 = d00 - t0 * n0, d01 - t0 * n1, d02 - t0 * n2
+    e3, e4, e5 = d10 - t1 * n0, d11 - t1 * n1, d12 - t1 * n2
+    return t0, t1, math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5)
 
 
 #: One solution as plain floats, (theta, t_x, t_y, n_x, n_y, n_z, residual): what the servo's hot path
@@ -144,7 +138,12 @@ def decomposition_with_normal(H: ArrayLike, n_star: ArrayLike) -> PlanarDecompos
 
 def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candidate:
     """From a root theta, alternate REFINE_ITERATIONS times: n from the rank-one factor of
-    D = H_t - R_t(theta), then theta refitted given n (``decomposition_with_normal``)."""
+    D = H_t - R_t(theta), then theta refitted given n (``decomposition_with_normal``).
+
+    ``_rotation_given_normal`` and ``_translation_and_residual`` are written out here, term for term
+    (the same floating-point operations): this runs four refits per view, and the calls cost as much
+    as their arithmetic.
+    """
     h00, h01, h02, h10, h11, h12 = h
     # D's third column is h3 = (h02, h12) for every theta: its products are formed once.
     h02h02, h02h12, h12h12 = h02 * h02, h02 * h12, h12 * h12
@@ -172,9 +171,21 @@ def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candid
             n0, n1, n2 = 1.0, 0.0, 0.0  # D = 0 exactly (H = I): any direction fits, n* is unobservable
         else:
             n0, n1, n2 = v0 / norm, v1 / norm, v2 / norm
-        c, s = _rotation_given_normal(h, n0, n1, n2)
+        # theta refitted given n (``_rotation_given_normal``).
+        hn0 = h00 * n0 + h01 * n1 + h02 * n2
+        hn1 = h10 * n0 + h11 * n1 + h12 * n2
+        y = (h01 - hn0 * n1) - (h10 - hn1 * n0)
+        x = (h00 - hn0 * n0) + (h11 - hn1 * n1)
+        r = math.hypot(x, y)
+        c, s = (x / r, y / r) if r > 0.0 else (1.0, 0.0)
+    # t = D n and ||D - t n^T||_F (``_translation_and_residual``).
+    d00, d01, d10, d11 = h00 - c, h01 - s, h10 + s, h11 - c
+    t0 = d00 * n0 + d01 * n1 + h02 * n2
+    t1 = d10 * n0 + d11 * n1 + h12 * n2
+    e0, e1, e2 = d00 - t0 * n0, d01 - t0 * n1, h02 - t0 * n2
+    e3, e4, e5 = d10 - t1 * n0, d11 - t1 * n1, h12 - t1 * n2
+    r = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5)
     theta = math.atan2(s, c)
-    t0, t1, r = _translation_and_residual(h, c, s, n0, n1, n2)
     # Sign that puts the target in front of the desired camera (d* > 0, eq. 8): sum_i n^T m_i* >= 0.
     if n0 * s0 + n1 * s1 + n2 * s2 >= 0.0:
         return (theta, t0, t1, n0, n1, n2, r)
