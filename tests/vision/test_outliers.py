@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from wmr_hil.errors import ConfigError, TooFewPointsError
+from wmr_hil.errors import ConfigError, NonFiniteInputError, TooFewPointsError
 from wmr_hil.geometry.camera import Intrinsics, pixels_from_m
 from wmr_hil.geometry.planar import normalized_points, points_in_current_frame
-from wmr_hil.vision.outliers import OutlierSettings, planar_inliers, reject_outliers
+from wmr_hil.vision.outliers import OutlierRejector, OutlierSettings, planar_inliers, reject_outliers
 from wmr_hil.vision.points import ImagePoints
 
 CAMERA = Intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480, dist=(-0.1, 0.02, 0.0, 0.0, 0.0))
@@ -85,3 +85,33 @@ def test_too_few_points_and_bad_settings():
         OutlierSettings(threshold_px=0.0)
     with pytest.raises(ConfigError):
         OutlierSettings(model="affine")
+
+
+@pytest.mark.parametrize("camera", [CAMERA, Intrinsics(260.0, 260.0, 130.0, 130.0, 260, 260, skew=0.5)])
+def test_the_rejector_gives_what_reject_outliers_gives(camera) -> None:
+    """OutlierRejector (m* prepared once, the fast path in plain floats) against reject_outliers on
+    clean points, noise, a displaced point, four points, an extra id, NaN and a collinear set."""
+    taught, seen = _scene(9, seed=3)
+    rng = np.random.default_rng(4)
+    noisy = ImagePoints(seen.ids, seen.uv + rng.normal(0.0, 0.3, seen.uv.shape))
+    extra = ImagePoints((*seen.ids, 999), np.vstack([seen.uv, [[10.0, 10.0]]]))
+    four = ImagePoints(seen.ids[:4], seen.uv[:4])
+    settings = OutlierSettings()
+    rejector = OutlierRejector(taught, camera, settings)
+    for current in (seen, noisy, _displaced(seen, [3], 4.0), _displaced(four, [0], 10.0), extra, seen):
+        kept, result = rejector(current)
+        kept_ref, ref = reject_outliers(current, taught, camera, settings)
+        assert kept.ids == kept_ref.ids and result.identifiable == ref.identifiable
+        np.testing.assert_array_equal(kept.uv, kept_ref.uv)
+        np.testing.assert_array_equal(result.inliers, ref.inliers)
+        np.testing.assert_allclose(result.errors_px, ref.errors_px, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(result.H, ref.H, rtol=1e-12, atol=1e-12)
+    nan = ImagePoints(seen.ids, np.where(np.arange(9)[:, None] == 2, np.nan, seen.uv))
+    with pytest.raises(NonFiniteInputError):
+        rejector(nan)
+    # collinear desired points (through the principal point: a line under distortion too)
+    line = ImagePoints(taught.ids[:3], np.array([[camera.cx - d, camera.cy - d] for d in (60.0, 20.0, -50.0)]))
+    with pytest.raises(TooFewPointsError):
+        reject_outliers(line, line, camera, settings)
+    with pytest.raises(TooFewPointsError):
+        OutlierRejector(line, camera, settings)(line)

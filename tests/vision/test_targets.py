@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+import cv2
 import numpy as np
 import pytest
 
@@ -11,13 +12,15 @@ from drivers.camera import CameraScene, GrabberSettings
 from sim_backends.sim_camera import SimCamera
 from sim_backends.target_render import marker_wall_points
 from tests.sim_backends.scenes import POINTS_9, VGA
+from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.nodes.camera import build_pipeline, taught_image
 from wmr_hil.sim.closed_loop import project_target
+from wmr_hil.vision.dots import DotDetectorSettings, DotTracker
 from wmr_hil.vision.klt import KltSettings
 from wmr_hil.vision.outliers import OutlierSettings
 from wmr_hil.vision.points import ImagePoints
-from wmr_hil.vision.targets import TargetPipeline
+from wmr_hil.vision.targets import DotTargetDetector, DotWindows, TargetPipeline
 
 MARKERS, MARKER_IDS = marker_wall_points([[0, 1, 2], [3, 4, 5]], side=0.16, gap=0.08, distance=2.0)
 POSES = [Pose2D(0.0, 0.0, 0.0), Pose2D(-0.6, 0.15, 0.12), Pose2D(-0.9, -0.2, -0.15), Pose2D(-0.3, 0.3, 0.2)]
@@ -127,3 +130,101 @@ def test_a_displaced_point_is_rejected_before_publishing() -> None:
     pipeline = TargetPipeline(planted, KltSettings(detect_every=1), taught, intrinsics, OutlierSettings())
     out = pipeline.update(np.zeros((VGA.height, VGA.width), np.uint8))
     assert seen.ids[5] not in out.points.ids and len(out.points) == len(seen) - 1 and out.rejected == 1
+
+
+def _dot_detector(windows: DotWindows | None = None, camera=VGA, points=POINTS_9) -> DotTargetDetector:
+    taught = project_target(points, POSES[0], camera)
+    tracker = DotTracker(tuple(range(len(points))), taught.uv, camera)
+    return DotTargetDetector(DotDetectorSettings(), tracker, windows)
+
+
+def _frames(poses, noise: float = 3.0, blur: float = 0.8, camera=VGA, points=POINTS_9):
+    settings = GrabberSettings(fps=0.0, dot_radius=0.025, noise=noise, blur=blur, seed=3)
+    camera = SimCamera.from_settings(settings, CameraScene(camera, points, poses[0]))
+    return [camera.render(p) for p in poses]
+
+
+def test_dots_followed_in_windows_are_the_full_detections() -> None:
+    """Between full detections every dot is measured in its window: the same ids and centroids as a
+    full detection on every frame, at a fraction of the full detections."""
+    poses = [Pose2D(-0.9 + 0.003 * k, 0.1 - 0.001 * k, 0.1 - 0.002 * k) for k in range(40)]
+    windowed, full = _dot_detector(), _dot_detector(DotWindows(enabled=False))
+    worst = 0.0
+    for image in _frames(poses):
+        a, b = windowed.detect(image), full.detect(image)
+        assert a.ids == b.ids and len(a) == 9
+        worst = max(worst, float(np.abs(a.uv - b.uv).max()))
+    print(f"\nwindows vs full detections: max {worst:.1e} px, {windowed.full_detections} full of {len(poses)}")
+    assert worst < 0.01
+    assert windowed.full_detections == 1 and windowed.window_frames == len(poses) - 1
+    assert full.full_detections == len(poses) and full.window_frames == 0
+
+
+def test_a_jump_or_follow_makes_the_next_detection_full() -> None:
+    poses = [Pose2D(-0.9 + 0.002 * k, 0.1, 0.1) for k in range(6)] + [Pose2D(-0.7, 0.0, -0.05)]
+    frames = _frames(poses, noise=0.0, blur=0.0)
+    detector = _dot_detector()
+    for image in frames[:6]:
+        detector.detect(image)
+    assert detector.full_detections == 1
+    points = detector.detect(frames[6])  # ~20 px jumps: no dot is in its window
+    assert detector.full_detections == 2
+    truth = _truth(*_setup("dots"), poses[6])
+    assert set(points.ids) == set(truth)
+    assert max(np.linalg.norm(uv - truth[i]) for i, uv in zip(points.ids, points.uv, strict=True)) < 0.2
+    detector.detect(frames[6])
+    assert detector.full_detections == 2  # followed in windows again
+    detector.follow(points)
+    detector.detect(frames[6])
+    assert detector.full_detections == 3  # someone else moved the tracks: detected in full
+
+
+def test_a_dot_leaving_the_view_is_dropped_and_looked_for_every_few_frames() -> None:
+    """Turn until dots leave the image and come back: each dot in view keeps its id, a dot that
+    leaves is dropped at once, and while one is missing every full_every-th frame is a full detection."""
+    turn = [Pose2D(-0.5, 0.0, 0.015 * k) for k in range(40)]
+    poses = turn + turn[::-1]
+    settings, scene = _setup("dots")
+    detector = _dot_detector(DotWindows(full_every=5))
+    left, back = set(), set()
+    previous: set[int] = set()
+    for k, image in enumerate(_frames(poses)):
+        points = detector.detect(image)
+        truth = _truth(settings, scene, poses[k])
+        inside = {i for i, uv in truth.items() if 8 <= uv[0] <= VGA.width - 9}
+        assert set(points.ids) <= set(truth)
+        for i, uv in zip(points.ids, points.uv, strict=True):
+            assert np.linalg.norm(uv - truth[i]) < 0.3, (k, i)
+        left |= previous - set(points.ids)
+        back |= set(points.ids) & left
+        previous = set(points.ids)
+        assert inside - set(points.ids) == set() or k >= 40, (k, inside - set(points.ids))
+    assert left and back, "some dots should leave and come back"
+    assert detector.full_detections < len(poses) // 2
+
+
+def test_a_wrong_blob_in_a_dots_window_is_refused() -> None:
+    """A dot hidden and a dark blob 8 px away, inside its window and gate: off the planar-motion model
+    of the others by more than tol_px, so the frame is detected in full and the id is not published."""
+    poses = [Pose2D(-0.9, 0.1, 0.1)] * 3
+    frames = _frames(poses, noise=0.0, blur=0.0)
+    detector = _dot_detector(DotWindows(margin_px=12.0))
+    detector.detect(frames[0])
+    points = detector.detect(frames[1])
+    assert detector.window_frames == 1
+    u, v = points.uv[points.ids.index(4)]
+    image = frames[2].copy()
+    cv2.circle(image, (round(u), round(v)), 9, 220, -1)  # hide dot 4
+    cv2.circle(image, (round(u) + 8, round(v)), 4, 20, -1)  # a blob of its size nearby
+    out = detector.detect(image)
+    assert detector.full_detections == 2 and 4 not in out.ids and len(out) == 8
+
+
+def test_bad_frames_are_refused_clearly() -> None:
+    detector = _dot_detector()
+    with pytest.raises(ValueError, match="mono8"):
+        detector.detect(np.zeros((VGA.height, VGA.width, 3), np.uint8))
+    with pytest.raises(ConfigError):
+        DotWindows(margin_px=0.0)
+    with pytest.raises(ConfigError):
+        DotWindows(full_every=0)

@@ -1,13 +1,18 @@
 """Dark dots on a bright board: subpixel centroids, and ids that stay those of the taught points.
 
-Detection (``detect_dots``): threshold (Otsu per frame, or a fixed grey level), 8-connected blobs
-(their outer contours: ~0.1 ms on 640x480 where ``connectedComponentsWithStats`` takes ~2.5 ms), gates
-on area, bounding-box aspect, fill (area over box) and distance to the image border (a clipped dot has
-a biased centroid, so it is dropped); then, over each blob's box padded by a few pixels, the
-intensity-weighted centroid with weights max(0, b - 3 s - I) where b and s are the median and
-MAD-sigma of the box's board (below-threshold) pixels. Pixels of other blobs are excluded. A
-symmetric blurred dot keeps its centroid under any monotonic weight, so the threshold only decides
-which pixels count, not where the centre is.
+Detection (``detect_dots``): threshold (``dark_level``: Otsu's of a grid of the frame, or a fixed grey
+level), 8-connected blobs (their outer contours: ~0.1 ms on 640x480 where
+``connectedComponentsWithStats`` takes ~2.5 ms), gates on area, bounding-box aspect, fill (area over
+box) and distance to the image border (a clipped dot has a biased centroid, so it is dropped); then,
+over each blob's box padded by a few pixels, the intensity-weighted centroid with weights max(0, b - 3 s
+- I) where b and s are the median and MAD-sigma of the box's board (below-threshold) pixels. Pixels of
+other blobs are excluded. A symmetric blurred dot keeps its centroid under any monotonic weight, so the
+threshold only decides which pixels count, not where the centre is.
+
+Following (``dots_near``): known dots measured in small windows around their predicted positions,
+exactly as ``detect_dots`` measures them (the same level, box, board pixels and weights), without
+the passes over the whole image; a dot that is not where predicted (moved further than the window's
+margin, merged with something, left the image) is reported not found.
 
 Identification (``identify_dots``): which detection is which taught point. The robot moves in a plane
 and the camera only yaws, so the Euclidean homography has H's Z row = [0, 0, 1] (Fang et al. 2002,
@@ -42,7 +47,10 @@ re-identifies missing ids among the unmatched detections and rejects a track tha
 With fewer than 3 matched tracks everything is identified from scratch, and failing that the
 remaining tracks are followed by their gates alone until identification succeeds again (retried when
 the number of detections changes, else every ``retry_frames`` frames: an attempt costs ~1.5 ms for 4
-taught points, ~30-50 ms for 9).
+taught points, ~30-50 ms for 9). ``update_near`` takes one measurement per track instead (from
+``dots_near`` at ``predict()``'s positions): ids cannot change there, so it only checks each
+against its gate and the planar-motion model of all of them (``tol_px``), and refuses the frame
+(None) for ``update`` to handle when one fails.
 """
 
 from __future__ import annotations
@@ -55,8 +63,10 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from wmr_hil.errors import ConfigError
+from wmr_hil.errors import ConfigError, GeometryError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels, pixels_from_m
+from wmr_hil.geometry.homography import PlanarTarget, planar_target
+from wmr_hil.vision.outliers import m_from_pixels_small, planar_fit_errors
 
 
 @dataclass(frozen=True)
@@ -168,27 +178,27 @@ def _blob_centroid(
     x1, y1 = min(x + bw + s.pad, w), min(y + bh + s.pad, h)
     ox, oy = origin
     dark = binary[y0 - oy : y1 - oy, x0 - ox : x1 - ox]
-    in_blob = dark != 0
     if contour is None:
         area = cv2.countNonZero(dark)
     else:
         mine = np.zeros((y1 - y0, x1 - x0), np.uint8)
         cv2.drawContours(mine, [contour], 0, 255, thickness=cv2.FILLED, offset=(ox - x0, oy - y0))
-        in_mine = mine != 0
         area = cv2.countNonZero(mine & dark)
     if area < s.min_area or area > max_area or area < s.min_fill * bw * bh:
         return None
+    # (numpy calls cost more than their arithmetic on patches this small: as few as will do)
     patch = img[y0:y1, x0:x1]
-    board = patch[~in_blob]
+    board = patch[dark == 0]
     if board.size >= 8:
         level = _median(board)
-        sigma = 1.4826 * _median(np.abs(board.astype(np.float32) - np.float32(level)))
+        deviation = board - np.float32(level)  # float32, exact for grey levels
+        sigma = 1.4826 * _median(np.abs(deviation, out=deviation))
     else:  # no board pixels around: weigh by the blob's own brightest pixel
         level, sigma = float(patch.max()), 0.0
-    weights = np.float32(level - 3.0 * sigma) - patch.astype(np.float32)
+    weights = np.float32(level - 3.0 * sigma) - patch
     np.maximum(weights, 0.0, out=weights)
     if contour is not None:
-        weights[in_blob & ~in_mine] = 0.0  # pixels of a neighbouring blob
+        weights[dark > mine] = 0.0  # pixels of a neighbouring blob (dark, not this blob's: 255 > 0)
     moments = cv2.moments(weights)  # sums of w, w x, w y over the patch, in double precision
     total = moments["m00"]
     if total <= 0.0:
@@ -210,7 +220,7 @@ def detect_dots(image: NDArray[np.uint8], settings: DotDetectorSettings | None =
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     max_area = s.max_area_fraction * h * w
     uv, area, side = [], [], []
-    for contour, (_, _, _, parent) in zip(contours, hierarchy[0] if contours else (), strict=True):
+    for contour, parent in zip(contours, hierarchy[0, :, 3].tolist() if contours else (), strict=True):
         if parent >= 0:  # the boundary of a hole
             continue
         box = cv2.boundingRect(contour)
@@ -264,9 +274,10 @@ def dots_near(
     level = dark_level(img, s)
     max_area = s.max_area_fraction * h * w
     keep = max(s.pad, 1)  # the padded box (and at least one pixel of board) inside the window
-    uv = np.full(pred.shape, np.nan)
-    area = np.zeros(pred.shape[0], np.int64)
-    found_side = np.zeros(pred.shape[0], np.int64)
+    nan = math.nan
+    uv = [(nan, nan)] * pred.shape[0]
+    area = [0] * pred.shape[0]
+    found_side = [0] * pred.shape[0]
     for k, ((u, v), sd) in enumerate(zip(pred.tolist(), sides.tolist(), strict=True)):
         if not (math.isfinite(u) and math.isfinite(v)):
             continue
@@ -277,11 +288,11 @@ def dots_near(
             continue
         _, window = cv2.threshold(img[wy0:wy1, wx0:wx1], level, 255, cv2.THRESH_BINARY_INV)
         contours, hierarchy = cv2.findContours(window, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-        outer = [c for c, link in zip(contours, hierarchy[0] if contours else (), strict=True) if link[3] < 0]
-        if not outer:
+        if not contours:
             continue
+        outer = [c for c, parent in zip(contours, hierarchy[0, :, 3].tolist(), strict=True) if parent < 0]
         boxes = [cv2.boundingRect(c) for c in outer]
-        j = _box_at(boxes, u - wx0, v - wy0)
+        j = _box_at(boxes, u - wx0, v - wy0) if len(boxes) > 1 else 0
         bx, by, bw, bh = boxes[j]
         if (
             (bx < keep and wx0 > 0)
@@ -298,7 +309,7 @@ def dots_near(
             uv[k] = found[:2]
             area[k] = found[2]
             found_side[k] = max(bw, bh)
-    return Dots(uv, area, found_side, level)
+    return Dots(np.array(uv, float).reshape(-1, 2), np.array(area, np.int64), np.array(found_side, np.int64), level)
 
 
 # --- the planar-motion model ---------------------------------------------------------------------
@@ -514,6 +525,7 @@ class Tracks:
     ids: tuple[int, ...]
     uv: NDArray[np.float64]
     reidentified: bool = False  # True when ids came from (re)identification rather than tracking alone
+    det_index: tuple[int, ...] = ()  # which detection each track is (``update``; empty from ``update_near``)
 
 
 class DotTracker:
@@ -539,6 +551,8 @@ class DotTracker:
         self.identifications = 0  # full (re)identifications that succeeded
         self._frame = 0
         self._failed: tuple[int, int] | None = None  # (frame, detection count) of the last failed attempt
+        self._K = intrinsics.K
+        self._targets: dict[tuple[int, ...], PlanarTarget | None] = {}  # m* prepared per set of tracked ids
 
     def reset(self) -> None:
         self._uv.clear()
@@ -568,7 +582,64 @@ class DotTracker:
         self._uv = new_uv
         ids = tuple(sorted(new_uv))
         uv = np.array([new_uv[i] for i in ids], dtype=float).reshape(-1, 2)
-        return Tracks(ids, uv, reidentified)
+        return Tracks(ids, uv, reidentified, tuple(matched[i] for i in ids))
+
+    def predict(self) -> tuple[tuple[int, ...], NDArray[np.float64]]:
+        """The tracks' ids (ascending) and where constant velocity puts them in the next frame (K, 2)."""
+        ids = tuple(sorted(self._uv))
+        return ids, np.array([self._uv[i] + self._vel[i] for i in ids], dtype=float).reshape(-1, 2)
+
+    def update_near(self, ids: tuple[int, ...], predicted: ArrayLike, uv: ArrayLike) -> Tracks | None:
+        """This frame's tracks from each track's own measurement near its prediction (``dots_near``).
+
+        ``ids`` and ``predicted`` are ``predict()``'s, ``uv`` (K, 2) the measurements (NaN: not
+        found). None, with the tracks left as they were, when the frame needs a full detection
+        (``update``): a track was not found, landed outside its gate (the same gate as ``update``'s:
+        at most ``gate_px`` and 0.45x the smallest distance between two predictions, so two ids
+        never swap), or is off the planar-motion model of the others by more than ``tol_px``
+        (transfer error in undistorted pixels); also with fewer than 4 tracks (3 always fit).
+        """
+        uv = np.array(uv, float).reshape(-1, 2)  # a copy: the tracks keep rows of it
+        n = len(ids)
+        if n < 4 or uv.shape[0] != n or ids != tuple(sorted(self._uv)):
+            return None
+        # plain floats: for 4-16 tracks numpy's per-call overhead costs more than the arithmetic
+        pred = np.asarray(predicted, float).reshape(-1, 2).tolist()
+        meas = uv.tolist()
+        if len(pred) != n:
+            return None
+        gap2 = min((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 for k, a in enumerate(pred) for b in pred[k + 1 :])
+        gate = min(self.settings.gate_px, 0.45 * math.sqrt(gap2))
+        for (pu, pv), (u, v) in zip(pred, meas, strict=True):
+            if not (u - pu) ** 2 + (v - pv) ** 2 <= gate * gate:  # also False for NaN: not found
+                return None
+        errors = self._transfer_errors(ids, uv)
+        if errors is None or max(errors) > self.settings.identify.tol_px:
+            return None
+        self._frame += 1
+        rows = list(uv)
+        self._vel = {i: row - self._uv[i] for i, row in zip(ids, rows, strict=True)}
+        self._uv = dict(zip(ids, rows, strict=True))
+        return Tracks(ids, uv)
+
+    def _transfer_errors(self, ids: tuple[int, ...], uv: NDArray[np.float64]) -> list[float] | None:
+        """Each track's transfer error (px) under the planar homography fitted to all of them; None if
+        they are degenerate (collinear, at camera height)."""
+        target = self._targets.get(ids, False)
+        if target is False:
+            if len(self._targets) >= 64:  # ids come and go with the view: keep the cache small
+                self._targets.clear()
+            try:
+                target = planar_target(self._m_star[[self._index[i] for i in ids]])
+            except GeometryError:
+                target = None
+            self._targets[ids] = target
+        if target is None or target.unusable is not None or target.collinear is not None:
+            return None
+        try:
+            return planar_fit_errors(target, m_from_pixels_small(uv, self.intrinsics), self._K)[1]
+        except GeometryError:
+            return None
 
     def _may_retry(self, n_det: int) -> bool:
         """After a failed identification, retry when the detection count changes or every few frames."""

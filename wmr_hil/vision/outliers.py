@@ -29,6 +29,7 @@ and ``planar_inliers`` returns all points as inliers with ``identifiable=False``
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,9 +38,14 @@ from numpy.typing import ArrayLike, NDArray
 from wmr_hil.errors import ConfigError, GeometryError, TooFewPointsError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
 from wmr_hil.geometry.homography import (
+    PlanarTarget,
+    TopRows,
     as_normalized_points,
     homography_from_points_dlt,
+    homography_from_top_rows,
     planar_homography_from_points,
+    planar_homography_top_rows,
+    planar_target,
 )
 from wmr_hil.vision.points import ImagePoints
 
@@ -86,6 +92,46 @@ def _transfer_errors(H: NDArray[np.float64], m: NDArray[np.float64], m_star: NDA
         err = np.linalg.norm(_undistorted_pixels(pred, K) - _undistorted_pixels(m, K), axis=1)
     err[~np.isfinite(err) | (pred[:, 0] <= 0)] = np.inf
     return err
+
+
+def m_from_pixels_small(uv: NDArray[np.float64], intrinsics: Intrinsics) -> NDArray[np.float64]:
+    """``m_from_pixels`` for a few points (N, 2): in plain floats when there is no distortion (~2 us
+    where the array version costs ~10 us): eq. (4) inverted, then frames.py's m = [1, -x/z, -y/z]."""
+    if intrinsics.has_distortion:
+        return m_from_pixels(uv, intrinsics)
+    fx, fy, cx, cy, skew = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, intrinsics.skew
+    rows = []
+    for u, v in uv.tolist():
+        y = (v - cy) / fy
+        rows.append((1.0, -(u - cx - skew * y) / fx, -y))
+    return np.array(rows, dtype=float).reshape(-1, 3)
+
+
+def planar_fit_errors(
+    target: PlanarTarget, m: NDArray[np.float64], K: NDArray[np.float64]
+) -> tuple[TopRows, list[float]]:
+    """Eqs. (15)-(17) fitted to the current points m (N, 3) against a prepared m* (``planar_target``),
+    and each point's transfer error in undistorted pixels, |K (pi(H m_i*) - pi(m_i))| (inf for a
+    point the fit puts behind the camera): what ``planar_inliers`` computes, in plain floats (for
+    3-16 points numpy's per-call overhead costs more than the arithmetic).
+
+    Raises what ``planar_homography_from_points`` raises for a degenerate set. Fang et al. 2002,
+    eqs. (10), (15)-(17)."""
+    h, _, _, a = planar_homography_top_rows(target, m)
+    h00, h01, h02, h10, h11, h12 = h
+    fx, skew, fy = float(K[0, 0]), float(K[0, 1]), float(K[1, 1])
+    errors = []
+    for (_, m_y, m_z), (_, ys, zs) in zip(a.tolist(), target.m_star.tolist(), strict=True):
+        ratio = h00 + h01 * ys + h02 * zs  # x_i / x_i* = H_X . m*
+        if not ratio > 0.0:
+            errors.append(math.inf)
+            continue
+        # predicted minus measured m = [1, H_Y . m* / ratio, m_z* / ratio]; OpenCV's x = -m_y, y = -m_z
+        dy = (h10 + h11 * ys + h12 * zs) / ratio - m_y
+        dz = zs / ratio - m_z
+        error = math.hypot(fx * dy + skew * dz, fy * dz)
+        errors.append(error if math.isfinite(error) else math.inf)
+    return h, errors
 
 
 def _planar_fit(m: NDArray[np.float64], m_star: NDArray[np.float64]) -> NDArray[np.float64] | None:
@@ -180,3 +226,55 @@ def reject_outliers(
     m_star = m_from_pixels(uv_star[found], intrinsics)
     result = planar_inliers(m, m_star, intrinsics, settings)
     return matched.subset(result.inliers), result
+
+
+class OutlierRejector:
+    """``reject_outliers`` against one desired image, with m* prepared once per set of ids.
+
+    The usual frame has no outlier and takes ``planar_inliers``' fast path (the fit to every point
+    leaves each within half the threshold, or there are too few points to outvote one); with m*
+    prepared (``planar_target``) and the fit in plain floats (``planar_fit_errors``) that costs
+    ~20 us instead of ~150. Anything else goes to ``reject_outliers`` itself: the same result.
+    """
+
+    #: Prepared subsets of the desired points kept at most (ids come and go with the view).
+    MAX_TARGETS = 64
+
+    def __init__(self, desired: ImagePoints, intrinsics: Intrinsics, settings: OutlierSettings) -> None:
+        self.desired = desired
+        self.intrinsics = intrinsics
+        self.settings = settings
+        self._index = {i: k for k, i in enumerate(desired.ids)}
+        self._m_star = m_from_pixels(desired.uv, intrinsics)
+        self._K = intrinsics.K
+        self._targets: dict[tuple[int, ...], PlanarTarget | None] = {}
+
+    def _target(self, ids: tuple[int, ...]) -> PlanarTarget | None:
+        target = self._targets.get(ids, False)
+        if target is False:
+            if len(self._targets) >= self.MAX_TARGETS:
+                self._targets.clear()
+            try:
+                target = planar_target(self._m_star[[self._index[i] for i in ids]])
+            except GeometryError:
+                target = None
+            self._targets[ids] = target
+        return target
+
+    def __call__(self, current: ImagePoints) -> tuple[ImagePoints, InlierResult]:
+        n = len(current)
+        if self.settings.model == "planar" and n >= 3 and all(i in self._index for i in current.ids):
+            target = self._target(current.ids)
+            if target is not None and target.unusable is None and target.collinear is None:
+                try:
+                    m = m_from_pixels_small(current.uv, self.intrinsics)
+                    h, errors = planar_fit_errors(target, m, self._K)
+                except GeometryError:
+                    pass  # reject_outliers raises the matching TooFewPointsError or error
+                else:
+                    if n <= 4 or max(errors) <= 0.5 * self.settings.threshold_px:
+                        result = InlierResult(
+                            np.ones(n, dtype=bool), homography_from_top_rows(h), np.array(errors), n > 4
+                        )
+                        return current, result
+        return reject_outliers(current, self.desired, self.intrinsics, self.settings)
