@@ -17,6 +17,7 @@ policy asks for more views because noisy normals scatter by degrees.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -25,7 +26,15 @@ import pytest
 from tests.geometry.scenes import Scene, moved, random_scene
 from wmr_hil.errors import DegenerateHomographyError
 from wmr_hil.geometry.decomposition import decompose_planar_homography
-from wmr_hil.geometry.estimate import NormalBelief, NormalPolicy, estimate_planar_pose, is_physically_valid
+from wmr_hil.geometry.estimate import (
+    NormalBelief,
+    NormalPolicy,
+    PoseChoice,
+    choose_decomposition,
+    estimate_planar_pose,
+    is_physically_valid,
+)
+from wmr_hil.geometry.homography import planar_homography_top_rows, planar_target
 from wmr_hil.geometry.planar import wrap_angle
 
 ROOT_SEPARATION = 0.01  # rad
@@ -201,3 +210,36 @@ def test_no_physically_valid_candidate_raises():
             return
         assert est.n_valid >= 1
     pytest.fail("no mirrored view was rejected")
+
+
+def test_beliefs_and_choices_built_without_init_are_the_same_values():
+    # The per-view update builds NormalBelief and PoseChoice without their __init__/__new__ (speed):
+    # they must be the values those would build, frozen, through unresolved, resolving and held views.
+    rng = np.random.default_rng(12)
+    s = random_scene(rng, tilted=False, n_points=4)
+    policy = NormalPolicy(min_votes=3.0, dominance=2.0)
+    belief, sources = NormalBelief(), set()
+    for _ in range(30):
+        target = planar_target(s.m_star)
+        h, m_iy, m_iz, _ = planar_homography_top_rows(target, s.m)
+        choice = choose_decomposition(h, target, m_iy, m_iz, belief, policy)
+        assert type(choice) is PoseChoice and choice == PoseChoice(*choice)
+        b = choice.belief
+        rebuilt = NormalBelief(b.n_star, b.weight, b.clusters)
+        assert type(b) is NormalBelief and repr(b) == repr(rebuilt)
+        assert (b.n_star is None) == (rebuilt.n_star is None) and b.weight == rebuilt.weight
+        assert b.clusters == rebuilt.clusters
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            b.weight = 1.0  # type: ignore[misc]
+        belief = b
+        sources.add(choice.source)
+        s = moved(rng, s)
+    assert {"prior", "held"} <= sources
+
+
+def test_policy_gate_cosine_follows_the_policy():
+    policy = NormalPolicy(cluster_deg=5.0)
+    assert policy.cos_cluster == math.cos(math.radians(5.0))
+    wider = dataclasses.replace(policy, cluster_deg=20.0)
+    assert wider.cos_cluster == math.cos(math.radians(20.0)) and policy.cos_cluster == math.cos(math.radians(5.0))
+    assert policy == NormalPolicy(cluster_deg=5.0) and hash(policy) == hash(NormalPolicy(cluster_deg=5.0))

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from operator import itemgetter
 from typing import Literal, NamedTuple
 
@@ -79,6 +80,11 @@ class NormalPolicy:
         if isinstance(self.refine_every, bool) or not isinstance(self.refine_every, int) or self.refine_every < 1:
             raise ConfigError(f"normal.refine_every must be a positive integer, got {self.refine_every!r}")
 
+    @cached_property
+    def cos_cluster(self) -> float:
+        """cos(cluster_deg), the gate every view's candidates are compared with."""
+        return math.cos(math.radians(self.cluster_deg))
+
 
 @dataclass(frozen=True, slots=True)
 class NormalBelief:
@@ -100,6 +106,26 @@ class NormalBelief:
     def reference(self) -> tuple[NDArray[np.float64], ...]:
         """The candidate normals voted for so far (cluster means), leader first."""
         return tuple(np.asarray(total) / math.sqrt(_dot3(total, total)) for total, _ in self.clusters)
+
+
+_new = object.__new__
+_set_n_star, _set_weight, _set_clusters = (
+    NormalBelief.n_star.__set__,  # type: ignore[attr-defined]
+    NormalBelief.weight.__set__,  # type: ignore[attr-defined]
+    NormalBelief.clusters.__set__,  # type: ignore[attr-defined]
+)
+
+
+def _belief(
+    n_star: NDArray[np.float64] | None, weight: float, clusters: tuple[tuple[tuple[float, float, float], float], ...]
+) -> NormalBelief:
+    """NormalBelief(n_star, weight, clusters) with its slots set directly: the frozen ``__init__`` sets
+    them through ``object.__setattr__``, ~0.4 us of a view's update; the value is the same (tested)."""
+    belief = _new(NormalBelief)
+    _set_n_star(belief, n_star)
+    _set_weight(belief, weight)
+    _set_clusters(belief, clusters)
+    return belief
 
 
 @dataclass(frozen=True)
@@ -131,12 +157,21 @@ def _positive_on(
 
 
 def _in_front(c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[float], box) -> bool:
-    """The plane in front of both cameras for candidate c: n*^T m_i* > 0 and (R n*)^T m_i > 0 for every point."""
+    """The plane in front of both cameras for candidate c: n*^T m_i* > 0 and (R n*)^T m_i > 0 for every point.
+
+    ``_positive_on`` twice, its bounding-box test written out (it decides almost every view).
+    """
     theta, _, _, n0, n1, n2, _ = c
-    if not _positive_on(n0, n1, n2, target.m_iy_star, target.m_iz_star, target.bounds):
+    # n*^T m_i* > 0: the bound over m*'s box first, the points only when it fails (``_positive_on``).
+    y_lo, y_hi, z_lo, z_hi = target.bounds
+    lower = n0 + (n1 * y_lo if n1 > 0.0 else n1 * y_hi) + (n2 * z_lo if n2 > 0.0 else n2 * z_hi)
+    if not lower > 0.0 and not _positive_on(n0, n1, n2, target.m_iy_star, target.m_iz_star, target.bounds):
         return False
     cs, sn = math.cos(theta), math.sin(theta)
-    return _positive_on(cs * n0 + sn * n1, cs * n1 - sn * n0, n2, m_iy, m_iz, box)  # R n*, eq. (6)
+    r0, r1 = cs * n0 + sn * n1, cs * n1 - sn * n0  # R n*, eq. (6)
+    y_lo, y_hi, z_lo, z_hi = box
+    lower = r0 + (r1 * y_lo if r1 > 0.0 else r1 * y_hi) + (n2 * z_lo if n2 > 0.0 else n2 * z_hi)
+    return lower > 0.0 or _positive_on(r0, r1, n2, m_iy, m_iz, box)
 
 
 def is_physically_valid(c: PlanarDecomposition, m: NDArray[np.float64], m_star: NDArray[np.float64]) -> bool:
@@ -165,11 +200,12 @@ def _merge(
         n0, n1, n2 = (h0 * w + n0 * weight) / total, (h1 * w + n1 * weight) / total, (h2 * w + n2 * weight) / total
         weight = min(total, 1e6)
     norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-    return NormalBelief(np.array([n0 / norm, n1 / norm, n2 / norm]), weight, belief.clusters)
+    return _belief(np.array([n0 / norm, n1 / norm, n2 / norm]), weight, belief.clusters)
 
 
 #: Candidate normals remembered while n* is unresolved (the weakest are forgotten first).
 MAX_CLUSTERS = 8
+_VOTES = itemgetter(1)
 
 
 def _dot(c: Candidate, v) -> float:
@@ -179,7 +215,7 @@ def _dot(c: Candidate, v) -> float:
 def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalPolicy) -> NormalBelief:
     """Fold one observable view's valid candidates into the belief (rules 1 and 2 of the module)."""
     weight = valid[0][1] ** 2 + valid[0][2] ** 2 if valid else 0.0  # |q|/d* squared
-    cos_gate = math.cos(math.radians(policy.cluster_deg))
+    cos_gate = policy.cos_cluster
     if belief.n_star is not None:
         held = belief.n_star.tolist()
         near, near_dot = valid[0], _dot(valid[0], held)
@@ -205,9 +241,9 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
         else:
             clusters.append(((share * n0, share * n1, share * n2), share))  # k is its index
         joined = k
-    clusters.sort(key=itemgetter(1), reverse=True)  # stable: ties keep their order
+    clusters.sort(key=_VOTES, reverse=True)  # stable: ties keep their order
     del clusters[MAX_CLUSTERS:]
-    belief = NormalBelief(belief.n_star, belief.weight, tuple(clusters))
+    belief = _belief(belief.n_star, belief.weight, tuple(clusters))
     leader_total, leader_votes = clusters[0]
     runner_votes = clusters[1][1] if len(clusters) > 1 else 0.0
     if leader_votes < policy.min_votes or leader_votes < policy.dominance * runner_votes:
@@ -227,6 +263,9 @@ def _dot3(a, b) -> float:
 
 
 _NOT_IN_FRONT = "no decomposition puts the target in front of both cameras: wrong correspondences or intrinsics?"
+
+
+_new_tuple = tuple.__new__
 
 
 class PoseChoice(NamedTuple):
@@ -286,7 +325,8 @@ def choose_decomposition(
             "two decompositions fit this view of a wall target and no prior on n* was given: "
             "move the robot or set a prior"
         )
-    return PoseChoice(chosen, candidates, len(valid), source, observable, belief)
+    # tuple.__new__: PoseChoice(...) through its generated __new__ costs twice as much, same value.
+    return _new_tuple(PoseChoice, (chosen, candidates, len(valid), source, observable, belief))
 
 
 def candidate_with_held_normal(
