@@ -34,8 +34,8 @@ bearing box: the robot rides a logarithmic spiral into the goal), REPOSITION (it
 from the target at the box edge that shrinks |eps|, v_c = -rho k_u a max(|(s, eps)|, z_min)), SURVEY
 (|(s, eps)| < survey_z for the first time: stop, turn on the spot to delta*, and stand until the mean
 of the views pins (s, eps) down to survey_std; then plan the last leg from it, at leg_gain k_u) and
-ALIGN (|(s, eps)| < z_align: turn on the spot to delta_ref = delta*, left only once turned and only if
-|(s, eps)| has grown past z_resume). a in [0, 1] holds v_c back until the bearing is within
+ALIGN (|(s, eps)| < z_align: turn on the spot to delta_ref = delta*, look as in SURVEY, and leave only
+if the look puts |(s, eps)| past z_resume). a in [0, 1] holds v_c back until the bearing is within
 ``align_gate`` of delta_ref; hysteresis separates the modes. The law is fed s and eps from Kalman
 filters predicted with the twist the law sent, with bearings corrected for the focal-length error
 the filter learns (``twist_filter``).
@@ -131,7 +131,7 @@ class PolarFovGains:
     fov_y_max: float = 0.5
     fov_cushion: float = 0.04
     z_align: float = 0.0025
-    z_resume: float = 0.006
+    z_resume: float = 0.01
     z_min: float = 0.05
     align_gate: float = 0.15
     z_latch: float = 0.05
@@ -295,6 +295,7 @@ class PolarFovLaw:
         self._settled = False
         self._survey_since: float | None = None
         self._surveyed = False
+        self._goal_checked = False  # ALIGN has looked at the goal since it last stood there
         self.converged = False
         self.filter.reset()
 
@@ -309,24 +310,34 @@ class PolarFovLaw:
         )
         return replace(st, s=s_hat, eps=eps_hat, delta=delta, delta_star=delta_star, delta_lo=lo, delta_hi=hi)
 
+    def _stand_and_look(self, t: float) -> bool:
+        """One step of a survey (the robot stands turned to delta*): True once it has ended and its
+        means have replaced the filters' eps and s (``TwistFilter.end_survey``)."""
+        g = self.gains
+        if self._survey_since is None:
+            self._survey_since = t
+            self.filter.begin_survey()
+            return False
+        precise = max(self.filter.survey_errors()) <= g.survey_std and self.filter.survey_views >= g.survey_views
+        if not precise and t - self._survey_since < g.survey_max:
+            return False
+        self.filter.end_survey()
+        self._survey_since = None
+        return True
+
     def _precise(self) -> bool:
         return max(self.filter.eps_std, self.filter.s.y_std) <= self.gains.survey_std
 
     def _next_mode(self, st: LogPolarState, gradient: float, lo: float, hi: float, t: float) -> PolarFovMode:
         g, mode = self.gains, self.mode
+        turned = abs(st.delta - st.delta_star) <= 0.1 * g.align_gate
         if mode is PolarFovMode.SURVEY:
             # Standing short of the goal, where a view is about as good as at the goal, until the
             # estimate of (s, eps) is precise enough to aim the last leg (or survey_max has passed).
-            turned = abs(st.delta - st.delta_star) <= 0.1 * g.align_gate
-            if self._survey_since is None:
-                if not (self._settled and turned):
-                    return mode
-                self._survey_since = t
-                self.filter.begin_survey()
-            precise = max(self.filter.survey_errors()) <= g.survey_std and self.filter.survey_views >= g.survey_views
-            if not precise and t - self._survey_since < g.survey_max:
+            if self._survey_since is None and not (self._settled and turned):
                 return mode
-            self.filter.end_survey()
+            if not self._stand_and_look(t):
+                return mode
             self._surveyed = True
             mode = PolarFovMode.REPOSITION  # plan the last leg from the surveyed estimate
         elif (
@@ -341,11 +352,19 @@ class PolarFovLaw:
             # Decide only once turned: eps is best measured at delta = delta* (any focal error left
             # biases it in proportion to delta - delta*, see ``twist_filter``), and once the robot has
             # stood still for settle_time: while it turns, theta_hat runs ahead or behind by w times
-            # the error of the filter's actuator lag, which would show as a change of eps.
-            turned = abs(st.delta - st.delta_star) <= 0.1 * g.align_gate
-            if st.z <= g.z_resume or not turned or not self._settled:
+            # the error of the filter's actuator lag, which would show as a change of eps. Then look
+            # as in SURVEY: the last leg's prediction errors are in the estimate until the views at
+            # the goal replace it.
+            if not (turned and self._settled):
+                self._survey_since = None
+                self.filter.cancel_survey()
                 return PolarFovMode.ALIGN
-            self._surveyed = False
+            if not self._goal_checked:
+                self._goal_checked = self._stand_and_look(t)
+                return PolarFovMode.ALIGN
+            if st.z <= g.z_resume:
+                return PolarFovMode.ALIGN
+            self._surveyed = self._goal_checked = False
             mode = PolarFovMode.REPOSITION
         elif st.z < g.z_align and (mode is PolarFovMode.APPROACH or self._settled):
             # Not on the way out of REPOSITION's turns: eps is least trustworthy there (see above).
@@ -421,13 +440,15 @@ class PolarFovLaw:
         return self._twist
 
     def _update_converged(self, t: float, v: float) -> None:
-        """Done once ALIGN has held the bearing within done_angle of delta*, standing, with the filters'
-        standard deviations of theta and s below z_align, for done_hold seconds."""
+        """Done once ALIGN has looked at the goal and then held the bearing within done_angle of
+        delta*, standing, with the filters' standard deviations of eps and s below z_align, for
+        done_hold seconds."""
         st = self.last_state
         g = self.gains
         holding = (
             st is not None
             and self.mode is PolarFovMode.ALIGN
+            and self._goal_checked
             and abs(st.delta - st.delta_star) < g.done_angle
             and v == 0.0
             and max(self.filter.eps_std, self.filter.s.y_std) < g.z_align

@@ -270,6 +270,10 @@ class TwistFilter:
         """Collect the views from now on (the robot stands still, turned to delta*)."""
         self._survey = []
 
+    def cancel_survey(self) -> None:
+        """Forget the views collected since ``begin_survey`` (the robot moved)."""
+        self._survey = None
+
     @property
     def survey_views(self) -> int:
         return 0 if self._survey is None else len(self._survey)
