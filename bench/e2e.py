@@ -12,7 +12,11 @@ It prints each hop's median and p99, frame -> CAN, the sustained frame and comma
 the camera's clock dropped (from its Health) and the frames that got no command, and each process's
 CPU share over the run.
 
-    python -m bench.e2e [FPS] [SECONDS]
+    python -m bench.e2e [FPS] [SECONDS] [peer|client]
+
+``peer`` (the default) is the robot's topology: every process a peer of the router, linked directly to
+the others; ``client`` routes every message through the router (the layout before peers), for a
+before/after comparison.
 """
 
 from __future__ import annotations
@@ -20,13 +24,17 @@ from __future__ import annotations
 import os
 import tempfile
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from wmr_hil.config import dump_toml, load_toml
+from wmr_hil.errors import WmrError
 from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
 from wmr_hil.sim.scenario import scenario_from_dict
+from wmr_hil.transport import ZenohSettings, open_session
 
 #: Hops in loop order: name, (log, column) it starts at, (log, column) it ends at.
 HOPS = (
@@ -42,12 +50,34 @@ HOPS = (
 
 
 class _LoggingDemo(Demo):
-    """The demo with the camera's and the servo's latency logs switched on as well as the driver's."""
+    """The demo with the camera's and the servo's latency logs switched on as well as the driver's;
+    ``zenoh_mode`` "client" makes every process (and the monitor) a client of the router instead."""
+
+    zenoh_mode = "peer"
 
     def _extra_args(self, verb: str) -> list[str]:
         if verb in ("camera", "servo"):
             return ["--latency-log", str(self.run_dir / f"{verb}_latency.csv")]
         return super()._extra_args(verb)
+
+    def prepare(self) -> Path:
+        config = super().prepare()
+        if self.zenoh_mode == "client":
+            doc = load_toml(config)
+            doc["zenoh"] = {"mode": "client", "connect": [self.endpoint]}
+            config.write_text(dump_toml(doc))
+        return config
+
+    def _open_monitor_session(self) -> Any:
+        if self.zenoh_mode != "client":
+            return super()._open_monitor_session()
+        while True:
+            try:
+                return open_session(ZenohSettings("client", (self.endpoint,)))
+            except WmrError:
+                if self._dead_child():
+                    raise
+                time.sleep(0.1)
 
 
 def _read_log(path: Path) -> dict[int, tuple[int, ...]]:
@@ -95,13 +125,16 @@ def _sample_cpu(demo: Demo, done: threading.Event, ticks: dict[str, tuple[int, i
                 ticks[child.verb] = (first, now)
 
 
-def run(fps: float = 955.0, seconds: float = 6.0, run_dir: str | None = None) -> dict[str, Any]:
+def run(
+    fps: float = 955.0, seconds: float = 6.0, run_dir: str | None = None, zenoh_mode: str = "peer"
+) -> dict[str, Any]:
     data = demo_scenario_dict()
     data["camera"] = {"fx": 260.0, "fy": 260.0, "cx": 130.0, "cy": 130.0, "width": 260, "height": 260}
     data["grabber"] = {"fps": fps}
     data["servo"] = {"newest_only": True}  # live: a servo that falls behind answers the newest frame
     folder = Path(run_dir or tempfile.mkdtemp(prefix="wmr-hil-e2e-"))
     demo = _LoggingDemo(scenario_from_dict(data), data, folder, DemoSettings(timeout=seconds, settle=0.0))
+    demo.zenoh_mode = zenoh_mode
     done = threading.Event()
     ticks: dict[str, tuple[int, int]] = {}
     sampler = threading.Thread(target=_sample_cpu, args=(demo, done, ticks), daemon=True)
@@ -138,6 +171,7 @@ def run(fps: float = 955.0, seconds: float = 6.0, run_dir: str | None = None) ->
     cpu = {verb: (last - first) / hz / max(ticks_wall, 1e-9) for verb, (first, last) in ticks.items()}
     result = {
         "fps_requested": fps,
+        "zenoh_mode": zenoh_mode,
         "frames_rate_hz": rate(camera_stamps),
         "command_rate_hz": rate(base_sent),
         "camera_frames": int(camera_stamps.size),
@@ -157,7 +191,7 @@ def run(fps: float = 955.0, seconds: float = 6.0, run_dir: str | None = None) ->
 
 def _print(r: dict[str, Any]) -> None:
     print(
-        f"end to end at {r['fps_requested']:g} frames/s requested "
+        f"end to end at {r['fps_requested']:g} frames/s requested, Zenoh {r['zenoh_mode']}s "
         f"(load average before {r['load_average_before']:.2f}): "
         f"camera {r['frames_rate_hz']:.0f} frames/s sustained, dropped {r['camera_frames_dropped']} ticks; "
         f"{r['command_rate_hz']:.0f} commands/s, {r['frames_without_command']} of {r['camera_frames']} frames "
@@ -177,4 +211,5 @@ if __name__ == "__main__":
     run(
         float(sys.argv[1]) if len(sys.argv) > 1 else 955.0,
         float(sys.argv[2]) if len(sys.argv) > 2 else 6.0,
+        zenoh_mode=sys.argv[3] if len(sys.argv) > 3 else "peer",
     )

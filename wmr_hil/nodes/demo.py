@@ -361,8 +361,8 @@ class Demo:
         deadline = time.monotonic() + self.settings.startup_timeout
         while True:
             try:
-                # A client: it fails fast until the router is up, and the router fans out what it watches.
-                return open_session(ZenohSettings("client", (self.endpoint,)))
+                # A peer like the children: they send it what it watches directly, not through the router.
+                return open_session(ZenohSettings("peer", (self.endpoint,), ROBOT_PEER_LISTEN))
             except WmrError:
                 if time.monotonic() > deadline or self._dead_child():
                     raise
