@@ -180,6 +180,31 @@ def test_survey_restarts_eps_and_s_from_the_views_taken_standing() -> None:
     assert f.eps_std == pytest.approx(se_eps)
 
 
+def test_align_looks_at_the_goal_before_it_resumes() -> None:
+    # Standing at the goal, turned to delta*, with eps_hat drifted to 0.015 (3 cm, past z_resume) by the
+    # last leg's prediction errors: the views (true eps = 0, 0.035 rad of noise) replace it, the law
+    # stays in ALIGN and reports converged instead of manoeuvring out of the goal and back.
+    from wmr_hil.control.laws import ServoMeasurement
+
+    rng = np.random.default_rng(4)
+    m_star = np.column_stack([np.ones(4), M_STAR_Y, np.array([0.1, 0.12, -0.15, -0.1])])
+    law = PolarFovLaw()
+    modes = set()
+    for k in range(300):
+        meas = ServoMeasurement(
+            rng.normal(0.0, 0.035), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 1.0, 0.0, 0.0, m_star, m_star, 0, k / 30.0
+        )
+        if k == 0:
+            law.mode = PolarFovMode.ALIGN
+        law(meas)
+        if k == 1:
+            law.filter.eps.x[0], law.filter.eps.p[0, 0] = 0.015, 0.001**2
+        modes.add(law.mode)
+    assert modes == {PolarFovMode.ALIGN}
+    assert law.converged
+    assert abs(law.filter.eps.y) < 3 * 0.035 / math.sqrt(30)
+
+
 def test_s_filter_learns_the_depth_from_the_commanded_speed() -> None:
     # ds/dt = -kappa v cos(delta)/rho with kappa = 1/x_i* = 0.5 1/m; the prior says 1 1/m.
     rng = np.random.default_rng(1)
