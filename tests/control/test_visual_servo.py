@@ -11,6 +11,7 @@ import pytest
 from tests.geometry.scenes import Scene
 from wmr_hil.control.convergence import ConvergenceCriterion
 from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
+from wmr_hil.control.laws import ServoMeasurement
 from wmr_hil.control.visual_servo import ServoConfig, ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import ConfigError
 
@@ -166,3 +167,88 @@ def test_held_normal_steps_without_refinement_give_the_refined_answer() -> None:
             assert outs[1].w_raw == pytest.approx(outs[0].w_raw, abs=1e-9)
         scene = moved(rng, scene)
     assert compared >= 20
+
+
+def test_running_output_and_measurement_carry_every_field() -> None:
+    # Both are built by filling their __dict__ (speed): every field must be there, not left to a class default.
+    seen = []
+
+    class Capture:
+        name, converged = "capture", False
+
+        def reset(self) -> None: ...
+
+        def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
+            seen.append(meas)
+            return 0.1, 0.2
+
+    s = scene(-0.8, -0.4, -0.2)
+    v = VisualServo([0, 1, 2, 3], s.m_star, WIDE, law=Capture())
+    v.start(0.0)
+    out = v.update([0, 1, 2, 3], s.m, 1.3)
+    assert set(vars(out)) == {f.name for f in dataclasses.fields(ServoOutput)}
+    (meas,) = seen
+    assert set(vars(meas)) == {f.name for f in dataclasses.fields(ServoMeasurement)}
+    rebuilt = ServoMeasurement(**vars(meas))
+    assert repr(meas) == repr(rebuilt)
+    assert (meas.theta, meas.depth_ratio, meas.point, meas.t) == (out.theta, out.depth_ratio, 0, 1.3)
+    assert meas.n_star == out.n_star and (meas.e_tx, meas.e_ty) == (out.e_tx, out.e_ty)
+    np.testing.assert_array_equal(meas.m, s.m)
+    np.testing.assert_array_equal(meas.m_star, s.m_star)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        meas.theta = 0.0  # type: ignore[misc]
+
+
+def _reference_target(m_star):
+    """planar_target without its fast paths: the homography by the pass over the points."""
+    from wmr_hil.geometry.homography import planar_target
+
+    return dataclasses.replace(planar_target(m_star), m_star_inverse=None, features=None)
+
+
+@pytest.mark.parametrize("n_points", [3, 4, 16])
+def test_fast_path_steps_equal_the_reference_path(monkeypatch, n_points) -> None:
+    # Seeded random poses of a tilted target, with pixel noise: a servo on the fast paths (three-point
+    # exact solve, matrix-product sums) and one on the pass over the points give the same steps, through
+    # unresolved, held and refined n* (a policy that resolves within a few views).
+    from tests.geometry.scenes import moved, random_scene
+    from wmr_hil.control import visual_servo
+    from wmr_hil.geometry.estimate import NormalPolicy
+
+    rng = np.random.default_rng(30 + n_points)
+    s = random_scene(rng, tilted=True, n_points=n_points)
+    ids = list(range(n_points))
+    config = dataclasses.replace(WIDE, normal=NormalPolicy(min_votes=3.0, dominance=2.0))
+    fast = VisualServo(ids, s.m_star, config)
+    with monkeypatch.context() as patch:
+        patch.setattr(visual_servo, "planar_target", _reference_target)
+        reference = VisualServo(ids, s.m_star, config)
+        reference.update(ids, s.m, 0.0)  # the view (and its target) is prepared on first sight
+    fast.update(ids, s.m, 0.0)
+    sources = set()
+    for step in range(1, 60):
+        s = moved(rng, s)
+        m = s.m + np.concatenate([np.zeros((n_points, 1)), rng.normal(0, 1e-3, (n_points, 2))], axis=1)
+        a, b = fast.update(ids, m, 0.01 * step), reference.update(ids, m, 0.01 * step)
+        assert (a.mode, a.reason, a.normal_source, a.point) == (b.mode, b.reason, b.normal_source, b.point)
+        for name in ("theta", "e_tx", "e_ty", "depth_ratio", "depth_ratio_eq15", "v_raw", "w_raw", "v_c", "w_c"):
+            assert getattr(a, name) == pytest.approx(getattr(b, name), abs=1e-8, nan_ok=True), name
+        np.testing.assert_allclose(a.n_star, b.n_star, atol=1e-8)
+        sources.add(a.normal_source)
+    assert {"held", "unique"} <= sources or {"held", "prior"} <= sources
+
+
+@pytest.mark.parametrize("n_points", [3, 4, 16])
+def test_degenerate_views_are_named_on_every_path(n_points) -> None:
+    from tests.geometry.scenes import random_scene
+
+    rng = np.random.default_rng(40 + n_points)
+    s = random_scene(rng, tilted=False, n_points=n_points)
+    ids = list(range(n_points))
+    for bad, value, reason in (((1, 1), np.nan, "NaN"), ((0, 2), None, "opposite signs"), ((2, 0), -1.0, "behind")):
+        m = s.m.copy()
+        m[bad] = -m[bad] if value is None else value
+        v = VisualServo(ids, s.m_star, WIDE)
+        out = v.update(ids, m, 0.0)
+        assert out.mode is ServoMode.DEGENERATE and (out.v_c, out.w_c) == (0.0, 0.0)
+        assert reason in out.reason and out.n_points == n_points

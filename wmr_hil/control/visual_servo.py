@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -38,8 +38,6 @@ from wmr_hil.geometry.estimate import (
     choose_decomposition,
 )
 from wmr_hil.geometry.homography import PlanarTarget, as_normalized_points, planar_homography_top_rows, planar_target
-
-_T = TypeVar("_T")
 
 
 class ServoMode(StrEnum):
@@ -94,27 +92,60 @@ class ServoOutput:
     w_raw: float = 0.0
 
 
-_OUTPUT_FIELDS = tuple(f.name for f in fields(ServoOutput))
-_MEASUREMENT_FIELDS = tuple(f.name for f in fields(ServoMeasurement))
+_new = object.__new__
 
 
-def _filled(cls: type[_T], names: tuple[str, ...], values: tuple[object, ...]) -> _T:
-    """cls(*values) for a frozen dataclass without defaults to fill, built without its ``__init__``.
+def _running_output(
+    v_c: float,
+    w_c: float,
+    t: float,
+    theta: float,
+    e_tx: float,
+    e_ty: float,
+    n_star: tuple[float, float, float],
+    depth_ratio: float,
+    depth_ratio_eq15: float,
+    disagreement: float,
+    normal_source: str,
+    n_points: int,
+    point: int,
+    v_raw: float,
+    w_raw: float,
+) -> ServoOutput:
+    """ServoOutput(v_c, w_c, RUNNING, "", t, ...), every field set at once, built without its ``__init__``.
 
-    That ``__init__`` sets each field through ``object.__setattr__``: ~2 us for ServoOutput's 17 and
-    ServoMeasurement's 10, a tenth of a servo step each. The result is the same frozen value
-    (``__eq__``, ``__repr__``, ``__hash__`` read the fields); only the running step, which sets every
-    field, uses this.
+    That frozen ``__init__`` sets each of the 17 fields through ``object.__setattr__`` (~2 us, a tenth of
+    a servo step). Filling the instance's ``__dict__`` gives the same frozen value: ``__eq__``,
+    ``__repr__`` and ``__hash__`` read the fields (tested, with every field present).
     """
-    out = object.__new__(cls)
-    # Not strict: the callers pass every field by construction (tested), and the check costs ~0.5 us.
-    out.__dict__.update(zip(names, values, strict=False))
+    out = _new(ServoOutput)
+    out.__dict__.update(
+        v_c=v_c, w_c=w_c, mode=ServoMode.RUNNING, reason="", t=t, theta=theta, e_tx=e_tx, e_ty=e_ty, n_star=n_star,
+        depth_ratio=depth_ratio, depth_ratio_eq15=depth_ratio_eq15, disagreement=disagreement,
+        normal_source=normal_source, n_points=n_points, point=point, v_raw=v_raw, w_raw=w_raw,
+    )  # fmt: skip
     return out
 
 
-def _running_output(*values: object) -> ServoOutput:
-    """ServoOutput(*values) for all 17 fields (``_filled``)."""
-    return _filled(ServoOutput, _OUTPUT_FIELDS, values)
+def _measurement(
+    theta: float,
+    q_over_d_star: tuple[float, float, float],
+    n_star: tuple[float, float, float],
+    depth_ratio: float,
+    e_tx: float,
+    e_ty: float,
+    m: NDArray[np.float64],
+    m_star: NDArray[np.float64],
+    point: int,
+    t: float,
+) -> ServoMeasurement:
+    """ServoMeasurement(theta, ...) built as ``_running_output`` builds its value (10 fields, ~1 us saved)."""
+    meas = _new(ServoMeasurement)
+    meas.__dict__.update(
+        theta=theta, q_over_d_star=q_over_d_star, n_star=n_star, depth_ratio=depth_ratio, e_tx=e_tx, e_ty=e_ty, m=m,
+        m_star=m_star, point=point, t=t,
+    )  # fmt: skip
+    return meas
 
 
 @dataclass(frozen=True)
@@ -247,7 +278,9 @@ class VisualServo:
         n_star = (n0, n1, n2)
         i = view.i_point
         point = view.point_ids[i]
-        m_i, m_i_star = a[i].tolist(), view.m_star_rows[i]
+        # O_i's current point: from the columns the homography already listed when every point entered it.
+        m_i = [1.0, m_iy[i], m_iz[i]] if view.target.all_used else a[i].tolist()
+        m_i_star = view.m_star_rows[i]
         try:
             ratio = depth_ratio_from_homography(m_i, m_i_star, theta, n_star, (t_x, t_y, 0.0))
         except GeometryError as err:
@@ -269,12 +302,7 @@ class VisualServo:
         self._convergence = update_convergence(self._convergence, cc, cc.inside(e_tx, e_ty, theta), t)
         if self._convergence.converged:
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", *measured)
-        meas: ServoMeasurement = _filled(
-            ServoMeasurement,
-            _MEASUREMENT_FIELDS,
-            (theta, (t_x, t_y, 0.0), n_star, ratio, e_tx, e_ty, a, view.m_star, i, t),
-        )
-        v_raw, w_raw = self.law(meas)
+        v_raw, w_raw = self.law(_measurement(theta, (t_x, t_y, 0.0), n_star, ratio, e_tx, e_ty, a, view.m_star, i, t))
         if self.law.converged:  # the law's own stop, on its filtered estimate (polar_fov)
             self._convergence = ConvergenceState(inside_since=t, converged=True)
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached (law)", *measured)
@@ -282,4 +310,4 @@ class VisualServo:
             reason = f"law gave a non-finite twist ({v_raw}, {w_raw})"
             return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, reason, *measured)
         v, w = saturate_twist(v_raw, w_raw, self.config.v_max, self.config.w_max)
-        return _running_output(v, w, ServoMode.RUNNING, "", *measured, v_raw, w_raw)
+        return _running_output(v, w, *measured, v_raw, w_raw)
