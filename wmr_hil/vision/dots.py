@@ -104,13 +104,15 @@ class Dots:
 
 
 def _median(values: NDArray) -> float:
-    """``np.median`` of a non-empty 1-D array by one partition (np.median's overhead is ~25 us a call)."""
+    """``np.median`` of a non-empty 1-D array by one partition, in place (``values`` is reordered;
+    np.median's overhead is ~25 us a call)."""
     n = values.size
     k = n // 2
     if n % 2:
-        return float(np.partition(values, k)[k])
-    part = np.partition(values, (k - 1, k))
-    return (float(part[k - 1]) + float(part[k])) * 0.5
+        values.partition(k)
+        return float(values[k])
+    values.partition((k - 1, k))
+    return (float(values[k - 1]) + float(values[k])) * 0.5
 
 
 def _mono8(image: NDArray[np.uint8], who: str) -> NDArray[np.uint8]:
@@ -189,7 +191,7 @@ def _blob_centroid(
     # (numpy calls cost more than their arithmetic on patches this small: as few as will do)
     patch = img[y0:y1, x0:x1]
     board = patch[dark == 0]
-    if board.size >= 8:
+    if board.size >= 8:  # (board and deviation are fresh arrays: _median may reorder them)
         level = _median(board)
         deviation = board - np.float32(level)  # float32, exact for grey levels
         sigma = 1.4826 * _median(np.abs(deviation, out=deviation))
@@ -304,7 +306,13 @@ def dots_near(
         box = (bx + wx0, by + wy0, bw, bh)
         if not _box_passes(*box, h, w, s, max_area):
             continue
-        found = _blob_centroid(img, window, (wx0, wy0), None if len(outer) == 1 else outer[j], box, s, max_area)
+        # another blob's box reaching into the padded box needs this blob's own mask (drawn); else
+        # every dark pixel there is this blob's
+        px0, py0, px1, py1 = bx - s.pad, by - s.pad, bx + bw + s.pad, by + bh + s.pad
+        apart = all(
+            x >= px1 or y >= py1 or x + xw <= px0 or y + yh <= py0 for i, (x, y, xw, yh) in enumerate(boxes) if i != j
+        )
+        found = _blob_centroid(img, window, (wx0, wy0), None if apart else outer[j], box, s, max_area)
         if found is not None:
             uv[k] = found[:2]
             area[k] = found[2]
