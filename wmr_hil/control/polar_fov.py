@@ -76,9 +76,10 @@ law asks for; the rate-limited twist the robot does lags it, and while it catche
 2 v_limit / a_limit s after a mode switch) V may grow; so the decrease, hence convergence, is shown
 for the law's requested twist only and, with the actuator, measured (tests, docs/regulator.md), not
 proved. The same holds for the visibility cushion, which assumes w_c is realised within the bearing
-loop's time constant. With noise the law stops itself (``converged``: ALIGN, turned within
-``done_angle``, standing, filter standard deviations below z_align, for ``done_hold`` s); that is a
-statement about its estimate, which under 0.5 px on a small target is biased by about 1 cm.
+loop's time constant. REPOSITION brakes for the point where the line will fit (``_reposition_way``)
+so that the ramp does not carry it past. The law stops itself (``converged``: ALIGN, looked at the
+goal, turned within ``done_angle``, standing, for ``done_hold`` s); that is a statement about its
+estimate, whose standard error under 0.5 px on the small default target is about 6 mm.
 """
 
 from __future__ import annotations
@@ -421,8 +422,25 @@ class PolarFovLaw:
                 way = st.z * st.rho * math.exp(-st.s) / self.filter.kappa
                 if math.isfinite(g.a_limit):
                     v = math.copysign(min(abs(v), math.sqrt(g.a_limit * way)), v)
+            elif math.isfinite(g.a_limit):
+                # Brake in time for where the line will fit, not after it: backing out at full speed,
+                # the ramp carried the robot 0.1-0.2 m past it and the reversal cost 2-3 s.
+                way = self._reposition_way(st, lo, hi)
+                v = math.copysign(min(abs(v), math.sqrt(g.a_limit * way)), v)
         self.last_state = st
         return v, _braked(g.k_delta, st.delta - delta_ref, g.alpha_limit)
+
+    def _reposition_way(self, st: LogPolarState, lo: float, hi: float) -> float:
+        """Metres left to back out until the line to the goal, atan(-eps/s), fits inside the box as
+        ``_next_mode`` asks (plus 0.01 in s); inf where backing out along s alone cannot make it fit.
+
+        s grows as ln(r/r*) while backing away: dr = r ds with r = rho / kappa_hat."""
+        enter = min(0.02, 0.5 * (hi - lo))
+        bound = hi - enter if st.eps < 0 else lo + enter  # the line's sign is -eps's
+        if bound * -st.eps <= 0 or st.eps == 0.0:
+            return math.inf
+        s_fit = -st.eps / math.tan(bound) + 0.01
+        return max(s_fit - st.s, 0.0) * st.rho / self.filter.kappa
 
     def rate_limited(self, v: float, w: float, t: float) -> tuple[float, float]:
         """(v, w) moved from the last twist sent by at most a_limit dt and alpha_limit dt (dt since the
@@ -440,9 +458,9 @@ class PolarFovLaw:
         return self._twist
 
     def _update_converged(self, t: float, v: float) -> None:
-        """Done once ALIGN has looked at the goal and then held the bearing within done_angle of
-        delta*, standing, with the filters' standard deviations of eps and s below z_align, for
-        done_hold seconds."""
+        """Done once ALIGN has looked at the goal (a survey's precision, not the filters' running
+        variance, says how well the goal is known) and then held the bearing within done_angle of
+        delta*, standing, for done_hold seconds."""
         st = self.last_state
         g = self.gains
         holding = (
@@ -451,7 +469,6 @@ class PolarFovLaw:
             and self._goal_checked
             and abs(st.delta - st.delta_star) < g.done_angle
             and v == 0.0
-            and max(self.filter.eps_std, self.filter.s.y_std) < g.z_align
         )
         if not holding:
             self._done_since = None
