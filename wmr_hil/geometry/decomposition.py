@@ -71,36 +71,6 @@ def _top_rows(H: ArrayLike) -> TopRows:
 _Top = TopRows
 
 
-def _rotation_given_normal(h: _Top, n0: float, n1: float, n2: float) -> tuple[float, float]:
-    """(cos, sin) of the theta minimizing ||H_t - R_t(theta) - t n^T||_F for a unit n.
-
-    theta = atan2(B12 - B21, B11 + B22) with B = H_t (I - n n^T); its cosine and sine are the normalized
-    arguments, so theta itself (an atan2) is only computed where it is reported.
-    """
-    h00, h01, h02, h10, h11, h12 = h
-    hn0 = h00 * n0 + h01 * n1 + h02 * n2
-    hn1 = h10 * n0 + h11 * n1 + h12 * n2
-    # Only B's 2x2 block enters theta.
-    y = (h01 - hn0 * n1) - (h10 - hn1 * n0)
-    x = (h00 - hn0 * n0) + (h11 - hn1 * n1)
-    r = math.hypot(x, y)
-    return (x / r, y / r) if r > 0.0 else (1.0, 0.0)  # atan2(0, 0) = 0
-
-
-def _translation_and_residual(
-    h: _Top, c: float, s: float, n0: float, n1: float, n2: float
-) -> tuple[float, float, float]:
-    """(t_x, t_y, residual): t = D n and ||D - t n^T||_F for D = H_t - R_t(theta), c, s = cos, sin theta."""
-    h00, h01, h02, h10, h11, h12 = h
-    d00, d01, d02, d10, d11, d12 = h00 - c, h01 - s, h02, h10 + s, h11 - c, h12
-    t0 = d00 * n0 + d01 * n1 + d02 * n2
-    t1 = d10 * n0 + d11 * n1 + d12 * n2
-    # ||D - t n^T||_F summed term by term: ||D||^2 - |D n|^2 would cancel down to a sqrt(eps) floor.
-    e0, e1, e2 = d00 - t0 * n0, d01 - t0 * n1, d02 - t0 * n2
-    e3, e4, e5 = d10 - t1 * n0, d11 - t1 * n1, d12 - t1 * n2
-    return t0, t1, math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5)
-
-
 #: One solution as plain floats, (theta, t_x, t_y, n_x, n_y, n_z, residual): what the servo's hot path
 #: passes around instead of a ``PlanarDecomposition`` with its two small arrays.
 Candidate = tuple[float, float, float, float, float, float, float]
@@ -112,13 +82,31 @@ def as_decomposition(c: Candidate) -> PlanarDecomposition:
 
 
 def candidate_with_normal(h: _Top, n0: float, n1: float, n2: float) -> Candidate:
-    """``decomposition_with_normal`` on H's top rows, as floats."""
+    """``decomposition_with_normal`` on H's top rows, as floats (its formulas, written out).
+
+    theta = atan2(B12 - B21, B11 + B22) with B = H_t (I - n n^T): its cosine and sine are the
+    normalized arguments, so theta itself (an atan2) is computed once, where it is reported. Then
+    t = D n and the residual ||D - t n^T||_F for D = H_t - R_t(theta), summed term by term
+    (||D||^2 - |D n|^2 would cancel down to a sqrt(eps) floor). ``_candidate`` repeats these lines.
+    """
     norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
     if not math.isfinite(norm) or norm < 1e-9:
         raise DegenerateHomographyError(f"n* must be a finite non-zero vector, got {[n0, n1, n2]}")
     n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
-    c, s = _rotation_given_normal(h, n0, n1, n2)
-    t0, t1, r = _translation_and_residual(h, c, s, n0, n1, n2)
+    h00, h01, h02, h10, h11, h12 = h
+    hn0 = h00 * n0 + h01 * n1 + h02 * n2
+    hn1 = h10 * n0 + h11 * n1 + h12 * n2
+    # Only B's 2x2 block enters theta.
+    y = (h01 - hn0 * n1) - (h10 - hn1 * n0)
+    x = (h00 - hn0 * n0) + (h11 - hn1 * n1)
+    r = math.hypot(x, y)
+    c, s = (x / r, y / r) if r > 0.0 else (1.0, 0.0)  # atan2(0, 0) = 0
+    d00, d01, d10, d11 = h00 - c, h01 - s, h10 + s, h11 - c
+    t0 = d00 * n0 + d01 * n1 + h02 * n2
+    t1 = d10 * n0 + d11 * n1 + h12 * n2
+    e0, e1, e2 = d00 - t0 * n0, d01 - t0 * n1, h02 - t0 * n2
+    e3, e4, e5 = d10 - t1 * n0, d11 - t1 * n1, h12 - t1 * n2
+    r = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5)
     return (math.atan2(s, c), t0, t1, n0, n1, n2, r)
 
 
@@ -140,9 +128,9 @@ def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candid
     """From a root theta, alternate REFINE_ITERATIONS times: n from the rank-one factor of
     D = H_t - R_t(theta), then theta refitted given n (``decomposition_with_normal``).
 
-    ``_rotation_given_normal`` and ``_translation_and_residual`` are written out here, term for term
-    (the same floating-point operations): this runs four refits per view, and the calls cost as much
-    as their arithmetic.
+    The refit and the final t, residual are ``candidate_with_normal``'s lines, term for term (the same
+    floating-point operations): this runs four refits per view, and calls cost as much as their
+    arithmetic.
     """
     h00, h01, h02, h10, h11, h12 = h
     # D's third column is h3 = (h02, h12) for every theta: its products are formed once.
@@ -171,14 +159,14 @@ def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candid
             n0, n1, n2 = 1.0, 0.0, 0.0  # D = 0 exactly (H = I): any direction fits, n* is unobservable
         else:
             n0, n1, n2 = v0 / norm, v1 / norm, v2 / norm
-        # theta refitted given n (``_rotation_given_normal``).
+        # theta refitted given n (``candidate_with_normal``).
         hn0 = h00 * n0 + h01 * n1 + h02 * n2
         hn1 = h10 * n0 + h11 * n1 + h12 * n2
         y = (h01 - hn0 * n1) - (h10 - hn1 * n0)
         x = (h00 - hn0 * n0) + (h11 - hn1 * n1)
         r = math.hypot(x, y)
         c, s = (x / r, y / r) if r > 0.0 else (1.0, 0.0)
-    # t = D n and ||D - t n^T||_F (``_translation_and_residual``).
+    # t = D n and ||D - t n^T||_F (``candidate_with_normal``).
     d00, d01, d10, d11 = h00 - c, h01 - s, h10 + s, h11 - c
     t0 = d00 * n0 + d01 * n1 + h02 * n2
     t1 = d10 * n0 + d11 * n1 + h12 * n2

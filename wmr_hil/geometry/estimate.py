@@ -143,35 +143,29 @@ class PlanarPoseEstimate:
 
 
 def _positive_on(
-    a: float, b: float, c: float, ys: list[float] | tuple[float, ...], zs: list[float] | tuple[float, ...], box
+    a: float, b: float, c: float, ys: list[float] | tuple[float, ...], zs: list[float] | tuple[float, ...]
 ) -> bool:
-    """a + b y_i + c z_i > 0 for every normalized point [1, y_i, z_i], given their bounding box.
-
-    The linear function's minimum over the box is a lower bound of its minimum over the points: when
-    that is positive (the usual case, a plane facing the camera) no point needs to be visited.
-    """
-    y_lo, y_hi, z_lo, z_hi = box
-    if a + (b * y_lo if b > 0.0 else b * y_hi) + (c * z_lo if c > 0.0 else c * z_hi) > 0.0:
-        return True
+    """a + b y_i + c z_i > 0 for every normalized point [1, y_i, z_i], point by point."""
     return all(a + b * y + c * z > 0.0 for y, z in zip(ys, zs, strict=True))
 
 
-def _in_front(c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[float], box) -> bool:
+def _in_front(c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[float]) -> bool:
     """The plane in front of both cameras for candidate c: n*^T m_i* > 0 and (R n*)^T m_i > 0 for every point.
 
-    ``_positive_on`` twice, its bounding-box test written out (it decides almost every view).
+    Each linear function's minimum over the points' bounding box (at the one corner its coefficients'
+    signs pick, so only the extremes of m_iy, m_iz that corner needs are taken) is a lower bound of its
+    minimum over the points: when that is positive (the usual case, a plane facing the camera) no point
+    needs to be visited.
     """
     theta, _, _, n0, n1, n2, _ = c
-    # n*^T m_i* > 0: the bound over m*'s box first, the points only when it fails (``_positive_on``).
     y_lo, y_hi, z_lo, z_hi = target.bounds
     lower = n0 + (n1 * y_lo if n1 > 0.0 else n1 * y_hi) + (n2 * z_lo if n2 > 0.0 else n2 * z_hi)
-    if not lower > 0.0 and not _positive_on(n0, n1, n2, target.m_iy_star, target.m_iz_star, target.bounds):
+    if not lower > 0.0 and not _positive_on(n0, n1, n2, target.m_iy_star, target.m_iz_star):
         return False
     cs, sn = math.cos(theta), math.sin(theta)
     r0, r1 = cs * n0 + sn * n1, cs * n1 - sn * n0  # R n*, eq. (6)
-    y_lo, y_hi, z_lo, z_hi = box
-    lower = r0 + (r1 * y_lo if r1 > 0.0 else r1 * y_hi) + (n2 * z_lo if n2 > 0.0 else n2 * z_hi)
-    return lower > 0.0 or _positive_on(r0, r1, n2, m_iy, m_iz, box)
+    lower = r0 + (r1 * min(m_iy) if r1 > 0.0 else r1 * max(m_iy)) + (n2 * min(m_iz) if n2 > 0.0 else n2 * max(m_iz))
+    return lower > 0.0 or _positive_on(r0, r1, n2, m_iy, m_iz)
 
 
 def is_physically_valid(c: PlanarDecomposition, m: NDArray[np.float64], m_star: NDArray[np.float64]) -> bool:
@@ -184,8 +178,7 @@ def is_physically_valid(c: PlanarDecomposition, m: NDArray[np.float64], m_star: 
     mu = mu / mu[:, :1]
     m_iy, m_iz = mu[:, 1].tolist(), mu[:, 2].tolist()
     theta, (t0, t1, _), (n0, n1, n2) = c.theta, c.q_over_d_star.tolist(), c.n_star.tolist()
-    box = (min(m_iy), max(m_iy), min(m_iz), max(m_iz))
-    return _in_front((theta, t0, t1, n0, n1, n2, c.residual), target, m_iy, m_iz, box)
+    return _in_front((theta, t0, t1, n0, n1, n2, c.residual), target, m_iy, m_iz)
 
 
 def _merge(
@@ -295,8 +288,7 @@ def choose_decomposition(
     candidates = candidate_pair(h, target.m_star_sum)
     best = candidates[0]
     gate = best[6] * 4.0 + policy.residual_gate
-    box = (min(m_iy), max(m_iy), min(m_iz), max(m_iz))
-    valid = [c for c in candidates if c[6] <= gate and _in_front(c, target, m_iy, m_iz, box)]
+    valid = [c for c in candidates if c[6] <= gate and _in_front(c, target, m_iy, m_iz)]
     observable = math.hypot(best[1], best[2]) >= policy.min_translation
     if observable and not valid:
         raise DegenerateHomographyError(_NOT_IN_FRONT)
@@ -349,10 +341,8 @@ def candidate_with_held_normal(
         raise ValueError("candidate_with_held_normal needs a belief that holds n*")
     n0, n1, n2 = belief.n_star.tolist()
     chosen = candidate_with_normal(h, n0, n1, n2)
-    if math.hypot(chosen[1], chosen[2]) >= policy.min_translation:
-        box = (min(m_iy), max(m_iy), min(m_iz), max(m_iz))
-        if not _in_front(chosen, target, m_iy, m_iz, box):
-            raise DegenerateHomographyError(_NOT_IN_FRONT)
+    if math.hypot(chosen[1], chosen[2]) >= policy.min_translation and not _in_front(chosen, target, m_iy, m_iz):
+        raise DegenerateHomographyError(_NOT_IN_FRONT)
     return chosen
 
 
