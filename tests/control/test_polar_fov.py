@@ -205,6 +205,22 @@ def test_align_looks_at_the_goal_before_it_resumes() -> None:
     assert abs(law.filter.eps.y) < 3 * 0.035 / math.sqrt(30)
 
 
+def test_reposition_brakes_for_where_the_line_will_fit() -> None:
+    # eps = 0.1, s = 0.38: the line to the goal, atan(-eps/s) = -0.26 rad, misses the box [-0.3, 0.4]
+    # less the 0.04 cushion. Backing out along s it fits (0.02 inside, as _next_mode asks) at
+    # s = -0.1/tan(-0.26 + 0.02) + 0.01; the way there is (s_fit - s) r with r = rho/kappa_hat.
+    law = PolarFovLaw(PolarFovGains(a_limit=1.0))
+    st = LogPolarState(0.38, 0.1, 0.36, 0.15, math.exp(0.38), -0.3, 0.4)  # facing REPOSITION's edge
+    lo, hi = -0.3 + 0.04, 0.4 - 0.04
+    way = law._reposition_way(st, lo, hi)
+    assert way == pytest.approx((-0.1 / math.tan(lo + 0.02) + 0.01 - 0.38) * math.exp(0.38) / law.filter.kappa)
+    v, _ = law.command(st)
+    assert law.mode is PolarFovMode.REPOSITION
+    assert v == pytest.approx(-math.sqrt(1.0 * way))  # 0.24 m/s instead of the law's rho k_u z = 1.4
+    # Once there, it stops: nothing left to back out.
+    assert law._reposition_way(LogPolarState(0.5, 0.1, -0.26, 0.15, math.exp(0.5), -0.3, 0.4), lo, hi) == 0.0
+
+
 def test_s_filter_learns_the_depth_from_the_commanded_speed() -> None:
     # ds/dt = -kappa v cos(delta)/rho with kappa = 1/x_i* = 0.5 1/m; the prior says 1 1/m.
     rng = np.random.default_rng(1)
