@@ -124,7 +124,7 @@ def decomposition_with_normal(H: ArrayLike, n_star: ArrayLike) -> PlanarDecompos
     return as_decomposition(candidate_with_normal(_top_rows(H), n0, n1, n2))
 
 
-def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candidate:
+def _candidate(h: _Top, theta: float, m_star_sum: tuple[float, float, float]) -> Candidate:
     """From a root theta, alternate REFINE_ITERATIONS times: n from the rank-one factor of
     D = H_t - R_t(theta), then theta refitted given n (``decomposition_with_normal``).
 
@@ -165,7 +165,10 @@ def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candid
         y = (h01 - hn0 * n1) - (h10 - hn1 * n0)
         x = (h00 - hn0 * n0) + (h11 - hn1 * n1)
         r = math.hypot(x, y)
-        c, s = (x / r, y / r) if r > 0.0 else (1.0, 0.0)
+        if r > 0.0:
+            c, s = x / r, y / r
+        else:
+            c, s = 1.0, 0.0
     # t = D n and ||D - t n^T||_F (``candidate_with_normal``).
     d00, d01, d10, d11 = h00 - c, h01 - s, h10 + s, h11 - c
     t0 = d00 * n0 + d01 * n1 + h02 * n2
@@ -175,6 +178,7 @@ def _candidate(h: _Top, theta: float, s0: float, s1: float, s2: float) -> Candid
     r = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5)
     theta = math.atan2(s, c)
     # Sign that puts the target in front of the desired camera (d* > 0, eq. 8): sum_i n^T m_i* >= 0.
+    s0, s1, s2 = m_star_sum
     if n0 * s0 + n1 * s1 + n2 * s2 >= 0.0:
         return (theta, t0, t1, n0, n1, n2, r)
     return (theta, -t0, -t1, -n0, -n1, -n2, r)
@@ -196,8 +200,8 @@ def candidate_pair(h: _Top, m_star_sum: tuple[float, float, float]) -> tuple[Can
     # Noise can push the cosine just past 1 near H = I, where both roots merge: clip.
     cos_delta = det_plus_one / rho
     delta = 0.0 if cos_delta >= 1.0 else math.pi if cos_delta <= -1.0 else math.acos(cos_delta)
-    a = _candidate(h, psi + delta, *m_star_sum)
-    b = _candidate(h, psi - delta, *m_star_sum)
+    a = _candidate(h, psi + delta, m_star_sum)
+    b = _candidate(h, psi - delta, m_star_sum)
     return (b, a) if b[6] < a[6] else (a, b)
 
 
