@@ -5,7 +5,8 @@
 Every figure is a distribution of single calls (median, p99, min - max, in us). The whole
 ``VisualServo.update`` from a fresh task is the figure that matters; the n* path each step took is
 printed with it (a mixed stream's median depends on it), and a second pass over the same views follows
-(n* held, if the first pass resolved it). The stages are timed both through the public API (which
+(n* held, if the first pass resolved it), then a pass with n* never held (every step on the unresolved
+path: both candidates, validity, the vote). The stages are timed both through the public API (which
 prepares the desired points on every call) and as the update runs them (prepared once per task).
 OpenCV's ``findHomography`` + ``decomposeHomographyMat`` on the same points (4 and 16; it needs 4) is
 timed in the same run, so the ratio holds on a loaded machine too; the load average is recorded.
@@ -14,7 +15,9 @@ timed in the same run, so the ratio holds on a loaded machine too; the load aver
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import os
 import platform
 from collections import Counter
@@ -29,7 +32,7 @@ from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
 from wmr_hil.control.visual_servo import ServoConfig, VisualServo
 from wmr_hil.geometry.decomposition import candidate_pair, decompose_planar_homography
 from wmr_hil.geometry.depth_ratio import depth_ratio_from_homography
-from wmr_hil.geometry.estimate import choose_decomposition
+from wmr_hil.geometry.estimate import NormalPolicy, choose_decomposition
 from wmr_hil.geometry.frames import opencv_normalized_from_m
 from wmr_hil.geometry.homography import planar_homography_from_points, planar_homography_top_rows, planar_target
 from wmr_hil.geometry.planar import normalized_points, points_in_current_frame
@@ -62,11 +65,20 @@ def _bench_points(n: int, frames: int, rng: np.random.Generator) -> dict[str, An
     # Which n* path the steps took: "prior"/"unique" decompose into both candidates and vote; "held"
     # refines on every refine_every-th step only and fits the others with the held n*.
     every = servo.config.normal.refine_every
-    for key, label, t_offset in (("servo_update", "", 0.0), ("servo_update_second_pass", " (2nd pass)", frames)):
+    # Last, a servo whose n* is never held (min_votes = inf): every step decomposes into both candidates,
+    # checks and votes, what a task's first views cost (and a whole task when its views never agree).
+    unresolved = VisualServo(ids, m_star, dataclasses.replace(ServoConfig(), normal=NormalPolicy(min_votes=math.inf)))
+    unresolved.start(0.0)
+    passes = (
+        ("servo_update", "", 0.0, servo),
+        ("servo_update_second_pass", " (2nd pass)", frames, servo),
+        ("servo_update_unresolved", " (n* never held)", 0.0, unresolved),
+    )
+    for key, label, t_offset, s in passes:
         sources: Counter[str] = Counter()
 
-        def update(i: int, sources: Counter[str] = sources, t_offset: float = t_offset) -> None:
-            sources[servo.update(ids, ms[i % frames], (i + t_offset) * 1e-3).normal_source] += 1
+        def update(i: int, sources: Counter[str] = sources, t_offset: float = t_offset, s: VisualServo = s) -> None:
+            sources[s.update(ids, ms[i % frames], (i + t_offset) * 1e-3).normal_source] += 1
 
         line[key] = time_calls(update, frames, warmup=0)
         line[key.replace("servo_update", "normal_sources")] = dict(sources)
@@ -132,7 +144,7 @@ def run(frames: int = 3000) -> dict[str, Any]:
     print(f"load average (1 min) before/after: {load_before[0]:.2f} / {os.getloadavg()[0]:.2f}")
     print(
         f"\n{'points':>6} {'update median':>14} {'p99':>9} {'OpenCV median':>14} {'ratio':>6} {'2nd pass median':>16}"
-        "   (us, target <= 20)"
+        f" {'unresolved median':>18}   (us, target <= 20)"
     )
     for n in POINT_COUNTS:
         line = results[f"{n}_points"]
@@ -141,7 +153,8 @@ def run(frames: int = 3000) -> dict[str, Any]:
         ratio = f"{line['ratio_ours_to_opencv']:6.2f}" if cv else f"{'-':>6}"
         up = line["servo_update"]
         second = line["servo_update_second_pass"]["median_us"]
-        print(f"{n:>6} {up['median_us']:14.2f} {up['p99_us']:9.2f} {cv_median} {ratio} {second:16.2f}")
+        never = line["servo_update_unresolved"]["median_us"]
+        print(f"{n:>6} {up['median_us']:14.2f} {up['p99_us']:9.2f} {cv_median} {ratio} {second:16.2f} {never:18.2f}")
     return results
 
 
