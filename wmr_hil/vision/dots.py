@@ -65,7 +65,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.errors import ConfigError, GeometryError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels, pixels_from_m
-from wmr_hil.geometry.homography import PlanarTarget, planar_target
+from wmr_hil.geometry.homography import PlanarTarget, TopRows, planar_target
 from wmr_hil.vision.outliers import m_from_pixels_small, planar_fit_errors
 
 
@@ -553,6 +553,7 @@ class DotTracker:
         self.intrinsics = intrinsics
         self.settings = settings or TrackerSettings()
         self._m_star = m_from_pixels(self.taught_uv, intrinsics)
+        self._m_star_rows = self._m_star.tolist()
         self._index = {i: k for k, i in enumerate(self.taught_ids)}
         self._uv: dict[int, NDArray[np.float64]] = {}
         self._vel: dict[int, NDArray[np.float64]] = {}
@@ -621,33 +622,14 @@ class DotTracker:
         for (pu, pv), (u, v) in zip(pred, meas, strict=True):
             if not (u - pu) ** 2 + (v - pv) ** 2 <= gate * gate:  # also False for NaN: not found
                 return None
-        errors = self._transfer_errors(ids, uv)
-        if errors is None or max(errors) > self.settings.identify.tol_px:
+        fit = self._fit(ids, m_from_pixels_small(uv, self.intrinsics))
+        if fit is None or max(fit[1]) > self.settings.identify.tol_px:
             return None
         self._frame += 1
         rows = list(uv)
         self._vel = {i: row - self._uv[i] for i, row in zip(ids, rows, strict=True)}
         self._uv = dict(zip(ids, rows, strict=True))
         return Tracks(ids, uv)
-
-    def _transfer_errors(self, ids: tuple[int, ...], uv: NDArray[np.float64]) -> list[float] | None:
-        """Each track's transfer error (px) under the planar homography fitted to all of them; None if
-        they are degenerate (collinear, at camera height)."""
-        target = self._targets.get(ids, False)
-        if target is False:
-            if len(self._targets) >= 64:  # ids come and go with the view: keep the cache small
-                self._targets.clear()
-            try:
-                target = planar_target(self._m_star[[self._index[i] for i in ids]])
-            except GeometryError:
-                target = None
-            self._targets[ids] = target
-        if target is None or target.unusable is not None or target.collinear is not None:
-            return None
-        try:
-            return planar_fit_errors(target, m_from_pixels_small(uv, self.intrinsics), self._K)[1]
-        except GeometryError:
-            return None
 
     def _may_retry(self, n_det: int) -> bool:
         """After a failed identification, retry when the detection count changes or every few frames."""
@@ -681,33 +663,56 @@ class DotTracker:
         """Reject tracks that left the model, and re-identify missing ids among unmatched detections."""
         tol = self.settings.identify.tol_px
         matched = dict(matched)
-        m_det = m_from_pixels(det_uv, self.intrinsics)
+        m_det = m_from_pixels_small(det_uv, self.intrinsics)
         while True:
-            ids = list(matched)
-            rows = [self._index[i] for i in ids]
-            cols = list(matched.values())
-            h = fit_planar_motion_model(self._m_star[rows], m_det[cols])
-            if h is None:
+            ids = tuple(matched)
+            fit = self._fit(ids, m_det[list(matched.values())])
+            if fit is None or not self._in_front(fit[0]):
                 return matched, False
-            m_pred, ratio = _predict(h, self._m_star)
-            if not _physical(h, ratio):
-                return matched, False
-            pred_uv = pixels_from_m(m_pred, self.intrinsics)
-            resid = np.linalg.norm(pred_uv[rows] - det_uv[cols], axis=1)
-            worst = int(np.argmax(resid))
-            if resid[worst] <= tol or len(matched) <= 4:
+            h, errors = fit
+            worst = max(range(len(errors)), key=errors.__getitem__)
+            if errors[worst] <= tol or len(matched) <= 4:
                 break
             del matched[ids[worst]]
         missing = [k for k, i in enumerate(self.taught_ids) if i not in matched]
         if not missing or len(matched) == det_uv.shape[0]:
             return matched, False
+        m_pred, _ = _predict(np.array(h), self._m_star[missing])
+        pred_uv = pixels_from_m(m_pred, self.intrinsics)
         unmatched = np.ones(det_uv.shape[0], dtype=bool)
         unmatched[list(matched.values())] = False
         free = np.flatnonzero(unmatched)
-        extra = _assign(pred_uv[missing], det_uv[free], tol)
+        extra = _assign(pred_uv, det_uv[free], tol)
         added = False
         for k, j in zip(missing, extra, strict=True):
             if j >= 0:
                 matched[self.taught_ids[k]] = int(free[j])
                 added = True
         return matched, added
+
+    def _fit(self, ids: tuple[int, ...], m: NDArray[np.float64]) -> tuple[TopRows, list[float]] | None:
+        """The planar homography fitted to tracks ``ids`` at normalized points m (rows in that order)
+        and each one's transfer error (undistorted px); None if they are degenerate (collinear, at
+        camera height). m* is prepared once per set of ids."""
+        target = self._targets.get(ids, False)
+        if target is False:
+            if len(self._targets) >= 64:  # ids come and go with the view: keep the cache small
+                self._targets.clear()
+            try:
+                target = planar_target(self._m_star[[self._index[i] for i in ids]])
+            except GeometryError:
+                target = None
+            self._targets[ids] = target
+        if target is None or target.unusable is not None or target.collinear is not None:
+            return None
+        try:
+            return planar_fit_errors(target, m, self._K)
+        except GeometryError:
+            return None
+
+    def _in_front(self, h: TopRows) -> bool:
+        """``_physical`` of one model in plain floats: every taught point in front, det H > 0."""
+        h00, h01, h02, h10, h11, _ = h
+        if not h00 * h11 - h01 * h10 > 1e-9:
+            return False
+        return all(h00 + h01 * y + h02 * z > 1e-6 for _, y, z in self._m_star_rows)
