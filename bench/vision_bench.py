@@ -1,4 +1,5 @@
-"""Per-frame cost of the camera side: rendering, dot detection + tracking, ArUco detection, KLT, and
+"""Per-frame cost of the camera side: rendering, dot detection + tracking (a full detection every
+frame, and the camera's way: dots followed in windows between full detections), ArUco detection, KLT, and
 the camera process's whole step (sim render + the dots pipeline with outlier rejection + PointTracks
 encoding), with the load average it ran under (this machine is shared: compare medians of one run).
 """
@@ -21,8 +22,9 @@ from wmr_hil.nodes.camera import build_pipeline, taught_image, tracks_message
 from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.sim.scenario import DEFAULT_POINTS
 from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
-from wmr_hil.vision.dots import DotTracker, detect_dots
+from wmr_hil.vision.dots import DotDetectorSettings, DotTracker, detect_dots
 from wmr_hil.vision.klt import KltSettings, Tracker
+from wmr_hil.vision.targets import DotTargetDetector
 
 CAMERAS = {
     "260x260": Intrinsics(260.0, 260.0, 130.0, 130.0, 260, 260),
@@ -67,11 +69,21 @@ def run(frames: int = 2000) -> dict[str, Any]:
         goal = project_target(points, Pose2D(0.0, 0.0, 0.0), camera)
         tracker = DotTracker(list(range(len(points))), goal.uv, camera)
         detect = time_calls(lambda i, im=images: detect_dots(im[i % len(im)]), frames)
-        track = time_calls(lambda i, im=images, t=tracker: t.update(detect_dots(im[i % len(im)]).uv), frames)
-        results[f"dots_{name}"] = {"render": render, "detect": detect, "detect_and_track": track}
+        full = time_calls(lambda i, im=images, t=tracker: t.update(detect_dots(im[i % len(im)]).uv), frames)
+        dots = DotTargetDetector(DotDetectorSettings(), DotTracker(list(range(len(points))), goal.uv, camera))
+        track = time_calls(lambda i, im=images, d=dots: d.detect(im[i % len(im)]), frames)
+        results[f"dots_{name}"] = {
+            "render": render,
+            "detect": detect,
+            "detect_and_track_full": full,
+            "detect_and_track": track,
+            "full_detections": dots.full_detections,
+        }
         print(fmt(f"render dot board, {name}", render))
-        print(fmt(f"detect dots, {name}", detect))
-        print(fmt(f"detect + track dots, {name}", track))
+        print(fmt(f"detect dots (whole image), {name}", detect))
+        print(fmt(f"detect + track dots, full detection, {name}", full))
+        print(fmt(f"detect + track dots (windows), {name}", track))
+        print(f"  ({dots.full_detections} full detections in {frames + 50} frames)")
         print(f"  -> {1e6 / (render['median_us'] + track['median_us']):.0f} frames/s for render + detect + track")
         step = camera_step(camera, frames)
         results[f"dots_{name}"]["camera_step"] = step
