@@ -167,7 +167,7 @@ def test_survey_restarts_eps_and_s_from_the_views_taken_standing() -> None:
     rng = np.random.default_rng(3)
     f = TwistFilter()
     f.step(0.0, 0.05, 0.01, 0.0, 1.0)
-    f.eps.p[0, 0] = 1e-6
+    f.eps.p00 = 1e-6
     f.begin_survey()
     for k in range(1, 61):
         f.step(k / 30.0, rng.normal(0.0, 0.035), 0.02 + rng.normal(0.0, 0.007), 0.0, 1.0)
@@ -198,7 +198,7 @@ def test_align_looks_at_the_goal_before_it_resumes() -> None:
             law.mode = PolarFovMode.ALIGN
         law(meas)
         if k == 1:
-            law.filter.eps.x[0], law.filter.eps.p[0, 0] = 0.015, 0.001**2
+            law.filter.eps.y, law.filter.eps.p00 = 0.015, 0.001**2
         modes.add(law.mode)
     assert modes == {PolarFovMode.ALIGN}
     assert law.converged

@@ -40,8 +40,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 from wmr_hil.errors import ConfigError
 
 
@@ -108,57 +106,75 @@ class GainIntegratorFilter:
     ) -> None:
         self.noise, self.rel_error, self.walk, self.gate, self.angle = noise, rel_error, walk, gate, angle
         self.g_min = g_min
-        self.x = np.array([math.nan, g0])
-        self.p = np.diag([math.inf, g_std**2])
+        # The state (y, g) and its covariance [[p00, p01], [p01, p11]] in plain floats: numpy's 2 x 2
+        # products cost ~20 us a step, more than the rest of the law.
+        self.y, self.g = math.nan, g0
+        self.p00, self.p01, self.p11 = math.inf, 0.0, g_std**2
         self._rejected = 0
 
     @property
     def ready(self) -> bool:
-        return math.isfinite(self.x[0])
-
-    @property
-    def y(self) -> float:
-        return float(self.x[0])
-
-    @property
-    def g(self) -> float:
-        return float(self.x[1])
+        return math.isfinite(self.y)
 
     @property
     def y_std(self) -> float:
-        return math.sqrt(float(self.p[0, 0]))
+        return math.sqrt(self.p00)
+
+    @property
+    def g_std(self) -> float:
+        return math.sqrt(max(self.p11, 0.0))
 
     def initialise(self, y: float) -> None:
         """Start from the measurement y; g and its variance are kept."""
-        self.x = np.array([y, self.x[1]])
-        self.p = np.diag([self.noise**2, float(self.p[1, 1])])
+        self.y = y
+        self.p00, self.p01 = self.noise**2, 0.0
         self._rejected = 0
 
     def predict(self, u: float, dt: float, u_timing: float = 0.0) -> None:
-        """Step by g u over dt s; u_timing: standard deviation of u from the input's uncertain timing."""
+        """Step by g u over dt s; u_timing: standard deviation of u from the input's uncertain timing.
+
+        P <- F P F^T + Q with F = [[1, u], [0, 1]], Q = diag(q, 0)."""
         g = self.g
-        f = np.array([[1.0, u], [0.0, 1.0]])
-        self.x = np.array([self.x[0] + g * u, g])
-        self.p = f @ self.p @ f.T
-        self.p[0, 0] += (self.rel_error * g * u) ** 2 + (g * u_timing) ** 2 + self.walk**2 * dt
+        self.y += g * u
+        q = (self.rel_error * g * u) ** 2 + (g * u_timing) ** 2 + self.walk**2 * dt
+        self.p00 += 2.0 * u * self.p01 + u * u * self.p11 + q
+        self.p01 += u * self.p11
 
     def update(self, y: float, noise_scale: float = 1.0) -> None:
         """Fold in a measurement y whose standard deviation is noise * noise_scale."""
         nu = y - self.y
         if self.angle:
             nu = (nu + math.pi) % (2.0 * math.pi) - math.pi
-        var = float(self.p[0, 0]) + (self.noise * noise_scale) ** 2
+        var = self.p00 + (self.noise * noise_scale) ** 2
         if nu * nu > self.gate**2 * var:
             self._rejected += 1
             if self._rejected > MAX_REJECTED:
                 self.initialise(y)
             return
         self._rejected = 0
-        gain = self.p[:, 0] / var
-        self.x = self.x + gain * nu
-        self.p = self.p - np.outer(gain, self.p[0, :])
-        self.p = 0.5 * (self.p + self.p.T)
-        self.x[1] = max(float(self.x[1]), self.g_min)
+        k0, k1 = self.p00 / var, self.p01 / var  # the Kalman gain for H = [1, 0]
+        self.y += k0 * nu
+        self.g = max(self.g + k1 * nu, self.g_min)
+        self.p11 -= k1 * self.p01
+        self.p01 *= 1.0 - k0
+        self.p00 *= 1.0 - k0
+
+
+class _Spread:
+    """Running mean and sample standard deviation (Welford): a survey at 955 frames/s has thousands."""
+
+    def __init__(self) -> None:
+        self.n, self.mean, self._m2 = 0, 0.0, 0.0
+
+    def add(self, x: float) -> None:
+        self.n += 1
+        d = x - self.mean
+        self.mean += d / self.n
+        self._m2 += d * (x - self.mean)
+
+    @property
+    def std(self) -> float:
+        return math.sqrt(self._m2 / (self.n - 1)) if self.n > 1 else math.inf
 
 
 class TwistFilter:
@@ -176,7 +192,7 @@ class TwistFilter:
         self.s = GainIntegratorFilter(st.s_noise, st.speed_error, st.s_walk, st.kappa0, st.kappa0, 1e-3, st.gate, False)
         # eps with a gain fixed at 1: its input is already kappa_hat times the way sideways.
         self.eps = GainIntegratorFilter(st.theta_noise, st.speed_error, st.s_walk, 1.0, 0.0, 0.5, st.gate, angle=True)
-        self._survey: list[tuple[float, float]] | None = None  # (eps, s) of the views while surveying
+        self._survey: tuple[_Spread, _Spread] | None = None  # eps and s of the views while surveying
         self._t: float | None = None
         self._twists: list[tuple[float, float, float]] = [(-math.inf, 0.0, 0.0)]  # (from t, v, w)
         self._delta_rho = (0.0, 1.0)
@@ -212,6 +228,8 @@ class TwistFilter:
         ts = self._twists
         first = last = None
         for k, (start, v, w) in enumerate(ts):
+            if start >= t1:  # sorted by start: the rest act later (at 955 frames/s ~50 are queued)
+                break
             end = ts[k + 1][0] if k + 1 < len(ts) else math.inf
             lo, hi = max(start, t0), min(end, t1)
             if hi > lo:
@@ -256,7 +274,8 @@ class TwistFilter:
             self.s.update(s_m, self._s_noise_scale(delta, delta_star, r_ratio))
             self.eps.update(eps_m, self._eps_noise_scale(theta, delta, delta_star, r_ratio))
             if self._survey is not None:
-                self._survey.append((eps_m, s_m))
+                self._survey[0].add(eps_m)
+                self._survey[1].add(s_m)
         elif not self.theta_m.ready:
             self.theta_m.initialise(theta)
             self.s.initialise(self._s_measured(s, delta, delta_star))
@@ -268,7 +287,7 @@ class TwistFilter:
 
     def begin_survey(self) -> None:
         """Collect the views from now on (the robot stands still, turned to delta*)."""
-        self._survey = []
+        self._survey = _Spread(), _Spread()
 
     def cancel_survey(self) -> None:
         """Forget the views collected since ``begin_survey`` (the robot moved)."""
@@ -276,16 +295,14 @@ class TwistFilter:
 
     @property
     def survey_views(self) -> int:
-        return 0 if self._survey is None else len(self._survey)
+        return 0 if self._survey is None else self._survey[0].n
 
     def survey_errors(self) -> tuple[float, float]:
         """Standard errors of the survey's means of eps and s (inf below 3 views)."""
-        views = self._survey or []
-        if len(views) < 3:
+        if self._survey is None or self._survey[0].n < 3:
             return math.inf, math.inf
-        a = np.asarray(views)
-        se = a.std(axis=0, ddof=1) / math.sqrt(len(views))
-        return float(se[0]), float(se[1])
+        eps, s = self._survey
+        return eps.std / math.sqrt(eps.n), s.std / math.sqrt(s.n)
 
     def end_survey(self, floor: float = 5e-4) -> None:
         """Restart eps and s from the survey's means, with the standard errors the views' spread gives
@@ -297,20 +314,18 @@ class TwistFilter:
         (``theta_noise``, ``s_noise``: what 0.5 px gives), decides how long a survey lasts, so a
         better camera stands for less time. The configured noise stays for the views that follow:
         taken while moving, they are not as clean as the standing ones."""
-        views, self._survey = self._survey or [], None
-        if len(views) < 3:
+        survey, self._survey = self._survey, None
+        if survey is None or survey[0].n < 3:
             return
-        a = np.asarray(views)
-        spread = a.std(axis=0, ddof=1)
-        for k, flt in enumerate((self.eps, self.s)):
-            flt.x[0] = float(a[:, k].mean())
-            flt.p[0, 0] = max(float(spread[k]) / math.sqrt(len(views)), floor) ** 2
-            flt.p[0, 1] = flt.p[1, 0] = 0.0
+        for flt, views in zip((self.eps, self.s), survey, strict=True):
+            flt.y = views.mean
+            flt.p00 = max(views.std / math.sqrt(views.n), floor) ** 2
+            flt.p01 = 0.0
 
     def _lambda_std(self) -> float:
         """Relative uncertainty of lambda_hat, at least the prior's: the filter's own variance of g is
         too confident (lambda is learnt from few turns, and 0.5 px of noise has pulled it 12 % off)."""
-        return max(math.sqrt(max(float(self.theta_m.p[1, 1]), 0.0)), self.settings.scale_std) / self.scale
+        return max(self.theta_m.g_std, self.settings.scale_std) / self.scale
 
     def _s_measured(self, s: float, delta: float, delta_star: float) -> float:
         """s with the bearings' sqrt(1 + m_y^2) factors (``log_polar_state``) taken at lambda_hat m_y."""
