@@ -58,6 +58,12 @@ def fang2002_velocity(
     the chosen point's current and desired normalized y; t: seconds since the servo task started.
     """
     e_tx, e_ty = scaled_translation_error(theta, depth_ratio, m_iy, m_iy_star)
-    v_c = gains.k_v * e_tx
-    w_c = -gains.k_w1 * theta + gains.k_w2 * e_ty * e_ty * math.sin(t)
-    return v_c, w_c
+    return fang2002_velocity_from_errors(theta, e_tx, e_ty, t, gains)
+
+
+def fang2002_velocity_from_errors(
+    theta: float, e_tx: float, e_ty: float, t: float, gains: Fang2002Gains
+) -> tuple[float, float]:
+    """(v_c, w_c) of eq. (27) from its brackets e_tx/x_i*, e_ty/x_i* (``scaled_translation_error``),
+    for a caller that has them already: v_c = k_v e_tx, w_c = -k_w1 theta + k_w2 e_ty^2 sin(t)."""
+    return gains.k_v * e_tx, -gains.k_w1 * theta + gains.k_w2 * e_ty * e_ty * math.sin(t)

@@ -15,7 +15,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
+from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity_from_errors
 from wmr_hil.control.polar_fov import PolarFovGains, PolarFovLaw
 from wmr_hil.control.twist_filter import TwistFilterSettings
 from wmr_hil.errors import ConfigError
@@ -71,11 +71,8 @@ class Fang2002Law:
         """Stateless: t comes with the measurement."""
 
     def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
-        i = meas.point
-        # ndarray.item gives the Python float without building a numpy scalar first.
-        return fang2002_velocity(
-            meas.theta, meas.depth_ratio, meas.m.item(i, 1), meas.m_star.item(i, 1), meas.t, self.gains
-        )
+        # The servo measured eq. (27)'s brackets from the same theta, x_i/x_i* and m_iy, m_iy*.
+        return fang2002_velocity_from_errors(meas.theta, meas.e_tx, meas.e_ty, meas.t, self.gains)
 
 
 def _fang2002(params: Mapping[str, Any]) -> ControlLaw:
