@@ -317,11 +317,28 @@ class Demo:
         return config
 
     def start(self, config: Path) -> None:
-        """Start every process, the router first."""
+        """Start every process, the router first. With a recorder, the servo starts once the camera
+        publishes tracks: by then the camera has seen the recorder and sends it every image (it
+        publishes images only to a subscriber it knows of), so each frame the recorded servo answers
+        has its image in the file, and a replay from the first answered frame can begin at it."""
         for verb in self.processes:
+            if verb == "servo" and self.settings.record:
+                self._wait_for_tracks()
             self.children.append(self._spawn(verb, config))
             if verb == "router":
                 time.sleep(0.2)
+
+    def _wait_for_tracks(self) -> None:
+        """Until the camera's first tracks, a child's exit or the startup timeout (then _watch says why)."""
+        from wmr_hil.nodes.servo import ServoSettings
+
+        camera = self.data.get("servo", {}).get("camera", ServoSettings.camera)
+        seen = threading.Event()
+        deadline = time.monotonic() + self.settings.startup_timeout
+        with open_session(ZenohSettings("peer", (self.endpoint,), ROBOT_PEER_LISTEN)) as session:
+            session.declare_subscriber(topics.tracks(self.robot, camera), lambda _sample: seen.set())
+            while not seen.wait(0.05) and self._dead_child() is None and time.monotonic() < deadline:
+                pass
 
     def child(self, verb: str) -> Child:
         return next(c for c in self.children if c.verb == verb)
