@@ -1,7 +1,10 @@
 """``wmr-hil router``: a Zenoh router session for the robot (zenohd is not packaged for pip or Debian).
 
-Every other process is a client of it. It listens only where [zenoh] says the clients connect
-(tcp/127.0.0.1:7447 by default) and never scouts by multicast.
+Every other process connects to it: as a peer (the robot's layout, deploy/wmr-hil.toml), it learns
+the other peers' loopback endpoints from the router's gossip and then talks to them directly, so the
+router carries only what its clients (if any) subscribe to; as a client, everything goes through it.
+It listens only where [zenoh] says the processes connect (tcp/127.0.0.1:7447 by default) and never
+scouts by multicast.
 """
 
 from __future__ import annotations
