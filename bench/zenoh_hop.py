@@ -1,4 +1,8 @@
-"""Zenoh hop latency between processes through the router, for tracks and commands: one way = RTT/2."""
+"""Zenoh hop latency between processes, for tracks and commands: one way = RTT/2.
+
+Both topologies: two clients of a router (every message crosses two TCP hops and the router), and two
+peers of it that link directly through gossip (the robot's layout, deploy/wmr-hil.toml).
+"""
 
 from __future__ import annotations
 
@@ -12,12 +16,13 @@ import numpy as np
 
 from bench.stats import fmt, summarize_ns
 from wmr_hil.messages import PointTracks, VelocityCommand
-from wmr_hil.transport import ZenohSettings, open_session
+from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session
 
 _ECHO = """
 import sys, threading
-from wmr_hil.transport import ZenohSettings, open_session
-s = open_session(ZenohSettings(connect=(sys.argv[1],)))
+from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session
+peer = sys.argv[2] == "peer"
+s = open_session(ZenohSettings(sys.argv[2], (sys.argv[1],), ROBOT_PEER_LISTEN if peer else ()))
 pub = s.declare_publisher("bench/pong")
 sub = s.declare_subscriber("bench/ping", lambda m: pub.put(m.payload.to_bytes()))
 print("up", flush=True)
@@ -35,16 +40,25 @@ def _free_endpoint() -> str:
 
 
 def run(n: int = 3000) -> dict[str, Any]:
+    results: dict[str, Any] = {}
+    for mode, label in (("client", "via router"), ("peer", "peer to peer")):
+        for name, s in _run_mode(mode, n).items():
+            results[f"{name} {label}"] = s
+            print(fmt(f"Zenoh one way {label}, {name}", s))
+    return results
+
+
+def _run_mode(mode: str, n: int) -> dict[str, Any]:
     endpoint = _free_endpoint()
     client = ZenohSettings(connect=(endpoint,))
     router = open_session(client.as_router())
     echo = subprocess.Popen(
-        [sys.executable, "-c", _ECHO, endpoint], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", _ECHO, endpoint, mode], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
     )
     results: dict[str, Any] = {}
     try:
         assert echo.stdout is not None and echo.stdout.readline().strip() == "up"
-        session = open_session(client)
+        session = open_session(ZenohSettings(mode, (endpoint,), ROBOT_PEER_LISTEN if mode == "peer" else ()))
         got = threading.Event()
         sub = session.declare_subscriber("bench/pong", lambda _m: got.set())
         pub = session.declare_publisher("bench/ping")
@@ -66,9 +80,7 @@ def run(n: int = 3000) -> dict[str, Any]:
                     continue
                 if k >= 100:
                     samples.append((time.perf_counter_ns() - t0) // 2)
-            s = summarize_ns(samples)
-            results[name] = s
-            print(fmt(f"Zenoh one way via router, {name}", s))
+            results[name] = summarize_ns(samples)
         sub.undeclare()
         session.close()
     finally:

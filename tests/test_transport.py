@@ -103,7 +103,7 @@ def _reaches(pub, got: list[bytes], tag: bytes) -> bool:
     return _wait_for(sent_and_seen)
 
 
-def test_peers_link_directly_and_outlive_their_router() -> None:
+def test_peers_link_directly_and_outlive_a_router_restart() -> None:
     from tests.conftest import free_tcp_port
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -116,6 +116,13 @@ def test_peers_link_directly_and_outlive_their_router() -> None:
         assert _wait_for(lambda: str(a.zid()) in {str(z) for z in b.info.peers_zid()})  # a direct link
         router.close()
         assert _reaches(entities[1], got, b"router gone")  # the direct link does not need it
+        router = open_session(ZenohSettings("router", (), (endpoint,)))  # restarted
+        c = open_session(_peer(ZenohSettings("client", (endpoint,))))  # a process started after the restart
+        try:
+            c_entities, c_got = _probe_pair(a, c)
+            assert _reaches(c_entities[1], c_got, b"after the restart")
+        finally:
+            c.close()
     finally:
         a.close()
         b.close()
