@@ -6,7 +6,7 @@ the ``zenoh`` entry point of ``can.interface``, so::
 
     bus = can.Bus(interface="zenoh", channel="can0", robot="wmr1")                    # client of the robot router
     bus = can.Bus(interface="zenoh", channel="can0", zenoh_connect=["tcp/127.0.0.1:7447"])
-    bus = ZenohCanBus("can0", session=node.session)                                  # share a session
+    bus = ZenohCanBus("can0", session=node.session, remote_only=True)                # a process's only bus
 
 Like a SocketCAN socket: a bus never receives its own frames (each instance has a random sender id),
 every other bus on the channel receives them, and the receive queue is bounded (the oldest frame is
@@ -51,6 +51,7 @@ class ZenohCanBus(can.BusABC):
         zenoh_lease_ms: int | None = None,
         zenoh_config_file: str | None = None,
         receive_own_messages: bool = False,
+        remote_only: bool | None = None,
         rx_queue_size: int = 1000,
         **kwargs: Any,
     ) -> None:
@@ -80,8 +81,15 @@ class ZenohCanBus(can.BusABC):
             except DeviceError as err:
                 raise can.CanInitializationError(f"{self.channel_info}: {err}") from err
         self._session = session
-        self._publisher = session.declare_publisher(self.key)
-        self._subscriber = session.declare_subscriber(self.key, self._on_sample)
+        # Express: a CAN frame goes out at once, as on a wire, not batched with the next ones.
+        self._publisher = session.declare_publisher(self.key, express=True)
+        # Zenoh hands a session its own puts too: for a bus alone on its session (its own, or a
+        # process's with ``remote_only``) they are not even delivered, which saves a Python callback
+        # per frame sent; on a shared session the sender id below tells them apart.
+        if remote_only is None:
+            remote_only = self._owns_session
+        origin = zenoh.Locality.REMOTE if remote_only and not receive_own_messages else zenoh.Locality.ANY
+        self._subscriber = session.declare_subscriber(self.key, self._on_sample, allowed_origin=origin)
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:

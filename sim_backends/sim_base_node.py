@@ -88,7 +88,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         with Node(PROCESS, robot, zenoh_settings) as node:
-            kwargs = {"robot": robot, "session": node.session} if settings.can.startswith("zenoh:") else {}
+            # The process's only CAN bus on its session: its own frames need not come back to it.
+            zenoh_bus = {"robot": robot, "session": node.session, "remote_only": True}
+            kwargs = zenoh_bus if settings.can.startswith("zenoh:") else {}
             with open_bus(settings.can, **kwargs) as bus:
                 sim = SimBase(bus, settings, Pose2D(start.x, start.y, start.theta))
                 log.info("simulated %s base on %s from %s", settings.kinematics, settings.can, sim.pose)

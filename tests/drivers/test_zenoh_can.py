@@ -82,6 +82,39 @@ def test_round_trip_and_not_own_frames(pair) -> None:
     assert a.recv(timeout=0.2) is None
 
 
+def test_two_buses_sharing_a_session_hear_each_other_but_not_themselves(endpoint: str) -> None:
+    # On a shared session the sender id keeps a bus from its own frames; remote_only would hide the
+    # other bus's frames too, so it is off unless asked for.
+    session = open_session(ZenohSettings(connect=(endpoint,)))
+    try:
+        a = ZenohCanBus("shared", robot=ROBOT, session=session)
+        b = ZenohCanBus("shared", robot=ROBOT, session=session)
+        with a, b:
+            a.send(can.Message(arbitration_id=0x55, data=b"\x01", is_extended_id=False))
+            got = b.recv(timeout=5)
+            assert got is not None and got.arbitration_id == 0x55
+            assert a.recv(timeout=0.2) is None
+    finally:
+        session.close()
+
+
+def test_a_bus_alone_on_its_session_is_not_handed_its_own_frames(endpoint: str) -> None:
+    # Not even to drop them: no Python callback per frame it sends.
+    seen: list[int] = []
+
+    class Counting(ZenohCanBus):
+        def _on_sample(self, sample) -> None:
+            seen.append(1)
+            super()._on_sample(sample)
+
+    with Counting("alone", robot=ROBOT, zenoh_connect=[endpoint]) as a, _bus(endpoint, "alone") as b:
+        _linked(a, b)
+        seen.clear()
+        a.send(can.Message(arbitration_id=0x66, data=b"", is_extended_id=False))
+        assert b.recv(timeout=5) is not None
+        assert a.recv(timeout=0.2) is None and seen == []
+
+
 def test_filters_apply(pair) -> None:
     a, b = pair
     b.set_filters([{"can_id": 0x200, "can_mask": 0x7F0, "extended": False}])

@@ -185,7 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     latency_log = open(args.latency_log, "w", buffering=1) if args.latency_log else None  # noqa: SIM115
     try:
         with Node(PROCESS, robot, zenoh_settings) as node:
-            kwargs = {"robot": robot, "session": node.session} if settings.can.startswith("zenoh:") else {}
+            # The process's only CAN bus on its session: its own frames need not come back to it.
+            zenoh_bus = {"robot": robot, "session": node.session, "remote_only": True}
+            kwargs = zenoh_bus if settings.can.startswith("zenoh:") else {}
             bus = open_bus(settings.can, **kwargs)
             with CanBase(bus, settings, reopen=lambda: open_bus(settings.can, **kwargs)) as driver:
                 log.info("driving %s base on %s at %.0f Hz", settings.kinematics, settings.can, settings.rate_hz)
