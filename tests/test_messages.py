@@ -109,6 +109,30 @@ def test_tracks_validation() -> None:
         PointTracks.decode(bytes(bad))
 
 
+def test_tracks_small_and_large_paths_share_the_wire_format() -> None:
+    # Up to 64 points PointTracks packs with struct, above with a numpy record: the same bytes, the
+    # same checks. The numpy record is the format's definition (u32 id, f64 u, f64 v, packed).
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 4, 16, 64, 65, 300):
+        ids = tuple(int(i) for i in rng.choice(100000, n, replace=False))
+        uv = rng.uniform(-500.0, 1500.0, (n, 2))
+        raw = PointTracks(7, 8, 9, ids, uv).encode()
+        rec = np.empty(n, dtype=PointTracks._POINT)
+        rec["id"], rec["u"], rec["v"] = ids, uv[:, 0], uv[:, 1]
+        assert raw[-n * 20 :] == rec.tobytes() if n else len(raw) == 2 + PointTracks._HEAD.size
+        back = PointTracks.decode(raw)
+        assert back.ids == ids
+        np.testing.assert_array_equal(back.uv, uv.reshape(-1, 2))
+        if n:
+            for value, match in ((math.inf, "NaN or infinite"), (2e5, "beyond")):
+                bad = bytearray(raw)
+                bad[-8:] = struct.pack("<d", value)
+                with pytest.raises(MessageError, match=match):
+                    PointTracks.decode(bytes(bad))
+    with pytest.raises(MessageError, match="ids must be in"):
+        PointTracks(0, 0, 0, (-1,), np.zeros((1, 2))).encode()
+
+
 def test_servo_state_rejects_unknown_mode() -> None:
     state = ServoState(1, 2, 3, 1, 1, True, 4, 0, *[0.0] * 10)
     raw = bytearray(state.encode())

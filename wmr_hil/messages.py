@@ -11,6 +11,7 @@ share the host clock, so a command's ``frame_stamp_ns`` traces frame-to-wheel la
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import struct
@@ -88,27 +89,23 @@ class PointTracks:
 
     def encode(self) -> bytes:
         self.validate()
-        rec = np.empty(len(self.ids), dtype=self._POINT)
+        n = len(self.ids)
+        head = _HEADER.pack(self.KIND, self.VERSION) + self._HEAD.pack(self.stamp_ns, self.seq, self.camera_id, n)
+        if n <= _SMALL:
+            uv = np.asarray(self.uv, dtype=float).reshape(-1, 2).tolist()
+            records = [x for i, (u, v) in zip(self.ids, uv, strict=True) for x in (i, u, v)]
+            return head + _points_struct(n).pack(*records)
+        rec = np.empty(n, dtype=self._POINT)
         rec["id"] = self.ids
-        rec["u"] = self.uv[:, 0] if len(self.ids) else []
-        rec["v"] = self.uv[:, 1] if len(self.ids) else []
-        head = _HEADER.pack(self.KIND, self.VERSION) + self._HEAD.pack(
-            self.stamp_ns, self.seq, self.camera_id, len(self.ids)
-        )
+        rec["u"] = self.uv[:, 0]
+        rec["v"] = self.uv[:, 1]
         return head + rec.tobytes()
 
     def validate(self) -> None:
         uv = np.asarray(self.uv, dtype=float).reshape(-1, 2)
         if uv.shape[0] != len(self.ids):
             raise MessageError(f"PointTracks: {len(self.ids)} ids but {uv.shape[0]} pixel pairs")
-        if len(self.ids) > MAX_POINTS:
-            raise MessageError(f"PointTracks: {len(self.ids)} points, at most {MAX_POINTS}")
-        if len(set(self.ids)) != len(self.ids):
-            raise MessageError("PointTracks: point ids are not unique")
-        if not np.isfinite(uv).all():
-            raise MessageError("PointTracks: a pixel coordinate is NaN or infinite")
-        if (np.abs(uv) > MAX_PIXEL).any():
-            raise MessageError(f"PointTracks: a pixel coordinate is beyond +-{MAX_PIXEL:g}")
+        _check_points(self.ids, uv.ravel().tolist() if len(self.ids) <= _SMALL else uv)
         _check_stamp("PointTracks", stamp_ns=self.stamp_ns)
 
     @classmethod
@@ -117,12 +114,50 @@ class PointTracks:
         if len(payload) < _HEADER.size + cls._HEAD.size:
             raise MessageError(f"PointTracks: payload of {len(payload)} bytes is shorter than its head")
         stamp, seq, cam, n = cls._HEAD.unpack_from(payload, _HEADER.size)
-        _check_size(payload, _HEADER.size + cls._HEAD.size + n * cls._POINT.itemsize, cls.__name__)
-        rec = np.frombuffer(payload, dtype=cls._POINT, count=n, offset=_HEADER.size + cls._HEAD.size)
-        uv = np.stack([rec["u"], rec["v"]], axis=1) if n else np.empty((0, 2))
-        msg = cls(stamp, seq, cam, tuple(int(i) for i in rec["id"]), uv)
-        msg.validate()
-        return msg
+        offset = _HEADER.size + cls._HEAD.size
+        _check_size(payload, offset + n * cls._POINT.itemsize, cls.__name__)
+        if n <= _SMALL:
+            # A few points: struct and Python floats, ~2 us where numpy's record view and checks take ~20.
+            values = _points_struct(n).unpack_from(payload, offset)
+            ids = values[0::3]
+            _check_points(ids, values[1::3] + values[2::3])
+            uv = np.array(values, dtype=np.float64).reshape(n, 3)[:, 1:] if n else np.empty((0, 2))
+        else:
+            rec = np.frombuffer(payload, dtype=cls._POINT, count=n, offset=offset)
+            ids = tuple(int(i) for i in rec["id"])
+            uv = np.stack([rec["u"], rec["v"]], axis=1)
+            _check_points(ids, uv)
+        _check_stamp("PointTracks", stamp_ns=stamp)
+        return cls(stamp, seq, cam, ids, uv)
+
+
+#: Up to this many points PointTracks is packed and checked in plain Python (faster than numpy there).
+_SMALL = 64
+
+
+@functools.lru_cache(maxsize=_SMALL + 1)
+def _points_struct(n: int) -> struct.Struct:
+    """PointTracks' n records (u32 id, f64 u, f64 v), little-endian and packed as its numpy dtype."""
+    return struct.Struct("<" + "Idd" * n)
+
+
+def _check_points(ids: tuple[int, ...], coords: list[float] | tuple[float, ...] | NDArray[np.float64]) -> None:
+    """PointTracks' rules: at most MAX_POINTS, unique ids, every coordinate finite and within MAX_PIXEL."""
+    if len(ids) > MAX_POINTS:
+        raise MessageError(f"PointTracks: {len(ids)} points, at most {MAX_POINTS}")
+    if len(set(ids)) != len(ids):
+        raise MessageError("PointTracks: point ids are not unique")
+    if ids and not (min(ids) >= 0 and max(ids) <= 0xFFFFFFFF):
+        raise MessageError(f"PointTracks: point ids must be in 0..2^32-1, got {min(ids)}..{max(ids)}")
+    if isinstance(coords, np.ndarray):
+        finite, within = bool(np.isfinite(coords).all()), not bool((np.abs(coords) > MAX_PIXEL).any())
+    else:
+        within = all(-MAX_PIXEL <= x <= MAX_PIXEL for x in coords)  # NaN fails both comparisons
+        finite = within or all(math.isfinite(x) for x in coords)
+    if not finite:
+        raise MessageError("PointTracks: a pixel coordinate is NaN or infinite")
+    if not within:
+        raise MessageError(f"PointTracks: a pixel coordinate is beyond +-{MAX_PIXEL:g}")
 
 
 class FixedMessage:
