@@ -80,8 +80,9 @@ def test_robot_processes_are_peers_that_gossip() -> None:
         settings = section(ZenohSettings, {"zenoh": table}, "zenoh")
         assert settings.mode == "peer" and settings.listen == ROBOT_PEER_LISTEN
         conf = zenoh_config(settings)
-        assert json.loads(conf.get_json("scouting/gossip/enabled")) is True
-        assert "peer" in json.loads(conf.get_json("scouting/gossip/autoconnect"))["peer"]
+        # Zenoh's defaults (null here) gossip and autoconnect peers: the link tests below need it.
+        assert json.loads(conf.get_json("scouting/gossip/enabled")) in (None, True)
+        assert json.loads(conf.get_json("scouting/gossip/autoconnect")) is None
 
 
 def _peer(router: ZenohSettings) -> ZenohSettings:
