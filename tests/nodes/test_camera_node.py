@@ -77,6 +77,23 @@ def test_camera_process_publishes_tracks_and_images_only_when_watched(zenoh_rout
         probe.close()
 
 
+def test_camera_waits_for_a_tracks_subscriber(zenoh_router: ZenohSettings) -> None:
+    settings = GrabberSettings(fps=0.0)
+    camera = camera_backend("sim").from_settings(settings, SCENE)
+    probe = open_session(zenoh_router)
+    try:
+        with Node("camera", "t4", zenoh_router, handle_signals=False) as node, camera:
+            process = CameraProcess(node, camera, build_pipeline(settings, *taught_image(settings, SCENE)), settings)
+            t0 = time.monotonic()
+            assert not process.wait_for_subscriber(0.2)
+            assert time.monotonic() - t0 >= 0.2
+            probe.declare_subscriber(topics.tracks("t4", "cam0"), lambda s: None)
+            assert process.wait_for_subscriber(5.0)
+            process.close()
+    finally:
+        probe.close()
+
+
 def test_main_runs_a_few_frames_and_reports_bad_config(tmp_path, zenoh_router: ZenohSettings, capsys) -> None:
     config = tmp_path / "camera.toml"
     endpoint = zenoh_router.connect[0]

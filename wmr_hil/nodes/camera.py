@@ -52,6 +52,9 @@ from wmr_hil.vision.targets import DotTargetDetector, TargetDetector, TargetPipe
 
 log = logging.getLogger("wmr_hil.camera")
 
+#: s a replay waits for a subscriber before its first frame (a live camera's frames do not wait).
+REPLAY_WAIT_FOR_SUBSCRIBER = 10.0
+
 #: The goal pose: F* itself.
 GOAL = Pose2D(0.0, 0.0, 0.0)
 
@@ -155,6 +158,17 @@ class CameraProcess:
         self.detect_seconds = 0.0  # time spent in the pipeline, for the frame-rate figures
         if camera.follows_pose:
             node.subscribe(topics.true_pose(robot), self._on_pose)
+
+    def wait_for_subscriber(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for a subscriber of the tracks; False if none came (or stopping).
+
+        A put that no subscriber matches yet goes nowhere, and a peer's declarations reach the others
+        a few ms after it opens: a recording replayed into a servo would lose its first frames."""
+        deadline = time.monotonic() + timeout
+        while not self._tracks.matching_status.matching:
+            if time.monotonic() >= deadline or self.node.stopping.wait(0.01):
+                return False
+        return True
 
     def _on_matching(self, status: zenoh.MatchingStatus) -> None:
         if status.matching:
@@ -306,6 +320,8 @@ def _run(node: Node, camera: Camera, process: CameraProcess, max_frames: int) ->
         len(process.pipeline.taught),
         settings.detect_every,
     )
+    if settings.backend == "replay" and not process.wait_for_subscriber(REPLAY_WAIT_FOR_SUBSCRIBER):
+        log.warning("nobody subscribes to the tracks after %.0f s: replaying anyway", REPLAY_WAIT_FOR_SUBSCRIBER)
     last_health = time.monotonic()
     frames_at_health = 0
     last_ids: tuple[int, ...] = ()
