@@ -26,11 +26,14 @@ def _spawn(verb: str, config, env: dict[str, str] | None = None) -> subprocess.P
     )
 
 
-def _messages(sock: socket.socket, seconds: float) -> list[str]:
+def _messages(sock: socket.socket, seconds: float, until: str | None = None) -> list[str]:
+    """What arrives within ``seconds`` (or up to and including the first message containing ``until``)."""
     out, end = [], time.monotonic() + seconds
     while time.monotonic() < end:
         with contextlib.suppress(TimeoutError):
             out.append(sock.recv(4096).decode())
+            if until is not None and until in out[-1]:
+                break
     return out
 
 
@@ -48,14 +51,16 @@ def test_base_is_ready_only_after_first_feedback_and_kicks_the_watchdog(tmp_path
         env = {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "400000"}
         base = _spawn("base", config, env)
         procs.append(base)
-        before = _messages(sock, 3.0)
-        assert "READY=1" not in before, "READY before any feedback from the base"
+        # Generous deadlines: a loaded machine takes seconds to start Python and open Zenoh.
+        before = _messages(sock, 20.0, until="WATCHDOG=1")
+        before += _messages(sock, 1.0)
         assert any("WATCHDOG=1" in m for m in before), "the loop must feed the watchdog while waiting"
+        assert not any("READY=1" in m for m in before), "READY before any feedback from the base"
         procs.append(_spawn("sim-base", config))
-        after = _messages(sock, 6.0)
-        assert "READY=1" in after
-        kicks = [m for m in after if "WATCHDOG=1" in m]
-        assert len(kicks) >= 6  # every 0.2 s (half of WatchdogSec) over several seconds
+        after = _messages(sock, 20.0, until="READY=1")
+        assert any("READY=1" in m for m in after)
+        kicks = [m for m in _messages(sock, 2.0) if "WATCHDOG=1" in m]
+        assert len(kicks) >= 5  # every 0.2 s (half of WatchdogSec): about 10 in 2 s
     finally:
         for p in reversed(procs):
             p.terminate()
