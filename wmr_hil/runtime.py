@@ -20,6 +20,7 @@ import logging
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import FrameType, TracebackType
@@ -48,6 +49,21 @@ class Counters:
     dropped: int = 0
 
 
+@dataclass(frozen=True)
+class _Worker:
+    """A ``subscribe_latest`` thread and how to stop it once its subscriber is undeclared."""
+
+    thread: threading.Thread
+    closed: threading.Event
+    ready: threading.Condition
+
+    def stop(self) -> None:
+        """Let the thread finish the samples it holds (a command already received) and return."""
+        with self.ready:
+            self.closed.set()
+            self.ready.notify()
+
+
 class Node:
     """One process's session, token and stop flag. Not reentrant; use as a context manager."""
 
@@ -71,7 +87,7 @@ class Node:
         self._session: zenoh.Session | None = None
         self._token: Any = None
         self._declared: list[Any] = []
-        self._workers: dict[int, threading.Thread] = {}  # id(subscriber) -> its subscribe_latest thread
+        self._workers: dict[int, _Worker] = {}  # id(subscriber) -> its subscribe_latest thread
         self._previous_handlers: dict[int, Any] = {}
         self._health_pub: zenoh.Publisher | None = None
         self._health_seq = 0
@@ -124,7 +140,8 @@ class Node:
                     log.debug("undeclare failed", exc_info=True)
                 worker = self._workers.pop(id(entity), None)
                 if worker is not None:
-                    worker.join(WORKER_JOIN_TIMEOUT)  # its last callback ends before what it publishes on goes
+                    worker.stop()
+                    worker.thread.join(WORKER_JOIN_TIMEOUT)  # its last callback ends before what it publishes on goes
             self._declared.clear()
             if self._token is not None:
                 self._token.undeclare()
@@ -169,21 +186,37 @@ class Node:
     def subscribe_latest(self, key: str, callback: Callable[[zenoh.Sample], None], depth: int = 2) -> Any:
         """Subscribe keeping only the newest ``depth`` samples (a ring): one thread hands ``callback``
         the oldest of them each time it is free; older samples are dropped uncounted. A depth of 2
-        keeps a sample that arrives right behind another one (a rejected message, then a good one)."""
-        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(depth))
+        keeps a sample that arrives right behind another one (a rejected message, then a good one).
+
+        The ring is a deque filled by Zenoh's callback, not Zenoh's RingChannel: a thread blocked in
+        RingChannel.recv() sits in Zenoh's native code, and if it has not woken by interpreter exit
+        (a slow machine: the CI VM) the process aborts ("FATAL: exception not rethrown", SIGABRT)
+        instead of exiting. This worker only ever waits in Python."""
+        ring: deque[zenoh.Sample] = deque(maxlen=depth)
+        ready = threading.Condition()
+        closed = threading.Event()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            with ready:
+                ring.append(sample)
+                ready.notify()
+
+        sub = self.session.declare_subscriber(key, on_sample)
         guarded = self._guarded(key, callback)
 
         def work() -> None:
             while True:
-                try:
-                    sample = sub.recv()
-                except zenoh.ZError:  # undeclared, or the session closed
-                    return
+                with ready:
+                    while not ring:
+                        if closed.is_set():
+                            return
+                        ready.wait(0.5)
+                    sample = ring.popleft()
                 guarded(sample)
 
         worker = threading.Thread(target=work, name=f"{self.process} {key}", daemon=True)
         self._declared.append(sub)
-        self._workers[id(sub)] = worker
+        self._workers[id(sub)] = _Worker(worker, closed, ready)
         worker.start()
         return sub
 

@@ -1,0 +1,46 @@
+"""Node.subscribe_latest: newest samples win, nothing queues up, and close stops its thread."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from wmr_hil.runtime import Node
+from wmr_hil.transport import ZenohSettings, open_session
+
+
+def _wait(condition, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return condition()
+
+
+def test_a_slow_callback_skips_to_the_newest_samples_and_close_stops_its_thread(zenoh_router: ZenohSettings) -> None:
+    got: list[int] = []
+    release = threading.Event()
+
+    def slow(sample) -> None:
+        release.wait(5.0)  # the first sample holds the worker while 50 more arrive
+        got.append(int(sample.payload.to_bytes()))
+
+    probe = open_session(zenoh_router)
+    try:
+        with Node("latest", "rt1", zenoh_router, handle_signals=False) as node:
+            node.subscribe_latest("wmr/rt1/test/latest", slow, depth=2)
+            worker = next(iter(node._workers.values())).thread
+            pub = probe.declare_publisher("wmr/rt1/test/latest")
+            assert _wait(lambda: pub.matching_status.matching)
+            pub.put(b"0")
+            time.sleep(0.2)  # the worker has taken sample 0 and waits in the callback
+            for k in range(1, 51):
+                pub.put(str(k).encode())
+            time.sleep(0.3)
+            release.set()
+            assert _wait(lambda: len(got) == 3)
+            time.sleep(0.2)
+            assert got == [0, 49, 50]  # a ring of two: the 48 in between were dropped, not queued
+            assert worker.is_alive()
+        assert not worker.is_alive()  # close woke it and it returned: no thread left in native code
+    finally:
+        probe.close()
