@@ -222,6 +222,27 @@ def _publish_profile(run: BenchRun, odometry: list[Odometry]) -> dict[str, tuple
     return phases
 
 
+#: The acceleration check's window, in command periods. The driver ramps by a_max times the time it
+#: measured since its last frame, so over a window the wire shows a_max whatever the frames' jitter;
+#: between two consecutive frames one late and one on time looked like 2-3 a_max in the CI VM.
+RAMP_WINDOW_PERIODS = 5
+
+
+def largest_slope(samples: list[tuple[float, float]], window: float) -> float:
+    """The largest |x(t2) - x(t1)| / (t2 - t1) over pairs at least ``window`` s apart (t2 the first such
+    sample after t1); samples (t, x) in time order. 0 for fewer than two such samples."""
+    worst = 0.0
+    j = 0
+    for t1, x1 in samples:
+        while j < len(samples) and samples[j][0] - t1 < window:
+            j += 1
+        if j == len(samples):
+            break
+        t2, x2 = samples[j]
+        worst = max(worst, abs(x2 - x1) / (t2 - t1))
+    return worst
+
+
 def _check_frames(
     run: BenchRun, frames: list[WireFrame], phases: dict[str, tuple[float, float]], odometry: list[Odometry]
 ) -> list[Check]:
@@ -274,17 +295,14 @@ def _check_frames(
             f"peak |drive| {peak_a:.3f} <= {a_lim}, peak |turn| {peak_b:.3f} <= {b_lim}",
         )
     )
-    ramps = [
-        abs(c2.a - c1.a) / max(t2 - t1, 1e-3)
-        for (t1, c1, _), (t2, c2, _) in itertools.pairwise(decoded)
-        if t2 - t1 > 0.5 * period and t2 < phases["silence"][0]  # the watchdog stops at once, by design
-    ]
-    worst = max(ramps, default=0.0)
+    # The watchdog stops at once, by design: the ramp is checked before the silence.
+    ramping = [(t, c.a) for t, c, _ in decoded if t < phases["silence"][0]]
+    worst = largest_slope(ramping, RAMP_WINDOW_PERIODS * period)
     checks.append(
         Check(
             "acceleration limit honoured",
             worst <= 1.5 * run.base.a_max + 0.2,
-            f"largest drive-speed slope {worst:.2f} m/s^2 (limit {run.base.a_max})",
+            f"largest drive-speed slope over {RAMP_WINDOW_PERIODS} periods {worst:.2f} m/s^2 (limit {run.base.a_max})",
         )
     )
     silence_start = phases["silence"][0]

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
-from bench.can_bench import parse_candump_log, run_can_bench
+from bench.can_bench import largest_slope, parse_candump_log, run_can_bench
 
 pytestmark = pytest.mark.slow
 
@@ -15,6 +16,19 @@ def test_bench_over_zenoh_passes_every_check(tmp_path) -> None:
     assert status == 0, "\n".join(lines)
     assert lines[-1] == "bench: 7 of 7 checks passed"
     assert (tmp_path / "candump.log").stat().st_size > 1000
+
+
+def test_ramp_check_sees_the_slope_through_jitter_and_catches_a_step() -> None:
+    # The driver ramps 1 m/s^2 by the time it measured: 50 Hz with frames 0-15 ms late on the wire
+    # (as in the CI VM) still shows 1 m/s^2 over 5 periods, give or take the window's ends.
+    rng = np.random.default_rng(0)
+    times = [k * 0.02 for k in range(100)]
+    wire = [t + float(rng.uniform(0.0, 0.015)) for t in times]
+    ramp = [(tw, min(1.0 * t, 1.0)) for t, tw in zip(times, wire, strict=True)]
+    assert largest_slope(ramp, 0.1) <= 1.5 * 1.0 + 0.2
+    step = [(t, 0.0 if t < 0.5 else 1.0) for t in times]  # no ramp at all
+    assert largest_slope(step, 0.1) >= 8.0
+    assert largest_slope(ramp[:3], 0.1) == 0.0  # too short to judge
 
 
 def test_candump_log_parsing(tmp_path) -> None:
