@@ -79,8 +79,7 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     conf.insert_json5("transport/link/tx/lease", str(settings.lease_ms))
     # Gossip scouting stays at Zenoh's defaults (on; a peer learns the others' listen endpoints from
-    # the router and connects to them): written out, the same values also reached the clients and
-    # the router and slowed the CAN bench's driver in the CI VM to 49.8 frames/s with 78 ms gaps.
+    # the router and connects to them; tests/test_transport.py checks that peers link directly).
     conf.insert_json5(
         "connect/retry", f"{{period_init_ms: 100, period_max_ms: {CONNECT_RETRY_MAX_MS}, period_increase_factor: 2}}"
     )
