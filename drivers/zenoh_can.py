@@ -81,8 +81,7 @@ class ZenohCanBus(can.BusABC):
             except DeviceError as err:
                 raise can.CanInitializationError(f"{self.channel_info}: {err}") from err
         self._session = session
-        # Express: a CAN frame goes out at once, as on a wire, not batched with the next ones.
-        self._publisher = session.declare_publisher(self.key, express=True)
+        self._publisher = session.declare_publisher(self.key)
         # Zenoh hands a session its own puts too: for a bus alone on its session (its own, or a
         # process's with ``remote_only``) they are not even delivered, which saves a Python callback
         # per frame sent; on a shared session the sender id below tells them apart.
