@@ -65,8 +65,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.errors import ConfigError, GeometryError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels, pixels_from_m
-from wmr_hil.geometry.homography import PlanarTarget, TopRows, planar_target
-from wmr_hil.vision.outliers import m_from_pixels_small, planar_fit_errors
+from wmr_hil.geometry.homography import TopRows
+from wmr_hil.vision.outliers import TaughtTargets, m_from_pixels_small, planar_fit_errors
 
 
 @dataclass(frozen=True)
@@ -561,7 +561,7 @@ class DotTracker:
         self._frame = 0
         self._failed: tuple[int, int] | None = None  # (frame, detection count) of the last failed attempt
         self._K = intrinsics.K
-        self._targets: dict[tuple[int, ...], PlanarTarget | None] = {}  # m* prepared per set of tracked ids
+        self._targets = TaughtTargets(self.taught_ids, self._m_star)  # m* prepared per set of tracked ids
 
     def reset(self) -> None:
         self._uv.clear()
@@ -694,16 +694,8 @@ class DotTracker:
         """The planar homography fitted to tracks ``ids`` at normalized points m (rows in that order)
         and each one's transfer error (undistorted px); None if they are degenerate (collinear, at
         camera height). m* is prepared once per set of ids."""
-        target = self._targets.get(ids, False)
-        if target is False:
-            if len(self._targets) >= 64:  # ids come and go with the view: keep the cache small
-                self._targets.clear()
-            try:
-                target = planar_target(self._m_star[[self._index[i] for i in ids]])
-            except GeometryError:
-                target = None
-            self._targets[ids] = target
-        if target is None or target.unusable is not None or target.collinear is not None:
+        target = self._targets.usable(ids)
+        if target is None:
             return None
         try:
             return planar_fit_errors(target, m, self._K)

@@ -228,6 +228,33 @@ def reject_outliers(
     return matched.subset(result.inliers), result
 
 
+class TaughtTargets:
+    """The taught points m* prepared (``planar_target``) for each subset of ids a view shows, once per
+    subset: ids come and go with the view, so at most ``max_size`` subsets are kept."""
+
+    def __init__(self, ids: tuple[int, ...], m_star: NDArray[np.float64], max_size: int = 64) -> None:
+        self.index = {i: k for k, i in enumerate(ids)}
+        self._m_star = m_star
+        self._max_size = max_size
+        self._targets: dict[tuple[int, ...], PlanarTarget | None] = {}
+
+    def usable(self, ids: tuple[int, ...]) -> PlanarTarget | None:
+        """m* of ``ids`` (all taught), prepared; None if they cannot fit eqs. (15)-(17) (collinear,
+        at camera height)."""
+        target = self._targets.get(ids, False)
+        if target is False:
+            if len(self._targets) >= self._max_size:
+                self._targets.clear()
+            try:
+                target = planar_target(self._m_star[[self.index[i] for i in ids]])
+            except GeometryError:
+                target = None
+            if target is not None and (target.unusable is not None or target.collinear is not None):
+                target = None
+            self._targets[ids] = target
+        return target
+
+
 class OutlierRejector:
     """``reject_outliers`` against one desired image, with m* prepared once per set of ids.
 
@@ -237,35 +264,18 @@ class OutlierRejector:
     ~20 us instead of ~150. Anything else goes to ``reject_outliers`` itself: the same result.
     """
 
-    #: Prepared subsets of the desired points kept at most (ids come and go with the view).
-    MAX_TARGETS = 64
-
     def __init__(self, desired: ImagePoints, intrinsics: Intrinsics, settings: OutlierSettings) -> None:
         self.desired = desired
         self.intrinsics = intrinsics
         self.settings = settings
-        self._index = {i: k for k, i in enumerate(desired.ids)}
-        self._m_star = m_from_pixels(desired.uv, intrinsics)
+        self._targets = TaughtTargets(desired.ids, m_from_pixels(desired.uv, intrinsics))
         self._K = intrinsics.K
-        self._targets: dict[tuple[int, ...], PlanarTarget | None] = {}
-
-    def _target(self, ids: tuple[int, ...]) -> PlanarTarget | None:
-        target = self._targets.get(ids, False)
-        if target is False:
-            if len(self._targets) >= self.MAX_TARGETS:
-                self._targets.clear()
-            try:
-                target = planar_target(self._m_star[[self._index[i] for i in ids]])
-            except GeometryError:
-                target = None
-            self._targets[ids] = target
-        return target
 
     def __call__(self, current: ImagePoints) -> tuple[ImagePoints, InlierResult]:
         n = len(current)
-        if self.settings.model == "planar" and n >= 3 and all(i in self._index for i in current.ids):
-            target = self._target(current.ids)
-            if target is not None and target.unusable is None and target.collinear is None:
+        if self.settings.model == "planar" and n >= 3 and all(i in self._targets.index for i in current.ids):
+            target = self._targets.usable(current.ids)
+            if target is not None:
                 try:
                     m = m_from_pixels_small(current.uv, self.intrinsics)
                     h, errors = planar_fit_errors(target, m, self._K)
