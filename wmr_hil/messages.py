@@ -88,12 +88,11 @@ class PointTracks:
     _POINT: ClassVar[np.dtype] = np.dtype([("id", "<u4"), ("u", "<f8"), ("v", "<f8")])
 
     def encode(self) -> bytes:
-        self.validate()
+        pairs = self._validated()
         n = len(self.ids)
         head = _HEADER.pack(self.KIND, self.VERSION) + self._HEAD.pack(self.stamp_ns, self.seq, self.camera_id, n)
-        if n <= _SMALL:
-            uv = np.asarray(self.uv, dtype=float).reshape(-1, 2).tolist()
-            records = [x for i, (u, v) in zip(self.ids, uv, strict=True) for x in (i, u, v)]
+        if pairs is not None:
+            records = [x for i, (u, v) in zip(self.ids, pairs, strict=True) for x in (i, u, v)]
             return head + _points_struct(n).pack(*records)
         rec = np.empty(n, dtype=self._POINT)
         rec["id"] = self.ids
@@ -102,11 +101,17 @@ class PointTracks:
         return head + rec.tobytes()
 
     def validate(self) -> None:
+        self._validated()
+
+    def _validated(self) -> list[list[float]] | None:
+        """Check the message; the pixels as Python pairs for a few points (what encode packs), else None."""
         uv = np.asarray(self.uv, dtype=float).reshape(-1, 2)
         if uv.shape[0] != len(self.ids):
             raise MessageError(f"PointTracks: {len(self.ids)} ids but {uv.shape[0]} pixel pairs")
-        _check_points(self.ids, uv.ravel().tolist() if len(self.ids) <= _SMALL else uv)
+        pairs = uv.tolist() if len(self.ids) <= _SMALL else None
+        _check_points(self.ids, [x for p in pairs for x in p] if pairs is not None else uv)
         _check_stamp("PointTracks", stamp_ns=self.stamp_ns)
+        return pairs
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
