@@ -56,7 +56,7 @@ def test_lyapunov_function_never_increases_outside_reposition() -> None:
     assert checked > 300
 
 
-def _scenario(start: Pose2D, noise: float = 0.0, intrinsics: float = 0.0, duration: float = 15.0):
+def _scenario(start: Pose2D, noise: float = 0.0, intrinsics: float = 0.0, duration: float = 15.0, **sim):
     data = default_scenario_dict()
     data["controller"] = {"law": "polar_fov"}
     data["sim"] = {
@@ -64,6 +64,7 @@ def _scenario(start: Pose2D, noise: float = 0.0, intrinsics: float = 0.0, durati
         "duration": duration,
         "pixel_noise": noise,
         "intrinsics_error": intrinsics,
+        **sim,
     }
     return dataclasses.replace(scenario_from_dict(data), start=start)
 
@@ -243,16 +244,7 @@ def test_filter_parameters_are_law_parameters() -> None:
 def _actuated(start: Pose2D, noise: float = 0.0, intrinsics: float = 0.0, duration: float = 15.0, target="scenario"):
     # The robot's actuator (compare.REALISTIC_ACTUATOR): 1 m/s^2 and 4 rad/s^2 ramps, 0.05 s motor lag,
     # one frame of latency; the scenario tells the law (a_limit, alpha_limit, actuator_lag = 1/30 + 0.05 s).
-    data = default_scenario_dict()
-    data["controller"] = {"law": "polar_fov"}
-    data["sim"] = {
-        "control_period": 1.0 / 30.0,
-        "duration": duration,
-        "pixel_noise": noise,
-        "intrinsics_error": intrinsics,
-        **REALISTIC_ACTUATOR,
-    }
-    sc = dataclasses.replace(scenario_from_dict(data), start=start)
+    sc = _scenario(start, noise, intrinsics, duration, **REALISTIC_ACTUATOR)
     if target == "scenario":
         return sc
     sc = dataclasses.replace(sc, servo=dataclasses.replace(sc.servo, law="fang2002", law_params={}))
