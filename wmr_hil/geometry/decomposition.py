@@ -87,7 +87,7 @@ def candidate_with_normal(h: _Top, n0: float, n1: float, n2: float) -> Candidate
     theta = atan2(B12 - B21, B11 + B22) with B = H_t (I - n n^T): its cosine and sine are the
     normalized arguments, so theta itself (an atan2) is computed once, where it is reported. Then
     t = D n and the residual ||D - t n^T||_F for D = H_t - R_t(theta), summed term by term
-    (||D||^2 - |D n|^2 would cancel down to a sqrt(eps) floor). ``_candidate`` repeats these lines.
+    (||D||^2 - |D n|^2 would cancel down to a sqrt(eps) floor), shared with ``_candidate``.
     """
     norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
     if not math.isfinite(norm) or norm < 1e-9:
@@ -101,13 +101,22 @@ def candidate_with_normal(h: _Top, n0: float, n1: float, n2: float) -> Candidate
     x = (h00 - hn0 * n0) + (h11 - hn1 * n1)
     r = math.hypot(x, y)
     c, s = (x / r, y / r) if r > 0.0 else (1.0, 0.0)  # atan2(0, 0) = 0
+    t0, t1, r = _translation_and_residual(h, c, s, n0, n1, n2)
+    return (math.atan2(s, c), t0, t1, n0, n1, n2, r)
+
+
+def _translation_and_residual(
+    h: _Top, c: float, s: float, n0: float, n1: float, n2: float
+) -> tuple[float, float, float]:
+    """(t_x, t_y, ||D - t n^T||_F): t = D n for D = H_t - R_t(theta) (cos c, sin s), unit n."""
+    h00, h01, h02, h10, h11, h12 = h
     d00, d01, d10, d11 = h00 - c, h01 - s, h10 + s, h11 - c
     t0 = d00 * n0 + d01 * n1 + h02 * n2
     t1 = d10 * n0 + d11 * n1 + h12 * n2
     e0, e1, e2 = d00 - t0 * n0, d01 - t0 * n1, h02 - t0 * n2
     e3, e4, e5 = d10 - t1 * n0, d11 - t1 * n1, h12 - t1 * n2
     r = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5)
-    return (math.atan2(s, c), t0, t1, n0, n1, n2, r)
+    return t0, t1, r
 
 
 def decomposition_with_normal(H: ArrayLike, n_star: ArrayLike) -> PlanarDecomposition:
@@ -169,13 +178,7 @@ def _candidate(h: _Top, theta: float, m_star_sum: tuple[float, float, float]) ->
             c, s = x / r, y / r
         else:
             c, s = 1.0, 0.0
-    # t = D n and ||D - t n^T||_F (``candidate_with_normal``).
-    d00, d01, d10, d11 = h00 - c, h01 - s, h10 + s, h11 - c
-    t0 = d00 * n0 + d01 * n1 + h02 * n2
-    t1 = d10 * n0 + d11 * n1 + h12 * n2
-    e0, e1, e2 = d00 - t0 * n0, d01 - t0 * n1, h02 - t0 * n2
-    e3, e4, e5 = d10 - t1 * n0, d11 - t1 * n1, h12 - t1 * n2
-    r = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5)
+    t0, t1, r = _translation_and_residual(h, c, s, n0, n1, n2)
     theta = math.atan2(s, c)
     # Sign that puts the target in front of the desired camera (d* > 0, eq. 8): sum_i n^T m_i* >= 0.
     s0, s1, s2 = m_star_sum
