@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.frames import opencv_from_paper
-from wmr_hil.geometry.planar import euclidean_homography, plane_from_points, q_from_pose
+from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.unicycle import Pose2D
 
 #: Texels per dot radius at the finest pyramid level (a dot is ~128 texels across).
@@ -138,58 +138,60 @@ class PlanarBoardRenderer:
         self._corners_texel = np.array(
             [[-0.5, -0.5, 1.0], [width - 0.5, -0.5, 1.0], [width - 0.5, height - 0.5, 1.0], [-0.5, height - 0.5, 1.0]]
         )
-        self._corners_star = self._corners_texel @ self.M.T  # (4, 3) the board's corners in F*
+        self._background = round(self.look.background)
+        # Per-frame constants: K C^T (paper -> OpenCV, then pixels) and n* / d*.
+        self._KC = self.intrinsics.K @ opencv_from_paper(np.eye(3)).T
+        self._n_over_d = (self.n_star / self.d_star).tolist()
         self._super = np.empty((h * self.supersample, w * self.supersample), np.uint8)
 
     def _master_texture(self) -> NDArray[np.float32]:
         raise NotImplementedError
 
     def _homography(self, pose: Pose2D) -> NDArray[np.float64]:
-        """Eq. (10)'s H for the robot at ``pose``: plane points of F* -> the current frame F (paper frame)."""
-        q = q_from_pose(pose.x, pose.y, pose.theta)
-        return euclidean_homography(pose.theta, q / self.d_star, self.n_star)
+        """Eq. (10)'s H = R + (q/d*) n*^T for the robot at ``pose``: plane points of F* -> the current
+        frame F (paper frame), with R of eq. (6) and q = -R [x, y, 0]^T of eq. (7), written out (the
+        same H as ``euclidean_homography``, without its small-array calls: this runs every frame)."""
+        c, s = math.cos(pose.theta), math.sin(pose.theta)
+        qx, qy = -(c * pose.x + s * pose.y), s * pose.x - c * pose.y
+        n0, n1, n2 = self._n_over_d
+        return np.array([[c + qx * n0, s + qx * n1, qx * n2], [-s + qy * n0, c + qy * n1, qy * n2], [0.0, 0.0, 1.0]])
 
     def homography_texture_to_image(self, pose: Pose2D) -> NDArray[np.float64]:
         """G (3x3): level-0 texel [a, b, 1] -> sensor pixel, G = K C^T H(pose) M.
 
-        G [a, b, 1]^T is the texel's pixel times its depth (K's last row is [0, 0, 1]), so the last
-        component of G^-1 [u, v, 1]^T has the sign of the depth at which that pixel's ray meets the plane.
-        """
-        return self._texture_to_image(self._homography(pose))
+        G [a, b, 1]^T is the texel's pixel times its depth (K's last row is [0, 0, 1], C^T's is
+        [1, 0, 0]: G's last row is H's first times M, the X of the texel's point in F)."""
+        return self._KC @ self._homography(pose) @ self.M
 
-    def _texture_to_image(self, H: NDArray[np.float64]) -> NDArray[np.float64]:
-        cols_cv = opencv_from_paper((H @ self.M).T).T  # each column to OpenCV's frame
-        return self.intrinsics.K @ cols_cv
-
-    def _board_roi(
-        self, H: NDArray[np.float64], G: NDArray[np.float64]
-    ) -> tuple[tuple[int, int, int, int] | None, bool]:
-        """Sensor-pixel box [u0, u1) x [v0, v1) holding the board (None: not in view); does it cross z = 0?
-
-        ``H`` is eq. (10)'s homography of the pose, ``G`` its texel -> pixel map."""
-        depth = (self._corners_star @ H.T)[:, 0]  # X in F: along the optical axis
+    def _board_roi(self, G: NDArray[np.float64]) -> tuple[tuple[int, int, int, int] | None, bool]:
+        """Sensor-pixel box [u0, u1) x [v0, v1) holding the board (None: not in view); does it cross z = 0?"""
+        corners = self._corners_texel @ G.T  # (4, 3): pixel times depth, and the depth
+        depth = corners[:, 2]
         w, h = self.intrinsics.width, self.intrinsics.height
-        if (depth <= NEAR).all():
+        near = depth <= NEAR
+        if near.all():
             return None, False
-        if (depth <= NEAR).any():  # the board crosses the camera's plane: bound by the whole image
+        if near.any():  # the board crosses the camera's plane: bound by the whole image
             return (0, w, 0, h), True
-        corners = self._corners_texel @ G.T
-        uv = corners[:, :2] / corners[:, 2:]
-        u0, v0 = np.floor(uv.min(axis=0) - 1.0)
-        u1, v1 = np.ceil(uv.max(axis=0) + 2.0)
-        u0, v0, u1, v1 = max(int(u0), 0), max(int(v0), 0), min(int(u1), w), min(int(v1), h)
+        u = corners[:, 0] / depth
+        v = corners[:, 1] / depth
+        u0, u1 = max(math.floor(u.min() - 1.0), 0), min(math.ceil(u.max() + 2.0), w)
+        v0, v1 = max(math.floor(v.min() - 1.0), 0), min(math.ceil(v.max() + 2.0), h)
         if u0 >= u1 or v0 >= v1:
             return None, False
         return (u0, u1, v0, v1), False
 
-    def _level_for(self, G: NDArray[np.float64]) -> int:
-        """Pyramid level whose texels map closest to one supersampled pixel at the board's centre."""
+    def _level_for(self, G: list[list[float]]) -> int:
+        """Pyramid level whose texels map closest to one supersampled pixel at the board's centre
+        (``G`` as nested lists: this is scalar arithmetic)."""
         width, height = self.texture_size
-        c = np.array([width / 2.0, height / 2.0, 1.0])
-        w = G[2] @ c
-        p = (G @ c) / w
-        J = (G[:2, :2] - np.outer(p[:2], G[2, :2])) / w  # d(u, v)/d(a, b)
-        scale = math.sqrt(abs(np.linalg.det(J))) * self.supersample  # supersampled pixels per texel
+        a, b = width / 2.0, height / 2.0
+        (g00, g01, g02), (g10, g11, g12), (g20, g21, g22) = G
+        w = g20 * a + g21 * b + g22
+        pu, pv = (g00 * a + g01 * b + g02) / w, (g10 * a + g11 * b + g12) / w
+        # J = d(u, v)/d(a, b) = (G[:2, :2] - p G[2, :2]) / w
+        det = ((g00 - pu * g20) * (g11 - pv * g21) - (g01 - pu * g21) * (g10 - pv * g20)) / (w * w)
+        scale = math.sqrt(abs(det)) * self.supersample  # supersampled pixels per texel
         if not 0 < scale < 1:
             return 0 if scale >= 1 else len(self.levels) - 1
         return int(min(math.floor(math.log2(1.0 / scale)), len(self.levels) - 1))
@@ -198,32 +200,53 @@ class PlanarBoardRenderer:
         """The noise-free mono8 image (height, width) of the board from ``pose`` (x, y, theta in F*)."""
         w, h = self.intrinsics.width, self.intrinsics.height
         frame = np.empty((h, w), np.uint8) if out is None else out
-        background = round(self.look.background)
-        frame.fill(background)
-        H = self._homography(pose)
-        G = self._texture_to_image(H)
-        roi, crosses = self._board_roi(H, G)
+        frame.fill(self._background)
+        self.draw(pose, frame)
+        return frame
+
+    def draw(self, pose: Pose2D, out: NDArray[np.uint8]) -> tuple[int, int, int, int] | None:
+        """Draws the board from ``pose`` into ``out`` (mono8, the sensor's size) over the returned box
+        [u0, u1) x [v0, v1) only, background where the board is not; the pixels outside the box are
+        left as they were (``render`` fills them with the background). None: the board is out of view
+        and nothing was drawn."""
+        G = self.homography_texture_to_image(pose)
+        roi, crosses = self._board_roi(G)
         if roi is None:
-            return frame
+            return None
         u0, u1, v0, v1 = roi
-        k = self._level_for(G)
+        rows = G.tolist()
+        k = self._level_for(rows)
         S = self.supersample
         f = 2**k
-        # level-k texel -> level-0 texel: a0 = f a_k + (f - 1)/2 (INTER_AREA halvings average 2x2 blocks)
-        L = np.array([[f, 0.0, (f - 1) / 2.0], [0.0, f, (f - 1) / 2.0], [0.0, 0.0, 1.0]])
-        # supersampled ROI sample (j, i) -> sensor pixel: u = u0 + (j + 0.5)/S - 0.5
-        A = np.array([[1.0 / S, 0.0, u0 + 0.5 / S - 0.5], [0.0, 1.0 / S, v0 + 0.5 / S - 0.5], [0.0, 0.0, 1.0]])
-        try:
-            to_texture = np.linalg.solve(G @ L, A)
-        except np.linalg.LinAlgError:
-            return frame
+        # Forward map F = A^-1 G L: level-k texel -> supersampled ROI sample, with
+        # L: level-k texel -> level-0 texel, a0 = f a_k + (f - 1)/2 (INTER_AREA halvings average 2x2 blocks),
+        # A: supersampled ROI sample (j, i) -> sensor pixel, u = u0 + (j + 0.5)/S - 0.5.
+        # warpPerspective inverts F itself (LU, double), as np.linalg.solve(G L, A) did here before.
+        c = (f - 1) / 2.0
+        du, dv = S * (u0 - 0.5) + 0.5, S * (v0 - 0.5) + 0.5  # A^-1: j = S u - du, i = S v - dv
+        (g00, g01, g02), (g10, g11, g12), (g20, g21, g22) = rows
+        F = np.array(
+            [
+                [S * g00 - du * g20, S * g01 - du * g21, S * g02 - du * g22],
+                [S * g10 - dv * g20, S * g11 - dv * g21, S * g12 - dv * g22],
+                [g20, g21, g22],
+            ]
+        )
+        F[:, :2] *= f
+        F[:, 2] += c * (F[:, 0] + F[:, 1]) / f
+        background = self._background
         sup = self._super[: (v1 - v0) * S, : (u1 - u0) * S]
+        if crosses:
+            try:
+                to_texture = np.linalg.inv(F)
+            except np.linalg.LinAlgError:
+                return None
         cv2.warpPerspective(
             self.levels[k],
-            to_texture,
+            F,
             (sup.shape[1], sup.shape[0]),
             dst=sup,
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            flags=cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=background,
         )
@@ -231,10 +254,10 @@ class PlanarBoardRenderer:
             jj, ii = np.meshgrid(np.arange(sup.shape[1]), np.arange(sup.shape[0]))
             sup[to_texture[2, 0] * jj + to_texture[2, 1] * ii + to_texture[2, 2] <= 0] = background
         if S == 1:
-            frame[v0:v1, u0:u1] = sup
+            out[v0:v1, u0:u1] = sup
         else:
-            frame[v0:v1, u0:u1] = cv2.resize(sup, (u1 - u0, v1 - v0), interpolation=cv2.INTER_AREA)
-        return frame
+            cv2.resize(sup, (u1 - u0, v1 - v0), dst=out[v0:v1, u0:u1], interpolation=cv2.INTER_AREA)
+        return roi
 
 
 class DotBoardRenderer(PlanarBoardRenderer):

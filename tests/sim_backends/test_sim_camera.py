@@ -164,3 +164,33 @@ def test_stop_waiting_wakes_a_slow_clock() -> None:
         camera.grab()
         threading.Timer(0.05, camera.stop_waiting).start()
         camera.grab()  # returns once woken, not after 5 s
+
+
+@pytest.mark.parametrize("points", [POINTS, POINTS_9], ids=["wall4", "tilted9"])
+def test_per_frame_homography_is_eq_10_through_the_camera(points) -> None:
+    # The renderer writes H and G = K C^T H M out per frame; references: eq. (10) from the geometry
+    # package and the paper -> OpenCV map applied column by column.
+    from wmr_hil.geometry.frames import opencv_from_paper
+    from wmr_hil.geometry.planar import euclidean_homography, q_from_pose
+
+    renderer = DotBoardRenderer(SMALL, points, RADIUS)
+    for pose in _poses(20, seed=3):
+        H = euclidean_homography(pose.theta, q_from_pose(pose.x, pose.y, pose.theta) / renderer.d_star, renderer.n_star)
+        np.testing.assert_allclose(renderer._homography(pose), H, atol=1e-12)
+        G = SMALL.K @ opencv_from_paper((H @ renderer.M).T).T
+        np.testing.assert_allclose(renderer.homography_texture_to_image(pose), G, rtol=1e-12, atol=1e-9)
+
+
+def test_draw_touches_only_its_box_and_render_reuses_out() -> None:
+    renderer = DotBoardRenderer(VGA, POINTS_9, RADIUS)
+    pose = Pose2D(-0.3, 0.1, 0.1)
+    reference = renderer.render(pose)
+    canvas = np.full((VGA.height, VGA.width), 7, np.uint8)
+    u0, u1, v0, v1 = renderer.draw(pose, canvas)
+    assert np.array_equal(canvas[v0:v1, u0:u1], reference[v0:v1, u0:u1])
+    canvas[v0:v1, u0:u1] = 7
+    assert (canvas == 7).all()  # nothing drawn outside the box
+    assert (np.delete(np.delete(reference, np.s_[v0:v1], 0), np.s_[u0:u1], 1) == 110).all()
+    out = np.zeros_like(reference)
+    assert renderer.render(pose, out=out) is out and np.array_equal(out, reference)
+    assert renderer.draw(Pose2D(0.0, 0.0, np.pi), canvas) is None  # facing away: nothing to draw
