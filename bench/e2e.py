@@ -12,11 +12,13 @@ It prints each hop's median and p99, frame -> CAN, the sustained frame and comma
 the camera's clock dropped (from its Health) and the frames that got no command, and each process's
 CPU share over the run.
 
-    python -m bench.e2e [FPS] [SECONDS] [peer|client]
+    python -m bench.e2e [FPS] [SECONDS] [peer|client] [processes|composed]
 
 ``peer`` (the default) is the robot's topology: every process a peer of the router, linked directly to
 the others; ``client`` routes every message through the router (the layout before peers), for a
-before/after comparison.
+before/after comparison. ``composed`` runs ``wmr-hil robot`` (camera, servo and driver in one
+process) instead of the three processes: its hops are render, detect + track + publish, tracks ->
+command at driver (the servo) and base -> CAN.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ HOPS = (
     ("servo", ("servo", 1), ("servo", 2)),
     ("command -> base", ("servo", 2), ("base", 1)),
     ("base -> CAN", ("base", 1), ("base", 2)),
+    ("tracks -> command at driver", ("camera", 2), ("base", 1)),
     ("frame -> tracks at servo", ("camera", 0), ("servo", 1)),
     ("frame -> CAN", ("camera", 0), ("base", 2)),
 )
@@ -58,6 +61,8 @@ class _LoggingDemo(Demo):
     def _extra_args(self, verb: str) -> list[str]:
         if verb in ("camera", "servo"):
             return ["--latency-log", str(self.run_dir / f"{verb}_latency.csv")]
+        if verb == "robot":
+            return [*super()._extra_args(verb), "--camera-latency-log", str(self.run_dir / "camera_latency.csv")]
         return super()._extra_args(verb)
 
     def prepare(self) -> Path:
@@ -126,14 +131,19 @@ def _sample_cpu(demo: Demo, done: threading.Event, ticks: dict[str, tuple[int, i
 
 
 def run(
-    fps: float = 955.0, seconds: float = 6.0, run_dir: str | None = None, zenoh_mode: str = "peer"
+    fps: float = 955.0,
+    seconds: float = 6.0,
+    run_dir: str | None = None,
+    zenoh_mode: str = "peer",
+    layout: str = "processes",
 ) -> dict[str, Any]:
     data = demo_scenario_dict()
     data["camera"] = {"fx": 260.0, "fy": 260.0, "cx": 130.0, "cy": 130.0, "width": 260, "height": 260}
     data["grabber"] = {"fps": fps}
     data["servo"] = {"newest_only": True}  # live: a servo that falls behind answers the newest frame
     folder = Path(run_dir or tempfile.mkdtemp(prefix="wmr-hil-e2e-"))
-    demo = _LoggingDemo(scenario_from_dict(data), data, folder, DemoSettings(timeout=seconds, settle=0.0))
+    settings = DemoSettings(timeout=seconds, settle=0.0, layout=layout)
+    demo = _LoggingDemo(scenario_from_dict(data), data, folder, settings)
     demo.zenoh_mode = zenoh_mode
     done = threading.Event()
     ticks: dict[str, tuple[int, int]] = {}
@@ -171,6 +181,7 @@ def run(
     cpu = {verb: (last - first) / hz / max(ticks_wall, 1e-9) for verb, (first, last) in ticks.items()}
     result = {
         "fps_requested": fps,
+        "layout": layout,
         "zenoh_mode": zenoh_mode,
         "frames_rate_hz": rate(camera_stamps),
         "command_rate_hz": rate(base_sent),
@@ -191,7 +202,7 @@ def run(
 
 def _print(r: dict[str, Any]) -> None:
     print(
-        f"end to end at {r['fps_requested']:g} frames/s requested, Zenoh {r['zenoh_mode']}s "
+        f"end to end at {r['fps_requested']:g} frames/s requested, {r['layout']}, Zenoh {r['zenoh_mode']}s "
         f"(load average before {r['load_average_before']:.2f}): "
         f"camera {r['frames_rate_hz']:.0f} frames/s sustained, dropped {r['camera_frames_dropped']} ticks; "
         f"{r['command_rate_hz']:.0f} commands/s, {r['frames_without_command']} of {r['camera_frames']} frames "
@@ -212,4 +223,5 @@ if __name__ == "__main__":
         float(sys.argv[1]) if len(sys.argv) > 1 else 955.0,
         float(sys.argv[2]) if len(sys.argv) > 2 else 6.0,
         zenoh_mode=sys.argv[3] if len(sys.argv) > 3 else "peer",
+        layout=sys.argv[4] if len(sys.argv) > 4 else "processes",
     )

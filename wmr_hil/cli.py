@@ -19,6 +19,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "camera": ("wmr_hil.nodes.camera", "camera grabber: frames -> target points -> tracks"),
     "servo": ("wmr_hil.nodes.servo", "servo: tracks + taught points -> velocity commands"),
     "base": ("wmr_hil.nodes.base", "motor driver: velocity commands -> CAN wheel commands, odometry"),
+    "robot": ("wmr_hil.nodes.robot", "camera, servo and motor driver in one process: the shortest frame -> CAN path"),
     "sim-base": ("sim_backends.sim_base_node", "simulated base speaking the CAN protocol"),
     "teach": ("wmr_hil.nodes.teach", "record the desired image at the goal pose"),
     "record": ("wmr_hil.nodes.record", "record a robot's topics to MCAP"),

@@ -16,6 +16,7 @@ import argparse
 import logging
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -70,6 +71,14 @@ class CommandInput:
         if cmd is None:
             self.node.counters.rejected += 1
             return
+        self.apply(cmd, arrival_ns)
+
+    def apply(self, cmd: VelocityCommand, arrival_ns: int | None = None) -> None:
+        """Drive ``cmd`` (a decoded command, or one handed over in this process): out-of-range or
+        non-finite values are counted, logged and dropped by the driver's validation."""
+        if arrival_ns is None:
+            arrival_ns = time.time_ns()
+            self.node.counters.received += 1
         if self._last_seq is not None and cmd.seq > self._last_seq + 1:
             self.skipped += cmd.seq - self._last_seq - 1
         self._last_seq = cmd.seq
@@ -109,7 +118,7 @@ def _status(driver: BaseDriver, seq: int, rate_hz: float, rejected_messages: int
     )
 
 
-def _log_latency(driver: BaseDriver) -> None:
+def log_latency(driver: BaseDriver) -> None:
     summary = driver.latency.summary()
     if summary["samples"]:
         log.info(
@@ -123,15 +132,30 @@ def _log_latency(driver: BaseDriver) -> None:
         )
 
 
-def run(node: Node, driver: BaseDriver, stats_period: float, latency_log: TextIO | None) -> None:
-    """The loop: feedback -> odometry -> publish; commands arrive in Zenoh's thread."""
+def run(
+    node: Node,
+    driver: BaseDriver,
+    stats_period: float,
+    latency_log: TextIO | None,
+    *,
+    commands: CommandInput | None = None,
+    alive: Callable[[], bool] | None = None,
+    on_status: Callable[[], None] | None = None,
+) -> None:
+    """The loop: feedback -> odometry -> publish; commands arrive in Zenoh's thread.
+
+    With ``commands`` given, they come from this process (``CommandInput.apply``) and nothing is
+    subscribed: one source of commands only. The systemd watchdog is kicked only while ``alive()``
+    says the process's other loops run, so a stuck one gets the process restarted. ``on_status`` is
+    called with each status (1 Hz): the Health of the process's other parts."""
     robot = node.robot
     odom_pub = node.publisher(topics.odometry(robot))
     status_pub = node.publisher(topics.base_status(robot))
-    commands = CommandInput(node, driver, latency_log)
     driver.configure()
     driver.activate()
-    node.subscribe_latest(topics.cmd_vel(robot), commands)
+    if commands is None:
+        commands = CommandInput(node, driver, latency_log)
+        node.subscribe_latest(topics.cmd_vel(robot), commands)
     odom_seq = status_seq = 0
     next_status = next_log = time.monotonic()
     sent_before = 0
@@ -139,7 +163,8 @@ def run(node: Node, driver: BaseDriver, stats_period: float, latency_log: TextIO
     ready = False
     while not node.stopping.is_set():
         sample = driver.spin_once(max_wait=0.05)
-        watchdog.kick()
+        if alive is None or alive():
+            watchdog.kick()
         if sample is not None and not ready:
             sdnotify.ready()  # READY=1 only once the bus is open and the base has answered
             log.info("first feedback from the base: ready")
@@ -158,10 +183,12 @@ def run(node: Node, driver: BaseDriver, stats_period: float, latency_log: TextIO
             status_pub.put(health.encode())
             node.counters.dropped = driver.stats.send_errors + commands.skipped
             node.publish_health(HealthLevel(health.level), rate)
+            if on_status is not None:
+                on_status()
             next_status = now + 1.0
         if now >= next_log:
             log.info("driver %s", driver.stats)
-            _log_latency(driver)
+            log_latency(driver)
             next_log = now + stats_period
 
 
@@ -194,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
                 try:
                     run(node, driver, args.stats_period, latency_log)
                 finally:
-                    _log_latency(driver)
+                    log_latency(driver)
                     log.info("driver %s", driver.stats)
     except WmrError as err:
         log.error("%s", err)

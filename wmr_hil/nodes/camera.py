@@ -23,6 +23,7 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -156,6 +157,7 @@ class CameraProcess:
         self._listener = self._image.declare_matching_listener(self._on_matching)
         self.images_sent = 0
         self.detect_seconds = 0.0  # time spent in the pipeline, for the frame-rate figures
+        self.last_step = time.monotonic()  # when a grab last began: a loop stuck in one shows here
         if camera.follows_pose:
             node.subscribe(topics.true_pose(robot), self._on_pose)
 
@@ -188,6 +190,7 @@ class CameraProcess:
 
     def step(self) -> PointTracks:
         """One frame: grab (DeviceError passes through), points, PointTracks (and the image if watched)."""
+        self.last_step = time.monotonic()
         frame = self.camera.grab()
         grabbed_ns = time.time_ns()
         t0 = time.perf_counter()
@@ -292,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         with Node(process_name, robot.name, zenoh_settings) as node, camera:
             process = CameraProcess(node, camera, pipeline, settings, latency_log)
             try:
-                _run(node, camera, process, args.frames)
+                run(node, camera, process, args.frames)
             finally:
                 process.close()
     except WmrError as err:
@@ -304,11 +307,21 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _run(node: Node, camera: Camera, process: CameraProcess, max_frames: int) -> None:
+def run(
+    node: Node,
+    camera: Camera,
+    process: CameraProcess,
+    max_frames: int,
+    *,
+    on_tracks: Callable[[PointTracks], None] | None = None,
+    systemd: bool = True,
+) -> None:
     """Step until stopped: a failing camera is logged and reported (Health ERROR) while it recovers;
-    a source at its end (a file, a recording) ends the loop."""
-    watchdog = sdnotify.Watchdog.from_env()
-    sdnotify.ready()
+    a source at its end (a file, a recording) ends the loop. ``on_tracks`` gets each frame's tracks
+    (a servo in this process); ``systemd=False`` leaves READY and the watchdog to the process's main loop."""
+    watchdog = sdnotify.Watchdog.from_env() if systemd else sdnotify.Watchdog(None)
+    if systemd:
+        sdnotify.ready()
     # wake a grab waiting for its frame as soon as we are asked to stop
     threading.Thread(target=lambda: (node.stopping.wait(), camera.stop_waiting()), daemon=True).start()
     settings = process.settings
@@ -345,6 +358,8 @@ def _run(node: Node, camera: Camera, process: CameraProcess, max_frames: int) ->
             if msg.ids != last_ids:
                 log.info("tracking ids %s", list(msg.ids))
                 last_ids = msg.ids
+            if on_tracks is not None:
+                on_tracks(msg)
         now = time.monotonic()
         if now - last_health >= 1.0:
             rate = (camera.frames - frames_at_health) / (now - last_health)
@@ -357,4 +372,5 @@ def _run(node: Node, camera: Camera, process: CameraProcess, max_frames: int) ->
             last_health, frames_at_health = now, camera.frames
         if max_frames and camera.frames >= max_frames:
             break
-    sdnotify.stopping()
+    if systemd:
+        sdnotify.stopping()

@@ -7,6 +7,9 @@ child on convergence, timeout, a child's failure or Ctrl-C. The run folder then 
 ``summary.json`` (the keys of ``wmr-hil sim --json`` plus message rates and latencies), ``plot.png``
 and each process's log. Exit status 0 only when the robot converged.
 
+With ``--layout composed`` (or ``[demo] layout = "composed"``) the motor driver, the camera and the
+servo run as one process, ``wmr-hil robot``, as they can on the robot.
+
 With ``--record`` (or ``[demo] record = true``) ``wmr-hil record`` runs too, right after the router,
 and writes every topic, images included, to ``run.mcap`` in the run folder; it is stopped first (so
 the file is finished while the robot still publishes), and the summary gains ``recording``: the
@@ -55,6 +58,9 @@ log = logging.getLogger("wmr_hil.demo")
 
 #: Start order; stopped in reverse (the recorder, when there is one, first).
 PROCESSES = ("router", "sim-base", "base", "camera", "servo")
+#: [demo] layout "composed": camera, servo and motor driver as one process (``wmr-hil robot``).
+COMPOSED_PROCESSES = ("router", "sim-base", "robot")
+LAYOUTS = ("processes", "composed")
 #: The recorder starts right after the router, to hear the camera's first frame.
 RECORDER = "record"
 RECORDING_FILE = "run.mcap"
@@ -84,6 +90,11 @@ class DemoSettings:
     settle: float = 0.5
     startup_timeout: float = 30.0
     record: bool = False  # also run `wmr-hil record` into run.mcap
+    layout: str = "processes"  # or "composed": `wmr-hil robot` instead of base, camera and servo
+
+    def __post_init__(self) -> None:
+        if self.layout not in LAYOUTS:
+            raise ConfigError(f"[demo] layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
 
 
 def _free_port() -> int:
@@ -248,7 +259,7 @@ class Demo:
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
 
     def _extra_args(self, verb: str) -> list[str]:
-        if verb == "base":
+        if verb in ("base", "robot"):
             return ["--latency-log", str(self.run_dir / "frame_to_can.csv")]
         if verb == RECORDER:
             return ["--out", str(self.recording_path)]
@@ -261,9 +272,10 @@ class Demo:
     @property
     def processes(self) -> tuple[str, ...]:
         """The processes this run starts, in start order."""
+        processes = COMPOSED_PROCESSES if self.settings.layout == "composed" else PROCESSES
         if not self.settings.record:
-            return PROCESSES
-        return (PROCESSES[0], RECORDER, *PROCESSES[1:])
+            return processes
+        return (processes[0], RECORDER, *processes[1:])
 
     def _spawn(self, verb: str, config: Path) -> Child:
         log_path = self.run_dir / "logs" / f"{verb}.log"
@@ -504,13 +516,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--record", action="store_true", default=None, help=f"also record every topic to {RECORDING_FILE}"
     )
+    parser.add_argument(
+        "--layout",
+        choices=LAYOUTS,
+        help="processes: base, camera and servo each a process (default); composed: `wmr-hil robot`, one process",
+    )
     args = parser.parse_args(argv)
     try:
         data = load_toml(args.scenario) if args.scenario else demo_scenario_dict()
         scenario = scenario_from_dict(data)
         from wmr_hil.config import section
 
-        settings = section(DemoSettings, data, "demo", {"timeout": args.timeout, "record": args.record})
+        overrides = {"timeout": args.timeout, "record": args.record, "layout": args.layout}
+        settings = section(DemoSettings, data, "demo", overrides)
     except ConfigError as err:
         print(f"wmr-hil demo: {err}", file=sys.stderr)
         return 2

@@ -21,6 +21,7 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -107,7 +108,12 @@ class ServoProcess:
         camera: str,
         latency_log: TextIO | None = None,
         newest_only: bool = False,
+        *,
+        subscribe: bool = True,
+        on_command: Callable[[VelocityCommand], None] | None = None,
     ) -> None:
+        """``subscribe=False``: tracks come from ``handle`` calls only (a camera in this process).
+        ``on_command``: gets each command before it is published (a motor driver in this process)."""
         self.node = node
         self.latency_log = latency_log
         self.servo = servo
@@ -121,8 +127,10 @@ class ServoProcess:
         self._lock = threading.Lock()
         self.last_output: ServoOutput | None = None
         self._last_frame_seq: int | None = None
-        subscribe = node.subscribe_latest if newest_only else node.subscribe
-        subscribe(topics.tracks(node.robot, camera), self.on_tracks)
+        self._on_command = on_command
+        if subscribe:
+            declare = node.subscribe_latest if newest_only else node.subscribe
+            declare(topics.tracks(node.robot, camera), self.on_tracks)
 
     def on_tracks(self, sample: zenoh.Sample) -> None:
         received_ns = time.time_ns()
@@ -143,8 +151,10 @@ class ServoProcess:
         m = m_from_pixels(msg.uv, self.intrinsics) if msg.ids else msg.uv.reshape(0, 2)
         out = self.servo.update(msg.ids, m.reshape(-1, 3), msg.stamp_ns * 1e-9)
         self._seq += 1
-        now = time.time_ns()
-        self._cmd.put(VelocityCommand(now, self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq).encode())
+        cmd = VelocityCommand(time.time_ns(), self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq)
+        if self._on_command is not None:
+            self._on_command(cmd)  # the wheels first: observers can wait a few microseconds
+        self._cmd.put(cmd.encode())
         self._published_ns = time.time_ns()
         self._state.put(state_message(out, self._seq, msg.stamp_ns).encode())
         self.node.counters.sent += 1

@@ -1,0 +1,203 @@
+"""``wmr-hil robot``: camera, servo and motor driver in one process drive the simulated robot to the
+goal; a camera that hangs stops the wheels, one that fails stops the process; nobody else commands it."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import pytest
+import zenoh
+
+from drivers.can_protocol import BaseProtocol
+from sim_backends.sim_camera import SimCamera
+from wmr_hil import topics
+from wmr_hil.config import dump_toml
+from wmr_hil.errors import EndOfStreamError
+from wmr_hil.kinematics.drive import DriveKind
+from wmr_hil.messages import VelocityCommand
+from wmr_hil.nodes import robot
+from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict, process_config, write_teach_from_scenario
+from wmr_hil.runtime import Node, Outbox
+from wmr_hil.sim.scenario import scenario_from_dict
+from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session
+
+
+def _short_scenario() -> dict:
+    data = demo_scenario_dict()
+    data["start"] = {"x": -0.6, "y": 0.0, "theta": 0.0}
+    return data
+
+
+@pytest.mark.slow
+def test_composed_demo_converges_with_the_three_parts_health(tmp_path: Path) -> None:
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(dump_toml(_short_scenario()))
+    run_dir = tmp_path / "run"
+    proc = subprocess.run(
+        [
+            *(sys.executable, "-m", "wmr_hil.cli", "demo", "--layout", "composed", "--scenario", str(scenario)),
+            *("--run-dir", str(run_dir), "--timeout", "40", "--json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout)
+    assert summary["converged"] and summary["e_t_norm"] < 0.02
+    assert summary["frame_to_can_latency"]["n"] > 10
+    assert {"camera", "servo", "base"} <= set(summary["health"])
+    assert summary["health"]["servo"]["sent"] > 10
+    assert {p.name for p in (run_dir / "logs").iterdir()} == {"router.log", "sim-base.log", "robot.log"}
+
+
+@pytest.mark.slow
+def test_composed_robot_takes_no_commands_from_outside(tmp_path: Path) -> None:
+    """Commands come only from the process's own servo: nothing subscribes to cmd_vel (with three
+    processes the driver does: the same check sees it)."""
+
+    def cmd_vel_is_subscribed(layout: str) -> bool:
+        data = _short_scenario()
+        demo = Demo(scenario_from_dict(data), data, tmp_path / layout, DemoSettings(layout=layout))
+        config = demo.prepare()
+        try:
+            demo.start(config)
+            with open_session(ZenohSettings("peer", (demo.endpoint,), ROBOT_PEER_LISTEN)) as session:
+                publisher = session.declare_publisher(topics.cmd_vel(demo.robot))
+                tracks_seen = threading.Event()
+                session.declare_subscriber(topics.servo_state(demo.robot), lambda _s: tracks_seen.set())
+                assert tracks_seen.wait(30), "the servo never published its state"
+                time.sleep(0.5)  # declarations settle
+                return bool(publisher.matching_status.matching)
+        finally:
+            demo.stop_children()
+
+    assert cmd_vel_is_subscribed("processes")
+    assert not cmd_vel_is_subscribed("composed")
+
+
+class _FaultyCamera(SimCamera):
+    """The simulated camera, told by the test to hang in its grab, then to fail or end."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        self.hang = threading.Event()
+        self.release = threading.Event()
+        self.then: BaseException = EndOfStreamError("test: end of the stream")
+
+    def _grab(self):  # type: ignore[no-untyped-def]
+        if self.hang.is_set():
+            self.release.wait(30)
+            raise self.then
+        return super()._grab()
+
+
+def _parts(tmp_path: Path, bus_channel: str) -> robot.RobotParts:
+    """The demo's config for one process on a python-can virtual bus, no router, no simulated base."""
+    data = _short_scenario()
+    data["grabber"] = {"fps": 100.0}
+    scenario = scenario_from_dict(data)
+    write_teach_from_scenario(scenario, tmp_path / "teach.json")
+    doc = process_config(data, scenario, tmp_path, "robot-test", "tcp/127.0.0.1:1")
+    doc["zenoh"] = {"mode": "peer", "listen": list(ROBOT_PEER_LISTEN)}
+    doc["base"]["can"] = f"virtual:{bus_channel}"
+    args = argparse.Namespace(**dict.fromkeys(robot.camera.GRABBER_KEYS), servo_teach=None, can=None)
+    parts = robot.build_parts(doc, args)
+    faulty = _FaultyCamera.from_settings(parts.grabber, robot.camera.scene_from_config(doc))
+    return dataclasses.replace(parts, camera=faulty)
+
+
+def _wheel_commands(bus: can.BusABC, seconds: float) -> list[tuple[float, float, float]]:
+    protocol = BaseProtocol(DriveKind.SYNCHRO)
+    frames = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        msg = bus.recv(0.05)
+        if msg is not None and msg.arbitration_id == protocol.command_id:
+            cmd = protocol.decode_command(msg)
+            frames.append((time.monotonic(), cmd.a, cmd.b))
+    return frames
+
+
+@pytest.mark.parametrize("then", ["ends", "fails"])
+def test_a_hung_camera_stops_the_wheels_and_a_failed_one_the_process(tmp_path: Path, then: str) -> None:
+    parts = _parts(tmp_path, f"robot-{then}")
+    camera: _FaultyCamera = parts.camera  # type: ignore[assignment]
+    if then == "fails":
+        camera.then = RuntimeError("test: the camera's driver crashed")
+    observer = can.Bus(interface="virtual", channel=f"robot-{then}")
+    seen: dict[str, list[tuple[float, float, float]]] = {}
+
+    def script() -> None:
+        seen["driving"] = _wheel_commands(observer, 1.0)
+        camera.hang.set()
+        seen["hung"] = _wheel_commands(observer, 0.6)
+        camera.release.set()
+        seen["after"] = _wheel_commands(observer, 0.5)
+
+    thread = threading.Thread(target=script, daemon=True)
+    thread.start()
+    with contextlib.ExitStack() as stack:
+        rc = robot.serve(parts, stack)
+    thread.join(10)
+    observer.shutdown()
+    assert rc == (0 if then == "ends" else 1)
+    assert any(abs(a) > 1e-3 for _, a, _ in seen["driving"]), "the servo never drove the base"
+    hung = seen["hung"]
+    assert hung and hung[-1][1:] == (0.0, 0.0), "the wheels still turn with the camera hung"
+    # the driver's watchdog, not the camera's silence, stopped them: frames kept coming, zero
+    assert sum(1 for _, a, b in hung if a == 0.0 and b == 0.0) >= 5
+    assert seen["after"][-1][1:] == (0.0, 0.0)
+
+
+def test_outbox_keeps_order_drops_the_oldest_and_sends_the_rest_on_close() -> None:
+    got: list[bytes] = []
+
+    class Recorder:
+        def put(self, payload: bytes) -> None:
+            time.sleep(0.001)
+            got.append(payload)
+
+    outbox = Outbox("test", depth=4)
+    gate = threading.Event()
+
+    class Gate:
+        def put(self, payload: bytes) -> None:
+            gate.wait(5)
+
+    outbox.post(Gate(), b"")  # type: ignore[arg-type]  # holds the thread while we post
+    time.sleep(0.05)
+    for k in range(10):
+        outbox.post(Recorder(), bytes([k]))  # type: ignore[arg-type]
+    gate.set()
+    outbox.close()
+    assert got == [bytes([k]) for k in range(6, 10)]
+    assert outbox.dropped == 6
+
+
+def test_a_node_with_deferred_puts_delivers_them() -> None:
+    settings = ZenohSettings("peer", (), ROBOT_PEER_LISTEN)
+    with Node("pub", "outbox-test", settings, handle_signals=False, deferred_puts=True) as node:
+        received: list[VelocityCommand] = []
+        done = threading.Event()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            received.append(VelocityCommand.decode(sample.payload.to_bytes()))
+            if len(received) == 20:
+                done.set()
+
+        node.session.declare_subscriber(topics.cmd_vel("outbox-test"), on_sample)
+        publisher = node.publisher(topics.cmd_vel("outbox-test"))
+        for k in range(20):
+            publisher.put(VelocityCommand(k, k, 0.0, 0.0, 0, k).encode())
+        assert done.wait(5)
+    assert [c.seq for c in received] == list(range(20))

@@ -1,0 +1,202 @@
+"""``wmr-hil robot``: the camera grabber, the servo and the motor driver in one process.
+
+    wmr-hil robot --config deploy/wmr-hil.toml
+
+The same parts as ``wmr-hil camera``, ``wmr-hil servo`` and ``wmr-hil base``, read from the same
+tables, but a frame's answer never leaves the process before it reaches the bus: one thread grabs
+a frame, finds its points, runs the servo on them and hands the command to the driver, which
+validates it and sends the wheel command at once. Tracks, commands, servo state, odometry and
+each part's Health still go out on Zenoh, under the three parts' own names, after the CAN frame,
+so the monitor, the recorder and ``replay`` see the robot as they see the three processes.
+
+Why a second layout: on a small computer the three processes cost two Zenoh hops and two thread
+wake-ups per frame, each 0.1-0.3 ms on a loaded 2-core machine (``python -m bench.e2e``), which is
+more than the whole in-process path. The three processes remain the layout for parts on separate
+hosts, or a camera that may crash without taking the driver down.
+
+Safety is as with three processes: the driver's command watchdog runs in the main thread and stops
+the wheels when the frame thread stops answering (a hung camera, a lost target); commands come
+only from this process's servo (nothing subscribes to ``cmd_vel``); the systemd watchdog is kicked
+only while the frame thread is alive and not stuck in one grab.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+from drivers.base_driver import BaseSettings, CanBase
+from drivers.camera import Camera, GrabberSettings, camera_backend
+from drivers.can_bus import open_bus
+from wmr_hil.config import RobotSettings, load_toml, section
+from wmr_hil.errors import ConfigError, WmrError
+from wmr_hil.messages import HealthLevel
+from wmr_hil.nodes import base, camera, servo
+from wmr_hil.runtime import Node
+from wmr_hil.transport import ZenohSettings
+from wmr_hil.vision.targets import TargetPipeline
+
+log = logging.getLogger("wmr_hil.robot")
+
+#: s without a new grab before the frame thread counts as stuck (the systemd watchdog is not kicked).
+STUCK_AFTER = 1.5
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="wmr-hil robot", description=__doc__.splitlines()[0])
+    p.add_argument("--config", type=Path, help="TOML with the tables of camera, servo and base")
+    camera.add_grabber_arguments(p)
+    p.add_argument("--servo-teach", help="the servo's teach file (overrides [servo] teach_file)")
+    p.add_argument("--can", help="override [base] can: socketcan:can0, slcan:/dev/ttyUSB0@500000, zenoh:can0")
+    p.add_argument("--stats-period", type=float, default=10.0, help="seconds between driver status logs")
+    p.add_argument("--latency-log", type=Path, help="write frame_stamp_ns,arrival_ns,sent_ns per command (CSV)")
+    p.add_argument("--camera-latency-log", type=Path, help="write stamp_ns,grabbed_ns,published_ns per frame (CSV)")
+    return p.parse_args(argv)
+
+
+class FrameThread:
+    """The camera loop (grab -> points -> servo -> driver) on its own thread, watched by the main loop."""
+
+    def __init__(self, node: Node, process: camera.CameraProcess, servo_process: servo.ServoProcess) -> None:
+        self.node = node
+        self.process = process
+        self.servo = servo_process
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name="frames", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            camera.run(self.node, self.process.camera, self.process, 0, on_tracks=self.servo.handle, systemd=False)
+        except BaseException as err:  # the process must stop (and the wheels with it), never run on half
+            self.error = err
+            log.exception("the frame thread failed: stopping")
+        finally:
+            self.node.stopping.set()
+
+    def alive(self) -> bool:
+        """Running and not stuck in one grab for more than STUCK_AFTER s."""
+        return self.thread.is_alive() and time.monotonic() - self.process.last_step < STUCK_AFTER
+
+
+@dataclass(frozen=True)
+class RobotParts:
+    """What the config builds, before anything is opened."""
+
+    robot: str
+    zenoh: ZenohSettings
+    grabber: GrabberSettings
+    pipeline: TargetPipeline
+    servo: servo.ServoSetup
+    base: BaseSettings
+    camera: Camera
+
+
+def build_parts(data: dict[str, Any], args: argparse.Namespace) -> RobotParts:
+    """The three parts from one config document, as their own processes would build them."""
+    grabber = section(GrabberSettings, data, "grabber", camera.grabber_overrides(args))
+    scene = camera.scene_from_config(data, need_target=grabber.backend == "sim" or not grabber.teach_file)
+    taught, intrinsics = camera.taught_image(grabber, scene)
+    return RobotParts(
+        robot=section(RobotSettings, data, "robot").name,
+        zenoh=section(ZenohSettings, data, "zenoh"),
+        grabber=grabber,
+        pipeline=camera.build_pipeline(grabber, taught, intrinsics),
+        servo=servo.build_servo(data, args.servo_teach),
+        base=section(BaseSettings, data, "base", {"can": args.can}),
+        camera=camera_backend(grabber.backend).from_settings(grabber, scene),
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    sys.setswitchinterval(base.SWITCH_INTERVAL)
+    try:
+        parts = build_parts(load_toml(args.config) if args.config else {}, args)
+    except ConfigError as err:
+        print(f"wmr-hil robot: {err}", file=sys.stderr)
+        return 2
+    except WmrError as err:
+        print(f"wmr-hil robot: {err}", file=sys.stderr)
+        return 1
+    try:
+        with contextlib.ExitStack() as stack:
+            latency_log = _open_log(stack, args.latency_log)
+            return serve(parts, stack, args.stats_period, latency_log, _open_log(stack, args.camera_latency_log))
+    except WmrError as err:
+        print(f"wmr-hil robot: {err}", file=sys.stderr)
+        return 1
+
+
+def _open_log(stack: contextlib.ExitStack, path: Path | None) -> TextIO | None:
+    return stack.enter_context(open(path, "w", buffering=1)) if path else None
+
+
+def serve(
+    parts: RobotParts,
+    stack: contextlib.ExitStack,
+    stats_period: float = 10.0,
+    latency_log: TextIO | None = None,
+    camera_log: TextIO | None = None,
+) -> int:
+    """Open the nodes, the camera and the bus (onto ``stack``), run until stopped; 1 if the frame thread failed."""
+    # Three nodes, one per part, so Health, liveliness and counters read as with three processes;
+    # the driver's node handles SIGINT/SIGTERM and its stop flag stops the others.
+    driver_node = stack.enter_context(Node(base.PROCESS, parts.robot, parts.zenoh))
+    stopping = driver_node.stopping
+    grabber = parts.grabber
+    camera_name = "camera" if grabber.camera == "cam0" else f"camera-{grabber.camera}"
+
+    def part_node(name: str) -> Node:
+        # their publications are for observers: the frame thread hands them to an outbox thread
+        node = Node(name, parts.robot, parts.zenoh, handle_signals=False, stopping=stopping, deferred_puts=True)
+        return stack.enter_context(node)
+
+    camera_node = part_node(camera_name)
+    servo_node = part_node("servo")
+    frames = stack.enter_context(parts.camera)
+    can = parts.base.can
+    can_kwargs: dict[str, Any] = {}
+    if can.startswith("zenoh:"):
+        can_kwargs = {"robot": parts.robot, "session": driver_node.session, "remote_only": True}
+    bus = open_bus(can, **can_kwargs)
+    driver = stack.enter_context(CanBase(bus, parts.base, reopen=lambda: open_bus(can, **can_kwargs)))
+    commands = base.CommandInput(driver_node, driver, latency_log)
+    setup = parts.servo
+    servo_process = servo.ServoProcess(
+        servo_node, setup.servo, setup.intrinsics, grabber.camera, subscribe=False, on_command=commands.apply
+    )
+    camera_process = camera.CameraProcess(camera_node, frames, parts.pipeline, grabber, camera_log)
+    stack.callback(camera_process.close)
+    frame_thread = FrameThread(camera_node, camera_process, servo_process)
+    log.info(
+        "robot up: camera %s (%s backend), law %s, %s base on %s, all in one process",
+        grabber.camera,
+        grabber.backend,
+        setup.servo.config.law,
+        parts.base.kinematics,
+        can,
+    )
+    try:
+        frame_thread.thread.start()
+        base.run(
+            driver_node,
+            driver,
+            stats_period,
+            latency_log,
+            commands=commands,
+            alive=frame_thread.alive,
+            on_status=lambda: servo_node.publish_health(HealthLevel.OK if frame_thread.alive() else HealthLevel.ERROR),
+        )
+    finally:
+        stopping.set()
+        frame_thread.thread.join(5.0)
+        base.log_latency(driver)
+        log.info("driver %s", driver.stats)
+    return 1 if frame_thread.error is not None else 0
