@@ -82,12 +82,24 @@ class SimCamera(Camera):
         self._t0_ns = 0
         self._tick = -1
         h, w = renderer.intrinsics.height, renderer.intrinsics.width
-        self._clean = np.empty((h, w), np.uint8)
+        self._background = round(renderer.look.background)
+        # The noise-free image, kept between frames: background except over the box last drawn
+        # (``_box``), which the next frame blanks again, so a frame touches the board's box only.
+        self._clean = np.full((h, w), self._background, np.uint8)
+        self._blurred = np.empty((h, w), np.uint8)
+        self._box: tuple[int, int, int, int] | None = None
         self._ksize = 2 * math.ceil(3.0 * self.blur) + 1 if self.blur > 0 else 0
         # Gaussian noise, drawn once: each frame adds a window at a random offset and sign (2 x 64^2
-        # variants; drawing 300k normals per frame would cost ~6 ms at 640x480, this ~0.2 ms).
+        # variants). Honest per pixel (each frame's value is one N(0, noise) draw, rounded, and the
+        # pixels of a frame are independent), but frames reuse shifted windows of one field: drawing
+        # fresh normals (rng.standard_normal or cv2.randn, whose RNG is OpenCV's global state) would
+        # cost ~0.4 ms at 260x260 and ~1.5 ms at 640x480 per frame, longer than a 955 frames/s period.
         bank = self._rng.standard_normal((h + NOISE_PAD, w + NOISE_PAD)) * self.noise if self.noise > 0 else None
         self._noise_bank = np.rint(bank).astype(np.int16) if bank is not None else np.zeros((0, 0), np.int16)
+        # The background plus (sign 1) or minus (sign 0) the field, saturated: what the noise makes of
+        # the pixels off the board's box, copied per frame instead of added.
+        noisy = [np.clip(self._background + s * self._noise_bank.astype(np.int32), 0, 255) for s in (-1, 1)]
+        self._noisy_background = [n.astype(np.uint8) for n in noisy]
 
     @classmethod
     def from_settings(cls, settings: GrabberSettings, scene: CameraScene) -> SimCamera:
@@ -125,17 +137,42 @@ class SimCamera(Camera):
         return tick
 
     def render(self, pose: Pose2D) -> NDArray[np.uint8]:
-        """One frame from ``pose``: warp, blur, noise, 8-bit rounding (no clock involved)."""
-        frame = self.renderer.render(pose, out=self._clean)
-        if self._ksize:
-            frame = cv2.GaussianBlur(frame, (self._ksize, self._ksize), self.blur)
+        """One frame from ``pose``: warp, blur, noise, 8-bit rounding (no clock involved).
+
+        The board's box is the only part of the noise-free image that is not plain background, so the
+        blur runs over that box grown by the kernel's radius (a uniform background blurs to itself:
+        OpenCV's 8-bit Gaussian is fixed-point with weights summing to one), and the noise is added
+        there; the rest of the frame is the noise field's window over the background, copied."""
+        if not self._ksize and not self.noise > 0:
+            return self.renderer.render(pose)  # a fresh frame, drawn in place
+        clean = self._clean
+        if self._box is not None:
+            u0, u1, v0, v1 = self._box
+            clean[v0:v1, u0:u1] = self._background
+        self._box = box = self.renderer.draw(pose, clean)
+        h, w = clean.shape
+        if box is not None and self._ksize:
+            r = self._ksize // 2
+            box = _grown(box, r, w, h)  # the pixels the blur changes
+            su0, su1, sv0, sv1 = _grown(box, r, w, h)  # and those it reads
+            cv2.GaussianBlur(
+                clean[sv0:sv1, su0:su1], (self._ksize, self._ksize), self.blur, dst=self._blurred[sv0:sv1, su0:su1]
+            )
+            clean = self._blurred
+        frame = np.empty((h, w), np.uint8)
         if self.noise > 0:
-            h, w = frame.shape
             dy, dx, sign = self._rng.integers(0, (NOISE_PAD, NOISE_PAD, 2)).tolist()
-            window = self._noise_bank[dy : dy + h, dx : dx + w]
-            frame = (cv2.add if sign else cv2.subtract)(frame, window, dtype=cv2.CV_8U)  # saturating
-        elif frame is self._clean:
-            frame = frame.copy()
+            np.copyto(frame, self._noisy_background[sign][dy : dy + h, dx : dx + w])
+            if box is not None:
+                u0, u1, v0, v1 = box
+                window = self._noise_bank[dy + v0 : dy + v1, dx + u0 : dx + u1]
+                add = cv2.add if sign else cv2.subtract
+                add(clean[v0:v1, u0:u1], window, dst=frame[v0:v1, u0:u1], dtype=cv2.CV_8U)  # saturating
+        else:
+            frame.fill(self._background)
+            if box is not None:
+                u0, u1, v0, v1 = box
+                frame[v0:v1, u0:u1] = clean[v0:v1, u0:u1]
         return frame
 
     def _grab(self) -> tuple[NDArray[np.uint8], int, int]:
@@ -145,3 +182,9 @@ class SimCamera(Camera):
 
     def _close(self) -> None:
         self._stop.set()
+
+
+def _grown(box: tuple[int, int, int, int], r: int, w: int, h: int) -> tuple[int, int, int, int]:
+    """The box [u0, u1) x [v0, v1) grown by ``r`` pixels on every side, clipped to a w x h image."""
+    u0, u1, v0, v1 = box
+    return max(u0 - r, 0), min(u1 + r, w), max(v0 - r, 0), min(v1 + r, h)

@@ -8,6 +8,7 @@ never sees an edge), independent of ``wmr_hil.vision``.
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -194,3 +195,59 @@ def test_draw_touches_only_its_box_and_render_reuses_out() -> None:
     out = np.zeros_like(reference)
     assert renderer.render(pose, out=out) is out and np.array_equal(out, reference)
     assert renderer.draw(Pose2D(0.0, 0.0, np.pi), canvas) is None  # facing away: nothing to draw
+
+
+def _moving_poses() -> list[Pose2D]:
+    # an approach, a turn until the board leaves the view and back, random jumps: the camera redraws
+    # only the board's box over the frame before, so every kind of change follows another here
+    turn = [Pose2D(-0.6, 0.0, th) for th in np.linspace(0.0, 2.5, 8)]
+    return [Pose2D(-1.0 + 0.1 * k, 0.02 * k, 0.01 * k) for k in range(6)] + turn + turn[::-1] + _poses(8, seed=5)
+
+
+@pytest.mark.parametrize("camera", [VGA, SMALL], ids=["640x480", "260x260"])
+@pytest.mark.parametrize("blur", [0.0, 0.8, 2.0])
+def test_noise_free_frames_are_the_whole_image_blurred(camera, blur) -> None:
+    # Reference: the renderer's whole image and OpenCV's Gaussian over all of it, as configured
+    # (kernel 2 ceil(3 sigma) + 1); the camera blurs only around the board's box.
+    import cv2
+
+    renderer = DotBoardRenderer(camera, POINTS_9, RADIUS, margin=0.1)
+    sim = SimCamera(renderer, Pose2D(0.0, 0.0, 0.0), 0.0, blur, 0.0, 0)
+    ksize = 2 * int(np.ceil(3.0 * blur)) + 1
+    for pose in _moving_poses():
+        expected = renderer.render(pose)
+        if blur:
+            expected = cv2.GaussianBlur(expected, (ksize, ksize), blur)
+        assert np.array_equal(sim.render(pose), expected)
+
+
+@pytest.mark.parametrize("blur", [0.0, 1.0])
+def test_noise_has_the_configured_sigma_and_zero_mean_on_and_off_the_board(blur) -> None:
+    sigma = 4.0
+    noisy = SimCamera(DotBoardRenderer(SMALL, POINTS, RADIUS), Pose2D(0.0, 0.0, 0.0), 0.0, blur, sigma, seed=11)
+    clean = SimCamera(DotBoardRenderer(SMALL, POINTS, RADIUS), Pose2D(0.0, 0.0, 0.0), 0.0, blur, 0.0)
+    residuals = []
+    for pose in _moving_poses():
+        a, b = noisy.render(pose).astype(int), clean.render(pose).astype(int)
+        keep = (b > 3 * sigma) & (b < 255 - 3 * sigma)  # away from saturation (it clips the noise)
+        residuals.append((a - b)[keep])
+        board = b != 110
+        if board.sum() > 1000:  # on the board alone too, where the noise is added rather than copied
+            r = (a - b)[board & keep]
+            assert abs(r.mean()) < 0.15 and abs(r.std() - sigma) < 0.25
+    r = np.concatenate(residuals)
+    # noise rounded to whole grey levels: variance sigma^2 + 1/12
+    assert abs(r.mean()) < 0.05
+    assert abs(r.std() - np.sqrt(sigma**2 + 1 / 12)) < 0.05
+    assert set(np.unique(r)) <= set(range(-int(6 * sigma), int(6 * sigma) + 1))
+
+
+def test_seeded_noise_repeats_over_a_sequence_and_seeds_differ() -> None:
+    def frames(seed: int) -> list[np.ndarray]:
+        sim = SimCamera(DotBoardRenderer(SMALL, POINTS, RADIUS), Pose2D(0.0, 0.0, 0.0), 0.0, 0.8, 3.0, seed)
+        return [sim.render(pose) for pose in _moving_poses()]
+
+    a, b, c = frames(3), frames(3), frames(4)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not any(np.array_equal(x, z) for x, z in zip(a, c, strict=True))
+    assert not any(x is y or np.shares_memory(x, y) for x, y in itertools.pairwise(a))  # fresh frames
