@@ -12,6 +12,8 @@ usage: deploy/install.sh [options]
   --can IFACE        the motor CAN interface (default can0): wmr-hil-base@IFACE, 80-IFACE.network
   --bench            bench without motors: vcan0 (80-vcan0.netdev), wmr-hil-base@vcan0 and
                      wmr-hil-sim-base@vcan0; a new config gets [base] can = "socketcan:vcan0"
+  --composed         camera, servo and base driver as one process, wmr-hil-robot@IFACE, instead of
+                     wmr-hil-camera, wmr-hil-servo and wmr-hil-base@IFACE (the shortest frame -> CAN path)
   --python PY        interpreter for the venv (default python3, >= 3.11)
   --pip-args ARGS    extra pip install arguments (e.g. "--no-index --find-links /srv/wheels")
   --no-venv          do not create or update the venv
@@ -26,6 +28,7 @@ prefix=/opt/wmr-hil
 root=/
 iface=can0
 bench=0
+composed=0
 python=python3
 pip_args=""
 venv=1
@@ -38,6 +41,7 @@ while [ $# -gt 0 ]; do
         --root) root=$2; shift 2 ;;
         --can) iface=$2; shift 2 ;;
         --bench) bench=1; iface=vcan0; shift ;;
+        --composed) composed=1; shift ;;
         --python) python=$2; shift 2 ;;
         --pip-args) pip_args=$2; shift 2 ;;
         --no-venv) venv=0; shift ;;
@@ -101,7 +105,11 @@ link() {
     run ln -sfn "/etc/systemd/system/$2" "$units_dir/$3/$1"
 }
 
-services=(wmr-hil-router.service wmr-hil-camera.service wmr-hil-servo.service "wmr-hil-base@$iface.service")
+if [ "$composed" = 1 ]; then
+    services=(wmr-hil-router.service "wmr-hil-robot@$iface.service")
+else
+    services=(wmr-hil-router.service wmr-hil-camera.service wmr-hil-servo.service "wmr-hil-base@$iface.service")
+fi
 [ "$bench" = 1 ] && services+=("wmr-hil-sim-base@$iface.service")
 say "root ${R:-/}, prefix $prefix, CAN interface $iface$([ "$bench" = 1 ] && echo ' (bench)')$([ "$dry" = 1 ] && echo ', dry run')"
 
@@ -134,7 +142,7 @@ fi
 
 # 3. Units, link set-up, docs.
 for unit in wmr-hil.target wmr-hil-router.service wmr-hil-camera.service wmr-hil-servo.service \
-    wmr-hil-base@.service wmr-hil-sim-base@.service; do
+    wmr-hil-base@.service wmr-hil-sim-base@.service wmr-hil-robot@.service; do
     put 0644 "$deploy/$unit" "$units_dir/$unit"
 done
 put 0644 "$deploy/network/80-can.link" "$network_dir/80-can.link"
@@ -177,10 +185,11 @@ else
     mv "$manifest.new" "$manifest"
 fi
 
-# 6. Enable, and disable the base instances of an earlier run with another --can/--bench.
+# 6. Enable, and disable the services of an earlier run with another --can/--bench/--composed.
 if [ "$enable" = 1 ]; then
     shopt -s nullglob
-    for stale in "$units_dir"/wmr-hil.target.wants/wmr-hil-{base,sim-base}@*.service; do
+    for stale in "$units_dir"/wmr-hil.target.wants/wmr-hil-{base,sim-base,robot}@*.service \
+        "$units_dir"/wmr-hil.target.wants/wmr-hil-{camera,servo}.service; do
         name=$(basename "$stale")
         [[ " ${services[*]} " == *" $name "* ]] && continue
         if [ "$live" = 1 ]; then

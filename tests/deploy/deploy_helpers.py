@@ -22,6 +22,7 @@ SERVICES = (
     "wmr-hil-base@can0.service",
     "wmr-hil-base@vcan0.service",
     "wmr-hil-sim-base@vcan0.service",
+    "wmr-hil-robot@can0.service",
 )
 UNITS = ("wmr-hil.target", *SERVICES)
 UNIT_FILES = (
@@ -31,6 +32,7 @@ UNIT_FILES = (
     "wmr-hil-servo.service",
     "wmr-hil-base@.service",
     "wmr-hil-sim-base@.service",
+    "wmr-hil-robot@.service",
 )
 
 

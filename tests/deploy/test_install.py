@@ -113,6 +113,22 @@ def test_switching_to_the_bench_disables_the_can0_base(tmp_path: Path) -> None:
     assert [w for w in wants if "base@" in w] == ["wmr-hil-base@vcan0.service", "wmr-hil-sim-base@vcan0.service"]
 
 
+def test_composed_install_enables_the_robot_instead_of_its_parts_and_back(tmp_path: Path) -> None:
+    root = tmp_path / "root"
+    wants_dir = root / "etc/systemd/system/wmr-hil.target.wants"
+    assert install(root).returncode == 0
+    assert install(root, "--composed").returncode == 0
+    assert sorted(p.name for p in wants_dir.iterdir()) == ["wmr-hil-robot@can0.service", "wmr-hil-router.service"]
+    assert (wants_dir / "wmr-hil-robot@can0.service").readlink() == Path("/etc/systemd/system/wmr-hil-robot@.service")
+    assert install(root).returncode == 0
+    assert sorted(p.name for p in wants_dir.iterdir()) == [
+        "wmr-hil-base@can0.service",
+        "wmr-hil-camera.service",
+        "wmr-hil-router.service",
+        "wmr-hil-servo.service",
+    ]
+
+
 def test_uninstall_removes_what_install_wrote(tmp_path: Path) -> None:
     root = tmp_path / "root"
     (root / "var/lib/wmr-hil").mkdir(parents=True)

@@ -87,11 +87,11 @@ def test_service_contract(name: str) -> None:
     assert one(unit, "Unit", "PartOf") == "wmr-hil.target"
     assert one(unit, "Install", "WantedBy") == "wmr-hil.target"
     families = set(one(unit, service, "RestrictAddressFamilies").split())
-    speaks_can = verb["verb"] in ("base", "sim-base")
+    speaks_can = verb["verb"] in ("base", "sim-base", "robot")
     assert families == {"AF_UNIX", "AF_INET", "AF_INET6", "AF_NETLINK"} | ({"AF_CAN"} if speaks_can else set())
 
 
-@pytest.mark.parametrize("name", ["wmr-hil-base@.service", "wmr-hil-sim-base@.service"])
+@pytest.mark.parametrize("name", ["wmr-hil-base@.service", "wmr-hil-sim-base@.service", "wmr-hil-robot@.service"])
 def test_base_units_are_bound_to_their_can_interface(name: str) -> None:
     unit = parse_unit(DEPLOY / name)
     device = "sys-subsystem-net-devices-%i.device"
@@ -105,6 +105,14 @@ def test_clients_start_after_the_router() -> None:
             unit = parse_unit(DEPLOY / name)
             assert "wmr-hil-router.service" in values(unit, "Unit", "Wants"), name
             assert "wmr-hil-router.service" in " ".join(values(unit, "Unit", "After")).split(), name
+
+
+def test_the_composed_robot_never_runs_beside_the_parts_it_replaces() -> None:
+    """Two drivers on one base would fight: the robot unit conflicts with the three it replaces."""
+    unit = parse_unit(DEPLOY / "wmr-hil-robot@.service")
+    conflicts = set(" ".join(values(unit, "Unit", "Conflicts")).split())
+    assert conflicts == {"wmr-hil-camera.service", "wmr-hil-servo.service", "wmr-hil-base@%i.service"}
+    assert one(unit, "Service", "DeviceAllow") == "char-video4linux rw"  # the camera's device
 
 
 def test_target_is_wanted_at_boot() -> None:
