@@ -34,6 +34,10 @@ def run_all(quick: bool = False) -> dict[str, Any]:
     results["vision"] = vision_bench.run(frames=min(n, 2000))
     print("== Zenoh hop")
     results["zenoh_hop"] = zenoh_hop.run(n=n)
-    print("== end to end (processes)")
-    results["end_to_end"] = {f"{fps:g}_fps": e2e.run(fps=fps, seconds=3.0 if quick else 6.0) for fps in (100.0, 955.0)}
+    seconds = 3.0 if quick else 6.0
+    print("== end to end: camera, servo and driver as three processes")
+    results["end_to_end"] = {f"{fps:g}_fps": e2e.run(fps=fps, seconds=seconds) for fps in (100.0, 955.0)}
+    print("== end to end: camera, servo and driver as one process (wmr-hil robot)")
+    for fps in (100.0, 955.0):
+        results["end_to_end"][f"{fps:g}_fps_composed"] = e2e.run(fps=fps, seconds=seconds, layout="composed")
     return results
