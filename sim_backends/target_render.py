@@ -135,58 +135,62 @@ class PlanarBoardRenderer:
                 level = cv2.resize(level, (level.shape[1] // 2, level.shape[0] // 2), interpolation=cv2.INTER_AREA)
             self.levels.append(np.clip(np.rint(level), 0, 255).astype(np.uint8))
         h, w = self.intrinsics.height, self.intrinsics.width
-        self._corners_texel = np.array(
-            [[-0.5, -0.5, 1.0], [width - 0.5, -0.5, 1.0], [width - 0.5, height - 0.5, 1.0], [-0.5, height - 0.5, 1.0]]
-        )
         self._background = round(self.look.background)
-        # Per-frame constants: K C^T (paper -> OpenCV, then pixels) and n* / d*.
-        self._KC = self.intrinsics.K @ opencv_from_paper(np.eye(3)).T
-        self._n_over_d = (self.n_star / self.d_star).tolist()
+        # G = K C^T H M (``homography_texture_to_image``) is linear in (cos theta, sin theta, 1, q_x, q_y):
+        # H = cos theta Rc + sin theta Rs + e3 e3^T + (q_x e1 + q_y e2) n*^T / d* (eqs. 6, 7, 10, q_z = 0).
+        KC = self.intrinsics.K @ opencv_from_paper(np.eye(3)).T  # K C^T, paper -> OpenCV -> pixels
+        n_over_d = self.n_star / self.d_star
+        parts = [np.diag([1.0, 1.0, 0.0]), np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])]
+        parts += [np.diag([0.0, 0.0, 1.0]), np.outer([1.0, 0.0, 0.0], n_over_d), np.outer([0.0, 1.0, 0.0], n_over_d)]
+        self._G_basis = np.stack([(KC @ part @ self.M).ravel() for part in parts], axis=1)  # (9, 5)
+        #: the board's outer corners, level-0 texels
+        self._corners = ((-0.5, -0.5), (width - 0.5, -0.5), (width - 0.5, height - 0.5), (-0.5, height - 0.5))
         self._super = np.empty((h * self.supersample, w * self.supersample), np.uint8)
 
     def _master_texture(self) -> NDArray[np.float32]:
         raise NotImplementedError
 
-    def _homography(self, pose: Pose2D) -> NDArray[np.float64]:
-        """Eq. (10)'s H = R + (q/d*) n*^T for the robot at ``pose``: plane points of F* -> the current
-        frame F (paper frame), with R of eq. (6) and q = -R [x, y, 0]^T of eq. (7), written out (the
-        same H as ``euclidean_homography``, without its small-array calls: this runs every frame)."""
-        c, s = math.cos(pose.theta), math.sin(pose.theta)
-        qx, qy = -(c * pose.x + s * pose.y), s * pose.x - c * pose.y
-        n0, n1, n2 = self._n_over_d
-        return np.array([[c + qx * n0, s + qx * n1, qx * n2], [-s + qy * n0, c + qy * n1, qy * n2], [0.0, 0.0, 1.0]])
-
     def homography_texture_to_image(self, pose: Pose2D) -> NDArray[np.float64]:
-        """G (3x3): level-0 texel [a, b, 1] -> sensor pixel, G = K C^T H(pose) M.
+        """G (3x3): level-0 texel [a, b, 1] -> sensor pixel, G = K C^T H(pose) M, with H of eq. (10),
+        H = R + (q/d*) n*^T, R of eq. (6) and q = -R [x, y, 0]^T of eq. (7).
 
         G [a, b, 1]^T is the texel's pixel times its depth (K's last row is [0, 0, 1], C^T's is
         [1, 0, 0]: G's last row is H's first times M, the X of the texel's point in F)."""
-        return self._KC @ self._homography(pose) @ self.M
+        return np.array(self._texture_to_image(pose)).reshape(3, 3)
 
-    def _board_roi(self, G: NDArray[np.float64]) -> tuple[tuple[int, int, int, int] | None, bool]:
+    def _texture_to_image(self, pose: Pose2D) -> list[float]:
+        """G row-major as 9 floats (the rest of a frame's geometry is scalar arithmetic)."""
+        c, s = math.cos(pose.theta), math.sin(pose.theta)
+        q_x, q_y = -(c * pose.x + s * pose.y), s * pose.x - c * pose.y
+        return (self._G_basis @ np.array([c, s, 1.0, q_x, q_y])).tolist()
+
+    def _board_roi(self, G: list[float]) -> tuple[tuple[int, int, int, int] | None, bool]:
         """Sensor-pixel box [u0, u1) x [v0, v1) holding the board (None: not in view); does it cross z = 0?"""
-        corners = self._corners_texel @ G.T  # (4, 3): pixel times depth, and the depth
-        depth = corners[:, 2]
+        g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
+        us, vs, n_near = [], [], 0
+        for a, b in self._corners:
+            depth = g20 * a + g21 * b + g22  # X in F: along the optical axis
+            if depth <= NEAR:
+                n_near += 1
+            else:
+                us.append((g00 * a + g01 * b + g02) / depth)
+                vs.append((g10 * a + g11 * b + g12) / depth)
         w, h = self.intrinsics.width, self.intrinsics.height
-        near = depth <= NEAR
-        if near.all():
+        if n_near == 4:
             return None, False
-        if near.any():  # the board crosses the camera's plane: bound by the whole image
+        if n_near:  # the board crosses the camera's plane: bound by the whole image
             return (0, w, 0, h), True
-        u = corners[:, 0] / depth
-        v = corners[:, 1] / depth
-        u0, u1 = max(math.floor(u.min() - 1.0), 0), min(math.ceil(u.max() + 2.0), w)
-        v0, v1 = max(math.floor(v.min() - 1.0), 0), min(math.ceil(v.max() + 2.0), h)
+        u0, u1 = max(math.floor(min(us) - 1.0), 0), min(math.ceil(max(us) + 2.0), w)
+        v0, v1 = max(math.floor(min(vs) - 1.0), 0), min(math.ceil(max(vs) + 2.0), h)
         if u0 >= u1 or v0 >= v1:
             return None, False
         return (u0, u1, v0, v1), False
 
-    def _level_for(self, G: list[list[float]]) -> int:
-        """Pyramid level whose texels map closest to one supersampled pixel at the board's centre
-        (``G`` as nested lists: this is scalar arithmetic)."""
+    def _level_for(self, G: list[float]) -> int:
+        """Pyramid level whose texels map closest to one supersampled pixel at the board's centre."""
         width, height = self.texture_size
         a, b = width / 2.0, height / 2.0
-        (g00, g01, g02), (g10, g11, g12), (g20, g21, g22) = G
+        g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
         w = g20 * a + g21 * b + g22
         pu, pv = (g00 * a + g01 * b + g02) / w, (g10 * a + g11 * b + g12) / w
         # J = d(u, v)/d(a, b) = (G[:2, :2] - p G[2, :2]) / w
@@ -209,13 +213,12 @@ class PlanarBoardRenderer:
         [u0, u1) x [v0, v1) only, background where the board is not; the pixels outside the box are
         left as they were (``render`` fills them with the background). None: the board is out of view
         and nothing was drawn."""
-        G = self.homography_texture_to_image(pose)
+        G = self._texture_to_image(pose)
         roi, crosses = self._board_roi(G)
         if roi is None:
             return None
         u0, u1, v0, v1 = roi
-        rows = G.tolist()
-        k = self._level_for(rows)
+        k = self._level_for(G)
         S = self.supersample
         f = 2**k
         # Forward map F = A^-1 G L: level-k texel -> supersampled ROI sample, with
@@ -224,16 +227,13 @@ class PlanarBoardRenderer:
         # warpPerspective inverts F itself (LU, double), as np.linalg.solve(G L, A) did here before.
         c = (f - 1) / 2.0
         du, dv = S * (u0 - 0.5) + 0.5, S * (v0 - 0.5) + 0.5  # A^-1: j = S u - du, i = S v - dv
-        (g00, g01, g02), (g10, g11, g12), (g20, g21, g22) = rows
-        F = np.array(
-            [
-                [S * g00 - du * g20, S * g01 - du * g21, S * g02 - du * g22],
-                [S * g10 - dv * g20, S * g11 - dv * g21, S * g12 - dv * g22],
-                [g20, g21, g22],
-            ]
-        )
-        F[:, :2] *= f
-        F[:, 2] += c * (F[:, 0] + F[:, 1]) / f
+        g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
+        rows = (
+            (S * g00 - du * g20, S * g01 - du * g21, S * g02 - du * g22),
+            (S * g10 - dv * g20, S * g11 - dv * g21, S * g12 - dv * g22),
+            (g20, g21, g22),
+        )  # A^-1 G
+        F = np.array([[f * x, f * y, z + c * (x + y)] for x, y, z in rows])  # (A^-1 G) L
         background = self._background
         sup = self._super[: (v1 - v0) * S, : (u1 - u0) * S]
         if crosses:

@@ -169,15 +169,14 @@ def test_stop_waiting_wakes_a_slow_clock() -> None:
 
 @pytest.mark.parametrize("points", [POINTS, POINTS_9], ids=["wall4", "tilted9"])
 def test_per_frame_homography_is_eq_10_through_the_camera(points) -> None:
-    # The renderer writes H and G = K C^T H M out per frame; references: eq. (10) from the geometry
-    # package and the paper -> OpenCV map applied column by column.
+    # The renderer computes G = K C^T H M per frame as a linear combination of precomputed matrices;
+    # references: eq. (10) from the geometry package and the paper -> OpenCV map column by column.
     from wmr_hil.geometry.frames import opencv_from_paper
     from wmr_hil.geometry.planar import euclidean_homography, q_from_pose
 
     renderer = DotBoardRenderer(SMALL, points, RADIUS)
     for pose in _poses(20, seed=3):
         H = euclidean_homography(pose.theta, q_from_pose(pose.x, pose.y, pose.theta) / renderer.d_star, renderer.n_star)
-        np.testing.assert_allclose(renderer._homography(pose), H, atol=1e-12)
         G = SMALL.K @ opencv_from_paper((H @ renderer.M).T).T
         np.testing.assert_allclose(renderer.homography_texture_to_image(pose), G, rtol=1e-12, atol=1e-9)
 
