@@ -56,7 +56,8 @@ def test_composed_demo_converges_with_the_three_parts_health(tmp_path: Path) -> 
     assert summary["converged"] and summary["e_t_norm"] < 0.02
     assert summary["frame_to_can_latency"]["n"] > 10
     assert {"camera", "servo", "base"} <= set(summary["health"])
-    assert summary["health"]["servo"]["sent"] > 10
+    servo = summary["health"]["servo"]
+    assert servo["sent"] > 10 and servo["received"] >= servo["sent"]
     assert {p.name for p in (run_dir / "logs").iterdir()} == {"router.log", "sim-base.log", "robot.log"}
 
 

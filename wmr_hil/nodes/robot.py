@@ -73,7 +73,7 @@ class FrameThread:
 
     def _run(self) -> None:
         try:
-            camera.run(self.node, self.process.camera, self.process, 0, on_tracks=self.servo.handle, systemd=False)
+            camera.run(self.node, self.process.camera, self.process, 0, on_tracks=self.servo.take, systemd=False)
         except BaseException as err:  # the process must stop (and the wheels with it), never run on half
             self.error = err
             log.exception("the frame thread failed: stopping")

@@ -139,6 +139,14 @@ class ServoProcess:
         if msg is None:
             self.node.counters.rejected = self.rejects.total
             return
+        self.take(msg, received_ns)
+
+    def take(self, msg: PointTracks, received_ns: int | None = None) -> None:
+        """Answer one frame's tracks (decoded here, or handed over by a camera in this process),
+        counting the frames never seen (sequence gaps) as dropped."""
+        if received_ns is None:
+            received_ns = time.time_ns()
+            self.node.counters.received += 1
         with self._lock:
             if self._last_frame_seq is not None and msg.seq > self._last_frame_seq + 1:
                 self.node.counters.dropped += msg.seq - self._last_frame_seq - 1
