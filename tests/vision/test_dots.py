@@ -85,6 +85,84 @@ def test_gates_drop_clipped_elongated_and_tiny_blobs() -> None:
     assert np.allclose(dots.uv[0], (40.0, 40.0), atol=0.05)
 
 
+def _reference_dots(img: np.ndarray, s: DotDetectorSettings) -> list[tuple[float, float, int, int]]:
+    """The detection as the module docstring states it, one blob at a time with np.median: (u, v,
+    area, side) per dot, in contour order (the reference for the batched centroids of detect_dots)."""
+    h, w = img.shape
+    level = dark_level(img, s)
+    binary = np.where(img <= level, 255, 0).astype(np.uint8)
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    max_area = s.max_area_fraction * h * w
+    found = []
+    for contour, parent in zip(contours, hierarchy[0, :, 3] if contours else (), strict=True):
+        x, y, bw, bh = cv2.boundingRect(contour)
+        if parent >= 0 or bw * bh < s.min_area or bw * bh * s.min_fill > max_area:
+            continue
+        if max(bw, bh) > s.max_aspect * min(bw, bh) or min(x, y, w - x - bw, h - y - bh) < s.border:
+            continue
+        x0, y0 = max(x - s.pad, 0), max(y - s.pad, 0)
+        x1, y1 = min(x + bw + s.pad, w), min(y + bh + s.pad, h)
+        mine = np.zeros(binary.shape, np.uint8)
+        cv2.drawContours(mine, [contour], 0, 255, thickness=cv2.FILLED)
+        mine, dark = mine[y0:y1, x0:x1] > 0, binary[y0:y1, x0:x1] > 0
+        area = int((mine & dark).sum())
+        if area < s.min_area or area > max_area or area < s.min_fill * bw * bh:
+            continue
+        patch = img[y0:y1, x0:x1].astype(float)
+        board = patch[~dark]
+        b = float(np.median(board)) if board.size >= 8 else float(patch.max())
+        sigma = 1.4826 * float(np.median(np.abs(board - b))) if board.size >= 8 else 0.0
+        weights = np.maximum(float(np.float32(b - 3.0 * sigma)) - patch, 0.0)
+        weights[dark & ~mine] = 0.0
+        if weights.sum() > 0.0:
+            yy, xx = np.mgrid[y0:y1, x0:x1]
+            total = weights.sum()
+            found.append(((weights * xx).sum() / total, (weights * yy).sum() / total, area, max(bw, bh)))
+    return found
+
+
+def _clutter(seed: int) -> np.ndarray:
+    """Dots touching, overlapping, inside rings and holes, on a dark field (fewer than 8 board pixels
+    around), odd and even board counts, blurred and noisy: every branch of the centroid weighting."""
+    rng = np.random.default_rng(seed)
+    img = np.full((160, 200), 220, np.uint8)
+    img[:, 150:] = 15  # dark field: dots there see no board
+    cv2.circle(img, (175, 80), 4, 240, -1)  # a bright disc on it, a dark dot inside
+    cv2.circle(img, (175, 80), 1, 30, -1)
+    for _ in range(25):
+        c = (int(rng.integers(5, 145)), int(rng.integers(5, 155)))
+        cv2.circle(img, c, int(rng.integers(2, 7)), int(rng.integers(0, 90)), -1)
+    cv2.circle(img, (60, 60), 9, 30, 2)  # a ring with a dot in its hole
+    cv2.circle(img, (60, 60), 3, 30, -1)
+    img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(0.3, 1.2)))
+    return np.clip(np.rint(img + rng.normal(0.0, 4.0, img.shape)), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("camera", [VGA, SMALL], ids=["640x480", "260x260"])
+def test_batched_centroids_are_the_one_blob_at_a_time_reference(camera) -> None:
+    """detect_dots weighs every blob in one stacked array; the reference, one blob at a time (np.median,
+    a full-image mask per blob), gives the same dots, areas, sides and centroids (to rounding)."""
+    images = _approach(camera, 6, 3.0, 0.8, seed=11) + [_clutter(seed) for seed in range(6)]
+    settings = [
+        DotDetectorSettings(),
+        DotDetectorSettings(threshold=100, pad=3, min_fill=0.2),
+        DotDetectorSettings(pad=0),  # patches with fewer than 8 board pixels
+    ]
+    compared = 0
+    for img in images:
+        for s in settings:
+            dots = detect_dots(img, s)
+            reference = _reference_dots(img, s)
+            assert len(dots) == len(reference)
+            if reference:
+                expected = np.array(reference)
+                np.testing.assert_allclose(dots.uv, expected[:, :2], rtol=0, atol=1e-9)
+                np.testing.assert_array_equal(dots.area, expected[:, 2])
+                np.testing.assert_array_equal(dots.side, expected[:, 3])
+            compared += len(dots)
+    assert compared > 150
+
+
 def _approach(camera, n: int, noise: float, blur: float, seed: int) -> list[np.ndarray]:
     """Frames of a slow approach with a turn (a few tenths of a pixel per frame), degraded."""
     renderer = DotBoardRenderer(camera, POINTS_9, RADIUS)

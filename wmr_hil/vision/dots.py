@@ -55,6 +55,7 @@ against its gate and the planar-motion model of all of them (``tol_px``), and re
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -103,18 +104,6 @@ class Dots:
         return int(self.uv.shape[0])
 
 
-def _median(values: NDArray) -> float:
-    """``np.median`` of a non-empty 1-D array by one partition, in place (``values`` is reordered;
-    np.median's overhead is ~25 us a call)."""
-    n = values.size
-    k = n // 2
-    if n % 2:
-        values.partition(k)
-        return float(values[k])
-    values.partition((k - 1, k))
-    return (float(values[k - 1]) + float(values[k])) * 0.5
-
-
 def _mono8(image: NDArray[np.uint8], who: str) -> NDArray[np.uint8]:
     img = np.asarray(image)
     if img.ndim != 2 or img.dtype != np.uint8:
@@ -158,54 +147,102 @@ def _box_passes(x: int, y: int, bw: int, bh: int, h: int, w: int, s: DotDetector
     )
 
 
-def _blob_centroid(
-    img: NDArray[np.uint8],
+def _blob_area(
     binary: NDArray[np.uint8],
     origin: tuple[int, int],
     contour: NDArray[np.int32] | None,
     box: tuple[int, int, int, int],
     s: DotDetectorSettings,
     max_area: float,
-) -> tuple[float, float, int] | None:
-    """The weighted centroid (u, v) and area of one blob, or None if it fails the area or fill gate.
+    shape: tuple[int, int],
+) -> tuple[int, _Patch] | None:
+    """One blob's area and the patch its centroid is weighed over (``_Patch``); None if the blob
+    fails the area or fill gate.
 
     ``box`` (x, y, w, h) is the blob's bounding box in image pixels; ``binary`` the dark mask of the
     image or of a window of it whose top-left pixel is ``origin`` (x, y) and which holds the padded
     box. ``contour`` (in ``binary``'s coordinates) tells the blob from others inside the padded box;
     None when the window holds no other blob (then the whole mask is the blob's: no drawing needed).
     """
-    h, w = img.shape
+    h, w = shape
     x, y, bw, bh = box
     x0, y0 = max(x - s.pad, 0), max(y - s.pad, 0)
     x1, y1 = min(x + bw + s.pad, w), min(y + bh + s.pad, h)
     ox, oy = origin
     dark = binary[y0 - oy : y1 - oy, x0 - ox : x1 - ox]
+    n_dark = cv2.countNonZero(dark)
+    others = None
     if contour is None:
-        area = cv2.countNonZero(dark)
+        area = n_dark
     else:
         mine = np.zeros((y1 - y0, x1 - x0), np.uint8)
         cv2.drawContours(mine, [contour], 0, 255, thickness=cv2.FILLED, offset=(ox - x0, oy - y0))
         area = cv2.countNonZero(mine & dark)
+        if area != n_dark:
+            others = dark > mine  # dark, not this blob's (255 > 0)
     if area < s.min_area or area > max_area or area < s.min_fill * bw * bh:
         return None
-    # (numpy calls cost more than their arithmetic on patches this small: as few as will do)
-    patch = img[y0:y1, x0:x1]
-    board = patch[dark == 0]
-    if board.size >= 8:  # (board and deviation are fresh arrays: _median may reorder them)
-        level = _median(board)
-        deviation = board - np.float32(level)  # float32, exact for grey levels
-        sigma = 1.4826 * _median(np.abs(deviation, out=deviation))
-    else:  # no board pixels around: weigh by the blob's own brightest pixel
-        level, sigma = float(patch.max()), 0.0
-    weights = np.float32(level - 3.0 * sigma) - patch
+    return area, ((x0, y0, x1, y1), (x1 - x0) * (y1 - y0) - n_dark, others)
+
+
+#: A blob's padded box (x0, y0, x1, y1), how many board (not dark) pixels it holds, and the pixels
+#: of other blobs there (a mask of the box; None: there are none).
+_Patch = tuple[tuple[int, int, int, int], int, "NDArray[np.bool_] | None"]
+
+
+@functools.lru_cache(maxsize=64)
+def _moment_grid(h: int, w: int) -> NDArray[np.float64]:
+    """Rows [1, x, y] of an (h, w) patch's pixels, row-major (h * w, 3): weights @ it = m00, m10, m01."""
+    y, x = np.divmod(np.arange(h * w, dtype=float), w)
+    grid = np.stack([np.ones(h * w), x, y], axis=1)
+    grid.flags.writeable = False
+    return grid
+
+
+def _weighted_centroids(img: NDArray[np.uint8], level: int, patches: list[_Patch]) -> list[tuple[float, float] | None]:
+    """The intensity-weighted centroid (u, v) of each blob over its patch (``_Patch``), the pixels of
+    other blobs excluded; None where every weight is 0.
+
+    Weights max(0, b - 3 s - I) in float32 (b - 3 s rounded to float32, then exact) where b and s are
+    the median and MAD-sigma (1.4826 x the median absolute deviation from b) of the patch's board
+    pixels (I > ``level``), or b = the patch's brightest pixel and s = 0 with fewer than 8 of them.
+    All patches at once, each in a row of one inf-padded stack (numpy's per-call overhead costs more
+    than the arithmetic on patches this small). The weights of a patch are multiples of one power of
+    two, so their moments m00, m10, m01 are exact in any order of summation (cv2.moments' values).
+    """
+    n = len(patches)
+    if n == 0:
+        return []
+    hm = max(y1 - y0 for (_, y0, _, y1), _, _ in patches)
+    wm = max(x1 - x0 for (x0, _, x1, _), _, _ in patches)
+    stack = np.full((n, hm, wm), np.inf)  # inf: outside a patch, or another blob's pixel
+    for j, ((x0, y0, x1, y1), _, others) in enumerate(patches):
+        view = stack[j, : y1 - y0, : x1 - x0]
+        view[...] = img[y0:y1, x0:x1]
+        if others is not None:
+            view[others] = np.inf
+    flat = stack.reshape(n, hm * wm)
+    board = np.where(flat > level, flat, np.inf)  # each row: its board pixels, then inf
+    board.sort(axis=1)
+    middle = [((count - 1) // 2, count // 2) for _, count, _ in patches]  # the middle one or two
+    median = [(board.item(j, lo) + board.item(j, hi)) * 0.5 for j, (lo, hi) in enumerate(middle)]
+    few = [j for j, (_, count, _) in enumerate(patches) if count < 8]
+    for j in few:  # no board pixels around: weigh by the blob's own brightest pixel
+        x0, y0, x1, y1 = patches[j][0]
+        median[j] = float(img[y0:y1, x0:x1].max())
+    np.abs(np.subtract(board, np.array(median)[:, None], out=board), out=board)  # inf stays last
+    board.sort(axis=1)
+    cut = []
+    for j, ((lo, hi), b) in enumerate(zip(middle, median, strict=True)):
+        sigma = 0.0 if j in few else 1.4826 * ((board.item(j, lo) + board.item(j, hi)) * 0.5)
+        cut.append(float(np.float32(b - 3.0 * sigma)))
+    weights = np.subtract(np.array(cut)[:, None], flat, out=flat)  # inf -> -inf -> 0
     np.maximum(weights, 0.0, out=weights)
-    if contour is not None:
-        weights[dark > mine] = 0.0  # pixels of a neighbouring blob (dark, not this blob's: 255 > 0)
-    moments = cv2.moments(weights)  # sums of w, w x, w y over the patch, in double precision
-    total = moments["m00"]
-    if total <= 0.0:
-        return None
-    return x0 + moments["m10"] / total, y0 + moments["m01"] / total, area
+    moments = (weights @ _moment_grid(hm, wm)).tolist()
+    return [
+        (x0 + m10 / m00, y0 + m01 / m00) if m00 > 0.0 else None
+        for ((x0, y0, _, _), _, _), (m00, m10, m01) in zip(patches, moments, strict=True)
+    ]
 
 
 def detect_dots(image: NDArray[np.uint8], settings: DotDetectorSettings | None = None) -> Dots:
@@ -221,19 +258,25 @@ def detect_dots(image: NDArray[np.uint8], settings: DotDetectorSettings | None =
     # larger blob (the board is a hole in the dark surroundings when the threshold falls between them).
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     max_area = s.max_area_fraction * h * w
-    uv, area, side = [], [], []
+    patches, area, side = [], [], []
     for contour, parent in zip(contours, hierarchy[0, :, 3].tolist() if contours else (), strict=True):
         if parent >= 0:  # the boundary of a hole
             continue
         box = cv2.boundingRect(contour)
         if not _box_passes(*box, h, w, s, max_area):
             continue
-        found = _blob_centroid(img, binary, (0, 0), contour, box, s, max_area)
+        found = _blob_area(binary, (0, 0), contour, box, s, max_area, (h, w))
         if found is not None:
-            uv.append(found[:2])
-            area.append(found[2])
+            patches.append(found[1])
+            area.append(found[0])
             side.append(max(box[2], box[3]))
-    return Dots(np.array(uv, float).reshape(-1, 2), np.array(area, np.int64), np.array(side, np.int64), level)
+    kept = [(j, c) for j, c in enumerate(_weighted_centroids(img, level, patches)) if c is not None]
+    return Dots(
+        np.array([c for _, c in kept], float).reshape(-1, 2),
+        np.array([area[j] for j, _ in kept], np.int64),
+        np.array([side[j] for j, _ in kept], np.int64),
+        level,
+    )
 
 
 def _box_at(boxes: list[tuple[int, int, int, int]], u: float, v: float) -> int:
@@ -280,6 +323,7 @@ def dots_near(
     uv = [(nan, nan)] * pred.shape[0]
     area = [0] * pred.shape[0]
     found_side = [0] * pred.shape[0]
+    patches, which = [], []  # the dots that passed the gates, measured together at the end
     for k, ((u, v), sd) in enumerate(zip(pred.tolist(), sides.tolist(), strict=True)):
         if not (math.isfinite(u) and math.isfinite(v)):
             continue
@@ -292,7 +336,10 @@ def dots_near(
         contours, hierarchy = cv2.findContours(window, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
         if not contours:
             continue
-        outer = [c for c, parent in zip(contours, hierarchy[0, :, 3].tolist(), strict=True) if parent < 0]
+        if len(contours) == 1:
+            outer = contours
+        else:
+            outer = [c for c, parent in zip(contours, hierarchy[0, :, 3].tolist(), strict=True) if parent < 0]
         boxes = [cv2.boundingRect(c) for c in outer]
         j = _box_at(boxes, u - wx0, v - wy0) if len(boxes) > 1 else 0
         bx, by, bw, bh = boxes[j]
@@ -312,11 +359,17 @@ def dots_near(
         apart = all(
             x >= px1 or y >= py1 or x + xw <= px0 or y + yh <= py0 for i, (x, y, xw, yh) in enumerate(boxes) if i != j
         )
-        found = _blob_centroid(img, window, (wx0, wy0), None if apart else outer[j], box, s, max_area)
+        found = _blob_area(window, (wx0, wy0), None if apart else outer[j], box, s, max_area, (h, w))
         if found is not None:
-            uv[k] = found[:2]
-            area[k] = found[2]
+            patches.append(found[1])
+            which.append(k)
+            area[k] = found[0]
             found_side[k] = max(bw, bh)
+    for k, centroid in zip(which, _weighted_centroids(img, level, patches), strict=True):
+        if centroid is None:
+            area[k] = found_side[k] = 0
+        else:
+            uv[k] = centroid
     return Dots(np.array(uv, float).reshape(-1, 2), np.array(area, np.int64), np.array(found_side, np.int64), level)
 
 
