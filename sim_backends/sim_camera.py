@@ -31,6 +31,8 @@ from wmr_hil.kinematics.unicycle import Pose2D
 
 #: Extra rows and columns of the precomputed noise field, the range of its per-frame offsets.
 NOISE_PAD = 64
+#: Frames whose noise offsets are drawn at once (the same sequence as one draw per frame: ~5 us less a frame).
+NOISE_BATCH = 64
 
 
 def board_renderer(settings: GrabberSettings, scene: CameraScene) -> PlanarBoardRenderer:
@@ -100,6 +102,7 @@ class SimCamera(Camera):
         # the pixels off the board's box, copied per frame instead of added.
         noisy = [np.clip(self._background + s * self._noise_bank.astype(np.int32), 0, 255) for s in (-1, 1)]
         self._noisy_background = [n.astype(np.uint8) for n in noisy]
+        self._offsets: list[list[int]] = []  # the coming frames' (dy, dx, sign), the next one last
 
     @classmethod
     def from_settings(cls, settings: GrabberSettings, scene: CameraScene) -> SimCamera:
@@ -161,7 +164,9 @@ class SimCamera(Camera):
             clean = self._blurred
         frame = np.empty((h, w), np.uint8)
         if self.noise > 0:
-            dy, dx, sign = self._rng.integers(0, (NOISE_PAD, NOISE_PAD, 2)).tolist()
+            if not self._offsets:
+                self._offsets = self._rng.integers(0, (NOISE_PAD, NOISE_PAD, 2), size=(NOISE_BATCH, 3)).tolist()[::-1]
+            dy, dx, sign = self._offsets.pop()
             np.copyto(frame, self._noisy_background[sign][dy : dy + h, dx : dx + w])
             if box is not None:
                 u0, u1, v0, v1 = box
