@@ -93,9 +93,10 @@ class SimCamera(Camera):
         self._ksize = 2 * math.ceil(3.0 * self.blur) + 1 if self.blur > 0 else 0
         # Gaussian noise, drawn once: each frame adds a window at a random offset and sign (2 x 64^2
         # variants). Honest per pixel (each frame's value is one N(0, noise) draw, rounded, and the
-        # pixels of a frame are independent), but frames reuse shifted windows of one field: drawing
-        # fresh normals (rng.standard_normal or cv2.randn, whose RNG is OpenCV's global state) would
-        # cost ~0.4 ms at 260x260 and ~1.5 ms at 640x480 per frame, longer than a 955 frames/s period.
+        # pixels of a frame are independent), but frames reuse shifted windows of one field. Fresh
+        # normals per frame, measured here: rng.standard_normal 0.6 ms at 260x260 and 2.9 ms at 640x480,
+        # cv2.randn (OpenCV's global, per-thread RNG: no seed of ours) 0.2 and 0.7-0.9 ms, against a
+        # 1.05 ms period at 955 frames/s; the window costs a ~5 us copy plus an add over the board.
         bank = self._rng.standard_normal((h + NOISE_PAD, w + NOISE_PAD)) * self.noise if self.noise > 0 else None
         self._noise_bank = np.rint(bank).astype(np.int16) if bank is not None else np.zeros((0, 0), np.int16)
         # The background plus (sign 1) or minus (sign 0) the field, saturated: what the noise makes of
