@@ -199,6 +199,27 @@ def test_dots_near_their_predictions_are_the_full_detections(camera, noise, blur
     assert worst < 1e-9
 
 
+def test_dots_near_all_windows_at_once_are_each_window_alone() -> None:
+    """dots_near traces every window on one canvas; one window at a time gives the same dots, also
+    with windows overlapping each other, neighbouring blobs, dots inside rings and windows at the
+    image border (the canvas separates windows by a never-dark column)."""
+    rng = np.random.default_rng(12)
+    compared = 0
+    for seed in range(6):
+        img = _clutter(seed)
+        full = detect_dots(img)
+        pred = np.vstack([full.uv + rng.normal(0.0, 1.5, full.uv.shape), rng.uniform(0, 200, (4, 2))])
+        side = np.concatenate([full.side, rng.integers(3, 12, 4)])
+        for s in (DotDetectorSettings(), DotDetectorSettings(pad=0), DotDetectorSettings(threshold=100, pad=3)):
+            near = dots_near(img, pred, side, s)
+            alone = [dots_near(img, pred[k : k + 1], side[k : k + 1], s) for k in range(len(pred))]
+            np.testing.assert_array_equal(near.uv, np.vstack([a.uv for a in alone]))
+            np.testing.assert_array_equal(near.area, np.concatenate([a.area for a in alone]))
+            np.testing.assert_array_equal(near.side, np.concatenate([a.side for a in alone]))
+            compared += int(np.isfinite(near.uv[:, 0]).sum())
+    assert compared > 100
+
+
 def test_dots_near_loses_a_dot_that_left_jumped_or_was_never_there() -> None:
     img = np.full((120, 160), 220, np.uint8)
     cv2.circle(img, (40, 40), 5, 20, -1)

@@ -55,6 +55,7 @@ against its gate and the planar-motion model of all of them (``tol_px``), and re
 
 from __future__ import annotations
 
+import bisect
 import functools
 import itertools
 import math
@@ -314,33 +315,48 @@ def dots_near(
     h, w = img.shape
     pred = np.asarray(predicted_uv, dtype=float).reshape(-1, 2)
     sides = np.asarray(side, dtype=float).reshape(-1)
-    if sides.shape[0] != pred.shape[0]:
-        raise ValueError(f"dots_near: {pred.shape[0]} predictions but {sides.shape[0]} sides")
+    n = pred.shape[0]
+    if sides.shape[0] != n:
+        raise ValueError(f"dots_near: {n} predictions but {sides.shape[0]} sides")
     level = dark_level(img, s)
     max_area = s.max_area_fraction * h * w
     keep = max(s.pad, 1)  # the padded box (and at least one pixel of board) inside the window
-    nan = math.nan
-    uv = [(nan, nan)] * pred.shape[0]
-    area = [0] * pred.shape[0]
-    found_side = [0] * pred.shape[0]
-    patches, which = [], []  # the dots that passed the gates, measured together at the end
+    windows = []  # (dot, u, v, window x0, y0, x1, y1)
     for k, ((u, v), sd) in enumerate(zip(pred.tolist(), sides.tolist(), strict=True)):
         if not (math.isfinite(u) and math.isfinite(v)):
             continue
         half = 0.5 * sd + keep + margin_px
         wx0, wy0 = max(int(u - half), 0), max(int(v - half), 0)
         wx1, wy1 = min(int(u + half) + 2, w), min(int(v + half) + 2, h)
-        if wx1 - wx0 < 3 or wy1 - wy0 < 3:
+        if wx1 - wx0 >= 3 and wy1 - wy0 >= 3:
+            windows.append((k, u, v, wx0, wy0, wx1, wy1))
+    nan = math.nan
+    uv = [(nan, nan)] * n
+    area = [0] * n
+    found_side = [0] * n
+    if not windows:
+        return Dots(np.array(uv, float).reshape(-1, 2), np.zeros(n, np.int64), np.zeros(n, np.int64), level)
+    # The windows side by side on one canvas, one never-dark column apart (255: a level is at most
+    # 254), thresholded and traced at once: each window's blobs are those it shows alone.
+    starts, x = [], 0
+    for _, _, _, wx0, _, wx1, _ in windows:
+        starts.append(x)
+        x += wx1 - wx0 + 1
+    canvas = np.full((max(wy1 - wy0 for *_, wy0, _, wy1 in windows), x - 1), 255, np.uint8)
+    for cx, (_, _, _, wx0, wy0, wx1, wy1) in zip(starts, windows, strict=True):
+        canvas[: wy1 - wy0, cx : cx + wx1 - wx0] = img[wy0:wy1, wx0:wx1]
+    _, binary = cv2.threshold(canvas, level, 255, cv2.THRESH_BINARY_INV)
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    outer: list[list[tuple[tuple[int, int, int, int], NDArray[np.int32]]]] = [[] for _ in windows]
+    for contour, parent in zip(contours, hierarchy[0, :, 3].tolist() if contours else (), strict=True):
+        if parent < 0:  # an outer boundary: a blob (in its window's coordinates below)
+            box = cv2.boundingRect(contour)
+            outer[bisect.bisect_right(starts, box[0]) - 1].append((box, contour))
+    patches, which = [], []  # the dots that passed the gates, measured together at the end
+    for (k, u, v, wx0, wy0, wx1, wy1), cx, blobs in zip(windows, starts, outer, strict=True):
+        if not blobs:
             continue
-        _, window = cv2.threshold(img[wy0:wy1, wx0:wx1], level, 255, cv2.THRESH_BINARY_INV)
-        contours, hierarchy = cv2.findContours(window, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
-        if not contours:
-            continue
-        if len(contours) == 1:
-            outer = contours
-        else:
-            outer = [c for c, parent in zip(contours, hierarchy[0, :, 3].tolist(), strict=True) if parent < 0]
-        boxes = [cv2.boundingRect(c) for c in outer]
+        boxes = [(x - cx, y, bw, bh) for (x, y, bw, bh), _ in blobs]
         j = _box_at(boxes, u - wx0, v - wy0) if len(boxes) > 1 else 0
         bx, by, bw, bh = boxes[j]
         if (
@@ -359,7 +375,8 @@ def dots_near(
         apart = all(
             x >= px1 or y >= py1 or x + xw <= px0 or y + yh <= py0 for i, (x, y, xw, yh) in enumerate(boxes) if i != j
         )
-        found = _blob_area(window, (wx0, wy0), None if apart else outer[j], box, s, max_area, (h, w))
+        # the canvas seen from the image: its pixel (wx0 - cx, wy0) there is this window's first
+        found = _blob_area(binary, (wx0 - cx, wy0), None if apart else blobs[j][1], box, s, max_area, (h, w))
         if found is not None:
             patches.append(found[1])
             which.append(k)
@@ -608,8 +625,10 @@ class DotTracker:
         self._m_star = m_from_pixels(self.taught_uv, intrinsics)
         self._m_star_rows = self._m_star.tolist()
         self._index = {i: k for k, i in enumerate(self.taught_ids)}
-        self._uv: dict[int, NDArray[np.float64]] = {}
-        self._vel: dict[int, NDArray[np.float64]] = {}
+        # each track's pixel and last frame-to-frame motion, (u, v) in plain floats: for 4-16 tracks
+        # numpy's per-call overhead costs more than the arithmetic
+        self._uv: dict[int, tuple[float, float]] = {}
+        self._vel: dict[int, tuple[float, float]] = {}
         self.identifications = 0  # full (re)identifications that succeeded
         self._frame = 0
         self._failed: tuple[int, int] | None = None  # (frame, detection count) of the last failed attempt
@@ -622,9 +641,9 @@ class DotTracker:
 
     def follow(self, ids: tuple[int, ...], uv: ArrayLike) -> None:
         """Set the tracks to where another tracker (KLT) followed them, at rest; unknown ids are ignored."""
-        uv = np.asarray(uv, float).reshape(-1, 2)
-        self._uv = {int(i): uv[k].copy() for k, i in enumerate(ids) if int(i) in self._index}
-        self._vel = {i: np.zeros(2) for i in self._uv}
+        rows = np.asarray(uv, float).reshape(-1, 2).tolist()
+        self._uv = {int(i): (rows[k][0], rows[k][1]) for k, i in enumerate(ids) if int(i) in self._index}
+        self._vel = dict.fromkeys(self._uv, (0.0, 0.0))
 
     def update(self, det_uv: ArrayLike) -> Tracks:
         det_uv = np.asarray(det_uv, float).reshape(-1, 2)
@@ -637,10 +656,10 @@ class DotTracker:
             matched = found or matched
         else:
             matched, reidentified = self._complete(matched, det_uv)
-        new_uv = {i: det_uv[j] for i, j in matched.items()}
-        self._vel = {
-            i: (uv - self._uv[i]) if i in self._uv and not reidentified else np.zeros(2) for i, uv in new_uv.items()
-        }
+        rows = det_uv.tolist()
+        new_uv = {i: (rows[j][0], rows[j][1]) for i, j in matched.items()}
+        old = {} if reidentified else self._uv
+        self._vel = {i: (u - old[i][0], v - old[i][1]) if i in old else (0.0, 0.0) for i, (u, v) in new_uv.items()}
         self._uv = new_uv
         ids = tuple(sorted(new_uv))
         uv = np.array([new_uv[i] for i in ids], dtype=float).reshape(-1, 2)
@@ -649,7 +668,11 @@ class DotTracker:
     def predict(self) -> tuple[tuple[int, ...], NDArray[np.float64]]:
         """The tracks' ids (ascending) and where constant velocity puts them in the next frame (K, 2)."""
         ids = tuple(sorted(self._uv))
-        return ids, np.array([self._uv[i] + self._vel[i] for i in ids], dtype=float).reshape(-1, 2)
+        return ids, self._predicted(ids)
+
+    def _predicted(self, ids: tuple[int, ...] | list[int]) -> NDArray[np.float64]:
+        uv, vel = self._uv, self._vel  # (the same keys)
+        return np.array([(uv[i][0] + vel[i][0], uv[i][1] + vel[i][1]) for i in ids], float).reshape(-1, 2)
 
     def update_near(self, ids: tuple[int, ...], predicted: ArrayLike, uv: ArrayLike) -> Tracks | None:
         """This frame's tracks from each track's own measurement near its prediction (``dots_near``).
@@ -661,7 +684,7 @@ class DotTracker:
         never swap), or is off the planar-motion model of the others by more than ``tol_px``
         (transfer error in undistorted pixels); also with fewer than 4 tracks (3 always fit).
         """
-        uv = np.array(uv, float).reshape(-1, 2)  # a copy: the tracks keep rows of it
+        uv = np.array(uv, float).reshape(-1, 2)  # a copy: Tracks.uv is not the caller's array
         n = len(ids)
         if n < 4 or uv.shape[0] != n or ids != tuple(sorted(self._uv)):
             return None
@@ -679,9 +702,9 @@ class DotTracker:
         if fit is None or max(fit[1]) > self.settings.identify.tol_px:
             return None
         self._frame += 1
-        rows = list(uv)
-        self._vel = {i: row - self._uv[i] for i, row in zip(ids, rows, strict=True)}
-        self._uv = dict(zip(ids, rows, strict=True))
+        old = self._uv
+        self._vel = {i: (u - old[i][0], v - old[i][1]) for i, (u, v) in zip(ids, meas, strict=True)}
+        self._uv = {i: (u, v) for i, (u, v) in zip(ids, meas, strict=True)}
         return Tracks(ids, uv)
 
     def _may_retry(self, n_det: int) -> bool:
@@ -703,7 +726,7 @@ class DotTracker:
     def _match(self, det_uv: NDArray[np.float64]) -> dict[int, int]:
         """Greedy nearest matches of predicted tracks to detections inside non-overlapping gates."""
         ids = list(self._uv)
-        pred = np.array([self._uv[i] + self._vel.get(i, 0.0) for i in ids])
+        pred = self._predicted(ids)
         gate = self.settings.gate_px
         if len(ids) > 1:
             gaps = np.linalg.norm(pred[:, None] - pred[None, :], axis=-1)
