@@ -102,6 +102,9 @@ def test_the_rejector_gives_what_reject_outliers_gives(camera) -> None:
         kept, result = rejector(current)
         kept_ref, ref = reject_outliers(current, taught, camera, settings)
         assert kept.ids == kept_ref.ids and result.identifiable == ref.identifiable
+        alone = rejector.kept(current)  # the same points, without the InlierResult
+        assert alone.ids == kept.ids
+        np.testing.assert_array_equal(alone.uv, kept.uv)
         np.testing.assert_array_equal(kept.uv, kept_ref.uv)
         np.testing.assert_array_equal(result.inliers, ref.inliers)
         np.testing.assert_allclose(result.errors_px, ref.errors_px, rtol=1e-9, atol=1e-9)
@@ -109,9 +112,13 @@ def test_the_rejector_gives_what_reject_outliers_gives(camera) -> None:
     nan = ImagePoints(seen.ids, np.where(np.arange(9)[:, None] == 2, np.nan, seen.uv))
     with pytest.raises(NonFiniteInputError):
         rejector(nan)
+    with pytest.raises(NonFiniteInputError):
+        rejector.kept(nan)
     # collinear desired points (through the principal point: a line under distortion too)
     line = ImagePoints(taught.ids[:3], np.array([[camera.cx - d, camera.cy - d] for d in (60.0, 20.0, -50.0)]))
     with pytest.raises(TooFewPointsError):
         reject_outliers(line, line, camera, settings)
     with pytest.raises(TooFewPointsError):
         OutlierRejector(line, camera, settings)(line)
+    with pytest.raises(TooFewPointsError):
+        OutlierRejector(line, camera, settings).kept(line)

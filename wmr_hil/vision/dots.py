@@ -216,7 +216,8 @@ def _weighted_centroids(img: NDArray[np.uint8], level: int, patches: list[_Patch
         return []
     hm = max(y1 - y0 for (_, y0, _, y1), _, _ in patches)
     wm = max(x1 - x0 for (x0, _, x1, _), _, _ in patches)
-    stack = np.full((n, hm, wm), np.inf)  # inf: outside a patch, or another blob's pixel
+    stack = np.empty((n, hm, wm))
+    stack.fill(np.inf)  # inf: outside a patch, or another blob's pixel
     for j, ((x0, y0, x1, y1), _, others) in enumerate(patches):
         view = stack[j, : y1 - y0, : x1 - x0]
         view[...] = img[y0:y1, x0:x1]
@@ -233,11 +234,11 @@ def _weighted_centroids(img: NDArray[np.uint8], level: int, patches: list[_Patch
         median[j] = float(img[y0:y1, x0:x1].max())
     np.abs(np.subtract(board, np.array(median)[:, None], out=board), out=board)  # inf stays last
     board.sort(axis=1)
-    cut = []
-    for j, ((lo, hi), b) in enumerate(zip(middle, median, strict=True)):
-        sigma = 0.0 if j in few else 1.4826 * ((board.item(j, lo) + board.item(j, hi)) * 0.5)
-        cut.append(float(np.float32(b - 3.0 * sigma)))
-    weights = np.subtract(np.array(cut)[:, None], flat, out=flat)  # inf -> -inf -> 0
+    sigma = [1.4826 * ((board.item(j, lo) + board.item(j, hi)) * 0.5) for j, (lo, hi) in enumerate(middle)]
+    for j in few:
+        sigma[j] = 0.0
+    cut = np.array([b - 3.0 * sg for b, sg in zip(median, sigma, strict=True)], np.float32).astype(float)
+    weights = np.subtract(cut[:, None], flat, out=flat)  # inf -> -inf -> 0
     np.maximum(weights, 0.0, out=weights)
     moments = (weights @ _moment_grid(hm, wm)).tolist()
     return [
@@ -282,15 +283,17 @@ def detect_dots(image: NDArray[np.uint8], settings: DotDetectorSettings | None =
 
 def _box_at(boxes: list[tuple[int, int, int, int]], u: float, v: float) -> int:
     """Which box (x, y, w, h) is the dot predicted at (u, v): the smallest one holding it (a dark
-    background around the board can hold it too), else the one whose centre is nearest."""
-
-    def key(i: int) -> tuple[bool, float]:
-        x, y, bw, bh = boxes[i]
+    background around the board can hold it too), else the one whose centre is nearest; the first
+    of equals."""
+    best, best_key = 0, None
+    for i, (x, y, bw, bh) in enumerate(boxes):
         if x - 0.5 <= u <= x + bw - 0.5 and y - 0.5 <= v <= y + bh - 0.5:
-            return False, float(bw * bh)
-        return True, abs(x + 0.5 * (bw - 1) - u) + abs(y + 0.5 * (bh - 1) - v)
-
-    return min(range(len(boxes)), key=key)
+            key = (False, float(bw * bh))
+        else:
+            key = (True, abs(x + 0.5 * (bw - 1) - u) + abs(y + 0.5 * (bh - 1) - v))
+        if best_key is None or key < best_key:
+            best, best_key = i, key
+    return best
 
 
 def dots_near(

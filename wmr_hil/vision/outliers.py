@@ -272,6 +272,21 @@ class OutlierRejector:
         self._K = intrinsics.K
 
     def __call__(self, current: ImagePoints) -> tuple[ImagePoints, InlierResult]:
+        fit = self._fast(current)
+        if fit is None:
+            return reject_outliers(current, self.desired, self.intrinsics, self.settings)
+        h, errors = fit
+        n = len(current)
+        return current, InlierResult(np.ones(n, dtype=bool), homography_from_top_rows(h), np.array(errors), n > 4)
+
+    def kept(self, current: ImagePoints) -> ImagePoints:
+        """``self(current)``'s points alone (raising what it raises), without building its InlierResult."""
+        if self._fast(current) is None:
+            return reject_outliers(current, self.desired, self.intrinsics, self.settings)[0]
+        return current
+
+    def _fast(self, current: ImagePoints) -> tuple[TopRows, list[float]] | None:
+        """The fit when it keeps every point (``planar_inliers``' fast path); None: ask reject_outliers."""
         n = len(current)
         if self.settings.model == "planar" and n >= 3 and all(i in self._targets.index for i in current.ids):
             target = self._targets.usable(current.ids)
@@ -280,11 +295,7 @@ class OutlierRejector:
                     m = m_from_pixels_small(current.uv, self.intrinsics)
                     h, errors = planar_fit_errors(target, m, self._K)
                 except GeometryError:
-                    pass  # reject_outliers raises the matching TooFewPointsError or error
-                else:
-                    if n <= 4 or max(errors) <= 0.5 * self.settings.threshold_px:
-                        result = InlierResult(
-                            np.ones(n, dtype=bool), homography_from_top_rows(h), np.array(errors), n > 4
-                        )
-                        return current, result
-        return reject_outliers(current, self.desired, self.intrinsics, self.settings)
+                    return None  # reject_outliers raises the matching TooFewPointsError or error
+                if n <= 4 or max(errors) <= 0.5 * self.settings.threshold_px:
+                    return h, errors
+        return None

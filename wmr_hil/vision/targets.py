@@ -159,7 +159,7 @@ class TargetPipeline:
         kept = points if all(taught) else points.subset(taught)
         if self._reject is not None and len(kept) >= 3:
             try:
-                kept, _ = self._reject(kept)
+                kept = self._reject.kept(kept)
             except TooFewPointsError:
                 kept = ImagePoints.empty()
         rejected = len(points) - len(kept)
