@@ -243,3 +243,54 @@ def test_policy_gate_cosine_follows_the_policy():
     wider = dataclasses.replace(policy, cluster_deg=20.0)
     assert wider.cos_cluster == math.cos(math.radians(20.0)) and policy.cos_cluster == math.cos(math.radians(5.0))
     assert policy == NormalPolicy(cluster_deg=5.0) and hash(policy) == hash(NormalPolicy(cluster_deg=5.0))
+
+
+def test_validity_with_shared_extremes_is_the_point_by_point_check():
+    # choose_decomposition's two candidates share one list of the current points' extremes: each check
+    # must still say exactly what visiting every point says, whichever corners the candidates pick and
+    # in whichever order they fill the list (random normals, most pointing away from some points).
+    from wmr_hil.geometry.estimate import _in_front
+
+    rng = np.random.default_rng(21)
+    outcomes = set()
+    for k in range(400):
+        s = random_scene(rng, tilted=bool(k % 2), n_points=int(rng.integers(3, 17)))
+        target = planar_target(s.m_star)
+        m_iy, m_iz = s.m[:, 1].tolist(), s.m[:, 2].tolist()
+        extremes: list[float | None] = [None] * 4
+        for _ in range(2):
+            n = rng.normal(size=3) + np.array([2.0, 0.0, 0.0])
+            n0, n1, n2 = (n / np.linalg.norm(n)).tolist()
+            theta = float(rng.uniform(-0.6, 0.6))
+            c, sn = math.cos(theta), math.sin(theta)
+            r0, r1 = c * n0 + sn * n1, c * n1 - sn * n0
+            reference = all(n0 + n1 * y + n2 * z > 0.0 for _, y, z in s.m_star.tolist()) and all(
+                r0 + r1 * y + n2 * z > 0.0 for y, z in zip(m_iy, m_iz, strict=True)
+            )
+            fresh = _in_front((theta, 0.0, 0.0, n0, n1, n2, 0.0), target, m_iy, m_iz, [None] * 4)
+            shared = _in_front((theta, 0.0, 0.0, n0, n1, n2, 0.0), target, m_iy, m_iz, extremes)
+            assert fresh == shared == reference
+            outcomes.add(reference)
+        assert [e for e in extremes if e is not None] == [
+            e for e, f in zip(extremes, (min(m_iy), max(m_iy), min(m_iz), max(m_iz)), strict=True) if e is not None
+        ]
+    assert outcomes == {True, False}
+
+
+def test_cluster_norms_are_the_norms_of_their_sums():
+    # Each cluster carries its sum's norm, taken when the sum changes (the vote compares every view's
+    # candidates with it): it must be the norm of the sum it sits beside.
+    rng = np.random.default_rng(22)
+    s = random_scene(rng, tilted=False, n_points=5)
+    policy = NormalPolicy(min_votes=math.inf)
+    belief = NormalBelief()
+    for _ in range(40):
+        target = planar_target(s.m_star)
+        h, m_iy, m_iz, _ = planar_homography_top_rows(target, s.m)
+        belief = choose_decomposition(h, target, m_iy, m_iz, belief, policy).belief
+        s = moved(rng, s)
+    assert len(belief.clusters) >= 3
+    for (x, y, z), votes, norm in belief.clusters:
+        assert norm == math.sqrt(x * x + y * y + z * z) and votes > 0.0
+    for (total, _, _), unit in zip(belief.clusters, belief.reference, strict=True):
+        np.testing.assert_allclose(unit, np.asarray(total) / np.linalg.norm(total), atol=1e-15)

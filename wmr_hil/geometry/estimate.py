@@ -86,17 +86,22 @@ class NormalPolicy:
         return math.cos(math.radians(self.cluster_deg))
 
 
+#: One candidate normal of the vote: (sum of its members' unit normals, votes, norm of the sum).
+Cluster = tuple[tuple[float, float, float], float, float]
+
+
 @dataclass(frozen=True, slots=True)
 class NormalBelief:
     """What is known of the constant n*: votes for candidate normals, then the held normal.
 
-    clusters: (sum of member unit normals as three floats, votes) per candidate normal seen so far,
-    leader first (floats: they are updated every view, and arrays this small cost more than their math).
+    clusters: (sum of member unit normals as three floats, votes, the sum's norm) per candidate normal
+    seen so far, leader first (floats: they are updated every view, and arrays this small cost more than
+    their math; the norm is taken once when the sum changes, not for every view it is compared with).
     """
 
     n_star: NDArray[np.float64] | None = None
     weight: float = 0.0
-    clusters: tuple[tuple[tuple[float, float, float], float], ...] = field(default=())
+    clusters: tuple[Cluster, ...] = field(default=())
 
     @property
     def resolved(self) -> bool:
@@ -105,7 +110,7 @@ class NormalBelief:
     @property
     def reference(self) -> tuple[NDArray[np.float64], ...]:
         """The candidate normals voted for so far (cluster means), leader first."""
-        return tuple(np.asarray(total) / math.sqrt(_dot3(total, total)) for total, _ in self.clusters)
+        return tuple(np.asarray(total) / norm for total, _, norm in self.clusters)
 
 
 _new = object.__new__
@@ -116,9 +121,7 @@ _set_n_star, _set_weight, _set_clusters = (
 )
 
 
-def _belief(
-    n_star: NDArray[np.float64] | None, weight: float, clusters: tuple[tuple[tuple[float, float, float], float], ...]
-) -> NormalBelief:
+def _belief(n_star: NDArray[np.float64] | None, weight: float, clusters: tuple[Cluster, ...]) -> NormalBelief:
     """NormalBelief(n_star, weight, clusters) with its slots set directly: the frozen ``__init__`` sets
     them through ``object.__setattr__``, ~0.4 us of a view's update; the value is the same (tested)."""
     belief = _new(NormalBelief)
@@ -149,13 +152,16 @@ def _positive_on(
     return all(a + b * y + c * z > 0.0 for y, z in zip(ys, zs, strict=True))
 
 
-def _in_front(c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[float]) -> bool:
+def _in_front(
+    c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[float], extremes: list[float | None]
+) -> bool:
     """The plane in front of both cameras for candidate c: n*^T m_i* > 0 and (R n*)^T m_i > 0 for every point.
 
     Each linear function's minimum over the points' bounding box (at the one corner its coefficients'
     signs pick, so only the extremes of m_iy, m_iz that corner needs are taken) is a lower bound of its
     minimum over the points: when that is positive (the usual case, a plane facing the camera) no point
-    needs to be visited.
+    needs to be visited. extremes: [min m_iy, max m_iy, min m_iz, max m_iz] of the current points, None
+    until taken; a view's candidates share it (both usually pick the same corner).
     """
     theta, _, _, n0, n1, n2, _ = c
     y_lo, y_hi, z_lo, z_hi = target.bounds
@@ -164,7 +170,23 @@ def _in_front(c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[
         return False
     cs, sn = math.cos(theta), math.sin(theta)
     r0, r1 = cs * n0 + sn * n1, cs * n1 - sn * n0  # R n*, eq. (6)
-    lower = r0 + (r1 * min(m_iy) if r1 > 0.0 else r1 * max(m_iy)) + (n2 * min(m_iz) if n2 > 0.0 else n2 * max(m_iz))
+    if r1 > 0.0:
+        y = extremes[0]
+        if y is None:
+            y = extremes[0] = min(m_iy)
+    else:
+        y = extremes[1]
+        if y is None:
+            y = extremes[1] = max(m_iy)
+    if n2 > 0.0:
+        z = extremes[2]
+        if z is None:
+            z = extremes[2] = min(m_iz)
+    else:
+        z = extremes[3]
+        if z is None:
+            z = extremes[3] = max(m_iz)
+    lower = r0 + r1 * y + n2 * z
     return lower > 0.0 or _positive_on(r0, r1, n2, m_iy, m_iz)
 
 
@@ -178,7 +200,7 @@ def is_physically_valid(c: PlanarDecomposition, m: NDArray[np.float64], m_star: 
     mu = mu / mu[:, :1]
     m_iy, m_iz = mu[:, 1].tolist(), mu[:, 2].tolist()
     theta, (t0, t1, _), (n0, n1, n2) = c.theta, c.q_over_d_star.tolist(), c.n_star.tolist()
-    return _in_front((theta, t0, t1, n0, n1, n2, c.residual), target, m_iy, m_iz)
+    return _in_front((theta, t0, t1, n0, n1, n2, c.residual), target, m_iy, m_iz, [None] * 4)
 
 
 def _merge(
@@ -205,9 +227,13 @@ def _dot(c: Candidate, v) -> float:
     return c[3] * v[0] + c[4] * v[1] + c[5] * v[2]
 
 
+def _weight(valid: list[Candidate]) -> float:
+    """A view's weight in the held n*: (|q|/d*)^2 of its best valid candidate."""
+    return valid[0][1] ** 2 + valid[0][2] ** 2 if valid else 0.0
+
+
 def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalPolicy) -> NormalBelief:
     """Fold one observable view's valid candidates into the belief (rules 1 and 2 of the module)."""
-    weight = valid[0][1] ** 2 + valid[0][2] ** 2 if valid else 0.0  # |q|/d* squared
     cos_gate = policy.cos_cluster
     if belief.n_star is not None:
         held = belief.n_star.tolist()
@@ -216,7 +242,7 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
             if _dot(c, held) > near_dot:
                 near, near_dot = c, _dot(c, held)
         if near_dot > cos_gate:
-            return _merge(belief, near[3:6], weight, held)
+            return _merge(belief, near[3:6], _weight(valid), held)
         return belief
     # Each view spreads one vote over its valid candidates: the true normal collects a vote from every
     # view, a false one only from the views whose false candidates happen to coincide.
@@ -226,33 +252,30 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
     for c in valid:  # at most the two of candidate_pair
         n0, n1, n2 = c[3], c[4], c[5]
         k = 0
-        for (x, y, z), votes in clusters:
-            if k != joined and n0 * x + n1 * y + n2 * z > cos_gate * math.sqrt(x * x + y * y + z * z):
-                clusters[k] = ((x + share * n0, y + share * n1, z + share * n2), votes + share)
+        for (x, y, z), votes, norm in clusters:
+            if k != joined and n0 * x + n1 * y + n2 * z > cos_gate * norm:
+                x, y, z = x + share * n0, y + share * n1, z + share * n2
+                clusters[k] = ((x, y, z), votes + share, math.sqrt(x * x + y * y + z * z))
                 break
             k += 1
         else:
-            clusters.append(((share * n0, share * n1, share * n2), share))  # k is its index
+            x, y, z = share * n0, share * n1, share * n2
+            clusters.append(((x, y, z), share, math.sqrt(x * x + y * y + z * z)))  # k is its index
         joined = k
     clusters.sort(key=_VOTES, reverse=True)  # stable: ties keep their order
     del clusters[MAX_CLUSTERS:]
     belief = _belief(belief.n_star, belief.weight, tuple(clusters))
-    leader_total, leader_votes = clusters[0]
+    leader_total, leader_votes, norm = clusters[0]
     runner_votes = clusters[1][1] if len(clusters) > 1 else 0.0
     if leader_votes < policy.min_votes or leader_votes < policy.dominance * runner_votes:
         return belief
     # Hold this view's candidate nearest the leader (exact when views are), not the cluster mean, which
     # may have absorbed a false normal within the gate; later views refine it.
     ranked = sorted(valid, key=lambda c: -_dot(c, leader_total))
-    norm = math.sqrt(_dot3(leader_total, leader_total))
     leader = [v / norm for v in leader_total]
     if len(ranked) > 1 and _dot(ranked[1], leader) > math.cos(math.radians(policy.separate_deg)):
         return belief
-    return _merge(belief, ranked[0][3:6], weight * leader_votes)
-
-
-def _dot3(a, b) -> float:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    return _merge(belief, ranked[0][3:6], _weight(valid) * leader_votes)
 
 
 _NOT_IN_FRONT = "no decomposition puts the target in front of both cameras: wrong correspondences or intrinsics?"
@@ -288,7 +311,11 @@ def choose_decomposition(
     candidates = candidate_pair(h, target.m_star_sum)
     best = candidates[0]
     gate = best[6] * 4.0 + policy.residual_gate
-    valid = [c for c in candidates if c[6] <= gate and _in_front(c, target, m_iy, m_iz)]
+    first, second = candidates
+    extremes: list[float | None] = [None] * 4
+    valid = [first] if first[6] <= gate and _in_front(first, target, m_iy, m_iz, extremes) else []
+    if second[6] <= gate and _in_front(second, target, m_iy, m_iz, extremes):
+        valid.append(second)
     observable = math.hypot(best[1], best[2]) >= policy.min_translation
     if observable and not valid:
         raise DegenerateHomographyError(_NOT_IN_FRONT)
@@ -341,7 +368,9 @@ def candidate_with_held_normal(
         raise ValueError("candidate_with_held_normal needs a belief that holds n*")
     n0, n1, n2 = belief.n_star.tolist()
     chosen = candidate_with_normal(h, n0, n1, n2)
-    if math.hypot(chosen[1], chosen[2]) >= policy.min_translation and not _in_front(chosen, target, m_iy, m_iz):
+    if math.hypot(chosen[1], chosen[2]) >= policy.min_translation and not _in_front(
+        chosen, target, m_iy, m_iz, [None] * 4
+    ):
         raise DegenerateHomographyError(_NOT_IN_FRONT)
     return chosen
 
