@@ -141,7 +141,8 @@ def _clutter(seed: int) -> np.ndarray:
 @pytest.mark.parametrize("camera", [VGA, SMALL], ids=["640x480", "260x260"])
 def test_batched_centroids_are_the_one_blob_at_a_time_reference(camera) -> None:
     """detect_dots weighs every blob in one stacked array; the reference, one blob at a time (np.median,
-    a full-image mask per blob), gives the same dots, areas, sides and centroids (to rounding)."""
+    a full-image mask per blob drawn from every boundary pixel, CHAIN_APPROX_NONE, where detect_dots
+    traces CHAIN_APPROX_SIMPLE), gives the same dots, areas, sides and centroids (to rounding)."""
     images = _approach(camera, 6, 3.0, 0.8, seed=11) + [_clutter(seed) for seed in range(6)]
     settings = [
         DotDetectorSettings(),

@@ -258,7 +258,9 @@ def detect_dots(image: NDArray[np.uint8], settings: DotDetectorSettings | None =
     # takes ~2.5 ms: the blobs are then measured on their boxes only.
     # RETR_CCOMP puts every blob's outer boundary at the top level, also a dot inside a hole of a
     # larger blob (the board is a hole in the dark surroundings when the threshold falls between them).
-    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    # CHAIN_APPROX_SIMPLE keeps the corners of straight runs only: the same boxes and filled contours
+    # as every boundary pixel (CHAIN_APPROX_NONE) gives, ~20% faster on 640x480.
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     max_area = s.max_area_fraction * h * w
     patches, area, side = [], [], []
     for contour, parent in zip(contours, hierarchy[0, :, 3].tolist() if contours else (), strict=True):
@@ -349,7 +351,7 @@ def dots_near(
     for cx, (_, _, _, wx0, wy0, wx1, wy1) in zip(starts, windows, strict=True):
         canvas[: wy1 - wy0, cx : cx + wx1 - wx0] = img[wy0:wy1, wx0:wx1]
     _, binary = cv2.threshold(canvas, level, 255, cv2.THRESH_BINARY_INV)
-    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     outer: list[list[tuple[tuple[int, int, int, int], NDArray[np.int32]]]] = [[] for _ in windows]
     for contour, parent in zip(contours, hierarchy[0, :, 3].tolist() if contours else (), strict=True):
         if parent < 0:  # an outer boundary: a blob (in its window's coordinates below)
