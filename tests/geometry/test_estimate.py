@@ -267,7 +267,7 @@ def test_validity_with_shared_extremes_is_the_point_by_point_check():
             reference = all(n0 + n1 * y + n2 * z > 0.0 for _, y, z in s.m_star.tolist()) and all(
                 r0 + r1 * y + n2 * z > 0.0 for y, z in zip(m_iy, m_iz, strict=True)
             )
-            fresh = _in_front((theta, 0.0, 0.0, n0, n1, n2, 0.0), target, m_iy, m_iz, [None] * 4)
+            fresh = _in_front((theta, 0.0, 0.0, n0, n1, n2, 0.0), target, m_iy, m_iz)
             shared = _in_front((theta, 0.0, 0.0, n0, n1, n2, 0.0), target, m_iy, m_iz, extremes)
             assert fresh == shared == reference
             outcomes.add(reference)

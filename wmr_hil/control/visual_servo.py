@@ -261,7 +261,8 @@ class VisualServo:
             a = a[view.rows]
         elif a.shape[0] > view.n_ids:
             a = a[: view.n_ids]
-        policy = self.config.normal
+        config = self.config
+        policy = config.normal
         belief = self._belief
         try:
             h, m_iy, m_iz, a = planar_homography_top_rows(view.target, a)
@@ -275,14 +276,14 @@ class VisualServo:
         except GeometryError as err:
             return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, str(err), t, n_points=n)
         theta, t_x, t_y, n0, n1, n2, _ = chosen
-        n_star = (n0, n1, n2)
+        n_star, q_over_d_star = (n0, n1, n2), (t_x, t_y, 0.0)
         i = view.i_point
         point = view.point_ids[i]
         # O_i's current point: from the columns the homography already listed when every point entered it.
         m_i = [1.0, m_iy[i], m_iz[i]] if view.target.all_used else a[i].tolist()
         m_i_star = view.m_star_rows[i]
         try:
-            ratio = depth_ratio_from_homography(m_i, m_i_star, theta, n_star, (t_x, t_y, 0.0))
+            ratio = depth_ratio_from_homography(m_i, m_i_star, theta, n_star, q_over_d_star)
         except GeometryError as err:
             return ServoOutput(
                 0.0, 0.0, ServoMode.DEGENERATE, str(err), t, theta, n_star=n_star, normal_source=source,
@@ -295,19 +296,19 @@ class VisualServo:
             ratio15 = disagreement = math.nan  # O_i at camera height: eq. (15) says nothing
         e_tx, e_ty = scaled_translation_error(theta, ratio, m_i[1], m_i_star[1])
         measured = (t, theta, e_tx, e_ty, n_star, ratio, ratio15, disagreement, source, n, point)
-        if disagreement > self.config.max_depth_ratio_disagreement:
+        if disagreement > config.max_depth_ratio_disagreement:
             reason = f"depth ratios disagree by {disagreement:.1%} (eq. 28 {ratio:.4f}, eq. 15 {ratio15:.4f})"
             return ServoOutput(0.0, 0.0, ServoMode.INCONSISTENT, reason, *measured)
-        cc = self.config.convergence
+        cc = config.convergence
         self._convergence = update_convergence(self._convergence, cc, cc.inside(e_tx, e_ty, theta), t)
         if self._convergence.converged:
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", *measured)
-        v_raw, w_raw = self.law(_measurement(theta, (t_x, t_y, 0.0), n_star, ratio, e_tx, e_ty, a, view.m_star, i, t))
+        v_raw, w_raw = self.law(_measurement(theta, q_over_d_star, n_star, ratio, e_tx, e_ty, a, view.m_star, i, t))
         if self.law.converged:  # the law's own stop, on its filtered estimate (polar_fov)
             self._convergence = ConvergenceState(inside_since=t, converged=True)
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached (law)", *measured)
         if not (math.isfinite(v_raw) and math.isfinite(w_raw)):
             reason = f"law gave a non-finite twist ({v_raw}, {w_raw})"
             return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, reason, *measured)
-        v, w = saturate_twist(v_raw, w_raw, self.config.v_max, self.config.w_max)
+        v, w = saturate_twist(v_raw, w_raw, config.v_max, config.w_max)
         return _running_output(v, w, *measured, v_raw, w_raw)

@@ -153,7 +153,11 @@ def _positive_on(
 
 
 def _in_front(
-    c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[float], extremes: list[float | None]
+    c: Candidate,
+    target: PlanarTarget,
+    m_iy: list[float],
+    m_iz: list[float],
+    extremes: list[float | None] | None = None,
 ) -> bool:
     """The plane in front of both cameras for candidate c: n*^T m_i* > 0 and (R n*)^T m_i > 0 for every point.
 
@@ -161,7 +165,8 @@ def _in_front(
     signs pick, so only the extremes of m_iy, m_iz that corner needs are taken) is a lower bound of its
     minimum over the points: when that is positive (the usual case, a plane facing the camera) no point
     needs to be visited. extremes: [min m_iy, max m_iy, min m_iz, max m_iz] of the current points, None
-    until taken; a view's candidates share it (both usually pick the same corner).
+    until taken, for a view's two candidates to share (both usually pick the same corner); a single
+    check (None) takes the two it needs.
     """
     theta, _, _, n0, n1, n2, _ = c
     y_lo, y_hi, z_lo, z_hi = target.bounds
@@ -170,6 +175,9 @@ def _in_front(
         return False
     cs, sn = math.cos(theta), math.sin(theta)
     r0, r1 = cs * n0 + sn * n1, cs * n1 - sn * n0  # R n*, eq. (6)
+    if extremes is None:
+        lower = r0 + (r1 * min(m_iy) if r1 > 0.0 else r1 * max(m_iy)) + (n2 * min(m_iz) if n2 > 0.0 else n2 * max(m_iz))
+        return lower > 0.0 or _positive_on(r0, r1, n2, m_iy, m_iz)
     if r1 > 0.0:
         y = extremes[0]
         if y is None:
@@ -200,7 +208,7 @@ def is_physically_valid(c: PlanarDecomposition, m: NDArray[np.float64], m_star: 
     mu = mu / mu[:, :1]
     m_iy, m_iz = mu[:, 1].tolist(), mu[:, 2].tolist()
     theta, (t0, t1, _), (n0, n1, n2) = c.theta, c.q_over_d_star.tolist(), c.n_star.tolist()
-    return _in_front((theta, t0, t1, n0, n1, n2, c.residual), target, m_iy, m_iz, [None] * 4)
+    return _in_front((theta, t0, t1, n0, n1, n2, c.residual), target, m_iy, m_iz)
 
 
 def _merge(
@@ -368,9 +376,7 @@ def candidate_with_held_normal(
         raise ValueError("candidate_with_held_normal needs a belief that holds n*")
     n0, n1, n2 = belief.n_star.tolist()
     chosen = candidate_with_normal(h, n0, n1, n2)
-    if math.hypot(chosen[1], chosen[2]) >= policy.min_translation and not _in_front(
-        chosen, target, m_iy, m_iz, [None] * 4
-    ):
+    if math.hypot(chosen[1], chosen[2]) >= policy.min_translation and not _in_front(chosen, target, m_iy, m_iz):
         raise DegenerateHomographyError(_NOT_IN_FRONT)
     return chosen
 
