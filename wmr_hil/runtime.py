@@ -64,72 +64,8 @@ class _Worker:
             self.ready.notify()
 
 
-class Outbox:
-    """Puts done on a thread of their own, in order, at most ``depth`` waiting (the oldest dropped,
-    counted in ``dropped``): a loop whose publications are for observers only never waits on Zenoh.
-
-    A put can wait on a lock of Zenoh's transmission pipeline for tens to hundreds of microseconds
-    on a loaded machine (``wmr-hil robot``'s frame thread spent a quarter of its time there)."""
-
-    def __init__(self, name: str, depth: int = 64) -> None:
-        self.depth = depth
-        self.dropped = 0
-        self.errors = 0
-        self._items: deque[tuple[zenoh.Publisher, bytes]] = deque()
-        self._ready = threading.Condition()
-        self._closed = False
-        self._thread = threading.Thread(target=self._run, name=f"{name} outbox", daemon=True)
-        self._thread.start()
-
-    def post(self, publisher: zenoh.Publisher, payload: bytes) -> None:
-        with self._ready:
-            if len(self._items) >= self.depth:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append((publisher, payload))
-            self._ready.notify()
-
-    def _run(self) -> None:
-        while True:
-            with self._ready:
-                while not self._items:
-                    if self._closed:
-                        return
-                    self._ready.wait(0.5)
-                publisher, payload = self._items.popleft()
-            try:
-                publisher.put(payload)
-            except Exception:  # a publisher undeclared under us while closing: nothing to deliver to
-                self.errors += 1
-                if self.errors <= 5:
-                    log.warning("a deferred put failed", exc_info=True)
-
-    def close(self, timeout: float = WORKER_JOIN_TIMEOUT) -> None:
-        """Send what waits, then stop the thread."""
-        with self._ready:
-            self._closed = True
-            self._ready.notify()
-        self._thread.join(timeout)
-
-
-class DeferredPublisher:
-    """A publisher whose ``put`` goes through an ``Outbox``; everything else is the Zenoh publisher's."""
-
-    def __init__(self, publisher: zenoh.Publisher, outbox: Outbox) -> None:
-        self._publisher = publisher
-        self._outbox = outbox
-
-    def put(self, payload: bytes) -> None:
-        self._outbox.post(self._publisher, payload)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._publisher, name)
-
-
 class Node:
-    """One process's session, token and stop flag. Not reentrant; use as a context manager.
-
-    With ``deferred_puts`` the publishers it declares put through an ``Outbox`` thread."""
+    """One process's session, token and stop flag. Not reentrant; use as a context manager."""
 
     def __init__(
         self,
@@ -140,7 +76,6 @@ class Node:
         open_timeout: float = 30.0,
         handle_signals: bool = True,
         stopping: threading.Event | None = None,
-        deferred_puts: bool = False,
     ) -> None:
         self.process = process
         self.robot = robot
@@ -157,8 +92,6 @@ class Node:
         self._workers: dict[int, _Worker] = {}  # id(subscriber) -> its subscribe_latest thread
         self._previous_handlers: dict[int, Any] = {}
         self._health_pub: zenoh.Publisher | None = None
-        self._deferred_puts = deferred_puts
-        self.outbox: Outbox | None = None
         self._health_seq = 0
         self._log = logging.getLogger(f"wmr_hil.{process}")
 
@@ -191,8 +124,6 @@ class Node:
                 delay = min(delay * 2, 1.0)
         self._token = self.session.liveliness().declare_token(topics.alive(self.robot, self.process))
         self._health_pub = self.session.declare_publisher(topics.health(self.robot, self.process))
-        if self._deferred_puts:
-            self.outbox = Outbox(self.process)
         return self
 
     def __exit__(
@@ -204,9 +135,6 @@ class Node:
         """Undeclare everything and close the session; safe to call twice."""
         session, self._session = self._session, None
         try:
-            outbox, self.outbox = self.outbox, None
-            if outbox is not None:
-                outbox.close()  # what waits goes out before its publishers go
             for entity in reversed(self._declared):
                 try:
                     entity.undeclare()
@@ -230,16 +158,15 @@ class Node:
             signal.signal(sig, handler)
         self._previous_handlers.clear()
 
-    def publisher(self, key: str, *, express: bool = False, block: bool = False) -> Any:
-        """A publisher on ``key`` (deferred with ``deferred_puts``). DROP congestion control by
-        default: a slow reader never stalls us."""
+    def publisher(self, key: str, *, express: bool = False, block: bool = False) -> zenoh.Publisher:
+        """A publisher on ``key``. DROP congestion control by default: a slow reader never stalls us."""
         pub = self.session.declare_publisher(
             key,
             congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
             express=express,
         )
         self._declared.append(pub)
-        return pub if self.outbox is None else DeferredPublisher(pub, self.outbox)
+        return pub
 
     def _guarded(self, key: str, callback: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
         def guarded(sample: zenoh.Sample) -> None:

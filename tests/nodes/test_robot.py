@@ -15,7 +15,6 @@ from pathlib import Path
 
 import can
 import pytest
-import zenoh
 
 from drivers.can_protocol import BaseProtocol
 from sim_backends.sim_camera import SimCamera
@@ -23,10 +22,8 @@ from wmr_hil import topics
 from wmr_hil.config import dump_toml
 from wmr_hil.errors import EndOfStreamError
 from wmr_hil.kinematics.drive import DriveKind
-from wmr_hil.messages import VelocityCommand
 from wmr_hil.nodes import robot
 from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict, process_config, write_teach_from_scenario
-from wmr_hil.runtime import Node, Outbox
 from wmr_hil.sim.scenario import scenario_from_dict
 from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session
 
@@ -158,47 +155,3 @@ def test_a_hung_camera_stops_the_wheels_and_a_failed_one_the_process(tmp_path: P
     # the driver's watchdog, not the camera's silence, stopped them: frames kept coming, zero
     assert sum(1 for _, a, b in hung if a == 0.0 and b == 0.0) >= 5
     assert seen["after"][-1][1:] == (0.0, 0.0)
-
-
-def test_outbox_keeps_order_drops_the_oldest_and_sends_the_rest_on_close() -> None:
-    got: list[bytes] = []
-
-    class Recorder:
-        def put(self, payload: bytes) -> None:
-            time.sleep(0.001)
-            got.append(payload)
-
-    outbox = Outbox("test", depth=4)
-    gate = threading.Event()
-
-    class Gate:
-        def put(self, payload: bytes) -> None:
-            gate.wait(5)
-
-    outbox.post(Gate(), b"")  # type: ignore[arg-type]  # holds the thread while we post
-    time.sleep(0.05)
-    for k in range(10):
-        outbox.post(Recorder(), bytes([k]))  # type: ignore[arg-type]
-    gate.set()
-    outbox.close()
-    assert got == [bytes([k]) for k in range(6, 10)]
-    assert outbox.dropped == 6
-
-
-def test_a_node_with_deferred_puts_delivers_them() -> None:
-    settings = ZenohSettings("peer", (), ROBOT_PEER_LISTEN)
-    with Node("pub", "outbox-test", settings, handle_signals=False, deferred_puts=True) as node:
-        received: list[VelocityCommand] = []
-        done = threading.Event()
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            received.append(VelocityCommand.decode(sample.payload.to_bytes()))
-            if len(received) == 20:
-                done.set()
-
-        node.session.declare_subscriber(topics.cmd_vel("outbox-test"), on_sample)
-        publisher = node.publisher(topics.cmd_vel("outbox-test"))
-        for k in range(20):
-            publisher.put(VelocityCommand(k, k, 0.0, 0.0, 0, k).encode())
-        assert done.wait(5)
-    assert [c.seq for c in received] == list(range(20))

@@ -154,9 +154,7 @@ def serve(
     camera_name = "camera" if grabber.camera == "cam0" else f"camera-{grabber.camera}"
 
     def part_node(name: str) -> Node:
-        # their publications are for observers: the frame thread hands them to an outbox thread
-        node = Node(name, parts.robot, parts.zenoh, handle_signals=False, stopping=stopping, deferred_puts=True)
-        return stack.enter_context(node)
+        return stack.enter_context(Node(name, parts.robot, parts.zenoh, handle_signals=False, stopping=stopping))
 
     camera_node = part_node(camera_name)
     servo_node = part_node("servo")
