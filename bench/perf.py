@@ -23,7 +23,7 @@ def machine() -> dict[str, Any]:
 
 
 def run_all(quick: bool = False) -> dict[str, Any]:
-    from bench import e2e, servo_math, vision_bench, zenoh_hop
+    from bench import e2e, frame_path, servo_math, vision_bench, zenoh_hop
 
     n = 500 if quick else 3000
     results: dict[str, Any] = {"machine": machine()}
@@ -32,6 +32,11 @@ def run_all(quick: bool = False) -> dict[str, Any]:
     results["servo_math"] = servo_math.run(frames=n)
     print("== camera side per frame")
     results["vision"] = vision_bench.run(frames=min(n, 2000))
+    print("== the frame -> CAN path alone (one thread, no Zenoh)")
+    results["frame_path"] = {
+        "955_fps": frame_path.run(fps=955.0, frames=n),
+        "back_to_back": frame_path.run(fps=0.0, frames=n),
+    }
     print("== Zenoh hop")
     results["zenoh_hop"] = zenoh_hop.run(n=n)
     seconds = 3.0 if quick else 6.0
