@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The bench under real systemd, in a VM: deploy/install.sh --bench, then the router, the base driver and the
-# simulated base as their units on vcan0, with all their hardening. Checks that each reports READY=1, keeps
+# simulated base as their units on vcan0, with all their hardening; then the composed robot unit
+# (wmr-hil-robot@vcan0: camera, servo and driver in one process) driving the simulated base. Checks that each reports READY=1, keeps
 # its watchdog fed past several WatchdogSec periods without a restart, runs as the wmr-hil user, that CAN
 # frames flow on vcan0, and that stopping wmr-hil.target stops them all.
 #
@@ -67,6 +68,45 @@ check "stop wmr-hil.target" systemctl stop wmr-hil.target
 for unit in "${units[@]}"; do
     check "$unit stopped with the target (PartOf=)" inactive_within_15s "$unit"
 done
+
+# The composed layout: camera, servo and driver as wmr-hil-robot@vcan0 (with the simulated camera, whose
+# scene and taught image come from the demo's scenario), beside the router and the simulated base.
+echo "== the composed robot ($(elapsed))"
+.venv/bin/python - <<'PY'
+from wmr_hil.config import dump_toml, load_toml
+from wmr_hil.nodes.demo import demo_scenario_dict, write_teach_from_scenario
+from wmr_hil.sim.scenario import scenario_from_dict
+
+data = demo_scenario_dict()
+scenario = scenario_from_dict(data)
+write_teach_from_scenario(scenario, "/var/lib/wmr-hil/teach.json")
+doc = load_toml("/etc/wmr-hil/wmr-hil.toml")
+cam = scenario.camera
+doc["camera"] = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height}
+doc["target"] = {"points": scenario.target_points.tolist()}
+doc["start"] = {"x": scenario.start.x, "y": scenario.start.y, "theta": scenario.start.theta}
+doc["grabber"] = {**doc["grabber"], "backend": "sim", "source": ""}
+doc["controller"] = dict(data["controller"])
+open("/etc/wmr-hil/wmr-hil.toml", "w").write(dump_toml(doc))
+PY
+chown -R wmr-hil:wmr-hil /var/lib/wmr-hil
+composed=(wmr-hil-router.service wmr-hil-sim-base@vcan0.service wmr-hil-robot@vcan0.service)
+check "start the composed robot (READY=1 from each)" systemctl start "${composed[@]}"
+sleep 6
+robot=wmr-hil-robot@vcan0.service
+check "$robot active" systemctl is-active --quiet "$robot"
+check "$robot not restarted" test "$(systemctl show -p NRestarts --value "$robot")" = 0
+check "$robot fed its watchdog" test "$(systemctl show -p WatchdogTimestampMonotonic --value "$robot")" -gt 0
+check "$robot runs as wmr-hil" test "$(ps -o user= -p "$(systemctl show -p MainPID --value "$robot")")" = wmr-hil
+# The servo drives the simulated base: wheel commands (0x100) with a non-zero drive speed (bytes 0-1).
+driving() { timeout 10 candump -n 40 vcan0,100:7FF | awk '$4 != "00" || $5 != "00" { found = 1 } END { exit !found }'; }
+check "$robot drives the base (non-zero wheel commands on vcan0)" driving
+# Conflicts=: the three-process driver starting stops the composed robot (never two drivers on one base).
+systemctl start wmr-hil-base@vcan0.service || true
+check "starting wmr-hil-base@vcan0 stops $robot (Conflicts=)" inactive_within_15s "$robot"
+check "stop wmr-hil.target (composed)" systemctl stop wmr-hil.target
+units+=("$robot")
+
 if [ "$failed" = 1 ]; then
     systemctl status --no-pager -l "${units[@]}" || true
     journalctl --no-pager -o short-monotonic -u 'wmr-hil*' | tail -80
