@@ -14,7 +14,7 @@ import sys
 #: verb -> (module with main(argv) -> int, one-line help)
 VERBS: dict[str, tuple[str, str]] = {
     "sim": ("wmr_hil.sim.cli", "closed-loop simulation in one process (no transport)"),
-    "demo": ("wmr_hil.nodes.demo", "the whole stack as separate processes on the simulated robot"),
+    "demo": ("wmr_hil.nodes.demo", "the whole stack on the simulated robot, a process per part (or --layout composed)"),
     "router": ("wmr_hil.nodes.router", "a Zenoh router session for the robot"),
     "camera": ("wmr_hil.nodes.camera", "camera grabber: frames -> target points -> tracks"),
     "servo": ("wmr_hil.nodes.servo", "servo: tracks + taught points -> velocity commands"),
