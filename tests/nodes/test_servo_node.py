@@ -82,3 +82,40 @@ def test_servo_process_answers_tracks_like_the_core(zenoh_router: ZenohSettings,
         for s in subs:
             s.undeclare()
         probe.close()
+
+
+def test_the_first_answer_waits_for_a_subscriber_of_the_commands(zenoh_router: ZenohSettings, teach_path) -> None:
+    """A command put before the servo's peer knows of any subscriber reaches nobody: the frame its
+    clock starts at would be missing from a recording. So frames wait (dropped, counted) until one
+    subscribes; the law's clock starts at the first frame answered."""
+    setup = build_servo({"servo": {"teach_file": str(teach_path)}})
+    img = project_target(POINTS, Pose2D(-0.6, 0.1, 0.05), CAMERA)
+    with Node("servo", "t3", zenoh_router, handle_signals=False) as node:
+        process = ServoProcess(node, setup.servo, setup.intrinsics, "cam0", subscribe=False)
+        process.take(PointTracks(1_000_000_000, 1, 0, (0, 1, 2, 3), img.uv))
+        assert process.last_output is None and node.counters.dropped == 1
+        with open_session(zenoh_router) as probe:
+            probe.declare_subscriber(topics.cmd_vel("t3"), lambda _s: None)
+            deadline = time.monotonic() + 5
+            seq = 2
+            while process.last_output is None:
+                assert time.monotonic() < deadline, "the servo never answered once a subscriber came"
+                process.take(PointTracks(1_000_000_000 + seq * 10**7, seq, 0, (0, 1, 2, 3), img.uv))
+                seq += 1
+                time.sleep(0.01)
+        assert process.last_output.t == 0.0  # the clock started at the first frame answered
+
+
+def test_without_any_subscriber_the_servo_answers_after_the_startup_wait(
+    zenoh_router: ZenohSettings, teach_path, monkeypatch
+) -> None:
+    from wmr_hil.nodes import servo as servo_node
+
+    monkeypatch.setattr(servo_node, "STARTUP_WAIT", 0.05)
+    setup = build_servo({"servo": {"teach_file": str(teach_path)}})
+    img = project_target(POINTS, Pose2D(-0.6, 0.1, 0.05), CAMERA)
+    with Node("servo", "t4", zenoh_router, handle_signals=False) as node:
+        process = ServoProcess(node, setup.servo, setup.intrinsics, "cam0", subscribe=False)
+        time.sleep(0.1)
+        process.take(PointTracks(1_000_000_000, 1, 0, (0, 1, 2, 3), img.uv))
+        assert process.last_output is not None and node.counters.dropped == 0

@@ -7,8 +7,10 @@ and a replay at full speed need that); with [servo] ``newest_only`` the tracks w
 (``Node.subscribe_latest``), so a servo that falls behind a live camera answers the newest frames
 instead of a growing backlog. The frames it never answered (gaps in the tracks' sequence numbers:
 skipped here, lost on the way or never captured) are counted as ``dropped`` in its Health. Time
-for the law (eq. 27's sin(t)) is the frames' capture stamps, so a replayed stream gives the same
-commands. A missing target, degenerate geometry or an inconsistent depth ratio publishes a zero
+for the law (eq. 27's sin(t)) is the frames' capture stamps, counted from the first frame answered,
+so a replayed stream gives the same commands; the servo answers its first frame only once somebody
+subscribes to its commands (at most ``STARTUP_WAIT`` s), so a recording holds the frame its clock
+started at. A missing target, degenerate geometry or an inconsistent depth ratio publishes a zero
 command and a state that says why; no tracks at all publishes nothing, and the motor driver's
 watchdog stops the robot.
 """
@@ -48,6 +50,9 @@ from wmr_hil.teach import TeachFile, load_teach
 from wmr_hil.transport import ZenohSettings
 
 log = logging.getLogger("wmr_hil.servo")
+
+#: s the servo holds its first answer for a subscriber of its commands (see ServoProcess).
+STARTUP_WAIT = 2.0
 
 _SOURCE_CODES = {
     "": NormalSourceCode.NONE,
@@ -128,6 +133,13 @@ class ServoProcess:
         self.last_output: ServoOutput | None = None
         self._last_frame_seq: int | None = None
         self._on_command = on_command
+        # The task's clock starts at the first frame answered. A peer learns the others' subscriptions
+        # a few ms after it opens, and a command put before then reaches nobody (not even a recorder
+        # that was there first): a recording would miss the frame the clock started at. So frames
+        # wait (dropped, counted) until somebody subscribes to the commands, at most STARTUP_WAIT s;
+        # a driver in this process (on_command) listens from the start.
+        self._listened = on_command is not None
+        self._startup_deadline = time.monotonic() + STARTUP_WAIT
         if subscribe:
             declare = node.subscribe_latest if newest_only else node.subscribe
             declare(topics.tracks(node.robot, camera), self.on_tracks)
@@ -147,6 +159,11 @@ class ServoProcess:
         if received_ns is None:
             received_ns = time.time_ns()
             self.node.counters.received += 1
+        if not self._listened:
+            if not self._cmd.matching_status.matching and time.monotonic() < self._startup_deadline:
+                self.node.counters.dropped += 1
+                return
+            self._listened = True
         with self._lock:
             if self._last_frame_seq is not None and msg.seq > self._last_frame_seq + 1:
                 self.node.counters.dropped += msg.seq - self._last_frame_seq - 1
