@@ -6,8 +6,9 @@ The same parts as ``wmr-hil camera``, ``wmr-hil servo`` and ``wmr-hil base``, re
 tables, but a frame's answer never leaves the process before it reaches the bus: one thread grabs
 a frame, finds its points, runs the servo on them and hands the command to the driver, which
 validates it and sends the wheel command at once. Tracks, commands, servo state, odometry and
-each part's Health still go out on Zenoh, under the three parts' own names, after the CAN frame,
-so the monitor, the recorder and ``replay`` see the robot as they see the three processes.
+each part's Health still go out on Zenoh under the three parts' own names (the command and the
+state after the CAN frame), so the monitor, the recorder and ``replay`` see the robot as they see
+the three processes.
 
 Why a second layout: on a small computer the three processes cost two Zenoh hops and two thread
 wake-ups per frame, each 0.1-0.3 ms on a loaded 2-core machine (``python -m bench.e2e``), which is
