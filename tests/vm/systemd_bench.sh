@@ -57,16 +57,19 @@ for unit in "${units[@]}"; do
 done
 
 # The target stops first (it is ordered after what it wants), its PartOf= services right after it.
-inactive_within_15s() {
-    for _ in $(seq 30); do
+# 30 s: TimeoutStopSec=10s kills a unit that does not stop on SIGTERM, and one slow emulated VM took
+# longer than 15 s for the three at once (the state seen last is printed if it fails).
+inactive_within_30s() {
+    for _ in $(seq 60); do
         [ "$(systemctl is-active "$1")" = inactive ] && return 0
         sleep 0.5
     done
+    echo "  $1: $(systemctl show -p ActiveState -p SubState -p NRestarts --value "$1" | tr '\n' ' ')"
     return 1
 }
 check "stop wmr-hil.target" systemctl stop wmr-hil.target
 for unit in "${units[@]}"; do
-    check "$unit stopped with the target (PartOf=)" inactive_within_15s "$unit"
+    check "$unit stopped with the target (PartOf=)" inactive_within_30s "$unit"
 done
 
 # The composed layout: camera, servo and driver as wmr-hil-robot@vcan0 (with the simulated camera, whose
@@ -103,13 +106,16 @@ driving() { timeout 10 candump -n 40 vcan0,100:7FF | awk '$4 != "00" || $5 != "0
 check "$robot drives the base (non-zero wheel commands on vcan0)" driving
 # Conflicts=: the three-process driver starting stops the composed robot (never two drivers on one base).
 systemctl start wmr-hil-base@vcan0.service || true
-check "starting wmr-hil-base@vcan0 stops $robot (Conflicts=)" inactive_within_15s "$robot"
+check "starting wmr-hil-base@vcan0 stops $robot (Conflicts=)" inactive_within_30s "$robot"
 check "stop wmr-hil.target (composed)" systemctl stop wmr-hil.target
 units+=("$robot")
 
 if [ "$failed" = 1 ]; then
     systemctl status --no-pager -l "${units[@]}" || true
-    journalctl --no-pager -o short-monotonic -u 'wmr-hil*' | tail -80
+    for unit in "${units[@]}"; do
+        echo "== journal of $unit"
+        journalctl --no-pager -o short-monotonic -u "$unit" | tail -40
+    done
 fi
 echo "== bench $([ "$failed" = 0 ] && echo passed || echo FAILED) ($(elapsed))"
 exit "$failed"
