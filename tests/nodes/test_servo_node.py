@@ -84,10 +84,11 @@ def test_servo_process_answers_tracks_like_the_core(zenoh_router: ZenohSettings,
         probe.close()
 
 
-def test_the_first_answer_waits_for_a_subscriber_of_the_commands(zenoh_router: ZenohSettings, teach_path) -> None:
+@pytest.mark.parametrize("listener", ["cmd_vel", "servo_state"])
+def test_the_first_answer_waits_for_a_subscriber(zenoh_router: ZenohSettings, teach_path, listener: str) -> None:
     """A command put before the servo's peer knows of any subscriber reaches nobody: the frame its
     clock starts at would be missing from a recording. So frames wait (dropped, counted) until one
-    subscribes; the law's clock starts at the first frame answered."""
+    subscribes to the commands or the state; the law's clock starts at the first frame answered."""
     setup = build_servo({"servo": {"teach_file": str(teach_path)}})
     img = project_target(POINTS, Pose2D(-0.6, 0.1, 0.05), CAMERA)
     with Node("servo", "t3", zenoh_router, handle_signals=False) as node:
@@ -95,7 +96,8 @@ def test_the_first_answer_waits_for_a_subscriber_of_the_commands(zenoh_router: Z
         process.take(PointTracks(1_000_000_000, 1, 0, (0, 1, 2, 3), img.uv))
         assert process.last_output is None and node.counters.dropped == 1
         with open_session(zenoh_router) as probe:
-            probe.declare_subscriber(topics.cmd_vel("t3"), lambda _s: None)
+            key = topics.cmd_vel("t3") if listener == "cmd_vel" else topics.servo_state("t3")
+            probe.declare_subscriber(key, lambda _s: None)
             deadline = time.monotonic() + 5
             seq = 2
             while process.last_output is None:

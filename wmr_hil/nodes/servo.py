@@ -9,8 +9,8 @@ instead of a growing backlog. The frames it never answered (gaps in the tracks' 
 skipped here, lost on the way or never captured) are counted as ``dropped`` in its Health. Time
 for the law (eq. 27's sin(t)) is the frames' capture stamps, counted from the first frame answered,
 so a replayed stream gives the same commands; the servo answers its first frame only once somebody
-subscribes to its commands (at most ``STARTUP_WAIT`` s), so a recording holds the frame its clock
-started at. A missing target, degenerate geometry or an inconsistent depth ratio publishes a zero
+subscribes to its commands or its state (at most ``STARTUP_WAIT`` s), so a recording holds the
+frame its clock started at. A missing target, degenerate geometry or an inconsistent depth ratio publishes a zero
 command and a state that says why; no tracks at all publishes nothing, and the motor driver's
 watchdog stops the robot.
 """
@@ -136,7 +136,8 @@ class ServoProcess:
         # The task's clock starts at the first frame answered. A peer learns the others' subscriptions
         # a few ms after it opens, and a command put before then reaches nobody (not even a recorder
         # that was there first): a recording would miss the frame the clock started at. So frames
-        # wait (dropped, counted) until somebody subscribes to the commands, at most STARTUP_WAIT s;
+        # wait (dropped, counted) until somebody subscribes to the commands or the state (a driver, a
+        # recorder, a viewer of a replay), at most STARTUP_WAIT s;
         # a driver in this process (on_command) listens from the start.
         self._listened = on_command is not None
         self._startup_deadline = time.monotonic() + STARTUP_WAIT
@@ -160,7 +161,8 @@ class ServoProcess:
             received_ns = time.time_ns()
             self.node.counters.received += 1
         if not self._listened:
-            if not self._cmd.matching_status.matching and time.monotonic() < self._startup_deadline:
+            heard = self._cmd.matching_status.matching or self._state.matching_status.matching
+            if not heard and time.monotonic() < self._startup_deadline:
                 self.node.counters.dropped += 1
                 return
             self._listened = True
