@@ -73,6 +73,7 @@ def run(node: Node, sim: SimBase, settings: SimBaseSettings) -> None:
             next_health = now + 1.0
         next_step = max(next_step + period, now)
         node.stopping.wait(max(0.0, next_step - time.monotonic()))
+    sdnotify.stopping()
 
 
 def main(argv: list[str] | None = None) -> int:

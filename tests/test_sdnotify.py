@@ -147,3 +147,15 @@ def test_watchdog_with_injected_sender() -> None:
         dog.kick()
         clock.now += 0.375
     assert sent == [1000.0, 1000.75, 1001.5]
+
+
+def test_stopping_raises_the_watchdog_for_the_shutdown_when_one_is_armed(
+    systemd_socket: socket.socket, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """systemd keeps the watchdog running while a unit stops; a shutdown has no loop to kick it."""
+    assert sdnotify.stopping()
+    assert received(systemd_socket) == ["STOPPING=1"]  # no watchdog armed: nothing to extend
+    monkeypatch.setenv("WATCHDOG_USEC", "2000000")
+    assert sdnotify.stopping()
+    usec = int(sdnotify.SHUTDOWN_WATCHDOG_S * 1e6)
+    assert received(systemd_socket) == [f"STOPPING=1\nWATCHDOG=1\nWATCHDOG_USEC={usec}"]

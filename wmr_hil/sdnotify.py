@@ -79,9 +79,20 @@ def watchdog() -> bool:
     return notify("WATCHDOG=1")
 
 
-def stopping() -> bool:
-    """Tell systemd the service is shutting down (``STOPPING=1``)."""
-    return notify("STOPPING=1")
+#: s a shutdown may take before the watchdog fires: the units' TimeoutStopSec=, which bounds it anyway.
+SHUTDOWN_WATCHDOG_S = 10.0
+
+
+def stopping(environ: Mapping[str, str] | None = None) -> bool:
+    """Tell systemd the service is shutting down (``STOPPING=1``).
+
+    With a watchdog armed, also a last keep-alive and ``WATCHDOG_USEC`` raised to ``SHUTDOWN_WATCHDOG_S``:
+    systemd keeps the watchdog running while a unit stops, and a shutdown has no loop to kick it (closing
+    three Zenoh sessions took over 2 s in a slow emulated VM, and the stop ended in SIGABRT)."""
+    message = "STOPPING=1"
+    if Watchdog.from_env(environ).enabled:
+        message += f"\nWATCHDOG=1\nWATCHDOG_USEC={int(SHUTDOWN_WATCHDOG_S * 1e6)}"
+    return notify(message, environ)
 
 
 def status(text: str) -> bool:

@@ -70,6 +70,7 @@ inactive_within_30s() {
 check "stop wmr-hil.target" systemctl stop wmr-hil.target
 for unit in "${units[@]}"; do
     check "$unit stopped with the target (PartOf=)" inactive_within_30s "$unit"
+    check "$unit stopped cleanly (not killed by its watchdog)" test "$(systemctl show -p Result --value "$unit")" = success
 done
 
 # The composed layout: camera, servo and driver as wmr-hil-robot@vcan0 (with the simulated camera, whose
@@ -107,6 +108,7 @@ check "$robot drives the base (non-zero wheel commands on vcan0)" driving
 # Conflicts=: the three-process driver starting stops the composed robot (never two drivers on one base).
 systemctl start wmr-hil-base@vcan0.service || true
 check "starting wmr-hil-base@vcan0 stops $robot (Conflicts=)" inactive_within_30s "$robot"
+check "$robot stopped cleanly (not killed by its watchdog)" test "$(systemctl show -p Result --value "$robot")" = success
 check "stop wmr-hil.target (composed)" systemctl stop wmr-hil.target
 units+=("$robot")
 

@@ -190,6 +190,7 @@ def run(
             log.info("driver %s", driver.stats)
             log_latency(driver)
             next_log = now + stats_period
+    sdnotify.stopping()
 
 
 def main(argv: list[str] | None = None) -> int:

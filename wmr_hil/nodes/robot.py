@@ -36,6 +36,7 @@ from typing import Any, TextIO
 from drivers.base_driver import BaseSettings, CanBase
 from drivers.camera import Camera, GrabberSettings, camera_backend
 from drivers.can_bus import open_bus
+from wmr_hil import sdnotify
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.errors import ConfigError, WmrError
 from wmr_hil.messages import HealthLevel
@@ -195,6 +196,7 @@ def serve(
         )
     finally:
         stopping.set()
+        sdnotify.stopping()  # closing the camera, the bus and three sessions has no loop to kick the watchdog
         frame_thread.thread.join(5.0)
         base.log_latency(driver)
         log.info("driver %s", driver.stats)
