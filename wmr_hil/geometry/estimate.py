@@ -176,24 +176,16 @@ def _in_front(
     cs, sn = math.cos(theta), math.sin(theta)
     r0, r1 = cs * n0 + sn * n1, cs * n1 - sn * n0  # R n*, eq. (6)
     if extremes is None:
-        lower = r0 + (r1 * min(m_iy) if r1 > 0.0 else r1 * max(m_iy)) + (n2 * min(m_iz) if n2 > 0.0 else n2 * max(m_iz))
-        return lower > 0.0 or _positive_on(r0, r1, n2, m_iy, m_iz)
-    if r1 > 0.0:
-        y = extremes[0]
-        if y is None:
-            y = extremes[0] = min(m_iy)
-    else:
-        y = extremes[1]
-        if y is None:
-            y = extremes[1] = max(m_iy)
-    if n2 > 0.0:
-        z = extremes[2]
-        if z is None:
-            z = extremes[2] = min(m_iz)
-    else:
-        z = extremes[3]
-        if z is None:
-            z = extremes[3] = max(m_iz)
+        extremes = [None] * 4
+    # Written out for y and z, not a helper: this runs twice per view (a call costs ~0.2 us here).
+    k = 0 if r1 > 0.0 else 1
+    y = extremes[k]
+    if y is None:
+        y = extremes[k] = min(m_iy) if k == 0 else max(m_iy)
+    k = 2 if n2 > 0.0 else 3
+    z = extremes[k]
+    if z is None:
+        z = extremes[k] = min(m_iz) if k == 2 else max(m_iz)
     lower = r0 + r1 * y + n2 * z
     return lower > 0.0 or _positive_on(r0, r1, n2, m_iy, m_iz)
 
@@ -319,11 +311,8 @@ def choose_decomposition(
     candidates = candidate_pair(h, target.m_star_sum)
     best = candidates[0]
     gate = best[6] * 4.0 + policy.residual_gate
-    first, second = candidates
-    extremes: list[float | None] = [None] * 4
-    valid = [first] if first[6] <= gate and _in_front(first, target, m_iy, m_iz, extremes) else []
-    if second[6] <= gate and _in_front(second, target, m_iy, m_iz, extremes):
-        valid.append(second)
+    extremes: list[float | None] = [None] * 4  # the two candidates' checks share them
+    valid = [c for c in candidates if c[6] <= gate and _in_front(c, target, m_iy, m_iz, extremes)]
     observable = math.hypot(best[1], best[2]) >= policy.min_translation
     if observable and not valid:
         raise DegenerateHomographyError(_NOT_IN_FRONT)
