@@ -17,8 +17,9 @@ CPU share over the run.
 ``peer`` (the default) is the robot's topology: every process a peer of the router, linked directly to
 the others; ``client`` routes every message through the router (the layout before peers), for a
 before/after comparison. ``composed`` runs ``wmr-hil robot`` (camera, servo and driver in one
-process) instead of the three processes: its hops are render, detect + track + publish, tracks ->
-command at driver (the servo) and base -> CAN.
+process) instead of the three processes: its hops are render, detect + track (the tracks handed to
+the servo; they are published after the CAN frame), tracks -> command at driver (the servo) and base
+-> CAN.
 """
 
 from __future__ import annotations

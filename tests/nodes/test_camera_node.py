@@ -124,3 +124,42 @@ def test_main_runs_every_marker_target_kind(tmp_path, zenoh_router: ZenohSetting
         args = ["--config", str(config), "--target", kind, "--marker-ids", "0,1", "--detect-every", "3"]
         assert main([*args, "--frames", "6"]) == 0
     assert main(["--config", str(config), "--target", "aruco", "--frames", "1"]) == 2  # no marker ids
+
+
+def test_a_servo_in_the_process_gets_the_tracks_before_anybody_hears_of_them(zenoh_router: ZenohSettings) -> None:
+    """``wmr-hil robot``: the wheels first. The tracks go out on Zenoh only after the in-process
+    consumer (the servo, and through it the driver's CAN frame) has answered them; the latency log's
+    third column is then when they were handed over."""
+    import io
+
+    from wmr_hil.nodes.camera import run
+
+    settings = GrabberSettings(fps=0.0)
+    camera = camera_backend("sim").from_settings(settings, SCENE)
+    heard: list[int] = []  # seqs the probe received, in order
+    answered: list[tuple[int, int]] = []  # (seq, how many the probe had heard when the servo got it)
+    probe = open_session(zenoh_router)
+    log = io.StringIO()
+    try:
+        probe.declare_subscriber(
+            topics.tracks("t6", "cam0"), lambda s: heard.append(PointTracks.decode(s.payload.to_bytes()).seq)
+        )
+        with Node("camera", "t6", zenoh_router, handle_signals=False) as node, camera:
+            process = CameraProcess(
+                node, camera, build_pipeline(settings, *taught_image(settings, SCENE)), settings, log
+            )
+            assert process.wait_for_subscriber(5.0)
+
+            def servo(msg: PointTracks) -> None:
+                time.sleep(0.02)  # an answer slower than a loopback hop: a put made before it arrives first
+                answered.append((msg.seq, len(heard)))
+
+            run(node, camera, process, 5, on_tracks=servo, systemd=False)
+            assert _wait(lambda: len(heard) == 5)
+            process.close()
+    finally:
+        probe.close()
+    assert [seq for seq, _ in answered] == heard
+    assert [n for _, n in answered] == list(range(5))  # frame k answered before its tracks went out
+    rows = [tuple(int(v) for v in line.split(",")) for line in log.getvalue().splitlines()]
+    assert len(rows) == 5 and all(stamp <= grabbed <= handed for stamp, grabbed, handed in rows)

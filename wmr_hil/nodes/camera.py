@@ -131,6 +131,15 @@ def tracks_message(points: ImagePoints, stamp_ns: int, seq: int, camera_id: int)
     return PointTracks(stamp_ns, seq, camera_id, tuple(points.ids[k] for k in order), points.uv[order])
 
 
+@dataclass(frozen=True)
+class MeasuredFrame:
+    """One frame's tracks before they are published, with what publishing them needs."""
+
+    tracks: PointTracks
+    image: NDArray[np.uint8]
+    grabbed_ns: int  # CLOCK_REALTIME when the grab returned
+
+
 class CameraProcess:
     """The grab -> detect/track -> publish loop body, apart from main() so tests can drive it."""
 
@@ -189,7 +198,13 @@ class CameraProcess:
         self.camera.set_pose(Pose2D(msg.x, msg.y, msg.theta))
 
     def step(self) -> PointTracks:
-        """One frame: grab (DeviceError passes through), points, PointTracks (and the image if watched)."""
+        """One frame: grab (DeviceError passes through), points, PointTracks published (and the image if watched)."""
+        frame = self.measure()
+        self.publish(frame)
+        return frame.tracks
+
+    def measure(self) -> MeasuredFrame:
+        """Grab a frame (DeviceError passes through) and find its points: the tracks, not yet published."""
         self.last_step = time.monotonic()
         frame = self.camera.grab()
         grabbed_ns = time.time_ns()
@@ -197,17 +212,24 @@ class CameraProcess:
         out = self.pipeline.update(frame.image, frame.seq)
         self.detect_seconds += time.perf_counter() - t0
         msg = tracks_message(out.points, frame.stamp_ns, frame.seq, self.settings.camera_id)
+        return MeasuredFrame(msg, frame.image, grabbed_ns)
+
+    def publish(self, frame: MeasuredFrame, handed_ns: int | None = None) -> None:
+        """Publish a measured frame's tracks (and its image while somebody watches it).
+
+        ``handed_ns``: when the tracks were handed to a consumer in this process before this (the
+        latency log's third column then; else the time they were published)."""
+        msg = frame.tracks
         self._tracks.put(msg.encode())
         if self.latency_log is not None:
-            self.latency_log.write(f"{frame.stamp_ns},{grabbed_ns},{time.time_ns()}\n")
+            self.latency_log.write(f"{msg.stamp_ns},{frame.grabbed_ns},{handed_ns or time.time_ns()}\n")
         self.node.counters.sent += 1
         self.node.counters.dropped = self.camera.dropped
         if self._image_wanted.is_set():
             h, w = frame.image.shape
-            image = ImageMsg(frame.stamp_ns, frame.seq, self.settings.camera_id, w, h, frame.image.tobytes())
+            image = ImageMsg(msg.stamp_ns, msg.seq, self.settings.camera_id, w, h, frame.image.tobytes())
             self._image.put(image.encode())
             self.images_sent += 1
-        return msg
 
     def close(self) -> None:
         self._listener.undeclare()
@@ -341,7 +363,7 @@ def run(
     failing: str | None = None
     while not node.stopping.is_set():
         try:
-            msg = process.step()
+            frame = process.measure()
         except EndOfStreamError as err:
             log.info("%s: stopping", err)
             break
@@ -349,17 +371,21 @@ def run(
             if failing is None:
                 log.warning("camera failing: %s (retrying)", err)
             failing = str(err)
-            msg = None
             node.stopping.wait(0.05)
         else:
+            msg = frame.tracks
+            if on_tracks is None:
+                process.publish(frame)
+            else:  # the wheels first: the servo and driver of this process answer before anybody hears of it
+                handed_ns = time.time_ns()
+                on_tracks(msg)
+                process.publish(frame, handed_ns)
             if failing is not None:
                 log.info("camera back after: %s", failing)
                 failing = None
             if msg.ids != last_ids:
                 log.info("tracking ids %s", list(msg.ids))
                 last_ids = msg.ids
-            if on_tracks is not None:
-                on_tracks(msg)
         now = time.monotonic()
         if now - last_health >= 1.0:
             rate = (camera.frames - frames_at_health) / (now - last_health)

@@ -6,9 +6,9 @@ The same parts as ``wmr-hil camera``, ``wmr-hil servo`` and ``wmr-hil base``, re
 tables, but a frame's answer never leaves the process before it reaches the bus: one thread grabs
 a frame, finds its points, runs the servo on them and hands the command to the driver, which
 validates it and sends the wheel command at once. Tracks, commands, servo state, odometry and
-each part's Health still go out on Zenoh under the three parts' own names (the command and the
-state after the CAN frame), so the monitor, the recorder and ``replay`` see the robot as they see
-the three processes.
+each part's Health still go out on Zenoh under the three parts' own names (the tracks, the command
+and the state after the CAN frame), so the monitor, the recorder and ``replay`` see the robot as
+they see the three processes.
 
 Why a second layout: on a small computer the three processes cost two Zenoh hops and two thread
 wake-ups per frame, each 0.1-0.3 ms on a loaded 2-core machine (``python -m bench.e2e``), which is
@@ -59,7 +59,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--can", help="override [base] can: socketcan:can0, slcan:/dev/ttyUSB0@500000, zenoh:can0")
     p.add_argument("--stats-period", type=float, default=10.0, help="seconds between driver status logs")
     p.add_argument("--latency-log", type=Path, help="write frame_stamp_ns,arrival_ns,sent_ns per command (CSV)")
-    p.add_argument("--camera-latency-log", type=Path, help="write stamp_ns,grabbed_ns,published_ns per frame (CSV)")
+    p.add_argument(
+        "--camera-latency-log", type=Path, help="write stamp_ns,grabbed_ns,handed_to_servo_ns per frame (CSV)"
+    )
     return p.parse_args(argv)
 
 
