@@ -7,11 +7,12 @@ encoding), with the load average it ran under (this machine is shared: compare m
 from __future__ import annotations
 
 import os
+import time
 from typing import Any
 
 import numpy as np
 
-from bench.stats import fmt, time_calls
+from bench.stats import fmt, summarize_ns, time_calls
 from drivers.camera import CameraScene, GrabberSettings
 from sim_backends.render_targets import aruco_board_texture, look_at, warp_texture
 from sim_backends.sim_camera import SimCamera
@@ -22,7 +23,7 @@ from wmr_hil.nodes.camera import build_pipeline, taught_image, tracks_message
 from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.sim.scenario import DEFAULT_POINTS
 from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
-from wmr_hil.vision.dots import DotDetectorSettings, DotTracker, detect_dots
+from wmr_hil.vision.dots import DotDetectorSettings, DotTracker, detect_dots, dots_near, dots_near_reference, warm_up
 from wmr_hil.vision.klt import KltSettings, Tracker
 from wmr_hil.vision.targets import DotTargetDetector
 
@@ -54,6 +55,27 @@ def camera_step(camera: Intrinsics, frames: int) -> dict[str, float]:
             tracks_message(out.points, frame.stamp_ns, frame.seq, 0).encode()
 
         return time_calls(step, frames)
+
+
+def dots_near_python_vs_kernel(camera: Intrinsics, points: np.ndarray, radius: float, frames: int) -> dict[str, Any]:
+    """dots_near in Python and compiled (numba), called in turn on the same frames (the machine's
+    load drifts: interleaved, the two see the same), last frame's dots as predictions."""
+    renderer = DotBoardRenderer(camera, points, radius)
+    images = [renderer.render(p) for p in _poses(200)]
+    found = [detect_dots(im) for im in images]
+    calls = [(images[i], found[i - 1].uv, found[i - 1].side) for i in range(1, len(images))]
+    clock = time.perf_counter_ns
+    python, kernel = np.empty(frames, np.int64), np.empty(frames, np.int64)
+    for i in range(-50, frames):
+        image, uv, side = calls[i % len(calls)]
+        t0 = clock()
+        dots_near_reference(image, uv, side)
+        t1 = clock()
+        dots_near(image, uv, side)
+        t2 = clock()
+        if i >= 0:
+            python[i], kernel[i] = t1 - t0, t2 - t1
+    return {"python": summarize_ns(python), "numba": summarize_ns(kernel)}
 
 
 def run(frames: int = 2000) -> dict[str, Any]:
@@ -89,6 +111,16 @@ def run(frames: int = 2000) -> dict[str, Any]:
         results[f"dots_{name}"]["camera_step"] = step
         print(fmt(f"camera step (render + pipeline + encode), {name}", step))
         print(f"  -> {1e6 / step['median_us']:.0f} frames/s for the camera process's step")
+    if warm_up():
+        grid = np.array([(2.0, y, z) for y in np.linspace(-0.3, 0.3, 4) for z in np.linspace(-0.25, 0.25, 4)])
+        for name, pts, radius in (("4 dots", points, 0.03), ("16 dots", grid, 0.02)):
+            ab = dots_near_python_vs_kernel(CAMERAS["260x260"], pts, radius, frames)
+            results[f"dots_near_260x260_{name.replace(' ', '_')}"] = ab
+            print(fmt(f"dots_near in Python, 260x260, {name}", ab["python"]))
+            print(fmt(f"dots_near compiled (numba), 260x260, {name}", ab["numba"]))
+            print(f"  -> {ab['python']['median_us'] / ab['numba']['median_us']:.1f}x (medians, interleaved)")
+    else:
+        print("dots_near: no compiled kernel (numba missing or WMR_HIL_NUMBA=0)")
     # ArUco at 640x480: a 2x2 board of 8 cm markers 1.5 m ahead, seen from a slowly moving camera.
     camera = CAMERAS["640x480"]
     texture = aruco_board_texture("DICT_4X4_50", [[0, 1], [2, 3]], marker_px=80, gap_px=40)

@@ -46,6 +46,7 @@ from wmr_hil.teach import load_teach
 from wmr_hil.transport import ZenohSettings
 from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
 from wmr_hil.vision.dots import DotDetectorSettings, DotTracker, IdentifySettings, TrackerSettings
+from wmr_hil.vision.dots import warm_up as warm_up_dots_kernel
 from wmr_hil.vision.klt import KltSettings
 from wmr_hil.vision.outliers import OutlierSettings
 from wmr_hil.vision.points import ImagePoints
@@ -118,6 +119,11 @@ def build_pipeline(
         tracking = TrackerSettings(gate_px=settings.gate_px, identify=IdentifySettings(tol_px=settings.tol_px))
         dots = DotDetectorSettings(threshold=settings.threshold)
         detector = DotTargetDetector(dots, DotTracker(taught.ids, taught.uv, intrinsics, tracking))
+        # numba's kernel compiled (~4 s) or loaded from its cache (~0.3 s) now, before READY=1 arms the
+        # watchdog and before the first frame; once per process
+        t0 = time.monotonic()
+        if warm_up_dots_kernel():
+            log.info("dots: the compiled kernel is in use (ready in %.2f s)", time.monotonic() - t0)
     else:
         aruco = ArucoSettings(settings.marker_dictionary, tuple(settings.marker_ids), settings.refine)
         detector = MarkerDetector(aruco)

@@ -12,7 +12,8 @@ threshold only decides which pixels count, not where the centre is.
 Following (``dots_near``): known dots measured in small windows around their predicted positions,
 exactly as ``detect_dots`` measures them (the same level, box, board pixels and weights), without
 the passes over the whole image; a dot that is not where predicted (moved further than the window's
-margin, merged with something, left the image) is reported not found.
+margin, merged with something, left the image) is reported not found. Compiled with numba
+(``dots_kernel``) where it is installed: the same output, bit for bit, 4-6x cheaper.
 
 Identification (``identify_dots``): which detection is which taught point. The robot moves in a plane
 and the camera only yaws, so the Euclidean homography has H's Z row = [0, 0, 1] (Fang et al. 2002,
@@ -58,7 +59,9 @@ from __future__ import annotations
 import bisect
 import functools
 import itertools
+import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -68,7 +71,10 @@ from numpy.typing import ArrayLike, NDArray
 from wmr_hil.errors import ConfigError, GeometryError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels, pixels_from_m
 from wmr_hil.geometry.homography import TopRows
+from wmr_hil.jit import jit_allowed, numba_wanted
 from wmr_hil.vision.outliers import TaughtTargets, m_from_pixels_small, planar_fit_errors
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -314,7 +320,68 @@ def dots_near(
     when its padded box does not fit the window (it moved more than ``margin_px`` from the
     prediction, or grew): a full detection must then measure it. Inside the window the blob is
     measured as ``detect_dots`` measures it, with the frame's own ``dark_level``: the same centroid.
+
+    Computed by the compiled kernel (``dots_kernel``: ~25 us instead of ~115 us for 4 dots at
+    260x260, a third of it ``dark_level``) where numba imports and WMR_HIL_NUMBA is not 0 (read once
+    per process), else, or for the cases the kernel hands back, by ``dots_near_reference``: the same
+    output, bit for bit, either way. The first call builds the kernel (``warm_up``).
     """
+    s = settings or DotDetectorSettings()
+    img = _mono8(image, "dots_near")
+    pred = np.asarray(predicted_uv, dtype=float).reshape(-1, 2)
+    sides = np.asarray(side, dtype=float).reshape(-1)
+    if sides.shape[0] != pred.shape[0]:
+        raise ValueError(f"dots_near: {pred.shape[0]} predictions but {sides.shape[0]} sides")
+    measure = _dots_kernel()
+    # a margin of another type (np.float32) would change the reference's rounding of the window
+    if measure is not None and type(margin_px) in (float, int):
+        h, w = img.shape
+        level = dark_level(img, s)
+        max_area = s.max_area_fraction * h * w
+        uv, area, found_side, status = measure(
+            img, pred, sides, level, s.min_area, max_area, s.max_aspect, s.min_fill, s.border, s.pad, margin_px
+        )
+        if status == 0:  # dots_kernel.DONE; else a case it hands to Python
+            return Dots(uv, area, found_side, level)
+    return dots_near_reference(img, pred, sides, s, margin_px)
+
+
+@functools.cache
+def _dots_kernel() -> Callable[..., tuple] | None:
+    """The compiled ``dots_near`` kernel, or None: WMR_HIL_NUMBA=0, no JIT allowed, numba missing, or
+    it failed to build."""
+    if not numba_wanted():
+        return None
+    if not jit_allowed():
+        logger.info("dots_near: this process may not make memory executable (no JIT); measuring in Python")
+        return None
+    try:
+        from wmr_hil.vision import dots_kernel
+    except (ImportError, OSError) as err:  # OSError: numba's own check for executable memory
+        logger.info("dots_near: numba is not available (%s); measuring in Python", err)
+        return None
+    return dots_kernel.compiled()
+
+
+def warm_up() -> bool:
+    """Compile (or load from numba's cache) the ``dots_near`` kernel and run it once on a tiny image,
+    so that the first frame does not pay for it: ~4 s uncached, ~0.3 s from the cache with numba's
+    import (a process with a watchdog calls this before it reports ready). True if the kernel is in
+    use; cheap once done."""
+    img = np.full((24, 24), 220, np.uint8)
+    img[9:14, 10:15] = 20
+    dots_near(img, [(12.0, 11.0)], [5])
+    return _dots_kernel() is not None
+
+
+def dots_near_reference(
+    image: NDArray[np.uint8],
+    predicted_uv: ArrayLike,
+    side: ArrayLike,
+    settings: DotDetectorSettings | None = None,
+    margin_px: float = 4.0,
+) -> Dots:
+    """``dots_near`` in Python, numpy and OpenCV: the reference of the compiled kernel, and its fallback."""
     s = settings or DotDetectorSettings()
     img = _mono8(image, "dots_near")
     h, w = img.shape
