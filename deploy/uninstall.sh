@@ -79,6 +79,8 @@ for f in "${files[@]}"; do
     esac
 done
 [ -d "$R$prefix" ] && run rm -rf "$R$prefix"
+# The units' CacheDirectory= (numba's compiled dot kernel): derived data, rebuilt on the next start.
+[ -e "$R/var/cache/wmr-hil" ] && run rm -rf "$R/var/cache/wmr-hil"
 
 # 3. Config and state.
 if [ "$purge" = 1 ]; then

@@ -136,6 +136,8 @@ def test_uninstall_removes_what_install_wrote(tmp_path: Path) -> None:
     empty = tree(root)
     assert install(root).returncode == 0
     assert install(root, "--bench").returncode == 0
+    (root / "var/cache/wmr-hil/numba").mkdir(parents=True)  # what the units' CacheDirectory= gathered
+    (root / "var/cache/wmr-hil/numba/dots_kernel.nbi").write_text("")
     sysusers = {k: v for k, v in tree(root).items() if k.startswith("etc/") and Path(k).name in _USER_DB}
 
     uninstall = ["bash", str(DEPLOY / "uninstall.sh"), "--root", str(root)]

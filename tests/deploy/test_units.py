@@ -115,6 +115,24 @@ def test_the_composed_robot_never_runs_beside_the_parts_it_replaces() -> None:
     assert one(unit, "Service", "DeviceAllow") == "char-video4linux rw"  # the camera's device
 
 
+@pytest.mark.parametrize("name", [n for n in UNIT_FILES if n.endswith(".service")])
+def test_only_the_units_that_track_dots_may_jit_and_they_cache_what_they_compile(name: str) -> None:
+    """numba's kernel (wmr_hil/vision/dots_kernel.py) needs W^X off; every other unit keeps it on.
+    Where it runs, its cache lies in the unit's own CacheDirectory= (ProtectSystem=strict leaves no
+    other writable place), so a restart loads the kernel instead of compiling it again."""
+    unit = parse_unit(DEPLOY / name)
+    verb = EXEC_START.match(one(unit, "Service", "ExecStart"))
+    assert verb is not None
+    tracks_dots = verb["verb"] in ("camera", "robot")
+    assert one(unit, "Service", "MemoryDenyWriteExecute") == ("no" if tracks_dots else "yes")
+    env = dict(item.split("=", 1) for line in values(unit, "Service", "Environment") for item in line.split())
+    if tracks_dots:
+        cache = one(unit, "Service", "CacheDirectory")
+        assert env["NUMBA_CACHE_DIR"].startswith(f"/var/cache/{cache}/")
+    else:
+        assert "NUMBA_CACHE_DIR" not in env
+
+
 def test_target_is_wanted_at_boot() -> None:
     assert one(parse_unit(DEPLOY / "wmr-hil.target"), "Install", "WantedBy") == "multi-user.target"
 

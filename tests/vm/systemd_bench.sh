@@ -94,6 +94,23 @@ doc["controller"] = dict(data["controller"])
 open("/etc/wmr-hil/wmr-hil.toml", "w").write(dump_toml(doc))
 PY
 chown -R wmr-hil:wmr-hil /var/lib/wmr-hil
+# The dot kernel the robot unit runs (numba), compiled on the host for a generic x86-64 by .ci/vm-tests.sh
+# into the unit's CacheDirectory=: compiling it under the VM's emulation takes ~100 s, loading it ~25 s.
+# (Not 50-vm.conf: a drop-in of that name here would mask the wmr-hil-.service.d one for this unit.)
+robot_dropin=/etc/systemd/system/wmr-hil-robot@.service.d
+mkdir -p "$robot_dropin"
+if [ -d .vm-numba-cache ]; then
+    kernel=1
+    mkdir -p /var/cache/wmr-hil/numba
+    cp -a .vm-numba-cache/. /var/cache/wmr-hil/numba/
+    chown -R wmr-hil:wmr-hil /var/cache/wmr-hil
+    printf '[Service]\nEnvironment=NUMBA_CPU_NAME=generic\nTimeoutStartSec=240s\n' > "$robot_dropin/60-vm-kernel.conf"
+else
+    kernel=0
+    echo "   no .vm-numba-cache (built by .ci/vm-tests.sh): the robot measures its dots in Python (WMR_HIL_NUMBA=0)"
+    printf '[Service]\nEnvironment=WMR_HIL_NUMBA=0\n' > "$robot_dropin/60-vm-kernel.conf"
+fi
+systemctl daemon-reload
 composed=(wmr-hil-router.service wmr-hil-sim-base@vcan0.service wmr-hil-robot@vcan0.service)
 check "start the composed robot (READY=1 from each)" systemctl start "${composed[@]}"
 sleep 6
@@ -101,9 +118,15 @@ robot=wmr-hil-robot@vcan0.service
 check "$robot active" systemctl is-active --quiet "$robot"
 check "$robot not restarted" test "$(systemctl show -p NRestarts --value "$robot")" = 0
 check "$robot fed its watchdog" test "$(systemctl show -p WatchdogTimestampMonotonic --value "$robot")" -gt 0
+if [ "$kernel" = 1 ]; then  # under the unit's sandbox (W^X allowed for it alone), from its cache
+    check "$robot tracks its dots with the compiled kernel" \
+        bash -c "journalctl -u $robot --no-pager | grep -q 'the compiled kernel is in use'"
+fi
 check "$robot runs as wmr-hil" test "$(ps -o user= -p "$(systemctl show -p MainPID --value "$robot")")" = wmr-hil
 # The servo drives the simulated base: wheel commands (0x100) with a non-zero drive speed (bytes 0-1).
-driving() { timeout 10 candump -n 40 vcan0,100:7FF | awk '$4 != "00" || $5 != "00" { found = 1 } END { exit !found }'; }
+# 200 frames (4 s at 50 Hz): an emulated VM answers only a few camera frames a second, and between them
+# the driver's watchdog (cmd_timeout) sends zeros.
+driving() { timeout 15 candump -n 200 vcan0,100:7FF | awk '$4 != "00" || $5 != "00" { found = 1 } END { exit !found }'; }
 check "$robot drives the base (non-zero wheel commands on vcan0)" driving
 # Conflicts=: the three-process driver starting stops the composed robot (never two drivers on one base).
 systemctl start wmr-hil-base@vcan0.service || true
