@@ -93,31 +93,23 @@ class ServoOutput:
 
 
 _new = object.__new__
+_FLOAT64 = np.dtype(np.float64)
 
 
-def _running_output(
-    v_c: float,
-    w_c: float,
-    t: float,
-    theta: float,
-    e_tx: float,
-    e_ty: float,
-    n_star: tuple[float, float, float],
-    depth_ratio: float,
-    depth_ratio_eq15: float,
-    disagreement: float,
-    normal_source: str,
-    n_points: int,
-    point: int,
-    v_raw: float,
-    w_raw: float,
-) -> ServoOutput:
-    """ServoOutput(v_c, w_c, RUNNING, "", t, ...), every field set at once, built without its ``__init__``.
+#: A step's measured fields, in ServoOutput's order: (t, theta, e_tx, e_ty, n_star, depth_ratio,
+#: depth_ratio_eq15, disagreement, normal_source, n_points, point).
+Measured = tuple[float, float, float, float, tuple[float, float, float], float, float, float, str, int, int]
+
+
+def _running_output(v_c: float, w_c: float, measured: Measured, v_raw: float, w_raw: float) -> ServoOutput:
+    """ServoOutput(v_c, w_c, RUNNING, "", *measured, v_raw, w_raw), built without its ``__init__``.
 
     That frozen ``__init__`` sets each of the 17 fields through ``object.__setattr__`` (~2 us, a tenth of
     a servo step). Filling the instance's ``__dict__`` gives the same frozen value: ``__eq__``,
-    ``__repr__`` and ``__hash__`` read the fields (tested, with every field present).
+    ``__repr__`` and ``__hash__`` read the fields (tested, with every field present). measured comes as
+    one tuple: spread into 11 more arguments it costs ~0.15 us more than unpacked here.
     """
+    t, theta, e_tx, e_ty, n_star, depth_ratio, depth_ratio_eq15, disagreement, normal_source, n_points, point = measured
     out = _new(ServoOutput)
     out.__dict__.update(
         v_c=v_c, w_c=w_c, mode=ServoMode.RUNNING, reason="", t=t, theta=theta, e_tx=e_tx, e_ty=e_ty, n_star=n_star,
@@ -254,7 +246,7 @@ class VisualServo:
         n = len(view.point_ids)
         if view.target is None:
             return ServoOutput(0.0, 0.0, ServoMode.LOST, f"{n} taught points in view, 3 needed", t, n_points=n)
-        a = np.asarray(m, dtype=float)
+        a = m if type(m) is np.ndarray and m.dtype is _FLOAT64 else np.asarray(m, dtype=float)
         if a.ndim != 2 or a.shape[1] != 3:
             a = a.reshape(-1, 3)
         if view.rows is not None:
@@ -300,15 +292,18 @@ class VisualServo:
             reason = f"depth ratios disagree by {disagreement:.1%} (eq. 28 {ratio:.4f}, eq. 15 {ratio15:.4f})"
             return ServoOutput(0.0, 0.0, ServoMode.INCONSISTENT, reason, *measured)
         cc = config.convergence
-        self._convergence = update_convergence(self._convergence, cc, cc.inside(e_tx, e_ty, theta), t)
+        inside = cc.inside(e_tx, e_ty, theta)
+        if inside or self._convergence.inside_since is not None:  # else update_convergence changes nothing
+            self._convergence = update_convergence(self._convergence, cc, inside, t)
         if self._convergence.converged:
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", *measured)
         v_raw, w_raw = self.law(_measurement(theta, q_over_d_star, n_star, ratio, e_tx, e_ty, a, view.m_star, i, t))
         if self.law.converged:  # the law's own stop, on its filtered estimate (polar_fov)
             self._convergence = ConvergenceState(inside_since=t, converged=True)
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached (law)", *measured)
-        if not (math.isfinite(v_raw) and math.isfinite(w_raw)):
+        try:
+            v, w = saturate_twist(v_raw, w_raw, config.v_max, config.w_max)
+        except ValueError:  # its one error: a non-finite twist
             reason = f"law gave a non-finite twist ({v_raw}, {w_raw})"
             return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, reason, *measured)
-        v, w = saturate_twist(v_raw, w_raw, config.v_max, config.w_max)
-        return _running_output(v, w, *measured, v_raw, w_raw)
+        return _running_output(v, w, measured, v_raw, w_raw)

@@ -178,7 +178,13 @@ def _candidate(h: _Top, theta: float, m_star_sum: tuple[float, float, float]) ->
             c, s = x / r, y / r
         else:
             c, s = 1.0, 0.0
-    t0, t1, r = _translation_and_residual(h, c, s, n0, n1, n2)
+    # t and the residual: ``_translation_and_residual``'s lines (a call costs ~0.1 us, twice a view).
+    d00, d01, d10, d11 = h00 - c, h01 - s, h10 + s, h11 - c
+    t0 = d00 * n0 + d01 * n1 + h02 * n2
+    t1 = d10 * n0 + d11 * n1 + h12 * n2
+    e0, e1, e2 = d00 - t0 * n0, d01 - t0 * n1, h02 - t0 * n2
+    e3, e4, e5 = d10 - t1 * n0, d11 - t1 * n1, h12 - t1 * n2
+    r = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5)
     theta = math.atan2(s, c)
     # Sign that puts the target in front of the desired camera (d* > 0, eq. 8): sum_i n^T m_i* >= 0.
     s0, s1, s2 = m_star_sum
@@ -189,9 +195,9 @@ def _candidate(h: _Top, theta: float, m_star_sum: tuple[float, float, float]) ->
 
 def candidate_pair(h: _Top, m_star_sum: tuple[float, float, float]) -> tuple[Candidate, Candidate]:
     """``decompose_planar_homography`` on H's top rows, the desired points given by their sum, as floats."""
-    if not math.isfinite(h[0] + h[1] + h[2] + h[3] + h[4] + h[5]):
+    g00, g01, g02, g10, g11, g12 = h
+    if not math.isfinite(g00 + g01 + g02 + g10 + g11 + g12):
         raise DegenerateHomographyError("H must be a finite 3x3 matrix, got shape (3, 3)")
-    g00, g01, _, g10, g11, _ = h
     P = g00 + g11
     Q = g01 - g10
     rho = math.hypot(P, Q)

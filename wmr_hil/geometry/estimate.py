@@ -239,8 +239,9 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
         held = belief.n_star.tolist()
         near, near_dot = valid[0], _dot(valid[0], held)
         for c in valid[1:]:
-            if _dot(c, held) > near_dot:
-                near, near_dot = c, _dot(c, held)
+            c_dot = _dot(c, held)
+            if c_dot > near_dot:
+                near, near_dot = c, c_dot
         if near_dot > cos_gate:
             return _merge(belief, near[3:6], _weight(valid), held)
         return belief
@@ -249,8 +250,8 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
     clusters = list(belief.clusters)
     share = 1.0 / len(valid)
     joined = -1  # one view's two candidates are different normals: never the same cluster
-    for c in valid:  # at most the two of candidate_pair
-        n0, n1, n2 = c[3], c[4], c[5]
+    overtaken = False
+    for _, _, _, n0, n1, n2, _ in valid:  # at most the two of candidate_pair
         k = 0
         for (x, y, z), votes, norm in clusters:
             if k != joined and n0 * x + n1 * y + n2 * z > cos_gate * norm:
@@ -262,7 +263,11 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
             x, y, z = share * n0, share * n1, share * n2
             clusters.append(((x, y, z), share, math.sqrt(x * x + y * y + z * z)))  # k is its index
         joined = k
-    clusters.sort(key=_VOTES, reverse=True)  # stable: ties keep their order
+        # Votes only grow, so the list (leader first) is out of order only where a cluster voted for now
+        # passed the one before it; mostly none did, and the stable sort would leave it as it is.
+        overtaken = overtaken or (k > 0 and clusters[k - 1][1] < clusters[k][1])
+    if overtaken:
+        clusters.sort(key=_VOTES, reverse=True)  # stable: ties keep their order
     del clusters[MAX_CLUSTERS:]
     belief = _belief(belief.n_star, belief.weight, tuple(clusters))
     leader_total, leader_votes, norm = clusters[0]
@@ -312,7 +317,10 @@ def choose_decomposition(
     best = candidates[0]
     gate = best[6] * 4.0 + policy.residual_gate
     extremes: list[float | None] = [None] * 4  # the two candidates' checks share them
-    valid = [c for c in candidates if c[6] <= gate and _in_front(c, target, m_iy, m_iz, extremes)]
+    valid: list[Candidate] = []
+    for c in candidates:  # a loop: a comprehension is a function call in Python 3.11 (~0.15 us here)
+        if c[6] <= gate and _in_front(c, target, m_iy, m_iz, extremes):
+            valid.append(c)
     observable = math.hypot(best[1], best[2]) >= policy.min_translation
     if observable and not valid:
         raise DegenerateHomographyError(_NOT_IN_FRONT)

@@ -104,7 +104,9 @@ class PlanarTarget:
     otherwise, or when they are collinear); normal_det_unit: det of the normal equations' matrix with
     unit weights, in the centred basis (with weights m_iz^2 and three points it is this times
     prod m_iz^2). features: (N_used, 9) rows m_iz* [1, u, v] and [1, u, v, u^2, u v, v^2] for the
-    matrix-product sums (None below ``MATRIX_SUMS_MIN_POINTS`` usable points).
+    matrix-product sums (None below ``MATRIX_SUMS_MIN_POINTS`` usable points); m_iz_index: (N_used, 3)
+    indices of the flattened used points, row i all 3 i + 2, so that ``used.ravel()[m_iz_index]`` is
+    each m_iz repeated along its row (with ``features``).
     """
 
     m_star: NDArray[np.float64]
@@ -122,6 +124,7 @@ class PlanarTarget:
     m_star_inverse: tuple[float, float, float, float, float, float, float, float, float] | None = None
     normal_det_unit: float = 0.0
     features: NDArray[np.float64] | None = None
+    m_iz_index: NDArray[np.intp] | None = None
 
 
 def _singular_values_squared(g: tuple[float, float, float, float, float, float]) -> tuple[float, float]:
@@ -196,11 +199,13 @@ def planar_target(
         m_star_inverse = (i00, i01, i02, i10, i11, i12, i20, i21, i22)
         (u0, v0, *_), (u1, v1, *_), (u2, v2, *_) = terms
         normal_det_unit = ((u1 - u0) * (v2 - v0) - (u2 - u0) * (v1 - v0)) ** 2  # det([1, u_i, v_i])^2
-    features = None
+    features = m_iz_index = None
     if k >= MATRIX_SUMS_MIN_POINTS:
         t = np.array(terms)  # u, v, uu, uv, vv, m_iz*
         features = np.column_stack([t[:, 5], t[:, 5] * t[:, 0], t[:, 5] * t[:, 1], np.ones(k), t[:, :5]])
         features.setflags(write=False)
+        m_iz_index = np.repeat(np.arange(2, 3 * k, 3), 3).reshape(k, 3)
+        m_iz_index.setflags(write=False)
     ys, zs = ys or [0.0], zs or [0.0]
     return PlanarTarget(
         m_star=ms,
@@ -218,6 +223,7 @@ def planar_target(
         m_star_inverse=m_star_inverse,
         normal_det_unit=normal_det_unit,
         features=features,
+        m_iz_index=m_iz_index,
     )
 
 
@@ -267,11 +273,16 @@ def planar_homography_top_rows(
         return normal_equations_top_rows(target, a, m_iy, m_iz), m_iy, m_iz, a
     # The twelve sums of normal_equations_top_rows as one product: rows m_iz [1, m_iy, m_iz] against
     # the prepared m_iz* [1, u, v] (giving the right-hand sides) and [1, u, v, u^2, u v, v^2] (the matrix).
+    # Those rows are used * m_iz with m_iz repeated to used's shape by one flat take: numpy multiplies
+    # equal shapes in its fast loop, while broadcasting used * used[:, 2:] costs ~0.6 us more. The
+    # products are the same and come out C-contiguous whatever m's memory order, so BLAS sums them in one
+    # order (the broadcast kept an F-ordered m's order, which BLAS rounds differently in the last bits).
+    weighted = used * used.ravel()[target.m_iz_index]
     (
         (r10, r11, r12, _, _, _, _, _, _),
         (r20, r21, r22, _, _, _, _, _, _),
         (_, _, _, s00, s01, s02, s11, s12, s22),
-    ) = np.dot((used * used[:, 2:]).T, target.features).tolist()
+    ) = np.dot(weighted.T, target.features).tolist()
     if not math.isfinite(s00 + r10 + r20):
         as_normalized_points(a, "m")  # a NaN or infinity in m_iy or m_iz reaches one of these sums
     if target.unusable is not None:
