@@ -112,6 +112,10 @@ else
 fi
 systemctl daemon-reload
 composed=(wmr-hil-router.service wmr-hil-sim-base@vcan0.service wmr-hil-robot@vcan0.service)
+# The wheel commands (0x100) from before the start: the emulated robot reaches the goal ~10-17 s after
+# READY=1 and its wheels then stop, so a look taken a few checks later can miss the whole drive.
+candump vcan0,100:7FF > /tmp/robot-wheels.txt 2>/dev/null &
+wheels=$!
 check "start the composed robot (READY=1 from each)" systemctl start "${composed[@]}"
 sleep 6
 robot=wmr-hil-robot@vcan0.service
@@ -123,16 +127,18 @@ if [ "$kernel" = 1 ]; then  # under the unit's sandbox (W^X allowed for it alone
         bash -c "journalctl -u $robot --no-pager | grep -q 'the compiled kernel is in use'"
 fi
 check "$robot runs as wmr-hil" test "$(ps -o user= -p "$(systemctl show -p MainPID --value "$robot")")" = wmr-hil
-# The servo drives the simulated base: wheel commands (0x100) with a non-zero drive speed (bytes 0-1).
-# 200 frames (4 s at 50 Hz): an emulated VM answers only a few camera frames a second, and between them
-# the driver's watchdog (cmd_timeout) sends zeros.
-driving() { timeout 15 candump -n 200 vcan0,100:7FF | awk '$4 != "00" || $5 != "00" { found = 1 } END { exit !found }'; }
-check "$robot drives the base (non-zero wheel commands on vcan0)" driving
+# The servo drove the simulated base: wheel commands with a non-zero drive speed (bytes 0-1).
+kill "$wheels" 2>/dev/null || true
+wait "$wheels" 2>/dev/null || true
+driving() { awk '$4 != "00" || $5 != "00" { found = 1 } END { exit !found }' /tmp/robot-wheels.txt; }
+check "$robot drove the base (non-zero wheel commands on vcan0, $(wc -l < /tmp/robot-wheels.txt) seen)" driving
 # Conflicts=: the three-process driver starting stops the composed robot (never two drivers on one base).
 systemctl start wmr-hil-base@vcan0.service || true
 check "starting wmr-hil-base@vcan0 stops $robot (Conflicts=)" inactive_within_30s "$robot"
 check "$robot stopped cleanly (not killed by its watchdog)" test "$(systemctl show -p Result --value "$robot")" = success
 check "stop wmr-hil.target (composed)" systemctl stop wmr-hil.target
+echo "== what the robot answered (its journal)"
+journalctl -u "$robot" --no-pager -o cat | grep -E "kernel|tracking ids|mode |latency over|DriverStats" | cut -c1-240 | tail -8
 units+=("$robot")
 
 if [ "$failed" = 1 ]; then
