@@ -178,13 +178,7 @@ def _candidate(h: _Top, theta: float, m_star_sum: tuple[float, float, float]) ->
             c, s = x / r, y / r
         else:
             c, s = 1.0, 0.0
-    # t and the residual: ``_translation_and_residual``'s lines (a call costs ~0.1 us, twice a view).
-    d00, d01, d10, d11 = h00 - c, h01 - s, h10 + s, h11 - c
-    t0 = d00 * n0 + d01 * n1 + h02 * n2
-    t1 = d10 * n0 + d11 * n1 + h12 * n2
-    e0, e1, e2 = d00 - t0 * n0, d01 - t0 * n1, h02 - t0 * n2
-    e3, e4, e5 = d10 - t1 * n0, d11 - t1 * n1, h12 - t1 * n2
-    r = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3 + e4 * e4 + e5 * e5)
+    t0, t1, r = _translation_and_residual(h, c, s, n0, n1, n2)
     theta = math.atan2(s, c)
     # Sign that puts the target in front of the desired camera (d* > 0, eq. 8): sum_i n^T m_i* >= 0.
     s0, s1, s2 = m_star_sum
