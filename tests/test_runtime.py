@@ -44,3 +44,29 @@ def test_a_slow_callback_skips_to_the_newest_samples_and_close_stops_its_thread(
         assert not worker.is_alive()  # close woke it and it returned: no thread left in native code
     finally:
         probe.close()
+
+
+def test_a_stop_that_hangs_prints_every_threads_stack() -> None:
+    """SIGTERM arms a dump of every thread's stack STOP_STACKS_AFTER_S later: a process still stuck then
+    shows where (in the journal under systemd) before TimeoutStopSec= kills it."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(
+        """
+        import signal, time
+        from wmr_hil import runtime
+        from wmr_hil.transport import ZenohSettings
+        runtime.STOP_STACKS_AFTER_S = 0.2
+        node = runtime.Node("hung", "t", ZenohSettings())
+        node._on_signal(signal.SIGTERM, None)
+        assert node.stopping.is_set()
+        def stuck_in_shutdown():
+            time.sleep(2.0)
+        stuck_in_shutdown()
+        """
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert "most recent call first" in done.stderr and "in stuck_in_shutdown" in done.stderr, done.stderr

@@ -16,6 +16,7 @@ growing queue (the caller counts what was skipped from the messages' sequence nu
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import signal
 import threading
@@ -34,6 +35,10 @@ from wmr_hil.messages import Health, HealthLevel
 from wmr_hil.transport import ZenohSettings, open_session
 
 log = logging.getLogger(__name__)
+
+#: s after SIGINT/SIGTERM at which a process still running prints every thread's stack (a hung stop;
+#: the units' TimeoutStopSec= is 10 s).
+STOP_STACKS_AFTER_S = 5.0
 
 #: Longest wait in ``close`` for a ``subscribe_latest`` thread to finish its callback (s).
 WORKER_JOIN_TIMEOUT = 2.0
@@ -103,6 +108,10 @@ class Node:
 
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         self._log.info("%s received, stopping", signal.Signals(signum).name)
+        # A stop that hangs (seen once in a slow VM: the simulated base silent after SIGTERM until
+        # systemd's SIGKILL) leaves no trace of where; every thread's stack on stderr (the journal) does.
+        # A C-level timer: it fires even when the main thread is stuck in native code.
+        faulthandler.dump_traceback_later(STOP_STACKS_AFTER_S, exit=False)
         self.stopping.set()
 
     def __enter__(self) -> Node:
