@@ -157,3 +157,31 @@ def test_reject_counter_counts_and_logs(caplog: pytest.LogCaptureFixture) -> Non
     assert len([r for r in caplog.records if "rejected" in r.message]) == 2
     ok = counter.decode(VelocityCommand, VelocityCommand(1, 1, 0.1, 0.2, 1, 1).encode())
     assert ok is not None and ok.v_c == 0.1
+
+
+def _fixed_samples() -> list[object]:
+    return [
+        VelocityCommand(1, 2, 0.5, -0.25, 3, 4),
+        Odometry(1, 2, 0.1, -0.2, 0.3, 0.4, -0.5),
+        TruePose(1, 2, 0.1, -0.2, 0.3),
+        ServoState(1, 2, 3, 1, 1, True, 4, 7, *[0.125 * k for k in range(10)]),
+        Health(1, 2, 0, b"servo".ljust(15, b"\0"), 5, 6, 7, 8, 955.0),
+    ]
+
+
+@pytest.mark.parametrize("msg", _fixed_samples(), ids=lambda m: type(m).__name__)
+def test_fixed_message_wire_is_header_then_body_in_field_order(msg) -> None:
+    """The one-pack encoder writes exactly the documented layout: ``<BB`` type and version, then BODY
+    over the dataclass fields in declaration order (the layout every recording holds)."""
+    import dataclasses
+
+    values = [getattr(msg, f.name) for f in dataclasses.fields(msg)]
+    expected = struct.pack("<BB", msg.KIND, msg.VERSION) + msg.BODY.pack(*values)
+    assert msg.encode() == expected
+    assert type(msg).decode(expected) == msg
+
+
+def test_can_frame_wire_is_header_body_then_data() -> None:
+    msg = CanFrameMsg(5, 0x1ABCDEF, True, False, True, bytes(range(8)), 2**63 + 1)
+    expected = struct.pack("<BB", msg.KIND, msg.VERSION) + struct.pack("<qIBBQ", 5, 0x1ABCDEF, 0b101, 8, 2**63 + 1)
+    assert msg.encode() == expected + bytes(range(8))

@@ -16,8 +16,10 @@ import logging
 import math
 import struct
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
+from operator import attrgetter
 from typing import ClassVar, Self, TypeVar
 
 import numpy as np
@@ -180,8 +182,8 @@ class FixedMessage:
 
     def encode(self) -> bytes:
         self.check()
-        values = [getattr(self, f.name) for f in fields(self)]  # type: ignore[arg-type]
-        return _HEADER.pack(self.KIND, self.VERSION) + self.BODY.pack(*values)
+        values, wire = _codec(type(self))
+        return wire.pack(self.KIND, self.VERSION, *values(self))
 
     @classmethod
     def size(cls) -> int:
@@ -197,6 +199,20 @@ class FixedMessage:
             raise MessageError(f"{cls.__name__}: {err}") from err
         msg.check()
         return msg
+
+
+@functools.cache
+def _codec(cls: type[FixedMessage]) -> tuple[Callable[[FixedMessage], tuple[object, ...]], struct.Struct]:
+    """A FixedMessage class's field reader (its values in declaration order, as a tuple) and the
+    header and body as one struct (both little-endian without padding: the same bytes as packing
+    them apart). Built once per class: ``dataclasses.fields`` and two packs cost a few microseconds
+    per message, and the servo, the driver and the CAN bus encode one or more every frame."""
+    names = [f.name for f in fields(cls)]  # type: ignore[arg-type]
+    getter = attrgetter(*names)
+    values = getter if len(names) > 1 else lambda msg: (getter(msg),)
+    if not cls.BODY.format.startswith("<"):
+        raise TypeError(f"{cls.__name__}.BODY must be little-endian without padding ('<')")
+    return values, struct.Struct(_HEADER.format + cls.BODY.format[1:])
 
 
 @dataclass(frozen=True)
@@ -384,6 +400,7 @@ class CanFrameMsg:
     KIND: ClassVar[MessageType] = MessageType.CAN_FRAME
     VERSION: ClassVar[int] = 1
     _BODY: ClassVar[struct.Struct] = struct.Struct("<qIBBQ")
+    _WIRE: ClassVar[struct.Struct] = struct.Struct("<BBqIBBQ")  # the header and _BODY in one pack
 
     def encode(self) -> bytes:
         if len(self.data) > 64:
@@ -392,11 +409,10 @@ class CanFrameMsg:
         if not 0 <= self.arbitration_id < limit:
             raise MessageError(f"CanFrameMsg: arbitration id {self.arbitration_id:#x} out of range")
         flags = int(self.is_extended_id) | int(self.is_remote_frame) << 1 | int(self.is_error_frame) << 2
-        return (
-            _HEADER.pack(self.KIND, self.VERSION)
-            + self._BODY.pack(self.stamp_ns, self.arbitration_id, flags, len(self.data), self.sender)
-            + bytes(self.data)
+        head = self._WIRE.pack(
+            self.KIND, self.VERSION, self.stamp_ns, self.arbitration_id, flags, len(self.data), self.sender
         )
+        return head + bytes(self.data)
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
