@@ -16,11 +16,14 @@ CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, not reflected, xorout 0xFF) over bytes 0-
 The two axes of a drive are called ``a`` and ``b``: synchro (drive m/s, steer rad/s), differential
 (left rad/s, right rad/s), as in ``wmr_hil.kinematics.drive``. Values are converted to raw integers
 here and encoded with ``scaling=False`` so that wrapping positions stay exact; cantools' strict mode
-then rejects anything outside the DBC's ranges.
+then rejects anything outside the DBC's ranges. Frames whose signals are plain Intel integers (the
+command and feedback frames) take a shortcut, ``_RawPacker``: the same checks and bytes as cantools'
+strict encode at under half its cost, with cantools deciding whatever it declines.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from enum import IntEnum
@@ -148,6 +151,50 @@ def _raw(message: DbcMessage, signal: str, value: float) -> int:
     return round((value - sig.offset) / sig.scale)
 
 
+class _RawPacker:
+    """cantools' ``message.encode(raw, scaling=False, strict=True)`` for the frames it can do exactly:
+    every signal Intel (little-endian) integer without a value table, no multiplexing.
+
+    cantools spends ~7 us a frame on its strict checks and bitstruct (in the running loop ~3x that),
+    and the driver encodes a command frame for every camera frame. ``pack`` makes the same checks
+    with the same arithmetic (the raw value within the signal's bits; ``raw * scale + offset`` within
+    the DBC's [minimum, maximum] widened by |scale| * 1e-6, as cantools does) and ORs the raw values
+    into one little-endian integer. Anything it does not accept is left to cantools, which raises its
+    own error for it (or encodes what this did not expect), so the outcome is cantools' in every case.
+    """
+
+    def __init__(self, message: DbcMessage) -> None:
+        if message.is_multiplexed() or message.is_container:
+            raise ValueError(f"{message.name}: multiplexed or container")
+        specs = []
+        for sig in message.signals:
+            conv = sig.conversion
+            if sig.byte_order != "little_endian" or conv.choices or conv.is_float:
+                raise ValueError(f"{message.name}.{sig.name}: not a plain Intel integer signal")
+            bits = sig.length
+            low, high = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if sig.is_signed else (0, (1 << bits) - 1)
+            slack = abs(conv.scale) * 1e-6
+            minimum = -math.inf if sig.minimum is None else sig.minimum - slack
+            maximum = math.inf if sig.maximum is None else sig.maximum + slack
+            specs.append((sig.name, sig.start, (1 << bits) - 1, low, high, conv.scale, conv.offset, minimum, maximum))
+        self._specs = tuple(specs)
+        self._length = message.length
+
+    def pack(self, raw: dict[str, int]) -> bytes | None:
+        """The frame's data bytes, or None for cantools to decide."""
+        if len(raw) != len(self._specs):
+            return None
+        word = 0
+        for name, start, mask, low, high, scale, offset, minimum, maximum in self._specs:
+            value = raw.get(name)
+            if type(value) is not int or not low <= value <= high:
+                return None
+            if not minimum <= value * scale + offset <= maximum:
+                return None
+            word |= (value & mask) << start
+        return word.to_bytes(self._length, "little")
+
+
 def wrap_position_raw(raw: int) -> int:
     """A position count wrapped into the signed 32-bit range of the feedback frames."""
     half = 1 << (POSITION_BITS - 1)
@@ -165,6 +212,10 @@ class BaseProtocol:
         self.feedback_messages = {"a": self.db.get_message_by_name(fb_a), "b": self.db.get_message_by_name(fb_b)}
         self.status_message = self.db.get_message_by_name("BASE_STATUS")
         self._axis_by_id = {m.frame_id: axis for axis, m in self.feedback_messages.items()}
+        self._packers: dict[int, _RawPacker] = {}
+        for message in self.db.messages:
+            with contextlib.suppress(ValueError):  # not one _RawPacker can do: cantools encodes it
+                self._packers[message.frame_id] = _RawPacker(message)
 
     @property
     def command_id(self) -> int:
@@ -184,10 +235,15 @@ class BaseProtocol:
         return (min(-a.minimum, a.maximum), min(-b.minimum, b.maximum))
 
     def _frame(self, message: DbcMessage, raw: dict[str, int]) -> can.Message:
-        try:
-            data = bytearray(message.encode({**raw, "Checksum": 0}, scaling=False, strict=True))
-        except (cantools.database.EncodeError, ValueError, KeyError) as err:
-            raise MessageError(f"{message.name}: {err}") from err
+        raw = {**raw, "Checksum": 0}
+        packer = self._packers.get(message.frame_id)
+        packed = packer.pack(raw) if packer is not None else None
+        if packed is None:
+            try:
+                packed = message.encode(raw, scaling=False, strict=True)
+            except (cantools.database.EncodeError, ValueError, KeyError) as err:
+                raise MessageError(f"{message.name}: {err}") from err
+        data = bytearray(packed)
         data[7] = crc8_sae_j1850(data[:7])
         return can.Message(arbitration_id=message.frame_id, is_extended_id=False, data=bytes(data))
 

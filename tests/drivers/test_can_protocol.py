@@ -131,3 +131,61 @@ def test_cantools_decodes_a_candump_capture() -> None:
     assert "SYNCHRO_CMD" in out and "DriveSpeed: 0.5 m/s" in out and "SteerRate: -0.1 rad/s" in out
     assert "DriveDistance: 1.2345" in out  # 12345 x 0.0001 m (printed with float rounding)
     assert "DriveState: ENABLED" in out
+
+
+def _cantools_frame(message, raw: dict[str, int]) -> bytes | str:
+    """What cantools alone makes of ``raw``: the frame's bytes, or the fact that it refused."""
+    import cantools
+
+    try:
+        data = bytearray(message.encode(raw, scaling=False, strict=True))
+    except (cantools.database.EncodeError, ValueError, KeyError):
+        return "refused"
+    data[7] = crc8_sae_j1850(data[:7])
+    return bytes(data)
+
+
+_ENCODABLE = [m for m in load_database().messages if m.frame_id in BaseProtocol(DriveKind.SYNCHRO)._packers]
+
+
+@pytest.mark.parametrize("message", _ENCODABLE, ids=lambda m: m.name)
+@given(data=st.data())
+def test_fast_packer_gives_cantools_bytes_or_leaves_it_to_cantools(message, data) -> None:
+    """The per-frame packer is an exact shortcut: for raw values in and around every signal's range
+    (and past its bits), the frame is cantools' bytes, or the packer declines and cantools decides;
+    a value cantools refuses is never packed."""
+    protocol = BaseProtocol(DriveKind.SYNCHRO)
+    packer = protocol._packers[message.frame_id]
+    raw = {}
+    for sig in message.signals:
+        lo = -(1 << (sig.length - 1)) if sig.is_signed else 0
+        hi = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
+        edges = [lo - 1, lo, 0, hi, hi + 1]
+        for limit in (sig.minimum, sig.maximum):  # the DBC's range, in raw counts, and its neighbours
+            if limit is not None:
+                at = round((limit - sig.offset) / sig.scale)
+                edges += [at - 1, at, at + 1]
+        raw[sig.name] = data.draw(st.one_of(st.integers(lo, hi), st.sampled_from(edges), st.integers(-(2**40), 2**40)))
+    raw["Checksum"] = 0
+    expected = _cantools_frame(message, raw)
+    packed = packer.pack(raw)
+    if packed is not None:
+        data_bytes = bytearray(packed)
+        data_bytes[7] = crc8_sae_j1850(data_bytes[:7])
+        assert bytes(data_bytes) == expected
+    try:
+        got = bytes(protocol._frame(message, {k: v for k, v in raw.items() if k != "Checksum"}).data)
+    except MessageError:
+        got = "refused"
+    assert got == expected
+
+
+def test_fast_packer_declines_what_it_cannot_check() -> None:
+    message = BaseProtocol(DriveKind.SYNCHRO).command_message
+    packer = BaseProtocol(DriveKind.SYNCHRO)._packers[message.frame_id]
+    good = {"DriveSpeed": 100, "SteerRate": -100, "Enable": 1, "ClearFault": 0, "Counter": 3, "Checksum": 0}
+    assert packer.pack(good) is not None
+    assert packer.pack({**good, "DriveSpeed": 100.0}) is None  # a float: cantools' call
+    assert packer.pack({k: v for k, v in good.items() if k != "Counter"}) is None  # a missing signal
+    assert packer.pack({**good, "Typo": 1}) is None  # an unknown one
+    assert packer.pack({**good, "DriveSpeed": 5001}) is None  # past the DBC's +-5 m/s
