@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import (
+    FEW_POINTS,
     Intrinsics,
     inside_image,
     m_from_pixels,
@@ -111,3 +112,19 @@ def test_scaled_changes_only_focal_lengths():
     s = DISTORTED.scaled(1.1)
     assert (s.fx, s.fy) == pytest.approx((660.0, 671.0))
     assert (s.cx, s.cy, s.skew, s.dist) == (DISTORTED.cx, DISTORTED.cy, DISTORTED.skew, DISTORTED.dist)
+
+
+@pytest.mark.parametrize("n", [0, 1, 3, 16, FEW_POINTS, FEW_POINTS + 1])
+def test_m_from_pixels_few_points_path_gives_the_array_paths_floats(n: int) -> None:
+    """The plain-float path for a frame's few points is the array path bit for bit (skew included)."""
+    from wmr_hil.geometry.frames import m_from_opencv_normalized
+
+    rng = np.random.default_rng(n)
+    for skew in (0.0, 0.37):
+        camera = Intrinsics(fx=812.3, fy=797.9, cx=311.7, cy=245.1, skew=skew, width=640, height=480)
+        uv = rng.uniform(-50, 700, size=(n, 2))
+        expected = m_from_opencv_normalized(normalized_from_pixels(uv, camera))
+        got = m_from_pixels(uv, camera)
+        assert got.shape == (n, 3) and got.dtype == np.float64
+        assert np.array_equal(got, expected)
+        assert np.array_equal(m_from_pixels(uv.tolist(), camera), expected)

@@ -118,13 +118,27 @@ def inside_image(uv: ArrayLike, intrinsics: Intrinsics, margin: float = 0.0) -> 
     )
 
 
+#: Up to this many points ``m_from_pixels`` works in plain floats (faster than numpy there).
+FEW_POINTS = 32
+
+
 def m_from_pixels(uv: ArrayLike, intrinsics: Intrinsics) -> NDArray[np.float64]:
     """Paper normalized points m = [1, y/x, z/x] (N, 3) from pixels (N, 2): eq. (4), m = A^-1 p.
 
     Undistortion and K^-1 happen in OpenCV's frame; the frame change is ``frames``'s alone.
     """
-    from wmr_hil.geometry.frames import m_from_opencv_normalized
+    from wmr_hil.geometry.frames import m_from_opencv_normalized, m_rows_from_opencv_normalized
 
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    if uv.shape[0] <= FEW_POINTS and not intrinsics.has_distortion:
+        # A frame's few points in plain floats (numpy's per-call overhead is most of the array path's
+        # cost): the same operations in the same order as normalized_from_pixels, so the same floats.
+        fx, fy, cx, cy, skew = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, intrinsics.skew
+        xy = []
+        for u, v in uv.tolist():
+            y = (v - cy) / fy
+            xy.append(((u - cx - skew * y) / fx, y))
+        return np.array(m_rows_from_opencv_normalized(xy), dtype=float).reshape(-1, 3)
     return m_from_opencv_normalized(normalized_from_pixels(uv, intrinsics))
 
 

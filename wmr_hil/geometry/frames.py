@@ -15,6 +15,8 @@ Every other module works in one frame only and calls these functions to cross.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -46,6 +48,12 @@ def m_from_opencv_normalized(xy: ArrayLike) -> NDArray[np.float64]:
     m[:, 1] = -xy[:, 0]
     m[:, 2] = -xy[:, 1]
     return m
+
+
+def m_rows_from_opencv_normalized(xy: Iterable[tuple[float, float]]) -> list[tuple[float, float, float]]:
+    """``m_from_opencv_normalized`` in plain floats, one (1, m_y, m_z) row per (x/z, y/z) pair: for the
+    3-16 points of a frame numpy's per-call overhead costs more than the arithmetic."""
+    return [(1.0, -x, -y) for x, y in xy]
 
 
 def opencv_normalized_from_m(m: ArrayLike) -> NDArray[np.float64]:

@@ -72,7 +72,7 @@ from wmr_hil.errors import ConfigError, GeometryError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels, pixels_from_m
 from wmr_hil.geometry.homography import TopRows
 from wmr_hil.jit import jit_allowed, numba_wanted
-from wmr_hil.vision.outliers import TaughtTargets, m_from_pixels_small, planar_fit_errors
+from wmr_hil.vision.outliers import TaughtTargets, planar_fit_errors
 
 logger = logging.getLogger(__name__)
 
@@ -770,7 +770,7 @@ class DotTracker:
         for (pu, pv), (u, v) in zip(pred, meas, strict=True):
             if not (u - pu) ** 2 + (v - pv) ** 2 <= gate * gate:  # also False for NaN: not found
                 return None
-        fit = self._fit(ids, m_from_pixels_small(uv, self.intrinsics))
+        fit = self._fit(ids, m_from_pixels(uv, self.intrinsics))
         if fit is None or max(fit[1]) > self.settings.identify.tol_px:
             return None
         self._frame += 1
@@ -811,7 +811,7 @@ class DotTracker:
         """Reject tracks that left the model, and re-identify missing ids among unmatched detections."""
         tol = self.settings.identify.tol_px
         matched = dict(matched)
-        m_det = m_from_pixels_small(det_uv, self.intrinsics)
+        m_det = m_from_pixels(det_uv, self.intrinsics)
         while True:
             ids = tuple(matched)
             fit = self._fit(ids, m_det[list(matched.values())])

@@ -94,19 +94,6 @@ def _transfer_errors(H: NDArray[np.float64], m: NDArray[np.float64], m_star: NDA
     return err
 
 
-def m_from_pixels_small(uv: NDArray[np.float64], intrinsics: Intrinsics) -> NDArray[np.float64]:
-    """``m_from_pixels`` for a few points (N, 2): in plain floats when there is no distortion (~2 us
-    where the array version costs ~10 us): eq. (4) inverted, then frames.py's m = [1, -x/z, -y/z]."""
-    if intrinsics.has_distortion:
-        return m_from_pixels(uv, intrinsics)
-    fx, fy, cx, cy, skew = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, intrinsics.skew
-    rows = []
-    for u, v in uv.tolist():
-        y = (v - cy) / fy
-        rows.append((1.0, -(u - cx - skew * y) / fx, -y))
-    return np.array(rows, dtype=float).reshape(-1, 3)
-
-
 def planar_fit_errors(
     target: PlanarTarget, m: NDArray[np.float64], K: NDArray[np.float64]
 ) -> tuple[TopRows, list[float]]:
@@ -292,7 +279,7 @@ class OutlierRejector:
             target = self._targets.usable(current.ids)
             if target is not None:
                 try:
-                    m = m_from_pixels_small(current.uv, self.intrinsics)
+                    m = m_from_pixels(current.uv, self.intrinsics)
                     h, errors = planar_fit_errors(target, m, self._K)
                 except GeometryError:
                     return None  # reject_outliers raises the matching TooFewPointsError or error
