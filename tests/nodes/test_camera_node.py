@@ -6,6 +6,7 @@ import queue
 import time
 
 import numpy as np
+import pytest
 
 from drivers.camera import GrabberSettings, camera_backend
 from tests.sim_backends.scenes import POINTS, SMALL
@@ -163,3 +164,20 @@ def test_a_servo_in_the_process_gets_the_tracks_before_anybody_hears_of_them(zen
     assert [n for _, n in answered] == list(range(5))  # frame k answered before its tracks went out
     rows = [tuple(int(v) for v in line.split(",")) for line in log.getvalue().splitlines()]
     assert len(rows) == 5 and all(stamp <= grabbed <= handed for stamp, grabbed, handed in rows)
+
+
+@pytest.mark.parametrize("ids", [(), (4,), (0, 1, 2, 3), (3, 1, 2, 0), (7, 2, 9, 2)])
+def test_tracks_message_sorts_by_id_and_owns_its_pixels(ids: tuple[int, ...]) -> None:
+    """Ids ascending with their pixels (a stable sort, as np.argsort(kind="stable")), in an array of
+    the message's own: the detector may reuse its array for the next frame."""
+    from wmr_hil.nodes.camera import tracks_message
+    from wmr_hil.vision.points import ImagePoints
+
+    uv = np.arange(2 * len(ids), dtype=float).reshape(-1, 2) + 0.25
+    points = ImagePoints(ids, uv)
+    msg = tracks_message(points, 11, 12, 3)
+    order = np.argsort(np.asarray(ids, dtype=np.int64), kind="stable")
+    assert msg.ids == tuple(ids[k] for k in order)
+    assert np.array_equal(msg.uv, uv[order]) and msg.uv.shape == (len(ids), 2)
+    assert (msg.stamp_ns, msg.seq, msg.camera_id) == (11, 12, 3)
+    assert not np.shares_memory(msg.uv, points.uv)

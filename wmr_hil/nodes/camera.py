@@ -19,6 +19,7 @@ the newest one winning, and at [start] until the first arrives.
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import sys
 import threading
@@ -132,9 +133,12 @@ def build_pipeline(
 
 
 def tracks_message(points: ImagePoints, stamp_ns: int, seq: int, camera_id: int) -> PointTracks:
-    """The PointTracks of one frame's points, ids ascending."""
-    order = np.argsort(np.asarray(points.ids, dtype=np.int64), kind="stable")
-    return PointTracks(stamp_ns, seq, camera_id, tuple(points.ids[k] for k in order), points.uv[order])
+    """The PointTracks of one frame's points, ids ascending (uv a copy: the message owns its pixels)."""
+    ids = points.ids
+    if all(a < b for a, b in itertools.pairwise(ids)):  # the detectors' usual order: no index array needed
+        return PointTracks(stamp_ns, seq, camera_id, tuple(ids), points.uv.copy())
+    order = sorted(range(len(ids)), key=ids.__getitem__)  # stable, as np.argsort(kind="stable") was
+    return PointTracks(stamp_ns, seq, camera_id, tuple(ids[k] for k in order), points.uv[order])
 
 
 @dataclass(frozen=True)
