@@ -48,6 +48,9 @@ class Lifecycle(Enum):
     CLOSED = "closed"
 
 
+_ACTIVE = Lifecycle.ACTIVE  # an Enum member lookup costs ~80 ns, on every command
+
+
 @dataclass(frozen=True)
 class BaseSettings:
     """[base]: the motor driver. Speeds in m/s and rad/s, accelerations per second, times in seconds."""
@@ -127,11 +130,17 @@ class LatencyLog:
     from_arrival_ns: deque[int] = field(default_factory=deque)
 
     def add(self, frame_stamp_ns: int, arrival_ns: int, sent_ns: int) -> None:
-        for queue, start in ((self.from_frame_ns, frame_stamp_ns), (self.from_arrival_ns, arrival_ns)):
-            if start > 0:
-                queue.append(sent_ns - start)
-                if len(queue) > self.size:
-                    queue.popleft()
+        # Once per command: the two queues written out rather than looped over (no tuples built per call).
+        if frame_stamp_ns > 0:
+            queue = self.from_frame_ns
+            queue.append(sent_ns - frame_stamp_ns)
+            if len(queue) > self.size:
+                queue.popleft()
+        if arrival_ns > 0:
+            queue = self.from_arrival_ns
+            queue.append(sent_ns - arrival_ns)
+            if len(queue) > self.size:
+                queue.popleft()
 
     @staticmethod
     def _percentile(values: deque[int], q: float) -> float:
@@ -149,8 +158,41 @@ class LatencyLog:
         }
 
 
+# The per-command helpers below spell min(x, y) as ``y if y < x else x`` and max(x, y) as
+# ``y if y > x else x``: the builtins' own comparisons in their order, so the same floats (signed zeros
+# and NaN included), at a fifth of the builtins' call cost on every command.
+
+
+def _clamp(value: float, limit: float) -> float:
+    """max(-limit, min(limit, value)), exactly."""
+    low = -limit
+    value = value if value < limit else limit
+    return value if value > low else low
+
+
 def _step_toward(current: float, target: float, max_step: float) -> float:
-    return current + max(-max_step, min(max_step, target - current))
+    """current + max(-max_step, min(max_step, target - current)), exactly (``_clamp`` inlined: twice a command)."""
+    step, low = target - current, -max_step
+    step = step if step < max_step else max_step
+    return current + (step if step > low else low)
+
+
+def _synchro_axes(v: float, w: float) -> tuple[float, float]:
+    return v, w
+
+
+def _axes_function(kinematics: DriveKinematics) -> Callable[[float, float], tuple[float, float]]:
+    """``kinematics.axes_from_twist`` without the speeds dataclass it builds per call: the same expressions
+    in the same order, so the same floats (tests/drivers/test_base_driver.py holds them equal)."""
+    if kinematics.kind is DriveKind.SYNCHRO:
+        return _synchro_axes
+    r, track = kinematics.wheel_radius, kinematics.track_width
+
+    def differential_axes(v: float, w: float) -> tuple[float, float]:
+        half = 0.5 * w * track
+        return (v - half) / r, (v + half) / r
+
+    return differential_axes
 
 
 class BaseDriver:
@@ -176,14 +218,17 @@ class BaseDriver:
         self._period = 1.0 / settings.rate_hz
         self._odometry = OdometryState(start)
         self._last_odometry: OdometrySample | None = None
-        self._target = Twist(0.0, 0.0)
-        self._output = Twist(0.0, 0.0)
+        # (v, w) tuples, not Twists: built on every command and ramp step; ``output`` makes the Twist.
+        self._target = (0.0, 0.0)
+        self._output = (0.0, 0.0)
         self._last_command_time: float | None = None
         self._last_ramp_time: float | None = None
         self._next_send = 0.0
         self._timed_out = True
         self._last_feedback_time: float | None = None
         self._axis_limits = (math.inf, math.inf)
+        self._axes = _axes_function(self.kinematics)
+        self._differential = self.kinematics.kind is DriveKind.DIFFERENTIAL
 
     # --- backend ---------------------------------------------------------------------------------------
 
@@ -212,7 +257,7 @@ class BaseDriver:
     def activate(self) -> None:
         with self._lock:
             self._require(Lifecycle.INACTIVE, "activate")
-            self._target = self._output = Twist(0.0, 0.0)
+            self._target = self._output = (0.0, 0.0)
             self._last_command_time = None
             self._timed_out = True
             self._last_ramp_time = self._clock()
@@ -226,7 +271,7 @@ class BaseDriver:
             if self.state is not Lifecycle.ACTIVE:
                 return
             self.state = Lifecycle.INACTIVE
-            self._target = self._output = Twist(0.0, 0.0)
+            self._target = self._output = (0.0, 0.0)
             self._send(enable=False)
 
     def close(self) -> None:
@@ -253,25 +298,27 @@ class BaseDriver:
 
     # --- commands --------------------------------------------------------------------------------------
 
-    def _validated(self, v: float, w: float) -> Twist:
-        """The command saturated to the limits; CommandError if not finite or beyond the protocol."""
+    def _validated(self, v: float, w: float) -> tuple[float, float]:
+        """The command (v, w) saturated to the limits; CommandError if not finite or beyond the protocol."""
         if not (math.isfinite(v) and math.isfinite(w)):
             raise CommandError(f"command ({v}, {w}) is not finite")
         limit_a, limit_b = self._axis_limits
-        a, b = self.kinematics.axes_from_twist(v, w)
+        a, b = self._axes(v, w)
         if abs(a) > limit_a or abs(b) > limit_b:
             raise CommandError(f"command ({v:g} m/s, {w:g} rad/s) is beyond the protocol's range")
         s = self.settings
-        limited = Twist(max(-s.v_max, min(s.v_max, v)), max(-s.w_max, min(s.w_max, w)))
-        if self.kinematics.kind is DriveKind.DIFFERENTIAL:
-            a, b = self.kinematics.axes_from_twist(limited.v, limited.w)
-            peak = max(abs(a), abs(b))
+        limited_v, limited_w = _clamp(v, s.v_max), _clamp(w, s.w_max)
+        if self._differential:
+            a, b = self._axes(limited_v, limited_w)
+            a, b = abs(a), abs(b)
+            peak = b if b > a else a  # max(|a|, |b|)
             if peak > s.wheel_speed_max:
                 scale = s.wheel_speed_max / peak
-                limited = Twist(limited.v * scale, limited.w * scale)
-        if limited != Twist(v, w):
+                limited_v, limited_w = limited_v * scale, limited_w * scale
+        # As Twist equality compared them: finite values, so != is exactly "not ==" here.
+        if limited_v != v or limited_w != w:
             self.stats.saturated += 1
-        return limited
+        return limited_v, limited_w
 
     def command(self, v: float, w: float, *, frame_stamp_ns: int = 0, arrival_ns: int = 0) -> None:
         """Set the twist to drive (m/s, rad/s) and send the wheel command at once.
@@ -280,7 +327,8 @@ class BaseDriver:
         received), both CLOCK_REALTIME, are recorded against the frame's send time in ``latency``.
         """
         with self._lock:
-            self._require(Lifecycle.ACTIVE, "command")
+            if self.state is not _ACTIVE:
+                self._require(Lifecycle.ACTIVE, "command")  # raises
             try:
                 target = self._validated(v, w)
             except CommandError:
@@ -288,12 +336,11 @@ class BaseDriver:
                 raise
             self.stats.commands += 1
             self._target = target
-            self._last_command_time = self._clock()
+            now = self._last_command_time = self._clock()
             if self._timed_out:
                 log.info("commands resumed")
-            self._timed_out = False
-            sent = self._emit(self._last_command_time)
-            if sent:
+                self._timed_out = False
+            if self._emit(now):
                 self.latency.add(frame_stamp_ns, arrival_ns, self._wall_ns())
 
     # --- periodic work ---------------------------------------------------------------------------------
@@ -317,22 +364,27 @@ class BaseDriver:
             self.stats.watchdog_trips += 1
             log.warning("no valid command for %.3f s: wheels to zero", self.settings.cmd_timeout)
         if self._timed_out:
-            self._target = self._output = Twist(0.0, 0.0)
+            self._target = self._output = (0.0, 0.0)
 
     def _emit(self, now: float) -> bool:
         """Ramp the output toward the target and send it; the next periodic send is one period later."""
-        dt = 0.0 if self._last_ramp_time is None else min(max(now - self._last_ramp_time, 0.0), 2 * self._period)
+        last = self._last_ramp_time
+        if last is None:
+            dt = 0.0
+        else:
+            dt = now - last
+            dt = 0.0 if dt < 0.0 else dt  # max(dt, 0.0)
+            longest = 2 * self._period
+            dt = longest if longest < dt else dt  # min(dt, longest)
         self._last_ramp_time = now
         s = self.settings
-        self._output = Twist(
-            _step_toward(self._output.v, self._target.v, s.a_max * dt),
-            _step_toward(self._output.w, self._target.w, s.alpha_max * dt),
-        )
+        (v, w), (target_v, target_w) = self._output, self._target
+        self._output = (_step_toward(v, target_v, s.a_max * dt), _step_toward(w, target_w, s.alpha_max * dt))
         self._next_send = now + self._period
         return self._send(enable=True)
 
     def _send(self, *, enable: bool) -> bool:
-        a, b = self.kinematics.axes_from_twist(self._output.v, self._output.w)
+        a, b = self._axes(*self._output)
         try:
             self._write_axes(a, b, enable)
         except DeviceError as err:
@@ -346,7 +398,7 @@ class BaseDriver:
     @property
     def output(self) -> Twist:
         """The twist of the last wheel command (after limits and ramp)."""
-        return self._output
+        return Twist(*self._output)
 
     @property
     def timed_out(self) -> bool:
@@ -440,13 +492,26 @@ class CanBase(BaseDriver):
             msg = self.protocol.encode_command(a, b, enable=enable, counter=self._counter)
         except MessageError as err:  # cannot happen after _validated; never send a frame we cannot encode
             raise DeviceError(f"wheel command ({a:g}, {b:g}) not encodable: {err}") from err
-        last_err: can.CanError | None = None
-        for attempt in range(1 + self.settings.send_retries):
+        try:
+            self.bus.send(msg, timeout=self._period / 4)
+        except can.CanError as err:
+            failed = err  # retried outside this handler, so that a DeviceError is chained as before
+        else:
+            self._counter = (self._counter + 1) % 16
+            self._failures = 0
+            return
+        self._retry_send(msg, failed)  # DeviceError if every retry fails too
+
+    def _retry_send(self, msg: can.Message, first_err: can.CanError) -> None:
+        """Attempts 2 to 1 + send_retries of a frame whose first send failed (kept off the common path)."""
+        last_err = first_err
+        log.debug("CAN send failed (attempt %d): %s", 1, first_err)  # the caller logs the failure
+        for attempt in range(1, 1 + self.settings.send_retries):
             try:
                 self.bus.send(msg, timeout=self._period / 4)
             except can.CanError as err:
                 last_err = err
-                log.debug("CAN send failed (attempt %d): %s", attempt + 1, err)  # the caller logs the failure
+                log.debug("CAN send failed (attempt %d): %s", attempt + 1, err)
                 continue
             self._counter = (self._counter + 1) % 16
             self._failures = 0

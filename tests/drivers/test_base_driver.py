@@ -8,14 +8,25 @@ from collections.abc import Callable, Iterator
 from dataclasses import replace
 
 import can
+import numpy as np
 import pytest
 from can.interfaces.virtual import VirtualBus
 
-from drivers.base_driver import BaseDriver, BaseSettings, CanBase, CommandError, Lifecycle, LoopbackBase
+from drivers.base_driver import (
+    BaseDriver,
+    BaseSettings,
+    CanBase,
+    CommandError,
+    Lifecycle,
+    LoopbackBase,
+    _axes_function,
+    _clamp,
+    _step_toward,
+)
 from drivers.can_protocol import BaseProtocol, load_database
 from tests.drivers.conftest import FakeClock
 from wmr_hil.errors import DeviceError, LifecycleError
-from wmr_hil.kinematics.drive import DriveKind
+from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
 
 SETTINGS = BaseSettings(can="virtual:test", v_max=1.0, w_max=2.0, a_max=1.0, alpha_max=4.0, cmd_timeout=0.1)
 PERIOD = 1.0 / SETTINGS.rate_hz
@@ -270,3 +281,161 @@ class TestCanBase:
             open_bus("slcan:/dev/ttyNOPE@500000")
         with pytest.raises(DeviceError, match="can9"):
             open_bus("socketcan:can9")
+
+
+class _ReferenceCommandPath:
+    """The command path as first written (Twist values, builtin min/max, ``DriveKinematics.axes_from_twist``):
+    the driver's faster spelling of it must give the same floats, bit for bit."""
+
+    def __init__(self, settings: BaseSettings, start: float) -> None:
+        self.s = settings
+        self.kinematics = settings.drive_kinematics()
+        self.limits = BaseProtocol(self.kinematics.kind).command_limits()
+        self.period = 1.0 / settings.rate_hz
+        self.target = self.output = Twist(0.0, 0.0)
+        self.last_ramp = start
+        self.commands = self.rejected = self.saturated = self.wheel_scaled = 0
+
+    def command(self, v: float, w: float, now: float) -> tuple[float, float]:
+        """The wheel axes sent for command (v, w) at ``now``; CommandError as the driver raises it."""
+        s, k = self.s, self.kinematics
+        if not (math.isfinite(v) and math.isfinite(w)):
+            self.rejected += 1
+            raise CommandError(f"command ({v}, {w}) is not finite")
+        a, b = k.axes_from_twist(v, w)
+        if abs(a) > self.limits[0] or abs(b) > self.limits[1]:
+            self.rejected += 1
+            raise CommandError(f"command ({v:g} m/s, {w:g} rad/s) is beyond the protocol's range")
+        limited = Twist(max(-s.v_max, min(s.v_max, v)), max(-s.w_max, min(s.w_max, w)))
+        if k.kind is DriveKind.DIFFERENTIAL:
+            a, b = k.axes_from_twist(limited.v, limited.w)
+            peak = max(abs(a), abs(b))
+            if peak > s.wheel_speed_max:
+                scale = s.wheel_speed_max / peak
+                limited = Twist(limited.v * scale, limited.w * scale)
+                self.wheel_scaled += 1
+        if limited != Twist(v, w):
+            self.saturated += 1
+        self.commands += 1
+        self.target = limited
+        dt = min(max(now - self.last_ramp, 0.0), 2 * self.period)
+        self.last_ramp = now
+        step_v, step_w = s.a_max * dt, s.alpha_max * dt
+        self.output = Twist(
+            self.output.v + max(-step_v, min(step_v, self.target.v - self.output.v)),
+            self.output.w + max(-step_w, min(step_w, self.target.w - self.output.w)),
+        )
+        return k.axes_from_twist(self.output.v, self.output.w)
+
+
+def _bits(x: float) -> str:
+    return float(x).hex()
+
+
+def _scripted_commands(settings: BaseSettings) -> Iterator[tuple[float, float, float]]:
+    """(clock step, v, w): seeded random commands within, at and beyond every limit, ties, signed zeros,
+    ints, non-finite values; clock steps of zero, backwards and beyond the 2-period ramp cap."""
+    rng = np.random.default_rng(0)
+    special = [0.0, -0.0, 0, 1, -2, settings.v_max, -settings.v_max, settings.w_max, -settings.w_max, 50.0, -1e3]
+    steps = [0.0, 0.0005, 0.001, 0.002, PERIOD, 0.05, -0.001]
+    for _ in range(600):
+        step = steps[rng.integers(len(steps))] if rng.random() < 0.5 else float(rng.uniform(0.0, 0.01))
+        v, w = (
+            special[rng.integers(len(special))] if rng.random() < 0.25 else float(rng.uniform(-1.5, 1.5) * scale)
+            for scale in (1.0, 2.0)
+        )
+        if rng.random() < 0.03:
+            v = [math.nan, math.inf, -math.inf][rng.integers(3)]
+        yield step, v, w
+
+
+class TestCommandPathEquivalence:
+    @pytest.mark.parametrize(
+        "settings",
+        [
+            SETTINGS,
+            replace(SETTINGS, kinematics="differential", wheel_radius=0.1, track_width=0.5, wheel_speed_max=10.0),
+            replace(SETTINGS, kinematics="differential", wheel_radius=0.07, track_width=0.33, wheel_speed_max=15.0),
+        ],
+        ids=["synchro", "differential", "differential-odd"],
+    )
+    def test_frames_outputs_stats_and_latency_match_the_reference(self, settings, clock, bus_pair) -> None:
+        host, base = bus_pair
+        written: list[tuple[float, float, bool]] = []
+
+        class Recording(CanBase):
+            def _write_axes(self, a: float, b: float, enable: bool) -> None:
+                written.append((a, b, enable))
+                super()._write_axes(a, b, enable)
+
+        wall = iter(range(10**9, 2 * 10**9, 1_000))
+        driver = Recording(host, settings, clock=clock, wall_ns=lambda: next(wall))
+        driver.configure()
+        driver.activate()
+        base.recv(timeout=0)
+        written.clear()
+        proto = BaseProtocol(DriveKind(settings.kinematics))
+        ref = _ReferenceCommandPath(settings, clock.t)
+        counter = 1
+        expected_latency: list[tuple[int, int]] = []
+        for k, (step, v, w) in enumerate(_scripted_commands(settings)):
+            clock.advance(step)
+            frame_stamp_ns, arrival_ns = (0 if k % 7 == 0 else 10**9 - 5_000), (0 if k % 11 == 0 else 10**9 - 300)
+            try:
+                expected = ref.command(v, w, clock.t)
+            except CommandError as err:
+                with pytest.raises(CommandError) as raised:
+                    driver.command(v, w, frame_stamp_ns=frame_stamp_ns, arrival_ns=arrival_ns)
+                assert str(raised.value) == str(err)
+                assert not written and base.recv(timeout=0) is None  # nothing unvalidated reaches a motor
+                continue
+            driver.command(v, w, frame_stamp_ns=frame_stamp_ns, arrival_ns=arrival_ns)
+            ((a, b, enable),) = written
+            written.clear()
+            assert (_bits(a), _bits(b), enable) == (_bits(expected[0]), _bits(expected[1]), True)
+            assert (_bits(driver.output.v), _bits(driver.output.w)) == (_bits(ref.output.v), _bits(ref.output.w))
+            frame = base.recv(timeout=0)
+            assert bytes(frame.data) == bytes(proto.encode_command(*expected, enable=True, counter=counter).data)
+            counter = (counter + 1) % 16
+            expected_latency.append((frame_stamp_ns, arrival_ns))
+        stats = driver.stats
+        assert (stats.commands, stats.rejected, stats.saturated) == (ref.commands, ref.rejected, ref.saturated)
+        assert stats.frames_sent == 1 + ref.commands and stats.send_errors == 0
+        # The script reached every branch: rejections, saturation, the wheel speed limit, plain commands.
+        assert ref.rejected > 10 and ref.saturated > 50 and ref.commands > ref.saturated + 50
+        assert ref.wheel_scaled > 10 if settings.kinematics == "differential" else ref.wheel_scaled == 0
+        sent = [10**9 + 1_000 * i for i in range(len(expected_latency))]
+        assert list(driver.latency.from_frame_ns) == [
+            t - f for t, (f, _) in zip(sent, expected_latency, strict=True) if f > 0
+        ]
+        assert list(driver.latency.from_arrival_ns) == [
+            t - a for t, (_, a) in zip(sent, expected_latency, strict=True) if a > 0
+        ]
+        driver.close()
+
+
+SPECIAL = [-0.0, 0.0, 0, 1, -1, 1.0, -1.0, 0.5, -0.5, 2.0, 1e-300, math.inf, -math.inf, math.nan]
+
+
+def _same(x: object, y: object) -> bool:
+    """Bit for bit: the same type and repr (so signed zeros, NaN, int against float are told apart)."""
+    return type(x) is type(y) and repr(x) == repr(y)
+
+
+@pytest.mark.parametrize("limit", SPECIAL)
+def test_spelled_out_min_max_are_the_builtins_exactly(limit: float) -> None:
+    for value in SPECIAL:
+        assert _same(_clamp(value, limit), max(-limit, min(limit, value))), (value, limit)
+        for current in SPECIAL:
+            expected = current + max(-limit, min(limit, value - current))
+            assert _same(_step_toward(current, value, limit), expected), (current, value, limit)
+
+
+@pytest.mark.parametrize("kinematics", [DriveKinematics(), DriveKinematics(DriveKind.DIFFERENTIAL, 0.07, 0.33)])
+def test_axes_function_is_axes_from_twist_exactly(kinematics: DriveKinematics) -> None:
+    rng = np.random.default_rng(0)
+    axes = _axes_function(kinematics)
+    pairs = [(v, w) for v in SPECIAL for w in SPECIAL] + [tuple(p) for p in rng.normal(0.0, 2.0, (500, 2)).tolist()]
+    for v, w in pairs:
+        got, expected = axes(v, w), kinematics.axes_from_twist(v, w)
+        assert _same(got[0], expected[0]) and _same(got[1], expected[1]), (v, w)

@@ -79,20 +79,24 @@ class CommandInput:
         if arrival_ns is None:
             arrival_ns = time.time_ns()
             self.node.counters.received += 1
-        if self._last_seq is not None and cmd.seq > self._last_seq + 1:
-            self.skipped += cmd.seq - self._last_seq - 1
-        self._last_seq = cmd.seq
+        seq, last_seq = cmd.seq, self._last_seq  # once per frame: each attribute read once
+        if last_seq is not None and seq > last_seq + 1:
+            self.skipped += seq - last_seq - 1
+        self._last_seq = seq
         try:
             self.driver.command(cmd.v_c, cmd.w_c, frame_stamp_ns=cmd.frame_stamp_ns, arrival_ns=arrival_ns)
         except (CommandError, WmrError) as err:  # CommandError, or LifecycleError while stopping
             self.node.counters.rejected += 1
-            self.rejects.by_reason[str(err)] += 1
-            if self.rejects.by_reason[str(err)] <= 5:
-                log.warning("command seq %d dropped: %s", cmd.seq, err)
+            reason = str(err)
+            self.rejects.by_reason[reason] += 1
+            if self.rejects.by_reason[reason] <= 5:
+                log.warning("command seq %d dropped: %s", seq, err)
             return
-        if self.latency_log is not None and self.driver.latency.from_arrival_ns:
-            sent_ns = arrival_ns + self.driver.latency.from_arrival_ns[-1]
-            self.latency_log.write(f"{cmd.frame_stamp_ns},{arrival_ns},{sent_ns}\n")
+        if self.latency_log is not None:
+            from_arrival_ns = self.driver.latency.from_arrival_ns
+            if from_arrival_ns:
+                sent_ns = arrival_ns + from_arrival_ns[-1]
+                self.latency_log.write(f"{cmd.frame_stamp_ns},{arrival_ns},{sent_ns}\n")
 
 
 def _health_level(driver: BaseDriver) -> HealthLevel:

@@ -1,0 +1,79 @@
+"""``wmr-hil base``'s command input: what each command does to the driver, the counters and the latency log."""
+
+from __future__ import annotations
+
+import io
+import logging
+from types import SimpleNamespace
+
+import pytest
+
+from drivers.base_driver import BaseSettings, LoopbackBase
+from tests.drivers.conftest import FakeClock
+from wmr_hil.messages import VelocityCommand
+from wmr_hil.nodes.base import CommandInput
+from wmr_hil.runtime import Counters
+
+FRAME_NS = 1_000_000_000
+
+
+def _input(latency_log: io.StringIO | None = None) -> tuple[CommandInput, LoopbackBase, SimpleNamespace]:
+    wall = iter(range(2 * FRAME_NS, 3 * FRAME_NS, 1_000))  # each send 1 us after the previous one
+    driver = LoopbackBase(BaseSettings(can="virtual:test"), clock=FakeClock(), wall_ns=lambda: next(wall))
+    driver.configure()
+    driver.activate()
+    node = SimpleNamespace(robot="wmr1", counters=Counters())
+    return CommandInput(node, driver, latency_log), driver, node  # type: ignore[arg-type]
+
+
+def _command(seq: int, v: float = 0.2, w: float = 0.1) -> VelocityCommand:
+    return VelocityCommand(FRAME_NS + seq, seq, v, w, FRAME_NS + seq - 500, seq)
+
+
+def test_commands_drive_count_gaps_and_write_the_latency_log() -> None:
+    log_file = io.StringIO()
+    commands, driver, node = _input(log_file)
+    sent = len(driver.sent)
+    commands.apply(_command(1), arrival_ns=2 * FRAME_NS - 300)
+    commands.apply(_command(2), arrival_ns=2 * FRAME_NS - 200)
+    commands.apply(_command(5, 0.3), arrival_ns=2 * FRAME_NS - 100)  # 3 and 4 never came
+    assert commands.skipped == 2 and driver.stats.commands == 3
+    assert len(driver.sent) == sent + 3 and driver.sent[-1][2] is True  # each sent at once, enabled
+    assert node.counters.received == 0  # counted by __call__, which decoded them
+    # sent_ns = 2 s + 1 us per send before (the wall clock above): the log's third column.
+    assert log_file.getvalue().splitlines() == [
+        f"{FRAME_NS + 1 - 500},{2 * FRAME_NS - 300},{2 * FRAME_NS}",
+        f"{FRAME_NS + 2 - 500},{2 * FRAME_NS - 200},{2 * FRAME_NS + 1_000}",
+        f"{FRAME_NS + 5 - 500},{2 * FRAME_NS - 100},{2 * FRAME_NS + 2_000}",
+    ]
+    commands.apply(_command(6))  # handed over in this process: it counts as received here
+    assert node.counters.received == 1 and driver.stats.commands == 4
+
+
+def test_invalid_commands_are_counted_by_reason_and_logged_five_times(caplog) -> None:
+    log_file = io.StringIO()
+    commands, driver, node = _input(log_file)
+    sent = len(driver.sent)
+    with caplog.at_level(logging.WARNING, logger="wmr_hil.base"):
+        for seq in range(1, 8):
+            commands.apply(_command(seq, 50.0), arrival_ns=2 * FRAME_NS)  # beyond the protocol's range
+    reason = "command (50 m/s, 0.1 rad/s) is beyond the protocol's range"
+    assert dict(commands.rejects.by_reason) == {reason: 7}
+    assert node.counters.rejected == 7 and driver.stats.rejected == 7
+    assert [r.getMessage() for r in caplog.records] == [f"command seq {s} dropped: {reason}" for s in range(1, 6)]
+    assert len(driver.sent) == sent and log_file.getvalue() == ""  # nothing reached a motor or the log
+    driver.deactivate()
+    commands.apply(_command(8), arrival_ns=2 * FRAME_NS)  # a LifecycleError while stopping: dropped too
+    assert node.counters.rejected == 8
+    assert commands.rejects.by_reason["command needs the driver active, it is inactive"] == 1
+
+
+@pytest.mark.parametrize("payload", [b"", b"junk" * 20])
+def test_undecodable_samples_are_rejected_before_the_driver(payload: bytes) -> None:
+    commands, driver, node = _input()
+    commands(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload)))  # type: ignore[arg-type]
+    assert (node.counters.received, node.counters.rejected, driver.stats.commands) == (1, 1, 0)
+    good = _command(1).encode()
+    commands(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: good)))  # type: ignore[arg-type]
+    assert (node.counters.received, node.counters.rejected, driver.stats.commands) == (2, 1, 1)
+    assert driver.latency.summary()["samples"] == 1
