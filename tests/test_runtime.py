@@ -28,7 +28,7 @@ def test_a_slow_callback_skips_to_the_newest_samples_and_close_stops_its_thread(
     try:
         with Node("latest", "rt1", zenoh_router, handle_signals=False) as node:
             node.subscribe_latest("wmr/rt1/test/latest", slow, depth=2)
-            worker = next(iter(node._workers.values())).thread
+            worker = next(iter(node._workers.values()))
             pub = probe.declare_publisher("wmr/rt1/test/latest")
             assert _wait(lambda: pub.matching_status.matching)
             pub.put(b"0")
@@ -70,3 +70,14 @@ def test_a_stop_that_hangs_prints_every_threads_stack() -> None:
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert "most recent call first" in done.stderr and "in stuck_in_shutdown" in done.stderr, done.stderr
+
+
+def test_close_ends_a_latest_thread_that_never_got_a_sample(zenoh_router: ZenohSettings) -> None:
+    """The thread waits in Zenoh's recv(); undeclaring closes the channel, so it returns at once."""
+    with Node("latest", "rt1", zenoh_router, handle_signals=False) as node:
+        node.subscribe_latest("wmr/rt1/test/idle", lambda sample: None)
+        worker = next(iter(node._workers.values()))
+        time.sleep(0.1)
+        assert worker.is_alive()
+        started = time.monotonic()
+    assert not worker.is_alive() and time.monotonic() - started < 1.0

@@ -9,9 +9,10 @@ SIGINT and SIGTERM set ``node.stopping``; leaving the block undeclares the token
 session (an unclosed session with a callback subscriber would keep the process alive). Subscriber
 callbacks run in Zenoh's threads: ``subscribe`` wraps them so that one exception is logged and
 counted instead of silently ending the subscriber. ``subscribe_latest`` is for a stream where only
-the newest sample matters (frames, velocity commands): the samples wait in a ring of two, so a
-callback slower than the stream skips to the newest instead of answering ever older ones from a
-growing queue (the caller counts what was skipped from the messages' sequence numbers).
+the newest sample matters (frames, velocity commands): the samples wait in a ring of two (Zenoh's
+RingChannel), so a callback slower than the stream skips to the newest instead of answering ever
+older ones from a growing queue (the caller counts what was skipped from the messages' sequence
+numbers).
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ import logging
 import signal
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import FrameType, TracebackType
@@ -54,21 +54,6 @@ class Counters:
     dropped: int = 0
 
 
-@dataclass(frozen=True)
-class _Worker:
-    """A ``subscribe_latest`` thread and how to stop it once its subscriber is undeclared."""
-
-    thread: threading.Thread
-    closed: threading.Event
-    ready: threading.Condition
-
-    def stop(self) -> None:
-        """Let the thread finish the samples it holds (a command already received) and return."""
-        with self.ready:
-            self.closed.set()
-            self.ready.notify()
-
-
 class Node:
     """One process's session, token and stop flag. Not reentrant; use as a context manager."""
 
@@ -94,7 +79,7 @@ class Node:
         self._session: zenoh.Session | None = None
         self._token: Any = None
         self._declared: list[Any] = []
-        self._workers: dict[int, _Worker] = {}  # id(subscriber) -> its subscribe_latest thread
+        self._workers: dict[int, threading.Thread] = {}  # id(subscriber) -> its subscribe_latest thread
         self._previous_handlers: dict[int, Any] = {}
         self._health_pub: zenoh.Publisher | None = None
         self._health_seq = 0
@@ -150,9 +135,8 @@ class Node:
                 except Exception:  # already gone with a failing session: nothing left to release
                     log.debug("undeclare failed", exc_info=True)
                 worker = self._workers.pop(id(entity), None)
-                if worker is not None:
-                    worker.stop()
-                    worker.thread.join(WORKER_JOIN_TIMEOUT)  # its last callback ends before what it publishes on goes
+                if worker is not None:  # undeclared: its channel is closed and the thread returns
+                    worker.join(WORKER_JOIN_TIMEOUT)  # its last callback ends before what it publishes on goes
             self._declared.clear()
             if self._token is not None:
                 self._token.undeclare()
@@ -199,35 +183,27 @@ class Node:
         the oldest of them each time it is free; older samples are dropped uncounted. A depth of 2
         keeps a sample that arrives right behind another one (a rejected message, then a good one).
 
-        The ring is a deque filled by Zenoh's callback, not Zenoh's RingChannel: a thread blocked in
-        RingChannel.recv() sits in Zenoh's native code, and if it has not woken by interpreter exit
-        (a slow machine: the CI VM) the process aborts ("FATAL: exception not rethrown", SIGABRT)
-        instead of exiting. This worker only ever waits in Python."""
-        ring: deque[zenoh.Sample] = deque(maxlen=depth)
-        ready = threading.Condition()
-        closed = threading.Event()
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            with ready:
-                ring.append(sample)
-                ready.notify()
-
-        sub = self.session.declare_subscriber(key, on_sample)
+        The ring is Zenoh's RingChannel and the thread waits in its handler's ``recv()``: Zenoh's
+        receive thread only pushes the sample (no Python, no GIL), so a frame costs one thread
+        wake-up instead of a Python callback taking the GIL to wake a Python waiter (~30 us less per
+        hop here). The thread receives from the handler, not the subscriber: ``undeclare`` closes
+        the channel, ``recv()`` then raises, and the thread returns before ``close`` goes on (a
+        thread still waiting in Zenoh's native code at interpreter exit aborts the process)."""
+        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(depth))
+        handler = sub.handler
         guarded = self._guarded(key, callback)
 
         def work() -> None:
             while True:
-                with ready:
-                    while not ring:
-                        if closed.is_set():
-                            return
-                        ready.wait(0.5)
-                    sample = ring.popleft()
+                try:
+                    sample = handler.recv()
+                except zenoh.ZError:  # the channel is closed: undeclared
+                    return
                 guarded(sample)
 
         worker = threading.Thread(target=work, name=f"{self.process} {key}", daemon=True)
         self._declared.append(sub)
-        self._workers[id(sub)] = _Worker(worker, closed, ready)
+        self._workers[id(sub)] = worker
         worker.start()
         return sub
 
