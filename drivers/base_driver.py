@@ -320,8 +320,9 @@ class BaseDriver:
             self.stats.saturated += 1
         return limited_v, limited_w
 
-    def command(self, v: float, w: float, *, frame_stamp_ns: int = 0, arrival_ns: int = 0) -> None:
-        """Set the twist to drive (m/s, rad/s) and send the wheel command at once.
+    def command(self, v: float, w: float, *, frame_stamp_ns: int = 0, arrival_ns: int = 0) -> int | None:
+        """Set the twist to drive (m/s, rad/s) and send the wheel command at once; the send time
+        (CLOCK_REALTIME ns), or None when the frame could not be sent (counted in ``stats``).
 
         ``frame_stamp_ns`` (the camera frame's capture stamp) and ``arrival_ns`` (when the command was
         received), both CLOCK_REALTIME, are recorded against the frame's send time in ``latency``.
@@ -340,8 +341,11 @@ class BaseDriver:
             if self._timed_out:
                 log.info("commands resumed")
                 self._timed_out = False
-            if self._emit(now):
-                self.latency.add(frame_stamp_ns, arrival_ns, self._wall_ns())
+            if not self._emit(now):
+                return None
+            sent_ns = self._wall_ns()
+            self.latency.add(frame_stamp_ns, arrival_ns, sent_ns)
+            return sent_ns
 
     # --- periodic work ---------------------------------------------------------------------------------
 

@@ -77,3 +77,21 @@ def test_undecodable_samples_are_rejected_before_the_driver(payload: bytes) -> N
     commands(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: good)))  # type: ignore[arg-type]
     assert (node.counters.received, node.counters.rejected, driver.stats.commands) == (2, 1, 1)
     assert driver.latency.summary()["samples"] == 1
+
+
+def test_a_command_whose_frame_was_not_sent_writes_no_latency_line(monkeypatch) -> None:
+    """The log's line is this command's own send time or nothing: a failed send (counted in the
+    driver's stats) must not repeat the previous command's latency."""
+    from wmr_hil.errors import DeviceError
+
+    log_file = io.StringIO()
+    commands, driver, _ = _input(log_file)
+    commands.apply(_command(1), arrival_ns=2 * FRAME_NS - 300)
+
+    def broken(*_args) -> None:
+        raise DeviceError("bus gone")
+
+    monkeypatch.setattr(driver, "_write_axes", broken)
+    commands.apply(_command(2), arrival_ns=2 * FRAME_NS - 200)
+    assert driver.stats.send_errors == 1 and driver.stats.commands == 2
+    assert log_file.getvalue().splitlines() == [f"{FRAME_NS + 1 - 500},{2 * FRAME_NS - 300},{2 * FRAME_NS}"]

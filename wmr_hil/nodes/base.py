@@ -84,7 +84,7 @@ class CommandInput:
             self.skipped += seq - last_seq - 1
         self._last_seq = seq
         try:
-            self.driver.command(cmd.v_c, cmd.w_c, frame_stamp_ns=cmd.frame_stamp_ns, arrival_ns=arrival_ns)
+            sent_ns = self.driver.command(cmd.v_c, cmd.w_c, frame_stamp_ns=cmd.frame_stamp_ns, arrival_ns=arrival_ns)
         except (CommandError, WmrError) as err:  # CommandError, or LifecycleError while stopping
             self.node.counters.rejected += 1
             reason = str(err)
@@ -92,11 +92,8 @@ class CommandInput:
             if self.rejects.by_reason[reason] <= 5:
                 log.warning("command seq %d dropped: %s", seq, err)
             return
-        if self.latency_log is not None:
-            from_arrival_ns = self.driver.latency.from_arrival_ns
-            if from_arrival_ns:
-                sent_ns = arrival_ns + from_arrival_ns[-1]
-                self.latency_log.write(f"{cmd.frame_stamp_ns},{arrival_ns},{sent_ns}\n")
+        if self.latency_log is not None and sent_ns is not None:  # a frame that was not sent has no line
+            self.latency_log.write(f"{cmd.frame_stamp_ns},{arrival_ns},{sent_ns}\n")
 
 
 def _health_level(driver: BaseDriver) -> HealthLevel:
