@@ -122,3 +122,30 @@ def test_the_rejector_gives_what_reject_outliers_gives(camera) -> None:
         OutlierRejector(line, camera, settings)(line)
     with pytest.raises(TooFewPointsError):
         OutlierRejector(line, camera, settings).kept(line)
+
+
+def test_a_taught_image_has_one_shared_target_set_whose_last_fit_is_reused() -> None:
+    """A dot tracker and an outlier rejector built from one taught image and camera share their
+    TaughtTargets; the second fit of the same frame's points is the first one's result, and other
+    points are fitted afresh: the same floats as fitting them directly."""
+    from wmr_hil.geometry.camera import m_from_pixels
+    from wmr_hil.vision.dots import DotTracker
+    from wmr_hil.vision.outliers import taught_targets
+
+    taught, seen = _scene(6)
+    shared = taught_targets(taught.ids, taught.uv, CAMERA)
+    assert taught_targets(list(taught.ids), taught.uv.tolist(), CAMERA) is shared
+    assert OutlierRejector(taught, CAMERA, OutlierSettings())._targets is shared
+    assert DotTracker(taught.ids, taught.uv, CAMERA)._targets is shared
+    assert taught_targets(taught.ids, taught.uv + 0.5, CAMERA) is not shared
+    assert taught_targets(taught.ids, taught.uv, CAMERA.scaled(1.01)) is not shared
+
+    direct = shared.fit(seen.ids, m_from_pixels(seen.uv, CAMERA))
+    first = shared.fit_pixels(seen.ids, seen.uv)
+    assert first == direct
+    assert shared.fit_pixels(seen.ids, seen.uv.copy()) is first  # the same points: remembered
+    moved = seen.uv + np.array([0.25, 0.0])
+    again = shared.fit_pixels(seen.ids, moved)
+    assert again is not first and again == shared.fit(seen.ids, m_from_pixels(moved, CAMERA))
+    three = shared.fit_pixels(seen.ids[:3], seen.uv[:3])
+    assert three == shared.fit(seen.ids[:3], m_from_pixels(seen.uv[:3], CAMERA))

@@ -68,11 +68,11 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from wmr_hil.errors import ConfigError, GeometryError
+from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels, pixels_from_m
 from wmr_hil.geometry.homography import TopRows
 from wmr_hil.jit import jit_allowed, numba_wanted
-from wmr_hil.vision.outliers import TaughtTargets, planar_fit_errors
+from wmr_hil.vision.outliers import taught_targets
 
 logger = logging.getLogger(__name__)
 
@@ -704,8 +704,8 @@ class DotTracker:
         self.identifications = 0  # full (re)identifications that succeeded
         self._frame = 0
         self._failed: tuple[int, int] | None = None  # (frame, detection count) of the last failed attempt
-        self._K = intrinsics.K
-        self._targets = TaughtTargets(self.taught_ids, self._m_star)  # m* prepared per set of tracked ids
+        # m* prepared per set of tracked ids, shared with an outlier rejector of the same taught image
+        self._targets = taught_targets(self.taught_ids, self.taught_uv, intrinsics)
 
     def reset(self) -> None:
         self._uv.clear()
@@ -770,7 +770,7 @@ class DotTracker:
         for (pu, pv), (u, v) in zip(pred, meas, strict=True):
             if not (u - pu) ** 2 + (v - pv) ** 2 <= gate * gate:  # also False for NaN: not found
                 return None
-        fit = self._fit(ids, m_from_pixels(uv, self.intrinsics))
+        fit = self._targets.fit_pixels(ids, uv)  # the outlier rejector fits these same points next
         if fit is None or max(fit[1]) > self.settings.identify.tol_px:
             return None
         self._frame += 1
@@ -814,7 +814,7 @@ class DotTracker:
         m_det = m_from_pixels(det_uv, self.intrinsics)
         while True:
             ids = tuple(matched)
-            fit = self._fit(ids, m_det[list(matched.values())])
+            fit = self._targets.fit(ids, m_det[list(matched.values())])
             if fit is None or not self._in_front(fit[0]):
                 return matched, False
             h, errors = fit
@@ -837,18 +837,6 @@ class DotTracker:
                 matched[self.taught_ids[k]] = int(free[j])
                 added = True
         return matched, added
-
-    def _fit(self, ids: tuple[int, ...], m: NDArray[np.float64]) -> tuple[TopRows, list[float]] | None:
-        """The planar homography fitted to tracks ``ids`` at normalized points m (rows in that order)
-        and each one's transfer error (undistorted px); None if they are degenerate (collinear, at
-        camera height). m* is prepared once per set of ids."""
-        target = self._targets.usable(ids)
-        if target is None:
-            return None
-        try:
-            return planar_fit_errors(target, m, self._K)
-        except GeometryError:
-            return None
 
     def _in_front(self, h: TopRows) -> bool:
         """``_physical`` of one model in plain floats: every taught point in front, det H > 0."""

@@ -28,6 +28,7 @@ and ``planar_inliers`` returns all points as inliers with ``identifiable=False``
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -217,13 +218,22 @@ def reject_outliers(
 
 class TaughtTargets:
     """The taught points m* prepared (``planar_target``) for each subset of ids a view shows, once per
-    subset: ids come and go with the view, so at most ``max_size`` subsets are kept."""
+    subset: ids come and go with the view, so at most ``max_size`` subsets are kept.
 
-    def __init__(self, ids: tuple[int, ...], m_star: NDArray[np.float64], max_size: int = 64) -> None:
+    Get one with ``taught_targets``: a pipeline's dot tracker and outlier rejector, built from the same
+    taught image and camera, then share it, and ``fit_pixels`` fits a frame's points once for both."""
+
+    def __init__(
+        self, ids: tuple[int, ...], uv_star: NDArray[np.float64], intrinsics: Intrinsics, max_size: int = 64
+    ) -> None:
         self.index = {i: k for k, i in enumerate(ids)}
-        self._m_star = m_star
+        self.intrinsics = intrinsics
+        self.K = intrinsics.K
+        self._m_star = m_from_pixels(uv_star, intrinsics)
         self._max_size = max_size
         self._targets: dict[tuple[int, ...], PlanarTarget | None] = {}
+        # the last fit_pixels call and its result, one tuple: a reader never pairs a key with the wrong fit
+        self._last: tuple[tuple[tuple[int, ...], bytes], tuple[TopRows, list[float]] | None] | None = None
 
     def usable(self, ids: tuple[int, ...]) -> PlanarTarget | None:
         """m* of ``ids`` (all taught), prepared; None if they cannot fit eqs. (15)-(17) (collinear,
@@ -241,6 +251,42 @@ class TaughtTargets:
             self._targets[ids] = target
         return target
 
+    def fit(self, ids: tuple[int, ...], m: NDArray[np.float64]) -> tuple[TopRows, list[float]] | None:
+        """``planar_fit_errors`` of the points m (rows in ``ids``' order) against m* of ``ids``; None
+        where those cannot fit (``usable``) or the fit is degenerate (GeometryError)."""
+        target = self.usable(ids)
+        if target is None:
+            return None
+        try:
+            return planar_fit_errors(target, m, self.K)
+        except GeometryError:
+            return None
+
+    def fit_pixels(self, ids: tuple[int, ...], uv: NDArray[np.float64]) -> tuple[TopRows, list[float]] | None:
+        """``fit`` of pixels uv (N, 2) in this camera. The last call is remembered: the tracker and the
+        outlier rejector fit the same points of a frame, and the second gets the first's result (the
+        same inputs, so the same floats). Callers must not change what it returns."""
+        key = (ids, np.ascontiguousarray(uv, dtype=np.float64).tobytes())
+        last = self._last
+        if last is not None and last[0] == key:
+            return last[1]
+        fit = self.fit(ids, m_from_pixels(uv, self.intrinsics))
+        self._last = (key, fit)
+        return fit
+
+
+def taught_targets(ids: tuple[int, ...] | list[int], uv_star: ArrayLike, intrinsics: Intrinsics) -> TaughtTargets:
+    """The process's TaughtTargets of one taught image (ids, pixels) in one camera: the same instance
+    for the same inputs (at most 16 kept), so everything built from that image shares its prepared m*
+    and its last fit. Its results are pure functions of their inputs: sharing changes no output."""
+    uv = np.ascontiguousarray(uv_star, dtype=np.float64).reshape(-1, 2)
+    return _taught_targets(tuple(int(i) for i in ids), uv.tobytes(), intrinsics)
+
+
+@functools.lru_cache(maxsize=16)
+def _taught_targets(ids: tuple[int, ...], uv_bytes: bytes, intrinsics: Intrinsics) -> TaughtTargets:
+    return TaughtTargets(ids, np.frombuffer(uv_bytes, dtype=np.float64).reshape(-1, 2).copy(), intrinsics)
+
 
 class OutlierRejector:
     """``reject_outliers`` against one desired image, with m* prepared once per set of ids.
@@ -255,8 +301,7 @@ class OutlierRejector:
         self.desired = desired
         self.intrinsics = intrinsics
         self.settings = settings
-        self._targets = TaughtTargets(desired.ids, m_from_pixels(desired.uv, intrinsics))
-        self._K = intrinsics.K
+        self._targets = taught_targets(desired.ids, desired.uv, intrinsics)
 
     def __call__(self, current: ImagePoints) -> tuple[ImagePoints, InlierResult]:
         fit = self._fast(current)
@@ -276,13 +321,8 @@ class OutlierRejector:
         """The fit when it keeps every point (``planar_inliers``' fast path); None: ask reject_outliers."""
         n = len(current)
         if self.settings.model == "planar" and n >= 3 and all(i in self._targets.index for i in current.ids):
-            target = self._targets.usable(current.ids)
-            if target is not None:
-                try:
-                    m = m_from_pixels(current.uv, self.intrinsics)
-                    h, errors = planar_fit_errors(target, m, self._K)
-                except GeometryError:
-                    return None  # reject_outliers raises the matching TooFewPointsError or error
-                if n <= 4 or max(errors) <= 0.5 * self.settings.threshold_px:
-                    return h, errors
+            # None: not fittable, or degenerate; reject_outliers raises the matching error then
+            fit = self._targets.fit_pixels(current.ids, current.uv)
+            if fit is not None and (n <= 4 or max(fit[1]) <= 0.5 * self.settings.threshold_px):
+                return fit
         return None
