@@ -128,6 +128,7 @@ class Node:
     def close(self) -> None:
         """Undeclare everything and close the session; safe to call twice."""
         session, self._session = self._session, None
+        waiting: list[threading.Thread] = []
         try:
             for entity in reversed(self._declared):
                 try:
@@ -137,13 +138,17 @@ class Node:
                 worker = self._workers.pop(id(entity), None)
                 if worker is not None:  # undeclared: its channel is closed and the thread returns
                     worker.join(WORKER_JOIN_TIMEOUT)  # its last callback ends before what it publishes on goes
+                    if worker.is_alive():
+                        waiting.append(worker)
             self._declared.clear()
             if self._token is not None:
                 self._token.undeclare()
                 self._token = None
         finally:
             if session is not None:
-                session.close()
+                session.close()  # closes a channel that a failed undeclare left open
+            for worker in waiting:  # not left in Zenoh's recv() at interpreter exit: that aborts
+                worker.join(WORKER_JOIN_TIMEOUT)
             self._restore_signals()
 
     def _restore_signals(self) -> None:
