@@ -12,14 +12,15 @@ It prints each hop's median and p99, frame -> CAN, the sustained frame and comma
 the camera's clock dropped (from its Health) and the frames that got no command, and each process's
 CPU share over the run.
 
-    python -m bench.e2e [FPS] [SECONDS] [peer|client] [processes|composed]
+    python -m bench.e2e [FPS] [SECONDS] [peer|client] [processes|composed] [CPU_DMA_LATENCY_US]
 
 ``peer`` (the default) is the robot's topology: every process a peer of the router, linked directly to
 the others; ``client`` routes every message through the router (the layout before peers), for a
 before/after comparison. ``composed`` runs ``wmr-hil robot`` (camera, servo and driver in one
 process) instead of the three processes: its hops are render, detect + track (the tracks handed to
 the servo; they are published after the CAN frame), tracks -> command at driver (the servo) and base
--> CAN.
+-> CAN. ``CPU_DMA_LATENCY_US`` (default -1: none) is ``[host] cpu_dma_latency_us`` for every process:
+0 holds the CPUs out of halting idle states while the run lasts (``wmr_hil.pm_qos``; needs root here).
 """
 
 from __future__ import annotations
@@ -137,11 +138,15 @@ def run(
     run_dir: str | None = None,
     zenoh_mode: str = "peer",
     layout: str = "processes",
+    cpu_dma_latency_us: int = -1,
 ) -> dict[str, Any]:
+    """``cpu_dma_latency_us`` >= 0: the processes hold that bound on the CPUs' wake-up latency
+    ([host], ``wmr_hil.pm_qos``; needs write access to /dev/cpu_dma_latency, else they run without)."""
     data = demo_scenario_dict()
     data["camera"] = {"fx": 260.0, "fy": 260.0, "cx": 130.0, "cy": 130.0, "width": 260, "height": 260}
     data["grabber"] = {"fps": fps}
     data["servo"] = {"newest_only": True}  # live: a servo that falls behind answers the newest frame
+    data["host"] = {"cpu_dma_latency_us": cpu_dma_latency_us}
     folder = Path(run_dir or tempfile.mkdtemp(prefix="wmr-hil-e2e-"))
     settings = DemoSettings(timeout=seconds, settle=0.0, layout=layout)
     demo = _LoggingDemo(scenario_from_dict(data), data, folder, settings)
@@ -184,6 +189,7 @@ def run(
         "fps_requested": fps,
         "layout": layout,
         "zenoh_mode": zenoh_mode,
+        "cpu_dma_latency_us": cpu_dma_latency_us,
         "frames_rate_hz": rate(camera_stamps),
         "command_rate_hz": rate(base_sent),
         "camera_frames": int(camera_stamps.size),
@@ -203,7 +209,8 @@ def run(
 
 def _print(r: dict[str, Any]) -> None:
     print(
-        f"end to end at {r['fps_requested']:g} frames/s requested, {r['layout']}, Zenoh {r['zenoh_mode']}s "
+        f"end to end at {r['fps_requested']:g} frames/s requested, {r['layout']}, Zenoh {r['zenoh_mode']}s, "
+        f"CPU wake-up bound {'none' if r['cpu_dma_latency_us'] < 0 else str(r['cpu_dma_latency_us']) + ' us'} "
         f"(load average before {r['load_average_before']:.2f}): "
         f"camera {r['frames_rate_hz']:.0f} frames/s sustained, dropped {r['camera_frames_dropped']} ticks; "
         f"{r['command_rate_hz']:.0f} commands/s, {r['frames_without_command']} of {r['camera_frames']} frames "
@@ -225,4 +232,5 @@ if __name__ == "__main__":
         float(sys.argv[2]) if len(sys.argv) > 2 else 6.0,
         zenoh_mode=sys.argv[3] if len(sys.argv) > 3 else "peer",
         layout=sys.argv[4] if len(sys.argv) > 4 else "processes",
+        cpu_dma_latency_us=int(sys.argv[5]) if len(sys.argv) > 5 else -1,
     )

@@ -146,6 +146,18 @@ for unit in wmr-hil.target wmr-hil-router.service wmr-hil-camera.service wmr-hil
     put 0644 "$deploy/$unit" "$units_dir/$unit"
 done
 put 0644 "$deploy/network/80-can.link" "$network_dir/80-can.link"
+put 0644 "$deploy/udev/70-wmr-hil-cpu-latency.rules" "$R/etc/udev/rules.d/70-wmr-hil-cpu-latency.rules"
+if [ "$live" = 1 ]; then
+    # The rule for the device as it is now (no reboot); a host without udev keeps it root-only, and
+    # the processes then run without the request (they say so in their log).
+    if command -v udevadm >/dev/null; then
+        run udevadm control --reload || say "warning: udevadm control --reload failed"
+        run udevadm trigger --settle --action=add --sysname-match=cpu_dma_latency ||
+            say "warning: udevadm trigger failed: /dev/cpu_dma_latency stays root-only until a reboot"
+    else
+        say "warning: no udevadm: /dev/cpu_dma_latency stays root-only ([host] cpu_dma_latency_us has no effect)"
+    fi
+fi
 if [ "$bench" = 1 ]; then
     put 0644 "$deploy/network/80-vcan0.netdev" "$network_dir/80-vcan0.netdev"
     put 0644 "$deploy/network/80-vcan0.network" "$network_dir/80-vcan0.network"

@@ -112,7 +112,8 @@ def test_the_composed_robot_never_runs_beside_the_parts_it_replaces() -> None:
     unit = parse_unit(DEPLOY / "wmr-hil-robot@.service")
     conflicts = set(" ".join(values(unit, "Unit", "Conflicts")).split())
     assert conflicts == {"wmr-hil-camera.service", "wmr-hil-servo.service", "wmr-hil-base@%i.service"}
-    assert one(unit, "Service", "DeviceAllow") == "char-video4linux rw"  # the camera's device
+    # the camera's devices, and PM QoS ([host] cpu_dma_latency_us)
+    assert values(unit, "Service", "DeviceAllow") == ["char-video4linux rw", "/dev/cpu_dma_latency w"]
 
 
 @pytest.mark.parametrize("name", [n for n in UNIT_FILES if n.endswith(".service")])
@@ -177,3 +178,16 @@ def test_default_config_is_accepted_by_every_process() -> None:
     assert section(SimBaseSettings, data, "sim_base").can == "socketcan:vcan0"
     grabber = section(GrabberSettings, data, "grabber")
     assert grabber.teach_file == section(ServoSettings, data, "servo").teach_file
+
+
+def test_the_frame_loops_units_may_hold_pm_qos_and_no_other_unit_may() -> None:
+    """[host] cpu_dma_latency_us is held by the camera process or the composed robot (PM QoS is one
+    bound for the whole host: one holder is enough); the udev rule lets the wmr-hil group write it."""
+    for other in UNIT_FILES:
+        if other.endswith(".service"):
+            allowed = "/dev/cpu_dma_latency w" in values(parse_unit(DEPLOY / other), "Service", "DeviceAllow")
+            assert allowed == (other in ("wmr-hil-camera.service", "wmr-hil-robot@.service")), other
+    rule = (DEPLOY / "udev" / "70-wmr-hil-cpu-latency.rules").read_text()
+    lines = [line for line in rule.splitlines() if line and not line.startswith("#")]
+    assert lines == ['KERNEL=="cpu_dma_latency", SUBSYSTEM=="misc", GROUP="wmr-hil", MODE="0660"']
+    assert "udev/70-wmr-hil-cpu-latency.rules" in (DEPLOY / "install.sh").read_text()

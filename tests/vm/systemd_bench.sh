@@ -91,6 +91,7 @@ doc["target"] = {"points": scenario.target_points.tolist()}
 doc["start"] = {"x": scenario.start.x, "y": scenario.start.y, "theta": scenario.start.theta}
 doc["grabber"] = {**doc["grabber"], "backend": "sim", "source": ""}
 doc["controller"] = dict(data["controller"])
+doc["host"] = {"cpu_dma_latency_us": 0}  # the robot unit holds PM QoS (udev rule, DeviceAllow=) while it runs
 open("/etc/wmr-hil/wmr-hil.toml", "w").write(dump_toml(doc))
 PY
 chown -R wmr-hil:wmr-hil /var/lib/wmr-hil
@@ -126,6 +127,10 @@ if [ "$kernel" = 1 ]; then  # under the unit's sandbox (W^X allowed for it alone
     check "$robot tracks its dots with the compiled kernel" \
         bash -c "journalctl -u $robot --no-pager | grep -q 'the compiled kernel is in use'"
 fi
+check "$robot holds the CPUs' wake-up latency (PM QoS, as wmr-hil through the udev rule)" \
+    bash -c "journalctl -u $robot --no-pager | grep -q 'holding the CPUs. wake-up latency at <= 0 us'"
+check "$robot's PM QoS request is in force (/dev/cpu_dma_latency reads 0)" \
+    bash -c "test \"\$(od -An -td4 -N4 /dev/cpu_dma_latency | tr -d ' ')\" = 0"
 check "$robot runs as wmr-hil" test "$(ps -o user= -p "$(systemctl show -p MainPID --value "$robot")")" = wmr-hil
 # The servo drove the simulated base: wheel commands with a non-zero drive speed (bytes 0-1).
 kill "$wheels" 2>/dev/null || true

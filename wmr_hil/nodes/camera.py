@@ -41,6 +41,7 @@ from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import HealthLevel, ImageMsg, PointTracks, RejectCounter, TruePose
+from wmr_hil.pm_qos import CpuLatencyRequest, HostSettings
 from wmr_hil.runtime import Node
 from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.teach import load_teach
@@ -309,6 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         data = load_toml(args.config) if args.config else {}
         robot = section(RobotSettings, data, "robot")
+        host = section(HostSettings, data, "host")
         zenoh_settings = section(ZenohSettings, data, "zenoh")
         settings = section(GrabberSettings, data, "grabber", grabber_overrides(args))
         scene = scene_from_config(data, need_target=settings.backend == "sim" or not settings.teach_file)
@@ -324,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     process_name = "camera" if settings.camera == "cam0" else f"camera-{settings.camera}"
     latency_log = open(args.latency_log, "w") if args.latency_log else None  # noqa: SIM115
     try:
-        with Node(process_name, robot.name, zenoh_settings) as node, camera:
+        with CpuLatencyRequest(host.cpu_dma_latency_us), Node(process_name, robot.name, zenoh_settings) as node, camera:
             process = CameraProcess(node, camera, pipeline, settings, latency_log)
             try:
                 run(node, camera, process, args.frames)

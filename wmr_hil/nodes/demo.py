@@ -110,6 +110,7 @@ def process_config(data: dict[str, Any], scenario: Scenario, run_dir: Path, robo
     cam = scenario.camera
     doc: dict[str, dict[str, Any]] = {
         "robot": {"name": robot},
+        "host": dict(data.get("host", {})),
         # Peers of the router that link to each other directly (gossip), as on the robot.
         "zenoh": {"mode": "peer", "connect": [endpoint], "listen": list(ROBOT_PEER_LISTEN)},
         "camera": {

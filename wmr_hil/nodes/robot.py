@@ -41,6 +41,7 @@ from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.errors import ConfigError, WmrError
 from wmr_hil.messages import HealthLevel
 from wmr_hil.nodes import base, camera, servo
+from wmr_hil.pm_qos import CpuLatencyRequest, HostSettings
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings
 from wmr_hil.vision.targets import TargetPipeline
@@ -94,6 +95,7 @@ class RobotParts:
     """What the config builds, before anything is opened."""
 
     robot: str
+    host: HostSettings
     zenoh: ZenohSettings
     grabber: GrabberSettings
     pipeline: TargetPipeline
@@ -109,6 +111,7 @@ def build_parts(data: dict[str, Any], args: argparse.Namespace) -> RobotParts:
     taught, intrinsics = camera.taught_image(grabber, scene)
     return RobotParts(
         robot=section(RobotSettings, data, "robot").name,
+        host=section(HostSettings, data, "host"),
         zenoh=section(ZenohSettings, data, "zenoh"),
         grabber=grabber,
         pipeline=camera.build_pipeline(grabber, taught, intrinsics),
@@ -152,6 +155,7 @@ def serve(
     """Open the nodes, the camera and the bus (onto ``stack``), run until stopped; 1 if the frame thread failed."""
     # Three nodes, one per part, so Health, liveliness and counters read as with three processes;
     # the driver's node handles SIGINT/SIGTERM and its stop flag stops the others.
+    stack.enter_context(CpuLatencyRequest(parts.host.cpu_dma_latency_us))
     driver_node = stack.enter_context(Node(base.PROCESS, parts.robot, parts.zenoh))
     stopping = driver_node.stopping
     grabber = parts.grabber

@@ -101,7 +101,7 @@ _SIM_KEYS = {
     "latency_periods": int,
 }
 #: Sections that belong to the multi-process run (``wmr-hil demo``); passed through unparsed here.
-PROCESS_SECTIONS = ("robot", "zenoh", "grabber", "servo", "base", "sim_base", "demo", "record")
+PROCESS_SECTIONS = ("robot", "host", "zenoh", "grabber", "servo", "base", "sim_base", "demo", "record")
 
 
 def _typed(section: str, key: str, value: Any, kind: type) -> Any:
