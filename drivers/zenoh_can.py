@@ -75,6 +75,7 @@ class ZenohCanBus(can.BusABC):
                 listen=tuple(zenoh_listen) if zenoh_listen is not None else base.listen,
                 lease_ms=zenoh_lease_ms or base.lease_ms,
                 config_file=zenoh_config_file if zenoh_config_file is not None else base.config_file,
+                runtime=base.runtime,
             )
             try:
                 session = open_session(settings)

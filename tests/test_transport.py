@@ -154,6 +154,65 @@ def test_bad_settings_are_config_errors() -> None:
         ZenohSettings(mode="satellite")
     with pytest.raises(ConfigError):
         ZenohSettings(connect=("localhost",))
+    with pytest.raises(ConfigError, match="runtime"):
+        ZenohSettings(runtime="fast")
+    assert ZenohSettings(runtime="(rx: (worker_threads: 3))").runtime.startswith("(rx")
+
+
+_THREADS = """
+import os, sys, time
+from pathlib import Path
+from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session
+first = open_session(ZenohSettings(sys.argv[2], (), ROBOT_PEER_LISTEN, runtime=sys.argv[1]))
+second = open_session(ZenohSettings("peer", (), ROBOT_PEER_LISTEN, runtime="separate"))
+first.declare_publisher("probe/x").put(b"1")  # the tx side is up too
+time.sleep(0.2)
+names = sorted({(t / "comm").read_text().strip().split("-")[0] for t in Path("/proc/self/task").iterdir()})
+print(" ".join(names) + "|" + os.environ.get("ZENOH_RUNTIME", "-"))
+second.close()
+first.close()
+"""
+
+
+def _zenoh_threads(runtime: str, env_runtime: str | None, mode: str) -> tuple[set[str], str, str]:
+    """Thread name prefixes of a process whose first session (a ``mode``) asks for ``runtime`` (and a
+    second one for "separate"), the ZENOH_RUNTIME it is left with, and its log."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if env_runtime is not None:
+        env["ZENOH_RUNTIME"] = env_runtime
+    out = subprocess.run(
+        [sys.executable, "-c", "import logging; logging.basicConfig()\n" + _THREADS, runtime, mode],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    names, left = out.stdout.strip().split("|")
+    return set(names.split()), left, out.stderr
+
+
+@pytest.mark.parametrize(
+    ("runtime", "env_runtime", "mode", "threads", "absent"),
+    [
+        ("shared", None, "peer", {"rx"}, {"acc", "app", "net", "tx"}),  # one pool: no reactor-to-worker wake
+        ("auto", None, "peer", {"rx"}, {"acc", "app", "net", "tx"}),  # the default for the robot's processes
+        ("auto", None, "router", {"acc", "app", "net"}, set()),  # a router keeps Zenoh's layout
+        ("separate", None, "peer", {"acc", "app", "net"}, set()),  # Zenoh's five runtimes
+        ("(app: (handover: net))", None, "peer", {"acc", "net"}, {"app"}),  # a RON value is passed through
+        ("shared", "(app: (handover: net))", "peer", {"acc", "net"}, {"app", "rx"}),  # the environment wins
+    ],
+)
+def test_zenoh_runtime_is_the_first_sessions_and_not_inherited(
+    runtime: str, env_runtime: str | None, mode: str, threads: set[str], absent: set[str]
+) -> None:
+    names, left, err = _zenoh_threads(runtime, env_runtime, mode)
+    assert threads <= names and not absent & names, names
+    assert left == (env_runtime or "-")  # set for the first open only: children read their own config
+    if env_runtime is None and threads == {"rx"}:
+        assert "ignored: this process's Zenoh runtime is" in err  # the second session cannot change it
 
 
 def test_client_without_router_fails_fast_with_device_error() -> None:

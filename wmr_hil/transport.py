@@ -13,12 +13,25 @@ instead of two and the router's CPU. A peer opens without the router and keeps r
 ``CONNECT_RETRY_MAX_MS`` at most); links made through it survive its restart. ``mode = "client"``
 (the dataclass default, used by tools such as the demo's monitor) routes everything through the
 router and fails fast when it is down.
+
+Zenoh runs its I/O on five tokio runtimes (app, acc, tx, rx, net), each with its own reactor thread.
+A sample arriving on a link that a process accepted was seen by the acceptor's reactor, which then
+woke the rx worker that reads it (strace: acc-0 epoll -> futex -> rx-1): two thread wake-ups before
+the sample was even read, and on this VM a wake-up of an idle vCPU costs tens of microseconds.
+``runtime = "shared"`` hands the other four to rx (Zenoh's ``ZENOH_RUNTIME`` ``handover``), so one
+pool of two workers polls the sockets and runs the tasks it wakes. Measured (4 interleaved rounds):
+the three-process loop's frame -> CAN p50 762-929 -> 738-837 us, command -> base 149-204 -> 125-134
+us; ``bench.zenoh_hop`` peer to peer 128-152 -> 101-122 us. It keeps up less well with a burst (5000
+puts back to back into a Python callback: 5-45 % lost against 0-10 % with Zenoh's layout; a router
+of such a burst lost frames of a replay at full speed), so "auto", the default, is "shared" for the
+robot's paced streams and "separate" (Zenoh's own) for a router; the recorder asks for "separate".
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 from dataclasses import dataclass
 
 import zenoh
@@ -34,6 +47,15 @@ ROBOT_PEER_LISTEN = ("tcp/127.0.0.1:0",)
 #: joined within about this long (Zenoh's default backs off to 4 s).
 CONNECT_RETRY_MAX_MS = 1000
 
+#: ``ZENOH_RUNTIME`` (RON) for ``runtime = "shared"``: every Zenoh runtime handed over to rx.
+SHARED_RUNTIME = "(app: (handover: rx), acc: (handover: rx), tx: (handover: rx), net: (handover: rx))"
+#: [zenoh] runtime values with a name ("auto" is one of these by mode); anything else is Zenoh's own RON, "(...)".
+RUNTIMES = {"shared": SHARED_RUNTIME, "separate": ""}
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
+
+#: (ZENOH_RUNTIME, from the environment?) this process's Zenoh runtimes were built with, once opened
+_runtime_in_use: list[tuple[str, bool]] = []
+
 
 @dataclass(frozen=True)
 class ZenohSettings:
@@ -44,6 +66,10 @@ class ZenohSettings:
     listen: tuple[str, ...] = ()
     lease_ms: int = 1000
     config_file: str = ""
+    #: Zenoh's thread pools: "shared" (one pool, see above), "separate" (Zenoh's five), "auto"
+    #: (separate for a router, else shared) or a RON ``ZENOH_RUNTIME`` value. Process-wide, fixed by
+    #: the first session; ZENOH_RUNTIME set in the environment wins over it.
+    runtime: str = "auto"
 
     def __post_init__(self) -> None:
         if self.mode not in ("client", "peer", "router"):
@@ -55,10 +81,49 @@ class ZenohSettings:
                 raise ConfigError(f"[zenoh] endpoint {endpoint!r} is not of the form proto/address")
         if self.lease_ms < 100:
             raise ConfigError("[zenoh] lease_ms must be at least 100")
+        if self.runtime not in (*RUNTIMES, "auto") and not (
+            self.runtime.startswith("(") and self.runtime.endswith(")")
+        ):
+            names = ", ".join((*RUNTIMES, "auto"))
+            raise ConfigError(f"[zenoh] runtime must be {names} or a ZENOH_RUNTIME value '(...)', got {self.runtime!r}")
 
     def as_router(self, listen: tuple[str, ...] | None = None) -> ZenohSettings:
         """The router's settings for this robot: listen where the clients connect."""
-        return ZenohSettings("router", (), listen or self.connect, self.lease_ms, self.config_file)
+        return ZenohSettings("router", (), listen or self.connect, self.lease_ms, self.config_file, self.runtime)
+
+    @property
+    def zenoh_runtime(self) -> str:
+        """The ``ZENOH_RUNTIME`` value this asks for ("" for Zenoh's default layout)."""
+        if self.runtime == "auto":
+            return RUNTIMES["separate" if self.mode == "router" else "shared"]
+        return RUNTIMES.get(self.runtime, self.runtime)
+
+
+def _open_with_runtime(config: zenoh.Config, wanted: str) -> zenoh.Session:
+    """zenoh.open with this process's runtime (``wanted``: a ``ZENOH_RUNTIME`` value, "" for Zenoh's).
+
+    Zenoh reads ``ZENOH_RUNTIME`` once, when the process's first session opens: that session's
+    setting decides, and a later one asking for another gets a warning. The variable is set for that
+    first open only, so child processes do not inherit it and each follows its own config; one that
+    was in the environment already wins (it is Zenoh's own knob) and is left there."""
+    if _runtime_in_use:
+        in_use, from_env = _runtime_in_use[0]
+        if wanted != in_use and not from_env:
+            log.warning("[zenoh] runtime %r ignored: this process's Zenoh runtime is %r", wanted, in_use)
+        return zenoh.open(config)
+    from_env = ZENOH_RUNTIME_ENV in os.environ
+    in_use = os.environ.get(ZENOH_RUNTIME_ENV, wanted)
+    if from_env and in_use != wanted:
+        log.info("%s=%s from the environment, not [zenoh] runtime %r", ZENOH_RUNTIME_ENV, in_use, wanted)
+    if not from_env and in_use:
+        os.environ[ZENOH_RUNTIME_ENV] = in_use
+    try:
+        session = zenoh.open(config)
+    finally:
+        if not from_env and in_use:
+            del os.environ[ZENOH_RUNTIME_ENV]
+    _runtime_in_use.append((in_use, from_env))
+    return session
 
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
@@ -89,7 +154,7 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
 def open_session(settings: ZenohSettings) -> zenoh.Session:
     """Open a session; DeviceError when the router cannot be reached or an endpoint is taken."""
     try:
-        return zenoh.open(zenoh_config(settings))
+        return _open_with_runtime(zenoh_config(settings), settings.zenoh_runtime)
     except ConfigError:
         raise
     except Exception as err:  # zenoh.ZError

@@ -13,6 +13,7 @@ the teach file its [servo] names are stored in the recording (attachments ``conf
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import time
@@ -103,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
         data = load_toml(args.config) if args.config else {}
         robot = section(RobotSettings, data, "robot")
         zenoh_settings = section(ZenohSettings, data, "zenoh")
+        if zenoh_settings.runtime == "auto":  # a sink of every stream: Zenoh's own layout keeps up with bursts
+            zenoh_settings = dataclasses.replace(zenoh_settings, runtime="separate")
         names = [n.strip() for n in args.topics.split(",") if n.strip()]
         if args.no_images:
             names = [n for n in names if n != "image"]
