@@ -19,12 +19,14 @@ A sample arriving on a link that a process accepted was seen by the acceptor's r
 woke the rx worker that reads it (strace: acc-0 epoll -> futex -> rx-1): two thread wake-ups before
 the sample was even read, and on this VM a wake-up of an idle vCPU costs tens of microseconds.
 ``runtime = "shared"`` hands the other four to rx (Zenoh's ``ZENOH_RUNTIME`` ``handover``), so one
-pool of two workers polls the sockets and runs the tasks it wakes. Measured (4 interleaved rounds):
-the three-process loop's frame -> CAN p50 762-929 -> 738-837 us, command -> base 149-204 -> 125-134
-us; ``bench.zenoh_hop`` peer to peer 128-152 -> 101-122 us. It keeps up less well with a burst (5000
-puts back to back into a Python callback: 5-45 % lost against 0-10 % with Zenoh's layout; a router
-of such a burst lost frames of a replay at full speed), so "auto", the default, is "shared" for the
-robot's paced streams and "separate" (Zenoh's own) for a router; the recorder asks for "separate".
+pool of two workers polls the sockets and runs the tasks it wakes. Measured (4 interleaved rounds
+under load): the three-process loop's frame -> CAN p50 762-929 -> 738-837 us, command -> base 149-204
+-> 125-134 us; on a quieter machine p50 -5 to +3 % and p99 5-15 % lower (its puts are slower: 33-42
+against 17-22 us, paced); ``bench.zenoh_hop`` peer to peer 128-152 -> 101-122 us. It keeps up less
+well with a burst (5000 puts back to back into a Python callback: 5-45 % lost against 0-10 % with
+Zenoh's layout; a router in it lost frames of a replay at full speed), so "auto", the default, is
+"shared" for the robot's paced streams and "separate" (Zenoh's own) for a router; the recorder asks
+for "separate".
 """
 
 from __future__ import annotations
