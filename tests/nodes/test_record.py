@@ -147,3 +147,20 @@ def test_bad_arguments_are_refused(tmp_path: Path):
 
     assert main(["--out", str(tmp_path / "x.mcap"), "--topics", "tracks,nope"]) == 2
     assert main(["--out", str(tmp_path / "missing" / "x.mcap")]) == 2
+
+
+@pytest.mark.parametrize(
+    ("table", "runtime"),
+    [
+        ({}, "separate"),  # "auto": Zenoh's own layout, which drains a burst better than the shared pool
+        ({"runtime": "shared"}, "shared"),  # an explicit choice stands
+        ({"mode": "peer", "runtime": "(rx: (worker_threads: 3))"}, "(rx: (worker_threads: 3))"),
+    ],
+)
+def test_the_recorder_keeps_zenohs_own_runtime_unless_told(table: dict, runtime: str) -> None:
+    from wmr_hil.nodes.record import recorder_zenoh_settings
+
+    settings = recorder_zenoh_settings({"zenoh": table})
+    assert settings.runtime == runtime
+    if not table:
+        assert settings.zenoh_runtime == ""  # no ZENOH_RUNTIME set: Zenoh's five runtimes

@@ -19,6 +19,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -88,6 +89,14 @@ def attach_run_files(recorder: McapRecorder, config: str | None, data: dict) -> 
         log.warning("teach file %s not readable: not stored with the recording", teach)
 
 
+def recorder_zenoh_settings(data: dict[str, Any]) -> ZenohSettings:
+    """[zenoh] for the recorder: ``runtime = "auto"`` is Zenoh's own layout ("separate"), which keeps
+    up with a burst better than the robot's shared pool (``wmr_hil.transport``): a recorder is a sink
+    of every stream, where latency does not matter and a lost message would."""
+    settings = section(ZenohSettings, data, "zenoh")
+    return dataclasses.replace(settings, runtime="separate") if settings.runtime == "auto" else settings
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="wmr-hil record", description=__doc__.splitlines()[0])
     parser.add_argument("--config", help="TOML config ([robot] name, [zenoh] session)")
@@ -103,9 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         data = load_toml(args.config) if args.config else {}
         robot = section(RobotSettings, data, "robot")
-        zenoh_settings = section(ZenohSettings, data, "zenoh")
-        if zenoh_settings.runtime == "auto":  # a sink of every stream: Zenoh's own layout keeps up with bursts
-            zenoh_settings = dataclasses.replace(zenoh_settings, runtime="separate")
+        zenoh_settings = recorder_zenoh_settings(data)
         names = [n.strip() for n in args.topics.split(",") if n.strip()]
         if args.no_images:
             names = [n for n in names if n != "image"]
