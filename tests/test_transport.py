@@ -164,12 +164,14 @@ import os, sys, time
 from pathlib import Path
 from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session
 first = open_session(ZenohSettings(sys.argv[2], (), ROBOT_PEER_LISTEN, runtime=sys.argv[1]))
+auto = open_session(ZenohSettings("peer", (), ROBOT_PEER_LISTEN))  # "auto": no warning if it differs
 second = open_session(ZenohSettings("peer", (), ROBOT_PEER_LISTEN, runtime="separate"))
 first.declare_publisher("probe/x").put(b"1")  # the tx side is up too
 time.sleep(0.2)
 names = sorted({(t / "comm").read_text().strip().split("-")[0] for t in Path("/proc/self/task").iterdir()})
 print(" ".join(names) + "|" + os.environ.get("ZENOH_RUNTIME", "-"))
 second.close()
+auto.close()
 first.close()
 """
 
@@ -211,8 +213,11 @@ def test_zenoh_runtime_is_the_first_sessions_and_not_inherited(
     names, left, err = _zenoh_threads(runtime, env_runtime, mode)
     assert threads <= names and not absent & names, names
     assert left == (env_runtime or "-")  # set for the first open only: children read their own config
-    if env_runtime is None and threads == {"rx"}:
-        assert "ignored: this process's Zenoh runtime is" in err  # the second session cannot change it
+    # The explicit "separate" of the second session is warned about when it differs from the first's
+    # runtime; "auto" (a peer's shared pool) differing is not; nothing is when the environment decided.
+    first_is_separate = ZenohSettings(mode, runtime=runtime).zenoh_runtime == ""
+    expected = 0 if env_runtime is not None or first_is_separate else 1
+    assert err.count("ignored: this process's Zenoh runtime is") == expected, err
 
 
 def test_client_without_router_fails_fast_with_device_error() -> None:

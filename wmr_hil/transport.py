@@ -101,17 +101,20 @@ class ZenohSettings:
         return RUNTIMES.get(self.runtime, self.runtime)
 
 
-def _open_with_runtime(config: zenoh.Config, wanted: str) -> zenoh.Session:
-    """zenoh.open with this process's runtime (``wanted``: a ``ZENOH_RUNTIME`` value, "" for Zenoh's).
+def _open_with_runtime(config: zenoh.Config, wanted: str, explicit: bool = True) -> zenoh.Session:
+    """zenoh.open with this process's runtime (``wanted``: a ``ZENOH_RUNTIME`` value, "" for Zenoh's;
+    ``explicit``: a user's choice, not "auto"'s).
 
     Zenoh reads ``ZENOH_RUNTIME`` once, when the process's first session opens: that session's
-    setting decides, and a later one asking for another gets a warning. The variable is set for that
-    first open only, so child processes do not inherit it and each follows its own config; one that
-    was in the environment already wins (it is Zenoh's own knob) and is left there."""
+    setting decides, and a later one explicitly asking for another gets a warning (a process holding
+    a router and peers, such as the benches, gets what its first session asked for). The variable is
+    set for that first open only, so child processes do not inherit it and each follows its own
+    config; one that was in the environment already wins (it is Zenoh's own knob) and is left there."""
     if _runtime_in_use:
         in_use, from_env = _runtime_in_use[0]
         if wanted != in_use and not from_env:
-            log.warning("[zenoh] runtime %r ignored: this process's Zenoh runtime is %r", wanted, in_use)
+            level = logging.WARNING if explicit else logging.DEBUG
+            log.log(level, "[zenoh] runtime %r ignored: this process's Zenoh runtime is %r", wanted, in_use)
         return zenoh.open(config)
     from_env = ZENOH_RUNTIME_ENV in os.environ
     in_use = os.environ.get(ZENOH_RUNTIME_ENV, wanted)
@@ -156,7 +159,7 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
 def open_session(settings: ZenohSettings) -> zenoh.Session:
     """Open a session; DeviceError when the router cannot be reached or an endpoint is taken."""
     try:
-        return _open_with_runtime(zenoh_config(settings), settings.zenoh_runtime)
+        return _open_with_runtime(zenoh_config(settings), settings.zenoh_runtime, settings.runtime != "auto")
     except ConfigError:
         raise
     except Exception as err:  # zenoh.ZError
