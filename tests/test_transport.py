@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -179,8 +180,6 @@ first.close()
 def _zenoh_threads(runtime: str, env_runtime: str | None, mode: str) -> tuple[set[str], str, str]:
     """Thread name prefixes of a process whose first session (a ``mode``) asks for ``runtime`` (and a
     second one for "separate"), the ZENOH_RUNTIME it is left with, and its log."""
-    import os
-
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     if env_runtime is not None:
         env["ZENOH_RUNTIME"] = env_runtime
@@ -293,3 +292,38 @@ def test_node_waits_for_a_late_router() -> None:
     finally:
         t.join()
         box["router"].close()  # type: ignore[attr-defined]
+
+
+def test_a_failed_first_open_still_fixes_the_runtime() -> None:
+    # Zenoh builds its runtimes while it tries to reach the router: what that first, failed open
+    # asked for is what the process has, and a later session asking for another is told so.
+    script = (
+        "import logging, sys, time\n"
+        "from pathlib import Path\n"
+        "logging.basicConfig()\n"
+        "from wmr_hil.errors import DeviceError\n"
+        "from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session\n"
+        "try:\n"
+        "    open_session(ZenohSettings(connect=(sys.argv[1],)))\n"
+        "except DeviceError:\n"
+        "    pass\n"
+        "s = open_session(ZenohSettings('peer', (), ROBOT_PEER_LISTEN, runtime='separate'))\n"
+        "s.declare_publisher('probe/x').put(b'1')\n"
+        "time.sleep(0.2)\n"
+        "tasks = Path('/proc/self/task').iterdir()\n"
+        "print(' '.join(sorted({(t / 'comm').read_text().strip().split('-')[0] for t in tasks})))\n"
+        "s.close()\n"
+    )
+    from tests.conftest import free_tcp_port
+
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    out = subprocess.run(
+        [sys.executable, "-c", script, f"tcp/127.0.0.1:{free_tcp_port()}"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    assert set(out.stdout.split()) == {"python", "rx"}, out.stdout  # the shared pool of the failed open
+    assert "runtime '' ignored" in out.stderr

@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 from dataclasses import dataclass
 
 import zenoh
@@ -57,6 +58,7 @@ ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 
 #: (ZENOH_RUNTIME, from the environment?) this process's Zenoh runtimes were built with, once opened
 _runtime_in_use: list[tuple[str, bool]] = []
+_runtime_lock = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -110,25 +112,25 @@ def _open_with_runtime(config: zenoh.Config, wanted: str, explicit: bool = True)
     a router and peers, such as the benches, gets what its first session asked for). The variable is
     set for that first open only, so child processes do not inherit it and each follows its own
     config; one that was in the environment already wins (it is Zenoh's own knob) and is left there."""
-    if _runtime_in_use:
-        in_use, from_env = _runtime_in_use[0]
-        if wanted != in_use and not from_env:
-            level = logging.WARNING if explicit else logging.DEBUG
-            log.log(level, "[zenoh] runtime %r ignored: this process's Zenoh runtime is %r", wanted, in_use)
-        return zenoh.open(config)
-    from_env = ZENOH_RUNTIME_ENV in os.environ
-    in_use = os.environ.get(ZENOH_RUNTIME_ENV, wanted)
-    if from_env and in_use != wanted:
-        log.info("%s=%s from the environment, not [zenoh] runtime %r", ZENOH_RUNTIME_ENV, in_use, wanted)
-    if not from_env and in_use:
-        os.environ[ZENOH_RUNTIME_ENV] = in_use
-    try:
-        session = zenoh.open(config)
-    finally:
-        if not from_env and in_use:
-            del os.environ[ZENOH_RUNTIME_ENV]
-    _runtime_in_use.append((in_use, from_env))
-    return session
+    with _runtime_lock:  # two threads opening the process's first sessions at once agree on it
+        if not _runtime_in_use:
+            from_env = ZENOH_RUNTIME_ENV in os.environ
+            in_use = os.environ.get(ZENOH_RUNTIME_ENV, wanted)
+            if from_env and in_use != wanted:
+                log.info("%s=%s from the environment, not [zenoh] runtime %r", ZENOH_RUNTIME_ENV, in_use, wanted)
+            if not from_env and in_use:
+                os.environ[ZENOH_RUNTIME_ENV] = in_use
+            try:
+                return zenoh.open(config)
+            finally:  # a failed open (no router yet) has built the runtimes all the same
+                if not from_env and in_use:
+                    del os.environ[ZENOH_RUNTIME_ENV]
+                _runtime_in_use.append((in_use, from_env))
+    in_use, from_env = _runtime_in_use[0]
+    if wanted != in_use and not from_env:
+        level = logging.WARNING if explicit else logging.DEBUG
+        log.log(level, "[zenoh] runtime %r ignored: this process's Zenoh runtime is %r", wanted, in_use)
+    return zenoh.open(config)
 
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
