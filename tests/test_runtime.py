@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -81,3 +84,33 @@ def test_close_ends_a_latest_thread_that_never_got_a_sample(zenoh_router: ZenohS
         assert worker.is_alive()
         started = time.monotonic()
     assert not worker.is_alive() and time.monotonic() - started < 1.0
+
+
+_SIGNAL_FLOOD = """
+import signal, sys, threading, time
+from wmr_hil.runtime import set_from_signal_handler
+ev = threading.Event()
+signal.signal(signal.SIGUSR1, lambda *_: set_from_signal_handler(ev))
+print("up", flush=True)
+end = time.monotonic() + 1.5
+while time.monotonic() < end:
+    ev.wait(0)  # holds the event's lock a good part of the time, as a stop loop's wait does
+print("done", flush=True)
+"""
+
+
+def test_a_signal_handler_setting_the_stop_event_never_deadlocks_the_main_thread() -> None:
+    # Event.set() called by a handler while the main thread is inside Event.wait() waits for the
+    # lock that thread holds: under this flood the plain handler hung 4 runs in 5 (measured).
+    proc = subprocess.Popen([sys.executable, "-c", _SIGNAL_FLOOD], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "up"
+        for _ in range(300):
+            proc.send_signal(signal.SIGUSR1)
+            time.sleep(0.002)
+        out, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0 and "done" in out

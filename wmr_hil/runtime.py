@@ -54,6 +54,18 @@ class Counters:
     dropped: int = 0
 
 
+def set_from_signal_handler(event: threading.Event) -> None:
+    """``event.set()`` for a signal handler, which must not call it itself.
+
+    Python runs a handler in the main thread between two bytecodes, possibly while that thread is
+    inside ``event.wait()`` holding the event's (non-reentrant) lock: ``set()`` there waits for the
+    lock forever. Seen in the VM's systemd bench: a simulated base hung on SIGTERM until systemd's
+    SIGKILL, its stack dump showing ``Event.set`` called inside ``Event.wait``; a flood of signals
+    at a loop of ``wait`` calls hangs 4 runs in 5 that way. A short-lived thread takes the lock as
+    soon as the main thread lets go of it."""
+    threading.Thread(target=event.set, name="stop-on-signal", daemon=True).start()
+
+
 class Node:
     """One process's session, token and stop flag. Not reentrant; use as a context manager."""
 
@@ -93,11 +105,11 @@ class Node:
 
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         self._log.info("%s received, stopping", signal.Signals(signum).name)
-        # A stop that hangs (seen once in a slow VM: the simulated base silent after SIGTERM until
-        # systemd's SIGKILL) leaves no trace of where; every thread's stack on stderr (the journal) does.
+        # A stop that hangs would leave no trace of where; every thread's stack on stderr (the journal)
+        # does (it found the one below: a simulated base silent after SIGTERM until systemd's SIGKILL).
         # A C-level timer: it fires even when the main thread is stuck in native code.
         faulthandler.dump_traceback_later(STOP_STACKS_AFTER_S, exit=False)
-        self.stopping.set()
+        set_from_signal_handler(self.stopping)
 
     def __enter__(self) -> Node:
         if self._handle_signals and threading.current_thread() is threading.main_thread():

@@ -49,6 +49,7 @@ from wmr_hil.messages import (
     TruePose,
     VelocityCommand,
 )
+from wmr_hil.runtime import set_from_signal_handler
 from wmr_hil.sim.closed_loop import project_target, time_to_tolerance
 from wmr_hil.sim.scenario import Scenario, default_scenario_dict, scenario_from_dict
 from wmr_hil.teach import TeachFile, save_teach
@@ -535,8 +536,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     run_dir = Path(args.run_dir or Path("runs") / time.strftime("%Y%m%d-%H%M%S")).resolve()
     demo = Demo(scenario, dict(data), run_dir, settings)
-    previous = signal.signal(signal.SIGINT, lambda *_: demo.stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: demo.stop.set())
+    previous = signal.signal(signal.SIGINT, lambda *_: set_from_signal_handler(demo.stop))
+    signal.signal(signal.SIGTERM, lambda *_: set_from_signal_handler(demo.stop))
     try:
         summary = demo.run()
     except WmrError as err:
