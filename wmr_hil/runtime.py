@@ -106,7 +106,8 @@ class Node:
     def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
         self._log.info("%s received, stopping", signal.Signals(signum).name)
         # A stop that hangs would leave no trace of where; every thread's stack on stderr (the journal)
-        # does (it found the one below: a simulated base silent after SIGTERM until systemd's SIGKILL).
+        # does (it found the deadlock set_from_signal_handler avoids: a simulated base silent after
+        # SIGTERM until systemd's SIGKILL).
         # A C-level timer: it fires even when the main thread is stuck in native code.
         faulthandler.dump_traceback_later(STOP_STACKS_AFTER_S, exit=False)
         set_from_signal_handler(self.stopping)
