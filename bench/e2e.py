@@ -34,10 +34,10 @@ from typing import Any
 
 import numpy as np
 
+from wmr_hil.closed_loop.scenario import scenario_from_dict
 from wmr_hil.config import dump_toml, load_toml
 from wmr_hil.errors import WmrError
 from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
-from wmr_hil.sim.scenario import scenario_from_dict
 from wmr_hil.transport import ZenohSettings, open_session
 
 #: Hops in loop order: name, (log, column) it starts at, (log, column) it ends at.

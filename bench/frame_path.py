@@ -21,14 +21,14 @@ from typing import Any
 
 import can
 import numpy as np
+from wmr_hil.drivers.base_driver import CanBase
+from wmr_hil.drivers.can_bus import open_bus
 
-from drivers.base_driver import CanBase
-from drivers.can_bus import open_bus
+from wmr_hil.closed_loop.scenario import scenario_from_dict
 from wmr_hil.geometry.camera import m_from_pixels
 from wmr_hil.nodes import camera as camera_node
 from wmr_hil.nodes import robot
 from wmr_hil.nodes.demo import demo_scenario_dict, process_config, write_teach_from_scenario
-from wmr_hil.sim.scenario import scenario_from_dict
 
 STAGES = ("grab (clock + render)", "pipeline + tracks", "servo", "driver -> CAN", "frame -> CAN")
 WARMUP = 100

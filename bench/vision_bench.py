@@ -11,17 +11,17 @@ import time
 from typing import Any
 
 import numpy as np
+from wmr_hil.drivers.camera import CameraScene, GrabberSettings
+from wmr_hil.sim_backends.board_renderer import DotBoardRenderer
+from wmr_hil.sim_backends.planar_textures import aruco_board_texture, look_at, warp_texture
+from wmr_hil.sim_backends.sim_camera import SimCamera
 
 from bench.stats import fmt, summarize_ns, time_calls
-from drivers.camera import CameraScene, GrabberSettings
-from sim_backends.render_targets import aruco_board_texture, look_at, warp_texture
-from sim_backends.sim_camera import SimCamera
-from sim_backends.target_render import DotBoardRenderer
+from wmr_hil.closed_loop.scenario import DEFAULT_POINTS
+from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.nodes.camera import build_pipeline, taught_image, tracks_message
-from wmr_hil.sim.closed_loop import project_target
-from wmr_hil.sim.scenario import DEFAULT_POINTS
 from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
 from wmr_hil.vision.dots import DotDetectorSettings, DotTracker, detect_dots, dots_near, dots_near_reference, warm_up
 from wmr_hil.vision.klt import KltSettings, Tracker

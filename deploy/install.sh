@@ -137,7 +137,7 @@ if [ "$venv" = 1 ]; then
         run "$python" -m venv "$R$prefix/venv"
     fi
     # shellcheck disable=SC2086  # pip_args is a list of words
-    run "$R$prefix/venv/bin/pip" install -q --disable-pip-version-check $pip_args "$source_dir"
+    run "$R$prefix/venv/bin/pip" install -q --disable-pip-version-check $pip_args "$source_dir[fast]"
 fi
 
 # 3. Units, link set-up, docs.

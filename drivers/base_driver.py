@@ -29,8 +29,8 @@ from enum import Enum
 from types import TracebackType
 
 import can
+from wmr_hil.drivers.can_protocol import BaseProtocol, BaseStatus
 
-from drivers.can_protocol import BaseProtocol, BaseStatus
 from wmr_hil.errors import CommandError, DeviceError, LifecycleError, MessageError
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
 from wmr_hil.kinematics.odometry import OdometryState, odometry_update
@@ -55,7 +55,7 @@ _ACTIVE = Lifecycle.ACTIVE  # an Enum member lookup costs ~80 ns, on every comma
 class BaseSettings:
     """[base]: the motor driver. Speeds in m/s and rad/s, accelerations per second, times in seconds."""
 
-    can: str = "socketcan:can0"  # see drivers.can_bus.open_bus
+    can: str = "socketcan:can0"  # see wmr_hil.drivers.can_bus.open_bus
     kinematics: str = "synchro"  # or "differential"
     wheel_radius: float = 0.1  # differential only
     track_width: float = 0.5  # differential only

@@ -13,9 +13,9 @@ A backend implements ``_open``, ``_grab`` and ``_close`` (``_activate``/``_deact
 stream to start) and a ``from_settings(settings, scene)`` constructor; ``camera_backend(name)``
 imports it on first use, so a missing vendor library breaks only its own backend::
 
-    opencv   drivers.opencv_camera:OpenCvCamera     V4L2 device, video file, URL or GStreamer pipeline
-    sim      sim_backends.sim_camera:SimCamera      renders the target (dots or markers) at the simulated pose
-    replay   sim_backends.replay:ReplayCamera       the ImageMsg frames of an MCAP recording, at its timing
+    opencv   wmr_hil.drivers.opencv_camera:OpenCvCamera     V4L2 device, video file, URL or GStreamer pipeline
+    sim      wmr_hil.sim_backends.sim_camera:SimCamera      renders the target (dots or markers) at the simulated pose
+    replay   wmr_hil.sim_backends.replay:ReplayCamera       the ImageMsg frames of an MCAP recording, at its timing
 
 A source that is over for good (a video file or a recording at its end) raises ``EndOfStreamError``; any
 other ``DeviceError`` from ``grab`` is a failure the caller may wait out (a backend that reconnects
@@ -47,9 +47,9 @@ log = logging.getLogger(__name__)
 
 #: backend name -> "module:Class"
 BACKENDS: dict[str, str] = {
-    "opencv": "drivers.opencv_camera:OpenCvCamera",
-    "sim": "sim_backends.sim_camera:SimCamera",
-    "replay": "sim_backends.replay:ReplayCamera",
+    "opencv": "wmr_hil.drivers.opencv_camera:OpenCvCamera",
+    "sim": "wmr_hil.sim_backends.sim_camera:SimCamera",
+    "replay": "wmr_hil.sim_backends.replay:ReplayCamera",
 }
 
 #: [grabber] target kinds, and the default dictionary of each marker kind.

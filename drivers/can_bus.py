@@ -3,7 +3,7 @@
     socketcan:can0              SocketCAN (Linux); the bitrate is the link's (ip link set can0 type can bitrate ...)
     slcan:/dev/ttyUSB0@500000   serial-line CAN adapter (pyserial); @ the CAN bitrate in bit/s (default 500000)
     virtual:NAME                python-can's in-process virtual bus (tests)
-    zenoh:NAME                  CAN frames over Zenoh between processes (drivers.zenoh_can), channel NAME
+    zenoh:NAME                  CAN frames over Zenoh between processes (wmr_hil.drivers.zenoh_can), channel NAME
 
 A missing device raises DeviceError naming it; a malformed spec raises ConfigError.
 """
@@ -68,7 +68,7 @@ def open_bus(spec: str, **kwargs: Any) -> can.BusABC:
         raise DeviceError(f"CAN bus {spec}: no serial device {channel}")
     try:
         if interface == "zenoh":
-            from drivers.zenoh_can import ZenohCanBus  # lazy: only this backend needs zenoh
+            from wmr_hil.drivers.zenoh_can import ZenohCanBus  # lazy: only this backend needs zenoh
 
             return ZenohCanBus(channel, **extra, **kwargs)
         return can.Bus(channel=channel, interface=interface, ignore_config=True, **extra, **kwargs)

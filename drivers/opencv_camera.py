@@ -40,8 +40,8 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from wmr_hil.drivers.camera import Camera, CameraScene, GrabberSettings
 
-from drivers.camera import Camera, CameraScene, GrabberSettings
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
 
 log = logging.getLogger(__name__)

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+from wmr_hil.drivers.camera import REPLAY_PREFIX, Camera, CameraScene, GrabberSettings
 
-from drivers.camera import REPLAY_PREFIX, Camera, CameraScene, GrabberSettings
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
 from wmr_hil.messages import ImageMsg
 from wmr_hil.recording.mcap_writer import RAW_ENCODING, decode_payload, iter_recorded, read_messages

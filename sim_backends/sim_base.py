@@ -22,8 +22,8 @@ import math
 from dataclasses import dataclass
 
 import can
+from wmr_hil.drivers.can_protocol import BaseProtocol, DriveState, counter_accepted
 
-from drivers.can_protocol import BaseProtocol, DriveState, counter_accepted
 from wmr_hil.errors import MessageError
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact

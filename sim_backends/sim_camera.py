@@ -23,9 +23,9 @@ import time
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from wmr_hil.drivers.camera import Camera, CameraScene, GrabberSettings
+from wmr_hil.sim_backends.board_renderer import DotBoardRenderer, MarkerBoardRenderer, PlanarBoardRenderer
 
-from drivers.camera import Camera, CameraScene, GrabberSettings
-from sim_backends.target_render import DotBoardRenderer, MarkerBoardRenderer, PlanarBoardRenderer
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
 

@@ -48,9 +48,9 @@ def test_default_config_never_scouts_or_listens_wide() -> None:
 
 def _shipped_zenoh_tables() -> dict[str, dict]:
     """The [zenoh] of every config this project ships or writes: deploy, examples, the demo's children."""
+    from wmr_hil.closed_loop.scenario import scenario_from_dict
     from wmr_hil.config import load_toml
     from wmr_hil.nodes.demo import demo_scenario_dict, process_config
-    from wmr_hil.sim.scenario import scenario_from_dict
 
     tables = {}
     for path in (ROOT / "deploy" / "wmr-hil.toml", *sorted((ROOT / "examples").glob("*.toml"))):

@@ -11,16 +11,18 @@ import logging
 import os
 import sys
 
+from wmr_hil import __version__
+
 #: verb -> (module with main(argv) -> int, one-line help)
 VERBS: dict[str, tuple[str, str]] = {
-    "sim": ("wmr_hil.sim.cli", "closed-loop simulation in one process (no transport)"),
+    "sim": ("wmr_hil.closed_loop.cli", "closed-loop simulation in one process (no transport)"),
     "demo": ("wmr_hil.nodes.demo", "the whole stack on the simulated robot, a process per part (or --layout composed)"),
     "router": ("wmr_hil.nodes.router", "a Zenoh router session for the robot"),
     "camera": ("wmr_hil.nodes.camera", "camera grabber: frames -> target points -> tracks"),
     "servo": ("wmr_hil.nodes.servo", "servo: tracks + taught points -> velocity commands"),
     "base": ("wmr_hil.nodes.base", "motor driver: velocity commands -> CAN wheel commands, odometry"),
     "robot": ("wmr_hil.nodes.robot", "camera, servo and motor driver in one process: the shortest frame -> CAN path"),
-    "sim-base": ("sim_backends.sim_base_node", "simulated base speaking the CAN protocol"),
+    "sim-base": ("wmr_hil.nodes.sim_base", "simulated base speaking the CAN protocol"),
     "teach": ("wmr_hil.nodes.teach", "record the desired image at the goal pose"),
     "record": ("wmr_hil.nodes.record", "record a robot's topics to MCAP"),
     "replay": ("wmr_hil.nodes.replay", "replay or check a recorded MCAP run"),
@@ -30,7 +32,8 @@ VERBS: dict[str, tuple[str, str]] = {
 
 
 def _usage() -> str:
-    lines = ["usage: wmr-hil VERB [options]   (wmr-hil VERB --help for a verb's options)", "", "verbs:"]
+    usage = "usage: wmr-hil VERB [options]   (wmr-hil VERB --help for a verb's options; wmr-hil --version)"
+    lines = [usage, "", "verbs:"]
     lines += [f"  {verb:<10} {help_}" for verb, (_, help_) in VERBS.items()]
     return "\n".join(lines)
 
@@ -40,6 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0 if argv else 2
+    if argv[0] == "--version":
+        print(f"wmr-hil {__version__}")
+        return 0
     verb, rest = argv[0], argv[1:]
     if verb not in VERBS:
         print(f"wmr-hil: unknown verb {verb!r}\n\n{_usage()}", file=sys.stderr)

@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 
+from wmr_hil.closed_loop.compare import COMPARE_STARTS, REALISTIC_ACTUATOR, realistic, with_law
+from wmr_hil.closed_loop.scenario import default_scenario_dict, load_scenario, scenario_from_dict
+from wmr_hil.closed_loop.simulate import run_closed_loop, summary
 from wmr_hil.control.laws import make_law
 from wmr_hil.control.polar_fov import LogPolarState, PolarFovGains, PolarFovLaw, PolarFovMode, log_polar_state
-from wmr_hil.control.twist_filter import TwistFilter, TwistFilterSettings
+from wmr_hil.control.polar_state_filter import TwistFilter, TwistFilterSettings
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.sim.closed_loop import run_closed_loop, summary
-from wmr_hil.sim.compare import COMPARE_STARTS, REALISTIC_ACTUATOR, realistic, with_law
-from wmr_hil.sim.scenario import default_scenario_dict, load_scenario, scenario_from_dict
 
 M_STAR_Y = np.array([0.15, -0.15, 0.025, -0.1])  # the default target seen from the goal (y/x at x = 2 m)
 

@@ -158,9 +158,10 @@ def test_vcan0_and_tx_queue() -> None:
 
 def test_default_config_is_accepted_by_every_process() -> None:
     """deploy/wmr-hil.toml through the same validation the processes run at start-up."""
-    from drivers.base_driver import BaseSettings
-    from drivers.camera import GrabberSettings
-    from sim_backends.sim_base import SimBaseSettings
+    from wmr_hil.drivers.base_driver import BaseSettings
+    from wmr_hil.drivers.camera import GrabberSettings
+    from wmr_hil.sim_backends.sim_base import SimBaseSettings
+
     from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
     from wmr_hil.control.settings import servo_config_from_table
     from wmr_hil.nodes.servo import ServoSettings

@@ -11,8 +11,7 @@ import can
 import numpy as np
 import pytest
 from can.interfaces.virtual import VirtualBus
-
-from drivers.base_driver import (
+from wmr_hil.drivers.base_driver import (
     BaseDriver,
     BaseSettings,
     CanBase,
@@ -23,7 +22,8 @@ from drivers.base_driver import (
     _clamp,
     _step_toward,
 )
-from drivers.can_protocol import BaseProtocol, load_database
+from wmr_hil.drivers.can_protocol import BaseProtocol, load_database
+
 from tests.drivers.conftest import FakeClock
 from wmr_hil.errors import DeviceError, LifecycleError
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
@@ -261,7 +261,7 @@ class TestCanBase:
 
         driver = CanBase(BrokenBus(channel="broken"), replace(SETTINGS, reopen_after=3), reopen=reopen, clock=clock)
         driver.configure()
-        with caplog.at_level(logging.ERROR, logger="drivers.base_driver"):
+        with caplog.at_level(logging.ERROR, logger="wmr_hil.drivers.base_driver"):
             driver.activate()
             for _ in range(2):
                 clock.advance(PERIOD)
@@ -275,7 +275,7 @@ class TestCanBase:
         driver.close()
 
     def test_missing_device_is_a_device_error(self) -> None:
-        from drivers.can_bus import open_bus
+        from wmr_hil.drivers.can_bus import open_bus
 
         with pytest.raises(DeviceError, match="ttyNOPE"):
             open_bus("slcan:/dev/ttyNOPE@500000")

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import pytest
+from wmr_hil.drivers.can_bus import open_bus, parse_bus_spec
 
-from drivers.can_bus import open_bus, parse_bus_spec
 from wmr_hil.errors import ConfigError
 
 

@@ -10,8 +10,7 @@ import can
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-
-from drivers.can_protocol import (
+from wmr_hil.drivers.can_protocol import (
     DBC_PATH,
     BaseProtocol,
     DriveState,
@@ -19,6 +18,7 @@ from drivers.can_protocol import (
     crc8_sae_j1850,
     load_database,
 )
+
 from wmr_hil.errors import MessageError
 from wmr_hil.kinematics.drive import DriveKind
 

@@ -11,14 +11,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from wmr_hil.drivers.camera import Camera, CameraScene, GrabberSettings, camera_backend
+from wmr_hil.drivers.opencv_camera import OpenCvCamera, backoff_delays, gstreamer_available, source_kind
+from wmr_hil.sim_backends.board_renderer import DotBoardRenderer
 
-from drivers.camera import Camera, CameraScene, GrabberSettings, camera_backend
-from drivers.opencv_camera import OpenCvCamera, backoff_delays, gstreamer_available, source_kind
-from sim_backends.target_render import DotBoardRenderer
 from tests.sim_backends.scenes import POINTS, RADIUS, SMALL
+from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, LifecycleError
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.vision.dots import detect_dots
 
 POSES = [Pose2D(-0.6 + 0.02 * k, 0.1, 0.1 - 0.01 * k) for k in range(12)]
@@ -207,7 +207,7 @@ def test_a_live_source_that_disappears_is_reopened_with_back_off(caplog) -> None
     camera = OpenCvCamera(
         "rtsp://camera.local/stream", capture_factory=factory, reconnect_first=0.005, frame_timeout=0.05
     )
-    caplog.set_level(logging.INFO, logger="drivers.opencv_camera")
+    caplog.set_level(logging.INFO, logger="wmr_hil.drivers.opencv_camera")
     with camera:
         for k in range(3):
             captures[0].release_frames(1)
@@ -233,8 +233,8 @@ def test_back_off_doubles_up_to_the_cap() -> None:
 def test_device_settings_are_requested_in_order_and_checked(monkeypatch, caplog) -> None:
     cap = FakeCapture()
     cap.release_frames(1)  # the frame open() reads to prove the device streams
-    monkeypatch.setattr("drivers.opencv_camera.Path.exists", lambda self: True)
-    monkeypatch.setattr("drivers.opencv_camera.os.access", lambda path, mode: True)
+    monkeypatch.setattr("wmr_hil.drivers.opencv_camera.Path.exists", lambda self: True)
+    monkeypatch.setattr("wmr_hil.drivers.opencv_camera.os.access", lambda path, mode: True)
     apis = []
     camera = OpenCvCamera(
         "/dev/video7",
@@ -245,7 +245,7 @@ def test_device_settings_are_requested_in_order_and_checked(monkeypatch, caplog)
         exposure=150.0,
         capture_factory=lambda source, api: apis.append((source, api)) or cap,
     )
-    caplog.set_level(logging.INFO, logger="drivers.opencv_camera")
+    caplog.set_level(logging.INFO, logger="wmr_hil.drivers.opencv_camera")
     camera.open()
     camera.close()
     assert apis == [("/dev/video7", cv2.CAP_V4L2)]
@@ -263,15 +263,15 @@ def test_device_settings_are_requested_in_order_and_checked(monkeypatch, caplog)
 
 
 def test_a_device_that_will_not_open_or_stream_is_a_clear_error(monkeypatch) -> None:
-    monkeypatch.setattr("drivers.opencv_camera.Path.exists", lambda self: True)
-    monkeypatch.setattr("drivers.opencv_camera.os.access", lambda path, mode: True)
+    monkeypatch.setattr("wmr_hil.drivers.opencv_camera.Path.exists", lambda self: True)
+    monkeypatch.setattr("wmr_hil.drivers.opencv_camera.os.access", lambda path, mode: True)
     busy = OpenCvCamera(3, capture_factory=lambda source, api: FakeCapture(opened=False))
     with pytest.raises(DeviceError, match=r"cannot be opened.*busy.*fuser /dev/video3"):
         busy.open()
     silent = OpenCvCamera(3, capture_factory=lambda source, api: FakeCapture(lifetime=0))
     with pytest.raises(DeviceError, match="opens but delivers no frame"):
         silent.open()
-    monkeypatch.setattr("drivers.opencv_camera.os.access", lambda path, mode: False)
+    monkeypatch.setattr("wmr_hil.drivers.opencv_camera.os.access", lambda path, mode: False)
     with pytest.raises(DeviceError, match="permission denied"):
         OpenCvCamera(3).open()
 

@@ -11,8 +11,7 @@ from collections.abc import Iterator
 
 import can
 import pytest
-
-from drivers.can_bus import socketcan_missing
+from wmr_hil.drivers.can_bus import socketcan_missing
 
 CHANNEL = "vcan0"
 

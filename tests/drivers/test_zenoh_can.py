@@ -13,11 +13,11 @@ from collections.abc import Iterator
 
 import can
 import pytest
+from wmr_hil.drivers.base_driver import BaseSettings, CanBase
+from wmr_hil.drivers.can_bus import open_bus
+from wmr_hil.drivers.zenoh_can import ZenohCanBus
+from wmr_hil.sim_backends.sim_base import SimBase, SimBaseSettings
 
-from drivers.base_driver import BaseSettings, CanBase
-from drivers.can_bus import open_bus
-from drivers.zenoh_can import ZenohCanBus
-from sim_backends.sim_base import SimBase, SimBaseSettings
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.transport import ZenohSettings, open_session
 

@@ -7,8 +7,8 @@ import logging
 from types import SimpleNamespace
 
 import pytest
+from wmr_hil.drivers.base_driver import BaseSettings, LoopbackBase
 
-from drivers.base_driver import BaseSettings, LoopbackBase
 from tests.drivers.conftest import FakeClock
 from wmr_hil.messages import VelocityCommand
 from wmr_hil.nodes.base import CommandInput

@@ -11,8 +11,8 @@ import time
 
 import pytest
 
+from wmr_hil.closed_loop.scenario import scenario_from_dict
 from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
-from wmr_hil.sim.scenario import scenario_from_dict
 
 pytestmark = pytest.mark.slow
 

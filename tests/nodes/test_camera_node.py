@@ -7,15 +7,15 @@ import time
 
 import numpy as np
 import pytest
+from wmr_hil.drivers.camera import GrabberSettings, camera_backend
 
-from drivers.camera import GrabberSettings, camera_backend
 from tests.sim_backends.scenes import POINTS, SMALL
 from wmr_hil import topics
+from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import ImageMsg, PointTracks, TruePose
 from wmr_hil.nodes.camera import CameraProcess, CameraScene, build_pipeline, main, taught_image
 from wmr_hil.runtime import Node
-from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.transport import ZenohSettings, open_session
 
 SCENE = CameraScene(SMALL, POINTS, Pose2D(-0.5, 0.1, 0.1))
@@ -110,7 +110,7 @@ def test_main_runs_a_few_frames_and_reports_bad_config(tmp_path, zenoh_router: Z
 
 
 def test_main_runs_every_marker_target_kind(tmp_path, zenoh_router: ZenohSettings) -> None:
-    from sim_backends.target_render import marker_wall_points
+    from wmr_hil.sim_backends.board_renderer import marker_wall_points
 
     points, _ = marker_wall_points([[0, 1]], side=0.2, gap=0.1)
     endpoint = zenoh_router.connect[0]

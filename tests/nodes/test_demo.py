@@ -10,11 +10,11 @@ import time
 
 import can
 import pytest
+from wmr_hil.drivers.can_protocol import BaseProtocol
 
-from drivers.can_protocol import BaseProtocol
+from wmr_hil.closed_loop.scenario import scenario_from_dict
 from wmr_hil.kinematics.drive import DriveKind
 from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
-from wmr_hil.sim.scenario import scenario_from_dict
 
 pytestmark = pytest.mark.slow
 

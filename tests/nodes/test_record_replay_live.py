@@ -25,11 +25,11 @@ from mcap.reader import make_reader
 
 from tests.nodes.test_demo import _short_scenario
 from wmr_hil import topics
+from wmr_hil.closed_loop.scenario import scenario_from_dict
 from wmr_hil.config import dump_toml
 from wmr_hil.messages import ImageMsg, PointTracks, VelocityCommand
 from wmr_hil.nodes.demo import Demo, DemoSettings
 from wmr_hil.recording.mcap_writer import RAW_ENCODING, RAW_PREFIX, decode_payload, iter_raw
-from wmr_hil.sim.scenario import scenario_from_dict
 from wmr_hil.transport import ZenohSettings, open_session
 
 pytestmark = pytest.mark.slow

@@ -15,16 +15,16 @@ from pathlib import Path
 
 import can
 import pytest
+from wmr_hil.drivers.can_protocol import BaseProtocol
+from wmr_hil.sim_backends.sim_camera import SimCamera
 
-from drivers.can_protocol import BaseProtocol
-from sim_backends.sim_camera import SimCamera
 from wmr_hil import topics
+from wmr_hil.closed_loop.scenario import scenario_from_dict
 from wmr_hil.config import dump_toml
 from wmr_hil.errors import EndOfStreamError
 from wmr_hil.kinematics.drive import DriveKind
 from wmr_hil.nodes import robot
 from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict, process_config, write_teach_from_scenario
-from wmr_hil.sim.scenario import scenario_from_dict
 from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session
 
 

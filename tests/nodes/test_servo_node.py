@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from wmr_hil import topics
+from wmr_hil.closed_loop.scenario import DEFAULT_POINTS
+from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.control.visual_servo import ServoConfig, VisualServo
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import PointTracks, ServoModeCode, ServoState, VelocityCommand
 from wmr_hil.nodes.servo import ServoProcess, build_servo
 from wmr_hil.runtime import Node
-from wmr_hil.sim.closed_loop import project_target
-from wmr_hil.sim.scenario import DEFAULT_POINTS
 from wmr_hil.teach import TeachFile, save_teach
 from wmr_hil.transport import ZenohSettings, open_session
 

@@ -6,14 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from wmr_hil.drivers.camera import GrabberSettings
 
-from drivers.camera import GrabberSettings
 from tests.sim_backends.scenes import POINTS, SMALL
+from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.nodes.camera import CameraScene
 from wmr_hil.nodes.teach import main, teach_from_camera, teach_from_scenario
-from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.teach import load_teach
 
 SCENARIO = """
@@ -125,7 +125,8 @@ noise = 1.0
 
 @pytest.mark.parametrize("kind", ["aruco", "apriltag"])
 def test_marker_targets_are_taught_from_a_scenario_and_a_camera(kind: str, tmp_path: Path) -> None:
-    from sim_backends.target_render import marker_wall_points
+    from wmr_hil.sim_backends.board_renderer import marker_wall_points
+
     from wmr_hil.geometry.camera import Intrinsics
 
     points, ids = marker_wall_points([[3, 7]], side=0.2, gap=0.1)

@@ -10,8 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from drivers.camera import GrabberSettings, camera_backend
-from sim_backends.target_render import marker_wall_points
+from wmr_hil.drivers.camera import GrabberSettings, camera_backend
+from wmr_hil.sim_backends.board_renderer import marker_wall_points
+
 from tests.sim_backends.scenes import POINTS, SMALL, VGA
 from wmr_hil import topics
 from wmr_hil.config import dump_toml, section

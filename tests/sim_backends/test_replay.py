@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from wmr_hil.drivers.camera import GrabberSettings, camera_backend
+from wmr_hil.sim_backends.replay import ReplayCamera
 
-from drivers.camera import GrabberSettings, camera_backend
-from sim_backends.replay import ReplayCamera
 from tests.sim_backends.recorded_run import record_run, run_config
 from wmr_hil import topics
 from wmr_hil.config import dump_toml

@@ -6,10 +6,10 @@ import math
 
 import can
 import pytest
+from wmr_hil.drivers.base_driver import BaseSettings, CanBase
+from wmr_hil.drivers.can_protocol import BaseProtocol, DriveState
+from wmr_hil.sim_backends.sim_base import SimBase, SimBaseSettings
 
-from drivers.base_driver import BaseSettings, CanBase
-from drivers.can_protocol import BaseProtocol, DriveState
-from sim_backends.sim_base import SimBase, SimBaseSettings
 from wmr_hil.kinematics.drive import DriveKind
 from wmr_hil.kinematics.unicycle import Pose2D
 

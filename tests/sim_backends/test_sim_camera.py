@@ -14,15 +14,15 @@ import time
 
 import numpy as np
 import pytest
+from wmr_hil.sim_backends.board_renderer import BoardLook, DotBoardRenderer
+from wmr_hil.sim_backends.sim_camera import SimCamera
 
-from sim_backends.sim_camera import SimCamera
-from sim_backends.target_render import BoardLook, DotBoardRenderer
 from tests.sim_backends.scenes import POINTS, POINTS_9, RADIUS, SMALL, VGA
+from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.errors import LifecycleError
 from wmr_hil.geometry.camera import inside_image, pixels_from_m
 from wmr_hil.geometry.planar import normalized_points, points_in_current_frame
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.sim.closed_loop import project_target
 
 FLAT = BoardLook(dot=20.0, board=220.0, background=220.0)
 

@@ -7,14 +7,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from sim_backends.render_targets import (
+from wmr_hil.sim_backends.planar_textures import (
     add_noise,
     charuco_board_texture,
     chessboard_texture,
     look_at,
     warp_texture,
 )
+
 from wmr_hil.config import intrinsics_from_config, load_toml
 from wmr_hil.nodes.calibrate import main, replace_camera_table
 from wmr_hil.vision.calibration import BoardSpec, CalibrationError, View, calibrate, find_corners

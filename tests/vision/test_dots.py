@@ -9,9 +9,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from wmr_hil.sim_backends.board_renderer import DotBoardRenderer
 
-from sim_backends.target_render import DotBoardRenderer
 from tests.sim_backends.scenes import POINTS, POINTS_9, RADIUS, SMALL, VGA
+from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.geometry.camera import inside_image
 from wmr_hil.geometry.planar import (
     euclidean_homography,
@@ -21,7 +22,6 @@ from wmr_hil.geometry.planar import (
     q_from_pose,
 )
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
-from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.vision.dots import (
     DotDetectorSettings,
     DotTracker,

@@ -20,8 +20,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from wmr_hil.sim_backends.board_renderer import DotBoardRenderer
 
-from sim_backends.target_render import DotBoardRenderer
 from tests.sim_backends.scenes import POINTS, POINTS_9, RADIUS, SMALL, VGA
 from tests.vision.test_dots import _clutter, _degrade, _poses
 from wmr_hil.kinematics.unicycle import Pose2D

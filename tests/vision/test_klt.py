@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from wmr_hil.sim_backends.planar_textures import (
+    add_noise,
+    aruco_board_texture,
+    look_at,
+    project_board_points,
+    warp_texture,
+)
 
-from sim_backends.render_targets import add_noise, aruco_board_texture, look_at, project_board_points, warp_texture
 from wmr_hil.errors import ConfigError
 from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
 from wmr_hil.vision.klt import KltSettings, Tracker, track_points

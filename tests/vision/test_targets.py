@@ -7,15 +7,15 @@ import time
 import cv2
 import numpy as np
 import pytest
+from wmr_hil.drivers.camera import CameraScene, GrabberSettings
+from wmr_hil.sim_backends.board_renderer import marker_wall_points
+from wmr_hil.sim_backends.sim_camera import SimCamera
 
-from drivers.camera import CameraScene, GrabberSettings
-from sim_backends.sim_camera import SimCamera
-from sim_backends.target_render import marker_wall_points
 from tests.sim_backends.scenes import POINTS_9, VGA
+from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.nodes.camera import build_pipeline, taught_image
-from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.vision.dots import DotDetectorSettings, DotTracker
 from wmr_hil.vision.klt import KltSettings
 from wmr_hil.vision.outliers import OutlierSettings

@@ -79,7 +79,7 @@ echo "== the composed robot ($(elapsed))"
 .venv/bin/python - <<'PY'
 from wmr_hil.config import dump_toml, load_toml
 from wmr_hil.nodes.demo import demo_scenario_dict, write_teach_from_scenario
-from wmr_hil.sim.scenario import scenario_from_dict
+from wmr_hil.closed_loop.scenario import scenario_from_dict
 
 data = demo_scenario_dict()
 scenario = scenario_from_dict(data)

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity_from_errors
 from wmr_hil.control.polar_fov import PolarFovGains, PolarFovLaw
-from wmr_hil.control.twist_filter import TwistFilterSettings
+from wmr_hil.control.polar_state_filter import TwistFilterSettings
 from wmr_hil.errors import ConfigError
 
 
@@ -91,7 +91,7 @@ class LawEntry:
 FOV_MARGIN_PARAMETER = "fov_margin"
 
 
-#: polar_fov parameters that belong to its filter (``twist_filter.TwistFilterSettings``).
+#: polar_fov parameters that belong to its filter (``polar_state_filter.TwistFilterSettings``).
 _TWIST_FILTER_PARAMETERS = tuple(f.name for f in dataclasses.fields(TwistFilterSettings))
 
 

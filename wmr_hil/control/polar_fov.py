@@ -38,7 +38,7 @@ ALIGN (|(s, eps)| < z_align: turn on the spot to delta_ref = delta*, look as in 
 if the look puts |(s, eps)| past z_resume). a in [0, 1] holds v_c back until the bearing is within
 ``align_gate`` of delta_ref; hysteresis separates the modes. The law is fed s and eps from Kalman
 filters predicted with the twist the law sent, with bearings corrected for the focal-length error
-the filter learns (``twist_filter``).
+the filter learns (``polar_state_filter``).
 
 Why SURVEY: one view of a small flat target fixes eps poorly (0.035 rad, 7 cm at 2 m, on the default
 4-dot wall under 0.5 px), and views taken turned away from delta* are biased by what is left of the
@@ -63,7 +63,7 @@ keeps r >= r* roughly (REPOSITION only backs away).
 
 The actuator (acceleration ramps, motor lag, latency). The law sends not (v_c, w_c) but that twist
 moved from the last one sent by at most a_limit dt and alpha_limit dt (the motor driver's ramps,
-``drivers.base_driver``), and its filters predict with exactly that twist, delayed by
+``wmr_hil.drivers.base_driver``), and its filters predict with exactly that twist, delayed by
 ``actuator_lag`` (latency plus the motors' time constant): a filter fed the raw command, which the
 ramps do not realise, drifted by up to 0.13 rad in theta and the loop backed away for metres. To be
 stoppable by those ramps w_c is capped at sqrt(alpha_limit |delta - delta_ref|) and v_c in APPROACH at
@@ -91,8 +91,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from wmr_hil.control.polar_state_filter import TwistFilter, TwistFilterSettings
 from wmr_hil.control.saturation import saturate_twist
-from wmr_hil.control.twist_filter import TwistFilter, TwistFilterSettings
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
 
@@ -302,7 +302,7 @@ class PolarFovLaw:
 
     def filtered(self, st: LogPolarState, theta: float, t: float) -> LogPolarState:
         """``st`` with s from the filter, every bearing b mapped to atan(lambda_hat tan(b)) (the focal
-        error the filter learns) and eps = theta_hat + delta - delta* (``twist_filter``); delta, the
+        error the filter learns) and eps = theta_hat + delta - delta* (``polar_state_filter``); delta, the
         precise image bearing, and rho are otherwise used raw."""
         _, s_hat, eps_hat = self.filter.step(t, theta, st.s, st.delta, st.rho, st.delta_star)
         k = self.filter.scale
@@ -351,7 +351,7 @@ class PolarFovLaw:
             return PolarFovMode.SURVEY
         if mode is PolarFovMode.ALIGN:
             # Decide only once turned: eps is best measured at delta = delta* (any focal error left
-            # biases it in proportion to delta - delta*, see ``twist_filter``), and once the robot has
+            # biases it in proportion to delta - delta*, see ``polar_state_filter``), and once the robot has
             # stood still for settle_time: while it turns, theta_hat runs ahead or behind by w times
             # the error of the filter's actuator lag, which would show as a change of eps. Then look
             # as in SURVEY: the last leg's prediction errors are in the estimate until the views at

@@ -62,7 +62,7 @@ def law_params_for_camera(
     borders, through ``intrinsics`` (those the estimator believes: the law sees only those).
     v_limit/w_limit: the servo's saturation, so a law that predicts with its own output predicts what
     the robot is sent. a_limit/alpha_limit and actuator_lag: from ``actuator`` when given (inf: no
-    ramp), else the law's defaults (those of ``drivers.base_driver`` and the simulated base).
+    ramp), else the law's defaults (those of ``wmr_hil.drivers.base_driver`` and the simulated base).
     Values given explicitly are kept.
     """
     out = dict(params)

@@ -3,14 +3,23 @@
 wmr-hil bench --can socketcan:vcan0          driver + simulated base on vcan0, checked on the wire
 wmr-hil bench --can socketcan:can0 --no-sim-base    the same against the real base
 wmr-hil bench --can zenoh:can0               where SocketCAN is missing (CAN frames over Zenoh)
-wmr-hil bench perf [--json FILE]             timing figures: median, p99, min-max
+wmr-hil bench perf [--json FILE]             timing figures: median, p99, min-max (from a checkout)
+
+The CAN bench is part of the package (``wmr_hil.nodes.can_bench``): it runs on the robot. The speed
+benchmarks are the checkout's ``bench/`` folder, which is not installed: ``perf`` finds it beside the
+package (an editable install) or in the working directory, and says so where neither has it.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import wmr_hil
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -23,14 +32,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="perf: fewer samples")
     args = parser.parse_args(argv)
     if args.can or args.what == "can":
-        from bench.can_bench import run_can_bench
+        from wmr_hil.nodes.can_bench import run_can_bench
 
         return run_can_bench(args.can or "socketcan:vcan0", sim_base=not args.no_sim_base, keep=args.keep)
-    from bench.perf import run_all
-
+    run_all = _perf_runner()
+    if run_all is None:
+        print(
+            "wmr-hil bench perf: the speed benchmarks are the checkout's bench/ folder, which is not installed; "
+            "run it from a checkout of wmr-hil",
+            file=sys.stderr,
+        )
+        return 2
     results = run_all(quick=args.quick)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=1)
         print(f"figures written to {args.json}", file=sys.stderr)
     return 0
+
+
+def _perf_runner() -> Callable[..., dict] | None:
+    """``bench.perf.run_all`` from the checkout holding this package, or from the working directory."""
+    for root in (Path(wmr_hil.__file__).resolve().parent.parent, Path.cwd()):
+        if (root / "bench" / "perf.py").is_file():
+            if str(root) not in sys.path:
+                sys.path.insert(0, str(root))
+            return importlib.import_module("bench.perf").run_all
+    return None

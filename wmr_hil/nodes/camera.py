@@ -33,9 +33,10 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from drivers.camera import TARGET_KINDS, Camera, CameraScene, GrabberSettings, camera_backend
 from wmr_hil import sdnotify, topics
+from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
+from wmr_hil.drivers.camera import TARGET_KINDS, Camera, CameraScene, GrabberSettings, camera_backend
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, WmrError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.planar import plane_from_points
@@ -43,7 +44,6 @@ from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import HealthLevel, ImageMsg, PointTracks, RejectCounter, TruePose
 from wmr_hil.pm_qos import CpuLatencyRequest, HostSettings
 from wmr_hil.runtime import Node
-from wmr_hil.sim.closed_loop import project_target
 from wmr_hil.teach import load_teach
 from wmr_hil.transport import ZenohSettings
 from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector

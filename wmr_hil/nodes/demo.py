@@ -38,6 +38,9 @@ from typing import Any
 import numpy as np
 
 from wmr_hil import topics
+from wmr_hil.bundled import resolve_scenario
+from wmr_hil.closed_loop.scenario import Scenario, default_scenario_dict, scenario_from_dict
+from wmr_hil.closed_loop.simulate import project_target, time_to_tolerance
 from wmr_hil.config import dump_toml, load_toml
 from wmr_hil.errors import ConfigError, WmrError
 from wmr_hil.geometry.planar import q_from_pose, wrap_angle
@@ -50,8 +53,6 @@ from wmr_hil.messages import (
     VelocityCommand,
 )
 from wmr_hil.runtime import set_from_signal_handler
-from wmr_hil.sim.closed_loop import project_target, time_to_tolerance
-from wmr_hil.sim.scenario import Scenario, default_scenario_dict, scenario_from_dict
 from wmr_hil.teach import TeachFile, save_teach
 from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session
 
@@ -444,7 +445,7 @@ class Demo:
         sc = self.scenario
         if len(trace.t) == 0:
             return {"outcome": outcome, "converged": False, "error": "no pose was ever received"}
-        from wmr_hil.sim.plot import plot_trace
+        from wmr_hil.closed_loop.plot import plot_trace
 
         plot_trace(trace, sc.target_points, self.run_dir / "plot.png", title=f"wmr-hil demo: law {sc.servo.law}")
         visible = [
@@ -511,7 +512,9 @@ def _pose(row: tuple[float, ...]) -> Any:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="wmr-hil demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", help="scenario TOML (default: the built-in scenario)")
+    parser.add_argument(
+        "--scenario", help="scenario TOML, or a bundled example's name such as polar_fov (default: the built-in demo)"
+    )
     parser.add_argument("--run-dir", help="run folder (default: runs/<date-time>)")
     parser.add_argument("--timeout", type=float, help="seconds of simulated driving before giving up")
     parser.add_argument("--json", action="store_true", help="print summary.json on stdout at the end")
@@ -525,7 +528,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        data = load_toml(args.scenario) if args.scenario else demo_scenario_dict()
+        data = load_toml(resolve_scenario(args.scenario)) if args.scenario else demo_scenario_dict()
         scenario = scenario_from_dict(data)
         from wmr_hil.config import section
 

@@ -44,10 +44,10 @@ from typing import Any
 
 import numpy as np
 
-from drivers.camera import GrabberSettings
 from wmr_hil import topics
 from wmr_hil.config import load_toml, section
 from wmr_hil.control.visual_servo import ServoOutput, VisualServo
+from wmr_hil.drivers.camera import GrabberSettings
 from wmr_hil.errors import ConfigError, WmrError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
 from wmr_hil.messages import ImageMsg, PointTracks, ServoState, VelocityCommand

@@ -208,7 +208,7 @@ def build_servo(data: dict[str, Any], teach_override: str | None = None) -> Serv
     actuator = None
     if "base" in data:
         # The motor driver's ramps on this robot: a law that predicts with its own twist must know them.
-        from drivers.base_driver import BaseSettings
+        from wmr_hil.drivers.base_driver import BaseSettings
 
         base = section(BaseSettings, data, "base")
         actuator = ActuatorModel(a_max=base.a_max, alpha_max=base.alpha_max, lag=None)

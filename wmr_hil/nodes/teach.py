@@ -27,8 +27,10 @@ import sys
 
 import numpy as np
 
-from drivers.camera import CameraScene, GrabberSettings, camera_backend
+from wmr_hil.closed_loop.scenario import load_scenario
+from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.config import load_toml, section
+from wmr_hil.drivers.camera import CameraScene, GrabberSettings, camera_backend
 from wmr_hil.errors import ConfigError, WmrError
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.nodes.camera import (
@@ -40,8 +42,6 @@ from wmr_hil.nodes.camera import (
     nominal_image,
     scene_from_config,
 )
-from wmr_hil.sim.closed_loop import project_target
-from wmr_hil.sim.scenario import load_scenario
 from wmr_hil.teach import TeachFile, average_detections, save_teach
 from wmr_hil.vision.points import ImagePoints
 

@@ -8,8 +8,8 @@ exactly (a circular arc) or by RK4.
 
 With an actuator model in [sim] (``SimSettings``: command delay, acceleration ramp, motor lag) the
 twist goes through ``Actuator`` instead, as on the robot: it reaches the ramp ``command_delay`` after
-its image, the ramp moves each axis toward it at a_max, alpha_max (``drivers.base_driver``) and the
-motors follow the ramp with a first-order lag motor_tau (``sim_backends.sim_base``). The period is
+its image, the ramp moves each axis toward it at a_max, alpha_max (``wmr_hil.drivers.base_driver``) and the
+motors follow the ramp with a first-order lag motor_tau (``wmr_hil.sim_backends.sim_base``). The period is
 then cut into sub-steps of at most ``ACTUATOR_SUBSTEP``, in each of which the lag is integrated
 exactly for the ramp's mean over the sub-step and the unicycle moves along an arc at the mean
 realised twist (an error of order of the sub-step squared).
@@ -25,11 +25,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from wmr_hil.closed_loop.scenario import Scenario, SimSettings
 from wmr_hil.control.visual_servo import ServoMode, VisualServo
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels, pixels_from_m
 from wmr_hil.geometry.planar import points_in_current_frame, q_from_pose, wrap_angle
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact, integrate_unicycle_rk4
-from wmr_hil.sim.scenario import Scenario, SimSettings
 
 #: s, the longest integration step of the actuator model (the delay is resolved to one sub-step).
 ACTUATOR_SUBSTEP = 0.001

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
+from wmr_hil.closed_loop.cli import main
+from wmr_hil.closed_loop.compare import compare_laws, markdown_table, realistic, with_law
+from wmr_hil.closed_loop.scenario import load_scenario
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.sim.cli import main
-from wmr_hil.sim.compare import compare_laws, markdown_table, realistic, with_law
-from wmr_hil.sim.scenario import load_scenario
 
 
 def test_table_has_a_row_per_start_and_law() -> None:

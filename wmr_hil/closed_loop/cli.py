@@ -7,10 +7,10 @@ import dataclasses
 import json
 import sys
 
+from wmr_hil.closed_loop.scenario import Scenario, load_scenario
+from wmr_hil.closed_loop.simulate import run_closed_loop, summary, time_to_tolerance
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.sim.closed_loop import run_closed_loop, summary, time_to_tolerance
-from wmr_hil.sim.scenario import Scenario, load_scenario
 
 
 def _parse_starts(text: str) -> list[Pose2D]:
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         scenario = load_scenario(args.scenario)
         if args.compare:
-            from wmr_hil.sim.compare import (
+            from wmr_hil.closed_loop.compare import (
                 COMPARE_STARTS,
                 COMPARE_TARGETS,
                 compare_laws,
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     result = run_closed_loop(scenario)
     s = summary(result)
     if args.plot:
-        from wmr_hil.sim.plot import plot_trace
+        from wmr_hil.closed_loop.plot import plot_trace
 
         plot_trace(result.trace, scenario.target_points, args.plot, title=f"law {scenario.servo.law}")
     if args.json:

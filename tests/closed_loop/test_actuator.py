@@ -7,10 +7,10 @@ import math
 
 import pytest
 
+from wmr_hil.closed_loop.scenario import SimSettings, default_scenario_dict, scenario_from_dict
+from wmr_hil.closed_loop.simulate import Actuator
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.sim.closed_loop import Actuator
-from wmr_hil.sim.scenario import SimSettings, default_scenario_dict, scenario_from_dict
 
 
 def _drive(sim: SimSettings, v: float, w: float, duration: float) -> tuple[Pose2D, Actuator]:
@@ -63,7 +63,7 @@ def test_scenario_reads_the_actuator_keys() -> None:
 
 
 def test_closed_loop_with_the_actuator_records_the_realised_twist() -> None:
-    from wmr_hil.sim.closed_loop import run_closed_loop
+    from wmr_hil.closed_loop.simulate import run_closed_loop
 
     data = default_scenario_dict()
     data["sim"] = {"control_period": 1.0 / 30.0, "duration": 0.5, "a_max": 1.0, "motor_tau": 0.05}

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
+from wmr_hil.closed_loop.scenario import Scenario, actuator_model
+from wmr_hil.closed_loop.simulate import SimResult, run_closed_loop, summary
 from wmr_hil.control.settings import law_params_for_camera
 from wmr_hil.geometry.estimate import NormalPolicy
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.sim.closed_loop import SimResult, run_closed_loop, summary
-from wmr_hil.sim.scenario import Scenario, actuator_model
 
 #: 0.5-1.6 m from the goal, behind-left and behind-right, one with a 0.45 rad heading; all see the
 #: whole target with the default 20 px margin at t = 0 (the built-in start (-1, 0.3, 0.3) does not:
@@ -43,14 +43,14 @@ COMPARE_LAWS = ("fang2002", "polar_fov")
 GRID16_POINTS = tuple((2.0, y, z) for y in (0.4, 0.4 / 3, -0.4 / 3, -0.4) for z in (0.3, 0.1, -0.1, -0.3))
 
 #: Per target: its points (None: the scenario's own) and the polar_fov noise model measured at the goal
-#: with 0.5 px (standard deviation of one view's theta and s, ``twist_filter``).
+#: with 0.5 px (standard deviation of one view's theta and s, ``polar_state_filter``).
 COMPARE_TARGETS: dict[str, tuple[tuple[tuple[float, float, float], ...] | None, dict[str, float]]] = {
     "scenario": (None, {}),
     "grid16": (GRID16_POINTS, {"theta_noise": 0.013, "s_noise": 0.003}),
 }
 
 
-#: The robot's actuator as the multi-process run has it: the driver's ramps (drivers.base_driver
+#: The robot's actuator as the multi-process run has it: the driver's ramps (wmr_hil.drivers.base_driver
 #: defaults), the simulated base's motor lag and one frame of command latency at 30 Hz.
 REALISTIC_ACTUATOR = {"a_max": 1.0, "alpha_max": 4.0, "motor_tau": 0.05, "latency_periods": 1}
 
@@ -154,7 +154,7 @@ def markdown_table(rows: Sequence[CompareRow]) -> str:
 
 def plot_comparison(rows: Sequence[CompareRow], path: str | Path, start: Pose2D | None = None) -> None:
     """PNG of both laws' runs from ``start`` (default: the first start in ``rows``)."""
-    from wmr_hil.sim.plot import plot_trace
+    from wmr_hil.closed_loop.plot import plot_trace
 
     start = start if start is not None else rows[0].start
     chosen = [r for r in rows if r.start == start and r.target == rows[0].target]

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
+from wmr_hil.closed_loop.scenario import DEFAULT_POINTS, default_scenario_dict, load_scenario, scenario_from_dict
 from wmr_hil.errors import ConfigError
-from wmr_hil.sim.scenario import DEFAULT_POINTS, default_scenario_dict, load_scenario, scenario_from_dict
 
 POINTS = [list(p) for p in DEFAULT_POINTS]
 

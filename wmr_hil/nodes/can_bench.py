@@ -32,10 +32,10 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers.base_driver import BaseSettings
-from drivers.can_protocol import COUNTER_MODULO, BaseProtocol, load_database
 from wmr_hil import topics
 from wmr_hil.config import dump_toml
+from wmr_hil.drivers.base_driver import BaseSettings
+from wmr_hil.drivers.can_protocol import COUNTER_MODULO, BaseProtocol, load_database
 from wmr_hil.errors import MessageError, WmrError
 from wmr_hil.kinematics.drive import DriveKind
 from wmr_hil.messages import Odometry, VelocityCommand

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from wmr_hil.bundled import resolve_scenario
 from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
 from wmr_hil.control.visual_servo import ServoConfig
 from wmr_hil.errors import ConfigError
@@ -32,8 +33,8 @@ DEFAULT_POINTS = ((2.0, 0.3, 0.2), (2.0, -0.3, 0.25), (2.0, 0.05, -0.3), (2.0, -
 class SimSettings:
     """[sim]: the in-process run. The actuator (``closed_loop``) is ideal by default; as on the robot,
     the twist can reach the ramp ``latency`` s plus ``latency_periods`` control periods after its
-    image, ramp at a_max (m/s^2) and alpha_max (rad/s^2) per axis as ``drivers.base_driver`` does
-    (left out: no ramp), and follow with a first-order lag motor_tau (s) as ``sim_backends.sim_base``.
+    image, ramp at a_max (m/s^2) and alpha_max (rad/s^2) per axis as ``wmr_hil.drivers.base_driver`` does
+    (left out: no ramp), and follow with a first-order lag motor_tau (s) as ``wmr_hil.sim_backends.sim_base``.
     """
 
     duration: float = 60.0
@@ -208,9 +209,10 @@ def default_scenario_dict() -> dict[str, Any]:
 
 
 def load_scenario(path: str | Path | None) -> Scenario:
-    """Read and validate a scenario file; None gives the built-in default."""
+    """Read and validate a scenario file (or a bundled example's name); None gives the built-in default."""
     if path is None:
         return scenario_from_dict(default_scenario_dict())
+    path = resolve_scenario(str(path))
     try:
         with open(path, "rb") as f:
             data = tomllib.load(f)

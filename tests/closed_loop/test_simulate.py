@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
+from wmr_hil.closed_loop.scenario import scenario_from_dict
+from wmr_hil.closed_loop.simulate import project_target, run_closed_loop, summary, time_to_tolerance
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.sim.closed_loop import project_target, run_closed_loop, summary, time_to_tolerance
-from wmr_hil.sim.scenario import scenario_from_dict
 
 POINTS = [[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3], [2.0, -0.2, -0.2]]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.can_bench import largest_slope, parse_candump_log, run_can_bench
+from wmr_hil.nodes.can_bench import largest_slope, parse_candump_log, run_can_bench
 
 pytestmark = pytest.mark.slow
 
@@ -45,7 +45,7 @@ def test_candump_log_parsing(tmp_path) -> None:
 def test_bench_on_vcan0_with_candump(tmp_path) -> None:
     import shutil
 
-    from drivers.can_bus import socketcan_missing
+    from wmr_hil.drivers.can_bus import socketcan_missing
 
     reason = socketcan_missing("vcan0")
     if reason:

@@ -1,0 +1,1 @@
+"""Example scenarios, installed as package data (``wmr_hil.examples``): see ``wmr_hil.bundled``."""
