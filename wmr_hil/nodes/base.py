@@ -2,7 +2,7 @@
 
     wmr-hil base --config deploy/wmr-hil.toml [--can socketcan:can0] [--robot wmr1]
 
-Tables: [robot] name, [zenoh] (ZenohSettings), [base] (drivers.base_driver.BaseSettings). Each valid
+Tables: [robot] name, [zenoh] (ZenohSettings), [base] (wmr_hil.drivers.base_driver.BaseSettings). Each valid
 command is sent on the bus at once (then at [base] rate_hz); commands wait in a ring of two
 (``Node.subscribe_latest``), so a driver that falls behind applies the newest ones and counts the
 ones it skipped (sequence gaps) as ``dropped`` in its Health, with the failed sends. Each command's
@@ -22,12 +22,12 @@ from typing import Any, TextIO
 
 import zenoh
 
-from drivers.base_driver import BaseDriver, BaseSettings, CanBase, CommandError
-from drivers.can_bus import open_bus
 from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, load_toml, section
+from wmr_hil.drivers.base_driver import BaseDriver, BaseSettings, CanBase, CommandError
 from wmr_hil.errors import WmrError
 from wmr_hil.messages import Health, HealthLevel, Odometry, RejectCounter, VelocityCommand
+from wmr_hil.nodes.process import bus_opener
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings, payload_bytes
 
@@ -214,11 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     latency_log = open(args.latency_log, "w", buffering=1) if args.latency_log else None  # noqa: SIM115
     try:
         with Node(PROCESS, robot, zenoh_settings) as node:
-            # The process's only CAN bus on its session: its own frames need not come back to it.
-            zenoh_bus = {"robot": robot, "session": node.session, "remote_only": True}
-            kwargs = zenoh_bus if settings.can.startswith("zenoh:") else {}
-            bus = open_bus(settings.can, **kwargs)
-            with CanBase(bus, settings, reopen=lambda: open_bus(settings.can, **kwargs)) as driver:
+            open_can = bus_opener(settings.can, robot, node.session)
+            with CanBase(open_can(), settings, reopen=open_can) as driver:
                 log.info("driving %s base on %s at %.0f Hz", settings.kinematics, settings.can, settings.rate_hz)
                 try:
                     run(node, driver, args.stats_period, latency_log)

@@ -33,14 +33,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from drivers.base_driver import BaseSettings, CanBase
-from drivers.camera import Camera, GrabberSettings, camera_backend
-from drivers.can_bus import open_bus
 from wmr_hil import sdnotify
 from wmr_hil.config import RobotSettings, load_toml, section
+from wmr_hil.drivers.base_driver import BaseSettings, CanBase
+from wmr_hil.drivers.camera import Camera, GrabberSettings, camera_backend
 from wmr_hil.errors import ConfigError, WmrError
 from wmr_hil.messages import HealthLevel
 from wmr_hil.nodes import base, camera, servo
+from wmr_hil.nodes.process import bus_opener
 from wmr_hil.pm_qos import CpuLatencyRequest, HostSettings
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings
@@ -167,12 +167,8 @@ def serve(
     camera_node = part_node(camera_name)
     servo_node = part_node("servo")
     frames = stack.enter_context(parts.camera)
-    can = parts.base.can
-    can_kwargs: dict[str, Any] = {}
-    if can.startswith("zenoh:"):
-        can_kwargs = {"robot": parts.robot, "session": driver_node.session, "remote_only": True}
-    bus = open_bus(can, **can_kwargs)
-    driver = stack.enter_context(CanBase(bus, parts.base, reopen=lambda: open_bus(can, **can_kwargs)))
+    open_can = bus_opener(parts.base.can, parts.robot, driver_node.session)
+    driver = stack.enter_context(CanBase(open_can(), parts.base, reopen=open_can))
     commands = base.CommandInput(driver_node, driver, latency_log)
     setup = parts.servo
     servo_process = servo.ServoProcess(
@@ -187,7 +183,7 @@ def serve(
         grabber.backend,
         setup.servo.config.law,
         parts.base.kinematics,
-        can,
+        parts.base.can,
     )
     try:
         frame_thread.thread.start()

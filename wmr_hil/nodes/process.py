@@ -1,0 +1,44 @@
+"""What every process's ``main`` shares: its exit status on an error, and opening its CAN bus.
+
+Exit status (every verb): 0 done, 1 a failure while running (a device lost for good, the router gone),
+2 bad input found before anything moved (a config key, a file, a bus spec, an argument). ``exits_with``
+turns a ``WmrError`` into that status with one log line naming the table and key (the error's text),
+never a traceback::
+
+    with exits_with(2, log):
+        settings = section(BaseSettings, data, "base")
+    with exits_with(1, log):
+        run(...)
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import can
+
+from wmr_hil.drivers.can_bus import open_bus
+from wmr_hil.errors import WmrError
+
+
+@contextmanager
+def exits_with(status: int, log: logging.Logger) -> Iterator[None]:
+    """A ``WmrError`` inside the block is logged and becomes ``SystemExit(status)``."""
+    try:
+        yield
+    except WmrError as err:
+        log.error("%s", err)
+        raise SystemExit(status) from err
+
+
+def bus_opener(spec: str, robot: str, session: Any | None) -> Callable[[], can.BusABC]:
+    """A function opening the CAN bus ``spec`` (``wmr_hil.drivers.can_bus``), again on every call (a
+    driver reopens a lost bus with it). On ``zenoh:NAME`` the frames travel on the process's own Zenoh
+    ``session``; it is the process's only CAN bus on that session, so its own frames need not come back."""
+    kwargs: dict[str, Any] = {}
+    if spec.startswith("zenoh:"):
+        kwargs = {"robot": robot, "session": session, "remote_only": True}
+    return lambda: open_bus(spec, **kwargs)
