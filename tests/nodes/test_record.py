@@ -142,11 +142,15 @@ def test_sigkill_leaves_a_readable_file(tmp_path: Path, zenoh_router: ZenohSetti
     assert sorted(raw) == sorted(expected)
 
 
-def test_bad_arguments_are_refused(tmp_path: Path):
+def test_bad_arguments_are_refused(tmp_path: Path, caplog: pytest.LogCaptureFixture):
     from wmr_hil.nodes.record import main
 
-    assert main(["--out", str(tmp_path / "x.mcap"), "--topics", "tracks,nope"]) == 2
-    assert main(["--out", str(tmp_path / "missing" / "x.mcap")]) == 2
+    with pytest.raises(SystemExit) as exit_:
+        main(["--out", str(tmp_path / "x.mcap"), "--topics", "tracks,nope"])
+    assert exit_.value.code == 2 and "unknown topics ['nope']" in caplog.text
+    with pytest.raises(SystemExit) as exit_:
+        main(["--out", str(tmp_path / "missing" / "x.mcap")])
+    assert exit_.value.code == 2 and f"cannot write {tmp_path / 'missing' / 'x.mcap'}" in caplog.text
 
 
 @pytest.mark.parametrize(

@@ -58,9 +58,11 @@ def test_marker_runs_with_and_without_klt_are_reproduced(tmp_path: Path, target:
     assert result.passed and result.frames_compared == 16
 
 
-def test_summary_and_usage_errors(dots_run, tmp_path: Path, capsys) -> None:
+def test_summary_and_usage_errors(dots_run, tmp_path: Path, capsys, caplog: pytest.LogCaptureFixture) -> None:
     path, _ = dots_run
     assert main([str(path)]) == 0
     out = capsys.readouterr().out
     assert "wmr/rec1/camera/cam0/image" in out and "wmr/rec1/servo/cmd_vel" in out
-    assert main([str(tmp_path / "missing.mcap"), "--check"]) == 2
+    with pytest.raises(SystemExit) as exit_:
+        main([str(tmp_path / "missing.mcap"), "--check"])
+    assert exit_.value.code == 2 and f"no recording {tmp_path / 'missing.mcap'}" in caplog.text

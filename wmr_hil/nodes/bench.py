@@ -15,11 +15,16 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import logging
 import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import wmr_hil
+from wmr_hil.errors import ConfigError
+from wmr_hil.nodes.process import exits_with
+
+log = logging.getLogger("wmr_hil.bench")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,15 +39,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.can or args.what == "can":
         from wmr_hil.nodes.can_bench import run_can_bench
 
-        return run_can_bench(args.can or "socketcan:vcan0", sim_base=not args.no_sim_base, keep=args.keep)
+        with exits_with(1, log, config_status=2):  # a bus spec it cannot parse 2, a bus lost while running 1
+            return run_can_bench(args.can or "socketcan:vcan0", sim_base=not args.no_sim_base, keep=args.keep)
     run_all = _perf_runner()
-    if run_all is None:
-        print(
-            "wmr-hil bench perf: the speed benchmarks are the checkout's bench/ folder, which is not installed; "
-            "run it from a checkout of wmr-hil",
-            file=sys.stderr,
-        )
-        return 2
+    with exits_with(2, log):
+        if run_all is None:
+            raise ConfigError(
+                "the speed benchmarks are the checkout's bench/ folder, which is not installed; "
+                "run it from a checkout of wmr-hil"
+            )
     results = run_all(quick=args.quick)
     if args.json:
         with open(args.json, "w") as f:

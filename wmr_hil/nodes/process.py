@@ -9,6 +9,9 @@ never a traceback::
         settings = section(BaseSettings, data, "base")
     with exits_with(1, log):
         run(...)
+
+The status reaches the shell through ``wmr-hil``'s ``sys.exit``; a test of a ``main`` catches it with
+``pytest.raises(SystemExit)``, as it would argparse's own exit 2 on a bad argument.
 """
 
 from __future__ import annotations
@@ -21,16 +24,20 @@ from typing import Any
 import can
 
 from wmr_hil.drivers.can_bus import open_bus
-from wmr_hil.errors import WmrError
+from wmr_hil.errors import ConfigError, WmrError
 
 
 @contextmanager
-def exits_with(status: int, log: logging.Logger) -> Iterator[None]:
-    """A ``WmrError`` inside the block is logged and becomes ``SystemExit(status)``."""
+def exits_with(status: int, log: logging.Logger, *, config_status: int | None = None) -> Iterator[None]:
+    """A ``WmrError`` inside the block is logged and becomes ``SystemExit(status)``; a ``ConfigError``
+    becomes ``SystemExit(config_status)`` where one is given (a block that reads its input and then
+    runs: bad input is 2, a failure while running 1)."""
     try:
         yield
     except WmrError as err:
         log.error("%s", err)
+        if config_status is not None and isinstance(err, ConfigError):
+            raise SystemExit(config_status) from err
         raise SystemExit(status) from err
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -25,7 +24,8 @@ import zenoh
 
 from wmr_hil import topics
 from wmr_hil.config import RobotSettings, load_toml, section
-from wmr_hil.errors import ConfigError, WmrError
+from wmr_hil.errors import ConfigError
+from wmr_hil.nodes.process import exits_with
 from wmr_hil.recording.mcap_writer import McapRecorder
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings, payload_bytes
@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--camera", default="cam0", help="camera name in the tracks and image keys")
     parser.add_argument("--flush-period", type=float, default=1.0, help="seconds between flushes (crash loss)")
     args = parser.parse_args(argv)
-    try:
+    with exits_with(2, log):
         data = load_toml(args.config) if args.config else {}
         robot = section(RobotSettings, data, "robot")
         zenoh_settings = recorder_zenoh_settings(data)
@@ -119,21 +119,13 @@ def main(argv: list[str] | None = None) -> int:
         keys = selected_keys(robot.name, args.camera, names)
         if args.flush_period <= 0 or args.duration < 0:
             raise ConfigError("--flush-period must be positive and --duration not negative")
-    except ConfigError as err:
-        print(f"wmr-hil record: {err}", file=sys.stderr)
-        return 2
-    try:
-        recorder = McapRecorder(args.out)
-    except OSError as err:
-        print(f"wmr-hil record: cannot write {args.out}: {err.strerror}", file=sys.stderr)
-        return 2
-    try:
-        with recorder, Node("record", robot.name, zenoh_settings) as node:
-            attach_run_files(recorder, args.config, data)
-            record(node, recorder, keys, args.duration, args.flush_period)
-    except WmrError as err:
-        print(f"wmr-hil record: {err}", file=sys.stderr)
-        return 1
+        try:
+            recorder = McapRecorder(args.out)
+        except OSError as err:
+            raise ConfigError(f"cannot write {args.out}: {err.strerror}") from err
+    with exits_with(1, log), recorder, Node("record", robot.name, zenoh_settings) as node:
+        attach_run_files(recorder, args.config, data)
+        record(node, recorder, keys, args.duration, args.flush_period)
     stats = recorder.stats
     log.info("wrote %s: %d messages, %d invalid payloads kept raw", args.out, stats.messages, stats.rejected)
     return 0

@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import tempfile
 import tomllib
 from collections import Counter
@@ -48,10 +47,11 @@ from wmr_hil import topics
 from wmr_hil.config import load_toml, section
 from wmr_hil.control.visual_servo import ServoOutput, VisualServo
 from wmr_hil.drivers.camera import GrabberSettings
-from wmr_hil.errors import ConfigError, WmrError
+from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
 from wmr_hil.messages import ImageMsg, PointTracks, ServoState, VelocityCommand
 from wmr_hil.nodes.camera import build_pipeline, scene_from_config, taught_image, tracks_message
+from wmr_hil.nodes.process import exits_with
 from wmr_hil.nodes.servo import build_servo
 from wmr_hil.recording.mcap_writer import iter_raw, iter_recorded, read_attachments
 
@@ -261,9 +261,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cmd-tol", type=float, default=1e-6, help="largest command difference (m/s, rad/s)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     args = parser.parse_args(argv)
-    if not Path(args.recording).is_file():
-        print(f"wmr-hil replay: no recording {args.recording}", file=sys.stderr)
-        return 2
+    with exits_with(2, log):
+        if not Path(args.recording).is_file():
+            raise ConfigError(f"no recording {args.recording}")
     if not args.check:
         summary = recording_summary(args.recording)
         if args.json:
@@ -273,16 +273,9 @@ def main(argv: list[str] | None = None) -> int:
             for key, n in summary["messages"].items():
                 print(f"  {n:7d}  {key}")
         return 0
-    try:
-        with tempfile.TemporaryDirectory(prefix="wmr-hil-replay-") as workdir:
-            data, teach = _resolve(args, Path(workdir))
-            result = check_recording(args.recording, data, teach, args.px_tol, args.cmd_tol)
-    except ConfigError as err:
-        print(f"wmr-hil replay: {err}", file=sys.stderr)
-        return 2
-    except WmrError as err:
-        print(f"wmr-hil replay: {err}", file=sys.stderr)
-        return 1
+    with exits_with(1, log, config_status=2), tempfile.TemporaryDirectory(prefix="wmr-hil-replay-") as workdir:
+        data, teach = _resolve(args, Path(workdir))
+        result = check_recording(args.recording, data, teach, args.px_tol, args.cmd_tol)
     if args.json:
         print(json.dumps({**asdict(result), "passed": result.passed}, indent=1))
     else:

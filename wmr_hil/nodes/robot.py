@@ -37,10 +37,9 @@ from wmr_hil import sdnotify
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import BaseSettings, CanBase
 from wmr_hil.drivers.camera import Camera, GrabberSettings, camera_backend
-from wmr_hil.errors import ConfigError, WmrError
 from wmr_hil.messages import HealthLevel
 from wmr_hil.nodes import base, camera, servo
-from wmr_hil.nodes.process import bus_opener
+from wmr_hil.nodes.process import bus_opener, exits_with
 from wmr_hil.pm_qos import CpuLatencyRequest, HostSettings
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings
@@ -124,21 +123,11 @@ def build_parts(data: dict[str, Any], args: argparse.Namespace) -> RobotParts:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     sys.setswitchinterval(base.SWITCH_INTERVAL)
-    try:
+    with exits_with(1, log, config_status=2):  # bad config 2; a part that cannot be built (its device) 1
         parts = build_parts(load_toml(args.config) if args.config else {}, args)
-    except ConfigError as err:
-        print(f"wmr-hil robot: {err}", file=sys.stderr)
-        return 2
-    except WmrError as err:
-        print(f"wmr-hil robot: {err}", file=sys.stderr)
-        return 1
-    try:
-        with contextlib.ExitStack() as stack:
-            latency_log = _open_log(stack, args.latency_log)
-            return serve(parts, stack, args.stats_period, latency_log, _open_log(stack, args.camera_latency_log))
-    except WmrError as err:
-        print(f"wmr-hil robot: {err}", file=sys.stderr)
-        return 1
+    with exits_with(1, log), contextlib.ExitStack() as stack:
+        latency_log = _open_log(stack, args.latency_log)
+        return serve(parts, stack, args.stats_period, latency_log, _open_log(stack, args.camera_latency_log))
 
 
 def _open_log(stack: contextlib.ExitStack, path: Path | None) -> TextIO | None:

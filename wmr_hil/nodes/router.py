@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 
 from wmr_hil import sdnotify
 from wmr_hil.config import RobotSettings, load_toml, section
-from wmr_hil.errors import ConfigError, WmrError
+from wmr_hil.nodes.process import exits_with
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings
 
@@ -27,23 +26,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", help="TOML config ([robot], [zenoh])")
     parser.add_argument("--listen", action="append", help="endpoint to listen on (repeatable)")
     args = parser.parse_args(argv)
-    try:
+    with exits_with(2, log):
         data = load_toml(args.config) if args.config else {}
         robot = section(RobotSettings, data, "robot")
         settings = section(ZenohSettings, data, "zenoh").as_router(tuple(args.listen) if args.listen else None)
-    except ConfigError as err:
-        print(f"wmr-hil router: {err}", file=sys.stderr)
-        return 2
-    try:
-        with Node("router", robot.name, settings, open_timeout=0.0) as node:
-            watchdog = sdnotify.Watchdog.from_env()
-            sdnotify.ready()
-            log.info("router listening on %s", ", ".join(settings.listen))
-            while not node.stopping.wait(0.5):
-                watchdog.kick()
-                node.publish_health()
-            sdnotify.stopping()
-    except WmrError as err:
-        print(f"wmr-hil router: {err}", file=sys.stderr)
-        return 1
+    with exits_with(1, log), Node("router", robot.name, settings, open_timeout=0.0) as node:
+        watchdog = sdnotify.Watchdog.from_env()
+        sdnotify.ready()
+        log.info("router listening on %s", ", ".join(settings.listen))
+        while not node.stopping.wait(0.5):
+            watchdog.kick()
+            node.publish_health()
+        sdnotify.stopping()
     return 0

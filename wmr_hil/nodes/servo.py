@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -34,7 +33,7 @@ from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
 from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
-from wmr_hil.errors import ConfigError, WmrError
+from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
 from wmr_hil.messages import (
     HealthLevel,
@@ -45,6 +44,7 @@ from wmr_hil.messages import (
     ServoState,
     VelocityCommand,
 )
+from wmr_hil.nodes.process import exits_with
 from wmr_hil.runtime import Node
 from wmr_hil.teach import TeachFile, load_teach
 from wmr_hil.transport import ZenohSettings
@@ -228,17 +228,14 @@ def main(argv: list[str] | None = None) -> int:
         help="write frame_stamp_ns,received_ns,published_ns per command (CSV, CLOCK_REALTIME)",
     )
     args = parser.parse_args(argv)
-    try:
+    with exits_with(2, log):
         data = load_toml(args.config) if args.config else {}
         robot = section(RobotSettings, data, "robot")
         zenoh_settings = section(ZenohSettings, data, "zenoh")
         setup = build_servo(data, args.teach)
-    except ConfigError as err:
-        print(f"wmr-hil servo: {err}", file=sys.stderr)
-        return 2
     latency_log = open(args.latency_log, "w") if args.latency_log else None  # noqa: SIM115
     try:
-        with Node("servo", robot.name, zenoh_settings) as node:
+        with exits_with(1, log), Node("servo", robot.name, zenoh_settings) as node:
             process = ServoProcess(
                 node, setup.servo, setup.intrinsics, setup.settings.camera, latency_log, setup.settings.newest_only
             )
@@ -254,9 +251,6 @@ def main(argv: list[str] | None = None) -> int:
                     node.publish_health(level)
                     last_health = now
             sdnotify.stopping()
-    except WmrError as err:
-        print(f"wmr-hil servo: {err}", file=sys.stderr)
-        return 1
     finally:
         if latency_log is not None:
             latency_log.close()

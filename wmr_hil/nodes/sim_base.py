@@ -17,10 +17,9 @@ from typing import Any
 
 from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, load_toml, section
-from wmr_hil.errors import WmrError
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import HealthLevel, TruePose
-from wmr_hil.nodes.process import bus_opener
+from wmr_hil.nodes.process import bus_opener, exits_with
 from wmr_hil.runtime import Node
 from wmr_hil.sim_backends.sim_base import SimBase, SimBaseSettings
 from wmr_hil.transport import ZenohSettings
@@ -78,22 +77,19 @@ def run(node: Node, sim: SimBase, settings: SimBaseSettings) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    try:
+    with exits_with(2, log):
         data: dict[str, Any] = load_toml(args.config) if args.config else {}
         robot = section(RobotSettings, data, "robot", {"name": args.robot}).name
         zenoh_settings = section(ZenohSettings, data, "zenoh")
         settings = section(SimBaseSettings, data, "sim_base", {"can": args.can, "kinematics": args.kinematics})
         start = section(StartSettings, data, "start")
-    except WmrError as err:
-        log.error("%s", err)
-        return 2
-    try:
-        with Node(PROCESS, robot, zenoh_settings) as node, bus_opener(settings.can, robot, node.session)() as bus:
-            sim = SimBase(bus, settings, Pose2D(start.x, start.y, start.theta))
-            log.info("simulated %s base on %s from %s", settings.kinematics, settings.can, sim.pose)
-            run(node, sim, settings)
-            log.info("sim base %s, final pose %s", sim.stats, sim.pose)
-    except WmrError as err:
-        log.error("%s", err)
-        return 1
+    with (
+        exits_with(1, log),
+        Node(PROCESS, robot, zenoh_settings) as node,
+        bus_opener(settings.can, robot, node.session)() as bus,
+    ):
+        sim = SimBase(bus, settings, Pose2D(start.x, start.y, start.theta))
+        log.info("simulated %s base on %s from %s", settings.kinematics, settings.can, sim.pose)
+        run(node, sim, settings)
+        log.info("sim base %s, final pose %s", sim.stats, sim.pose)
     return 0
