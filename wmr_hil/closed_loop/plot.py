@@ -8,6 +8,12 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from wmr_hil.errors import ConfigError
+
+
+class PlotUnavailableError(ConfigError):
+    """matplotlib, the optional extra ``wmr-hil[plot]``, is not installed."""
+
 
 def plot_trace(
     traces: object,
@@ -20,7 +26,10 @@ def plot_trace(
 
     A trace is any object with arrays t, x, y, theta, v, w, e_t, e_o (``SimTrace`` or a demo's log).
     """
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError as err:
+        raise PlotUnavailableError("matplotlib is not installed: pip install 'wmr-hil[plot]' for plots") from err
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
