@@ -1,18 +1,28 @@
 """The closed loop in one process: unicycle robot, camera, the full measurement chain and a law.
 
 At each control period: the target's points are projected through the camera model to pixels (with
-optional Gaussian noise and quantization; points outside the image or behind the camera are not seen),
-turned back into normalized points with the (possibly mis-calibrated) estimator intrinsics, and given
+optional Gaussian noise and quantization); a point is seen only when it is in the image, in front of
+the camera, and the camera is on the side of the target's plane its dots face (the goal's side: a
+camera that has driven past a wall sees nothing of it). They are
+turned back into normalized points with the (possibly mis-calibrated) estimator intrinsics and given
 to ``VisualServo``; the twist it returns is held for one period while the unicycle is integrated
 exactly (a circular arc) or by RK4.
 
 With an actuator model in [sim] (``SimSettings``: command delay, acceleration ramp, motor lag) the
 twist goes through ``Actuator`` instead, as on the robot: it reaches the ramp ``command_delay`` after
-its image, the ramp moves each axis toward it at a_max, alpha_max (``wmr_hil.drivers.base_driver``) and the
+its image, the ramp moves each axis toward it at a_max, alpha_max (the one limiter of the stack,
+``wmr_hil.kinematics.limits``, which ``wmr_hil.drivers.base_driver`` uses too) and the
 motors follow the ramp with a first-order lag motor_tau (``wmr_hil.sim_backends.sim_base``). The period is
 then cut into sub-steps of at most ``ACTUATOR_SUBSTEP``, in each of which the lag is integrated
 exactly for the ramp's mean over the sub-step and the unicycle moves along an arc at the mean
 realised twist (an error of order of the sub-step squared).
+
+Every run ends for a reason (``summary``'s ``end_reason``, first that applies): ``converged`` (the servo
+said so and ``stop_at_convergence`` stopped the run; ``false_convergence`` says whether the true error
+was then over the tolerance), ``behind target`` (the camera went past the target's plane at some
+point), ``runaway`` (it ended more than RUNAWAY_MARGIN farther from the goal than it started),
+``target lost``, ``degenerate`` or ``inconsistent`` (the servo's mode at the end: it stood still for
+want of a measurement), else ``timeout`` (still running when ``duration`` was up).
 """
 
 from __future__ import annotations
@@ -20,23 +30,27 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.closed_loop.scenario import Scenario, SimSettings
 from wmr_hil.control.visual_servo import ServoMode, VisualServo
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels, pixels_from_m
-from wmr_hil.geometry.planar import points_in_current_frame, q_from_pose, wrap_angle
+from wmr_hil.geometry.planar import plane_from_points, points_in_current_frame, q_from_pose, wrap_angle
+from wmr_hil.kinematics.limits import ramp_axis_with_mean
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact, integrate_unicycle_rk4
 
 #: s, the longest integration step of the actuator model (the delay is resolved to one sub-step).
 ACTUATOR_SUBSTEP = 0.001
 
+#: m, how much farther from the goal than its start a run may end before it counts as a runaway
+#: (issue 16: "no run may end farther from the goal than it started by more than 0.5 m").
+RUNAWAY_MARGIN = 0.5
 
-def _step_toward(value: float, target: float, max_step: float) -> float:
-    return value + min(max(target - value, -max_step), max_step)
+#: The values of ``summary``'s ``end_reason`` (module docstring), in the order they are tested.
+END_REASONS = ("converged", "behind target", "runaway", "target lost", "degenerate", "inconsistent", "timeout")
 
 
 class Actuator:
@@ -68,10 +82,8 @@ class Actuator:
             for y0, r0, target, rate in zip(
                 self.realised, self._ramp, self._target, (sim.a_max, sim.alpha_max), strict=True
             ):
-                r1 = _step_toward(r0, target, rate * h)
-                # The ramp's mean over the sub-step: linear until it reaches the target at tau_r, then flat.
-                tau_r = min(abs(target - r0) / rate, h) if math.isfinite(rate) else 0.0
-                u = r0 + (r1 - r0) * (1.0 - 0.5 * tau_r / h)
+                # The ramp's end and its exact mean u over the sub-step; the lag is driven by that mean.
+                r1, u = ramp_axis_with_mean(r0, target, rate, h)
                 ramp.append(r1)
                 if sim.motor_tau > 0:
                     realised.append(u + (y0 - u) * decay)
@@ -93,18 +105,51 @@ class ImagePoints:
     visible: NDArray[np.bool_]
 
 
+class TargetPlane(NamedTuple):
+    """The target's plane in F*: unit normal n_star (towards the plane from the goal) and d_star > 0."""
+
+    n_star: NDArray[np.float64]
+    d_star: float
+
+
+def target_plane(points_star: NDArray[np.float64]) -> TargetPlane:
+    """The plane of the target's points (eq. 8: d* = n*^T m_bar_i*), its normal facing the goal camera."""
+    n_star, d_star = plane_from_points(points_star)
+    return TargetPlane(n_star, d_star)
+
+
+def distance_to_plane(plane: TargetPlane, x: ArrayLike, y: ArrayLike) -> NDArray[np.float64]:
+    """Signed distance (m) from the camera at (x, y) in F* to the target's plane: d* - n*^T [x, y, 0].
+
+    Positive on the side the dots face (the goal's side, where it is d*); zero or negative: the camera
+    is on the plane or past it and sees the target's back.
+    """
+    n = plane.n_star
+    return plane.d_star - (n[0] * np.asarray(x, dtype=float) + n[1] * np.asarray(y, dtype=float))
+
+
 def project_target(
-    points_star: NDArray[np.float64], pose: Pose2D, camera: Intrinsics, field_of_view: bool = True
+    points_star: NDArray[np.float64],
+    pose: Pose2D,
+    camera: Intrinsics,
+    field_of_view: bool = True,
+    plane: TargetPlane | None = None,
 ) -> ImagePoints:
     """Exact pixels of the target points (given in F*) seen from ``pose``; NaN for points behind.
 
-    With ``field_of_view`` False the sensor is unbounded: every point in front of the camera is seen.
+    A point is visible when it is in front of the camera, the camera is on the side of the target's
+    plane (``plane``, by default fitted to ``points_star``) that the dots face, and (``field_of_view``)
+    its pixel is inside the image; with ``field_of_view`` False the sensor is unbounded. From behind
+    the plane the pixels are still given (they are where the points project), but none is visible.
     """
     m_bar = points_in_current_frame(points_star, pose.x, pose.y, pose.theta)
     in_front = m_bar[:, 0] > 1e-6
     uv = np.full((m_bar.shape[0], 2), np.nan)
     if in_front.any():
         uv[in_front] = pixels_from_m(m_bar[in_front] / m_bar[in_front, :1], camera)
+    plane = plane if plane is not None else target_plane(points_star)
+    if float(distance_to_plane(plane, pose.x, pose.y)) <= 0.0:
+        return ImagePoints(uv, np.zeros(m_bar.shape[0], dtype=bool))
     if not field_of_view:
         return ImagePoints(uv, in_front)
     return ImagePoints(uv, in_front & inside_image(uv, camera))
@@ -126,15 +171,19 @@ class SimTrace:
     modes: tuple[str, ...]
     v_real: NDArray[np.float64] | None = None
     w_real: NDArray[np.float64] | None = None
+    law_modes: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
 class SimResult:
+    """One run: its trace, the servo's last mode and reason, whether it converged, the steps run."""
+
     scenario: Scenario
     trace: SimTrace
     final_mode: str
     converged: bool
     steps: int
+    final_reason: str = ""
 
 
 def _measure(
@@ -143,9 +192,10 @@ def _measure(
     scenario: Scenario,
     estimator_camera: Intrinsics,
     rng: np.random.Generator,
+    plane: TargetPlane,
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], int]:
     sim = scenario.sim
-    img = project_target(points, pose, scenario.camera, sim.field_of_view)
+    img = project_target(points, pose, scenario.camera, sim.field_of_view, plane)
     uv = img.uv.copy()
     if sim.pixel_noise > 0:
         uv += rng.normal(0.0, sim.pixel_noise, uv.shape)
@@ -173,21 +223,27 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
     rng = np.random.default_rng(sim.seed)
     estimator_camera = scenario.camera.scaled(1.0 + sim.intrinsics_error)
     ids_star, m_star = taught_image(scenario)
+    plane = target_plane(scenario.target_points)
     servo = VisualServo(ids_star.tolist(), m_star, scenario.servo)
     servo.start(0.0)
     actuator = Actuator(sim) if sim.actuated else None
     n_steps = round(sim.duration / sim.control_period)
     rows: list[tuple[float, ...]] = []
     modes: list[str] = []
+    law_modes: list[str] = []
     pose = scenario.start
     t = 0.0
     mode = ServoMode.IDLE
+    reason = ""
     step = 0
     for step in range(n_steps):
         t = step * sim.control_period
-        ids, m, n_true_visible = _measure(scenario.target_points, pose, scenario, estimator_camera, rng)
+        ids, m, n_true_visible = _measure(scenario.target_points, pose, scenario, estimator_camera, rng, plane)
         out = servo.update(ids.tolist(), m, t)
-        mode = out.mode
+        mode, reason = out.mode, out.reason
+        # A law's own modes (polar_fov's approach, reposition, survey, align), recorded to say where a
+        # run got stuck; a law without modes records "".
+        law_modes.append(str(getattr(servo.law, "mode", "")))
         q = q_from_pose(pose.x, pose.y, pose.theta)
         rows.append(
             (
@@ -215,11 +271,12 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
             break
     t_end = (step + 1) * sim.control_period
     q = q_from_pose(pose.x, pose.y, pose.theta)
-    n_final = int(project_target(scenario.target_points, pose, scenario.camera, sim.field_of_view).visible.sum())
+    n_final = int(project_target(scenario.target_points, pose, scenario.camera, sim.field_of_view, plane).visible.sum())
     real_end = actuator.realised if actuator is not None else (0.0, 0.0)
     e_end = math.hypot(q[0], q[1])
     rows.append((t_end, pose.x, pose.y, pose.theta, 0.0, 0.0, e_end, wrap_angle(pose.theta), n_final, *real_end))
     modes.append(mode.value)
+    law_modes.append(law_modes[-1] if law_modes else "")
     a = np.array(rows)
     trace = SimTrace(
         t=a[:, 0],
@@ -234,8 +291,9 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
         modes=tuple(modes),
         v_real=a[:, 9],
         w_real=a[:, 10],
+        law_modes=tuple(law_modes),
     )
-    return SimResult(scenario, trace, mode.value, servo.converged, step + 1)
+    return SimResult(scenario, trace, mode.value, servo.converged, step + 1, reason)
 
 
 def time_to_tolerance(trace: SimTrace, tol_position: float, tol_angle: float) -> float | None:
@@ -247,25 +305,69 @@ def time_to_tolerance(trace: SimTrace, tol_position: float, tol_angle: float) ->
     return float(trace.t[outside[-1] + 1]) if outside.size else 0.0
 
 
+def end_reason(result: SimResult) -> str:
+    """Why the run ended: one of END_REASONS (module docstring), from its trace and the servo's last mode."""
+    tr, sc = result.trace, result.scenario
+    if result.converged:
+        return "converged"
+    if (distance_to_plane(target_plane(sc.target_points), tr.x, tr.y) <= 0.0).any():
+        return "behind target"
+    if math.hypot(tr.x[-1], tr.y[-1]) > math.hypot(sc.start.x, sc.start.y) + RUNAWAY_MARGIN:
+        return "runaway"
+    lost = {ServoMode.LOST.value: "target lost", ServoMode.DEGENERATE.value: "degenerate"}
+    lost[ServoMode.INCONSISTENT.value] = "inconsistent"
+    return lost.get(result.final_mode, "timeout")
+
+
+def _counts(labels: tuple[str, ...]) -> dict[str, int]:
+    values, counts = np.unique(np.array(labels, dtype=str), return_counts=True)
+    return {str(v): int(c) for v, c in zip(values, counts, strict=True)}
+
+
 def summary(result: SimResult) -> dict[str, Any]:
-    """The ``wmr-hil sim --json`` object (keys documented in README)."""
+    """The ``wmr-hil sim --json`` object (keys documented in README).
+
+    Beside the final errors: ``true_error`` (the pose's own error at the end, from the simulator's
+    truth: position |e_t| in m, heading |e_o| in rad, and whether both are within the tolerances),
+    ``end_reason`` (``END_REASONS``), ``false_convergence`` (the servo said converged while the true
+    error was over the tolerance), ``final_reason`` (the servo's last reason text), ``start_distance``
+    and ``final_distance`` (m from the goal), ``behind_target`` (the camera was ever past the target's
+    plane), ``frames`` (control updates per servo mode; the final row is not an update) and, for a law
+    with modes, ``law_frames`` (updates per law mode) and ``law_mode`` (the last one).
+    """
     tr, sc = result.trace, result.scenario
     n_points = len(sc.target_points)
-    return {
+    e_t, e_o = float(tr.e_t[-1]), float(tr.e_o[-1])
+    within = e_t <= sc.sim.tol_position and abs(e_o) <= sc.sim.tol_angle
+    behind = bool((distance_to_plane(target_plane(sc.target_points), tr.x, tr.y) <= 0.0).any())
+    law_modes = tr.law_modes[:-1] if tr.law_modes else ()
+    out = {
         "law": sc.servo.law,
         "start": {"x": sc.start.x, "y": sc.start.y, "theta": sc.start.theta},
         "final_pose": {"x": float(tr.x[-1]), "y": float(tr.y[-1]), "theta": float(tr.theta[-1])},
-        "e_t_norm": float(tr.e_t[-1]),
-        "e_o": float(tr.e_o[-1]),
+        "e_t_norm": e_t,
+        "e_o": e_o,
+        "true_error": {"position": e_t, "angle": abs(e_o), "within_tolerance": within},
         "time_to_tolerance": time_to_tolerance(tr, sc.sim.tol_position, sc.sim.tol_angle),
         "tol_position": sc.sim.tol_position,
         "tol_angle": sc.sim.tol_angle,
         "target_visible": bool((tr.n_visible == n_points).all()),
         "min_points_visible": int(tr.n_visible.min()),
         "converged": result.converged,
+        "false_convergence": result.converged and not within,
+        "end_reason": end_reason(result),
         "final_mode": result.final_mode,
+        "final_reason": result.final_reason,
+        "start_distance": math.hypot(sc.start.x, sc.start.y),
+        "final_distance": math.hypot(float(tr.x[-1]), float(tr.y[-1])),
+        "behind_target": behind,
+        "frames": _counts(tr.modes[:-1]),
         "peak_v": float(np.abs(tr.v).max()),
         "peak_w": float(np.abs(tr.w).max()),
         "steps": result.steps,
         "duration": float(tr.t[-1]),
     }
+    if any(law_modes):
+        out["law_frames"] = _counts(law_modes)
+        out["law_mode"] = law_modes[-1]
+    return out
