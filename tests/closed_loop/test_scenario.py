@@ -78,3 +78,33 @@ def test_unreadable_files(tmp_path):
     bad.write_text("[sim\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_scenario(bad)
+
+
+def test_negative_seed_is_refused():
+    with pytest.raises(ConfigError, match=r"\[sim\] seed must be >= 0"):
+        scenario_from_dict({"target": {"points": POINTS}, "sim": {"seed": -1}})
+
+
+@pytest.mark.parametrize(
+    "table, message",
+    [("[controller]\nk_v = -1\n", "[controller] k_v must be a positive finite gain"), ("[sim]\nseed = -1\n", "seed")],
+)
+def test_out_of_bounds_values_exit_2_with_the_message(tmp_path, capsys, table, message):
+    from wmr_hil.cli import main
+
+    path = tmp_path / "bad.toml"
+    path.write_text(f"[target]\npoints = {POINTS}\n{table}")
+    assert main(["sim", "--scenario", str(path), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("wmr-hil sim: ") and message in err and "Traceback" not in err
+
+
+def test_sim_keys_are_the_sim_settings_fields():
+    import dataclasses
+
+    from wmr_hil.closed_loop.scenario import SimSettings
+
+    fields = {f.name for f in dataclasses.fields(SimSettings)}
+    with pytest.raises(ConfigError) as err:
+        scenario_from_dict({"target": {"points": POINTS}, "sim": {"nope": 1}})
+    assert all(f"'{name}'" in str(err.value) for name in fields)

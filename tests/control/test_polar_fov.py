@@ -185,7 +185,7 @@ def test_align_looks_at_the_goal_before_it_resumes() -> None:
     # Standing at the goal, turned to delta*, with eps_hat drifted to 0.015 (3 cm, past z_resume) by the
     # last leg's prediction errors: the views (true eps = 0, 0.035 rad of noise) replace it, the law
     # stays in ALIGN and reports converged instead of manoeuvring out of the goal and back.
-    from wmr_hil.control.laws import ServoMeasurement
+    from wmr_hil.control.law import ServoMeasurement
 
     rng = np.random.default_rng(4)
     m_star = np.column_stack([np.ones(4), M_STAR_Y, np.array([0.1, 0.12, -0.15, -0.1])])

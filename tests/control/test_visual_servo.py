@@ -11,7 +11,7 @@ import pytest
 from tests.geometry.scenes import Scene
 from wmr_hil.control.convergence import ConvergenceCriterion
 from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
-from wmr_hil.control.laws import ServoMeasurement
+from wmr_hil.control.law import ServoMeasurement
 from wmr_hil.control.visual_servo import ServoConfig, ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import ConfigError
 

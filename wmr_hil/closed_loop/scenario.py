@@ -7,8 +7,10 @@ world frame is the desired camera frame F*, in the paper's convention (X forward
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +27,7 @@ from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.unicycle import Pose2D
 
-#: Pixels kept free at the image borders by a law that declares ``fov_margin`` and sets none.
+#: The built-in target: 4 points on a wall 2 m ahead of the goal (F*, metres).
 DEFAULT_POINTS = ((2.0, 0.3, 0.2), (2.0, -0.3, 0.25), (2.0, 0.05, -0.3), (2.0, -0.2, -0.2))
 
 
@@ -83,24 +85,8 @@ class Scenario:
 
 _CAMERA_KEYS = {"fx": float, "fy": float, "cx": float, "cy": float, "width": int, "height": int, "skew": float}
 _START_KEYS = {"x": float, "y": float, "theta": float}
-_SIM_KEYS = {
-    "duration": float,
-    "control_period": float,
-    "pixel_noise": float,
-    "quantize": bool,
-    "intrinsics_error": float,
-    "integrator": str,
-    "seed": int,
-    "tol_position": float,
-    "tol_angle": float,
-    "stop_at_convergence": bool,
-    "field_of_view": bool,
-    "a_max": float,
-    "alpha_max": float,
-    "motor_tau": float,
-    "latency": float,
-    "latency_periods": int,
-}
+#: [sim]'s keys and types: the fields of SimSettings.
+_SIM_KEYS = {f.name: typing.get_type_hints(SimSettings)[f.name] for f in dataclasses.fields(SimSettings)}
 #: Sections that belong to the multi-process run (``wmr-hil demo``); passed through unparsed here.
 PROCESS_SECTIONS = ("robot", "host", "zenoh", "grabber", "servo", "base", "sim_base", "demo", "record")
 
@@ -189,6 +175,8 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         raise ConfigError(f"[sim] integrator must be 'exact' or 'rk4', got {sim.integrator!r}")
     if not (sim.a_max > 0 and sim.alpha_max > 0):
         raise ConfigError("[sim] a_max and alpha_max must be > 0 (leave them out for no ramp)")
+    if sim.seed < 0:
+        raise ConfigError(f"[sim] seed must be >= 0 (numpy's seeds are non-negative), got {sim.seed}")
     if sim.motor_tau < 0 or sim.latency < 0 or sim.latency_periods < 0:
         raise ConfigError("[sim] motor_tau, latency and latency_periods must be >= 0")
     if not -0.5 < sim.intrinsics_error < 0.5:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from wmr_hil.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class ConvergenceCriterion:
@@ -17,6 +19,14 @@ class ConvergenceCriterion:
     translation: float = 0.004
     angle: float = 0.006
     hold_time: float = 0.2
+
+    def __post_init__(self) -> None:
+        for name in ("translation", "angle"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"convergence {name} must be a positive finite bound, got {value}")
+        if not (math.isfinite(self.hold_time) and self.hold_time >= 0):
+            raise ConfigError(f"convergence hold_time must be >= 0 s, got {self.hold_time}")
 
     def inside(self, e_tx_scaled: float, e_ty_scaled: float, theta: float) -> bool:
         return math.hypot(e_tx_scaled, e_ty_scaled) < self.translation and abs(theta) < self.angle

@@ -1,61 +1,26 @@
-"""Control laws behind one interface, looked up by name (``controller.law`` in a scenario or config).
+"""The control laws by name (``controller.law`` in a scenario or config): each law's class and the
+settings dataclasses whose fields are its [controller] keys.
 
-A law maps one ``ServoMeasurement`` (only what the homography gives: no depth, no external pose) to a
-raw twist (v_c, w_c); the servo saturates it. Laws may keep state between calls and are reset when a
-task starts.
+The interface the laws implement is ``wmr_hil.control.law`` (``ServoMeasurement``, ``ControlLaw``).
+A law's keys are never listed by hand: they are the fields of its settings (``law_parameters``), so a
+field added to ``PolarFovGains`` is a scenario key at once, and the dataclasses' own ``__post_init__``
+bounds are what refuses a bad value.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Protocol
-
-import numpy as np
-from numpy.typing import NDArray
+from typing import Any
 
 from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity_from_errors
-from wmr_hil.control.polar_fov import PolarFovGains, PolarFovLaw
+from wmr_hil.control.law import ControlLaw, ServoMeasurement
+from wmr_hil.control.polar_fov import FieldOfViewMargin, PolarFovGains, PolarFovLaw
 from wmr_hil.control.polar_state_filter import TwistFilterSettings
 from wmr_hil.errors import ConfigError
-
-
-@dataclass(frozen=True)
-class ServoMeasurement:
-    """Everything measurable at one image: the decomposition, eq. (28) and the image points.
-
-    theta: rad; q_over_d_star: [q_x, q_y, 0]/d*, n_star: unit normal in F*, both three floats (no law
-    here reads them, so the servo builds no array for them); depth_ratio: x_i/x_i* (eq. 28) for the
-    law's point i; e_tx, e_ty: e_t/x_i* (eq. 27's brackets); m, m_star: matched normalized points
-    (N, 3) in use; point: row of m that is O_i; t: seconds since the task started.
-    """
-
-    theta: float
-    q_over_d_star: tuple[float, float, float]
-    n_star: tuple[float, float, float]
-    depth_ratio: float
-    e_tx: float
-    e_ty: float
-    m: NDArray[np.float64]
-    m_star: NDArray[np.float64]
-    point: int
-    t: float
-
-
-class ControlLaw(Protocol):
-    """A kinematic regulator computed from measurable signals only.
-
-    converged: the law's own stop, True once its (filtered) estimate says the goal is held; the servo
-    then stops as on its own criterion (a law without one keeps it False).
-    """
-
-    name: str
-    converged: bool
-
-    def reset(self) -> None: ...
-
-    def __call__(self, meas: ServoMeasurement) -> tuple[float, float]: ...
 
 
 class Fang2002Law:
@@ -75,79 +40,87 @@ class Fang2002Law:
         return fang2002_velocity_from_errors(meas.theta, meas.e_tx, meas.e_ty, meas.t, self.gains)
 
 
-def _fang2002(params: Mapping[str, Any]) -> ControlLaw:
-    return Fang2002Law(Fang2002Gains(**{k: float(v) for k, v in params.items()}))
-
-
 @dataclass(frozen=True)
 class LawEntry:
-    """How to build a law, and the parameter names it accepts (the scenario's [controller] keys)."""
+    """How to build a law: ``build`` is called with one instance of each of ``settings``, in order.
 
-    factory: Callable[[Mapping[str, Any]], ControlLaw]
-    parameters: tuple[str, ...]
+    extra: settings dataclasses that belong to the law's [controller] keys but are read by whoever
+    completes its parameters (``control.settings.law_params_for_camera``: the field-of-view margin),
+    not passed to the law.
+    """
 
+    build: Callable[..., ControlLaw]
+    settings: tuple[type, ...]
+    extra: tuple[type, ...] = ()
 
-#: Consumed by the scenario, not the law: pixels kept free at the left and right image borders.
-FOV_MARGIN_PARAMETER = "fov_margin"
-
-
-#: polar_fov parameters that belong to its filter (``polar_state_filter.TwistFilterSettings``).
-_TWIST_FILTER_PARAMETERS = tuple(f.name for f in dataclasses.fields(TwistFilterSettings))
-
-
-def _polar_fov(params: Mapping[str, Any]) -> ControlLaw:
-    gains = {k: float(v) for k, v in params.items() if k != FOV_MARGIN_PARAMETER}
-    noise = {k: gains.pop(k) for k in list(gains) if k in _TWIST_FILTER_PARAMETERS}
-    return PolarFovLaw(PolarFovGains(**gains), TwistFilterSettings(**noise))
+    @property
+    def parameters(self) -> tuple[str, ...]:
+        return tuple(f.name for cls in (*self.settings, *self.extra) for f in dataclasses.fields(cls) if f.init)
 
 
-def _registry() -> dict[str, LawEntry]:
-    return {
-        "fang2002": LawEntry(_fang2002, ("k_v", "k_w1", "k_w2")),
-        "polar_fov": LawEntry(
-            _polar_fov,
-            (
-                "k_u",
-                "k_delta",
-                FOV_MARGIN_PARAMETER,
-                "fov_y_min",
-                "fov_y_max",
-                "fov_cushion",
-                "z_align",
-                "z_resume",
-                "z_min",
-                "align_gate",
-                "z_latch",
-                "v_limit",
-                "w_limit",
-                "a_limit",
-                "alpha_limit",
-                "done_angle",
-                "done_hold",
-                "settle_time",
-                "still_w",
-                "side_hysteresis",
-                *_TWIST_FILTER_PARAMETERS,
-            ),
-        ),
-    }
+#: The registered laws, in the order ``law_names`` reports them.
+LAWS: Mapping[str, LawEntry] = {
+    "fang2002": LawEntry(Fang2002Law, (Fang2002Gains,)),
+    "polar_fov": LawEntry(PolarFovLaw, (PolarFovGains, TwistFilterSettings), (FieldOfViewMargin,)),
+}
 
 
 def law_names() -> tuple[str, ...]:
-    return tuple(_registry())
+    return tuple(LAWS)
 
 
 def law_parameters(name: str) -> tuple[str, ...]:
-    """The gain names law ``name`` accepts."""
-    return _registry()[name].parameters
+    """The [controller] keys law ``name`` accepts: the fields of its settings dataclasses."""
+    return LAWS[name].parameters
+
+
+def _value(key: str, value: Any, kind: Any, table: str) -> Any:
+    """``value`` as field ``key`` of ``cls`` wants it: an int field takes an integral number, a float
+    field any real number (inf included: a limit left out; the dataclass's bounds say where it is
+    allowed)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"[{table}] {key} must be a number, got {value!r}")
+    if kind is int:
+        if not (isinstance(value, int) or (math.isfinite(value) and value == int(value))):
+            raise ConfigError(f"[{table}] {key} must be an integer, got {value!r}")
+        return int(value)
+    return float(value)
+
+
+def _field_types(name: str) -> dict[str, Any]:
+    entry = LAWS[name]
+    return {k: v for cls in (*entry.settings, *entry.extra) for k, v in typing.get_type_hints(cls).items()}
+
+
+def law_parameter_values(name: str, params: Mapping[str, Any], table: str = "controller") -> dict[str, Any]:
+    """``params`` (keys of law ``name``) with each value as its field's type: int or float."""
+    kinds = _field_types(name)
+    return {k: _value(k, v, kinds[k], table) for k, v in params.items()}
+
+
+def settings_from_params(cls: type, params: Mapping[str, Any], table: str = "controller") -> Any:
+    """Settings dataclass ``cls`` from those of ``params`` that are its fields (the others are ignored);
+    a value its bounds refuse raises ConfigError naming ``[table]`` and the key."""
+    hints = typing.get_type_hints(cls)
+    values = {
+        f.name: _value(f.name, params[f.name], hints[f.name], table)
+        for f in dataclasses.fields(cls)
+        if f.init and f.name in params
+    }
+    try:
+        return cls(**values)
+    except ConfigError as err:
+        raise ConfigError(f"[{table}] {err}") from err
 
 
 def make_law(name: str, params: Mapping[str, Any] | None = None) -> ControlLaw:
-    """The law called ``name`` with its gains from ``params``; ConfigError for an unknown name or gain."""
-    registry = _registry()
-    if name not in registry:
-        raise ConfigError(f"unknown control law {name!r}; known: {', '.join(registry)}")
-    try:
-        return registry[name].factory(params or {})
-    except TypeError as err:
-        raise ConfigError(f"bad parameters for law {name!r}: {err}") from err
+    """The law called ``name`` with its settings from ``params``; ConfigError for an unknown name, an
+    unknown key or a value out of its bounds."""
+    if name not in LAWS:
+        raise ConfigError(f"unknown control law {name!r}; known: {', '.join(LAWS)}")
+    entry = LAWS[name]
+    params = params or {}
+    unknown = sorted(set(params) - set(entry.parameters))
+    if unknown:
+        raise ConfigError(f"law {name!r} has no parameters {unknown}; known: {sorted(entry.parameters)}")
+    return entry.build(*(settings_from_params(cls, params) for cls in entry.settings))

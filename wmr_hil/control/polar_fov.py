@@ -1,85 +1,14 @@
-"""A fast, visibility-keeping regulator: log-polar coordinates about the target, heading as FOV-bounded input.
+"""The log-polar field-of-view regulator ``polar_fov``: its coordinates, modes and settings.
 
-Beyond Fang et al. 2002: the same measurable signals (theta, the depth ratio x_i/x_i* of eq. 28 and the
-image points m_i, m_i*), a different law. Polar-coordinate regulation of the unicycle follows Aicardi,
-Casalino, Bicchi & Balestrino, "Closed loop steering of unicycle-like vehicles via Lyapunov techniques"
-(IEEE RAM 1995) and Siegwart & Nourbakhsh (2004, Sec. 3.6.2), but the pole is the target point O_i,
-not the goal, so the heading coordinate is the image bearing of O_i and the field of view becomes a
-box on it. Moving along straight lines in log-polar coordinates (logarithmic spirals at a constant
-bearing), cusps where the bearing budget runs out, and a final turn on the spot is the structure of
-the shortest paths under a field-of-view constraint (Bhattacharya, Murrieta-Cid & Hutchinson, IEEE
-T-RO 2007) used by Lopez-Nicolas, Gans, Bhattacharya, Sagues, Guerrero & Hutchinson, "Homography-based
-control scheme for mobile robots with nonholonomic and field-of-view constraints" (IEEE T-SMC-B 2010);
-here the legs come from feedback, not a plan.
+Beyond Fang et al. 2002: the same measurable signals (theta, the depth ratio x_i/x_i* of eq. 28, the
+image points), a different law. It works in log-polar coordinates about the target point O_i
+(``log_polar_state``: s = ln(r/r*), eps, the bearing delta = atan(m_iy)), keeps every point inside a
+bearing box (the field of view), and switches between APPROACH, REPOSITION, SURVEY and ALIGN
+(``PolarFovLaw``), limiting its own twist as the motor driver does (``wmr_hil.kinematics.limits``) so
+that its filters (``polar_state_filter``) predict with what the robot does.
 
-Coordinates (all measurable, no depth; r is the range to O_i, r* its value at the goal):
-
-    delta = atan(m_iy)                          bearing of O_i in the image (rad)
-    s     = ln(r / r*) = ln(x_i/x_i* sqrt(1 + m_iy^2) / sqrt(1 + m_iy*^2))
-    eps   = wrap(theta + atan(m_iy) - atan(m_iy*))   azimuth of the robot about O_i, minus the goal's
-
-With u = v / r (the unknown constant 1/x_i* times the v we send, see below) the unicycle (22) reads
-
-    ds/dt = -u cos(delta),   deps/dt = u sin(delta),   ddelta/dt = u sin(delta) - w_c.
-
-(s, eps) is the position only, so the goal is s = eps = 0 plus delta = delta* (theta = 0), and the
-field of view is delta_lo <= delta <= delta_hi (every point's bearing inside the image bounds less a
-margin). The law:
-
-    v_c = rho k_u a (s cos(delta) - eps sin(delta)),   rho = x_i/x_i* sqrt(1 + m_iy^2) = r/x_i*
-    w_c = k_delta (delta - delta_ref)
-
-in four modes: APPROACH (the straight line to the origin, delta_ref = atan(-eps/s), fits the
-bearing box: the robot rides a logarithmic spiral into the goal), REPOSITION (it does not: back away
-from the target at the box edge that shrinks |eps|, v_c = -rho k_u a max(|(s, eps)|, z_min)), SURVEY
-(|(s, eps)| < survey_z for the first time: stop, turn on the spot to delta*, and stand until the mean
-of the views pins (s, eps) down to survey_std; then plan the last leg from it, at leg_gain k_u) and
-ALIGN (|(s, eps)| < z_align: turn on the spot to delta_ref = delta*, look as in SURVEY, and leave only
-if the look puts |(s, eps)| past z_resume). a in [0, 1] holds v_c back until the bearing is within
-``align_gate`` of delta_ref; hysteresis separates the modes. The law is fed s and eps from Kalman
-filters predicted with the twist the law sent, with bearings corrected for the focal-length error
-the filter learns (``polar_state_filter``).
-
-Why SURVEY: one view of a small flat target fixes eps poorly (0.035 rad, 7 cm at 2 m, on the default
-4-dot wall under 0.5 px), and views taken turned away from delta* are biased by what is left of the
-focal-length error (eps's error is about (k/lambda_hat - 1)(theta - (delta - delta*)), and lambda_hat
-has been seen 15 % off). Standing turned to delta*, every view measures the same eps with that bias
-gone, so their mean converges as 1/sqrt(n); short of the goal (survey_z) the last leg, a straight
-line, can still correct what the mean shows, which a nonholonomic robot standing at the goal could
-only do with a manoeuvre. The survey's length follows the views' actual spread: a precise camera
-stands for a second, a noisy one up to survey_max.
-
-Stability: V = (s^2 + eps^2)/2 gives dV/dt = -(k_u a / x_i*) (s cos(delta) - eps sin(delta))^2 <= 0
-in APPROACH and ALIGN for any x_i* > 0 and whatever w_c does, since v_c is built from the measured
-delta (the unknown depth only scales the rate). In APPROACH with delta = delta_ref the bracket is
-|(s, eps)|, so V decays exponentially at rate 2 k_u / x_i*, and the line, hence delta_ref, stays
-constant. REPOSITION moves away from the goal at a speed bounded below, so |s| grows and |eps| shrinks
-until the line fits the box: it ends in finite time. ALIGN and SURVEY leave (s, eps) where it is
-(v_c = 0: V does not grow) and w_c makes delta -> delta* exponentially; SURVEY ends within
-survey_max and happens once per approach. Visibility: delta_ref always lies in the box shrunk
-by ``fov_cushion``; w_c tracks it with an error below |u sin(delta)|/k_delta, which the cushion
-covers. The vertical extent of the target is not controllable by w_c; it stays in view when the path
-keeps r >= r* roughly (REPOSITION only backs away).
-
-The actuator (acceleration ramps, motor lag, latency). The law sends not (v_c, w_c) but that twist
-moved from the last one sent by at most a_limit dt and alpha_limit dt (the motor driver's ramps,
-``wmr_hil.drivers.base_driver``), and its filters predict with exactly that twist, delayed by
-``actuator_lag`` (latency plus the motors' time constant): a filter fed the raw command, which the
-ramps do not realise, drifted by up to 0.13 rad in theta and the loop backed away for metres. To be
-stoppable by those ramps w_c is capped at sqrt(alpha_limit |delta - delta_ref|) and v_c in APPROACH at
-sqrt(a_limit r*_hat z) (braking at half the limit covers the way left). ALIGN is left only after the
-robot has stood still for ``settle_time`` (theta_hat is off by w times the lag error while it turns),
-ALIGN is entered from REPOSITION only then too, and REPOSITION keeps the box edge it chose until
-eps is beyond ``side_hysteresis`` on the other side. What this does to the argument above, honestly:
-the bounds on v_c only scale it by a factor in [0, 1], so dV/dt <= 0 still holds for the twist the
-law asks for; the rate-limited twist the robot does lags it, and while it catches up (at most
-2 v_limit / a_limit s after a mode switch) V may grow; so the decrease, hence convergence, is shown
-for the law's requested twist only and, with the actuator, measured (tests, docs/regulator.md), not
-proved. The same holds for the visibility cushion, which assumes w_c is realised within the bearing
-loop's time constant. REPOSITION brakes for the point where the line will fit (``_reposition_way``)
-so that the ramp does not carry it past. The law stops itself (``converged``: ALIGN, looked at the
-goal, turned within ``done_angle``, standing, for ``done_hold`` s); that is a statement about its
-estimate, whose standard error under 0.5 px on the small default target is about 6 mm.
+docs/regulator.md states the law, its modes, the Lyapunov argument and what the actuator does to it,
+every setting with its bound, and the measured results; read it first.
 """
 
 from __future__ import annotations
@@ -87,17 +16,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from enum import StrEnum
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from wmr_hil.control.law import ServoMeasurement
 from wmr_hil.control.polar_state_filter import TwistFilter, TwistFilterSettings
-from wmr_hil.control.saturation import saturate_twist
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
-
-if TYPE_CHECKING:
-    from wmr_hil.control.laws import ServoMeasurement
+from wmr_hil.kinematics.limits import ramp_twist, saturate_twist
 
 
 class PolarFovMode(StrEnum):
@@ -171,10 +97,23 @@ class PolarFovGains:
                 raise ConfigError(f"{name} must be >= 0, got {value}")
         if not (math.isfinite(self.fov_cushion) and self.fov_cushion >= 0):
             raise ConfigError(f"fov_cushion must be >= 0, got {self.fov_cushion}")
-        if not self.fov_y_min < 0 < self.fov_y_max:
+        if not (math.isfinite(self.fov_y_min + self.fov_y_max) and self.fov_y_min < 0 < self.fov_y_max):
             raise ConfigError(f"need fov_y_min < 0 < fov_y_max, got {self.fov_y_min}, {self.fov_y_max}")
         if self.z_resume <= self.z_align:
             raise ConfigError("z_resume must exceed z_align (hysteresis)")
+
+
+@dataclass(frozen=True)
+class FieldOfViewMargin:
+    """fov_margin: pixels kept between the target and the left and right image borders, from which
+    the scenario or the servo computes fov_y_min, fov_y_max (``normalized_y_bounds``) when they are
+    not given."""
+
+    fov_margin: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.fov_margin) and self.fov_margin >= 0):
+            raise ConfigError(f"fov_margin must be >= 0 pixels, got {self.fov_margin}")
 
 
 def normalized_y_bounds(camera: Intrinsics, margin: float) -> tuple[float, float]:
@@ -220,7 +159,7 @@ def log_polar_state(
     point: int,
     gains: PolarFovGains,
 ) -> LogPolarState:
-    """s, eps, delta and the bearing box for O_i = row ``point`` (module docstring's formulas).
+    """s, eps, delta and the bearing box for O_i = row ``point`` (docs/regulator.md's formulas).
 
     theta: rad (decomposition); depth_ratio: x_i/x_i* (eq. 28); m_y, m_y_star: (N,) current and desired
     normalized y of the visible points. The box is the range of delta that keeps every point's bearing
@@ -254,13 +193,6 @@ def _braked(gain: float, error: float, decel: float) -> float:
     return math.copysign(linear if math.isinf(decel) else min(linear, math.sqrt(decel * abs(error))), error)
 
 
-def _step_toward(value: float, target: float, rate: float, dt: float) -> float:
-    """``value`` moved toward ``target`` by at most rate dt (rate inf: all the way)."""
-    if math.isinf(rate):
-        return target
-    return value + min(max(target - value, -rate * dt), rate * dt)
-
-
 #: s, the longest gap between two images over which the law lets its twist change at its rates.
 MAX_RATE_DT = 0.1
 
@@ -273,7 +205,7 @@ def _line_bearing(st: LogPolarState) -> float:
 
 
 class PolarFovLaw:
-    """The log-polar field-of-view regulator (module docstring); keeps its mode and filter between calls."""
+    """The log-polar field-of-view regulator (docs/regulator.md); keeps its mode and filter between calls."""
 
     name = "polar_fov"
 
@@ -449,8 +381,7 @@ class PolarFovLaw:
         g = self.gains
         dt = 0.0 if self._t is None else min(max(t - self._t, 0.0), MAX_RATE_DT)
         self._t = t
-        v0, w0 = self._twist
-        self._twist = (_step_toward(v0, v, g.a_limit, dt), _step_toward(w0, w, g.alpha_limit, dt))
+        self._twist = ramp_twist(self._twist, (v, w), dt, g.a_limit, g.alpha_limit)
         if self._twist[0] == 0.0 and abs(self._twist[1]) < g.still_w:
             self._still_since = t if self._still_since is None else self._still_since
         else:

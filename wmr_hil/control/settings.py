@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Mapping
@@ -10,7 +11,8 @@ from typing import Any
 
 from wmr_hil.config import section
 from wmr_hil.control.convergence import ConvergenceCriterion
-from wmr_hil.control.laws import FOV_MARGIN_PARAMETER, law_names, law_parameters
+from wmr_hil.control.laws import law_names, law_parameter_values, law_parameters, make_law, settings_from_params
+from wmr_hil.control.polar_fov import FieldOfViewMargin, normalized_y_bounds
 from wmr_hil.control.visual_servo import ServoConfig
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
@@ -32,9 +34,28 @@ class _ControllerTable:
     stop_hold: float | None = None
     max_depth_ratio_disagreement: float | None = None
 
+    def __post_init__(self) -> None:
+        # The bounds of the settings these fill (ServoConfig, ConvergenceCriterion), checked here so the
+        # message names the key as the file spells it.
+        for name in ("v_max", "w_max", "stop_translation", "stop_angle", "max_depth_ratio_disagreement"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ConfigError(f"[controller] {name} must be > 0, got {value}")
+        if self.stop_hold is not None and not self.stop_hold >= 0:
+            raise ConfigError(f"[controller] stop_hold must be >= 0 s, got {self.stop_hold}")
+        if self.point is not None and self.point < 0:
+            raise ConfigError(f"[controller] point must be a point's id (>= 0), got {self.point}")
 
-#: Pixels kept between the target and the image border by a field-of-view-aware law, by default.
-DEFAULT_FOV_MARGIN = 20.0
+
+#: [controller] keys that are neither a field of ``_ControllerTable`` nor of a law's settings.
+_OTHER_KEYS = ("n_star_prior",)
+
+
+def controller_keys(law: str) -> tuple[str, ...]:
+    """Every key a [controller] table choosing ``law`` accepts: the law-independent ones and the law's
+    own (the fields of its settings dataclasses, ``laws.law_parameters``)."""
+    common = tuple(f.name for f in dataclasses.fields(_ControllerTable))
+    return (*common, *_OTHER_KEYS, *law_parameters(law))
 
 
 @dataclass(frozen=True)
@@ -68,11 +89,7 @@ def law_params_for_camera(
     out = dict(params)
     declared = set(law_parameters(law))
     if "fov_y_min" in declared and not ("fov_y_min" in out and "fov_y_max" in out):
-        margin = float(out.get(FOV_MARGIN_PARAMETER, DEFAULT_FOV_MARGIN))
-        if margin < 0:
-            raise ConfigError(f"[controller] {FOV_MARGIN_PARAMETER} must be >= 0 pixels, got {margin}")
-        from wmr_hil.control.polar_fov import normalized_y_bounds
-
+        margin = settings_from_params(FieldOfViewMargin, out).fov_margin
         y_min, y_max = normalized_y_bounds(intrinsics, margin)
         out.setdefault("fov_y_min", y_min)
         out.setdefault("fov_y_max", y_max)
@@ -92,28 +109,39 @@ def law_params_for_camera(
 def servo_config_from_table(
     table: Mapping[str, Any], intrinsics: Intrinsics | None = None, actuator: ActuatorModel | None = None
 ) -> ServoConfig:
-    """Validate a [controller] table. Any gain a registered law declares is accepted; the chosen law
-    gets its own, completed from ``intrinsics`` and the limits (``law_params_for_camera``).
-    ``n_star_prior = []`` means no prior."""
+    """Validate a [controller] table. Its keys are ``controller_keys(law)``; a key of another registered
+    law is accepted with a warning (switching law keeps the file valid). The chosen law gets its own,
+    completed from ``intrinsics`` and the limits (``law_params_for_camera``), and is built once here so
+    that a value out of its settings' bounds is refused now, naming the key. ``n_star_prior = []``
+    means no prior."""
     raw = dict(table)
-    gains_all = {p for name in law_names() for p in law_parameters(name)}
-    gains = {k: raw.pop(k) for k in list(raw) if k in gains_all}
-    prior_raw = raw.pop("n_star_prior", [1.0, 0.0, 0.0])
-    c = section(_ControllerTable, {"controller": raw}, "controller")
-    law = c.law or "fang2002"
+    law = raw.get("law", "fang2002")
+    if not isinstance(law, str):
+        raise ConfigError(f"[controller] law must be str, got {law!r}")
     if law not in law_names():
         raise ConfigError(f"[controller] law {law!r} is unknown; known: {list(law_names())}")
     own = set(law_parameters(law))
-    params = {}
+    others = {p for name in law_names() for p in law_parameters(name)} - own
+    known = set(controller_keys(law))
+    unknown = sorted(set(raw) - known - others)
+    if unknown:
+        common = [k for k in controller_keys(law) if k not in own]
+        raise ConfigError(
+            f"[controller] has unknown keys {unknown}; known: {sorted(common)} and law {law!r}'s {sorted(own)}"
+        )
+    gains = {k: raw.pop(k) for k in list(raw) if k in own or k in others}
+    prior_raw = raw.pop("n_star_prior", [1.0, 0.0, 0.0])
+    c = section(_ControllerTable, {"controller": raw}, "controller")
+    params: dict[str, Any] = {}
     for k, v in gains.items():
         if k in own:
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ConfigError(f"[controller] {k} must be a finite number, got {v!r}")
-            params[k] = float(v)
+            params[k] = v
+    params = law_parameter_values(law, params)
     unused = sorted(set(gains) - own)
     if unused:
-        # Gains of another law are allowed (switching law keeps the file valid) but say so: a typo of a
-        # law's name would otherwise run the default law's gains unnoticed.
+        # A typo of a law's name would otherwise run the default law's gains unnoticed.
         log.warning("[controller] %s belong to other laws than %r and are not used", ", ".join(unused), law)
     if not isinstance(prior_raw, list) or len(prior_raw) not in (0, 3):
         raise ConfigError(f"[controller] n_star_prior must be [x, y, z] or [], got {prior_raw!r}")
@@ -129,6 +157,7 @@ def servo_config_from_table(
     w_max = c.w_max if c.w_max is not None else 2.0
     if intrinsics is not None:
         params = law_params_for_camera(law, params, intrinsics, v_max, w_max, actuator)
+    make_law(law, params)  # its settings' bounds, checked at start
     return ServoConfig(
         law=law,
         law_params=params,

@@ -23,8 +23,8 @@ from wmr_hil.control.convergence import (
     update_convergence,
 )
 from wmr_hil.control.fang2002 import scaled_translation_error
-from wmr_hil.control.laws import ControlLaw, ServoMeasurement, make_law
-from wmr_hil.control.saturation import saturate_twist
+from wmr_hil.control.law import ControlLaw, ServoMeasurement
+from wmr_hil.control.laws import make_law
 from wmr_hil.errors import ConfigError, GeometryError
 from wmr_hil.geometry.depth_ratio import (
     depth_ratio_disagreement,
@@ -38,6 +38,7 @@ from wmr_hil.geometry.estimate import (
     choose_decomposition,
 )
 from wmr_hil.geometry.homography import PlanarTarget, as_normalized_points, planar_homography_top_rows, planar_target
+from wmr_hil.kinematics.limits import saturate_twist
 
 
 class ServoMode(StrEnum):

@@ -1,0 +1,53 @@
+"""The interface every control law implements: what a law is given (``ServoMeasurement``) and how it
+is called (``ControlLaw``).
+
+A law maps one ``ServoMeasurement`` (only what the homography gives: no depth, no external pose) to a
+raw twist (v_c, w_c); the servo saturates it. Laws may keep state between calls and are reset when a
+task starts. The laws themselves, and the registry that builds one by name, are elsewhere
+(``wmr_hil.control.laws``): this module imports none of them, so a law's module can import it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class ServoMeasurement:
+    """Everything measurable at one image: the decomposition, eq. (28) and the image points.
+
+    theta: rad; q_over_d_star: [q_x, q_y, 0]/d*, n_star: unit normal in F*, both three floats (no law
+    here reads them, so the servo builds no array for them); depth_ratio: x_i/x_i* (eq. 28) for the
+    law's point i; e_tx, e_ty: e_t/x_i* (eq. 27's brackets); m, m_star: matched normalized points
+    (N, 3) in use; point: row of m that is O_i; t: seconds since the task started.
+    """
+
+    theta: float
+    q_over_d_star: tuple[float, float, float]
+    n_star: tuple[float, float, float]
+    depth_ratio: float
+    e_tx: float
+    e_ty: float
+    m: NDArray[np.float64]
+    m_star: NDArray[np.float64]
+    point: int
+    t: float
+
+
+class ControlLaw(Protocol):
+    """A kinematic regulator computed from measurable signals only.
+
+    converged: the law's own stop, True once its (filtered) estimate says the goal is held; the servo
+    then stops as on its own criterion (a law without one keeps it False).
+    """
+
+    name: str
+    converged: bool
+
+    def reset(self) -> None: ...
+
+    def __call__(self, meas: ServoMeasurement) -> tuple[float, float]: ...
