@@ -16,9 +16,11 @@ CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, not reflected, xorout 0xFF) over bytes 0-
 The two axes of a drive are called ``a`` and ``b``: synchro (drive m/s, steer rad/s), differential
 (left rad/s, right rad/s), as in ``wmr_hil.kinematics.drive``. Values are converted to raw integers
 here and encoded with ``scaling=False`` so that wrapping positions stay exact; cantools' strict mode
-then rejects anything outside the DBC's ranges. Frames whose signals are plain Intel integers (the
-command and feedback frames) take a shortcut, ``_RawPacker``: the same checks and bytes as cantools'
-strict encode at under half its cost, with cantools deciding whatever it declines.
+then rejects anything outside the DBC's ranges (``pack_reference``, the path to read first). Frames
+whose signals are plain Intel integers (the command and feedback frames) take a shortcut,
+``_RawPacker``: the same checks and bytes as cantools' strict encode at under half its cost (10.6-12.5
+-> 4.5-5.7 us a command frame), with ``pack_reference`` deciding whatever it declines;
+tests/drivers/test_can_protocol.py holds the two equal.
 """
 
 from __future__ import annotations
@@ -151,8 +153,17 @@ def _raw(message: DbcMessage, signal: str, value: float) -> int:
     return round((value - sig.offset) / sig.scale)
 
 
+def pack_reference(message: DbcMessage, raw: dict[str, int]) -> bytes:
+    """The data bytes of ``message`` carrying the raw signal values ``raw``, as cantools encodes them
+    (strict: every signal given, each within its bits and the DBC's range); MessageError if it refuses."""
+    try:
+        return message.encode(raw, scaling=False, strict=True)
+    except (cantools.database.EncodeError, ValueError, KeyError) as err:
+        raise MessageError(f"{message.name}: {err}") from err
+
+
 class _RawPacker:
-    """cantools' ``message.encode(raw, scaling=False, strict=True)`` for the frames it can do exactly:
+    """``pack_reference`` (cantools' strict encode) for the frames it can do exactly:
     every signal Intel (little-endian) integer without a value table, no multiplexing.
 
     cantools spends ~7 us a frame on its strict checks and bitstruct (in the running loop ~3x that),
@@ -181,7 +192,7 @@ class _RawPacker:
         self._length = message.length
 
     def pack(self, raw: dict[str, int]) -> bytes | None:
-        """The frame's data bytes, or None for cantools to decide."""
+        """The frame's data bytes, or None for ``pack_reference`` to decide."""
         if len(raw) != len(self._specs):
             return None
         word = 0
@@ -239,10 +250,7 @@ class BaseProtocol:
         packer = self._packers.get(message.frame_id)
         packed = packer.pack(raw) if packer is not None else None
         if packed is None:
-            try:
-                packed = message.encode(raw, scaling=False, strict=True)
-            except (cantools.database.EncodeError, ValueError, KeyError) as err:
-                raise MessageError(f"{message.name}: {err}") from err
+            packed = pack_reference(message, raw)
         data = bytearray(packed)
         data[7] = crc8_sae_j1850(data[:7])
         return can.Message(arbitration_id=message.frame_id, is_extended_id=False, data=bytes(data))

@@ -17,6 +17,7 @@ from wmr_hil.drivers.can_protocol import (
     counter_accepted,
     crc8_sae_j1850,
     load_database,
+    pack_reference,
 )
 
 from wmr_hil.errors import MessageError
@@ -50,6 +51,9 @@ def test_synchro_command_bytes_by_hand() -> None:
     assert crc8_bitwise(body) == 0x8D
     assert (msg.arbitration_id, msg.is_extended_id) == (0x100, False)
     assert bytes(msg.data) == body + b"\x8d"
+    raw = {"DriveSpeed": 500, "SteerRate": -100, "Enable": 1, "ClearFault": 0, "Counter": 3, "Checksum": 0}
+    reference = BaseProtocol(DriveKind.SYNCHRO).command_message
+    assert pack_reference(reference, raw) == body + b"\x00"  # the reference path: the checksum byte left 0
 
 
 def test_frame_decodes_with_plain_cantools() -> None:
@@ -134,12 +138,10 @@ def test_cantools_decodes_a_candump_capture() -> None:
 
 
 def _cantools_frame(message, raw: dict[str, int]) -> bytes | str:
-    """What cantools alone makes of ``raw``: the frame's bytes, or the fact that it refused."""
-    import cantools
-
+    """What the reference (cantools alone) makes of ``raw``: the frame's bytes, or the fact that it refused."""
     try:
-        data = bytearray(message.encode(raw, scaling=False, strict=True))
-    except (cantools.database.EncodeError, ValueError, KeyError):
+        data = bytearray(pack_reference(message, raw))
+    except MessageError:
         return "refused"
     data[7] = crc8_sae_j1850(data[:7])
     return bytes(data)
