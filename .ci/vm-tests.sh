@@ -46,7 +46,7 @@ if [ "$status" = 0 ] && [ "$bench" = 1 ]; then
     # compile it for ~100 s, past TimeoutStartSec=. The bench installs it in the unit's CacheDirectory=.
     rm -rf .vm-numba-cache
     NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR="$PWD/.vm-numba-cache" .venv/bin/python -c \
-        'from wmr_hil.vision.dots import warm_up; raise SystemExit(0 if warm_up() else "no compiled dot kernel")'
+        'from wmr_hil.vision.dot_measurement import warm_up; raise SystemExit(0 if warm_up() else "no compiled dot kernel")'
     python3 tests/vm/run_in_vm.py --systemd -- tests/vm/systemd_bench.sh || status=$?
 fi
 exit "$status"

@@ -23,7 +23,10 @@ from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.nodes.camera import build_pipeline, taught_image, tracks_message
 from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
-from wmr_hil.vision.dots import DotDetectorSettings, DotTracker, detect_dots, dots_near, dots_near_reference, warm_up
+from wmr_hil.vision.dot_blobs import DotDetectorSettings
+from wmr_hil.vision.dot_detection import detect_dots
+from wmr_hil.vision.dot_measurement import dots_near, dots_near_reference, warm_up
+from wmr_hil.vision.dot_tracking import DotTracker
 from wmr_hil.vision.klt import KltSettings, Tracker
 from wmr_hil.vision.targets import DotTargetDetector
 

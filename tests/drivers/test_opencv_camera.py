@@ -19,7 +19,7 @@ from tests.sim_backends.scenes import POINTS, RADIUS, SMALL
 from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, LifecycleError
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.vision.dots import detect_dots
+from wmr_hil.vision.dot_detection import detect_dots
 
 POSES = [Pose2D(-0.6 + 0.02 * k, 0.1, 0.1 - 0.01 * k) for k in range(12)]
 

@@ -22,15 +22,11 @@ from wmr_hil.geometry.planar import (
     q_from_pose,
 )
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
-from wmr_hil.vision.dots import (
-    DotDetectorSettings,
-    DotTracker,
-    dark_level,
-    detect_dots,
-    dots_near,
-    fit_planar_motion_model,
-    identify_dots,
-)
+from wmr_hil.vision.dot_blobs import DotDetectorSettings, dark_level
+from wmr_hil.vision.dot_detection import detect_dots
+from wmr_hil.vision.dot_identification import identify_dots, minimal_models
+from wmr_hil.vision.dot_measurement import dots_near
+from wmr_hil.vision.dot_tracking import DotTracker
 
 GOAL = Pose2D(0.0, 0.0, 0.0)
 
@@ -255,16 +251,22 @@ def test_the_dark_level_is_the_fixed_threshold_or_otsus_between_dots_and_board()
     assert dark_level(img, DotDetectorSettings(threshold=90)) == 89  # darker than 90: at most 89
 
 
-def test_planar_motion_model_recovers_eq_10() -> None:
-    """Fitted h = rows X, Y of H = R + (q/d*) n*^T (eq. 10), whose Z row is [0, 0, 1] (eq. 11)."""
+def test_minimal_models_recover_eq_10() -> None:
+    """Each triple's exact h = rows X, Y of H = R + (q/d*) n*^T (eq. 10), whose Z row is [0, 0, 1]
+    (eq. 11); a collinear triple is reported unsolvable. (The least-squares refit to all inliers is
+    eqs. (15)-(17) of wmr_hil.geometry.homography, tested in tests/geometry.)"""
     pose = Pose2D(-0.7, 0.25, 0.2)
     n_star, d_star = plane_from_points(POINTS_9)
     H = euclidean_homography(pose.theta, q_from_pose(pose.x, pose.y, pose.theta) / d_star, n_star)
     m_star = normalized_points(POINTS_9)
     m = normalized_points(points_in_current_frame(POINTS_9, pose.x, pose.y, pose.theta))
-    h = fit_planar_motion_model(m_star, m)
-    assert h is not None
-    np.testing.assert_allclose(h, np.concatenate([H[0], H[1]]), atol=1e-9)
+    triples = np.array([(0, 2, 6), (3, 5, 8), (1, 6, 8)])  # well-spread triangles
+    h, ok = minimal_models(m_star[triples], m[triples])
+    assert ok.all()
+    np.testing.assert_allclose(h, np.tile(np.concatenate([H[0], H[1]]), (3, 1)), atol=1e-9)
+    line = np.array([[1.0, y, 0.1 + 0.5 * y] for y in (-0.2, 0.0, 0.3)])  # m* on one line
+    _, ok = minimal_models(line[None], m[None, :3])
+    assert not ok.any()
 
 
 @pytest.mark.parametrize("points", [POINTS, POINTS_9], ids=["wall4", "tilted9"])

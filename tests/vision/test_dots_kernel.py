@@ -25,14 +25,10 @@ from wmr_hil.sim_backends.board_renderer import DotBoardRenderer
 from tests.sim_backends.scenes import POINTS, POINTS_9, RADIUS, SMALL, VGA
 from tests.vision.test_dots import _clutter, _degrade, _poses
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.vision import dots, dots_kernel
-from wmr_hil.vision.dots import (
-    DotDetectorSettings,
-    Dots,
-    detect_dots,
-    dots_near,
-    dots_near_reference,
-)
+from wmr_hil.vision import dot_measurement, dots_kernel
+from wmr_hil.vision.dot_blobs import DotDetectorSettings, Dots
+from wmr_hil.vision.dot_detection import detect_dots
+from wmr_hil.vision.dot_measurement import dots_near, dots_near_reference
 
 DEFAULT = DotDetectorSettings()
 SETTINGS = [
@@ -336,22 +332,22 @@ def test_dots_near_measures_with_the_kernel_unless_wmr_hil_numba_is_0(kernel, mo
     img = _rendered(SMALL, POINTS, 0.0, 0.0, seed=13)[0]
     full = detect_dots(img)
     calls = []
-    reference = dots.dots_near_reference
-    monkeypatch.setattr(dots, "dots_near_reference", lambda *a: calls.append(a) or reference(*a))
+    reference = dot_measurement.dots_near_reference
+    monkeypatch.setattr(dot_measurement, "dots_near_reference", lambda *a: calls.append(a) or reference(*a))
     try:
         monkeypatch.setenv("WMR_HIL_NUMBA", "1")
-        dots._dots_kernel.cache_clear()
-        assert dots.warm_up()
+        dot_measurement._dots_kernel.cache_clear()
+        assert dot_measurement.warm_up()
         near = dots_near(img, full.uv, full.side)
         assert not calls
         monkeypatch.setenv("WMR_HIL_NUMBA", "0")
-        dots._dots_kernel.cache_clear()
-        assert not dots.warm_up()
+        dot_measurement._dots_kernel.cache_clear()
+        assert not dot_measurement.warm_up()
         _assert_same(dots_near(img, full.uv, full.side), near)
         assert len(calls) == 2  # warm_up's and this one
     finally:
         monkeypatch.undo()
-        dots._dots_kernel.cache_clear()
+        dot_measurement._dots_kernel.cache_clear()
 
 
 def _python(env: dict[str, str], *scripts: str) -> subprocess.CompletedProcess[str]:
@@ -362,7 +358,7 @@ def _python(env: dict[str, str], *scripts: str) -> subprocess.CompletedProcess[s
 
 
 _RESULT = """
-    from wmr_hil.vision.dots import dots_near, warm_up
+    from wmr_hil.vision.dot_measurement import dots_near, warm_up
     used = warm_up()
     near = dots_near(__import__("numpy").full((30, 30), 200, "uint8"), [(5.0, 5.0)], [3])
     print(used, "numba" in sys.modules, len(near))

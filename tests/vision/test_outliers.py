@@ -129,7 +129,7 @@ def test_a_taught_image_has_one_shared_target_set_whose_last_fit_is_reused() -> 
     TaughtTargets; the second fit of the same frame's points is the first one's result, and other
     points are fitted afresh: the same floats as fitting them directly."""
     from wmr_hil.geometry.camera import m_from_pixels
-    from wmr_hil.vision.dots import DotTracker
+    from wmr_hil.vision.dot_tracking import DotTracker
     from wmr_hil.vision.outliers import taught_targets
 
     taught, seen = _scene(6)

@@ -16,7 +16,8 @@ from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.nodes.camera import build_pipeline, taught_image
-from wmr_hil.vision.dots import DotDetectorSettings, DotTracker
+from wmr_hil.vision.dot_blobs import DotDetectorSettings
+from wmr_hil.vision.dot_tracking import DotTracker
 from wmr_hil.vision.klt import KltSettings
 from wmr_hil.vision.outliers import OutlierSettings
 from wmr_hil.vision.points import ImagePoints

@@ -47,8 +47,10 @@ from wmr_hil.runtime import Node
 from wmr_hil.teach import load_teach
 from wmr_hil.transport import ZenohSettings
 from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
-from wmr_hil.vision.dots import DotDetectorSettings, DotTracker, IdentifySettings, TrackerSettings
-from wmr_hil.vision.dots import warm_up as warm_up_dots_kernel
+from wmr_hil.vision.dot_blobs import DotDetectorSettings
+from wmr_hil.vision.dot_identification import IdentifySettings
+from wmr_hil.vision.dot_measurement import warm_up as warm_up_dots_kernel
+from wmr_hil.vision.dot_tracking import DotTracker, TrackerSettings
 from wmr_hil.vision.klt import KltSettings
 from wmr_hil.vision.outliers import OutlierSettings
 from wmr_hil.vision.points import ImagePoints

@@ -8,18 +8,20 @@ arithmetic in one compiled call. It reproduces, window by window:
 - the blobs: ``cv2.findContours(RETR_CCOMP)``'s outer contours of the thresholded window are its
   8-connected components of dark pixels (I <= level), with their bounding boxes; here they are found
   by joining runs of dark pixels row by row (union-find);
-- ``_box_at``, the "cut by the window" check, ``_box_passes``, and ``_blob_area``: a blob's pixels are
-  those inside its filled outer contour, i.e. its own and those of blobs lying in its holes
-  (``_claim_holes``); other blobs' pixels in the padded box are dark but weigh nothing;
-- ``_weighted_centroids``: median and MAD-sigma of the patch's board pixels (from a histogram: the
-  values are integers and half-integers, so the same numbers as sorting them), the cut rounded to
-  float32, weights max(0, cut - I), and the moments m00, m10, m01: every weight is a multiple of the
-  cut's float32 ulp, so the sums are exact in any order (the reference's BLAS product gives them too).
+- ``dot_measurement.box_at``, the "cut by the window" check, ``dot_blobs.box_passes`` and
+  ``dot_blobs.blob_area``: a blob's pixels are those inside its filled outer contour, i.e. its own
+  and those of blobs lying in its holes (``_claim_holes``); other blobs' pixels in the padded box
+  are dark but weigh nothing;
+- ``dot_blobs.weighted_centroids``: median and MAD-sigma of the patch's board pixels (from a
+  histogram: the values are integers and half-integers, so the same numbers as sorting them), the
+  cut rounded to float32, weights max(0, cut - I), and the moments m00, m10, m01: every weight is a
+  multiple of the cut's float32 ulp, so the sums are exact in any order (the reference's BLAS
+  product gives them too).
 
 What it does not reproduce it hands back (a status in ``NEEDS_PYTHON``): the caller then runs the
 Python implementation for the whole call, so the output is still identical.
 
-- ``TIE``: two blobs rank equal for a prediction. ``_box_at`` takes the first of equals in the order
+- ``TIE``: two blobs rank equal for a prediction. ``box_at`` takes the first of equals in the order
   findContours lists them, which this kernel does not reproduce. A prediction inside a blob's box
   (the tracker's) ties only with a box of the same area holding it too; outside every box, boxes
   whose centres differ diagonally tie over a whole quadrant (L1 distances). None in rendered frames.
@@ -147,7 +149,7 @@ def _patch_mask(img, level, runs, n_runs, j, wx0, wy0, x0, y0, x1, y1, mask):
 def _claim_holes(mask, bx0, by0, bx1, by1, stack):
     """Make MINE the OTHER pixels in the blob's holes (its box: [bx0, bx1) x [by0, by1) in ``mask``).
 
-    The reference takes the blob's pixels from its filled outer contour (``_blob_area``), which
+    The reference takes the blob's pixels from its filled outer contour (``blob_area``), which
     holds its holes and whatever lies in them. A hole is what cannot be reached from outside the box
     through 4-connected pixels that are not the blob's (the background of 8-connected blobs is
     4-connected); another blob's pixel is at least 2 px from the contour, so the polygon's
@@ -178,7 +180,7 @@ def _claim_holes(mask, bx0, by0, bx1, by1, stack):
 
 @register_jitable
 def _box_at(boxes, n, u, v):
-    """``dots._box_at``: the smallest box holding (u, v), else the nearest centre; -1 for a tie."""
+    """``dot_measurement.box_at``: the smallest box holding (u, v), else the nearest centre; -1 for a tie."""
     best, ties = 0, 0
     best_outside, best_key = True, np.inf
     for i in range(n):
@@ -196,7 +198,7 @@ def _box_at(boxes, n, u, v):
 
 @register_jitable
 def _box_passes(x, y, bw, bh, h, w, min_area, max_area, max_aspect, min_fill, border):
-    """``dots._box_passes``, with its arithmetic in the same order."""
+    """``dot_blobs.box_passes``, with its arithmetic in the same order."""
     return not (
         bw * bh < min_area
         or bw * bh * min_fill > max_area
@@ -221,7 +223,7 @@ def _rank(hist, k, first):
 
 @register_jitable
 def _cut(hist, count, lowest, highest, brightest, deviations):
-    """``_weighted_centroids``'s cut b - 3 s in float32 from the histogram of the patch's ``count``
+    """``weighted_centroids``'s cut b - 3 s in float32 from the histogram of the patch's ``count``
     board pixels (values ``lowest`` to ``highest``): b, s their median and MAD-sigma; b the patch's
     brightest pixel and s 0 with fewer than 8."""
     if count < 8:

@@ -32,6 +32,7 @@ import functools
 import itertools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -95,9 +96,14 @@ def _transfer_errors(H: NDArray[np.float64], m: NDArray[np.float64], m_star: NDA
     return err
 
 
-def planar_fit_errors(
-    target: PlanarTarget, m: NDArray[np.float64], K: NDArray[np.float64]
-) -> tuple[TopRows, list[float]]:
+class PlanarFit(NamedTuple):
+    """Eqs. (15)-(17) fitted to a frame's points: H's top rows, and each point's transfer error (px)."""
+
+    h: TopRows
+    errors_px: list[float]
+
+
+def planar_fit_errors(target: PlanarTarget, m: NDArray[np.float64], K: NDArray[np.float64]) -> PlanarFit:
     """Eqs. (15)-(17) fitted to the current points m (N, 3) against a prepared m* (``planar_target``),
     and each point's transfer error in undistorted pixels, |K (pi(H m_i*) - pi(m_i))| (inf for a
     point the fit puts behind the camera): what ``planar_inliers`` computes, in plain floats (for
@@ -119,7 +125,7 @@ def planar_fit_errors(
         dz = zs / ratio - m_z
         error = math.hypot(fx * dy + skew * dz, fy * dz)
         errors.append(error if math.isfinite(error) else math.inf)
-    return h, errors
+    return PlanarFit(h, errors)
 
 
 def _planar_fit(m: NDArray[np.float64], m_star: NDArray[np.float64]) -> NDArray[np.float64] | None:
@@ -216,6 +222,13 @@ def reject_outliers(
     return matched.subset(result.inliers), result
 
 
+class _LastFit(NamedTuple):
+    """``fit_pixels``' last call: its key (ids, the pixels' bytes) and its result."""
+
+    key: tuple[tuple[int, ...], bytes]
+    fit: PlanarFit | None
+
+
 class TaughtTargets:
     """The taught points m* prepared (``planar_target``) for each subset of ids a view shows, once per
     subset: ids come and go with the view, so at most ``max_size`` subsets are kept.
@@ -233,7 +246,7 @@ class TaughtTargets:
         self._max_size = max_size
         self._targets: dict[tuple[int, ...], PlanarTarget | None] = {}
         # the last fit_pixels call and its result, one tuple: a reader never pairs a key with the wrong fit
-        self._last: tuple[tuple[tuple[int, ...], bytes], tuple[TopRows, list[float]] | None] | None = None
+        self._last: _LastFit | None = None
 
     def usable(self, ids: tuple[int, ...]) -> PlanarTarget | None:
         """m* of ``ids`` (all taught), prepared; None if they cannot fit eqs. (15)-(17) (collinear,
@@ -251,7 +264,7 @@ class TaughtTargets:
             self._targets[ids] = target
         return target
 
-    def fit(self, ids: tuple[int, ...], m: NDArray[np.float64]) -> tuple[TopRows, list[float]] | None:
+    def fit(self, ids: tuple[int, ...], m: NDArray[np.float64]) -> PlanarFit | None:
         """``planar_fit_errors`` of the points m (rows in ``ids``' order) against m* of ``ids``; None
         where those cannot fit (``usable``) or the fit is degenerate (GeometryError)."""
         target = self.usable(ids)
@@ -262,16 +275,16 @@ class TaughtTargets:
         except GeometryError:
             return None
 
-    def fit_pixels(self, ids: tuple[int, ...], uv: NDArray[np.float64]) -> tuple[TopRows, list[float]] | None:
+    def fit_pixels(self, ids: tuple[int, ...], uv: NDArray[np.float64]) -> PlanarFit | None:
         """``fit`` of pixels uv (N, 2) in this camera. The last call is remembered: the tracker and the
         outlier rejector fit the same points of a frame, and the second gets the first's result (the
         same inputs, so the same floats). Callers must not change what it returns."""
         key = (ids, np.ascontiguousarray(uv, dtype=np.float64).tobytes())
         last = self._last
-        if last is not None and last[0] == key:
-            return last[1]
+        if last is not None and last.key == key:
+            return last.fit
         fit = self.fit(ids, m_from_pixels(uv, self.intrinsics))
-        self._last = (key, fit)
+        self._last = _LastFit(key, fit)
         return fit
 
 
@@ -317,12 +330,12 @@ class OutlierRejector:
             return reject_outliers(current, self.desired, self.intrinsics, self.settings)[0]
         return current
 
-    def _fast(self, current: ImagePoints) -> tuple[TopRows, list[float]] | None:
+    def _fast(self, current: ImagePoints) -> PlanarFit | None:
         """The fit when it keeps every point (``planar_inliers``' fast path); None: ask reject_outliers."""
         n = len(current)
         if self.settings.model == "planar" and n >= 3 and all(i in self._targets.index for i in current.ids):
             # None: not fittable, or degenerate; reject_outliers raises the matching error then
             fit = self._targets.fit_pixels(current.ids, current.uv)
-            if fit is not None and (n <= 4 or max(fit[1]) <= 0.5 * self.settings.threshold_px):
+            if fit is not None and (n <= 4 or max(fit.errors_px) <= 0.5 * self.settings.threshold_px):
                 return fit
         return None

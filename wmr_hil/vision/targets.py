@@ -31,7 +31,10 @@ from numpy.typing import NDArray
 
 from wmr_hil.errors import ConfigError, TooFewPointsError
 from wmr_hil.geometry.camera import Intrinsics
-from wmr_hil.vision.dots import DotDetectorSettings, DotTracker, Tracks, detect_dots, dots_near
+from wmr_hil.vision.dot_blobs import DotDetectorSettings
+from wmr_hil.vision.dot_detection import detect_dots
+from wmr_hil.vision.dot_measurement import dots_near
+from wmr_hil.vision.dot_tracking import DotTracker, Tracks
 from wmr_hil.vision.klt import KltSettings, Tracker
 from wmr_hil.vision.outliers import OutlierRejector, OutlierSettings
 from wmr_hil.vision.points import ImagePoints
