@@ -143,6 +143,8 @@ def run(frames: int = 2000) -> dict[str, Any]:
     s = time_calls(lambda i: klt.update(images[i % len(images)]), n, warmup=10)
     results["aruco_640x480_klt_every_10"] = s
     print(fmt("ArUco + KLT (detect every 10th), 640x480", s))
+    every_frame = results["aruco_640x480_edges"]["median_us"]
+    print(f"  -> {every_frame / s['median_us']:.1f}x cheaper than detecting every frame (medians)")
     return results
 
 

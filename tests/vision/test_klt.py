@@ -49,7 +49,7 @@ def test_tracker_follows_the_corners_and_keeps_ids():
             worst_tracked = max(worst_tracked, err)
     # detections at frames 0, 8, 16 only: tracking kept every point in between
     assert [k for k, d in enumerate(outputs) if d] == [0, 8, 16]
-    assert tracker.detections == 3
+    assert tracker.detections == 3 and tracker.redetections == 0
     assert worst_tracked < 0.3  # measured ~0.1 px after 7 tracked frames
 
 
@@ -66,8 +66,12 @@ def test_lost_point_is_dropped_and_triggers_a_detection():
     assert 0 not in kept.ids and len(kept) >= len(TEXTURE.ids) - 4
     out = tracker.update(occluded)
     assert out.detected  # a lost point makes the tracker detect at once
+    assert (tracker.detections, tracker.redetections) == (2, 1)
     out = tracker.update(frames[2][0])
     assert not out.detected and out.points.ids == tracker._points.ids
+    tracker.reset()  # a gap in the frames: the next one is detected, off the schedule
+    assert tracker.update(frames[3][0]).detected
+    assert (tracker.detections, tracker.redetections) == (3, 2)
 
 
 def test_nothing_to_track_and_settings_checks():

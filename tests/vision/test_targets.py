@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import time
+import math
 
 import cv2
 import numpy as np
@@ -91,20 +91,28 @@ def test_klt_follows_a_rendered_motion_between_detections(kind: str) -> None:
     assert worst_tracked < 0.3
 
 
-def test_klt_costs_less_than_detecting_every_frame() -> None:
-    """Frames/s of the aruco pipeline with and without KLT (printed; no timing assertion)."""
-    rates = {}
+def test_klt_detects_on_its_schedule_and_agrees_with_detection_in_between() -> None:
+    """With detect_every=n the detector runs on ceil(frames / n) frames (seq 0, n, 2n, ...) plus the
+    redetections the KLT tracker counts (points lost), and on the frames KLT tracks, its points are
+    those a detection in every frame finds. (What KLT saves per frame: bench/vision_bench.py.)"""
+    outputs = {}
     for every in (1, 10):
         settings, scene = _setup("aruco", detect_every=every)
         camera = SimCamera.from_settings(settings, scene)
         frames = [camera.render(Pose2D(-0.9 + 0.01 * k, 0.1, 0.1 - 0.002 * k)) for k in range(30)]
         pipeline = build_pipeline(settings, *taught_image(settings, scene))
-        t0 = time.perf_counter()
-        for k, image in enumerate(frames):
-            pipeline.update(image, seq=k)
-        rates[every] = len(frames) / (time.perf_counter() - t0)
-    print(f"\naruco VGA pipeline: {rates[1]:.0f} frames/s detecting every frame, {rates[10]:.0f} with KLT (1 in 10)")
-    assert pipeline.tracker.detections == 3
+        outputs[every] = [pipeline.update(image, seq=k) for k, image in enumerate(frames)]
+        klt = pipeline.tracker
+        assert klt.detections == math.ceil(len(frames) / every) + klt.redetections
+        detected = [k for k, out in enumerate(outputs[every]) if out.detected]
+        assert len(detected) == klt.detections and set(range(0, len(frames), every)) <= set(detected)
+    assert pipeline.tracker.redetections == 0  # nothing is lost in this motion: 3 detections in 30 frames
+    worst = 0.0
+    for tracked, full in zip(outputs[10], outputs[1], strict=True):
+        assert tracked.points.ids == full.points.ids
+        worst = max(worst, float(np.abs(tracked.points.uv - full.points.uv).max()))
+    print(f"\naruco VGA: KLT between detections every 10 frames, worst {worst:.3f} px from detecting every frame")
+    assert worst < 0.3  # measured 0.13 px
 
 
 class _Planted:

@@ -98,7 +98,8 @@ class Tracker:
         self._detected_count = 0
         self._since_detection = 0
         self._last_seq: int | None = None
-        self.detections = 0
+        self.detections = 0  # frames the detector ran on: the scheduled ones plus the redetections
+        self.redetections = 0  # detections off the schedule: tracking lost points, or had none to track
         self.frames = 0
 
     def reset(self) -> None:
@@ -135,6 +136,8 @@ class Tracker:
                 return TrackerOutput(tracked, detected=False)
         points = self._detect(image)
         self.detections += 1
+        if not scheduled and self.detections > 1:  # (the first frame's is the schedule's too)
+            self.redetections += 1
         self._previous, self._points = image, points
         self._detected_count = len(points)
         self._since_detection = 0
