@@ -6,7 +6,11 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
+import tomllib
+from typing import Any
 
+from wmr_hil.bundled import resolve_scenario
 from wmr_hil.closed_loop.scenario import Scenario, load_scenario
 from wmr_hil.closed_loop.simulate import run_closed_loop, summary, time_to_tolerance
 from wmr_hil.errors import ConfigError
@@ -47,10 +51,67 @@ def _table(scenario: Scenario, starts: list[Pose2D], coarse: tuple[float, float]
     return "\n".join(lines)
 
 
+def _names(text: str | None) -> list[str] | None:
+    return None if text is None else [t.strip() for t in text.split(",") if t.strip()]
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    """``--sweep`` (and ``--case``): see ``wmr_hil.closed_loop.sweep``."""
+    from wmr_hil.closed_loop import sweep
+
+    if args.case:
+        case = sweep.case_by_id(args.case, args.duration)
+        comment = f"wmr-hil sim --sweep case {case.id}\nre-run: wmr-hil sim --scenario THIS_FILE --json"
+        print(sweep.scenario_toml(case.scenario, comment), end="")
+        return 0
+    laws = list(sweep.SWEEP_LAWS) if args.law == "both" else [args.law]
+    if not set(laws) <= set(sweep.SWEEP_LAWS):
+        raise ConfigError(f"--law must be one of {[*sweep.SWEEP_LAWS, 'both']}, got {args.law!r}")
+    controllers: dict[str, dict[str, Any]] = {}
+    if args.scenario:  # its [controller] table (gains) for its own law's cases
+        with open(resolve_scenario(args.scenario), "rb") as f:
+            table = dict(tomllib.load(f).get("controller", {}))
+        controllers[str(table.get("law", "fang2002"))] = table
+    cases = sweep.sweep_cases(
+        laws,
+        args.n,
+        args.seeds,
+        _names(args.targets),
+        _names(args.cameras),
+        _names(args.conditions),
+        args.duration,
+        controllers,
+    )
+    started = time.monotonic()
+    records = sweep.run_sweep(cases, args.jobs)
+    elapsed = time.monotonic() - started
+    if args.json == "-":
+        print(json.dumps(records))
+        return 0
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"seeds": args.seeds, "n": args.n, "duration": args.duration, "cases": records}, f)
+    print(
+        f"sweep: {len(cases)} cases ({args.n} per target, camera and condition per law; seeds '{args.seeds}'; "
+        f"{args.duration:g} s each), {elapsed:.0f} s with {args.jobs} job(s)\n"
+    )
+    print(sweep.sweep_table(records, _names(args.by) or []))
+    print()
+    print(sweep.failure_table(records))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="wmr-hil sim", description=__doc__)
     parser.add_argument("--scenario", help="scenario TOML (default: the built-in scenario)")
-    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.add_argument(
+        "--json",
+        nargs="?",
+        const="-",
+        metavar="FILE",
+        help="print the summary as one JSON object; with --sweep, write every case (scenario, summary) to "
+        "FILE ('-' or none: print them instead of the tables)",
+    )
     parser.add_argument("--starts", help="run each start pose 'x,y,theta;...' and print a markdown table")
     parser.add_argument("--plot", help="write a PNG plot of the run (path, errors, v_c, w_c)")
     parser.add_argument(
@@ -71,8 +132,31 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="with --compare: without the robot's ramps, motor lag and latency (the twist is done as sent)",
     )
+    sweep = parser.add_argument_group(
+        "sweep", "--sweep: N cases per target, camera and condition drawn at random (wmr_hil.closed_loop.sweep)"
+    )
+    sweep.add_argument(
+        "--sweep",
+        action="store_true",
+        help="run the laws on random cases through the scenario path and print success, time to tolerance, "
+        "runaways, false convergences, target losses per condition (--scenario: its [controller] gains)",
+    )
+    sweep.add_argument("--law", default="both", help="fang2002, polar_fov or both (default)")
+    sweep.add_argument("--n", type=int, default=8, help="cases per (target, camera, condition) and law (8)")
+    sweep.add_argument("--seeds", default="report", help="'tune' (tune on these) or 'report' (figures; never tuned on)")
+    sweep.add_argument("--conditions", help="comma list of: ideal, noisy, actuator, noise1px, focal10 (all)")
+    sweep.add_argument("--targets", help="comma list of: wall, three, small, yawed35, pitched35, offaxis (all)")
+    sweep.add_argument("--cameras", help="comma list of: fx600, fx900 (all)")
+    sweep.add_argument("--jobs", type=int, default=1, help="worker processes (1)")
+    sweep.add_argument("--duration", type=float, default=15.0, help="s per case (15)")
+    sweep.add_argument("--by", default="condition", help="table lines per: comma list of condition, target, camera")
+    sweep.add_argument("--case", metavar="ID", help="print case ID (seeds/law/target/camera/condition/k) as a scenario")
     args = parser.parse_args(argv)
     try:
+        if args.sweep or args.case:
+            if args.scenario:
+                load_scenario(args.scenario)  # its errors as for a run
+            return _sweep(args)
         scenario = load_scenario(args.scenario)
         if args.compare:
             from wmr_hil.closed_loop.compare import (
