@@ -56,9 +56,7 @@ def run(fps: float = 955.0, frames: int = 3000) -> dict[str, Any]:
     bus = open_bus(f"virtual:{channel}")
     servo, intrinsics = parts.servo.servo, parts.servo.intrinsics
     try:
-        with parts.camera as cam, CanBase(bus, parts.base) as driver:
-            driver.configure()
-            driver.activate()
+        with parts.camera as cam, CanBase(bus, parts.base) as driver:  # both configured and active
             for k in range(frames + WARMUP):
                 marks = [(time.perf_counter_ns(), time.thread_time_ns())]
                 frame = cam.grab()

@@ -1,54 +1,51 @@
 """The motor driver interface: every command is validated, limited and watched before it reaches a motor.
 
 ``BaseDriver`` does the shared work; a backend implements only ``_write_axes`` (send one wheel command)
-and ``_read_feedback`` (collect what the base reported). ``CanBase`` speaks drivers/wmr_base.dbc on any
+and ``_read_feedback`` (collect what the base reported), both abstract, so a backend missing one cannot
+be made (python-can's ``BusABC`` does the same). ``CanBase`` speaks drivers/wmr_base.dbc on any
 python-can bus; ``LoopbackBase`` is an ideal in-process base for contract tests.
 
     command(v, w)  ->  finite and within the protocol's range? (else CommandError, counted)
-                   ->  saturate to v_max, w_max (and wheel_speed_max, keeping the curvature)
-                   ->  target;  the output ramps to it at a_max, alpha_max
+                   ->  limited: one common scale into v_max, w_max, then on a differential base one
+                       more into wheel_speed_max (``wmr_hil.kinematics.limits``, policy 1: the
+                       curvature v/w is kept)
+                   ->  target;  the output ramps to it, v at a_max and w at alpha_max (policy 2)
     update()       ->  watchdog: no valid command for cmd_timeout -> target and output zero at once
                    ->  send the output when the period (1/rate_hz) is due
 
 A new command is sent at once (low latency), then the periodic rate goes on, so the base always hears
-a live host. Lifecycle: configure -> activate -> deactivate -> close; commands are refused
-(LifecycleError) unless active; close is idempotent and the driver is a context manager. The driver
-is thread-safe: Zenoh callbacks may call ``command`` while a loop calls ``spin_once``.
+a live host. Lifecycle (``wmr_hil.lifecycle.HardwarePart``): configure -> activate -> deactivate ->
+close; activating sends a zero command, deactivating a zero command with the drive disabled; commands
+are refused (LifecycleError) unless active; close is idempotent. ``with driver:`` configures and
+activates, and closes on the way out. The driver is thread-safe: Zenoh callbacks may call ``command``
+while a loop calls ``spin_once``.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
+from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import Enum
-from types import TracebackType
+from typing import Self
 
 import can
 from wmr_hil.drivers.can_protocol import BaseProtocol, BaseStatus
 
-from wmr_hil.errors import CommandError, DeviceError, LifecycleError, MessageError
+from wmr_hil.errors import CommandError, DeviceError, MessageError
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
+from wmr_hil.kinematics.limits import Twist2D, ramp_twist, saturate_twist
 from wmr_hil.kinematics.odometry import OdometryState, odometry_update
 from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.lifecycle import HardwarePart, Lifecycle
 
 log = logging.getLogger(__name__)
 
 ORIGIN = Pose2D(0.0, 0.0, 0.0)
-
-
-class Lifecycle(Enum):
-    UNCONFIGURED = "unconfigured"
-    INACTIVE = "inactive"
-    ACTIVE = "active"
-    CLOSED = "closed"
-
-
-_ACTIVE = Lifecycle.ACTIVE  # an Enum member lookup costs ~80 ns, on every command
+STOP = Twist2D(0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -123,24 +120,23 @@ class OdometrySample:
 
 @dataclass
 class LatencyLog:
-    """Command -> CAN frame latencies in ns (bounded): from the camera frame, and from the command's arrival."""
+    """Command -> CAN frame latencies in ns, the newest ``size`` of each: from the camera frame, and
+    from the command's arrival."""
 
     size: int = 10_000
-    from_frame_ns: deque[int] = field(default_factory=deque)
-    from_arrival_ns: deque[int] = field(default_factory=deque)
+    from_frame_ns: deque[int] = field(init=False)
+    from_arrival_ns: deque[int] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.from_frame_ns = deque(maxlen=self.size)
+        self.from_arrival_ns = deque(maxlen=self.size)
 
     def add(self, frame_stamp_ns: int, arrival_ns: int, sent_ns: int) -> None:
-        # Once per command: the two queues written out rather than looped over (no tuples built per call).
+        """Record one frame sent at ``sent_ns``; a stamp of 0 (not known) is not recorded."""
         if frame_stamp_ns > 0:
-            queue = self.from_frame_ns
-            queue.append(sent_ns - frame_stamp_ns)
-            if len(queue) > self.size:
-                queue.popleft()
+            self.from_frame_ns.append(sent_ns - frame_stamp_ns)
         if arrival_ns > 0:
-            queue = self.from_arrival_ns
-            queue.append(sent_ns - arrival_ns)
-            if len(queue) > self.size:
-                queue.popleft()
+            self.from_arrival_ns.append(sent_ns - arrival_ns)
 
     @staticmethod
     def _percentile(values: deque[int], q: float) -> float:
@@ -158,45 +154,11 @@ class LatencyLog:
         }
 
 
-# The per-command helpers below spell min(x, y) as ``y if y < x else x`` and max(x, y) as
-# ``y if y > x else x``: the builtins' own comparisons in their order, so the same floats (signed zeros
-# and NaN included), at a fifth of the builtins' call cost on every command.
+class BaseDriver(HardwarePart, ABC):
+    """Shared work of every base backend. Subclasses implement ``_write_axes`` and ``_read_feedback``,
+    and set ``_axis_limits`` to the largest |a|, |b| their base accepts."""
 
-
-def _clamp(value: float, limit: float) -> float:
-    """max(-limit, min(limit, value)), exactly."""
-    low = -limit
-    value = value if value < limit else limit
-    return value if value > low else low
-
-
-def _step_toward(current: float, target: float, max_step: float) -> float:
-    """current + max(-max_step, min(max_step, target - current)), exactly (``_clamp`` inlined: twice a command)."""
-    step, low = target - current, -max_step
-    step = step if step < max_step else max_step
-    return current + (step if step > low else low)
-
-
-def _synchro_axes(v: float, w: float) -> tuple[float, float]:
-    return v, w
-
-
-def _axes_function(kinematics: DriveKinematics) -> Callable[[float, float], tuple[float, float]]:
-    """``kinematics.axes_from_twist`` without the speeds dataclass it builds per call: the same expressions
-    in the same order, so the same floats (tests/drivers/test_base_driver.py holds them equal)."""
-    if kinematics.kind is DriveKind.SYNCHRO:
-        return _synchro_axes
-    r, track = kinematics.wheel_radius, kinematics.track_width
-
-    def differential_axes(v: float, w: float) -> tuple[float, float]:
-        half = 0.5 * w * track
-        return (v - half) / r, (v + half) / r
-
-    return differential_axes
-
-
-class BaseDriver:
-    """Shared work of every base backend. Subclasses implement ``_write_axes`` and ``_read_feedback``."""
+    part_name = "driver"
 
     def __init__(
         self,
@@ -206,119 +168,92 @@ class BaseDriver:
         clock: Callable[[], float] = time.monotonic,
         wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
+        super().__init__()
         self.settings = settings
         self.kinematics = settings.drive_kinematics()
         self.stats = DriverStats()
         self.latency = LatencyLog()
         self.status: BaseStatus | None = None
-        self.state = Lifecycle.UNCONFIGURED
         self._clock = clock
         self._wall_ns = wall_ns
-        self._lock = threading.RLock()
         self._period = 1.0 / settings.rate_hz
         self._odometry = OdometryState(start)
         self._last_odometry: OdometrySample | None = None
-        # (v, w) tuples, not Twists: built on every command and ramp step; ``output`` makes the Twist.
-        self._target = (0.0, 0.0)
-        self._output = (0.0, 0.0)
+        self._target = STOP
+        self._output = STOP
         self._last_command_time: float | None = None
         self._last_ramp_time: float | None = None
         self._next_send = 0.0
         self._timed_out = True
         self._last_feedback_time: float | None = None
         self._axis_limits = (math.inf, math.inf)
-        self._axes = _axes_function(self.kinematics)
-        self._differential = self.kinematics.kind is DriveKind.DIFFERENTIAL
 
     # --- backend ---------------------------------------------------------------------------------------
 
+    @abstractmethod
     def _write_axes(self, a: float, b: float, enable: bool) -> None:
         """Send one wheel command (axis units of ``DriveKinematics``); DeviceError if it could not be sent."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _read_feedback(self, timeout: float) -> list[WheelFeedback | BaseStatus]:
         """What the base reported, waiting at most ``timeout`` s for the first item."""
-        raise NotImplementedError
 
-    def _on_configure(self) -> None:
-        """Check the backend's resources (the bus is open, the protocol matches)."""
+    # --- lifecycle (wmr_hil.lifecycle.HardwarePart's hooks) ---------------------------------------------
 
-    def _on_close(self) -> None:
-        """Release the backend's resources."""
+    def _on_activate(self) -> None:
+        """From rest: target and output zero, the watchdog tripped until the first command, and one
+        zero command sent now (the periodic sends go on from it)."""
+        self._target = self._output = STOP
+        self._last_command_time = None
+        self._timed_out = True
+        self._last_ramp_time = self._clock()
+        self._emit(self._last_ramp_time)
 
-    # --- lifecycle -------------------------------------------------------------------------------------
-
-    def configure(self) -> None:
-        with self._lock:
-            self._require(Lifecycle.UNCONFIGURED, "configure")
-            self._on_configure()
-            self.state = Lifecycle.INACTIVE
-
-    def activate(self) -> None:
-        with self._lock:
-            self._require(Lifecycle.INACTIVE, "activate")
-            self._target = self._output = (0.0, 0.0)
-            self._last_command_time = None
-            self._timed_out = True
-            self._last_ramp_time = self._clock()
-            self._next_send = self._last_ramp_time
-            self.state = Lifecycle.ACTIVE
-            self.update()
-
-    def deactivate(self) -> None:
+    def _on_deactivate(self) -> None:
         """Stop the wheels: one zero command with the drive disabled."""
-        with self._lock:
-            if self.state is not Lifecycle.ACTIVE:
-                return
-            self.state = Lifecycle.INACTIVE
-            self._target = self._output = (0.0, 0.0)
-            self._send(enable=False)
+        self._target = self._output = STOP
+        self._send(enable=False)
 
     def close(self) -> None:
+        """Deactivate if active, then release the backend's resources, configured or not: a driver is
+        handed them when it is made (``CanBase(bus)``), so it owns them from then on. Idempotent."""
         with self._lock:
-            if self.state is Lifecycle.CLOSED:
-                return
-            try:
-                self.deactivate()
-            finally:
-                self.state = Lifecycle.CLOSED
+            unconfigured = self.state is Lifecycle.UNCONFIGURED
+            super().close()
+            if unconfigured:
                 self._on_close()
 
-    def __enter__(self) -> BaseDriver:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
-
-    def _require(self, state: Lifecycle, what: str) -> None:
-        if self.state is not state:
-            raise LifecycleError(f"{what} needs the driver {state.value}, it is {self.state.value}")
+    def __enter__(self) -> Self:
+        """Configure and activate; a driver that fails to is closed (its bus released) before the error
+        goes on, as the ``with`` block's exit will not run."""
+        try:
+            return super().__enter__()
+        except Exception:
+            self.close()
+            raise
 
     # --- commands --------------------------------------------------------------------------------------
 
-    def _validated(self, v: float, w: float) -> tuple[float, float]:
-        """The command (v, w) saturated to the limits; CommandError if not finite or beyond the protocol."""
+    def _limited(self, v: float, w: float) -> Twist2D:
+        """The command (v, w) within the limits; CommandError if not finite or beyond the protocol."""
         if not (math.isfinite(v) and math.isfinite(w)):
             raise CommandError(f"command ({v}, {w}) is not finite")
+        a, b = self.kinematics.axes_from_twist(v, w)
         limit_a, limit_b = self._axis_limits
-        a, b = self._axes(v, w)
         if abs(a) > limit_a or abs(b) > limit_b:
             raise CommandError(f"command ({v:g} m/s, {w:g} rad/s) is beyond the protocol's range")
         s = self.settings
-        limited_v, limited_w = _clamp(v, s.v_max), _clamp(w, s.w_max)
-        if self._differential:
-            a, b = self._axes(limited_v, limited_w)
-            a, b = abs(a), abs(b)
-            peak = b if b > a else a  # max(|a|, |b|)
-            if peak > s.wheel_speed_max:
-                scale = s.wheel_speed_max / peak
-                limited_v, limited_w = limited_v * scale, limited_w * scale
-        # As Twist equality compared them: finite values, so != is exactly "not ==" here.
-        if limited_v != v or limited_w != w:
+        limited = saturate_twist(v, w, s.v_max, s.w_max)
+        if self.kinematics.kind is DriveKind.DIFFERENTIAL:
+            # One more common scale for the fastest wheel: the curvature is kept again.
+            a, b = self.kinematics.axes_from_twist(limited.v, limited.w)
+            fastest = max(abs(a), abs(b))
+            if fastest > s.wheel_speed_max:
+                k = s.wheel_speed_max / fastest
+                limited = Twist2D(limited.v * k, limited.w * k)
+        if limited != (v, w):
             self.stats.saturated += 1
-        return limited_v, limited_w
+        return limited
 
     def command(self, v: float, w: float, *, frame_stamp_ns: int = 0, arrival_ns: int = 0) -> int | None:
         """Set the twist to drive (m/s, rad/s) and send the wheel command at once; the send time
@@ -328,15 +263,13 @@ class BaseDriver:
         received), both CLOCK_REALTIME, are recorded against the frame's send time in ``latency``.
         """
         with self._lock:
-            if self.state is not _ACTIVE:
-                self._require(Lifecycle.ACTIVE, "command")  # raises
+            self.require_active("command")
             try:
-                target = self._validated(v, w)
+                self._target = self._limited(v, w)
             except CommandError:
                 self.stats.rejected += 1
                 raise
             self.stats.commands += 1
-            self._target = target
             now = self._last_command_time = self._clock()
             if self._timed_out:
                 log.info("commands resumed")
@@ -352,7 +285,7 @@ class BaseDriver:
     def update(self) -> None:
         """Watchdog and periodic send; call at least at ``rate_hz`` (``spin_once`` does)."""
         with self._lock:
-            if self.state is not Lifecycle.ACTIVE:
+            if not self.active:
                 return
             now = self._clock()
             self._watchdog(now)
@@ -368,27 +301,21 @@ class BaseDriver:
             self.stats.watchdog_trips += 1
             log.warning("no valid command for %.3f s: wheels to zero", self.settings.cmd_timeout)
         if self._timed_out:
-            self._target = self._output = (0.0, 0.0)
+            self._target = self._output = STOP
 
     def _emit(self, now: float) -> bool:
         """Ramp the output toward the target and send it; the next periodic send is one period later."""
-        last = self._last_ramp_time
-        if last is None:
-            dt = 0.0
-        else:
-            dt = now - last
-            dt = 0.0 if dt < 0.0 else dt  # max(dt, 0.0)
-            longest = 2 * self._period
-            dt = longest if longest < dt else dt  # min(dt, longest)
+        # A clock step back ramps by nothing; a long gap (a stalled loop) by two periods at most, so the
+        # first command after it cannot jump the wheels.
+        dt = 0.0 if self._last_ramp_time is None else min(max(now - self._last_ramp_time, 0.0), 2 * self._period)
         self._last_ramp_time = now
         s = self.settings
-        (v, w), (target_v, target_w) = self._output, self._target
-        self._output = (_step_toward(v, target_v, s.a_max * dt), _step_toward(w, target_w, s.alpha_max * dt))
+        self._output = ramp_twist(self._output, self._target, dt, s.a_max, s.alpha_max)
         self._next_send = now + self._period
         return self._send(enable=True)
 
     def _send(self, *, enable: bool) -> bool:
-        a, b = self._axes(*self._output)
+        a, b = self.kinematics.axes_from_twist(self._output.v, self._output.w)
         try:
             self._write_axes(a, b, enable)
         except DeviceError as err:
@@ -402,7 +329,7 @@ class BaseDriver:
     @property
     def output(self) -> Twist:
         """The twist of the last wheel command (after limits and ramp)."""
-        return Twist(*self._output)
+        return Twist(self._output.v, self._output.w)
 
     @property
     def timed_out(self) -> bool:
@@ -422,7 +349,7 @@ class BaseDriver:
         Returns the newest odometry sample if feedback arrived, else None.
         """
         with self._lock:
-            wait = max(0.0, self._next_send - self._clock()) if self.state is Lifecycle.ACTIVE else self._period
+            wait = max(0.0, self._next_send - self._clock()) if self.active else self._period
         if max_wait is not None:
             wait = min(wait, max_wait)
         items = self._read_feedback(wait)  # outside the lock: commands go out while we wait
@@ -494,28 +421,15 @@ class CanBase(BaseDriver):
     def _write_axes(self, a: float, b: float, enable: bool) -> None:
         try:
             msg = self.protocol.encode_command(a, b, enable=enable, counter=self._counter)
-        except MessageError as err:  # cannot happen after _validated; never send a frame we cannot encode
+        except MessageError as err:  # cannot happen after _limited; never send a frame we cannot encode
             raise DeviceError(f"wheel command ({a:g}, {b:g}) not encodable: {err}") from err
-        try:
-            self.bus.send(msg, timeout=self._period / 4)
-        except can.CanError as err:
-            failed = err  # retried outside this handler, so that a DeviceError is chained as before
-        else:
-            self._counter = (self._counter + 1) % 16
-            self._failures = 0
-            return
-        self._retry_send(msg, failed)  # DeviceError if every retry fails too
-
-    def _retry_send(self, msg: can.Message, first_err: can.CanError) -> None:
-        """Attempts 2 to 1 + send_retries of a frame whose first send failed (kept off the common path)."""
-        last_err = first_err
-        log.debug("CAN send failed (attempt %d): %s", 1, first_err)  # the caller logs the failure
-        for attempt in range(1, 1 + self.settings.send_retries):
+        last_err: can.CanError | None = None
+        for attempt in range(1 + self.settings.send_retries):
             try:
                 self.bus.send(msg, timeout=self._period / 4)
             except can.CanError as err:
                 last_err = err
-                log.debug("CAN send failed (attempt %d): %s", attempt + 1, err)
+                log.debug("CAN send failed (attempt %d): %s", attempt + 1, err)  # the caller logs the failure
                 continue
             self._counter = (self._counter + 1) % 16
             self._failures = 0

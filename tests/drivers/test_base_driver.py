@@ -18,15 +18,12 @@ from wmr_hil.drivers.base_driver import (
     CommandError,
     Lifecycle,
     LoopbackBase,
-    _axes_function,
-    _clamp,
-    _step_toward,
 )
 from wmr_hil.drivers.can_protocol import BaseProtocol, load_database
 
 from tests.drivers.conftest import FakeClock
 from wmr_hil.errors import DeviceError, LifecycleError
-from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
+from wmr_hil.kinematics.drive import DriveKind, Twist
 
 SETTINGS = BaseSettings(can="virtual:test", v_max=1.0, w_max=2.0, a_max=1.0, alpha_max=4.0, cmd_timeout=0.1)
 PERIOD = 1.0 / SETTINGS.rate_hz
@@ -114,11 +111,13 @@ class TestContract:
             driver.command(0.1, 0.0)
 
     def test_close_is_idempotent_and_context_managed(self, make) -> None:
-        driver, _ = make()
-        with driver as d:
-            d.configure()
-            d.activate()
+        driver, last = make()
+        with driver as d:  # configures and activates (wmr_hil.lifecycle.HardwarePart)
+            assert d is driver and d.state is Lifecycle.ACTIVE
+            assert last() == (0.0, 0.0, True)  # activating sends a zero command
+            d.command(0.1, 0.0)
         assert driver.state is Lifecycle.CLOSED
+        assert last() == (0.0, 0.0, False)  # closing stops the wheels, the drive disabled
         driver.close()
         with pytest.raises(LifecycleError):
             driver.activate()
@@ -140,12 +139,17 @@ class TestContract:
         sent = last()
         assert sent is not None and sent[:2] == (0.0, 0.0)
 
-    def test_velocity_limits(self, make, clock) -> None:
+    def test_velocity_limits_scale_both_axes_by_one_factor(self, make, clock) -> None:
+        """One common scale (wmr_hil.kinematics.limits, policy 1), no longer a clip of each axis: (3, -9)
+        against v_max 1, w_max 2 scales by k = min(1/3, 2/9) = 2/9 to (2/3, -2), on the same arc."""
         driver, _ = _active(make)
         _run(driver, clock, 3.0, (3.0, -9.0))  # within the protocol, beyond v_max and w_max
-        assert driver.output.v == pytest.approx(SETTINGS.v_max)
         assert driver.output.w == pytest.approx(-SETTINGS.w_max)
+        assert driver.output.v == pytest.approx(3.0 * 2.0 / 9.0)
+        assert driver.output.v * -9.0 == pytest.approx(driver.output.w * 3.0)  # the curvature v/w kept
         assert driver.stats.saturated > 0
+        _run(driver, clock, 3.0, (3.0, 0.5))  # v alone beyond: k = 1/3
+        assert (driver.output.v, driver.output.w) == pytest.approx((SETTINGS.v_max, 0.5 / 3.0))
 
     def test_acceleration_ramp(self, make, clock) -> None:
         driver, _ = _active(make)
@@ -274,6 +278,34 @@ class TestCanBase:
         assert driver.stats.frames_sent >= 1
         driver.close()
 
+    def test_the_driver_owns_its_bus_from_the_start(self, clock) -> None:
+        """Closed unconfigured, or failing to configure as a ``with`` enters, the driver still shuts its
+        bus down: it was handed the bus when it was made."""
+        shut: list[str] = []
+
+        class Bus(VirtualBus):
+            def shutdown(self) -> None:
+                shut.append(self.channel_info)
+                super().shutdown()
+
+        class ErrorBus(Bus):
+            @property
+            def state(self) -> can.BusState:
+                return can.BusState.ERROR
+
+        CanBase(Bus(channel="never-configured"), SETTINGS, clock=clock).close()
+        with pytest.raises(DeviceError, match="error state"), CanBase(ErrorBus(channel="error"), SETTINGS, clock=clock):
+            pytest.fail("entered a driver whose bus is in the error state")
+        assert len(shut) == 2
+
+    def test_a_backend_must_implement_both_methods(self) -> None:
+        class WritesOnly(BaseDriver):  # no _read_feedback
+            def _write_axes(self, a: float, b: float, enable: bool) -> None:
+                pass
+
+        with pytest.raises(TypeError, match="_read_feedback"):
+            WritesOnly(SETTINGS)  # type: ignore[abstract]
+
     def test_missing_device_is_a_device_error(self) -> None:
         from wmr_hil.drivers.can_bus import open_bus
 
@@ -283,9 +315,9 @@ class TestCanBase:
             open_bus("socketcan:can9")
 
 
-class _ReferenceCommandPath:
-    """The command path as first written (Twist values, builtin min/max, ``DriveKinematics.axes_from_twist``):
-    the driver's faster spelling of it must give the same floats, bit for bit."""
+class _ModelCommandPath:
+    """The command path written out from the policy alone (validation, wmr_hil.kinematics.limits'
+    docstring, the ramp), sharing none of the driver's code: what every command must do."""
 
     def __init__(self, settings: BaseSettings, start: float) -> None:
         self.s = settings
@@ -306,18 +338,21 @@ class _ReferenceCommandPath:
         if abs(a) > self.limits[0] or abs(b) > self.limits[1]:
             self.rejected += 1
             raise CommandError(f"command ({v:g} m/s, {w:g} rad/s) is beyond the protocol's range")
-        limited = Twist(max(-s.v_max, min(s.v_max, v)), max(-s.w_max, min(s.w_max, w)))
+        # Policy 1: the largest k in (0, 1] with |k v| <= v_max and |k w| <= w_max, then on a differential
+        # base the largest with every wheel within wheel_speed_max.
+        scale = min(1.0, s.v_max / abs(v) if v else math.inf, s.w_max / abs(w) if w else math.inf)
+        limited = Twist(v * scale, w * scale)
         if k.kind is DriveKind.DIFFERENTIAL:
-            a, b = k.axes_from_twist(limited.v, limited.w)
-            peak = max(abs(a), abs(b))
+            peak = max(abs(x) for x in k.axes_from_twist(limited.v, limited.w))
             if peak > s.wheel_speed_max:
-                scale = s.wheel_speed_max / peak
-                limited = Twist(limited.v * scale, limited.w * scale)
+                limited = Twist(limited.v * s.wheel_speed_max / peak, limited.w * s.wheel_speed_max / peak)
                 self.wheel_scaled += 1
         if limited != Twist(v, w):
             self.saturated += 1
         self.commands += 1
         self.target = limited
+        # Policy 2: each axis toward the target at its own rate, over the time since the last send
+        # (never negative, at most two periods).
         dt = min(max(now - self.last_ramp, 0.0), 2 * self.period)
         self.last_ramp = now
         step_v, step_w = s.a_max * dt, s.alpha_max * dt
@@ -326,10 +361,6 @@ class _ReferenceCommandPath:
             self.output.w + max(-step_w, min(step_w, self.target.w - self.output.w)),
         )
         return k.axes_from_twist(self.output.v, self.output.w)
-
-
-def _bits(x: float) -> str:
-    return float(x).hex()
 
 
 def _scripted_commands(settings: BaseSettings) -> Iterator[tuple[float, float, float]]:
@@ -349,7 +380,7 @@ def _scripted_commands(settings: BaseSettings) -> Iterator[tuple[float, float, f
         yield step, v, w
 
 
-class TestCommandPathEquivalence:
+class TestCommandPath:
     @pytest.mark.parametrize(
         "settings",
         [
@@ -359,7 +390,7 @@ class TestCommandPathEquivalence:
         ],
         ids=["synchro", "differential", "differential-odd"],
     )
-    def test_frames_outputs_stats_and_latency_match_the_reference(self, settings, clock, bus_pair) -> None:
+    def test_frames_outputs_stats_and_latency_follow_the_policy(self, settings, clock, bus_pair) -> None:
         host, base = bus_pair
         written: list[tuple[float, float, bool]] = []
 
@@ -375,7 +406,7 @@ class TestCommandPathEquivalence:
         base.recv(timeout=0)
         written.clear()
         proto = BaseProtocol(DriveKind(settings.kinematics))
-        ref = _ReferenceCommandPath(settings, clock.t)
+        ref = _ModelCommandPath(settings, clock.t)
         counter = 1
         expected_latency: list[tuple[int, int]] = []
         for k, (step, v, w) in enumerate(_scripted_commands(settings)):
@@ -392,10 +423,15 @@ class TestCommandPathEquivalence:
             driver.command(v, w, frame_stamp_ns=frame_stamp_ns, arrival_ns=arrival_ns)
             ((a, b, enable),) = written
             written.clear()
-            assert (_bits(a), _bits(b), enable) == (_bits(expected[0]), _bits(expected[1]), True)
-            assert (_bits(driver.output.v), _bits(driver.output.w)) == (_bits(ref.output.v), _bits(ref.output.w))
-            frame = base.recv(timeout=0)
-            assert bytes(frame.data) == bytes(proto.encode_command(*expected, enable=True, counter=counter).data)
+            # The same arithmetic in another order: equal to rounding.
+            assert (a, b, enable) == (
+                pytest.approx(expected[0], abs=1e-12),
+                pytest.approx(expected[1], abs=1e-12),
+                True,
+            )
+            assert (driver.output.v, driver.output.w) == pytest.approx((ref.output.v, ref.output.w), abs=1e-12)
+            frame = base.recv(timeout=0)  # the frame carries what was written, with the next counter
+            assert bytes(frame.data) == bytes(proto.encode_command(a, b, enable=True, counter=counter).data)
             counter = (counter + 1) % 16
             expected_latency.append((frame_stamp_ns, arrival_ns))
         stats = driver.stats
@@ -412,30 +448,3 @@ class TestCommandPathEquivalence:
             t - a for t, (_, a) in zip(sent, expected_latency, strict=True) if a > 0
         ]
         driver.close()
-
-
-SPECIAL = [-0.0, 0.0, 0, 1, -1, 1.0, -1.0, 0.5, -0.5, 2.0, 1e-300, math.inf, -math.inf, math.nan]
-
-
-def _same(x: object, y: object) -> bool:
-    """Bit for bit: the same type and repr (so signed zeros, NaN, int against float are told apart)."""
-    return type(x) is type(y) and repr(x) == repr(y)
-
-
-@pytest.mark.parametrize("limit", SPECIAL)
-def test_spelled_out_min_max_are_the_builtins_exactly(limit: float) -> None:
-    for value in SPECIAL:
-        assert _same(_clamp(value, limit), max(-limit, min(limit, value))), (value, limit)
-        for current in SPECIAL:
-            expected = current + max(-limit, min(limit, value - current))
-            assert _same(_step_toward(current, value, limit), expected), (current, value, limit)
-
-
-@pytest.mark.parametrize("kinematics", [DriveKinematics(), DriveKinematics(DriveKind.DIFFERENTIAL, 0.07, 0.33)])
-def test_axes_function_is_axes_from_twist_exactly(kinematics: DriveKinematics) -> None:
-    rng = np.random.default_rng(0)
-    axes = _axes_function(kinematics)
-    pairs = [(v, w) for v in SPECIAL for w in SPECIAL] + [tuple(p) for p in rng.normal(0.0, 2.0, (500, 2)).tolist()]
-    for v, w in pairs:
-        got, expected = axes(v, w), kinematics.axes_from_twist(v, w)
-        assert _same(got[0], expected[0]) and _same(got[1], expected[1]), (v, w)

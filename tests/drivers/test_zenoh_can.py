@@ -180,9 +180,7 @@ def test_driver_and_sim_base_over_zenoh(endpoint: str) -> None:
     thread = threading.Thread(target=run_sim, daemon=True)
     thread.start()
     try:
-        with CanBase(host, BaseSettings(cmd_timeout=0.1), start=start) as driver:
-            driver.configure()
-            driver.activate()
+        with CanBase(host, BaseSettings(cmd_timeout=0.1), start=start) as driver:  # configured and active
             end = time.monotonic() + 1.5
             next_command = 0.0
             while time.monotonic() < end:

@@ -45,3 +45,8 @@ def test_ramp_mean_is_the_integral():
     assert ramp_axis_with_mean(0.0, 0.5, math.inf, 1.0) == (0.5, 0.5)
     end, mean = ramp_axis_with_mean(0.0, 10.0, 2.0, 1.0)  # not reached: the mean of a straight line
     assert end == 2.0 and mean == pytest.approx(1.0)
+
+
+def test_twists_read_by_field_name():
+    assert saturate_twist(2.0, 1.0, 1.0, 2.0).w == 0.5
+    assert ramp_twist((0.0, 0.0), (1.0, -1.0), 0.1, 1.0, 4.0).w == pytest.approx(-0.4)

@@ -11,7 +11,8 @@ from wmr_hil.drivers.base_driver import BaseSettings, LoopbackBase
 
 from tests.drivers.conftest import FakeClock
 from wmr_hil.messages import VelocityCommand
-from wmr_hil.nodes.base import CommandInput
+from wmr_hil.nodes import base as base_node
+from wmr_hil.nodes.base import CommandInput, main
 from wmr_hil.runtime import Counters
 
 FRAME_NS = 1_000_000_000
@@ -95,3 +96,40 @@ def test_a_command_whose_frame_was_not_sent_writes_no_latency_line(monkeypatch) 
     commands.apply(_command(2), arrival_ns=2 * FRAME_NS - 200)
     assert driver.stats.send_errors == 1 and driver.stats.commands == 2
     assert log_file.getvalue().splitlines() == [f"{FRAME_NS + 1 - 500},{2 * FRAME_NS - 300},{2 * FRAME_NS}"]
+
+
+@pytest.mark.parametrize(
+    ("toml", "argv", "message"),
+    [
+        ("[base]\nv_maxx = 1.0\n", [], "v_maxx"),  # an unknown key
+        ("[base]\nv_max = -1.0\n", [], "v_max"),  # outside its bounds
+        ("", ["--can", "can0"], "CAN bus 'can0' must be one of"),  # a malformed bus spec
+    ],
+)
+def test_bad_input_exits_2_before_anything_opens(tmp_path, caplog, toml: str, argv: list[str], message: str) -> None:
+    config = tmp_path / "base.toml"
+    config.write_text(toml)
+    with caplog.at_level(logging.ERROR, logger="wmr_hil.base"), pytest.raises(SystemExit) as exit_:
+        main(["--config", str(config), *argv])
+    assert exit_.value.code == 2
+    assert message in caplog.text and "Traceback" not in caplog.text
+
+
+def test_a_device_missing_at_run_time_exits_1(monkeypatch, caplog) -> None:
+    class NoZenoh:  # the node opens no session: the bus fails first
+        session = None
+
+        def __init__(self, *args: object) -> None:
+            pass
+
+        def __enter__(self) -> NoZenoh:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            pass
+
+    monkeypatch.setattr(base_node, "Node", NoZenoh)
+    with caplog.at_level(logging.ERROR, logger="wmr_hil.base"), pytest.raises(SystemExit) as exit_:
+        main(["--can", "slcan:/dev/ttyNOPE@500000"])
+    assert exit_.value.code == 1
+    assert "no serial device /dev/ttyNOPE" in caplog.text

@@ -120,9 +120,7 @@ def test_driver_and_sim_base_agree(bus_pair, kind: str) -> None:
     start = Pose2D(-1.0, 0.3, 0.3)
     sim = SimBase(base, SimBaseSettings(kinematics=kind), start)
     driver = CanBase(host, BaseSettings(kinematics=kind, cmd_timeout=0.1), start=start, clock=clock)
-    with driver:
-        driver.configure()
-        driver.activate()
+    with driver:  # configured and active
         for i in range(int(3.0 / DT)):
             clock.t += DT
             if i % 15 == 0:

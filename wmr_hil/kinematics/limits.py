@@ -31,7 +31,7 @@ class Twist2D(NamedTuple):
     w: float
 
 
-def saturate_twist(v: float, w: float, v_max: float, w_max: float) -> tuple[float, float]:
+def saturate_twist(v: float, w: float, v_max: float, w_max: float) -> Twist2D:
     """Scale (v, w) by one factor k = min(1, v_max/|v|, w_max/|w|) so |v| <= v_max and |w| <= w_max.
 
     A common factor keeps v/w (the path's curvature) and the sign of v. ValueError if not finite.
@@ -43,7 +43,7 @@ def saturate_twist(v: float, w: float, v_max: float, w_max: float) -> tuple[floa
         k = v_max / abs(v)
     if abs(w) * k > w_max:
         k = w_max / abs(w)
-    return v * k, w * k
+    return Twist2D(v * k, w * k)
 
 
 def step_toward(current: float, target: float, max_step: float) -> float:
@@ -58,10 +58,10 @@ def step_toward(current: float, target: float, max_step: float) -> float:
 
 def ramp_twist(
     current: tuple[float, float], target: tuple[float, float], dt: float, a_max: float, alpha_max: float
-) -> tuple[float, float]:
+) -> Twist2D:
     """The twist ``dt`` seconds into the ramp from ``current`` toward ``target``: v by at most
     a_max dt, w by at most alpha_max dt (policy 2 of the module docstring)."""
-    return (step_toward(current[0], target[0], a_max * dt), step_toward(current[1], target[1], alpha_max * dt))
+    return Twist2D(step_toward(current[0], target[0], a_max * dt), step_toward(current[1], target[1], alpha_max * dt))
 
 
 def ramp_axis_with_mean(current: float, target: float, rate: float, dt: float) -> tuple[float, float]:

@@ -25,9 +25,10 @@ import zenoh
 from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import BaseDriver, BaseSettings, CanBase, CommandError
+from wmr_hil.drivers.can_bus import parse_bus_spec
 from wmr_hil.errors import WmrError
 from wmr_hil.messages import Health, HealthLevel, Odometry, RejectCounter, VelocityCommand
-from wmr_hil.nodes.process import bus_opener
+from wmr_hil.nodes.process import bus_opener, exits_with
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings, payload_bytes
 
@@ -79,10 +80,9 @@ class CommandInput:
         if arrival_ns is None:
             arrival_ns = time.time_ns()
             self.node.counters.received += 1
-        seq, last_seq = cmd.seq, self._last_seq  # once per frame: each attribute read once
-        if last_seq is not None and seq > last_seq + 1:
-            self.skipped += seq - last_seq - 1
-        self._last_seq = seq
+        if self._last_seq is not None and cmd.seq > self._last_seq + 1:
+            self.skipped += cmd.seq - self._last_seq - 1
+        self._last_seq = cmd.seq
         try:
             sent_ns = self.driver.command(cmd.v_c, cmd.w_c, frame_stamp_ns=cmd.frame_stamp_ns, arrival_ns=arrival_ns)
         except (CommandError, WmrError) as err:  # CommandError, or LifecycleError while stopping
@@ -90,7 +90,7 @@ class CommandInput:
             reason = str(err)
             self.rejects.by_reason[reason] += 1
             if self.rejects.by_reason[reason] <= 5:
-                log.warning("command seq %d dropped: %s", seq, err)
+                log.warning("command seq %d dropped: %s", cmd.seq, err)
             return
         if self.latency_log is not None and sent_ns is not None:  # a frame that was not sent has no line
             self.latency_log.write(f"{cmd.frame_stamp_ns},{arrival_ns},{sent_ns}\n")
@@ -145,15 +145,15 @@ def run(
 ) -> None:
     """The loop: feedback -> odometry -> publish; commands arrive in Zenoh's thread.
 
-    With ``commands`` given, they come from this process (``CommandInput.apply``) and nothing is
-    subscribed: one source of commands only. The systemd watchdog is kicked only while ``alive()``
-    says the process's other loops run, so a stuck one gets the process restarted. ``on_status`` is
-    called with each status (1 Hz): the Health of the process's other parts."""
+    ``driver`` is active (``with driver:`` configures and activates it). With ``commands`` given, they
+    come from this process (``CommandInput.apply``) and nothing is subscribed: one source of commands
+    only. The systemd watchdog is kicked only while ``alive()`` says the process's other loops run, so
+    a stuck one gets the process restarted. ``on_status`` is called with each status (1 Hz): the
+    Health of the process's other parts."""
     robot = node.robot
     odom_pub = node.publisher(topics.odometry(robot))
     status_pub = node.publisher(topics.base_status(robot))
-    driver.configure()
-    driver.activate()
+    driver.require_active("the base loop")
     if commands is None:
         commands = CommandInput(node, driver, latency_log)
         node.subscribe_latest(topics.cmd_vel(robot), commands)
@@ -197,7 +197,7 @@ def run(
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     sys.setswitchinterval(SWITCH_INTERVAL)
-    try:
+    with exits_with(2, log):
         data: dict[str, Any] = load_toml(args.config) if args.config else {}
         robot = section(RobotSettings, data, "robot", {"name": args.robot}).name
         zenoh_settings = section(ZenohSettings, data, "zenoh")
@@ -208,23 +208,18 @@ def main(argv: list[str] | None = None) -> int:
             "rate_hz": args.rate_hz,
         }
         settings = section(BaseSettings, data, "base", overrides)
-    except WmrError as err:
-        log.error("%s", err)
-        return 2
+        parse_bus_spec(settings.can)  # a malformed spec is bad input too, found before anything moved
     latency_log = open(args.latency_log, "w", buffering=1) if args.latency_log else None  # noqa: SIM115
     try:
-        with Node(PROCESS, robot, zenoh_settings) as node:
+        with exits_with(1, log), Node(PROCESS, robot, zenoh_settings) as node:
             open_can = bus_opener(settings.can, robot, node.session)
-            with CanBase(open_can(), settings, reopen=open_can) as driver:
+            with CanBase(open_can(), settings, reopen=open_can) as driver:  # configured and active
                 log.info("driving %s base on %s at %.0f Hz", settings.kinematics, settings.can, settings.rate_hz)
                 try:
                     run(node, driver, args.stats_period, latency_log)
                 finally:
                     log_latency(driver)
                     log.info("driver %s", driver.stats)
-    except WmrError as err:
-        log.error("%s", err)
-        return 1
     finally:
         if latency_log is not None:
             latency_log.close()

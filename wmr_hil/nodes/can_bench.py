@@ -7,7 +7,8 @@ on SocketCAN, else a second python-can bus of the same interface. Every frame of
 cantools against the shipped DBC. With ``--no-sim-base`` the same run drives a real base on can0.
 
 Profile (seconds): forward 0.3 m/s for 2, arc 0.2 m/s + 0.5 rad/s for 2, an over-limit request of
-3 m/s and 6 rad/s for 1 (plus malformed payloads), then silence for 1.5 (the watchdog must stop the
+3 m/s and 6 rad/s for 1 (plus malformed payloads; the driver scales it by one factor, to v_max and
+w_max at once), then silence for 1.5 (the watchdog must stop the
 wheels within cmd_timeout plus one command period).
 """
 
@@ -290,7 +291,7 @@ def _check_frames(
     peak_b = max((abs(c.b) for _, c, _ in decoded), default=math.inf)
     checks.append(
         Check(
-            "speed limits honoured (over-limit request clipped)",
+            "speed limits honoured (over-limit request scaled down)",
             peak_a <= a_lim + 1e-3 and peak_b <= b_lim + 1e-3 and peak_a > 0.9 * a_lim,
             f"peak |drive| {peak_a:.3f} <= {a_lim}, peak |turn| {peak_b:.3f} <= {b_lim}",
         )
