@@ -14,7 +14,7 @@ import numpy as np
 from wmr_hil.drivers.camera import CameraScene, GrabberSettings
 from wmr_hil.sim_backends.board_renderer import DotBoardRenderer
 from wmr_hil.sim_backends.planar_textures import aruco_board_texture, look_at, warp_texture
-from wmr_hil.sim_backends.sim_camera import SimCamera
+from wmr_hil.sim_backends.sim_camera import SimCamera, SimSettings
 
 from bench.stats import fmt, summarize_ns, time_calls
 from wmr_hil.closed_loop.scenario import DEFAULT_POINTS
@@ -49,7 +49,7 @@ def camera_step(camera: Intrinsics, frames: int) -> dict[str, float]:
     settings = GrabberSettings(fps=0.0)
     scene = CameraScene(camera, points, poses[0])
     pipeline = build_pipeline(settings, *taught_image(settings, scene))
-    with SimCamera.from_settings(settings, scene) as sim:
+    with SimCamera.from_settings(settings, SimSettings(), scene) as sim:
 
         def step(i: int) -> None:
             sim.set_pose(poses[i % len(poses)])

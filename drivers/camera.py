@@ -1,21 +1,32 @@
-"""One camera interface; backends looked up by name and imported lazily.
+"""One camera interface on the shared lifecycle; backends looked up by name and imported lazily.
 
-Lifecycle (as every driver of the stack)::
+Lifecycle (``wmr_hil.lifecycle.HardwarePart``, as every hardware part of the stack)::
 
-    created --open()--> open --activate()--> active --deactivate()--> open --close()--> closed
+    UNCONFIGURED --configure()--> INACTIVE --activate()--> ACTIVE --deactivate()--> INACTIVE
+    any state --close()--> CLOSED   (idempotent)
 
-``grab()`` is refused (LifecycleError) unless active and returns ``Frame(image, stamp_ns, seq)``: a
-mono8 (H, W) uint8 array, the capture stamp (CLOCK_REALTIME ns, ``time.time_ns()``'s clock) and a
-sequence number that increases by one per frame the source produced, so a gap is a dropped frame
-(counted in ``dropped``). ``close()`` is idempotent; ``with camera:`` opens, activates and closes.
+``configure()`` opens the source and checks it (a missing device, a file that is not there: DeviceError
+naming why); ``activate()`` starts the stream; ``grab()`` is refused (LifecycleError) unless active and
+returns ``Frame(image, stamp_ns, seq)``: a mono8 (H, W) uint8 array, the capture stamp
+(CLOCK_REALTIME ns, ``time.time_ns()``'s clock) and a sequence number that increases by one per frame
+the source produced, so a gap is a dropped frame (counted in ``dropped``). ``with camera:``
+configures, activates and closes.
 
-A backend implements ``_open``, ``_grab`` and ``_close`` (``_activate``/``_deactivate`` if it has a
-stream to start) and a ``from_settings(settings, scene)`` constructor; ``camera_backend(name)``
-imports it on first use, so a missing vendor library breaks only its own backend::
+A backend implements the hooks ``_on_configure``, ``_grab`` and ``_on_close`` (abstract: a backend
+missing one cannot be instantiated; ``_on_activate``/``_on_deactivate`` if it has a stream to start), a
+``from_settings(grabber, settings, scene)`` constructor and ``settings_type``, the dataclass of its
+own table ``[grabber.<name>]``. ``camera_backend(name)`` imports it on first use, so a missing vendor
+library breaks only its own backend::
 
-    opencv   wmr_hil.drivers.opencv_camera:OpenCvCamera     V4L2 device, video file, URL or GStreamer pipeline
-    sim      wmr_hil.sim_backends.sim_camera:SimCamera      renders the target (dots or markers) at the simulated pose
-    replay   wmr_hil.sim_backends.replay:ReplayCamera       the ImageMsg frames of an MCAP recording, at its timing
+    opencv   wmr_hil.drivers.opencv_camera:OpenCvCamera  [grabber.opencv] V4L2 device, video file, URL, GStreamer
+    sim      wmr_hil.sim_backends.sim_camera:SimCamera   [grabber.sim]    renders the target at the simulated pose
+    replay   wmr_hil.sim_backends.replay:ReplayCamera    [grabber.replay] an MCAP recording's frames, at its timing
+
+Settings: [grabber] (``GrabberSettings``) holds what every backend shares: which backend, the camera's
+name and id, the frame rate, the teach file, the target and how its points are found and tracked in
+any frame. Each backend's table holds its own keys; ``grabber_settings`` and ``camera_from_config``
+read them from a config document with the command line's overrides, each override landing in the
+table it belongs to. A key of the old single [grabber] table is refused with where it moved.
 
 A source that is over for good (a video file or a recording at its end) raises ``EndOfStreamError``; any
 other ``DeviceError`` from ``grab`` is a failure the caller may wait out (a backend that reconnects
@@ -30,60 +41,70 @@ camera draws exactly that board; a real one sees whatever is printed, and the sa
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import logging
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass
-from types import TracebackType
-from typing import ClassVar, NamedTuple, Self
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
+from wmr_hil.config import section
 from wmr_hil.errors import ConfigError, DeviceError, LifecycleError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.lifecycle import HardwarePart
 
 log = logging.getLogger(__name__)
 
-#: backend name -> "module:Class"
+#: backend name -> "module:Class"; the backend's own settings are the table [grabber.<name>]
 BACKENDS: dict[str, str] = {
     "opencv": "wmr_hil.drivers.opencv_camera:OpenCvCamera",
     "sim": "wmr_hil.sim_backends.sim_camera:SimCamera",
     "replay": "wmr_hil.sim_backends.replay:ReplayCamera",
 }
 
+#: The keys of the single [grabber] table that each backend's table took over (2026-12), and where they
+#: went: history, so an old config names its key's new table even where that backend cannot be imported.
+#: tests/drivers/test_camera_contract.py holds it equal to the backends' settings fields.
+MOVED_KEYS: dict[str, tuple[str, ...]] = {
+    "source": ("opencv", "replay"),
+    "width": ("opencv",),
+    "height": ("opencv",),
+    "fourcc": ("opencv",),
+    "exposure": ("opencv",),
+    "reconnect_max": ("opencv",),
+    "replay_rate": ("opencv", "replay"),
+    "dot_radius": ("sim",),
+    "board_margin": ("sim",),
+    "blur": ("sim",),
+    "noise": ("sim",),
+    "supersample": ("sim",),
+    "seed": ("sim",),
+}
+
 #: [grabber] target kinds, and the default dictionary of each marker kind.
 TARGET_KINDS = ("dots", "aruco", "apriltag")
 DEFAULT_DICTIONARY = {"aruco": "DICT_4X4_50", "apriltag": "DICT_APRILTAG_36h11"}
-#: ``source`` prefix naming an MCAP recording to replay (the ``replay`` backend).
+#: ``--source`` prefix naming an MCAP recording to replay: it selects the ``replay`` backend.
 REPLAY_PREFIX = "replay:"
 
 
 @dataclass(frozen=True)
 class GrabberSettings:
-    """[grabber]: which camera, how fast, and (simulated camera) what the picture looks like."""
+    """[grabber]: which camera, how fast, which target, and how its points are found (every backend)."""
 
-    backend: str = "sim"  # "sim" | "opencv" | "replay" (a source "replay:FILE.mcap" implies replay)
-    source: str = "0"  # opencv: device index, /dev/videoN, video file, URL or GStreamer pipeline
-    fps: float = 30.0  # sim: the frame clock; opencv: requested from the device (0: leave it)
+    backend: str = "sim"  # "sim" | "opencv" | "replay"; its own keys are in [grabber.<backend>]
+    fps: float = 30.0  # sim: the frame clock (0: as fast as asked); opencv: requested from the device (0: leave it)
     camera: str = "cam0"  # camera name in the topics
     camera_id: int = 0  # carried in PointTracks and ImageMsg
     teach_file: str = ""  # taught image whose ids the tracks carry ("": the [target] seen from F*)
-    dot_radius: float = 0.03  # sim: dot radius on the board (m)
-    board_margin: float = 0.06  # sim: white board past the outermost dots (m)
-    blur: float = 0.0  # sim: Gaussian blur sigma (px)
-    noise: float = 0.0  # sim: Gaussian noise sigma (grey levels)
-    supersample: int = 2  # sim: samples per pixel side
-    seed: int = 0  # sim: noise seed
     threshold: int = 0  # detector: 0 Otsu, else a fixed grey level
     gate_px: float = 20.0  # tracker: largest frame-to-frame jump
     tol_px: float = 3.0  # identification: model residual that still explains a point
-    width: int = 0  # opencv: requested frame size (0: leave it)
-    height: int = 0
-    fourcc: str = ""  # opencv: pixel format requested from the device, e.g. "MJPG", "YUYV" ("": leave it)
-    exposure: float = 0.0  # opencv: manual exposure in the driver's units (V4L2: 100 us); 0: auto
-    reconnect_max: float = 5.0  # opencv: longest wait between reopen attempts of a lost live source (s)
-    replay_rate: float = 1.0  # replay / video file: speed-up of the recorded timing (0: as fast as possible)
     target: str = "dots"  # "dots" | "aruco" | "apriltag"
     dictionary: str = ""  # markers: cv2.aruco DICT_* name ("": DICT_4X4_50, or DICT_APRILTAG_36h11)
     marker_ids: tuple[int, ...] = ()  # markers: the target's markers, their corners in [target] points
@@ -100,20 +121,14 @@ class GrabberSettings:
             raise ConfigError(f"[grabber] target {self.target!r} needs marker_ids (the markers of [target])")
         if len(set(self.marker_ids)) != len(self.marker_ids) or any(i < 0 for i in self.marker_ids):
             raise ConfigError("[grabber] marker_ids must be distinct and >= 0")
-        if self.fourcc and len(self.fourcc) != 4:
-            raise ConfigError(f"[grabber] fourcc must be 4 characters (e.g. MJPG), got {self.fourcc!r}")
-        if self.exposure < 0 or self.reconnect_max <= 0 or self.replay_rate < 0 or self.outlier_px < 0:
-            raise ConfigError("[grabber] exposure, replay_rate, outlier_px must be >= 0 and reconnect_max > 0")
+        if self.outlier_px < 0:
+            raise ConfigError("[grabber] outlier_px must be >= 0")
         if self.detect_every < 1:
             raise ConfigError("[grabber] detect_every must be at least 1")
-        if self.fps < 0 or self.blur < 0 or self.noise < 0:
-            raise ConfigError("[grabber] fps, blur and noise must be >= 0")
-        if self.dot_radius <= 0 or self.board_margin < 0:
-            raise ConfigError("[grabber] dot_radius must be > 0 and board_margin >= 0")
+        if self.fps < 0:
+            raise ConfigError("[grabber] fps must be >= 0")
         if not 0 <= self.camera_id < 2**16:
             raise ConfigError(f"[grabber] camera_id must fit 16 bits, got {self.camera_id}")
-        if self.source.startswith(REPLAY_PREFIX) and self.backend != "replay":
-            object.__setattr__(self, "backend", "replay")
 
     @property
     def marker_dictionary(self) -> str:
@@ -130,15 +145,20 @@ class GrabberSettings:
             )
         return tuple(4 * m + c for m in self.marker_ids for c in range(4))
 
-    def target_description(self, points: NDArray[np.float64]) -> dict[str, object]:
-        """The target as a teach file records it ("target")."""
+    def target_description(self, points: NDArray[np.float64], dot_radius: float | None = None) -> dict[str, object]:
+        """The target as a teach file records it ("target"); a dot board's ``dot_radius`` where it is
+        known (the simulated camera's [grabber.sim], a scenario), else none."""
         out: dict[str, object] = {"kind": self.target, "points": np.asarray(points, float).tolist()}
         if self.target == "dots":
-            out["radius"] = self.dot_radius
+            if dot_radius is not None:
+                out["radius"] = dot_radius
         else:
             out["dictionary"] = self.marker_dictionary
             out["marker_ids"] = list(self.marker_ids)
         return out
+
+
+SHARED_KEYS = frozenset(f.name for f in dataclasses.fields(GrabberSettings))
 
 
 @dataclass(frozen=True)
@@ -156,38 +176,42 @@ class Frame(NamedTuple):
     seq: int
 
 
-class Camera:
-    """Base of every camera backend: lifecycle, frame validation and the dropped-frame count."""
+class Camera(HardwarePart, ABC):
+    """Base of every camera backend: the lifecycle, frame validation and the dropped-frame count."""
 
+    part_name = "camera"
     #: True for a backend that renders from a pose it is given (``set_pose``): the simulated camera.
     follows_pose: ClassVar[bool] = False
+    #: the dataclass of the backend's own table [grabber.<name>], whose fields are its keys
+    settings_type: ClassVar[type[Any]]
 
     def __init__(self) -> None:
-        self.state = "created"
+        super().__init__()
         self.frames = 0
         self.dropped = 0
         self._last_seq: int | None = None
 
     @classmethod
-    def from_settings(cls, settings: GrabberSettings, scene: CameraScene) -> Camera:
-        raise NotImplementedError
+    @abstractmethod
+    def from_settings(cls, grabber: GrabberSettings, settings: Any, scene: CameraScene) -> Camera:
+        """The backend built from [grabber], its own table's ``settings`` (a ``settings_type``) and the scene."""
 
-    # --- what a backend implements ---
-    def _open(self) -> None:
-        raise NotImplementedError
+    # --- what a backend implements (HardwarePart's hooks; _on_activate/_on_deactivate if it streams) ---
+    @abstractmethod
+    def _on_configure(self) -> None:
+        """Open the source and check it can deliver: DeviceError naming why not."""
 
-    def _activate(self) -> None:
-        """Start the stream (nothing by default)."""
-
-    def _deactivate(self) -> None:
-        """Stop the stream (nothing by default)."""
-
+    @abstractmethod
     def _grab(self) -> tuple[NDArray[np.uint8], int, int]:
         """The next frame: mono8 image, capture stamp (ns), source sequence number."""
-        raise NotImplementedError
 
-    def _close(self) -> None:
-        raise NotImplementedError
+    @abstractmethod
+    def _on_close(self) -> None:
+        """Release the source; called once."""
+
+    def describe(self) -> str:
+        """The source in a line (a teach file's "source"): the backend's name, and what it reads."""
+        return type(self).__name__
 
     def set_pose(self, pose: Pose2D) -> None:
         """The pose to render from next (only a backend with ``follows_pose``)."""
@@ -196,38 +220,10 @@ class Camera:
     def stop_waiting(self) -> None:
         """Wake a ``grab`` blocked waiting for its frame, on shutdown (nothing by default)."""
 
-    # --- the lifecycle ---
-    def open(self) -> None:
-        if self.state != "created":
-            raise LifecycleError(f"{type(self).__name__}: open() in state {self.state}")
-        self._open()
-        self.state = "open"
-
-    def activate(self) -> None:
-        if self.state != "open":
-            raise LifecycleError(f"{type(self).__name__}: activate() in state {self.state}")
-        self._activate()
-        self.state = "active"
-
-    def deactivate(self) -> None:
-        if self.state == "active":
-            self._deactivate()
-            self.state = "open"
-
-    def close(self) -> None:
-        """Release the device; safe to call in any state, any number of times."""
-        if self.state == "closed":
-            return
-        try:
-            self.deactivate()
-        finally:
-            if self.state in ("open", "active"):
-                self._close()
-            self.state = "closed"
-
     def grab(self) -> Frame:
-        if self.state != "active":
-            raise LifecycleError(f"{type(self).__name__}: grab() in state {self.state}, needs active")
+        """The next frame; LifecycleError unless active. Not under the lifecycle's lock: a grab waiting
+        for its frame must not hold up ``close`` from another thread."""
+        self.require_active("grab")
         image, stamp_ns, seq = self._grab()
         if image.ndim != 2 or image.dtype != np.uint8:
             raise DeviceError(f"{type(self).__name__}: frame is {image.dtype} {image.shape}, not mono8")
@@ -236,18 +232,6 @@ class Camera:
         self._last_seq = seq
         self.frames += 1
         return Frame(image, int(stamp_ns), int(seq))
-
-    def __enter__(self) -> Self:
-        if self.state == "created":
-            self.open()
-        if self.state == "open":
-            self.activate()
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 def camera_backend(name: str) -> type[Camera]:
@@ -265,3 +249,73 @@ def camera_backend(name: str) -> type[Camera]:
     if not (isinstance(cls, type) and issubclass(cls, Camera)):
         raise ConfigError(f"{target} is not a Camera")
     return cls
+
+
+def _moved(key: str) -> str:
+    return f"[grabber] {key} moved to " + " or ".join(f"[grabber.{name}]" for name in MOVED_KEYS[key])
+
+
+def grabber_settings(data: Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> GrabberSettings:
+    """[grabber]'s shared keys from config document ``data``, with the command line's ``overrides``
+    (a flat mapping, None: not given; the backends' keys among them are ``camera_from_config``'s).
+
+    A key of the old single table is refused with the table it moved to. An override ``source``
+    naming a recording (``replay:FILE``) selects the replay backend unless ``backend`` is given too.
+    """
+    raw = data.get("grabber", {})
+    if not isinstance(raw, Mapping):
+        raise ConfigError("[grabber] must be a table")
+    moved = sorted(set(raw) & set(MOVED_KEYS))
+    if moved:
+        raise ConfigError("; ".join(_moved(key) for key in moved))
+    for name in set(raw) & set(BACKENDS):
+        if not isinstance(raw[name], Mapping):
+            raise ConfigError(f"[grabber.{name}] must be a table")
+    unknown = sorted(set(raw) - SHARED_KEYS - set(BACKENDS))
+    if unknown:
+        tables = ", ".join(f"[grabber.{name}]" for name in BACKENDS)
+        raise ConfigError(
+            f"[grabber] has unknown keys {unknown}; known: {sorted(SHARED_KEYS)}, and the tables {tables}"
+        )
+    given = {k: v for k, v in (overrides or {}).items() if k in SHARED_KEYS}
+    source = (overrides or {}).get("source")
+    if isinstance(source, str) and source.startswith(REPLAY_PREFIX) and given.get("backend") is None:
+        given["backend"] = "replay"
+    shared = {k: v for k, v in raw.items() if k in SHARED_KEYS}
+    return section(GrabberSettings, {"grabber": shared}, "grabber", given)
+
+
+def backend_settings(
+    grabber: GrabberSettings, data: Mapping[str, Any], overrides: Mapping[str, Any] | None = None
+) -> Any:
+    """[grabber.<backend>] of ``data`` as the backend's ``settings_type``, with the ``overrides`` that
+    are its keys; an override given (not None) that belongs to no key of [grabber] or this table is
+    refused, naming the table it belongs to."""
+    name = grabber.backend
+    cls = camera_backend(name)
+    keys = {f.name for f in dataclasses.fields(cls.settings_type)}
+    given = {}
+    for key, value in (overrides or {}).items():
+        if value is None or key in SHARED_KEYS:
+            continue
+        if key not in keys:
+            option = f"--{key.replace('_', '-')}"
+            if key not in MOVED_KEYS:
+                raise ConfigError(f"{option} is not a camera setting")
+            where = " or ".join(f"[grabber.{b}]" for b in MOVED_KEYS[key])
+            raise ConfigError(f"{option} is a setting of {where}, not of the {name} backend")
+        given[key] = value
+    table = f"grabber.{name}"
+    raw = data.get("grabber", {})
+    return section(cls.settings_type, {table: raw.get(name, {}) if isinstance(raw, Mapping) else {}}, table, given)
+
+
+def camera_from_config(
+    grabber: GrabberSettings,
+    data: Mapping[str, Any],
+    scene: CameraScene,
+    overrides: Mapping[str, Any] | None = None,
+) -> Camera:
+    """The [grabber] backend built from its table [grabber.<backend>] (``backend_settings``), unconfigured."""
+    cls = camera_backend(grabber.backend)
+    return cls.from_settings(grabber, backend_settings(grabber, data, overrides), scene)

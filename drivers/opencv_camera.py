@@ -3,9 +3,10 @@
 ``source`` decides the kind (``source_kind``): a bare integer or ``/dev/videoN`` is a V4L2 device
 (opened with CAP_V4L2), a string containing `` ! `` a GStreamer pipeline (CAP_GSTREAMER, which this
 OpenCV build must have: ``gstreamer_available``; the pipeline should end in ``appsink``), ``scheme://``
-a network stream, anything else a video file. [grabber] ``fourcc``, ``width``/``height``, ``fps`` and
-``exposure`` are requested from a device in that order and read back: a value the driver did not take
-is logged (a GStreamer pipeline sets them in its caps instead).
+a network stream, anything else a video file. Its settings are [grabber.opencv] (``OpenCvSettings``)
+and [grabber] ``fps``: ``fourcc``, ``width``/``height``, ``fps`` and ``exposure`` are requested from a
+device in that order and read back: a value the driver did not take is logged (a GStreamer pipeline
+sets them in its caps instead).
 
 Live sources (device, URL, pipeline) are read by a grab thread that keeps only the newest frame: when
 the process falls behind, older frames are overwritten, never queued, and show as sequence gaps
@@ -14,17 +15,17 @@ it and reopens it with exponential back-off (``backoff_delays``: ``reconnect_fir
 ``reconnect_max`` seconds) until it is back or the camera is closed; meanwhile ``grab`` raises
 DeviceError after ``frame_timeout`` s without a frame, so the caller can report it and carry on. A
 video file is read in order, frame by frame (nothing dropped), paced at its own frame rate times
-``rate`` (0: as fast as asked), and raises EndOfStreamError at its end.
+``rate`` ([grabber.opencv] ``replay_rate``; 0: as fast as asked), and raises EndOfStreamError at its end.
 
 Stamps (CLOCK_REALTIME ns) come from CLOCK_MONOTONIC mapped to the wall clock with the offset taken
-at open, so a wall-clock step during a run does not bend the frame times: a V4L2 device's
+at configure, so a wall-clock step during a run does not bend the frame times: a V4L2 device's
 CAP_PROP_POS_MSEC is the buffer's kernel timestamp (CLOCK_MONOTONIC, the capture time) and is used
 when it is plausible (recent, not ahead); otherwise, and for other sources, the monotonic time at which
 the frame was read. The sequence number is a file's frame index, else a count of the frames read,
 plus the gaps a device's stamps show (more than 1.5 periods at the configured fps).
 
 A missing device, one without permission, one that cannot be opened (busy: another process streams
-from it) or one that opens but delivers no frame raises DeviceError naming the cause at ``open()``.
+from it) or one that opens but delivers no frame raises DeviceError naming the cause at ``configure()``.
 """
 
 from __future__ import annotations
@@ -34,13 +35,14 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from wmr_hil.drivers.camera import Camera, CameraScene, GrabberSettings
+from wmr_hil.drivers.camera import REPLAY_PREFIX, Camera, CameraScene, GrabberSettings
 
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
 
@@ -48,6 +50,32 @@ log = logging.getLogger(__name__)
 
 #: A capture factory: (source, cv2 API preference) -> a cv2.VideoCapture or an object with its methods.
 CaptureFactory = Callable[[int | str, int], Any]
+
+
+@dataclass(frozen=True)
+class OpenCvSettings:
+    """[grabber.opencv]: which device, file or stream, and what is requested of it."""
+
+    source: str = "0"  # device index, /dev/videoN, video file, URL or GStreamer pipeline
+    width: int = 0  # requested frame size (0: leave it)
+    height: int = 0
+    fourcc: str = ""  # pixel format requested from the device, e.g. "MJPG", "YUYV" ("": leave it)
+    exposure: float = 0.0  # manual exposure in the driver's units (V4L2: 100 us); 0: auto
+    reconnect_max: float = 5.0  # longest wait between reopen attempts of a lost live source (s)
+    replay_rate: float = 1.0  # a video file: speed-up of its own frame rate (0: as fast as asked)
+
+    def __post_init__(self) -> None:
+        if self.fourcc and len(self.fourcc) != 4:
+            raise ConfigError(f"[grabber.opencv] fourcc must be 4 characters (e.g. MJPG), got {self.fourcc!r}")
+        if self.width < 0 or self.height < 0 or self.exposure < 0 or self.replay_rate < 0:
+            raise ConfigError("[grabber.opencv] width, height, exposure and replay_rate must be >= 0")
+        if self.reconnect_max <= 0:
+            raise ConfigError("[grabber.opencv] reconnect_max must be > 0")
+        if self.source.startswith(REPLAY_PREFIX):
+            raise ConfigError(
+                f'[grabber.opencv] source {self.source!r} is a recording: backend = "replay" and its '
+                "[grabber.replay] source (or --source replay:FILE.mcap)"
+            )
 
 
 def _open_capture(source: int | str, api: int) -> cv2.VideoCapture:
@@ -93,6 +121,8 @@ def _fourcc_text(code: float) -> str:
 class OpenCvCamera(Camera):
     """A cv2.VideoCapture source (see the module docstring); ``capture_factory`` replaces
     ``cv2.VideoCapture(source, api)`` (tests hand in a fake capture)."""
+
+    settings_type = OpenCvSettings
 
     def __init__(
         self,
@@ -148,10 +178,10 @@ class OpenCvCamera(Camera):
         return self.kind != "file"
 
     @classmethod
-    def from_settings(cls, settings: GrabberSettings, scene: CameraScene) -> OpenCvCamera:
+    def from_settings(cls, grabber: GrabberSettings, settings: OpenCvSettings, scene: CameraScene) -> OpenCvCamera:
         return cls(
             settings.source,
-            settings.fps,
+            grabber.fps,
             settings.width,
             settings.height,
             fourcc=settings.fourcc,
@@ -236,13 +266,16 @@ class OpenCvCamera(Camera):
                 log.warning("camera %s: requested %s %s, the driver gives %s", self.source, name, value, got[name])
         log.info("camera %s: %s", self.source, ", ".join(f"{k} {v}" for k, v in got.items()))
 
-    def _open(self) -> None:
+    def describe(self) -> str:
+        return f"opencv {self.source}"
+
+    def _on_configure(self) -> None:
         self._wall0_ns, self._mono0_ns = time.time_ns(), time.monotonic_ns()
         self._cap = self._connect()
         self.connected = True
 
     def _wall(self, mono_ns: int) -> int:
-        """CLOCK_MONOTONIC ns -> CLOCK_REALTIME ns with the offset taken at open."""
+        """CLOCK_MONOTONIC ns -> CLOCK_REALTIME ns with the offset taken at configure."""
         return self._wall0_ns + (mono_ns - self._mono0_ns)
 
     def _stamp_and_seq(self, cap: Any) -> tuple[int, int]:
@@ -266,14 +299,14 @@ class OpenCvCamera(Camera):
         return stamp, seq
 
     # --- streaming ---
-    def _activate(self) -> None:
+    def _on_activate(self) -> None:
         self._stop.clear()
         self._t0_ns = time.monotonic_ns()
         if self.live:
             self._thread = threading.Thread(target=self._grab_loop, name=f"grab {self.source}", daemon=True)
             self._thread.start()
 
-    def _deactivate(self) -> None:
+    def _on_deactivate(self) -> None:
         self._stop.set()
         with self._cond:
             self._cond.notify_all()
@@ -364,7 +397,7 @@ class OpenCvCamera(Camera):
             frame = cv2.cvtColor(frame, code)
         return np.ascontiguousarray(frame, dtype=np.uint8), stamp, seq
 
-    def _close(self) -> None:
+    def _on_close(self) -> None:
         if self._cap is not None:
             self._cap.release()
             self._cap = None

@@ -1,6 +1,12 @@
 """The ``replay`` camera backend: the mono8 frames of an MCAP recording, at their recorded timing.
 
-    [grabber] source = "replay:run.mcap"     (or ``wmr-hil camera --source replay:run.mcap``)
+    [grabber]
+    backend = "replay"
+    [grabber.replay]
+    source = "run.mcap"          # or ``wmr-hil camera --source replay:run.mcap`` (selects the backend)
+    replay_rate = 1.0
+
+Its settings are [grabber.replay] (``ReplaySettings``) and [grabber] ``camera`` (whose frames).
 
 Frames are the ImageMsg payloads recorded on the raw channel of ``.../camera/<camera>/image``
 (``wmr_hil.recording``), any robot name, in file order. Frame k is handed out at t0 + (stamp_k -
@@ -21,6 +27,7 @@ import logging
 import threading
 import time
 from collections.abc import Generator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -51,8 +58,27 @@ def first_answered_frame(path: Path) -> int | None:
 log = logging.getLogger(__name__)
 
 
+@dataclass(frozen=True)
+class ReplaySettings:
+    """[grabber.replay]: the recording to play and how fast."""
+
+    source: str = ""  # the MCAP recording (a "replay:" prefix, as --source takes it, is allowed)
+    replay_rate: float = 1.0  # speed-up of the recorded timing (0: as fast as asked)
+
+    def __post_init__(self) -> None:
+        if self.replay_rate < 0:
+            raise ConfigError(f"[grabber.replay] replay_rate must be >= 0, got {self.replay_rate}")
+
+    @property
+    def path(self) -> Path:
+        """The recording: ``source`` without its ``replay:`` prefix."""
+        return Path(self.source.removeprefix(REPLAY_PREFIX))
+
+
 class ReplayCamera(Camera):
     """Plays the recorded frames of ``camera`` from the MCAP file ``path`` at ``rate`` x their timing."""
+
+    settings_type = ReplaySettings
 
     def __init__(self, path: str | Path, camera: str = "cam0", rate: float = 1.0) -> None:
         super().__init__()
@@ -68,15 +94,18 @@ class ReplayCamera(Camera):
         self._stamp0 = 0
 
     @classmethod
-    def from_settings(cls, settings: GrabberSettings, scene: CameraScene) -> ReplayCamera:
-        source = settings.source
-        path = source[len(REPLAY_PREFIX) :] if source.startswith(REPLAY_PREFIX) else source
-        return cls(path, settings.camera, settings.replay_rate)
+    def from_settings(cls, grabber: GrabberSettings, settings: ReplaySettings, scene: CameraScene) -> ReplayCamera:
+        if not settings.source.removeprefix(REPLAY_PREFIX):
+            raise ConfigError("[grabber.replay] source names no recording (or give --source replay:FILE.mcap)")
+        return cls(settings.path, grabber.camera, settings.replay_rate)
+
+    def describe(self) -> str:
+        return f"replay {self.path}"
 
     def stop_waiting(self) -> None:
         self._stop.set()
 
-    def _open(self) -> None:
+    def _on_configure(self) -> None:
         if not self.path.is_file():
             raise DeviceError(f"replay: no recording {self.path}")
         start = first_answered_frame(self.path) or 0
@@ -93,7 +122,7 @@ class ReplayCamera(Camera):
             )
         self._stamp0 = self._next.stamp_ns
 
-    def _activate(self) -> None:
+    def _on_activate(self) -> None:
         self._stop.clear()
         self._t0_ns = time.monotonic_ns()
 
@@ -108,7 +137,7 @@ class ReplayCamera(Camera):
                 self._stop.wait(delay * 1e-9)
         return msg.as_array(), msg.stamp_ns, msg.seq
 
-    def _close(self) -> None:
+    def _on_close(self) -> None:
         self._stop.set()
         if self._frames is not None:
             self._frames.close()  # closes the file

@@ -1,9 +1,11 @@
 """The ``sim`` camera backend: mono8 frames of the target at the simulated base's true pose.
 
-The target is [grabber] ``target``: the dot board (``DotBoardRenderer``: discs of ``dot_radius`` on
-the [target] points) or a marker board (``MarkerBoardRenderer``: ArUco / AprilTag markers of
-``dictionary`` whose outer corners are the [target] points, four per marker of ``marker_ids``), on
-white board extending ``board_margin`` past the outermost points.
+Its settings are [grabber.sim] (``SimSettings``: how the board and the picture look) and [grabber]
+``fps``, ``target``, ``dictionary`` and ``marker_ids``. The target is [grabber] ``target``: the dot
+board (``DotBoardRenderer``: discs of ``dot_radius`` on the [target] points) or a marker board
+(``MarkerBoardRenderer``: ArUco / AprilTag markers of ``dictionary`` whose outer corners are the
+[target] points, four per marker of ``marker_ids``), on white board extending ``board_margin`` past
+the outermost points.
 
 The pose comes from ``set_pose`` (the camera process feeds it the simulated base's TruePose
 messages); until one arrives it is the scene's start pose. The frame clock is ``fps``: ``grab`` sleeps
@@ -19,6 +21,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -35,9 +38,29 @@ NOISE_PAD = 64
 NOISE_BATCH = 64
 
 
-def board_renderer(settings: GrabberSettings, scene: CameraScene) -> PlanarBoardRenderer:
-    """The renderer of [grabber] ``target`` on the scene's [target] points."""
-    if settings.target == "dots":
+@dataclass(frozen=True)
+class SimSettings:
+    """[grabber.sim]: what the simulated board and picture look like."""
+
+    dot_radius: float = 0.03  # dot radius on the board (m)
+    board_margin: float = 0.06  # white board past the outermost points (m)
+    blur: float = 0.0  # Gaussian blur sigma (px)
+    noise: float = 0.0  # Gaussian noise sigma (grey levels)
+    supersample: int = 2  # samples per pixel side (1..8)
+    seed: int = 0  # noise seed
+
+    def __post_init__(self) -> None:
+        if self.dot_radius <= 0 or self.board_margin < 0:
+            raise ConfigError("[grabber.sim] dot_radius must be > 0 and board_margin >= 0")
+        if self.blur < 0 or self.noise < 0:
+            raise ConfigError("[grabber.sim] blur and noise must be >= 0")
+        if not 1 <= self.supersample <= 8:
+            raise ConfigError(f"[grabber.sim] supersample must be 1..8, got {self.supersample}")
+
+
+def board_renderer(grabber: GrabberSettings, settings: SimSettings, scene: CameraScene) -> PlanarBoardRenderer:
+    """The renderer of [grabber] ``target`` on the scene's [target] points, drawn as [grabber.sim] says."""
+    if grabber.target == "dots":
         return DotBoardRenderer(
             scene.intrinsics,
             scene.points_star,
@@ -45,12 +68,12 @@ def board_renderer(settings: GrabberSettings, scene: CameraScene) -> PlanarBoard
             settings.board_margin,
             supersample=settings.supersample,
         )
-    settings.target_point_ids(scene.points_star.shape[0])  # four corners per marker, or ConfigError
+    grabber.target_point_ids(scene.points_star.shape[0])  # four corners per marker, or ConfigError
     return MarkerBoardRenderer(
         scene.intrinsics,
         scene.points_star,
-        settings.marker_dictionary,
-        settings.marker_ids,
+        grabber.marker_dictionary,
+        grabber.marker_ids,
         settings.board_margin,
         supersample=settings.supersample,
     )
@@ -60,6 +83,7 @@ class SimCamera(Camera):
     """Renders the board from the newest pose at ``fps`` frames per second (0: immediately)."""
 
     follows_pose = True
+    settings_type = SimSettings
 
     def __init__(
         self,
@@ -106,9 +130,9 @@ class SimCamera(Camera):
         self._offsets: list[list[int]] = []  # the coming frames' (dy, dx, sign), the next one last
 
     @classmethod
-    def from_settings(cls, settings: GrabberSettings, scene: CameraScene) -> SimCamera:
-        renderer = board_renderer(settings, scene)
-        return cls(renderer, scene.start, settings.fps, settings.blur, settings.noise, settings.seed)
+    def from_settings(cls, grabber: GrabberSettings, settings: SimSettings, scene: CameraScene) -> SimCamera:
+        renderer = board_renderer(grabber, settings, scene)
+        return cls(renderer, scene.start, grabber.fps, settings.blur, settings.noise, settings.seed)
 
     @property
     def pose(self) -> Pose2D:
@@ -122,10 +146,13 @@ class SimCamera(Camera):
         """Wake a ``grab`` sleeping for its tick (e.g. on shutdown); later grabs do not sleep."""
         self._stop.set()
 
-    def _open(self) -> None:
-        pass
+    def describe(self) -> str:
+        return "sim"
 
-    def _activate(self) -> None:
+    def _on_configure(self) -> None:
+        """Nothing to open: the renderer was built with the camera."""
+
+    def _on_activate(self) -> None:
         self._t0_ns = time.monotonic_ns()
         self._tick = -1
 
@@ -186,7 +213,7 @@ class SimCamera(Camera):
         stamp = time.time_ns()  # the exposure: the pose now is what the sensor sees
         return self.render(self._pose), stamp, self._tick
 
-    def _close(self) -> None:
+    def _on_close(self) -> None:
         self._stop.set()
 
 

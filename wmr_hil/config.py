@@ -145,10 +145,14 @@ def _toml_value(value: Any) -> str:
 
 
 def dump_toml(data: Mapping[str, Mapping[str, Any]]) -> str:
-    """TOML text for a document of flat tables (what the processes' configs are)."""
+    """TOML text for a document of tables (what the processes' configs are); a table within a table
+    (a backend's [grabber.sim]) is written after its keys as [outer.inner]."""
     lines: list[str] = []
     for name, table in data.items():
         lines.append(f"[{name}]")
-        lines += [f"{key} = {_toml_value(value)}" for key, value in table.items()]
+        lines += [f"{key} = {_toml_value(value)}" for key, value in table.items() if not isinstance(value, Mapping)]
         lines.append("")
+        inner = {f"{name}.{key}": value for key, value in table.items() if isinstance(value, Mapping)}
+        if inner:
+            lines.append(dump_toml(inner))
     return "\n".join(lines)

@@ -159,7 +159,7 @@ def test_vcan0_and_tx_queue() -> None:
 def test_default_config_is_accepted_by_every_process() -> None:
     """deploy/wmr-hil.toml through the same validation the processes run at start-up."""
     from wmr_hil.drivers.base_driver import BaseSettings
-    from wmr_hil.drivers.camera import GrabberSettings
+    from wmr_hil.drivers.camera import backend_settings, grabber_settings
     from wmr_hil.sim_backends.sim_base import SimBaseSettings
 
     from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
@@ -177,8 +177,9 @@ def test_default_config_is_accepted_by_every_process() -> None:
     base = section(BaseSettings, data, "base")
     assert (base.can, base.cmd_timeout) == ("socketcan:can0", 0.1)
     assert section(SimBaseSettings, data, "sim_base").can == "socketcan:vcan0"
-    grabber = section(GrabberSettings, data, "grabber")
+    grabber = grabber_settings(data)
     assert grabber.teach_file == section(ServoSettings, data, "servo").teach_file
+    assert backend_settings(grabber, data).source == "0"  # [grabber.opencv]
 
 
 def test_the_frame_loops_units_may_hold_pm_qos_and_no_other_unit_may() -> None:

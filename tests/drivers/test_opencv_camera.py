@@ -1,4 +1,5 @@
-"""The camera interface: the opencv backend on a video file written here, and one contract for every backend."""
+"""The opencv camera backend: a video file written here, fake live captures, devices (the contract every
+backend keeps is tests/drivers/test_camera_contract.py)."""
 
 from __future__ import annotations
 
@@ -11,14 +12,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from wmr_hil.drivers.camera import Camera, CameraScene, GrabberSettings, camera_backend
-from wmr_hil.drivers.opencv_camera import OpenCvCamera, backoff_delays, gstreamer_available, source_kind
+from wmr_hil.drivers.camera import CameraScene, GrabberSettings, camera_backend, camera_from_config, grabber_settings
+from wmr_hil.drivers.opencv_camera import OpenCvCamera, OpenCvSettings, backoff_delays, gstreamer_available, source_kind
 from wmr_hil.sim_backends.board_renderer import DotBoardRenderer
 
 from tests.sim_backends.scenes import POINTS, RADIUS, SMALL
 from wmr_hil.closed_loop.simulate import project_target
-from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, LifecycleError
+from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
 from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.lifecycle import Lifecycle
 from wmr_hil.vision.dot_detection import detect_dots
 
 POSES = [Pose2D(-0.6 + 0.02 * k, 0.1, 0.1 - 0.01 * k) for k in range(12)]
@@ -60,67 +62,13 @@ def test_reads_a_video_file_as_mono8_with_frame_indices(video: Path) -> None:
 
 def test_missing_sources_raise_a_clear_device_error(tmp_path: Path) -> None:
     with pytest.raises(DeviceError, match="no such file"):
-        OpenCvCamera(str(tmp_path / "nothing.avi")).open()
+        OpenCvCamera(str(tmp_path / "nothing.avi")).configure()
     with pytest.raises(DeviceError, match=r"does not exist|cannot be opened"):
-        OpenCvCamera(97).open()  # /dev/video97
+        OpenCvCamera(97).configure()  # /dev/video97
     with pytest.raises(ConfigError, match="unknown"):
         camera_backend("firewire")
     with pytest.raises(ConfigError, match="backend"):
         GrabberSettings(backend="firewire")
-
-
-def _make(kind: str, video: Path) -> Camera:
-    scene = CameraScene(SMALL, POINTS, Pose2D(-0.5, 0.1, 0.1))
-    settings = GrabberSettings(backend=kind, source=str(video), fps=0.0)
-    return camera_backend(kind).from_settings(settings, scene)
-
-
-@pytest.mark.parametrize("kind", ["sim", "opencv"])
-class TestCameraContract:
-    """What the camera process relies on, for every backend."""
-
-    def test_lifecycle(self, kind: str, video: Path) -> None:
-        camera = _make(kind, video)
-        with pytest.raises(LifecycleError):
-            camera.grab()
-        with pytest.raises(LifecycleError):
-            camera.activate()
-        camera.open()
-        with pytest.raises(LifecycleError):
-            camera.grab()
-        camera.activate()
-        frame = camera.grab()
-        camera.deactivate()
-        with pytest.raises(LifecycleError):
-            camera.grab()
-        camera.close()
-        camera.close()
-        assert camera.state == "closed"
-        assert frame.image.shape == (SMALL.height, SMALL.width)
-
-    def test_frames_are_mono8_with_increasing_seq(self, kind: str, video: Path) -> None:
-        with _make(kind, video) as camera:
-            frames = [camera.grab() for _ in range(5)]
-        assert camera.state == "closed"
-        assert all(f.image.dtype == np.uint8 and f.image.ndim == 2 for f in frames)
-        seqs = [f.seq for f in frames]
-        assert seqs == sorted(set(seqs))
-        assert isinstance(frames[0], tuple) and len(frames[0]) == 3
-
-    def test_context_manager_closes_on_error(self, kind: str, video: Path) -> None:
-        camera = _make(kind, video)
-        with pytest.raises(RuntimeError), camera:
-            raise RuntimeError("boom")
-        assert camera.state == "closed"
-
-    def test_pose_input_only_where_rendered(self, kind: str, video: Path) -> None:
-        camera = _make(kind, video)
-        if camera.follows_pose:
-            camera.set_pose(Pose2D(0.0, 0.0, 0.0))
-        else:
-            with pytest.raises(LifecycleError):
-                camera.set_pose(Pose2D(0.0, 0.0, 0.0))
-        camera.close()
 
 
 class FakeCapture:
@@ -222,7 +170,7 @@ def test_a_live_source_that_disappears_is_reopened_with_back_off(caplog) -> None
         back = camera.grab()
     assert int(back.image[0, 0]) == 0  # the new capture's first frame
     assert camera.losses == 1 and camera.reconnects == 1 and len(opened) == 4
-    assert captures[0].closed and camera.state == "closed"
+    assert captures[0].closed and camera.state is Lifecycle.CLOSED
     assert "reconnecting" in caplog.text and "back after 3 attempt(s)" in caplog.text
 
 
@@ -232,7 +180,7 @@ def test_back_off_doubles_up_to_the_cap() -> None:
 
 def test_device_settings_are_requested_in_order_and_checked(monkeypatch, caplog) -> None:
     cap = FakeCapture()
-    cap.release_frames(1)  # the frame open() reads to prove the device streams
+    cap.release_frames(1)  # the frame configure() reads to prove the device streams
     monkeypatch.setattr("wmr_hil.drivers.opencv_camera.Path.exists", lambda self: True)
     monkeypatch.setattr("wmr_hil.drivers.opencv_camera.os.access", lambda path, mode: True)
     apis = []
@@ -246,7 +194,7 @@ def test_device_settings_are_requested_in_order_and_checked(monkeypatch, caplog)
         capture_factory=lambda source, api: apis.append((source, api)) or cap,
     )
     caplog.set_level(logging.INFO, logger="wmr_hil.drivers.opencv_camera")
-    camera.open()
+    camera.configure()
     camera.close()
     assert apis == [("/dev/video7", cv2.CAP_V4L2)]
     props = [p for p, _ in cap.calls]
@@ -267,13 +215,13 @@ def test_a_device_that_will_not_open_or_stream_is_a_clear_error(monkeypatch) -> 
     monkeypatch.setattr("wmr_hil.drivers.opencv_camera.os.access", lambda path, mode: True)
     busy = OpenCvCamera(3, capture_factory=lambda source, api: FakeCapture(opened=False))
     with pytest.raises(DeviceError, match=r"cannot be opened.*busy.*fuser /dev/video3"):
-        busy.open()
+        busy.configure()
     silent = OpenCvCamera(3, capture_factory=lambda source, api: FakeCapture(lifetime=0))
     with pytest.raises(DeviceError, match="opens but delivers no frame"):
-        silent.open()
+        silent.configure()
     monkeypatch.setattr("wmr_hil.drivers.opencv_camera.os.access", lambda path, mode: False)
     with pytest.raises(DeviceError, match="permission denied"):
-        OpenCvCamera(3).open()
+        OpenCvCamera(3).configure()
 
 
 def test_source_kinds_and_gstreamer_support() -> None:
@@ -292,15 +240,23 @@ def test_source_kinds_and_gstreamer_support() -> None:
             assert camera.grab().image.ndim == 2
     else:
         with pytest.raises(DeviceError, match="no GStreamer support"):
-            camera.open()
+            camera.configure()
 
 
 def test_settings_reach_the_backend(video: Path) -> None:
-    settings = GrabberSettings(
-        backend="opencv", source=str(video), fourcc="MJPG", exposure=10.0, replay_rate=0.0, reconnect_max=2.0
-    )
-    camera = camera_backend("opencv").from_settings(settings, CameraScene(SMALL, POINTS, Pose2D(0, 0, 0)))
+    data = {
+        "grabber": {
+            "backend": "opencv",
+            "fps": 12.0,
+            "opencv": {"source": str(video), "fourcc": "MJPG", "exposure": 10.0, "replay_rate": 0.0},
+        }
+    }
+    overrides = {"replay_rate": None, "source": None}
+    grabber = grabber_settings(data, overrides)
+    camera = camera_from_config(grabber, data, CameraScene(SMALL, POINTS, Pose2D(0, 0, 0)), {"reconnect_max": 2.0})
+    assert isinstance(camera, OpenCvCamera)
     assert (camera.fourcc, camera.exposure, camera.rate, camera.reconnect_max) == ("MJPG", 10.0, 0.0, 2.0)
+    assert (camera.source, camera.fps) == (str(video), 12.0)
     assert not camera.live
-    with pytest.raises(ConfigError, match="fourcc"):
-        GrabberSettings(fourcc="MJPEG")
+    with pytest.raises(ConfigError, match=r"\[grabber.opencv\] fourcc"):
+        OpenCvSettings(fourcc="MJPEG")

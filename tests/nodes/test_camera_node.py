@@ -7,7 +7,8 @@ import time
 
 import numpy as np
 import pytest
-from wmr_hil.drivers.camera import GrabberSettings, camera_backend
+from wmr_hil.drivers.camera import GrabberSettings
+from wmr_hil.sim_backends.sim_camera import SimCamera, SimSettings
 
 from tests.sim_backends.scenes import POINTS, SMALL
 from wmr_hil import topics
@@ -29,7 +30,7 @@ def _wait(condition, timeout: float = 5.0) -> bool:
 
 
 def test_camera_process_publishes_tracks_and_images_only_when_watched(zenoh_router: ZenohSettings) -> None:
-    settings = GrabberSettings(fps=0.0, noise=1.0)
+    settings = GrabberSettings(fps=0.0)
     tracks: queue.Queue[PointTracks] = queue.Queue()
     probe = open_session(zenoh_router)
     try:
@@ -37,7 +38,7 @@ def test_camera_process_publishes_tracks_and_images_only_when_watched(zenoh_rout
             topics.tracks("t3", "cam0"), lambda s: tracks.put(PointTracks.decode(s.payload.to_bytes()))
         )
         pose_pub = probe.declare_publisher(topics.true_pose("t3"))
-        camera = camera_backend("sim").from_settings(settings, SCENE)
+        camera = SimCamera.from_settings(settings, SimSettings(noise=1.0), SCENE)
         with Node("camera", "t3", zenoh_router, handle_signals=False) as node, camera:
             process = CameraProcess(node, camera, build_pipeline(settings, *taught_image(settings, SCENE)), settings)
             assert _wait(lambda: pose_pub.matching_status.matching)
@@ -80,7 +81,7 @@ def test_camera_process_publishes_tracks_and_images_only_when_watched(zenoh_rout
 
 def test_camera_waits_for_a_tracks_subscriber(zenoh_router: ZenohSettings) -> None:
     settings = GrabberSettings(fps=0.0)
-    camera = camera_backend("sim").from_settings(settings, SCENE)
+    camera = SimCamera.from_settings(settings, SimSettings(), SCENE)
     probe = open_session(zenoh_router)
     try:
         with Node("camera", "t4", zenoh_router, handle_signals=False) as node, camera:
@@ -95,18 +96,41 @@ def test_camera_waits_for_a_tracks_subscriber(zenoh_router: ZenohSettings) -> No
         probe.close()
 
 
-def test_main_runs_a_few_frames_and_reports_bad_config(tmp_path, zenoh_router: ZenohSettings, capsys) -> None:
+def _exit_status(argv: list[str]) -> int:
+    """``main``'s exit status: returned (0), or raised as SystemExit by ``exits_with``."""
+    try:
+        return main(argv)
+    except SystemExit as done:
+        return int(done.code or 0)
+
+
+CAMERA_CONFIG = (
+    '[robot]\nname = "t4"\n[zenoh]\nconnect = ["{endpoint}"]\n'
+    "[camera]\nfx = 250.0\nfy = 250.0\ncx = 130.0\ncy = 130.0\nwidth = 260\nheight = 260\n"
+    "[target]\npoints = [[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3], [2.0, -0.2, -0.2]]\n"
+    '[grabber]\nbackend = "sim"\nfps = 200.0\n'
+)
+
+
+def test_main_runs_a_few_frames_and_reports_bad_config(tmp_path, zenoh_router: ZenohSettings, caplog) -> None:
     config = tmp_path / "camera.toml"
-    endpoint = zenoh_router.connect[0]
-    config.write_text(
-        f'[robot]\nname = "t4"\n[zenoh]\nconnect = ["{endpoint}"]\n'
-        "[camera]\nfx = 250.0\nfy = 250.0\ncx = 130.0\ncy = 130.0\nwidth = 260\nheight = 260\n"
-        "[target]\npoints = [[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3], [2.0, -0.2, -0.2]]\n"
-        '[grabber]\nbackend = "sim"\nfps = 200.0\n'
-    )
+    text = CAMERA_CONFIG.format(endpoint=zenoh_router.connect[0])
+    config.write_text(text + "[grabber.sim]\nnoise = 1.0\n")
     assert main(["--config", str(config), "--frames", "20"]) == 0
-    assert main(["--config", str(config), "--fps", "-1"]) == 2
-    assert "fps" in capsys.readouterr().err
+    assert main(["--config", str(config), "--frames", "3", "--noise", "2", "--seed", "5"]) == 0
+    assert _exit_status(["--config", str(config), "--fps", "-1"]) == 2
+    assert "[grabber] fps must be >= 0" in caplog.text
+    # an option of another backend's table
+    assert _exit_status(["--config", str(config), "--replay-rate", "2"]) == 2
+    assert "--replay-rate is a setting of [grabber.opencv] or [grabber.replay], not of the sim backend" in caplog.text
+    # a key of the old single [grabber] table says where it went
+    config.write_text(text + "noise = 2\n")
+    assert _exit_status(["--config", str(config), "--frames", "1"]) == 2
+    assert "[grabber] noise moved to [grabber.sim]" in caplog.text
+    # a failure at run time: exit 1
+    config.write_text(text.replace('backend = "sim"', 'backend = "opencv"') + '[grabber.opencv]\nsource = "none.avi"\n')
+    assert _exit_status(["--config", str(config), "--frames", "1"]) == 1
+    assert "camera source 'none.avi': no such file" in caplog.text
 
 
 def test_main_runs_every_marker_target_kind(tmp_path, zenoh_router: ZenohSettings) -> None:
@@ -124,7 +148,7 @@ def test_main_runs_every_marker_target_kind(tmp_path, zenoh_router: ZenohSetting
     for kind in ("aruco", "apriltag"):
         args = ["--config", str(config), "--target", kind, "--marker-ids", "0,1", "--detect-every", "3"]
         assert main([*args, "--frames", "6"]) == 0
-    assert main(["--config", str(config), "--target", "aruco", "--frames", "1"]) == 2  # no marker ids
+    assert _exit_status(["--config", str(config), "--target", "aruco", "--frames", "1"]) == 2  # no marker ids
 
 
 def test_a_servo_in_the_process_gets_the_tracks_before_anybody_hears_of_them(zenoh_router: ZenohSettings) -> None:
@@ -136,7 +160,7 @@ def test_a_servo_in_the_process_gets_the_tracks_before_anybody_hears_of_them(zen
     from wmr_hil.nodes.camera import run
 
     settings = GrabberSettings(fps=0.0)
-    camera = camera_backend("sim").from_settings(settings, SCENE)
+    camera = SimCamera.from_settings(settings, SimSettings(), SCENE)
     heard: list[int] = []  # seqs the probe received, in order
     answered: list[tuple[int, int]] = []  # (seq, how many the probe had heard when the servo got it)
     probe = open_session(zenoh_router)

@@ -16,7 +16,7 @@ from pathlib import Path
 import can
 import pytest
 from wmr_hil.drivers.can_protocol import BaseProtocol
-from wmr_hil.sim_backends.sim_camera import SimCamera
+from wmr_hil.sim_backends.sim_camera import SimCamera, SimSettings
 
 from wmr_hil import topics
 from wmr_hil.closed_loop.scenario import scenario_from_dict
@@ -110,7 +110,7 @@ def _parts(tmp_path: Path, bus_channel: str) -> robot.RobotParts:
     doc["base"]["can"] = f"virtual:{bus_channel}"
     args = argparse.Namespace(**dict.fromkeys(robot.camera.GRABBER_KEYS), servo_teach=None, can=None)
     parts = robot.build_parts(doc, args)
-    faulty = _FaultyCamera.from_settings(parts.grabber, robot.camera.scene_from_config(doc))
+    faulty = _FaultyCamera.from_settings(parts.grabber, SimSettings(), robot.camera.scene_from_config(doc))
     return dataclasses.replace(parts, camera=faulty)
 
 

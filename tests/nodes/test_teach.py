@@ -7,11 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from wmr_hil.drivers.camera import GrabberSettings
+from wmr_hil.sim_backends.sim_camera import SimCamera, SimSettings
 
 from tests.sim_backends.scenes import POINTS, SMALL
 from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.lifecycle import Lifecycle
 from wmr_hil.nodes.camera import CameraScene
 from wmr_hil.nodes.teach import main, teach_from_camera, teach_from_scenario
 from wmr_hil.teach import load_teach
@@ -32,9 +34,10 @@ y = 0.1
 theta = 0.1
 [grabber]
 backend = "sim"
+[grabber.sim]
 noise = 2.0
 blur = 0.7
-dot_radius = 0.03
+dot_radius = 0.025
 """
 
 GOAL = Pose2D(0.0, 0.0, 0.0)
@@ -56,8 +59,9 @@ def test_from_scenario_is_the_exact_projection_at_the_goal(scenario: Path, tmp_p
     assert teach.ids == (0, 1, 2, 3)
     np.testing.assert_allclose(teach.uv, true.uv, atol=1e-12)
     assert teach.intrinsics == SMALL
-    assert teach.target["kind"] == "dots" and teach.target["radius"] == 0.03
+    assert teach.target["kind"] == "dots" and teach.target["radius"] == 0.025  # [grabber.sim] dot_radius
     assert teach_from_scenario(str(scenario)).ids == teach.ids
+    assert teach_from_scenario(str(scenario), dot_radius=0.04).target["radius"] == 0.04  # --dot-radius
 
 
 def test_from_a_sim_camera_averages_to_the_projection(scenario: Path, tmp_path: Path) -> None:
@@ -72,19 +76,27 @@ def test_from_a_sim_camera_averages_to_the_projection(scenario: Path, tmp_path: 
     assert teach.ids == (0, 1, 2, 3)
     assert err.max() < 0.05  # fronto-parallel at the goal: no projective bias
     assert teach.frames == 12 and 0 < teach.pixel_std < 0.5
+    assert teach.target["source"] == "sim" and teach.target["radius"] == 0.025
+
+
+def _sim(**look: float) -> SimCamera:
+    """The simulated camera at [start] with [grabber.sim] ``look``; teach renders from its pose."""
+    return SimCamera.from_settings(GrabberSettings(fps=0.0), SimSettings(**look), SCENE)
 
 
 def test_teach_at_another_pose() -> None:
     pose = Pose2D(-0.3, 0.05, 0.05)
-    teach = teach_from_camera(GrabberSettings(fps=0.0), SCENE, pose, frames=3, max_std=0.5)
+    camera = _sim()
+    teach = teach_from_camera(GrabberSettings(fps=0.0), camera, SCENE, pose, frames=3, max_std=0.5)
     exact = project_target(POINTS, pose, SMALL).uv
     assert np.abs(teach.uv - exact).max() < 0.1
-    assert teach.target["pose"] == [pose.x, pose.y, pose.theta]
+    assert teach.target["pose"] == [pose.x, pose.y, pose.theta] and "radius" not in teach.target
+    assert camera.pose == pose and camera.state is Lifecycle.CLOSED
 
 
 def test_refuses_a_noisy_view() -> None:
     with pytest.raises(ConfigError, match="std"):
-        teach_from_camera(GrabberSettings(fps=0.0, noise=6.0), SCENE, GOAL, frames=8, max_std=0.001)
+        teach_from_camera(GrabberSettings(fps=0.0), _sim(noise=6.0), SCENE, GOAL, frames=8, max_std=0.001)
 
 
 def test_refuses_a_partial_view() -> None:
@@ -92,7 +104,8 @@ def test_refuses_a_partial_view() -> None:
     points = np.vstack([POINTS, [[2.0, 1.035, 0.0]]])  # u = 130 + 250 * 1.035 / 2 = 259.4
     scene = CameraScene(SMALL, points, SCENE.start)
     with pytest.raises(ConfigError, match="partial"):
-        teach_from_camera(GrabberSettings(fps=0.0), scene, GOAL, frames=3, max_std=0.5)
+        camera = SimCamera.from_settings(GrabberSettings(fps=0.0), SimSettings(), scene)
+        teach_from_camera(GrabberSettings(fps=0.0), camera, scene, GOAL, frames=3, max_std=0.5)
 
 
 def test_cli_errors_are_reported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -119,6 +132,7 @@ theta = 0.1
 backend = "sim"
 target = "{kind}"
 marker_ids = {ids}
+[grabber.sim]
 noise = 1.0
 """
 

@@ -10,12 +10,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from wmr_hil.drivers.camera import GrabberSettings, camera_backend
+from wmr_hil.drivers.camera import backend_settings, camera_from_config, grabber_settings
 from wmr_hil.sim_backends.board_renderer import marker_wall_points
 
 from tests.sim_backends.scenes import POINTS, SMALL, VGA
 from wmr_hil import topics
-from wmr_hil.config import dump_toml, section
+from wmr_hil.config import dump_toml
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
 from wmr_hil.messages import ImageMsg, VelocityCommand
 from wmr_hil.nodes.camera import GOAL, build_pipeline, nominal_image, scene_from_config, taught_image, tracks_message
@@ -32,10 +32,12 @@ MARKERS, MARKER_IDS = marker_wall_points([[0, 1], [2, 3]], side=0.24, gap=0.12, 
 
 def run_config(tmp_path: Path, target: str = "dots", detect_every: int = 1) -> dict[str, Any]:
     cam = SMALL if target == "dots" else VGA
-    grabber: dict[str, Any] = {"backend": "sim", "fps": 0.0, "noise": 1.0, "seed": 3, "detect_every": detect_every}
+    sim: dict[str, Any] = {"noise": 1.0, "seed": 3}
+    grabber: dict[str, Any] = {"backend": "sim", "fps": 0.0, "detect_every": detect_every, "sim": sim}
     points = POINTS
     if target != "dots":
-        grabber |= {"target": target, "marker_ids": list(MARKER_IDS), "board_margin": 0.06}
+        grabber |= {"target": target, "marker_ids": list(MARKER_IDS)}
+        sim |= {"board_margin": 0.06}
         points = MARKERS
     return {
         "robot": {"name": ROBOT},
@@ -50,16 +52,17 @@ def run_config(tmp_path: Path, target: str = "dots", detect_every: int = 1) -> d
 
 def record_run(tmp_path: Path, data: dict[str, Any], frames: int = 40, out: str = "run.mcap") -> Path:
     """Run ``frames`` frames of the closed loop of ``data`` and record it; returns the MCAP path."""
-    settings = section(GrabberSettings, data, "grabber")
+    settings = grabber_settings(data)
     scene = scene_from_config(data)
     ids, uv = nominal_image(scene, GOAL, settings.target_point_ids(scene.points_star.shape[0]))
     teach_path = Path(data["servo"]["teach_file"])
-    save_teach(TeachFile(ids, uv, scene.intrinsics, settings.target_description(scene.points_star)), teach_path)
+    target = settings.target_description(scene.points_star, backend_settings(settings, data).dot_radius)
+    save_teach(TeachFile(ids, uv, scene.intrinsics, target), teach_path)
     config_path = tmp_path / "config.toml"
     config_path.write_text(dump_toml(data))
     pipeline = build_pipeline(settings, *taught_image(settings, scene))
     setup = build_servo(data)
-    camera = camera_backend("sim").from_settings(settings, scene)
+    camera = camera_from_config(settings, data, scene)
     pose: Pose2D = scene.start
     path = tmp_path / out
     with McapRecorder(path) as recorder, camera:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from wmr_hil.drivers.camera import GrabberSettings, camera_backend
+from wmr_hil.drivers.camera import camera_from_config, grabber_settings
 from wmr_hil.sim_backends.replay import ReplayCamera
 
 from tests.sim_backends.recorded_run import record_run, run_config
@@ -30,9 +30,12 @@ def run(tmp_path_factory) -> tuple[Path, dict]:
 def test_frames_come_back_with_their_recorded_stamps_and_seqs(run) -> None:
     path, _ = run
     recorded = list(iter_recorded(path, ImageMsg, "/camera/cam0/image"))
-    settings = GrabberSettings(source=f"replay:{path}", replay_rate=0.0)
+    # --source replay:FILE selects the replay backend, and lands in [grabber.replay] with --replay-rate
+    overrides = {"source": f"replay:{path}", "replay_rate": 0.0}
+    settings = grabber_settings({"grabber": {"backend": "sim"}}, overrides)
     assert settings.backend == "replay"
-    camera = camera_backend("replay").from_settings(settings, None)
+    camera = camera_from_config(settings, {}, None, overrides)  # type: ignore[arg-type]  # replay needs no scene
+    assert (camera.path, camera.rate) == (path, 0.0)
     with camera:
         frames = [camera.grab() for _ in recorded]
         with pytest.raises(EndOfStreamError, match="end of"):
@@ -46,9 +49,9 @@ def test_frames_come_back_with_their_recorded_stamps_and_seqs(run) -> None:
 def test_missing_recording_or_images_is_a_device_error(run, tmp_path: Path) -> None:
     path, _ = run
     with pytest.raises(DeviceError, match="no recording"):
-        ReplayCamera(tmp_path / "none.mcap").open()
+        ReplayCamera(tmp_path / "none.mcap").configure()
     with pytest.raises(DeviceError, match="no image of camera 'cam9'"):
-        ReplayCamera(path, camera="cam9").open()
+        ReplayCamera(path, camera="cam9").configure()
 
 
 def test_camera_process_publishes_recorded_stamps_from_a_replay(run, tmp_path: Path, zenoh_router: ZenohSettings):

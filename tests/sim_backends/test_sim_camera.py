@@ -23,6 +23,7 @@ from wmr_hil.errors import LifecycleError
 from wmr_hil.geometry.camera import inside_image, pixels_from_m
 from wmr_hil.geometry.planar import normalized_points, points_in_current_frame
 from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.lifecycle import Lifecycle
 
 FLAT = BoardLook(dot=20.0, board=220.0, background=220.0)
 
@@ -116,8 +117,8 @@ def test_board_crossing_the_camera_plane_shows_no_ghost() -> None:
     assert (depth > 0).mean() > 0.99  # antialiased edge pixels of the near-plane cut may straddle
 
 
-def _camera(fps: float = 0.0, noise: float = 0.0, seed: int = 0) -> SimCamera:
-    return SimCamera(DotBoardRenderer(SMALL, POINTS, RADIUS), Pose2D(-0.5, 0.1, 0.1), fps, 0.8, noise, seed)
+def _camera(fps: float = 0.0, noise: float = 0.0, seed: int = 0, stop: threading.Event | None = None) -> SimCamera:
+    return SimCamera(DotBoardRenderer(SMALL, POINTS, RADIUS), Pose2D(-0.5, 0.1, 0.1), fps, 0.8, noise, seed, stop)
 
 
 def test_lifecycle_and_frames() -> None:
@@ -131,7 +132,7 @@ def test_lifecycle_and_frames() -> None:
     assert frames[0].stamp_ns <= frames[1].stamp_ns <= frames[2].stamp_ns
     camera.close()
     camera.close()
-    assert camera.state == "closed"
+    assert camera.state is Lifecycle.CLOSED
     with pytest.raises(LifecycleError):
         camera.grab()
 
@@ -159,12 +160,35 @@ def test_frame_clock_skips_missed_ticks_instead_of_queueing() -> None:
     assert camera.dropped == late.seq - first.seq - 1
 
 
+class _WaitLog(threading.Event):
+    """The camera's stop event, noting each wait: its timeout and whether the event (not the timeout) ended it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.waits: list[tuple[float | None, bool]] = []
+
+    def wait(self, timeout: float | None = None) -> bool:
+        woken = super().wait(timeout)
+        self.waits.append((timeout, woken))
+        return woken
+
+
 def test_stop_waiting_wakes_a_slow_clock() -> None:
-    camera = _camera(fps=0.2)  # a 5 s period
+    """A grab sleeping for its tick is woken by stop_waiting and returns that tick's frame (no frame
+    counted as dropped); later grabs do not sleep, and still count one tick a frame."""
+    stop = _WaitLog()
+    camera = _camera(fps=0.2, stop=stop)  # a 5 s period
     with camera:
-        camera.grab()
+        first = camera.grab()  # tick 0 is due at once: no wait
         threading.Timer(0.05, camera.stop_waiting).start()
-        camera.grab()  # returns once woken, not after 5 s
+        woken = camera.grab()  # sleeps for tick 1, 5 s away, until woken
+        later = camera.grab()
+    assert [first.seq, woken.seq, later.seq] == [0, 1, 2]
+    assert camera.dropped == 0 and camera.frames == 3
+    assert stop.is_set()
+    (timeout, by_event), *after = stop.waits
+    assert 0 < timeout <= 5.0 and by_event  # the wait for tick 1 (at most a period) ended by the event
+    assert all(woken_at_once for _, woken_at_once in after)  # the event stays set: no more sleeping
 
 
 @pytest.mark.parametrize("points", [POINTS, POINTS_9], ids=["wall4", "tilted9"])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from wmr_hil.drivers.camera import CameraScene, GrabberSettings
 from wmr_hil.sim_backends.board_renderer import marker_wall_points
-from wmr_hil.sim_backends.sim_camera import SimCamera
+from wmr_hil.sim_backends.sim_camera import SimCamera, SimSettings
 
 from tests.sim_backends.scenes import POINTS_9, VGA
 from wmr_hil.closed_loop.simulate import project_target
@@ -27,11 +27,13 @@ MARKERS, MARKER_IDS = marker_wall_points([[0, 1, 2], [3, 4, 5]], side=0.16, gap=
 POSES = [Pose2D(0.0, 0.0, 0.0), Pose2D(-0.6, 0.15, 0.12), Pose2D(-0.9, -0.2, -0.15), Pose2D(-0.3, 0.3, 0.2)]
 
 
-def _setup(kind: str, **extra) -> tuple[GrabberSettings, CameraScene]:
+def _setup(kind: str, detect_every: int = 1, **look) -> tuple[GrabberSettings, CameraScene, SimSettings]:
+    """[grabber], the scene and [grabber.sim] (``look``: noise, blur, seed) of a target kind."""
     if kind == "dots":
-        return GrabberSettings(fps=0.0, dot_radius=0.025, **extra), CameraScene(VGA, POINTS_9, POSES[0])
-    settings = GrabberSettings(fps=0.0, target=kind, marker_ids=MARKER_IDS, board_margin=0.05, **extra)
-    return settings, CameraScene(VGA, MARKERS, POSES[0])
+        settings = GrabberSettings(fps=0.0, detect_every=detect_every)
+        return settings, CameraScene(VGA, POINTS_9, POSES[0]), SimSettings(dot_radius=0.025, **look)
+    settings = GrabberSettings(fps=0.0, target=kind, marker_ids=MARKER_IDS, detect_every=detect_every)
+    return settings, CameraScene(VGA, MARKERS, POSES[0]), SimSettings(board_margin=0.05, **look)
 
 
 def _truth(settings: GrabberSettings, scene: CameraScene, pose: Pose2D) -> dict[int, np.ndarray]:
@@ -43,8 +45,8 @@ def _truth(settings: GrabberSettings, scene: CameraScene, pose: Pose2D) -> dict[
 @pytest.mark.parametrize("kind", ["dots", "aruco", "apriltag"])
 @pytest.mark.parametrize(("noise", "blur"), [(0.0, 0.0), (3.0, 0.8)])
 def test_every_target_kind_is_found_to_subpixel_accuracy(kind: str, noise: float, blur: float) -> None:
-    settings, scene = _setup(kind, noise=noise, blur=blur, seed=1)
-    camera = SimCamera.from_settings(settings, scene)
+    settings, scene, sim = _setup(kind, noise=noise, blur=blur, seed=1)
+    camera = SimCamera.from_settings(settings, sim, scene)
     errors = []
     for pose in POSES:
         pipeline = build_pipeline(settings, *taught_image(settings, scene))
@@ -73,8 +75,8 @@ def test_every_target_kind_is_found_to_subpixel_accuracy(kind: str, noise: float
 
 @pytest.mark.parametrize("kind", ["dots", "aruco"])
 def test_klt_follows_a_rendered_motion_between_detections(kind: str) -> None:
-    settings, scene = _setup(kind, noise=2.0, detect_every=6, seed=2)
-    camera = SimCamera.from_settings(settings, scene)
+    settings, scene, sim = _setup(kind, noise=2.0, detect_every=6, seed=2)
+    camera = SimCamera.from_settings(settings, sim, scene)
     pipeline = build_pipeline(settings, *taught_image(settings, scene))
     worst_tracked, detected = 0.0, []
     for k in range(24):  # 0.5 m forward while turning 0.1 rad, 2 cm a frame
@@ -97,8 +99,8 @@ def test_klt_detects_on_its_schedule_and_agrees_with_detection_in_between() -> N
     those a detection in every frame finds. (What KLT saves per frame: bench/vision_bench.py.)"""
     outputs = {}
     for every in (1, 10):
-        settings, scene = _setup("aruco", detect_every=every)
-        camera = SimCamera.from_settings(settings, scene)
+        settings, scene, sim = _setup("aruco", detect_every=every)
+        camera = SimCamera.from_settings(settings, sim, scene)
         frames = [camera.render(Pose2D(-0.9 + 0.01 * k, 0.1, 0.1 - 0.002 * k)) for k in range(30)]
         pipeline = build_pipeline(settings, *taught_image(settings, scene))
         outputs[every] = [pipeline.update(image, seq=k) for k, image in enumerate(frames)]
@@ -131,7 +133,7 @@ class _Planted:
 
 
 def test_a_displaced_point_is_rejected_before_publishing() -> None:
-    settings, scene = _setup("aruco")
+    settings, scene, _ = _setup("aruco")
     taught, intrinsics = taught_image(settings, scene)
     truth = _truth(settings, scene, POSES[1])
     seen = ImagePoints(tuple(truth), np.array(list(truth.values())))
@@ -148,8 +150,8 @@ def _dot_detector(windows: DotWindows | None = None, camera=VGA, points=POINTS_9
 
 
 def _frames(poses, noise: float = 3.0, blur: float = 0.8, camera=VGA, points=POINTS_9):
-    settings = GrabberSettings(fps=0.0, dot_radius=0.025, noise=noise, blur=blur, seed=3)
-    camera = SimCamera.from_settings(settings, CameraScene(camera, points, poses[0]))
+    sim = SimSettings(dot_radius=0.025, noise=noise, blur=blur, seed=3)
+    camera = SimCamera.from_settings(GrabberSettings(fps=0.0), sim, CameraScene(camera, points, poses[0]))
     return [camera.render(p) for p in poses]
 
 
@@ -178,7 +180,7 @@ def test_a_jump_or_follow_makes_the_next_detection_full() -> None:
     assert detector.full_detections == 1
     points = detector.detect(frames[6])  # ~20 px jumps: no dot is in its window
     assert detector.full_detections == 2
-    truth = _truth(*_setup("dots"), poses[6])
+    truth = _truth(*_setup("dots")[:2], poses[6])
     assert set(points.ids) == set(truth)
     assert max(np.linalg.norm(uv - truth[i]) for i, uv in zip(points.ids, points.uv, strict=True)) < 0.2
     detector.detect(frames[6])
@@ -193,7 +195,7 @@ def test_a_dot_leaving_the_view_is_dropped_and_looked_for_every_few_frames() -> 
     leaves is dropped at once, and while one is missing every full_every-th frame is a full detection."""
     turn = [Pose2D(-0.5, 0.0, 0.015 * k) for k in range(40)]
     poses = turn + turn[::-1]
-    settings, scene = _setup("dots")
+    settings, scene, _ = _setup("dots")
     detector = _dot_detector(DotWindows(full_every=5))
     left, back = set(), set()
     previous: set[int] = set()

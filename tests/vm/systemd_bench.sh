@@ -89,7 +89,7 @@ cam = scenario.camera
 doc["camera"] = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height}
 doc["target"] = {"points": scenario.target_points.tolist()}
 doc["start"] = {"x": scenario.start.x, "y": scenario.start.y, "theta": scenario.start.theta}
-doc["grabber"] = {**doc["grabber"], "backend": "sim", "source": ""}
+doc["grabber"] = {**doc["grabber"], "backend": "sim"}  # [grabber.opencv] stays, unread
 doc["controller"] = dict(data["controller"])
 doc["host"] = {"cpu_dma_latency_us": 0}  # the robot unit holds PM QoS (udev rule, DeviceAllow=) while it runs
 open("/etc/wmr-hil/wmr-hil.toml", "w").write(dump_toml(doc))

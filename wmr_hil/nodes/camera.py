@@ -3,7 +3,8 @@
     wmr-hil camera --config deploy/wmr-hil.toml                    # [grabber] says which camera, which target
     wmr-hil camera --config run.toml --source replay:run.mcap --replay-rate 0
 
-Each frame of the [grabber] backend (``sim``, ``opencv`` or ``replay``) goes through the [grabber]
+Each frame of the [grabber] backend (``sim``, ``opencv`` or ``replay``, its own keys in
+[grabber.<backend>]; the options land in the table they belong to) goes through the [grabber]
 target's pipeline (``wmr_hil.vision.targets``): dots identified with the taught points, or ArUco /
 AprilTag corners with their marker ids; a full detection every ``detect_every`` frames and pyramidal
 KLT in between; points off the planar homography to the taught image dropped. The result goes out as
@@ -14,6 +15,9 @@ end (a video file, a recording) stops the process. The mono8 frame itself goes o
 on ``topics.image`` only while somebody subscribes (a matching listener), so it costs nothing else.
 With the ``sim`` backend the camera renders at the simulated base's TruePose (``topics.true_pose``),
 the newest one winning, and at [start] until the first arrives.
+
+Exit status (``wmr_hil.nodes.process.exits_with``): 2 for a bad config or option, found before the
+camera opens; 1 for a failure while running (the camera cannot be opened, the router is gone).
 """
 
 from __future__ import annotations
@@ -21,7 +25,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import logging
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -36,12 +39,21 @@ from numpy.typing import NDArray
 from wmr_hil import sdnotify, topics
 from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
-from wmr_hil.drivers.camera import TARGET_KINDS, Camera, CameraScene, GrabberSettings, camera_backend
-from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, WmrError
+from wmr_hil.drivers.camera import (
+    BACKENDS,
+    TARGET_KINDS,
+    Camera,
+    CameraScene,
+    GrabberSettings,
+    camera_from_config,
+    grabber_settings,
+)
+from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import HealthLevel, ImageMsg, PointTracks, RejectCounter, TruePose
+from wmr_hil.nodes.process import exits_with
 from wmr_hil.pm_qos import CpuLatencyRequest, HostSettings
 from wmr_hil.runtime import Node
 from wmr_hil.teach import load_teach
@@ -255,6 +267,8 @@ def _marker_ids(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"marker ids must be comma-separated integers, got {text!r}") from err
 
 
+#: The camera options of the command line, by setting name: [grabber]'s, or the backend's own table's
+#: ([grabber.<backend>]); each lands in its table (``wmr_hil.drivers.camera.grabber_settings``).
 GRABBER_KEYS = (
     "backend",
     "source",
@@ -274,69 +288,71 @@ GRABBER_KEYS = (
 
 
 def grabber_overrides(args: argparse.Namespace, keys: tuple[str, ...] = GRABBER_KEYS) -> dict[str, Any]:
-    """[grabber] values given on the command line (None: not given)."""
+    """The camera settings given on the command line (None: not given), by setting name."""
     return {k: getattr(args, k) for k in keys}
 
 
 def add_grabber_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", choices=("sim", "opencv", "replay"), help="camera backend ([grabber] backend)")
+    parser.add_argument("--backend", choices=tuple(BACKENDS), help="camera backend ([grabber] backend)")
     parser.add_argument(
         "--source",
-        help="opencv: device index, /dev/videoN, video file, URL or GStreamer pipeline; replay:FILE.mcap",
+        help="[grabber.opencv] source: device index, /dev/videoN, video file, URL or GStreamer pipeline; "
+        "replay:FILE.mcap: the replay backend's [grabber.replay] source",
     )
     parser.add_argument("--fps", type=float, help="frame rate (sim: the frame clock; 0 = as fast as possible)")
     parser.add_argument("--camera", help="camera name in the topics")
     parser.add_argument("--teach", dest="teach_file", help="teach file whose ids the tracks carry")
-    parser.add_argument("--blur", type=float, help="sim: Gaussian blur sigma (px)")
-    parser.add_argument("--noise", type=float, help="sim: Gaussian noise sigma (grey levels)")
-    parser.add_argument("--dot-radius", type=float, help="sim: dot radius (m)")
-    parser.add_argument("--seed", type=int, help="sim: noise seed")
+    parser.add_argument("--blur", type=float, help="[grabber.sim] Gaussian blur sigma (px)")
+    parser.add_argument("--noise", type=float, help="[grabber.sim] Gaussian noise sigma (grey levels)")
+    parser.add_argument("--dot-radius", type=float, help="[grabber.sim] dot radius (m)")
+    parser.add_argument("--seed", type=int, help="[grabber.sim] noise seed")
     parser.add_argument("--target", choices=TARGET_KINDS, help="target kind ([grabber] target)")
     parser.add_argument("--dictionary", help="markers: cv2.aruco dictionary, e.g. DICT_4X4_50")
     parser.add_argument("--marker-ids", type=_marker_ids, help="markers: comma-separated marker ids")
     parser.add_argument("--detect-every", type=int, help="full detection every n-th frame, KLT in between")
     parser.add_argument(
-        "--replay-rate", type=float, help="replay / video file: speed-up of the recorded timing (0: at once)"
+        "--replay-rate",
+        type=float,
+        help="[grabber.replay] / [grabber.opencv] (a video file): speed-up of the recorded timing (0: at once)",
     )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="wmr-hil camera", description=__doc__.splitlines()[0])
-    parser.add_argument("--config", help="TOML config ([robot], [zenoh], [camera], [target], [start], [grabber])")
+    parser.add_argument(
+        "--config", help="TOML config ([robot], [zenoh], [camera], [target], [start], [grabber], [grabber.<backend>])"
+    )
     add_grabber_arguments(parser)
     parser.add_argument("--frames", type=int, default=0, help="stop after this many frames (0: run until stopped)")
     parser.add_argument(
         "--latency-log", type=Path, help="write stamp_ns,grabbed_ns,published_ns per frame (CSV, CLOCK_REALTIME)"
     )
     args = parser.parse_args(argv)
-    try:
+    with exits_with(2, log):
         data = load_toml(args.config) if args.config else {}
         robot = section(RobotSettings, data, "robot")
         host = section(HostSettings, data, "host")
         zenoh_settings = section(ZenohSettings, data, "zenoh")
-        settings = section(GrabberSettings, data, "grabber", grabber_overrides(args))
+        overrides = grabber_overrides(args)
+        settings = grabber_settings(data, overrides)
         scene = scene_from_config(data, need_target=settings.backend == "sim" or not settings.teach_file)
         taught, intrinsics = taught_image(settings, scene)
         pipeline = build_pipeline(settings, taught, intrinsics)
-        camera = camera_backend(settings.backend).from_settings(settings, scene)
-    except ConfigError as err:
-        print(f"wmr-hil camera: {err}", file=sys.stderr)
-        return 2
-    except WmrError as err:
-        print(f"wmr-hil camera: {err}", file=sys.stderr)
-        return 1
+        camera = camera_from_config(settings, data, scene, overrides)
     process_name = "camera" if settings.camera == "cam0" else f"camera-{settings.camera}"
     latency_log = open(args.latency_log, "w") if args.latency_log else None  # noqa: SIM115
     try:
-        with CpuLatencyRequest(host.cpu_dma_latency_us), Node(process_name, robot.name, zenoh_settings) as node, camera:
+        with (
+            exits_with(1, log),
+            CpuLatencyRequest(host.cpu_dma_latency_us),
+            Node(process_name, robot.name, zenoh_settings) as node,
+            camera,
+        ):
             process = CameraProcess(node, camera, pipeline, settings, latency_log)
             try:
                 run(node, camera, process, args.frames)
             finally:
                 process.close()
-    except WmrError as err:
-        print(f"wmr-hil camera: {err}", file=sys.stderr)
-        return 1
     finally:
         if latency_log is not None:
             latency_log.close()

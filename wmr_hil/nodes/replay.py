@@ -44,9 +44,9 @@ from typing import Any
 import numpy as np
 
 from wmr_hil import topics
-from wmr_hil.config import load_toml, section
+from wmr_hil.config import load_toml
 from wmr_hil.control.visual_servo import ServoOutput, VisualServo
-from wmr_hil.drivers.camera import GrabberSettings
+from wmr_hil.drivers.camera import grabber_settings
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
 from wmr_hil.messages import ImageMsg, PointTracks, ServoState, VelocityCommand
@@ -116,9 +116,9 @@ def check_recording(
     path: str | Path, data: dict[str, Any], teach_path: str | None, px_tol: float = 0.01, cmd_tol: float = 1e-6
 ) -> ReplayCheck:
     """Recompute tracks and commands from the recorded frames (see the module docstring)."""
-    grabber = section(GrabberSettings, data, "grabber", {"teach_file": teach_path} if teach_path else None)
+    grabber = grabber_settings(data, {"teach_file": teach_path} if teach_path else None)
     if not data.get("grabber", {}).get("teach_file"):  # the camera used the [target] seen from F*
-        grabber = section(GrabberSettings, data, "grabber")
+        grabber = grabber_settings(data)
     scene = scene_from_config(data, need_target=not grabber.teach_file)
     taught, intrinsics = taught_image(grabber, scene)
     pipeline = build_pipeline(grabber, taught, intrinsics)

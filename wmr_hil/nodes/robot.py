@@ -36,7 +36,7 @@ from typing import Any, TextIO
 from wmr_hil import sdnotify
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import BaseSettings, CanBase
-from wmr_hil.drivers.camera import Camera, GrabberSettings, camera_backend
+from wmr_hil.drivers.camera import Camera, GrabberSettings, camera_from_config, grabber_settings
 from wmr_hil.messages import HealthLevel
 from wmr_hil.nodes import base, camera, servo
 from wmr_hil.nodes.process import bus_opener, exits_with
@@ -105,7 +105,8 @@ class RobotParts:
 
 def build_parts(data: dict[str, Any], args: argparse.Namespace) -> RobotParts:
     """The three parts from one config document, as their own processes would build them."""
-    grabber = section(GrabberSettings, data, "grabber", camera.grabber_overrides(args))
+    overrides = camera.grabber_overrides(args)
+    grabber = grabber_settings(data, overrides)
     scene = camera.scene_from_config(data, need_target=grabber.backend == "sim" or not grabber.teach_file)
     taught, intrinsics = camera.taught_image(grabber, scene)
     return RobotParts(
@@ -116,7 +117,7 @@ def build_parts(data: dict[str, Any], args: argparse.Namespace) -> RobotParts:
         pipeline=camera.build_pipeline(grabber, taught, intrinsics),
         servo=servo.build_servo(data, args.servo_teach),
         base=section(BaseSettings, data, "base", {"can": args.can}),
-        camera=camera_backend(grabber.backend).from_settings(grabber, scene),
+        camera=camera_from_config(grabber, data, scene, overrides),
     )
 
 

@@ -4,7 +4,8 @@
     wmr-hil teach --config robot.toml --target aruco --marker-ids 0,1,2,3 --out teach.json
 
 Every [grabber] target kind (dots, aruco, apriltag) is taught the same way, and the teach file's
-"target" records the kind, the [target] points and the dot radius or the dictionary and marker ids.
+"target" records the kind, the [target] points and the dictionary and marker ids, or the dots' radius
+where it is known ([grabber.sim] dot_radius: from a scenario or the simulated camera).
 
 From a camera (``--config``, [grabber] backend ``sim``, ``opencv`` or ``replay``): ``--frames`` frames
 are grabbed (after ``--warmup`` discarded ones), their points found by the camera process's pipeline
@@ -22,6 +23,7 @@ believes ([camera] with [sim] intrinsics_error applied), as the in-process simul
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 
@@ -30,7 +32,14 @@ import numpy as np
 from wmr_hil.closed_loop.scenario import load_scenario
 from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.config import load_toml, section
-from wmr_hil.drivers.camera import CameraScene, GrabberSettings, camera_backend
+from wmr_hil.drivers.camera import (
+    Camera,
+    CameraScene,
+    GrabberSettings,
+    backend_settings,
+    camera_backend,
+    grabber_settings,
+)
 from wmr_hil.errors import ConfigError, WmrError
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.nodes.camera import (
@@ -42,6 +51,7 @@ from wmr_hil.nodes.camera import (
     nominal_image,
     scene_from_config,
 )
+from wmr_hil.sim_backends.sim_camera import SimSettings
 from wmr_hil.teach import TeachFile, average_detections, save_teach
 from wmr_hil.vision.points import ImagePoints
 
@@ -55,8 +65,11 @@ def teach_from_scenario(path: str, dot_radius: float | None = None) -> TeachFile
     corner for markers) and its description goes into the teach file's "target".
     """
     scenario = load_scenario(path)
-    overrides = {"dot_radius": dot_radius} if dot_radius else None
-    settings = section(GrabberSettings, scenario.extra, "grabber", overrides)
+    settings = grabber_settings(scenario.extra)
+    # a scenario is the simulated world: its dots are [grabber.sim]'s
+    tables = scenario.extra.get("grabber", {})
+    given = {"dot_radius": dot_radius or None}
+    sim = section(SimSettings, {"grabber.sim": tables.get("sim", {})}, "grabber.sim", given)
     point_ids = settings.target_point_ids(len(scenario.target_points))
     img = project_target(scenario.target_points, GOAL, scenario.camera)
     uv = np.round(img.uv) if scenario.sim.quantize else img.uv
@@ -65,7 +78,7 @@ def teach_from_scenario(path: str, dot_radius: float | None = None) -> TeachFile
     if hidden:
         log.warning("target points %s are not in view from F*: not taught", hidden)
     target = {
-        **settings.target_description(scenario.target_points),
+        **settings.target_description(scenario.target_points, sim.dot_radius),
         "pose": [0.0, 0.0, 0.0],
         "source": f"scenario {path}",
     }
@@ -75,16 +88,20 @@ def teach_from_scenario(path: str, dot_radius: float | None = None) -> TeachFile
 
 def teach_from_camera(
     settings: GrabberSettings,
+    camera: Camera,
     scene: CameraScene,
     pose: Pose2D,
     frames: int,
     max_std: float,
     warmup: int = 0,
+    dot_radius: float | None = None,
 ) -> TeachFile:
-    """Grab, detect, identify and average ``frames`` frames; ConfigError for a partial or noisy view.
+    """Grab, detect, identify and average ``frames`` frames of ``camera`` (unconfigured; closed after);
+    ConfigError for a partial or noisy view.
 
     The points are found by the camera process's own pipeline ([grabber] target, KLT, outlier
-    rejection), identified against the [target] points as they should look from ``pose``.
+    rejection), identified against the [target] points as they should look from ``pose`` (a
+    simulated camera renders from there). ``dot_radius`` goes into the teach file where known.
     """
     if frames < 1:
         raise ConfigError("teach: --frames must be at least 1")
@@ -92,8 +109,8 @@ def teach_from_camera(
     if len(ids) < 4:
         raise ConfigError(f"teach: only {len(ids)} [target] points should be in view from {pose}; 4 are needed")
     pipeline = build_pipeline(settings, ImagePoints(ids, uv), scene.intrinsics)
-    start_scene = CameraScene(scene.intrinsics, scene.points_star, pose)
-    camera = camera_backend(settings.backend).from_settings(settings, start_scene)
+    if camera.follows_pose:
+        camera.set_pose(pose)
     samples: list[tuple[tuple[int, ...], np.ndarray]] = []
     with camera:
         for k in range(warmup + frames):
@@ -104,9 +121,9 @@ def teach_from_camera(
     taught_ids, mean, std = average_detections(samples, max_std, required=ids)
     log.info("taught %d points over %d frames, worst std %.3f px", len(taught_ids), frames, std)
     target = {
-        **settings.target_description(scene.points_star),
+        **settings.target_description(scene.points_star, dot_radius),
         "pose": [pose.x, pose.y, pose.theta],
-        "source": f"{settings.backend} {settings.source}" if settings.backend != "sim" else "sim",
+        "source": camera.describe(),
     }
     return TeachFile(taught_ids, mean, scene.intrinsics, target, frames=frames, pixel_std=std)
 
@@ -131,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="wmr-hil teach", description=__doc__.splitlines()[0])
     parser.add_argument("--out", required=True, help="teach file to write (JSON)")
     parser.add_argument("--from-scenario", metavar="FILE", help="project the scenario's points at F* (no camera)")
-    parser.add_argument("--config", help="TOML config ([camera], [target], [start], [grabber])")
+    parser.add_argument("--config", help="TOML config ([camera], [target], [start], [grabber], [grabber.<backend>])")
     add_grabber_arguments(parser)
     parser.add_argument("--pose", default="goal", help="where the camera is: goal (F*), start, or X,Y,THETA")
     parser.add_argument("--frames", type=int, default=30, help="frames to average")
@@ -143,14 +160,16 @@ def main(argv: list[str] | None = None) -> int:
             teach = teach_from_scenario(args.from_scenario, args.dot_radius)
         else:
             data = load_toml(args.config) if args.config else {}
-            settings = section(GrabberSettings, data, "grabber", grabber_overrides(args, TEACH_KEYS))
+            overrides = grabber_overrides(args, TEACH_KEYS)
+            settings = grabber_settings(data, overrides)
             scene = scene_from_config(data)
             pose = _pose(args.pose, scene.start)
             if settings.backend == "sim" and settings.fps == GrabberSettings.fps and args.fps is None:
-                settings = section(
-                    GrabberSettings, data, "grabber", {**grabber_overrides(args, TEACH_KEYS), "fps": 0.0}
-                )
-            teach = teach_from_camera(settings, scene, pose, args.frames, args.max_std, args.warmup)
+                settings = dataclasses.replace(settings, fps=0.0)  # a still scene: no frame clock to wait for
+            own = backend_settings(settings, data, overrides)
+            camera = camera_backend(settings.backend).from_settings(settings, own, scene)
+            radius = own.dot_radius if isinstance(own, SimSettings) else None
+            teach = teach_from_camera(settings, camera, scene, pose, args.frames, args.max_std, args.warmup, radius)
         save_teach(teach, args.out)
     except ConfigError as err:
         print(f"wmr-hil teach: {err}", file=sys.stderr)
