@@ -86,15 +86,20 @@ def test_close_ends_a_latest_thread_that_never_got_a_sample(zenoh_router: ZenohS
     assert not worker.is_alive() and time.monotonic() - started < 1.0
 
 
+# Waits in a loop until its stdin is closed (the flood is over), then ignores the signal before it
+# exits: a SIGUSR1 still on its way must not meet the default action (death) during shutdown.
 _SIGNAL_FLOOD = """
 import signal, sys, threading, time
 from wmr_hil.runtime import set_from_signal_handler
 ev = threading.Event()
+flood_over = threading.Event()
+threading.Thread(target=lambda: (sys.stdin.read(), flood_over.set()), daemon=True).start()
 signal.signal(signal.SIGUSR1, lambda *_: set_from_signal_handler(ev))
 print("up", flush=True)
-end = time.monotonic() + 1.5
-while time.monotonic() < end:
+end = time.monotonic() + 30.0
+while not flood_over.is_set() and time.monotonic() < end:
     ev.wait(0)  # holds the event's lock a good part of the time, as a stop loop's wait does
+signal.signal(signal.SIGUSR1, signal.SIG_IGN)
 print("done", flush=True)
 """
 
@@ -102,13 +107,15 @@ print("done", flush=True)
 def test_a_signal_handler_setting_the_stop_event_never_deadlocks_the_main_thread() -> None:
     # Event.set() called by a handler while the main thread is inside Event.wait() waits for the
     # lock that thread holds: under this flood the plain handler hung 4 runs in 5 (measured).
-    proc = subprocess.Popen([sys.executable, "-c", _SIGNAL_FLOOD], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SIGNAL_FLOOD], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout is not None and proc.stdout.readline().strip() == "up"
         for _ in range(300):
             proc.send_signal(signal.SIGUSR1)
             time.sleep(0.002)
-        out, _ = proc.communicate(timeout=20)
+        out, _ = proc.communicate(timeout=20)  # closes stdin: the flood is over
     finally:
         if proc.poll() is None:
             proc.kill()
