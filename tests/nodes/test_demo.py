@@ -130,3 +130,20 @@ def test_sigkill_of_the_servo_zeroes_the_wheels_within_cmd_timeout(tmp_path) -> 
     assert all(a == 0.0 and b == 0.0 for t, a, b in frames if t > zero_after[0])
     base_log = (tmp_path / "logs" / "base.log").read_text()
     assert "no valid command for 0.100 s: wheels to zero" in base_log
+
+
+def test_a_bad_demo_table_exits_2_with_one_log_line(tmp_path, caplog: pytest.LogCaptureFixture) -> None:
+    from wmr_hil.config import dump_toml
+    from wmr_hil.nodes.demo import main
+
+    data = demo_scenario_dict()
+    data["demo"] = {"layout": "sideways"}
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(dump_toml(data))
+    with pytest.raises(SystemExit) as exit_:
+        main(["--scenario", str(scenario), "--run-dir", str(tmp_path / "run")])
+    assert exit_.value.code == 2
+    assert [r.getMessage() for r in caplog.records] == [
+        "[demo] layout must be one of processes, composed, got 'sideways'"
+    ]
+    assert not (tmp_path / "run").exists()  # refused before anything was written or started
