@@ -257,7 +257,7 @@ def _moved(key: str) -> str:
 
 def grabber_settings(data: Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> GrabberSettings:
     """[grabber]'s shared keys from config document ``data``, with the command line's ``overrides``
-    (a flat mapping, None: not given; the backends' keys among them are ``camera_from_config``'s).
+    (a flat mapping, None: not given; the backends' keys among them are ``backend_settings``'s).
 
     A key of the old single table is refused with the table it moved to. An override ``source``
     naming a recording (``replay:FILE``) selects the replay backend unless ``backend`` is given too.

@@ -205,3 +205,25 @@ def test_tracks_message_sorts_by_id_and_owns_its_pixels(ids: tuple[int, ...]) ->
     assert np.array_equal(msg.uv, uv[order]) and msg.uv.shape == (len(ids), 2)
     assert (msg.stamp_ns, msg.seq, msg.camera_id) == (11, 12, 3)
     assert not np.shares_memory(msg.uv, points.uv)
+
+
+def test_the_demos_child_config_carries_the_sim_cameras_table(tmp_path) -> None:
+    """A scenario's [grabber.sim] reaches the camera process through the config the demo writes for
+    its children (nodes/demo.py process_config, written by dump_toml), as [grabber.sim]."""
+    import tomllib
+
+    from wmr_hil.drivers.camera import backend_settings, grabber_settings
+
+    from wmr_hil.closed_loop.scenario import scenario_from_dict
+    from wmr_hil.config import dump_toml
+    from wmr_hil.nodes.demo import demo_scenario_dict, process_config
+
+    data = demo_scenario_dict()
+    data["grabber"] = {"fps": 50.0, "sim": {"noise": 2.0, "blur": 0.5}}
+    doc = process_config(data, scenario_from_dict(data), tmp_path, "demo-test", "tcp/127.0.0.1:1")
+    text = dump_toml(doc)
+    assert "[grabber.sim]\nnoise = 2.0\nblur = 0.5\n" in text
+    child = tomllib.loads(text)
+    grabber = grabber_settings(child)
+    assert (grabber.backend, grabber.fps) == ("sim", 50.0)
+    assert backend_settings(grabber, child) == SimSettings(noise=2.0, blur=0.5)
