@@ -127,6 +127,10 @@ def test_main_runs_a_few_frames_and_reports_bad_config(tmp_path, zenoh_router: Z
     config.write_text(text + "noise = 2\n")
     assert _exit_status(["--config", str(config), "--frames", "1"]) == 2
     assert "[grabber] noise moved to [grabber.sim]" in caplog.text
+    # a typo in the backend's own table, found before the rest of the config ([target] missing here)
+    config.write_text('[grabber]\nbackend = "sim"\n[grabber.sim]\nnosie = 2.0\n')
+    assert _exit_status(["--config", str(config)]) == 2
+    assert "[grabber.sim] has unknown keys ['nosie']; known: ['blur', 'board_margin', 'dot_radius'" in caplog.text
     # a failure at run time: exit 1
     config.write_text(text.replace('backend = "sim"', 'backend = "opencv"') + '[grabber.opencv]\nsource = "none.avi"\n')
     assert _exit_status(["--config", str(config), "--frames", "1"]) == 1

@@ -45,7 +45,8 @@ from wmr_hil.drivers.camera import (
     Camera,
     CameraScene,
     GrabberSettings,
-    camera_from_config,
+    backend_settings,
+    camera_backend,
     grabber_settings,
 )
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
@@ -335,10 +336,11 @@ def main(argv: list[str] | None = None) -> int:
         zenoh_settings = section(ZenohSettings, data, "zenoh")
         overrides = grabber_overrides(args)
         settings = grabber_settings(data, overrides)
+        own = backend_settings(settings, data, overrides)  # [grabber.<backend>]: its keys checked first too
         scene = scene_from_config(data, need_target=settings.backend == "sim" or not settings.teach_file)
         taught, intrinsics = taught_image(settings, scene)
         pipeline = build_pipeline(settings, taught, intrinsics)
-        camera = camera_from_config(settings, data, scene, overrides)
+        camera = camera_backend(settings.backend).from_settings(settings, own, scene)
     process_name = "camera" if settings.camera == "cam0" else f"camera-{settings.camera}"
     latency_log = open(args.latency_log, "w") if args.latency_log else None  # noqa: SIM115
     try:
