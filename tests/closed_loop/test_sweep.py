@@ -142,7 +142,14 @@ def test_runaway_and_false_convergence_are_read_from_the_truth() -> None:
     start = math.hypot(sc.start.x, sc.start.y)
     far = dataclasses.replace(result.trace, x=result.trace.x - (RUNAWAY_MARGIN + 0.1 + start))
     assert end_reason(dataclasses.replace(result, trace=far)) == "runaway"
-    assert end_reason(dataclasses.replace(result, final_mode="degenerate")) == "degenerate"
+    # Degenerate at every update of the last second: it stood for want of a measurement; at the last
+    # update only: it was still running (the frame is counted, the run timed out).
+    n = len(result.trace.modes)
+    stood = dataclasses.replace(result.trace, modes=("degenerate",) * n)
+    assert end_reason(dataclasses.replace(result, final_mode="degenerate", trace=stood)) == "degenerate"
+    flicker = dataclasses.replace(result.trace, modes=("running",) * (n - 2) + ("degenerate",) * 2)
+    assert end_reason(dataclasses.replace(result, final_mode="degenerate", trace=flicker)) == "timeout"
+    assert summary(result)["estimate"]["n_star_error_deg"] < 1.0  # noise-free: the wall's normal
     said_done = summary(dataclasses.replace(result, converged=True))
     assert said_done["end_reason"] == "converged" and said_done["false_convergence"]
     assert sweep.failure_cause(said_done) == "false convergence"

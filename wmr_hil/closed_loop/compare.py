@@ -6,6 +6,11 @@ robot's actuator: 1 m/s^2 and 4 rad/s^2 ramps, 0.05 s motor lag, one frame of la
 seed, so the rows differ only by the law. ``ideal`` is the same without noise, miscalibration or
 actuator (the scenario's own [sim] actuator is kept).
 Each target of COMPARE_TARGETS can be run: the scenario's own and ``grid16``, a larger, denser one.
+
+What this is not: an evaluation of the deployed path. ``realistic`` holds n* at its prior by default
+(``known_normal``), which the servo never does, and the seven starts are the ones the law was tuned
+on. ``wmr-hil sim --sweep`` (``wmr_hil.closed_loop.sweep``) is that evaluation: random cases, other
+targets and cameras, through the scenario path unchanged.
 """
 
 from __future__ import annotations

@@ -21,8 +21,10 @@ Every run ends for a reason (``summary``'s ``end_reason``, first that applies): 
 said so and ``stop_at_convergence`` stopped the run; ``false_convergence`` says whether the true error
 was then over the tolerance), ``behind target`` (the camera went past the target's plane at some
 point), ``runaway`` (it ended more than RUNAWAY_MARGIN farther from the goal than it started),
-``target lost``, ``degenerate`` or ``inconsistent`` (the servo's mode at the end: it stood still for
-want of a measurement), else ``timeout`` (still running when ``duration`` was up).
+``target lost``, ``degenerate`` or ``inconsistent`` (the servo was in that mode at every update of the
+last STALL_TIME: the robot stood for want of a measurement), else ``timeout`` (still running when
+``duration`` was up; a run whose frames are degenerate now and then ends so, its degenerate updates
+are counted in ``frames``).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.closed_loop.scenario import Scenario, SimSettings
-from wmr_hil.control.visual_servo import ServoMode, VisualServo
+from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels, pixels_from_m
 from wmr_hil.geometry.planar import plane_from_points, points_in_current_frame, q_from_pose, wrap_angle
 from wmr_hil.kinematics.limits import ramp_axis_with_mean
@@ -48,6 +50,9 @@ ACTUATOR_SUBSTEP = 0.001
 #: m, how much farther from the goal than its start a run may end before it counts as a runaway
 #: (issue 16: "no run may end farther from the goal than it started by more than 0.5 m").
 RUNAWAY_MARGIN = 0.5
+
+#: s, how long the servo must have stayed lost, degenerate or inconsistent for a run to have ended so.
+STALL_TIME = 1.0
 
 #: The values of ``summary``'s ``end_reason`` (module docstring), in the order they are tested.
 END_REASONS = ("converged", "behind target", "runaway", "target lost", "degenerate", "inconsistent", "timeout")
@@ -184,6 +189,7 @@ class SimResult:
     converged: bool
     steps: int
     final_reason: str = ""
+    final_estimate: ServoOutput | None = None
 
 
 def _measure(
@@ -235,12 +241,15 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
     t = 0.0
     mode = ServoMode.IDLE
     reason = ""
+    estimate: ServoOutput | None = None  # the last update that measured the pose
     step = 0
     for step in range(n_steps):
         t = step * sim.control_period
         ids, m, n_true_visible = _measure(scenario.target_points, pose, scenario, estimator_camera, rng, plane)
         out = servo.update(ids.tolist(), m, t)
         mode, reason = out.mode, out.reason
+        if math.isfinite(out.e_tx):
+            estimate = out
         # A law's own modes (polar_fov's approach, reposition, survey, align), recorded to say where a
         # run got stuck; a law without modes records "".
         law_modes.append(str(getattr(servo.law, "mode", "")))
@@ -293,7 +302,7 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
         w_real=a[:, 10],
         law_modes=tuple(law_modes),
     )
-    return SimResult(scenario, trace, mode.value, servo.converged, step + 1, reason)
+    return SimResult(scenario, trace, mode.value, servo.converged, step + 1, reason, estimate)
 
 
 def time_to_tolerance(trace: SimTrace, tol_position: float, tol_angle: float) -> float | None:
@@ -314,9 +323,12 @@ def end_reason(result: SimResult) -> str:
         return "behind target"
     if math.hypot(tr.x[-1], tr.y[-1]) > math.hypot(sc.start.x, sc.start.y) + RUNAWAY_MARGIN:
         return "runaway"
-    lost = {ServoMode.LOST.value: "target lost", ServoMode.DEGENERATE.value: "degenerate"}
-    lost[ServoMode.INCONSISTENT.value] = "inconsistent"
-    return lost.get(result.final_mode, "timeout")
+    stalled = {ServoMode.LOST.value: "target lost", ServoMode.DEGENERATE.value: "degenerate"}
+    stalled[ServoMode.INCONSISTENT.value] = "inconsistent"
+    last = tr.modes[:-1][-max(1, math.ceil(STALL_TIME / sc.sim.control_period - 1e-9)) :]
+    if result.final_mode in stalled and all(m == result.final_mode for m in last):
+        return stalled[result.final_mode]
+    return "timeout"
 
 
 def _counts(labels: tuple[str, ...]) -> dict[str, int]:
@@ -332,8 +344,10 @@ def summary(result: SimResult) -> dict[str, Any]:
     ``end_reason`` (``END_REASONS``), ``false_convergence`` (the servo said converged while the true
     error was over the tolerance), ``final_reason`` (the servo's last reason text), ``start_distance``
     and ``final_distance`` (m from the goal), ``behind_target`` (the camera was ever past the target's
-    plane), ``frames`` (control updates per servo mode; the final row is not an update) and, for a law
-    with modes, ``law_frames`` (updates per law mode) and ``law_mode`` (the last one).
+    plane), ``frames`` (control updates per servo mode; the final row is not an update), ``estimate``
+    (the servo's last measurement: theta, e_tx and e_ty (e_t/x_i*), n*, and n*'s angle from the target's
+    true normal in degrees; null if it measured nothing) and, for a law with modes, ``law_frames``
+    (updates per law mode) and ``law_mode`` (the last one).
     """
     tr, sc = result.trace, result.scenario
     n_points = len(sc.target_points)
@@ -341,6 +355,18 @@ def summary(result: SimResult) -> dict[str, Any]:
     within = e_t <= sc.sim.tol_position and abs(e_o) <= sc.sim.tol_angle
     behind = bool((distance_to_plane(target_plane(sc.target_points), tr.x, tr.y) <= 0.0).any())
     law_modes = tr.law_modes[:-1] if tr.law_modes else ()
+    est = result.final_estimate
+    estimate = None
+    if est is not None:
+        n_true = target_plane(sc.target_points).n_star
+        cos_n = float(np.clip(np.dot(est.n_star, n_true) / max(np.linalg.norm(est.n_star), 1e-300), -1.0, 1.0))
+        estimate = {
+            "theta": est.theta,
+            "e_tx": est.e_tx,
+            "e_ty": est.e_ty,
+            "n_star": list(est.n_star),
+            "n_star_error_deg": math.degrees(math.acos(cos_n)),
+        }
     out = {
         "law": sc.servo.law,
         "start": {"x": sc.start.x, "y": sc.start.y, "theta": sc.start.theta},
@@ -362,6 +388,7 @@ def summary(result: SimResult) -> dict[str, Any]:
         "final_distance": math.hypot(float(tr.x[-1]), float(tr.y[-1])),
         "behind_target": behind,
         "frames": _counts(tr.modes[:-1]),
+        "estimate": estimate,
         "peak_v": float(np.abs(tr.v).max()),
         "peak_w": float(np.abs(tr.w).max()),
         "steps": result.steps,
