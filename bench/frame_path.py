@@ -21,7 +21,7 @@ from typing import Any
 
 import can
 import numpy as np
-from wmr_hil.drivers.base_driver import CanBase
+from wmr_hil.drivers.base_driver import driver_from_settings
 from wmr_hil.drivers.can_bus import open_bus
 
 from wmr_hil.closed_loop.scenario import scenario_from_dict
@@ -56,7 +56,10 @@ def run(fps: float = 955.0, frames: int = 3000) -> dict[str, Any]:
     bus = open_bus(f"virtual:{channel}")
     servo, intrinsics = parts.servo.servo, parts.servo.intrinsics
     try:
-        with parts.camera as cam, CanBase(bus, parts.base) as driver:  # both configured and active
+        with (
+            parts.camera as cam,
+            driver_from_settings(parts.base, bus, options=parts.base_options) as driver,
+        ):  # both configured and active
             for k in range(frames + WARMUP):
                 marks = [(time.perf_counter_ns(), time.thread_time_ns())]
                 frame = cam.grab()

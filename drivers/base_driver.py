@@ -5,6 +5,19 @@ and ``_read_feedback`` (collect what the base reported), both abstract, so a bac
 be made (python-can's ``BusABC`` does the same). ``CanBase`` speaks drivers/wmr_base.dbc on any
 python-can bus; ``LoopbackBase`` is an ideal in-process base for contract tests.
 
+Protocols: [base] ``protocol`` names the driver that speaks the base's protocol on the bus; every one
+of them is a ``BaseDriver``, so the limits, ramps, watchdog, odometry, health and latency records
+below are the same for each. ``PROTOCOLS`` maps the name to "module:Class", imported on first use
+(``driver_class``), so a missing library (canopen) breaks only its own protocol::
+
+    wmr      wmr_hil.drivers.base_driver:CanBase   [base.wmr]     drivers/wmr_base.dbc, the simulator's reference
+    cia402   wmr_hil.drivers.cia402:Cia402Base     [base.cia402]  per-wheel CANopen CiA 402 drives
+    agilex   wmr_hil.drivers.agilex:AgilexBase     [base.agilex]  AgileX Scout/Hunter/Tracer/Ranger (ugv_sdk)
+
+[base] holds what every protocol shares; each protocol's own keys are its table [base.<protocol>],
+the fields of its driver's ``settings_type``. ``base_config`` reads both from a config document and
+``driver_from_settings`` builds the driver of [base] protocol on a bus, as every process does.
+
     command(v, w)  ->  finite and within the protocol's range? (else CommandError, counted)
                    ->  limited: one common scale into v_max, w_max, then on a differential base one
                        more into wheel_speed_max (``wmr_hil.kinematics.limits``, policy 1: the
@@ -23,19 +36,21 @@ while a loop calls ``spin_once``.
 
 from __future__ import annotations
 
+import importlib
 import logging
 import math
 import time
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Self
+from typing import Any, ClassVar, NamedTuple, Self
 
 import can
 from wmr_hil.drivers.can_protocol import BaseProtocol, BaseStatus
 
-from wmr_hil.errors import CommandError, DeviceError, MessageError
+from wmr_hil.config import section
+from wmr_hil.errors import CommandError, ConfigError, DeviceError, MessageError
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
 from wmr_hil.kinematics.limits import Twist2D, ramp_twist, saturate_twist
 from wmr_hil.kinematics.odometry import OdometryState, odometry_update
@@ -47,11 +62,19 @@ log = logging.getLogger(__name__)
 ORIGIN = Pose2D(0.0, 0.0, 0.0)
 STOP = Twist2D(0.0, 0.0)
 
+#: [base] protocol -> the driver speaking it, "module:Class"; its own keys are the table [base.<protocol>]
+PROTOCOLS: dict[str, str] = {
+    "wmr": "wmr_hil.drivers.base_driver:CanBase",
+    "cia402": "wmr_hil.drivers.cia402:Cia402Base",
+    "agilex": "wmr_hil.drivers.agilex:AgilexBase",
+}
+
 
 @dataclass(frozen=True)
 class BaseSettings:
     """[base]: the motor driver. Speeds in m/s and rad/s, accelerations per second, times in seconds."""
 
+    protocol: str = "wmr"  # "wmr" | "cia402" | "agilex" (PROTOCOLS); its own keys are in [base.<protocol>]
     can: str = "socketcan:can0"  # see wmr_hil.drivers.can_bus.open_bus
     kinematics: str = "synchro"  # or "differential"
     wheel_radius: float = 0.1  # differential only
@@ -68,6 +91,8 @@ class BaseSettings:
     feedback_timeout: float = 0.5  # no feedback for this long -> health WARN
 
     def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise ConfigError(f"[base] protocol {self.protocol!r} is unknown; known: {sorted(PROTOCOLS)}")
         if self.kinematics not in tuple(DriveKind):
             raise ValueError(f"kinematics must be one of {[k.value for k in DriveKind]}, got {self.kinematics!r}")
         for name in ("v_max", "w_max", "wheel_speed_max", "a_max", "alpha_max", "cmd_timeout", "rate_hz"):
@@ -154,11 +179,36 @@ class LatencyLog:
         }
 
 
+@dataclass(frozen=True)
+class NoOptions:
+    """The table of a protocol that has no keys of its own ([base.wmr])."""
+
+
 class BaseDriver(HardwarePart, ABC):
     """Shared work of every base backend. Subclasses implement ``_write_axes`` and ``_read_feedback``,
-    and set ``_axis_limits`` to the largest |a|, |b| their base accepts."""
+    and set ``_axis_limits`` to the largest |a|, |b| their base accepts. A protocol's driver (one of
+    ``PROTOCOLS``) also sets ``settings_type``, the dataclass of its table [base.<protocol>], and
+    implements ``from_bus``."""
 
     part_name = "driver"
+    #: the dataclass of the protocol's own table [base.<protocol>], whose fields are its keys
+    settings_type: ClassVar[type[Any]] = NoOptions
+
+    @classmethod
+    def from_bus(
+        cls,
+        bus: can.BusABC,
+        settings: BaseSettings,
+        options: Any,
+        *,
+        reopen: Callable[[], can.BusABC] | None = None,
+        start: Pose2D = ORIGIN,
+        clock: Callable[[], float] = time.monotonic,
+        wall_ns: Callable[[], int] = time.time_ns,
+    ) -> BaseDriver:
+        """The driver on ``bus`` (which it then owns), from [base] ``settings`` and its table ``options``
+        (a ``settings_type``); ``reopen`` builds a fresh bus after failed sends. Unconfigured."""
+        raise NotImplementedError(f"{cls.__name__} does not run on a CAN bus")
 
     def __init__(
         self,
@@ -383,11 +433,25 @@ class BaseDriver(HardwarePart, ABC):
 
 
 class CanBase(BaseDriver):
-    """The base on a python-can bus, speaking drivers/wmr_base.dbc.
+    """The base on a python-can bus, speaking drivers/wmr_base.dbc ([base] protocol "wmr").
 
     ``reopen`` (optional) builds a fresh bus after ``reopen_after`` consecutive failed sends; the old
     bus is shut down. The driver owns the bus: ``close`` shuts it down.
     """
+
+    @classmethod
+    def from_bus(
+        cls,
+        bus: can.BusABC,
+        settings: BaseSettings,
+        options: Any,
+        *,
+        reopen: Callable[[], can.BusABC] | None = None,
+        start: Pose2D = ORIGIN,
+        clock: Callable[[], float] = time.monotonic,
+        wall_ns: Callable[[], int] = time.time_ns,
+    ) -> CanBase:
+        return cls(bus, settings, reopen=reopen, start=start, clock=clock, wall_ns=wall_ns)
 
     def __init__(
         self,
@@ -543,3 +607,99 @@ class LoopbackBase(BaseDriver):
         self._advance()
         pa, pb = (round(p / self.SCALE) for p in self._position)
         return [WheelFeedback(*self._speeds, pa, pb, self.SCALE, self.SCALE)]
+
+
+# --- the protocols' registry and the config ------------------------------------------------------------
+
+
+def load_registered(registry: Mapping[str, str], name: str, key: str, base: type[Any]) -> type[Any]:
+    """The class registered as ``name`` in ``registry`` ("module:Class"), imported now; ConfigError naming
+    ``key`` (the config key that chose it) when unknown, or when its module or library cannot be
+    imported (the installation's fault, found before anything moved)."""
+    try:
+        target = registry[name]
+    except KeyError:
+        raise ConfigError(f"{key} {name!r} is unknown; known: {sorted(registry)}") from None
+    module_name, _, class_name = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ConfigError(f"{key} {name!r} cannot be loaded ({target}): {err}") from err
+    cls = getattr(module, class_name, None)
+    if not (isinstance(cls, type) and issubclass(cls, base)):
+        raise ConfigError(f"{key} {name!r}: {target} is not a {base.__name__}")
+    return cls
+
+
+def driver_class(protocol: str) -> type[BaseDriver]:
+    """The driver of [base] ``protocol``, imported now; ConfigError if unknown or not installed."""
+    return load_registered(PROTOCOLS, protocol, "[base] protocol", BaseDriver)
+
+
+def protocol_tables(data: Mapping[str, Any], name: str, protocols: Mapping[str, str]) -> tuple[dict, dict]:
+    """Table ``[name]`` of ``data`` split into its own keys and its protocols' tables [name.<protocol>];
+    ConfigError for a table that names no protocol, or a protocol's entry that is not a table."""
+    raw = data.get(name, {})
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"[{name}] must be a table")
+    for protocol in set(raw) & set(protocols):
+        if not isinstance(raw[protocol], Mapping):
+            raise ConfigError(f"[{name}.{protocol}] must be a table")
+    stray = sorted(k for k, v in raw.items() if isinstance(v, Mapping) and k not in protocols)
+    if stray:
+        raise ConfigError(f"[{name}] has tables {stray} of no protocol; known: {sorted(protocols)}")
+    flat = {k: v for k, v in raw.items() if k not in protocols}
+    return flat, {k: v for k, v in raw.items() if k in protocols}
+
+
+def base_settings(data: Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> BaseSettings:
+    """[base]'s shared keys from config document ``data`` with the command line's ``overrides`` (None:
+    not given); the protocols' tables [base.<protocol>] are ``protocol_options``'s."""
+    flat, _ = protocol_tables(data, "base", PROTOCOLS)
+    return section(BaseSettings, {"base": flat}, "base", overrides)
+
+
+def protocol_options(settings: BaseSettings, data: Mapping[str, Any]) -> Any:
+    """[base.<protocol>] of ``data`` for [base] protocol, as its driver's ``settings_type`` (the driver's
+    module imported now: ConfigError if it cannot be)."""
+    cls = driver_class(settings.protocol)
+    _, tables = protocol_tables(data, "base", PROTOCOLS)
+    table = f"base.{settings.protocol}"
+    return section(cls.settings_type, {table: tables.get(settings.protocol, {})}, table)
+
+
+class BaseConfig(NamedTuple):
+    """[base] and its protocol's table, read and checked before anything is opened."""
+
+    settings: BaseSettings
+    options: Any
+
+
+def base_config(data: Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> BaseConfig:
+    """[base] and [base.<protocol>] of config document ``data`` (ConfigError naming the table and key)."""
+    settings = base_settings(data, overrides)
+    return BaseConfig(settings, protocol_options(settings, data))
+
+
+def driver_from_settings(
+    settings: BaseSettings,
+    bus: can.BusABC,
+    *,
+    options: Any = None,
+    reopen: Callable[[], can.BusABC] | None = None,
+    start: Pose2D = ORIGIN,
+    clock: Callable[[], float] = time.monotonic,
+    wall_ns: Callable[[], int] = time.time_ns,
+) -> BaseDriver:
+    """The driver of [base] protocol on ``bus`` (unconfigured; it owns the bus from here, and shuts it
+    down if it cannot be built); ``options`` its table [base.<protocol>] (None: that table's defaults)."""
+    try:
+        cls = driver_class(settings.protocol)
+        if options is None:
+            options = cls.settings_type()
+        elif not isinstance(options, cls.settings_type):
+            raise ConfigError(f"[base.{settings.protocol}] given as {type(options).__name__}")
+        return cls.from_bus(bus, settings, options, reopen=reopen, start=start, clock=clock, wall_ns=wall_ns)
+    except BaseException:
+        bus.shutdown()
+        raise

@@ -13,17 +13,31 @@ Each ``step(dt)``:
 5. sends the feedback frames at ``feedback_rate_hz`` and BASE_STATUS at ``status_rate_hz``.
 
 No I/O but its bus and no clock of its own: time is the sum of the steps.
+
+Protocols: ``wmr-hil sim-base`` simulates the base of [base] ``protocol``, the same key the driver
+reads. ``SIM_BASES`` maps it to "module:Class" (a ``SimulatedBase``), imported on first use
+(``sim_base_class``); [sim_base] holds what every simulated base shares (the motors, encoders, rates,
+the command timeout), each protocol's own keys are its table [sim_base.<protocol>]::
+
+    wmr      wmr_hil.sim_backends.sim_base:SimBase          drivers/wmr_base.dbc (this module)
+    cia402   wmr_hil.sim_backends.sim_cia402:SimCia402Base  simulated CiA 402 wheel drives
+    agilex   wmr_hil.sim_backends.sim_agilex:SimAgilexBase  a simulated AgileX base
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import can
+from wmr_hil.drivers.base_driver import NoOptions, load_registered, protocol_tables
 from wmr_hil.drivers.can_protocol import BaseProtocol, DriveState, counter_accepted
 
+from wmr_hil.config import section
 from wmr_hil.errors import MessageError
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
@@ -31,6 +45,13 @@ from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
 log = logging.getLogger(__name__)
 
 ORIGIN = Pose2D(0.0, 0.0, 0.0)
+
+#: [base] protocol -> the simulated base speaking it, "module:Class"; its own keys are [sim_base.<protocol>]
+SIM_BASES: dict[str, str] = {
+    "wmr": "wmr_hil.sim_backends.sim_base:SimBase",
+    "cia402": "wmr_hil.sim_backends.sim_cia402:SimCia402Base",
+    "agilex": "wmr_hil.sim_backends.sim_agilex:SimAgilexBase",
+}
 
 
 @dataclass(frozen=True)
@@ -87,8 +108,57 @@ class SimBaseStats:
         return self.rejected_checksum + self.rejected_counter + self.rejected_other
 
 
-class SimBase:
+class SimulatedBase(ABC):
+    """What ``wmr-hil sim-base`` steps, whatever the protocol: ``step(dt)`` reads the bus, moves and
+    reports; ``pose`` is the true pose in F* (what the simulated camera renders from), ``timed_out``
+    whether it stopped for want of commands, ``stats`` counts ``accepted``, ``rejected`` and
+    ``send_errors`` (the process's Health)."""
+
+    #: the dataclass of the protocol's own table [sim_base.<protocol>], whose fields are its keys
+    settings_type: ClassVar[type[Any]] = NoOptions
+    pose: Pose2D
+    stats: Any
+
+    @classmethod
+    @abstractmethod
+    def from_settings(cls, bus: can.BusABC, settings: SimBaseSettings, options: Any, start: Pose2D) -> SimulatedBase:
+        """The simulated base on ``bus`` from [sim_base] and its table ``options`` (a ``settings_type``)."""
+
+    @abstractmethod
+    def step(self, dt: float) -> None:
+        """Advance the simulation by ``dt`` seconds."""
+
+    @property
+    @abstractmethod
+    def timed_out(self) -> bool:
+        """Stopped because no valid command came for its command timeout."""
+
+
+def sim_base_class(protocol: str) -> type[SimulatedBase]:
+    """The simulated base of [base] ``protocol``, imported now; ConfigError if unknown or not installed."""
+    return load_registered(SIM_BASES, protocol, "[base] protocol", SimulatedBase)
+
+
+def sim_base_settings(data: Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> SimBaseSettings:
+    """[sim_base]'s shared keys from ``data`` with ``overrides``; its protocols' tables are ``sim_options``'s."""
+    flat, _ = protocol_tables(data, "sim_base", SIM_BASES)
+    return section(SimBaseSettings, {"sim_base": flat}, "sim_base", overrides)
+
+
+def sim_options(protocol: str, data: Mapping[str, Any]) -> Any:
+    """[sim_base.<protocol>] of ``data`` as the simulated base's ``settings_type``."""
+    cls = sim_base_class(protocol)
+    _, tables = protocol_tables(data, "sim_base", SIM_BASES)
+    table = f"sim_base.{protocol}"
+    return section(cls.settings_type, {table: tables.get(protocol, {})}, table)
+
+
+class SimBase(SimulatedBase):
     """The simulated drive on ``bus``; ``pose`` is the true pose in F*, ``twist`` the realised twist."""
+
+    @classmethod
+    def from_settings(cls, bus: can.BusABC, settings: SimBaseSettings, options: Any, start: Pose2D) -> SimBase:
+        return cls(bus, settings, start)
 
     def __init__(
         self,

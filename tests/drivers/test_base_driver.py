@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Iterator
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import can
 import numpy as np
@@ -18,11 +18,12 @@ from wmr_hil.drivers.base_driver import (
     CommandError,
     Lifecycle,
     LoopbackBase,
+    NoOptions,
 )
 from wmr_hil.drivers.can_protocol import BaseProtocol, load_database
 
 from tests.drivers.conftest import FakeClock
-from wmr_hil.errors import DeviceError, LifecycleError
+from wmr_hil.errors import ConfigError, DeviceError, LifecycleError
 from wmr_hil.kinematics.drive import DriveKind, Twist
 
 SETTINGS = BaseSettings(can="virtual:test", v_max=1.0, w_max=2.0, a_max=1.0, alpha_max=4.0, cmd_timeout=0.1)
@@ -448,3 +449,56 @@ class TestCommandPath:
             t - a for t, (_, a) in zip(sent, expected_latency, strict=True) if a > 0
         ]
         driver.close()
+
+
+class TestProtocols:
+    """The seam: [base] protocol picks the driver, [base.<protocol>] its own keys."""
+
+    def test_the_default_protocol_is_the_dbc_one(self) -> None:
+        from wmr_hil.drivers.base_driver import base_config, driver_from_settings
+
+        settings, options = base_config({})
+        assert settings.protocol == "wmr" and options == NoOptions()
+        driver = driver_from_settings(settings, can.Bus(interface="virtual", channel="seam-default"))
+        assert type(driver) is CanBase
+        driver.close()
+
+    def test_every_registered_protocol_is_a_base_driver(self) -> None:
+        from wmr_hil.drivers.base_driver import PROTOCOLS, driver_class
+
+        assert set(PROTOCOLS) == {"wmr", "cia402", "agilex"}
+        for name in PROTOCOLS:
+            try:
+                cls = driver_class(name)
+            except ConfigError as err:  # a protocol being written elsewhere: its error names the key
+                assert f"[base] protocol {name!r} cannot be loaded" in str(err)
+                continue
+            assert issubclass(cls, BaseDriver)
+
+    def test_unknown_protocol_names_the_key_and_the_known_ones(self) -> None:
+        from wmr_hil.drivers.base_driver import base_config
+
+        with pytest.raises(
+            ConfigError, match=r"\[base\] protocol 'ros' is unknown; known: \['agilex', 'cia402', 'wmr'\]"
+        ):
+            base_config({"base": {"protocol": "ros"}})
+
+    def test_a_protocol_table_must_be_a_table(self) -> None:
+        from wmr_hil.drivers.base_driver import base_config
+
+        with pytest.raises(ConfigError, match=r"\[base.agilex\] must be a table"):
+            base_config({"base": {"agilex": 3}})
+
+    def test_options_of_another_protocol_are_refused(self) -> None:
+        from wmr_hil.drivers.base_driver import driver_from_settings
+
+        bus = can.Bus(interface="virtual", channel="seam-options")
+
+        @dataclass(frozen=True)
+        class Other:
+            x: int = 1
+
+        with pytest.raises(ConfigError, match=r"\[base.wmr\] given as Other"):
+            driver_from_settings(BaseSettings(), bus, options=Other())
+        with pytest.raises(can.CanOperationError):  # the bus it was handed is shut down
+            bus.send(can.Message(arbitration_id=1))

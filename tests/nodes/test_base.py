@@ -104,6 +104,15 @@ def test_a_command_whose_frame_was_not_sent_writes_no_latency_line(monkeypatch) 
         ("[base]\nv_maxx = 1.0\n", [], "v_maxx"),  # an unknown key
         ("[base]\nv_max = -1.0\n", [], "v_max"),  # outside its bounds
         ("", ["--can", "can0"], "CAN bus 'can0' must be one of"),  # a malformed bus spec
+        # the protocol seam: an unknown protocol names the key and the known ones ...
+        (
+            '[base]\nprotocol = "canopen"\n',
+            [],
+            "[base] protocol 'canopen' is unknown; known: ['agilex', 'cia402', 'wmr']",
+        ),
+        # ... a protocol's table takes only its own keys, and a table of no protocol is refused
+        ("[base.wmr]\nrate = 3\n", [], "[base.wmr] has unknown keys ['rate']"),
+        ("[base.ros]\nx = 1\n", [], "[base] has tables ['ros'] of no protocol"),
     ],
 )
 def test_bad_input_exits_2_before_anything_opens(tmp_path, caplog, toml: str, argv: list[str], message: str) -> None:
@@ -133,3 +142,18 @@ def test_a_device_missing_at_run_time_exits_1(monkeypatch, caplog) -> None:
         main(["--can", "slcan:/dev/ttyNOPE@500000"])
     assert exit_.value.code == 1
     assert "no serial device /dev/ttyNOPE" in caplog.text
+
+
+def test_a_protocol_whose_module_cannot_be_imported_exits_2(tmp_path, monkeypatch, caplog) -> None:
+    """A registered protocol whose module (or its library, canopen) is missing is bad input, found
+    before anything opens: one line naming the key and the module, no traceback."""
+    from wmr_hil.drivers import base_driver
+
+    monkeypatch.setitem(base_driver.PROTOCOLS, "cia402", "wmr_hil.drivers.no_such_module:Cia402Base")
+    config = tmp_path / "base.toml"
+    config.write_text('[base]\nprotocol = "cia402"\n')
+    with caplog.at_level(logging.ERROR, logger="wmr_hil.base"), pytest.raises(SystemExit) as exit_:
+        main(["--config", str(config)])
+    assert exit_.value.code == 2
+    assert "[base] protocol 'cia402' cannot be loaded (wmr_hil.drivers.no_such_module:Cia402Base)" in caplog.text
+    assert "Traceback" not in caplog.text

@@ -134,3 +134,27 @@ def test_driver_and_sim_base_agree(bus_pair, kind: str) -> None:
         assert odom.pose.theta == pytest.approx(sim.pose.theta, abs=0.01)
         assert sim.stats.rejected == 0 and driver.stats.feedback_rejected == 0 and driver.stats.feedback_lost == 0
         assert driver.status is not None and driver.status.state is DriveState.ENABLED
+
+
+def test_the_simulated_base_of_each_protocol_is_registered() -> None:
+    """sim-base picks its base from [base] protocol, the driver's key: the same names on both sides."""
+    from wmr_hil.drivers.base_driver import PROTOCOLS
+    from wmr_hil.sim_backends.sim_base import SIM_BASES, sim_base_class
+
+    assert set(SIM_BASES) == set(PROTOCOLS)
+    assert sim_base_class("wmr") is SimBase
+
+
+def test_sim_base_with_an_unknown_protocol_exits_2(tmp_path, caplog) -> None:
+    import logging
+
+    import pytest
+
+    from wmr_hil.nodes.sim_base import main
+
+    config = tmp_path / "sim.toml"
+    config.write_text('[base]\nprotocol = "ros"\n')
+    with caplog.at_level(logging.ERROR, logger="wmr_hil.sim_base"), pytest.raises(SystemExit) as exit_:
+        main(["--config", str(config)])
+    assert exit_.value.code == 2
+    assert "[base] protocol 'ros' is unknown; known: ['agilex', 'cia402', 'wmr']" in caplog.text

@@ -1,8 +1,10 @@
 """``wmr-hil base``: the motor driver process. VelocityCommand in, CAN wheel commands out, odometry back.
 
-    wmr-hil base --config deploy/wmr-hil.toml [--can socketcan:can0] [--robot wmr1]
+    wmr-hil base --config deploy/wmr-hil.toml [--protocol wmr|cia402|agilex] [--can socketcan:can0] [--robot wmr1]
 
-Tables: [robot] name, [zenoh] (ZenohSettings), [base] (wmr_hil.drivers.base_driver.BaseSettings). Each valid
+Tables: [robot] name, [zenoh] (ZenohSettings), [base] (wmr_hil.drivers.base_driver.BaseSettings) and
+the table of its protocol, [base.<protocol>] (docs/drives.md): every protocol's driver is a
+``BaseDriver``, so what follows holds for each. Each valid
 command is sent on the bus at once (then at [base] rate_hz); commands wait in a ring of two
 (``Node.subscribe_latest``), so a driver that falls behind applies the newest ones and counts the
 ones it skipped (sequence gaps) as ``dropped`` in its Health, with the failed sends. Each command's
@@ -24,7 +26,7 @@ import zenoh
 
 from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, load_toml, section
-from wmr_hil.drivers.base_driver import BaseDriver, BaseSettings, CanBase, CommandError
+from wmr_hil.drivers.base_driver import PROTOCOLS, BaseDriver, CommandError, base_config, driver_from_settings
 from wmr_hil.drivers.can_bus import parse_bus_spec
 from wmr_hil.errors import WmrError
 from wmr_hil.messages import Health, HealthLevel, Odometry, RejectCounter, VelocityCommand
@@ -42,6 +44,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="wmr-hil base", description=__doc__.split("\n")[0])
     p.add_argument("--config", type=Path, help="TOML with [robot], [zenoh], [base]")
     p.add_argument("--robot", help="override [robot] name")
+    p.add_argument("--protocol", choices=sorted(PROTOCOLS), help="override [base] protocol (default wmr)")
     p.add_argument(
         "--can", help="override [base] can: socketcan:can0, slcan:/dev/ttyUSB0@500000, virtual:X, zenoh:can0"
     )
@@ -202,19 +205,27 @@ def main(argv: list[str] | None = None) -> int:
         robot = section(RobotSettings, data, "robot", {"name": args.robot}).name
         zenoh_settings = section(ZenohSettings, data, "zenoh")
         overrides = {
+            "protocol": args.protocol,
             "can": args.can,
             "kinematics": args.kinematics,
             "cmd_timeout": args.cmd_timeout,
             "rate_hz": args.rate_hz,
         }
-        settings = section(BaseSettings, data, "base", overrides)
+        settings, options = base_config(data, overrides)  # the protocol's driver imported: one missing is 2
         parse_bus_spec(settings.can)  # a malformed spec is bad input too, found before anything moved
     latency_log = open(args.latency_log, "w", buffering=1) if args.latency_log else None  # noqa: SIM115
     try:
         with exits_with(1, log), Node(PROCESS, robot, zenoh_settings) as node:
             open_can = bus_opener(settings.can, robot, node.session)
-            with CanBase(open_can(), settings, reopen=open_can) as driver:  # configured and active
-                log.info("driving %s base on %s at %.0f Hz", settings.kinematics, settings.can, settings.rate_hz)
+            driver = driver_from_settings(settings, open_can(), options=options, reopen=open_can)
+            with driver:  # configured and active
+                log.info(
+                    "driving %s base (%s protocol) on %s at %.0f Hz",
+                    settings.kinematics,
+                    settings.protocol,
+                    settings.can,
+                    settings.rate_hz,
+                )
                 try:
                     run(node, driver, args.stats_period, latency_log)
                 finally:

@@ -41,6 +41,7 @@ from wmr_hil.bundled import resolve_scenario
 from wmr_hil.closed_loop.scenario import Scenario, default_scenario_dict, scenario_from_dict
 from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.config import dump_toml, load_toml, section
+from wmr_hil.drivers.base_driver import PROTOCOLS, base_config
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.launch.monitor import Monitor, ProgressLine, open_monitor_session, wait_for_sample
@@ -296,6 +297,11 @@ def main(argv: list[str] | None = None) -> int:
         "--record", action="store_true", default=None, help=f"also record every topic to {RECORDING_FILE}"
     )
     parser.add_argument(
+        "--protocol",
+        choices=sorted(PROTOCOLS),
+        help="the base's protocol, driver and simulated base alike (default: [base] protocol, else wmr)",
+    )
+    parser.add_argument(
         "--layout",
         choices=LAYOUTS,
         help="processes: base, camera and servo each a process (default); composed: `wmr-hil robot`, one process",
@@ -303,6 +309,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     with exits_with(2, log):
         data = load_toml(resolve_scenario(args.scenario)) if args.scenario else demo_scenario_dict()
+        if args.protocol is not None:  # [base] protocol reaches the driver and the simulated base alike
+            data = {**data, "base": {**data.get("base", {}), "protocol": args.protocol}}
+        base_config(data)  # [base] and its protocol's table, checked before a child starts
         scenario = scenario_from_dict(data)
         overrides = {"timeout": args.timeout, "record": args.record, "layout": args.layout}
         settings = section(DemoSettings, data, "demo", overrides)

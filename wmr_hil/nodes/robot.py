@@ -35,7 +35,7 @@ from typing import Any, TextIO
 
 from wmr_hil import sdnotify
 from wmr_hil.config import RobotSettings, load_toml, section
-from wmr_hil.drivers.base_driver import BaseSettings, CanBase
+from wmr_hil.drivers.base_driver import BaseSettings, base_config, driver_from_settings
 from wmr_hil.drivers.camera import Camera, GrabberSettings, camera_from_config, grabber_settings
 from wmr_hil.messages import HealthLevel
 from wmr_hil.nodes import base, camera, servo
@@ -101,6 +101,7 @@ class RobotParts:
     servo: servo.ServoSetup
     base: BaseSettings
     camera: Camera
+    base_options: Any = None  # [base.<protocol>] (None: its defaults)
 
 
 def build_parts(data: dict[str, Any], args: argparse.Namespace) -> RobotParts:
@@ -109,6 +110,7 @@ def build_parts(data: dict[str, Any], args: argparse.Namespace) -> RobotParts:
     grabber = grabber_settings(data, overrides)
     scene = camera.scene_from_config(data, need_target=grabber.backend == "sim" or not grabber.teach_file)
     taught, intrinsics = camera.taught_image(grabber, scene)
+    drive = base_config(data, {"can": args.can})
     return RobotParts(
         robot=section(RobotSettings, data, "robot").name,
         host=section(HostSettings, data, "host"),
@@ -116,8 +118,9 @@ def build_parts(data: dict[str, Any], args: argparse.Namespace) -> RobotParts:
         grabber=grabber,
         pipeline=camera.build_pipeline(grabber, taught, intrinsics),
         servo=servo.build_servo(data, args.servo_teach),
-        base=section(BaseSettings, data, "base", {"can": args.can}),
+        base=drive.settings,
         camera=camera_from_config(grabber, data, scene, overrides),
+        base_options=drive.options,
     )
 
 
@@ -158,7 +161,9 @@ def serve(
     servo_node = part_node("servo")
     frames = stack.enter_context(parts.camera)
     open_can = bus_opener(parts.base.can, parts.robot, driver_node.session)
-    driver = stack.enter_context(CanBase(open_can(), parts.base, reopen=open_can))
+    driver = stack.enter_context(
+        driver_from_settings(parts.base, open_can(), options=parts.base_options, reopen=open_can)
+    )
     commands = base.CommandInput(driver_node, driver, latency_log)
     setup = parts.servo
     servo_process = servo.ServoProcess(

@@ -208,9 +208,9 @@ def build_servo(data: dict[str, Any], teach_override: str | None = None) -> Serv
     actuator = None
     if "base" in data:
         # The motor driver's ramps on this robot: a law that predicts with its own twist must know them.
-        from wmr_hil.drivers.base_driver import BaseSettings
+        from wmr_hil.drivers.base_driver import base_settings
 
-        base = section(BaseSettings, data, "base")
+        base = base_settings(data)  # [base]'s own keys; its protocols' tables are the driver's
         actuator = ActuatorModel(a_max=base.a_max, alpha_max=base.alpha_max, lag=None)
     config = servo_config_from_table(data.get("controller", {}), intrinsics, actuator)
     if config.point not in teach.ids:

@@ -1,9 +1,11 @@
 """``wmr-hil sim-base``: the simulated base process. CAN commands in, CAN feedback out, TruePose over Zenoh.
 
-    wmr-hil sim-base --config scenario.toml [--can zenoh:can0] [--robot wmr1]
+    wmr-hil sim-base --config scenario.toml [--protocol wmr|cia402|agilex] [--can zenoh:can0] [--robot wmr1]
 
-Tables: [robot] name, [zenoh] (ZenohSettings), [sim_base] (SimBaseSettings), [start] x, y, theta (the
-start pose in F*, defaults as in wmr_hil.closed_loop.scenario: -1.0, 0.3, 0.3).
+Tables: [robot] name, [zenoh] (ZenohSettings), [base] protocol (the protocol the simulated base
+speaks: the driver's own key, so one config runs both ends), [sim_base] (SimBaseSettings) and the
+protocol's table [sim_base.<protocol>], [start] x, y, theta (the start pose in F*, defaults as in
+wmr_hil.closed_loop.scenario: -1.0, 0.3, 0.3).
 """
 
 from __future__ import annotations
@@ -17,11 +19,18 @@ from typing import Any
 
 from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, load_toml, section
+from wmr_hil.drivers.base_driver import PROTOCOLS, base_settings
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import HealthLevel, TruePose
 from wmr_hil.nodes.process import bus_opener, exits_with
 from wmr_hil.runtime import Node
-from wmr_hil.sim_backends.sim_base import SimBase, SimBaseSettings
+from wmr_hil.sim_backends.sim_base import (
+    SimBaseSettings,
+    SimulatedBase,
+    sim_base_class,
+    sim_base_settings,
+    sim_options,
+)
 from wmr_hil.transport import ZenohSettings
 
 log = logging.getLogger("wmr_hil.sim_base")
@@ -41,12 +50,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="wmr-hil sim-base", description=__doc__.split("\n")[0])
     p.add_argument("--config", type=Path, help="TOML with [robot], [zenoh], [sim_base], [start]")
     p.add_argument("--robot", help="override [robot] name")
+    p.add_argument("--protocol", choices=sorted(PROTOCOLS), help="override [base] protocol (default wmr)")
     p.add_argument("--can", help="override [sim_base] can (zenoh:can0, socketcan:vcan0, ...)")
     p.add_argument("--kinematics", choices=("synchro", "differential"), help="override [sim_base] kinematics")
     return p.parse_args(argv)
 
 
-def run(node: Node, sim: SimBase, settings: SimBaseSettings) -> None:
+def run(node: Node, sim: SimulatedBase, settings: SimBaseSettings) -> None:
     """Step the base at step_hz with measured dt; publish its true pose at pose_rate_hz."""
     pose_pub = node.publisher(topics.true_pose(node.robot))
     period = 1.0 / settings.step_hz
@@ -81,15 +91,17 @@ def main(argv: list[str] | None = None) -> int:
         data: dict[str, Any] = load_toml(args.config) if args.config else {}
         robot = section(RobotSettings, data, "robot", {"name": args.robot}).name
         zenoh_settings = section(ZenohSettings, data, "zenoh")
-        settings = section(SimBaseSettings, data, "sim_base", {"can": args.can, "kinematics": args.kinematics})
+        protocol = base_settings(data, {"protocol": args.protocol}).protocol
+        settings = sim_base_settings(data, {"can": args.can, "kinematics": args.kinematics})
+        options = sim_options(protocol, data)  # the protocol's simulated base imported: one missing is 2
         start = section(StartSettings, data, "start")
     with (
         exits_with(1, log),
         Node(PROCESS, robot, zenoh_settings) as node,
         bus_opener(settings.can, robot, node.session)() as bus,
     ):
-        sim = SimBase(bus, settings, Pose2D(start.x, start.y, start.theta))
-        log.info("simulated %s base on %s from %s", settings.kinematics, settings.can, sim.pose)
+        sim = sim_base_class(protocol).from_settings(bus, settings, options, Pose2D(start.x, start.y, start.theta))
+        log.info("simulated %s base (%s protocol) on %s from %s", settings.kinematics, protocol, settings.can, sim.pose)
         run(node, sim, settings)
         log.info("sim base %s, final pose %s", sim.stats, sim.pose)
     return 0
