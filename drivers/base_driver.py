@@ -42,7 +42,7 @@ import math
 import time
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, NamedTuple, Self
 
@@ -186,7 +186,8 @@ class NoOptions:
 
 class BaseDriver(HardwarePart, ABC):
     """Shared work of every base backend. Subclasses implement ``_write_axes`` and ``_read_feedback``,
-    and set ``_axis_limits`` to the largest |a|, |b| their base accepts. A protocol's driver (one of
+    and set ``_axis_limits`` to the largest |a|, |b| their base accepts (or ``_twist_limits``, |v|
+    and |w|, where the protocol carries the twist). A protocol's driver (one of
     ``PROTOCOLS``) also sets ``settings_type``, the dataclass of its table [base.<protocol>], and
     implements ``from_bus``."""
 
@@ -237,6 +238,7 @@ class BaseDriver(HardwarePart, ABC):
         self._timed_out = True
         self._last_feedback_time: float | None = None
         self._axis_limits = (math.inf, math.inf)
+        self._twist_limits = (math.inf, math.inf)  # a protocol that carries (v, w) itself: its range
 
     # --- backend ---------------------------------------------------------------------------------------
 
@@ -290,7 +292,8 @@ class BaseDriver(HardwarePart, ABC):
             raise CommandError(f"command ({v}, {w}) is not finite")
         a, b = self.kinematics.axes_from_twist(v, w)
         limit_a, limit_b = self._axis_limits
-        if abs(a) > limit_a or abs(b) > limit_b:
+        limit_v, limit_w = self._twist_limits
+        if abs(a) > limit_a or abs(b) > limit_b or abs(v) > limit_v or abs(w) > limit_w:
             raise CommandError(f"command ({v:g} m/s, {w:g} rad/s) is beyond the protocol's range")
         s = self.settings
         limited = saturate_twist(v, w, s.v_max, s.w_max)
@@ -432,7 +435,96 @@ class BaseDriver(HardwarePart, ABC):
         return sample
 
 
-class CanBase(BaseDriver):
+class BusDriver(BaseDriver):
+    """What every protocol's driver on a python-can bus shares: the bus it owns, sends with immediate
+    retries (``send_retries``), the bus reopened after ``reopen_after`` consecutive failed sends
+    (``reopen``, optional; the old bus is shut down), the queued frames drained, the bus shut down on
+    close. A protocol implements ``_write_axes`` (with ``_send_frame``) and ``_read_feedback`` (with
+    ``_received``)."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        settings: BaseSettings,
+        *,
+        reopen: Callable[[], can.BusABC] | None = None,
+        start: Pose2D = ORIGIN,
+        clock: Callable[[], float] = time.monotonic,
+        wall_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
+        super().__init__(settings, start=start, clock=clock, wall_ns=wall_ns)
+        self.bus = bus
+        self._reopen = reopen
+        self._failures = 0
+        self._reject_log_budget = 10
+
+    def _on_configure(self) -> None:
+        if self.bus.state is can.BusState.ERROR:
+            raise DeviceError(f"CAN bus {self.bus.channel_info} is in the error state")
+
+    def _send_frame(self, msg: can.Message) -> None:
+        """Send ``msg``, retrying at once ``send_retries`` times; DeviceError if every try failed (after
+        ``reopen_after`` such failures in a row the bus is reopened)."""
+        last_err: can.CanError | None = None
+        for attempt in range(1 + self.settings.send_retries):
+            try:
+                self.bus.send(msg, timeout=self._period / 4)
+            except can.CanError as err:
+                last_err = err
+                log.debug("CAN send failed (attempt %d): %s", attempt + 1, err)  # the caller logs the failure
+                continue
+            self._failures = 0
+            return
+        self._failures += 1
+        if self._reopen is not None and self._failures >= self.settings.reopen_after:
+            self._reopen_bus()
+        raise DeviceError(f"CAN send failed {1 + self.settings.send_retries} times: {last_err}") from last_err
+
+    def _reopen_bus(self) -> None:
+        assert self._reopen is not None
+        log.warning("reopening the CAN bus after %d failed sends", self._failures)
+        try:
+            self.bus.shutdown()
+        except can.CanError as err:
+            log.warning("shutting the failed bus down: %s", err)
+        try:
+            self.bus = self._reopen()
+        except (can.CanError, DeviceError, OSError) as err:
+            log.error("reopening the CAN bus failed: %s", err)
+            return
+        self.stats.reopens += 1
+        self._failures = 0
+
+    def _reject(self, msg: can.Message, err: MessageError) -> None:
+        self.stats.feedback_rejected += 1
+        if self._reject_log_budget > 0:
+            self._reject_log_budget -= 1
+            log.warning("rejected frame %#x: %s", msg.arbitration_id, err)
+
+    def _received(self, timeout: float) -> Iterator[can.Message]:
+        """The frames on the bus: waiting at most ``timeout`` s for the first, then what is queued.
+        Error frames are counted as rejected feedback and logged, not yielded."""
+        wait: float | None = timeout
+        while True:
+            try:
+                msg = self.bus.recv(timeout=wait)
+            except can.CanError as err:
+                log.warning("CAN receive failed: %s", err)
+                return
+            if msg is None:
+                return
+            wait = 0.0  # drain what is queued, then return
+            if msg.is_error_frame:
+                self.stats.feedback_rejected += 1
+                log.warning("CAN error frame %s", msg)
+                continue
+            yield msg
+
+    def _on_close(self) -> None:
+        self.bus.shutdown()
+
+
+class CanBase(BusDriver):
     """The base on a python-can bus, speaking drivers/wmr_base.dbc ([base] protocol "wmr").
 
     ``reopen`` (optional) builds a fresh bus after ``reopen_after`` consecutive failed sends; the old
@@ -464,88 +556,33 @@ class CanBase(BaseDriver):
         clock: Callable[[], float] = time.monotonic,
         wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
-        super().__init__(settings, start=start, clock=clock, wall_ns=wall_ns)
-        self.bus = bus
+        super().__init__(bus, settings, reopen=reopen, start=start, clock=clock, wall_ns=wall_ns)
         self.protocol = protocol or BaseProtocol(self.kinematics.kind)
         if self.protocol.kind is not self.kinematics.kind:
             raise ValueError(f"protocol for {self.protocol.kind}, settings for {self.kinematics.kind}")
         self._axis_limits = self.protocol.command_limits()
-        self._reopen = reopen
         self._counter = 0
-        self._failures = 0
         self._pending: dict[str, tuple[float, int, float]] = {}  # axis -> (speed, position_raw, scale)
         self._pending_counter: int | None = None
         self._last_fb_counter: int | None = None
-        self._reject_log_budget = 10
-
-    def _on_configure(self) -> None:
-        if self.bus.state is can.BusState.ERROR:
-            raise DeviceError(f"CAN bus {self.bus.channel_info} is in the error state")
 
     def _write_axes(self, a: float, b: float, enable: bool) -> None:
         try:
             msg = self.protocol.encode_command(a, b, enable=enable, counter=self._counter)
         except MessageError as err:  # cannot happen after _limited; never send a frame we cannot encode
             raise DeviceError(f"wheel command ({a:g}, {b:g}) not encodable: {err}") from err
-        last_err: can.CanError | None = None
-        for attempt in range(1 + self.settings.send_retries):
-            try:
-                self.bus.send(msg, timeout=self._period / 4)
-            except can.CanError as err:
-                last_err = err
-                log.debug("CAN send failed (attempt %d): %s", attempt + 1, err)  # the caller logs the failure
-                continue
-            self._counter = (self._counter + 1) % 16
-            self._failures = 0
-            return
-        self._failures += 1
-        if self._reopen is not None and self._failures >= self.settings.reopen_after:
-            self._reopen_bus()
-        raise DeviceError(f"CAN send failed {1 + self.settings.send_retries} times: {last_err}") from last_err
-
-    def _reopen_bus(self) -> None:
-        assert self._reopen is not None
-        log.warning("reopening the CAN bus after %d failed sends", self._failures)
-        try:
-            self.bus.shutdown()
-        except can.CanError as err:
-            log.warning("shutting the failed bus down: %s", err)
-        try:
-            self.bus = self._reopen()
-        except (can.CanError, DeviceError, OSError) as err:
-            log.error("reopening the CAN bus failed: %s", err)
-            return
-        self.stats.reopens += 1
-        self._failures = 0
-
-    def _reject(self, msg: can.Message, err: MessageError) -> None:
-        self.stats.feedback_rejected += 1
-        if self._reject_log_budget > 0:
-            self._reject_log_budget -= 1
-            log.warning("rejected frame %#x: %s", msg.arbitration_id, err)
+        self._send_frame(msg)
+        self._counter = (self._counter + 1) % 16
 
     def _read_feedback(self, timeout: float) -> list[WheelFeedback | BaseStatus]:
         items: list[WheelFeedback | BaseStatus] = []
-        wait: float | None = timeout
-        while True:
-            try:
-                msg = self.bus.recv(timeout=wait)
-            except can.CanError as err:
-                log.warning("CAN receive failed: %s", err)
-                break
-            if msg is None:
-                break
-            wait = 0.0  # drain what is queued, then return
+        for msg in self._received(timeout):
             item = self._handle(msg)
             if item is not None:
                 items.append(item)
         return items
 
     def _handle(self, msg: can.Message) -> WheelFeedback | BaseStatus | None:
-        if msg.is_error_frame:
-            self.stats.feedback_rejected += 1
-            log.warning("CAN error frame %s", msg)
-            return None
         try:
             if msg.arbitration_id == self.protocol.status_id:
                 return self.protocol.decode_status(msg)
@@ -570,9 +607,6 @@ class CanBase(BaseDriver):
         self._pending = {}
         self._pending_counter = None
         return WheelFeedback(sa, sb, pa, pb, ka, kb)
-
-    def _on_close(self) -> None:
-        self.bus.shutdown()
 
 
 class LoopbackBase(BaseDriver):

@@ -153,6 +153,56 @@ def sim_options(protocol: str, data: Mapping[str, Any]) -> Any:
     return section(cls.settings_type, {table: tables.get(protocol, {})}, table)
 
 
+class SimMotion:
+    """The motion every simulated base shares, whatever it speaks: two axes (``DriveKinematics``) each
+    following its target with a first-order motor lag (time constant ``motor_tau``), integrated
+    exactly over a step, y(t+dt) = u + (y - u) exp(-dt/tau); the true pose from the realised twist
+    (exact arc); the axes' true positions (m or rad), which the encoders quantise; and the distance
+    travelled and angle turned by the base, from which wheel odometers are worked out."""
+
+    def __init__(self, kinematics: DriveKinematics, motor_tau: float, start: Pose2D = ORIGIN) -> None:
+        self.kinematics = kinematics
+        self.motor_tau = motor_tau
+        self.pose = start
+        self.twist = Twist(0.0, 0.0)
+        self.target = (0.0, 0.0)  # the axes' commanded speeds
+        self.distance = 0.0  # arc length travelled, m (signed)
+        self.turned = 0.0  # heading change, rad
+        self._speed = [0.0, 0.0]
+        self._position = [0.0, 0.0]  # true axis positions, m or rad
+
+    @property
+    def axis_speeds(self) -> tuple[float, float]:
+        return self._speed[0], self._speed[1]
+
+    def set_twist(self, v: float, w: float) -> None:
+        """Command the twist (v, w): the axes' targets through the kinematics."""
+        self.target = self.kinematics.axes_from_twist(v, w)
+
+    def move(self, dt: float) -> None:
+        """Advance the motors, the pose and the positions by ``dt`` s."""
+        if dt == 0:
+            return
+        decay = math.exp(-dt / self.motor_tau)
+        mean = []
+        for i, u in enumerate(self.target):
+            y0 = self._speed[i]
+            # integral of u + (y0 - u) exp(-t/tau) over [0, dt]
+            travelled = u * dt + (y0 - u) * self.motor_tau * (1.0 - decay)
+            self._position[i] += travelled
+            self._speed[i] = u + (y0 - u) * decay
+            mean.append(travelled / dt)
+        realised = self.kinematics.twist_from_axes(mean[0], mean[1])
+        self.pose = integrate_unicycle_exact(self.pose, realised.v, realised.w, dt)
+        self.distance += realised.v * dt
+        self.turned += realised.w * dt
+        self.twist = self.kinematics.twist_from_axes(self._speed[0], self._speed[1])
+
+    def encoder_counts(self, counts_per_unit: float) -> tuple[int, int]:
+        """The axes' encoders: true positions quantised to whole counts (``counts_per_unit`` per m or rad)."""
+        return math.floor(self._position[0] * counts_per_unit), math.floor(self._position[1] * counts_per_unit)
+
+
 class SimBase(SimulatedBase):
     """The simulated drive on ``bus``; ``pose`` is the true pose in F*, ``twist`` the realised twist."""
 
@@ -173,13 +223,9 @@ class SimBase(SimulatedBase):
         self.protocol = protocol or BaseProtocol(self.kinematics.kind)
         self.stats = SimBaseStats()
         self.t = 0.0
-        self.pose = start
-        self.twist = Twist(0.0, 0.0)
+        self.motion = SimMotion(self.kinematics, settings.motor_tau, start)
         self.state = DriveState.DISABLED
         self.faults: tuple[str, ...] = ()
-        self._target = (0.0, 0.0)
-        self._speed = [0.0, 0.0]
-        self._position = [0.0, 0.0]  # true axis positions, m or rad
         self._last_counter: int | None = None
         self._last_command_t: float | None = None
         self._timed_out = True
@@ -193,8 +239,16 @@ class SimBase(SimulatedBase):
         return self._timed_out
 
     @property
+    def pose(self) -> Pose2D:
+        return self.motion.pose
+
+    @property
+    def twist(self) -> Twist:
+        return self.motion.twist
+
+    @property
     def axis_speeds(self) -> tuple[float, float]:
-        return self._speed[0], self._speed[1]
+        return self.motion.axis_speeds
 
     def step(self, dt: float) -> None:
         """Advance the simulation by ``dt`` seconds."""
@@ -202,7 +256,7 @@ class SimBase(SimulatedBase):
             raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
         self._receive()
         self._check_timeout()
-        self._move(dt)
+        self.motion.move(dt)
         self.t += dt
         self._report()
 
@@ -243,10 +297,10 @@ class SimBase(SimulatedBase):
         if cmd.clear_fault:
             self.faults = ()
         if not cmd.enable or self.faults:
-            self._target = (0.0, 0.0)
+            self.motion.target = (0.0, 0.0)
             self.state = DriveState.FAULT if self.faults else DriveState.DISABLED
         else:
-            self._target = (cmd.a, cmd.b)
+            self.motion.target = (cmd.a, cmd.b)
             self.state = DriveState.ENABLED
         self._timed_out = False
 
@@ -256,32 +310,15 @@ class SimBase(SimulatedBase):
             return
         self._timed_out = True
         self.stats.timeouts += 1
-        self._target = (0.0, 0.0)
+        self.motion.target = (0.0, 0.0)
         self._last_counter = None  # the next host frame starts a new sequence
         if self.state is DriveState.ENABLED:
             self.state = DriveState.TIMEOUT
         log.warning("no valid command for %.3f s: stopping", self.settings.cmd_timeout)
 
-    def _move(self, dt: float) -> None:
-        if dt == 0:
-            return
-        decay = math.exp(-dt / self.settings.motor_tau)
-        mean = []
-        for i, u in enumerate(self._target):
-            y0 = self._speed[i]
-            # integral of u + (y0 - u) exp(-t/tau) over [0, dt]
-            travelled = u * dt + (y0 - u) * self.settings.motor_tau * (1.0 - decay)
-            self._position[i] += travelled
-            self._speed[i] = u + (y0 - u) * decay
-            mean.append(travelled / dt)
-        realised = self.kinematics.twist_from_axes(mean[0], mean[1])
-        self.pose = integrate_unicycle_exact(self.pose, realised.v, realised.w, dt)
-        self.twist = self.kinematics.twist_from_axes(self._speed[0], self._speed[1])
-
     def encoder_counts(self) -> tuple[int, int]:
         """The encoders' readings: true positions quantised to whole counts."""
-        cpu = self.settings.encoder_counts_per_unit
-        return math.floor(self._position[0] * cpu), math.floor(self._position[1] * cpu)
+        return self.motion.encoder_counts(self.settings.encoder_counts_per_unit)
 
     def _send(self, msg: can.Message) -> None:
         try:
@@ -295,7 +332,7 @@ class SimBase(SimulatedBase):
         if self.t >= self._next_feedback:
             self._next_feedback = max(self._next_feedback + 1.0 / self.settings.feedback_rate_hz, self.t)
             cpu = self.settings.encoder_counts_per_unit
-            for axis, speed, counts in zip("ab", self._speed, self.encoder_counts(), strict=True):
+            for axis, speed, counts in zip("ab", self.motion.axis_speeds, self.encoder_counts(), strict=True):
                 raw = round(counts / cpu / self.protocol.position_scale(axis))
                 self._send(self.protocol.encode_feedback(axis, speed, raw, self._fb_counter))
             self._fb_counter = (self._fb_counter + 1) % 16
