@@ -222,6 +222,11 @@ class SimCia402Drive:
         self.node.nmt.state = "PRE-OPERATIONAL"
 
     @property
+    def last_heartbeat_heard(self) -> float | None:
+        """Simulated time at which the consumer last heard the host's heartbeat."""
+        return self._heard
+
+    @property
     def nmt_state(self) -> str:
         return self.node.nmt.state
 
@@ -354,11 +359,11 @@ class SimCia402Drive:
         shutdown = controlword & 0x07 == 0x06
         switch_on = controlword & 0x0F == 0x07  # also "disable operation"
         enable = controlword & 0x0F == 0x0F
-        if disable_voltage or (quick_stop and s is not S.OPERATION_ENABLED):
+        if disable_voltage or (quick_stop and s not in (S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE)):
             if s is not S.NOT_READY_TO_SWITCH_ON:
                 self._enter(S.SWITCH_ON_DISABLED)
         elif quick_stop:
-            self._enter(S.QUICK_STOP_ACTIVE)
+            self._enter(S.QUICK_STOP_ACTIVE)  # from OPERATION ENABLED; in it, the stop goes on
         elif shutdown and s in (S.SWITCH_ON_DISABLED, S.SWITCHED_ON, S.OPERATION_ENABLED):
             self._enter(S.READY_TO_SWITCH_ON)
         elif switch_on and s in (S.READY_TO_SWITCH_ON, S.OPERATION_ENABLED):
