@@ -346,7 +346,12 @@ class Cia402Base(BaseDriver):
         )
 
     def _sdo(self, drive: canopen.RemoteNode, what: str, action: Callable[[], Any]) -> Any:
-        """``action`` (an SDO transfer), its failure a DeviceError naming the drive and ``what``."""
+        """``action`` (an SDO transfer), its failure a DeviceError naming the drive and ``what``. The host's
+        heartbeat goes on between transfers: configuring and walking two drives over SDO outlasts their
+        consumer time."""
+        now = self._clock()
+        if self._heartbeat_running and now >= self._next_heartbeat:
+            self._send_heartbeat(now)
         try:
             return action()
         except SdoError as err:
