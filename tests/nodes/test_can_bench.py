@@ -10,12 +10,22 @@ from wmr_hil.nodes.can_bench import largest_slope, parse_candump_log, run_can_be
 pytestmark = pytest.mark.slow
 
 
-def test_bench_over_zenoh_passes_every_check(tmp_path) -> None:
+@pytest.mark.parametrize(("protocol", "checks"), [("wmr", 7), ("agilex", 10)])
+def test_bench_over_zenoh_passes_every_check(tmp_path, protocol: str, checks: int) -> None:
     lines: list[str] = []
-    status = run_can_bench("zenoh:can0", keep=str(tmp_path), printer=lines.append)
+    status = run_can_bench("zenoh:can0", keep=str(tmp_path), printer=lines.append, protocol=protocol)
     assert status == 0, "\n".join(lines)
-    assert lines[-1] == "bench: 7 of 7 checks passed"
+    assert lines[-1] == f"bench: {checks} of {checks} checks passed"
+    assert f"({protocol} protocol, simulated base)" in lines[0]
     assert (tmp_path / "candump.log").stat().st_size > 1000
+
+
+def test_an_unknown_protocol_is_refused_before_anything_starts(tmp_path) -> None:
+    from wmr_hil.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"\[base\] protocol 'ros' is unknown"):
+        run_can_bench("zenoh:can0", keep=str(tmp_path / "run"), protocol="ros")
+    assert not (tmp_path / "run").exists()
 
 
 def test_ramp_check_sees_the_slope_through_jitter_and_catches_a_step() -> None:
@@ -42,7 +52,8 @@ def test_candump_log_parsing(tmp_path) -> None:
 
 
 @pytest.mark.socketcan
-def test_bench_on_vcan0_with_candump(tmp_path) -> None:
+@pytest.mark.parametrize("protocol", ["wmr", "agilex"])
+def test_bench_on_vcan0_with_candump(tmp_path, protocol: str) -> None:
     import shutil
 
     from wmr_hil.drivers.can_bus import socketcan_missing
@@ -53,7 +64,7 @@ def test_bench_on_vcan0_with_candump(tmp_path) -> None:
     if not shutil.which("candump"):
         pytest.skip("candump (can-utils) is not installed")
     lines: list[str] = []
-    status = run_can_bench("socketcan:vcan0", keep=str(tmp_path), printer=lines.append)
+    status = run_can_bench("socketcan:vcan0", keep=str(tmp_path), printer=lines.append, protocol=protocol)
     print("\n".join(lines))
     assert status == 0, "\n".join(lines)
     assert "observer: candump" in lines[0]

@@ -3,6 +3,7 @@
 wmr-hil bench --can socketcan:vcan0          driver + simulated base on vcan0, checked on the wire
 wmr-hil bench --can socketcan:can0 --no-sim-base    the same against the real base
 wmr-hil bench --can zenoh:can0               where SocketCAN is missing (CAN frames over Zenoh)
+wmr-hil bench --can socketcan:vcan0 --protocol agilex    the same on the AgileX protocol
 wmr-hil bench perf [--json FILE]             timing figures: median, p99, min-max (from a checkout)
 
 The CAN bench is part of the package (``wmr_hil.nodes.can_bench``): it runs on the robot. The speed
@@ -32,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("what", nargs="?", default="perf", choices=("perf", "can"), help="which bench")
     parser.add_argument("--can", help="CAN bench on this bus (socketcan:vcan0, socketcan:can0, zenoh:can0)")
     parser.add_argument("--no-sim-base", action="store_true", help="a real base answers on the bus")
+    parser.add_argument("--protocol", default="wmr", help="CAN bench: the base's protocol, wmr or agilex")
     parser.add_argument("--keep", help="folder for the processes' logs and the candump log")
     parser.add_argument("--json", help="perf: write the figures as JSON to this file")
     parser.add_argument("--quick", action="store_true", help="perf: fewer samples")
@@ -40,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
         from wmr_hil.nodes.can_bench import run_can_bench
 
         with exits_with(1, log, config_status=2):  # a bus spec it cannot parse 2, a bus lost while running 1
-            return run_can_bench(args.can or "socketcan:vcan0", sim_base=not args.no_sim_base, keep=args.keep)
+            spec = args.can or "socketcan:vcan0"
+            return run_can_bench(spec, sim_base=not args.no_sim_base, keep=args.keep, protocol=args.protocol)
     run_all = _perf_runner()
     with exits_with(2, log):
         if run_all is None:

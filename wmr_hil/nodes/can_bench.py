@@ -1,10 +1,17 @@
 """The CAN bench test: the motor driver (and the simulated base) as processes, checked on the wire.
 
-``wmr-hil bench --can socketcan:vcan0`` starts a Zenoh router, ``wmr-hil sim-base`` and ``wmr-hil base``
-on the bus, drives a scripted command profile through Zenoh as the servo would, and checks what a
-technician would with an independent observer on the bus: ``candump`` (can-utils) writing a candump log
-on SocketCAN, else a second python-can bus of the same interface. Every frame of the log is decoded with
-cantools against the shipped DBC. With ``--no-sim-base`` the same run drives a real base on can0.
+``wmr-hil bench --can socketcan:vcan0 [--protocol wmr|agilex]`` starts a Zenoh router, ``wmr-hil
+sim-base`` and ``wmr-hil base`` on the bus, both speaking [base] protocol, drives a scripted command
+profile through Zenoh as the servo would, and checks what a technician would with an independent
+observer on the bus: ``candump`` (can-utils) writing a candump log on SocketCAN, else a second
+python-can bus of the same interface. Every frame of the log is decoded with
+cantools against the protocol's DBC (drivers/wmr_base.dbc, drivers/agilex.dbc). With ``--no-sim-base``
+the same run drives a real base on can0.
+
+Per protocol: wmr checks the rolling counter and checksum of every command frame; agilex checks that
+0x421 selects CAN command mode before the first 0x111 and the base's 0x211 reports it, that the base
+sends 0x221 and 0x311, and that the driver stops with a zero 0x111 and standby. Then, for both, the
+command rate, the limits, the ramp, the watchdog and the odometry.
 
 Profile (seconds): forward 0.3 m/s for 2, arc 0.2 m/s + 0.5 rad/s for 2, an over-limit request of
 3 m/s and 6 rad/s for 1 (plus malformed payloads; the driver scales it by one factor, to v_max and
@@ -28,13 +35,22 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 import numpy as np
 
 from wmr_hil import topics
 from wmr_hil.config import dump_toml
+from wmr_hil.drivers.agilex import (
+    CTRL_MODE_CONFIG_ID,
+    MOTION_COMMAND_ID,
+    MOTION_STATE_ID,
+    ODOMETRY_ID,
+    SYSTEM_STATE_ID,
+    AgilexProtocol,
+    ControlMode,
+)
 from wmr_hil.drivers.base_driver import BaseSettings
 from wmr_hil.drivers.can_protocol import COUNTER_MODULO, BaseProtocol, load_database
 from wmr_hil.errors import MessageError, WmrError
@@ -72,6 +88,7 @@ class BenchRun:
     sim_base: bool
     base: BaseSettings
     workdir: Path
+    protocol: str = "wmr"
     robot: str = field(default_factory=lambda: f"bench{os.getpid()}")
     endpoint: str = ""
     procs: list[subprocess.Popen] = field(default_factory=list)
@@ -244,38 +261,78 @@ def largest_slope(samples: list[tuple[float, float]], window: float) -> float:
     return worst
 
 
+class CommandSample(NamedTuple):
+    """One wheel command frame seen on the wire: its time, drive and turn (m/s and rad/s on a synchro
+    or AgileX base), and its rolling counter where the protocol has one."""
+
+    t: float
+    a: float
+    b: float
+    counter: int | None
+
+
+def _decode_commands(run: BenchRun, frames: list[WireFrame]) -> tuple[list[CommandSample], list[str], str]:
+    """The command frames of [base] protocol decoded twice, by the stack's decoder and by cantools
+    against the protocol's DBC; the samples, the errors and the DBC's file name."""
+    decoded: list[CommandSample] = []
+    bad: list[str] = []
+    if run.protocol == "agilex":
+        agilex = AgilexProtocol()
+        for f in frames:
+            if f.arbitration_id != MOTION_COMMAND_ID:
+                continue
+            try:
+                command = agilex.decode_motion_command(_message(f))
+                agilex.db.decode_message(f.arbitration_id, f.data)
+            except (MessageError, KeyError, ValueError) as err:
+                bad.append(str(err))
+                continue
+            decoded.append(CommandSample(f.t, command.linear, command.angular, None))
+        return decoded, bad, "agilex.dbc"
+    protocol = BaseProtocol(DriveKind(run.base.kinematics))
+    db = load_database()
+    for f in frames:
+        if f.arbitration_id != protocol.command_id:
+            continue
+        try:
+            c = protocol.decode_command(_message(f))
+            db.decode_message(f.arbitration_id, f.data)
+        except (MessageError, KeyError, ValueError) as err:
+            bad.append(str(err))
+            continue
+        decoded.append(CommandSample(f.t, c.a, c.b, c.counter))
+    return decoded, bad, "wmr_base.dbc"
+
+
+def _message(f: WireFrame) -> can.Message:
+    return can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
+
+
 def _check_frames(
     run: BenchRun, frames: list[WireFrame], phases: dict[str, tuple[float, float]], odometry: list[Odometry]
 ) -> list[Check]:
-    kind = DriveKind(run.base.kinematics)
-    protocol = BaseProtocol(kind)
-    db = load_database()
     checks: list[Check] = []
-    cmd_frames = [f for f in frames if f.arbitration_id == protocol.command_id]
-    decoded, bad = [], []
-    for f in cmd_frames:
-        try:
-            msg = can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
-            decoded.append((f.t, protocol.decode_command(msg), db.decode_message(f.arbitration_id, f.data)))
-        except (MessageError, KeyError, ValueError) as err:
-            bad.append(str(err))
+    decoded, bad, dbc = _decode_commands(run, frames)
     checks.append(
         Check(
-            "frames decode with cantools against the DBC, checksums valid",
+            f"frames decode with cantools against {dbc}" + (", checksums valid" if run.protocol == "wmr" else ""),
             bool(decoded) and not bad,
             f"{len(decoded)} command frames, {len(bad)} bad {bad[:2]}",
         )
     )
-    counters = [c.counter for _, c, _ in decoded]
-    jumps = [(b - a) % COUNTER_MODULO for a, b in itertools.pairwise(counters)]
-    checks.append(
-        Check(
-            "rolling counter +1 on every command frame",
-            bool(jumps) and all(j == 1 for j in jumps),
-            f"{sum(j != 1 for j in jumps)} irregular steps of {len(jumps)}",
+    if run.protocol == "wmr":
+        counters = [c.counter for c in decoded]
+        jumps = [(b - a) % COUNTER_MODULO for a, b in itertools.pairwise(counters)]  # type: ignore[operator]
+        checks.append(
+            Check(
+                "rolling counter +1 on every command frame",
+                bool(jumps) and all(j == 1 for j in jumps),
+                f"{sum(j != 1 for j in jumps)} irregular steps of {len(jumps)}",
+            )
         )
-    )
-    t_active = [t for t, _, _ in decoded if phases["forward"][0] <= t <= phases["over-limit"][1]]
+    else:
+        checks += _agilex_checks(run, frames, decoded)
+    t_active = [c.t for c in decoded if phases["forward"][0] <= c.t <= phases["over-limit"][1]]
     gaps = np.diff(t_active) if len(t_active) > 1 else np.array([math.inf])
     period = 1.0 / run.base.rate_hz
     rate = (len(t_active) - 1) / (t_active[-1] - t_active[0]) if len(t_active) > 1 else 0.0
@@ -287,8 +344,8 @@ def _check_frames(
         )
     )
     a_lim, b_lim = run.base.v_max, run.base.w_max
-    peak_a = max((abs(c.a) for _, c, _ in decoded), default=math.inf)
-    peak_b = max((abs(c.b) for _, c, _ in decoded), default=math.inf)
+    peak_a = max((abs(c.a) for c in decoded), default=math.inf)
+    peak_b = max((abs(c.b) for c in decoded), default=math.inf)
     checks.append(
         Check(
             "speed limits honoured (over-limit request scaled down)",
@@ -297,7 +354,7 @@ def _check_frames(
         )
     )
     # The watchdog stops at once, by design: the ramp is checked before the silence.
-    ramping = [(t, c.a) for t, c, _ in decoded if t < phases["silence"][0]]
+    ramping = [(c.t, c.a) for c in decoded if c.t < phases["silence"][0]]
     worst = largest_slope(ramping, RAMP_WINDOW_PERIODS * period)
     checks.append(
         Check(
@@ -308,9 +365,9 @@ def _check_frames(
     )
     silence_start = phases["silence"][0]
     due = silence_start + run.base.cmd_timeout + period
-    late = [(t, c) for t, c, _ in decoded if t > due + 0.05]
-    stopped = bool(late) and all(c.a == 0.0 and c.b == 0.0 for _, c in late)
-    first_zero = next((t for t, c, _ in decoded if t > silence_start and c.a == 0.0 and c.b == 0.0), math.nan)
+    late = [c for c in decoded if c.t > due + 0.05]
+    stopped = bool(late) and all(c.a == 0.0 and c.b == 0.0 for c in late)
+    first_zero = next((c.t for c in decoded if c.t > silence_start and c.a == 0.0 and c.b == 0.0), math.nan)
     checks.append(
         Check(
             "watchdog: zero wheel command within cmd_timeout + 1 period of silence, and it stays",
@@ -320,6 +377,42 @@ def _check_frames(
         )
     )
     checks.append(_odometry_check(odometry, phases))
+    return checks
+
+
+def _agilex_checks(run: BenchRun, frames: list[WireFrame], decoded: list[CommandSample]) -> list[Check]:
+    """What only the AgileX protocol has: the mode select before the first motion command, the base's
+    state, motion and odometry frames at their rates, and standby when the driver stops."""
+    agilex = AgilexProtocol()
+    modes = [(f.t, agilex.decode_control_mode(_message(f))) for f in frames if f.arbitration_id == CTRL_MODE_CONFIG_ID]
+    first_command = decoded[0].t if decoded else math.inf
+    selected = [t for t, mode in modes if mode == ControlMode.CAN and t <= first_command]
+    states = [agilex.decode_system_state(_message(f)) for f in frames if f.arbitration_id == SYSTEM_STATE_ID]
+    later = [f.t >= first_command for f in frames if f.arbitration_id == SYSTEM_STATE_ID]
+    after = [state for state, is_later in zip(states, later, strict=True) if is_later]
+    in_can = sum(state.control_mode == ControlMode.CAN for state in after)
+    checks = [
+        Check(
+            "0x421 selects CAN command mode before the first 0x111, the base's 0x211 reports it",
+            bool(selected) and bool(after) and in_can >= 0.9 * len(after),
+            f"{len(selected)} mode selects before the first motion command; "
+            f"{in_can} of {len(after)} 0x211 after it in CAN command mode",
+        )
+    ]
+    for name, frame_id in (("0x221 motion state", MOTION_STATE_ID), ("0x311 odometry", ODOMETRY_ID)):
+        times = [f.t for f in frames if f.arbitration_id == frame_id]
+        rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 else 0.0
+        checks.append(Check(f"{name} frames from the base", rate > 10.0, f"{len(times)} frames, {rate:.1f} /s"))
+    last_command = decoded[-1].t if decoded else math.inf
+    standby = [t for t, mode in modes if mode == ControlMode.STANDBY and t >= last_command]
+    checks.append(
+        Check(
+            "the driver stops with a zero 0x111, then selects standby",
+            bool(decoded) and (decoded[-1].a, decoded[-1].b) == (0.0, 0.0) and bool(standby),
+            f"last 0x111 ({decoded[-1].a if decoded else math.nan:g}, {decoded[-1].b if decoded else math.nan:g}), "
+            f"{len(standby)} standby selects after it",
+        )
+    )
     return checks
 
 
@@ -346,13 +439,18 @@ def _odometry_check(odometry: list[Odometry], phases: dict[str, tuple[float, flo
 
 
 def run_can_bench(
-    spec: str, *, sim_base: bool = True, keep: str | None = None, printer: Callable[[str], None] = print
+    spec: str,
+    *,
+    sim_base: bool = True,
+    keep: str | None = None,
+    printer: Callable[[str], None] = print,
+    protocol: str = "wmr",
 ) -> int:
-    """Run the bench on bus ``spec``; print the table; 0 when every check passed."""
+    """Run the bench on bus ``spec`` with [base] ``protocol``; print the table; 0 when every check passed."""
+    base = BaseSettings(can=spec, protocol=protocol)  # an unknown protocol: ConfigError before anything starts
     workdir = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="wmr-hil-bench-"))
     workdir.mkdir(parents=True, exist_ok=True)
-    base = BaseSettings(can=spec)
-    run = BenchRun(spec, sim_base, base, workdir)
+    run = BenchRun(spec, sim_base, base, workdir, protocol)
     run.endpoint = f"tcp/127.0.0.1:{_free_port()}"
     config = workdir / "config.toml"
     config.write_text(
@@ -360,7 +458,7 @@ def run_can_bench(
             {
                 "robot": {"name": run.robot},
                 "zenoh": {"mode": "client", "connect": [run.endpoint]},
-                "base": {"can": spec},
+                "base": {"can": spec, "protocol": protocol},
                 "sim_base": {"can": spec},
             }
         )
@@ -377,10 +475,11 @@ def run_can_bench(
         phases = _publish_profile(run, odometry)
         time.sleep(0.2)
     finally:
+        # One at a time, the driver first: its last frames (a zero command, the AgileX's standby) travel
+        # through the router on zenoh:, so the router must outlive it.
         for proc in reversed(run.procs):
             if proc.poll() is None:
                 proc.terminate()
-        for proc in run.procs:
             try:
                 proc.wait(10)
             except subprocess.TimeoutExpired:
@@ -388,7 +487,7 @@ def run_can_bench(
         observer.stop()
     checks = _check_frames(run, observer.frames, phases, odometry)
     printer(
-        f"CAN bench on {spec} ({'simulated' if sim_base else 'real'} base), observer: "
+        f"CAN bench on {spec} ({protocol} protocol, {'simulated' if sim_base else 'real'} base), observer: "
         f"{'candump' if observer._candump else 'python-can'}, log {observer.log_path}"
     )
     printer("| check | result | detail |\n|---|---|---|")
