@@ -182,3 +182,19 @@ def test_tiny_sweep_through_the_cli(tmp_path, capsys) -> None:
 def test_bad_sweep_options_exit_2(capsys, argv: list[str], message: str) -> None:
     assert main(["sim", "--sweep", *argv]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_scenario_gives_its_law_gains_to_the_sweep(tmp_path, capsys) -> None:
+    # What tuning on the tune seeds uses: the file's [controller] table goes into its law's cases.
+    path = tmp_path / "gains.toml"
+    path.write_text(
+        "[target]\npoints = [[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3]]\n"
+        '[controller]\nlaw = "polar_fov"\nk_u = 2.0\n'
+    )
+    argv = ["sim", "--sweep", "--scenario", str(path), "--seeds", "tune", "--n", "1", "--targets", "wall"]
+    argv += ["--cameras", "fx600", "--conditions", "ideal", "--duration", "1", "--json"]
+    assert main(argv) == 0
+    records = json.loads(capsys.readouterr().out)
+    controllers = {r["law"]: r["scenario"]["controller"] for r in records}
+    assert controllers == {"fang2002": {"law": "fang2002"}, "polar_fov": {"law": "polar_fov", "k_u": 2.0}}
+    assert all(r["id"].startswith("tune/") for r in records)
