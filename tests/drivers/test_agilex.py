@@ -190,3 +190,17 @@ def test_the_factory_builds_it_from_the_config(bus_pair) -> None:
     with pytest.raises(ConfigError, match=r"\[base.agilex\] mode_timeout"):
         base_config({"base": {"protocol": "agilex", "agilex": {"mode_timeout": -1.0}}})
     assert math.isfinite(AgilexSettings().mode_timeout)
+
+
+def test_the_deployed_config_documents_every_agilex_key_with_its_default() -> None:
+    """deploy/wmr-hil.toml's commented [base.agilex] is AgilexSettings' fields, each at its default."""
+    import dataclasses
+    import tomllib
+    from pathlib import Path
+
+    text = (Path(__file__).parents[2] / "deploy" / "wmr-hil.toml").read_text()
+    block = text.split("# [base.agilex]\n", 1)[1].split("\n\n", 1)[0]
+    table = tomllib.loads("\n".join(line.removeprefix("# ") for line in block.splitlines()))
+    defaults = {f.name: f.default for f in dataclasses.fields(AgilexSettings)}
+    assert table == defaults
+    assert tomllib.loads(text)["base"]["protocol"] == "wmr"
