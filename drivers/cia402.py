@@ -209,6 +209,7 @@ class Cia402Settings(Cia402Wheels):
     drive_timeout: float = 0.2  # a drive silent this long -> every wheel stopped
     sync_period: float = 0.01
     sdo_timeout: float = 0.3
+    boot_timeout: float = 10.0  # a drive may take this long to answer its first SDO (booting, or not yet on the bus)
     mode_timeout: float = 0.5  # 0x6061 must show profile velocity within this
     state_timeout: float = 0.5  # each step of the state machine
 
@@ -226,7 +227,7 @@ class Cia402Settings(Cia402Wheels):
         for name in ("heartbeat_period", "drive_heartbeat_period", "sync_period", "sdo_timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("mode_timeout", "state_timeout"):
+        for name in ("mode_timeout", "state_timeout", "boot_timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         # A consumer must outlast two producer periods, or one late heartbeat stops the wheels.
@@ -375,7 +376,7 @@ class Cia402Base(BaseDriver):
 
     def _configure_drive(self, drive: canopen.RemoteNode) -> None:
         o = self.options
-        device_type = self._read(drive, 0x1000)
+        device_type = self._first_answer(drive)
         if device_type & 0xFFFF != DEVICE_PROFILE_402:
             raise DeviceError(f"drive {drive.id}: device type 0x{device_type:08X} is not a CiA 402 drive")
         if not self._read(drive, 0x6502) & PV_SUPPORTED:
@@ -387,6 +388,20 @@ class Cia402Base(BaseDriver):
         self._write(drive, 0x6060, 0, PROFILE_VELOCITY)
         self._confirm_mode(drive)
         self._map_pdos(drive)
+
+    def _first_answer(self, drive: canopen.RemoteNode) -> int:
+        """0x1000 device type, asked again until boot_timeout: drives boot in their own time (and a
+        simulated one may start after the host)."""
+        deadline = time.monotonic() + self.options.boot_timeout
+        while True:
+            try:
+                return self._read(drive, 0x1000)
+            except DeviceError as err:
+                if time.monotonic() >= deadline:
+                    raise DeviceError(
+                        f"drive {drive.id}: no answer within {self.options.boot_timeout:g} s: {err}"
+                    ) from err
+                log.info("waiting for drive %d to answer: %s", drive.id, err)
 
     def _confirm_mode(self, drive: canopen.RemoteNode) -> None:
         """0x6061 must show profile velocity within mode_timeout: a drive that did not switch is an error."""

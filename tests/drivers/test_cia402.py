@@ -263,7 +263,10 @@ def test_a_mode_the_drive_does_not_confirm_is_an_error() -> None:
 
 
 def test_a_drive_that_does_not_answer_is_an_error() -> None:
-    with rig(Cia402Settings(left_node=5, sdo_timeout=0.05)) as r, pytest.raises(DeviceError, match="drive 5"):
+    with (
+        rig(Cia402Settings(left_node=5, sdo_timeout=0.05, boot_timeout=0.2)) as r,
+        pytest.raises(DeviceError, match=r"drive 5: no answer within 0\.2 s"),
+    ):
         r.driver.configure()
 
 
