@@ -25,6 +25,7 @@ steps (texture once, ``warp_texture`` per frame).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -34,6 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.errors import ConfigError
 from wmr_hil.vision.aruco import dictionary_from_name
+from wmr_hil.vision.board import Board
 
 
 @dataclass(frozen=True)
@@ -232,3 +234,53 @@ def add_noise(
     if sigma > 0:
         img = img + rng.normal(0.0, sigma, img.shape)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def board_texture(board: Board, texel_m: float = 0.0005) -> PlanarTexture:
+    """The printed page of a board file (``wmr_hil.vision.board``): its ink and ``margin`` of white
+    around it, board coordinates shifted so the texture's top-left corner is the page's.
+
+    The points are ``board.object_points()`` (ids ``board.point_ids``) in texture metres: dots'
+    centres, or markers' outer corners (TL, TR, BR, BL as printed). A dot's texels hold their exact
+    disc coverage (4 x 4 samples each), so its centroid is the dot's centre to the texel's hundredth.
+    """
+    x0, y0, x1, y1 = board.ink_extent()
+    left, top = x0 - board.margin, y0 - board.margin
+    width = math.ceil((x1 + board.margin - left) / texel_m)
+    height = math.ceil((y1 + board.margin - top) / texel_m)
+    image = _blank(width, height)
+    offset = np.array([-left, -top, 0.0])
+    points = board.object_points() + offset
+    if board.kind == "dots":
+        k = 4
+        fine = np.zeros((height * k, width * k), np.uint8)
+        for x, y, _ in points:
+            centre = ((x / texel_m) * k - 0.5, (y / texel_m) * k - 0.5)
+            radius = board.dot_radius / texel_m * k
+            shift = 8  # cv2.circle's fractional bits: the disc's centre and radius to 1/256 sample
+            cv2.circle(
+                fine,
+                (round(centre[0] * 2**shift), round(centre[1] * 2**shift)),
+                round(radius * 2**shift),
+                255,
+                -1,
+                cv2.LINE_8,
+                shift,
+            )
+        coverage = cv2.resize(fine.astype(np.float32) / 255.0, (width, height), interpolation=cv2.INTER_AREA)
+        image = np.clip(np.rint(255.0 * (1.0 - coverage)), 0, 255).astype(np.uint8)
+    else:
+        dic = dictionary_from_name(board.marker_dictionary)
+        side_px = round(board.marker_size / texel_m)
+        for j, marker_id in enumerate(board.marker_ids):
+            tl = points[4 * j, :2] / texel_m
+            a, b = round(tl[0]), round(tl[1])
+            image[b : b + side_px, a : a + side_px] = cv2.aruco.generateImageMarker(
+                dic, marker_id, side_px, borderBits=1
+            )
+        # corners on the texel edges the markers were drawn on
+        for j in range(len(board.marker_ids)):
+            tl = np.round(points[4 * j, :2] / texel_m)
+            corners = np.array([[0, 0], [side_px, 0], [side_px, side_px], [0, side_px]]) + tl
+            points[4 * j : 4 * j + 4, :2] = corners * texel_m
+    return PlanarTexture(image, texel_m, board.point_ids, points)
