@@ -198,3 +198,33 @@ def test_a_scenario_gives_its_law_gains_to_the_sweep(tmp_path, capsys) -> None:
     controllers = {r["law"]: r["scenario"]["controller"] for r in records}
     assert controllers == {"fang2002": {"law": "fang2002"}, "polar_fov": {"law": "polar_fov", "k_u": 2.0}}
     assert all(r["id"].startswith("tune/") for r in records)
+
+
+def test_the_sensor_bound_sorts_cells_and_is_counted_apart() -> None:
+    def bound(target: str, condition: str) -> dict:
+        case = sweep.sweep_cases(["polar_fov"], n=1, targets=[target], cameras=["fx600"], conditions=[condition])[0]
+        return sweep.sensor_bound(case)
+
+    assert bound("wall", "ideal") == {"position": 0.0, "theta": 0.0, "views": 0, "within": True}
+    wall, small = bound("wall", "noisy"), bound("small", "noisy")
+    assert wall["views"] == 450 and wall["within"] and 3 * wall["position"] < 0.01
+    assert not small["within"] and small["position"] > 0.01  # 10 cm at 1.5 m: beyond 1 cm in 15 s
+    records = [
+        {"law": "polar_fov", "bound": wall, "summary": {"time_to_tolerance": 3.0}},
+        {"law": "polar_fov", "bound": small, "summary": {"time_to_tolerance": None}},
+    ]
+    summaries = [
+        {
+            **r["summary"],
+            "frames": {},
+            "false_convergence": False,
+            "target_visible": True,
+            "end_reason": "timeout",
+            "behind_target": False,
+            "final_distance": 0.0,
+            "start_distance": 1.0,
+        }
+        for r in records
+    ]
+    st = sweep.cell_stats([{**r, "summary": s} for r, s in zip(records, summaries, strict=True)])
+    assert (st.beyond_bound, st.successes_within_bound) == (1, 1)

@@ -98,6 +98,10 @@ def _sweep(args: argparse.Namespace) -> int:
     print(sweep.sweep_table(records, _names(args.by) or []))
     print()
     print(sweep.failure_table(records))
+    bounds = sweep.bound_table(records)
+    if bounds.count("\n") > 1:
+        print("\nWhat the sensor allows (Cramer-Rao bound at the goal, every view of the run there):\n")
+        print(bounds)
     return 0
 
 
@@ -158,6 +162,10 @@ def main(argv: list[str] | None = None) -> int:
                 load_scenario(args.scenario)  # its errors as for a run
             return _sweep(args)
         scenario = load_scenario(args.scenario)
+        if args.plot:
+            from wmr_hil.closed_loop.plot import require_matplotlib
+
+            require_matplotlib()  # before the run, not after it
         if args.compare:
             from wmr_hil.closed_loop.compare import (
                 COMPARE_STARTS,

@@ -15,6 +15,14 @@ class PlotUnavailableError(ConfigError):
     """matplotlib, the optional extra ``wmr-hil[plot]``, is not installed."""
 
 
+def require_matplotlib() -> None:
+    """PlotUnavailableError (a ConfigError: exit 2) unless matplotlib imports: call before a long run."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError as err:
+        raise PlotUnavailableError("matplotlib is not installed: pip install 'wmr-hil[plot]' for plots") from err
+
+
 def plot_trace(
     traces: object,
     target_points: NDArray[np.float64],

@@ -33,6 +33,13 @@ the scenario's tolerances (1 cm, 0.5 deg) before ``--duration`` and stays so to 
 camera went past the target's plane), **false convergences** (the servo said converged while the true
 error was over the tolerance), **target losses** (some point out of view at some update), degenerate
 frames (updates in the servo's ``degenerate`` mode), and how each run ended (``simulate.END_REASONS``).
+
+**What the sensor allows** (issue 16 item 6). Per cell, ``sensor_bound`` is the Cramer-Rao bound of the
+goal pose (``geometry.pose_bound``) at the condition's pixel noise from every view the run's duration
+gives at 30 Hz, all taken at the goal: the best any estimator of that camera could do standing there
+the whole time, knowing the target's geometry exactly. A cell whose 3-sigma bound exceeds the
+tolerance is **beyond the bound**: 1 cm is not reachable from vision alone in that time; its cases are
+counted apart (``success within the bound``) and the table says what would help.
 """
 
 from __future__ import annotations
@@ -53,6 +60,7 @@ from wmr_hil.closed_loop.scenario import DEFAULT_POINTS, scenario_from_dict
 from wmr_hil.closed_loop.simulate import RUNAWAY_MARGIN, project_target, run_closed_loop, summary
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
+from wmr_hil.geometry.pose_bound import pose_bound
 from wmr_hil.kinematics.unicycle import Pose2D
 
 Point = tuple[float, float, float]
@@ -261,6 +269,26 @@ def case_by_id(case_id: str, duration: float = 15.0) -> SweepCase:
     )
 
 
+#: A cell is within the sensor's bound when BOUND_SIGMAS standard deviations of it fit in the tolerance.
+BOUND_SIGMAS = 3.0
+
+
+def sensor_bound(case: SweepCase) -> dict[str, Any]:
+    """The cell's Cramer-Rao bound at the goal (module docstring): position (m) and theta (rad) standard
+    deviations from every view of the run at the goal, and whether 3 of them fit in the tolerances."""
+    sim = case.scenario["sim"]
+    noise = float(sim["pixel_noise"])
+    if noise <= 0.0:
+        return {"position": 0.0, "theta": 0.0, "views": 0, "within": True}
+    views = max(1, int(sim["duration"] / sim["control_period"]))
+    intrinsics = Intrinsics(**CAMERAS[case.camera])  # type: ignore[arg-type]
+    bound = pose_bound(np.array(TARGETS[case.target]), Pose2D(0.0, 0.0, 0.0), intrinsics, noise, views)
+    tol_position = float(sim.get("tol_position", 0.01))
+    tol_angle = float(sim.get("tol_angle", 0.00873))
+    within = BOUND_SIGMAS * bound.position <= tol_position and BOUND_SIGMAS * bound.theta <= tol_angle
+    return {"position": bound.position, "theta": bound.theta, "views": views, "within": within}
+
+
 def run_case(case: SweepCase) -> dict[str, Any]:
     """Run one case through ``scenario_from_dict`` and ``run_closed_loop``: its id, cell, scenario and summary."""
     result = run_closed_loop(scenario_from_dict(case.scenario))
@@ -273,6 +301,7 @@ def run_case(case: SweepCase) -> dict[str, Any]:
         "index": case.index,
         "scenario": case.scenario,
         "summary": summary(result),
+        "bound": sensor_bound(case),
     }
 
 
@@ -328,11 +357,15 @@ class CellStats(NamedTuple):
     degenerate_frames: int
     frames: int
     end_reasons: Counter[str]
+    beyond_bound: int
+    successes_within_bound: int
 
 
 def cell_stats(records: Iterable[Mapping[str, Any]]) -> CellStats:
     """The table line's figures over ``records`` (``run_case`` records)."""
+    records = list(records)
     summaries = [r["summary"] for r in records]
+    within = [r.get("bound", {}).get("within", True) for r in records]
     degenerate = [s["frames"].get("degenerate", 0) for s in summaries]
     return CellStats(
         cases=len(summaries),
@@ -345,6 +378,8 @@ def cell_stats(records: Iterable[Mapping[str, Any]]) -> CellStats:
         degenerate_frames=sum(degenerate),
         frames=sum(sum(s["frames"].values()) for s in summaries),
         end_reasons=Counter(s["end_reason"] for s in summaries),
+        beyond_bound=sum(not w for w in within),
+        successes_within_bound=sum(is_success(s) for s, w in zip(summaries, within, strict=True) if w),
     )
 
 
@@ -365,9 +400,10 @@ def sweep_table(records: Sequence[Mapping[str, Any]], by: Sequence[str] = ("cond
         head = (
             f"| {' / '.join(by)} | cases | success ({tol['tol_position'] * 100:g} cm / "
             f"{math.degrees(tol['tol_angle']):.2g} deg, staying) | time to tol. median / max (s) | runaways | "
-            "false conv. | target lost | degenerate: cases (frames) | how runs ended |"
+            "false conv. | target lost | degenerate: cases (frames) | beyond the bound | success within it | "
+            "how runs ended |"
         )
-        lines = [f"law **{law}**", "", head, "|" + "---|" * 9]
+        lines = [f"law **{law}**", "", head, "|" + "---|" * 11]
         for key, rows in [*groups.items(), (("all",) * len(by), mine)]:
             st = cell_stats(rows)
             times = f"{statistics.median(st.times):.1f} / {max(st.times):.1f}" if st.times else "-"
@@ -376,10 +412,36 @@ def sweep_table(records: Sequence[Mapping[str, Any]], by: Sequence[str] = ("cond
             lines.append(
                 f"| {' / '.join(key)} | {st.cases} | {st.successes} ({st.successes / st.cases:.0%}) | {times} | "
                 f"{st.runaways} | {st.false_convergences} | {st.target_losses} | "
-                f"{st.degenerate_cases} ({share}) | {ended} |"
+                f"{st.degenerate_cases} ({share}) | {st.beyond_bound} | {_within(st)} | {ended} |"
             )
         out.append("\n".join(lines))
     return "\n\n".join(out)
+
+
+def _within(st: CellStats) -> str:
+    reachable = st.cases - st.beyond_bound
+    if not reachable:
+        return "-"
+    return f"{st.successes_within_bound}/{reachable} ({st.successes_within_bound / reachable:.0%})"
+
+
+def bound_table(records: Sequence[Mapping[str, Any]]) -> str:
+    """The sensor's bound per (target, camera, condition) cell with noise: what 1 cm needs."""
+    cells: dict[tuple[str, str, str], Mapping[str, Any]] = {}
+    for r in records:
+        if r.get("bound", {}).get("views"):
+            cells.setdefault((r["target"], r["camera"], r["condition"]), r["bound"])
+    lines = [
+        "| target / camera / condition | views at the goal | position std (mm) | theta std (deg) | 1 cm / 0.5 deg |",
+        "|---|---|---|---|---|",
+    ]
+    for (target, camera, condition), b in sorted(cells.items()):
+        verdict = "within the bound" if b["within"] else "beyond: more or larger points, odometry, a longer look"
+        lines.append(
+            f"| {target} / {camera} / {condition} | {b['views']} | {b['position'] * 1000:.1f} | "
+            f"{math.degrees(b['theta']):.3f} | {verdict} |"
+        )
+    return "\n".join(lines)
 
 
 def failure_table(records: Sequence[Mapping[str, Any]], examples: int = 2) -> str:
