@@ -2,8 +2,9 @@
 
 ``BaseDriver`` does the shared work; a backend implements only ``_write_axes`` (send one wheel command)
 and ``_read_feedback`` (collect what the base reported), both abstract, so a backend missing one cannot
-be made (python-can's ``BusABC`` does the same). ``CanBase`` speaks drivers/wmr_base.dbc on any
-python-can bus; ``LoopbackBase`` is an ideal in-process base for contract tests.
+be made (python-can's ``BusABC`` does the same). ``BusDriver`` adds what every protocol on a python-can
+bus shares (sends with retries, the bus reopened, the queue drained); ``CanBase`` speaks
+drivers/wmr_base.dbc with it; ``LoopbackBase`` is an ideal in-process base for contract tests.
 
 Protocols: [base] ``protocol`` names the driver that speaks the base's protocol on the bus; every one
 of them is a ``BaseDriver``, so the limits, ramps, watchdog, odometry, health and latency records

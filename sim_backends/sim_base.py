@@ -9,7 +9,8 @@ Each ``step(dt)``:
 3. moves each axis with a first-order motor lag (time constant ``motor_tau``), integrated exactly
    over the step: y(t+dt) = u + (y - u) exp(-dt/tau);
 4. integrates its true pose from the realised twist (exact arc), and the encoders, quantised to
-   ``encoder_counts_per_unit`` counts per metre (drive) or radian (steer, wheel);
+   ``encoder_counts_per_unit`` counts per metre (drive) or radian (steer, wheel) (3 and 4 are
+   ``SimMotion``, which every protocol's simulated base shares);
 5. sends the feedback frames at ``feedback_rate_hz`` and BASE_STATUS at ``status_rate_hz``.
 
 No I/O but its bus and no clock of its own: time is the sum of the steps.
