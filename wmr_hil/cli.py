@@ -23,6 +23,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "base": ("wmr_hil.nodes.base", "motor driver: velocity commands -> CAN wheel commands, odometry"),
     "robot": ("wmr_hil.nodes.robot", "camera, servo and motor driver in one process: the shortest frame -> CAN path"),
     "sim-base": ("wmr_hil.nodes.sim_base", "simulated base speaking the CAN protocol"),
+    "sim-drive": ("wmr_hil.nodes.sim_drive", "simulated CiA 402 wheel drives alone on a CAN bus (no Zenoh)"),
     "teach": ("wmr_hil.nodes.teach", "record the desired image at the goal pose"),
     "record": ("wmr_hil.nodes.record", "record a robot's topics to MCAP"),
     "replay": ("wmr_hil.nodes.replay", "replay or check a recorded MCAP run"),
