@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import re
 import struct
 from collections import Counter
 from collections.abc import Callable
@@ -34,6 +35,21 @@ MAX_ABS_V = 20.0  # m/s
 MAX_ABS_W = 50.0  # rad/s
 MAX_POINTS = 4096
 MAX_PIXEL = 1e5
+
+#: Largest value of a u64 wire counter (seq, Health's counters): a counter saturates here, it never wraps.
+U64_MAX = 2**64 - 1
+
+
+def saturate_u64(value: int) -> int:
+    """``value`` clamped to 0..U64_MAX: what a u64 wire field can carry. Counters are Python ints
+    that may grow past 64 bits (a sequence jump of 2**64 - 1 counted as dropped frames); the wire
+    carries U64_MAX from there on, so a well-formed message never makes an encoder raise."""
+    return 0 if value < 0 else min(value, U64_MAX)
+
+
+def _pack_error(cls: str, err: struct.error) -> MessageError:
+    """An out-of-range field found by struct while packing, as the MessageError callers expect."""
+    return MessageError(f"{cls}: a field is out of its wire range ({err})")
 
 
 class MessageType(IntEnum):
@@ -92,7 +108,10 @@ class PointTracks:
     def encode(self) -> bytes:
         pairs = self._validated()
         n = len(self.ids)
-        head = _HEADER.pack(self.KIND, self.VERSION) + self._HEAD.pack(self.stamp_ns, self.seq, self.camera_id, n)
+        try:
+            head = _HEADER.pack(self.KIND, self.VERSION) + self._HEAD.pack(self.stamp_ns, self.seq, self.camera_id, n)
+        except struct.error as err:
+            raise _pack_error("PointTracks", err) from err
         if pairs is not None:
             records = [x for i, (u, v) in zip(self.ids, pairs, strict=True) for x in (i, u, v)]
             return head + _points_struct(n).pack(*records)
@@ -183,7 +202,10 @@ class FixedMessage:
     def encode(self) -> bytes:
         self.check()
         values, wire = _codec(type(self))
-        return wire.pack(self.KIND, self.VERSION, *values(self))
+        try:
+            return wire.pack(self.KIND, self.VERSION, *values(self))
+        except struct.error as err:  # a seq past 2**64 - 1, a stamp past 2**63 - 1, a byte field past 255
+            raise _pack_error(type(self).__name__, err) from err
 
     @classmethod
     def size(cls) -> int:
@@ -358,7 +380,11 @@ class HealthLevel(IntEnum):
 
 @dataclass(frozen=True)
 class Health(FixedMessage):
-    """A process's periodic health: level, counters and its main-loop rate."""
+    """A process's periodic health: level, counters and its main-loop rate.
+
+    ``seq`` and the four counters saturate at U64_MAX (and 0): a process whose counters outgrow the
+    wire reports U64_MAX instead of failing to encode its health (two tracks with seq 2**64 - 1 once
+    made the servo's "dropped" 2**65 and Health.encode raise struct.error: exit 1)."""
 
     KIND: ClassVar[MessageType] = MessageType.HEALTH
     VERSION: ClassVar[int] = 1
@@ -373,6 +399,12 @@ class Health(FixedMessage):
     rejected: int
     dropped: int
     rate_hz: float
+
+    def __post_init__(self) -> None:
+        for name in ("seq", "received", "sent", "rejected", "dropped"):
+            value = getattr(self, name)
+            if not 0 <= value <= U64_MAX:
+                object.__setattr__(self, name, saturate_u64(value))
 
     def check(self) -> None:
         if self.level not in HealthLevel._value2member_map_:
@@ -409,9 +441,12 @@ class CanFrameMsg:
         if not 0 <= self.arbitration_id < limit:
             raise MessageError(f"CanFrameMsg: arbitration id {self.arbitration_id:#x} out of range")
         flags = int(self.is_extended_id) | int(self.is_remote_frame) << 1 | int(self.is_error_frame) << 2
-        head = self._WIRE.pack(
-            self.KIND, self.VERSION, self.stamp_ns, self.arbitration_id, flags, len(self.data), self.sender
-        )
+        try:
+            head = self._WIRE.pack(
+                self.KIND, self.VERSION, self.stamp_ns, self.arbitration_id, flags, len(self.data), self.sender
+            )
+        except struct.error as err:
+            raise _pack_error("CanFrameMsg", err) from err
         return head + bytes(self.data)
 
     @classmethod
@@ -448,9 +483,12 @@ class ImageMsg:
     def encode(self) -> bytes:
         if len(self.pixels) != self.width * self.height:
             raise MessageError(f"ImageMsg: {len(self.pixels)} bytes for {self.width}x{self.height} mono8")
-        head = _HEADER.pack(self.KIND, self.VERSION) + self._BODY.pack(
-            self.stamp_ns, self.seq, self.camera_id, self.width, self.height
-        )
+        try:
+            head = _HEADER.pack(self.KIND, self.VERSION) + self._BODY.pack(
+                self.stamp_ns, self.seq, self.camera_id, self.width, self.height
+            )
+        except struct.error as err:
+            raise _pack_error("ImageMsg", err) from err
         return head + bytes(self.pixels)
 
     @classmethod
@@ -469,8 +507,26 @@ class ImageMsg:
 _M = TypeVar("_M", PointTracks, FixedMessage, CanFrameMsg, "ImageMsg")
 
 
+#: Numbers in a MessageError's text (sizes, ids, values, hex ids, nan/inf): a reason without them is
+#: the kind of problem, what RejectCounter keys its log rule on.
+_NUMBERS = re.compile(r"[-+]?(?:0x[0-9a-fA-F]+|\d+(?:\.\d*)?(?:[eE][-+]?\d+)?|\bnan\b|\binf\b)")
+
+
+def reason_key(text: str) -> str:
+    """The kind of a rejection: its text with every number replaced by ``#``.
+
+    ``MessageError`` texts carry the offending values ("payload is 13 bytes, expected 50"); keying a
+    "first few per reason" rule on the full text logs every distinct size or value anew (10,000
+    random payloads gave ~2,400 warning lines). The key keeps what went wrong, not the numbers."""
+    return _NUMBERS.sub("#", text)
+
+
 class RejectCounter:
-    """Counts payloads that failed validation, by reason, and logs each reason's first few."""
+    """Counts payloads that failed validation, by reason, and logs each reason's first few.
+
+    A reason is ``reason_key`` of the error (its text without numbers). After the first ``log_first``
+    of a reason, one line more at its 100th, 1,000th, 10,000th... so a flood is still seen growing
+    at a handful of lines, never one per payload. ``by_reason`` counts per reason key."""
 
     def __init__(self, logger: logging.Logger, log_first: int = 5) -> None:
         self._log = logger
@@ -481,13 +537,28 @@ class RejectCounter:
     def total(self) -> int:
         return sum(self.by_reason.values())
 
+    def count(self, reason: str) -> bool:
+        """Count one rejection of ``reason`` (a text; its numbers are left out of the key); True when
+        this one is to be logged (the first few of its kind, then each power of ten)."""
+        key = reason_key(reason)
+        self.by_reason[key] += 1
+        n = self.by_reason[key]
+        return n <= self._log_first or (n >= 100 and _is_power_of_ten(n))
+
     def decode(self, cls: type[_M], payload: bytes | bytearray | memoryview, topic: str = "") -> _M | None:
         """``cls.decode(payload)``, or None after counting and logging why it was rejected."""
         try:
             return cls.decode(payload)
         except MessageError as err:
             reason = str(err)
-            self.by_reason[reason] += 1
-            if self.by_reason[reason] <= self._log_first:
-                self._log.warning("rejected %s payload on %s: %s", cls.__name__, topic or "?", reason)
+            if self.count(reason):
+                n = self.by_reason[reason_key(reason)]
+                more = f" ({n} of this kind so far)" if n > self._log_first else ""
+                self._log.warning("rejected %s payload on %s: %s%s", cls.__name__, topic or "?", reason, more)
             return None
+
+
+def _is_power_of_ten(n: int) -> bool:
+    while n % 10 == 0:
+        n //= 10
+    return n == 1

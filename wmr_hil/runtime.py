@@ -46,12 +46,50 @@ WORKER_JOIN_TIMEOUT = 2.0
 
 @dataclass
 class Counters:
-    """Per-process message counters reported in Health."""
+    """Per-process message counters reported in Health. Python ints, so they never overflow here;
+    Health saturates them at its u64 wire width (``messages.U64_MAX``) when they are published."""
 
     received: int = 0
     sent: int = 0
     rejected: int = 0
     dropped: int = 0
+
+
+class EpisodeLog:
+    """A condition logged once when it starts and once when it ends, however often it is seen.
+
+    A lost router, missing frames or tracks, a burst of stale tracks: each reported every loop would
+    flood the journal, reported never would be a silent failure. ``start`` logs a warning the first
+    time (``what``: detail), ``end`` logs the recovery with the episode's length; ``episodes`` counts
+    them. Not thread-safe beyond what one logging call is: each condition has one owner thread."""
+
+    def __init__(self, logger: logging.Logger, what: str) -> None:
+        self._log = logger
+        self.what = what
+        self.episodes = 0
+        self._since: float | None = None
+
+    @property
+    def active(self) -> bool:
+        return self._since is not None
+
+    def start(self, detail: str = "") -> bool:
+        """The condition holds; True when this begins an episode (and was logged)."""
+        if self._since is not None:
+            return False
+        self._since = time.monotonic()
+        self.episodes += 1
+        self._log.warning("%s%s", self.what, f" ({detail})" if detail else "")
+        return True
+
+    def end(self) -> bool:
+        """The condition is over; True when an episode ended (and its recovery was logged)."""
+        if self._since is None:
+            return False
+        lasted = time.monotonic() - self._since
+        self._since = None
+        self._log.info("over after %.2f s: %s", lasted, self.what)
+        return True
 
 
 def set_from_signal_handler(event: threading.Event) -> None:
@@ -96,6 +134,7 @@ class Node:
         self._health_pub: zenoh.Publisher | None = None
         self._health_seq = 0
         self._log = logging.getLogger(f"wmr_hil.{process}")
+        self._router = EpisodeLog(self._log, "lost the Zenoh router: nothing goes out or comes in")
 
     @property
     def session(self) -> zenoh.Session:
@@ -169,6 +208,30 @@ class Node:
             signal.signal(sig, handler)
         self._previous_handlers.clear()
 
+    @property
+    def router_lost(self) -> bool:
+        """True between a ``check_router`` that found no router and one that found it back."""
+        return self._router.active
+
+    @property
+    def router_losses(self) -> int:
+        return self._router.episodes
+
+    def check_router(self) -> bool:
+        """A client's link to its router, logged once when lost and once when back; True when connected
+        (always for a peer or router session, which have no router to lose)."""
+        if self._session is None or self.settings.mode != "client":
+            return True
+        try:
+            connected = any(True for _ in self._session.info.routers_zid())
+        except Exception:  # a session failing underneath: as good as no router
+            connected = False
+        if connected:
+            self._router.end()
+        else:
+            self._router.start(f"{', '.join(self.settings.connect) or self.settings.config_file}")
+        return connected
+
     def publisher(self, key: str, *, express: bool = False, block: bool = False) -> zenoh.Publisher:
         """A publisher on ``key``. DROP congestion control by default: a slow reader never stalls us."""
         pub = self.session.declare_publisher(
@@ -229,7 +292,7 @@ class Node:
         """Publish this process's counters on its health key."""
         if self._health_pub is None:
             return
-        self._health_seq += 1
+        self._health_seq += 1  # Health saturates it (and the counters) at the wire's 2**64 - 1
         c = self.counters
         msg = Health(
             time.time_ns(),

@@ -121,3 +121,92 @@ def test_without_any_subscriber_the_servo_answers_after_the_startup_wait(
         time.sleep(0.1)
         process.take(PointTracks(1_000_000_000, 1, 0, (0, 1, 2, 3), img.uv))
         assert process.last_output is not None and node.counters.dropped == 0
+
+
+# Fresh tracks (issue 17): after a stall the queued frames are dropped, never answered in a burst,
+# and a frame older than the last answered is never answered after it. Stamps and arrival times are
+# given, so nothing here depends on the machine's timing.
+MS = 1_000_000
+
+
+def test_track_freshness_drops_a_stalls_backlog_and_older_frames() -> None:
+    from wmr_hil.nodes.servo import TrackFreshness
+
+    fresh = TrackFreshness(200 * MS)
+    t0 = 5_000 * MS  # delivery takes 3 ms when nothing waits
+    assert [fresh.judge(t0 + k * 33 * MS, t0 + k * 33 * MS + 3 * MS) for k in range(5)] == ["fresh"] * 5
+    # A 0.5 s stall: the frames captured meanwhile all arrive at its end, 467..11 ms late.
+    stall_end = t0 + 4 * 33 * MS + 500 * MS
+    backlog = [fresh.judge(t0 + k * 33 * MS, stall_end) for k in range(5, 19)]
+    # lateness 629 - 33 k ms over the 3 ms floor: frames 5-12 beyond 200 ms, 13-18 within
+    assert backlog == ["stale"] * 8 + ["fresh"] * 6
+    assert fresh.judge(t0 + 12 * 33 * MS, stall_end) == "older"  # after a newer one: never
+    assert fresh.judge(t0 + 18 * 33 * MS, stall_end) == "older"  # the same frame twice: once
+
+
+def test_track_freshness_is_relative_so_a_replay_with_old_stamps_is_fresh() -> None:
+    from wmr_hil.nodes.servo import TrackFreshness
+
+    fresh = TrackFreshness(200 * MS)
+    now = 1_800_000_000_000 * MS  # a recording made 10 days before, played at rate 1 then as fast as asked
+    recorded = now - 864_000_000 * MS
+    verdicts = [fresh.judge(recorded + k * 33 * MS, now + k * 33 * MS) for k in range(10)]
+    verdicts += [fresh.judge(recorded + k * 33 * MS, now + 330 * MS + k * MS) for k in range(10, 30)]
+    assert verdicts == ["fresh"] * 30
+
+
+def test_a_future_stamped_frame_holds_the_servo_at_most_the_rebase_time() -> None:
+    from wmr_hil.nodes.servo import TrackFreshness
+
+    fresh = TrackFreshness(200 * MS, rebase_ns=1_000 * MS)
+    t = 10_000 * MS
+    assert fresh.judge(t, t + MS) == "fresh"
+    assert fresh.judge(7_258_118_400 * 10**9, t + 10 * MS) == "fresh"  # a forged frame of the year 2200
+    genuine = [fresh.judge(t + k * 33 * MS, t + k * 33 * MS + MS) for k in range(1, 60)]
+    assert genuine[0] == "older" and genuine[-1] == "fresh"
+    assert genuine.index("fresh") * 33 <= 1_000 + 2 * 33  # within the rebase time
+
+
+def test_the_servo_answers_no_stale_tracks_and_counts_them(zenoh_router: ZenohSettings, teach_path) -> None:
+    setup = build_servo({"servo": {"teach_file": str(teach_path)}})
+    img = project_target(POINTS, Pose2D(-0.6, 0.1, 0.05), CAMERA)
+    answered: list[VelocityCommand] = []
+    with Node("servo", "t5", zenoh_router, handle_signals=False) as node:
+        process = ServoProcess(node, setup.servo, setup.intrinsics, "cam0", subscribe=False, on_command=answered.append)
+        t0 = time.time_ns()
+        for k in range(5):
+            process.take(PointTracks(t0 + k * 33 * MS, k, 0, (0, 1, 2, 3), img.uv), t0 + k * 33 * MS + 2 * MS)
+        end = t0 + 4 * 33 * MS + 500 * MS  # a 0.5 s SIGSTOP, then the backlog at once
+        for k in range(5, 20):
+            process.take(PointTracks(t0 + k * 33 * MS, k, 0, (0, 1, 2, 3), img.uv), end)
+        ages_ms = [(end - c.frame_stamp_ns) / MS for c in answered[5:]]
+        assert ages_ms and max(ages_ms) <= 202 + 1e-9
+        assert process.not_answered["stale"] == 20 - len(answered)
+        assert node.counters.dropped == process.not_answered["stale"]  # no sequence gap: those frames were seen
+        process.take(PointTracks(t0 + 10 * 33 * MS, 10, 0, (0, 1, 2, 3), img.uv), end)
+        assert process.not_answered["older"] == 1 and answered[-1].frame_seq == 19
+
+
+def test_a_sequence_jump_to_the_last_u64_saturates_health(zenoh_router: ZenohSettings, teach_path) -> None:
+    """Two tracks with seq 2**64 - 1 once pushed "dropped" past 64 bits and Health.encode raised."""
+    from wmr_hil.messages import U64_MAX, Health
+
+    setup = build_servo({"servo": {"teach_file": str(teach_path)}})
+    img = project_target(POINTS, Pose2D(-0.6, 0.1, 0.05), CAMERA)
+    with Node("servo", "t6", zenoh_router, handle_signals=False) as node:
+        process = ServoProcess(node, setup.servo, setup.intrinsics, "cam0", subscribe=False, on_command=lambda c: None)
+        t0 = time.time_ns()
+        for k, seq in enumerate((0, U64_MAX, 1, U64_MAX)):  # 1 after the jump: a restarted camera
+            process.take(PointTracks(t0 + k * MS, seq, 0, (0, 1, 2, 3), img.uv), t0 + k * MS)
+        assert node.counters.dropped > U64_MAX
+        node.publish_health()  # encodes: no struct.error
+        h = Health(1, 1, 0, b"servo", node.counters.received, 0, 0, node.counters.dropped, 0.0)
+        assert Health.decode(h.encode()).dropped == U64_MAX
+
+
+def test_max_track_age_is_bounded(teach_path) -> None:
+    from wmr_hil.errors import ConfigError
+
+    for bad in (0.0, -1.0, 1e9):
+        with pytest.raises(ConfigError, match="max_track_age"):
+            build_servo({"servo": {"teach_file": str(teach_path), "max_track_age": bad}})

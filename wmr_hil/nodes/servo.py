@@ -13,6 +13,14 @@ subscribes to its commands or its state (at most ``STARTUP_WAIT`` s), so a recor
 frame its clock started at. A missing target, degenerate geometry or an inconsistent depth ratio publishes a zero
 command and a state that says why; no tracks at all publishes nothing, and the motor driver's
 watchdog stops the robot.
+
+Only fresh tracks are answered (``TrackFreshness``): after a stall (a SIGSTOP, a loaded host) the
+frames queued meanwhile arrive in a burst, and answering them would put commands for a view up to
+the stall's length old onto CAN. A frame is stale when it reaches the servo more than [servo]
+``max_track_age`` (0.2 s) later than the stream's fastest delivery so far; a frame not newer than
+the last one answered is never answered after it. Both are dropped, counted in Health ``dropped``
+and logged once per episode. Tracks that stop coming, and a lost router, are logged once when they
+start and once when they end.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ import logging
 import math
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +45,7 @@ from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
 from wmr_hil.messages import (
+    U64_MAX,
     HealthLevel,
     NormalSourceCode,
     PointTracks,
@@ -45,7 +55,7 @@ from wmr_hil.messages import (
     VelocityCommand,
 )
 from wmr_hil.nodes.process import exits_with
-from wmr_hil.runtime import Node
+from wmr_hil.runtime import EpisodeLog, Node
 from wmr_hil.teach import TeachFile, load_teach
 from wmr_hil.transport import ZenohSettings
 
@@ -53,6 +63,18 @@ log = logging.getLogger("wmr_hil.servo")
 
 #: s the servo holds its first answer for a subscriber of its commands (see ServoProcess).
 STARTUP_WAIT = 2.0
+
+#: s without tracks after which the servo logs that they are missing (once, and again when they return).
+TRACKS_MISSING_AFTER = 0.5
+
+#: [servo] max_track_age's allowed range (s): below a frame period at 50 fps every frame of a loaded
+#: host would be dropped; above 1 s (the largest command timeout the driver accepts) it bounds nothing.
+MAX_TRACK_AGE_RANGE = (0.02, 1.0)
+
+#: s of receive time during which every frame was stale after which the stream's delivery floor is
+#: measured anew (a camera restarted with another clock, a forged frame stamped in the future): a
+#: stall's burst arrives within milliseconds, so it is still dropped whole.
+REBASE_AFTER = 1.0
 
 _SOURCE_CODES = {
     "": NormalSourceCode.NONE,
@@ -71,6 +93,49 @@ class ServoSettings:
     camera: str = "cam0"
     use_config_intrinsics: bool = False  # True: [camera] (a newer calibration) instead of the teach file's
     newest_only: bool = False  # True: answer the newest tracks when behind (live), not every frame (replay)
+    max_track_age: float = 0.2  # s a frame may arrive later than the stream's fastest; older ones are dropped
+
+    def __post_init__(self) -> None:
+        low, high = MAX_TRACK_AGE_RANGE
+        if not low <= self.max_track_age <= high:
+            raise ConfigError(f"[servo] max_track_age must be within {low}..{high} s, got {self.max_track_age}")
+
+
+class TrackFreshness:
+    """Which frames are fresh enough to answer, from their capture stamps and arrival times alone.
+
+    ``lateness = (received_ns - stamp_ns) - floor``, where ``floor`` is the smallest ``received_ns -
+    stamp_ns`` of the stream so far: its delivery latency when nothing waits (a few ms live). The
+    floor is relative, so a replay that keeps its recorded stamps (days old, at rate 1 or faster) is
+    fresh, and a stall is seen as the lateness it adds. Verdicts: "fresh", "stale" (lateness above
+    ``max_age_ns``), "older" (a stamp not newer than the last fresh frame's: never answered after
+    it). After ``rebase_ns`` of arrivals without a fresh frame the floor and the last stamp are
+    forgotten: one frame stamped in the future holds the servo for at most that long."""
+
+    def __init__(self, max_age_ns: int, rebase_ns: int = int(REBASE_AFTER * 1e9)) -> None:
+        self.max_age_ns = max_age_ns
+        self.rebase_ns = rebase_ns
+        self.floor_ns: int | None = None
+        self.last_stamp_ns: int | None = None
+        self._unfresh_since_ns: int | None = None
+
+    def judge(self, stamp_ns: int, received_ns: int) -> str:
+        """The verdict: "fresh" (answer it; it becomes the last frame), "stale" or "older" (drop it)."""
+        offset = received_ns - stamp_ns
+        if self._unfresh_since_ns is not None and received_ns - self._unfresh_since_ns > self.rebase_ns:
+            self.floor_ns = self.last_stamp_ns = None
+        if self.last_stamp_ns is not None and stamp_ns <= self.last_stamp_ns:
+            verdict = "older"
+        elif self.floor_ns is not None and offset - self.floor_ns > self.max_age_ns:
+            verdict = "stale"
+        else:
+            self.floor_ns = offset if self.floor_ns is None else min(self.floor_ns, offset)
+            self.last_stamp_ns = stamp_ns
+            self._unfresh_since_ns = None
+            return "fresh"
+        if self._unfresh_since_ns is None:
+            self._unfresh_since_ns = received_ns
+        return verdict
 
 
 def state_message(out: ServoOutput, seq: int, frame_stamp_ns: int) -> ServoState:
@@ -116,14 +181,22 @@ class ServoProcess:
         *,
         subscribe: bool = True,
         on_command: Callable[[VelocityCommand], None] | None = None,
+        max_track_age: float = ServoSettings.max_track_age,
     ) -> None:
         """``subscribe=False``: tracks come from ``handle`` calls only (a camera in this process).
-        ``on_command``: gets each command before it is published (a motor driver in this process)."""
+        ``on_command``: gets each command before it is published (a motor driver in this process).
+        ``max_track_age``: s a frame may arrive later than the stream's fastest (TrackFreshness)."""
         self.node = node
         self.latency_log = latency_log
         self.servo = servo
         self.intrinsics = intrinsics
         self.rejects = RejectCounter(log)
+        self.freshness = TrackFreshness(int(max_track_age * 1e9))
+        #: frames not answered, by why: "stale", "older" (TrackFreshness), "failed" (the step raised)
+        self.not_answered: Counter[str] = Counter()
+        self._stale_episode = EpisodeLog(log, "tracks arrive late or out of order (a stall?): dropping them")
+        self._failures = RejectCounter(log)
+        self.last_tracks_ns: int | None = None  # monotonic arrival of the last tracks
         self._cmd = node.publisher(topics.cmd_vel(node.robot), express=True)
         self._state = node.publisher(topics.servo_state(node.robot))
         self._seq = 0
@@ -167,17 +240,33 @@ class ServoProcess:
                 return
             self._listened = True
         with self._lock:
-            if self._last_frame_seq is not None and msg.seq > self._last_frame_seq + 1:
-                self.node.counters.dropped += msg.seq - self._last_frame_seq - 1
-            self._last_frame_seq = msg.seq
-            self.handle(msg)
+            self.last_tracks_ns = time.monotonic_ns()
+            verdict = self.freshness.judge(msg.stamp_ns, received_ns)
+            if verdict != "older":  # frames never seen: the gap before this one (Health saturates it)
+                if self._last_frame_seq is not None and msg.seq > self._last_frame_seq + 1:
+                    self.node.counters.dropped += msg.seq - self._last_frame_seq - 1
+                self._last_frame_seq = msg.seq
+            if verdict != "fresh":
+                self.not_answered[verdict] += 1
+                self.node.counters.dropped += 1
+                self._stale_episode.start(f"frame seq {msg.seq} {verdict}")
+                return
+            self._stale_episode.end()
+            try:
+                self.handle(msg)
+            except Exception as err:  # a bug or a case the law does not cover: this frame unanswered, not the process
+                self.not_answered["failed"] += 1
+                self.node.counters.dropped += 1
+                if self._failures.count(f"{type(err).__name__}: {err}"):
+                    log.exception("frame seq %d not answered", msg.seq)
+                return
             if self.latency_log is not None:
                 self.latency_log.write(f"{msg.stamp_ns},{received_ns},{self._published_ns}\n")
 
     def handle(self, msg: PointTracks) -> ServoOutput:
         m = m_from_pixels(msg.uv, self.intrinsics) if msg.ids else msg.uv.reshape(0, 2)
         out = self.servo.update(msg.ids, m.reshape(-1, 3), msg.stamp_ns * 1e-9)
-        self._seq += 1
+        self._seq = (self._seq + 1) & U64_MAX  # wraps after 2**64 commands (never, at any frame rate)
         cmd = VelocityCommand(time.time_ns(), self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq)
         if self._on_command is not None:
             self._on_command(cmd)  # the wheels first: observers can wait a few microseconds
@@ -237,18 +326,32 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with exits_with(1, log), Node("servo", robot.name, zenoh_settings) as node:
             process = ServoProcess(
-                node, setup.servo, setup.intrinsics, setup.settings.camera, latency_log, setup.settings.newest_only
+                node,
+                setup.servo,
+                setup.intrinsics,
+                setup.settings.camera,
+                latency_log,
+                setup.settings.newest_only,
+                max_track_age=setup.settings.max_track_age,
             )
             watchdog = sdnotify.Watchdog.from_env()
             sdnotify.ready()
             log.info("servo up: %d taught points, law %s", len(setup.teach.ids), setup.servo.config.law)
             last_health = 0.0
+            missing = EpisodeLog(log, f"no tracks from {setup.settings.camera}")
+            started_ns = time.monotonic_ns()
             while not node.stopping.wait(0.1):
                 watchdog.kick()
                 now = time.monotonic()
+                node.check_router()
+                since = process.last_tracks_ns or started_ns
+                if time.monotonic_ns() - since > TRACKS_MISSING_AFTER * 1e9:
+                    missing.start(f"for {TRACKS_MISSING_AFTER} s")
+                elif process.last_tracks_ns is not None:
+                    missing.end()
                 if now - last_health >= 1.0:
-                    level = HealthLevel.OK if process.rejects.total == 0 else HealthLevel.WARN
-                    node.publish_health(level)
+                    quiet = process.rejects.total == 0 and not missing.active and not node.router_lost
+                    node.publish_health(HealthLevel.OK if quiet else HealthLevel.WARN)
                     last_health = now
             sdnotify.stopping()
     finally:
