@@ -167,7 +167,13 @@ def serve(
     commands = base.CommandInput(driver_node, driver, latency_log)
     setup = parts.servo
     servo_process = servo.ServoProcess(
-        servo_node, setup.servo, setup.intrinsics, grabber.camera, subscribe=False, on_command=commands.apply
+        servo_node,
+        setup.servo,
+        setup.intrinsics,
+        grabber.camera,
+        subscribe=False,
+        on_command=commands.apply,
+        max_track_age=setup.settings.max_track_age,
     )
     camera_process = camera.CameraProcess(camera_node, frames, parts.pipeline, grabber, camera_log)
     stack.callback(camera_process.close)
