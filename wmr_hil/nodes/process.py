@@ -16,6 +16,7 @@ The status reaches the shell through ``wmr-hil``'s ``sys.exit``; a test of a ``m
 
 from __future__ import annotations
 
+import argparse
 import logging
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -49,3 +50,20 @@ def bus_opener(spec: str, robot: str, session: Any | None) -> Callable[[], can.B
     if spec.startswith("zenoh:"):
         kwargs = {"robot": robot, "session": session, "remote_only": True}
     return lambda: open_bus(spec, **kwargs)
+
+
+class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every verb's ``--help``: each option's default after its help, ``(default: ...)``. An option
+    without one (None) whose help names a config table ([grabber] ...) takes it from ``--config``,
+    else that table's built-in default (deploy/wmr-hil.toml shows them), and says so."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if "%(default)" in text or action.default is argparse.SUPPRESS or not action.option_strings:
+            return text
+        if action.dest == "config" or (action.nargs == 0 and action.default in (False, None)):
+            return text  # a flag: off unless given
+        if action.default is None:
+            return f"{text} (default: from --config, else built in)" if "[" in text else text
+        shown = "%(default)r" if isinstance(action.default, str) else "%(default)s"
+        return f"{text} (default: {shown})"

@@ -249,7 +249,12 @@ def board_pose(board: Board, ids: Sequence[int], uv: ArrayLike, intrinsics: Intr
         raise GeometryError(f"points {missing} are not on the board")
     if len(ids) < 4:
         raise GeometryError(f"{len(ids)} board points seen: the pose needs 4")
-    obj = board.object_points()[[index[i] for i in ids]]
+    return pose_from_object_points(board.object_points()[[index[i] for i in ids]], uv, intrinsics)
+
+
+def pose_from_object_points(obj: ArrayLike, uv: ArrayLike, intrinsics: Intrinsics) -> BoardPose:
+    """``board_pose`` of planar object points (N, 3), z = 0, seen at pixels ``uv`` (N, 2)."""
+    obj = np.asarray(obj, dtype=float).reshape(-1, 3)
     img = np.asarray(uv, dtype=float).reshape(-1, 1, 2)
     dist = np.asarray(intrinsics.dist, float) if intrinsics.dist else None
     ok, rvec, tvec = cv2.solvePnP(obj.reshape(-1, 1, 3), img, intrinsics.K, dist, flags=cv2.SOLVEPNP_IPPE)
