@@ -12,7 +12,13 @@ from tests.geometry.scenes import Scene
 from wmr_hil.control.convergence import ConvergenceCriterion
 from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
 from wmr_hil.control.law import ServoMeasurement
-from wmr_hil.control.visual_servo import ServoConfig, ServoMode, ServoOutput, VisualServo
+from wmr_hil.control.visual_servo import (
+    ServoConfig,
+    ServoMode,
+    ServoOutput,
+    VisualServo,
+    running_output_reference,
+)
 from wmr_hil.errors import ConfigError
 
 POINTS = np.array([[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3], [2.0, -0.2, -0.2]])
@@ -125,6 +131,9 @@ def test_running_output_is_a_plain_frozen_servo_output():
     out = servo().update([0, 1, 2, 3], s.m, t_now=1.3)
     rebuilt = ServoOutput(**{f.name: getattr(out, f.name) for f in dataclasses.fields(ServoOutput)})
     assert out == rebuilt and repr(out) == repr(rebuilt) and hash(out) == hash(rebuilt)
+    measured = tuple(getattr(out, f.name) for f in dataclasses.fields(ServoOutput))[4:15]
+    reference = running_output_reference(out.v_c, out.w_c, measured, out.v_raw, out.w_raw)  # type: ignore[arg-type]
+    assert out == reference and repr(out) == repr(reference) and hash(out) == hash(reference)
     assert all(type(x) is float for x in (out.v_c, out.w_c, out.theta, out.e_tx, out.e_ty, out.depth_ratio))
     with pytest.raises(dataclasses.FrozenInstanceError):
         out.v_c = 0.0  # type: ignore[misc]
@@ -170,7 +179,8 @@ def test_held_normal_steps_without_refinement_give_the_refined_answer() -> None:
 
 
 def test_running_output_and_measurement_carry_every_field() -> None:
-    # Both are built by filling their __dict__ (speed): every field must be there, not left to a class default.
+    # The output is built by filling its __dict__ (speed): every field must be there, not left to a class
+    # default; the measurement is a NamedTuple of the same values.
     seen = []
 
     class Capture:
@@ -188,14 +198,12 @@ def test_running_output_and_measurement_carry_every_field() -> None:
     out = v.update([0, 1, 2, 3], s.m, 1.3)
     assert set(vars(out)) == {f.name for f in dataclasses.fields(ServoOutput)}
     (meas,) = seen
-    assert set(vars(meas)) == {f.name for f in dataclasses.fields(ServoMeasurement)}
-    rebuilt = ServoMeasurement(**vars(meas))
-    assert repr(meas) == repr(rebuilt)
+    assert isinstance(meas, ServoMeasurement)
     assert (meas.theta, meas.depth_ratio, meas.point, meas.t) == (out.theta, out.depth_ratio, 0, 1.3)
     assert meas.n_star == out.n_star and (meas.e_tx, meas.e_ty) == (out.e_tx, out.e_ty)
     np.testing.assert_array_equal(meas.m, s.m)
     np.testing.assert_array_equal(meas.m_star, s.m_star)
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    with pytest.raises(AttributeError):
         meas.theta = 0.0  # type: ignore[misc]
 
 

@@ -14,10 +14,14 @@ from tests.geometry.scenes import Scene, normal, plane_points, random_scene, wel
 from wmr_hil.errors import DegenerateHomographyError
 from wmr_hil.geometry import frames
 from wmr_hil.geometry.decomposition import (
-    REFINE_ITERATIONS,
+    Candidate,
     PlanarDecomposition,
+    candidate_pair,
+    candidate_with_normal,
     decompose_planar_homography,
+    decompose_reference,
     decomposition_with_normal,
+    decomposition_with_normal_reference,
 )
 from wmr_hil.geometry.homography import planar_homography_from_points
 from wmr_hil.geometry.planar import euclidean_homography, rotation_from_theta, wrap_angle
@@ -195,32 +199,11 @@ def test_property_truth_among_candidates(theta, x, y, azimuth, elevation, d_star
         assert math.isfinite(c.residual)
 
 
-def _reference_candidates(H: np.ndarray, m_star: np.ndarray) -> list[tuple[float, ...]]:
-    """The decomposition as the module docstring states it, in numpy: for each root theta = psi +- delta,
-    REFINE_ITERATIONS times n = D's first right singular vector (np.linalg.svd), then theta refitted
-    given n (atan2(B12 - B21, B11 + B22), B = H_t (I - n n^T)); t = D n, residual ||D - t n^T||_F."""
-    Ht = H[:2]
-    P, Q = H[0, 0] + H[1, 1], H[0, 1] - H[1, 0]
-    rho = math.hypot(P, Q)
-    delta = math.acos(max(-1.0, min(1.0, (np.linalg.det(H[:2, :2]) + 1.0) / rho)))
-    out = []
-    for theta in (math.atan2(Q, P) + delta, math.atan2(Q, P) - delta):
-        for _ in range(REFINE_ITERATIONS):
-            n = np.linalg.svd(Ht - rotation_from_theta(theta)[:2])[2][0]
-            B = Ht @ (np.eye(3) - np.outer(n, n))
-            theta = math.atan2(B[0, 1] - B[1, 0], B[0, 0] + B[1, 1])
-        D = Ht - rotation_from_theta(theta)[:2]
-        t = D @ n
-        if n @ m_star.sum(axis=0) < 0:
-            n, t = -n, -t
-        out.append((theta, t[0], t[1], *n, float(np.linalg.norm(D - np.outer(t, n)))))
-    return out
-
-
 @pytest.mark.parametrize("tilted", [False, True], ids=["wall", "tilted"])
 def test_float_candidates_equal_the_numpy_reference(tilted):
     # candidate_pair writes the iteration out in floats (the servo's hot path): it must be the same
-    # computation as the plain numpy statement of it, on measured (noisy) homographies of 3, 4 and 16 points.
+    # computation as decompose_reference, the plain numpy statement of it, on measured (noisy)
+    # homographies of 3, 4 and 16 points.
     rng = np.random.default_rng(20 + tilted)
     worst = 0.0
     for k in range(600):
@@ -228,10 +211,45 @@ def test_float_candidates_equal_the_numpy_reference(tilted):
         m = s.m + np.concatenate([np.zeros((len(s.m), 1)), rng.normal(0, 1e-3, (len(s.m), 2))], axis=1)
         H = planar_homography_from_points(m, s.m_star).H
         fast = decompose_planar_homography(H, s.m_star)
-        for ref in _reference_candidates(H, s.m_star):
+        for r in decompose_reference(H, s.m_star):
             # Matched by pose: two wall candidates can fit equally well, so their order is not compared.
-            c = min(fast, key=lambda c: abs(wrap_angle(c.theta - ref[0])) + np.abs(c.n_star - ref[3:6]).sum())
-            got = (c.theta, *c.q_over_d_star[:2], *c.n_star, c.residual)
-            worst = max(worst, abs(wrap_angle(got[0] - ref[0])), float(np.abs(np.subtract(got[1:], ref[1:])).max()))
+            c = min(fast, key=lambda c: abs(wrap_angle(c.theta - r.theta)) + np.abs(c.n_star - r.n_star).sum())
+            got = (*c.q_over_d_star[:2], *c.n_star, c.residual)
+            ref = (*r.q_over_d_star[:2], *r.n_star, r.residual)
+            worst = max(worst, abs(wrap_angle(c.theta - r.theta)), float(np.abs(np.subtract(got, ref)).max()))
     # Measured: 2e-13 (wall), 9e-13 (tilted): rounding, near-merged roots amplify it.
     assert worst < 1e-10
+
+
+@pytest.mark.parametrize("tilted", [False, True], ids=["wall", "tilted"])
+def test_float_fit_with_a_normal_equals_the_numpy_reference(tilted):
+    rng = np.random.default_rng(30 + tilted)
+    worst = 0.0
+    for _ in range(600):
+        s = random_scene(rng, tilted=tilted, n_points=4)
+        m = s.m + np.concatenate([np.zeros((4, 1)), rng.normal(0, 1e-3, (4, 2))], axis=1)
+        H = planar_homography_from_points(m, s.m_star).H
+        n = s.n_star + rng.normal(0, 0.05, 3)  # a held n*, a little off
+        fast, ref = decomposition_with_normal(H, n), decomposition_with_normal_reference(H, n)
+        worst = max(
+            worst,
+            abs(wrap_angle(fast.theta - ref.theta)),
+            float(np.abs(fast.q_over_d_star - ref.q_over_d_star).max()),
+            float(np.abs(fast.n_star - ref.n_star).max()),
+            abs(fast.residual - ref.residual),
+        )
+    assert worst < 1e-12  # measured: a few eps
+
+
+def test_candidates_are_read_by_field():
+    H = np.diag([1.25, 1.0, 1.0])
+    a, b = candidate_pair(tuple(H[:2].ravel().tolist()), (1.0, 0.0, 0.0))
+    assert isinstance(a, Candidate) and a.residual <= b.residual
+    assert (a.t_x, a.t_y, *a.n_star) == pytest.approx((0.25, 0.0, 1.0, 0.0, 0.0), abs=1e-12)
+    c = candidate_with_normal(tuple(H[:2].ravel().tolist()), 2.0, 0.0, 0.0)
+    assert c == Candidate(0.0, 0.25, 0.0, 1.0, 0.0, 0.0, 0.0)
+
+
+def test_reference_refuses_a_homography_without_rotation():
+    with pytest.raises(DegenerateHomographyError, match="no rotation part"):
+        decompose_reference(np.diag([0.0, 0.0, 1.0]), [[1.0, 0.0, 0.0]])

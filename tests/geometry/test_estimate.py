@@ -29,7 +29,6 @@ from wmr_hil.geometry.decomposition import decompose_planar_homography
 from wmr_hil.geometry.estimate import (
     NormalBelief,
     NormalPolicy,
-    PoseChoice,
     choose_decomposition,
     estimate_planar_pose,
     is_physically_valid,
@@ -212,31 +211,6 @@ def test_no_physically_valid_candidate_raises():
     pytest.fail("no mirrored view was rejected")
 
 
-def test_beliefs_and_choices_built_without_init_are_the_same_values():
-    # The per-view update builds NormalBelief and PoseChoice without their __init__/__new__ (speed):
-    # they must be the values those would build, frozen, through unresolved, resolving and held views.
-    rng = np.random.default_rng(12)
-    s = random_scene(rng, tilted=False, n_points=4)
-    policy = NormalPolicy(min_votes=3.0, dominance=2.0)
-    belief, sources = NormalBelief(), set()
-    for _ in range(30):
-        target = planar_target(s.m_star)
-        h, m_iy, m_iz, _ = planar_homography_top_rows(target, s.m)
-        choice = choose_decomposition(h, target, m_iy, m_iz, belief, policy)
-        assert type(choice) is PoseChoice and choice == PoseChoice(*choice)
-        b = choice.belief
-        rebuilt = NormalBelief(b.n_star, b.weight, b.clusters)
-        assert type(b) is NormalBelief and repr(b) == repr(rebuilt)
-        assert (b.n_star is None) == (rebuilt.n_star is None) and b.weight == rebuilt.weight
-        assert b.clusters == rebuilt.clusters
-        with pytest.raises(dataclasses.FrozenInstanceError):
-            b.weight = 1.0  # type: ignore[misc]
-        belief = b
-        sources.add(choice.source)
-        s = moved(rng, s)
-    assert {"prior", "held"} <= sources
-
-
 def test_policy_gate_cosine_follows_the_policy():
     policy = NormalPolicy(cluster_deg=5.0)
     assert policy.cos_cluster == math.cos(math.radians(5.0))
@@ -245,35 +219,29 @@ def test_policy_gate_cosine_follows_the_policy():
     assert policy == NormalPolicy(cluster_deg=5.0) and hash(policy) == hash(NormalPolicy(cluster_deg=5.0))
 
 
-def test_validity_with_shared_extremes_is_the_point_by_point_check():
-    # choose_decomposition's two candidates share one list of the current points' extremes: each check
-    # must still say exactly what visiting every point says, whichever corners the candidates pick and
-    # in whichever order they fill the list (random normals, most pointing away from some points).
+def test_validity_by_the_bounding_box_is_the_point_by_point_check():
+    # _in_front first bounds each linear function over the points' bounding box and visits the points
+    # only when that bound is not positive: it must say exactly what visiting every point says
+    # (random normals, most pointing away from some points).
+    from wmr_hil.geometry.decomposition import Candidate
     from wmr_hil.geometry.estimate import _in_front
 
     rng = np.random.default_rng(21)
     outcomes = set()
-    for k in range(400):
+    for k in range(800):
         s = random_scene(rng, tilted=bool(k % 2), n_points=int(rng.integers(3, 17)))
         target = planar_target(s.m_star)
         m_iy, m_iz = s.m[:, 1].tolist(), s.m[:, 2].tolist()
-        extremes: list[float | None] = [None] * 4
-        for _ in range(2):
-            n = rng.normal(size=3) + np.array([2.0, 0.0, 0.0])
-            n0, n1, n2 = (n / np.linalg.norm(n)).tolist()
-            theta = float(rng.uniform(-0.6, 0.6))
-            c, sn = math.cos(theta), math.sin(theta)
-            r0, r1 = c * n0 + sn * n1, c * n1 - sn * n0
-            reference = all(n0 + n1 * y + n2 * z > 0.0 for _, y, z in s.m_star.tolist()) and all(
-                r0 + r1 * y + n2 * z > 0.0 for y, z in zip(m_iy, m_iz, strict=True)
-            )
-            fresh = _in_front((theta, 0.0, 0.0, n0, n1, n2, 0.0), target, m_iy, m_iz)
-            shared = _in_front((theta, 0.0, 0.0, n0, n1, n2, 0.0), target, m_iy, m_iz, extremes)
-            assert fresh == shared == reference
-            outcomes.add(reference)
-        assert [e for e in extremes if e is not None] == [
-            e for e, f in zip(extremes, (min(m_iy), max(m_iy), min(m_iz), max(m_iz)), strict=True) if e is not None
-        ]
+        n = rng.normal(size=3) + np.array([2.0, 0.0, 0.0])
+        n0, n1, n2 = (n / np.linalg.norm(n)).tolist()
+        theta = float(rng.uniform(-0.6, 0.6))
+        c, sn = math.cos(theta), math.sin(theta)
+        r0, r1 = c * n0 + sn * n1, c * n1 - sn * n0
+        reference = all(n0 + n1 * y + n2 * z > 0.0 for _, y, z in s.m_star.tolist()) and all(
+            r0 + r1 * y + n2 * z > 0.0 for y, z in zip(m_iy, m_iz, strict=True)
+        )
+        assert _in_front(Candidate(theta, 0.0, 0.0, n0, n1, n2, 0.0), target, m_iy, m_iz) == reference
+        outcomes.add(reference)
     assert outcomes == {True, False}
 
 

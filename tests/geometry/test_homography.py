@@ -22,6 +22,7 @@ from wmr_hil.geometry.homography import (
     PlanarTarget,
     homography_from_points_dlt,
     homography_from_top_rows,
+    homography_top_rows_reference,
     normal_equations_top_rows,
     planar_homography_from_points,
     planar_homography_top_rows,
@@ -182,7 +183,7 @@ def _noisy(rng: np.random.Generator, m: np.ndarray, sigma: float) -> np.ndarray:
     return m + np.concatenate([np.zeros((len(m), 1)), rng.normal(0.0, sigma, (len(m), 2))], axis=1)
 
 
-def _reference_top_rows(target: PlanarTarget, m: np.ndarray) -> tuple[float, ...]:
+def _pass_over_the_points(target: PlanarTarget, m: np.ndarray) -> tuple[float, ...]:
     """The pass over the points (``normal_equations_top_rows``) for a target the fast paths would take."""
     a = m / m[:, :1]
     used = a[list(target.used_rows)]
@@ -204,7 +205,7 @@ def test_fast_paths_equal_the_normal_equations(n_points):
             assert target.features is not None and target.m_star_inverse is None
         for m in (s.m, _noisy(rng, s.m, 1e-3)):
             fast, m_iy, m_iz, _ = planar_homography_top_rows(target, m)
-            reference = _reference_top_rows(target, m)
+            reference = _pass_over_the_points(target, m)
             worst = max(worst, float(np.abs(np.subtract(fast, reference)).max()))
             assert m_iy == m[:, 1].tolist() and m_iz == m[:, 2].tolist()
         np.testing.assert_allclose(homography_from_top_rows(planar_homography_top_rows(target, s.m)[0]), s.H, atol=1e-9)
@@ -239,7 +240,7 @@ def test_fast_paths_raise_the_reference_errors(n_points):
         with pytest.raises(error, match=match):
             planar_homography_top_rows(target, m)
         with pytest.raises(error, match=match):
-            _reference_top_rows(target, m)
+            _pass_over_the_points(target, m)
 
 
 def test_many_points_with_one_at_camera_height_use_the_others():
@@ -251,7 +252,7 @@ def test_many_points_with_one_at_camera_height_use_the_others():
     target = planar_target(m_star)
     assert target.features is not None and not target.all_used and 5 not in target.used_rows
     fast = planar_homography_top_rows(target, m)[0]
-    np.testing.assert_allclose(fast, _reference_top_rows(target, m), atol=1e-12)
+    np.testing.assert_allclose(fast, _pass_over_the_points(target, m), atol=1e-12)
     np.testing.assert_allclose(homography_from_top_rows(fast), s.H, atol=1e-9)
 
 
@@ -262,3 +263,27 @@ def test_many_collinear_points():
     assert target.features is not None
     with pytest.raises(CollinearPointsError, match="collinear"):
         planar_homography_top_rows(target, normalized_points(P))
+
+
+@pytest.mark.parametrize("n_points", [3, 4, 12, 16, 40])
+def test_fast_paths_equal_the_numpy_reference(n_points):
+    # homography_top_rows_reference states eqs. (15)-(17) as a least-squares problem in numpy; every fast
+    # path (exact for 3, the pass over the points, the matrix-product sums) must give its solution.
+    rng = np.random.default_rng(50 + n_points)
+    worst = 0.0
+    for k in range(300):
+        s = random_scene(rng, tilted=bool(k % 2), n_points=n_points)
+        target = planar_target(s.m_star)
+        for m in (s.m, _noisy(rng, s.m, 1e-3)):
+            fast = np.reshape(planar_homography_top_rows(target, m)[0], (2, 3))
+            worst = max(worst, float(np.abs(fast - homography_top_rows_reference(m, s.m_star)).max()))
+    assert worst < 1e-9  # measured: below 1e-10 (the normal equations' rounding)
+
+
+def test_numpy_reference_leaves_out_points_at_camera_height():
+    rng = np.random.default_rng(7)
+    s = random_scene(rng, tilted=False, n_points=16)
+    m, m_star = s.m.copy(), s.m_star.copy()
+    m_star[5, 2], m[5, 2] = 1e-4, 1e-4
+    fast = planar_homography_top_rows(planar_target(m_star), m)[0]
+    np.testing.assert_allclose(np.reshape(fast, (2, 3)), homography_top_rows_reference(m, m_star), atol=1e-12)

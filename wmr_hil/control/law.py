@@ -9,16 +9,15 @@ task starts. The laws themselves, and the registry that builds one by name, are 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 
-@dataclass(frozen=True)
-class ServoMeasurement:
-    """Everything measurable at one image: the decomposition, eq. (28) and the image points.
+class ServoMeasurement(NamedTuple):
+    """Everything measurable at one image: the decomposition, eq. (28) and the image points (a
+    NamedTuple: the servo builds one per image, at a third of a frozen dataclass's cost).
 
     theta: rad; q_over_d_star: [q_x, q_y, 0]/d*, n_star: unit normal in F*, both three floats (no law
     here reads them, so the servo builds no array for them); depth_ratio: x_i/x_i* (eq. 28) for the

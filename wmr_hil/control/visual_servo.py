@@ -93,52 +93,32 @@ class ServoOutput:
     w_raw: float = 0.0
 
 
-_new = object.__new__
-_FLOAT64 = np.dtype(np.float64)
-
-
 #: A step's measured fields, in ServoOutput's order: (t, theta, e_tx, e_ty, n_star, depth_ratio,
 #: depth_ratio_eq15, disagreement, normal_source, n_points, point).
 Measured = tuple[float, float, float, float, tuple[float, float, float], float, float, float, str, int, int]
 
 
-def _running_output(v_c: float, w_c: float, measured: Measured, v_raw: float, w_raw: float) -> ServoOutput:
-    """ServoOutput(v_c, w_c, RUNNING, "", *measured, v_raw, w_raw), built without its ``__init__``.
+def running_output_reference(v_c: float, w_c: float, measured: Measured, v_raw: float, w_raw: float) -> ServoOutput:
+    """The RUNNING step's output, plainly: ``_running_output`` builds the same value faster (tested equal)."""
+    return ServoOutput(v_c, w_c, ServoMode.RUNNING, "", *measured, v_raw, w_raw)
 
-    That frozen ``__init__`` sets each of the 17 fields through ``object.__setattr__`` (~2 us, a tenth of
-    a servo step). Filling the instance's ``__dict__`` gives the same frozen value: ``__eq__``,
-    ``__repr__`` and ``__hash__`` read the fields (tested, with every field present). measured comes as
-    one tuple: spread into 11 more arguments it costs ~0.15 us more than unpacked here.
+
+def _running_output(v_c: float, w_c: float, measured: Measured, v_raw: float, w_raw: float) -> ServoOutput:
+    """``running_output_reference``, built without ServoOutput's ``__init__``.
+
+    That frozen ``__init__`` sets each of the 17 fields through ``object.__setattr__``; filling the new
+    instance's ``__dict__`` gives the same frozen value (``__eq__``, ``__repr__`` and ``__hash__`` read the
+    fields; tested, with every field present). Measured with bench/servo_math.py, 10 interleaved rounds:
+    the plain constructor costs 9-13 % of a servo update (3-16 points), the one trick here kept for it.
     """
     t, theta, e_tx, e_ty, n_star, depth_ratio, depth_ratio_eq15, disagreement, normal_source, n_points, point = measured
-    out = _new(ServoOutput)
+    out = object.__new__(ServoOutput)
     out.__dict__.update(
         v_c=v_c, w_c=w_c, mode=ServoMode.RUNNING, reason="", t=t, theta=theta, e_tx=e_tx, e_ty=e_ty, n_star=n_star,
         depth_ratio=depth_ratio, depth_ratio_eq15=depth_ratio_eq15, disagreement=disagreement,
         normal_source=normal_source, n_points=n_points, point=point, v_raw=v_raw, w_raw=w_raw,
     )  # fmt: skip
     return out
-
-
-def _measurement(
-    theta: float,
-    q_over_d_star: tuple[float, float, float],
-    n_star: tuple[float, float, float],
-    depth_ratio: float,
-    e_tx: float,
-    e_ty: float,
-    m: NDArray[np.float64],
-    m_star: NDArray[np.float64],
-    point: int,
-    t: float,
-) -> ServoMeasurement:
-    """ServoMeasurement(theta, ...) built as ``_running_output`` builds its value (10 fields, ~1 us saved)."""
-    meas = _new(ServoMeasurement)
-    meas.__dict__.update(
-        theta=theta, q_over_d_star=q_over_d_star, n_star=n_star, depth_ratio=depth_ratio, e_tx=e_tx, e_ty=e_ty, m=m,
-        m_star=m_star, point=point, t=t,
-    )  # fmt: skip
-    return meas
 
 
 @dataclass(frozen=True)
@@ -247,7 +227,7 @@ class VisualServo:
         n = len(view.point_ids)
         if view.target is None:
             return ServoOutput(0.0, 0.0, ServoMode.LOST, f"{n} taught points in view, 3 needed", t, n_points=n)
-        a = m if type(m) is np.ndarray and m.dtype is _FLOAT64 else np.asarray(m, dtype=float)
+        a = np.asarray(m, dtype=float)  # m itself when it already is float64
         if a.ndim != 2 or a.shape[1] != 3:
             a = a.reshape(-1, 3)
         if view.rows is not None:
@@ -268,8 +248,8 @@ class VisualServo:
                 self._belief, chosen, source = choice.belief, choice.chosen, choice.source
         except GeometryError as err:
             return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, str(err), t, n_points=n)
-        theta, t_x, t_y, n0, n1, n2, _ = chosen
-        n_star, q_over_d_star = (n0, n1, n2), (t_x, t_y, 0.0)
+        theta = chosen.theta
+        n_star, q_over_d_star = (chosen.n_x, chosen.n_y, chosen.n_z), (chosen.t_x, chosen.t_y, 0.0)
         i = view.i_point
         point = view.point_ids[i]
         # O_i's current point: from the columns the homography already listed when every point entered it.
@@ -298,7 +278,7 @@ class VisualServo:
             self._convergence = update_convergence(self._convergence, cc, inside, t)
         if self._convergence.converged:
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", *measured)
-        v_raw, w_raw = self.law(_measurement(theta, q_over_d_star, n_star, ratio, e_tx, e_ty, a, view.m_star, i, t))
+        v_raw, w_raw = self.law(ServoMeasurement(theta, q_over_d_star, n_star, ratio, e_tx, e_ty, a, view.m_star, i, t))
         if self.law.converged:  # the law's own stop, on its filtered estimate (polar_fov)
             self._convergence = ConvergenceState(inside_since=t, converged=True)
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached (law)", *measured)

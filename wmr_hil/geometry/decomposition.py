@@ -16,12 +16,17 @@ H_t - R_t gives t and n*, and a closed-form least-squares refit of theta given n
   (n*^T m_i* > 0, (R n*)^T m_i > 0), a prior on n* and the fact that n* is a constant of the task
   choose between them (``wmr_hil.geometry.estimate``).
 * Near H = I (t -> 0) H_t - R_t -> 0 and n* is unobservable: its direction is noise.
+
+``decompose_reference`` and ``decomposition_with_normal_reference`` state this in numpy: read them
+first. ``candidate_pair`` and ``candidate_with_normal`` compute the same in plain floats (the servo's
+hot path, where numpy calls on 2x3 matrices cost more than their arithmetic); tests hold them equal.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -71,18 +76,30 @@ def _top_rows(H: ArrayLike) -> TopRows:
 _Top = TopRows
 
 
-#: One solution as plain floats, (theta, t_x, t_y, n_x, n_y, n_z, residual): what the servo's hot path
-#: passes around instead of a ``PlanarDecomposition`` with its two small arrays.
-Candidate = tuple[float, float, float, float, float, float, float]
+class Candidate(NamedTuple):
+    """One solution as plain floats: what the servo's hot path passes around instead of a
+    ``PlanarDecomposition`` with its two small arrays (same meaning: q/d* = [t_x, t_y, 0], n* unit)."""
+
+    theta: float
+    t_x: float
+    t_y: float
+    n_x: float
+    n_y: float
+    n_z: float
+    residual: float
+
+    @property
+    def n_star(self) -> tuple[float, float, float]:
+        return (self.n_x, self.n_y, self.n_z)
 
 
 def as_decomposition(c: Candidate) -> PlanarDecomposition:
     """The ``PlanarDecomposition`` of a float candidate."""
-    return PlanarDecomposition(c[0], np.array([c[1], c[2], 0.0]), np.array([c[3], c[4], c[5]]), c[6])
+    return PlanarDecomposition(c.theta, np.array([c.t_x, c.t_y, 0.0]), np.array([c.n_x, c.n_y, c.n_z]), c.residual)
 
 
 def candidate_with_normal(h: _Top, n0: float, n1: float, n2: float) -> Candidate:
-    """``decomposition_with_normal`` on H's top rows, as floats (its formulas, written out).
+    """``decomposition_with_normal_reference`` on H's top rows, as floats (its formulas, written out).
 
     theta = atan2(B12 - B21, B11 + B22) with B = H_t (I - n n^T): its cosine and sine are the
     normalized arguments, so theta itself (an atan2) is computed once, where it is reported. Then
@@ -102,7 +119,7 @@ def candidate_with_normal(h: _Top, n0: float, n1: float, n2: float) -> Candidate
     r = math.hypot(x, y)
     c, s = (x / r, y / r) if r > 0.0 else (1.0, 0.0)  # atan2(0, 0) = 0
     t0, t1, r = _translation_and_residual(h, c, s, n0, n1, n2)
-    return (math.atan2(s, c), t0, t1, n0, n1, n2, r)
+    return Candidate(math.atan2(s, c), t0, t1, n0, n1, n2, r)
 
 
 def _translation_and_residual(
@@ -183,8 +200,8 @@ def _candidate(h: _Top, theta: float, m_star_sum: tuple[float, float, float]) ->
     # Sign that puts the target in front of the desired camera (d* > 0, eq. 8): sum_i n^T m_i* >= 0.
     s0, s1, s2 = m_star_sum
     if n0 * s0 + n1 * s1 + n2 * s2 >= 0.0:
-        return (theta, t0, t1, n0, n1, n2, r)
-    return (theta, -t0, -t1, -n0, -n1, -n2, r)
+        return Candidate(theta, t0, t1, n0, n1, n2, r)
+    return Candidate(theta, -t0, -t1, -n0, -n1, -n2, r)
 
 
 def candidate_pair(h: _Top, m_star_sum: tuple[float, float, float]) -> tuple[Candidate, Candidate]:
@@ -201,11 +218,10 @@ def candidate_pair(h: _Top, m_star_sum: tuple[float, float, float]) -> tuple[Can
     psi = math.atan2(Q, P)
     det_plus_one = g00 * g11 - g01 * g10 + 1.0
     # Noise can push the cosine just past 1 near H = I, where both roots merge: clip.
-    cos_delta = det_plus_one / rho
-    delta = 0.0 if cos_delta >= 1.0 else math.pi if cos_delta <= -1.0 else math.acos(cos_delta)
+    delta = math.acos(max(-1.0, min(1.0, det_plus_one / rho)))
     a = _candidate(h, psi + delta, m_star_sum)
     b = _candidate(h, psi - delta, m_star_sum)
-    return (b, a) if b[6] < a[6] else (a, b)
+    return (b, a) if b.residual < a.residual else (a, b)
 
 
 def decompose_planar_homography(H: ArrayLike, m_star: ArrayLike) -> tuple[PlanarDecomposition, ...]:
@@ -221,3 +237,56 @@ def decompose_planar_homography(H: ArrayLike, m_star: ArrayLike) -> tuple[Planar
     h = _top_rows(H)
     m_star_sum = np.asarray(m_star, dtype=float).reshape(-1, 3).sum(axis=0).tolist()
     return tuple(as_decomposition(c) for c in candidate_pair(h, (m_star_sum[0], m_star_sum[1], m_star_sum[2])))
+
+
+def decomposition_with_normal_reference(H: ArrayLike, n_star: ArrayLike) -> PlanarDecomposition:
+    """``decomposition_with_normal`` in numpy, as its docstring states it (the reference
+    ``candidate_with_normal`` is tested equal to): with H_t = H's top rows and unit n,
+
+        B = H_t (I - n n^T),   theta = atan2(B12 - B21, B11 + B22),
+        D = H_t - R_t(theta),  q/d* = D n,   residual = ||D - (q/d*) n^T||_F      (eq. 11)
+    """
+    H = np.asarray(H, dtype=float)
+    n = np.asarray(n_star, dtype=float).reshape(3)
+    n = n / np.linalg.norm(n)
+    H_t = H[:2]
+    B = H_t @ (np.eye(3) - np.outer(n, n))
+    theta = math.atan2(B[0, 1] - B[1, 0], B[0, 0] + B[1, 1])
+    D = H_t - rotation_from_theta(theta)[:2]
+    t = D @ n
+    return PlanarDecomposition(theta, np.array([t[0], t[1], 0.0]), n, float(np.linalg.norm(D - np.outer(t, n))))
+
+
+def decompose_reference(H: ArrayLike, m_star: ArrayLike) -> tuple[PlanarDecomposition, PlanarDecomposition]:
+    """``decompose_planar_homography`` in numpy, as the module docstring states it: read this first.
+
+    Eq. (11) makes D = H_t - R_t(theta) rank one, so det(G - R_2(theta)) = 0:
+
+        cos(theta) (G11 + G22) + sin(theta) (G12 - G21) = det(G) + 1,
+        theta = psi +- acos((det G + 1) / rho),   psi = atan2(G12 - G21, G11 + G22),  rho = |(P, Q)|.
+
+    From each root, REFINE_ITERATIONS times: n = D's first right singular vector, then theta refitted
+    given n (``decomposition_with_normal_reference``). n*'s sign puts the target in front of the
+    desired camera, sum_i n*^T m_i* >= 0 (d* > 0, eq. 8). The two candidates, best fit first.
+    ``candidate_pair`` computes the same in floats (the servo's hot path; tested equal).
+    """
+    H = np.asarray(H, dtype=float)
+    m_star = np.asarray(m_star, dtype=float).reshape(-1, 3)
+    H_t = H[:2]
+    P, Q = H[0, 0] + H[1, 1], H[0, 1] - H[1, 0]
+    rho = math.hypot(P, Q)
+    if rho < 1e-9:
+        raise DegenerateHomographyError(f"H has no rotation part (G11+G22 = G12-G21 = 0): {H}")
+    delta = math.acos(max(-1.0, min(1.0, (np.linalg.det(H[:2, :2]) + 1.0) / rho)))
+    out = []
+    for theta in (math.atan2(Q, P) + delta, math.atan2(Q, P) - delta):
+        n = np.array([1.0, 0.0, 0.0])
+        for _ in range(REFINE_ITERATIONS):
+            n = np.linalg.svd(H_t - rotation_from_theta(theta)[:2])[2][0]
+            theta = decomposition_with_normal_reference(H, n).theta
+        c = decomposition_with_normal_reference(H, n)
+        if n @ m_star.sum(axis=0) < 0:
+            c = PlanarDecomposition(c.theta, -c.q_over_d_star, -c.n_star, c.residual)
+        out.append(c)
+    a, b = out
+    return (b, a) if b.residual < a.residual else (a, b)

@@ -18,6 +18,7 @@ and is not re-estimated at all.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from operator import itemgetter
@@ -113,24 +114,6 @@ class NormalBelief:
         return tuple(np.asarray(total) / norm for total, _, norm in self.clusters)
 
 
-_new = object.__new__
-_set_n_star, _set_weight, _set_clusters = (
-    NormalBelief.n_star.__set__,  # type: ignore[attr-defined]
-    NormalBelief.weight.__set__,  # type: ignore[attr-defined]
-    NormalBelief.clusters.__set__,  # type: ignore[attr-defined]
-)
-
-
-def _belief(n_star: NDArray[np.float64] | None, weight: float, clusters: tuple[Cluster, ...]) -> NormalBelief:
-    """NormalBelief(n_star, weight, clusters) with its slots set directly: the frozen ``__init__`` sets
-    them through ``object.__setattr__``, ~0.4 us of a view's update; the value is the same (tested)."""
-    belief = _new(NormalBelief)
-    _set_n_star(belief, n_star)
-    _set_weight(belief, weight)
-    _set_clusters(belief, clusters)
-    return belief
-
-
 @dataclass(frozen=True)
 class PlanarPoseEstimate:
     """The decomposition used for control, how n* was chosen, and the updated belief about n*."""
@@ -152,41 +135,21 @@ def _positive_on(
     return all(a + b * y + c * z > 0.0 for y, z in zip(ys, zs, strict=True))
 
 
-def _in_front(
-    c: Candidate,
-    target: PlanarTarget,
-    m_iy: list[float],
-    m_iz: list[float],
-    extremes: list[float | None] | None = None,
-) -> bool:
+def _in_front(c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[float]) -> bool:
     """The plane in front of both cameras for candidate c: n*^T m_i* > 0 and (R n*)^T m_i > 0 for every point.
 
-    Each linear function's minimum over the points' bounding box (at the one corner its coefficients'
-    signs pick, so only the extremes of m_iy, m_iz that corner needs are taken) is a lower bound of its
-    minimum over the points: when that is positive (the usual case, a plane facing the camera) no point
-    needs to be visited. extremes: [min m_iy, max m_iy, min m_iz, max m_iz] of the current points, None
-    until taken, for a view's two candidates to share (both usually pick the same corner); a single
-    check (None) takes the two it needs.
+    Each linear function a + b y + c z has its minimum over the points' bounding box at the corner the
+    signs of b and c pick; that is a lower bound of its minimum over the points: when it is positive
+    (the usual case, a plane facing the camera) no point needs to be visited.
     """
-    theta, _, _, n0, n1, n2, _ = c
+    n0, n1, n2 = c.n_x, c.n_y, c.n_z
     y_lo, y_hi, z_lo, z_hi = target.bounds
-    lower = n0 + (n1 * y_lo if n1 > 0.0 else n1 * y_hi) + (n2 * z_lo if n2 > 0.0 else n2 * z_hi)
+    lower = n0 + n1 * (y_lo if n1 > 0.0 else y_hi) + n2 * (z_lo if n2 > 0.0 else z_hi)
     if not lower > 0.0 and not _positive_on(n0, n1, n2, target.m_iy_star, target.m_iz_star):
         return False
-    cs, sn = math.cos(theta), math.sin(theta)
+    cs, sn = math.cos(c.theta), math.sin(c.theta)
     r0, r1 = cs * n0 + sn * n1, cs * n1 - sn * n0  # R n*, eq. (6)
-    if extremes is None:
-        extremes = [None] * 4
-    # Written out for y and z, not a helper: this runs twice per view (a call costs ~0.2 us here).
-    k = 0 if r1 > 0.0 else 1
-    y = extremes[k]
-    if y is None:
-        y = extremes[k] = min(m_iy) if k == 0 else max(m_iy)
-    k = 2 if n2 > 0.0 else 3
-    z = extremes[k]
-    if z is None:
-        z = extremes[k] = min(m_iz) if k == 2 else max(m_iz)
-    lower = r0 + r1 * y + n2 * z
+    lower = r0 + r1 * (min(m_iy) if r1 > 0.0 else max(m_iy)) + n2 * (min(m_iz) if n2 > 0.0 else max(m_iz))
     return lower > 0.0 or _positive_on(r0, r1, n2, m_iy, m_iz)
 
 
@@ -200,7 +163,7 @@ def is_physically_valid(c: PlanarDecomposition, m: NDArray[np.float64], m_star: 
     mu = mu / mu[:, :1]
     m_iy, m_iz = mu[:, 1].tolist(), mu[:, 2].tolist()
     theta, (t0, t1, _), (n0, n1, n2) = c.theta, c.q_over_d_star.tolist(), c.n_star.tolist()
-    return _in_front((theta, t0, t1, n0, n1, n2, c.residual), target, m_iy, m_iz)
+    return _in_front(Candidate(theta, t0, t1, n0, n1, n2, c.residual), target, m_iy, m_iz)
 
 
 def _merge(
@@ -215,7 +178,7 @@ def _merge(
         n0, n1, n2 = (h0 * w + n0 * weight) / total, (h1 * w + n1 * weight) / total, (h2 * w + n2 * weight) / total
         weight = min(total, 1e6)
     norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-    return _belief(np.array([n0 / norm, n1 / norm, n2 / norm]), weight, belief.clusters)
+    return NormalBelief(np.array([n0 / norm, n1 / norm, n2 / norm]), weight, belief.clusters)
 
 
 #: Candidate normals remembered while n* is unresolved (the weakest are forgotten first).
@@ -223,13 +186,14 @@ MAX_CLUSTERS = 8
 _VOTES = itemgetter(1)
 
 
-def _dot(c: Candidate, v) -> float:
-    return c[3] * v[0] + c[4] * v[1] + c[5] * v[2]
+def _dot(c: Candidate, v: Sequence[float]) -> float:
+    """n*^T v for candidate c."""
+    return c.n_x * v[0] + c.n_y * v[1] + c.n_z * v[2]
 
 
 def _weight(valid: list[Candidate]) -> float:
     """A view's weight in the held n*: (|q|/d*)^2 of its best valid candidate."""
-    return valid[0][1] ** 2 + valid[0][2] ** 2 if valid else 0.0
+    return valid[0].t_x ** 2 + valid[0].t_y ** 2 if valid else 0.0
 
 
 def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalPolicy) -> NormalBelief:
@@ -243,7 +207,7 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
             if c_dot > near_dot:
                 near, near_dot = c, c_dot
         if near_dot > cos_gate:
-            return _merge(belief, near[3:6], _weight(valid), held)
+            return _merge(belief, near.n_star, _weight(valid), held)
         return belief
     # Each view spreads one vote over its valid candidates: the true normal collects a vote from every
     # view, a false one only from the views whose false candidates happen to coincide.
@@ -251,7 +215,8 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
     share = 1.0 / len(valid)
     joined = -1  # one view's two candidates are different normals: never the same cluster
     overtaken = False
-    for _, _, _, n0, n1, n2, _ in valid:  # at most the two of candidate_pair
+    for c in valid:  # at most the two of candidate_pair
+        n0, n1, n2 = c.n_x, c.n_y, c.n_z
         k = 0
         for (x, y, z), votes, norm in clusters:
             if k != joined and n0 * x + n1 * y + n2 * z > cos_gate * norm:
@@ -269,7 +234,7 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
     if overtaken:
         clusters.sort(key=_VOTES, reverse=True)  # stable: ties keep their order
     del clusters[MAX_CLUSTERS:]
-    belief = _belief(belief.n_star, belief.weight, tuple(clusters))
+    belief = NormalBelief(belief.n_star, belief.weight, tuple(clusters))
     leader_total, leader_votes, norm = clusters[0]
     runner_votes = clusters[1][1] if len(clusters) > 1 else 0.0
     if leader_votes < policy.min_votes or leader_votes < policy.dominance * runner_votes:
@@ -280,13 +245,10 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
     leader = [v / norm for v in leader_total]
     if len(ranked) > 1 and _dot(ranked[1], leader) > math.cos(math.radians(policy.separate_deg)):
         return belief
-    return _merge(belief, ranked[0][3:6], _weight(valid) * leader_votes)
+    return _merge(belief, ranked[0].n_star, _weight(valid) * leader_votes)
 
 
 _NOT_IN_FRONT = "no decomposition puts the target in front of both cameras: wrong correspondences or intrinsics?"
-
-
-_new_tuple = tuple.__new__
 
 
 class PoseChoice(NamedTuple):
@@ -315,13 +277,9 @@ def choose_decomposition(
     """
     candidates = candidate_pair(h, target.m_star_sum)
     best = candidates[0]
-    gate = best[6] * 4.0 + policy.residual_gate
-    extremes: list[float | None] = [None] * 4  # the two candidates' checks share them
-    valid: list[Candidate] = []
-    for c in candidates:  # a loop: a comprehension is a function call in Python 3.11 (~0.15 us here)
-        if c[6] <= gate and _in_front(c, target, m_iy, m_iz, extremes):
-            valid.append(c)
-    observable = math.hypot(best[1], best[2]) >= policy.min_translation
+    gate = best.residual * 4.0 + policy.residual_gate
+    valid = [c for c in candidates if c.residual <= gate and _in_front(c, target, m_iy, m_iz)]
+    observable = math.hypot(best.t_x, best.t_y) >= policy.min_translation
     if observable and not valid:
         raise DegenerateHomographyError(_NOT_IN_FRONT)
     if observable:
@@ -349,8 +307,7 @@ def choose_decomposition(
             "two decompositions fit this view of a wall target and no prior on n* was given: "
             "move the robot or set a prior"
         )
-    # tuple.__new__: PoseChoice(...) through its generated __new__ costs twice as much, same value.
-    return _new_tuple(PoseChoice, (chosen, candidates, len(valid), source, observable, belief))
+    return PoseChoice(chosen, candidates, len(valid), source, observable, belief)
 
 
 def candidate_with_held_normal(
@@ -373,7 +330,7 @@ def candidate_with_held_normal(
         raise ValueError("candidate_with_held_normal needs a belief that holds n*")
     n0, n1, n2 = belief.n_star.tolist()
     chosen = candidate_with_normal(h, n0, n1, n2)
-    if math.hypot(chosen[1], chosen[2]) >= policy.min_translation and not _in_front(chosen, target, m_iy, m_iz):
+    if math.hypot(chosen.t_x, chosen.t_y) >= policy.min_translation and not _in_front(chosen, target, m_iy, m_iz):
         raise DegenerateHomographyError(_NOT_IN_FRONT)
     return chosen
 

@@ -25,6 +25,8 @@ products of v_i, which points are usable, whether they are collinear) is prepare
   matrix product, sum_i m_iz [1, m_iy, m_iz]_i^T f_i with the m*-only factors f_i prepared once.
 
 Both give the normal equations' solution up to rounding (tested against the pass over the points).
+``homography_top_rows_reference`` states eqs. (15)-(17) as one numpy least-squares problem: read it
+first; every path here is tested equal to it.
 """
 
 from __future__ import annotations
@@ -52,8 +54,6 @@ COLLINEAR_TOL = 1e-4
 #: From this many usable points on, the twelve sums of the normal equations are one matrix product
 #: (~4.5 us whatever N; the pass over the points costs ~2 us plus ~0.25 us a point).
 MATRIX_SUMS_MIN_POINTS = 12
-
-_FLOAT64 = np.dtype(np.float64)
 
 #: H's top two rows (H11, H12, H13, H21, H22, H23); the third is [0, 0, 1] (eq. 11).
 TopRows = tuple[float, float, float, float, float, float]
@@ -251,7 +251,7 @@ def planar_homography_top_rows(
     the same order. Three usable points take the exact solution (``three_point_top_rows``), many the
     matrix-product sums; both equal ``normal_equations_top_rows``'s solution up to rounding.
     """
-    a = m if type(m) is np.ndarray and m.dtype is _FLOAT64 else np.asarray(m, dtype=float)
+    a = np.asarray(m, dtype=float)  # m itself when it already is float64
     if a.ndim != 2 or a.shape[1] != 3:
         a = as_normalized_points(a, "m")  # raises for a wrong shape; (N, 2) becomes [1, m_iy, m_iz]
     if a.shape[0] != target.m_star.shape[0]:
@@ -407,6 +407,32 @@ def _solve_normal_equations(
     h00 = (c00 * r10 + c01 * r11 + c02 * r12) * inv - h01 * c_y - h02 * c_z
     h10 = (c00 * r20 + c01 * r21 + c02 * r22) * inv - h11 * c_y - h12 * c_z
     return (h00, h01, h02, h10, h11, h12)
+
+
+def homography_top_rows_reference(
+    m: ArrayLike, m_star: ArrayLike, *, camera_height_tol: float = CAMERA_HEIGHT_TOL
+) -> NDArray[np.float64]:
+    """H's top rows (2, 3) by eqs. (15)-(17) in numpy, as the module docstring states them: read this first.
+
+    For every point off camera height (|m_iz*| >= camera_height_tol), eq. (15) x_i*/x_i = m_iz/m_iz*
+    turns eqs. (16)-(17), multiplied through by m_iz*, into rows of two linear systems sharing A:
+
+        A = diag(m_iz) M,   M = [1, m_iy*, m_iz*],   A h_1 = m_iz*,   A h_2 = m_iy m_iz*
+
+    solved by least squares (exact for three points). ``planar_homography_top_rows`` computes the same
+    through a prepared ``PlanarTarget`` (the normal equations in a centred basis, the exact inverse for
+    three points, one matrix product for many; tested equal). No degenerate case is named here: use the
+    fast path for its errors.
+    """
+    m = np.asarray(m, dtype=float)
+    m_star = np.asarray(m_star, dtype=float)
+    m, m_star = m / m[:, :1], m_star / m_star[:, :1]
+    used = np.abs(m_star[:, 2]) >= camera_height_tol
+    m, m_star = m[used], m_star[used]
+    A = m[:, 2:3] * m_star  # diag(m_iz) [1, m_iy*, m_iz*]
+    b = np.column_stack([m_star[:, 2], m[:, 1] * m_star[:, 2]])  # (16), (17)
+    h, *_ = np.linalg.lstsq(A, b, rcond=None)
+    return h.T
 
 
 def homography_from_top_rows(h: TopRows) -> NDArray[np.float64]:
