@@ -3,7 +3,13 @@
 ``source`` decides the kind (``source_kind``): a bare integer or ``/dev/videoN`` is a V4L2 device
 (opened with CAP_V4L2), a string containing `` ! `` a GStreamer pipeline (CAP_GSTREAMER, which this
 OpenCV build must have: ``gstreamer_available``; the pipeline should end in ``appsink``), ``scheme://``
-a network stream, anything else a video file. Its settings are [grabber.opencv] (``OpenCvSettings``)
+a network stream, a path with a printf field (``f_%03d.png``) an image sequence (its files in
+numerical order), a directory a folder of images (``IMAGE_SUFFIXES``, in name order), a file with an
+image suffix a single image, anything else a video file. Images (one, a sequence, a folder) are read
+with cv2.imread, one frame per image in order (sequence number = its index), paced as a video file
+is (at [grabber] ``fps`` times ``replay_rate`` when fps is set, else as fast as asked), and raise
+EndOfStreamError after the last; ``image_count`` says how many there are, so a caller (``wmr-hil
+teach``) can ask for no more. Its settings are [grabber.opencv] (``OpenCvSettings``)
 and [grabber] ``fps``: ``fourcc``, ``width``/``height``, ``fps`` and ``exposure`` are requested from a
 device in that order and read back: a value the driver did not take is logged (a GStreamer pipeline
 sets them in its caps instead).
@@ -32,6 +38,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -47,6 +54,9 @@ from wmr_hil.drivers.camera import REPLAY_PREFIX, Camera, CameraScene, GrabberSe
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
 
 log = logging.getLogger(__name__)
+
+#: The source kinds read image by image with cv2.imread.
+IMAGE_KINDS = ("image", "sequence", "folder")
 
 #: A capture factory: (source, cv2 API preference) -> a cv2.VideoCapture or an object with its methods.
 CaptureFactory = Callable[[int | str, int], Any]
@@ -90,15 +100,49 @@ def gstreamer_available() -> bool:
     return False
 
 
+#: Suffixes read as images (a single image, or the files of a folder), lower case.
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
+#: A printf integer field in a source path: an image sequence.
+_SEQUENCE_FIELD = re.compile(r"%0?(\d*)d")
+
+
 def source_kind(source: int | str) -> str:
-    """``device``, ``gstreamer``, ``url`` or ``file`` for a [grabber] source."""
+    """``device``, ``gstreamer``, ``url``, ``sequence``, ``folder``, ``image`` or ``file`` for a source."""
     if isinstance(source, int) or source.strip().isdigit() or source.startswith("/dev/video"):
         return "device"
     if " ! " in source or source.rstrip().endswith("appsink"):
         return "gstreamer"
     if "://" in source:
         return "url"
+    if _SEQUENCE_FIELD.search(Path(source).name):
+        return "sequence"
+    if Path(source).is_dir():
+        return "folder"
+    if Path(source).suffix.lower() in IMAGE_SUFFIXES:
+        return "image"
     return "file"
+
+
+def image_paths(source: str) -> list[Path]:
+    """The images of an ``image``, ``sequence`` or ``folder`` source, in reading order (may be empty)."""
+    kind = source_kind(source)
+    path = Path(source)
+    if kind == "image":
+        return [path] if path.is_file() else []
+    if kind == "folder":
+        return sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if kind == "sequence":
+        field = _SEQUENCE_FIELD.search(path.name)
+        assert field is not None
+        width = field.group(1)
+        digits = rf"\d{{{int(width)}}}" if width else r"\d+"
+        name = re.compile(
+            re.escape(path.name[: field.start()]) + f"({digits})" + re.escape(path.name[field.end() :]) + "$"
+        )
+        folder = path.parent if str(path.parent) else Path(".")
+        found = [(int(m.group(1)), p) for p in folder.iterdir() if (m := name.match(p.name)) and p.is_file()]
+        return [p for _, p in sorted(found)] if folder.is_dir() else []
+    raise ConfigError(f"{source!r} is a {kind} source, not images")
 
 
 def _device_path(source: int | str) -> str:
@@ -171,11 +215,18 @@ class OpenCvCamera(Camera):
         self.reconnects = 0  # successful reopenings of a lost live source
         self.losses = 0  # times a live source stopped delivering
         self.connected = False
+        self._images: list[Path] = []
+        self._next_image = 0
 
     @property
     def live(self) -> bool:
-        """Read by the newest-frame-wins grab thread (everything but a video file)."""
-        return self.kind != "file"
+        """Read by the newest-frame-wins grab thread (everything but a video file or images)."""
+        return self.kind not in ("file", *IMAGE_KINDS)
+
+    @property
+    def image_count(self) -> int | None:
+        """How many frames an image source has (after ``configure``); None for any other source."""
+        return len(self._images) if self.kind in IMAGE_KINDS else None
 
     @classmethod
     def from_settings(cls, grabber: GrabberSettings, settings: OpenCvSettings, scene: CameraScene) -> OpenCvCamera:
@@ -210,6 +261,9 @@ class OpenCvCamera(Camera):
             return cv2.CAP_GSTREAMER
         if self.kind == "file" and not Path(str(self.source)).exists():
             raise DeviceError(f"camera source {self.source!r}: no such file or device")
+        if self.kind in IMAGE_KINDS and not image_paths(str(self.source)):
+            what = {"image": "no such image", "folder": "no images in the folder", "sequence": "no image matches"}
+            raise DeviceError(f"camera source {self.source!r}: {what[self.kind]}")
         return cv2.CAP_ANY
 
     def _connect(self) -> Any:
@@ -267,11 +321,21 @@ class OpenCvCamera(Camera):
         log.info("camera %s: %s", self.source, ", ".join(f"{k} {v}" for k, v in got.items()))
 
     def describe(self) -> str:
+        if self.kind in IMAGE_KINDS:
+            return f"opencv {self.kind} {self.source} ({len(self._images)} images)"
         return f"opencv {self.source}"
 
     def _on_configure(self) -> None:
         self._wall0_ns, self._mono0_ns = time.time_ns(), time.monotonic_ns()
-        self._cap = self._connect()
+        if self.kind in IMAGE_KINDS:
+            self._check_source()
+            self._images = image_paths(str(self.source))
+            self._next_image = 0
+            self._period_ns = int(1e9 / self.fps) if self.fps > 0 else 0
+            if self.fourcc or self.exposure or self.size != (0, 0):
+                log.info("camera %s is images: fourcc, size and exposure are ignored", self.source)
+        else:
+            self._cap = self._connect()
         self.connected = True
 
     def _wall(self, mono_ns: int) -> int:
@@ -390,8 +454,31 @@ class OpenCvCamera(Camera):
             stamp = self._wall(max(time.monotonic_ns(), int(due)))
         return frame, stamp, seq
 
+    def _grab_image(self) -> tuple[NDArray[np.uint8], int, int]:
+        seq = self._next_image
+        if seq >= len(self._images):
+            raise EndOfStreamError(f"camera source {self.source!r}: no image after the {len(self._images)} given")
+        path = self._images[seq]
+        frame = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if frame is None:
+            raise DeviceError(f"camera source {path}: not an image OpenCV can read")
+        if frame.dtype != np.uint8:  # a 16-bit PNG or TIFF: its top 8 bits, as a camera's mono8 would be
+            frame = (frame >> 8).astype(np.uint8) if frame.dtype == np.uint16 else frame.astype(np.uint8)
+        self._next_image = seq + 1
+        stamp = self._wall(time.monotonic_ns())
+        if self.rate > 0 and self._period_ns:
+            due = self._t0_ns + seq * self._period_ns / self.rate
+            delay = due - time.monotonic_ns()
+            if delay > 0:
+                self._stop.wait(delay * 1e-9)
+            stamp = self._wall(max(time.monotonic_ns(), int(due)))
+        return frame, stamp, seq
+
     def _grab(self) -> tuple[NDArray[np.uint8], int, int]:
-        frame, stamp, seq = self._grab_live() if self.live else self._grab_file()
+        if self.kind in IMAGE_KINDS:
+            frame, stamp, seq = self._grab_image()
+        else:
+            frame, stamp, seq = self._grab_live() if self.live else self._grab_file()
         if frame.ndim == 3:
             code = cv2.COLOR_BGRA2GRAY if frame.shape[2] == 4 else cv2.COLOR_BGR2GRAY
             frame = cv2.cvtColor(frame, code)

@@ -260,3 +260,39 @@ def test_settings_reach_the_backend(video: Path) -> None:
     assert not camera.live
     with pytest.raises(ConfigError, match=r"\[grabber.opencv\] fourcc"):
         OpenCvSettings(fourcc="MJPEG")
+
+
+@pytest.fixture
+def images(tmp_path: Path) -> Path:
+    """Three PNGs of the dot board (f_001, f_002, f_010: a gap in the numbering), and a note.txt."""
+    renderer = DotBoardRenderer(SMALL, POINTS, RADIUS)
+    for k, index in enumerate((1, 2, 10)):
+        cv2.imwrite(str(tmp_path / f"f_{index:03d}.png"), cv2.cvtColor(renderer.render(POSES[k]), cv2.COLOR_GRAY2BGR))
+    (tmp_path / "note.txt").write_text("not an image")
+    return tmp_path
+
+
+@pytest.mark.parametrize("pattern", ["f_%03d.png", "", "f_002.png"])
+def test_images_a_sequence_or_a_folder_are_frames_in_order(images: Path, pattern: str) -> None:
+    source = str(images / pattern) if pattern else str(images)
+    expected = [1] if pattern == "f_002.png" else [0, 1, 2]
+    renderer = DotBoardRenderer(SMALL, POINTS, RADIUS)
+    with OpenCvCamera(source) as camera:
+        assert camera.image_count == len(expected)
+        frames = [camera.grab() for _ in expected]
+        with pytest.raises(EndOfStreamError, match="no image after"):
+            camera.grab()
+    assert [f.seq for f in frames] == list(range(len(expected)))
+    for frame, k in zip(frames, expected, strict=True):
+        assert frame.image.dtype == np.uint8 and frame.image.ndim == 2
+        assert np.array_equal(frame.image, renderer.render(POSES[k]))  # PNG: lossless, grey again
+    assert {source_kind(str(images / "f_%03d.png")), source_kind(str(images))} == {"sequence", "folder"}
+
+
+def test_missing_images_are_a_device_error(tmp_path: Path) -> None:
+    with pytest.raises(DeviceError, match="no such image"):
+        OpenCvCamera(str(tmp_path / "goal.png")).configure()
+    with pytest.raises(DeviceError, match="no image matches"):
+        OpenCvCamera(str(tmp_path / "f_%03d.png")).configure()
+    with pytest.raises(DeviceError, match="no images in the folder"):
+        OpenCvCamera(str(tmp_path)).configure()
