@@ -185,3 +185,213 @@ def test_can_frame_wire_is_header_body_then_data() -> None:
     msg = CanFrameMsg(5, 0x1ABCDEF, True, False, True, bytes(range(8)), 2**63 + 1)
     expected = struct.pack("<BB", msg.KIND, msg.VERSION) + struct.pack("<qIBBQ", 5, 0x1ABCDEF, 0b101, 8, 2**63 + 1)
     assert msg.encode() == expected + bytes(range(8))
+
+
+# Issue 17: no input crashes a process. Every codec, fuzzed with the boundary values included (seq 0
+# and 2**64 - 1, stamps 0 and far future, NaN and infinities, empty and maximal arrays): decode
+# raises nothing but MessageError, whatever decodes encodes again to the same message, and encode
+# raises nothing but MessageError for any value a field can hold.
+
+from hypothesis import HealthCheck, example  # noqa: E402
+
+from wmr_hil.messages import U64_MAX, FixedMessage, reason_key, saturate_u64  # noqa: E402
+
+U64_EDGES = st.sampled_from([0, 1, 2**63 - 1, 2**63, U64_MAX - 1, U64_MAX])
+STAMP_EDGES = st.sampled_from([0, 1, 10**18, 7_258_118_400 * 10**9, 2**63 - 1])  # 2**63 - 1 ns: year 2262
+any_u64 = st.one_of(U64_EDGES, seqs)
+any_stamp = st.one_of(STAMP_EDGES, stamps, st.integers(-(2**63), -1), st.integers(2**63, 2**64))
+any_float = st.one_of(st.sampled_from([0.0, -0.0, math.nan, math.inf, -math.inf, 1e308, -5e-324]), st.floats())
+any_int = st.one_of(st.integers(-(2**65), 2**65), st.sampled_from([0, 255, 256, 65535, 65536, U64_MAX, U64_MAX + 1]))
+FIXED = (VelocityCommand, Odometry, TruePose, ServoState, Health)
+
+
+def _field_strategy(name: str, kind: str):
+    if name.endswith("stamp_ns"):
+        return any_stamp
+    if name in ("seq", "frame_seq", "received", "sent", "rejected", "dropped"):
+        return st.one_of(any_u64, any_int)
+    if kind == "float":
+        return any_float
+    if kind == "bool":
+        return st.booleans()
+    if kind == "bytes":
+        return st.binary(max_size=20)
+    return any_int
+
+
+def _fixed_message(cls):
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    kinds = {f.name: getattr(hints[f.name], "__name__", str(hints[f.name])) for f in dataclasses.fields(cls)}
+    return st.builds(cls, **{name: _field_strategy(name, kind) for name, kind in kinds.items()})
+
+
+def _same(a: object, b: object) -> bool:
+    if isinstance(a, Health):  # the process name is NUL padded (and cut) to its 15 bytes on the wire
+        import dataclasses
+
+        a, b = (dataclasses.replace(m, process=m.process[:15].rstrip(b"\0")) for m in (a, b))
+    if isinstance(a, PointTracks):
+        return (a.stamp_ns, a.seq, a.camera_id, a.ids) == (b.stamp_ns, b.seq, b.camera_id, b.ids) and bool(
+            np.array_equal(a.uv, b.uv)
+        )
+    return a == b
+
+
+def _round_trips(msg: object) -> None:
+    """Encode raises MessageError or gives bytes that decode to the same message."""
+    try:
+        raw = msg.encode()
+    except MessageError:
+        return
+    assert _same(type(msg).decode(raw), msg)
+
+
+@pytest.mark.parametrize("cls", FIXED, ids=lambda c: c.__name__)
+def test_fixed_messages_encode_any_field_value_or_refuse_it(cls: type[FixedMessage]) -> None:
+    @settings(derandomize=True, max_examples=300, deadline=None)
+    @given(_fixed_message(cls))
+    def check(msg) -> None:
+        _round_trips(msg)
+
+    check()
+
+
+def _tracks_strategy():
+    coords = st.one_of(any_float, st.floats(-1e5, 1e5))
+    return st.builds(
+        lambda stamp, seq, cam, ids, data: PointTracks(
+            stamp, seq, cam, tuple(ids), np.array([[data.draw(coords), data.draw(coords)] for _ in ids]).reshape(-1, 2)
+        ),
+        any_stamp,
+        st.one_of(any_u64, any_int),
+        st.one_of(st.integers(0, 65535), any_int),
+        st.lists(st.one_of(st.integers(0, 2**32 - 1), any_int), max_size=70),  # both the struct and numpy paths
+        st.data(),
+    )
+
+
+@settings(derandomize=True, max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_tracks_strategy())
+def test_tracks_encode_any_value_or_refuse_it(msg: PointTracks) -> None:
+    _round_trips(msg)
+
+
+def test_tracks_at_the_array_bounds_round_trip() -> None:
+    for n in (0, 4096):
+        msg = PointTracks(2**63 - 1, U64_MAX, 65535, tuple(range(n)), np.full((n, 2), 1e5))
+        _round_trips(msg)
+        assert PointTracks.decode(msg.encode()).seq == U64_MAX
+    with pytest.raises(MessageError, match="at most 4096"):
+        PointTracks(0, 0, 0, tuple(range(4097)), np.zeros((4097, 2))).encode()
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(any_stamp, any_int, st.booleans(), st.booleans(), st.booleans(), st.binary(max_size=70), any_int)
+def test_can_frames_encode_any_value_or_refuse_it(stamp, arb, ext, rtr, err, data, sender) -> None:
+    _round_trips(CanFrameMsg(stamp, arb, ext, rtr, err, data, sender))
+
+
+@settings(derandomize=True, max_examples=200, deadline=None)
+@given(any_stamp, any_int, any_int, st.integers(0, 70_000), st.integers(0, 3), st.data())
+def test_images_encode_any_value_or_refuse_it(stamp, seq, cam, width, height, data) -> None:
+    size = width * height if width * height <= 4096 and data.draw(st.booleans()) else data.draw(st.integers(0, 64))
+    _round_trips(ImageMsg(stamp, seq, cam, width, height, bytes(size)))
+
+
+def _valid_payloads() -> list[bytes]:
+    return [
+        *(m.encode() for m in _fixed_samples()),
+        PointTracks(1, 2, 0, (0, 1, 2, 3), np.arange(8.0).reshape(4, 2)).encode(),
+        PointTracks(1, 2, 0, tuple(range(70)), np.ones((70, 2))).encode(),
+        CanFrameMsg(5, 0x123, False, False, False, b"\x01\x02", 77).encode(),
+        ImageMsg(1, 2, 0, 4, 3, bytes(range(12))).encode(),
+    ]
+
+
+ALL_CODECS = (PointTracks, *FIXED, CanFrameMsg, ImageMsg)
+
+
+@settings(derandomize=True, max_examples=1000, deadline=None)
+@given(st.sampled_from(_valid_payloads()), st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), max_size=6))
+@example(_valid_payloads()[0], [])
+def test_mutated_payloads_decode_to_a_valid_message_or_a_message_error(payload: bytes, flips) -> None:
+    """Copies of real messages with bytes changed (the issue's fuzzing): decode raises MessageError or
+    gives a message that encodes again and decodes to itself; nothing else is ever raised."""
+    raw = bytearray(payload)
+    for at, value in flips:
+        raw[at % len(raw)] = value
+    for cls in ALL_CODECS:
+        try:
+            msg = cls.decode(bytes(raw))
+        except MessageError:
+            continue
+        assert _same(cls.decode(msg.encode()), msg)
+
+
+@settings(derandomize=True, max_examples=500, deadline=None)
+@given(st.sampled_from([int(k) for k in range(1, 9)]), st.binary(max_size=120))
+def test_random_bodies_behind_a_valid_header_never_crash_the_decoders(kind: int, body: bytes) -> None:
+    raw = bytes([kind, 1]) + body
+    for cls in ALL_CODECS:
+        try:
+            msg = cls.decode(raw)
+        except MessageError:
+            continue
+        assert _same(cls.decode(msg.encode()), msg)
+
+
+def test_health_counters_saturate_at_the_wire_width() -> None:
+    h = Health(1, 2**65, 0, b"servo", 2**64, U64_MAX + 5, -3, 2**70, 1.0)
+    assert (h.seq, h.received, h.sent, h.rejected, h.dropped) == (U64_MAX, U64_MAX, U64_MAX, 0, U64_MAX)
+    assert _same(Health.decode(h.encode()), h)
+    assert saturate_u64(2**200) == U64_MAX and saturate_u64(-1) == 0 and saturate_u64(7) == 7
+
+
+def test_a_value_beyond_its_field_is_a_message_error_not_struct_error() -> None:
+    with pytest.raises(MessageError, match="wire range"):
+        VelocityCommand(1, 2**64, 0.0, 0.0, 1, 1).encode()
+    with pytest.raises(MessageError, match="wire range"):
+        VelocityCommand(2**63, 1, 0.0, 0.0, 1, 1).encode()
+    with pytest.raises(MessageError, match="wire range"):
+        PointTracks(1, 1, 70_000, (), np.zeros((0, 2))).encode()
+
+
+def test_reason_keys_leave_out_the_numbers() -> None:
+    assert reason_key("VelocityCommand: payload is 13 bytes, expected 50") == reason_key(
+        "VelocityCommand: payload is 49 bytes, expected 50"
+    )
+    assert reason_key("Odometry: x is not finite (nan)") == reason_key("Odometry: x is not finite (inf)")
+    assert reason_key("CanFrameMsg: arbitration id 0x800 out of range") == "CanFrameMsg: arbitration id # out of range"
+    assert reason_key("a: codec version 9") != reason_key("a: message type 9")
+
+
+def test_ten_thousand_random_payloads_log_a_handful_of_lines_per_reason(caplog: pytest.LogCaptureFixture) -> None:
+    """The "first 5 per reason" rule keyed on text with numbers in it: 10,000 random payloads gave
+    ~2,400 warning lines. Keyed on the reason, then once per power of ten, it is a handful each."""
+    rng = np.random.default_rng(17)
+    valid = _valid_payloads()
+    counters = {cls: RejectCounter(logging.getLogger(f"fuzz.{cls.__name__}")) for cls in ALL_CODECS}
+    with caplog.at_level(logging.WARNING, logger="fuzz"):
+        for k in range(10_000):
+            if k % 2:
+                raw = rng.integers(0, 256, int(rng.integers(0, 300)), dtype=np.uint8).tobytes()
+            else:  # a real message with a few bytes changed
+                raw = bytearray(valid[k % len(valid)])
+                for at in rng.integers(0, len(raw), 3):
+                    raw[at] = int(rng.integers(0, 256))
+                raw = bytes(raw)
+            for cls, counter in counters.items():
+                counter.decode(cls, raw, "wmr/fuzz")
+    lines = [r for r in caplog.records if r.name.startswith("fuzz")]
+    per_reason: dict[tuple[str, str], int] = {}
+    for r in lines:
+        key = (r.name, reason_key(r.getMessage().split(": ", 1)[1].split(" (", 1)[0]))
+        per_reason[key] = per_reason.get(key, 0) + 1
+    reasons = sum(len(c.by_reason) for c in counters.values())
+    print(f"\n10,000 payloads x {len(counters)} codecs: {len(lines)} warning lines, {reasons} reasons")
+    assert max(per_reason.values()) <= 5 + 3  # the first 5, then at 100, 1,000 and 10,000
+    assert sum(c.total for c in counters.values()) > 50_000
+    assert len(lines) <= 8 * reasons
