@@ -33,6 +33,10 @@ VERBS: dict[str, tuple[str, str]] = {
 }
 
 
+#: What WMR_HIL_LOG may say (any case): the logging module's level names.
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
 def _usage() -> str:
     usage = "usage: wmr-hil VERB [options]   (wmr-hil VERB --help for a verb's options; wmr-hil --version)"
     lines = [usage, "", "verbs:"]
@@ -52,11 +56,14 @@ def main(argv: list[str] | None = None) -> int:
     if verb not in VERBS:
         print(f"wmr-hil: unknown verb {verb!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    logging.basicConfig(
-        level=os.environ.get("WMR_HIL_LOG", "INFO").upper(),
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
+    level = os.environ.get("WMR_HIL_LOG", "INFO").strip().upper()
+    if level not in LOG_LEVELS:
+        print(
+            f"wmr-hil: WMR_HIL_LOG={level.lower()!r} is not a log level; one of {', '.join(LOG_LEVELS)}",
+            file=sys.stderr,
+        )
+        return 2
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     module_name, _ = VERBS[verb]
     try:
         module = importlib.import_module(module_name)

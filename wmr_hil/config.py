@@ -31,6 +31,8 @@ def load_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(f)
     except OSError as err:
         raise ConfigError(f"cannot read config {path}: {err.strerror}") from err
+    except UnicodeDecodeError as err:  # tomllib reads UTF-8 only; a binary file fails here, not in the parser
+        raise ConfigError(f"config {path} is not a text (UTF-8) file: byte {err.start} is not UTF-8") from err
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"config {path} is not valid TOML: {err}") from err
 

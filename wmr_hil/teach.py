@@ -82,7 +82,9 @@ class TeachFile:
 
 
 def teach_from_json(data: Mapping[str, Any], source: str = "teach file") -> TeachFile:
-    """Validate a parsed teach document; ConfigError naming what is wrong."""
+    """Validate a parsed teach document; ConfigError naming what is wrong (and the key, where one is)."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{source} is not a wmr-hil teach file (a JSON {type(data).__name__}, not an object)")
     if data.get("format") != FORMAT:
         raise ConfigError(f"{source} is not a wmr-hil teach file (format {data.get('format')!r})")
     if data.get("version") != VERSION:
@@ -108,21 +110,47 @@ def teach_from_json(data: Mapping[str, Any], source: str = "teach file") -> Teac
             pixel_std=float(data.get("pixel_std", 0.0)),
             created=str(data.get("created", "")),
         )
-    except (KeyError, TypeError, ValueError) as err:
+    except KeyError as err:
+        raise ConfigError(f"{source}: key {err} is missing") from err
+    except (TypeError, ValueError, AttributeError, OverflowError) as err:
         if isinstance(err, ConfigError):
             raise
         raise ConfigError(f"{source}: malformed ({err!r})") from err
 
 
 def load_teach(path: str | Path) -> TeachFile:
+    """Read and validate a teach file: ConfigError naming the file for anything but a usable one (not
+    UTF-8, not JSON, another format, a missing key, too few, non-finite or collinear points)."""
     try:
         with open(path, encoding="utf-8") as f:
             data = json.load(f)
     except OSError as err:
         raise ConfigError(f"cannot read teach file {path}: {err.strerror}") from err
-    except json.JSONDecodeError as err:
+    except UnicodeDecodeError as err:
+        byte = f"byte {err.start} is {err.object[err.start]:#04x}"
+        raise ConfigError(f"teach file {path} is not a text (UTF-8) file: {byte}") from err
+    except (json.JSONDecodeError, RecursionError) as err:
         raise ConfigError(f"teach file {path} is not JSON: {err}") from err
-    return teach_from_json(data, str(path))
+    teach = teach_from_json(data, f"teach file {path}")
+    check_not_collinear(teach, f"teach file {path}")
+    return teach
+
+
+def check_not_collinear(teach: TeachFile, source: str = "teach file") -> None:
+    """ConfigError when the taught points cannot give a homography: (nearly) collinear in the image
+    (Fang et al. 2002, eqs. 16-17 rank deficient), or fewer than 3 off camera height (eq. 15). The
+    servo's own rule (``homography.planar_target``), applied when the file is read, not at the first
+    frame: a collinear teach file was accepted and the robot never moved."""
+    from wmr_hil.errors import GeometryError
+    from wmr_hil.geometry.homography import planar_target
+
+    try:
+        target = planar_target(teach.m_star())
+    except GeometryError as err:  # intrinsics that make a taught pixel non-finite, say fx = 0
+        raise ConfigError(f"{source}: {err}") from err
+    problem = target.collinear or (str(target.unusable) if target.unusable is not None else None)
+    if problem is not None:
+        raise ConfigError(f"{source}: points {list(teach.ids)}: {problem}; teach again with the whole target in view")
 
 
 def save_teach(teach: TeachFile, path: str | Path) -> None:

@@ -53,7 +53,7 @@ from wmr_hil.messages import ImageMsg, PointTracks, ServoState, VelocityCommand
 from wmr_hil.nodes.camera import build_pipeline, scene_from_config, taught_image, tracks_message
 from wmr_hil.nodes.process import exits_with
 from wmr_hil.nodes.servo import build_servo
-from wmr_hil.recording.mcap_writer import iter_raw, iter_recorded, read_attachments
+from wmr_hil.recording.mcap_writer import check_recording_file, iter_raw, iter_recorded, read_attachments
 
 log = logging.getLogger("wmr_hil.replay")
 
@@ -239,7 +239,10 @@ def _resolve(args: argparse.Namespace, workdir: Path) -> tuple[dict[str, Any], s
     if args.config:
         data = load_toml(args.config)
     elif CONFIG_ATTACHMENT in stored:
-        data = tomllib.loads(stored[CONFIG_ATTACHMENT].decode())
+        try:
+            data = tomllib.loads(stored[CONFIG_ATTACHMENT].decode())
+        except (UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+            raise ConfigError(f"{args.recording}: its stored {CONFIG_ATTACHMENT} is not valid TOML: {err}") from err
         log.info("using the config stored in %s", args.recording)
     else:
         raise ConfigError(f"{args.recording} stores no config: give --config")
@@ -264,6 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     with exits_with(2, log):
         if not Path(args.recording).is_file():
             raise ConfigError(f"no recording {args.recording}")
+        check_recording_file(args.recording)  # an empty or a text file is no 0-second recording
     if not args.check:
         summary = recording_summary(args.recording)
         if args.json:

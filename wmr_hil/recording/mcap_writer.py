@@ -37,7 +37,7 @@ from typing import Any, BinaryIO
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
-from wmr_hil.errors import MessageError
+from wmr_hil.errors import ConfigError, MessageError
 from wmr_hil.messages import (
     CanFrameMsg,
     Health,
@@ -333,13 +333,42 @@ def iter_raw(path: str | Path, *, unfinished: bool = False) -> Iterator[tuple[st
 
 
 def read_attachments(path: str | Path) -> dict[str, bytes]:
-    """The files stored with a recording (``McapRecorder.attach``), by name; {} for none."""
+    """The files stored with a recording (``McapRecorder.attach``), by name; {} for none. A file cut
+    short keeps every attachment before the cut (the recorder writes them first): the dict was built
+    in one expression, so the cut's exception dropped what had been read and a recording cut at 60 %
+    "stored no config"."""
+    found: dict[str, bytes] = {}
     with open(path, "rb") as f:
         try:
-            return {a.name: bytes(a.data) for a in NonSeekingReader(f).iter_attachments()}
-        except Exception as err:  # a truncated tail: what came before it
-            log.info("%s: attachments unreadable past a truncated record: %s", path, err)
-            return {}
+            for attachment in NonSeekingReader(f).iter_attachments():
+                found[attachment.name] = bytes(attachment.data)
+        except Exception as err:  # a truncated tail fails anywhere in mcap, struct or zstd parsing
+            log.info(
+                "%s: attachments after a truncated record unreadable (%d read before it): %s", path, len(found), err
+            )
+    return found
+
+
+#: The first bytes of every MCAP file (the spec's magic: 0x89, "MCAP", the major version "0", CR LF).
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def check_recording_file(path: str | Path) -> None:
+    """ConfigError naming ``path`` unless it is a readable file that starts as an MCAP file does.
+
+    An empty file or a text file read with the non-seeking reader is no records at all: it was
+    accepted as a 0-second recording. A file with the magic but cut short is still a recording (what
+    was flushed before the cut reads back)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as err:
+        raise ConfigError(f"cannot read recording {path}: {err.strerror}") from err
+    if not head:
+        raise ConfigError(f"recording {path} is empty")
+    if head != MCAP_MAGIC:
+        raise ConfigError(f"recording {path} is not an MCAP file (it starts with {head[:8]!r}, not {MCAP_MAGIC!r})")
 
 
 def iter_recorded(path: str | Path, cls: type, key_suffix: str, *, unfinished: bool = True) -> Generator[Any]:
