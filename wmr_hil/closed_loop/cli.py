@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 import time
 import tomllib
@@ -24,6 +25,9 @@ def _parse_starts(text: str) -> list[Pose2D]:
         raise ConfigError(f"--starts wants 'x,y,theta;x,y,theta;...', got {text!r}") from err
     if not poses:
         raise ConfigError("--starts lists no pose")
+    for pose in poses:  # float() reads 'nan' and 'inf': a start nowhere, simulated for 60 s
+        if not all(math.isfinite(v) for v in (pose.x, pose.y, pose.theta)):
+            raise ConfigError(f"--starts: a pose is not finite (x, y, theta = {pose.x}, {pose.y}, {pose.theta})")
     return poses
 
 

@@ -206,6 +206,8 @@ def load_scenario(path: str | Path | None) -> Scenario:
             data = tomllib.load(f)
     except OSError as err:
         raise ConfigError(f"cannot read scenario {path}: {err.strerror}") from err
+    except UnicodeDecodeError as err:  # tomllib reads UTF-8 only: a binary file fails before the parser
+        raise ConfigError(f"scenario {path} is not a text (UTF-8) file: byte {err.start} is not UTF-8") from err
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"scenario {path} is not valid TOML: {err}") from err
     return scenario_from_dict(data)

@@ -103,6 +103,11 @@ class DemoSettings:
     def __post_init__(self) -> None:
         if self.layout not in LAYOUTS:
             raise ConfigError(f"[demo] layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
+        for key in ("timeout", "startup_timeout"):  # --timeout -5 started the stack and gave up at once
+            if not getattr(self, key) > 0:
+                raise ConfigError(f"[demo] {key} (--{key.replace('_', '-')}) must be > 0 s, got {getattr(self, key)}")
+        if not self.settle >= 0:
+            raise ConfigError(f"[demo] settle must be >= 0 s, got {self.settle}")
 
 
 def _free_port() -> int:

@@ -20,6 +20,7 @@ from typing import Any
 from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import PROTOCOLS, base_settings
+from wmr_hil.drivers.can_bus import parse_bus_spec
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import HealthLevel, TruePose
 from wmr_hil.nodes.process import bus_opener, exits_with
@@ -93,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         zenoh_settings = section(ZenohSettings, data, "zenoh")
         protocol = base_settings(data, {"protocol": args.protocol}).protocol
         settings = sim_base_settings(data, {"can": args.can, "kinematics": args.kinematics})
+        parse_bus_spec(settings.can)  # a malformed spec is exit 2 before waiting for the router, not after
         options = sim_options(protocol, data)  # the protocol's simulated base imported: one missing is 2
         start = section(StartSettings, data, "start")
     with (
