@@ -9,7 +9,8 @@ printed with it (a mixed stream's median depends on it), and a second pass over 
 path: both candidates, validity, the vote). The stages are timed both through the public API (which
 prepares the desired points on every call) and as the update runs them (prepared once per task).
 OpenCV's ``findHomography`` + ``decomposeHomographyMat`` on the same points (4 and 16; it needs 4) is
-timed in the same run, so the ratio holds on a loaded machine too; the load average is recorded.
+timed in the same run, so the ratio holds on a loaded machine too; the load average is recorded. The
+numpy references of the homography and the decomposition are timed beside their fast paths.
 """
 
 from __future__ import annotations
@@ -30,11 +31,16 @@ import numpy as np
 from bench.stats import fmt, time_calls
 from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
 from wmr_hil.control.visual_servo import ServoConfig, VisualServo
-from wmr_hil.geometry.decomposition import candidate_pair, decompose_planar_homography
+from wmr_hil.geometry.decomposition import candidate_pair, decompose_planar_homography, decompose_reference
 from wmr_hil.geometry.depth_ratio import depth_ratio_from_homography
 from wmr_hil.geometry.estimate import NormalPolicy, choose_decomposition
 from wmr_hil.geometry.frames import opencv_normalized_from_m
-from wmr_hil.geometry.homography import planar_homography_from_points, planar_homography_top_rows, planar_target
+from wmr_hil.geometry.homography import (
+    homography_top_rows_reference,
+    planar_homography_from_points,
+    planar_homography_top_rows,
+    planar_target,
+)
 from wmr_hil.geometry.planar import normalized_points, points_in_current_frame
 
 POINT_COUNTS = (3, 4, 16)
@@ -102,8 +108,13 @@ def _bench_points(n: int, frames: int, rng: np.random.Generator) -> dict[str, An
     stages = {
         "homography": ("planar homography (eqs. 15-17), API", homography),
         "homography_prepared": ("  ... as in the update (m* prepared)", homography_prepared),
+        "homography_reference": (
+            "  ... the numpy reference (lstsq)",
+            lambda i: homography_top_rows_reference(ms[i % frames], m_star),
+        ),
         "decomposition": ("decomposition (both candidates), API", lambda i: decompose_planar_homography(H0, m_star)),
         "decomposition_prepared": ("  ... as in the update", lambda i: candidate_pair(h, target.m_star_sum)),
+        "decomposition_reference": ("  ... the numpy reference", lambda i: decompose_reference(H0, m_star)),
         "choice_of_n_star": (
             "  decomposition + validity + held n*",
             lambda i: choose_decomposition(h, target, m_iy, m_iz, belief, policy),
