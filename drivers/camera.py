@@ -260,7 +260,9 @@ def grabber_settings(data: Mapping[str, Any], overrides: Mapping[str, Any] | Non
     (a flat mapping, None: not given; the backends' keys among them are ``backend_settings``'s).
 
     A key of the old single table is refused with the table it moved to. An override ``source``
-    naming a recording (``replay:FILE``) selects the replay backend unless ``backend`` is given too.
+    selects the backend that reads it unless ``backend`` is given too: ``replay:FILE`` the replay
+    backend, anything else opencv (so a source is never silently ignored by the simulated camera; a
+    ``backend`` given with a source it does not read is refused by ``backend_settings``).
     """
     raw = data.get("grabber", {})
     if not isinstance(raw, Mapping):
@@ -279,8 +281,9 @@ def grabber_settings(data: Mapping[str, Any], overrides: Mapping[str, Any] | Non
         )
     given = {k: v for k, v in (overrides or {}).items() if k in SHARED_KEYS}
     source = (overrides or {}).get("source")
-    if isinstance(source, str) and source.startswith(REPLAY_PREFIX) and given.get("backend") is None:
-        given["backend"] = "replay"
+    if isinstance(source, str) and given.get("backend") is None:
+        # a source on the command line says which backend reads it: no backend would ignore it
+        given["backend"] = "replay" if source.startswith(REPLAY_PREFIX) else "opencv"
     shared = {k: v for k, v in raw.items() if k in SHARED_KEYS}
     return section(GrabberSettings, {"grabber": shared}, "grabber", given)
 

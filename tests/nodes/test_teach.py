@@ -156,3 +156,101 @@ def test_marker_targets_are_taught_from_a_scenario_and_a_camera(kind: str, tmp_p
         assert np.abs(teach.uv - exact).max() < 0.1
         assert teach.target["kind"] == kind and teach.target["marker_ids"] == [3, 7]
         assert teach.target["dictionary"] == ("DICT_4X4_50" if kind == "aruco" else "DICT_APRILTAG_36h11")
+
+
+# --- teaching from a board and the goal image alone ------------------------------------------------
+
+ROBOT = """
+[camera]
+fx = 600.0
+fy = 600.0
+cx = 320.0
+cy = 240.0
+width = 640
+height = 480
+"""
+
+
+def _goal_images(tmp_path: Path, kind: str, distance: float = 1.2, centre=(0.05, 0.2), n: int = 1, noise=0.0):
+    """A board file and ``n`` goal images of it (PNG, the renderer's view from F*), with the true points in F*."""
+    import cv2
+    from wmr_hil.sim_backends.board_renderer import DotBoardRenderer, MarkerBoardRenderer
+    from wmr_hil.sim_backends.planar_textures import add_noise
+
+    from wmr_hil.geometry.camera import Intrinsics
+    from wmr_hil.vision.board import board_facing, board_toml, default_board, load_board
+
+    (tmp_path / "board.toml").write_text(board_toml(default_board(kind)))
+    board = load_board(tmp_path / "board.toml")
+    star = board_facing(board, distance, centre)
+    k = Intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)
+    if kind == "dots":
+        renderer = DotBoardRenderer(k, star, board.dot_radius, board.margin)
+    else:
+        renderer = MarkerBoardRenderer(k, star, board.marker_dictionary, board.marker_ids, board.margin)
+    rng = np.random.default_rng(1)
+    clean = renderer.render(GOAL)
+    for j in range(n):
+        cv2.imwrite(str(tmp_path / f"goal_{j:03d}.png"), add_noise(clean, noise, rng) if noise else clean)
+    (tmp_path / "robot.toml").write_text(ROBOT)
+    return board, star, k
+
+
+@pytest.mark.parametrize("kind", ["dots", "aruco", "apriltag"])
+def test_a_single_goal_image_and_the_board_are_enough(kind: str, tmp_path: Path) -> None:
+    board, star, k = _goal_images(tmp_path, kind)
+    out = tmp_path / "teach.json"
+    args = ["--config", str(tmp_path / "robot.toml"), "--board", str(tmp_path / "board.toml")]
+    assert main([*args, "--source", str(tmp_path / "goal_000.png"), "--out", str(out)]) == 0
+    teach = load_teach(out)
+    assert teach.ids == board.point_ids and teach.frames == 1
+    np.testing.assert_allclose(teach.uv, project_target(star, GOAL, k).uv, atol=0.1)
+    # the board's pose from the taught image: its points in F* as the scene had them
+    np.testing.assert_allclose(np.array(teach.target["points"]), star, atol=0.003)
+    assert teach.target["kind"] == kind and teach.target["layout"] == [list(p) for p in board.points]
+
+
+def test_an_image_sequence_is_averaged_and_a_folder_read(tmp_path: Path) -> None:
+    _, star, k = _goal_images(tmp_path, "dots", n=4, noise=2.0)
+    args = ["--config", str(tmp_path / "robot.toml"), "--board", str(tmp_path / "board.toml")]
+    for source in (str(tmp_path / "goal_%03d.png"), str(tmp_path)):
+        out = tmp_path / "teach.json"
+        assert main([*args, "--source", source, "--out", str(out)]) == 0
+        teach = load_teach(out)
+        assert teach.frames == 4 and 0 < teach.pixel_std < 0.5
+        np.testing.assert_allclose(teach.uv, project_target(star, GOAL, k).uv, atol=0.1)
+
+
+def test_the_goal_image_is_checked(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    args = ["--config", str(tmp_path / "robot.toml"), "--board", str(tmp_path / "board.toml")]
+    source = ["--source", str(tmp_path / "goal_000.png"), "--out", str(tmp_path / "t.json")]
+    _goal_images(tmp_path, "dots", distance=1.2)
+    with caplog.at_level("WARNING"):
+        assert main([*args, *source, "--precision", "0.05"]) == 0
+    assert not [r for r in caplog.records if "goal image" in r.getMessage()]
+    # far away: the pose bound misses 1 cm; and at the image's edge, at camera height
+    _goal_images(tmp_path, "dots", distance=2.5, centre=(1.17, 0.09))
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert main([*args, *source]) == 0
+    text = " ".join(r.getMessage() for r in caplog.records)
+    assert "allows" in text and "--precision asks 10.0 mm" in text
+    assert "border" in text and "camera height" in text
+    # a config whose [target] says the board stands 2.2 m ahead: this image was taken 1 m closer
+    _, star, _ = _goal_images(tmp_path, "dots", distance=1.2)
+    far = star + np.array([1.0, 0.0, 0.0])
+    (tmp_path / "robot.toml").write_text(ROBOT + f"[target]\npoints = {far.tolist()}\n")
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert main([*args, *source]) == 0
+    assert "puts the board 1.000 m from where the config's [target]" in " ".join(r.getMessage() for r in caplog.records)
+
+
+def test_no_board_in_the_goal_image_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import cv2
+
+    _goal_images(tmp_path, "aruco")
+    cv2.imwrite(str(tmp_path / "blank.png"), np.full((480, 640), 200, np.uint8))
+    args = ["--config", str(tmp_path / "robot.toml"), "--board", str(tmp_path / "board.toml")]
+    assert main([*args, "--source", str(tmp_path / "blank.png"), "--out", str(tmp_path / "t.json")]) == 2
+    assert "is not found in the goal image" in capsys.readouterr().err

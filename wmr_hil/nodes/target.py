@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from wmr_hil.config import intrinsics_from_config, load_toml
-from wmr_hil.errors import ConfigError, GeometryError
+from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.nodes.process import DefaultsFormatter, exits_with
 from wmr_hil.vision.board import (
@@ -42,7 +42,7 @@ from wmr_hil.vision.board import (
     board_pose,
     board_toml,
     default_board,
-    identify_dots,
+    find_board_points,
     load_board,
     pose_from_object_points,
 )
@@ -144,23 +144,6 @@ def write_target(board: Board, svg_path: Path, board_path: Path) -> None:
     board_path.write_text(board_toml(board, comment), encoding="utf-8")
 
 
-def board_points_in_image(board: Board, image: np.ndarray) -> ImagePoints:
-    """The board's points found in a mono8 image, with their board ids (dots identified by layout)."""
-    if board.kind == "dots":
-        from wmr_hil.vision.dot_detection import detect_dots
-
-        dots = detect_dots(image)
-        try:
-            ident = identify_dots(board, dots.uv)
-        except GeometryError as err:
-            log.warning("%s", err)
-            return ImagePoints.empty()
-        return ImagePoints(ident.ids, ident.uv)
-    from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
-
-    return MarkerDetector(ArucoSettings(board.marker_dictionary, board.marker_ids)).detect(image)
-
-
 def print_aspect(board: Board, points: ImagePoints, intrinsics: Intrinsics) -> float:
     """The print's height/width scale ratio: the k minimising the PnP residual of the board's points
     with y stretched by k (golden-section over 0.8-1.25; 1 for a true print). Measured on rendered
@@ -192,7 +175,7 @@ def check_photo(board: Board, image: np.ndarray, intrinsics: Intrinsics, tol_px:
     h, w = image.shape[:2]
     if (w, h) != (intrinsics.width, intrinsics.height):
         raise ConfigError(f"the photo is {w}x{h}, [camera] says {intrinsics.width}x{intrinsics.height}")
-    points = board_points_in_image(board, image)
+    points = find_board_points(board, image)
     wanted = board.point_ids
     found = [i for i in wanted if i in points.ids]
     missing = [i for i in wanted if i not in points.ids]

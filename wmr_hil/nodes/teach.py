@@ -1,7 +1,23 @@
 """``wmr-hil teach``: record the desired image (the taught points) at the goal pose into a teach file.
 
+    wmr-hil teach --config robot.toml --board target.board.toml --source goal.png --out teach.json
+    wmr-hil teach --config robot.toml --board target.board.toml --source /dev/video0 --out teach.json
     wmr-hil teach --from-scenario examples/default.toml --out teach.json
     wmr-hil teach --config robot.toml --target aruco --marker-ids 0,1,2,3 --out teach.json
+
+With a board (``--board FILE``, written by ``wmr-hil target``; ``wmr_hil.vision.board``) teaching
+needs only the board, [camera] and the goal image(s): no [target] points. The source is any
+[grabber.opencv] source (``--source``: a device, a video, one image, an image sequence
+``f_%03d.png`` or a folder of images; ``--backend opencv`` is implied) or the simulated camera. Each
+frame's points are named from the board alone (``find_board_points``: dots by their layout, markers
+by their ids) and averaged as below. The board's pose in the goal camera (planar PnP of the averaged points) gives the
+[target] points in F*, which the teach file records (``target.points``, for the simulated camera and
+scenarios), and the checks of the goal (``goal_warnings``): views that disagree, a target so small or
+so far that the Cramer-Rao bound of the pose (``wmr_hil.geometry.pose_bound``, at ``--pixel-noise``)
+misses ``--precision``, points at the image edge, points at camera height (eq. 15 is 0/0 there), a
+board seen too obliquely, and a goal that is not where a config's [target] points say it is. An image
+source gives as many frames as it has images (``--frames`` at most; no warm-up); a video that ends
+early gives what it had, with a warning.
 
 Every [grabber] target kind (dots, aruco, apriltag) is taught the same way, and the teach file's
 "target" records the kind, the [target] points and the dictionary and marker ids, or the dots' radius
@@ -26,6 +42,7 @@ import argparse
 import dataclasses
 import logging
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -35,12 +52,15 @@ from wmr_hil.config import load_toml, section
 from wmr_hil.drivers.camera import (
     Camera,
     CameraScene,
+    Frame,
     GrabberSettings,
     backend_settings,
     camera_backend,
     grabber_settings,
 )
-from wmr_hil.errors import ConfigError, WmrError
+from wmr_hil.errors import ConfigError, EndOfStreamError, GeometryError, WmrError
+from wmr_hil.geometry.camera import Intrinsics, inside_image
+from wmr_hil.geometry.pose_bound import pose_bound
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.nodes.camera import (
     GOAL,
@@ -51,8 +71,10 @@ from wmr_hil.nodes.camera import (
     nominal_image,
     scene_from_config,
 )
+from wmr_hil.nodes.process import DefaultsFormatter
 from wmr_hil.sim_backends.sim_camera import SimSettings
 from wmr_hil.teach import TeachFile, average_detections, save_teach
+from wmr_hil.vision.board import Board, BoardPose, board_pose, find_board_points, load_board
 from wmr_hil.vision.points import ImagePoints
 
 log = logging.getLogger("wmr_hil.teach")
@@ -86,6 +108,33 @@ def teach_from_scenario(path: str, dot_radius: float | None = None) -> TeachFile
     return TeachFile(ids, uv[img.visible], believed, target, frames=0, pixel_std=0.0)
 
 
+def _frame_budget(camera: Camera, frames: int, warmup: int) -> tuple[int, int]:
+    """(frames, warmup) to grab: an image source has as many frames as images and needs no warm-up."""
+    count = getattr(camera, "image_count", None)
+    if count is None:
+        return frames, warmup
+    if count < frames:
+        log.info("%s: %d image(s), teaching from them all", camera.describe(), count)
+    return min(frames, count), 0
+
+
+def _grab_all(camera: Camera, frames: int, warmup: int) -> list[Frame]:
+    """``warmup + frames`` frames of an active camera, the first ``warmup`` of them to be discarded
+    (they still warm the pipeline up); a source ending early gives what it had (a warning), one with
+    no frame past the warm-up is a ConfigError."""
+    grabbed: list[Frame] = []
+    for _ in range(warmup + frames):
+        try:
+            grabbed.append(camera.grab())
+        except EndOfStreamError as err:
+            if len(grabbed) <= warmup:
+                raise ConfigError(f"teach: {err} before any frame to teach from (--warmup {warmup})") from err
+            kept = len(grabbed) - warmup
+            log.warning("teach: the source ended after %d of %d frames: teaching from those", kept, frames)
+            break
+    return grabbed
+
+
 def teach_from_camera(
     settings: GrabberSettings,
     camera: Camera,
@@ -113,11 +162,12 @@ def teach_from_camera(
         camera.set_pose(pose)
     samples: list[tuple[tuple[int, ...], np.ndarray]] = []
     with camera:
-        for k in range(warmup + frames):
-            frame = camera.grab()
+        frames, warmup = _frame_budget(camera, frames, warmup)
+        for k, frame in enumerate(_grab_all(camera, frames, warmup)):
             points = pipeline.update(frame.image, frame.seq).points
             if k >= warmup:
                 samples.append((points.ids, points.uv))
+    frames = len(samples)
     taught_ids, mean, std = average_detections(samples, max_std, required=ids)
     log.info("taught %d points over %d frames, worst std %.3f px", len(taught_ids), frames, std)
     target = {
@@ -126,6 +176,149 @@ def teach_from_camera(
         "source": camera.describe(),
     }
     return TeachFile(taught_ids, mean, scene.intrinsics, target, frames=frames, pixel_std=std)
+
+
+@dataclass(frozen=True)
+class GoalChecks:
+    """What a goal image is checked for (``goal_warnings``); the ``--precision`` ... options."""
+
+    precision: float = 0.01  # m: the goal position the user wants; the bound's 3 sigma must be within it
+    pixel_noise: float = 0.1  # px: a point's noise in one frame, for the bound (at least the measured std)
+    edge_px: float = 20.0  # a point closer to the image's border than this may leave it on the approach
+    horizon: float = 0.02  # |m_z*| under which a point is at camera height (eq. 15's 0/0)
+    max_tilt_deg: float = 60.0  # the board seen more obliquely than this
+    max_disagreement_px: float = 0.25  # the views disagree: a point's std over them above this
+
+
+def goal_warnings(
+    points_star: np.ndarray,
+    uv: np.ndarray,
+    intrinsics: Intrinsics,
+    pose: BoardPose,
+    std_px: float,
+    frames: int,
+    checks: GoalChecks,
+    expected_star: np.ndarray | None = None,
+) -> list[str]:
+    """Warnings about a goal image (empty: nothing to say). ``points_star`` (N, 3) the board's points
+    in F* from its PnP ``pose``, ``uv`` their taught pixels, ``std_px`` their worst std over
+    ``frames`` views; ``expected_star`` the [target] points of a config, where it has them."""
+    out = []
+    if frames > 1 and std_px > checks.max_disagreement_px:
+        out.append(
+            f"the {frames} views disagree: a point moves by {std_px:.2f} px (std) over them; was the camera or "
+            "the board moving? (refused above --max-std)"
+        )
+    sigma = max(checks.pixel_noise, std_px)
+    try:
+        bound = pose_bound(points_star, GOAL, intrinsics, sigma, max(frames, 1))
+        if 3.0 * bound.position > checks.precision:
+            out.append(
+                f"this goal image allows {3000 * bound.position:.1f} mm (3 sigma of the Cramer-Rao bound at "
+                f"{sigma:g} px, {frames} view(s)) where --precision asks {1000 * checks.precision:.1f} mm: "
+                f"the target is {np.ptp(uv[:, 0]):.0f}x{np.ptp(uv[:, 1]):.0f} px at {pose.distance:.2f} m; "
+                "use a larger target or teach closer to it"
+            )
+    except GeometryError as err:
+        out.append(f"the goal image does not determine the pose: {err}")
+    near = ~inside_image(uv, intrinsics, margin=checks.edge_px)
+    if near.any():
+        out.append(
+            f"{int(near.sum())} point(s) within {checks.edge_px:g} px of the image's border: the target may leave "
+            "the image as the robot approaches or turns; centre it at the goal"
+        )
+    m_z = points_star[:, 2] / points_star[:, 0]
+    level = np.abs(m_z) < checks.horizon
+    if level.any():
+        left = int((~level).sum())
+        out.append(
+            f"{int(level.sum())} point(s) at camera height (|m_z*| < {checks.horizon:g}): eq. (15) is 0/0 there and "
+            f"they are left out ({left} remain{'; fewer than 3: the law cannot run' if left < 3 else ''}); "
+            "raise or lower the target"
+        )
+    if np.degrees(pose.tilt) > checks.max_tilt_deg:
+        out.append(
+            f"the board is seen {np.degrees(pose.tilt):.0f} deg from face on: its points crowd together as the "
+            "robot turns; face the board more squarely"
+        )
+    if expected_star is not None and expected_star.shape == points_star.shape:
+        offset = float(np.linalg.norm(points_star.mean(axis=0) - expected_star.mean(axis=0)))
+        if offset > checks.precision:
+            out.append(
+                f"this goal image puts the board {offset:.3f} m from where the config's [target] points say it is "
+                "seen from F*: the camera did not stand at the goal the config describes"
+            )
+    return out
+
+
+def teach_from_board(
+    settings: GrabberSettings,
+    camera: Camera,
+    board: Board,
+    intrinsics: Intrinsics,
+    frames: int,
+    max_std: float,
+    warmup: int = 0,
+    checks: GoalChecks | None = None,
+    expected_star: np.ndarray | None = None,
+) -> tuple[TeachFile, list[str]]:
+    """Teach from the board and the goal image(s) alone: (the teach file, the goal's warnings).
+
+    Each frame past the warm-up names the board's points (``find_board_points``: the camera
+    process's own dot centroids and marker corners); those of the first are required in every one,
+    and their means are the taught points. Their planar PnP gives the board's pose in the goal
+    camera and the [target] points in F* the teach file records. ConfigError for a frame missing
+    points or too noisy a view."""
+    if frames < 1:
+        raise ConfigError("teach: --frames must be at least 1")
+    with camera:
+        frames, warmup = _frame_budget(camera, frames, warmup)
+        grabbed = _grab_all(camera, frames, warmup)
+        first = grabbed[warmup]
+        seen = find_board_points(board, first.image, settings.refine)
+        if len(seen) < 4:
+            raise ConfigError(
+                f"teach: the board ({board.kind}, {len(board.point_ids)} points) is not found in the goal image "
+                f"({camera.describe()}): {len(seen)} of its points named"
+            )
+        missing = sorted(set(board.point_ids) - set(seen.ids))
+        if missing:
+            log.warning("teach: board points %s are not in the goal image: not taught", missing)
+        # every frame named from the board alone: the same centroids and corners as the camera
+        # process's detectors give, without a taught image to identify them against
+        samples = [(seen.ids, seen.uv)]
+        for frame in grabbed[warmup + 1 :]:
+            points = find_board_points(board, frame.image, settings.refine)
+            samples.append((points.ids, points.uv))
+    taught_ids, mean, std = average_detections(samples, max_std, required=seen.ids)
+    try:
+        pose = board_pose(board, taught_ids, mean, intrinsics)
+    except GeometryError as err:
+        raise ConfigError(f"teach: the board's pose in the goal image: {err}") from err
+    index = {i: k for k, i in enumerate(board.point_ids)}
+    all_star = pose.points_star(board)
+    star = all_star[[index[i] for i in taught_ids]]
+    warnings = goal_warnings(star, mean, intrinsics, pose, std, len(samples), checks or GoalChecks(), expected_star)
+    log.info(
+        "taught %d points over %d frames, worst std %.3f px; board %.3f m away, tilted %.1f deg, PnP rms %.3f px",
+        len(taught_ids),
+        len(samples),
+        std,
+        pose.distance,
+        np.degrees(pose.tilt),
+        pose.rms_px,
+    )
+    target = {
+        **board.describe(),
+        "points": all_star.tolist(),  # F*, paper frame: every board point, ``point_ids`` order
+        "point_ids": list(board.point_ids),
+        "board_pose": {"R": pose.R.tolist(), "t": pose.t.tolist(), "rms_px": pose.rms_px},
+        "pose": [0.0, 0.0, 0.0],
+        "source": camera.describe(),
+    }
+    if board.kind != "dots":
+        target["marker_ids"] = list(board.marker_ids)
+    return TeachFile(taught_ids, mean, intrinsics, target, frames=len(samples), pixel_std=std), warnings
 
 
 def _pose(text: str, scene_start: Pose2D) -> Pose2D:
@@ -145,15 +338,27 @@ TEACH_KEYS = tuple(k for k in GRABBER_KEYS if k != "teach_file")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="wmr-hil teach", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="wmr-hil teach", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
     parser.add_argument("--out", required=True, help="teach file to write (JSON)")
     parser.add_argument("--from-scenario", metavar="FILE", help="project the scenario's points at F* (no camera)")
     parser.add_argument("--config", help="TOML config ([camera], [target], [start], [grabber], [grabber.<backend>])")
+    parser.add_argument(
+        "--board", help="board file of the printed target (wmr-hil target): teach from the image alone, no [target]"
+    )
     add_grabber_arguments(parser)
     parser.add_argument("--pose", default="goal", help="where the camera is: goal (F*), start, or X,Y,THETA")
-    parser.add_argument("--frames", type=int, default=30, help="frames to average")
-    parser.add_argument("--warmup", type=int, default=3, help="frames discarded first (exposure settling)")
+    parser.add_argument("--frames", type=int, default=30, help="frames to average (an image source: its images)")
+    parser.add_argument("--warmup", type=int, default=3, help="frames discarded first (exposure settling; not images)")
     parser.add_argument("--max-std", type=float, default=0.5, help="refuse if a point's std exceeds this (px)")
+    checks = GoalChecks()
+    parser.add_argument(
+        "--precision", type=float, default=checks.precision, help="--board: the goal position wanted (m, 3 sigma)"
+    )
+    parser.add_argument(
+        "--pixel-noise", type=float, default=checks.pixel_noise, help="--board: a point's noise per frame (px)"
+    )
     args = parser.parse_args(argv)
     try:
         if args.from_scenario:
@@ -162,14 +367,33 @@ def main(argv: list[str] | None = None) -> int:
             data = load_toml(args.config) if args.config else {}
             overrides = grabber_overrides(args, TEACH_KEYS)
             settings = grabber_settings(data, overrides)
-            scene = scene_from_config(data)
+            board = load_board(args.board) if args.board else None
+            if board is not None:
+                settings = dataclasses.replace(
+                    settings, target=board.kind, dictionary=board.dictionary, marker_ids=board.marker_ids
+                )
+            # a board needs no [target]; the simulated camera does, to draw it
+            scene = scene_from_config(data, need_target=board is None or settings.backend == "sim")
             pose = _pose(args.pose, scene.start)
             if settings.backend == "sim" and settings.fps == GrabberSettings.fps and args.fps is None:
                 settings = dataclasses.replace(settings, fps=0.0)  # a still scene: no frame clock to wait for
             own = backend_settings(settings, data, overrides)
+            if board is not None and settings.backend == "sim" and pose != GOAL:
+                raise ConfigError("teach --board: the simulated camera teaches at the goal only (--pose goal)")
             camera = camera_backend(settings.backend).from_settings(settings, own, scene)
-            radius = own.dot_radius if isinstance(own, SimSettings) else None
-            teach = teach_from_camera(settings, camera, scene, pose, args.frames, args.max_std, args.warmup, radius)
+            if camera.follows_pose:
+                camera.set_pose(pose)
+            if board is not None:
+                checks = GoalChecks(precision=args.precision, pixel_noise=args.pixel_noise)
+                expected = scene.points_star if scene.points_star.shape[0] == len(board.point_ids) else None
+                teach, warnings = teach_from_board(
+                    settings, camera, board, scene.intrinsics, args.frames, args.max_std, args.warmup, checks, expected
+                )
+                for warning in warnings:
+                    log.warning("goal image: %s", warning)
+            else:
+                radius = own.dot_radius if isinstance(own, SimSettings) else None
+                teach = teach_from_camera(settings, camera, scene, pose, args.frames, args.max_std, args.warmup, radius)
         save_teach(teach, args.out)
     except ConfigError as err:
         print(f"wmr-hil teach: {err}", file=sys.stderr)

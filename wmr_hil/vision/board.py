@@ -33,6 +33,7 @@ off the symmetry so that there is one fit only.
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -47,6 +48,9 @@ from numpy.typing import ArrayLike, NDArray
 from wmr_hil.errors import ConfigError, GeometryError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.frames import paper_from_opencv
+from wmr_hil.vision.points import ImagePoints
+
+log = logging.getLogger(__name__)
 
 BOARD_KINDS = ("dots", "aruco", "apriltag")
 DEFAULT_DICTIONARY = {"aruco": "DICT_4X4_50", "apriltag": "DICT_APRILTAG_36h11"}
@@ -356,3 +360,22 @@ def identify_dots(board: Board, uv: ArrayLike, tol: float = 0.25) -> DotIdentity
     # a symmetric layout's fits are equally good (to the noise): read it upright
     rms, _, match = min((f for f in fits if f[0] <= best + 0.5), key=lambda f: f[1])
     return DotIdentity(tuple(range(n)), det[list(match)], rms)
+
+
+def find_board_points(board: Board, image: NDArray[np.uint8], refine: str = "edges") -> ImagePoints:
+    """The board's points in a mono8 image with their board ids, no prior pose needed: dots by
+    ``detect_dots`` and ``identify_dots`` (empty, with a log line, when they cannot be named), markers
+    by their own ids (``MarkerDetector``, corner refinement ``refine``)."""
+    if board.kind == "dots":
+        from wmr_hil.vision.dot_detection import detect_dots
+
+        dots = detect_dots(image)
+        try:
+            ident = identify_dots(board, dots.uv)
+        except GeometryError as err:
+            log.warning("%s", err)
+            return ImagePoints.empty()
+        return ImagePoints(ident.ids, ident.uv)
+    from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
+
+    return MarkerDetector(ArucoSettings(board.marker_dictionary, board.marker_ids, refine)).detect(image)
