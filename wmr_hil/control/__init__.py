@@ -1,1 +1,2 @@
-"""Control laws (Fang et al. 2002 eq. 27 and others), saturation, convergence and the servo step."""
+"""Control laws (Fang et al. 2002 eq. 27 and others) behind one interface (``law``), looked up by name
+(``laws``), the convergence stop and the servo step."""
