@@ -15,17 +15,17 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-from wmr_hil.config import RobotSettings, intrinsics_from_config
 from wmr_hil.drivers.agilex import AgilexSettings
 from wmr_hil.drivers.base_driver import BaseSettings
 from wmr_hil.drivers.camera import GrabberSettings
 from wmr_hil.drivers.opencv_camera import OpenCvSettings
-from wmr_hil.nodes.servo import ServoSettings
-from wmr_hil.pm_qos import HostSettings
 from wmr_hil.sim_backends.replay import ReplaySettings
 from wmr_hil.sim_backends.sim_base import SimBaseSettings
 from wmr_hil.sim_backends.sim_camera import SimSettings
+
+from wmr_hil.config import RobotSettings, intrinsics_from_config
+from wmr_hil.nodes.servo import ServoSettings
+from wmr_hil.pm_qos import HostSettings
 from wmr_hil.transport import ZenohSettings
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "wmr-hil.toml"
