@@ -121,3 +121,51 @@ def test_a_signal_handler_setting_the_stop_event_never_deadlocks_the_main_thread
             proc.kill()
             proc.wait()
     assert proc.returncode == 0 and "done" in out
+
+
+def test_episode_log_says_a_condition_once_when_it_starts_and_once_when_it_ends(caplog) -> None:
+    import logging
+
+    from wmr_hil.runtime import EpisodeLog
+
+    episode = EpisodeLog(logging.getLogger("test.episode"), "no tracks from cam0")
+    with caplog.at_level(logging.INFO, logger="test.episode"):
+        assert episode.start("for 0.5 s") and not episode.start() and episode.active
+        for _ in range(1000):
+            episode.start()
+        assert episode.end() and not episode.end() and not episode.active
+        assert episode.start()
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines[0] == "no tracks from cam0 (for 0.5 s)" and lines[1].startswith("over after ")
+    assert len(lines) == 3 and episode.episodes == 2
+
+
+def test_a_lost_router_is_logged_once_and_its_return_once(caplog) -> None:
+    import logging
+
+    from tests.conftest import free_tcp_port
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    client = ZenohSettings(mode="client", connect=(endpoint,), lease_ms=500)
+    router = open_session(client.as_router())
+
+    def until(condition, what: str, timeout: float = 20.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            assert time.monotonic() < deadline, what
+            time.sleep(0.05)
+
+    with caplog.at_level(logging.INFO, logger="wmr_hil.rt"), Node("rt", "t9", client, handle_signals=False) as node:
+        assert node.check_router() and not node.router_lost
+        router.close()
+        until(lambda: not node.check_router(), "the router's loss was never seen")
+        for _ in range(20):
+            node.check_router()
+        assert node.router_lost and node.router_losses == 1
+        router = open_session(client.as_router())
+        until(node.check_router, "the router's return was never seen")
+        assert not node.router_lost
+    router.close()
+    lines = [r.getMessage() for r in caplog.records if r.name == "wmr_hil.rt"]
+    assert sum("lost the Zenoh router" in line for line in lines) == 2  # its start and its end, once each
+    assert any(line.startswith("over after") for line in lines)

@@ -134,7 +134,8 @@ class Node:
         self._health_pub: zenoh.Publisher | None = None
         self._health_seq = 0
         self._log = logging.getLogger(f"wmr_hil.{process}")
-        self._router = EpisodeLog(self._log, "lost the Zenoh router: nothing goes out or comes in")
+        self._router = EpisodeLog(self._log, "lost the Zenoh router")
+        self._router_seen = False
 
     @property
     def session(self) -> zenoh.Session:
@@ -218,17 +219,20 @@ class Node:
         return self._router.episodes
 
     def check_router(self) -> bool:
-        """A client's link to its router, logged once when lost and once when back; True when connected
-        (always for a peer or router session, which have no router to lose)."""
-        if self._session is None or self.settings.mode != "client":
+        """The session's link to its router, logged once when lost and once when back; True when
+        connected. A client always has one to lose; a peer only once it has been linked to one (its
+        connect endpoints may name other peers, and peers go on talking to each other without it); a
+        router has none."""
+        if self._session is None or self.settings.mode == "router":
             return True
         try:
             connected = any(True for _ in self._session.info.routers_zid())
         except Exception:  # a session failing underneath: as good as no router
             connected = False
         if connected:
+            self._router_seen = True
             self._router.end()
-        else:
+        elif self.settings.mode == "client" or self._router_seen:
             self._router.start(f"{', '.join(self.settings.connect) or self.settings.config_file}")
         return connected
 

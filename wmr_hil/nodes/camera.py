@@ -421,7 +421,8 @@ def run(
         now = time.monotonic()
         if now - last_health >= 1.0:
             rate = (camera.frames - frames_at_health) / (now - last_health)
-            level = HealthLevel.OK if last_ids else HealthLevel.WARN
+            router = node.check_router()  # a lost router is logged once, and its return
+            level = HealthLevel.OK if last_ids and router else HealthLevel.WARN
             if failing is not None:
                 level = HealthLevel.ERROR
             node.counters.dropped = camera.dropped
