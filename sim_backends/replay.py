@@ -36,7 +36,13 @@ from wmr_hil.drivers.camera import REPLAY_PREFIX, Camera, CameraScene, GrabberSe
 
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
 from wmr_hil.messages import ImageMsg
-from wmr_hil.recording.mcap_writer import RAW_ENCODING, decode_payload, iter_recorded, read_messages
+from wmr_hil.recording.mcap_writer import (
+    RAW_ENCODING,
+    check_recording_file,
+    decode_payload,
+    iter_recorded,
+    read_messages,
+)
 
 #: Key suffix of the servo's commands (any robot name).
 CMD_SUFFIX = "/servo/cmd_vel"
@@ -97,6 +103,8 @@ class ReplayCamera(Camera):
     def from_settings(cls, grabber: GrabberSettings, settings: ReplaySettings, scene: CameraScene) -> ReplayCamera:
         if not settings.source.removeprefix(REPLAY_PREFIX):
             raise ConfigError("[grabber.replay] source names no recording (or give --source replay:FILE.mcap)")
+        if settings.path.is_file():  # an empty or a text file is bad input (exit 2), not a recording of no frames
+            check_recording_file(settings.path)
         return cls(settings.path, grabber.camera, settings.replay_rate)
 
     def describe(self) -> str:

@@ -206,3 +206,16 @@ def test_a_recording_cut_short_keeps_its_attachments(
         status = _exit_status(main, [str(cut), "--check"])
     assert "stores no config" not in caplog.text and "using the config stored in" in caplog.text
     assert status == 2  # this synthetic run's config has no target: refused as bad input, not a crash
+
+
+def test_the_replay_camera_refuses_a_file_that_is_no_recording(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, good_teach: Path
+) -> None:
+    from wmr_hil.nodes.camera import main
+
+    path = tmp_path / "run.mcap"
+    path.write_text("not a recording\n")
+    config = tmp_path / "robot.toml"
+    config.write_text(f'[zenoh]\n{UNUSED_ROUTER}\n[grabber]\nteach_file = "{good_teach}"\n')
+    assert _exit_status(main, ["--config", str(config), "--source", f"replay:{path}"]) == 2
+    assert f"recording {path} is not an MCAP file" in caplog.text
