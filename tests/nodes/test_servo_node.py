@@ -210,3 +210,53 @@ def test_max_track_age_is_bounded(teach_path) -> None:
     for bad in (0.0, -1.0, 1e9):
         with pytest.raises(ConfigError, match="max_track_age"):
             build_servo({"servo": {"teach_file": str(teach_path), "max_track_age": bad}})
+
+
+class _Sample:
+    """What on_tracks reads of a zenoh.Sample."""
+
+    def __init__(self, payload: bytes) -> None:
+        self.payload = self
+        self._bytes = payload
+        self.key_expr = "wmr/t7/camera/cam0/tracks"
+
+    def to_bytes(self) -> bytes:
+        return self._bytes
+
+
+def test_random_and_mutated_tracks_never_crash_the_servo(zenoh_router: ZenohSettings, teach_path, caplog) -> None:
+    """10,000 payloads, half random bytes and half real tracks with bytes changed (those that still
+    decode reach the law): each is answered, counted as rejected or dropped; the log stays a handful
+    of lines per reason."""
+    import logging
+
+    setup = build_servo({"servo": {"teach_file": str(teach_path)}})
+    img = project_target(POINTS, Pose2D(-0.6, 0.1, 0.05), CAMERA)
+    rng = np.random.default_rng(7)
+    answered: list[VelocityCommand] = []
+    with (
+        caplog.at_level(logging.WARNING, logger="wmr_hil.servo"),
+        Node("servo", "t7", zenoh_router, handle_signals=False) as node,
+    ):
+        process = ServoProcess(node, setup.servo, setup.intrinsics, "cam0", subscribe=False, on_command=answered.append)
+        t0 = time.time_ns()
+        for k in range(10_000):
+            if k % 2:
+                raw = rng.integers(0, 256, int(rng.integers(0, 120)), dtype=np.uint8).tobytes()
+            else:
+                raw = bytearray(PointTracks(t0 + k * MS, k, 0, (0, 1, 2, 3), img.uv).encode())
+                for at in rng.integers(0, len(raw), 2):
+                    raw[at] = int(rng.integers(0, 256))
+                raw = bytes(raw)
+            process.on_tracks(_Sample(raw))
+        assert node.counters.received == 10_000
+        assert node.counters.rejected == process.rejects.total > 4_000
+        assert answered  # mutated tracks that still decode were answered or dropped, never fatal
+        assert all(abs(c.v_c) <= 20 and abs(c.w_c) <= 50 for c in answered)
+        node.publish_health()
+    warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    print(
+        f"\n10,000 payloads to the servo: {len(answered)} answered, {process.rejects.total} rejected, "
+        f"{dict(process.not_answered)} not answered, {len(warnings)} warning lines"
+    )
+    assert len(warnings) <= 8 * (len(process.rejects.by_reason) + 2)
