@@ -8,7 +8,9 @@ compared with the default of the settings dataclass whose fields are that table'
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import importlib
 import re
 import tomllib
 from pathlib import Path
@@ -23,7 +25,9 @@ from wmr_hil.sim_backends.replay import ReplaySettings
 from wmr_hil.sim_backends.sim_base import SimBaseSettings
 from wmr_hil.sim_backends.sim_camera import SimSettings
 
+from wmr_hil.cli import VERBS
 from wmr_hil.config import RobotSettings, intrinsics_from_config
+from wmr_hil.nodes.process import DefaultsFormatter
 from wmr_hil.nodes.servo import ServoSettings
 from wmr_hil.pm_qos import HostSettings
 from wmr_hil.transport import ZenohSettings
@@ -127,3 +131,33 @@ def test_the_parser_reads_what_it_should() -> None:
     assert SHOWN["grabber"]["backend"] == "sim"  # set to "opencv", built-in noted
     assert SHOWN["grabber.sim"]["dot_radius"] == 0.03  # commented out
     assert SHOWN["camera"]["fx"] == 600.0
+
+
+class _ParsedError(Exception):
+    pass
+
+
+#: verbs whose parser is not yet on the shared formatter (their files belong to other work in progress)
+NOT_YET = {"sim", "sim-drive"}
+
+
+@pytest.mark.parametrize("verb", sorted(set(VERBS) - NOT_YET))
+def test_every_verbs_help_shows_its_defaults(verb: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[argparse.ArgumentParser] = []
+
+    def parse_args(self: argparse.ArgumentParser, *args: Any, **kwargs: Any) -> None:
+        seen.append(self)
+        raise _ParsedError
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_args)
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_known_args", parse_args)
+    module = importlib.import_module(VERBS[verb][0])
+    with pytest.raises(_ParsedError):
+        module.main([])
+    parser = seen[0]
+    assert parser.formatter_class is DefaultsFormatter
+    formatter = parser._get_formatter()
+    for action in parser._actions:
+        if action.option_strings and action.default not in (None, False, argparse.SUPPRESS):
+            assert "(default: " in formatter._get_help_string(action), f"{verb}: {action.option_strings[0]}"
+    assert "(default:" in parser.format_help() or not any(a.default for a in parser._actions[1:])

@@ -106,6 +106,16 @@ def test_camera_table_is_replaced_keeping_the_rest():
     assert replace_camera_table('[robot]\nname = "a"\n', {"fx": 2.0}) == '[robot]\nname = "a"\n\n[camera]\nfx = 2.0\n'
 
 
+def test_the_camera_tables_comments_are_kept():
+    """Each value is replaced on its line: the table's comment lines and each line's comment stay."""
+    text = "[camera]\n# calibrated 2026-12-01\nfx = 1.0   # px\ndist = []  # k1 k2 p1 p2\n\n[grabber]\nfps = 30.0\n"
+    out = replace_camera_table(text, {"fx": 600.5, "dist": [0.1, 0.0, 0.0, 0.0, 0.0], "width": 640})
+    assert out == (
+        "[camera]\n# calibrated 2026-12-01\nfx = 600.5   # px\ndist = [0.1, 0.0, 0.0, 0.0, 0.0]  # k1 k2 p1 p2\n"
+        "width = 640\n\n[grabber]\nfps = 30.0\n"
+    )
+
+
 def test_calibrate_command_writes_the_camera_table(tmp_path: Path, capsys):
     tex = chessboard_texture(9, 7, square_px=25, margin_px=25, texel_m=0.001)
     for k, img in enumerate(_rendered(tex, 10)):

@@ -30,7 +30,7 @@ from wmr_hil.drivers.base_driver import PROTOCOLS, BaseDriver, CommandError, bas
 from wmr_hil.drivers.can_bus import parse_bus_spec
 from wmr_hil.errors import WmrError
 from wmr_hil.messages import Health, HealthLevel, Odometry, RejectCounter, VelocityCommand
-from wmr_hil.nodes.process import bus_opener, exits_with
+from wmr_hil.nodes.process import DefaultsFormatter, bus_opener, exits_with
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings, payload_bytes
 
@@ -41,7 +41,9 @@ SWITCH_INTERVAL = 0.0005
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="wmr-hil base", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(
+        prog="wmr-hil base", description=__doc__.split("\n")[0], formatter_class=DefaultsFormatter
+    )
     p.add_argument("--config", type=Path, help="TOML with [robot], [zenoh], [base]")
     p.add_argument("--robot", help="override [robot] name")
     p.add_argument("--protocol", choices=sorted(PROTOCOLS), help="override [base] protocol (default wmr)")

@@ -23,13 +23,15 @@ from pathlib import Path
 
 import wmr_hil
 from wmr_hil.errors import ConfigError
-from wmr_hil.nodes.process import exits_with
+from wmr_hil.nodes.process import DefaultsFormatter, exits_with
 
 log = logging.getLogger("wmr_hil.bench")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="wmr-hil bench", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="wmr-hil bench", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
     parser.add_argument("what", nargs="?", default="perf", choices=("perf", "can"), help="which bench")
     parser.add_argument("--can", help="CAN bench on this bus (socketcan:vcan0, socketcan:can0, zenoh:can0)")
     parser.add_argument("--no-sim-base", action="store_true", help="a real base answers on the bus")

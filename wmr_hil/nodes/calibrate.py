@@ -5,8 +5,9 @@
     wmr-hil calibrate --video 0 --frames 30 --every 10 --board charuco --cols 8 --rows 6 \\
         --square 0.03 --marker 0.022 --dictionary DICT_4X4_50 --config robot.toml
 
-Only the [camera] table of ``--config`` is rewritten (its other keys kept); the rest of the file,
-comments included, stays as it was. Without ``--config`` the table is printed only.
+Only the values of the [camera] table of ``--config`` are rewritten, each on its own line (its
+comments and other keys kept); the rest of the file, comments included, stays as it was. Without
+``--config`` the table is printed only.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from numpy.typing import NDArray
 
 from wmr_hil.config import dump_toml, load_toml
 from wmr_hil.errors import ConfigError, DeviceError, WmrError
+from wmr_hil.nodes.process import DefaultsFormatter
 from wmr_hil.vision.calibration import BoardSpec, CalibrationResult, calibrate, camera_table, find_corners
 
 log = logging.getLogger(__name__)
@@ -99,46 +101,68 @@ def calibrate_images(
     return calibrate(views, size, **kwargs), n
 
 
+_KEY_LINE = re.compile(r"^(\s*)([A-Za-z_][A-Za-z0-9_]*)(\s*=\s*)([^#]*?)(\s*#.*)?$")
+
+
+def _value_text(key: str, value: Any) -> str:
+    """``value`` as TOML text (``dump_toml``'s spelling)."""
+    return dump_toml({"t": {key: value}}).split("\n")[1].split(" = ", 1)[1]
+
+
 def replace_camera_table(text: str, table: dict[str, Any]) -> str:
-    """``text`` (a TOML document) with its [camera] table's keys updated from ``table`` (other keys of
-    [camera] and everything outside it kept verbatim); the table is appended if there is none."""
+    """``text`` (a TOML document) with its [camera] table's keys updated from ``table``: each value
+    replaced on its own line, so the line's comment, the table's comment lines and every other key and
+    table are kept verbatim; a key the table did not have is added after its last key; the table is
+    appended if there is none."""
     original = tomllib.loads(text) if text.strip() else {}
     old = original.get("camera", {})
     if not isinstance(old, dict):
         raise ConfigError("[camera] is not a table")
-    merged = {**{k: v for k, v in old.items() if k not in table}, **table}
-    block = dump_toml({"camera": merged}).rstrip("\n").split("\n")
     lines = text.split("\n")
     start = next((i for i, line in enumerate(lines) if (m := _TABLE_HEADER.match(line)) and m[1] == "camera"), None)
     if start is None:
-        out = text.rstrip("\n") + ("\n\n" if text.strip() else "") + "\n".join(block) + "\n"
+        block = dump_toml({"camera": table}).rstrip("\n")
+        out = text.rstrip("\n") + ("\n\n" if text.strip() else "") + block + "\n"
     else:
         end = next((i for i in range(start + 1, len(lines)) if lines[i].lstrip().startswith("[")), len(lines))
-        while end > start + 1 and not lines[end - 1].strip():
-            end -= 1  # keep the blank lines before the next table
-        header_comment = _TABLE_HEADER.match(lines[start])[2]  # type: ignore[index]
-        block[0] = block[0] + (f"  {header_comment}" if header_comment else "")
-        out = "\n".join(lines[:start] + block + lines[end:])
+        done: set[str] = set()
+        last_key = start
+        for i in range(start + 1, end):
+            m = _KEY_LINE.match(lines[i])
+            if m is None or lines[i].lstrip().startswith("#"):
+                continue
+            indent, key, eq, _, comment = m.groups()
+            last_key = i
+            if key in table:
+                lines[i] = f"{indent}{key}{eq}{_value_text(key, table[key])}{comment or ''}"
+                done.add(key)
+        added = [f"{key} = {_value_text(key, value)}" for key, value in table.items() if key not in done]
+        lines[last_key + 1 : last_key + 1] = added
+        out = "\n".join(lines)
     check = tomllib.loads(out)
     if {k: v for k, v in check.items() if k != "camera"} != {k: v for k, v in original.items() if k != "camera"}:
         raise ConfigError("rewriting [camera] would change other tables (a multi-line value in [camera]?)")
+    if check.get("camera") != {**old, **table}:
+        raise ConfigError("rewriting [camera] in place failed (a multi-line value in [camera]?): edit it by hand")
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="wmr-hil calibrate", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="wmr-hil calibrate", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--images", nargs="+", help="image files, globs or directories")
     src.add_argument("--video", help="cv2.VideoCapture source: a device index or a file / URL")
     parser.add_argument("--frames", type=int, default=30, help="frames to take from --video")
     parser.add_argument("--every", type=int, default=10, help="take every n-th frame of --video")
-    parser.add_argument("--board", choices=("chessboard", "charuco"), default="chessboard")
+    parser.add_argument("--board", choices=("chessboard", "charuco"), default="chessboard", help="calibration board")
     parser.add_argument("--cols", type=int, default=9, help="squares across (inner corners: cols - 1)")
     parser.add_argument("--rows", type=int, default=6, help="squares down (inner corners: rows - 1)")
     parser.add_argument("--square", type=float, default=0.025, help="square side, m")
     parser.add_argument("--marker", type=float, default=0.018, help="ChArUco marker side, m")
     parser.add_argument("--dictionary", default="DICT_4X4_50", help="ChArUco marker dictionary")
-    parser.add_argument("--min-views", type=int, default=8)
+    parser.add_argument("--min-views", type=int, default=8, help="fewest views the board must be found in")
     parser.add_argument("--max-rms", type=float, default=1.0, help="largest acceptable RMS error, px")
     parser.add_argument("--fix-k3", action="store_true", help="estimate k1 k2 p1 p2 only")
     parser.add_argument("--config", help="TOML config whose [camera] table is updated (created if missing)")

@@ -54,7 +54,7 @@ from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import HealthLevel, ImageMsg, PointTracks, RejectCounter, TruePose
-from wmr_hil.nodes.process import exits_with
+from wmr_hil.nodes.process import DefaultsFormatter, exits_with
 from wmr_hil.pm_qos import CpuLatencyRequest, HostSettings
 from wmr_hil.runtime import Node
 from wmr_hil.teach import load_teach
@@ -319,7 +319,9 @@ def add_grabber_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="wmr-hil camera", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="wmr-hil camera", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
     parser.add_argument(
         "--config", help="TOML config ([robot], [zenoh], [camera], [target], [start], [grabber], [grabber.<backend>])"
     )

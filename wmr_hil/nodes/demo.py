@@ -57,7 +57,7 @@ from wmr_hil.launch.summary import (
     write_summary,
 )
 from wmr_hil.launch.supervisor import Child, Supervisor, stop_on_signals
-from wmr_hil.nodes.process import exits_with
+from wmr_hil.nodes.process import DefaultsFormatter, exits_with
 from wmr_hil.teach import TeachFile, save_teach
 from wmr_hil.transport import ROBOT_PEER_LISTEN
 
@@ -291,7 +291,9 @@ class Demo:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="wmr-hil demo", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="wmr-hil demo", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
     parser.add_argument(
         "--scenario", help="scenario TOML, or a bundled example's name such as polar_fov (default: the built-in demo)"
     )

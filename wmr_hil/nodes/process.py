@@ -59,7 +59,8 @@ class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
         text = action.help or ""
-        if "%(default)" in text or action.default is argparse.SUPPRESS or not action.option_strings:
+        positional = not action.option_strings and action.nargs not in ("?", "*")
+        if "%(default)" in text or action.default is argparse.SUPPRESS or positional:
             return text
         if action.dest == "config" or (action.nargs == 0 and action.default in (False, None)):
             return text  # a flag: off unless given

@@ -25,7 +25,7 @@ import zenoh
 from wmr_hil import topics
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.errors import ConfigError
-from wmr_hil.nodes.process import exits_with
+from wmr_hil.nodes.process import DefaultsFormatter, exits_with
 from wmr_hil.recording.mcap_writer import McapRecorder
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings, payload_bytes
@@ -98,7 +98,9 @@ def recorder_zenoh_settings(data: dict[str, Any]) -> ZenohSettings:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="wmr-hil record", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="wmr-hil record", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
     parser.add_argument("--config", help="TOML config ([robot] name, [zenoh] session)")
     parser.add_argument("--out", required=True, help="MCAP file to write (replaced if it exists)")
     parser.add_argument("--duration", type=float, default=0.0, help="seconds to record (default: until SIGINT)")

@@ -51,7 +51,7 @@ from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
 from wmr_hil.messages import ImageMsg, PointTracks, ServoState, VelocityCommand
 from wmr_hil.nodes.camera import build_pipeline, scene_from_config, taught_image, tracks_message
-from wmr_hil.nodes.process import exits_with
+from wmr_hil.nodes.process import DefaultsFormatter, exits_with
 from wmr_hil.nodes.servo import build_servo
 from wmr_hil.recording.mcap_writer import check_recording_file, iter_raw, iter_recorded, read_attachments
 
@@ -255,7 +255,9 @@ def _resolve(args: argparse.Namespace, workdir: Path) -> tuple[dict[str, Any], s
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="wmr-hil replay", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="wmr-hil replay", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
     parser.add_argument("recording", help="MCAP file written by wmr-hil record")
     parser.add_argument("--check", action="store_true", help="recompute tracks and commands, compare, exit 1 if off")
     parser.add_argument("--config", help="TOML config of the run (default: the one stored in the recording)")

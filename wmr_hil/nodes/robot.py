@@ -39,7 +39,7 @@ from wmr_hil.drivers.base_driver import BaseSettings, base_config, driver_from_s
 from wmr_hil.drivers.camera import Camera, GrabberSettings, camera_from_config, grabber_settings
 from wmr_hil.messages import HealthLevel
 from wmr_hil.nodes import base, camera, servo
-from wmr_hil.nodes.process import bus_opener, exits_with
+from wmr_hil.nodes.process import DefaultsFormatter, bus_opener, exits_with
 from wmr_hil.pm_qos import CpuLatencyRequest, HostSettings
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings
@@ -52,7 +52,9 @@ STUCK_AFTER = 1.5
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="wmr-hil robot", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="wmr-hil robot", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
     p.add_argument("--config", type=Path, help="TOML with the tables of camera, servo and base")
     camera.add_grabber_arguments(p)
     p.add_argument("--servo-teach", help="the servo's teach file (overrides [servo] teach_file)")

@@ -14,7 +14,7 @@ import logging
 
 from wmr_hil import sdnotify
 from wmr_hil.config import RobotSettings, load_toml, section
-from wmr_hil.nodes.process import exits_with
+from wmr_hil.nodes.process import DefaultsFormatter, exits_with
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings
 
@@ -22,7 +22,9 @@ log = logging.getLogger("wmr_hil.router")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="wmr-hil router", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="wmr-hil router", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
     parser.add_argument("--config", help="TOML config ([robot], [zenoh])")
     parser.add_argument("--listen", action="append", help="endpoint to listen on (repeatable)")
     args = parser.parse_args(argv)

@@ -54,7 +54,7 @@ from wmr_hil.messages import (
     ServoState,
     VelocityCommand,
 )
-from wmr_hil.nodes.process import exits_with
+from wmr_hil.nodes.process import DefaultsFormatter, exits_with
 from wmr_hil.runtime import EpisodeLog, Node
 from wmr_hil.teach import TeachFile, load_teach
 from wmr_hil.transport import ZenohSettings
@@ -308,7 +308,9 @@ def build_servo(data: dict[str, Any], teach_override: str | None = None) -> Serv
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="wmr-hil servo", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="wmr-hil servo", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
     parser.add_argument("--config", help="TOML config ([robot], [zenoh], [servo], [controller], [camera])")
     parser.add_argument("--teach", help="teach file (overrides [servo] teach_file)")
     parser.add_argument(

@@ -23,7 +23,7 @@ from wmr_hil.drivers.base_driver import PROTOCOLS, base_settings
 from wmr_hil.drivers.can_bus import parse_bus_spec
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import HealthLevel, TruePose
-from wmr_hil.nodes.process import bus_opener, exits_with
+from wmr_hil.nodes.process import DefaultsFormatter, bus_opener, exits_with
 from wmr_hil.runtime import Node
 from wmr_hil.sim_backends.sim_base import (
     SimBaseSettings,
@@ -48,7 +48,9 @@ class StartSettings:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="wmr-hil sim-base", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(
+        prog="wmr-hil sim-base", description=__doc__.split("\n")[0], formatter_class=DefaultsFormatter
+    )
     p.add_argument("--config", type=Path, help="TOML with [robot], [zenoh], [sim_base], [start]")
     p.add_argument("--robot", help="override [robot] name")
     p.add_argument("--protocol", choices=sorted(PROTOCOLS), help="override [base] protocol (default wmr)")
