@@ -243,3 +243,17 @@ def test_command_line_options_land_in_their_table() -> None:
     assert grabber_settings(data, {"source": "replay:run.mcap", "backend": "opencv"}).backend == "opencv"
     with pytest.raises(ConfigError, match="is a recording"):
         backend_settings(GrabberSettings(backend="opencv"), {}, {"source": "replay:run.mcap"})
+
+
+def test_a_source_is_never_ignored() -> None:
+    """--source without --backend selects the backend that reads it; with a backend that does not
+    read sources (sim) it is refused, naming the tables it belongs to."""
+    from wmr_hil.drivers.camera import backend_settings, grabber_settings
+
+    sim = {"grabber": {"backend": "sim"}}
+    assert grabber_settings(sim, {"source": "goal.png"}).backend == "opencv"
+    assert grabber_settings(sim, {"source": "replay:run.mcap"}).backend == "replay"
+    assert grabber_settings({}, {"source": "0"}).backend == "opencv"
+    given = {"backend": "sim", "source": "goal.png"}
+    with pytest.raises(ConfigError, match=r"--source is a setting of \[grabber.opencv\] or \[grabber.replay\]"):
+        backend_settings(grabber_settings(sim, given), sim, given)
