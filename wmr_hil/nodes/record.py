@@ -78,15 +78,18 @@ def record(node: Node, recorder: McapRecorder, keys: list[str], duration: float,
             last_health = now
 
 
-def attach_run_files(recorder: McapRecorder, config: str | None, data: dict) -> None:
-    """Store the config file and the servo's teach file with the recording, for ``replay --check``."""
+def attach_run_files(recorder: McapRecorder, config: str | None, data: dict, teach: str | None = None) -> None:
+    """Store the config file and the servo's teach file (``teach``, else [servo] teach_file) with the
+    recording, for ``replay --check``."""
     if config:
         recorder.attach("config.toml", Path(config).read_bytes(), "application/toml")
-    teach = data.get("servo", {}).get("teach_file")
+    teach = teach or data.get("servo", {}).get("teach_file", "/var/lib/wmr-hil/teach.json")
     if teach and Path(teach).is_file():
         recorder.attach("teach.json", Path(teach).read_bytes(), "application/json")
     elif teach:
-        log.warning("teach file %s not readable: not stored with the recording", teach)
+        log.warning(
+            "teach file %s not readable: not stored with the recording (give --teach FILE, the servo's --teach)", teach
+        )
 
 
 def recorder_zenoh_settings(data: dict[str, Any]) -> ZenohSettings:
@@ -107,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--topics", default=",".join(TOPICS), help=f"comma-separated topics (default all: {','.join(TOPICS)})"
     )
+    parser.add_argument("--teach", help="teach file to store with the recording (default: [servo] teach_file)")
     parser.add_argument("--no-images", action="store_true", help="leave out the camera images")
     parser.add_argument("--camera", default="cam0", help="camera name in the tracks and image keys")
     parser.add_argument("--flush-period", type=float, default=1.0, help="seconds between flushes (crash loss)")
@@ -126,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         except OSError as err:
             raise ConfigError(f"cannot write {args.out}: {err.strerror}") from err
     with exits_with(1, log), recorder, Node("record", robot.name, zenoh_settings) as node:
-        attach_run_files(recorder, args.config, data)
+        attach_run_files(recorder, args.config, data, args.teach)
         record(node, recorder, keys, args.duration, args.flush_period)
     stats = recorder.stats
     log.info("wrote %s: %d messages, %d invalid payloads kept raw", args.out, stats.messages, stats.rejected)

@@ -251,6 +251,12 @@ def _resolve(args: argparse.Namespace, workdir: Path) -> tuple[dict[str, Any], s
         teach = str(workdir / TEACH_ATTACHMENT)
         Path(teach).write_bytes(stored[TEACH_ATTACHMENT])
         log.info("using the teach file stored in %s", args.recording)
+    servo_teach = data.get("servo", {}).get("teach_file", "/var/lib/wmr-hil/teach.json")
+    if teach is None and not Path(servo_teach).is_file():
+        raise ConfigError(
+            f"{args.recording} stores no teach file and its config's [servo] teach_file {servo_teach} cannot be read: "
+            "give --teach FILE (the teach file the servo ran with; `wmr-hil record --teach FILE` stores it)"
+        )
     return data, teach
 
 
