@@ -65,7 +65,7 @@ from wmr_hil.drivers.base_driver import ORIGIN, STOP, BaseDriver, BaseSettings, 
 from wmr_hil.drivers.can_protocol import BaseStatus, DriveState
 
 from wmr_hil.errors import CommandError, ConfigError, DeviceError
-from wmr_hil.kinematics.drive import DriveKind
+from wmr_hil.kinematics.drive import DriveKind, DriveKinematics
 from wmr_hil.kinematics.unicycle import Pose2D
 
 log = logging.getLogger(__name__)
@@ -136,9 +136,25 @@ WALK: dict[State402, int] = {
 }
 
 
+def axis_per_output_radian(kinematics: DriveKinematics) -> tuple[float, float]:
+    """Axis units (``DriveKinematics``'s a, b) per radian at each drive's output shaft (after the gear).
+
+    Differential: the axes are the wheels' rad/s, so (1, 1). Synchro: axis a is the drive speed in m/s,
+    the drive motor turning the wheels (a = r phi), and axis b the steer rate in rad/s, the steer motor
+    turning the turret: (wheel_radius, 1).
+    """
+    if kinematics.kind is DriveKind.SYNCHRO:
+        return kinematics.wheel_radius, 1.0
+    return 1.0, 1.0
+
+
 @dataclass(frozen=True)
 class Cia402Wheels:
-    """What the host and the simulated drives share: node ids, polarity and the units of each wheel."""
+    """What the host and the simulated drives share: node ids, polarity and the units of each drive.
+
+    "left" and "right" are the axes a and b of ``DriveKinematics``: the left and right wheels of a
+    differential base, or the drive and the steer motor of a synchro base; the "wheel" is the drive's
+    output shaft after the gear."""
 
     left_node: int = 1
     right_node: int = 2
@@ -248,7 +264,8 @@ class DriveFeedback(NamedTuple):
 
 
 class Cia402Base(BaseDriver):
-    """Two CiA 402 drives (left, right wheel) of a differential base on a python-can bus; module docstring.
+    """Two CiA 402 drives on a python-can bus: the left and right wheel of a differential base, or the
+    drive and steer motor of a synchro base (``axis_per_output_radian``); module docstring.
 
     The driver owns the bus; ``close`` shuts it down. canopen's notifier thread delivers SDO answers,
     TPDOs, heartbeats and EMCYs; it never takes the driver's lock (an SDO wait holds it), so feedback
@@ -286,13 +303,12 @@ class Cia402Base(BaseDriver):
         super().__init__(settings, start=start, clock=clock, wall_ns=wall_ns)
         self.bus = bus
         self.options = options = options or Cia402Settings()
-        if self.kinematics.kind is not DriveKind.DIFFERENTIAL:
-            raise ConfigError("[base] protocol 'cia402' drives one wheel per drive: [base] kinematics 'differential'")
+        self._per_output = axis_per_output_radian(self.kinematics)
         if options.consumer_time <= options.heartbeat_period + 1.0 / settings.rate_hz:
             # the heartbeat is sent from update(), which runs every 1/rate_hz at worst
             raise ConfigError("[base.cia402] consumer_time must exceed heartbeat_period + 1/[base] rate_hz")
         limit = options.wheel_speed_limit
-        self._axis_limits = (limit, limit)
+        self._axis_limits = (limit * self._per_output[0], limit * self._per_output[1])
         self.network = canopen.Network(bus)
         self.network.NOTIFIER_CYCLE = 0.1  # the notifier thread's recv timeout: how long close() waits
         eds = options.eds or eds_path()
@@ -550,8 +566,8 @@ class Cia402Base(BaseDriver):
             words = ((CW_QUICK_STOP, 0), (CW_QUICK_STOP, 0))
         elif enable:
             words = (
-                (CW_ENABLE_OPERATION, o.target_raw(a, o.left_polarity)),
-                (CW_ENABLE_OPERATION, o.target_raw(b, o.right_polarity)),
+                (CW_ENABLE_OPERATION, o.target_raw(a / self._per_output[0], o.left_polarity)),
+                (CW_ENABLE_OPERATION, o.target_raw(b / self._per_output[1], o.right_polarity)),
             )
         else:
             words = ((CW_DISABLE_OPERATION, 0), (CW_DISABLE_OPERATION, 0))
@@ -614,7 +630,7 @@ class Cia402Base(BaseDriver):
     def _base_status(self) -> BaseStatus:
         state = DriveState.FAULT if self.fault else (DriveState.ENABLED if self.active else DriveState.DISABLED)
         return BaseStatus(
-            state, self.timed_out, DriveKind.DIFFERENTIAL, (self.fault,) if self.fault else (), 0, math.nan, 0
+            state, self.timed_out, self.kinematics.kind, (self.fault,) if self.fault else (), 0, math.nan, 0
         )
 
     # The callbacks run in canopen's notifier thread: they record and queue, and never take self._lock.
@@ -682,15 +698,15 @@ class Cia402Base(BaseDriver):
         left, right = (DriveFeedback(**self._cycle[d.id]) for d in self.drives)
         self._cycle = {}
         o = self.options
-        scale = o.wheel_rad_per_count
+        ka, kb = self._per_output
         self._rx.put(
             WheelFeedback(
-                o.wheel_speed(left.velocity, o.left_polarity),
-                o.wheel_speed(right.velocity, o.right_polarity),
+                o.wheel_speed(left.velocity, o.left_polarity) * ka,
+                o.wheel_speed(right.velocity, o.right_polarity) * kb,
                 left.position * o.left_polarity,
                 right.position * o.right_polarity,
-                scale,
-                scale,
+                o.wheel_rad_per_count * ka,
+                o.wheel_rad_per_count * kb,
             )
         )
 

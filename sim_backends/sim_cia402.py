@@ -1,4 +1,4 @@
-"""Simulated CiA 402 wheel drives on a python-can bus: two canopen LocalNodes (left, right) of a differential base.
+"""Simulated CiA 402 drives on a python-can bus: two canopen LocalNodes (left, right wheel; or drive, steer).
 
 Each drive is a ``canopen.LocalNode`` with the project's EDS (drivers/cia402_wheel.eds): canopen's SDO
 server and NMT slave answer the host, and this module does what LocalNode lacks (canopen issues 145
@@ -43,11 +43,12 @@ from wmr_hil.drivers.cia402 import (
     PROFILE_VELOCITY,
     Cia402Wheels,
     State402,
+    axis_per_output_radian,
     eds_path,
 )
 from wmr_hil.sim_backends.sim_base import SimBaseSettings, SimulatedBase
 
-from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
+from wmr_hil.kinematics.drive import Twist
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
 
 log = logging.getLogger(__name__)
@@ -466,7 +467,8 @@ class SimCia402Stats:
 
 
 class SimCia402Base(SimulatedBase):
-    """A differential base of two simulated CiA 402 drives on ``bus``; ``pose`` is its true pose in F*."""
+    """A base of two simulated CiA 402 drives on ``bus`` ([sim_base] kinematics: left and right wheel, or
+    drive and steer motor, as ``Cia402Base`` has them); ``pose`` is its true pose in F*."""
 
     settings_type = SimCia402Settings
 
@@ -484,7 +486,8 @@ class SimCia402Base(SimulatedBase):
         self.bus = bus
         self.settings = settings
         self.options = options = options or SimCia402Settings()
-        self.kinematics = DriveKinematics(DriveKind.DIFFERENTIAL, settings.wheel_radius, settings.track_width)
+        self.kinematics = settings.drive_kinematics()
+        self._per_output = axis_per_output_radian(self.kinematics)
         self.network = canopen.Network(bus)  # not connected: step() reads the bus, no notifier thread
         eds = options.eds or eds_path()
         self.left, self.right = (
@@ -510,12 +513,17 @@ class SimCia402Base(SimulatedBase):
             raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
         self._receive()
         o = self.options
-        wheel = [d.step(dt) / o.gear_ratio * polarity for d, polarity in zip(self.drives, o.polarities, strict=True)]
+        axes = [
+            d.step(dt) / o.gear_ratio * polarity * k
+            for d, polarity, k in zip(self.drives, o.polarities, self._per_output, strict=True)
+        ]
         self.t += dt
         if dt > 0:
-            realised = self.kinematics.twist_from_axes(wheel[0] / dt, wheel[1] / dt)
+            realised = self.kinematics.twist_from_axes(axes[0] / dt, axes[1] / dt)
             self.pose = integrate_unicycle_exact(self.pose, realised.v, realised.w, dt)
-        speeds = [d.speed / o.gear_ratio * p for d, p in zip(self.drives, o.polarities, strict=True)]
+        speeds = [
+            d.speed / o.gear_ratio * p * k for d, p, k in zip(self.drives, o.polarities, self._per_output, strict=True)
+        ]
         self.twist = self.kinematics.twist_from_axes(speeds[0], speeds[1])
 
     def _receive(self) -> None:

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 import can
 import pytest
@@ -101,14 +102,19 @@ class Rig:
     """Host driver, simulated base and observer on one virtual channel; the simulator steps in a thread
     with the wall's dt until ``manual()``, then only when the test steps it."""
 
-    def __init__(self, host: Cia402Settings, sim: SimCia402Settings, clock: StepClock, **base: float) -> None:
+    def __init__(self, host: Cia402Settings, sim: SimCia402Settings, clock: StepClock, **base: Any) -> None:
         channel = f"cia402-{next(_channels)}"
-        self.bus_settings = BaseSettings(protocol="cia402", kinematics="differential", can=f"virtual:{channel}", **base)
+        kinematics = base.pop("kinematics", "differential")
+        self.bus_settings = BaseSettings(protocol="cia402", kinematics=kinematics, can=f"virtual:{channel}", **base)
         self.sim_bus = can.Bus(interface="virtual", channel=channel)
         self.observer_bus = can.Bus(interface="virtual", channel=channel)
         self.observer = Observer()
         self.notifier = can.Notifier(self.observer_bus, [self.observer], timeout=0.05)
-        self.sim = SimCia402Base(self.sim_bus, SimBaseSettings(kinematics="differential", motor_tau=0.02), sim)
+        bs = self.bus_settings
+        sim_settings = SimBaseSettings(
+            kinematics=kinematics, motor_tau=0.02, wheel_radius=bs.wheel_radius, track_width=bs.track_width
+        )
+        self.sim = SimCia402Base(self.sim_bus, sim_settings, sim)
         self.clock = clock
         self.driver = driver_from_settings(
             self.bus_settings, can.Bus(interface="virtual", channel=channel), options=host, clock=clock
@@ -161,7 +167,7 @@ class Rig:
 
 
 @contextmanager
-def rig(host: Cia402Settings | None = None, sim: SimCia402Settings | None = None, **base: float) -> Iterator[Rig]:
+def rig(host: Cia402Settings | None = None, sim: SimCia402Settings | None = None, **base: Any) -> Iterator[Rig]:
     r = Rig(host or Cia402Settings(), sim or SimCia402Settings(), StepClock(), **base)
     r.start()
     try:
@@ -339,8 +345,21 @@ def test_velocity_to_wheel_units_and_polarity() -> None:
         assert r.observer.rpdos(2)[-1] == (0x0F, -477)
 
 
-def test_tpdo_feedback_integrates_to_the_true_pose() -> None:
-    with rig(**FAST) as r, r.driver:
+def test_synchro_axes_are_the_drive_and_the_steer_motor() -> None:
+    with rig(kinematics="synchro", wheel_radius=0.1, **FAST) as r:
+        r.driver.configure()
+        r.driver.activate()
+        r.clock.advance(0.02)
+        r.driver.command(0.2, 0.5)
+        assert eventually(lambda: (r.observer.last_rpdo(2) or (0, 0))[1] != 0)
+        # drive: 0.2 m/s on r 0.1 m = 2 rad/s = 19.099 r/min -> 191; steer: 0.5 rad/s = 4.775 r/min, mirrored: -48
+        assert r.observer.last_rpdo(1) == (0x0F, 191)
+        assert r.observer.last_rpdo(2) == (0x0F, -48)
+
+
+@pytest.mark.parametrize("kinematics", ["differential", "synchro"])
+def test_tpdo_feedback_integrates_to_the_true_pose(kinematics: str) -> None:
+    with rig(kinematics=kinematics, **FAST) as r, r.driver:
         r.drive(0.3, 0.4, 1.0)
         r.drive(0.0, 0.0, 0.3)  # at rest: the odometry's last SYNC is the true pose's now
         odom = r.driver.odometry

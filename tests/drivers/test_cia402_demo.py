@@ -33,12 +33,16 @@ def _cia402_scenario() -> dict:
     return data
 
 
-def test_demo_converges_on_cia402_drives(tmp_path) -> None:
-    scenario = tmp_path / "cia402.toml"
-    scenario.write_text(dump_toml(_cia402_scenario()))
+@pytest.mark.parametrize("which", ["--protocol cia402 (synchro)", "differential, the paper's law from 0.6 m"])
+def test_demo_converges_on_cia402_drives(tmp_path, which: str) -> None:
+    args = ["--protocol", "cia402"]
+    if which.startswith("differential"):
+        scenario = tmp_path / "cia402.toml"
+        scenario.write_text(dump_toml(_cia402_scenario()))
+        args = ["--scenario", str(scenario)]
     run_dir = tmp_path / "run"
     proc = subprocess.run(
-        [sys.executable, "-m", "wmr_hil.cli", "demo", "--scenario", str(scenario), "--run-dir", str(run_dir), "--json"],
+        [sys.executable, "-m", "wmr_hil.cli", "demo", *args, "--run-dir", str(run_dir), "--json"],
         capture_output=True,
         text=True,
         timeout=120,
