@@ -14,6 +14,8 @@ from typing import NamedTuple, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from wmr_hil.kinematics.odometry import OdometryIncrement
+
 
 class ServoMeasurement(NamedTuple):
     """Everything measurable at one image: the decomposition, eq. (28) and the image points (a
@@ -23,6 +25,11 @@ class ServoMeasurement(NamedTuple):
     here reads them, so the servo builds no array for them); depth_ratio: x_i/x_i* (eq. 28) for the
     law's point i; e_tx, e_ty: e_t/x_i* (eq. 27's brackets); m, m_star: matched normalized points
     (N, 3) in use; point: row of m that is O_i; t: seconds since the task started.
+
+    odometry: the robot's measured motion (wheel odometry) since the previous measurement the law was
+    given, with its standard deviations; None when no odometry reached the servo for that whole interval
+    (no encoders, stale or missing samples, the first measurement of a task): the law then predicts with
+    the twist it sent, and should report that it runs without odometry.
     """
 
     theta: float
@@ -35,6 +42,7 @@ class ServoMeasurement(NamedTuple):
     m_star: NDArray[np.float64]
     point: int
     t: float
+    odometry: OdometryIncrement | None = None
 
 
 class ControlLaw(Protocol):

@@ -39,6 +39,7 @@ from wmr_hil.geometry.estimate import (
 )
 from wmr_hil.geometry.homography import PlanarTarget, as_normalized_points, planar_homography_top_rows, planar_target
 from wmr_hil.kinematics.limits import saturate_twist
+from wmr_hil.kinematics.odometry import NO_MOTION, OdometryIncrement, increment_sum
 
 
 class ServoMode(StrEnum):
@@ -171,6 +172,7 @@ class VisualServo:
         self._held_steps = 0  # steps with n* held: every refine_every-th refines it
         self._belief = NormalBelief()
         self._convergence = ConvergenceState()
+        self._odometry: OdometryIncrement | None = None  # motion since the law's last measurement
 
     @property
     def belief(self) -> NormalBelief:
@@ -186,6 +188,7 @@ class VisualServo:
         self._belief = NormalBelief()
         self._convergence = ConvergenceState()
         self._held_steps = 0
+        self._odometry = None  # the law's first measurement has no previous one
         self.law.reset()
 
     def _view(self, ids: tuple[int, ...]) -> _View:
@@ -214,11 +217,18 @@ class VisualServo:
         self._views[ids] = view
         return view
 
-    def update(self, ids: Sequence[int], m: ArrayLike, t_now: float) -> ServoOutput:
-        """One servo step for the points ``ids`` seen at normalized positions ``m`` (N, 3) at t_now (s)."""
+    def update(
+        self, ids: Sequence[int], m: ArrayLike, t_now: float, odometry: OdometryIncrement | None = None
+    ) -> ServoOutput:
+        """One servo step for the points ``ids`` seen at normalized positions ``m`` (N, 3) at t_now (s).
+
+        odometry: the base's measured motion since the previous update (None: not measured). Steps that
+        do not reach the law add theirs up, so the law gets the motion since its own last measurement.
+        """
         if self._t0 is None:
             self.start(t_now)
         assert self._t0 is not None
+        self._odometry = increment_sum(self._odometry, odometry)
         t = t_now - self._t0
         if self._convergence.converged:
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", t)
@@ -278,7 +288,10 @@ class VisualServo:
             self._convergence = update_convergence(self._convergence, cc, inside, t)
         if self._convergence.converged:
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", *measured)
-        v_raw, w_raw = self.law(ServoMeasurement(theta, q_over_d_star, n_star, ratio, e_tx, e_ty, a, view.m_star, i, t))
+        odometry, self._odometry = self._odometry, NO_MOTION
+        v_raw, w_raw = self.law(
+            ServoMeasurement(theta, q_over_d_star, n_star, ratio, e_tx, e_ty, a, view.m_star, i, t, odometry)
+        )
         if self.law.converged:  # the law's own stop, on its filtered estimate (polar_fov)
             self._convergence = ConvergenceState(inside_since=t, converged=True)
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached (law)", *measured)
