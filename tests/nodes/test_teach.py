@@ -229,7 +229,7 @@ def test_the_goal_image_is_checked(tmp_path: Path, caplog: pytest.LogCaptureFixt
         assert main([*args, *source, "--precision", "0.05"]) == 0
     assert not [r for r in caplog.records if "goal image" in r.getMessage()]
     # far away: the pose bound misses 1 cm; and at the image's edge, at camera height
-    _goal_images(tmp_path, "dots", distance=2.5, centre=(1.17, 0.09))
+    _goal_images(tmp_path, "dots", distance=2.5, centre=(1.19, 0.07))
     caplog.clear()
     with caplog.at_level("WARNING"):
         assert main([*args, *source]) == 0

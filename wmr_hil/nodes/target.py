@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
         prog="wmr-hil target", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
     )
     parser.add_argument("--kind", choices=BOARD_KINDS, default="dots", help="what is printed")
-    parser.add_argument("--size", type=float, default=0.2, help="the ink's side (m)")
+    parser.add_argument("--size", type=float, default=0.16, help="the ink's side (m; 0.16 fits A4 and Letter)")
     parser.add_argument("--dictionary", default="", help="markers: cv2.aruco DICT_* name ('': the kind's default)")
     parser.add_argument("--dot-radius", type=float, default=0.0, help="dots: radius (m; 0: size / 16)")
     parser.add_argument("--out", type=Path, default=Path("target.svg"), help="the SVG page to write")

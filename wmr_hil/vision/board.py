@@ -196,9 +196,10 @@ def board_toml(board: Board, comment: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def default_board(kind: str, size: float = 0.2, dictionary: str = "", dot_radius: float = 0.0) -> Board:
-    """A board whose ink spans about ``size`` metres: dots, a square of 4 with a fifth on its top side
-    at 1/3 (no symmetry: one identification); markers, a 2 x 2 grid of ids 0-3 (gap = a third of a side)."""
+def default_board(kind: str, size: float = 0.16, dictionary: str = "", dot_radius: float = 0.0) -> Board:
+    """A board whose ink spans ``size`` metres (0.16: its page, margin and scale bar fit A4 and
+    Letter). Dots: a square of 4 with a fifth on its top side at 1/3 (no symmetry: one
+    identification), radius size / 16. Markers: a 2 x 2 grid of ids 0-3, side 0.4 size, gap 0.2 size."""
     if not size > 0:
         raise ConfigError("target size must be > 0 (m)")
     if kind == "dots":
