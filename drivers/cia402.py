@@ -1,10 +1,12 @@
 """CiA 402 wheel drives over CANopen ([base] protocol "cia402"), with the ``canopen`` package (2.4.x).
 
-One drive per wheel (a node each: Roboteq, Maxon EPOS4, Copley, ...), in profile velocity mode (3).
+One drive per axis (a node each: Roboteq, Maxon EPOS4, Copley, ...), in profile velocity mode (3): the
+left and right wheel of a differential base, or the drive and the steer motor of a synchro base.
 ``Cia402Base`` is a ``BaseDriver``: the limits, ramps, watchdog, odometry, health and latency records
 are the base class's; this module adds what a CANopen drive needs::
 
-    configure   NMT pre-operational; by SDO: device type 0x1000 is a 402 drive, 0x6502 offers profile
+    configure   NMT pre-operational; by SDO: device type 0x1000 is a 402 drive (asked again until
+                boot_timeout: drives boot in their own time), 0x6502 offers profile
                 velocity, heartbeats (0x1017 the drive's own, 0x1016 its consumer of the host's),
                 0x6007 abort-connection option (3 quick stop), 0x60FF = 0, 0x6060 = 3 confirmed on
                 0x6061 (a timeout is an error: canopen's ``BaseNode402.op_mode`` only logs a warning);
@@ -32,13 +34,13 @@ Safety (ros2_canopen issue 288, "the robot keeps moving" when the application di
   0x60FF written 0 first (ros_canopen issue 111: a leftover target velocity moved a motor on re-init).
   Activation never resets a fault by itself.
 
-Units ([base.cia402], ``Cia402Wheels``): wheel rad/s x polarity x gear_ratio = motor rad/s; 0x60FF is
-``target_units_per_rpm`` per motor r/min, 0x606C ``actual_units_per_rpm``; 0x6064 counts
-``counts_per_rev`` per motor revolution.
+Units ([base.cia402], ``Cia402Wheels``): wheel rad/s (``axis_per_output_radian``) x polarity x
+gear_ratio = motor rad/s; 0x60FF is ``target_units_per_rpm`` per motor r/min, 0x606C
+``actual_units_per_rpm``; 0x6064 counts ``counts_per_rev`` per motor revolution.
 
-The dual-channel form (one node driving both wheels, ZLAC8015D-type, sub-index 1 left / 2 right) is a
-configuration of what public information fixes, see ``Cia402Settings.layout``; it is not implemented:
-what the public community drivers show (0x60FF:03 packing left in the low 16 bits and right in the
+The dual-channel form (one node driving both wheels, ZLAC8015D-type, sub-index 1 left / 2 right) is
+``Cia402Settings.layout = "dual_channel"``, refused: public information does not suffice for it. What
+the public community drivers show (0x60FF:03 packing left in the low 16 bits and right in the
 high 16, 0x200F selecting synchronous control) is not a vendor document, and its PDO layout, the types
 of 0x606C:01/02 and 0x6064:01/02 and the per-channel statusword are not public; docs/drives.md says so.
 """
