@@ -10,7 +10,20 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics
-from wmr_hil.kinematics.odometry import OdometryState, odometry_update, pose_after_arc, wrapped_delta
+from wmr_hil.kinematics.odometry import (
+    EXACT_ODOMETRY,
+    NO_MOTION,
+    OdometryErrorModel,
+    OdometryIncrement,
+    OdometryState,
+    increment_std,
+    increment_sum,
+    measured_arc,
+    measured_increment,
+    odometry_update,
+    pose_after_arc,
+    wrapped_delta,
+)
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
 
 
@@ -68,3 +81,91 @@ def test_circle_from_wheel_counts(kind: DriveKind) -> None:
     assert state.pose.x == pytest.approx(0.0, abs=2e-3)
     assert state.pose.y == pytest.approx(0.0, abs=2e-3)
     assert state.pose.theta == pytest.approx(2 * math.pi, abs=2e-3)
+
+
+DIFF = DriveKinematics(DriveKind.DIFFERENTIAL, 0.1, 0.5)
+SYNC = DriveKinematics(DriveKind.SYNCHRO)
+
+
+@pytest.mark.parametrize("kin", [DIFF, SYNC])
+def test_a_straight_line_with_a_radius_error_is_long_by_it(kin: DriveKinematics) -> None:
+    ds, dtheta = measured_arc(OdometryErrorModel(0.02, 0.03, 0.0, 0.0), kin, 1.5, 0.0)
+    assert (ds, dtheta) == pytest.approx((1.5 * 1.02, 0.0), abs=1e-15)
+
+
+def test_a_turn_with_a_track_error_is_short_by_it() -> None:
+    # Turning on the spot the wheels roll -+ dtheta b/2; mapped back with the track b (1 + e_b).
+    ds, dtheta = measured_arc(OdometryErrorModel(0.0, 0.04, 0.0, 0.0), DIFF, 0.0, 2.0)
+    assert (ds, dtheta) == pytest.approx((0.0, 2.0 / 1.04), abs=1e-15)
+    # Both at once on an arc: dtheta (1 + e_r) / (1 + e_b), ds (1 + e_r).
+    ds, dtheta = measured_arc(OdometryErrorModel(0.01, 0.01, 0.0, 0.0), DIFF, 0.7, 0.3)
+    assert (ds, dtheta) == pytest.approx((0.7 * 1.01, 0.3), abs=1e-15)
+
+
+def test_a_synchro_turret_has_no_track_error() -> None:
+    assert measured_arc(OdometryErrorModel(0.0, 0.05, 0.0, 0.0), SYNC, 0.0, 2.0) == (0.0, 2.0)
+
+
+def test_exact_odometry_measures_the_truth() -> None:
+    rng = np.random.default_rng(0)
+    for kin in (DIFF, SYNC):
+        assert measured_arc(EXACT_ODOMETRY, kin, 0.4, -0.2, rng) == pytest.approx((0.4, -0.2), abs=1e-15)
+
+
+def test_the_error_model_is_bounded() -> None:
+    with pytest.raises(ValueError, match="radius_error"):
+        OdometryErrorModel(radius_error=0.5)
+    with pytest.raises(ValueError, match="slip"):
+        OdometryErrorModel(slip=-0.01)
+    with pytest.raises(ValueError, match="track_error"):
+        OdometryErrorModel(track_error=math.nan)
+
+
+def test_slip_is_seeded() -> None:
+    model = OdometryErrorModel()
+    a = measured_arc(model, DIFF, 0.3, 0.1, np.random.default_rng(7))
+    b = measured_arc(model, DIFF, 0.3, 0.1, np.random.default_rng(7))
+    c = measured_arc(model, DIFF, 0.3, 0.1, np.random.default_rng(8))
+    assert a == b and a != c
+
+
+@pytest.mark.parametrize(
+    ("kin", "ds", "dtheta"), [(DIFF, 1.0, 0.0), (DIFF, 0.0, 1.0), (DIFF, 0.6, 0.8), (SYNC, 0.6, 0.8)]
+)
+def test_slip_is_a_random_walk_whose_spread_increment_std_gives(kin: DriveKinematics, ds: float, dtheta: float) -> None:
+    """One arc, and the same arc in 50 pieces: the same spread, the one increment_std computes (no
+    calibration error, so the spread is the slip's alone)."""
+    model = OdometryErrorModel(0.0, 0.0, 0.01, 0.02)
+    rng = np.random.default_rng(1)
+    whole = np.array([measured_arc(model, kin, ds, dtheta, rng) for _ in range(4000)])
+    pieces = np.array(
+        [np.sum([measured_arc(model, kin, ds / 50, dtheta / 50, rng) for _ in range(50)], axis=0) for _ in range(1000)]
+    )
+    want = increment_std(model, kin, ds, dtheta)
+    for sample, rel in ((whole, 0.05), (pieces, 0.1)):
+        assert sample.mean(axis=0) == pytest.approx((ds, dtheta), abs=4 * max(want) / math.sqrt(len(sample)) + 1e-12)
+        assert sample.std(axis=0) == pytest.approx(want, rel=rel, abs=1e-12)
+
+
+def test_increment_std_by_hand() -> None:
+    # Straight 1 m, k = 0.01: each wheel rolls 1 m, var(ds) = (k^2 + k^2) / 4, var(dtheta) = 2 k^2 / b^2;
+    # plus e_r = 1 % of 1 m on ds.
+    model = OdometryErrorModel(0.01, 0.01, 0.01, 0.0)
+    ds_std, dtheta_std = increment_std(model, DIFF, 1.0, 0.0)
+    assert ds_std == pytest.approx(math.sqrt(1e-4 + 0.5e-4))
+    assert dtheta_std == pytest.approx(math.sqrt(2e-4) / 0.5)
+
+
+def test_measured_increment_carries_the_model_std() -> None:
+    inc = measured_increment(OdometryErrorModel(), DIFF, 0.01, 0.002, 1 / 30, np.random.default_rng(0))
+    assert inc.dt == 1 / 30
+    assert (inc.ds_std, inc.dtheta_std) == increment_std(OdometryErrorModel(), DIFF, inc.ds, inc.dtheta)
+
+
+def test_increments_add_and_none_is_unknown() -> None:
+    a = OdometryIncrement(0.1, 0.02, 0.5, 0.003, 0.004)
+    b = OdometryIncrement(-0.05, 0.01, 0.25, 0.004, 0.003)
+    total = increment_sum(a, b)
+    assert total == pytest.approx((0.05, 0.03, 0.75, 0.005, 0.005))
+    assert increment_sum(NO_MOTION, a) == a
+    assert increment_sum(None, a) is None and increment_sum(a, None) is None

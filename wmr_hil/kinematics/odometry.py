@@ -13,6 +13,27 @@ dtheta -> 0 (ros2_controllers' odometry.cpp uses the same two cases).
 What a control law is given of this motion is an ``OdometryIncrement``: the distance ds along the path
 and the rotation dtheta measured since the law's previous measurement, over dt, with the standard
 deviations of the error model. Increments of consecutive intervals add (``increment_sum``).
+
+The error model (``OdometryErrorModel``, after Borenstein & Feng's systematic and non-systematic
+odometry errors). A differential base with configured wheel radius r and track b whose true radius is
+r / (1 + e_r) and true track b / (1 + e_b) moves its wheel contact points by d_l = ds - dtheta b/2 and
+d_r = ds + dtheta b/2 (the TRUE motion); each wheel slips by a zero-mean amount of variance
+k^2 |d_i| (k: ``slip``, m per sqrt(m): a random walk in the distance rolled, so the error does not
+depend on how finely the motion is sampled); the encoders count the slipped wheel angles and the
+odometry maps them back with the configured r and b::
+
+    ds_meas     = (1 + e_r) (d_l' + d_r') / 2
+    dtheta_meas = (1 + e_r) (d_r' - d_l') / ((1 + e_b) b) + N(0, k_turn^2 |dtheta|)
+
+(k_turn: ``slip_turn``, the tyres' scrub while turning, rad per sqrt(rad)). So a straight line is
+measured as ds (1 + e_r) and a turn on the spot as dtheta (1 + e_r) / (1 + e_b). A synchro drive
+measures ds on its drive wheels and dtheta on the turret's own encoder, so it has no track error::
+
+    ds_meas     = (1 + e_r) (ds + N(0, k^2 |ds|))
+    dtheta_meas = dtheta + N(0, k_turn^2 |dtheta|)
+
+The standard deviations a measured increment carries (``increment_std``) treat e_r and e_b as
+calibration residuals of one standard deviation each: they are what the robot does not know.
 """
 
 from __future__ import annotations
@@ -21,7 +42,9 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from wmr_hil.kinematics.drive import DriveKinematics
+import numpy as np
+
+from wmr_hil.kinematics.drive import DriveKind, DriveKinematics
 from wmr_hil.kinematics.unicycle import Pose2D
 
 
@@ -74,6 +97,98 @@ def increment_sum(total: OdometryIncrement | None, step: OdometryIncrement | Non
         math.hypot(total.ds_std, step.ds_std),
         math.hypot(total.dtheta_std, step.dtheta_std),
     )
+
+
+@dataclass(frozen=True)
+class OdometryErrorModel:
+    """The wheel odometry's errors (module docstring): radius_error e_r, track_error e_b (relative, the
+    configured over the true value minus 1), slip k (m per sqrt(m) of wheel travel), slip_turn k_turn
+    (rad per sqrt(rad) turned). Defaults: 1 %, 1 %, 5 mm after 1 m per wheel, 0.01 rad after 1 rad."""
+
+    radius_error: float = 0.01
+    track_error: float = 0.01
+    slip: float = 0.005
+    slip_turn: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("radius_error", "track_error"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and abs(value) <= MAX_CALIBRATION_ERROR):
+                raise ValueError(f"{name} must be within +-{MAX_CALIBRATION_ERROR}, got {value!r}")
+        for name in ("slip", "slip_turn"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= MAX_SLIP):
+                raise ValueError(f"{name} must be in [0, {MAX_SLIP}], got {value!r}")
+
+
+#: Bounds of the error model: a calibration 20 % off, or 0.1 m after 1 m rolled, is not odometry.
+MAX_CALIBRATION_ERROR = 0.2
+MAX_SLIP = 0.1
+
+#: Odometry that is exact: the error model of a perfectly calibrated base on a floor that never slips.
+EXACT_ODOMETRY = OdometryErrorModel(0.0, 0.0, 0.0, 0.0)
+
+
+def _wheel_travel(kinematics: DriveKinematics, ds: float, dtheta: float) -> tuple[float, float]:
+    half = 0.5 * dtheta * kinematics.track_width
+    return ds - half, ds + half
+
+
+def measured_arc(
+    model: OdometryErrorModel,
+    kinematics: DriveKinematics,
+    ds: float,
+    dtheta: float,
+    rng: np.random.Generator | None = None,
+) -> tuple[float, float]:
+    """(ds, dtheta) as the wheel odometry measures the TRUE arc (ds m, dtheta rad) of one interval.
+
+    The module docstring's model for ``kinematics.kind``; rng draws the slip (None: no slip drawn, the
+    systematic errors alone).
+    """
+    e_r, e_b = model.radius_error, model.track_error
+
+    def slipped(d: float, k: float) -> float:  # d + N(0, k^2 |d|)
+        if rng is None or k == 0.0 or d == 0.0:
+            return d
+        return d + k * math.sqrt(abs(d)) * float(rng.standard_normal())
+
+    scrub = slipped(abs(dtheta), model.slip_turn) - abs(dtheta)  # N(0, k_turn^2 |dtheta|)
+    if kinematics.kind is DriveKind.SYNCHRO:
+        return (1.0 + e_r) * slipped(ds, model.slip), dtheta + scrub
+    d_l, d_r = _wheel_travel(kinematics, ds, dtheta)
+    d_l, d_r = slipped(d_l, model.slip), slipped(d_r, model.slip)
+    return (1.0 + e_r) * 0.5 * (d_l + d_r), (1.0 + e_r) * (d_r - d_l) / ((1.0 + e_b) * kinematics.track_width) + scrub
+
+
+def increment_std(
+    model: OdometryErrorModel, kinematics: DriveKinematics, ds: float, dtheta: float
+) -> tuple[float, float]:
+    """(ds_std, dtheta_std) of a measured arc (ds, dtheta): the slip's variance plus the calibration
+    residuals e_r, e_b taken as one standard deviation each (module docstring), to first order."""
+    k2, turn2 = model.slip**2, model.slip_turn**2 * abs(dtheta)
+    if kinematics.kind is DriveKind.SYNCHRO:
+        return math.sqrt((model.radius_error * ds) ** 2 + k2 * abs(ds)), math.sqrt(turn2)
+    d_l, d_r = _wheel_travel(kinematics, ds, dtheta)
+    rolled = abs(d_l) + abs(d_r)
+    b = kinematics.track_width
+    ds_var = (model.radius_error * ds) ** 2 + 0.25 * k2 * rolled
+    dtheta_var = (model.radius_error**2 + model.track_error**2) * dtheta**2 + k2 * rolled / b**2 + turn2
+    return math.sqrt(ds_var), math.sqrt(dtheta_var)
+
+
+def measured_increment(
+    model: OdometryErrorModel,
+    kinematics: DriveKinematics,
+    ds: float,
+    dtheta: float,
+    dt: float,
+    rng: np.random.Generator | None = None,
+) -> OdometryIncrement:
+    """The ``OdometryIncrement`` the encoders give for the TRUE arc (ds, dtheta) over dt: ``measured_arc``
+    with the standard deviations ``increment_std`` computes from the measured arc (what a robot knows)."""
+    ds_m, dtheta_m = measured_arc(model, kinematics, ds, dtheta, rng)
+    return OdometryIncrement(ds_m, dtheta_m, dt, *increment_std(model, kinematics, ds_m, dtheta_m))
 
 
 def wrapped_delta(new: int, old: int, bits: int = 32) -> int:
