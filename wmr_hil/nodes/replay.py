@@ -117,7 +117,8 @@ def check_recording(
 ) -> ReplayCheck:
     """Recompute tracks and commands from the recorded frames (see the module docstring)."""
     grabber = grabber_settings(data, {"teach_file": teach_path} if teach_path else None)
-    if not data.get("grabber", {}).get("teach_file"):  # the camera used the [target] seen from F*
+    # the camera used the [target] seen from F* (without [target] it can only have had a teach file: --teach)
+    if not data.get("grabber", {}).get("teach_file") and data.get("target", {}).get("points"):
         grabber = grabber_settings(data)
     scene = scene_from_config(data, need_target=not grabber.teach_file)
     taught, intrinsics = taught_image(grabber, scene)
