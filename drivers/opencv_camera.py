@@ -287,7 +287,10 @@ class OpenCvCamera(Camera):
                 )
         elif self.kind == "file" and (self.fourcc or self.exposure):
             log.info("camera %s is a file: fourcc and exposure are ignored", self.source)
-        fps = self.fps or cap.get(cv2.CAP_PROP_FPS)
+        # a video file keeps its own timing ([grabber] fps is what a device is asked for)
+        fps = (
+            (cap.get(cv2.CAP_PROP_FPS) or self.fps) if self.kind == "file" else (self.fps or cap.get(cv2.CAP_PROP_FPS))
+        )
         self._period_ns = int(1e9 / fps) if fps and fps > 0 else 0
         return cap
 

@@ -296,3 +296,10 @@ def test_missing_images_are_a_device_error(tmp_path: Path) -> None:
         OpenCvCamera(str(tmp_path / "f_%03d.png")).configure()
     with pytest.raises(DeviceError, match="no images in the folder"):
         OpenCvCamera(str(tmp_path)).configure()
+
+
+def test_a_video_file_keeps_its_own_frame_rate(video: Path) -> None:
+    """[grabber] fps is asked of a device; a file written at 25 fps is paced at 25 fps times replay_rate."""
+    camera = OpenCvCamera(str(video), fps=30.0, rate=1.0)
+    with camera:
+        assert camera._period_ns == 40_000_000
