@@ -37,12 +37,16 @@ row of [target] points), ``aruco`` and ``apriltag`` (square markers of ``diction
 points are the markers' outer corners, four per marker in ``marker_ids`` order, each marker's corners
 clockwise from its top-left as printed, point id = 4 * marker id + corner index). The simulated
 camera draws exactly that board; a real one sees whatever is printed, and the same points say where.
+A target defined on its own board (``wmr_hil.vision.board``, ``wmr-hil target``) is taught from the
+goal image (``wmr-hil teach --board``); the teach file then records the kind, dictionary and marker
+ids, and a [grabber] that names no ``target`` takes them from its ``teach_file`` (``--teach``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 import logging
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
@@ -285,7 +289,31 @@ def grabber_settings(data: Mapping[str, Any], overrides: Mapping[str, Any] | Non
         # a source on the command line says which backend reads it: no backend would ignore it
         given["backend"] = "replay" if source.startswith(REPLAY_PREFIX) else "opencv"
     shared = {k: v for k, v in raw.items() if k in SHARED_KEYS}
+    teach_file = given.get("teach_file") or shared.get("teach_file")
+    if teach_file and "target" not in shared and given.get("target") is None:
+        for key, value in _taught_target(str(teach_file)).items():
+            if key not in shared and given.get(key) is None:
+                given[key] = value
     return section(GrabberSettings, {"grabber": shared}, "grabber", given)
+
+
+def _taught_target(path: str) -> dict[str, Any]:
+    """The marker target a teach file was taught with (``target``, ``dictionary``, ``marker_ids``),
+    for a [grabber] that names none: a board taught with ``wmr-hil teach --board`` needs no [grabber]
+    target. Nothing for dots, or a file that cannot be read (loading the teach file says why)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            target = json.load(f).get("target", {})
+    except (OSError, ValueError, AttributeError):
+        return {}
+    if not isinstance(target, Mapping) or target.get("kind") not in TARGET_KINDS or target.get("kind") == "dots":
+        return {}
+    out: dict[str, Any] = {"target": target["kind"]}
+    if isinstance(target.get("dictionary"), str):
+        out["dictionary"] = target["dictionary"]
+    if isinstance(target.get("marker_ids"), list):
+        out["marker_ids"] = tuple(int(i) for i in target["marker_ids"])
+    return out
 
 
 def backend_settings(

@@ -257,3 +257,19 @@ def test_a_source_is_never_ignored() -> None:
     given = {"backend": "sim", "source": "goal.png"}
     with pytest.raises(ConfigError, match=r"--source is a setting of \[grabber.opencv\] or \[grabber.replay\]"):
         backend_settings(grabber_settings(sim, given), sim, given)
+
+
+def test_a_marker_board_teach_file_says_the_target(tmp_path: Path) -> None:
+    """A [grabber] naming no target takes a taught board's kind, dictionary and markers from its teach file."""
+    import json
+
+    from wmr_hil.drivers.camera import grabber_settings
+
+    teach = tmp_path / "teach.json"
+    target = {"kind": "apriltag", "dictionary": "DICT_APRILTAG_16h5", "marker_ids": [4, 5]}
+    teach.write_text(json.dumps({"target": target}))
+    got = grabber_settings({}, {"teach_file": str(teach)})
+    assert (got.target, got.dictionary, got.marker_ids) == ("apriltag", "DICT_APRILTAG_16h5", (4, 5))
+    said = grabber_settings({"grabber": {"target": "dots"}}, {"teach_file": str(teach)})
+    assert said.target == "dots"  # what the config says wins
+    assert grabber_settings({}, {"teach_file": str(tmp_path / "none.json")}).target == "dots"
