@@ -25,6 +25,8 @@ def test_an_unknown_protocol_is_refused_before_anything_starts(tmp_path) -> None
 
     with pytest.raises(ConfigError, match=r"\[base\] protocol 'ros' is unknown"):
         run_can_bench("zenoh:can0", keep=str(tmp_path / "run"), protocol="ros")
+    with pytest.raises(ConfigError, match=r"checks the protocols \['wmr', 'agilex'\], not 'cia402'"):
+        run_can_bench("zenoh:can0", keep=str(tmp_path / "run"), protocol="cia402")
     assert not (tmp_path / "run").exists()
 
 

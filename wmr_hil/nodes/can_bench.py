@@ -53,11 +53,13 @@ from wmr_hil.drivers.agilex import (
 )
 from wmr_hil.drivers.base_driver import BaseSettings
 from wmr_hil.drivers.can_protocol import COUNTER_MODULO, BaseProtocol, load_database
-from wmr_hil.errors import MessageError, WmrError
+from wmr_hil.errors import ConfigError, MessageError, WmrError
 from wmr_hil.kinematics.drive import DriveKind
 from wmr_hil.messages import Odometry, VelocityCommand
 from wmr_hil.transport import ZenohSettings, open_session
 
+#: [base] protocols whose frames the bench knows how to check.
+BENCH_PROTOCOLS = ("wmr", "agilex")
 #: (name, duration s, v, w) of the scripted profile; None = publish nothing.
 PROFILE: tuple[tuple[str, float, float | None, float | None], ...] = (
     ("forward", 2.0, 0.3, 0.0),
@@ -448,6 +450,8 @@ def run_can_bench(
 ) -> int:
     """Run the bench on bus ``spec`` with [base] ``protocol``; print the table; 0 when every check passed."""
     base = BaseSettings(can=spec, protocol=protocol)  # an unknown protocol: ConfigError before anything starts
+    if protocol not in BENCH_PROTOCOLS:
+        raise ConfigError(f"the CAN bench checks the protocols {list(BENCH_PROTOCOLS)}, not {protocol!r}")
     workdir = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="wmr-hil-bench-"))
     workdir.mkdir(parents=True, exist_ok=True)
     run = BenchRun(spec, sim_base, base, workdir, protocol)
