@@ -5,8 +5,8 @@ left and right wheel of a differential base, or the drive and the steer motor of
 ``Cia402Base`` is a ``BaseDriver``: the limits, ramps, watchdog, odometry, health and latency records
 are the base class's; this module adds what a CANopen drive needs::
 
-    configure   NMT pre-operational; by SDO: device type 0x1000 is a 402 drive (asked again until
-                boot_timeout: drives boot in their own time), 0x6502 offers profile
+    configure   NMT reset communication, each drive's boot-up awaited (boot_timeout: a drive not yet
+                powered boots later); by SDO: device type 0x1000 is a 402 drive, 0x6502 offers profile
                 velocity, heartbeats (0x1017 the drive's own, 0x1016 its consumer of the host's),
                 0x6007 abort-connection option (3 quick stop), 0x60FF = 0, 0x6060 = 3 confirmed on
                 0x6061 (a timeout is an error: canopen's ``BaseNode402.op_mode`` only logs a warning);
@@ -227,7 +227,7 @@ class Cia402Settings(Cia402Wheels):
     drive_timeout: float = 0.2  # a drive silent this long -> every wheel stopped
     sync_period: float = 0.01
     sdo_timeout: float = 0.3
-    boot_timeout: float = 10.0  # a drive may take this long to answer its first SDO (booting, or not yet on the bus)
+    boot_timeout: float = 10.0  # each drive's boot-up after the NMT reset communication, within this
     mode_timeout: float = 0.5  # 0x6061 must show profile velocity within this
     state_timeout: float = 0.5  # each step of the state machine
 
@@ -325,6 +325,7 @@ class Cia402Base(BaseDriver):
         self._nmt_state: dict[int, int] = {}
         self._cycle: dict[int, dict[str, int]] = {}  # node id -> this SYNC's TPDO values so far
         self._statusword: dict[int, int] = {}
+        self._booted: set[int] = set()  # the drives whose boot-up came since the last NMT reset
         self._alarms: list[str] = []  # trips found in the notifier thread, acted on in update()
         self.fault: str | None = None  # why the wheels are held stopped; cleared by reset_fault()
         self.emcy_log: list[tuple[int, EmcyError]] = []
@@ -341,8 +342,7 @@ class Cia402Base(BaseDriver):
             raise DeviceError(f"CAN bus {self.bus.channel_info} is in the error state")
         self.network.connect()  # the bus is given: this starts canopen's notifier thread on it
         try:
-            for drive in self.drives:
-                drive.nmt.state = "PRE-OPERATIONAL"
+            self._reset_communication()
             for drive in self.drives:
                 self._configure_drive(drive)
             self._send_heartbeat(self._clock())  # the drives' consumers start at the first one
@@ -394,7 +394,7 @@ class Cia402Base(BaseDriver):
 
     def _configure_drive(self, drive: canopen.RemoteNode) -> None:
         o = self.options
-        device_type = self._first_answer(drive)
+        device_type = self._read(drive, 0x1000)
         if device_type & 0xFFFF != DEVICE_PROFILE_402:
             raise DeviceError(f"drive {drive.id}: device type 0x{device_type:08X} is not a CiA 402 drive")
         if not self._read(drive, 0x6502) & PV_SUPPORTED:
@@ -407,19 +407,26 @@ class Cia402Base(BaseDriver):
         self._confirm_mode(drive)
         self._map_pdos(drive)
 
-    def _first_answer(self, drive: canopen.RemoteNode) -> int:
-        """0x1000 device type, asked again until boot_timeout: drives boot in their own time (and a
-        simulated one may start after the host)."""
+    def _reset_communication(self) -> None:
+        """NMT reset communication to each drive, then its boot-up (0x700 + id, 0x00) within boot_timeout.
+
+        CiA 302's start-up: the drives' communication objects (PDO maps, heartbeats) start from their
+        defaults, and a drive powered after the host is met when it boots. SDO is not polled while
+        waiting: a slow drive would answer the requests that timed out, and canopen's client would read
+        such a late answer as the answer to its next request."""
+        with self._rx_lock:
+            self._booted.clear()
+        for drive in self.drives:
+            drive.nmt.state = "RESET COMMUNICATION"
         deadline = time.monotonic() + self.options.boot_timeout
-        while True:
-            try:
-                return self._read(drive, 0x1000)
-            except DeviceError as err:
-                if time.monotonic() >= deadline:
-                    raise DeviceError(
-                        f"drive {drive.id}: no answer within {self.options.boot_timeout:g} s: {err}"
-                    ) from err
-                log.info("waiting for drive %d to answer: %s", drive.id, err)
+        while time.monotonic() < deadline:
+            with self._rx_lock:
+                if all(d.id in self._booted for d in self.drives):
+                    return
+            time.sleep(0.005)
+        with self._rx_lock:
+            missing = [d.id for d in self.drives if d.id not in self._booted]
+        raise DeviceError(f"drives {missing}: no boot-up within {self.options.boot_timeout:g} s of the NMT reset")
 
     def _confirm_mode(self, drive: canopen.RemoteNode) -> None:
         """0x6061 must show profile velocity within mode_timeout: a drive that did not switch is an error."""
@@ -644,6 +651,8 @@ class Cia402Base(BaseDriver):
                 self._heard[node] = now
                 before = self._nmt_state.get(node)
                 self._nmt_state[node] = nmt_state
+                if nmt_state == 0:
+                    self._booted.add(node)
                 if before == NMT_OPERATIONAL and nmt_state != NMT_OPERATIONAL:
                     self._alarms.append(f"drive {node} left NMT operational (heartbeat state 0x{nmt_state:02X})")
 

@@ -57,6 +57,7 @@ ORIGIN = Pose2D(0.0, 0.0, 0.0)
 SYNC_ID = 0x80
 NMT_CODE = {name: code for code, name in NMT_STATES.items()}
 PDO_NOT_VALID = 1 << 31
+NMT_RESET_COMMUNICATION = 0x82
 EMCY_HEARTBEAT = 0x8130  # CiA 301: life guard error or heartbeat error
 ABORT_VALUE_RANGE = 0x06090030  # SDO abort: value range of parameter exceeded
 
@@ -177,6 +178,7 @@ class SimCia402Drive:
         self._mode_at: tuple[float, int] | None = None  # (when 0x6061 shows it, the mode)
         self._rpdo_pending: list[bytes] = []  # synchronous RPDOs waiting for the SYNC
         self._sync_count: dict[int, int] = {}
+        self._reset_command = 0
         self._boot()
 
     # --- the object dictionary -------------------------------------------------------------------------
@@ -208,11 +210,17 @@ class SimCia402Drive:
 
     # --- NMT and heartbeats ----------------------------------------------------------------------------
 
-    def _boot(self) -> None:
-        """Power-on or NMT reset: the object dictionary to its defaults, boot-up sent, pre-operational."""
-        self.node.data_store.clear()
-        self.state = State402.SWITCH_ON_DISABLED
-        self._controlword = 0
+    def _boot(self, *, communication_only: bool = False) -> None:
+        """Power-on or NMT reset node: the object dictionary to its defaults, the drive switch on disabled;
+        NMT reset communication (``communication_only``): only the communication objects 0x1000-0x1FFF.
+        Then boot-up sent, pre-operational."""
+        if communication_only:
+            for index in [i for i in self.node.data_store if i < 0x2000]:
+                del self.node.data_store[index]
+        else:
+            self.node.data_store.clear()
+            self.state = State402.SWITCH_ON_DISABLED
+            self._controlword = 0
         self._heard = None
         self.consumer_expired = False
         self._mode_at = None
@@ -244,6 +252,9 @@ class SimCia402Drive:
         can_id = msg.arbitration_id
         if can_id == SYNC_ID:
             self._on_sync()
+            return
+        if can_id == 0x000 and len(msg.data) >= 2 and msg.data[1] in (0, self.id):
+            self._reset_command = msg.data[0]  # which reset, if this was one (NmtSlave has only the state)
             return
         consumer = self.get(0x1016, 1)
         if consumer & 0xFFFF and can_id == 0x700 + (consumer >> 16 & 0x7F) and msg.data:
@@ -404,7 +415,7 @@ class SimCia402Drive:
             self.put(0x6061, self._mode_at[1])
             self._mode_at = None
         if self.online and self.nmt_state == "INITIALISING":  # an NMT reset
-            self._boot()
+            self._boot(communication_only=self._reset_command == NMT_RESET_COMMUNICATION)
         self._heartbeat_and_consumer()  # offline too: a drive off the bus hears no heartbeat either
         travelled = self._move(dt)
         self.t += dt

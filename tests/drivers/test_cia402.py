@@ -242,11 +242,13 @@ def test_configure_by_nmt_and_sdo() -> None:
             assert (0x6007, 0, 3) in writes  # abort connection: quick stop
             assert (0x6060, 0, 3) in writes  # profile velocity
             assert writes.index((0x60FF, 0, 0)) < writes.index((0x6060, 0, 3))
-            # NMT: pre-operational (0x80) before the first SDO, operational (0x01) after the last
+            # NMT: reset communication (0x82), the drive's boot-up, then the first SDO; operational
+            # (0x01) after the last
             ids = [(f.can_id, f.data) for f in frames]
             first_sdo = next(i for i, f in enumerate(frames) if f.can_id == 0x600 + node)
             last_sdo = max(i for i, f in enumerate(frames) if f.can_id == 0x600 + node)
-            assert ids.index((0x000, bytes([0x80, node]))) < first_sdo
+            reset = ids.index((0x000, bytes([0x82, node])))
+            assert reset < ids.index((0x700 + node, b"\x00"), reset) < first_sdo
             assert ids.index((0x000, bytes([0x01, node]))) > last_sdo
             drive = r.sim.drives[node - 1]
             assert drive.nmt_state == "OPERATIONAL"
@@ -271,7 +273,7 @@ def test_a_mode_the_drive_does_not_confirm_is_an_error() -> None:
 def test_a_drive_that_does_not_answer_is_an_error() -> None:
     with (
         rig(Cia402Settings(left_node=5, sdo_timeout=0.05, boot_timeout=0.2)) as r,
-        pytest.raises(DeviceError, match=r"drive 5: no answer within 0\.2 s"),
+        pytest.raises(DeviceError, match=r"drives \[5\]: no boot-up within 0\.2 s"),
     ):
         r.driver.configure()
 

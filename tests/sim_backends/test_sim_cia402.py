@@ -269,3 +269,21 @@ def test_start_pose() -> None:
         assert sim.pose == Pose2D(1, 2, 3)
     finally:
         b.close()
+
+
+def test_nmt_resets(bench: Bench) -> None:
+    drive = bench.sim.left
+    bench.operational()
+    drive.put(0x1017, 100)
+    drive.put(0x6060, 3)
+    bench.controlword(1, 0x06)
+    bench.received()
+    bench.send(0x000, bytes([0x82, 1]))  # reset communication: 0x1000-0x1FFF to their defaults
+    bench.step(2 * DT)
+    assert [(m.arbitration_id, bytes(m.data)) for m in bench.received()] == [(0x701, b"\x00")]
+    assert drive.nmt_state == "PRE-OPERATIONAL" and drive.get(0x1017) == 0
+    assert drive.get(0x6060) == 3 and drive.state is State402.READY_TO_SWITCH_ON
+    bench.send(0x000, bytes([0x81, 0]))  # reset node, all nodes: everything
+    bench.step(2 * DT)
+    assert drive.get(0x6060) == 0 and drive.state is State402.SWITCH_ON_DISABLED
+    assert bench.sim.right.nmt_state == "PRE-OPERATIONAL"
