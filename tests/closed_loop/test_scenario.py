@@ -108,3 +108,27 @@ def test_sim_keys_are_the_sim_settings_fields():
     with pytest.raises(ConfigError) as err:
         scenario_from_dict({"target": {"points": POINTS}, "sim": {"nope": 1}})
     assert all(f"'{name}'" in str(err.value) for name in fields)
+
+
+def test_odometry_keys_default_to_encoders_with_realistic_error():
+    sim = scenario_from_dict({"target": {"points": POINTS}}).sim
+    assert sim.odometry is True
+    model = sim.odometry_model
+    assert (model.radius_error, model.track_error, model.slip, model.slip_turn) == (0.01, 0.01, 0.005, 0.01)
+    off = scenario_from_dict({"target": {"points": POINTS}, "sim": {"odometry": False, "odometry_slip": 0}}).sim
+    assert off.odometry is False and off.odometry_model.slip == 0.0
+
+
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("odometry_radius_error", 0.5, r"\[sim\] odometry_radius_error must be within \+-0.2"),
+        ("odometry_track_error", -0.3, r"\[sim\] odometry_track_error must be within"),
+        ("odometry_slip", -0.001, r"\[sim\] odometry_slip must be in \[0, 0.1\]"),
+        ("odometry_slip_turn", 1.0, r"\[sim\] odometry_slip_turn must be in"),
+        ("odometry", 1, r"\[sim\] odometry must be bool"),
+    ],
+)
+def test_odometry_keys_are_bounded(key, value, message):
+    with pytest.raises(ConfigError, match=message):
+        scenario_from_dict({"target": {"points": POINTS}, "sim": {key: value}})

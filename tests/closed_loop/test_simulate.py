@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+import typing
 
 import numpy as np
 import pytest
@@ -83,3 +85,93 @@ def test_time_to_tolerance():
     assert time_to_tolerance(tr, 1e-6, 1e-6) is None
     trace = dataclasses.replace(tr, e_t=np.where(tr.t < 0.5, 1.0, 0.0), e_o=np.zeros_like(tr.t))
     assert time_to_tolerance(trace, 0.1, 0.1) == pytest.approx(0.5, abs=0.011)
+
+
+class _RecordingServo:
+    """Wraps simulate's VisualServo to keep the odometry each update is given."""
+
+    seen: typing.ClassVar[list] = []
+
+    @classmethod
+    def install(cls, monkeypatch):
+        import wmr_hil.closed_loop.simulate as simulate
+
+        real = simulate.VisualServo
+        cls.seen = []
+
+        class Recording(real):
+            def update(self, ids, m, t_now, odometry=None):
+                cls.seen.append(odometry)
+                return super().update(ids, m, t_now, odometry)
+
+        monkeypatch.setattr(simulate, "VisualServo", Recording)
+        return cls.seen
+
+
+EXACT = {"odometry_radius_error": 0.0, "odometry_track_error": 0.0, "odometry_slip": 0.0, "odometry_slip_turn": 0.0}
+REALISTIC = {"a_max": 1.0, "alpha_max": 4.0, "motor_tau": 0.05, "latency_periods": 1}
+
+
+def odometry_scenario(law="polar_fov", **sim):
+    return scenario_from_dict(
+        {
+            "target": {"points": POINTS},
+            "start": {"x": -1.0, "y": 0.2, "theta": 0.1},
+            "controller": {"law": law},
+            "sim": {"control_period": 1 / 30, "duration": 4.0, **sim},
+        }
+    )
+
+
+@pytest.mark.parametrize("actuator", [{}, REALISTIC], ids=["ideal", "actuator"])
+def test_exact_odometry_is_the_true_motion_between_updates(monkeypatch, actuator):
+    """With an error-free model the increments, chained as arcs from the start, are the true poses."""
+    from wmr_hil.kinematics.odometry import pose_after_arc
+
+    seen = _RecordingServo.install(monkeypatch)
+    result = run_closed_loop(odometry_scenario(**EXACT, **actuator))
+    tr = result.trace
+    assert seen[0] is None and all(inc is not None for inc in seen[1:])
+    worst = 0.0
+    for k, inc in enumerate(seen[1:], start=1):
+        assert inc.dt == pytest.approx(1 / 30)
+        pose = pose_after_arc(Pose2D(tr.x[k - 1], tr.y[k - 1], tr.theta[k - 1]), inc.ds, inc.dtheta)
+        assert pose.theta == pytest.approx(tr.theta[k], abs=1e-12)
+        worst = max(worst, math.hypot(pose.x - tr.x[k], pose.y - tr.y[k]))
+    # One period of the actuator is many sub-arcs summed into one: second order in the change of
+    # curvature over 33 ms (measured: 2.3e-6 m at most); without the actuator the arc is exact.
+    assert worst <= (1e-5 if actuator else 1e-12)
+    assert summary(result)["odometry"] is True
+
+
+def test_radius_error_lengthens_the_measured_path(monkeypatch):
+    seen = _RecordingServo.install(monkeypatch)
+    sim = {**EXACT, "odometry_radius_error": 0.02}
+    result = run_closed_loop(odometry_scenario(**sim))
+    tr = result.trace
+    true_path = float(np.sum(tr.v[:-1]) / 30)  # the held twist over each period, no actuator
+    assert sum(inc.ds for inc in seen[1:]) == pytest.approx(1.02 * (true_path - tr.v[-2] / 30), rel=1e-9)
+
+
+def test_without_odometry_the_servo_gets_none_and_the_figures_are_the_same(monkeypatch):
+    """fang2002 does not read odometry: with or without it the run is the same (the slip has its own
+    random stream, so the image noise is unchanged)."""
+    seen = _RecordingServo.install(monkeypatch)
+    noisy = {"pixel_noise": 0.5, "seed": 3, **REALISTIC}
+    without = summary(run_closed_loop(odometry_scenario("fang2002", odometry=False, **noisy)))
+    assert set(seen) == {None} and without["odometry"] is False
+    with_odometry = summary(run_closed_loop(odometry_scenario("fang2002", **noisy)))
+    assert with_odometry["odometry"] is True
+    assert {k: v for k, v in with_odometry.items() if k != "odometry"} == {
+        k: v for k, v in without.items() if k != "odometry"
+    }
+
+
+def test_the_sweeps_noodom_condition_is_actuator_without_odometry():
+    from wmr_hil.closed_loop import sweep
+
+    draw = sweep.draw_case("tune", "wall", "fx600", 0)
+    actuator = sweep.case_scenario("polar_fov", "wall", "fx600", "actuator", draw)
+    noodom = sweep.case_scenario("polar_fov", "wall", "fx600", "noodom", draw)
+    assert noodom["sim"] == {**actuator["sim"], "odometry": False}
+    assert scenario_from_dict(actuator).sim.odometry is True

@@ -25,6 +25,7 @@ from wmr_hil.control.visual_servo import ServoConfig
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.planar import plane_from_points
+from wmr_hil.kinematics.odometry import OdometryErrorModel
 from wmr_hil.kinematics.unicycle import Pose2D
 
 #: The built-in target: 4 points on a wall 2 m ahead of the goal (F*, metres).
@@ -37,6 +38,11 @@ class SimSettings:
     the twist can reach the ramp ``latency`` s plus ``latency_periods`` control periods after its
     image, ramp at a_max (m/s^2) and alpha_max (rad/s^2) per axis as ``wmr_hil.drivers.base_driver`` does
     (left out: no ramp), and follow with a first-order lag motor_tau (s) as ``wmr_hil.sim_backends.sim_base``.
+
+    odometry: the robot has wheel encoders (default): between two control updates the servo is given
+    the TRUE motion as a differential base's odometry measures it (``kinematics.odometry``'s error
+    model: odometry_radius_error and odometry_track_error relative, odometry_slip in m per sqrt(m) of
+    wheel travel, odometry_slip_turn in rad per sqrt(rad)); false: no odometry reaches the law.
     """
 
     duration: float = 60.0
@@ -55,6 +61,18 @@ class SimSettings:
     motor_tau: float = 0.0
     latency: float = 0.0
     latency_periods: int = 0
+    odometry: bool = True
+    odometry_radius_error: float = 0.01
+    odometry_track_error: float = 0.01
+    odometry_slip: float = 0.005
+    odometry_slip_turn: float = 0.01
+
+    @property
+    def odometry_model(self) -> OdometryErrorModel:
+        """The [sim] odometry_* keys as the error model (ValueError outside its bounds)."""
+        return OdometryErrorModel(
+            self.odometry_radius_error, self.odometry_track_error, self.odometry_slip, self.odometry_slip_turn
+        )
 
     @property
     def command_delay(self) -> float:
@@ -181,6 +199,10 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         raise ConfigError("[sim] motor_tau, latency and latency_periods must be >= 0")
     if not -0.5 < sim.intrinsics_error < 0.5:
         raise ConfigError("[sim] intrinsics_error is a relative focal-length error in (-0.5, 0.5)")
+    try:
+        sim.odometry_model  # noqa: B018 - its bounds are checked where it is built
+    except ValueError as err:
+        raise ConfigError(f"[sim] odometry_{err}") from err
     ctrl_raw = data.get("controller", {})
     if not isinstance(ctrl_raw, Mapping):
         raise ConfigError("[controller] must be a table")

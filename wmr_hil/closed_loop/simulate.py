@@ -17,6 +17,12 @@ then cut into sub-steps of at most ``ACTUATOR_SUBSTEP``, in each of which the la
 exactly for the ramp's mean over the sub-step and the unicycle moves along an arc at the mean
 realised twist (an error of order of the sub-step squared).
 
+Odometry ([sim] ``odometry``, on by default): the robot's TRUE motion between two control updates
+(the arc length and the turn of the unicycle, through the actuator when there is one) is measured as
+a differential base's encoders would (``ODOMETRY_BASE``, ``kinematics.odometry.measured_increment``
+with [sim]'s error model, its slip drawn from a stream of its own so that the image noise is the same
+with and without it) and handed to the servo with the next image. Without it the servo gets None.
+
 Every run ends for a reason (``summary``'s ``end_reason``, first that applies): ``converged`` (the servo
 said so and ``stop_at_convergence`` stopped the run; ``false_convergence`` says whether the true error
 was then over the tolerance), ``behind target`` (the camera went past the target's plane at some
@@ -41,7 +47,9 @@ from wmr_hil.closed_loop.scenario import Scenario, SimSettings
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels, pixels_from_m
 from wmr_hil.geometry.planar import plane_from_points, points_in_current_frame, q_from_pose, wrap_angle
+from wmr_hil.kinematics.drive import DriveKind, DriveKinematics
 from wmr_hil.kinematics.limits import ramp_axis_with_mean
+from wmr_hil.kinematics.odometry import OdometryIncrement, measured_increment
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact, integrate_unicycle_rk4
 
 #: s, the longest integration step of the actuator model (the delay is resolved to one sub-step).
@@ -57,6 +65,12 @@ STALL_TIME = 1.0
 #: The values of ``summary``'s ``end_reason`` (module docstring), in the order they are tested.
 END_REASONS = ("converged", "behind target", "runaway", "target lost", "degenerate", "inconsistent", "timeout")
 
+#: The base whose encoders measure the simulated robot's motion: a differential drive, track 0.5 m.
+ODOMETRY_BASE = DriveKinematics(DriveKind.DIFFERENTIAL, wheel_radius=0.1, track_width=0.5)
+
+#: The odometry slip's random stream: numpy.random.default_rng([seed, ODOMETRY_STREAM]).
+ODOMETRY_STREAM = 0x0D0
+
 
 class Actuator:
     """What the robot does with the twists it is sent: delay, ramp, lag (module docstring)."""
@@ -67,6 +81,8 @@ class Actuator:
         self._target = (0.0, 0.0)
         self._ramp = (0.0, 0.0)
         self.realised = (0.0, 0.0)
+        self.travelled = 0.0  # arc length driven (m, signed) and angle turned (rad): the true motion
+        self.turned = 0.0
 
     def command(self, t: float, v: float, w: float) -> None:
         """The twist computed from the image taken at t (s)."""
@@ -99,6 +115,8 @@ class Actuator:
             self._ramp = (ramp[0], ramp[1])
             self.realised = (realised[0], realised[1])
             pose = integrate_unicycle_exact(pose, mean_twist[0], mean_twist[1], h)
+            self.travelled += mean_twist[0] * h
+            self.turned += mean_twist[1] * h
         return pose
 
 
@@ -233,6 +251,9 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
     servo = VisualServo(ids_star.tolist(), m_star, scenario.servo)
     servo.start(0.0)
     actuator = Actuator(sim) if sim.actuated else None
+    odometry_model = sim.odometry_model
+    odometry_rng = np.random.default_rng([sim.seed, ODOMETRY_STREAM])
+    odometry: OdometryIncrement | None = None  # measured motion since the previous update
     n_steps = round(sim.duration / sim.control_period)
     rows: list[tuple[float, ...]] = []
     modes: list[str] = []
@@ -246,7 +267,7 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
     for step in range(n_steps):
         t = step * sim.control_period
         ids, m, n_true_visible = _measure(scenario.target_points, pose, scenario, estimator_camera, rng, plane)
-        out = servo.update(ids.tolist(), m, t)
+        out = servo.update(ids.tolist(), m, t, odometry)
         mode, reason = out.mode, out.reason
         if math.isfinite(out.e_tx):
             estimate = out
@@ -269,13 +290,18 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
             )
         )
         modes.append(mode.value)
+        ds, dtheta = out.v_c * sim.control_period, out.w_c * sim.control_period
         if actuator is not None:
             actuator.command(t, out.v_c, out.w_c)
+            before = (actuator.travelled, actuator.turned)
             pose = actuator.advance(pose, t, sim.control_period)
+            ds, dtheta = actuator.travelled - before[0], actuator.turned - before[1]
         elif sim.integrator == "rk4":
             pose = integrate_unicycle_rk4(pose, out.v_c, out.w_c, sim.control_period)
         else:
             pose = integrate_unicycle_exact(pose, out.v_c, out.w_c, sim.control_period)
+        if sim.odometry:
+            odometry = measured_increment(odometry_model, ODOMETRY_BASE, ds, dtheta, sim.control_period, odometry_rng)
         if mode is ServoMode.CONVERGED and sim.stop_at_convergence:
             break
     t_end = (step + 1) * sim.control_period
@@ -347,7 +373,8 @@ def summary(result: SimResult) -> dict[str, Any]:
     plane), ``frames`` (control updates per servo mode; the final row is not an update), ``estimate``
     (the servo's last measurement: theta, e_tx and e_ty (e_t/x_i*), n*, and n*'s angle from the target's
     true normal in degrees; null if it measured nothing) and, for a law with modes, ``law_frames``
-    (updates per law mode) and ``law_mode`` (the last one).
+    (updates per law mode) and ``law_mode`` (the last one). ``odometry``: whether the servo was given
+    the wheel odometry ([sim] odometry).
     """
     tr, sc = result.trace, result.scenario
     n_points = len(sc.target_points)
@@ -387,6 +414,7 @@ def summary(result: SimResult) -> dict[str, Any]:
         "start_distance": math.hypot(sc.start.x, sc.start.y),
         "final_distance": math.hypot(float(tr.x[-1]), float(tr.y[-1])),
         "behind_target": behind,
+        "odometry": sc.sim.odometry,
         "frames": _counts(tr.modes[:-1]),
         "estimate": estimate,
         "peak_v": float(np.abs(tr.v).max()),

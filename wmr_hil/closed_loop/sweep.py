@@ -18,7 +18,9 @@ The distribution, per (target, camera, condition) cell and law:
 - conditions (``CONDITIONS``), all at 30 Hz: ``ideal`` (no noise, exact focal length, the twist done as
   sent); ``noisy`` (0.5 px, focal length believed 5 % off, the sign drawn per case); ``actuator``
   (``noisy`` with the robot's ramps, motor lag and latency, ``compare.REALISTIC_ACTUATOR``);
-  ``noise1px`` (``noisy`` at 1 px); ``focal10`` (``noisy`` with 10 % focal error).
+  ``noise1px`` (``noisy`` at 1 px); ``focal10`` (``noisy`` with 10 % focal error); ``noodom``
+  (``actuator`` without wheel odometry: the degraded case). Every other condition gives the servo the
+  simulated base's odometry ([sim] odometry, its default error model).
 
 Seeds. Case k of a cell draws its start, the sign of its focal error and the simulation's noise seed
 from ``numpy.random.default_rng([SEED_SETS[seeds], crc32(target), crc32(camera), k])``: the laws and the
@@ -118,11 +120,12 @@ CAMERAS: dict[str, dict[str, float | int]] = {
 
 class Condition(NamedTuple):
     """A simulation condition: pixel noise (px), |focal-length error| (its sign is drawn per case), and
-    whether the robot's actuator (``REALISTIC_ACTUATOR``) is on."""
+    whether the robot's actuator (``REALISTIC_ACTUATOR``) is on, and whether its odometry reaches the servo."""
 
     pixel_noise: float
     focal_error: float
     actuator: bool = False
+    odometry: bool = True
 
 
 CONDITIONS: dict[str, Condition] = {
@@ -131,6 +134,7 @@ CONDITIONS: dict[str, Condition] = {
     "actuator": Condition(0.5, 0.05, actuator=True),
     "noise1px": Condition(1.0, 0.05),
     "focal10": Condition(0.5, 0.10),
+    "noodom": Condition(0.5, 0.05, actuator=True, odometry=False),
 }
 
 #: s, the control period of every condition: the camera's 30 Hz.
@@ -200,6 +204,8 @@ def case_scenario(
     }
     if cond.actuator:
         sim.update(REALISTIC_ACTUATOR)
+    if not cond.odometry:
+        sim["odometry"] = False
     return {
         "camera": dict(CAMERAS[camera]),
         "target": {"points": [list(p) for p in TARGETS[target]]},
