@@ -84,3 +84,25 @@ def test_wrong_dictionary_finds_nothing_and_bad_names_are_refused():
         ArucoSettings(dictionary="DICT_NOPE")
     with pytest.raises(ConfigError, match="refine"):
         ArucoSettings(refine="magic")
+
+
+def test_small_markers_are_refined_where_opencv_leaves_a_corner_off() -> None:
+    """29 px markers (64 mm at 1.33 m), noise 1.5 grey levels: OpenCV's own corner is sometimes 1-2 px
+    off on the pixel grid; the edge fit moves it back (a corner's std over 30 frames was 0.57 px)."""
+    from wmr_hil.sim_backends.board_renderer import MarkerBoardRenderer
+    from wmr_hil.sim_backends.planar_textures import add_noise
+
+    from wmr_hil.geometry.camera import Intrinsics
+    from wmr_hil.kinematics.unicycle import Pose2D
+    from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
+    from wmr_hil.vision.board import board_facing, default_board
+
+    board = default_board("aruco")
+    k = Intrinsics(610.0, 610.0, 318.0, 243.0, 640, 480)
+    renderer = MarkerBoardRenderer(k, board_facing(board, 1.3, (0.06, 0.2)), "DICT_4X4_50", (0, 1, 2, 3), board.margin)
+    clean = renderer.render(Pose2D(0.0, 0.0, 0.0))
+    rng = np.random.default_rng(7)
+    detector = MarkerDetector(ArucoSettings("DICT_4X4_50", (0, 1, 2, 3)))
+    uv = np.array([detector.detect(add_noise(clean, 1.5, rng, blur_sigma=0.6)).uv for _ in range(30)])
+    assert uv.shape == (30, 16, 2)
+    assert np.linalg.norm(uv.std(axis=0), axis=1).max() < 0.1

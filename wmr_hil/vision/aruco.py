@@ -166,8 +166,8 @@ def refine_corners_by_edges(
     +-min(3 px, 0.35 of a bit) (a bit is 1/6 of the side or less, so the profile stays inside the
     black border and the white quiet zone around it). Lines are least-squares fits (total least
     squares); corner c is the intersection of the sides c-1 -> c and c -> c+1. A marker with a side
-    that fails (too few steps found, parallel lines, a corner moving more than 1.5 px) keeps its
-    input corners.
+    that fails (too few steps found, parallel lines, a corner moving more than 1.5 px or a tenth of
+    its shortest side) keeps its input corners.
     """
     out = np.array(corners, dtype=np.float64, copy=True).reshape(-1, 4, 2)
     ts = np.linspace(0.15, 0.85, samples)
@@ -205,6 +205,9 @@ def refine_corners_by_edges(
                 break
             refined[c] = np.linalg.solve(A, [d1, d2])
         else:
-            if np.linalg.norm(refined - quad, axis=1).max() <= 1.5:
+            # OpenCV's own corner can be a whole pixel or two off on a small marker (seen: 1.7 px on a
+            # 29 px marker, where its subpixel step had left it on the pixel grid)
+            side_px = float(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1).min())
+            if np.linalg.norm(refined - quad, axis=1).max() <= max(1.5, 0.1 * side_px):
                 out[m] = refined
     return out
