@@ -160,7 +160,7 @@ class Node:
         delay = 0.05
         while True:
             try:
-                self._session = open_session(self.settings)
+                self._session = open_session(self.settings, self.robot)
                 break
             except DeviceError as err:
                 if time.monotonic() + delay > deadline or self.stopping.is_set():

@@ -75,5 +75,14 @@ def can_bus(robot: str, channel: str) -> str:
     return f"{root(robot)}/can/{_checked(channel, 'CAN channel')}"
 
 
+def control(robot: str, request: str) -> str:
+    """A station's request to the robot ("stop", "mode"): the access control lets only commanders put here."""
+    return f"{root(robot)}/control/{_checked(request, 'control request')}"
+
+
+def control_all(robot: str) -> str:
+    return f"{root(robot)}/control/**"
+
+
 def everything(robot: str) -> str:
     return f"{root(robot)}/**"
