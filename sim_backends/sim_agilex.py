@@ -41,7 +41,7 @@ from wmr_hil.drivers.agilex import (
     ControlMode,
     VehicleState,
 )
-from wmr_hil.sim_backends.sim_base import ORIGIN, SimBaseSettings, SimMotion, SimulatedBase
+from wmr_hil.sim_backends.sim_base import ORIGIN, SimBaseSettings, SimulatedBase
 
 from wmr_hil.errors import ConfigError, MessageError
 from wmr_hil.kinematics.drive import Twist
@@ -102,7 +102,7 @@ class SimAgilexBase(SimulatedBase):
         self.protocol = protocol or AgilexProtocol()
         self.stats = SimAgilexStats()
         self.t = 0.0
-        self.motion = SimMotion(self.kinematics, settings.motor_tau, start)
+        self.motion = settings.motion(start)
         self.mode = START_MODES[self.options.start_mode]
         self.vehicle_state = VehicleState.NORMAL
         self.error_code = 0
@@ -135,10 +135,11 @@ class SimAgilexBase(SimulatedBase):
             self.motion.target = (0.0, 0.0)
 
     def odometers_mm(self) -> tuple[int, int]:
-        """Each side's travel, distance -/+ heading x track / 2, floored to whole mm."""
+        """Each side's travel as its encoder measured it (``SimMotion``'s error model), distance -/+
+        heading x track / 2, floored to whole mm."""
         half_track = 0.5 * self.kinematics.track_width
-        left = self.motion.distance - self.motion.turned * half_track
-        right = self.motion.distance + self.motion.turned * half_track
+        left = self.motion.measured_distance - self.motion.measured_turned * half_track
+        right = self.motion.measured_distance + self.motion.measured_turned * half_track
         return math.floor(left * 1000.0), math.floor(right * 1000.0)
 
     def step(self, dt: float) -> None:

@@ -8,9 +8,11 @@ Each ``step(dt)``:
    drive does when the host goes silent; Enable = 0 stops and disables it;
 3. moves each axis with a first-order motor lag (time constant ``motor_tau``), integrated exactly
    over the step: y(t+dt) = u + (y - u) exp(-dt/tau);
-4. integrates its true pose from the realised twist (exact arc), and the encoders, quantised to
-   ``encoder_counts_per_unit`` counts per metre (drive) or radian (steer, wheel) (3 and 4 are
-   ``SimMotion``, which every protocol's simulated base shares);
+4. integrates its true pose from the realised twist (exact arc), and the encoders, which count
+   that true motion through the odometry error model (odometry_*: 1 % radius and track errors and
+   wheel slip by default, ``kinematics.odometry``), quantised to ``encoder_counts_per_unit`` counts
+   per metre (drive) or radian (steer, wheel) (3 and 4 are ``SimMotion``, which every protocol's
+   simulated base shares);
 5. sends the feedback frames at ``feedback_rate_hz`` and BASE_STATUS at ``status_rate_hz``.
 
 No I/O but its bus and no clock of its own: time is the sum of the steps.
@@ -35,12 +37,14 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import can
+import numpy as np
 from wmr_hil.drivers.base_driver import NoOptions, load_registered, protocol_tables
 from wmr_hil.drivers.can_protocol import BaseProtocol, DriveState, counter_accepted
 
 from wmr_hil.config import section
 from wmr_hil.errors import MessageError
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics, Twist
+from wmr_hil.kinematics.odometry import EXACT_ODOMETRY, OdometryErrorModel, measured_arc
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
 
 log = logging.getLogger(__name__)
@@ -52,6 +56,15 @@ SIM_BASES: dict[str, str] = {
     "wmr": "wmr_hil.sim_backends.sim_base:SimBase",
     "cia402": "wmr_hil.sim_backends.sim_cia402:SimCia402Base",
     "agilex": "wmr_hil.sim_backends.sim_agilex:SimAgilexBase",
+}
+
+
+#: [sim_base]'s odometry_* keys of encoders that count the true motion (a test of a protocol's counting).
+EXACT_ENCODERS: dict[str, float] = {
+    "odometry_radius_error": 0.0,
+    "odometry_track_error": 0.0,
+    "odometry_slip": 0.0,
+    "odometry_slip_turn": 0.0,
 }
 
 
@@ -71,6 +84,13 @@ class SimBaseSettings:
     status_rate_hz: float = 10.0
     step_hz: float = 500.0  # the node's step rate
     pose_rate_hz: float = 100.0  # TruePose publishing rate of the node
+    # The encoders' error model (kinematics.odometry): relative radius and track errors, slip per
+    # sqrt(m) of wheel travel and per sqrt(rad) turned, the slip's seed. All 0: exact odometry.
+    odometry_radius_error: float = 0.01
+    odometry_track_error: float = 0.01
+    odometry_slip: float = 0.005
+    odometry_slip_turn: float = 0.01
+    odometry_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.kinematics not in tuple(DriveKind):
@@ -89,9 +109,23 @@ class SimBaseSettings:
         if not 1 <= self.max_counter_jump <= 15:
             raise ValueError("max_counter_jump must be in 1..15")
         self.drive_kinematics()
+        try:
+            self.odometry_error()
+        except ValueError as err:
+            raise ValueError(f"odometry_{err}") from err
 
     def drive_kinematics(self) -> DriveKinematics:
         return DriveKinematics(DriveKind(self.kinematics), self.wheel_radius, self.track_width)
+
+    def odometry_error(self) -> OdometryErrorModel:
+        """The odometry_* keys as the encoders' error model."""
+        return OdometryErrorModel(
+            self.odometry_radius_error, self.odometry_track_error, self.odometry_slip, self.odometry_slip_turn
+        )
+
+    def motion(self, start: Pose2D) -> SimMotion:
+        """The shared motion of a simulated base with these motors and encoders, from ``start``."""
+        return SimMotion(self.drive_kinematics(), self.motor_tau, start, self.odometry_error(), self.odometry_seed)
 
 
 @dataclass
@@ -158,10 +192,20 @@ class SimMotion:
     """The motion every simulated base shares, whatever it speaks: two axes (``DriveKinematics``) each
     following its target with a first-order motor lag (time constant ``motor_tau``), integrated
     exactly over a step, y(t+dt) = u + (y - u) exp(-dt/tau); the true pose from the realised twist
-    (exact arc); the axes' true positions (m or rad), which the encoders quantise; and the distance
-    travelled and angle turned by the base, from which wheel odometers are worked out."""
+    (exact arc); the axes' true positions (m or rad); and the distance travelled and angle turned by
+    the base. The encoders count the TRUE motion through ``odometry_error`` (``kinematics.odometry``'s
+    error model: radius and track errors, slip drawn from ``seed``): ``encoder_counts`` quantises the
+    axis positions they measured, ``measured_distance``/``measured_turned`` are what wheel odometers
+    built on them report. The default error model is exact: they count the true motion."""
 
-    def __init__(self, kinematics: DriveKinematics, motor_tau: float, start: Pose2D = ORIGIN) -> None:
+    def __init__(
+        self,
+        kinematics: DriveKinematics,
+        motor_tau: float,
+        start: Pose2D = ORIGIN,
+        odometry_error: OdometryErrorModel = EXACT_ODOMETRY,
+        seed: int = 0,
+    ) -> None:
         self.kinematics = kinematics
         self.motor_tau = motor_tau
         self.pose = start
@@ -169,8 +213,13 @@ class SimMotion:
         self.target = (0.0, 0.0)  # the axes' commanded speeds
         self.distance = 0.0  # arc length travelled, m (signed)
         self.turned = 0.0  # heading change, rad
+        self.measured_distance = 0.0  # the same as the encoders measure them
+        self.measured_turned = 0.0
+        self.odometry_error = odometry_error
+        self._rng = np.random.default_rng(seed)
         self._speed = [0.0, 0.0]
         self._position = [0.0, 0.0]  # true axis positions, m or rad
+        self._measured = [0.0, 0.0]  # axis positions as the encoders count them
 
     @property
     def axis_speeds(self) -> tuple[float, float]:
@@ -198,10 +247,20 @@ class SimMotion:
         self.distance += realised.v * dt
         self.turned += realised.w * dt
         self.twist = self.kinematics.twist_from_axes(self._speed[0], self._speed[1])
+        if self.odometry_error == EXACT_ODOMETRY:  # bit for bit the true positions
+            self._measured = list(self._position)
+            self.measured_distance, self.measured_turned = self.distance, self.turned
+            return
+        ds, dtheta = measured_arc(self.odometry_error, self.kinematics, realised.v * dt, realised.w * dt, self._rng)
+        for i, d in enumerate(self.kinematics.axes_from_twist(ds, dtheta)):  # linear: displacements too
+            self._measured[i] += d
+        self.measured_distance += ds
+        self.measured_turned += dtheta
 
     def encoder_counts(self, counts_per_unit: float) -> tuple[int, int]:
-        """The axes' encoders: true positions quantised to whole counts (``counts_per_unit`` per m or rad)."""
-        return math.floor(self._position[0] * counts_per_unit), math.floor(self._position[1] * counts_per_unit)
+        """The axes' encoders: the positions they measured quantised to whole counts (``counts_per_unit``
+        per m or rad)."""
+        return math.floor(self._measured[0] * counts_per_unit), math.floor(self._measured[1] * counts_per_unit)
 
 
 class SimBase(SimulatedBase):
@@ -224,7 +283,7 @@ class SimBase(SimulatedBase):
         self.protocol = protocol or BaseProtocol(self.kinematics.kind)
         self.stats = SimBaseStats()
         self.t = 0.0
-        self.motion = SimMotion(self.kinematics, settings.motor_tau, start)
+        self.motion = settings.motion(start)
         self.state = DriveState.DISABLED
         self.faults: tuple[str, ...] = ()
         self._last_counter: int | None = None

@@ -16,7 +16,7 @@ import pytest
 from wmr_hil.drivers.base_driver import BaseSettings, CanBase
 from wmr_hil.drivers.can_bus import open_bus
 from wmr_hil.drivers.zenoh_can import ZenohCanBus
-from wmr_hil.sim_backends.sim_base import SimBase, SimBaseSettings
+from wmr_hil.sim_backends.sim_base import EXACT_ENCODERS, SimBase, SimBaseSettings
 
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.transport import ZenohSettings, open_session
@@ -167,7 +167,7 @@ def test_driver_and_sim_base_over_zenoh(endpoint: str) -> None:
     base = open_bus("zenoh:base-loop", robot=ROBOT, zenoh_connect=[endpoint])
     _linked(host, base)
     _linked(base, host)
-    sim = SimBase(base, SimBaseSettings(cmd_timeout=0.3), start)
+    sim = SimBase(base, SimBaseSettings(cmd_timeout=0.3, **EXACT_ENCODERS), start)  # the bus, not the error model
     stop = threading.Event()
 
     def run_sim() -> None:

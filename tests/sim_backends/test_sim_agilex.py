@@ -17,7 +17,7 @@ from wmr_hil.drivers.agilex import (
 )
 from wmr_hil.drivers.base_driver import BaseSettings
 from wmr_hil.sim_backends.sim_agilex import SimAgilexBase, SimAgilexSettings
-from wmr_hil.sim_backends.sim_base import SimBaseSettings, sim_base_class, sim_options
+from wmr_hil.sim_backends.sim_base import EXACT_ENCODERS, SimBaseSettings, sim_base_class, sim_options
 
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
@@ -110,7 +110,8 @@ def test_a_fault_stops_it_until_cleared(bus_pair) -> None:
 @pytest.mark.parametrize("kind", ["synchro", "differential"])
 def test_odometers_count_each_sides_travel_in_whole_mm(bus_pair, kind: str) -> None:
     host, base = bus_pair
-    sim = SimAgilexBase(base, SimBaseSettings(kinematics=kind, track_width=0.5), SimAgilexSettings(start_mode="can"))
+    settings = SimBaseSettings(kinematics=kind, track_width=0.5, **EXACT_ENCODERS)  # the protocol's counting
+    sim = SimAgilexBase(base, settings, SimAgilexSettings(start_mode="can"))
     _run(sim, 2.0, host, (0.3, 0.4))
     frames = _drain(host)
     odometers = [PROTOCOL.decode_odometry(m) for m in frames if m.arbitration_id == 0x311]
@@ -157,7 +158,7 @@ def test_driver_and_simulated_base_close_the_loop(bus_pair, kind: str) -> None:
 
     clock = Clock()
     start = Pose2D(-1.0, 0.3, 0.3)
-    sim = SimAgilexBase(base, SimBaseSettings(kinematics=kind), start=start)
+    sim = SimAgilexBase(base, SimBaseSettings(kinematics=kind, **EXACT_ENCODERS), start=start)
     settings = BaseSettings(protocol="agilex", kinematics=kind, cmd_timeout=0.1)
     driver = AgilexBase(host, settings, AgilexSettings(mode_timeout=2.0), start=start, clock=clock)
     _configure_against(driver, sim)

@@ -8,7 +8,7 @@ import can
 import pytest
 from wmr_hil.drivers.base_driver import BaseSettings, CanBase
 from wmr_hil.drivers.can_protocol import BaseProtocol, DriveState
-from wmr_hil.sim_backends.sim_base import SimBase, SimBaseSettings
+from wmr_hil.sim_backends.sim_base import EXACT_ENCODERS, SimBase, SimBaseSettings
 
 from wmr_hil.kinematics.drive import DriveKind
 from wmr_hil.kinematics.unicycle import Pose2D
@@ -118,7 +118,7 @@ def test_driver_and_sim_base_agree(bus_pair, kind: str) -> None:
 
     clock = Clock()
     start = Pose2D(-1.0, 0.3, 0.3)
-    sim = SimBase(base, SimBaseSettings(kinematics=kind), start)
+    sim = SimBase(base, SimBaseSettings(kinematics=kind, **EXACT_ENCODERS), start)  # the protocol, not the error model
     driver = CanBase(host, BaseSettings(kinematics=kind, cmd_timeout=0.1), start=start, clock=clock)
     with driver:  # configured and active
         for i in range(int(3.0 / DT)):
