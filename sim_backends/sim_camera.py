@@ -7,7 +7,9 @@ board (``DotBoardRenderer``: discs of ``dot_radius`` on the [target] points) or 
 [target] points, four per marker of ``marker_ids``), on white board extending ``board_margin`` past
 the outermost points.
 
-The pose comes from ``set_pose`` (the camera process feeds it the simulated base's TruePose
+Without [target] points the board is the teach file's (``scene_from_teach``): a teach file taught
+from a board records the board's points in F*, derived from its pose in the taught image, and the
+printed dots' radius. The pose comes from ``set_pose`` (the camera process feeds it the simulated base's TruePose
 messages); until one arrives it is the scene's start pose. The frame clock is ``fps``: ``grab`` sleeps
 to the next tick and renders the newest pose then, so frames never queue; a tick missed because the
 caller was late is skipped and shows as a sequence gap (``Camera.dropped``). ``fps`` 0 renders at once,
@@ -18,6 +20,7 @@ saturation, from a field drawn once and shifted per frame), then the 8-bit round
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -31,6 +34,7 @@ from wmr_hil.sim_backends.board_renderer import DotBoardRenderer, MarkerBoardRen
 
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.teach import load_teach
 
 #: Extra rows and columns of the precomputed noise field, the range of its per-frame offsets.
 NOISE_PAD = 64
@@ -76,6 +80,25 @@ def board_renderer(grabber: GrabberSettings, settings: SimSettings, scene: Camer
         grabber.marker_ids,
         settings.board_margin,
         supersample=settings.supersample,
+    )
+
+
+def scene_from_teach(
+    grabber: GrabberSettings, settings: SimSettings, scene: CameraScene
+) -> tuple[CameraScene, SimSettings]:
+    """A scene with no [target] points: the board of [grabber] ``teach_file`` where it was taught from
+    a board (``wmr-hil teach --board``): its points in F* (``target.points``, from the board's pose in
+    the taught image), and the printed dots' radius and margin. ConfigError when there is none."""
+    target = load_teach(grabber.teach_file).target if grabber.teach_file else {}
+    points = np.asarray(target.get("points", ()), dtype=float).reshape(-1, 3)
+    if "layout" not in target or points.shape[0] < 3:
+        raise ConfigError(
+            "the simulated camera needs [target] points, or a teach file taught from a board (wmr-hil teach --board)"
+        )
+    radius = float(target.get("radius", settings.dot_radius))
+    margin = float(target.get("margin", settings.board_margin))
+    return dataclasses.replace(scene, points_star=points), dataclasses.replace(
+        settings, dot_radius=radius, board_margin=margin
     )
 
 
@@ -131,6 +154,8 @@ class SimCamera(Camera):
 
     @classmethod
     def from_settings(cls, grabber: GrabberSettings, settings: SimSettings, scene: CameraScene) -> SimCamera:
+        if scene.points_star.shape[0] == 0:
+            scene, settings = scene_from_teach(grabber, settings, scene)
         renderer = board_renderer(grabber, settings, scene)
         return cls(renderer, scene.start, grabber.fps, settings.blur, settings.noise, settings.seed)
 

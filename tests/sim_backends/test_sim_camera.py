@@ -274,3 +274,38 @@ def test_seeded_noise_repeats_over_a_sequence_and_seeds_differ() -> None:
     assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     assert not any(np.array_equal(x, z) for x, z in zip(a, c, strict=True))
     assert not any(x is y or np.shares_memory(x, y) for x, y in itertools.pairwise(a))  # fresh frames
+
+
+def test_without_target_points_the_board_of_a_board_teach_file_is_drawn(tmp_path) -> None:
+    """A teach file taught from a board (its pose in the taught image gives its points in F*) is
+    enough for the simulated camera: rendered at the goal, it shows the taught image again."""
+    import cv2
+    from wmr_hil.drivers.camera import CameraScene, GrabberSettings
+    from wmr_hil.sim_backends.board_renderer import DotBoardRenderer
+    from wmr_hil.sim_backends.sim_camera import SimCamera, SimSettings
+
+    from wmr_hil.errors import ConfigError
+    from wmr_hil.geometry.camera import Intrinsics
+    from wmr_hil.kinematics.unicycle import Pose2D
+    from wmr_hil.nodes.teach import main as teach
+    from wmr_hil.teach import load_teach
+    from wmr_hil.vision.board import board_facing, board_toml, default_board, find_board_points, load_board
+
+    (tmp_path / "board.toml").write_text(board_toml(default_board("dots")))
+    board = load_board(tmp_path / "board.toml")
+    k = Intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)
+    world = DotBoardRenderer(k, board_facing(board, 1.1, (0.1, 0.25)), board.dot_radius, board.margin)
+    cv2.imwrite(str(tmp_path / "goal.png"), world.render(Pose2D(0.0, 0.0, 0.0)))
+    (tmp_path / "robot.toml").write_text("[camera]\nfx = 600.0\nfy = 600.0\ncx = 320.0\ncy = 240.0\n")
+    args = ["--config", str(tmp_path / "robot.toml"), "--board", str(tmp_path / "board.toml")]
+    assert teach([*args, "--source", str(tmp_path / "goal.png"), "--out", str(tmp_path / "t.json")]) == 0
+    taught = load_teach(tmp_path / "t.json")
+    grabber = GrabberSettings(fps=0.0, teach_file=str(tmp_path / "t.json"))
+    camera = SimCamera.from_settings(grabber, SimSettings(), CameraScene(k, np.empty((0, 3)), Pose2D(0, 0, 0)))
+    assert camera.renderer.radius == board.dot_radius
+    seen = find_board_points(board, camera.render(Pose2D(0.0, 0.0, 0.0)))
+    assert seen.ids == taught.ids
+    np.testing.assert_allclose(seen.uv, taught.uv, atol=0.02)
+    empty = CameraScene(k, np.empty((0, 3)), Pose2D(0, 0, 0))
+    with pytest.raises(ConfigError, match="a teach file taught from a board"):
+        SimCamera.from_settings(GrabberSettings(fps=0.0), SimSettings(), empty)

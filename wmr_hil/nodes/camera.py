@@ -339,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
         overrides = grabber_overrides(args)
         settings = grabber_settings(data, overrides)
         own = backend_settings(settings, data, overrides)  # [grabber.<backend>]: its keys checked first too
-        scene = scene_from_config(data, need_target=settings.backend == "sim" or not settings.teach_file)
+        scene = scene_from_config(data, need_target=not settings.teach_file)
         taught, intrinsics = taught_image(settings, scene)
         pipeline = build_pipeline(settings, taught, intrinsics)
         camera = camera_backend(settings.backend).from_settings(settings, own, scene)

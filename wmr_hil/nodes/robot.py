@@ -110,7 +110,7 @@ def build_parts(data: dict[str, Any], args: argparse.Namespace) -> RobotParts:
     """The three parts from one config document, as their own processes would build them."""
     overrides = camera.grabber_overrides(args)
     grabber = grabber_settings(data, overrides)
-    scene = camera.scene_from_config(data, need_target=grabber.backend == "sim" or not grabber.teach_file)
+    scene = camera.scene_from_config(data, need_target=not grabber.teach_file)
     taught, intrinsics = camera.taught_image(grabber, scene)
     drive = base_config(data, {"can": args.can})
     return RobotParts(
