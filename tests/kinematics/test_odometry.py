@@ -15,7 +15,10 @@ from wmr_hil.kinematics.odometry import (
     NO_MOTION,
     OdometryErrorModel,
     OdometryIncrement,
+    OdometrySample,
     OdometryState,
+    OdometryTrack,
+    arc_between,
     increment_std,
     increment_sum,
     measured_arc,
@@ -169,3 +172,74 @@ def test_increments_add_and_none_is_unknown() -> None:
     assert total == pytest.approx((0.05, 0.03, 0.75, 0.005, 0.005))
     assert increment_sum(NO_MOTION, a) == a
     assert increment_sum(None, a) is None and increment_sum(a, None) is None
+
+
+@given(st.floats(-2, 2), st.floats(-2, 2), st.floats(-3, 3), st.floats(-1, 1), st.floats(-3, 3))
+def test_arc_between_inverts_pose_after_arc(x: float, y: float, th: float, ds: float, dtheta: float) -> None:
+    start = Pose2D(x, y, th)
+    got = arc_between(start, pose_after_arc(start, ds, dtheta))
+    assert got == pytest.approx((ds, dtheta), abs=1e-9)
+
+
+MS = 1_000_000
+
+
+def recorded_track(v: float, w: float, period_ms: int = 10, n: int = 100, t0_ms: int = 1000) -> OdometryTrack:
+    """What a driver publishes for a base driving at (v, w): its integrated pose every period_ms."""
+    track = OdometryTrack(kinematics=DIFF)
+    pose = Pose2D(0.5, -0.2, 0.3)
+    for k in range(n):
+        track.add(OdometrySample((t0_ms + k * period_ms) * MS, pose, v, w))
+        pose = pose_after_arc(pose, v * period_ms / 1000, w * period_ms / 1000)
+    return track
+
+
+@pytest.mark.parametrize(("v", "w"), [(0.3, 0.5), (-0.2, 0.0), (0.0, -1.0)])
+def test_the_motion_between_two_capture_stamps_of_a_constant_arc(v: float, w: float) -> None:
+    # Frames at 30 Hz, off the samples' 10 ms grid: the arc is exact, whatever the stamps.
+    track = recorded_track(v, w)
+    t0, t1 = 1003 * MS + 333_333, 1036 * MS + 666_667
+    inc = track.increment(t0, t1)
+    assert inc is not None
+    dt = (t1 - t0) * 1e-9
+    assert (inc.ds, inc.dtheta, inc.dt) == pytest.approx((v * dt, w * dt, dt), abs=1e-12)
+    assert (inc.ds_std, inc.dtheta_std) == increment_std(track.model, DIFF, inc.ds, inc.dtheta)
+
+
+def test_a_changing_twist_is_summed_sample_by_sample() -> None:
+    track = OdometryTrack()
+    pose, arcs = Pose2D(0.0, 0.0, 0.0), [(0.01, 0.0), (0.012, 0.02), (-0.004, 0.05), (0.0, -0.03)]
+    track.add(OdometrySample(0, pose, 0.0, 0.0))
+    for k, (ds, dtheta) in enumerate(arcs, start=1):
+        pose = pose_after_arc(pose, ds, dtheta)
+        track.add(OdometrySample(k * 10 * MS, pose, 0.0, 0.0))
+    inc = track.increment(0, 40 * MS)
+    assert inc is not None
+    assert (inc.ds, inc.dtheta) == pytest.approx((sum(a[0] for a in arcs), sum(a[1] for a in arcs)), abs=1e-12)
+    half = track.increment(5 * MS, 25 * MS)  # half of the first arc, the second, half of the third
+    assert half is not None and half.ds == pytest.approx(0.005 + 0.012 - 0.002, abs=1e-12)
+
+
+def test_stale_missing_or_gapped_odometry_is_none() -> None:
+    track = recorded_track(0.3, 0.2, n=10)  # samples at 1000..1090 ms
+    assert track.increment(990 * MS, 1020 * MS) is None  # before the first sample
+    assert track.increment(1050 * MS, 1050 * MS) is None  # no interval
+    lead = track.increment(1080 * MS, 1130 * MS)  # 40 ms past the newest: along its twist
+    assert lead is not None and lead.ds == pytest.approx(0.3 * 0.05, abs=1e-12)
+    assert track.increment(1080 * MS, 1141 * MS) is None  # 51 ms past it: stale
+    track.add(OdometrySample(1300 * MS, Pose2D(0.0, 0.0, 0.0), 0.0, 0.0))  # 210 ms without a sample
+    assert track.increment(1080 * MS, 1295 * MS) is None
+    assert track.increment(1070 * MS, 1300 * MS) is None
+    assert track.increment(1010 * MS, 1040 * MS) is not None
+    assert OdometryTrack().increment(0, MS) is None
+
+
+def test_old_samples_are_ignored_and_forgotten() -> None:
+    track = recorded_track(0.3, 0.0, n=300)  # 3 s of samples: the first second is forgotten
+    assert track.increment(1000 * MS, 1100 * MS) is None
+    assert track.increment(3500 * MS, 3600 * MS) is not None
+    newest = track.newest_ns
+    track.add(OdometrySample(newest - MS, Pose2D(9.0, 9.0, 0.0), 0.0, 0.0))
+    assert track.ignored == 1 and track.newest_ns == newest
+    track.clear()
+    assert track.increment(3500 * MS, 3600 * MS) is None

@@ -34,11 +34,19 @@ measures ds on its drive wheels and dtheta on the turret's own encoder, so it ha
 
 The standard deviations a measured increment carries (``increment_std``) treat e_r and e_b as
 calibration residuals of one standard deviation each: they are what the robot does not know.
+
+Between two camera frames the servo has the base driver's odometry (its integrated pose, stamped,
+at the feedback rate), not the frames' own: ``OdometryTrack`` keeps the recent samples and measures
+the motion between two capture stamps, the pose at each stamp moved along the arc between the two
+samples around it (``arc_between``, the inverse of ``pose_after_arc``).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
+from bisect import bisect_right
+from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -189,6 +197,127 @@ def measured_increment(
     with the standard deviations ``increment_std`` computes from the measured arc (what a robot knows)."""
     ds_m, dtheta_m = measured_arc(model, kinematics, ds, dtheta, rng)
     return OdometryIncrement(ds_m, dtheta_m, dt, *increment_std(model, kinematics, ds_m, dtheta_m))
+
+
+def arc_between(start: Pose2D, end: Pose2D) -> tuple[float, float]:
+    """(ds, dtheta) of the arc from ``start`` to ``end``: the inverse of ``pose_after_arc``.
+
+    dtheta is the wrapped heading change; ds the chord's length along the mid heading theta + dtheta/2
+    divided by sinc(dtheta/2), signed (negative backwards). A displacement across the mid heading, which
+    no arc has, is left out (the base cannot move sideways).
+    """
+    dtheta = (end.theta - start.theta + math.pi) % (2.0 * math.pi) - math.pi
+    heading = start.theta + 0.5 * dtheta
+    along = (end.x - start.x) * math.cos(heading) + (end.y - start.y) * math.sin(heading)
+    return along / _sinc(0.5 * dtheta), dtheta
+
+
+class OdometrySample(NamedTuple):
+    """One odometry message: its stamp (ns), the base's integrated pose and its measured twist."""
+
+    stamp_ns: int
+    pose: Pose2D
+    v: float
+    w: float
+
+
+#: ns: two samples farther apart than this leave the motion between them unknown (a lost message
+#: stream, a restarted driver); a frame stamped later than the newest sample by more than
+#: MAX_ODOMETRY_LEAD_NS is not measured (the odometry is stale); KEEP_ODOMETRY_NS of samples are kept.
+MAX_ODOMETRY_GAP_NS = 200_000_000
+MAX_ODOMETRY_LEAD_NS = 50_000_000
+KEEP_ODOMETRY_NS = 2_000_000_000
+
+
+class OdometryTrack:
+    """The base's recent odometry samples, and the motion they measured between two stamps.
+
+    ``add`` takes samples in stamp order (an older or equal stamp is ignored and counted in
+    ``ignored``); ``pose_at`` interpolates along the arc between the samples around a stamp, and
+    extrapolates along the newest sample's twist up to ``max_lead_ns`` past it; ``increment`` sums the
+    arcs between two stamps through every sample between them, with ``increment_std`` of ``model``
+    and ``kinematics`` (what this robot's odometry is believed to do). Unknown motion is None.
+    """
+
+    def __init__(
+        self,
+        model: OdometryErrorModel | None = None,
+        kinematics: DriveKinematics | None = None,
+        max_gap_ns: int = MAX_ODOMETRY_GAP_NS,
+        max_lead_ns: int = MAX_ODOMETRY_LEAD_NS,
+        keep_ns: int = KEEP_ODOMETRY_NS,
+    ) -> None:
+        self.model = model if model is not None else OdometryErrorModel()
+        self.kinematics = kinematics if kinematics is not None else DriveKinematics()
+        self.max_gap_ns = max_gap_ns
+        self.max_lead_ns = max_lead_ns
+        self.keep_ns = keep_ns
+        self.ignored = 0
+        self._samples: deque[OdometrySample] = deque()
+        self._stamps: deque[int] = deque()
+
+    @property
+    def newest_ns(self) -> int | None:
+        return self._stamps[-1] if self._stamps else None
+
+    def add(self, sample: OdometrySample) -> None:
+        if self._stamps and sample.stamp_ns <= self._stamps[-1]:
+            self.ignored += 1
+            return
+        self._samples.append(sample)
+        self._stamps.append(sample.stamp_ns)
+        while self._stamps[0] < sample.stamp_ns - self.keep_ns:
+            self._samples.popleft()
+            self._stamps.popleft()
+
+    def clear(self) -> None:
+        """Forget every sample (the driver restarted: its pose starts anew)."""
+        self._samples.clear()
+        self._stamps.clear()
+
+    def _index(self, stamp_ns: int) -> int | None:
+        """k with stamp(k) <= stamp_ns < stamp(k + 1) (or k the newest within max_lead_ns), else None."""
+        if not self._stamps or stamp_ns < self._stamps[0]:
+            return None
+        k = bisect_right(self._stamps, stamp_ns) - 1
+        if k == len(self._stamps) - 1:
+            return k if stamp_ns - self._stamps[k] <= self.max_lead_ns else None
+        return k if self._stamps[k + 1] - self._stamps[k] <= self.max_gap_ns else None
+
+    def _pose_from(self, k: int, stamp_ns: int) -> Pose2D:
+        a = self._samples[k]
+        if stamp_ns == a.stamp_ns:
+            return a.pose
+        if k == len(self._samples) - 1:  # past the newest: along its twist
+            dt = (stamp_ns - a.stamp_ns) * 1e-9
+            return pose_after_arc(a.pose, a.v * dt, a.w * dt)
+        b = self._samples[k + 1]
+        f = (stamp_ns - a.stamp_ns) / (b.stamp_ns - a.stamp_ns)
+        ds, dtheta = arc_between(a.pose, b.pose)
+        return pose_after_arc(a.pose, f * ds, f * dtheta)
+
+    def pose_at(self, stamp_ns: int) -> Pose2D | None:
+        """The odometry's pose at ``stamp_ns`` (class docstring), None where it is not known."""
+        k = self._index(stamp_ns)
+        return None if k is None else self._pose_from(k, stamp_ns)
+
+    def increment(self, t0_ns: int, t1_ns: int) -> OdometryIncrement | None:
+        """The motion from t0_ns to t1_ns (t1 > t0): the arcs between the poses at the two stamps and
+        every sample between them, summed; None if any part of the interval is not covered."""
+        k0, k1 = self._index(t0_ns), self._index(t1_ns)
+        if k0 is None or k1 is None or t1_ns <= t0_ns:
+            return None
+        if any(self._stamps[k + 1] - self._stamps[k] > self.max_gap_ns for k in range(k0, k1)):
+            return None
+        poses = [self._pose_from(k0, t0_ns)]
+        poses += [self._samples[k].pose for k in range(k0 + 1, k1 + 1)]
+        poses.append(self._pose_from(k1, t1_ns))
+        ds = dtheta = 0.0
+        for a, b in itertools.pairwise(poses):
+            step = arc_between(a, b)
+            ds, dtheta = ds + step[0], dtheta + step[1]
+        std = increment_std(self.model, self.kinematics, ds, dtheta)
+        return OdometryIncrement(ds, dtheta, (t1_ns - t0_ns) * 1e-9, *std)
 
 
 def wrapped_delta(new: int, old: int, bits: int = 32) -> int:
