@@ -54,8 +54,9 @@ def bus_opener(spec: str, robot: str, session: Any | None) -> Callable[[], can.B
 
 class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Every verb's ``--help``: each option's default after its help, ``(default: ...)``. An option
-    without one (None) whose help names a config table ([grabber] ...) takes it from ``--config``,
-    else that table's built-in default (deploy/wmr-hil.toml shows them), and says so."""
+    without one (None) whose help names its config key ("[grabber.sim] noise ...", "... ([grabber]
+    backend)") takes it from ``--config``, else that table's built-in default (deploy/wmr-hil.toml
+    shows them), and says so."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
         text = action.help or ""
@@ -65,6 +66,7 @@ class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if action.dest == "config" or (action.nargs == 0 and action.default in (False, None)):
             return text  # a flag: off unless given
         if action.default is None:
-            return f"{text} (default: from --config, else built in)" if "[" in text else text
+            names_key = text.startswith("[") or "([" in text  # "[grabber.sim] noise ...", "... ([grabber] backend)"
+            return f"{text} (default: from --config, else built in)" if names_key else text
         shown = "%(default)r" if isinstance(action.default, str) else "%(default)s"
         return f"{text} (default: {shown})"

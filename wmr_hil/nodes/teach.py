@@ -372,12 +372,12 @@ def main(argv: list[str] | None = None) -> int:
                 settings = dataclasses.replace(
                     settings, target=board.kind, dictionary=board.dictionary, marker_ids=board.marker_ids
                 )
+            own = backend_settings(settings, data, overrides)  # an option the backend ignores: refused first
             # a board needs no [target]; the simulated camera does, to draw it
             scene = scene_from_config(data, need_target=board is None or settings.backend == "sim")
             pose = _pose(args.pose, scene.start)
             if settings.backend == "sim" and settings.fps == GrabberSettings.fps and args.fps is None:
                 settings = dataclasses.replace(settings, fps=0.0)  # a still scene: no frame clock to wait for
-            own = backend_settings(settings, data, overrides)
             if board is not None and settings.backend == "sim" and pose != GOAL:
                 raise ConfigError("teach --board: the simulated camera teaches at the goal only (--pose goal)")
             camera = camera_backend(settings.backend).from_settings(settings, own, scene)
