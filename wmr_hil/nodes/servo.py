@@ -21,6 +21,12 @@ the stall's length old onto CAN. A frame is stale when it reaches the servo more
 the last one answered is never answered after it. Both are dropped, counted in Health ``dropped``
 and logged once per episode. Tracks that stop coming, and a lost router, are logged once when they
 start and once when they end.
+
+The base driver's odometry (``topics.odometry``) is subscribed to in both layouts: the motion between
+two answered frames, measured at their capture stamps (``kinematics.odometry.OdometryTrack``), goes
+to the servo step with the second frame. Missing or stale odometry gives the law None (it predicts
+with the twist it sent): counted in ``odometry_missing``, logged once as "odometry: missing", and
+Health WARN meanwhile.
 """
 
 from __future__ import annotations
@@ -44,10 +50,13 @@ from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+from wmr_hil.kinematics.odometry import OdometryIncrement, OdometrySample, OdometryTrack
+from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import (
     U64_MAX,
     HealthLevel,
     NormalSourceCode,
+    Odometry,
     PointTracks,
     RejectCounter,
     ServoModeCode,
@@ -182,10 +191,14 @@ class ServoProcess:
         subscribe: bool = True,
         on_command: Callable[[VelocityCommand], None] | None = None,
         max_track_age: float = ServoSettings.max_track_age,
+        odometry: OdometryTrack | None = None,
     ) -> None:
         """``subscribe=False``: tracks come from ``handle`` calls only (a camera in this process).
         ``on_command``: gets each command before it is published (a motor driver in this process).
-        ``max_track_age``: s a frame may arrive later than the stream's fastest (TrackFreshness)."""
+        ``max_track_age``: s a frame may arrive later than the stream's fastest (TrackFreshness).
+        ``odometry``: the base driver's odometry (subscribed to in either case), measured between two
+        answered frames' capture stamps and given to the servo step; default an ``OdometryTrack``
+        with the default error model."""
         self.node = node
         self.latency_log = latency_log
         self.servo = servo
@@ -204,6 +217,13 @@ class ServoProcess:
         self._published_ns = 0  # when the last command went out
         self._lock = threading.Lock()
         self.last_output: ServoOutput | None = None
+        self.odometry = odometry if odometry is not None else OdometryTrack()
+        self.odometry_missing = 0  # frames answered without odometry (stale or none): None to the law
+        self.odometry_episode = EpisodeLog(log, "odometry: missing, the law predicts with the twist it sent")
+        self._odometry_rejects = RejectCounter(log)
+        self._odometry_lock = threading.Lock()  # samples arrive in Zenoh's thread, frames in another
+        self._odometry_seq: int | None = None
+        self._last_frame_stamp_ns: int | None = None  # capture stamp of the last frame answered
         self._last_frame_seq: int | None = None
         self._on_command = on_command
         # The task's clock starts at the first frame answered. A peer learns the others' subscriptions
@@ -217,6 +237,7 @@ class ServoProcess:
         if subscribe:
             declare = node.subscribe_latest if newest_only else node.subscribe
             declare(topics.tracks(node.robot, camera), self.on_tracks)
+        node.subscribe(topics.odometry(node.robot), self.on_odometry)
 
     def on_tracks(self, sample: zenoh.Sample) -> None:
         received_ns = time.time_ns()
@@ -226,6 +247,36 @@ class ServoProcess:
             self.node.counters.rejected = self.rejects.total
             return
         self.take(msg, received_ns)
+
+    def on_odometry(self, sample: zenoh.Sample) -> None:
+        msg = self._odometry_rejects.decode(Odometry, sample.payload.to_bytes(), str(sample.key_expr))
+        if msg is not None:
+            self.add_odometry(msg)
+
+    def add_odometry(self, msg: Odometry) -> None:
+        """One odometry message from the base driver; a sequence that starts again (a restarted
+        driver, its pose anew) forgets the samples before it."""
+        with self._odometry_lock:
+            newest = self.odometry.newest_ns
+            if self._odometry_seq is not None and msg.seq < self._odometry_seq and (newest or 0) < msg.stamp_ns:
+                self.odometry.clear()  # a lower seq, newer stamp: the driver restarted (a reordered one is older)
+            self._odometry_seq = msg.seq
+            self.odometry.add(OdometrySample(msg.stamp_ns, Pose2D(msg.x, msg.y, msg.theta), msg.v, msg.w))
+
+    def odometry_increment(self, stamp_ns: int) -> OdometryIncrement | None:
+        """The base's motion from the last answered frame's capture stamp to ``stamp_ns`` (None: the
+        first frame, or odometry missing or stale, counted in ``odometry_missing`` and logged once)."""
+        previous, self._last_frame_stamp_ns = self._last_frame_stamp_ns, stamp_ns
+        if previous is None:
+            return None
+        with self._odometry_lock:
+            increment = self.odometry.increment(previous, stamp_ns)
+        if increment is None:
+            self.odometry_missing += 1
+            self.odometry_episode.start(f"frame stamped {stamp_ns}")
+        else:
+            self.odometry_episode.end()
+        return increment
 
     def take(self, msg: PointTracks, received_ns: int | None = None) -> None:
         """Answer one frame's tracks (decoded here, or handed over by a camera in this process),
@@ -265,7 +316,7 @@ class ServoProcess:
 
     def handle(self, msg: PointTracks) -> ServoOutput:
         m = m_from_pixels(msg.uv, self.intrinsics) if msg.ids else msg.uv.reshape(0, 2)
-        out = self.servo.update(msg.ids, m.reshape(-1, 3), msg.stamp_ns * 1e-9)
+        out = self.servo.update(msg.ids, m.reshape(-1, 3), msg.stamp_ns * 1e-9, self.odometry_increment(msg.stamp_ns))
         self._seq = (self._seq + 1) & U64_MAX  # wraps after 2**64 commands (never, at any frame rate)
         cmd = VelocityCommand(time.time_ns(), self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq)
         if self._on_command is not None:
@@ -353,6 +404,7 @@ def main(argv: list[str] | None = None) -> int:
                     missing.end()
                 if now - last_health >= 1.0:
                     quiet = process.rejects.total == 0 and not missing.active and not node.router_lost
+                    quiet = quiet and not process.odometry_episode.active  # "odometry: missing" is WARN
                     node.publish_health(HealthLevel.OK if quiet else HealthLevel.WARN)
                     last_health = now
             sdnotify.stopping()
