@@ -28,13 +28,18 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     """Parse a TOML file; ConfigError (with the path) when unreadable or invalid."""
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            data = tomllib.load(f)
     except OSError as err:
         raise ConfigError(f"cannot read config {path}: {err.strerror}") from err
     except UnicodeDecodeError as err:  # tomllib reads UTF-8 only; a binary file fails here, not in the parser
         raise ConfigError(f"config {path} is not a text (UTF-8) file: byte {err.start} is not UTF-8") from err
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"config {path} is not valid TOML: {err}") from err
+    if isinstance(data.get("target"), dict) and "board" in data["target"]:
+        from wmr_hil.vision.board import expand_target_board  # cv2: only a config placing a board needs it
+
+        data = expand_target_board(data, Path(path).parent)
+    return data
 
 
 def _coerce(where: str, value: Any, kind: Any) -> Any:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from wmr_hil.sim_backends.planar_textures import board_texture, look_at, warp_texture
 
+from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.nodes import target
 from wmr_hil.vision.board import Board, load_board
@@ -119,3 +120,28 @@ def test_check_needs_a_board(tmp_path: Path) -> None:
     with pytest.raises(SystemExit) as exc:
         target.main(["--check", str(tmp_path / "x.png")])
     assert exc.value.code == 2
+
+
+def test_a_scenario_places_a_board_file(tmp_path: Path) -> None:
+    """[target] board = FILE, distance, centre: the board's points in F* and its [grabber] keys, for the
+    scenario loader and every verb's --config alike; teach --from-scenario then sees the board's ids."""
+    from wmr_hil.closed_loop.scenario import load_scenario
+    from wmr_hil.config import load_toml
+    from wmr_hil.nodes.teach import main as teach
+    from wmr_hil.teach import load_teach
+    from wmr_hil.vision.board import board_facing
+
+    _, board_path = _write(tmp_path, "aruco")
+    board = load_board(board_path)
+    scenario = tmp_path / "scenario.toml"
+    scenario.write_text(f'[target]\nboard = "{board_path.name}"\ndistance = 1.5\ncentre = [0.1, 0.3]\n')
+    expected = board_facing(board, 1.5, (0.1, 0.3))
+    np.testing.assert_allclose(load_scenario(scenario).target_points, expected)
+    data = load_toml(scenario)
+    assert data["grabber"]["target"] == "aruco" and data["grabber"]["marker_ids"] == [0, 1, 2, 3]
+    out = tmp_path / "teach.json"
+    assert teach(["--from-scenario", str(scenario), "--out", str(out)]) == 0
+    assert load_teach(out).ids == board.point_ids
+    scenario.write_text(f'[target]\nboard = "{board_path.name}"\npoints = [[1, 0, 0]]\n')
+    with pytest.raises(ConfigError, match=r"\[target\] with a board takes"):
+        load_toml(scenario)

@@ -232,4 +232,8 @@ def load_scenario(path: str | Path | None) -> Scenario:
         raise ConfigError(f"scenario {path} is not a text (UTF-8) file: byte {err.start} is not UTF-8") from err
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"scenario {path} is not valid TOML: {err}") from err
+    if isinstance(data.get("target"), dict) and "board" in data["target"]:
+        from wmr_hil.vision.board import expand_target_board  # [target] board = FILE: its points, its [grabber]
+
+        data = expand_target_board(data, Path(path).parent)
     return scenario_from_dict(data)

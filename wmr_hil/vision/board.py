@@ -380,3 +380,46 @@ def find_board_points(board: Board, image: NDArray[np.uint8], refine: str = "edg
     from wmr_hil.vision.aruco import ArucoSettings, MarkerDetector
 
     return MarkerDetector(ArucoSettings(board.marker_dictionary, board.marker_ids, refine)).detect(image)
+
+
+#: [target]'s keys when it names a board file instead of listing points (a scenario's world)
+TARGET_BOARD_KEYS = ("board", "distance", "centre")
+
+
+def expand_target_board(data: Mapping[str, Any], base_dir: str | Path = ".") -> dict[str, Any]:
+    """A config document whose [target] places a board file, written out as the rest of the stack reads it.
+
+    ``[target] board = "target.board.toml"`` (relative to ``base_dir``, the config's folder),
+    ``distance`` (m, default 2) and ``centre`` ([Y left, Z up] m of the ink's centre, default [0, 0]):
+    the board upright on a wall facing F* (``board_facing``). The result has [target] ``points`` (F*,
+    paper frame, ``point_ids`` order), and [grabber] ``target``, ``dictionary``, ``marker_ids`` and
+    [grabber.sim] ``dot_radius`` and ``board_margin`` from the board wherever the document gives none.
+    A document whose [target] names no board is returned as it is."""
+    target = data.get("target")
+    if not isinstance(target, Mapping) or "board" not in target:
+        return dict(data)
+    unknown = sorted(set(target) - set(TARGET_BOARD_KEYS))
+    if unknown:
+        raise ConfigError(f"[target] with a board takes {list(TARGET_BOARD_KEYS)}, not {unknown} (no points)")
+    path = Path(base_dir) / str(target["board"])
+    board = load_board(path)
+    distance = target.get("distance", 2.0)
+    centre = target.get("centre", [0.0, 0.0])
+    ok_centre = isinstance(centre, list) and len(centre) == 2 and all(isinstance(v, int | float) for v in centre)
+    if not isinstance(distance, int | float) or not distance > 0 or not ok_centre:
+        raise ConfigError("[target] distance must be > 0 (m) and centre [Y, Z] (m)")
+    points = board_facing(board, float(distance), (float(centre[0]), float(centre[1])))
+    out = {k: v for k, v in data.items()}
+    out["target"] = {"points": points.tolist()}
+    grabber = dict(out.get("grabber", {}))
+    grabber.setdefault("target", board.kind)
+    if board.kind != "dots":
+        grabber.setdefault("dictionary", board.marker_dictionary)
+        grabber.setdefault("marker_ids", list(board.marker_ids))
+    sim = dict(grabber.get("sim", {}))
+    if board.kind == "dots":
+        sim.setdefault("dot_radius", board.dot_radius)
+    sim.setdefault("board_margin", board.margin)
+    grabber["sim"] = sim
+    out["grabber"] = grabber
+    return out
