@@ -25,7 +25,8 @@ Safety (ros2_canopen issue 288, "the robot keeps moving" when the application di
 - The host produces its heartbeat (0x700 + host_node_id, state 0x05 operational) from ``update``, the
   driver's own loop, and not from a kernel task: a frozen host (SIGSTOP, a deadlock) then falls silent
   like a dead one, and each drive's consumer (0x1016) runs out and applies 0x6007 (quick stop). The
-  SYNC may go on from the kernel; without the heartbeat it moves nothing.
+  SYNC may go on from the kernel; without the heartbeat it moves nothing. Only while the driver blocks
+  in its SDO sequences (start, walk, fault reset) does a helper thread beat for it.
 - The host consumes every drive's heartbeat (0x1017): a drive silent for ``drive_timeout``, or not
   operational, or an EMCY, or a statusword that left OPERATION ENABLED (a fault), trips the driver:
   every drive gets quick stop (controlword 0x02, velocity 0) from then on, whatever is commanded.
@@ -52,7 +53,8 @@ import math
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from enum import Enum
 from importlib import resources
@@ -347,10 +349,11 @@ class Cia402Base(BaseDriver):
                 self._configure_drive(drive)
             self._send_heartbeat(self._clock())  # the drives' consumers start at the first one
             self._heartbeat_running = True
-            for drive in self.drives:
-                drive.nmt.state = "OPERATIONAL"
-            self.network.sync.start(self.options.sync_period)
-            self._wait_heard()
+            with self._heartbeat_meanwhile():
+                for drive in self.drives:
+                    drive.nmt.state = "OPERATIONAL"
+                self.network.sync.start(self.options.sync_period)
+                self._wait_heard()
         except Exception:
             self._heartbeat_running = False
             self.network.sync.stop()
@@ -365,12 +368,7 @@ class Cia402Base(BaseDriver):
         )
 
     def _sdo(self, drive: canopen.RemoteNode, what: str, action: Callable[[], Any]) -> Any:
-        """``action`` (an SDO transfer), its failure a DeviceError naming the drive and ``what``. The host's
-        heartbeat goes on between transfers: configuring and walking two drives over SDO outlasts their
-        consumer time."""
-        now = self._clock()
-        if self._heartbeat_running and now >= self._next_heartbeat:
-            self._send_heartbeat(now)
+        """``action`` (an SDO transfer), its failure a DeviceError naming the drive and ``what``."""
         try:
             return action()
         except SdoError as err:
@@ -531,8 +529,9 @@ class Cia402Base(BaseDriver):
     def _on_activate(self) -> None:
         if self.fault is not None:
             raise DeviceError(f"the drives are stopped ({self.fault}): reset_fault() first")
-        for drive in self.drives:
-            self._enable(drive)
+        with self._heartbeat_meanwhile():
+            for drive in self.drives:
+                self._enable(drive)
         with self._rx_lock:
             self._cycle.clear()
             self._alarms.clear()  # a drive disabled while inactive left operation enabled: not a trip
@@ -547,25 +546,50 @@ class Cia402Base(BaseDriver):
         with self._lock:
             if self._target.v != 0.0 or self._target.w != 0.0:
                 raise CommandError("fault reset refused: a non-zero command stands; command zero first")
-            for drive in self.drives:
-                if self._state(drive) in (State402.FAULT, State402.FAULT_REACTION_ACTIVE):
-                    self._write(drive, 0x6040, 0, 0x00)
-                    self._write(drive, 0x6040, 0, CW_FAULT_RESET)  # the 0 -> 1 edge of bit 7
-                    self._wait_state(
-                        drive, lambda s: s not in (State402.FAULT, State402.FAULT_REACTION_ACTIVE), "fault reset"
-                    )
-            now = self._clock()
-            with self._rx_lock:
-                self._alarms.clear()
-                self._cycle.clear()
-                for drive in self.drives:
-                    self._heard[drive.id] = now  # the silent drive gets a full drive_timeout to be heard again
-            if self.active:
-                for drive in self.drives:
-                    self._enable(drive)
+            with self._heartbeat_meanwhile():
+                self._reset_and_walk()
             log.warning("fault reset by the operator (was: %s)", self.fault)
             self.fault = None
             self._rx.put(self._base_status())
+
+    def _reset_and_walk(self) -> None:
+        for drive in self.drives:
+            if self._state(drive) in (State402.FAULT, State402.FAULT_REACTION_ACTIVE):
+                self._write(drive, 0x6040, 0, 0x00)
+                self._write(drive, 0x6040, 0, CW_FAULT_RESET)  # the 0 -> 1 edge of bit 7
+                self._wait_state(
+                    drive, lambda s: s not in (State402.FAULT, State402.FAULT_REACTION_ACTIVE), "fault reset"
+                )
+        now = self._clock()
+        with self._rx_lock:
+            self._alarms.clear()
+            self._cycle.clear()
+            for drive in self.drives:
+                self._heard[drive.id] = now  # the silent drive gets a full drive_timeout to be heard again
+        if self.active:
+            for drive in self.drives:
+                self._enable(drive)
+
+    @contextmanager
+    def _heartbeat_meanwhile(self) -> Iterator[None]:
+        """The host's heartbeat from a helper thread while the driver blocks in SDO transfers (the start,
+        the walk, a fault reset: on a slow or loaded bus longer than a consumer time). Only for as long
+        as the driver is at that work: elsewhere the heartbeat is the loop's (``update``), so a loop that
+        stops falls silent."""
+        stop = threading.Event()
+
+        def beat() -> None:
+            while not stop.wait(self.options.heartbeat_period):
+                self._transmit_heartbeat()
+
+        thread = threading.Thread(target=beat, name="cia402-heartbeat", daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
+        self._next_heartbeat = self._clock()  # the loop's next update() sends the next one
 
     # --- commands --------------------------------------------------------------------------------------
 
@@ -610,6 +634,9 @@ class Cia402Base(BaseDriver):
 
     def _send_heartbeat(self, now: float) -> None:
         self._next_heartbeat = max(self._next_heartbeat + self.options.heartbeat_period, now)
+        self._transmit_heartbeat()
+
+    def _transmit_heartbeat(self) -> None:
         try:
             self.bus.send(self._host_heartbeat, timeout=self.options.heartbeat_period / 4)
         except can.CanError as err:
