@@ -37,6 +37,7 @@ from wmr_hil import sdnotify
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import BaseSettings, base_config, driver_from_settings
 from wmr_hil.drivers.camera import Camera, GrabberSettings, camera_from_config, grabber_settings
+from wmr_hil.kinematics.odometry import OdometryTrack
 from wmr_hil.messages import HealthLevel
 from wmr_hil.nodes import base, camera, servo
 from wmr_hil.nodes.process import DefaultsFormatter, bus_opener, exits_with
@@ -176,6 +177,7 @@ def serve(
         subscribe=False,
         on_command=commands.apply,
         max_track_age=setup.settings.max_track_age,
+        odometry=OdometryTrack(kinematics=parts.base.drive_kinematics()),  # the driver's odometry, via Zenoh
     )
     camera_process = camera.CameraProcess(camera_node, frames, parts.pipeline, grabber, camera_log)
     stack.callback(camera_process.close)
