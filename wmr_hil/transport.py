@@ -216,9 +216,12 @@ class ZenohSettings:
 
 #: What a reader of a topic sends the router (ingress): its subscriber's and liveliness
 #: subscriber's declarations and queries; and what the router forwards it (egress): the samples,
-#: tokens and replies. A put from it is not among them: reading never lets a station command.
+#: tokens and replies, and the declarations of the subscribers behind the router. A Zenoh client
+#: sends a put only where the router declared a subscriber: without those declarations a station's
+#: put (a commander's stop) would never leave it, and an observer's would never reach the router to
+#: be denied and counted. A put from a reader is not among them: reading never lets a station command.
 _READ_INGRESS = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"]
-_READ_EGRESS = ["put", "delete", "liveliness_token", "reply"]
+_READ_EGRESS = ["put", "delete", "liveliness_token", "reply", "declare_subscriber"]
 
 
 def command_keys(robot: str) -> list[str]:

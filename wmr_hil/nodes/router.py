@@ -35,15 +35,22 @@ log = logging.getLogger("wmr_hil.router")
 #: decisions (trace: one line per message it checks) that ``DenialCounter`` counts.
 ACL_LOG_FILTER = "warn,zenoh::net::routing::interceptor::access_control=trace"
 
-#: One denial in Zenoh's access-control trace: "<zid> on Interface(vr)+CertCommonName(viewer)+...
-#: is unauthorized to Put (ingress) on wmr/wmr1/servo/cmd_vel". Only a sample's denial (put,
-#: delete, query) is counted; the declarations of a session's key prefixes are logged the same way.
-_DENIAL = re.compile(
-    r" on (?P<subject>\S+) is unauthorized to (?P<message>Put|Delete|Query) \((?P<flow>ingress|egress)\) "
-    r"on (?P<key>\S+)"
+#: One access-control decision in Zenoh's trace: "<zid> on Interface(vr)+CertCommonName(viewer)+...
+#: is unauthorized to Put (ingress) on wmr/wmr1/servo/cmd_vel", or for a key already checked
+#: "Using cached result: <zid> is unauthorized to Put (ingress) on ...", which names no identity:
+#: the zid's is remembered from its first decision.
+_DECISION = re.compile(
+    r"(?:Using cached result: )?(?P<zid>[0-9a-f]+)(?: on (?P<subject>\S+))? is (?P<verdict>un)?authorized to "
+    r"(?P<kind>.+?) on (?P<key>\S+)\s*$"
 )
+#: Zenoh checks a key expression for every kind of message when a session declares it, and logs
+#: each decision as it does a sample's, after this line; those are not samples, so not counted.
+_CACHING = re.compile(r"caching permissions for `(?P<key>[^`]*)`")
+_THREAD = re.compile(r"ThreadId\((\d+)\)")
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _IDENTITY = re.compile(r"(?:CertCommonName|Username)\(([^)]*)\)")
+#: The kinds of a sample's decision that are counted: a put, a delete, a query.
+_SAMPLE_KINDS = ("Put (ingress)", "Delete (ingress)", "Query (ingress)")
 
 #: Denials of one identity and key logged as warnings before they are only counted.
 LOG_FIRST_DENIALS = 3
@@ -55,55 +62,71 @@ class Denial(NamedTuple):
     key: str
 
 
-def parse_denial(line: str) -> Denial | None:
-    """The denial a line of Zenoh's access-control trace reports, or None."""
-    match = _DENIAL.search(_ANSI.sub("", line))
-    if match is None:
-        return None
-    identity = _IDENTITY.search(match["subject"])
-    return Denial(identity.group(1) if identity else "?", match["message"], match["key"])
-
-
 class DenialCounter:
     """Counts the access-control denials in Zenoh's log of this process.
 
-    Zenoh (Rust) writes its log to file descriptor 2; ``install`` puts a pipe there, and a thread
-    reads it line by line: a denial is counted (``total``, ``by_identity_key``) and the first few
-    of each identity and key logged, every other line goes on to the real stderr unchanged. Lines
-    of this process's Python logging pass through the same pipe, so nothing is reordered."""
+    Zenoh (Rust) writes its log to standard output (file descriptor 1, not 2); ``install`` puts a
+    pipe there, and a thread reads it line by line: a denial is counted (``total``,
+    ``by_identity_key``) and the first few of each identity and key logged (Python logging, on
+    stderr); the access-control decisions stay out of the journal, and every other line goes on
+    to the real stdout unchanged."""
 
     def __init__(self) -> None:
         self.by_identity_key: Counter[tuple[str, str]] = Counter()
         self.total = 0
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
+        #: Zenoh thread -> the key whose declaration it is checking, and the kinds checked so far
+        self._caching: dict[str, tuple[str, set[str]]] = {}
+        self._identities: dict[str, str] = {}  # session zid -> its certificate common name or username
 
     def install(self) -> None:
         import zenoh
 
         read_fd, write_fd = os.pipe()
-        real_stderr = os.dup(2)
-        os.dup2(write_fd, 2)
+        real_stdout = os.dup(1)
+        os.dup2(write_fd, 1)
         os.close(write_fd)
-        self._thread = threading.Thread(target=self._pump, args=(read_fd, real_stderr), name="acl-log", daemon=True)
+        self._thread = threading.Thread(target=self._pump, args=(read_fd, real_stdout), name="acl-log", daemon=True)
         self._thread.start()
         zenoh.init_log_from_env_or(ACL_LOG_FILTER)
 
     def count(self, line: str) -> Denial | None:
-        denial = parse_denial(line)
-        if denial is not None:
-            with self._lock:
-                self.total += 1
-                self.by_identity_key[denial.identity, denial.key] += 1
-                n = self.by_identity_key[denial.identity, denial.key]
-            if n <= LOG_FIRST_DENIALS:
-                log.warning(
-                    "access control denied a %s on %s from %r", denial.message.lower(), denial.key, denial.identity
-                )
+        """Count ``line`` if it is a sample's denial (not one of a declaration's checks)."""
+        line = _ANSI.sub("", line)
+        thread_match = _THREAD.search(line)
+        thread = thread_match.group(1) if thread_match else ""
+        caching = _CACHING.search(line)
+        if caching is not None:
+            self._caching[thread] = (caching["key"], set())
+            return None
+        decision = _DECISION.search(line)
+        if decision is None:
+            return None
+        if decision["subject"]:
+            identity = _IDENTITY.search(decision["subject"])
+            self._identities[decision["zid"]] = identity.group(1) if identity else "?"
+        check = self._caching.get(thread)
+        if check is not None:
+            key, kinds = check
+            # A declaration's checks: one per kind of message, on its key; a kind seen again is a sample's.
+            if decision["key"] == key and decision["kind"] not in kinds:
+                kinds.add(decision["kind"])
+                return None
+            del self._caching[thread]
+        if not decision["verdict"] or decision["kind"] not in _SAMPLE_KINDS:
+            return None
+        denial = Denial(self._identities.get(decision["zid"], "?"), decision["kind"].split()[0], decision["key"])
+        with self._lock:
+            self.total += 1
+            self.by_identity_key[denial.identity, denial.key] += 1
+            n = self.by_identity_key[denial.identity, denial.key]
+        if n <= LOG_FIRST_DENIALS:
+            log.warning("access control denied a %s on %s from %r", denial.message.lower(), denial.key, denial.identity)
         return denial
 
-    def _pump(self, read_fd: int, real_stderr: int) -> None:
-        with os.fdopen(read_fd, "rb") as pipe, os.fdopen(real_stderr, "wb", buffering=0) as out:
+    def _pump(self, read_fd: int, real_stdout: int) -> None:
+        with os.fdopen(read_fd, "rb") as pipe, os.fdopen(real_stdout, "wb", buffering=0) as out:
             for raw in pipe:
                 line = raw.decode("utf-8", "replace")
                 if "access_control" in line:
