@@ -183,16 +183,16 @@ def board_toml(board: Board, comment: str = "") -> str:
     """The board file's text (comment lines first)."""
     lines = [f"# {line}" if line else "#" for line in comment.splitlines()]
     lines += ["[board]", f'kind = "{board.kind}"']
-    pts = ", ".join(f"[{x:.6g}, {y:.6g}]" for x, y in board.points)
+    pts = ", ".join(f"[{x:.9g}, {y:.9g}]" for x, y in board.points)
     what = "dot" if board.kind == "dots" else "marker"
     lines.append(f"points = [{pts}]   # m, x right, y down as printed; {what} centres")
     if board.kind == "dots":
-        lines.append(f"dot_radius = {board.dot_radius:.6g}")
+        lines.append(f"dot_radius = {board.dot_radius:.9g}")
     else:
         lines.append(f'dictionary = "{board.marker_dictionary}"')
         lines.append(f"marker_ids = [{', '.join(str(i) for i in board.marker_ids)}]")
-        lines.append(f"marker_size = {board.marker_size:.6g}   # m, outer side of the black border")
-    lines.append(f"margin = {board.margin:.6g}   # m of white past the outermost ink")
+        lines.append(f"marker_size = {board.marker_size:.9g}   # m, outer side of the black border")
+    lines.append(f"margin = {board.margin:.9g}   # m of white past the outermost ink")
     return "\n".join(lines) + "\n"
 
 
@@ -212,6 +212,7 @@ def default_board(kind: str, size: float = 0.16, dictionary: str = "", dot_radiu
     side = size * 0.4
     c = side / 2.0
     pts = ((c, c), (size - c, c), (size - c, size - c), (c, size - c))
+    dictionary = dictionary or DEFAULT_DICTIONARY[kind]
     return Board(kind, pts, dictionary=dictionary, marker_ids=(0, 1, 2, 3), marker_size=side, margin=side / 4.0)
 
 
