@@ -29,9 +29,7 @@ def test_record_stores_the_teach_file_given_on_its_command_line(tmp_path: Path) 
     assert "config.toml" in stored
 
 
-def test_without_a_teach_file_record_and_replay_name_the_flag(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
-) -> None:
+def test_without_a_teach_file_record_and_replay_name_the_flag(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     with caplog.at_level("WARNING"):
         path = _recording(tmp_path, None)
     assert "give --teach FILE" in caplog.text
