@@ -18,6 +18,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "sim": ("wmr_hil.closed_loop.cli", "closed-loop simulation in one process (no transport)"),
     "demo": ("wmr_hil.nodes.demo", "the whole stack on the simulated robot, a process per part (or --layout composed)"),
     "router": ("wmr_hil.nodes.router", "a Zenoh router session for the robot"),
+    "ros2-bridge": ("wmr_hil.nodes.ros2_bridge", "the robot as a ROS 2 node over rmw_zenoh: odom, commands, teleop"),
     "station": ("wmr_hil.nodes.station", "the control station: watch a robot across the network (TLS), stop it"),
     "camera": ("wmr_hil.nodes.camera", "camera grabber: frames -> target points -> tracks"),
     "servo": ("wmr_hil.nodes.servo", "servo: tracks + taught points -> velocity commands"),

@@ -1,0 +1,298 @@
+"""``wmr-hil ros2-bridge``: the robot as a ROS 2 node over rmw_zenoh, without ROS installed.
+
+    wmr-hil ros2-bridge --config deploy/wmr-hil.toml [--robot wmr1] [--domain-id 0]
+
+Publishes, in the ROS graph of domain [ros2] ``domain_id`` (``wmr_hil.ros2``: rmw_zenoh's keys,
+liveliness tokens, attachments and CDR):
+
+- nav_msgs/msg/Odometry on ``odom_topic`` ("odom"), from the motor driver's odometry;
+- geometry_msgs/msg/Twist on ``commands_topic`` ("wmr_hil/cmd_vel"): every command sent to the
+  driver, the servo's and teleop's alike, as sent;
+- diagnostic_msgs/msg/DiagnosticStatus on ``servo_state_topic`` ("wmr_hil/servo_state"): the
+  servo's mode as the message, its errors, normal and depth ratios as key/value pairs;
+
+and accepts geometry_msgs/msg/Twist on ``teleop_topic`` ("cmd_vel", where teleop_twist_keyboard and
+Nav2's controller publish) under ``wmr_hil.ros2_arbitration``'s rules: a stop wins, the servo next,
+teleop only when both are quiet, zero after ``teleop_timeout``. Its decisions go to the driver's
+own command topic as VelocityCommand, so the driver validates them as it does the servo's.
+
+Why a process of its own rather than an option of the servo or the driver: the control path stays
+free of CDR and ROS traffic (a busy Python thread in a process costs its other threads milliseconds
+of GIL, docs: shared/notes/zenoh.md), a ROS-side flood or a bug here cannot stop the servo or the
+driver (the driver's watchdog stops the robot if this process dies while teleop drives), and the
+arbitration must see the servo's stream, teleop's and the stations' requests in one place: only a
+process between them does. ROS 2 nodes using rmw_zenoh connect to the robot's router (rmw_zenohd's
+default, tcp/localhost:7447, is ``wmr-hil router``'s), so no second router is needed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from wmr_hil import ros2, sdnotify, topics
+from wmr_hil.config import RobotSettings, load_toml, section
+from wmr_hil.drivers.base_driver import base_settings
+from wmr_hil.errors import ConfigError, MessageError
+from wmr_hil.messages import (
+    HealthLevel,
+    Odometry,
+    RejectCounter,
+    ServoModeCode,
+    ServoState,
+    VelocityCommand,
+)
+from wmr_hil.nodes.process import DefaultsFormatter, exits_with
+from wmr_hil.ros2_arbitration import Arbiter, ArbitrationSettings, Decision, Driver
+from wmr_hil.runtime import Node
+from wmr_hil.transport import ZenohSettings, payload_bytes
+
+log = logging.getLogger("wmr_hil.ros2_bridge")
+PROCESS = "ros2-bridge"
+
+
+@dataclass(frozen=True)
+class Ros2Settings:
+    """[ros2]: the ROS 2 side of the robot (topics relative to ``namespace``; s, Hz)."""
+
+    domain_id: int = 0
+    namespace: str = ""
+    node: str = "wmr_hil_bridge"
+    odom_topic: str = "odom"
+    commands_topic: str = "wmr_hil/cmd_vel"
+    teleop_topic: str = "cmd_vel"
+    servo_state_topic: str = "wmr_hil/servo_state"
+    frame_id: str = "odom"
+    child_frame_id: str = "base_link"
+    teleop_timeout: float = 0.5
+    servo_quiet: float = 0.5
+    rate_hz: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.domain_id <= 232:
+            raise ConfigError(f"[ros2] domain_id must be within 0..232, got {self.domain_id}")
+        if not 1.0 <= self.rate_hz <= 200.0:
+            raise ConfigError(f"[ros2] rate_hz must be within 1..200, got {self.rate_hz}")
+        names = {k: getattr(self, k) for k in ("odom_topic", "commands_topic", "teleop_topic", "servo_state_topic")}
+        for key, name in names.items():
+            if not name or any(c in name for c in "*$#? "):
+                raise ConfigError(f"[ros2] {key} {name!r} is not a ROS topic name")
+        if self.teleop_topic in (self.commands_topic, self.odom_topic):
+            raise ConfigError("[ros2] teleop_topic must differ from the topics the bridge publishes")
+        if not self.node or "/" in self.node:
+            raise ConfigError(f"[ros2] node {self.node!r} is not a ROS node name")
+
+
+class RosPublisher:
+    """One ROS 2 publisher: its Zenoh publisher, liveliness token, GID and sequence numbers."""
+
+    def __init__(self, session: zenoh.Session, token: str, key: str) -> None:
+        self.key = key
+        self.gid = hashlib.blake2b(token.encode(), digest_size=16).digest()
+        self.sequence = 0
+        self._pub = session.declare_publisher(key)
+        self._token = session.liveliness().declare_token(token)
+
+    def publish(self, payload: bytes) -> None:
+        self.sequence += 1
+        attachment = ros2.Attachment(self.sequence, time.time_ns(), self.gid).encode()
+        self._pub.put(payload, attachment=attachment)
+
+    def undeclare(self) -> None:
+        self._token.undeclare()
+        self._pub.undeclare()
+
+
+class Bridge:
+    """The bridge's entities on ``node``'s session and what each sample does."""
+
+    def __init__(self, node: Node, settings: Ros2Settings, arbiter: Arbiter) -> None:
+        self.node = node
+        self.settings = settings
+        self.arbiter = arbiter
+        self.rejects = RejectCounter(log)
+        self.commands_sent = 0
+        self._lock = threading.Lock()  # the arbiter and the command sequence, from several Zenoh threads
+        self._seq = 0
+        self._publishers: list[RosPublisher] = []
+        self._tokens: list[Any] = []
+        s, robot = settings, node.robot
+        session = node.session
+        self.session_id = str(session.zid())
+        self._cmd_pub = node.publisher(topics.cmd_vel(robot))
+        self._node_token = session.liveliness().declare_token(
+            ros2.node_token(s.domain_id, self.session_id, 0, s.namespace, s.node)
+        )
+        self.odom = self._ros_publisher(1, s.odom_topic, "nav_msgs/msg/Odometry")
+        self.commands = self._ros_publisher(2, s.commands_topic, "geometry_msgs/msg/Twist")
+        self.servo_state = self._ros_publisher(3, s.servo_state_topic, "diagnostic_msgs/msg/DiagnosticStatus")
+        teleop_fq = ros2.fully_qualified(s.namespace, s.teleop_topic)
+        self.teleop_key = ros2.topic_key(s.domain_id, teleop_fq, "geometry_msgs/msg/Twist")
+        self._tokens.append(
+            session.liveliness().declare_token(
+                ros2.entity_token(
+                    s.domain_id, self.session_id, 0, 4, ros2.SUBSCRIPTION, s.namespace, s.node,
+                    teleop_fq, "geometry_msgs/msg/Twist", ros2.qos_keyexpr(),
+                )
+            )
+        )  # fmt: skip
+        node.subscribe(self.teleop_key, self.on_teleop)
+        node.subscribe(topics.odometry(robot), self.on_odometry)
+        node.subscribe(topics.cmd_vel(robot), self.on_command)
+        node.subscribe(topics.servo_state(robot), self.on_servo_state)
+        node.subscribe(topics.control(robot, "mode"), self.on_mode)
+
+    def _ros_publisher(self, entity_id: int, topic: str, ros_type: str) -> RosPublisher:
+        s = self.settings
+        fq = ros2.fully_qualified(s.namespace, topic)
+        token = ros2.entity_token(
+            s.domain_id, self.session_id, 0, entity_id, ros2.PUBLISHER, s.namespace, s.node, fq, ros_type,
+            ros2.qos_keyexpr(),
+        )  # fmt: skip
+        pub = RosPublisher(self.node.session, token, ros2.topic_key(s.domain_id, fq, ros_type))
+        self._publishers.append(pub)
+        return pub
+
+    def close(self) -> None:
+        for pub in self._publishers:
+            pub.undeclare()
+        for token in (*self._tokens, self._node_token):
+            token.undeclare()
+
+    # --- the robot -> ROS ---------------------------------------------------------------------------
+
+    def on_odometry(self, sample: zenoh.Sample) -> None:
+        odom = self.rejects.decode(Odometry, payload_bytes(sample), str(sample.key_expr))
+        if odom is None:
+            return
+        s = self.settings
+        self.odom.publish(
+            ros2.odometry_cdr(odom.stamp_ns, s.frame_id, s.child_frame_id, odom.x, odom.y, odom.theta, odom.v, odom.w)
+        )
+
+    def on_command(self, sample: zenoh.Sample) -> None:
+        cmd = self.rejects.decode(VelocityCommand, payload_bytes(sample), str(sample.key_expr))
+        if cmd is not None:
+            self.commands.publish(ros2.Twist(linear_x=cmd.v_c, angular_z=cmd.w_c).encode())
+
+    def on_servo_state(self, sample: zenoh.Sample) -> None:
+        state = self.rejects.decode(ServoState, payload_bytes(sample), str(sample.key_expr))
+        if state is None:
+            return
+        with self._lock:
+            self.arbiter.on_servo(time.monotonic())
+        mode = ServoModeCode(state.mode)
+        level = ros2.DIAG_OK if mode in (ServoModeCode.RUNNING, ServoModeCode.CONVERGED) else ros2.DIAG_WARN
+        values = {
+            "t": f"{state.t:.4f}",
+            "theta": f"{state.theta:.6f}",
+            "e_tx": f"{state.e_tx:.6f}",
+            "e_ty": f"{state.e_ty:.6f}",
+            "n_star": f"{state.n_x:.4f} {state.n_y:.4f} {state.n_z:.4f}",
+            "depth_ratio": f"{state.depth_ratio:.6f}",
+            "n_points": str(state.n_points),
+            "frame_stamp_ns": str(state.frame_stamp_ns),
+        }
+        payload = ros2.diagnostic_status_cdr(level, f"{self.node.robot}/servo", mode.name, self.node.robot, values)
+        self.servo_state.publish(payload)
+
+    # --- ROS and the stations -> the driver ---------------------------------------------------------
+
+    def on_teleop(self, sample: zenoh.Sample) -> None:
+        self.node.counters.received += 1
+        try:
+            twist = ros2.Twist.decode(payload_bytes(sample))
+        except MessageError as err:
+            self.node.counters.rejected += 1
+            if self.rejects.count(str(err)):
+                log.warning("rejected a teleop Twist on %s: %s", self.teleop_key, err)
+            return
+        with self._lock:
+            before = sum(self.arbiter.refused.values())
+            decision = self.arbiter.on_teleop(
+                (twist.linear_x, twist.linear_y, twist.linear_z),
+                (twist.angular_x, twist.angular_y, twist.angular_z),
+                time.monotonic(),
+            )
+            if decision is None and sum(self.arbiter.refused.values()) > before:
+                self.node.counters.rejected += 1
+            self._send(decision)
+
+    def on_mode(self, sample: zenoh.Sample) -> None:
+        mode = payload_bytes(sample).decode("ascii", "replace").strip()
+        with self._lock:
+            was = self.arbiter.stopped
+            self._send(self.arbiter.on_mode(mode, time.monotonic()))
+            if self.arbiter.stopped != was:
+                log.warning("mode %s from a station: %s", mode, "stopped" if self.arbiter.stopped else "running")
+
+    def tick(self) -> None:
+        with self._lock:
+            self._send(self.arbiter.tick(time.monotonic()))
+
+    def _send(self, decision: Decision | None) -> None:
+        """Publish ``decision`` on the driver's command topic (called with the lock held)."""
+        if decision is None:
+            return
+        self._seq += 1
+        now = time.time_ns()
+        cmd = VelocityCommand(now, self._seq, decision.v_c, decision.w_c, now, 0)
+        self._cmd_pub.put(cmd.encode())  # encode validates: finite, within the wire's range
+        self.commands_sent += 1
+        self.node.counters.sent += 1
+        if decision.driver is Driver.NOBODY:
+            log.info("teleop quiet for %.2f s: zero command sent", self.arbiter.settings.teleop_timeout)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="wmr-hil ros2-bridge", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
+    p.add_argument("--config", type=Path, help="TOML with [robot], [zenoh], [base] (v_max, w_max), [ros2]")
+    p.add_argument("--robot", help="override [robot] name")
+    p.add_argument("--domain-id", type=int, help="override [ros2] domain_id")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    with exits_with(2, log):
+        data: dict[str, Any] = load_toml(args.config) if args.config else {}
+        robot = section(RobotSettings, data, "robot", {"name": args.robot}).name
+        zenoh_settings = section(ZenohSettings, data, "zenoh")
+        settings = section(Ros2Settings, data, "ros2", {"domain_id": args.domain_id})
+        base = base_settings(data)
+        arbitration = ArbitrationSettings(settings.teleop_timeout, settings.servo_quiet, base.v_max, base.w_max)
+    with exits_with(1, log), Node(PROCESS, robot, zenoh_settings) as node:
+        bridge = Bridge(node, settings, Arbiter(arbitration))
+        try:
+            sdnotify.ready()
+            log.info(
+                "ROS 2 domain %d: %s teleop on %s, odometry on %s",
+                settings.domain_id,
+                settings.node,
+                bridge.teleop_key,
+                bridge.odom.key,
+            )
+            watchdog = sdnotify.Watchdog.from_env()
+            next_health = time.monotonic()
+            while not node.stopping.wait(1.0 / settings.rate_hz):
+                bridge.tick()
+                watchdog.kick()
+                if time.monotonic() >= next_health:
+                    node.publish_health(HealthLevel.WARN if bridge.arbiter.stopped else HealthLevel.OK)
+                    next_health += 1.0
+            sdnotify.stopping()
+        finally:
+            bridge.close()
+            if bridge.arbiter.refused:
+                log.info("teleop refused: %s", dict(bridge.arbiter.refused))
+    return 0
