@@ -110,7 +110,9 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="wmr-hil sim", description=__doc__)
+    from wmr_hil.nodes.process import DefaultsFormatter  # every verb's --help shows its defaults
+
+    parser = argparse.ArgumentParser(prog="wmr-hil sim", description=__doc__, formatter_class=DefaultsFormatter)
     parser.add_argument("--scenario", help="scenario TOML (default: the built-in scenario)")
     parser.add_argument(
         "--json",
