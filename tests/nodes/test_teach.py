@@ -254,3 +254,15 @@ def test_no_board_in_the_goal_image_is_refused(tmp_path: Path, capsys: pytest.Ca
     args = ["--config", str(tmp_path / "robot.toml"), "--board", str(tmp_path / "board.toml")]
     assert main([*args, "--source", str(tmp_path / "blank.png"), "--out", str(tmp_path / "t.json")]) == 2
     assert "is not found in the goal image" in capsys.readouterr().err
+
+
+def test_a_single_image_teaches_with_target_points_too(tmp_path: Path) -> None:
+    """Without a board ([target] points identify the dots), one image is one frame: no wait for 33."""
+    _, star, k = _goal_images(tmp_path, "dots")
+    (tmp_path / "robot.toml").write_text(ROBOT + f"[target]\npoints = {star.tolist()}\n")
+    out = tmp_path / "teach.json"
+    args = ["--config", str(tmp_path / "robot.toml"), "--source", str(tmp_path / "goal_000.png"), "--out", str(out)]
+    assert main(args) == 0
+    teach = load_teach(out)
+    assert teach.frames == 1
+    np.testing.assert_allclose(teach.uv, project_target(star, GOAL, k).uv, atol=0.1)
