@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import os
 import subprocess
 import sys
@@ -327,3 +328,107 @@ def test_a_failed_first_open_still_fixes_the_runtime() -> None:
     )
     assert set(out.stdout.split()) == {"python", "rx"}, out.stdout  # the shared pool of the failed open
     assert "runtime '' ignored" in out.stderr
+
+
+# --- across hosts: TLS, identities and access control (tests/test_across_hosts.py runs them for real) -----
+
+
+@pytest.mark.parametrize(
+    ("endpoint", "loopback"),
+    [
+        ("tcp/127.0.0.1:7447", True),
+        ("tcp/127.8.9.1:7447", True),
+        ("tcp/[::1]:7447", True),
+        ("tls/localhost:7448", True),
+        ("unixsock-stream//run/wmr-hil/zenoh.sock", True),
+        ("tcp/0.0.0.0:7447", False),
+        ("tcp/[::]:7447", False),
+        ("tcp/192.168.1.20:7447", False),
+        ("tls/robot.local:7448", False),
+        ("udp/10.0.0.1:7447#iface=eth0", False),
+    ],
+)
+def test_what_counts_as_loopback(endpoint: str, loopback: bool) -> None:
+    from wmr_hil.transport import is_loopback
+
+    assert is_loopback(endpoint) is loopback
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"router_listen": ("tcp/192.168.1.20:7447",)},
+        {"listen": ("tcp/0.0.0.0:7447",)},
+        {"connect": ("tcp/[::]:7447",)},
+        {"mode": "peer", "listen": ("udp/10.1.2.3:7447",)},
+    ],
+)
+def test_plain_endpoints_beyond_loopback_are_refused_naming_the_key(kwargs: dict) -> None:
+    with pytest.raises(ConfigError, match="allow_plain_tcp") as err:
+        ZenohSettings(**kwargs)
+    assert f"[zenoh] {next(k for k in kwargs if k != 'mode')}" in str(err.value)
+
+
+def test_plain_tcp_beyond_loopback_only_when_allowed_and_warned(caplog: pytest.LogCaptureFixture) -> None:
+    settings = ZenohSettings(router_listen=("tcp/192.168.1.20:7447",), allow_plain_tcp=True).as_router()
+    with caplog.at_level("WARNING", logger="wmr_hil.transport"):
+        zenoh_config(settings, "wmr1")
+    assert "allow_plain_tcp = true" in caplog.text
+
+
+def test_tls_beyond_loopback_needs_certificates_and_an_identity_check() -> None:
+    with pytest.raises(ConfigError, match="tls_root_ca, tls_certificate and tls_private_key"):
+        ZenohSettings(router_listen=("tls/192.168.1.20:7448",))
+    with pytest.raises(ConfigError, match=re.escape("connect: tls/192.168.1.20:7448 needs")):
+        ZenohSettings(connect=("tls/192.168.1.20:7448",))
+    files = {"tls_root_ca": "ca.pem", "tls_certificate": "r.pem", "tls_private_key": "r.key"}
+    with pytest.raises(ConfigError, match="would accept anyone"):
+        ZenohSettings(router_listen=("tls/192.168.1.20:7448",), tls_mtls=False, **files)
+    ZenohSettings(router_listen=("tls/192.168.1.20:7448",), **files)
+    ZenohSettings(connect=("tls/192.168.1.20:7448",), tls_root_ca="ca.pem")
+    with pytest.raises(ConfigError, match="auth_user and auth_password_file"):
+        ZenohSettings(auth_user="station1")
+    with pytest.raises(ConfigError, match="identity"):
+        ZenohSettings(commanders=("station*",))
+
+
+def test_a_router_listening_beyond_loopback_gets_the_robots_access_control() -> None:
+    from wmr_hil.transport import access_control_policy
+
+    files = {"tls_root_ca": "ca.pem", "tls_certificate": "r.pem", "tls_private_key": "r.key"}
+    settings = ZenohSettings(
+        mode="peer", router_listen=("tls/192.168.1.20:7448",), commanders=("station1",), **files
+    ).as_router()
+    assert settings.listen == ("tcp/127.0.0.1:7447", "tls/192.168.1.20:7448") and settings.connect == ()
+    conf = zenoh_config(settings, "wmr1")
+    acl = json.loads(conf.get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert json.loads(conf.get_json("transport/link/tls/listen_certificate")) == "r.pem"
+    assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    policy = access_control_policy("wmr1", settings)
+    granted = {tuple(p["subjects"]): p["rules"] for p in policy["policies"]}
+    assert granted[("commanders-cn",)] == ["read-all-ask", "read-all-get", "command"]
+    command = next(r for r in policy["rules"] if r["id"] == "command")
+    assert command["key_exprs"] == ["wmr/wmr1/servo/cmd_vel", "wmr/wmr1/control/**"] and command["messages"] == ["put"]
+    # a loopback-only router (the robot's layout) has no access control to get in its way
+    assert json.loads(zenoh_config(ZenohSettings().as_router()).get_json("access_control/enabled")) is False
+
+
+def test_the_shipped_policy_is_the_generated_one_and_the_station_config_loads() -> None:
+    from wmr_hil.config import load_toml, section
+    from wmr_hil.transport import access_control_policy
+
+    text = (ROOT / "deploy" / "zenoh-acl.json5").read_text()
+    shipped = json.loads("\n".join(line for line in text.splitlines() if not line.lstrip().startswith("//")))
+    expected = access_control_policy(
+        "wmr1", ZenohSettings(commanders=("station1",), observers=("viewer",), fleet=("wmr2",))
+    )
+    assert shipped == expected
+    files = {"tls_root_ca": "ca.pem", "tls_certificate": "r.pem", "tls_private_key": "r.key"}
+    router = ZenohSettings(
+        router_listen=("tls/192.168.1.20:7448",), acl_file=str(ROOT / "deploy" / "zenoh-acl.json5"), **files
+    )
+    conf = zenoh_config(router.as_router(), "wmr1")  # Zenoh parses the shipped file as its access_control
+    assert json.loads(conf.get_json("access_control/default_permission")) == "deny"
+    station = section(ZenohSettings, load_toml(ROOT / "deploy" / "station.toml"), "zenoh")
+    assert station.mode == "client" and all(e.startswith("tls/") for e in station.connect)
