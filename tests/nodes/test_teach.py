@@ -266,3 +266,23 @@ def test_a_single_image_teaches_with_target_points_too(tmp_path: Path) -> None:
     teach = load_teach(out)
     assert teach.frames == 1
     np.testing.assert_allclose(teach.uv, project_target(star, GOAL, k).uv, atol=0.1)
+
+
+def test_a_board_is_taught_from_the_simulated_camera(tmp_path: Path) -> None:
+    """A scenario placing the board file ([target] board, distance, centre), the simulated camera
+    rendering it (noise 1 grey level): teach --board finds the board's pose within 2 mm."""
+    from wmr_hil.vision.board import board_facing, board_toml, default_board, load_board
+
+    (tmp_path / "board.toml").write_text(board_toml(default_board("dots")))
+    board = load_board(tmp_path / "board.toml")
+    scenario = tmp_path / "world.toml"
+    scenario.write_text(
+        ROBOT + '[target]\nboard = "board.toml"\ndistance = 1.2\ncentre = [0.05, 0.25]\n'
+        '[grabber]\nbackend = "sim"\n[grabber.sim]\nnoise = 1.0\n'
+    )
+    out = tmp_path / "teach.json"
+    args = ["--config", str(scenario), "--board", str(tmp_path / "board.toml"), "--frames", "5"]
+    assert main([*args, "--out", str(out)]) == 0
+    teach = load_teach(out)
+    assert teach.frames == 5 and teach.target["source"] == "sim"
+    np.testing.assert_allclose(np.array(teach.target["points"]), board_facing(board, 1.2, (0.05, 0.25)), atol=0.002)
