@@ -1,0 +1,93 @@
+"""wmr-hil station on loopback: what it prints of a robot, and its stop (tests/test_across_hosts.py
+runs it across a network-namespace link, over TLS, against the robot's access control)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from wmr_hil import topics
+from wmr_hil.config import dump_toml
+from wmr_hil.messages import Health, Odometry, ServoState, VelocityCommand
+from wmr_hil.nodes.station import RobotView, format_summary
+from wmr_hil.transport import ZenohSettings, open_session
+
+
+def _config(tmp_path: Path, router: ZenohSettings) -> Path:
+    path = tmp_path / "station.toml"
+    path.write_text(dump_toml({"robot": {"name": "wmr1"}, "zenoh": {"connect": list(router.connect)}}))
+    return path
+
+
+def _station(config: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "wmr_hil.cli", "station", "--config", str(config), "--json", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def test_the_station_prints_what_it_sees(tmp_path: Path, zenoh_router: ZenohSettings) -> None:
+    stop = threading.Event()
+
+    def robot() -> None:
+        with open_session(zenoh_router) as s:
+            seq = 0
+            while not stop.is_set():
+                seq += 1
+                now = time.time_ns()
+                s.put(topics.odometry("wmr1"), Odometry(now, seq, 0.5, -0.25, 0.1, 0.2, 0.0).encode())
+                state = ServoState(now, seq, now, 2, 1, True, 4, 0, 1.0, 0.0, 0.01, -0.02, 1, 0, 0, 1, 1, 0)
+                s.put(topics.servo_state("wmr1"), state.encode())
+                s.put(topics.health("wmr1", "base"), Health(now, seq, 0, b"base", 1, 2, 0, 0, 50.0).encode())
+                s.put(topics.odometry("wmr1"), b"garbage")
+                stop.wait(0.05)
+
+    thread = threading.Thread(target=robot, daemon=True)
+    thread.start()
+    try:
+        out, err = _station(_config(tmp_path, zenoh_router), "--duration", "2", "--period", "0.4").communicate(60)
+    finally:
+        stop.set()
+        thread.join(5)
+    last = json.loads(out.strip().splitlines()[-1])
+    assert last["linked"] and last["samples"] > 10 and last["rejected"] > 0, err
+    assert last["odometry"]["x"] == 0.5 and last["servo"]["mode"] == "CONVERGED"
+    assert last["health"]["base"] == {"level": "OK", "rate_hz": 50.0, "rejected": 0}
+
+
+def test_stop_sends_a_zero_command_and_the_stop_mode(tmp_path: Path, zenoh_router: ZenohSettings) -> None:
+    got: list[tuple[str, bytes]] = []
+    with open_session(zenoh_router) as s:
+        s.declare_subscriber(topics.cmd_vel("wmr1"), lambda x: got.append((str(x.key_expr), x.payload.to_bytes())))
+        s.declare_subscriber(topics.control_all("wmr1"), lambda x: got.append((str(x.key_expr), x.payload.to_bytes())))
+        proc = _station(_config(tmp_path, zenoh_router), "--stop", "--duration", "0")
+        _, err = proc.communicate(60)
+        assert proc.returncode == 0, err
+        deadline = time.monotonic() + 5
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+    (cmd_key, cmd), (mode_key, mode) = got
+    assert cmd_key == topics.cmd_vel("wmr1") and (VelocityCommand.decode(cmd).v_c, VelocityCommand.decode(cmd).w_c) == (
+        0,
+        0,
+    )
+    assert (mode_key, mode) == (topics.control("wmr1", "mode"), b"stop")
+
+
+def test_without_a_router_the_station_exits_1(tmp_path: Path) -> None:
+    config = _config(tmp_path, ZenohSettings(connect=("tcp/127.0.0.1:9",)))
+    proc = _station(config, "--duration", "0")
+    _, err = proc.communicate(60)
+    assert proc.returncode == 1 and "cannot open a Zenoh session" in err
+
+
+def test_the_text_line() -> None:
+    view = RobotView()
+    line = format_summary(view.summary("wmr1") | {"linked": False})
+    assert line == "wmr1: 0 samples"
