@@ -432,3 +432,26 @@ def test_the_shipped_policy_is_the_generated_one_and_the_station_config_loads() 
     assert json.loads(conf.get_json("access_control/default_permission")) == "deny"
     station = section(ZenohSettings, load_toml(ROOT / "deploy" / "station.toml"), "zenoh")
     assert station.mode == "client" and all(e.startswith("tls/") for e in station.connect)
+
+
+def test_user_password_from_a_dictionary_file(tmp_path: Path) -> None:
+    """The router's dictionary ("user:password" lines) refuses a session without the right password,
+    and one without any: every session, the robot's own included, then needs auth_user."""
+    from tests.conftest import free_tcp_port
+
+    (tmp_path / "dictionary").write_text("station1:secret1\nwmr1:robotpw\n")
+    (tmp_path / "good").write_text("secret1\n")
+    (tmp_path / "bad").write_text("secret2\n")
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = ZenohSettings(connect=(endpoint,), auth_dictionary_file=str(tmp_path / "dictionary")).as_router()
+    with open_session(router):
+        client = ZenohSettings(connect=(endpoint,), auth_user="station1", auth_password_file=str(tmp_path / "good"))
+        open_session(client).close()
+        for refused in (
+            ZenohSettings(connect=(endpoint,)),
+            ZenohSettings(connect=(endpoint,), auth_user="station1", auth_password_file=str(tmp_path / "bad")),
+        ):
+            with pytest.raises(DeviceError):
+                open_session(refused).close()
+    with pytest.raises(ConfigError, match="auth_password_file"):
+        zenoh_config(ZenohSettings(auth_user="station1", auth_password_file=str(tmp_path / "missing")))
