@@ -362,3 +362,47 @@ def test_the_verb_refuses_a_bad_ros2_table(tmp_path: Any) -> None:
         ros2_bridge.main(["--config", str(config)])
     assert exit_.value.code == 2
     assert json.dumps(Ros2Settings().__dict__)  # plain values: the settings print as config keys
+
+
+def test_the_verb_runs_and_stops_on_sigterm(tmp_path: Any, zenoh_router: ZenohSettings) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    from wmr_hil.config import dump_toml
+
+    config = tmp_path / "robot.toml"
+    config.write_text(
+        dump_toml(
+            {
+                "robot": {"name": "wmr7"},
+                "zenoh": {"connect": list(zenoh_router.connect)},
+                "ros2": {"domain_id": 3, "namespace": "/wmr7"},
+                "base": {"v_max": 0.4},
+            }
+        )
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "wmr_hil.cli", "ros2-bridge", "--config", str(config)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        with open_session(zenoh_router) as ros:
+
+            def tokens() -> list[str]:
+                return [str(r.ok.key_expr) for r in ros.liveliness().get("@ros2_lv/3/**", timeout=1.0) if r.ok]
+
+            assert _wait(lambda: any(t.endswith("/NN/%/%wmr7/wmr_hil_bridge") for t in tokens()), timeout=20)
+            assert any("/MP/%/%wmr7/wmr_hil_bridge/%wmr7%odom/nav_msgs::msg::dds_::Odometry_/" in t for t in tokens())
+            commands = Collector()
+            ros.declare_subscriber(topics.cmd_vel("wmr7"), commands)
+            key = ros2.topic_key(3, "/wmr7/cmd_vel", "geometry_msgs/msg/Twist")
+            _put_when_matched(ros, key, ros2.Twist(1.0).encode())
+            assert _wait(lambda: len(commands.samples) >= 1)
+            assert VelocityCommand.decode(commands.samples[0][1]).v_c == pytest.approx(0.4)  # [base] v_max
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
