@@ -455,3 +455,33 @@ def test_user_password_from_a_dictionary_file(tmp_path: Path) -> None:
                 open_session(refused).close()
     with pytest.raises(ConfigError, match="auth_password_file"):
         zenoh_config(ZenohSettings(auth_user="station1", auth_password_file=str(tmp_path / "missing")))
+
+
+def test_the_router_counts_a_samples_denial_not_a_declarations_checks() -> None:
+    """Lines of Zenoh 1.10's access-control trace (ANSI colours as it writes them to a pipe)."""
+    from wmr_hil.nodes.router import Denial, DenialCounter
+
+    zid = "292cc06815d5a6f89916ab6cb18dd988"
+    subject = f"{zid} on Interface(vr)+CertCommonName(viewer)+Transport(Tls)+{zid}"
+    head = "\x1b[2m2026-12-22T08:01:52.688866Z\x1b[0m \x1b[35mTRACE\x1b[0m rx-0 ThreadId(10) \x1b[2mzenoh::net::routing"
+    head += "::interceptor::access_control\x1b[0m\x1b[2m:\x1b[0m "
+    key = "wmr/wmr1/servo/cmd_vel"
+    lines = [
+        f"ACL (ingress): caching permissions for `{key}` ...",
+        f"{subject} is authorized to Query (ingress) on {key}",
+        f"{subject} is unauthorized to Reply (ingress) on {key}",
+        f"{subject} is unauthorized to Put (ingress) on {key}",
+        f"{subject} is unauthorized to Delete (ingress) on {key}",
+        f"ACL (egress): caching permissions for `{key}` ...",
+        f"{subject} is authorized to Put (egress) on {key}",
+        f"Using cached result: {zid} is unauthorized to Put (ingress) on {key}",  # a sample: counted
+        f"Using cached result: {zid} is authorized to Put (egress) on {key}",
+        f"{subject} is unauthorized to Put (ingress) on wmr/wmr1/can/can0",  # a key never declared: counted
+    ]
+    counter = DenialCounter()
+    found = [counter.count(head + line + "\n") for line in lines]
+    assert [d for d in found if d is not None] == [
+        Denial("viewer", "Put", key),
+        Denial("viewer", "Put", "wmr/wmr1/can/can0"),
+    ]
+    assert counter.total == 2 and counter.by_identity_key[("viewer", key)] == 1

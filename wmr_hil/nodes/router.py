@@ -45,7 +45,7 @@ _DECISION = re.compile(
 )
 #: Zenoh checks a key expression for every kind of message when a session declares it, and logs
 #: each decision as it does a sample's, after this line; those are not samples, so not counted.
-_CACHING = re.compile(r"caching permissions for `(?P<key>[^`]*)`")
+_CACHING = re.compile(r"ACL \((?P<flow>ingress|egress)\): caching permissions for `(?P<key>[^`]*)`")
 _THREAD = re.compile(r"ThreadId\((\d+)\)")
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _IDENTITY = re.compile(r"(?:CertCommonName|Username)\(([^)]*)\)")
@@ -74,10 +74,11 @@ class DenialCounter:
     def __init__(self) -> None:
         self.by_identity_key: Counter[tuple[str, str]] = Counter()
         self.total = 0
+        self.parse_errors = 0
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
-        #: Zenoh thread -> the key whose declaration it is checking, and the kinds checked so far
-        self._caching: dict[str, tuple[str, set[str]]] = {}
+        #: Zenoh thread -> the key whose declaration it is checking, the flow, and the kinds checked so far
+        self._caching: dict[str, tuple[str, str, set[str]]] = {}
         self._identities: dict[str, str] = {}  # session zid -> its certificate common name or username
 
     def install(self) -> None:
@@ -98,7 +99,7 @@ class DenialCounter:
         thread = thread_match.group(1) if thread_match else ""
         caching = _CACHING.search(line)
         if caching is not None:
-            self._caching[thread] = (caching["key"], set())
+            self._caching[thread] = (caching["key"], caching["flow"], set())
             return None
         decision = _DECISION.search(line)
         if decision is None:
@@ -108,9 +109,15 @@ class DenialCounter:
             self._identities[decision["zid"]] = identity.group(1) if identity else "?"
         check = self._caching.get(thread)
         if check is not None:
-            key, kinds = check
-            # A declaration's checks: one per kind of message, on its key; a kind seen again is a sample's.
-            if decision["key"] == key and decision["kind"] not in kinds:
+            key, flow, kinds = check
+            # A declaration's checks: one per kind of message of its flow, on its key, never from the
+            # cache; a kind seen again, another flow, a cached result is a sample's.
+            if (
+                decision["key"] == key
+                and decision["kind"].endswith(f"({flow})")
+                and decision["kind"] not in kinds
+                and "Using cached result" not in line
+            ):
                 kinds.add(decision["kind"])
                 return None
             del self._caching[thread]
@@ -129,10 +136,15 @@ class DenialCounter:
         with os.fdopen(read_fd, "rb") as pipe, os.fdopen(real_stdout, "wb", buffering=0) as out:
             for raw in pipe:
                 line = raw.decode("utf-8", "replace")
-                if "access_control" in line:
-                    self.count(line)  # the decisions stay out of the journal: a denial is logged above
+                if "access_control" not in line:
+                    out.write(raw)
                     continue
-                out.write(raw)
+                try:  # the decisions stay out of the journal: a denial is logged by count
+                    self.count(line)
+                except Exception:  # never end the thread: a full pipe would block Zenoh's logging, and routing
+                    self.parse_errors += 1
+                    if self.parse_errors <= 3:
+                        log.exception("cannot read Zenoh's access-control line %r", line[:200])
 
 
 def main(argv: list[str] | None = None) -> int:
