@@ -245,8 +245,10 @@ class SimCia402Drive:
         self.online = False
         del self.network[self.id]  # canopen's SDO server and NMT slave no longer hear the bus
 
-    def on_frame(self, msg: can.Message) -> None:
-        """One frame from the bus (after ``network.notify`` gave SDO and NMT their share)."""
+    def on_frame(self, msg: can.Message, now: float) -> None:
+        """One frame from the bus (after ``network.notify`` gave SDO and NMT their share), read at
+        simulated time ``now``: the end of the step during which it came (a frame is never taken for
+        older than it is, so the consumer never runs out early)."""
         if not self.online:
             return
         can_id = msg.arbitration_id
@@ -258,7 +260,7 @@ class SimCia402Drive:
             return
         consumer = self.get(0x1016, 1)
         if consumer & 0xFFFF and can_id == 0x700 + (consumer >> 16 & 0x7F) and msg.data:
-            self._heard = self.t
+            self._heard = now
             if self.consumer_expired:
                 log.info("drive %d hears the host's heartbeat again", self.id)
                 self.consumer_expired = False
@@ -279,7 +281,9 @@ class SimCia402Drive:
             self._send(0x700 + self.id, bytes([NMT_CODE[self.nmt_state]]))
             self.stats.heartbeats += 1
         timeout = (self.get(0x1016, 1) & 0xFFFF) / 1e3
-        if timeout == 0 or self._heard is None or self.consumer_expired or self.t - self._heard <= timeout:
+        # 1 ns of slack: simulated time is a sum of float steps, and 100 ms of 1 ms steps may come out a
+        # hair over 0.1 s; the consumer runs out after its time, in the step that passes it
+        if timeout == 0 or self._heard is None or self.consumer_expired or self.t - self._heard <= timeout + 1e-9:
             return
         self.consumer_expired = True
         self.stats.consumer_timeouts += 1
@@ -410,15 +414,16 @@ class SimCia402Drive:
         return units / per_rpm * 2.0 * math.pi / 60.0
 
     def step(self, dt: float) -> float:
-        """Advance by ``dt`` s (after this step's frames): the motor's travel in rad."""
+        """Advance by ``dt`` s (after this step's frames, which came during it): the motor's travel in rad
+        over the step, then the timers at its end."""
+        travelled = self._move(dt)
+        self.t += dt
         if self._mode_at is not None and self.t >= self._mode_at[0]:
             self.put(0x6061, self._mode_at[1])
             self._mode_at = None
         if self.online and self.nmt_state == "INITIALISING":  # an NMT reset
             self._boot(communication_only=self._reset_command == NMT_RESET_COMMUNICATION)
         self._heartbeat_and_consumer()  # offline too: a drive off the bus hears no heartbeat either
-        travelled = self._move(dt)
-        self.t += dt
         self.put(0x6064, math.floor(self.position / (2.0 * math.pi) * self.wheels.counts_per_rev))
         rpm = self.speed * 60.0 / (2.0 * math.pi)
         self.put(0x606C, round(rpm * self.wheels.actual_units_per_rpm))
@@ -522,7 +527,7 @@ class SimCia402Base(SimulatedBase):
         """Read the bus, advance both drives by ``dt`` s, integrate the true pose."""
         if not (math.isfinite(dt) and dt >= 0):
             raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
-        self._receive()
+        self._receive(self.t + dt)
         o = self.options
         axes = [
             d.step(dt) / o.gear_ratio * polarity * k
@@ -537,7 +542,7 @@ class SimCia402Base(SimulatedBase):
         ]
         self.twist = self.kinematics.twist_from_axes(speeds[0], speeds[1])
 
-    def _receive(self) -> None:
+    def _receive(self, now: float) -> None:
         while True:
             try:
                 msg = self.bus.recv(timeout=0.0)
@@ -550,4 +555,4 @@ class SimCia402Base(SimulatedBase):
                 continue
             self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)  # SDO servers, NMT slaves
             for drive in self.drives:
-                drive.on_frame(msg)
+                drive.on_frame(msg, now)
