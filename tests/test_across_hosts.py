@@ -203,12 +203,15 @@ ROBOT_STAND_IN = textwrap.dedent(
     robot = sys.argv[1]
     peer = ZenohSettings(mode="peer", connect=("tcp/127.0.0.1:7447",), listen=ROBOT_PEER_LISTEN)
     servo, base = open_session(peer), open_session(peer)
-    seen = {"servo_cmds": 0, "foreign_cmds": 0, "modes": [], "pings": [], "router_rejected": None}
+    seen = {"servo_cmds": 0, "foreign_cmds": 0, "arbiter_cmds": 0, "modes": [], "pings": [], "router_rejected": None,
+            "bridge_level": None}
     lock = threading.Lock()
     def on_cmd(sample):
         cmd = VelocityCommand.decode(sample.payload.to_bytes())
+        # the servo answers frames (frame_seq > 0); the ROS 2 bridge's arbiter does not; a station counts from 0
+        kind = "servo_cmds" if cmd.frame_seq > 0 else "arbiter_cmds" if cmd.seq > 0 else "foreign_cmds"
         with lock:
-            seen["servo_cmds" if cmd.seq > 0 else "foreign_cmds"] += 1
+            seen[kind] += 1
     def on_control(sample):
         now = time.time_ns()
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
@@ -218,12 +221,17 @@ ROBOT_STAND_IN = textwrap.dedent(
             else:
                 seen["modes"].append(payload.decode())
     def on_health(sample):
+        health = Health.decode(sample.payload.to_bytes())
         with lock:
-            seen["router_rejected"] = Health.decode(sample.payload.to_bytes()).rejected
+            if str(sample.key_expr).endswith("/router"):
+                seen["router_rejected"] = health.rejected
+            else:
+                seen["bridge_level"] = health.level
     subs = [
         base.declare_subscriber(topics.cmd_vel(robot), on_cmd),
         base.declare_subscriber(topics.control_all(robot), on_control),
         base.declare_subscriber(topics.health(robot, "router"), on_health),
+        base.declare_subscriber(topics.health(robot, "ros2-bridge"), on_health),
     ]
     cmd_pub = servo.declare_publisher(topics.cmd_vel(robot))
     odom_pub = servo.declare_publisher(topics.odometry(robot))
@@ -317,7 +325,17 @@ class World:
         stand_in = run_in(self.hosts.robot_ns, [sys.executable, str(script), ROBOT], stdout=subprocess.PIPE)
         self.procs.append(stand_in)
         self.robot = Lines(stand_in)
-        self.robot.wait(lambda s: s["servo_cmds"] > 5 and s["router_rejected"] is not None)
+        with open(self.folder / "bridge.log", "w") as err:
+            bridge = run_in(
+                self.hosts.robot_ns,
+                [sys.executable, "-m", "wmr_hil.cli", "ros2-bridge", "--config", str(config)],
+                stdout=subprocess.DEVNULL,
+                stderr=err,
+            )
+        self.procs.append(bridge)
+        self.robot.wait(
+            lambda s: s["servo_cmds"] > 5 and s["router_rejected"] is not None and s["bridge_level"] is not None
+        )
 
     def station(self, cn: str, *args: str) -> subprocess.Popen:
         config = station_config(self.pki, self.folder, cn)
@@ -413,12 +431,17 @@ def test_a_put_without_the_right_identity_is_denied_and_counted(world: World) ->
     assert "access control denied a put on wmr/wmr1/servo/cmd_vel from 'viewer'" in world.router_log.read_text()
 
 
-def test_a_commander_stops_the_robot(world: World) -> None:
+def test_a_commander_stops_the_robot_and_sets_it_running_again(world: World) -> None:
     before = world.robot.last()
     code, _, err = _finish(world.station("station1", "--stop", "--duration", "0"))
     assert code == 0, err
     after = world.robot.wait(lambda s: s["foreign_cmds"] > before["foreign_cmds"] and "stop" in s["modes"])
     assert after["router_rejected"] == before["router_rejected"]
+    # the ROS 2 bridge's arbiter latched the stop: zero commands from it, its health WARN
+    world.robot.wait(lambda s: s["bridge_level"] == 1 and s["arbiter_cmds"] > after["arbiter_cmds"] + 5)
+    code, _, err = _finish(world.station("station1", "--mode", "run", "--duration", "0"))
+    assert code == 0, err
+    world.robot.wait(lambda s: s["modes"][-1] == "run" and s["bridge_level"] == 0)
 
 
 def test_another_robot_reads_odometry_and_not_commands(world: World) -> None:
