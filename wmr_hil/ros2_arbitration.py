@@ -34,6 +34,7 @@ from typing import NamedTuple
 from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.limits import saturate_twist
 from wmr_hil.messages import MAX_ABS_V, MAX_ABS_W
+from wmr_hil.ros2 import Twist
 
 
 class Driver(Enum):
@@ -107,20 +108,15 @@ class Arbiter:
         self.refused[f"unknown mode {mode[:16]!r}"] += 1
         return None
 
-    def on_teleop(
-        self,
-        linear: tuple[float, float, float],
-        angular: tuple[float, float, float],
-        now: float,
-    ) -> Decision | None:
+    def on_teleop(self, twist: Twist, now: float) -> Decision | None:
         """A teleop Twist: the command to publish, or None (counted in ``refused`` by reason)."""
-        values = (*linear, *angular)
+        values = tuple(twist)
         reason = ""
         if not all(math.isfinite(x) for x in values):
             reason = "not finite"
-        elif any(abs(x) > 1e-9 for x in (linear[1], linear[2], angular[0], angular[1])):
+        elif any(abs(x) > 1e-9 for x in (twist.linear_y, twist.linear_z, twist.angular_x, twist.angular_y)):
             reason = "not planar (linear y/z or angular x/y set)"
-        elif abs(linear[0]) > MAX_ABS_V or abs(angular[2]) > MAX_ABS_W:
+        elif abs(twist.linear_x) > MAX_ABS_V or abs(twist.angular_z) > MAX_ABS_W:
             reason = "beyond the wire's range"
         else:
             driver = self.driver(now)
@@ -132,7 +128,7 @@ class Arbiter:
             self.refused[reason] += 1
             return None
         self._teleop_seen = now
-        limited = saturate_twist(linear[0], angular[2], self.settings.v_max, self.settings.w_max)
+        limited = saturate_twist(twist.linear_x, twist.angular_z, self.settings.v_max, self.settings.w_max)
         return Decision(limited.v, limited.w, Driver.TELEOP)
 
     def tick(self, now: float) -> Decision | None:

@@ -164,20 +164,20 @@ ARB = ArbitrationSettings(teleop_timeout=0.5, servo_quiet=0.5, v_max=0.5, w_max=
 
 def test_teleop_drives_only_when_the_servo_is_quiet_and_nothing_stopped() -> None:
     arb = Arbiter(ARB)
-    assert arb.on_teleop((0.2, 0, 0), (0, 0, 0.1), now=0.0) == Decision(0.2, 0.1, Driver.TELEOP)
+    assert arb.on_teleop(ros2.Twist(0.2, 0, 0, 0, 0, 0.1), now=0.0) == Decision(0.2, 0.1, Driver.TELEOP)
     arb.on_servo(now=1.0)
     assert arb.driver(1.2) is Driver.SERVO
-    assert arb.on_teleop((0.2, 0, 0), (0, 0, 0.1), now=1.2) is None
+    assert arb.on_teleop(ros2.Twist(0.2, 0, 0, 0, 0, 0.1), now=1.2) is None
     assert arb.refused["the servo is driving"] == 1
     assert arb.driver(1.6) is Driver.NOBODY  # the servo quiet for servo_quiet s: teleop must start again
-    assert arb.on_teleop((0.2, 0, 0), (0, 0, 0), now=1.6) == Decision(0.2, 0.0, Driver.TELEOP)
+    assert arb.on_teleop(ros2.Twist(0.2, 0, 0, 0, 0, 0), now=1.6) == Decision(0.2, 0.0, Driver.TELEOP)
 
 
 def test_a_stop_wins_over_teleop_until_run() -> None:
     arb = Arbiter(ARB)
-    arb.on_teleop((0.2, 0, 0), (0, 0, 0), now=0.0)
+    arb.on_teleop(ros2.Twist(0.2, 0, 0, 0, 0, 0), now=0.0)
     assert arb.on_mode("stop", now=0.1) == Decision(0.0, 0.0, Driver.STOP)
-    assert arb.on_teleop((0.2, 0, 0), (0, 0, 0), now=0.2) is None and arb.refused["stopped"] == 1
+    assert arb.on_teleop(ros2.Twist(0.2, 0, 0, 0, 0, 0), now=0.2) is None and arb.refused["stopped"] == 1
     assert arb.tick(now=0.3) == Decision(0.0, 0.0, Driver.STOP)  # zero at every tick while stopped
     arb.on_servo(now=0.35)
     assert arb.driver(0.4) is Driver.STOP
@@ -187,7 +187,7 @@ def test_a_stop_wins_over_teleop_until_run() -> None:
 
 def test_teleop_times_out_to_zero_once() -> None:
     arb = Arbiter(ARB)
-    arb.on_teleop((0.3, 0, 0), (0, 0, 0), now=0.0)
+    arb.on_teleop(ros2.Twist(0.3, 0, 0, 0, 0, 0), now=0.0)
     assert arb.tick(now=0.4) is None
     assert arb.tick(now=0.5) == Decision(0.0, 0.0, Driver.NOBODY)
     assert arb.tick(now=0.6) is None and arb.driver(0.6) is Driver.NOBODY
@@ -205,13 +205,13 @@ def test_teleop_times_out_to_zero_once() -> None:
 )
 def test_an_invalid_twist_is_refused_and_counted(linear: Any, angular: Any, reason: str) -> None:
     arb = Arbiter(ARB)
-    assert arb.on_teleop(linear, angular, now=0.0) is None
+    assert arb.on_teleop(ros2.Twist(*linear, *angular), now=0.0) is None
     assert arb.refused == {reason: 1} and arb.driver(0.0) is Driver.NOBODY
 
 
 def test_teleop_is_saturated_by_the_one_policy_keeping_the_curvature() -> None:
     arb = Arbiter(ARB)
-    d = arb.on_teleop((2.0, 0, 0), (0, 0, 1.0), now=0.0)
+    d = arb.on_teleop(ros2.Twist(2.0, 0, 0, 0, 0, 1.0), now=0.0)
     assert d is not None and d.v_c == pytest.approx(0.5) and d.w_c == pytest.approx(0.25)
 
 

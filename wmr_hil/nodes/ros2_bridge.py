@@ -217,11 +217,7 @@ class Bridge:
             return
         with self._lock:
             before = sum(self.arbiter.refused.values())
-            decision = self.arbiter.on_teleop(
-                (twist.linear_x, twist.linear_y, twist.linear_z),
-                (twist.angular_x, twist.angular_y, twist.angular_z),
-                time.monotonic(),
-            )
+            decision = self.arbiter.on_teleop(twist, time.monotonic())
             if decision is None and sum(self.arbiter.refused.values()) > before:
                 self.node.counters.rejected += 1
             self._send(decision)
