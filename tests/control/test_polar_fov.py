@@ -12,7 +12,14 @@ from wmr_hil.closed_loop.compare import COMPARE_STARTS, REALISTIC_ACTUATOR, real
 from wmr_hil.closed_loop.scenario import default_scenario_dict, load_scenario, scenario_from_dict
 from wmr_hil.closed_loop.simulate import run_closed_loop, summary
 from wmr_hil.control.laws import make_law
-from wmr_hil.control.polar_fov import LogPolarState, PolarFovGains, PolarFovLaw, PolarFovMode, log_polar_state
+from wmr_hil.control.polar_fov import (
+    LogPolarState,
+    PolarFovGains,
+    PolarFovLaw,
+    PolarFovMode,
+    central_point,
+    log_polar_state,
+)
 from wmr_hil.control.polar_state_filter import TwistFilter, TwistFilterSettings
 from wmr_hil.kinematics.unicycle import Pose2D
 
@@ -302,3 +309,91 @@ def test_law_reports_convergence_and_the_servo_stops_on_it() -> None:
     assert res.converged and res.final_mode == "converged"
     law = make_law("polar_fov")
     assert isinstance(law, PolarFovLaw) and not law.converged
+
+
+def test_reposition_turns_the_line_into_a_box_that_excludes_zero() -> None:
+    # fx 900 with O_i at the target's edge: the box less cushion and entry margin is [0.037, 0.262], so
+    # the line atan(-eps/s) must become positive. Shrinking |eps| (the lower edge, eps < 0) made -eps/s
+    # tend to tan(0.017): it never fitted and the law backed away for 60 s. The upper edge turns it in.
+    law = PolarFovLaw()
+    st = LogPolarState(0.5, -0.0165, 0.0, 0.15, math.exp(0.5), -0.023, 0.322)
+    lo, hi = -0.023 + 0.04, 0.322 - 0.04
+    assert law._reposition_side(st, lo, hi, entering=True) == 1
+    # Past the box's far side the lower edge turns it back; with 0 inside the box, the edge shrinking |eps|.
+    st_far = LogPolarState(0.2, -0.2, 0.0, 0.15, math.exp(0.2), -0.023, 0.322)
+    assert law._reposition_side(st_far, lo, hi, entering=True) == -1
+    assert law._reposition_side(LogPolarState(0.5, 0.1, 0.0, 0.15, 1.6, -0.3, 0.4), -0.26, 0.36, True) == 1
+
+
+def test_reposition_backs_out_at_most_its_reach() -> None:
+    # REPOSITION from s = 0.5 with kappa_hat = 0.5 (r* = 2 m): past reposition_reach more range the task
+    # has no REPOSITION any more, it follows the line clamped into the box (V still decreases).
+    law = PolarFovLaw()
+    law.filter.s.g = 0.5
+    box = (-0.3, 0.4)
+    st = LogPolarState(0.5, 0.3, 0.2, 0.0, math.exp(0.5), *box)
+    law.command(st)
+    assert law.mode is PolarFovMode.REPOSITION
+    s_far = math.log(math.exp(0.5) + 1.01 * law.gains.reposition_reach / 2.0)
+    v, _ = law.command(LogPolarState(s_far, 0.3, -0.26, 0.0, math.exp(s_far), *box))
+    assert law.mode is PolarFovMode.APPROACH and law._line == pytest.approx(-0.26)
+    assert v > 0.0
+
+
+def test_the_pole_is_the_point_whose_box_holds_zero_with_most_room() -> None:
+    # The default wall seen from the goal: m_y* = 0.15, -0.15, 0.025, -0.1; the third is the most central.
+    assert central_point(M_STAR_Y, PolarFovGains(fov_y_min=-0.333, fov_y_max=0.333)) == 2
+
+
+def _standing_at_goal(law: PolarFovLaw, noise: float, views: int, seed: int = 4) -> None:
+    from wmr_hil.control.law import ServoMeasurement
+
+    rng = np.random.default_rng(seed)
+    m_star = np.column_stack([np.ones(4), M_STAR_Y, np.array([0.1, 0.12, -0.15, -0.1])])
+    law.filter.s.g = 0.5  # kappa_hat = 1/x_i* = 0.5 1/m (r* about 2 m)
+    for k in range(views):
+        meas = ServoMeasurement(
+            rng.normal(0.0, noise), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 1.0, 0.0, 0.0, m_star, m_star, 2, k / 30.0
+        )
+        if k == 0:
+            law.mode = PolarFovMode.ALIGN
+        law(meas)
+
+
+def test_the_law_stops_only_when_its_standard_error_allows() -> None:
+    # 0.035 rad per view at r* = 2 m: (z + 2 SE) r* <= 1 cm needs SE <= 0.0025, some 200 views. After 60
+    # views (SE 0.0045) the law keeps looking; noise-free it stops after survey_views and done_hold.
+    law = PolarFovLaw()
+    _standing_at_goal(law, 0.035, 60)
+    assert law.mode is PolarFovMode.ALIGN and not law.converged
+    law = PolarFovLaw()
+    _standing_at_goal(law, 0.035, 450)
+    assert law.converged
+    law = PolarFovLaw()
+    _standing_at_goal(law, 0.0, 60)
+    assert law.converged
+
+
+def test_odometry_is_the_prediction_when_given() -> None:
+    # ds/dt = -kappa v cos(delta)/rho: with the measured 0.1 m (std 1 mm) the s filter moves by
+    # -kappa 0.1/rho whatever twist the law sent (none here), and its variance grows by (kappa 0.001/rho)^2.
+    from wmr_hil.kinematics.odometry import OdometryIncrement
+
+    f = TwistFilter()
+    f.step(0.0, 0.0, 0.5, 0.0, math.exp(0.5))
+    p_before = f.s.p00
+    f.s.p11 = 0.0  # kappa known: only the odometry's own error
+    f.s.update(0.5, 1e6)  # no information, to leave the prediction visible
+    f.theta_m.update(0.0, 1e6)
+    f._predict(1 / 30, 0.0, math.exp(0.5), OdometryIncrement(0.1, 0.0, 1 / 30, 0.001, 0.0))
+    assert f.s.y == pytest.approx(0.5 - 1.0 * 0.1 / math.exp(0.5))
+    assert f.s.p00 - p_before == pytest.approx((0.001 / math.exp(0.5)) ** 2 + 2e-4**2 / 30, rel=1e-6)
+    assert f.odometry_views == 1
+
+
+def test_lambda_stays_within_three_prior_deviations() -> None:
+    f = TwistFilter(TwistFilterSettings(scale_std=0.1))
+    f.theta_m.g = 1.0
+    f.theta_m.p01, f.theta_m.p11, f.theta_m.p00, f.theta_m.y = 0.5, 1.0, 1.0, 0.0
+    f.theta_m.update(3.0)  # a wild innovation that would pull lambda far off (within the gate)
+    assert 0.7 <= f.scale <= 1.3

@@ -21,9 +21,11 @@ import numpy as np
 
 from wmr_hil.control.law import ServoMeasurement
 from wmr_hil.control.polar_state_filter import TwistFilter, TwistFilterSettings
-from wmr_hil.errors import ConfigError
+from wmr_hil.errors import ConfigError, GeometryError
 from wmr_hil.geometry.camera import Intrinsics
+from wmr_hil.geometry.depth_ratio import depth_ratio_from_homography
 from wmr_hil.kinematics.limits import ramp_twist, saturate_twist
+from wmr_hil.kinematics.odometry import OdometryIncrement
 
 
 class PolarFovMode(StrEnum):
@@ -50,6 +52,12 @@ class PolarFovGains:
     survey_std); survey_std: standard error of the survey's mean eps and s at which it ends, after at
     least survey_views views and at most survey_max s; leg_gain: k_u's factor on the last leg after a
     survey.
+    reposition_reach: m, REPOSITION backs out at most this far past the larger of r* and the range at
+    which it began (``_reposition_exhausted``); then the task follows the line clamped into the box
+    instead, which decreases V: the law never drives away without bound (the sweep's runaway line is
+    0.5 m).
+    done_position: m, the law stops (``converged``) only while its estimate plus done_sigmas standard
+    errors puts the robot within this of the goal (``_surely_at_goal``); done_sigmas: that margin.
     """
 
     k_u: float = 2.5
@@ -76,11 +84,15 @@ class PolarFovGains:
     survey_max: float = 4.5
     survey_views: int = 30
     leg_gain: float = 2.0
+    reposition_reach: float = 1.5
+    done_position: float = 0.008
+    done_sigmas: float = 2.0
 
     def __post_init__(self) -> None:
         for name in (
             "k_u", "k_delta", "z_align", "z_resume", "z_min", "align_gate", "z_latch", "v_limit", "w_limit",
-            "done_angle", "still_w", "side_hysteresis", "survey_z", "survey_std", "leg_gain",
+            "done_angle", "still_w", "side_hysteresis", "survey_z", "survey_std", "leg_gain", "reposition_reach",
+            "done_position", "done_sigmas",
         ):  # fmt: skip
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -183,6 +195,16 @@ def log_polar_state(
     return LogPolarState(s, eps, delta, delta_star, rho, delta_lo, delta_hi)
 
 
+def central_point(m_y_star: np.ndarray, gains: PolarFovGains) -> int:
+    """Row of the taught point whose bearing box at the goal (``log_polar_state`` at m = m*) holds
+    bearing 0 with the most room, min(-delta_lo, delta_hi): the pole about which the line to the goal
+    can fit from most starts."""
+    bearings = np.arctan(np.asarray(m_y_star, dtype=float))
+    lo = math.atan(gains.fov_y_min) - (bearings.min() - bearings)
+    hi = math.atan(gains.fov_y_max) - (bearings.max() - bearings)
+    return int(np.argmax(np.minimum(-lo, hi)))
+
+
 def _braked(gain: float, error: float, decel: float) -> float:
     """gain * error, capped at sqrt(decel |error|): a speed from which braking at decel/2 covers the error.
 
@@ -221,6 +243,9 @@ class PolarFovLaw:
         self.last_state: LogPolarState | None = None
         self._line = 0.0
         self._side = 0  # REPOSITION's box edge: +1 the upper, -1 the lower, 0 not chosen yet
+        self._reposition_s0: float | None = None  # s at which REPOSITION began
+        self._out_of_reach = False  # REPOSITION backed out reposition_reach: none for the rest of the task
+        self._pole_star: np.ndarray | None = None  # m* of the law's pole O_i (``_pole``)
         self._twist = (0.0, 0.0)  # the last twist sent (the robot starts at rest)
         self._t: float | None = None
         self._done_since: float | None = None
@@ -232,11 +257,13 @@ class PolarFovLaw:
         self.converged = False
         self.filter.reset()
 
-    def filtered(self, st: LogPolarState, theta: float, t: float) -> LogPolarState:
+    def filtered(
+        self, st: LogPolarState, theta: float, t: float, odometry: OdometryIncrement | None = None
+    ) -> LogPolarState:
         """``st`` with s from the filter, every bearing b mapped to atan(lambda_hat tan(b)) (the focal
         error the filter learns) and eps = theta_hat + delta - delta* (``polar_state_filter``); delta, the
         precise image bearing, and rho are otherwise used raw."""
-        _, s_hat, eps_hat = self.filter.step(t, theta, st.s, st.delta, st.rho, st.delta_star)
+        _, s_hat, eps_hat = self.filter.step(t, theta, st.s, st.delta, st.rho, st.delta_star, odometry)
         k = self.filter.scale
         delta, delta_star, lo, hi = (
             math.atan(k * math.tan(b)) for b in (st.delta, st.delta_star, st.delta_lo, st.delta_hi)
@@ -257,6 +284,40 @@ class PolarFovLaw:
         self.filter.end_survey()
         self._survey_since = None
         return True
+
+    def _look_at_goal(self, t: float) -> bool:
+        """One step of ALIGN's look at the goal (standing, turned to delta*): True when its estimate is
+        surely off by more than z_resume (plan again), else it keeps looking and sets ``_goal_checked``
+        while the goal is surely within done_position (``_surely_at_goal``).
+
+        The look is a sequential test, not a fixed number of views: the views standing at the goal are
+        combined with what the filters carried there from the survey and the last leg
+        (``TwistFilter.survey_estimate``), so the survey's views still count, and it ends only when one
+        of the two is sure by done_sigmas standard errors. The law's stop is therefore a statement about
+        its estimate's standard error, not its running mean."""
+        g = self.gains
+        if self._survey_since is None:
+            self._survey_since = t
+            self.filter.begin_survey(prior=True)
+        views, est = self.filter.survey_estimate(with_prior=False), self.filter.survey_estimate()
+        if views is None or est is None or self.filter.survey_views < g.survey_views:
+            self._goal_checked = False
+            return False
+        # Leaving costs a manoeuvre: only the views at the goal may decide it, not what the last leg
+        # carried there (its prediction errors are what the look is for).
+        if math.hypot(views.eps, views.s) - g.done_sigmas * max(views.eps_se, views.s_se) > g.z_resume:
+            self.filter.end_survey(with_prior=False)
+            self._survey_since = None
+            return True
+        self._goal_checked = self._surely_at_goal(math.hypot(est.eps, est.s), max(est.eps_se, est.s_se))
+        return False
+
+    def _surely_at_goal(self, z: float, se: float) -> bool:
+        """(z + done_sigmas se) r*_hat <= done_position, r*_hat = 1/(kappa_hat cos delta*) the range
+        to O_i at the goal (z is about |p|/r*)."""
+        st, g = self.last_state, self.gains
+        cos_star = math.cos(st.delta_star) if st is not None else 1.0
+        return (z + g.done_sigmas * se) / (self.filter.kappa * cos_star) <= g.done_position
 
     def _precise(self) -> bool:
         return max(self.filter.eps_std, self.filter.s.y_std) <= self.gains.survey_std
@@ -292,10 +353,7 @@ class PolarFovLaw:
                 self._survey_since = None
                 self.filter.cancel_survey()
                 return PolarFovMode.ALIGN
-            if not self._goal_checked:
-                self._goal_checked = self._stand_and_look(t)
-                return PolarFovMode.ALIGN
-            if st.z <= g.z_resume:
+            if not self._look_at_goal(t):
                 return PolarFovMode.ALIGN
             self._surveyed = self._goal_checked = False
             mode = PolarFovMode.REPOSITION
@@ -311,6 +369,10 @@ class PolarFovLaw:
                 return PolarFovMode.REPOSITION
             if abs(gradient) >= 0.5 * st.z:
                 return mode
+            if st.z <= g.z_resume:
+                # Beside the goal by less than ALIGN's look would leave for: look instead of a manoeuvre
+                # (it stood in APPROACH 5 mm off, turning to and fro, 5 deg off in heading, for 6 s).
+                return PolarFovMode.ALIGN
             # The latched spiral no longer leads in (it passes beside the goal): plan again.
             mode = PolarFovMode.REPOSITION
         line = _line_bearing(st)
@@ -329,12 +391,16 @@ class PolarFovLaw:
         gradient = st.s * math.cos(st.delta) - st.eps * math.sin(st.delta)
         previous = self.mode
         self.mode = self._next_mode(st, gradient, lo, hi, t)
-        if self.mode is PolarFovMode.REPOSITION and (
-            previous is not PolarFovMode.REPOSITION or self._side == 0 or st.eps * self._side < -g.side_hysteresis
-        ):
-            # The edge that shrinks |eps|, chosen on entering REPOSITION and changed only when eps is
-            # clearly on the other side: a small |eps| flips sign with noise and with theta_hat's error.
-            self._side = 1 if st.eps > 0 else -1
+        if self.mode is PolarFovMode.REPOSITION:
+            if previous is not PolarFovMode.REPOSITION or self._reposition_s0 is None:
+                self._reposition_s0 = st.s
+            self._side = self._reposition_side(st, lo, hi, previous is not PolarFovMode.REPOSITION)
+            self._out_of_reach = self._out_of_reach or self._reposition_exhausted(st)
+        if self.mode is PolarFovMode.REPOSITION and self._out_of_reach:
+            # Backing out further would not be bounded: follow the line clamped into the box instead,
+            # which still decreases V (v_c is built from the measured delta), and end short of the goal.
+            self.mode, self._line = PolarFovMode.APPROACH, min(max(_line_bearing(st), lo), hi)
+            gradient = st.s * math.cos(st.delta) - st.eps * math.sin(st.delta)
         v = 0.0
         if self.mode is PolarFovMode.ALIGN:
             delta_ref = st.delta_star
@@ -361,6 +427,36 @@ class PolarFovLaw:
                 v = math.copysign(min(abs(v), math.sqrt(g.a_limit * way)), v)
         self.last_state = st
         return v, _braked(g.k_delta, st.delta - delta_ref, g.alpha_limit)
+
+    def _reposition_side(self, st: LogPolarState, lo: float, hi: float, entering: bool) -> int:
+        """REPOSITION's box edge, +1 the upper, -1 the lower: the one along which backing out turns the
+        line to the goal, atan(-eps/s), into the box ``_next_mode`` enters from.
+
+        Backing out at bearing delta moves (-eps, s) along (tan delta, 1), so -eps/s tends to tan(delta):
+        with 0 inside the entry range the edge that shrinks |eps| makes the line fit (chosen on entering
+        and changed only when eps is clearly on the other side: a small |eps| flips sign with noise); a
+        box that excludes 0 (a narrow camera, O_i at the target's edge) needs the line on the box's side,
+        so the edge is the one the line must turn toward. Shrinking |eps| there backed away forever.
+        """
+        enter = min(0.02, 0.5 * (hi - lo))
+        if lo + enter > 0.0 or hi - enter < 0.0:
+            line = _line_bearing(st)
+            if line > hi - enter:
+                return -1
+            if line < lo + enter:
+                return 1
+            return self._side or (1 if lo + enter > 0.0 else -1)
+        if entering or self._side == 0 or st.eps * self._side < -self.gains.side_hysteresis:
+            return 1 if st.eps > 0 else -1
+        return self._side
+
+    def _reposition_exhausted(self, st: LogPolarState) -> bool:
+        """True once the range to O_i has grown by reposition_reach metres past the larger of r* and
+        the range at which REPOSITION began: r = e^s r*, r* = 1/(kappa_hat cos delta*). From then on the
+        task has no REPOSITION (``command``): the law itself never runs away."""
+        r_star = 1.0 / (self.filter.kappa * math.cos(st.delta_star))
+        s0 = st.s if self._reposition_s0 is None else max(self._reposition_s0, 0.0)
+        return (math.exp(st.s) - math.exp(s0)) * r_star >= self.gains.reposition_reach
 
     def _reposition_way(self, st: LogPolarState, lo: float, hi: float) -> float:
         """Metres left to back out until the line to the goal, atan(-eps/s), fits inside the box as
@@ -408,11 +504,34 @@ class PolarFovLaw:
             self._done_since = t
         self.converged = self.converged or t - self._done_since >= g.done_hold
 
+    def _pole(self, meas: ServoMeasurement) -> tuple[int, float]:
+        """(row of the law's pole O_i in meas.m, its depth ratio x_i/x_i*): the taught point whose bearing
+        box at the goal holds bearing 0 with the most room (``central_point``), chosen at the task's
+        first view and found again by its taught m* (rows change when points leave the view).
+
+        With the servo's point at the target's edge a narrow camera's box excluded 0 (fx 900: the
+        line to the goal never fitted, docs/regulator.md). Its depth ratio is eq. (28) for that point
+        from the same decomposition the servo used; where that fails, the servo's point is the pole."""
+        if self._pole_star is None:
+            self._pole_star = meas.m_star[central_point(meas.m_star[:, 1], self.gains)].copy()
+        rows = np.flatnonzero((meas.m_star == self._pole_star).all(axis=1))
+        if rows.size == 0 or rows[0] == meas.point:
+            return meas.point, meas.depth_ratio
+        j = int(rows[0])
+        try:
+            ratio = depth_ratio_from_homography(
+                meas.m[j].tolist(), meas.m_star[j].tolist(), meas.theta, meas.n_star, meas.q_over_d_star
+            )
+        except GeometryError:
+            return meas.point, meas.depth_ratio
+        return j, ratio
+
     def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
-        st = log_polar_state(meas.theta, meas.depth_ratio, meas.m[:, 1], meas.m_star[:, 1], meas.point, self.gains)
+        row, ratio = self._pole(meas)
+        st = log_polar_state(meas.theta, ratio, meas.m[:, 1], meas.m_star[:, 1], row, self.gains)
         since = self._still_since
         self._settled = since is not None and meas.t - since >= self.gains.settle_time
-        v, w = self.command(self.filtered(st, meas.theta, meas.t), meas.t)
+        v, w = self.command(self.filtered(st, meas.theta, meas.t, meas.odometry), meas.t)
         v, w = saturate_twist(v, w, self.gains.v_limit, self.gains.w_limit)
         v, w = self.rate_limited(v, w, meas.t)
         self.filter.commanded(v, w)

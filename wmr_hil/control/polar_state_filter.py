@@ -39,8 +39,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from wmr_hil.errors import ConfigError
+from wmr_hil.kinematics.odometry import OdometryIncrement
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,9 @@ class TwistFilterSettings:
                 raise ConfigError(f"{name} must be >= 0, got {value}")
 
 
+#: lambda_hat is kept within this many scale_std of 1 (``TwistFilter.reset``).
+LAMBDA_SIGMAS = 3.0
+
 #: Consecutive gated-out measurements after which a filter starts again from the measurement.
 MAX_REJECTED = 10
 
@@ -89,8 +94,8 @@ class GainIntegratorFilter:
     """Kalman filter of (y, g) for y_k+1 = y_k + g u with y measured (module docstring).
 
     noise: std of a measurement; rel_error: std of the step g u, relative; walk: random walk of y per
-    sqrt(s); g0, g_std: prior of g; g_min: g is clamped above it; angle: y is an angle (innovations
-    wrapped to (-pi, pi]).
+    sqrt(s); g0, g_std: prior of g; g_min, g_max: g is clamped to [g_min, g_max]; angle: y is an angle
+    (innovations wrapped to (-pi, pi]).
     """
 
     def __init__(
@@ -103,9 +108,10 @@ class GainIntegratorFilter:
         g_min: float,
         gate: float,
         angle: bool,
+        g_max: float = math.inf,
     ) -> None:
         self.noise, self.rel_error, self.walk, self.gate, self.angle = noise, rel_error, walk, gate, angle
-        self.g_min = g_min
+        self.g_min, self.g_max = g_min, g_max
         # The state (y, g) and its covariance [[p00, p01], [p01, p11]] in plain floats: numpy's 2 x 2
         # products cost ~20 us a step, more than the rest of the law.
         self.y, self.g = math.nan, g0
@@ -130,13 +136,15 @@ class GainIntegratorFilter:
         self.p00, self.p01 = self.noise**2, 0.0
         self._rejected = 0
 
-    def predict(self, u: float, dt: float, u_timing: float = 0.0) -> None:
-        """Step by g u over dt s; u_timing: standard deviation of u from the input's uncertain timing.
+    def predict(self, u: float, dt: float, u_timing: float = 0.0, u_std: float | None = None) -> None:
+        """Step by g u over dt s; u_timing: standard deviation of u from the input's uncertain timing;
+        u_std: that of a measured u (odometry), in place of rel_error |u|.
 
         P <- F P F^T + Q with F = [[1, u], [0, 1]], Q = diag(q, 0)."""
         g = self.g
         self.y += g * u
-        q = (self.rel_error * g * u) ** 2 + (g * u_timing) ** 2 + self.walk**2 * dt
+        spread = self.rel_error * u if u_std is None else u_std
+        q = (g * spread) ** 2 + (g * u_timing) ** 2 + self.walk**2 * dt
         self.p00 += 2.0 * u * self.p01 + u * u * self.p11 + q
         self.p01 += u * self.p11
 
@@ -154,7 +162,7 @@ class GainIntegratorFilter:
         self._rejected = 0
         k0, k1 = self.p00 / var, self.p01 / var  # the Kalman gain for H = [1, 0]
         self.y += k0 * nu
-        self.g = max(self.g + k1 * nu, self.g_min)
+        self.g = min(max(self.g + k1 * nu, self.g_min), self.g_max)
         self.p11 -= k1 * self.p01
         self.p01 *= 1.0 - k0
         self.p00 *= 1.0 - k0
@@ -177,6 +185,19 @@ class _Spread:
         return math.sqrt(self._m2 / (self.n - 1)) if self.n > 1 else math.inf
 
 
+class SurveyEstimate(NamedTuple):
+    """eps and s from a survey's views (and its prior), with their standard errors."""
+
+    eps: float
+    eps_se: float
+    s: float
+    s_se: float
+
+
+#: A survey's prior is left out when the views' mean is farther from it than this many standard deviations.
+PRIOR_GATE = 3.0
+
+
 class TwistFilter:
     """theta, s, lambda and kappa = 1/x_i* from the measured theta, s and the commanded twist."""
 
@@ -186,16 +207,21 @@ class TwistFilter:
 
     def reset(self) -> None:
         st = self.settings
+        # lambda within 3 prior standard deviations of 1 (0.7-1.3 by default): a target with little
+        # leverage on theta (the 10 cm one) drove it to the former 0.5 clamp, a 50 % focal error.
+        spread = min(LAMBDA_SIGMAS * st.scale_std, 0.5)
         self.theta_m = GainIntegratorFilter(
-            st.theta_noise, st.turn_error, st.theta_walk, 1.0, st.scale_std, 0.5, st.gate, angle=True
+            st.theta_noise, st.turn_error, st.theta_walk, 1.0, st.scale_std, 1.0 - spread, st.gate, True, 1.0 + spread
         )
         self.s = GainIntegratorFilter(st.s_noise, st.speed_error, st.s_walk, st.kappa0, st.kappa0, 1e-3, st.gate, False)
         # eps with a gain fixed at 1: its input is already kappa_hat times the way sideways.
         self.eps = GainIntegratorFilter(st.theta_noise, st.speed_error, st.s_walk, 1.0, 0.0, 0.5, st.gate, angle=True)
         self._survey: tuple[_Spread, _Spread] | None = None  # eps and s of the views while surveying
+        self._prior: tuple[tuple[float, float], tuple[float, float]] | None = None  # (y, var) of eps, s
         self._t: float | None = None
         self._twists: list[tuple[float, float, float]] = [(-math.inf, 0.0, 0.0)]  # (from t, v, w)
         self._delta_rho = (0.0, 1.0)
+        self.odometry_views = 0  # views predicted with measured odometry (the rest: with the sent twist)
 
     @property
     def scale(self) -> float:
@@ -244,10 +270,17 @@ class TwistFilter:
         return dist, turn, last[0] - first[0], last[1] - first[1]
 
     def step(
-        self, t: float, theta: float, s: float, delta: float, rho: float, delta_star: float = 0.0
+        self,
+        t: float,
+        theta: float,
+        s: float,
+        delta: float,
+        rho: float,
+        delta_star: float = 0.0,
+        odometry: OdometryIncrement | None = None,
     ) -> tuple[float, float, float]:
         """Fold in one view (theta, s measured; delta, rho raw; delta* the goal's raw bearing) taken at
-        time t (s).
+        time t (s); odometry: the robot's measured motion since the previous view (``_predict``).
 
         Returns (theta_hat, s_hat, eps_hat): theta_hat in executed radians (theta_m_hat / lambda_hat),
         eps_hat the azimuth about O_i with bearings corrected by lambda_hat (``polar_fov``). eps is
@@ -256,16 +289,7 @@ class TwistFilter:
         still count after it, where theta_hat is set back by the turn's uncertainty (turn_error).
         """
         if self._t is not None and t > self._t and self.theta_m.ready:
-            dt = t - self._t
-            dist, turn, dv, dw = self._travelled(self._t, t)
-            delta_prev, rho_prev = self._delta_rho
-            lag_std = self.settings.lag_std
-            mid_delta, mid_rho = 0.5 * (delta + delta_prev), 0.5 * (rho + rho_prev)
-            gain_s = math.cos(mid_delta) / mid_rho
-            gain_eps = self.kappa * math.sin(mid_delta) / mid_rho
-            self.theta_m.predict(turn, dt, lag_std * dw)
-            self.s.predict(-dist * gain_s, dt, lag_std * dv * gain_s)
-            self.eps.predict(dist * gain_eps, dt, lag_std * dv * gain_eps)
+            self._predict(t, delta, rho, odometry)
             # Measured on the default wall: the spread of one view's theta grows as (r/r*)^2, that of
             # s as r/r* (0.032 and 0.0067 at the goal, 0.096 and 0.0117 at r = 1.75 r*).
             r_ratio = math.exp(min(max(s, -2.0), 2.0))
@@ -283,11 +307,40 @@ class TwistFilter:
         self._t, self._delta_rho = t, (delta, rho)
         return self.theta_m.y / self.scale, self.s.y, self.eps.y
 
+    def _predict(self, t: float, delta: float, rho: float, odometry: OdometryIncrement | None) -> None:
+        """Move theta_m, s and eps from the previous view to the one at t.
+
+        With odometry its measured distance and rotation, with their standard deviations, are the
+        inputs: the robot's motion as it happened (ramps, lag, slip and all), known to about 1 %, so the
+        views of the approach add up. Without, the twist the law sent, delayed by actuator_lag, with
+        the relative errors turn_error and speed_error and lag_std's timing error (``_travelled``).
+        eps's gain kappa_hat is not a state of its filter: its uncertainty is part of eps's input error."""
+        assert self._t is not None
+        dt = t - self._t
+        dist, turn, dv, dw = self._travelled(self._t, t)  # also drops the twists no longer needed
+        delta_prev, rho_prev = self._delta_rho
+        mid_delta, mid_rho = 0.5 * (delta + delta_prev), 0.5 * (rho + rho_prev)
+        gain_s = math.cos(mid_delta) / mid_rho
+        gain_eps = self.kappa * math.sin(mid_delta) / mid_rho
+        if odometry is None:
+            lag_std = self.settings.lag_std
+            self.theta_m.predict(turn, dt, lag_std * dw)
+            self.s.predict(-dist * gain_s, dt, lag_std * dv * gain_s)
+            self.eps.predict(dist * gain_eps, dt, lag_std * dv * gain_eps)
+            return
+        self.odometry_views += 1
+        ds, kappa_rel = odometry.ds, self.s.g_std / self.kappa
+        self.theta_m.predict(odometry.dtheta, dt, u_std=odometry.dtheta_std)
+        self.s.predict(-ds * gain_s, dt, u_std=odometry.ds_std * gain_s)
+        self.eps.predict(ds * gain_eps, dt, u_std=abs(gain_eps) * math.hypot(odometry.ds_std, ds * kappa_rel))
+
     # --- a survey: the robot stands still, so every view measures the same (eps, s) ---------------
 
-    def begin_survey(self) -> None:
-        """Collect the views from now on (the robot stands still, turned to delta*)."""
+    def begin_survey(self, prior: bool = False) -> None:
+        """Collect the views from now on (the robot stands still, turned to delta*); prior: their mean
+        is combined with the filters' eps and s as they are now (``survey_estimate``)."""
         self._survey = _Spread(), _Spread()
+        self._prior = ((self.eps.y, self.eps.p00), (self.s.y, self.s.p00)) if prior else None
 
     def cancel_survey(self) -> None:
         """Forget the views collected since ``begin_survey`` (the robot moved)."""
@@ -297,29 +350,50 @@ class TwistFilter:
     def survey_views(self) -> int:
         return 0 if self._survey is None else self._survey[0].n
 
-    def survey_errors(self) -> tuple[float, float]:
-        """Standard errors of the survey's means of eps and s (inf below 3 views)."""
-        if self._survey is None or self._survey[0].n < 3:
-            return math.inf, math.inf
-        eps, s = self._survey
-        return eps.std / math.sqrt(eps.n), s.std / math.sqrt(s.n)
+    def survey_estimate(self, with_prior: bool = True) -> SurveyEstimate | None:
+        """The survey's eps and s and their standard errors (None below 3 views).
 
-    def end_survey(self, floor: float = 5e-4) -> None:
-        """Restart eps and s from the survey's means, with the standard errors the views' spread gives
+        Each is the mean of the views standing (standard error: their spread over sqrt(n)), combined
+        (``with_prior``) with the prior ``begin_survey`` kept, inverse-variance weighted, so that the
+        views before the last leg still count at the goal. A prior that disagrees with the views' mean by more than
+        PRIOR_GATE combined standard deviations is left out: it came from views biased by lambda_hat's
+        error beyond what its variance says (``end_survey``)."""
+        if self._survey is None or self._survey[0].n < 3:
+            return None
+        out = []
+        for k, views in enumerate(self._survey):
+            mean, var = views.mean, max(views.std**2 / views.n, 1e-300)
+            if with_prior and self._prior is not None:
+                y0, p0 = self._prior[k]
+                if math.isfinite(p0) and (mean - y0) ** 2 <= PRIOR_GATE**2 * (var + p0):
+                    var_c = 1.0 / (1.0 / var + 1.0 / max(p0, 1e-300))
+                    mean, var = var_c * (mean / var + y0 / max(p0, 1e-300)), var_c
+            out.append((mean, math.sqrt(var)))
+        (eps, eps_se), (s, s_se) = out
+        return SurveyEstimate(eps, eps_se, s, s_se)
+
+    def survey_errors(self) -> tuple[float, float]:
+        """Standard errors of the survey's eps and s (``survey_estimate``; inf below 3 views)."""
+        est = self.survey_estimate()
+        return (math.inf, math.inf) if est is None else (est.eps_se, est.s_se)
+
+    def end_survey(self, floor: float = 5e-4, with_prior: bool = True) -> None:
+        """Restart eps and s from the survey's estimate (``survey_estimate``), with its standard errors
         (at least ``floor``).
 
-        The filters' estimates before the survey are not folded in: they come from views taken while
-        moving and turned away from delta*, biased by lambda_hat's error (it has been seen 15 % off
-        under 0.5 px) beyond what their variance says. The spread, not the configured noise
+        Without a prior the filters' estimates before the survey are not folded in: they come from
+        views taken while moving and turned away from delta*, biased by lambda_hat's error (it has been
+        seen 15 % off under 0.5 px) beyond what their variance says. The spread, not the configured noise
         (``theta_noise``, ``s_noise``: what 0.5 px gives), decides how long a survey lasts, so a
         better camera stands for less time. The configured noise stays for the views that follow:
         taken while moving, they are not as clean as the standing ones."""
-        survey, self._survey = self._survey, None
-        if survey is None or survey[0].n < 3:
+        est = self.survey_estimate(with_prior)
+        self._survey = None
+        if est is None:
             return
-        for flt, views in zip((self.eps, self.s), survey, strict=True):
-            flt.y = views.mean
-            flt.p00 = max(views.std / math.sqrt(views.n), floor) ** 2
+        for flt, y, se in ((self.eps, est.eps, est.eps_se), (self.s, est.s, est.s_se)):
+            flt.y = y
+            flt.p00 = max(se, floor) ** 2
             flt.p01 = 0.0
 
     def _lambda_std(self) -> float:
