@@ -309,6 +309,8 @@ class ServoModeCode(IntEnum):
     LOST = 3
     DEGENERATE = 4
     INCONSISTENT = 5
+    STOPPED = 6  # the servo's safety envelope tripped (control.envelope)
+    NOT_CONVERGED = 7  # the law stopped and the views could not confirm the goal
 
 
 class NormalSourceCode(IntEnum):

@@ -6,13 +6,18 @@ normalized points m_i* (eq. 2) are only meaningful for that camera. JSON, versio
     {"format": "wmr-hil-teach", "version": 1, "ids": [...], "uv": [[u, v], ...],
      "intrinsics": {"fx": ..., "fy": ..., "cx": ..., "cy": ..., "width": ..., "height": ..., "skew": 0,
                     "dist": []},
-     "target": {"kind": "dots", ...}, "frames": N, "pixel_std": s, "created": "ISO time"}
+     "target": {"kind": "dots", ...}, "frames": N, "pixel_std": s, "created": "ISO time",
+     "n_star": {"n": [x, y, z], "std_deg": s, "d_star": m, "views": k}}
+
+``n_star`` is optional: the target's normal in F* measured at teach time from a short baseline of known
+motion (``geometry.baseline_normal``), so the servo can hold it from the start instead of a prior.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import json
+import math
 import os
 import tempfile
 from collections.abc import Mapping, Sequence
@@ -24,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmr_hil.errors import ConfigError
+from wmr_hil.geometry.baseline_normal import TaughtNormal
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
 
 FORMAT = "wmr-hil-teach"
@@ -41,6 +47,8 @@ class TeachFile:
     frames: int = 1
     pixel_std: float = 0.0
     created: str = ""
+    #: n* measured at teach time (``geometry.baseline_normal.TaughtNormal``), None if not measured.
+    n_star: TaughtNormal | None = None
 
     def __post_init__(self) -> None:
         uv = np.asarray(self.uv, dtype=float)
@@ -52,6 +60,12 @@ class TeachFile:
             raise ConfigError("teach: point ids are not unique")
         if not np.isfinite(uv).all():
             raise ConfigError("teach: a taught pixel is NaN or infinite")
+        if self.n_star is not None:
+            n = self.n_star
+            if not (all(math.isfinite(v) for v in n.n_star) and math.hypot(*n.n_star) > 0.5):
+                raise ConfigError(f"teach: n_star must be a unit normal, got {list(n.n_star)}")
+            if not (math.isfinite(n.std_deg) and n.std_deg >= 0 and math.isfinite(n.d_star) and n.d_star > 0):
+                raise ConfigError(f"teach: n_star std_deg must be >= 0 and d_star > 0, got {n.std_deg}, {n.d_star}")
 
     def m_star(self, intrinsics: Intrinsics | None = None) -> NDArray[np.float64]:
         """m_i* (N, 3) through the teach file's intrinsics (or others, e.g. a newer calibration)."""
@@ -78,7 +92,26 @@ class TeachFile:
             "frames": self.frames,
             "pixel_std": self.pixel_std,
             "created": self.created or dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+            **({} if self.n_star is None else {"n_star": taught_normal_to_json(self.n_star)}),
         }
+
+
+def taught_normal_to_json(n: TaughtNormal) -> dict[str, Any]:
+    return {"n": list(n.n_star), "std_deg": n.std_deg, "d_star": n.d_star, "views": n.views,
+            "separation_deg": n.separation_deg}  # fmt: skip
+
+
+def taught_normal_from_json(data: Any) -> TaughtNormal:
+    """The teach file's "n_star" object (``taught_normal_to_json``)."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"n_star must be an object, got {data!r}")
+    n = [float(v) for v in data["n"]]
+    if len(n) != 3:
+        raise ConfigError(f"n_star n must be [x, y, z], got {n}")
+    return TaughtNormal(
+        (n[0], n[1], n[2]), float(data["std_deg"]), float(data["d_star"]), int(data.get("views", 1)),
+        float(data.get("separation_deg", math.nan)),
+    )  # fmt: skip
 
 
 def teach_from_json(data: Mapping[str, Any], source: str = "teach file") -> TeachFile:
@@ -109,6 +142,7 @@ def teach_from_json(data: Mapping[str, Any], source: str = "teach file") -> Teac
             frames=int(data.get("frames", 1)),
             pixel_std=float(data.get("pixel_std", 0.0)),
             created=str(data.get("created", "")),
+            n_star=taught_normal_from_json(data["n_star"]) if data.get("n_star") is not None else None,
         )
     except KeyError as err:
         raise ConfigError(f"{source}: key {err} is missing") from err

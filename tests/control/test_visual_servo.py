@@ -10,6 +10,7 @@ import pytest
 
 from tests.geometry.scenes import Scene
 from wmr_hil.control.convergence import ConvergenceCriterion
+from wmr_hil.control.envelope import EnvelopeSettings
 from wmr_hil.control.fang2002 import Fang2002Gains, fang2002_velocity
 from wmr_hil.control.law import ServoMeasurement
 from wmr_hil.control.visual_servo import (
@@ -24,6 +25,8 @@ from wmr_hil.errors import ConfigError
 POINTS = np.array([[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3], [2.0, -0.2, -0.2]])
 WALL = np.array([1.0, 0.0, 0.0])
 WIDE = ServoConfig(v_max=100.0, w_max=1000.0)
+#: Views of random poses jump as no robot moves: the envelope (tested in test_envelope) would stop them.
+NO_ENVELOPE = EnvelopeSettings(enabled=False)
 
 
 def scene(x, y, theta) -> Scene:
@@ -159,7 +162,7 @@ def test_held_normal_steps_without_refinement_give_the_refined_answer() -> None:
     exact = NormalPolicy(min_votes=1.0, dominance=2.0, cluster_deg=2.0, separate_deg=6.0)
     servos = [
         VisualServo(
-            ids, scene.m_star, dataclasses.replace(ServoConfig(), normal=dataclasses.replace(exact, refine_every=k))
+            ids, scene.m_star, ServoConfig(normal=dataclasses.replace(exact, refine_every=k), envelope=NO_ENVELOPE)
         )
         for k in (1, 4)
     ]
@@ -226,7 +229,7 @@ def test_fast_path_steps_equal_the_reference_path(monkeypatch, n_points) -> None
     rng = np.random.default_rng(30 + n_points)
     s = random_scene(rng, tilted=True, n_points=n_points)
     ids = list(range(n_points))
-    config = dataclasses.replace(WIDE, normal=NormalPolicy(min_votes=3.0, dominance=2.0))
+    config = dataclasses.replace(WIDE, normal=NormalPolicy(min_votes=3.0, dominance=2.0), envelope=NO_ENVELOPE)
     fast = VisualServo(ids, s.m_star, config)
     with monkeypatch.context() as patch:
         patch.setattr(visual_servo, "planar_target", _reference_target)
@@ -260,3 +263,118 @@ def test_degenerate_views_are_named_on_every_path(n_points) -> None:
         out = v.update(ids, m, 0.0)
         assert out.mode is ServoMode.DEGENERATE and (out.v_c, out.w_c) == (0.0, 0.0)
         assert reason in out.reason and out.n_points == n_points
+
+
+class _StoppedLaw:
+    """A law that says it is done at once (as polar_fov's own stop does) and would still drive."""
+
+    name, converged = "stopped", True
+
+    def reset(self) -> None: ...
+
+    def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
+        return 0.5, 0.5
+
+
+def _looked(s_of_k, frames: int, config=WIDE, rate: float = 30.0):
+    v = VisualServo([0, 1, 2, 3], scene(0.0, 0.0, 0.0).m_star, config, law=_StoppedLaw())
+    v.start(0.0)
+    return [v.update([0, 1, 2, 3], s_of_k(k), k / rate) for k in range(frames)]
+
+
+def test_a_law_stop_at_the_goal_is_accepted_after_looking():
+    # At 100 Hz the servo's own criterion needs 20 views (its 0.2 s hold), the law's stop decides: the
+    # robot stands (zero twist) until MIN_LOOK_VIEWS views' mean is inside the tolerance, then CONVERGED.
+    from wmr_hil.control.visual_servo import MIN_LOOK_VIEWS
+
+    outs = _looked(lambda k: scene(-0.002, 0.0, 0.0).m, 20, rate=100.0)
+    assert all((o.v_c, o.w_c) == (0.0, 0.0) for o in outs)
+    assert [o.mode for o in outs[: MIN_LOOK_VIEWS - 1]] == [ServoMode.RUNNING] * (MIN_LOOK_VIEWS - 1)
+    assert "looking" in outs[0].reason
+    # e_t/x* = 0.001 and theta = 0, with no spread
+    assert outs[MIN_LOOK_VIEWS - 1].mode is ServoMode.CONVERGED
+    assert outs[-1].mode is ServoMode.CONVERGED
+
+
+def test_a_law_stop_off_the_goal_ends_not_converged():
+    # 3 cm short at x* = 2 m: e_t/x* = 0.015, outside 0.004 with no spread at all
+    outs = _looked(lambda k: scene(-0.03, 0.0, 0.0).m, 120)
+    look = ConvergenceCriterion().look_time
+    stopped = [o for o in outs if o.mode is ServoMode.NOT_CONVERGED]
+    assert stopped and stopped[0].t == pytest.approx(look, abs=1 / 30)
+    assert "not converged: the law stopped off the goal: e_t/x* (0.0150" in stopped[0].reason
+    assert all(o.mode is ServoMode.RUNNING and (o.v_c, o.w_c) == (0.0, 0.0) for o in outs[: outs.index(stopped[0])])
+    assert all(
+        o.mode is ServoMode.NOT_CONVERGED and o.reason == stopped[0].reason for o in outs[outs.index(stopped[0]) :]
+    )
+
+
+def test_a_law_stop_the_views_cannot_confirm_ends_at_the_sensor_limit():
+    # 5 mm short (e_t/x* 0.0025, inside), but views scattered by 1.5 cm: after look_time (90 views) the
+    # standard error 0.0008 of e_t/x* straddles the bound: "sensor limit", with the estimate and it
+    rng = np.random.default_rng(5)
+    outs = _looked(lambda k: scene(-0.005 + rng.normal(0.0, 0.015), rng.normal(0.0, 0.015), 0.0).m, 100)
+    end = next(o for o in outs if o.mode is not ServoMode.RUNNING)
+    assert end.mode is ServoMode.NOT_CONVERGED and "not converged: sensor limit: e_t/x*" in end.reason
+    assert "+-" in end.reason and "views" in end.reason
+
+
+def test_the_envelope_stops_a_robot_moving_away_and_latches():
+    # A law driving backwards: the views go from 0.6 m to 2 m behind the goal (d* = 2 m). At
+    # |q|/d* (plus the way it needs to stop) > 0.3 + 0.15 the servo stops, reports why, and stays
+    # stopped with any later view.
+    from wmr_hil.control.laws import Fang2002Law
+
+    config = dataclasses.replace(WIDE, convergence=ConvergenceCriterion())
+    v = VisualServo([0, 1, 2, 3], scene(0.0, 0.0, 0.0).m_star, config, law=Fang2002Law(Fang2002Gains()))
+    v.start(0.0)
+    outs = [v.update([0, 1, 2, 3], scene(-0.6 - 0.02 * k, 0.0, 0.0).m, k / 30.0) for k in range(60)]
+    k = next(i for i, o in enumerate(outs) if o.mode is ServoMode.STOPPED)
+    assert "envelope: |q|/d*" in outs[k].reason and (outs[k].v_c, outs[k].w_c) == (0.0, 0.0)
+    # stopped before the robot is past the start (0.6 m) + 0.15 d* (0.3 m), stopping distance included
+    assert 0.6 + 0.02 * k <= 0.6 + 0.15 * 2.0
+    assert v.ended == (ServoMode.STOPPED, outs[k].reason)
+    assert all(o.mode is ServoMode.STOPPED for o in outs[k:])
+    back = v.update([0, 1, 2, 3], scene(-0.5, 0.0, 0.0).m, 3.0)
+    assert back.mode is ServoMode.STOPPED and (back.v_c, back.w_c) == (0.0, 0.0)
+    v.start(4.0)  # a new task starts afresh
+    assert v.update([0, 1, 2, 3], scene(-0.5, 0.0, 0.0).m, 4.0).mode is ServoMode.RUNNING
+
+
+def _yawed_scene(x, y, theta) -> Scene:
+    n = np.array([math.cos(0.6), math.sin(0.6), 0.0])
+    u = np.array([-math.sin(0.6), math.cos(0.6), 0.0])
+    points = np.array(
+        [2.0 * n + a * u + [0.0, 0.0, b] for a, b in ((-0.3, 0.2), (0.3, 0.25), (0.05, -0.3), (-0.2, -0.2))]
+    )
+    return Scene(n, 2.0, points, x, y, theta)
+
+
+def test_a_taught_normal_is_held_from_the_start_and_released_when_the_views_contradict_it():
+    from wmr_hil.geometry.baseline_normal import TaughtNormal
+
+    config = dataclasses.replace(WIDE, envelope=NO_ENVELOPE)
+    true_n = _yawed_scene(0, 0, 0).n_star
+    right = VisualServo(
+        [0, 1, 2, 3], _yawed_scene(0, 0, 0).m_star, config, taught_normal=TaughtNormal(tuple(true_n), 1.0, 2.0, 2, 30.0)
+    )
+    out = right.update([0, 1, 2, 3], _yawed_scene(-0.6, 0.1, 0.1).m, 0.0)
+    assert out.normal_source == "held" and np.allclose(out.n_star, true_n, atol=1e-9)
+    assert out.theta == pytest.approx(0.1, abs=1e-9)
+    # A taught normal 29 deg off (on the side away from the false decomposition), claimed to 1 deg:
+    # views from poses along an approach contradict it (both their candidates are far from it) and
+    # it is released after min_votes of them; the views then hold the true one.
+    wrong_n = (math.cos(0.6 + 0.5), math.sin(0.6 + 0.5), 0.0)
+    wrong = VisualServo(
+        [0, 1, 2, 3], _yawed_scene(0, 0, 0).m_star, config, taught_normal=TaughtNormal(wrong_n, 1.0, 2.0, 2, 30.0)
+    )
+    sources = []
+    for k in range(400):
+        x, y = -1.0 + 0.002 * k, 0.2 * math.sin(0.01 * k)
+        sources.append(wrong.update([0, 1, 2, 3], _yawed_scene(x, y, 0.05).m, k / 30.0).normal_source)
+    assert sources[0] == "held" and "prior" in sources  # released, then chosen by the prior meanwhile
+    assert wrong.belief.n_star is None or _angle(wrong.belief.n_star, true_n) < 1.0
+
+
+def _angle(a, b) -> float:
+    return math.degrees(math.acos(np.clip(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0)))

@@ -66,6 +66,11 @@ class SimSettings:
     odometry_track_error: float = 0.01
     odometry_slip: float = 0.005
     odometry_slip_turn: float = 0.01
+    #: m the simulated teach drives straight back from the goal to measure n* (``simulate.teach_in_sim``);
+    #: 0: no baseline, n* from the [controller] prior and the views as before.
+    teach_baseline: float = 0.3
+    #: frames the simulated teach averages per view (``wmr-hil teach --frames``' default)
+    teach_frames: int = 30
 
     @property
     def odometry_model(self) -> OdometryErrorModel:
@@ -195,6 +200,10 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         raise ConfigError("[sim] a_max and alpha_max must be > 0 (leave them out for no ramp)")
     if sim.seed < 0:
         raise ConfigError(f"[sim] seed must be >= 0 (numpy's seeds are non-negative), got {sim.seed}")
+    if not 0.0 <= sim.teach_baseline <= 2.0:
+        raise ConfigError(f"[sim] teach_baseline must be within [0, 2] m, got {sim.teach_baseline}")
+    if not 1 <= sim.teach_frames <= 100_000:
+        raise ConfigError(f"[sim] teach_frames must be within [1, 100000], got {sim.teach_frames}")
     if sim.motor_tau < 0 or sim.latency < 0 or sim.latency_periods < 0:
         raise ConfigError("[sim] motor_tau, latency and latency_periods must be >= 0")
     if not -0.5 < sim.intrinsics_error < 0.5:

@@ -27,10 +27,13 @@ Every run ends for a reason (``summary``'s ``end_reason``, first that applies): 
 said so and ``stop_at_convergence`` stopped the run; ``false_convergence`` says whether the true error
 was then over the tolerance), ``behind target`` (the camera went past the target's plane at some
 point), ``runaway`` (it ended more than RUNAWAY_MARGIN farther from the goal than it started),
-``target lost``, ``degenerate`` or ``inconsistent`` (the servo was in that mode at every update of the
-last STALL_TIME: the robot stood for want of a measurement), else ``timeout`` (still running when
-``duration`` was up; a run whose frames are degenerate now and then ends so, its degenerate updates
-are counted in ``frames``).
+``stopped`` (the servo's safety envelope stopped it: ``final_reason`` says why), ``sensor limit`` and
+``not converged`` (the law stopped and the views' mean could not be told inside the tolerance, or
+was outside it: ``final_reason`` gives the estimate and its standard error), ``target lost``,
+``degenerate`` or ``inconsistent`` (the servo was in that mode at every update of the last STALL_TIME:
+the robot stood for want of a measurement), else ``timeout`` (still running when ``duration`` was up;
+a run whose frames are degenerate now and then ends so, its degenerate updates are counted in
+``frames``).
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.closed_loop.scenario import Scenario, SimSettings
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
+from wmr_hil.errors import GeometryError
+from wmr_hil.geometry.baseline_normal import BaselineView, TaughtNormal, normal_from_baseline
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels, pixels_from_m
 from wmr_hil.geometry.planar import plane_from_points, points_in_current_frame, q_from_pose, wrap_angle
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics
@@ -63,7 +68,10 @@ RUNAWAY_MARGIN = 0.5
 STALL_TIME = 1.0
 
 #: The values of ``summary``'s ``end_reason`` (module docstring), in the order they are tested.
-END_REASONS = ("converged", "behind target", "runaway", "target lost", "degenerate", "inconsistent", "timeout")
+END_REASONS = (
+    "converged", "behind target", "runaway", "stopped", "sensor limit", "not converged",
+    "target lost", "degenerate", "inconsistent", "timeout",
+)  # fmt: skip
 
 #: The base whose encoders measure the simulated robot's motion: a differential drive, track 0.5 m.
 ODOMETRY_BASE = DriveKinematics(DriveKind.DIFFERENTIAL, wheel_radius=0.1, track_width=0.5)
@@ -241,14 +249,54 @@ def taught_image(scenario: Scenario) -> tuple[NDArray[np.int64], NDArray[np.floa
     return ids, m_from_pixels(uv[img.visible], estimator_camera)
 
 
+def _averaged_view(
+    scenario: Scenario, pose: Pose2D, rng: np.random.Generator
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Ids and estimator-normalized points of [sim] teach_frames noisy (quantized) frames from ``pose``,
+    averaged (as ``wmr-hil teach`` does: its taught image keeps the noise over sqrt(frames), and with it
+    the goal a view of it fixes)."""
+    sim = scenario.sim
+    img = project_target(scenario.target_points, pose, scenario.camera)
+    frames = img.uv[None] + rng.normal(0.0, sim.pixel_noise, (sim.teach_frames, *img.uv.shape))
+    uv = (np.round(frames) if sim.quantize else frames).mean(axis=0)
+    ids = np.flatnonzero(img.visible)
+    return ids, m_from_pixels(uv[img.visible], scenario.camera.scaled(1.0 + sim.intrinsics_error))
+
+
+def teach_in_sim(scenario: Scenario) -> tuple[NDArray[np.int64], NDArray[np.float64], TaughtNormal | None]:
+    """The teach step as the robot does it: the desired image averaged at the goal, then n* from views
+    taken teach_baseline/2 and teach_baseline straight back, at the poses the odometry measured (its
+    wheel-radius error scales the distance) (``geometry.baseline_normal``, the function the teach
+    verb uses). Noise from a stream of its own (the run's image noise is unchanged). [sim] odometry =
+    false takes the odometry from the run only, not from teach (so a law that reads none runs the
+    same). n* is None when [sim] teach_baseline is 0 or the views cannot tell the decompositions
+    apart; teach_baseline = 0 also keeps the noise-free desired image of ``taught_image``."""
+    sim = scenario.sim
+    if sim.teach_baseline <= 0.0:
+        ids, m_star = taught_image(scenario)
+        return ids, m_star, None
+    rng = np.random.default_rng([sim.seed, 16])
+    ids, m_star = _averaged_view(scenario, Pose2D(0.0, 0.0, 0.0), rng)
+    views = []
+    for b in (0.5 * sim.teach_baseline, sim.teach_baseline):
+        seen, m = _averaged_view(scenario, Pose2D(-b, 0.0, 0.0), rng)
+        if np.array_equal(seen, ids):
+            views.append(BaselineView(m, -b * (1.0 + sim.odometry_radius_error), 0.0, 0.0))
+    try:
+        point_std = sim.pixel_noise / np.sqrt(sim.teach_frames) / scenario.camera.fx
+        return ids, m_star, normal_from_baseline(m_star, views, point_std=point_std)
+    except GeometryError:
+        return ids, m_star, None
+
+
 def run_closed_loop(scenario: Scenario) -> SimResult:
     """Simulate the servo from ``scenario.start`` for ``sim.duration`` seconds (or until converged)."""
     sim = scenario.sim
     rng = np.random.default_rng(sim.seed)
     estimator_camera = scenario.camera.scaled(1.0 + sim.intrinsics_error)
-    ids_star, m_star = taught_image(scenario)
+    ids_star, m_star, taught_normal = teach_in_sim(scenario)
     plane = target_plane(scenario.target_points)
-    servo = VisualServo(ids_star.tolist(), m_star, scenario.servo)
+    servo = VisualServo(ids_star.tolist(), m_star, scenario.servo, taught_normal=taught_normal)
     servo.start(0.0)
     actuator = Actuator(sim) if sim.actuated else None
     odometry_model = sim.odometry_model
@@ -349,6 +397,10 @@ def end_reason(result: SimResult) -> str:
         return "behind target"
     if math.hypot(tr.x[-1], tr.y[-1]) > math.hypot(sc.start.x, sc.start.y) + RUNAWAY_MARGIN:
         return "runaway"
+    if result.final_mode == ServoMode.STOPPED.value:
+        return "stopped"
+    if result.final_mode == ServoMode.NOT_CONVERGED.value:
+        return "sensor limit" if "sensor limit" in result.final_reason else "not converged"
     stalled = {ServoMode.LOST.value: "target lost", ServoMode.DEGENERATE.value: "degenerate"}
     stalled[ServoMode.INCONSISTENT.value] = "inconsistent"
     last = tr.modes[:-1][-max(1, math.ceil(STALL_TIME / sc.sim.control_period - 1e-9)) :]

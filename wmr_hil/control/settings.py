@@ -11,6 +11,7 @@ from typing import Any
 
 from wmr_hil.config import section
 from wmr_hil.control.convergence import ConvergenceCriterion
+from wmr_hil.control.envelope import EnvelopeSettings
 from wmr_hil.control.laws import law_names, law_parameter_values, law_parameters, make_law, settings_from_params
 from wmr_hil.control.polar_fov import FieldOfViewMargin, normalized_y_bounds
 from wmr_hil.control.visual_servo import ServoConfig
@@ -32,6 +33,8 @@ class _ControllerTable:
     stop_translation: float | None = None
     stop_angle: float | None = None
     stop_hold: float | None = None
+    stop_confidence: float | None = None
+    stop_look_time: float | None = None
     max_depth_ratio_disagreement: float | None = None
 
     def __post_init__(self) -> None:
@@ -43,12 +46,20 @@ class _ControllerTable:
                 raise ConfigError(f"[controller] {name} must be > 0, got {value}")
         if self.stop_hold is not None and not self.stop_hold >= 0:
             raise ConfigError(f"[controller] stop_hold must be >= 0 s, got {self.stop_hold}")
+        if self.stop_confidence is not None and not 0 <= self.stop_confidence <= 10:
+            raise ConfigError(f"[controller] stop_confidence must be within [0, 10], got {self.stop_confidence}")
+        if self.stop_look_time is not None and not 0 <= self.stop_look_time <= 600:
+            raise ConfigError(f"[controller] stop_look_time must be within [0, 600] s, got {self.stop_look_time}")
         if self.point is not None and self.point < 0:
             raise ConfigError(f"[controller] point must be a point's id (>= 0), got {self.point}")
 
 
+#: The safety envelope's keys: ``envelope_`` and a field of ``EnvelopeSettings`` (its bounds apply).
+ENVELOPE_PREFIX = "envelope_"
+_ENVELOPE_KEYS = tuple(ENVELOPE_PREFIX + f.name for f in dataclasses.fields(EnvelopeSettings))
+
 #: [controller] keys that are neither a field of ``_ControllerTable`` nor of a law's settings.
-_OTHER_KEYS = ("n_star_prior",)
+_OTHER_KEYS = ("n_star_prior", *_ENVELOPE_KEYS)
 
 
 def controller_keys(law: str) -> tuple[str, ...]:
@@ -131,6 +142,13 @@ def servo_config_from_table(
         )
     gains = {k: raw.pop(k) for k in list(raw) if k in own or k in others}
     prior_raw = raw.pop("n_star_prior", [1.0, 0.0, 0.0])
+    envelope_raw = {k[len(ENVELOPE_PREFIX) :]: raw.pop(k) for k in list(raw) if k in _ENVELOPE_KEYS}
+    try:
+        envelope = section(EnvelopeSettings, {"controller": envelope_raw}, "controller")
+    except ConfigError as err:  # a bound names the key as the file spells it; a type error the bare field
+        text = str(err)
+        fixed = text.replace("[controller] ", f"[controller] {ENVELOPE_PREFIX}", 1)
+        raise ConfigError(fixed if fixed != text else f"[controller] {text}") from err
     c = section(_ControllerTable, {"controller": raw}, "controller")
     params: dict[str, Any] = {}
     for k, v in gains.items():
@@ -168,7 +186,10 @@ def servo_config_from_table(
             translation=c.stop_translation if c.stop_translation is not None else d.translation,
             angle=c.stop_angle if c.stop_angle is not None else d.angle,
             hold_time=c.stop_hold if c.stop_hold is not None else d.hold_time,
+            confidence=c.stop_confidence if c.stop_confidence is not None else d.confidence,
+            look_time=c.stop_look_time if c.stop_look_time is not None else d.look_time,
         ),
+        envelope=envelope,
         normal=NormalPolicy(prior=prior),  # type: ignore[arg-type]
         max_depth_ratio_disagreement=(
             c.max_depth_ratio_disagreement if c.max_depth_ratio_disagreement is not None else 0.25

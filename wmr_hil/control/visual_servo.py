@@ -1,13 +1,22 @@
 """One servo step: matched image points -> homography -> decomposition -> law -> saturated twist.
 
 This is the whole method of Fang et al. 2002 for one image, plus what a robot needs around it: the
-held n* (``geometry.estimate``), the depth-ratio consistency check (eq. 28 vs eq. 15), saturation and
-the convergence stop. Every failure gives a zero twist and a mode that says why; nothing here does I/O
-or reads a clock (time comes in with the measurement).
+held n* (``geometry.estimate``), the depth-ratio consistency check (eq. 28 vs eq. 15), saturation, the
+convergence stop and the safety envelope (``control.envelope``, for every law). Every failure gives a
+zero twist and a mode that says why; nothing here does I/O or reads a clock (time comes in with the
+measurement).
+
+Two ends besides the goal latch until the next task: STOPPED (the envelope tripped: reason
+"envelope: ...") and NOT_CONVERGED (a law stopped, the servo looked at the goal for
+``ConvergenceCriterion.look_time`` and the mean of the views could not be told inside the tolerance:
+"not converged: sensor limit: <estimate +- standard error>", or was outside it: "not converged: the
+law stopped off the goal: ..."). A law's own stop is accepted only when the mean of the views taken
+standing since it is inside the tolerance by ``confidence`` standard errors (issue 16, item 5).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -20,22 +29,28 @@ from numpy.typing import ArrayLike, NDArray
 from wmr_hil.control.convergence import (
     ConvergenceCriterion,
     ConvergenceState,
+    ErrorStats,
     update_convergence,
 )
+from wmr_hil.control.envelope import EnvelopeSettings, EnvelopeState, EnvelopeView, envelope_step
 from wmr_hil.control.fang2002 import scaled_translation_error
 from wmr_hil.control.law import ControlLaw, ServoMeasurement
 from wmr_hil.control.laws import make_law
 from wmr_hil.errors import ConfigError, GeometryError
+from wmr_hil.geometry.baseline_normal import TaughtNormal
 from wmr_hil.geometry.depth_ratio import (
     depth_ratio_disagreement,
     depth_ratio_from_heights,
     depth_ratio_from_homography,
 )
 from wmr_hil.geometry.estimate import (
+    NOT_IN_FRONT,
     NormalBelief,
     NormalPolicy,
+    belief_from_taught,
     candidate_with_held_normal,
     choose_decomposition,
+    in_front_of_target,
 )
 from wmr_hil.geometry.homography import PlanarTarget, as_normalized_points, planar_homography_top_rows, planar_target
 from wmr_hil.kinematics.limits import saturate_twist
@@ -49,6 +64,8 @@ class ServoMode(StrEnum):
     LOST = "lost"
     DEGENERATE = "degenerate"
     INCONSISTENT = "inconsistent"
+    STOPPED = "stopped"
+    NOT_CONVERGED = "not converged"
 
 
 @dataclass(frozen=True)
@@ -63,6 +80,7 @@ class ServoConfig:
     convergence: ConvergenceCriterion = field(default_factory=ConvergenceCriterion)
     normal: NormalPolicy = field(default_factory=NormalPolicy)
     max_depth_ratio_disagreement: float = 0.25
+    envelope: EnvelopeSettings = field(default_factory=EnvelopeSettings)
 
     def __post_init__(self) -> None:
         for name in ("v_max", "w_max", "max_depth_ratio_disagreement"):
@@ -143,6 +161,17 @@ class _View:
 #: Visible-id sets remembered per servo; past this many the memory starts afresh.
 MAX_VIEWS = 64
 
+#: Views a law's stop is looked at, at least, before the servo accepts it (a standard error of fewer
+#: views says little about the spread).
+MIN_LOOK_VIEWS = 10
+
+
+def law_estimate_std(law: ControlLaw) -> float:
+    """The law's own standard deviation of its goal estimate (``ControlLaw.estimate_std``), NaN when it
+    reports none."""
+    value = getattr(law, "estimate_std", None)
+    return float(value) if value is not None else math.nan
+
 
 class VisualServo:
     """Regulates the robot to the pose where the desired points were taught.
@@ -150,6 +179,11 @@ class VisualServo:
     Args:
         ids_star: ids of the taught points; m_star: their normalized points (N, 3), same order.
         config: settings; law: an already built law (default: ``make_law(config.law, config.law_params)``).
+        taught_normal: n* measured at teach time (the teach file's ``n_star``): the prior on n* in place
+            of ``config.normal.prior`` when its standard error is within ``NormalPolicy.prior_std_deg``,
+            and held from the start when within ``hold_std_deg`` (the views then refine it, or release
+            it when they contradict it: ``geometry.estimate``). Ignored when the policy never estimates
+            n* (``min_translation`` infinite: the prior is taken as n* itself).
     """
 
     def __init__(
@@ -158,6 +192,7 @@ class VisualServo:
         m_star: ArrayLike,
         config: ServoConfig = ServoConfig(),
         law: ControlLaw | None = None,
+        taught_normal: TaughtNormal | None = None,
     ) -> None:
         m_star = as_normalized_points(m_star, "m_star")
         if len(ids_star) != m_star.shape[0] or len(set(ids_star)) != len(ids_star):
@@ -166,13 +201,27 @@ class VisualServo:
             raise ConfigError(f"controller.point {config.point} is not a taught point id {list(ids_star)}")
         self._star = {int(i): m_star[k] for k, i in enumerate(ids_star)}
         self._views: dict[tuple[int, ...], _View] = {}
+        if not math.isfinite(config.normal.min_translation):
+            taught_normal = None  # a policy that never estimates n* takes the configured prior as n*
+        if taught_normal is not None and taught_normal.std_deg <= config.normal.prior_std_deg:
+            config = dataclasses.replace(config, normal=dataclasses.replace(config.normal, prior=taught_normal.n_star))
+        self.taught_normal = taught_normal
         self.config = config
         self.law = law if law is not None else make_law(config.law, config.law_params)
         self._t0: float | None = None
         self._held_steps = 0  # steps with n* held: every refine_every-th refines it
-        self._belief = NormalBelief()
+        self._belief = self._initial_belief()
         self._convergence = ConvergenceState()
         self._odometry: OdometryIncrement | None = None  # motion since the law's last measurement
+        self._envelope = EnvelopeState()
+        self._end: tuple[ServoMode, str] | None = None  # STOPPED / NOT_CONVERGED, latched for the task
+        self._law_stop: tuple[float, ErrorStats] | None = None  # since when the law stopped, the views since
+
+    def _initial_belief(self) -> NormalBelief:
+        taught = self.taught_normal
+        if taught is None:
+            return NormalBelief()
+        return belief_from_taught(taught.n_star, taught.std_deg, self.config.normal)
 
     @property
     def belief(self) -> NormalBelief:
@@ -185,11 +234,23 @@ class VisualServo:
     def start(self, t0: float) -> None:
         """Begin a task at time t0 (s): the law's t counts from here (eq. 27's sin(t))."""
         self._t0 = t0
-        self._belief = NormalBelief()
+        self._belief = self._initial_belief()
         self._convergence = ConvergenceState()
         self._held_steps = 0
         self._odometry = None  # the law's first measurement has no previous one
+        self._envelope = EnvelopeState()
+        self._end = None
+        self._law_stop = None
         self.law.reset()
+
+    @property
+    def ended(self) -> tuple[ServoMode, str] | None:
+        """(mode, reason) once the task ended other than at the goal (STOPPED, NOT_CONVERGED), else None."""
+        return self._end
+
+    def _stop(self, mode: ServoMode, reason: str, measured: Measured) -> ServoOutput:
+        self._end = (mode, reason)
+        return ServoOutput(0.0, 0.0, mode, reason, *measured)
 
     def _view(self, ids: tuple[int, ...]) -> _View:
         known = [(k, int(i)) for k, i in enumerate(ids) if int(i) in self._star]
@@ -232,6 +293,8 @@ class VisualServo:
         t = t_now - self._t0
         if self._convergence.converged:
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", t)
+        if self._end is not None:
+            return ServoOutput(0.0, 0.0, self._end[0], self._end[1], t)
         key = tuple(ids)
         view = self._views.get(key) or self._view(key)
         n = len(view.point_ids)
@@ -257,6 +320,13 @@ class VisualServo:
                 choice = choose_decomposition(h, view.target, m_iy, m_iz, belief, policy)
                 self._belief, chosen, source = choice.belief, choice.chosen, choice.source
         except GeometryError as err:
+            if str(err) == NOT_IN_FRONT:  # the envelope's fourth check: seen from behind, if it lasts
+                tripped = envelope_step(
+                    self._envelope, config.envelope, EnvelopeView(t, math.nan, math.nan, math.nan, in_front=False)
+                )
+                if tripped:
+                    self._end = (ServoMode.STOPPED, tripped)
+                    return ServoOutput(0.0, 0.0, ServoMode.STOPPED, tripped, t, n_points=n)
             return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, str(err), t, n_points=n)
         theta = chosen.theta
         n_star, q_over_d_star = (chosen.n_x, chosen.n_y, chosen.n_z), (chosen.t_x, chosen.t_y, 0.0)
@@ -282,22 +352,60 @@ class VisualServo:
         if disagreement > config.max_depth_ratio_disagreement:
             reason = f"depth ratios disagree by {disagreement:.1%} (eq. 28 {ratio:.4f}, eq. 15 {ratio15:.4f})"
             return ServoOutput(0.0, 0.0, ServoMode.INCONSISTENT, reason, *measured)
+        law = self.law
+        tripped = envelope_step(
+            self._envelope,
+            config.envelope,
+            EnvelopeView(
+                t,
+                math.hypot(chosen.t_x, chosen.t_y),
+                theta,
+                math.hypot(e_tx, e_ty) + abs(theta),
+                in_front_of_target(chosen, view.target, m_iy, m_iz),
+                str(getattr(law, "mode", "")),  # a law's modes (polar_fov's), "" for one without
+                law_estimate_std(law),
+            ),
+        )
+        if tripped:
+            return self._stop(ServoMode.STOPPED, tripped, measured)
         cc = config.convergence
         inside = cc.inside(e_tx, e_ty, theta)
         if inside or self._convergence.inside_since is not None:  # else update_convergence changes nothing
-            self._convergence = update_convergence(self._convergence, cc, inside, t)
+            self._convergence = update_convergence(self._convergence, cc, inside, t, (e_tx, e_ty, theta))
         if self._convergence.converged:
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached", *measured)
+        if self._law_stop is not None:
+            return self._look(cc, t, (e_tx, e_ty, theta), measured)
         odometry, self._odometry = self._odometry, NO_MOTION
         v_raw, w_raw = self.law(
             ServoMeasurement(theta, q_over_d_star, n_star, ratio, e_tx, e_ty, a, view.m_star, i, t, odometry)
         )
-        if self.law.converged:  # the law's own stop, on its filtered estimate (polar_fov)
-            self._convergence = ConvergenceState(inside_since=t, converged=True)
-            return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached (law)", *measured)
+        if law.converged:  # the law's own stop, on its filtered estimate (polar_fov): look before accepting
+            self._law_stop = (t, ErrorStats())
+            return self._look(cc, t, (e_tx, e_ty, theta), measured)
         try:
             v, w = saturate_twist(v_raw, w_raw, config.v_max, config.w_max)
         except ValueError:  # its one error: a non-finite twist
             reason = f"law gave a non-finite twist ({v_raw}, {w_raw})"
             return ServoOutput(0.0, 0.0, ServoMode.DEGENERATE, reason, *measured)
         return _running_output(v, w, measured, v_raw, w_raw)
+
+    def _look(
+        self, cc: ConvergenceCriterion, t: float, errors: tuple[float, float, float], measured: Measured
+    ) -> ServoOutput:
+        """One view after the law stopped: the robot stands (zero twist) while the views' mean and its
+        standard error are gathered; CONVERGED once the mean is inside the tolerance by ``confidence``
+        standard errors (after MIN_LOOK_VIEWS views), NOT_CONVERGED after look_time."""
+        assert self._law_stop is not None
+        since, stats = self._law_stop
+        stats = stats.add(*errors)
+        self._law_stop = (since, stats)
+        verdict = stats.verdict(cc)
+        looked = t - since
+        if verdict == "inside" and stats.n >= MIN_LOOK_VIEWS:
+            self._convergence = ConvergenceState(inside_since=since, converged=True, stats=stats)
+            return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached (law)", *measured)
+        if looked >= cc.look_time:
+            why = "the law stopped off the goal" if verdict == "outside" else "sensor limit"
+            return self._stop(ServoMode.NOT_CONVERGED, f"not converged: {why}: {stats.estimate().describe()}", measured)
+        return ServoOutput(0.0, 0.0, ServoMode.RUNNING, f"the law stopped; looking ({stats.n} views)", *measured)

@@ -66,6 +66,13 @@ class NormalPolicy:
     refine_every-th view only and fits the others with it directly (``candidate_with_held_normal``):
     consecutive frames are nearly the same view, and refining costs the two-candidate decomposition
     (the slower half of a held step). ``estimate_planar_pose`` (one view) always refines.
+    contradict_deg: an observable view whose valid candidates are all farther than this from the held
+    n* contradicts it; min_votes more contradicting than agreeing views release the hold (voting
+    starts afresh): a held normal the views contradict is not held (``NormalBelief.against``).
+    hold_std_deg: a normal measured at teach time (``belief_from_taught``) is held from the start when
+    its standard error is at most this, else it is only the prior, and that only when its standard
+    error is at most prior_std_deg (else ``prior`` stays: a taught normal known to +-30 deg is no
+    better a tie-break between two candidates than the plane-faces-the-camera guess).
     """
 
     prior: tuple[float, float, float] | None = (1.0, 0.0, 0.0)
@@ -76,6 +83,9 @@ class NormalPolicy:
     min_votes: float = 30.0
     dominance: float = 3.0
     refine_every: int = 4
+    contradict_deg: float = 15.0
+    hold_std_deg: float = 3.0
+    prior_std_deg: float = 20.0
 
     def __post_init__(self) -> None:
         if isinstance(self.refine_every, bool) or not isinstance(self.refine_every, int) or self.refine_every < 1:
@@ -103,6 +113,7 @@ class NormalBelief:
     n_star: NDArray[np.float64] | None = None
     weight: float = 0.0
     clusters: tuple[Cluster, ...] = field(default=())
+    against: float = 0.0  # contradicting views of the held n* beyond agreeing ones (NormalPolicy.contradict_deg)
 
     @property
     def resolved(self) -> bool:
@@ -153,6 +164,23 @@ def _in_front(c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[
     return lower > 0.0 or _positive_on(r0, r1, n2, m_iy, m_iz)
 
 
+def belief_from_taught(n_star: Sequence[float], std_deg: float, policy: NormalPolicy) -> NormalBelief:
+    """The belief a task starts with when n* was measured at teach time: held (with the weight of
+    min_votes views at |q|/d* = 0.1, so the first views refine it but cannot swing it) when its
+    standard error is within ``policy.hold_std_deg``, else nothing (the caller makes it the prior)."""
+    if not std_deg <= policy.hold_std_deg:
+        return NormalBelief()
+    n = np.asarray(n_star, dtype=float)
+    return NormalBelief(n / np.linalg.norm(n), policy.min_votes * 0.01)
+
+
+def in_front_of_target(c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[float]) -> bool:
+    """The target in front of both cameras for the fitted candidate c: n*^T m_i* > 0 and (R n*)^T m_i > 0
+    for every point (m_iy, m_iz: the current points that entered H). False: the view says the camera
+    is behind the target's plane (or the fit is wrong); the servo's safety envelope reads it."""
+    return _in_front(c, target, m_iy, m_iz)
+
+
 def is_physically_valid(c: PlanarDecomposition, m: NDArray[np.float64], m_star: NDArray[np.float64]) -> bool:
     """The plane is in front of both cameras: n*^T m_i* > 0 and (R n*)^T m_i > 0 for every point.
 
@@ -178,7 +206,9 @@ def _merge(
         n0, n1, n2 = (h0 * w + n0 * weight) / total, (h1 * w + n1 * weight) / total, (h2 * w + n2 * weight) / total
         weight = min(total, 1e6)
     norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-    return NormalBelief(np.array([n0 / norm, n1 / norm, n2 / norm]), weight, belief.clusters)
+    return NormalBelief(
+        np.array([n0 / norm, n1 / norm, n2 / norm]), weight, belief.clusters, max(belief.against - 1.0, 0.0)
+    )
 
 
 #: Candidate normals remembered while n* is unresolved (the weakest are forgotten first).
@@ -208,6 +238,11 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
                 near, near_dot = c, c_dot
         if near_dot > cos_gate:
             return _merge(belief, near.n_star, _weight(valid), held)
+        if near_dot < math.cos(math.radians(policy.contradict_deg)):
+            against = belief.against + 1.0
+            if against >= policy.min_votes:
+                return NormalBelief()  # released: the views vote again, the prior chooses meanwhile
+            return NormalBelief(belief.n_star, belief.weight, belief.clusters, against)
         return belief
     # Each view spreads one vote over its valid candidates: the true normal collects a vote from every
     # view, a false one only from the views whose false candidates happen to coincide.
@@ -248,7 +283,7 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
     return _merge(belief, ranked[0].n_star, _weight(valid) * leader_votes)
 
 
-_NOT_IN_FRONT = "no decomposition puts the target in front of both cameras: wrong correspondences or intrinsics?"
+NOT_IN_FRONT = "no decomposition puts the target in front of both cameras: wrong correspondences or intrinsics?"
 
 
 class PoseChoice(NamedTuple):
@@ -281,7 +316,7 @@ def choose_decomposition(
     valid = [c for c in candidates if c.residual <= gate and _in_front(c, target, m_iy, m_iz)]
     observable = math.hypot(best.t_x, best.t_y) >= policy.min_translation
     if observable and not valid:
-        raise DegenerateHomographyError(_NOT_IN_FRONT)
+        raise DegenerateHomographyError(NOT_IN_FRONT)
     if observable:
         belief = _update_belief(belief, valid, policy)
 
@@ -331,7 +366,7 @@ def candidate_with_held_normal(
     n0, n1, n2 = belief.n_star.tolist()
     chosen = candidate_with_normal(h, n0, n1, n2)
     if math.hypot(chosen.t_x, chosen.t_y) >= policy.min_translation and not _in_front(chosen, target, m_iy, m_iz):
-        raise DegenerateHomographyError(_NOT_IN_FRONT)
+        raise DegenerateHomographyError(NOT_IN_FRONT)
     return chosen
 
 

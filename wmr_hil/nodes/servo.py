@@ -147,9 +147,15 @@ class TrackFreshness:
         return verdict
 
 
+#: Modes whose output carries the view's measurement (a stop by the envelope or short of the goal too).
+_MEASURED_MODES = (
+    ServoMode.RUNNING, ServoMode.CONVERGED, ServoMode.INCONSISTENT, ServoMode.STOPPED, ServoMode.NOT_CONVERGED,
+)  # fmt: skip
+
+
 def state_message(out: ServoOutput, seq: int, frame_stamp_ns: int) -> ServoState:
     """The ServoState for one servo output (zeros where nothing was measured)."""
-    has = out.mode in (ServoMode.RUNNING, ServoMode.CONVERGED, ServoMode.INCONSISTENT) and not math.isnan(out.theta)
+    has = out.mode in _MEASURED_MODES and not math.isnan(out.theta)
 
     def val(x: float) -> float:
         return float(x) if has and not math.isnan(x) else 0.0
@@ -355,7 +361,9 @@ def build_servo(data: dict[str, Any], teach_override: str | None = None) -> Serv
     config = servo_config_from_table(data.get("controller", {}), intrinsics, actuator)
     if config.point not in teach.ids:
         raise ConfigError(f"[controller] point {config.point} is not a taught point id {list(teach.ids)}")
-    return ServoSetup(VisualServo(teach.ids, teach.m_star(intrinsics), config), intrinsics, settings, teach)
+    # n* measured at teach time (the teach file's n_star, if any): the servo holds or prefers it
+    servo = VisualServo(teach.ids, teach.m_star(intrinsics), config, taught_normal=teach.n_star)
+    return ServoSetup(servo, intrinsics, settings, teach)
 
 
 def main(argv: list[str] | None = None) -> int:
