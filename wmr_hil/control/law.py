@@ -49,7 +49,13 @@ class ControlLaw(Protocol):
     """A kinematic regulator computed from measurable signals only.
 
     converged: the law's own stop, True once its (filtered) estimate says the goal is held; the servo
-    then stops as on its own criterion (a law without one keeps it False).
+    then stands and accepts it only when the views' mean is inside the tolerance by its standard error
+    (``visual_servo``: else "not converged: sensor limit"); a law without one keeps it False.
+
+    Optional, read by the servo's safety envelope (``control.envelope``) where a law has them: ``mode``
+    (a str naming the law's current mode; one mode lasting too long stops the task) and
+    ``estimate_std`` (float, the standard deviation of the law's own goal estimate in units of d* /
+    rad, or None; past the envelope's bound the task stops).
     """
 
     name: str
