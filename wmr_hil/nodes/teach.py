@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import math
 import sys
 from dataclasses import dataclass
 
@@ -59,7 +60,9 @@ from wmr_hil.drivers.camera import (
     grabber_settings,
 )
 from wmr_hil.errors import ConfigError, EndOfStreamError, GeometryError, WmrError
+from wmr_hil.geometry.baseline_normal import MIN_STD_DEG, TaughtNormal
 from wmr_hil.geometry.camera import Intrinsics, inside_image
+from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.geometry.pose_bound import pose_bound
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.nodes.camera import (
@@ -318,7 +321,41 @@ def teach_from_board(
     }
     if board.kind != "dots":
         target["marker_ids"] = list(board.marker_ids)
-    return TeachFile(taught_ids, mean, intrinsics, target, frames=len(samples), pixel_std=std), warnings
+    # the mean's noise; one image says nothing of it: a detector's 0.1 px then
+    n_star = board_normal(board, taught_ids, mean, intrinsics, all_star, max(std / np.sqrt(len(samples)), 0.1))
+    teach = TeachFile(taught_ids, mean, intrinsics, target, frames=len(samples), pixel_std=std, n_star=n_star)
+    return teach, warnings
+
+
+#: Noise draws of the board's PnP for the standard error of its normal.
+BOARD_NORMAL_DRAWS = 16
+
+
+def board_normal(
+    board: Board,
+    ids: tuple[int, ...],
+    uv: np.ndarray,
+    intrinsics: Intrinsics,
+    points_star: np.ndarray,
+    pixel_std: float,
+) -> TaughtNormal | None:
+    """n* from the taught image alone where the board's metric layout is known: the normal of the plane
+    of the PnP pose's points in F* (eq. 8, facing the goal camera), its standard error the RMS angle of
+    BOARD_NORMAL_DRAWS solutions from pixels perturbed by ``pixel_std`` (the averaged frames' noise;
+    seeded), at least ``MIN_STD_DEG``. None when a draw's PnP fails."""
+    n_star, d_star = plane_from_points(points_star)
+    rng = np.random.default_rng(0)
+    index = {i: k for k, i in enumerate(board.point_ids)}
+    angles = []
+    for _ in range(BOARD_NORMAL_DRAWS):
+        try:
+            pose = board_pose(board, ids, uv + rng.normal(0.0, pixel_std, np.shape(uv)), intrinsics)
+        except GeometryError:
+            return None
+        n, _ = plane_from_points(pose.points_star(board)[[index[i] for i in board.point_ids]])
+        angles.append(np.degrees(np.arccos(np.clip(abs(float(n @ n_star)), -1.0, 1.0))))
+    std = max(float(np.sqrt(np.mean(np.square(angles)))), MIN_STD_DEG)
+    return TaughtNormal((float(n_star[0]), float(n_star[1]), float(n_star[2])), std, float(d_star), 1, math.nan)
 
 
 def _pose(text: str, scene_start: Pose2D) -> Pose2D:
