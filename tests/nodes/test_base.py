@@ -10,12 +10,16 @@ import pytest
 from wmr_hil.drivers.base_driver import BaseSettings, LoopbackBase
 
 from tests.drivers.conftest import FakeClock
-from wmr_hil.messages import VelocityCommand
+from wmr_hil.command_gate import CommandGate, Verdict
+from wmr_hil.messages import VelocityCommand, reason_key
 from wmr_hil.nodes import base as base_node
 from wmr_hil.nodes.base import CommandInput, main
 from wmr_hil.runtime import Counters
 
 FRAME_NS = 1_000_000_000
+#: The servo's session (the sender the gate obeys). The gate's bound on a frame's age is opened wide
+#: here: these tests pin the driver's side with 1970 stamps; the gate's rule is tests/test_command_gate.py.
+SERVO = "servo-zid"
 
 
 def _input(latency_log: io.StringIO | None = None) -> tuple[CommandInput, LoopbackBase, SimpleNamespace]:
@@ -24,7 +28,8 @@ def _input(latency_log: io.StringIO | None = None) -> tuple[CommandInput, Loopba
     driver.configure()
     driver.activate()
     node = SimpleNamespace(robot="wmr1", counters=Counters())
-    return CommandInput(node, driver, latency_log), driver, node  # type: ignore[arg-type]
+    gate = CommandGate(max_age_ns=2**63, holder=SERVO)
+    return CommandInput(node, driver, latency_log, gate), driver, node  # type: ignore[arg-type]
 
 
 def _command(seq: int, v: float = 0.2, w: float = 0.1) -> VelocityCommand:
@@ -35,9 +40,9 @@ def test_commands_drive_count_gaps_and_write_the_latency_log() -> None:
     log_file = io.StringIO()
     commands, driver, node = _input(log_file)
     sent = len(driver.sent)
-    commands.apply(_command(1), arrival_ns=2 * FRAME_NS - 300)
-    commands.apply(_command(2), arrival_ns=2 * FRAME_NS - 200)
-    commands.apply(_command(5, 0.3), arrival_ns=2 * FRAME_NS - 100)  # 3 and 4 never came
+    commands.apply(sender=SERVO, cmd=_command(1), arrival_ns=2 * FRAME_NS - 300)
+    commands.apply(sender=SERVO, cmd=_command(2), arrival_ns=2 * FRAME_NS - 200)
+    commands.apply(sender=SERVO, cmd=_command(5, 0.3), arrival_ns=2 * FRAME_NS - 100)  # 3 and 4 never came
     assert commands.skipped == 2 and driver.stats.commands == 3
     assert len(driver.sent) == sent + 3 and driver.sent[-1][2] is True  # each sent at once, enabled
     assert node.counters.received == 0  # counted by __call__, which decoded them
@@ -47,7 +52,7 @@ def test_commands_drive_count_gaps_and_write_the_latency_log() -> None:
         f"{FRAME_NS + 2 - 500},{2 * FRAME_NS - 200},{2 * FRAME_NS + 1_000}",
         f"{FRAME_NS + 5 - 500},{2 * FRAME_NS - 100},{2 * FRAME_NS + 2_000}",
     ]
-    commands.apply(_command(6))  # handed over in this process: it counts as received here
+    commands.apply(sender=SERVO, cmd=_command(6))  # handed over in this process: it counts as received here
     assert node.counters.received == 1 and driver.stats.commands == 4
 
 
@@ -56,17 +61,33 @@ def test_invalid_commands_are_counted_by_reason_and_logged_five_times(caplog) ->
     commands, driver, node = _input(log_file)
     sent = len(driver.sent)
     with caplog.at_level(logging.WARNING, logger="wmr_hil.base"):
-        for seq in range(1, 8):
-            commands.apply(_command(seq, 50.0), arrival_ns=2 * FRAME_NS)  # beyond the protocol's range
+        for seq in range(1, 8):  # beyond the protocol's range
+            commands.apply(sender=SERVO, cmd=_command(seq, 50.0), arrival_ns=2 * FRAME_NS)
     reason = "command (50 m/s, 0.1 rad/s) is beyond the protocol's range"
-    assert dict(commands.rejects.by_reason) == {reason: 7}
+    assert dict(commands.rejects.by_reason) == {reason_key(reason): 7}
     assert node.counters.rejected == 7 and driver.stats.rejected == 7
     assert [r.getMessage() for r in caplog.records] == [f"command seq {s} dropped: {reason}" for s in range(1, 6)]
     assert len(driver.sent) == sent and log_file.getvalue() == ""  # nothing reached a motor or the log
     driver.deactivate()
-    commands.apply(_command(8), arrival_ns=2 * FRAME_NS)  # a LifecycleError while stopping: dropped too
+    # a LifecycleError while stopping: dropped too
+    commands.apply(sender=SERVO, cmd=_command(8), arrival_ns=2 * FRAME_NS)
     assert node.counters.rejected == 8
     assert commands.rejects.by_reason["command needs the driver active, it is inactive"] == 1
+
+
+def test_commands_the_gate_refuses_are_counted_and_logged_once_per_episode(caplog) -> None:
+    commands, driver, node = _input()
+    with caplog.at_level(logging.WARNING, logger="wmr_hil.base"):
+        for seq in range(1, 101):
+            commands.apply(sender="intruder", cmd=_command(seq), arrival_ns=2 * FRAME_NS)
+        commands.apply(sender=SERVO, cmd=_command(1), arrival_ns=2 * FRAME_NS)  # the episode ends
+        commands.apply(sender=SERVO, cmd=_command(1), arrival_ns=2 * FRAME_NS)  # a replay: a new reason
+        commands.apply(sender="intruder", cmd=_command(2), arrival_ns=2 * FRAME_NS)  # a second episode
+    assert driver.stats.commands == 1 and node.counters.rejected == 102
+    assert commands.rejects.by_reason[Verdict.WRONG_SENDER.value] == 101
+    assert commands.rejects.by_reason[reason_key(Verdict.NOT_NEWER.value)] == 1
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 3 and all(w.startswith("commands dropped: ") for w in warnings)
 
 
 @pytest.mark.parametrize("payload", [b"", b"junk" * 20])
@@ -75,7 +96,8 @@ def test_undecodable_samples_are_rejected_before_the_driver(payload: bytes) -> N
     commands(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload)))  # type: ignore[arg-type]
     assert (node.counters.received, node.counters.rejected, driver.stats.commands) == (1, 1, 0)
     good = _command(1).encode()
-    commands(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: good)))  # type: ignore[arg-type]
+    source = SimpleNamespace(source_id=SimpleNamespace(zid=SERVO))
+    commands(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: good), source_info=source))  # type: ignore[arg-type]
     assert (node.counters.received, node.counters.rejected, driver.stats.commands) == (2, 1, 1)
     assert driver.latency.summary()["samples"] == 1
 
@@ -87,13 +109,13 @@ def test_a_command_whose_frame_was_not_sent_writes_no_latency_line(monkeypatch) 
 
     log_file = io.StringIO()
     commands, driver, _ = _input(log_file)
-    commands.apply(_command(1), arrival_ns=2 * FRAME_NS - 300)
+    commands.apply(sender=SERVO, cmd=_command(1), arrival_ns=2 * FRAME_NS - 300)
 
     def broken(*_args) -> None:
         raise DeviceError("bus gone")
 
     monkeypatch.setattr(driver, "_write_axes", broken)
-    commands.apply(_command(2), arrival_ns=2 * FRAME_NS - 200)
+    commands.apply(sender=SERVO, cmd=_command(2), arrival_ns=2 * FRAME_NS - 200)
     assert driver.stats.send_errors == 1 and driver.stats.commands == 2
     assert log_file.getvalue().splitlines() == [f"{FRAME_NS + 1 - 500},{2 * FRAME_NS - 300},{2 * FRAME_NS}"]
 

@@ -25,13 +25,14 @@ from typing import Any, TextIO
 import zenoh
 
 from wmr_hil import sdnotify, topics
+from wmr_hil.command_gate import IN_PROCESS, CommandGate, RoleWatcher, Verdict, sample_sender
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import PROTOCOLS, BaseDriver, CommandError, base_config, driver_from_settings
 from wmr_hil.drivers.can_bus import parse_bus_spec
 from wmr_hil.errors import WmrError
 from wmr_hil.messages import Health, HealthLevel, Odometry, RejectCounter, VelocityCommand
 from wmr_hil.nodes.process import DefaultsFormatter, bus_opener, exits_with
-from wmr_hil.runtime import Node
+from wmr_hil.runtime import EpisodeLog, Node
 from wmr_hil.transport import ZenohSettings, payload_bytes
 
 log = logging.getLogger("wmr_hil.base")
@@ -59,12 +60,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 class CommandInput:
-    """Decodes VelocityCommand samples into the driver: invalid ones are counted, logged and dropped."""
+    """Decodes VelocityCommand samples into the driver: invalid ones are counted, logged and dropped.
 
-    def __init__(self, node: Node, driver: BaseDriver, latency_log: TextIO | None) -> None:
+    ``gate`` (wmr_hil.command_gate) says which decoded commands are obeyed: fresh, in sequence, from
+    the servo role's holder (by default the process's own servo, ``IN_PROCESS``); a refused one is
+    counted by reason and logged once per episode (until a command is accepted again)."""
+
+    def __init__(
+        self, node: Node, driver: BaseDriver, latency_log: TextIO | None, gate: CommandGate | None = None
+    ) -> None:
         self.node = node
         self.driver = driver
+        self.gate = gate if gate is not None else CommandGate(holder=IN_PROCESS)
         self.rejects = RejectCounter(log)
+        self._refusals = {
+            v: EpisodeLog(log, f"commands dropped: {v.value}") for v in Verdict if v is not Verdict.ACCEPTED
+        }
         self.latency_log = latency_log
         self.skipped = 0  # commands never applied: gaps in their sequence numbers
         self._last_seq: int | None = None
@@ -77,14 +88,22 @@ class CommandInput:
         if cmd is None:
             self.node.counters.rejected += 1
             return
-        self.apply(cmd, arrival_ns)
+        self.apply(cmd, arrival_ns, sample_sender(sample))
 
-    def apply(self, cmd: VelocityCommand, arrival_ns: int | None = None) -> None:
-        """Drive ``cmd`` (a decoded command, or one handed over in this process): out-of-range or
-        non-finite values are counted, logged and dropped by the driver's validation."""
+    def apply(self, cmd: VelocityCommand, arrival_ns: int | None = None, sender: str | None = IN_PROCESS) -> None:
+        """Drive ``cmd`` (a decoded command, or one handed over in this process) if the gate accepts
+        it; out-of-range or non-finite values are counted, logged and dropped by the driver's validation."""
         if arrival_ns is None:
             arrival_ns = time.time_ns()
             self.node.counters.received += 1
+        verdict = self.gate.check(sender, cmd.seq, cmd.stamp_ns, cmd.frame_stamp_ns, arrival_ns)
+        if verdict is not Verdict.ACCEPTED:
+            self.node.counters.rejected += 1
+            self.rejects.count(verdict.value)
+            self._refusals[verdict].start(f"first: seq {cmd.seq} from {sender}")
+            return
+        for episode in self._refusals.values():
+            episode.end()
         if self._last_seq is not None and cmd.seq > self._last_seq + 1:
             self.skipped += cmd.seq - self._last_seq - 1
         self._last_seq = cmd.seq
@@ -92,9 +111,7 @@ class CommandInput:
             sent_ns = self.driver.command(cmd.v_c, cmd.w_c, frame_stamp_ns=cmd.frame_stamp_ns, arrival_ns=arrival_ns)
         except (CommandError, WmrError) as err:  # CommandError, or LifecycleError while stopping
             self.node.counters.rejected += 1
-            reason = str(err)
-            self.rejects.by_reason[reason] += 1
-            if self.rejects.by_reason[reason] <= 5:
+            if self.rejects.count(str(err)):  # the first few of each reason_key, then at powers of ten
                 log.warning("command seq %d dropped: %s", cmd.seq, err)
             return
         if self.latency_log is not None and sent_ns is not None:  # a frame that was not sent has no line
@@ -160,7 +177,8 @@ def run(
     status_pub = node.publisher(topics.base_status(robot))
     driver.require_active("the base loop")
     if commands is None:
-        commands = CommandInput(node, driver, latency_log)
+        commands = CommandInput(node, driver, latency_log, CommandGate())
+        RoleWatcher(node.session, robot, commands.gate)  # undeclared with the session
         node.subscribe_latest(topics.cmd_vel(robot), commands)
     odom_seq = status_seq = 0
     next_status = next_log = time.monotonic()

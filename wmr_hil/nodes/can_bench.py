@@ -41,6 +41,7 @@ import can
 import numpy as np
 
 from wmr_hil import topics
+from wmr_hil.command_gate import ServoRole
 from wmr_hil.config import dump_toml
 from wmr_hil.drivers.agilex import (
     CTRL_MODE_CONFIG_ID,
@@ -218,6 +219,7 @@ def _publish_profile(run: BenchRun, odometry: list[Odometry]) -> dict[str, tuple
 
         sub = session.declare_subscriber(topics.odometry(run.robot), on_odom)
         pub = session.declare_publisher(topics.cmd_vel(run.robot))
+        role = ServoRole(session, run.robot, pub)  # the bench is the servo here: the driver obeys only its holder
         deadline = time.monotonic() + STARTUP_TIMEOUT
         while not (pub.matching_status.matching and odometry):
             if time.monotonic() > deadline:
@@ -231,7 +233,7 @@ def _publish_profile(run: BenchRun, odometry: list[Odometry]) -> dict[str, tuple
                 if v is not None and w is not None:
                     seq += 1
                     now = time.time_ns()
-                    pub.put(VelocityCommand(now, seq, v, w, now, seq).encode())
+                    pub.put(VelocityCommand(now, seq, v, w, now, seq).encode(), source_info=role.source_info(seq))
                     if name == "over-limit" and seq % 10 == 0:
                         pub.put(b"\x02\x01" + b"\xff" * 48)  # right size, NaN speeds: must be dropped
                 time.sleep(1.0 / COMMAND_RATE)

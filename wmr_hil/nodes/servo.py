@@ -45,6 +45,7 @@ from typing import Any, TextIO
 import zenoh
 
 from wmr_hil import sdnotify, topics
+from wmr_hil.command_gate import ServoRole
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
 from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
@@ -217,6 +218,8 @@ class ServoProcess:
         self._failures = RejectCounter(log)
         self.last_tracks_ns: int | None = None  # monotonic arrival of the last tracks
         self._cmd = node.publisher(topics.cmd_vel(node.robot), express=True)
+        # The driver obeys the session holding the servo role, told by its token and each command's source info.
+        self._role = ServoRole(node.session, node.robot, self._cmd)
         self._state = node.publisher(topics.servo_state(node.robot))
         self._seq = 0
         self._last_mode: ServoMode | None = None
@@ -327,7 +330,7 @@ class ServoProcess:
         cmd = VelocityCommand(time.time_ns(), self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq)
         if self._on_command is not None:
             self._on_command(cmd)  # the wheels first: observers can wait a few microseconds
-        self._cmd.put(cmd.encode())
+        self._cmd.put(cmd.encode(), source_info=self._role.source_info(self._seq))
         self._published_ns = time.time_ns()
         self._state.put(state_message(out, self._seq, msg.stamp_ns).encode())
         self.node.counters.sent += 1
