@@ -11,6 +11,25 @@ the ``zenoh`` entry point of ``can.interface``, so::
 Like a SocketCAN socket: a bus never receives its own frames (each instance has a random sender id),
 every other bus on the channel receives them, and the receive queue is bounded (the oldest frame is
 dropped when it is full, and counted in ``dropped``). Only classic CAN (up to 8 data bytes) is carried.
+
+**One owner per identifier.** On a real bus a frame's identifier names its one transmitter (the
+driver sends the command ids, the base the feedback and status ids); on Zenoh anyone may put a
+frame, and copies of real frames with only the wrapper's sender changed drove the simulated base
+0.36-0.53 m while every genuine wheel command was zero. So a bus accepts an identifier only from its
+owner, ``CanFrameMsg.sender``:
+
+- **configured**: ``owners={0x100: 7}`` fixes the owner of an id, and the owner's bus is built with
+  ``sender_id=7`` (a stable id instead of a random one, so a restarted driver keeps it);
+- **learnt** (the default for an id not configured): the first sender seen owns it; the id is free
+  again after its owner has been silent for ``owner_timeout`` s (1 s: longer than any ``[base]
+  cmd_timeout``, so the base has stopped before another sender can take the id; a restarted driver
+  has a new random sender id and takes over after that silence).
+
+A frame from another sender is dropped, counted in ``rejected_sender`` (``rejected`` counts
+undecodable ones) and logged once per episode per identifier. This is the in-process defence: a
+sender id is a field anyone may copy, and a driver that is dead leaves a learnt id to whoever takes
+it after ``owner_timeout``; keeping other hosts off the robot's keys is transport-level
+authentication and access control (the across-hosts work, docs/across-hosts.md).
 """
 
 from __future__ import annotations
@@ -20,7 +39,7 @@ import queue
 import random
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import can
@@ -53,17 +72,27 @@ class ZenohCanBus(can.BusABC):
         receive_own_messages: bool = False,
         remote_only: bool | None = None,
         rx_queue_size: int = 1000,
+        owners: Mapping[int, int] | None = None,
+        sender_id: int | None = None,
+        owner_timeout: float = 1.0,
         **kwargs: Any,
     ) -> None:
         if rx_queue_size < 1:
             raise ValueError("rx_queue_size must be at least 1")
+        if not owner_timeout > 0:
+            raise ValueError("owner_timeout must be > 0")
         self.channel = str(channel)
         self.channel_info = f"Zenoh CAN {robot}/{self.channel}"
         self.key = topics.can_bus(robot, self.channel)
         self.receive_own_messages = receive_own_messages
         self.dropped = 0
         self.rejected = 0
-        self._sender = random.getrandbits(63)
+        self.rejected_sender = 0  # frames from a sender that does not own their identifier
+        self._sender = random.getrandbits(63) if sender_id is None else sender_id
+        self._configured_owners = dict(owners or {})
+        self._owner_timeout_ns = int(owner_timeout * 1e9)
+        self._owners: dict[int, tuple[int, int]] = {}  # learnt: id -> (sender, monotonic ns last seen)
+        self._intruded: set[int] = set()  # ids in an episode of frames from another sender
         self._queue: queue.Queue[can.Message] = queue.Queue(rx_queue_size)
         self._queue_lock = threading.Lock()
         self._owns_session = session is None
@@ -102,6 +131,8 @@ class ZenohCanBus(can.BusABC):
             return
         if frame.sender == self._sender and not self.receive_own_messages:
             return
+        if not self.owner_accepts(frame.arbitration_id, frame.sender, time.monotonic_ns()):
+            return
         msg = can.Message(
             timestamp=frame.stamp_ns / 1e9,
             arbitration_id=frame.arbitration_id,
@@ -124,6 +155,36 @@ class ZenohCanBus(can.BusABC):
                         self.dropped += 1
                     except queue.Empty:
                         pass
+
+    def owner_accepts(self, arbitration_id: int, sender: int, now_ns: int) -> bool:
+        """Whether ``sender`` owns ``arbitration_id`` (configured, or learnt: first seen, free after
+        ``owner_timeout`` of its owner's silence); a refusal is counted and logged once per episode."""
+        owner = self._configured_owners.get(arbitration_id)
+        if owner is None:
+            learnt = self._owners.get(arbitration_id)
+            if learnt is None or now_ns - learnt[1] > self._owner_timeout_ns or learnt[0] == sender:
+                if learnt is not None and learnt[0] != sender:
+                    log.info("%s: id %#x has a new owner (the last was silent)", self.channel_info, arbitration_id)
+                self._owners[arbitration_id] = (sender, now_ns)
+                owner = sender
+            else:
+                owner = learnt[0]
+        if owner == sender:
+            if arbitration_id in self._intruded:
+                self._intruded.discard(arbitration_id)
+                log.info("%s: id %#x only from its owner again", self.channel_info, arbitration_id)
+            return True
+        self.rejected_sender += 1
+        if arbitration_id not in self._intruded:
+            self._intruded.add(arbitration_id)
+            log.warning(
+                "%s: frames with id %#x from sender %x, not its owner %x: dropped",
+                self.channel_info,
+                arbitration_id,
+                sender,
+                owner,
+            )
+        return False
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._is_shutdown:

@@ -3,7 +3,10 @@
 Each ``step(dt)``:
 
 1. reads the command frames queued on the bus; a frame with a bad checksum, or whose rolling counter
-   does not advance by 1..max_counter_jump, is rejected and counted (``RejectedCmds`` in BASE_STATUS);
+   does not advance by 1..max_counter_jump (1: exactly +1) from the last accepted frame, is rejected
+   and counted (``RejectedCmds`` in BASE_STATUS); a rejected frame's counter never becomes the
+   reference (a forger's frame would re-synchronise the check to its own sequence), so after a lost
+   frame every frame is rejected until the command timeout starts a new sequence;
 2. without a valid command for ``cmd_timeout`` it stops (state TIMEOUT, CmdTimeout set), as a real
    drive does when the host goes silent; Enable = 0 stops and disables it;
 3. moves each axis with a first-order motor lag (time constant ``motor_tau``), integrated exactly
@@ -79,7 +82,7 @@ class SimBaseSettings:
     motor_tau: float = 0.05
     encoder_counts_per_unit: float = 5000.0  # per m (drive) or rad (steer, wheel)
     cmd_timeout: float = 0.2
-    max_counter_jump: int = 3
+    max_counter_jump: int = 1  # a jump of 2-3 is a lost frame or a second sender: refused (issue 17)
     feedback_rate_hz: float = 100.0
     status_rate_hz: float = 10.0
     step_hz: float = 500.0  # the node's step rate
@@ -349,8 +352,7 @@ class SimBase(SimulatedBase):
         if not counter_accepted(self._last_counter, cmd.counter, self.settings.max_counter_jump):
             self.stats.rejected_counter += 1
             self._reject(f"counter {cmd.counter} after {self._last_counter}")
-            self._last_counter = cmd.counter  # resynchronise: the next in sequence is accepted
-            return
+            return  # never re-synchronised on a rejected frame: only the timeout starts a new sequence
         self._last_counter = cmd.counter
         self.stats.accepted += 1
         self._last_command_t = self.t

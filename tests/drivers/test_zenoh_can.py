@@ -6,6 +6,7 @@ off, as wmr_hil.transport sets). No timing assertions: waits only bound how long
 
 from __future__ import annotations
 
+import math
 import socket
 import threading
 import time
@@ -18,7 +19,9 @@ from wmr_hil.drivers.can_bus import open_bus
 from wmr_hil.drivers.zenoh_can import ZenohCanBus
 from wmr_hil.sim_backends.sim_base import EXACT_ENCODERS, SimBase, SimBaseSettings
 
+from wmr_hil import topics
 from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.messages import CanFrameMsg
 from wmr_hil.transport import ZenohSettings, open_session
 
 ROBOT = "zcan"
@@ -207,3 +210,139 @@ def test_driver_and_sim_base_over_zenoh(endpoint: str) -> None:
         stop.set()
         thread.join(timeout=5)
         base.shutdown()
+
+
+def _forge(session, channel: str, msg: can.Message, sender: int) -> None:
+    """Put ``msg`` on ``channel`` as the CAN-over-Zenoh wrapper would, with another sender and stamp."""
+    frame = CanFrameMsg(time.time_ns(), msg.arbitration_id, msg.is_extended_id, False, False, bytes(msg.data), sender)
+    session.put(topics.can_bus(ROBOT, channel), frame.encode())
+
+
+def test_an_identifier_is_accepted_from_its_first_sender_only(endpoint: str) -> None:
+    session = open_session(ZenohSettings(connect=(endpoint,)))
+    try:
+        with _bus(endpoint, "owned") as a, _bus(endpoint, "owned") as b:
+            _linked(a, b)  # a owns 0x7FF on b now
+            a.send(can.Message(arbitration_id=0x100, data=b"\x01", is_extended_id=False))
+            assert b.recv(timeout=5).data == b"\x01"  # a owns 0x100 on b
+            for k in range(20):
+                _forge(session, "owned", can.Message(arbitration_id=0x100, data=bytes([k])), sender=12345)
+            _forge(session, "owned", can.Message(arbitration_id=0x101, data=b"\x09"), sender=12345)
+            got = b.recv(timeout=5)  # an id nobody owned yet: the forger's own, learnt
+            assert got is not None and (got.arbitration_id, bytes(got.data)) == (0x101, b"\x09")
+            a.send(can.Message(arbitration_id=0x100, data=b"\x02", is_extended_id=False))
+            got = b.recv(timeout=5)
+            assert got is not None and bytes(got.data) == b"\x02"  # only the owner's frame came through
+            end = time.monotonic() + 5  # two sessions' puts: the forged ones may come after
+            while b.rejected_sender < 20 and time.monotonic() < end:
+                time.sleep(0.01)
+            assert b.recv(timeout=0.2) is None and b.rejected_sender == 20
+    finally:
+        session.close()
+
+
+def test_configured_owners_and_a_stable_sender_id(endpoint: str) -> None:
+    session = open_session(ZenohSettings(connect=(endpoint,)))
+    try:
+        with _bus(endpoint, "conf", sender_id=7) as driver, _bus(endpoint, "conf", owners={0x100: 7}) as base:
+            _linked(driver, base)
+            _forge(session, "conf", can.Message(arbitration_id=0x100, data=b"\x05"), sender=8)  # first, not owner
+            driver.send(can.Message(arbitration_id=0x100, data=b"\x06", is_extended_id=False))
+            got = base.recv(timeout=5)
+            end = time.monotonic() + 5  # two sessions' puts: the forged one may come second
+            while base.rejected_sender < 1 and time.monotonic() < end:
+                time.sleep(0.01)
+            assert got is not None and bytes(got.data) == b"\x06" and base.rejected_sender == 1
+            assert base.recv(timeout=0.2) is None
+    finally:
+        session.close()
+
+
+def test_a_learnt_owner_is_released_after_its_silence_only() -> None:
+    bus = ZenohCanBus.__new__(ZenohCanBus)  # owner_accepts alone: no session
+    bus.channel_info, bus.rejected_sender, bus._intruded = "test", 0, set()
+    bus._configured_owners, bus._owners, bus._owner_timeout_ns = {}, {}, 1_000_000_000
+    assert bus.owner_accepts(0x100, 1, 0)
+    assert not bus.owner_accepts(0x100, 2, 500_000_000)  # the owner spoke 0.5 s ago
+    assert bus.owner_accepts(0x100, 1, 900_000_000)
+    assert not bus.owner_accepts(0x100, 2, 1_900_000_000)  # 1.0 s: not more than the timeout
+    assert bus.owner_accepts(0x100, 2, 1_900_000_001)  # the owner silent for longer: a new one
+    assert not bus.owner_accepts(0x100, 1, 1_900_000_002)
+    assert bus.rejected_sender == 3
+
+
+def test_forged_copies_of_real_frames_do_not_move_the_simulated_base(endpoint: str) -> None:
+    """Issue 17: copies of the driver's frames with only the wrapper changed (sender, stamp) drove the
+    simulated base 0.36-0.53 m while every genuine command was zero. Replayed now while the driver
+    commands zero, then with the driver gone: the base stays where it is."""
+    host = open_bus("zenoh:forge", robot=ROBOT, zenoh_connect=[endpoint])
+    base = open_bus("zenoh:forge", robot=ROBOT, zenoh_connect=[endpoint])
+    spy = open_bus("zenoh:forge", robot=ROBOT, zenoh_connect=[endpoint])
+    session = open_session(ZenohSettings(connect=(endpoint,)))
+    _linked(host, base)
+    _linked(host, spy)
+    _linked(base, host)
+    sim = SimBase(base, SimBaseSettings(cmd_timeout=0.3, **EXACT_ENCODERS))
+    proto = sim.protocol
+    lock = threading.Lock()
+    stop = threading.Event()
+
+    def run_sim() -> None:
+        last = time.monotonic()
+        while not stop.wait(0.002):
+            now = time.monotonic()
+            with lock:
+                sim.step(now - last)
+            last = now
+
+    thread = threading.Thread(target=run_sim, daemon=True)
+    thread.start()
+
+    def drive(driver: CanBase, v: float, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        next_command = 0.0
+        while time.monotonic() < end:
+            if time.monotonic() >= next_command:
+                driver.command(v, 0.0, arrival_ns=time.time_ns())
+                next_command = time.monotonic() + 0.02
+            driver.spin_once(max_wait=0.005)
+
+    try:
+        with CanBase(host, BaseSettings(cmd_timeout=0.1)) as driver:
+            drive(driver, 0.4, 0.5)
+            recorded = []
+            for _ in range(2000):  # the base's feedback goes on: read what the spy has, not until silence
+                msg = spy.recv(timeout=0.05)
+                if msg is None:
+                    break
+                if msg.arbitration_id == proto.command_id and proto.decode_command(msg).a > 0.1:
+                    recorded.append(msg)
+            assert len(recorded) > 5  # real, non-zero wheel commands to replay
+            drive(driver, 0.0, 0.6)  # the base comes to rest
+            with lock:
+                rest = sim.pose
+            forged = 0
+            end = time.monotonic() + 1.0
+            next_command = 0.0
+            while time.monotonic() < end:  # the driver commands zero; the forger replays
+                if time.monotonic() >= next_command:
+                    driver.command(0.0, 0.0, arrival_ns=time.time_ns())
+                    next_command = time.monotonic() + 0.02
+                _forge(session, "forge", recorded[forged % len(recorded)], sender=forged % 3 + 1)
+                forged += 1
+                driver.spin_once(max_wait=0.005)
+            with lock:
+                assert math.hypot(sim.pose.x - rest.x, sim.pose.y - rest.y) < 1e-3
+        # the driver gone: its id stays its own while the forger keeps replaying without a pause
+        for k in range(100):
+            _forge(session, "forge", recorded[k % len(recorded)], sender=99)
+            time.sleep(0.005)
+        with lock:
+            assert math.hypot(sim.pose.x - rest.x, sim.pose.y - rest.y) < 1e-3
+        assert base.rejected_sender >= forged  # every forged frame refused by its wrapper's sender
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        for bus in (base, spy):
+            bus.shutdown()
+        session.close()

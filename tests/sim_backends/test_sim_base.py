@@ -49,13 +49,15 @@ def test_rejects_bad_checksum_and_counters(bus_pair) -> None:
     host.send(can.Message(arbitration_id=0x100, data=bytes(bad), is_extended_id=False))
     host.send(proto.encode_command(0.1, 0.0, enable=True, counter=5))  # repeated: a frozen host
     host.send(proto.encode_command(0.1, 0.0, enable=True, counter=6))  # in sequence again
-    host.send(proto.encode_command(0.1, 0.0, enable=True, counter=11))  # jump of 5: rejected, resyncs
-    host.send(proto.encode_command(0.1, 0.0, enable=True, counter=12))
+    host.send(proto.encode_command(0.1, 0.0, enable=True, counter=11))  # jump of 5: rejected
+    host.send(proto.encode_command(0.1, 0.0, enable=True, counter=12))  # follows the rejected one: rejected
+    host.send(proto.encode_command(0.1, 0.0, enable=True, counter=8))  # a jump of 2 from 6: rejected
+    host.send(proto.encode_command(0.1, 0.0, enable=True, counter=7))  # +1 from the last accepted
     sim.step(DT)
     assert sim.stats.accepted == 3
-    assert (sim.stats.rejected_checksum, sim.stats.rejected_counter) == (1, 2)
+    assert (sim.stats.rejected_checksum, sim.stats.rejected_counter) == (1, 4)
     status = [proto.decode_status(m) for m in _drain(host) if m.arbitration_id == proto.status_id]
-    assert status[-1].rejected_cmds == 3
+    assert status[-1].rejected_cmds == 5
 
 
 def test_times_out_when_the_host_goes_silent(bus_pair) -> None:
