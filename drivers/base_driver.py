@@ -57,6 +57,7 @@ from wmr_hil.kinematics.limits import Twist2D, ramp_twist, saturate_twist
 from wmr_hil.kinematics.odometry import OdometryState, odometry_update
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.lifecycle import HardwarePart, Lifecycle
+from wmr_hil.messages import MAX_ABS_V, MAX_ABS_W
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,8 @@ class BaseSettings:
     send_retries: int = 1  # immediate retries of a failed send
     reopen_after: int = 3  # consecutive failed sends before the bus is reopened
     feedback_timeout: float = 0.5  # no feedback for this long -> health WARN
+    #: True lets cmd_timeout, rate_hz, v_max and w_max go beyond SAFETY_BOUNDS (a warning at every start).
+    unsafe_override: bool = False
 
     def __post_init__(self) -> None:
         if self.protocol not in PROTOCOLS:
@@ -97,14 +100,39 @@ class BaseSettings:
         if self.kinematics not in tuple(DriveKind):
             raise ValueError(f"kinematics must be one of {[k.value for k in DriveKind]}, got {self.kinematics!r}")
         for name in ("v_max", "w_max", "wheel_speed_max", "a_max", "alpha_max", "cmd_timeout", "rate_hz"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {getattr(self, name)!r}")
+        beyond = safety_bounds_exceeded(self)
+        if beyond and not self.unsafe_override:
+            raise ValueError(f"{'; '.join(beyond)} (a setting beyond it needs [base] unsafe_override = true)")
+        for what in beyond:
+            log.warning("[base] unsafe_override: %s", what)
         if self.send_retries < 0 or self.reopen_after < 1 or self.feedback_timeout <= 0:
             raise ValueError("send_retries must be >= 0, reopen_after >= 1, feedback_timeout > 0")
         self.drive_kinematics()  # validates wheel_radius and track_width
 
     def drive_kinematics(self) -> DriveKinematics:
         return DriveKinematics(DriveKind(self.kinematics), self.wheel_radius, self.track_width)
+
+
+#: What no [base] setting may exceed without ``unsafe_override`` (issue 17: cmd_timeout = 1e9 kept the
+#: wheels at 0.32 m/s after the servo died): key -> (lowest, highest). The speeds: VelocityCommand's range.
+SAFETY_BOUNDS: dict[str, tuple[float, float]] = {
+    "cmd_timeout": (0.0, 1.0),  # s: the watchdog cuts the wheels within a second of the last command
+    "rate_hz": (10.0, math.inf),  # the drives' own timeouts (a Scout: 500 ms) see a frame every 0.1 s
+    "v_max": (0.0, MAX_ABS_V),
+    "w_max": (0.0, MAX_ABS_W),
+}
+
+
+def safety_bounds_exceeded(settings: BaseSettings) -> list[str]:
+    """One line per [base] setting outside SAFETY_BOUNDS (empty: within them)."""
+    out = []
+    for name, (low, high) in SAFETY_BOUNDS.items():
+        value = getattr(settings, name)
+        if not low <= value <= high:
+            out.append(f"[base] {name} = {value:g} is outside [{low:g}, {high:g}]")
+    return out
 
 
 @dataclass
