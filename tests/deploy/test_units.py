@@ -193,3 +193,16 @@ def test_the_frame_loops_units_may_hold_pm_qos_and_no_other_unit_may() -> None:
     lines = [line for line in rule.splitlines() if line and not line.startswith("#")]
     assert lines == ['KERNEL=="cpu_dma_latency", SUBSYSTEM=="misc", GROUP="wmr-hil", MODE="0660"']
     assert "udev/70-wmr-hil-cpu-latency.rules" in (DEPLOY / "install.sh").read_text()
+
+
+@pytest.mark.parametrize("name", [u for u in UNIT_FILES if u.endswith(".service")])
+def test_only_the_units_that_send_wheel_commands_run_real_time(name: str) -> None:
+    """The driver's periodic send holds its rate with every core loaded (issue 17): SCHED_FIFO, at a
+    priority below the kernel's IRQ threads (50), and the process may not raise it (RestrictRealtime)."""
+    unit = parse_unit(DEPLOY / name)
+    assert one(unit, "Service", "RestrictRealtime") == "yes"
+    if name in ("wmr-hil-base@.service", "wmr-hil-robot@.service"):
+        assert one(unit, "Service", "CPUSchedulingPolicy") == "fifo"
+        assert 1 <= int(one(unit, "Service", "CPUSchedulingPriority")) < 50
+    else:
+        assert values(unit, "Service", "CPUSchedulingPolicy") == []
