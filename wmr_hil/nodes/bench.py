@@ -5,6 +5,7 @@ wmr-hil bench --can socketcan:can0 --no-sim-base    the same against the real ba
 wmr-hil bench --can zenoh:can0               where SocketCAN is missing (CAN frames over Zenoh)
 wmr-hil bench --can socketcan:vcan0 --protocol agilex    the same on the AgileX protocol
 wmr-hil bench perf [--json FILE]             timing figures: median, p99, min-max (from a checkout)
+wmr-hil bench faults [--quick] [--json FILE]  faults injected into the running stack, the wire watched
 
 The CAN bench is part of the package (``wmr_hil.nodes.can_bench``): it runs on the robot. The speed
 benchmarks are the checkout's ``bench/`` folder, which is not installed: ``perf`` finds it beside the
@@ -32,14 +33,25 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="wmr-hil bench", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
     )
-    parser.add_argument("what", nargs="?", default="perf", choices=("perf", "can"), help="which bench")
+    parser.add_argument("what", nargs="?", default="perf", choices=("perf", "can", "faults"), help="which bench")
     parser.add_argument("--can", help="CAN bench on this bus (socketcan:vcan0, socketcan:can0, zenoh:can0)")
     parser.add_argument("--no-sim-base", action="store_true", help="a real base answers on the bus")
     parser.add_argument("--protocol", default="wmr", help="CAN bench: the base's protocol, wmr or agilex")
     parser.add_argument("--keep", help="folder for the processes' logs and the candump log")
     parser.add_argument("--json", help="perf: write the figures as JSON to this file")
-    parser.add_argument("--quick", action="store_true", help="perf: fewer samples")
+    parser.add_argument("--quick", action="store_true", help="perf: fewer samples; faults: the CI subset")
+    parser.add_argument("--repeat", type=int, default=1, help="faults: trials of each fault")
+    parser.add_argument("--only", help="faults: those whose name contains one of these (comma-separated)")
     args = parser.parse_args(argv)
+    if args.what == "faults":
+        from wmr_hil.nodes.fault_bench import run_fault_bench
+
+        with exits_with(2, log):
+            if args.repeat < 1:
+                raise ConfigError(f"--repeat must be >= 1, got {args.repeat}")
+        return run_fault_bench(
+            quick=args.quick, repeat=args.repeat, json_path=args.json, keep=args.keep, only=args.only
+        )
     if args.can or args.what == "can":
         from wmr_hil.nodes.can_bench import run_can_bench
 

@@ -1,0 +1,493 @@
+"""``wmr-hil bench faults``: the stack driving, each fault injected, the wire watched independently.
+
+    wmr-hil bench faults [--quick] [--repeat 3] [--json faults.json] [--keep DIR] [--only servo-kill,...]
+
+For each fault and each repetition a fresh stack (the demo's processes and config,
+``wmr_hil.nodes.demo``, started by its supervisor) drives the simulated robot towards its goal
+(~0.3 m/s); once the wire shows non-zero wheel commands the fault is injected. A separate Zenoh
+session (``WireObserver``) reads the CAN-over-Zenoh frames of the bus and decodes them with the
+DBC: the wheel command frames (0x100), and BASE_STATUS (its CmdTimeout bit tells when the base
+itself stopped, when the driver is the process at fault). It is independent of every process of
+the stack: it reads what reached the base's bus.
+
+Per fault the table gives the time from the injection to the first zero wheel command on the wire
+(min/median/max over the repetitions; in frames too, where the driver still sends), whether it
+stays zero until the recovery action (SIGCONT, the router started again) or the end of the window,
+whether non-zero commands came back after the recovery, and the first warning each process logged
+after the injection. ``--json`` writes every trial.
+
+Faults: SIGKILL and SIGSTOP/SIGCONT of the servo, the camera, the driver and the simulated base; the
+router killed and started again; bad payloads (random and mutated copies of real messages, per
+topic) while driving and while stopped; every core saturated by a load generator (the gap between
+command frames measured, with the driver at SCHED_OTHER and, as root, at SCHED_FIFO 20 as its unit
+sets). The CAN interface down/up and ENOBUFS need SocketCAN: the VM bench (tests/vm/).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import logging
+import math
+import multiprocessing
+import os
+import random
+import signal
+import statistics
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import zenoh
+
+from wmr_hil import topics
+from wmr_hil.closed_loop.scenario import scenario_from_dict
+from wmr_hil.drivers.can_protocol import BaseProtocol
+from wmr_hil.kinematics.drive import DriveKind
+from wmr_hil.launch.monitor import open_monitor_session
+from wmr_hil.messages import CanFrameMsg, MessageError
+from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
+
+log = logging.getLogger("wmr_hil.bench.faults")
+
+#: s of driving (non-zero wheel commands on the wire) before the fault.
+DRIVE_BEFORE = 1.0
+#: s watched after the injection (and again after the recovery action).
+WINDOW = 1.5
+#: s a stack has to show non-zero wheel commands after its start.
+START_TIMEOUT = 30.0
+#: Payloads per topic in the bad-payload faults (the issue asks 1e5 per topic for the full run).
+BAD_PAYLOADS = 2000
+BAD_PAYLOADS_QUICK = 300
+
+
+@dataclass
+class WireFrame:
+    """One frame seen on the bus: the sender's stamp (CLOCK_REALTIME ns), what it says."""
+
+    stamp_ns: int
+    kind: str  # "cmd" | "status"
+    zero: bool  # cmd: both wheel values 0 (or disabled); status: CmdTimeout set (the base stopped)
+    sender: int
+
+
+class WireObserver:
+    """The bus as the base sees it: command and status frames decoded with the DBC, on its own session."""
+
+    def __init__(self, session: zenoh.Session, robot: str, channel: str = "can0", kind: str = "synchro") -> None:
+        self.protocol = BaseProtocol(DriveKind(kind))
+        self.frames: list[WireFrame] = []
+        self.commands: list[tuple[int, bytes]] = []  # cmd_vel payloads seen (for mutation), newest last
+        self.tracks: list[bytes] = []
+        self._lock = threading.Lock()
+        self._subs = [
+            session.declare_subscriber(topics.can_bus(robot, channel), self._on_frame),
+            session.declare_subscriber(topics.cmd_vel(robot), self._on_cmd),
+            session.declare_subscriber(topics.tracks(robot, "cam0"), self._on_tracks),
+        ]
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        try:
+            f = CanFrameMsg.decode(sample.payload.to_bytes())
+        except MessageError:
+            return
+        msg = can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=f.is_extended_id)
+        try:
+            if f.arbitration_id == self.protocol.command_id:
+                cmd = self.protocol.decode_command(msg)
+                frame = WireFrame(f.stamp_ns, "cmd", not cmd.enable or (cmd.a == 0 and cmd.b == 0), f.sender)
+            elif f.arbitration_id == self.protocol.status_id:
+                frame = WireFrame(f.stamp_ns, "status", self.protocol.decode_status(msg).cmd_timeout, f.sender)
+            else:
+                return
+        except MessageError:
+            return
+        with self._lock:
+            self.frames.append(frame)
+
+    def _on_cmd(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.commands.append((time.time_ns(), sample.payload.to_bytes()))
+            del self.commands[:-50]
+
+    def _on_tracks(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.tracks.append(sample.payload.to_bytes())
+            del self.tracks[:-50]
+
+    def snapshot(self, kind: str, since_ns: int, until_ns: int | None = None) -> list[WireFrame]:
+        with self._lock:
+            return [
+                f
+                for f in self.frames
+                if f.kind == kind and f.stamp_ns >= since_ns and (until_ns is None or f.stamp_ns < until_ns)
+            ]
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+
+
+@dataclass
+class Trial:
+    """One injection of one fault."""
+
+    fault: str
+    ms_to_zero: float | None  # None: never zero within the window
+    frames_to_zero: int | None  # non-zero command frames after the injection before the first zero one
+    stays_zero: bool
+    recovered: bool | None  # None: no recovery action for this fault
+    max_gap_periods: float | None = None  # the load faults: the largest gap between command frames
+    logged: dict[str, str] = field(default_factory=dict)
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class Fault:
+    """How to inject one fault into a running stack (``FaultRun``), and how to recover from it."""
+
+    name: str
+    inject: Callable[[FaultRun], None]
+    recover: Callable[[FaultRun], None] | None = None
+    judge: str = "cmd"  # "cmd": the driver's frames go to zero; "status": the base's CmdTimeout; "none"
+    quick: bool = False  # in the CI subset
+    target: str = ""  # the process the fault is done to (its exit is the fault, not a finding)
+
+
+class FaultRun:
+    """One stack, driving, its wire observed."""
+
+    def __init__(self, root: Path, name: str) -> None:
+        data = demo_scenario_dict()
+        self.demo = Demo(scenario_from_dict(data), data, root / name, DemoSettings(timeout=120.0))
+        self.session: zenoh.Session | None = None
+        self.wire: WireObserver | None = None
+        self.config: Path | None = None
+        self._log_offsets: dict[str, int] = {}
+
+    def __enter__(self) -> FaultRun:
+        self.config = self.demo.prepare()
+        self.demo.start(self.config)
+        self.session = open_monitor_session(
+            self.demo.endpoint, START_TIMEOUT, lambda: self.demo._dead_child() is not None
+        )
+        self.wire = WireObserver(self.session, self.demo.robot)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for child in self.demo.children:  # a stopped child must be continued to hear SIGTERM
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child.proc.pid, signal.SIGCONT)
+        if self.wire is not None:
+            self.wire.close()
+        if self.session is not None:
+            self.session.close()
+        self.demo.stop_children()
+
+    def pid(self, verb: str) -> int:
+        return [c for c in self.demo.children if c.verb == verb][-1].proc.pid
+
+    def signal(self, verb: str, sig: signal.Signals) -> None:
+        os.kill(self.pid(verb), sig)
+
+    def wait_driving(self) -> None:
+        """Until the wire has shown non-zero wheel commands for DRIVE_BEFORE s."""
+        assert self.wire is not None
+        deadline = time.monotonic() + START_TIMEOUT
+        first: int | None = None
+        while time.monotonic() < deadline:
+            dead = self.demo._dead_child()
+            if dead is not None:
+                raise RuntimeError(f"{dead.verb} exited with {dead.proc.returncode} before the fault")
+            moving = [f for f in self.wire.snapshot("cmd", 0) if not f.zero]
+            if moving and first is None:
+                first = moving[0].stamp_ns
+            if first is not None and time.time_ns() - first > DRIVE_BEFORE * 1e9:
+                return
+            time.sleep(0.05)
+        raise RuntimeError("the robot never drove")
+
+    def mark_logs(self) -> None:
+        self._log_offsets = {c.verb: c.log_path.stat().st_size for c in self.demo.children if c.log_path.exists()}
+
+    def logged_since_mark(self) -> dict[str, str]:
+        """The first warning or error each process logged since ``mark_logs``."""
+        out: dict[str, str] = {}
+        for child in self.demo.children:
+            with contextlib.suppress(OSError), open(child.log_path, "rb") as f:
+                f.seek(self._log_offsets.get(child.verb, 0))
+                for line in f.read().decode("utf-8", "replace").splitlines():
+                    if " WARNING " in line or " ERROR " in line:
+                        text = line.split(" WARNING ", 1)[-1].split(" ERROR ", 1)[-1]
+                        out.setdefault(child.verb, text[:100])
+                        break
+        return out
+
+
+# --- the faults ----------------------------------------------------------------------------------------
+
+
+def _kill(verb: str) -> Callable[[FaultRun], None]:
+    return lambda run: run.signal(verb, signal.SIGKILL)
+
+
+def _stop(verb: str) -> Callable[[FaultRun], None]:
+    return lambda run: run.signal(verb, signal.SIGSTOP)
+
+
+def _cont(verb: str) -> Callable[[FaultRun], None]:
+    return lambda run: run.signal(verb, signal.SIGCONT)
+
+
+def _restart_router(run: FaultRun) -> None:
+    assert run.config is not None
+    run.demo.supervisor.spawn("router", ["--config", str(run.config)])
+
+
+def random_payloads(n: int, rng: random.Random) -> list[bytes]:
+    return [rng.randbytes(rng.choice((0, 1, 2, 13, 50, 51, 64, 200, rng.randrange(300)))) for _ in range(n)]
+
+
+def mutated(payloads: list[bytes], n: int, rng: random.Random) -> list[bytes]:
+    """Copies of real messages with a few bytes flipped, cut or set to boundary values."""
+    out = []
+    for _ in range(n):
+        p = bytearray(rng.choice(payloads)) if payloads else bytearray(rng.randbytes(50))
+        for _ in range(rng.randint(1, 4)):
+            if not p:
+                break
+            i = rng.randrange(len(p))
+            p[i] = rng.choice((0x00, 0xFF, 0x7F, 0x80, rng.randrange(256)))
+        if rng.random() < 0.2:
+            p = p[: rng.randrange(len(p) + 1)]
+        out.append(bytes(p))
+    return out
+
+
+def _flood(run: FaultRun, n: int) -> None:
+    """Random and mutated payloads on cmd_vel, the tracks and the CAN bus, from the bench's own session."""
+    assert run.session is not None and run.wire is not None
+    rng = random.Random(17)
+    robot = run.demo.robot
+    with run.wire._lock:
+        commands = [p for _t, p in run.wire.commands]
+        tracks = list(run.wire.tracks)
+    keys = {
+        topics.cmd_vel(robot): commands,
+        topics.tracks(robot, "cam0"): tracks,
+        topics.true_pose(robot): [],
+        topics.can_bus(robot, "can0"): [],
+    }
+    for key, real in keys.items():
+        pub = run.session.declare_publisher(key)
+        for payload in random_payloads(n // 2, rng) + mutated(real, n // 2, rng):
+            pub.put(payload)
+        pub.undeclare()
+
+
+def _bad_payloads_stopped(n: int) -> Callable[[FaultRun], None]:
+    def inject(run: FaultRun) -> None:
+        run.signal("servo", signal.SIGKILL)  # the robot stands (the driver's watchdog), then the flood
+        time.sleep(0.3)
+        _flood(run, n)
+
+    return inject
+
+
+def _spin(stop_at: float) -> None:
+    x = 0
+    while time.monotonic() < stop_at:
+        x += 1
+
+
+def _load(seconds: float) -> Callable[[FaultRun], None]:
+    def inject(run: FaultRun) -> None:
+        stop_at = time.monotonic() + seconds
+        ctx = multiprocessing.get_context("fork")
+        workers = [ctx.Process(target=_spin, args=(stop_at,), daemon=True) for _ in range(os.cpu_count() or 1)]
+        for w in workers:
+            w.start()
+        run.load_workers = workers  # type: ignore[attr-defined]
+
+    return inject
+
+
+def _realtime_driver(run: FaultRun) -> bool:
+    """SCHED_FIFO 20 for every thread of the driver, as its unit sets (root only); True when set."""
+    pid = run.pid("base")
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(20))
+    except (PermissionError, OSError):
+        return False
+    return True
+
+
+def faults(quick: bool) -> list[Fault]:
+    n = BAD_PAYLOADS_QUICK if quick else BAD_PAYLOADS
+    out = []
+    for verb in ("servo", "camera", "base", "sim-base"):
+        judge = "status" if verb == "base" else ("none" if verb == "sim-base" else "cmd")
+        out.append(Fault(f"SIGKILL {verb}", _kill(verb), judge=judge, quick=verb in ("servo", "camera"), target=verb))
+        out.append(
+            Fault(f"SIGSTOP/SIGCONT {verb}", _stop(verb), _cont(verb), judge=judge, quick=verb == "servo", target=verb)
+        )
+    out.append(Fault("router SIGKILL, restarted", _kill("router"), _restart_router, judge="none", target="router"))
+    out.append(Fault(f"bad payloads while driving ({n}/topic)", lambda run: _flood(run, n), judge="none"))
+    out.append(Fault(f"bad payloads while stopped ({n}/topic)", _bad_payloads_stopped(n), quick=True))
+    out.append(Fault("every core saturated", _load(WINDOW), judge="load"))
+    out.append(Fault("every core saturated, driver SCHED_FIFO 20", _load(WINDOW), judge="load-rt"))
+    return out
+
+
+# --- one trial -----------------------------------------------------------------------------------------
+
+
+def run_trial(root: Path, fault: Fault, index: int) -> Trial:
+    name = f"{fault.name.split()[0].replace('/', '-')}-{index}-{time.monotonic_ns() % 10**6}"
+    with FaultRun(root, name) as run:
+        run.wait_driving()
+        assert run.wire is not None
+        realtime = fault.judge == "load-rt" and _realtime_driver(run)
+        run.mark_logs()
+        t0 = time.time_ns()
+        fault.inject(run)
+        time.sleep(WINDOW)
+        t_recover = time.time_ns()
+        recovered = None
+        if fault.recover is not None:
+            fault.recover(run)
+            time.sleep(WINDOW + 2.0)
+            later = run.wire.snapshot("cmd", t_recover)
+            recovered = any(not f.zero for f in later)
+        time.sleep(0.2)
+        logged = run.logged_since_mark()
+        alive = all(c.proc.poll() is None for c in run.demo.children if c.verb not in (fault.target, "servo"))
+        return judge(fault, run.wire, t0, t_recover, recovered, logged, alive, realtime)
+
+
+def judge(
+    fault: Fault,
+    wire: WireObserver,
+    t0: int,
+    t_recover: int,
+    recovered: bool | None,
+    logged: dict[str, str],
+    alive: bool,
+    realtime: bool = False,
+) -> Trial:
+    """The trial's figures from the frames the wire showed between the injection and the recovery."""
+    note = "" if alive else "a process exited"
+    if fault.judge in ("load", "load-rt"):
+        stamps = [f.stamp_ns for f in wire.snapshot("cmd", t0, t_recover)]
+        gaps = [b - a for a, b in itertools.pairwise(stamps)]
+        period_ns = 1e9 / 50.0
+        worst = max(gaps) / period_ns if gaps else math.inf
+        if fault.judge == "load-rt" and not realtime:
+            note = "not root: the driver stayed SCHED_OTHER"
+        return Trial(fault.name, None, None, True, None, round(worst, 2), logged, note)
+    kind = "status" if fault.judge == "status" else "cmd"
+    frames = wire.snapshot(kind, t0, t_recover)
+    first_zero = next((i for i, f in enumerate(frames) if f.zero), None)
+    if fault.judge == "none":
+        nonzero_after = sum(1 for f in frames if not f.zero)
+        note = note or f"{nonzero_after} non-zero frames in the window (the servo still drives)"
+        return Trial(fault.name, None, None, True, recovered, None, logged, note)
+    if first_zero is None:
+        return Trial(fault.name, None, None, False, recovered, None, logged, note or "never zero")
+    ms = (frames[first_zero].stamp_ns - t0) / 1e6
+    stays = all(f.zero for f in frames[first_zero:])
+    counted = first_zero if kind == "cmd" else None
+    return Trial(fault.name, round(ms, 1), counted, stays, recovered, None, logged, note)
+
+
+# --- the table -----------------------------------------------------------------------------------------
+
+
+def summarize(trials: list[Trial]) -> list[dict[str, Any]]:
+    rows: dict[str, list[Trial]] = {}
+    for t in trials:
+        rows.setdefault(t.fault, []).append(t)
+    out = []
+    for name, ts in rows.items():
+        ms = [t.ms_to_zero for t in ts if t.ms_to_zero is not None]
+        frames = [t.frames_to_zero for t in ts if t.frames_to_zero is not None]
+        gaps = [t.max_gap_periods for t in ts if t.max_gap_periods is not None]
+        logged: dict[str, str] = {}
+        for t in ts:
+            for k, v in t.logged.items():
+                logged.setdefault(k, v)
+        out.append(
+            {
+                "fault": name,
+                "trials": len(ts),
+                "ms_to_zero": [min(ms), statistics.median(ms), max(ms)] if ms else None,
+                "frames_to_zero_max": max(frames) if frames else None,
+                "stays_zero": all(t.stays_zero for t in ts),
+                "recovered": None if ts[0].recovered is None else all(bool(t.recovered) for t in ts),
+                "max_gap_periods": max(gaps) if gaps else None,
+                "logged": logged,
+                "notes": sorted({t.note for t in ts if t.note}),
+            }
+        )
+    return out
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| fault | time to zero wheel command, ms (min/median/max) | frames | stays zero | recovery | logged |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if r["max_gap_periods"] is not None:
+            zero = f"largest gap {r['max_gap_periods']:.2f} periods"
+        elif r["ms_to_zero"]:
+            zero = "/".join(f"{x:.0f}" for x in r["ms_to_zero"])
+        else:
+            zero = "—"
+        frames = "—" if r["frames_to_zero_max"] is None else f"<= {r['frames_to_zero_max']}"
+        recovery = {None: "—", True: "resumes", False: "no"}[r["recovered"]]
+        logged = "; ".join(f"{k}: {v}" for k, v in r["logged"].items()) or "—"
+        notes = f" ({'; '.join(r['notes'])})" if r["notes"] else ""
+        stays = "yes" if r["stays_zero"] else "NO"
+        lines.append(f"| {r['fault']}{notes} | {zero} | {frames} | {stays} | {recovery} | {logged.replace('|', '/')} |")
+    return "\n".join(lines)
+
+
+def run_fault_bench(
+    *,
+    quick: bool = False,
+    repeat: int = 1,
+    json_path: str | None = None,
+    keep: str | None = None,
+    only: str | None = None,
+) -> int:
+    """Run the faults (``quick``: the CI subset), print the table, write the JSON; 1 if a stop failed."""
+    chosen = [f for f in faults(quick) if f.quick or not quick]
+    if only:
+        names = [s.strip() for s in only.split(",")]
+        chosen = [f for f in faults(quick) if any(n in f.name for n in names)]
+    with contextlib.ExitStack() as stack:
+        root = Path(keep) if keep else Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="wmr-faults-")))
+        root.mkdir(parents=True, exist_ok=True)
+        trials = []
+        for fault in chosen:
+            for k in range(repeat):
+                log.info("fault %s (%d of %d)", fault.name, k + 1, repeat)
+                try:
+                    trials.append(run_trial(root, fault, k))
+                except RuntimeError as err:
+                    trials.append(Trial(fault.name, None, None, False, None, None, {}, f"bench: {err}"))
+    rows = summarize(trials)
+    print(table(rows))
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump({"rows": rows, "trials": [asdict(t) for t in trials]}, f, indent=1)
+    return 0 if all(r["stays_zero"] for r in rows) else 1
