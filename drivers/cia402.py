@@ -229,7 +229,7 @@ class Cia402Settings(Cia402Wheels):
     drive_timeout: float = 0.2  # a drive silent this long -> every wheel stopped
     sync_period: float = 0.01
     sdo_timeout: float = 0.3
-    boot_timeout: float = 10.0  # each drive's boot-up after the NMT reset communication, within this
+    boot_timeout: float = 10.0  # each drive's boot-up after the NMT reset, and its heartbeat after the start
     mode_timeout: float = 0.5  # 0x6061 must show profile velocity within this
     state_timeout: float = 0.5  # each step of the state machine
 
@@ -333,6 +333,7 @@ class Cia402Base(BaseDriver):
         self.emcy_log: list[tuple[int, EmcyError]] = []
         self._next_heartbeat = 0.0
         self._heartbeat_running = False
+        self._sync_stopped = False
         self._host_heartbeat = can.Message(
             arbitration_id=0x700 + options.host_node_id, data=[NMT_OPERATIONAL], is_extended_id=False
         )
@@ -356,7 +357,7 @@ class Cia402Base(BaseDriver):
                 self._wait_heard()
         except Exception:
             self._heartbeat_running = False
-            self.network.sync.stop()
+            self._stop_sync()
             self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
             raise
         log.info(
@@ -473,8 +474,8 @@ class Cia402Base(BaseDriver):
         drive.tpdo[2].add_callback(self._tpdo_callback(drive.id, "velocity"))
 
     def _wait_heard(self) -> None:
-        """Every drive's heartbeat heard once (within two drive_timeouts), operational."""
-        deadline = time.monotonic() + 2 * self.options.drive_timeout
+        """Every drive's heartbeat heard once, operational, within boot_timeout of the NMT start."""
+        deadline = time.monotonic() + self.options.boot_timeout
         while time.monotonic() < deadline:
             with self._rx_lock:
                 if all(self._nmt_state.get(d.id) == NMT_OPERATIONAL for d in self.drives):
@@ -482,7 +483,7 @@ class Cia402Base(BaseDriver):
             time.sleep(0.005)
         with self._rx_lock:
             missing = [d.id for d in self.drives if self._nmt_state.get(d.id) != NMT_OPERATIONAL]
-        raise DeviceError(f"drives {missing}: no operational heartbeat within {2 * self.options.drive_timeout:g} s")
+        raise DeviceError(f"drives {missing}: no operational heartbeat within {self.options.boot_timeout:g} s")
 
     # --- the state machine -----------------------------------------------------------------------------
 
@@ -767,14 +768,22 @@ class Cia402Base(BaseDriver):
 
     # --- close -----------------------------------------------------------------------------------------
 
-    def _on_close(self) -> None:
-        """SYNC and the host's heartbeat end (the drives' consumers stop them if anything still moves),
-        canopen's notifier stops, the bus is shut down."""
-        self._heartbeat_running = False
+    def _stop_sync(self) -> None:
+        """Stop the SYNC task once: canopen's ``SyncProducer.stop`` keeps its task, and stopping a
+        SocketCAN BCM task twice is an OS error."""
+        if self._sync_stopped:
+            return
+        self._sync_stopped = True
         try:
             self.network.sync.stop()
         except can.CanError as err:
             log.warning("stopping SYNC: %s", err)
+
+    def _on_close(self) -> None:
+        """SYNC and the host's heartbeat end (the drives' consumers stop them if anything still moves),
+        canopen's notifier stops, the bus is shut down."""
+        self._heartbeat_running = False
+        self._stop_sync()
         if self.network.notifier is not None:
             self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
         self.bus.shutdown()

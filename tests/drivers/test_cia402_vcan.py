@@ -191,7 +191,10 @@ def test_host_and_simulated_drives_on_vcan0(tmp_path: Path, vcan0: str) -> None:
     assert any(v != 0 for _, _, v in rpdo), "the drives never received a non-zero command"
     last_moving = max(t for t, _, v in rpdo if v != 0)
     after = [(cw, v) for t, cw, v in rpdo if t > last_moving]
-    assert after and all(v == 0 and cw == 0x0F for cw, v in after)
+    assert after and all(v == 0 and cw == 0x0F for cw, v in after), (
+        f"after the last non-zero command: {sorted(set(after))}\nhost.log:\n{_tail(tmp_path / 'host.log')}\n"
+        f"sim-drive.log:\n{_tail(tmp_path / 'sim-drive.log')}"
+    )
 
     figures = []
     for sig, t0, t1 in (("SIGSTOP", running, marks["SIGCONT"]), ("SIGKILL", marks["SIGKILL"], marks["end"])):
