@@ -361,13 +361,13 @@ def _standing_at_goal(law: PolarFovLaw, noise: float, views: int, seed: int = 4)
 
 
 def test_the_law_stops_only_when_its_standard_error_allows() -> None:
-    # 0.035 rad per view at r* = 2 m: (z + 2 SE) r* <= 1 cm needs SE <= 0.0025, some 200 views. After 60
-    # views (SE 0.0045) the law keeps looking; noise-free it stops after survey_views and done_hold.
+    # 0.035 rad per view at r* = 2 m: (z + 2 SE) r* <= 8 mm needs SE below 0.002, some 300-600 views.
+    # After 60 views (SE 0.0045) the law keeps looking; noise-free it stops after survey_views and done_hold.
     law = PolarFovLaw()
     _standing_at_goal(law, 0.035, 60)
     assert law.mode is PolarFovMode.ALIGN and not law.converged
     law = PolarFovLaw()
-    _standing_at_goal(law, 0.035, 450)
+    _standing_at_goal(law, 0.035, 900)
     assert law.converged
     law = PolarFovLaw()
     _standing_at_goal(law, 0.0, 60)
@@ -397,3 +397,20 @@ def test_lambda_stays_within_three_prior_deviations() -> None:
     f.theta_m.p01, f.theta_m.p11, f.theta_m.p00, f.theta_m.y = 0.5, 1.0, 1.0, 0.0
     f.theta_m.update(3.0)  # a wild innovation that would pull lambda far off (within the gate)
     assert 0.7 <= f.scale <= 1.3
+
+
+def test_a_survey_sets_the_views_noise_from_their_spread() -> None:
+    # 1 px on a target where one view's eps spreads 0.07 rad, twice the configured 0.035: after the
+    # survey the filters weigh the following views by what the survey's views showed.
+    rng = np.random.default_rng(5)
+    f = TwistFilter()
+    f.step(0.0, 0.0, 0.0, 0.0, 1.0)
+    f.begin_survey()
+    for k in range(1, 121):
+        f.step(k / 30.0, rng.normal(0.0, 0.07), rng.normal(0.0, 0.014), 0.0, 1.0)
+        f.commanded(0.0, 0.0)
+    f.end_survey()
+    assert f.eps.noise == pytest.approx(0.07, rel=0.2) and f.theta_m.noise == f.eps.noise
+    assert f.s.noise == pytest.approx(0.014, rel=0.2)
+    f.reset()
+    assert f.eps.noise == 0.035

@@ -49,7 +49,8 @@ from wmr_hil.kinematics.odometry import OdometryIncrement
 class TwistFilterSettings:
     """Noise model of the filters.
 
-    theta_noise: rad, standard deviation of one view's theta at the goal (it grows as (r/r*)^2 = e^2s);
+    theta_noise: rad, standard deviation of one view's theta at the goal (it grows as (r/r*)^2 = e^2s),
+    until a survey's spread replaces it (``TwistFilter._learn_noise``);
     s_noise: same for s (growing as e^s); turn_error,
     speed_error: relative error of the predicted theta and s steps; theta_walk, s_walk: rad/sqrt(s)
     and 1/sqrt(s) random walks; kappa0: 1/m, prior of 1/x_i* (standard deviation kappa0 as well);
@@ -194,6 +195,11 @@ class SurveyEstimate(NamedTuple):
     s_se: float
 
 
+#: Views a survey needs before its spread replaces the configured noise (``TwistFilter._learn_noise``),
+#: and the factor within which it may.
+MIN_NOISE_VIEWS = 30
+NOISE_RANGE = 4.0
+
 #: A survey's prior is left out when the views' mean is farther from it than this many standard deviations.
 PRIOR_GATE = 3.0
 
@@ -218,6 +224,7 @@ class TwistFilter:
         self.eps = GainIntegratorFilter(st.theta_noise, st.speed_error, st.s_walk, 1.0, 0.0, 0.5, st.gate, angle=True)
         self._survey: tuple[_Spread, _Spread] | None = None  # eps and s of the views while surveying
         self._prior: tuple[tuple[float, float], tuple[float, float]] | None = None  # (y, var) of eps, s
+        self._last_spread: tuple[tuple[float, int], tuple[float, int]] | None = None  # (std, n) of eps, s
         self._t: float | None = None
         self._twists: list[tuple[float, float, float]] = [(-math.inf, 0.0, 0.0)]  # (from t, v, w)
         self._delta_rho = (0.0, 1.0)
@@ -388,6 +395,8 @@ class TwistFilter:
         better camera stands for less time. The configured noise stays for the views that follow:
         taken while moving, they are not as clean as the standing ones."""
         est = self.survey_estimate(with_prior)
+        if self._survey is not None:
+            self._last_spread = tuple((v.std, v.n) for v in self._survey)  # type: ignore[assignment]
         self._survey = None
         if est is None:
             return
@@ -395,6 +404,25 @@ class TwistFilter:
             flt.y = y
             flt.p00 = max(se, floor) ** 2
             flt.p01 = 0.0
+        self._learn_noise()
+
+    def _learn_noise(self) -> None:
+        """One view's noise at the goal from the survey's spread (the views' residuals about their mean),
+        in place of theta_noise and s_noise, the configured guesses for the default wall at 0.5 px: a
+        larger target, a better camera or 1 px of noise then weigh the views that follow as they are.
+        theta's equals eps's there (at delta = delta*, eps = theta). Kept within a factor NOISE_RANGE of
+        the configured value: a survey of identical views (noise-free) must not make any view decisive."""
+        if self._last_spread is None:
+            return
+        (eps_std, eps_n), (s_std, s_n) = self._last_spread
+        st = self.settings
+        for flt, std, n, configured in (
+            (self.eps, eps_std, eps_n, st.theta_noise),
+            (self.theta_m, eps_std, eps_n, st.theta_noise),
+            (self.s, s_std, s_n, st.s_noise),
+        ):
+            if n >= MIN_NOISE_VIEWS and math.isfinite(std):
+                flt.noise = min(max(std, configured / NOISE_RANGE), configured * NOISE_RANGE)
 
     def _lambda_std(self) -> float:
         """Relative uncertainty of lambda_hat, at least the prior's: the filter's own variance of g is
@@ -411,7 +439,7 @@ class TwistFilter:
         """One view's s standard deviation over s_noise: its noise and what lambda's uncertainty biases
         (d s / d ln lambda = sin^2 delta - sin^2 delta*)."""
         bias = self._lambda_std() * abs(math.sin(delta) ** 2 - math.sin(delta_star) ** 2)
-        return math.hypot(r_ratio, bias / self.settings.s_noise)
+        return math.hypot(r_ratio, bias / self.s.noise)
 
     def _eps_noise_scale(self, theta: float, delta: float, delta_star: float, r_ratio: float) -> float:
         """One view's eps standard deviation over theta_noise: theta's noise, and lambda_hat's
@@ -419,7 +447,7 @@ class TwistFilter:
         the relative focal error): a view taken while turned away from delta* is worth less."""
         k = self.scale
         bias = self._lambda_std() * abs(theta / k - (delta - delta_star))
-        return math.hypot(r_ratio**2 / k, bias / self.settings.theta_noise)
+        return math.hypot(r_ratio**2 / k, bias / self.eps.noise)
 
     def _eps_measured(self, theta: float, delta: float, delta_star: float) -> float:
         """One view's eps = theta / lambda_hat + b(delta) - b(delta*), b(x) = atan(lambda_hat tan x)."""
