@@ -65,6 +65,8 @@ START_TIMEOUT = 30.0
 #: Payloads per topic in the bad-payload faults (the issue asks 1e5 per topic for the full run).
 BAD_PAYLOADS = 2000
 BAD_PAYLOADS_QUICK = 300
+#: characters of each process's first warning in the table (the JSON has 100)
+LOGGED_CHARS = 60
 
 
 @dataclass
@@ -147,6 +149,7 @@ class Trial:
     max_gap_periods: float | None = None  # the load faults: the largest gap between command frames
     logged: dict[str, str] = field(default_factory=dict)
     note: str = ""
+    nonzero_frames: int | None = None  # faults the driver does not stop for: non-zero frames in the window
 
 
 @dataclass(frozen=True)
@@ -397,9 +400,8 @@ def judge(
     frames = wire.snapshot(kind, t0, t_recover)
     first_zero = next((i for i, f in enumerate(frames) if f.zero), None)
     if fault.judge == "none":
-        nonzero_after = sum(1 for f in frames if not f.zero)
-        note = note or f"{nonzero_after} non-zero frames in the window (the servo still drives)"
-        return Trial(fault.name, None, None, True, recovered, None, logged, note)
+        nonzero = sum(1 for f in frames if not f.zero)
+        return Trial(fault.name, None, None, True, recovered, None, logged, note, nonzero)
     if first_zero is None:
         return Trial(fault.name, None, None, False, recovered, None, logged, note or "never zero")
     ms = (frames[first_zero].stamp_ns - t0) / 1e6
@@ -420,6 +422,7 @@ def summarize(trials: list[Trial]) -> list[dict[str, Any]]:
         ms = [t.ms_to_zero for t in ts if t.ms_to_zero is not None]
         frames = [t.frames_to_zero for t in ts if t.frames_to_zero is not None]
         gaps = [t.max_gap_periods for t in ts if t.max_gap_periods is not None]
+        nonzero = [t.nonzero_frames for t in ts if t.nonzero_frames is not None]
         logged: dict[str, str] = {}
         for t in ts:
             for k, v in t.logged.items():
@@ -433,6 +436,7 @@ def summarize(trials: list[Trial]) -> list[dict[str, Any]]:
                 "stays_zero": all(t.stays_zero for t in ts),
                 "recovered": None if ts[0].recovered is None else all(bool(t.recovered) for t in ts),
                 "max_gap_periods": max(gaps) if gaps else None,
+                "nonzero_frames": [min(nonzero), max(nonzero)] if nonzero else None,
                 "logged": logged,
                 "notes": sorted({t.note for t in ts if t.note}),
             }
@@ -450,11 +454,14 @@ def table(rows: list[dict[str, Any]]) -> str:
             zero = f"largest gap {r['max_gap_periods']:.2f} periods"
         elif r["ms_to_zero"]:
             zero = "/".join(f"{x:.0f}" for x in r["ms_to_zero"])
+        elif r["nonzero_frames"] is not None:
+            low, high = r["nonzero_frames"]
+            zero = f"not stopped: {low}-{high} non-zero frames in {WINDOW:g} s"
         else:
             zero = "—"
         frames = "—" if r["frames_to_zero_max"] is None else f"<= {r['frames_to_zero_max']}"
         recovery = {None: "—", True: "resumes", False: "no"}[r["recovered"]]
-        logged = "; ".join(f"{k}: {v}" for k, v in r["logged"].items()) or "—"
+        logged = "; ".join(f"{k}: {v[:LOGGED_CHARS]}" for k, v in r["logged"].items()) or "—"
         notes = f" ({'; '.join(r['notes'])})" if r["notes"] else ""
         stays = "yes" if r["stays_zero"] else "NO"
         lines.append(f"| {r['fault']}{notes} | {zero} | {frames} | {stays} | {recovery} | {logged.replace('|', '/')} |")
