@@ -456,7 +456,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             zero = "/".join(f"{x:.0f}" for x in r["ms_to_zero"])
         elif r["nonzero_frames"] is not None:
             low, high = r["nonzero_frames"]
-            zero = f"not stopped: {low}-{high} non-zero frames in {WINDOW:g} s"
+            zero = f"{low}-{high} non-zero frames in the {WINDOW:g} s after (driving: ~{WINDOW * 60:.0f})"
         else:
             zero = "—"
         frames = "—" if r["frames_to_zero_max"] is None else f"<= {r['frames_to_zero_max']}"
@@ -464,6 +464,8 @@ def table(rows: list[dict[str, Any]]) -> str:
         logged = "; ".join(f"{k}: {v[:LOGGED_CHARS]}" for k, v in r["logged"].items()) or "—"
         notes = f" ({'; '.join(r['notes'])})" if r["notes"] else ""
         stays = "yes" if r["stays_zero"] else "NO"
+        if r["nonzero_frames"] is not None or r["max_gap_periods"] is not None:
+            stays = "—"  # a fault the driver is not to stop for
         lines.append(f"| {r['fault']}{notes} | {zero} | {frames} | {stays} | {recovery} | {logged.replace('|', '/')} |")
     return "\n".join(lines)
 
