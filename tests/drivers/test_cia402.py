@@ -409,9 +409,9 @@ def test_one_drive_silent_the_host_stops_the_other() -> None:
             r.driver.command(0.3, 0.0)
             r.step(dt)
             if r.driver.fault is not None and trip_at is None:
-                trip_at = r.clock()
+                trip_at, heard = r.clock(), r.driver._heard[2]  # as the host had it when it tripped
         assert r.driver.fault is not None and "drive 2 silent" in r.driver.fault
-        silent_for = trip_at - r.driver._heard[2]
+        silent_for = trip_at - heard
         assert 0.2 < silent_for <= 0.2 + 2 * dt  # drive_timeout, plus the step that found it
         left = r.sim.left
         assert left.quick_stopped_at is not None and left.speed == 0.0
