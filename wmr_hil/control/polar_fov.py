@@ -54,8 +54,8 @@ class PolarFovGains:
     survey.
     reposition_reach: m, REPOSITION backs out at most this far past the larger of r* and the range at
     which it began (``_reposition_exhausted``); then the task follows the line clamped into the box
-    instead, which decreases V: the law never drives away without bound (the sweep's runaway line is
-    0.5 m).
+    instead, which decreases V, until it is within survey_z of the goal: the law never drives away
+    without bound (the sweep's runaway line is 0.5 m).
     done_position: m, the law stops (``converged``) only while its estimate plus done_sigmas standard
     errors puts the robot within this of the goal (``_surely_at_goal``); done_sigmas: that margin.
     """
@@ -395,7 +395,8 @@ class PolarFovLaw:
             if previous is not PolarFovMode.REPOSITION or self._reposition_s0 is None:
                 self._reposition_s0 = st.s
             self._side = self._reposition_side(st, lo, hi, previous is not PolarFovMode.REPOSITION)
-            self._out_of_reach = self._out_of_reach or self._reposition_exhausted(st)
+            # Given up far out; near the goal (z < survey_z) a new REPOSITION is bounded by r* + reach.
+            self._out_of_reach = (self._out_of_reach and st.z >= g.survey_z) or self._reposition_exhausted(st)
         if self.mode is PolarFovMode.REPOSITION and self._out_of_reach:
             # Backing out further would not be bounded: follow the line clamped into the box instead,
             # which still decreases V (v_c is built from the measured delta), and end short of the goal.
