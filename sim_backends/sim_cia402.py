@@ -58,6 +58,7 @@ SYNC_ID = 0x80
 NMT_CODE = {name: code for code, name in NMT_STATES.items()}
 PDO_NOT_VALID = 1 << 31
 NMT_RESET_COMMUNICATION = 0x82
+MAX_FRAMES_PER_STEP = 256
 EMCY_HEARTBEAT = 0x8130  # CiA 301: life guard error or heartbeat error
 ABORT_VALUE_RANGE = 0x06090030  # SDO abort: value range of parameter exceeded
 
@@ -543,7 +544,9 @@ class SimCia402Base(SimulatedBase):
         self.twist = self.kinematics.twist_from_axes(speeds[0], speeds[1])
 
     def _receive(self, now: float) -> None:
-        while True:
+        """At most ``MAX_FRAMES_PER_STEP`` frames (the rest wait in the socket for the next step): a
+        simulator slower than the bus must still end its steps, or its heartbeat and consumer stop."""
+        for _ in range(MAX_FRAMES_PER_STEP):
             try:
                 msg = self.bus.recv(timeout=0.0)
             except can.CanError as err:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-import socket
 import threading
 import time
 from pathlib import Path
@@ -30,7 +29,6 @@ from wmr_hil.sim_backends.sim_base import sim_base_settings, sim_options
 from wmr_hil.sim_backends.sim_cia402 import SimCia402Base
 
 log = logging.getLogger("wmr_hil.sim_drive")
-SO_RCVBUFFORCE = 33  # Linux's (asm-generic/socket.h); Python's socket module does not name it
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -58,19 +56,6 @@ def run(sim: SimCia402Base, step_hz: float, stopping: threading.Event, duration:
         stopping.wait(max(0.0, next_step - time.monotonic()))
 
 
-def _grow_receive_buffer(sock: socket.socket, size: int = 1 << 20) -> None:
-    """A larger receive buffer for the simulated drives' socket: the kernel drops what a full one cannot
-    take (tests/vm/README.md), and a step that stalls (a loaded machine, the VM's emulated CPU) must not
-    lose the host's heartbeat. SO_RCVBUFFORCE where permitted (root), else SO_RCVBUF (capped by
-    net.core.rmem_max)."""
-    for option in (SO_RCVBUFFORCE, socket.SO_RCVBUF):
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, option, size)
-            return
-        except OSError as err:
-            log.debug("receive buffer %d: %s", size, err)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     with exits_with(2, log):
@@ -85,8 +70,6 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: set_from_signal_handler(stopping))
     with exits_with(1, log), open_bus(settings.can) as bus:
-        if parse_bus_spec(settings.can)[0] == "socketcan":
-            _grow_receive_buffer(bus.socket)
         sim = SimCia402Base(bus, settings, options)
         log.info("simulated CiA 402 drives %s on %s", list(options.nodes), settings.can)
         run(sim, settings.step_hz, stopping, args.duration)
