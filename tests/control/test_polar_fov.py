@@ -63,6 +63,15 @@ def test_lyapunov_function_never_increases_outside_reposition() -> None:
     assert checked > 300
 
 
+def _law_alone(sc):
+    """The law on its own bench: the servo's envelope off (EnvelopeSettings.enabled, "a bench test of a
+    law alone": its 0.15 d* distance check stops REPOSITION's backing out from the side starts, which
+    these tests pin) and the goal taught from 300 frames (30 noisy ones leave the goal itself 1-4 cm off
+    on the 4-dot wall, servo commit f1345c7). The sweep measures the law through the whole servo."""
+    servo = dataclasses.replace(sc.servo, envelope=dataclasses.replace(sc.servo.envelope, enabled=False))
+    return dataclasses.replace(sc, servo=servo, sim=dataclasses.replace(sc.sim, teach_frames=300))
+
+
 def _scenario(start: Pose2D, noise: float = 0.0, intrinsics: float = 0.0, duration: float = 15.0, **sim):
     data = default_scenario_dict()
     data["controller"] = {"law": "polar_fov"}
@@ -73,7 +82,7 @@ def _scenario(start: Pose2D, noise: float = 0.0, intrinsics: float = 0.0, durati
         "intrinsics_error": intrinsics,
         **sim,
     }
-    return dataclasses.replace(scenario_from_dict(data), start=start)
+    return _law_alone(dataclasses.replace(scenario_from_dict(data), start=start))
 
 
 @pytest.mark.parametrize(
@@ -106,7 +115,7 @@ def test_default_target_reaches_tolerance_within_15_s_under_noise(start: Pose2D)
     # The issue's robustness case on the small 4-dot wall: 30 Hz, 0.5 px, 5 % focal error, v and w
     # saturated. One view's eps spreads 0.035 rad (7 cm at 2 m): the law stands short of the goal
     # turned to delta* until the mean of its views is good to 0.002 (or 4.5 s), then drives the last leg.
-    sc = dataclasses.replace(realistic(load_scenario(None), duration=15.0, actuator=False), start=start)
+    sc = _law_alone(dataclasses.replace(realistic(load_scenario(None), duration=15.0, actuator=False), start=start))
     s = summary(run_closed_loop(with_law(sc, "polar_fov")))
     assert s["target_visible"]
     assert s["time_to_tolerance"] is not None  # 1 cm / 0.5 deg reached and held to the end of the 15 s
@@ -124,7 +133,7 @@ def test_scenario_fills_the_image_bounds_from_the_camera() -> None:
 @pytest.mark.parametrize("start", [Pose2D(-1.2, -0.6, 0.2), Pose2D(-1.0, -0.8, 0.3)])
 def test_a_large_target_reaches_tolerance_under_noise(start: Pose2D) -> None:
     # 16 dots over 0.8 m x 0.6 m: one view's theta spreads 0.013 rad instead of 0.032 (docs/regulator.md).
-    sc = dataclasses.replace(realistic(load_scenario(None), duration=15.0, actuator=False), start=start)
+    sc = _law_alone(dataclasses.replace(realistic(load_scenario(None), duration=15.0, actuator=False), start=start))
     s = summary(run_closed_loop(with_law(sc, "polar_fov", "grid16")))
     assert s["target_visible"]
     assert s["time_to_tolerance"] is not None  # 1 cm / 0.5 deg reached and held to the end of the 15 s
