@@ -159,6 +159,7 @@ class SimCia402Drive:
     ) -> None:
         self.network = network
         self.node = _SimNode(node_id, eds)
+        self._values: dict[tuple[int, int], int] = {}  # get()'s cache, emptied by each write
         network.add_node(self.node)
         self.node.add_write_callback(self._on_write)
         self.id = node_id
@@ -189,8 +190,13 @@ class SimCia402Drive:
         return obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[subindex]
 
     def get(self, index: int, subindex: int = 0) -> int:
-        """The object dictionary's value (what an SDO upload would answer)."""
-        return self._entry(index, subindex).decode_raw(self.node.get_data(index, subindex))
+        """The object dictionary's value (what an SDO upload would answer); cached until written, as
+        every frame reads a few (an emulated CPU could not keep up with the bus otherwise)."""
+        key = (index, subindex)
+        value = self._values.get(key)
+        if value is None:
+            value = self._values[key] = self._entry(index, subindex).decode_raw(self.node.get_data(index, subindex))
+        return value
 
     def put(self, index: int, value: int, subindex: int = 0) -> None:
         """Store ``value`` in the object dictionary (the drive's own write: no SDO checks)."""
@@ -201,6 +207,7 @@ class SimCia402Drive:
 
     def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
         """Every write into the object dictionary (SDO, RPDO or the drive's own)."""
+        self._values.pop((index, subindex), None)
         if index == 0x6040:
             self._on_controlword(od.decode_raw(data))
         elif index == 0x6060:
@@ -215,6 +222,7 @@ class SimCia402Drive:
         """Power-on or NMT reset node: the object dictionary to its defaults, the drive switch on disabled;
         NMT reset communication (``communication_only``): only the communication objects 0x1000-0x1FFF.
         Then boot-up sent, pre-operational."""
+        self._values.clear()
         if communication_only:
             for index in [i for i in self.node.data_store if i < 0x2000]:
                 del self.node.data_store[index]
