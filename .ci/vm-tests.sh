@@ -34,7 +34,11 @@ fi
 log=$(mktemp)
 trap 'rm -f "$log"' EXIT
 status=0
-python3 tests/vm/run_in_vm.py -- .venv/bin/python -m pytest -m socketcan -q -rs -p no:cacheprovider \
+# Only the files that hold socketcan tests: collecting the whole suite imports every module over the
+# guest's 9p mounts under TCG, which took 4-5 minutes of a loaded host before the first test ran.
+mapfile -t vcan_files < <(grep -rlE "pytest\.mark\.socketcan|mark\.socketcan" tests --include='test_*.py' | sort)
+[ ${#vcan_files[@]} -gt 0 ] || { echo "vm-tests: no socketcan test files found" >&2; exit 2; }
+python3 tests/vm/run_in_vm.py -- .venv/bin/python -m pytest -m socketcan -v -rs -p no:cacheprovider "${vcan_files[@]}" \
     2> >(tee "$log" >&2) || status=$?
 wait  # for tee
 if [ "$status" = 77 ] && grep -q "cannot start a VM here" "$log"; then
