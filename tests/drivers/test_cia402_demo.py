@@ -65,7 +65,9 @@ def test_a_dead_or_frozen_host_and_the_drives_quick_stop(tmp_path, sig: signal.S
     base = None
     try:
         demo.start(config)
-        deadline = time.monotonic() + 30
+        # Liveness bounds only (the stack's start-up on a loaded 2-core host took over 30 s once); the
+        # guarantee checked is what the drives did, in their simulated time.
+        deadline = time.monotonic() + 120
         while observer is None:
             try:
                 observer = can.Bus(interface="zenoh", channel="can0", robot=demo.robot, zenoh_connect=[demo.endpoint])
@@ -85,7 +87,7 @@ def test_a_dead_or_frozen_host_and_the_drives_quick_stop(tmp_path, sig: signal.S
         base = demo.child("base").proc
         base.send_signal(sig)
         emcy: dict[int, float] = {}
-        end = time.monotonic() + 2.0
+        end = time.monotonic() + 10.0  # the loop ends at both EMCYs; 200 ms of consumer time in a quiet run
         while time.monotonic() < end and len(emcy) < 2:
             msg = observer.recv(0.1)
             if msg is None:

@@ -69,8 +69,10 @@ class SimSettings:
     #: m the simulated teach drives straight back from the goal to measure n* (``simulate.teach_in_sim``);
     #: 0: no baseline, n* from the [controller] prior and the views as before.
     teach_baseline: float = 0.3
-    #: frames the simulated teach averages per view (``wmr-hil teach --frames``' default)
-    teach_frames: int = 30
+    #: frames the simulated teach averages per view (``wmr-hil teach --frames``' default). 30 frames left
+    #: the taught image's own noise worth 1-4 cm at the goal on the 4-dot wall at 0.5 px: the one-view
+    #: Cramer-Rao bound (53 mm) over sqrt(30); 300 frames bring it to ~3 mm.
+    teach_frames: int = 300
 
     @property
     def odometry_model(self) -> OdometryErrorModel:

@@ -386,7 +386,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     add_grabber_arguments(parser)
     parser.add_argument("--pose", default="goal", help="where the camera is: goal (F*), start, or X,Y,THETA")
-    parser.add_argument("--frames", type=int, default=30, help="frames to average (an image source: its images)")
+    parser.add_argument(
+        "--frames",
+        type=int,
+        default=300,
+        help="frames to average (an image source: its images); 300, 10 s at 30 fps: with fewer the taught image's "
+        "own noise moves the goal by about a centimetre on a small target (docs/sweep.md)",
+    )
     parser.add_argument("--warmup", type=int, default=3, help="frames discarded first (exposure settling; not images)")
     parser.add_argument("--max-std", type=float, default=0.5, help="refuse if a point's std exceeds this (px)")
     checks = GoalChecks()
