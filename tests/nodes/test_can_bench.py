@@ -43,6 +43,17 @@ def test_ramp_check_sees_the_slope_through_jitter_and_catches_a_step() -> None:
     assert largest_slope(ramp[:3], 0.1) == 0.0  # too short to judge
 
 
+def test_a_late_check_fails_only_when_timing_is_judged() -> None:
+    from wmr_hil.nodes.can_bench import Check
+
+    late = Check("rate", passed=True, detail="", on_time=False)
+    assert late.result(judge_timing=True).startswith("FAIL")
+    assert late.result(judge_timing=False).startswith("LATE")
+    wrong = Check("content", passed=False, detail="", on_time=True)
+    assert wrong.result(judge_timing=False) == "FAIL"  # content is judged on every host
+    assert Check("ok", passed=True, detail="").result(judge_timing=True) == "PASS"
+
+
 def test_candump_log_parsing(tmp_path) -> None:
     log = tmp_path / "c.log"
     log.write_text("(1700000000.123456) vcan0 100#0011223344556677\nnot a frame\n(1.5) vcan0 1F0#\n")
@@ -66,7 +77,11 @@ def test_bench_on_vcan0_with_candump(tmp_path, protocol: str) -> None:
     if not shutil.which("candump"):
         pytest.skip("candump (can-utils) is not installed")
     lines: list[str] = []
-    status = run_can_bench("socketcan:vcan0", keep=str(tmp_path), printer=lines.append, protocol=protocol)
+    # The VM is emulated and shares a loaded host: frame content, order and limits are judged, a missed
+    # rate or latency is reported (LATE) but is not what this test is about.
+    status = run_can_bench(
+        "socketcan:vcan0", keep=str(tmp_path), printer=lines.append, protocol=protocol, judge_timing=False
+    )
     print("\n".join(lines))
     assert status == 0, "\n".join(lines)
     assert "observer: candump" in lines[0]

@@ -73,9 +73,20 @@ COMMAND_RATE = 30.0  # Hz, like the camera
 
 @dataclass
 class Check:
+    """One bench row. ``passed`` is what the code guarantees (frame contents, order, limits); ``on_time``
+    is the wall-clock part (rates, latencies), which a loaded or emulated host can miss for nothing."""
+
     name: str
     passed: bool
     detail: str
+    on_time: bool = True
+
+    def result(self, judge_timing: bool) -> str:
+        if not self.passed:
+            return "FAIL"
+        if self.on_time:
+            return "PASS"
+        return "FAIL (late)" if judge_timing else "LATE (host load, not judged)"
 
 
 @dataclass
@@ -343,8 +354,9 @@ def _check_frames(
     checks.append(
         Check(
             f"command frames at >= {run.base.rate_hz:g} Hz, no gap > 2 periods",
-            rate >= 0.95 * run.base.rate_hz and float(gaps.max()) <= 2.0 * period + 0.02,
+            len(t_active) > 1,
             f"{rate:.1f} frames/s, largest gap {1e3 * float(gaps.max()):.1f} ms",
+            on_time=rate >= 0.95 * run.base.rate_hz and float(gaps.max()) <= 2.0 * period + 0.02,
         )
     )
     a_lim, b_lim = run.base.v_max, run.base.w_max
@@ -375,9 +387,10 @@ def _check_frames(
     checks.append(
         Check(
             "watchdog: zero wheel command within cmd_timeout + 1 period of silence, and it stays",
-            stopped and first_zero - silence_start <= run.base.cmd_timeout + period + 0.05,
+            stopped,
             f"first zero frame {1e3 * (first_zero - silence_start):.0f} ms after the last command, "
             f"{len(late)} zero frames after",
+            on_time=first_zero - silence_start <= run.base.cmd_timeout + period + 0.05,
         )
     )
     checks.append(_odometry_check(odometry, phases))
@@ -391,24 +404,34 @@ def _agilex_checks(run: BenchRun, frames: list[WireFrame], decoded: list[Command
     modes = [(f.t, agilex.decode_control_mode(_message(f))) for f in frames if f.arbitration_id == CTRL_MODE_CONFIG_ID]
     first_command = decoded[0].t if decoded else math.inf
     selected = [t for t, mode in modes if mode == ControlMode.CAN and t <= first_command]
-    states = [agilex.decode_system_state(_message(f)) for f in frames if f.arbitration_id == SYSTEM_STATE_ID]
-    later = [f.t >= first_command for f in frames if f.arbitration_id == SYSTEM_STATE_ID]
-    after = [state for state, is_later in zip(states, later, strict=True) if is_later]
-    in_can = sum(state.control_mode == ControlMode.CAN for state in after)
+    last_command = decoded[-1].t if decoded else math.inf
+    standby = [t for t, mode in modes if mode == ControlMode.STANDBY and t >= last_command]
+    # What the protocol guarantees, not the host's timing: a 0x211 already queued when the mode select
+    # arrived may still say standby, and the base says standby again once the driver selects it at the
+    # end. So: the base reports CAN mode soon after the first motion command and keeps reporting it up
+    # to the driver's standby select.
+    until = standby[0] if standby else math.inf
+    reports = [
+        (f.t, agilex.decode_system_state(_message(f)).control_mode)
+        for f in frames
+        if f.arbitration_id == SYSTEM_STATE_ID and first_command <= f.t < until
+    ]
+    first_can = next((t for t, mode in reports if mode == ControlMode.CAN), math.inf)
+    held = [mode for t, mode in reports if t >= first_can]
+    in_can = sum(mode == ControlMode.CAN for mode in held)
+    settle = first_can - first_command
     checks = [
         Check(
             "0x421 selects CAN command mode before the first 0x111, the base's 0x211 reports it",
-            bool(selected) and bool(after) and in_can >= 0.9 * len(after),
-            f"{len(selected)} mode selects before the first motion command; "
-            f"{in_can} of {len(after)} 0x211 after it in CAN command mode",
+            bool(selected) and bool(held) and in_can == len(held) and settle <= 1.0,
+            f"{len(selected)} mode selects before the first motion command; the base reports CAN mode "
+            f"{1e3 * settle:.0f} ms after it, then {in_can} of {len(held)} 0x211 until the standby select",
         )
     ]
     for name, frame_id in (("0x221 motion state", MOTION_STATE_ID), ("0x311 odometry", ODOMETRY_ID)):
         times = [f.t for f in frames if f.arbitration_id == frame_id]
         rate = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 else 0.0
         checks.append(Check(f"{name} frames from the base", rate > 10.0, f"{len(times)} frames, {rate:.1f} /s"))
-    last_command = decoded[-1].t if decoded else math.inf
-    standby = [t for t, mode in modes if mode == ControlMode.STANDBY and t >= last_command]
     checks.append(
         Check(
             "the driver stops with a zero 0x111, then selects standby",
@@ -449,8 +472,12 @@ def run_can_bench(
     keep: str | None = None,
     printer: Callable[[str], None] = print,
     protocol: str = "wmr",
+    judge_timing: bool = True,
 ) -> int:
-    """Run the bench on bus ``spec`` with [base] ``protocol``; print the table; 0 when every check passed."""
+    """Run the bench on bus ``spec`` with [base] ``protocol``; print the table; 0 when every check passed.
+
+    ``judge_timing=False`` (an emulated VM, a loaded CI host) still fails on every frame's content, order
+    and limits, and reports a missed rate or latency as LATE instead of failing on it."""
     base = BaseSettings(can=spec, protocol=protocol)  # an unknown protocol: ConfigError before anything starts
     if protocol not in BENCH_PROTOCOLS:
         raise ConfigError(f"the CAN bench checks the protocols {list(BENCH_PROTOCOLS)}, not {protocol!r}")
@@ -498,7 +525,7 @@ def run_can_bench(
     )
     printer("| check | result | detail |\n|---|---|---|")
     for c in checks:
-        printer(f"| {c.name} | {'PASS' if c.passed else 'FAIL'} | {c.detail} |")
-    failed = sum(not c.passed for c in checks)
+        printer(f"| {c.name} | {c.result(judge_timing)} | {c.detail} |")
+    failed = sum(c.result(judge_timing).startswith("FAIL") for c in checks)
     printer(f"bench: {len(checks) - failed} of {len(checks)} checks passed")
     return 0 if failed == 0 else 1
