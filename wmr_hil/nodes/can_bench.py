@@ -116,6 +116,18 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _exited(run: BenchRun) -> str:
+    """The bench's processes that have already exited, each with the tail of its log (what went wrong)."""
+    lines = []
+    for proc in run.procs:
+        if proc.poll() is not None:
+            verb = proc.args[3] if isinstance(proc.args, list) and len(proc.args) > 3 else "?"
+            log = run.workdir / f"{verb}.log"
+            tail = log.read_text(errors="replace").strip().splitlines()[-5:] if log.exists() else []
+            lines.append(f"{verb} (exit {proc.returncode}): " + " | ".join(tail))
+    return "; ".join(lines)
+
+
 def _spawn(run: BenchRun, verb: str, config: Path) -> subprocess.Popen:
     log = open(run.workdir / f"{verb}.log", "wb")  # noqa: SIM115 - handed to the child
     proc = subprocess.Popen(
@@ -233,8 +245,12 @@ def _publish_profile(run: BenchRun, odometry: list[Odometry]) -> dict[str, tuple
         role = ServoRole(session, run.robot, pub)  # the bench is the servo here: the driver obeys only its holder
         deadline = time.monotonic() + STARTUP_TIMEOUT
         while not (pub.matching_status.matching and odometry):
-            if time.monotonic() > deadline:
-                raise RuntimeError("the motor driver never subscribed, or the base never gave feedback")
+            dead = _exited(run)
+            if dead or time.monotonic() > deadline:
+                raise RuntimeError(
+                    "the motor driver never subscribed, or the base never gave feedback"
+                    + (f"; exited at start-up: {dead}" if dead else "")
+                )
             time.sleep(0.05)
         seq = 0
         for name, duration, v, w in PROFILE:
