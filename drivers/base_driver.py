@@ -408,6 +408,10 @@ class BaseDriver(HardwarePart, ABC):
         self.stats.frames_sent += 1
         return True
 
+    def reset_fault(self) -> None:
+        """The operator's fault reset (wmr_hil/fault_reset.py); CommandError where the protocol has none."""
+        raise CommandError(f"the {self.settings.protocol} protocol's driver has no fault reset")
+
     @property
     def output(self) -> Twist:
         """The twist of the last wheel command (after limits and ramp)."""
