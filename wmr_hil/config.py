@@ -137,6 +137,14 @@ def intrinsics_from_config(data: Mapping[str, Any]) -> Any:
     return Intrinsics(t.fx, t.fy, t.cx, t.cy, t.width, t.height, t.skew, t.dist)
 
 
+def mount_from_config(data: Mapping[str, Any]) -> Any:
+    """[mount] -> geometry.mount.Mount: the camera's optical centre (forward, left, up in m) and its
+    yaw, pitch, roll (deg in the file, radians in the Mount); all 0 by default (the paper's camera)."""
+    from wmr_hil.geometry.mount import MountSettings
+
+    return section(MountSettings, data, "mount").mount
+
+
 def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"

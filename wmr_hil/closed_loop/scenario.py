@@ -2,7 +2,15 @@
 
 Every table and key is optional except ``target.points``; unknown keys, wrong types and degenerate
 targets raise ConfigError with the offending key named. Units: metres, radians, seconds, pixels. The
-world frame is the desired camera frame F*, in the paper's convention (X forward, Y left, Z up).
+world frame is the desired camera frame F*, in the paper's convention (X forward, Y left, Z up); with a
+[mount] it is the robot frame at the goal (the wheel-axis midpoint, at the height where mount ``up`` is
+0), which for the default mount is the camera's F*.
+
+The camera as believed and as it is (docs/mount.md): [camera] and [mount] are what the servo is told
+(the config a robot's servo gets); the simulated world renders with [sim] ``true_mount`` (a table with
+[mount]'s keys; a key it leaves out is [mount]'s) and the [camera] intrinsics, while the servo believes the focal
+lengths scaled by 1 + [sim] ``intrinsics_error`` and the principal point moved by [sim] ``cx_error``,
+``cy_error`` (px): ``Scenario.believed_camera``.
 """
 
 from __future__ import annotations
@@ -20,10 +28,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmr_hil.bundled import resolve_scenario
+from wmr_hil.config import section
 from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
 from wmr_hil.control.visual_servo import ServoConfig
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
+from wmr_hil.geometry.mount import Mount, MountSettings
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.odometry import OdometryErrorModel
 from wmr_hil.kinematics.unicycle import Pose2D
@@ -73,6 +83,9 @@ class SimSettings:
     #: the taught image's own noise worth 1-4 cm at the goal on the 4-dot wall at 0.5 px: the one-view
     #: Cramer-Rao bound (53 mm) over sqrt(30); 300 frames bring it to ~3 mm.
     teach_frames: int = 300
+    #: px, the believed principal point minus the true one (a calibration error; docs/mount.md).
+    cx_error: float = 0.0
+    cy_error: float = 0.0
 
     @property
     def odometry_model(self) -> OdometryErrorModel:
@@ -106,6 +119,24 @@ class Scenario:
     servo: ServoConfig
     sim: SimSettings
     extra: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    #: the camera's mount as the servo believes it ([mount]) and as the simulated world has it
+    #: ([sim] true_mount, default the believed one)
+    mount: Mount = field(default_factory=Mount)
+    true_mount: Mount = field(default_factory=Mount)
+
+    @property
+    def believed_camera(self) -> Intrinsics:
+        """The intrinsics the servo is given: [camera] with [sim] intrinsics_error, cx_error, cy_error."""
+        return believed_intrinsics(self.camera, self.sim)
+
+
+def believed_intrinsics(camera: Intrinsics, sim: SimSettings) -> Intrinsics:
+    """``camera`` as a calibration with [sim]'s errors believes it: focal lengths times 1 +
+    intrinsics_error, principal point moved by cx_error, cy_error px (no copy when they are all 0)."""
+    believed = camera.scaled(1.0 + sim.intrinsics_error)
+    if sim.cx_error == 0.0 and sim.cy_error == 0.0:
+        return believed
+    return dataclasses.replace(believed, cx=believed.cx + sim.cx_error, cy=believed.cy + sim.cy_error)
 
 
 _CAMERA_KEYS = {"fx": float, "fy": float, "cx": float, "cy": float, "width": int, "height": int, "skew": float}
@@ -144,7 +175,7 @@ def _vector(section: str, key: str, value: Any, n: int) -> tuple[float, ...]:
 
 def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     """Validate a parsed TOML document into a Scenario (ConfigError naming the key on any problem)."""
-    known = {"camera", "target", "start", "controller", "sim", *PROCESS_SECTIONS}
+    known = {"camera", "target", "start", "controller", "sim", "mount", *PROCESS_SECTIONS}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"unknown tables {unknown}; known: {sorted(known)}")
@@ -190,7 +221,11 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     start = _section(data, "start", _START_KEYS)
     start_pose = Pose2D(start.get("x", -1.0), start.get("y", 0.3), start.get("theta", 0.3))
 
-    sim_raw = _section(data, "sim", _SIM_KEYS)
+    sim_table = data.get("sim", {})
+    true_mount_raw = sim_table.get("true_mount") if isinstance(sim_table, Mapping) else None
+    if true_mount_raw is not None:
+        sim_table = {k: v for k, v in sim_table.items() if k != "true_mount"}
+    sim_raw = _section({"sim": sim_table}, "sim", _SIM_KEYS)
     sim = SimSettings(**sim_raw)
     if sim.duration <= 0 or sim.control_period <= 0 or sim.control_period > sim.duration:
         raise ConfigError("[sim] needs 0 < control_period <= duration")
@@ -210,6 +245,16 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
         raise ConfigError("[sim] motor_tau, latency and latency_periods must be >= 0")
     if not -0.5 < sim.intrinsics_error < 0.5:
         raise ConfigError("[sim] intrinsics_error is a relative focal-length error in (-0.5, 0.5)")
+    if not (abs(sim.cx_error) <= 50.0 and abs(sim.cy_error) <= 50.0):
+        raise ConfigError(f"[sim] cx_error and cy_error must be within +-50 px, got {sim.cx_error}, {sim.cy_error}")
+    mount = section(MountSettings, data, "mount").mount
+    true_mount = mount
+    if true_mount_raw is not None:
+        if not isinstance(true_mount_raw, Mapping):
+            raise ConfigError("[sim] true_mount must be a table with [mount]'s keys")
+        believed = data.get("mount", {})
+        merged = {**(believed if isinstance(believed, Mapping) else {}), **true_mount_raw}
+        true_mount = section(MountSettings, {"sim.true_mount": merged}, "sim.true_mount").mount
     try:
         sim.odometry_model  # noqa: B018 - its bounds are checked where it is built
     except ValueError as err:
@@ -217,11 +262,11 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     ctrl_raw = data.get("controller", {})
     if not isinstance(ctrl_raw, Mapping):
         raise ConfigError("[controller] must be a table")
-    servo = servo_config_from_table(ctrl_raw, camera.scaled(1.0 + sim.intrinsics_error), actuator_model(sim))
+    servo = servo_config_from_table(ctrl_raw, believed_intrinsics(camera, sim), actuator_model(sim))
     if not 0 <= servo.point < len(points):
         raise ConfigError(f"[controller] point {servo.point} is not an index of target.points (0..{len(points) - 1})")
     extra = {k: dict(v) for k, v in data.items() if k in PROCESS_SECTIONS and isinstance(v, Mapping)}
-    return Scenario(camera, points, start_pose, servo, sim, extra)
+    return Scenario(camera, points, start_pose, servo, sim, extra, mount, true_mount)
 
 
 def default_scenario_dict() -> dict[str, Any]:

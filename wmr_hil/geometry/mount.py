@@ -20,7 +20,9 @@ Angles, each by the right-hand rule about the robot's axes, applied as R = Rz(ya
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -67,6 +69,47 @@ class Mount:
         return np.array([self.forward, self.left, self.up])
 
 
+@dataclass(frozen=True)
+class MountSettings:
+    """[mount]: the camera's mount as the config file gives it, the fields are the table's keys.
+
+    forward, left, up: m, the optical centre from the wheel-axis midpoint (robot frame, module
+    docstring); yaw, pitch, roll: deg, signs as in the module docstring (pitch > 0 looks down). The
+    defaults are the paper's camera: today's behaviour.
+    """
+
+    forward: float = 0.0
+    left: float = 0.0
+    up: float = 0.0
+    yaw: float = 0.0
+    pitch: float = 0.0
+    roll: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("forward", "left", "up"):
+            if not abs(getattr(self, name)) <= 5.0:
+                raise ConfigError(f"[mount] {name} must be within +-5 m of the axle, got {getattr(self, name)}")
+        for name in ("yaw", "pitch", "roll"):
+            if not abs(getattr(self, name)) < 90.0:
+                raise ConfigError(f"[mount] {name} must be within +-90 deg, got {getattr(self, name)}")
+
+    @property
+    def mount(self) -> Mount:
+        """The mount with its angles in radians."""
+        return Mount(
+            self.forward, self.left, self.up,
+            math.radians(self.yaw), math.radians(self.pitch), math.radians(self.roll),
+        )  # fmt: skip
+
+    @classmethod
+    def of(cls, mount: Mount) -> MountSettings:
+        """The [mount] table's values (degrees) of ``mount``."""
+        return cls(
+            mount.forward, mount.left, mount.up,
+            math.degrees(mount.yaw), math.degrees(mount.pitch), math.degrees(mount.roll),
+        )  # fmt: skip
+
+
 def rotation_robot_from_camera(mount: Mount) -> NDArray[np.float64]:
     """R_robot_from_camera = Rz(yaw) Ry(pitch) Rx(roll), both frames in the paper's axes (X fwd, Y left, Z up).
 
@@ -96,3 +139,38 @@ def level_m(m: ArrayLike, mount: Mount) -> NDArray[np.float64]:
     with np.errstate(divide="ignore", invalid="ignore"):
         out = np.where(x > 1e-9, rays / x, np.nan)
     return out
+
+
+class LevelView(NamedTuple):
+    """The points of one image as the virtual level camera sees them: ids and m (N, 3)."""
+
+    ids: list[int]
+    m: NDArray[np.float64]
+
+
+def level_view(ids: Sequence[int], m: ArrayLike, mount: Mount) -> LevelView:
+    """``level_m`` of one image's points, dropping those with no level-camera image point (not seen).
+
+    This is the one conversion every consumer of normalized points makes (the servo, the composed
+    robot, replay, the simulator, for the measured and the taught image alike); for a level mount it
+    returns ``ids`` and ``m`` themselves, so the paper's camera is bit for bit as before.
+    """
+    if mount.is_level:
+        return LevelView(list(ids), np.asarray(m, dtype=float).reshape(-1, 3))
+    level = level_m(m, mount)
+    seen = np.isfinite(level).all(axis=1)
+    if seen.all():
+        return LevelView(list(ids), level)
+    return LevelView([int(i) for i, s in zip(ids, seen, strict=True) if s], level[seen])
+
+
+def camera_points_from_robot(points_robot: ArrayLike, mount: Mount) -> NDArray[np.float64]:
+    """Points (N, 3) in the robot frame, in the mounted camera's paper frame: R^T (p - offset).
+
+    What the simulator and the renderers use to see the scene from the mounted pose; the inverse of
+    ``level_m`` for the rotation (tested).
+    """
+    p = np.asarray(points_robot, dtype=float).reshape(-1, 3)
+    if mount.is_paper:
+        return p.copy()
+    return (p - mount.offset) @ rotation_robot_from_camera(mount)
