@@ -30,6 +30,7 @@ from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import PROTOCOLS, BaseDriver, CommandError, base_config, driver_from_settings
 from wmr_hil.drivers.can_bus import parse_bus_spec
 from wmr_hil.errors import WmrError
+from wmr_hil.fault_reset import FaultResetServer
 from wmr_hil.messages import Health, HealthLevel, Odometry, RejectCounter, VelocityCommand
 from wmr_hil.nodes.process import DefaultsFormatter, bus_opener, exits_with
 from wmr_hil.runtime import EpisodeLog, Node
@@ -180,6 +181,7 @@ def run(
         commands = CommandInput(node, driver, latency_log, CommandGate())
         RoleWatcher(node.session, robot, commands.gate)  # undeclared with the session
         node.subscribe_latest(topics.cmd_vel(robot), commands)
+    resets = FaultResetServer(node, driver)  # the operator's fault reset (wmr-hil drive reset-fault)
     odom_seq = status_seq = 0
     next_status = next_log = time.monotonic()
     sent_before = 0
@@ -187,6 +189,7 @@ def run(
     ready = False
     while not node.stopping.is_set():
         sample = driver.spin_once(max_wait=0.05)
+        resets.serve()
         if alive is None or alive():
             watchdog.kick()
         if sample is not None and not ready:
