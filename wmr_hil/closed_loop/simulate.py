@@ -47,10 +47,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.closed_loop.scenario import Scenario, SimSettings
+from wmr_hil.control.mounted_law import offset_law
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import GeometryError
 from wmr_hil.geometry.baseline_normal import BaselineView, TaughtNormal, normal_from_baseline
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels, pixels_from_m
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount, camera_points_from_robot, level_view
 from wmr_hil.geometry.planar import plane_from_points, points_in_current_frame, q_from_pose, wrap_angle
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics
 from wmr_hil.kinematics.limits import ramp_axis_with_mean
@@ -165,8 +167,12 @@ def project_target(
     camera: Intrinsics,
     field_of_view: bool = True,
     plane: TargetPlane | None = None,
+    mount: Mount = PAPER_MOUNT,
 ) -> ImagePoints:
     """Exact pixels of the target points (given in F*) seen from ``pose``; NaN for points behind.
+
+    The camera sits on ``mount`` (``geometry.mount``: F* and ``pose`` are then the robot's, the
+    wheel-axis midpoint's); the default mount is the paper's camera, at ``pose`` itself.
 
     A point is visible when it is in front of the camera, the camera is on the side of the target's
     plane (``plane``, by default fitted to ``points_star``) that the dots face, and (``field_of_view``)
@@ -174,12 +180,17 @@ def project_target(
     the plane the pixels are still given (they are where the points project), but none is visible.
     """
     m_bar = points_in_current_frame(points_star, pose.x, pose.y, pose.theta)
+    camera_at = (pose.x, pose.y)
+    if not mount.is_paper:
+        m_bar = camera_points_from_robot(m_bar, mount)
+        c, s = math.cos(pose.theta), math.sin(pose.theta)
+        camera_at = (pose.x + c * mount.forward - s * mount.left, pose.y + s * mount.forward + c * mount.left)
     in_front = m_bar[:, 0] > 1e-6
     uv = np.full((m_bar.shape[0], 2), np.nan)
     if in_front.any():
         uv[in_front] = pixels_from_m(m_bar[in_front] / m_bar[in_front, :1], camera)
     plane = plane if plane is not None else target_plane(points_star)
-    if float(distance_to_plane(plane, pose.x, pose.y)) <= 0.0:
+    if float(distance_to_plane(plane, *camera_at)) <= 0.0:
         return ImagePoints(uv, np.zeros(m_bar.shape[0], dtype=bool))
     if not field_of_view:
         return ImagePoints(uv, in_front)
@@ -227,7 +238,7 @@ def _measure(
     plane: TargetPlane,
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], int]:
     sim = scenario.sim
-    img = project_target(points, pose, scenario.camera, sim.field_of_view, plane)
+    img = project_target(points, pose, scenario.camera, sim.field_of_view, plane, scenario.true_mount)
     uv = img.uv.copy()
     if sim.pixel_noise > 0:
         uv += rng.normal(0.0, sim.pixel_noise, uv.shape)
@@ -236,17 +247,28 @@ def _measure(
     visible = img.visible & (inside_image(uv, scenario.camera) if sim.field_of_view else np.isfinite(uv).all(axis=1))
     ids = np.flatnonzero(visible)
     m = m_from_pixels(uv[visible], estimator_camera) if ids.size else np.empty((0, 3))
+    if not scenario.mount.is_level and ids.size:
+        ids, m = _level(ids, m, scenario)
     return ids, m, int(img.visible.sum())
+
+
+def _level(
+    ids: NDArray[np.int64], m: NDArray[np.float64], scenario: Scenario
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The servo's conversion point: the points through the believed mount's level camera, the points
+    with no level image point left out (``geometry.mount.level_view``; the default mount: as they are)."""
+    seen, level = level_view(ids.tolist(), m, scenario.mount)
+    return np.asarray(seen, dtype=np.int64), level
 
 
 def taught_image(scenario: Scenario) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """The desired image m*: the target seen from the goal (F* itself), noise-free as if averaged."""
     goal = Pose2D(0.0, 0.0, 0.0)
-    img = project_target(scenario.target_points, goal, scenario.camera)
+    img = project_target(scenario.target_points, goal, scenario.camera, mount=scenario.true_mount)
     uv = np.round(img.uv) if scenario.sim.quantize else img.uv
-    estimator_camera = scenario.camera.scaled(1.0 + scenario.sim.intrinsics_error)
+    estimator_camera = scenario.believed_camera
     ids = np.flatnonzero(img.visible)
-    return ids, m_from_pixels(uv[img.visible], estimator_camera)
+    return _level(ids, m_from_pixels(uv[img.visible], estimator_camera), scenario)
 
 
 def _averaged_view(
@@ -256,11 +278,11 @@ def _averaged_view(
     averaged (as ``wmr-hil teach`` does: its taught image keeps the noise over sqrt(frames), and with it
     the goal a view of it fixes)."""
     sim = scenario.sim
-    img = project_target(scenario.target_points, pose, scenario.camera)
+    img = project_target(scenario.target_points, pose, scenario.camera, mount=scenario.true_mount)
     frames = img.uv[None] + rng.normal(0.0, sim.pixel_noise, (sim.teach_frames, *img.uv.shape))
     uv = (np.round(frames) if sim.quantize else frames).mean(axis=0)
     ids = np.flatnonzero(img.visible)
-    return ids, m_from_pixels(uv[img.visible], scenario.camera.scaled(1.0 + sim.intrinsics_error))
+    return _level(ids, m_from_pixels(uv[img.visible], scenario.believed_camera), scenario)
 
 
 def teach_in_sim(scenario: Scenario) -> tuple[NDArray[np.int64], NDArray[np.float64], TaughtNormal | None]:
@@ -293,10 +315,12 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
     """Simulate the servo from ``scenario.start`` for ``sim.duration`` seconds (or until converged)."""
     sim = scenario.sim
     rng = np.random.default_rng(sim.seed)
-    estimator_camera = scenario.camera.scaled(1.0 + sim.intrinsics_error)
+    estimator_camera = scenario.believed_camera
     ids_star, m_star, taught_normal = teach_in_sim(scenario)
     plane = target_plane(scenario.target_points)
-    servo = VisualServo(ids_star.tolist(), m_star, scenario.servo, taught_normal=taught_normal)
+    # A camera off the axle: the law sees the virtual level camera at the axle (control.mounted_law)
+    law = offset_law(scenario.servo, scenario.mount, taught_normal.d_star if taught_normal is not None else None)
+    servo = VisualServo(ids_star.tolist(), m_star, scenario.servo, law=law, taught_normal=taught_normal)
     servo.start(0.0)
     actuator = Actuator(sim) if sim.actuated else None
     odometry_model = sim.odometry_model
@@ -354,7 +378,11 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
             break
     t_end = (step + 1) * sim.control_period
     q = q_from_pose(pose.x, pose.y, pose.theta)
-    n_final = int(project_target(scenario.target_points, pose, scenario.camera, sim.field_of_view, plane).visible.sum())
+    n_final = int(
+        project_target(
+            scenario.target_points, pose, scenario.camera, sim.field_of_view, plane, scenario.true_mount
+        ).visible.sum()
+    )
     real_end = actuator.realised if actuator is not None else (0.0, 0.0)
     e_end = math.hypot(q[0], q[1])
     rows.append((t_end, pose.x, pose.y, pose.theta, 0.0, 0.0, e_end, wrap_angle(pose.theta), n_final, *real_end))

@@ -69,6 +69,10 @@ class Mount:
         return np.array([self.forward, self.left, self.up])
 
 
+#: The paper's camera: on the wheel-axis midpoint, looking along the heading, level.
+PAPER_MOUNT = Mount()
+
+
 @dataclass(frozen=True)
 class MountSettings:
     """[mount]: the camera's mount as the config file gives it, the fields are the table's keys.
