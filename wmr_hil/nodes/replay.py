@@ -48,11 +48,12 @@ from wmr_hil.config import load_toml
 from wmr_hil.control.visual_servo import ServoOutput, VisualServo
 from wmr_hil.drivers.camera import grabber_settings
 from wmr_hil.errors import ConfigError
-from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+from wmr_hil.geometry.camera import Intrinsics
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount
 from wmr_hil.messages import ImageMsg, PointTracks, ServoState, VelocityCommand
 from wmr_hil.nodes.camera import build_pipeline, scene_from_config, taught_image, tracks_message
 from wmr_hil.nodes.process import DefaultsFormatter, exits_with
-from wmr_hil.nodes.servo import build_servo
+from wmr_hil.nodes.servo import build_servo, level_points
 from wmr_hil.recording.mcap_writer import check_recording_file, iter_raw, iter_recorded, read_attachments
 
 log = logging.getLogger("wmr_hil.replay")
@@ -102,10 +103,10 @@ class ReplayCheck:
         )
 
 
-def servo_step(servo: VisualServo, intrinsics: Intrinsics, msg: PointTracks) -> ServoOutput:
+def servo_step(servo: VisualServo, intrinsics: Intrinsics, msg: PointTracks, mount: Mount = PAPER_MOUNT) -> ServoOutput:
     """What ``ServoProcess.handle`` computes for one tracks message (without publishing it)."""
-    m = m_from_pixels(msg.uv, intrinsics) if msg.ids else msg.uv.reshape(0, 2)
-    return servo.update(msg.ids, m.reshape(-1, 3), msg.stamp_ns * 1e-9)
+    ids, m = level_points(msg, intrinsics, mount)
+    return servo.update(ids, m, msg.stamp_ns * 1e-9)
 
 
 def _median(values: list[float]) -> float:
@@ -164,7 +165,7 @@ def check_recording(
     compare_from: int | None = None
 
     def feed(msg: PointTracks) -> None:
-        out = servo_step(servo, setup.intrinsics, msg)
+        out = servo_step(servo, setup.intrinsics, msg, setup.mount)
         rec = commands.get(msg.seq)
         if rec is not None:
             dv.append(abs(out.v_c - rec.v_c))

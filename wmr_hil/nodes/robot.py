@@ -178,6 +178,7 @@ def serve(
         on_command=commands.apply,
         max_track_age=setup.settings.max_track_age,
         odometry=OdometryTrack(kinematics=parts.base.drive_kinematics()),  # the driver's odometry, via Zenoh
+        mount=setup.mount,  # [mount]: the frames' points through its level camera
     )
     camera_process = camera.CameraProcess(camera_node, frames, parts.pipeline, grabber, camera_log)
     stack.callback(camera_process.close)

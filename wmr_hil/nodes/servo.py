@@ -46,11 +46,13 @@ import zenoh
 
 from wmr_hil import sdnotify, topics
 from wmr_hil.command_gate import ServoRole
-from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
+from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, mount_from_config, section
+from wmr_hil.control.mounted_law import mounted_servo
 from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount, level_view
 from wmr_hil.kinematics.odometry import OdometryIncrement, OdometrySample, OdometryTrack
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import (
@@ -66,6 +68,7 @@ from wmr_hil.messages import (
 )
 from wmr_hil.nodes.process import DefaultsFormatter, exits_with
 from wmr_hil.runtime import EpisodeLog, Node
+from wmr_hil.station_stop import HeldWatcher
 from wmr_hil.teach import TeachFile, load_teach
 from wmr_hil.transport import ZenohSettings
 
@@ -199,8 +202,10 @@ class ServoProcess:
         on_command: Callable[[VelocityCommand], None] | None = None,
         max_track_age: float = ServoSettings.max_track_age,
         odometry: OdometryTrack | None = None,
+        mount: Mount = PAPER_MOUNT,
     ) -> None:
         """``subscribe=False``: tracks come from ``handle`` calls only (a camera in this process).
+        ``mount``: the camera's [mount]: each frame's points are seen through its level camera.
         ``on_command``: gets each command before it is published (a motor driver in this process).
         ``max_track_age``: s a frame may arrive later than the stream's fastest (TrackFreshness).
         ``odometry``: the base driver's odometry (subscribed to in either case), measured between two
@@ -210,6 +215,7 @@ class ServoProcess:
         self.latency_log = latency_log
         self.servo = servo
         self.intrinsics = intrinsics
+        self.mount = mount
         self.rejects = RejectCounter(log)
         self.freshness = TrackFreshness(int(max_track_age * 1e9))
         #: frames not answered, by why: "stale", "older" (TrackFreshness), "failed" (the step raised)
@@ -247,6 +253,7 @@ class ServoProcess:
             declare = node.subscribe_latest if newest_only else node.subscribe
             declare(topics.tracks(node.robot, camera), self.on_tracks)
         node.subscribe(topics.odometry(node.robot), self.on_odometry)
+        self.held = HeldWatcher(node, log)  # the driver's stop latch: logs "held by station", Health WARN
 
     def on_tracks(self, sample: zenoh.Sample) -> None:
         received_ns = time.time_ns()
@@ -324,8 +331,8 @@ class ServoProcess:
                 self.latency_log.write(f"{msg.stamp_ns},{received_ns},{self._published_ns}\n")
 
     def handle(self, msg: PointTracks) -> ServoOutput:
-        m = m_from_pixels(msg.uv, self.intrinsics) if msg.ids else msg.uv.reshape(0, 2)
-        out = self.servo.update(msg.ids, m.reshape(-1, 3), msg.stamp_ns * 1e-9, self.odometry_increment(msg.stamp_ns))
+        ids, m = level_points(msg, self.intrinsics, self.mount)
+        out = self.servo.update(ids, m, msg.stamp_ns * 1e-9, self.odometry_increment(msg.stamp_ns))
         self._seq = (self._seq + 1) & U64_MAX  # wraps after 2**64 commands (never, at any frame rate)
         cmd = VelocityCommand(time.time_ns(), self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq)
         if self._on_command is not None:
@@ -341,12 +348,23 @@ class ServoProcess:
         return out
 
 
+def level_points(msg: PointTracks, intrinsics: Intrinsics, mount: Mount) -> tuple[list[int], Any]:
+    """The one place the servo turns a frame's pixels into normalized points (eq. 4), seen through
+    the mount's virtual level camera (``geometry.mount.level_view``: points with no level image point
+    are not seen); for the paper's camera the frame's ids and m (N, 3) as before."""
+    m = m_from_pixels(msg.uv, intrinsics) if msg.ids else msg.uv.reshape(0, 2)
+    if mount.is_level or not msg.ids:
+        return msg.ids, m.reshape(-1, 3)
+    return level_view(msg.ids, m, mount)
+
+
 @dataclass(frozen=True)
 class ServoSetup:
     servo: VisualServo
     intrinsics: Intrinsics
     settings: ServoSettings
     teach: TeachFile
+    mount: Mount = PAPER_MOUNT
 
 
 def build_servo(data: dict[str, Any], teach_override: str | None = None) -> ServoSetup:
@@ -364,16 +382,19 @@ def build_servo(data: dict[str, Any], teach_override: str | None = None) -> Serv
     config = servo_config_from_table(data.get("controller", {}), intrinsics, actuator)
     if config.point not in teach.ids:
         raise ConfigError(f"[controller] point {config.point} is not a taught point id {list(teach.ids)}")
+    mount = mount_from_config(data)
+    # the taught points as the mount's level camera sees them; a camera off the axle: control.mounted_law
+    ids, m_star = level_view(teach.ids, teach.m_star(intrinsics), mount)
     # n* measured at teach time (the teach file's n_star, if any): the servo holds or prefers it
-    servo = VisualServo(teach.ids, teach.m_star(intrinsics), config, taught_normal=teach.n_star)
-    return ServoSetup(servo, intrinsics, settings, teach)
+    servo = mounted_servo(ids, m_star, config, mount, taught_normal=teach.n_star)
+    return ServoSetup(servo, intrinsics, settings, teach, mount)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="wmr-hil servo", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
     )
-    parser.add_argument("--config", help="TOML config ([robot], [zenoh], [servo], [controller], [camera])")
+    parser.add_argument("--config", help="TOML config ([robot], [zenoh], [servo], [controller], [camera], [mount])")
     parser.add_argument("--teach", help="teach file (overrides [servo] teach_file)")
     parser.add_argument(
         "--latency-log",
@@ -397,6 +418,7 @@ def main(argv: list[str] | None = None) -> int:
                 latency_log,
                 setup.settings.newest_only,
                 max_track_age=setup.settings.max_track_age,
+                mount=setup.mount,
             )
             watchdog = sdnotify.Watchdog.from_env()
             sdnotify.ready()
@@ -416,6 +438,7 @@ def main(argv: list[str] | None = None) -> int:
                 if now - last_health >= 1.0:
                     quiet = process.rejects.total == 0 and not missing.active and not node.router_lost
                     quiet = quiet and not process.odometry_episode.active  # "odometry: missing" is WARN
+                    quiet = quiet and not process.held.held  # held by a station's stop
                     node.publish_health(HealthLevel.OK if quiet else HealthLevel.WARN)
                     last_health = now
             sdnotify.stopping()
