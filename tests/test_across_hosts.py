@@ -431,14 +431,20 @@ def test_a_put_without_the_right_identity_is_denied_and_counted(world: World) ->
     assert "access control denied a put on wmr/wmr1/servo/cmd_vel from 'viewer'" in world.router_log.read_text()
 
 
-def test_a_commander_stops_the_robot_and_sets_it_running_again(world: World) -> None:
+def test_a_commander_stops_the_robot_only_a_commander_sets_it_running_again(world: World) -> None:
     before = world.robot.last()
     code, _, err = _finish(world.station("station1", "--stop", "--duration", "0"))
     assert code == 0, err
     after = world.robot.wait(lambda s: s["foreign_cmds"] > before["foreign_cmds"] and "stop" in s["modes"])
     assert after["router_rejected"] == before["router_rejected"]
     # the ROS 2 bridge's arbiter latched the stop: zero commands from it, its health WARN
-    world.robot.wait(lambda s: s["bridge_level"] == 1 and s["arbiter_cmds"] > after["arbiter_cmds"] + 5)
+    held = world.robot.wait(lambda s: s["bridge_level"] == 1 and s["arbiter_cmds"] > after["arbiter_cmds"] + 5)
+    # an identity outside the commanders cannot resume: its run is denied, counted, and the stop stands
+    code, _, err = _finish(world.station("viewer", "--mode", "run", "--duration", "0"))
+    assert code == 0, err
+    denied = world.robot.wait(lambda s: s["router_rejected"] >= held["router_rejected"] + 1)
+    assert denied["modes"] == held["modes"] and denied["modes"][-1] == "stop"
+    world.robot.wait(lambda s: s["bridge_level"] == 1 and s["arbiter_cmds"] > denied["arbiter_cmds"] + 5)
     code, _, err = _finish(world.station("station1", "--mode", "run", "--duration", "0"))
     assert code == 0, err
     world.robot.wait(lambda s: s["modes"][-1] == "run" and s["bridge_level"] == 0)

@@ -8,7 +8,8 @@ same topic as a VelocityCommand, so it passes the driver's validation like any o
 
 1. A stop wins over everything. A station's ``stop`` mode request (``topics.control(robot,
    "mode")``, which the robot's access control accepts only from a commander) latches it until a
-   ``run`` request: teleop is refused, and a zero command is published at every ``tick``.
+   ``run`` request: teleop is refused, and a zero command is published at every ``tick``. The
+   latch is ``station_stop.StopLatch``, the rule the motor driver holds the same requests by.
 2. The servo comes next: while it publishes (a command or a state seen within ``servo_quiet`` s),
    teleop is refused and counted; the servo's own commands go to the driver directly.
 3. Teleop drives when nothing above holds: each valid Twist becomes one command, saturated by the
@@ -18,9 +19,9 @@ same topic as a VelocityCommand, so it passes the driver's validation like any o
 4. Timeout to zero: ``teleop_timeout`` s after teleop's last Twist a zero command is published
    once (teleop is then idle; the driver's own ``cmd_timeout`` would stop it too).
 
-What the arbiter cannot do: hold the servo. A stop publishes zeros between the servo's commands,
-and the driver applies whichever came last; a stop that also silences the servo needs the driver to
-take its commands from the arbiter alone (docs/across-hosts.md, "Open").
+The arbiter does not hold the servo: the motor driver does (wmr_hil/station_stop.py). It latches
+the same ``stop`` request and, while it stands, drives every command it accepts as zero, the
+servo's included; the arbiter's zeros are then only what the ROS 2 side sees sent.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from wmr_hil.errors import ConfigError
 from wmr_hil.kinematics.limits import saturate_twist
 from wmr_hil.messages import MAX_ABS_V, MAX_ABS_W
 from wmr_hil.ros2 import Twist
+from wmr_hil.station_stop import StopLatch
 
 
 class Driver(Enum):
@@ -77,10 +79,14 @@ class Arbiter:
 
     def __init__(self, settings: ArbitrationSettings) -> None:
         self.settings = settings
-        self.stopped = False
+        self.latch = StopLatch()
         self.refused: Counter[str] = Counter()  # reason -> teleop Twists refused
         self._servo_seen: float | None = None
         self._teleop_seen: float | None = None
+
+    @property
+    def stopped(self) -> bool:
+        return self.latch.held
 
     def driver(self, now: float) -> Driver:
         if self.stopped:
@@ -98,14 +104,13 @@ class Arbiter:
 
     def on_mode(self, mode: str, now: float) -> Decision | None:
         """A station's mode request: "stop" latches the stop (a zero command at once), "run" lifts it."""
-        if mode == "stop":
-            self.stopped = True
+        change = self.latch.on_request(mode)
+        if change is None:
+            self.refused[f"unknown mode {mode[:16]!r}"] += 1
+            return None
+        if change.held:
             self._teleop_seen = None
             return Decision(0.0, 0.0, Driver.STOP)
-        if mode == "run":
-            self.stopped = False
-            return None
-        self.refused[f"unknown mode {mode[:16]!r}"] += 1
         return None
 
     def on_teleop(self, twist: Twist, now: float) -> Decision | None:

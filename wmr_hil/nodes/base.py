@@ -34,6 +34,7 @@ from wmr_hil.fault_reset import FaultResetServer
 from wmr_hil.messages import Health, HealthLevel, Odometry, RejectCounter, VelocityCommand
 from wmr_hil.nodes.process import DefaultsFormatter, bus_opener, exits_with
 from wmr_hil.runtime import EpisodeLog, Node
+from wmr_hil.station_stop import StationStop
 from wmr_hil.transport import ZenohSettings, payload_bytes
 
 log = logging.getLogger("wmr_hil.base")
@@ -81,6 +82,7 @@ class CommandInput:
         self.skipped = 0  # commands never applied: gaps in their sequence numbers
         self._last_seq: int | None = None
         self._key = topics.cmd_vel(node.robot)
+        self.stop: StationStop | None = None  # a station's stop latch: accepted commands driven as zero while held
 
     def __call__(self, sample: zenoh.Sample) -> None:
         arrival_ns = time.time_ns()
@@ -108,8 +110,9 @@ class CommandInput:
         if self._last_seq is not None and cmd.seq > self._last_seq + 1:
             self.skipped += cmd.seq - self._last_seq - 1
         self._last_seq = cmd.seq
+        v_c, w_c = (cmd.v_c, cmd.w_c) if self.stop is None else self.stop.twist(cmd.v_c, cmd.w_c)
         try:
-            sent_ns = self.driver.command(cmd.v_c, cmd.w_c, frame_stamp_ns=cmd.frame_stamp_ns, arrival_ns=arrival_ns)
+            sent_ns = self.driver.command(v_c, w_c, frame_stamp_ns=cmd.frame_stamp_ns, arrival_ns=arrival_ns)
         except (CommandError, WmrError) as err:  # CommandError, or LifecycleError while stopping
             self.node.counters.rejected += 1
             if self.rejects.count(str(err)):  # the first few of each reason_key, then at powers of ten
@@ -181,6 +184,8 @@ def run(
         commands = CommandInput(node, driver, latency_log, CommandGate())
         RoleWatcher(node.session, robot, commands.gate)  # undeclared with the session
         node.subscribe_latest(topics.cmd_vel(robot), commands)
+    if commands.stop is None:
+        commands.stop = StationStop(node, driver)  # wmr_hil/station_stop.py: a station's stop holds
     resets = FaultResetServer(node, driver)  # the operator's fault reset (wmr-hil drive reset-fault)
     odom_seq = status_seq = 0
     next_status = next_log = time.monotonic()

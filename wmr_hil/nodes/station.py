@@ -7,8 +7,10 @@ own certificate in ``tls_certificate``/``tls_private_key``: its common name is t
 robot's access control knows, docs/across-hosts.md). Every ``--period`` s it prints what it saw of
 the robot: the servo's mode and errors, the odometry, each process's health (``--json``: one object a
 line). ``--stop`` sends a zero velocity command and the ``stop`` mode request, ``--mode run`` lifts
-it (``wmr_hil.ros2_arbitration``); the robot's router lets them through only from a commander, and a
-denied one changes nothing but the router's denial count. ``--duration`` ends the watch (0: send and
+it: the motor driver latches the stop and drives every command as zero until then, the servo's
+included (``wmr_hil.station_stop``; the ROS 2 bridge's arbiter refuses teleop the same way), and
+the line shows ``held`` while it stands. The robot's router lets them through only from a
+commander, and a denied one changes nothing but the router's denial count. ``--duration`` ends the watch (0: send and
 leave).
 
 A lost link is logged once; the station keeps its session and Zenoh reconnects it when the robot is
@@ -47,6 +49,7 @@ from wmr_hil.messages import (
 )
 from wmr_hil.nodes.process import DefaultsFormatter, exits_with
 from wmr_hil.runtime import EpisodeLog, set_from_signal_handler
+from wmr_hil.station_stop import HELD, held_key
 from wmr_hil.transport import ZenohSettings, open_session, payload_bytes
 
 log = logging.getLogger("wmr_hil.station")
@@ -69,6 +72,7 @@ class RobotView:
     odometry: Odometry | None = None
     servo: ServoState | None = None
     health: dict[str, Health] = field(default_factory=dict)
+    held: bool | None = None  # the driver's stop latch (None: not heard yet)
     samples: int = 0
     rejected: int = 0
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -80,6 +84,8 @@ class RobotView:
                 self.samples += 1
                 if key.endswith("/base/odom"):
                     self.odometry = Odometry.decode(payload_bytes(sample))
+                elif key.endswith("/base/held"):
+                    self.held = payload_bytes(sample) == HELD
                 elif key.endswith("/servo/state"):
                     self.servo = ServoState.decode(payload_bytes(sample))
                 elif "/health/" in key or key.endswith("/base/status"):
@@ -93,6 +99,8 @@ class RobotView:
         """What the station prints, as a JSON-ready dict."""
         with self._lock:
             out: dict[str, Any] = {"robot": robot, "samples": self.samples, "rejected": self.rejected}
+            if self.held is not None:
+                out["held"] = self.held
             if self.odometry is not None:
                 o = self.odometry
                 out["odometry"] = {"x": o.x, "y": o.y, "theta": o.theta, "v": o.v, "w": o.w, "seq": o.seq}
@@ -109,6 +117,8 @@ class RobotView:
 def format_summary(summary: dict[str, Any]) -> str:
     """One line for a person at the station."""
     parts = [f"{summary['robot']}: {summary['samples']} samples"]
+    if summary.get("held"):
+        parts.append("HELD by a station's stop")
     servo = summary.get("servo")
     if servo:
         parts.append(
@@ -143,6 +153,7 @@ class Station:
             topics.servo_state(self.robot),
             topics.base_status(self.robot),
             topics.health_all(self.robot),
+            held_key(self.robot),
         ):
             self._subscribers.append(self.session.declare_subscriber(key, self.view.on_sample))
 
