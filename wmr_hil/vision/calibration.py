@@ -100,6 +100,23 @@ def find_corners(image: NDArray[np.uint8], board: BoardSpec) -> View | None:
     return chessboard_corners(image, board) if board.kind == "chessboard" else charuco_corners(image, board)
 
 
+def upright_view(view: View, board: BoardSpec) -> View:
+    """``view`` with a chessboard's corners ordered from the board's top-left as the image shows it.
+
+    OpenCV orders a chessboard's corners from either end (a 180-degree turn of the board looks the
+    same when both square counts are odd or both even): calibration does not mind, but views compared
+    with each other do (``wmr-hil calibrate --mount`` / ``--check-level``). For a board hanging
+    upright before an upright camera the first corner is then the one nearer the image's top-left
+    (smaller u + v than the last). ChArUco corners carry their ids and are returned as they are.
+    """
+    if board.kind != "chessboard":
+        return view
+    first, last = view.image_points[0], view.image_points[-1]
+    if first.sum() <= last.sum():
+        return view
+    return View(view.object_points, view.image_points[::-1].copy())
+
+
 @dataclass(frozen=True)
 class CalibrationResult:
     """The intrinsics (zero skew, dist = (k1, k2, p1, p2, k3)), the RMS reprojection error (px) over

@@ -1,0 +1,434 @@
+"""What calibration gets wrong about the camera as mounted, measured from the views (docs/mount.md,
+"Estimating the mount from the views", eqs. (E1)-(E12)).
+
+Two estimates, both least squares with a Gauss-Newton covariance scaled by the residuals:
+
+* ``level_tilt_from_homographies`` / ``level_tilt_from_views`` (item 3 of issue 20): under planar
+  motion the Euclidean homography of the virtual level camera has third row [0, 0, 1] (Fang et al.
+  2002, eq. 11). The mounted camera sees H = C^-1 H_level C (E2), C the rotation that levels its
+  normalized points; the pitch and roll that bring the measured views closest to that structure are
+  the camera's effective tilt (E3), (E5). A vertical principal-point error acts as a pitch of
+  cy_error / fy and differs from one only in second-order field-angle terms (E4), far below a
+  detector's noise: the two are not told apart, and the estimate is the effective pitch, which is
+  what leveling the points needs. Yaw and a horizontal principal-point error leave the structure
+  exactly as it is: they are not observable here.
+* ``mount_from_motion`` (item 5): from board views taken while the robot drives a short known motion
+  (odometry: a straight segment and a turn on the spot), the mount's yaw, pitch, roll and its forward and
+  left offset (planar hand-eye calibration): the turn's camera rotation axis is the robot's up axis in
+  the camera (pitch, roll, E7), the straight segment's camera translation is the robot's heading (yaw),
+  the turn's camera translation the offset (E8), refined on the board corners' reprojection (E9)-(E10).
+  The height of the optical centre (``up``) does not change under planar motion: it is not observable.
+
+Frames as in ``wmr_hil.geometry.mount``: the paper's (X forward, Y left, Z up), normalized points
+m = [1, m_y, m_z] (eq. 2); R_robot_from_camera = Rz(yaw) Ry(pitch) Rx(roll).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from wmr_hil.errors import GeometryError
+from wmr_hil.geometry.camera import Intrinsics, normalized_from_pixels
+from wmr_hil.geometry.frames import C_PAPER_FROM_OPENCV
+from wmr_hil.geometry.homography import homography_from_points_dlt, homography_top_rows_reference
+from wmr_hil.geometry.mount import Mount, rotation_robot_from_camera
+
+#: Relative condition number of J^T J above which the views do not determine the parameters.
+ILL_CONDITIONED = 1e12
+#: RMS change of the residuals per unit of a parameter below which the views do not see it at all.
+NO_EFFECT = 1e-8
+#: Gauss-Newton iterations (the problems here converge in 3-5 from the closed-form start).
+GN_ITERATIONS = 20
+#: A turn between two views smaller than this (rad) says nothing of the rotation axis (E7).
+MIN_TURN = 0.02
+#: A straight segment (two views less than MIN_TURN apart in heading) shorter than this (m) fixes no yaw.
+MIN_STRAIGHT = 0.05
+
+
+class LevelTilt(NamedTuple):
+    """The camera's effective tilt from the planar-motion structure of its views (E3)-(E6).
+
+    pitch, roll: rad, the mount's signs (pitch positive down, roll positive lifting the image's left);
+    the pitch is the *effective* one, the mount's pitch plus cy_error / fy (E4); pitch_std, roll_std:
+    one standard deviation of each; correlation: of pitch and roll; rms_residual: of the residuals, in
+    normalized image units (times fy: px) for ``level_tilt_from_views``, third-row units (E3) for
+    ``level_tilt_from_homographies``; views: the views used; dof: residuals minus parameters.
+    """
+
+    pitch: float
+    roll: float
+    pitch_std: float
+    roll_std: float
+    correlation: float
+    rms_residual: float
+    views: int
+    dof: int
+
+
+class MountFit(NamedTuple):
+    """The mount from a known planar motion (E7)-(E10), and one standard deviation of each value.
+
+    mount: yaw, pitch, roll (rad), forward, left (m) estimated, ``up`` as given (not observable);
+    *_std: their standard deviations; rms_px: the corners' RMS reprojection error; views, dof.
+    """
+
+    mount: Mount
+    yaw_std: float
+    pitch_std: float
+    roll_std: float
+    forward_std: float
+    left_std: float
+    rms_px: float
+    views: int
+    dof: int
+
+
+class BoardSighting(NamedTuple):
+    """One view of the board with the robot's odometry pose when it was taken.
+
+    object_points: (N, 3) board metres (Z = 0); image_points: (N, 2) pixels; x, y (m), theta (rad):
+    the robot's pose in the odometry frame (X forward, Y left at the start, theta counter-clockwise).
+    """
+
+    object_points: NDArray[np.float64]
+    image_points: NDArray[np.float64]
+    x: float
+    y: float
+    theta: float
+
+
+def _rx(a: float) -> NDArray[np.float64]:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _ry(a: float) -> NDArray[np.float64]:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rz(a: float) -> NDArray[np.float64]:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def level_correction(pitch: float, roll: float) -> NDArray[np.float64]:
+    """C of eq. (E1): m_level ~ C m for the camera's measured normalized points m (3x3).
+
+    C = Ry(pitch) Rx(roll), the mount's rotation without its yaw (``level_m``'s with yaw 0).
+    """
+    return _ry(pitch) @ _rx(roll)
+
+
+def pitch_from_cy_error(cy_error: float, fy: float) -> float:
+    """Eq. (E4): the pitch (rad) a principal point believed ``cy_error`` px below the true one acts as.
+
+    m_z = -(v - cy)/fy, so a believed cy larger by e adds e/fy to every m_z; a pitch p of the camera
+    (positive down) makes m_z^level = (m_z - p)/(1 + p m_z) ~ m_z - p - p m_z^2. The two agree up to the
+    p m_z^2 (and p m_y m_z) terms of the field angle, 0.04 px for a 1 px error 0.2 rad off axis.
+    """
+    return cy_error / fy
+
+
+def homographies_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike) -> list[NDArray[np.float64]]:
+    """The full 3x3 homographies m ~ H m* (eq. 10, no planar-motion constraint) of each view's normalized
+    points (N, 3) against the reference view's m* (same points, same order), by the DLT
+    (``homography_from_points_dlt``, H33 = 1): the measurement of eq. (E2)."""
+    return [homography_from_points_dlt(m, m_star) for m in m_views]
+
+
+def third_row_residuals(H: ArrayLike, C: ArrayLike) -> tuple[float, float]:
+    """Eq. (E3): (G31, G32) / G33 of G = C H C^-1, zero when the leveled homography has the planar
+    structure [0, 0, 1] of eq. (11) (H's scale is free: only the ratios are measured)."""
+    C = np.asarray(C, dtype=float)
+    G = C @ np.asarray(H, dtype=float) @ np.linalg.inv(C)
+    return float(G[2, 0] / G[2, 2]), float(G[2, 1] / G[2, 2])
+
+
+class _GaussNewton(NamedTuple):
+    params: NDArray[np.float64]
+    covariance: NDArray[np.float64]
+    rms: float
+    dof: int
+
+
+def _gauss_newton(
+    residuals: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    start: NDArray[np.float64],
+    steps: NDArray[np.float64],
+    what: str,
+    inner: int = 0,
+) -> _GaussNewton:
+    """Least squares by Gauss-Newton with central-difference Jacobians, and its covariance
+    s^2 (J^T J)^-1, s^2 = |r|^2 / (n - p - inner) (E6), ``inner`` the parameters solved inside
+    ``residuals`` (variable projection). Raises GeometryError when J^T J is singular."""
+    p = np.array(start, dtype=float)
+    J = np.zeros((0, p.size))
+    for _ in range(GN_ITERATIONS):
+        r = residuals(p)
+        J = np.empty((r.size, p.size))
+        for k in range(p.size):
+            e = np.zeros(p.size)
+            e[k] = steps[k]
+            J[:, k] = (residuals(p + e) - residuals(p - e)) / (2.0 * steps[k])
+        JtJ = J.T @ J
+        scale = np.sqrt(np.diag(JtJ))
+        # A parameter whose residuals move by less than NO_EFFECT per unit (rms over them) is not seen
+        # at all (rounding alone makes J nonzero); the others may still trade off (the condition).
+        if (scale < NO_EFFECT * math.sqrt(r.size)).any() or np.linalg.cond(
+            JtJ / np.outer(scale, scale)
+        ) > ILL_CONDITIONED:
+            raise GeometryError(f"the views do not determine {what} (J^T J singular): see docs/mount.md (E6)")
+        dp = np.linalg.solve(JtJ, -J.T @ r)
+        p += dp
+        if np.all(np.abs(dp) < 1e-3 * steps):
+            break
+    r = residuals(p)
+    dof = r.size - p.size - inner
+    if dof <= 0:
+        raise GeometryError(f"{r.size} residuals for {p.size} parameters: more views are needed for {what}")
+    s2 = float(r @ r) / dof
+    return _GaussNewton(p, s2 * np.linalg.inv(J.T @ J), math.sqrt(float(r @ r) / r.size), dof)
+
+
+def _level_tilt(fit: _GaussNewton, views: int) -> LevelTilt:
+    std = np.sqrt(np.diag(fit.covariance))
+    return LevelTilt(
+        pitch=float(fit.params[0]),
+        roll=float(fit.params[1]),
+        pitch_std=float(std[0]),
+        roll_std=float(std[1]),
+        correlation=float(fit.covariance[0, 1] / (std[0] * std[1])),
+        rms_residual=fit.rms,
+        views=views,
+        dof=fit.dof,
+    )
+
+
+#: Finite-difference steps (rad) of pitch and roll.
+_TILT_STEPS = np.array([1e-5, 1e-5])
+
+
+def level_tilt_from_homographies(H: Sequence[ArrayLike]) -> LevelTilt:
+    """The pitch and roll that bring the measured homographies closest to planar motion, eqs. (E3), (E5).
+
+    H: full 3x3 homographies of views against one reference view of the same camera
+    (``homographies_from_views``), H ~ C^-1 H_level C (E2). Minimizes the third-row residuals (E3) of
+    C H C^-1 over all views, from zero tilt; the covariance is Gauss-Newton's scaled by the residuals
+    (E6), unweighted: as good as the views are alike in noise. ``level_tilt_from_views`` weighs the
+    same information point by point and is about 3 times more precise (docs/mount.md).
+
+    Yaw and a horizontal principal-point error leave the third row as it is (not measured); a vertical
+    principal-point error is measured as the pitch it acts as (E4). Raises GeometryError when the
+    views do not determine the tilt (no motion, or only translation along one direction).
+    """
+    Hs = [np.asarray(h, dtype=float).reshape(3, 3) for h in H]
+
+    def residuals(p: NDArray[np.float64]) -> NDArray[np.float64]:
+        C = level_correction(p[0], p[1])
+        return np.array([third_row_residuals(h, C) for h in Hs]).ravel()
+
+    return _level_tilt(_gauss_newton(residuals, np.zeros(2), _TILT_STEPS, "the camera's pitch and roll"), len(Hs))
+
+
+def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike) -> LevelTilt:
+    """The pitch and roll under which the views are best explained by planar motion, eqs. (E5)-(E6).
+
+    m_views: each view's normalized points (N, 3), the same points in the same order as the reference
+    view's m_star. For a tilt (pitch, roll), both are leveled (C of E1), each view's planar homography
+    G_k (third row [0, 0, 1]) is fitted by eqs. (15)-(17), and the residual is the measured m against
+    C^-1 G_k C m* (variable projection: G_k is solved in closed form inside, the tilt outside by
+    Gauss-Newton). The residuals are image errors, so ``rms_residual`` times fy is the pixel noise
+    (a check: it should match the detector's) and the covariance (E6) weighs every point alike.
+    """
+    ms_raw = np.asarray(m_star, dtype=float).reshape(-1, 3)
+    ms_raw = ms_raw / ms_raw[:, :1]
+    views = [np.asarray(m, dtype=float).reshape(-1, 3) for m in m_views]
+    views = [m / m[:, :1] for m in views]
+    if any(m.shape != ms_raw.shape for m in views):
+        raise GeometryError("every view needs the reference view's points, in the same order")
+
+    def residuals(p: NDArray[np.float64]) -> NDArray[np.float64]:
+        C = level_correction(p[0], p[1])
+        C_inv = C.T
+        ms = ms_raw @ C.T
+        ms = ms / ms[:, :1]
+        out = []
+        for m in views:
+            ml = m @ C.T
+            G = np.vstack([homography_top_rows_reference(ml / ml[:, :1], ms), [0.0, 0.0, 1.0]])
+            predicted = ms @ G.T @ C_inv.T
+            out.append((predicted[:, 1:] / predicted[:, :1] - m[:, 1:]).ravel())
+        return np.concatenate(out)
+
+    fit = _gauss_newton(residuals, np.zeros(2), _TILT_STEPS, "the camera's pitch and roll", inner=6 * len(views))
+    return _level_tilt(fit, len(views))
+
+
+def _rotvec_matrix(w: NDArray[np.float64]) -> NDArray[np.float64]:
+    R, _ = cv2.Rodrigues(np.asarray(w, dtype=float).reshape(3, 1))
+    return np.asarray(R, dtype=float)
+
+
+def _axis_vector(R: NDArray[np.float64]) -> NDArray[np.float64]:
+    """sin(angle) times the rotation axis of R (its skew-symmetric part)."""
+    return 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+
+
+def tilt_from_up_axis(u: ArrayLike) -> tuple[float, float]:
+    """(pitch, roll) of eq. (E7) from the robot's up axis seen in the camera's paper frame, u = R^T e_z
+    = [-sin pitch, cos pitch sin roll, cos pitch cos roll] (R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    u = np.asarray(u, dtype=float) / np.linalg.norm(u)
+    return math.atan2(-u[0], math.hypot(u[1], u[2])), math.atan2(u[1], u[2])
+
+
+def _camera_in_board(
+    s: BoardSighting, intrinsics: Intrinsics
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """PnP of one sighting: Q (camera paper frame -> board), o (camera centre in the board), and R, t
+    of p_cv = R P + t."""
+    ok, rvec, tvec = cv2.solvePnP(
+        np.asarray(s.object_points, dtype=np.float64),
+        np.asarray(s.image_points, dtype=np.float64),
+        intrinsics.K,
+        np.asarray(intrinsics.dist, dtype=float) if intrinsics.dist else None,
+        flags=cv2.SOLVEPNP_IPPE,
+    )
+    if not ok:
+        raise GeometryError("the board's pose could not be found in a view (PnP failed)")
+    R = _rotvec_matrix(rvec.ravel())
+    t = tvec.ravel()
+    return R.T @ C_PAPER_FROM_OPENCV.T, -R.T @ t, R, t
+
+
+def mount_from_motion_closed_form(sightings: Sequence[BoardSighting], intrinsics: Intrinsics, up: float = 0.0) -> Mount:
+    """The planar hand-eye solution of eqs. (E7)-(E8), from the board's pose in each view (PnP).
+
+    (E7) over every pair of views i, j the camera's rotation Q_i^T Q_j = R^T Rz(theta_j - theta_i) R
+    turns about u = R^T e_z: the turns' axes, signed by the odometry's turn, give pitch and roll.
+    (E8) the camera centre's displacement, leveled (L = Ry(pitch) Rx(roll)) into d, satisfies
+    Rz(yaw) d = Rz(theta_i)^T (p_j - p_i) + (Rz(theta_j - theta_i) - I) c, linear in (cos yaw, sin yaw,
+    c_x, c_y): the straight segments fix the yaw, the turns the offset c. Raises GeometryError without
+    a turn (pitch, roll) or without a straight segment (yaw and the offset's direction trade off).
+    """
+    poses = [_camera_in_board(s, intrinsics) for s in sightings]
+    axis = np.zeros(3)
+    for i in range(len(sightings)):
+        for j in range(i + 1, len(sightings)):
+            turn = sightings[j].theta - sightings[i].theta
+            if abs(turn) >= MIN_TURN:
+                axis += math.copysign(1.0, turn) * _axis_vector(poses[i][0].T @ poses[j][0])
+    if np.linalg.norm(axis) < 1e-9:
+        raise GeometryError(
+            f"no two views differ by a turn of {MIN_TURN} rad or more: turn on the spot while the board is seen"
+        )
+    straight = max(
+        (
+            math.hypot(b.x - a.x, b.y - a.y)
+            for k, a in enumerate(sightings)
+            for b in sightings[k + 1 :]
+            if abs(b.theta - a.theta) < MIN_TURN
+        ),
+        default=0.0,
+    )
+    if straight < MIN_STRAIGHT:
+        raise GeometryError(
+            f"no two views of the same heading lie {MIN_STRAIGHT} m or more apart: drive a straight segment as well "
+            "as the turn (without it the yaw and the offset's direction trade off)"
+        )
+    pitch, roll = tilt_from_up_axis(axis)
+    L = _ry(pitch) @ _rx(roll)
+    rows, rhs = [], []
+    for i in range(len(sightings)):
+        for j in range(i + 1, len(sightings)):
+            si, sj = sightings[i], sightings[j]
+            d = L @ poses[i][0].T @ (poses[j][1] - poses[i][1])
+            b = _rz(si.theta)[:2, :2].T @ np.array([sj.x - si.x, sj.y - si.y])
+            E = _rz(sj.theta - si.theta)[:2, :2] - np.eye(2)
+            rows.append([d[0], -d[1], -E[0, 0], -E[0, 1]])
+            rows.append([d[1], d[0], -E[1, 0], -E[1, 1]])
+            rhs += [b[0], b[1]]
+    A = np.asarray(rows)
+    s = np.linalg.svd(A, compute_uv=False)
+    if s[-1] < 1e-6 * s[0]:
+        raise GeometryError(
+            "the motion does not separate the yaw from the offset: drive a straight segment as well as a turn"
+        )
+    cos_yaw, sin_yaw, c_x, c_y = np.linalg.lstsq(A, np.asarray(rhs), rcond=None)[0]
+    return Mount(forward=float(c_x), left=float(c_y), up=up, yaw=math.atan2(sin_yaw, cos_yaw), pitch=pitch, roll=roll)
+
+
+def board_pixels_from_motion(
+    mount: Mount, board_rotation: ArrayLike, board_origin: ArrayLike, s: BoardSighting, intrinsics: Intrinsics
+) -> NDArray[np.float64]:
+    """Eq. (E9): the pixels (N, 2) of a sighting's board points with the board at X_W = R_wb P + t_wb in
+    the odometry frame, the robot at (x, y, theta) and the camera on ``mount`` (no distortion: compare
+    with undistorted points)."""
+    R_m = rotation_robot_from_camera(mount)
+    P_w = np.asarray(s.object_points, float) @ np.asarray(board_rotation, float).T + np.asarray(board_origin, float)
+    P_r = (P_w - np.array([s.x, s.y, 0.0])) @ _rz(s.theta)  # Rz(theta)^T (X_W - p)
+    P_c = (P_r - mount.offset) @ R_m  # R^T (X_r - c), the camera's paper frame
+    p_cv = P_c @ C_PAPER_FROM_OPENCV  # C^T P_c
+    xy = p_cv[:, :2] / p_cv[:, 2:3]
+    return np.stack([intrinsics.fx * xy[:, 0] + intrinsics.cx, intrinsics.fy * xy[:, 1] + intrinsics.cy], axis=1)
+
+
+def mount_from_motion(sightings: Sequence[BoardSighting], intrinsics: Intrinsics, *, up: float = 0.0) -> MountFit:
+    """Yaw, pitch, roll, forward and left of the mount from board views along a known planar motion.
+
+    Starts from the closed form (E7)-(E8) and refines the mount together with the board's pose in the
+    odometry frame on the corners' reprojection error (E9)-(E10); the covariance is Gauss-Newton's
+    scaled by the residuals (E6). The odometry is taken as exact (over a short motion its error is
+    small against the camera's; a slipping wheel shows as a large ``rms_px``). ``up`` is kept as given.
+    """
+    if len(sightings) < 3:
+        raise GeometryError(f"{len(sightings)} views: the mount needs at least 3 (a straight segment and a turn)")
+    start = mount_from_motion_closed_form(sightings, intrinsics, up)
+    # The board in the odometry frame from the first view: X_W = p_0 + Rz(theta_0) (R C (R_0 P + t_0) + c).
+    s0 = sightings[0]
+    _, _, R0, t0 = _camera_in_board(s0, intrinsics)
+    W = _rz(s0.theta) @ rotation_robot_from_camera(start) @ C_PAPER_FROM_OPENCV
+    R_wb = W @ R0
+    t_wb = np.array([s0.x, s0.y, 0.0]) + W @ t0 + _rz(s0.theta) @ start.offset
+    w_wb, _ = cv2.Rodrigues(R_wb)
+    measured = []
+    for s in sightings:
+        xy = normalized_from_pixels(s.image_points, intrinsics)  # undistorted
+        measured.append(
+            np.stack([intrinsics.fx * xy[:, 0] + intrinsics.cx, intrinsics.fy * xy[:, 1] + intrinsics.cy], 1)
+        )
+    observed = np.concatenate(measured).ravel()
+
+    def unpack(p: NDArray[np.float64]) -> tuple[Mount, NDArray[np.float64], NDArray[np.float64]]:
+        mount = Mount(forward=p[3], left=p[4], up=up, yaw=p[0], pitch=p[1], roll=p[2])
+        return mount, _rotvec_matrix(p[5:8]), p[8:11]
+
+    def residuals(p: NDArray[np.float64]) -> NDArray[np.float64]:
+        mount, R_b, t_b = unpack(p)
+        return (
+            np.concatenate([board_pixels_from_motion(mount, R_b, t_b, s, intrinsics) for s in sightings]).ravel()
+            - observed
+        )
+
+    p0 = np.concatenate([[start.yaw, start.pitch, start.roll, start.forward, start.left], w_wb.ravel(), t_wb])
+    steps = np.array([1e-6] * 3 + [1e-6] * 2 + [1e-6] * 3 + [1e-6] * 3)
+    fit = _gauss_newton(residuals, p0, steps, "the mount")
+    std = np.sqrt(np.diag(fit.covariance))
+    mount, _, _ = unpack(fit.params)
+    return MountFit(
+        mount=mount,
+        yaw_std=float(std[0]),
+        pitch_std=float(std[1]),
+        roll_std=float(std[2]),
+        forward_std=float(std[3]),
+        left_std=float(std[4]),
+        rms_px=fit.rms,
+        views=len(sightings),
+        dof=fit.dof,
+    )
