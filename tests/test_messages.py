@@ -208,7 +208,7 @@ FIXED = (VelocityCommand, Odometry, TruePose, ServoState, Health)
 def _field_strategy(name: str, kind: str):
     if name.endswith("stamp_ns"):
         return any_stamp
-    if name in ("seq", "frame_seq", "received", "sent", "rejected", "dropped"):
+    if name in ("seq", "frame_seq", "received", "sent", "rejected", "dropped", "rejected_sender", "silent", "frozen"):
         return st.one_of(any_u64, any_int)
     if kind == "float":
         return any_float
@@ -344,10 +344,32 @@ def test_random_bodies_behind_a_valid_header_never_crash_the_decoders(kind: int,
 
 
 def test_health_counters_saturate_at_the_wire_width() -> None:
-    h = Health(1, 2**65, 0, b"servo", 2**64, U64_MAX + 5, -3, 2**70, 1.0)
+    h = Health(1, 2**65, 0, b"servo", 2**64, U64_MAX + 5, -3, 2**70, 1.0, 2**64, -1, U64_MAX + 1)
     assert (h.seq, h.received, h.sent, h.rejected, h.dropped) == (U64_MAX, U64_MAX, U64_MAX, 0, U64_MAX)
+    assert (h.rejected_sender, h.silent, h.frozen) == (U64_MAX, 0, U64_MAX)
     assert _same(Health.decode(h.encode()), h)
     assert saturate_u64(2**200) == U64_MAX and saturate_u64(-1) == 0 and saturate_u64(7) == 7
+
+
+@pytest.mark.parametrize("value", [0, 1, 2**63, U64_MAX - 1, U64_MAX])
+def test_health_v2_counters_at_their_boundaries_round_trip(value: int) -> None:
+    h = Health(2**63 - 1, value, 2, b"base", value, value, value, value, 50.0, value, value, value)
+    back = Health.decode(h.encode())
+    assert (back.rejected_sender, back.silent, back.frozen, back.seq) == (value,) * 4
+
+
+def test_a_version_1_health_still_decodes_with_the_new_counters_zero() -> None:
+    """Recordings made before version 2 hold version 1 Health: the same fields up to rate_hz."""
+    v1 = struct.pack("<BBqQB15sQQQQd", 5, 1, 10, 2, 1, b"servo", 3, 4, 5, 6, 30.0)
+    h = Health.decode(v1)
+    assert (h.seq, h.process_name, h.received, h.dropped, h.rate_hz) == (2, "servo", 3, 6, 30.0)
+    assert (h.rejected_sender, h.silent, h.frozen) == (0, 0, 0)
+    assert Health.decode(h.encode()) == h  # written again as version 2
+    for bad in (v1[:-1], v1 + b"\0", struct.pack("<BBqQB15sQQQQd", 5, 1, 10, 2, 7, b"x", 0, 0, 0, 0, 1.0)):
+        with pytest.raises(MessageError):
+            Health.decode(bad)  # a wrong size, a level that is no HealthLevel
+    with pytest.raises(MessageError, match="codec version 3"):
+        Health.decode(bytes([5, 3]) + h.encode()[2:])
 
 
 def test_a_value_beyond_its_field_is_a_message_error_not_struct_error() -> None:

@@ -380,17 +380,30 @@ class HealthLevel(IntEnum):
     ERROR = 2
 
 
+#: Health's counters: u64 on the wire, saturating (never wrapping) at U64_MAX.
+_HEALTH_COUNTERS = ("received", "sent", "rejected", "dropped", "rejected_sender", "silent", "frozen")
+
+
 @dataclass(frozen=True)
 class Health(FixedMessage):
     """A process's periodic health: level, counters and its main-loop rate.
 
-    ``seq`` and the four counters saturate at U64_MAX (and 0): a process whose counters outgrow the
+    ``seq`` and the counters saturate at U64_MAX (and 0): a process whose counters outgrow the
     wire reports U64_MAX instead of failing to encode its health (two tracks with seq 2**64 - 1 once
-    made the servo's "dropped" 2**65 and Health.encode raise struct.error: exit 1)."""
+    made the servo's "dropped" 2**65 and Health.encode raise struct.error: exit 1).
+
+    Version 2 added three counters, 0 where a process has none of them (issue 17): ``rejected_sender``
+    (messages refused for their sender alone: the driver's commands from a session that does not hold
+    the servo role, or with none holding it; part of ``rejected``), ``silent`` and ``frozen`` (episodes
+    in which what the process depends on fell silent or froze: the driver's base sending no feedback
+    while commanded, its odometry unchanged while the wheels are commanded). A version 1 payload
+    (recordings made before) still decodes, with those three 0."""
 
     KIND: ClassVar[MessageType] = MessageType.HEALTH
-    VERSION: ClassVar[int] = 1
-    BODY: ClassVar[struct.Struct] = struct.Struct("<qQB15sQQQQd")
+    VERSION: ClassVar[int] = 2
+    BODY: ClassVar[struct.Struct] = struct.Struct("<qQB15sQQQQdQQQ")
+    #: the body of version 1: the same fields up to ``rate_hz``
+    BODY_V1: ClassVar[struct.Struct] = struct.Struct("<qQB15sQQQQd")
 
     stamp_ns: int
     seq: int
@@ -401,9 +414,12 @@ class Health(FixedMessage):
     rejected: int
     dropped: int
     rate_hz: float
+    rejected_sender: int = 0
+    silent: int = 0
+    frozen: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("seq", "received", "sent", "rejected", "dropped"):
+        for name in ("seq", *_HEALTH_COUNTERS):
             value = getattr(self, name)
             if not 0 <= value <= U64_MAX:
                 object.__setattr__(self, name, saturate_u64(value))
@@ -413,6 +429,16 @@ class Health(FixedMessage):
             raise MessageError(f"Health: level {self.level} is not a HealthLevel")
         _check_finite("Health", rate_hz=self.rate_hz)
         _check_stamp("Health", stamp_ns=self.stamp_ns)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
+        """Version 2, or version 1 (its counters that version 2 added are 0)."""
+        if len(payload) >= _HEADER.size and _HEADER.unpack_from(payload) == (cls.KIND, 1):
+            _check_size(payload, _HEADER.size + cls.BODY_V1.size, cls.__name__)
+            msg = cls(*cls.BODY_V1.unpack_from(payload, _HEADER.size))
+            msg.check()
+            return msg
+        return super().decode(payload)
 
     @property
     def process_name(self) -> str:
