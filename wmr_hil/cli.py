@@ -30,6 +30,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "teach": ("wmr_hil.nodes.teach", "record the desired image at the goal pose"),
     "record": ("wmr_hil.nodes.record", "record a robot's topics to MCAP"),
     "replay": ("wmr_hil.nodes.replay", "replay or check a recorded MCAP run"),
+    "view": ("wmr_hil.nodes.view", "a Foxglove live view of a robot (WebSocket): image, points, paths, plots, health"),
     "calibrate": ("wmr_hil.nodes.calibrate", "camera intrinsics from chessboard / ChArUco images"),
     "target": ("wmr_hil.nodes.target", "a printable target (SVG at 1:1 + board file); --check a photo of the print"),
     "bench": ("wmr_hil.nodes.bench", "benchmarks and the CAN bench test"),

@@ -79,9 +79,14 @@ def test_bench_on_vcan0_with_candump(tmp_path, protocol: str) -> None:
     lines: list[str] = []
     # The VM is emulated and shares a loaded host: frame content, order and limits are judged, a missed
     # rate or latency is reported (LATE) but is not what this test is about.
-    status = run_can_bench(
-        "socketcan:vcan0", keep=str(tmp_path), printer=lines.append, protocol=protocol, judge_timing=False
-    )
+    try:
+        status = run_can_bench(
+            "socketcan:vcan0", keep=str(tmp_path), printer=lines.append, protocol=protocol, judge_timing=False
+        )
+    finally:  # the VM's files vanish with it: the processes' logs go into the test's output
+        for log in sorted(tmp_path.glob("*.log")):
+            if log.name != "candump.log":
+                print(f"--- {log.name}\n" + "\n".join(log.read_text(errors="replace").splitlines()[-15:]))
     print("\n".join(lines))
     assert status == 0, "\n".join(lines)
     assert "observer: candump" in lines[0]

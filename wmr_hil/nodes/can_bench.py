@@ -218,21 +218,22 @@ def parse_candump_log(path: Path) -> list[WireFrame]:
 STARTUP_TIMEOUT = 90.0
 
 
-def _open_when_up(settings: ZenohSettings) -> Any:
-    """A session to the bench's router, retrying while the router process starts."""
+def _open_when_up(run: BenchRun, settings: ZenohSettings) -> Any:
+    """A session to the bench's router, retrying while the router process starts (not after it died)."""
     deadline = time.monotonic() + STARTUP_TIMEOUT
     while True:
         try:
             return open_session(settings)
-        except WmrError:
-            if time.monotonic() > deadline:
-                raise
+        except WmrError as exc:
+            dead = _exited(run)
+            if dead or time.monotonic() > deadline:
+                raise RuntimeError(f"{exc}; exited at start-up: {dead or 'none'}") from exc
             time.sleep(0.2)
 
 
 def _publish_profile(run: BenchRun, odometry: list[Odometry]) -> dict[str, tuple[float, float]]:
     """Drive the profile through Zenoh; returns each phase's (start, end) wall time."""
-    session = _open_when_up(ZenohSettings(connect=(run.endpoint,)))
+    session = _open_when_up(run, ZenohSettings(connect=(run.endpoint,)))
     phases: dict[str, tuple[float, float]] = {}
     try:
 

@@ -1,0 +1,311 @@
+"""wmr-hil view: its conversions, its settings, its layout, and the process itself served to a
+WebSocket client speaking the Foxglove WebSocket protocol while synthetic messages flow on loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.conftest import free_tcp_port
+from wmr_hil import topics
+from wmr_hil.config import dump_toml
+from wmr_hil.errors import ConfigError
+from wmr_hil.geometry.planar import q_from_pose
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.messages import (
+    Health,
+    ImageMsg,
+    Odometry,
+    PointTracks,
+    ServoState,
+    TruePose,
+    VelocityCommand,
+)
+from wmr_hil.nodes import view
+from wmr_hil.transport import ZenohSettings, open_session
+
+pytest.importorskip("foxglove", reason="foxglove-sdk is the view's extra: pip install 'wmr-hil[view]'")
+websockets = pytest.importorskip("websockets", reason="the test's WebSocket client: pip install 'wmr-hil[view]'")
+
+ROBOT = "wmr1"
+#: What the client offers: foxglove-sdk 0.30 serves the protocol as "foxglove.sdk.v1" and refuses a
+#: handshake offering only "foxglove.websocket.v1", the protocol's first name (measured here).
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+#: Liveness bound of the whole exchange (a loaded host), never a performance claim.
+WAIT_S = 60.0
+TARGET = [[2.0, -0.3, 0.2], [2.0, 0.3, 0.2], [2.0, 0.3, -0.2], [2.0, -0.3, -0.2]]
+
+
+def test_estimated_pose_inverts_eq_18() -> None:
+    """e_t = q = -R(theta) p (eq. 18); the servo sends e_t/x_i*: the view's pose is p again."""
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        x, y, theta = rng.uniform(-2, 0), rng.uniform(-1, 1), rng.uniform(-3, 3)
+        x_star = rng.uniform(0.5, 3)
+        q = q_from_pose(x, y, theta)
+        state = ServoState(1, 1, 1, 1, 1, True, 4, 0, 0.0, theta, q[0] / x_star, q[1] / x_star, 1, 0, 0, 1, 1, 0)
+        pose = view.estimated_pose(state, x_star)
+        assert pose is not None and (pose.x, pose.y, pose.theta) == pytest.approx((x, y, theta), abs=1e-12)
+    no_estimate = ServoState(1, 1, 1, 0, 0, False, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert view.estimated_pose(no_estimate, 1.0) is None
+
+
+def test_true_errors_are_q_and_the_wrapped_heading() -> None:
+    msg = TruePose(1, 1, -1.2, 0.3, 2 * math.pi + 0.1)
+    q = q_from_pose(msg.x, msg.y, msg.theta)
+    errors = view.true_errors(msg)
+    assert (errors["e_tx"], errors["e_ty"]) == pytest.approx((q[0], q[1]))
+    assert errors["e_t_norm"] == pytest.approx(math.hypot(q[0], q[1]))
+    assert errors["e_o"] == pytest.approx(0.1)
+
+
+def test_odometry_is_drawn_from_the_start_pose() -> None:
+    start = Pose2D(-1.0, 0.5, math.pi / 2)
+    # 1 m forward from a start facing +Y ends 1 m further along +Y
+    pose = view.compose(start, Pose2D(1.0, 0.0, 0.1))
+    assert (pose.x, pose.y, pose.theta) == pytest.approx((-1.0, 1.5, math.pi / 2 + 0.1))
+
+
+def test_a_path_keeps_the_newest_poses_that_moved() -> None:
+    trace = view.PathTrace(3)
+    for k in range(10):
+        trace.add(Pose2D(0.001 * (k % 2), 0.0, 0.0))  # 1 mm jitter: below PATH_STEP_M
+    assert len(trace.poses) == 1
+    for k in range(5):
+        trace.add(Pose2D(0.1 * k, 0.0, 0.0))
+    assert [p.x for p in trace.poses] == pytest.approx([0.2, 0.3, 0.4])
+
+
+def test_settings_refuse_a_host_beyond_loopback_unless_allowed() -> None:
+    with pytest.raises(ConfigError, match=r"\[view\] host"):
+        view.ViewSettings(host="0.0.0.0")
+    assert view.ViewSettings(host="0.0.0.0", allow_remote=True).host == "0.0.0.0"
+    for bad in ({"port": 70000}, {"image_rate": 0.0}, {"path_length": 1}, {"x_star": -1.0}):
+        with pytest.raises(ConfigError, match=r"\[view\] " + next(iter(bad))):
+            view.ViewSettings(**bad)
+
+
+def test_the_layout_shows_the_views_channels(tmp_path: Path) -> None:
+    """Every topic the shipped layout names is one the view serves, and the panels cover the image,
+    its annotations, the 3D paths and scene, the plots of the errors and the command, and the health."""
+    text = view.layout_text()
+    layout = json.loads(text)
+    served = {spec.topic for spec in view.CHANNELS.values()}
+    named: set[str] = set()
+
+    def walk(node: Any) -> None:
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if isinstance(key, str) and key.startswith("/"):
+                    named.add(key)
+                walk(value)
+        elif isinstance(node, list):
+            for item in node:
+                walk(item)
+        elif isinstance(node, str) and node.startswith("/"):
+            named.add(node.split(".", 1)[0])
+
+    walk(layout["configById"])
+    assert named <= served, named - served
+    # the 3D panel reads every FrameTransform it is sent, named or not
+    assert served - named == {view.CHANNELS["tf"].topic}, "a channel no panel shows"
+    assert set(layout["configById"]) >= {"Image!camera", "3D!world", "Plot!errors", "Plot!command"}
+    out = tmp_path / "layout.json"
+    done = subprocess.run(
+        [sys.executable, "-m", "wmr_hil.cli", "view", "--layout-out", str(out)], capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr
+    assert out.read_text() == text
+
+
+def test_bad_view_settings_exit_2_naming_the_key(tmp_path: Path) -> None:
+    for table, says in (({"host": "0.0.0.0"}, "[view] host"), ({"portt": 1}, "[view] has unknown keys ['portt']")):
+        config = tmp_path / "bad.toml"
+        config.write_text(dump_toml({"view": table}))
+        done = subprocess.run(
+            [sys.executable, "-m", "wmr_hil.cli", "view", "--config", str(config)],
+            capture_output=True,
+            text=True,
+            timeout=WAIT_S,
+        )
+        assert done.returncode == 2, done.stderr
+        assert says in done.stderr and "Traceback" not in done.stderr
+
+
+async def _collect(port: int, want: set[str], deadline: float) -> tuple[str, dict[str, str], dict[str, bytes]]:
+    """Subscribe to every advertised channel; the negotiated subprotocol, each topic's schema name and
+    its first message's payload, until each topic of ``want`` has one or ``deadline``."""
+    uri = f"ws://127.0.0.1:{port}"
+    while True:  # the server starts a moment after the process does
+        try:
+            ws = await websockets.connect(uri, subprotocols=SUBPROTOCOLS, compression=None, proxy=None)
+            break
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.2)
+    schemas: dict[str, str] = {}
+    by_subscription: dict[int, str] = {}
+    first: dict[str, bytes] = {}
+    async with ws:
+        while set(first) < want and time.monotonic() < deadline:
+            try:
+                msg = await asyncio.wait_for(ws.recv(), max(0.1, deadline - time.monotonic()))
+            except TimeoutError:
+                break
+            if isinstance(msg, str):
+                op = json.loads(msg)
+                if op["op"] == "advertise":
+                    subscriptions = []
+                    for channel in op["channels"]:
+                        schemas[channel["topic"]] = channel["schemaName"]
+                        sub_id = len(by_subscription) + 1
+                        by_subscription[sub_id] = channel["topic"]
+                        subscriptions.append({"id": sub_id, "channelId": channel["id"]})
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+                continue
+            opcode, sub_id, _log_time = struct.unpack_from("<BIQ", msg)
+            assert opcode == 1  # Message Data
+            first.setdefault(by_subscription[sub_id], bytes(msg[13:]))
+        return ws.subprotocol or "", schemas, first
+
+
+class _Robot:
+    """Synthetic messages on every topic the view reads, as the stack would send them (20 Hz),
+    images only while somebody subscribes to them (as the camera does), and a camera that comes and goes."""
+
+    def __init__(self, settings: ZenohSettings) -> None:
+        self.settings = settings
+        self.stop = threading.Event()
+        self.image_subscribed: list[bool] = []
+        self.thread = threading.Thread(target=self.run, daemon=True)
+
+    def run(self) -> None:
+        with open_session(self.settings) as s:
+            image_pub = s.declare_publisher(topics.image(ROBOT))
+            seq, token = 0, None
+            while not self.stop.wait(0.05):
+                seq += 1
+                now = time.time_ns()
+                uv = np.array([[100.0 + seq % 5, 50.0], [120.0, 50.0], [120.0, 70.0]])
+                s.put(topics.tracks(ROBOT), PointTracks(now, seq, 0, (0, 1, 2), uv).encode())
+                watched = image_pub.matching_status.matching
+                self.image_subscribed.append(watched)
+                if watched:
+                    image_pub.put(ImageMsg(now, seq, 0, 160, 120, bytes(160 * 120)).encode())
+                x = -1.0 + 0.01 * seq
+                q = q_from_pose(x, 0.1, 0.05)
+                state = ServoState(
+                    now, seq, now, 1, 1, True, 3, 0, 0.05 * seq, 0.05, q[0] / 2, q[1] / 2, 1, 0, 0, 1, 1, 0
+                )
+                s.put(topics.servo_state(ROBOT), state.encode())
+                s.put(topics.cmd_vel(ROBOT), VelocityCommand(now, seq, 0.2, -0.1, now, seq).encode())
+                s.put(topics.odometry(ROBOT), Odometry(now, seq, 0.01 * seq, 0.0, 0.0, 0.2, 0.0).encode())
+                s.put(topics.true_pose(ROBOT), TruePose(now, seq, x, 0.1, 0.05).encode())
+                s.put(topics.health(ROBOT, "servo"), Health(now, seq, 0, b"servo", seq, seq, 0, 0, 20.0).encode())
+                if seq % 10 == 0:  # a camera that comes and goes: the view logs it on /log
+                    if token is None:
+                        token = s.liveliness().declare_token(topics.alive(ROBOT, "camera"))
+                    else:
+                        token.undeclare()
+                        token = None
+            if token is not None:
+                token.undeclare()
+
+
+def test_the_view_serves_every_channel_to_a_foxglove_client(tmp_path: Path, zenoh_router: ZenohSettings) -> None:
+    port = free_tcp_port()
+    config = tmp_path / "view.toml"
+    config.write_text(
+        dump_toml(
+            {
+                "robot": {"name": ROBOT},
+                "zenoh": {"connect": list(zenoh_router.connect)},
+                "camera": {"fx": 160.0, "fy": 160.0, "cx": 80.0, "cy": 60.0, "width": 160, "height": 120},
+                "target": {"points": TARGET},
+                "start": {"x": -1.0, "y": 0.1, "theta": 0.0},
+                "view": {"port": port, "image_rate": 20.0, "path_rate": 5.0},
+            }
+        )
+    )
+    robot = _Robot(zenoh_router)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "wmr_hil.cli", "view", "--config", str(config)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    robot.thread.start()
+    try:
+        deadline = time.monotonic() + WAIT_S
+        # before any client: the view does not subscribe to the images, so the camera would send none
+        while len(robot.image_subscribed) < 20 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert robot.image_subscribed and not any(robot.image_subscribed)
+        want = {spec.topic for spec in view.CHANNELS.values()}
+        subprotocol, schemas, first = asyncio.run(_collect(port, want, deadline))
+    finally:
+        robot.stop.set()
+        robot.thread.join(10)
+        proc.terminate()
+        out, _ = proc.communicate(timeout=WAIT_S)
+    assert subprotocol in SUBPROTOCOLS
+    assert {name: schemas.get(spec.topic) for name, spec in view.CHANNELS.items()} == {
+        name: spec.schema for name, spec in view.CHANNELS.items()
+    }, out
+    assert set(first) == want, f"no message on {sorted(want - set(first))}\n{out}"
+    assert any(robot.image_subscribed), "the camera's images were never subscribed to while a client watched"
+    assert proc.returncode == 0, out
+    servo = json.loads(first["/servo/state"])
+    assert servo["mode"] == "RUNNING" and servo["e_tx"] == pytest.approx(servo["e_tx"])
+    command = json.loads(first["/servo/cmd_vel"])
+    assert (command["v_c"], command["w_c"]) == (0.2, -0.1)
+    health = json.loads(first["/health"])
+    assert "servo" in health["processes"]
+    image = _protobuf_fields(first["/camera/image"])
+    assert {160, 120} <= set(image.values()) and b"mono8" in image.values() and bytes(160 * 120) in image.values()
+
+
+def _protobuf_fields(payload: bytes) -> dict[int, int | bytes]:
+    """The top-level fields of a protobuf message (varints, fixed32 and length-delimited ones), by number:
+    enough to see a foxglove.RawImage's width, height, encoding and data without a protobuf library."""
+    fields: dict[int, int | bytes] = {}
+    i = 0
+
+    def varint() -> int:
+        nonlocal i
+        value = shift = 0
+        while True:
+            byte = payload[i]
+            i += 1
+            value |= (byte & 0x7F) << shift
+            shift += 7
+            if byte < 0x80:
+                return value
+
+    while i < len(payload):
+        key = varint()
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            fields[number] = varint()
+        elif wire == 5:  # fixed32: RawImage's width, height and step
+            fields[number] = int.from_bytes(payload[i : i + 4], "little")
+            i += 4
+        elif wire == 2:
+            n = varint()
+            fields[number] = payload[i : i + n]
+            i += n
+        else:
+            raise AssertionError(f"field {number}: wire type {wire} not expected in a RawImage")
+    return fields

@@ -1,0 +1,948 @@
+"""``wmr-hil view``: a Foxglove live view of one robot, a listener beside the stack, never in its loop.
+
+    wmr-hil view --config deploy/wmr-hil.toml [--port 8765] [--host 127.0.0.1] [--no-image]
+    wmr-hil view --layout-out wmr-hil.foxglove.json     # the Foxglove layout for these channels
+
+It subscribes over Zenoh to the robot's topics and serves them with foxglove-sdk's WebSocket server
+(``foxglove.start_server``, on loopback unless ``[view] allow_remote``): open ``ws://HOST:PORT`` in
+Foxglove and import the layout (``docs/view.md``). Channels (``CHANNELS``):
+
+- ``/camera/image`` (``foxglove.RawImage``, mono8): the camera's frames, at most ``image_rate`` Hz.
+  The camera publishes images only while somebody subscribes (``wmr_hil.nodes.camera``), so the view
+  subscribes to them only while a Foxglove client watches this channel: a view nobody looks at costs
+  the camera nothing. With ``image = false`` (``--no-image``), or while no frame comes, a black canvas
+  of the [camera] size stands in for it, so the annotations still have an image to sit on.
+- ``/camera/annotations`` (``foxglove.ImageAnnotations``): the detected points (green, with their ids),
+  the taught points (magenta, from the teach file or [target] seen from F*) and the image error
+  between each pair (yellow), stamped with the frame's capture stamp like its image.
+- ``/tf`` (``foxglove.FrameTransform``): ``fstar`` (the goal camera frame F*, paper axes: X forward,
+  Y left, Z up) to ``robot_estimate`` (from the servo's e_t/x_i* and theta), ``robot_odometry`` (the
+  driver's dead reckoning from [start]) and, in simulation, ``robot_true`` (the simulated base's).
+- ``/path/estimated``, ``/path/odometry``, ``/path/true`` (``foxglove.PosesInFrame``, in ``fstar``).
+- ``/scene`` (``foxglove.SceneUpdate``): the goal, the target's points and outline, the robots' bodies.
+- ``/servo/state`` and ``/servo/cmd_vel`` (JSON, ``wmr_hil.ServoState``, ``wmr_hil.VelocityCommand``):
+  the errors e_t/x_i* and theta, the mode, v_c and w_c, for Foxglove's Plot panel; ``/sim/errors``
+  (``wmr_hil.TrueErrors``): the true |e_t| and e_o in simulation.
+- ``/health`` (``wmr_hil.Health``, 1 Hz): each process's level, rate, counters and liveliness;
+  ``/log`` (``foxglove.Log``): processes coming and going, servo mode changes.
+
+Why it cannot slow the control path: it is its own process and only subscribes (it publishes nothing
+but its own Health); every callback decodes, converts and hands the message to foxglove-sdk, whose
+server encodes and sends from its own threads, with a bounded backlog per client (oldest dropped);
+images and annotations are throttled; the camera's images flow only while watched. ``bench/view_cost.py``
+measures the camera's and the servo's per-frame cost with and without it.
+
+The estimated pose is p = -R(theta)^T e_t (eq. 18: e_t = q = -R p), with e_t = (e_t/x_i*) x_i*: x_i*
+is O_i's depth in F*, from the [target] points when the config has them (the demo, a bench), else
+``[view] x_star``; without either the estimated path is drawn in units of x_i*.
+
+Exit status: 2 for a bad config or option (naming the table and key), 1 for a failure while running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import importlib.resources
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import zenoh
+from numpy.typing import NDArray
+
+from wmr_hil import sdnotify, topics
+from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
+from wmr_hil.errors import ConfigError
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.messages import (
+    Health,
+    HealthLevel,
+    ImageMsg,
+    NormalSourceCode,
+    Odometry,
+    PointTracks,
+    RejectCounter,
+    ServoModeCode,
+    ServoState,
+    TruePose,
+    VelocityCommand,
+)
+from wmr_hil.nodes.process import DefaultsFormatter, exits_with
+from wmr_hil.runtime import Node
+from wmr_hil.transport import ZenohSettings, is_loopback
+
+log = logging.getLogger("wmr_hil.view")
+
+#: The Foxglove frame of the goal camera F* (the world of every path).
+WORLD = "fstar"
+#: The layout file shipped with the package (deploy/), for ``--layout-out`` and docs/view.md.
+LAYOUT_FILE = "foxglove-layout.json"
+#: s without a camera frame after which the black canvas stands in for it.
+IMAGE_STALE_S = 1.0
+#: A pose joins a path only this far (m) or turned this much (rad) from the last one kept.
+PATH_STEP_M = 0.002
+PATH_STEP_RAD = 0.005
+
+
+class ChannelSpec(NamedTuple):
+    """One Foxglove channel: its topic and the schema name a client sees advertised."""
+
+    topic: str
+    schema: str
+
+
+#: Every channel the view serves, by role; the layout file and the tests read this.
+CHANNELS: dict[str, ChannelSpec] = {
+    "image": ChannelSpec("/camera/image", "foxglove.RawImage"),
+    "annotations": ChannelSpec("/camera/annotations", "foxglove.ImageAnnotations"),
+    "tf": ChannelSpec("/tf", "foxglove.FrameTransform"),
+    "path_estimated": ChannelSpec("/path/estimated", "foxglove.PosesInFrame"),
+    "path_odometry": ChannelSpec("/path/odometry", "foxglove.PosesInFrame"),
+    "path_true": ChannelSpec("/path/true", "foxglove.PosesInFrame"),
+    "scene": ChannelSpec("/scene", "foxglove.SceneUpdate"),
+    "servo_state": ChannelSpec("/servo/state", "wmr_hil.ServoState"),
+    "cmd_vel": ChannelSpec("/servo/cmd_vel", "wmr_hil.VelocityCommand"),
+    "true_errors": ChannelSpec("/sim/errors", "wmr_hil.TrueErrors"),
+    "health": ChannelSpec("/health", "wmr_hil.Health"),
+    "log": ChannelSpec("/log", "foxglove.Log"),
+}
+
+
+@dataclass(frozen=True)
+class ViewSettings:
+    """[view]: where the Foxglove server listens and how much of the streams it forwards."""
+
+    host: str = "127.0.0.1"
+    port: int = 8765  # 0: any free port (logged)
+    #: True lets ``host`` be beyond loopback: the WebSocket has no authentication of its own.
+    allow_remote: bool = False
+    #: Forward the camera's images (the camera then publishes them); False: a black canvas instead.
+    image: bool = True
+    image_rate: float = 10.0  # Hz, at most, of images and annotations to Foxglove
+    pose_rate: float = 30.0  # Hz, at most, of each frame transform
+    path_rate: float = 2.0  # Hz, at most, of each path
+    path_length: int = 5000  # poses kept per path (the oldest go)
+    x_star: float = 0.0  # m, O_i's depth in F*; 0: from the [target] points
+    message_backlog: int = 256  # messages queued per client before the oldest are dropped
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.port <= 65535:
+            raise ConfigError(f"[view] port must be in 0..65535, got {self.port}")
+        if not self.allow_remote and not is_loopback(f"tcp/{self.host}:{self.port}"):
+            raise ConfigError(
+                f"[view] host {self.host!r} is beyond loopback and the Foxglove WebSocket has no authentication: "
+                "set [view] allow_remote = true to serve it there anyway"
+            )
+        for key in ("image_rate", "pose_rate", "path_rate"):
+            value = getattr(self, key)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"[view] {key} must be a finite number of Hz > 0, got {value}")
+        if self.path_length < 2:
+            raise ConfigError(f"[view] path_length must be >= 2, got {self.path_length}")
+        if not (math.isfinite(self.x_star) and self.x_star >= 0):
+            raise ConfigError(f"[view] x_star must be >= 0 m (0: from [target]), got {self.x_star}")
+        if self.message_backlog < 1:
+            raise ConfigError(f"[view] message_backlog must be >= 1, got {self.message_backlog}")
+
+
+# --- pure conversions -------------------------------------------------------------------------
+
+
+def estimated_pose(state: ServoState, x_star: float) -> Pose2D | None:
+    """The robot's pose in F* from the servo's estimate: p = -R(theta)^T e_t (eq. 18, e_t = q = -R p,
+    R of eq. 6), e_t = (e_tx, e_ty) x_i*. None without an estimate."""
+    if not state.has_estimate:
+        return None
+    c, s = math.cos(state.theta), math.sin(state.theta)
+    e_x, e_y = state.e_tx * x_star, state.e_ty * x_star
+    return Pose2D(-(c * e_x - s * e_y), -(s * e_x + c * e_y), state.theta)
+
+
+def compose(a: Pose2D, b: Pose2D) -> Pose2D:
+    """Pose ``b`` (given in the frame at ``a``) in ``a``'s frame: the odometry, which starts at 0, from [start]."""
+    c, s = math.cos(a.theta), math.sin(a.theta)
+    return Pose2D(a.x + c * b.x - s * b.y, a.y + s * b.x + c * b.y, a.theta + b.theta)
+
+
+def true_errors(pose: TruePose) -> dict[str, float]:
+    """The true errors of a simulated pose: e_t = q = -R p (eq. 18), |e_t|, and e_o = theta wrapped."""
+    c, s = math.cos(pose.theta), math.sin(pose.theta)
+    e_x, e_y = -(c * pose.x + s * pose.y), -(-s * pose.x + c * pose.y)
+    e_o = (pose.theta + math.pi) % (2 * math.pi) - math.pi
+    return {"e_tx": e_x, "e_ty": e_y, "e_t_norm": math.hypot(e_x, e_y), "e_o": e_o, "x": pose.x, "y": pose.y}
+
+
+def servo_state_json(state: ServoState) -> dict[str, Any]:
+    """The servo's state as the plot-able object of ``/servo/state``."""
+    return {
+        "t": state.t,
+        "seq": state.seq,
+        "mode": ServoModeCode(state.mode).name,
+        "mode_code": state.mode,
+        "has_estimate": state.has_estimate,
+        "n_points": state.n_points,
+        "point": state.point,
+        "theta": state.theta,
+        "e_tx": state.e_tx,
+        "e_ty": state.e_ty,
+        "e_t_norm": math.hypot(state.e_tx, state.e_ty),
+        "n_star": [state.n_x, state.n_y, state.n_z],
+        "normal_source": NormalSourceCode(state.normal_source).name,
+        "depth_ratio": state.depth_ratio,
+        "depth_ratio_eq15": state.depth_ratio_eq15,
+        "disagreement": state.disagreement,
+        "frame_to_state_ms": (state.stamp_ns - state.frame_stamp_ns) / 1e6,
+    }
+
+
+def command_json(cmd: VelocityCommand) -> dict[str, Any]:
+    """A velocity command as ``/servo/cmd_vel``: v_c, w_c and the frame it answers."""
+    latency = (cmd.stamp_ns - cmd.frame_stamp_ns) / 1e6 if cmd.frame_stamp_ns else None
+    return {"v_c": cmd.v_c, "w_c": cmd.w_c, "seq": cmd.seq, "frame_seq": cmd.frame_seq, "frame_to_command_ms": latency}
+
+
+def _object_schema(title: str, **properties: str) -> dict[str, Any]:
+    """A JSON schema of an object whose fields are of the given JSON types (what Foxglove's panels list)."""
+    return {"type": "object", "title": title, "properties": {k: {"type": v} for k, v in properties.items()}}
+
+
+JSON_SCHEMAS: dict[str, dict[str, Any]] = {
+    "servo_state": _object_schema(
+        "wmr_hil.ServoState",
+        t="number",
+        seq="integer",
+        mode="string",
+        mode_code="integer",
+        has_estimate="boolean",
+        n_points="integer",
+        point="integer",
+        theta="number",
+        e_tx="number",
+        e_ty="number",
+        e_t_norm="number",
+        n_star="array",
+        normal_source="string",
+        depth_ratio="number",
+        depth_ratio_eq15="number",
+        disagreement="number",
+        frame_to_state_ms="number",
+    ),
+    "cmd_vel": _object_schema(
+        "wmr_hil.VelocityCommand",
+        v_c="number",
+        w_c="number",
+        seq="integer",
+        frame_seq="integer",
+        frame_to_command_ms="number",
+    ),
+    "true_errors": _object_schema(
+        "wmr_hil.TrueErrors", e_tx="number", e_ty="number", e_t_norm="number", e_o="number", x="number", y="number"
+    ),
+    "health": _object_schema("wmr_hil.Health", processes="object", alive="array"),
+}
+
+
+class Throttle:
+    """At most ``rate_hz`` yeses a second: ``ready(now)`` is True when 1/rate has passed since the last."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period = 1.0 / rate_hz
+        self._last = -math.inf
+
+    def ready(self, now: float) -> bool:
+        if now - self._last < self.period:
+            return False
+        self._last = now
+        return True
+
+
+class PathTrace:
+    """The newest ``length`` poses of one path, a pose kept only once it moved PATH_STEP_M or turned PATH_STEP_RAD."""
+
+    def __init__(self, length: int) -> None:
+        self.poses: collections.deque[Pose2D] = collections.deque(maxlen=length)
+        self.changed = False
+
+    def add(self, pose: Pose2D) -> None:
+        if self.poses:
+            last = self.poses[-1]
+            if (
+                math.hypot(pose.x - last.x, pose.y - last.y) < PATH_STEP_M
+                and abs(pose.theta - last.theta) < PATH_STEP_RAD
+            ):
+                return
+        self.poses.append(pose)
+        self.changed = True
+
+
+def target_depths(data: Mapping[str, Any]) -> dict[int, float]:
+    """x_i* by point id from the config's [target] points (F*, paper frame: x forward), ids as the
+    camera gives them (``GrabberSettings.target_point_ids``); empty without [target] points."""
+    from wmr_hil.drivers.camera import grabber_settings
+
+    points = np.asarray(data.get("target", {}).get("points", []), dtype=float).reshape(-1, 3)
+    if points.shape[0] == 0:
+        return {}
+    ids = grabber_settings(data).target_point_ids(points.shape[0])
+    return {int(i): float(p[0]) for i, p in zip(ids, points, strict=True)}
+
+
+def taught_points(data: Mapping[str, Any]) -> tuple[tuple[int, ...], NDArray[np.float64]]:
+    """The taught image the annotations show: the [servo] teach file's, else [target] seen from F*."""
+    from wmr_hil.teach import load_teach
+
+    teach_file = data.get("servo", {}).get("teach_file", "")
+    if teach_file and Path(teach_file).is_file():
+        teach = load_teach(teach_file)
+        return tuple(teach.ids), np.asarray(teach.uv, dtype=float)
+    if data.get("target", {}).get("points"):
+        from wmr_hil.drivers.camera import grabber_settings
+        from wmr_hil.nodes.camera import nominal_image, scene_from_config
+
+        scene = scene_from_config(dict(data))
+        return nominal_image(scene, point_ids=grabber_settings(data).target_point_ids(scene.points_star.shape[0]))
+    return (), np.empty((0, 2))
+
+
+# --- the Foxglove side ------------------------------------------------------------------------
+
+
+class FoxgloveChannels:
+    """The view's foxglove-sdk channels, in a Context of their own (no global state), and its server."""
+
+    def __init__(self, settings: ViewSettings, robot: str) -> None:
+        import foxglove
+        from foxglove import channels as fc
+        from foxglove.channel import Channel
+
+        self.context = foxglove.Context()
+        ctx = self.context
+        meta = {"robot": robot}
+        self.image = fc.RawImageChannel(CHANNELS["image"].topic, context=ctx, metadata=meta)
+        self.annotations = fc.ImageAnnotationsChannel(CHANNELS["annotations"].topic, context=ctx, metadata=meta)
+        self.tf = fc.FrameTransformChannel(CHANNELS["tf"].topic, context=ctx, metadata=meta)
+        self.paths = {
+            name: fc.PosesInFrameChannel(CHANNELS[f"path_{name}"].topic, context=ctx, metadata=meta)
+            for name in ("estimated", "odometry", "true")
+        }
+        self.scene = fc.SceneUpdateChannel(CHANNELS["scene"].topic, context=ctx, metadata=meta)
+        self.json = {
+            name: Channel(CHANNELS[name].topic, schema=schema, context=ctx, metadata=meta)
+            for name, schema in JSON_SCHEMAS.items()
+        }
+        self.log = fc.LogChannel(CHANNELS["log"].topic, context=ctx, metadata=meta)
+        #: Set while at least one client subscribes to the image channel.
+        self.image_watched = threading.Event()
+        image_topic, watched = CHANNELS["image"].topic, self.image_watched
+        watchers: set[int] = set()
+        lock = threading.Lock()
+
+        class Listener:
+            """Who watches the image: the view subscribes to the camera's frames only while somebody does."""
+
+            def on_subscribe(self, client: Any, channel: Any) -> None:
+                if channel.topic == image_topic:
+                    with lock:
+                        watchers.add(client.id)
+                        watched.set()
+
+            def on_unsubscribe(self, client: Any, channel: Any) -> None:
+                if channel.topic == image_topic:
+                    with lock:
+                        watchers.discard(client.id)
+                        if not watchers:
+                            watched.clear()
+
+        self.server = foxglove.start_server(
+            name=f"wmr-hil view {robot}",
+            host=settings.host,
+            port=settings.port,
+            context=ctx,
+            server_listener=Listener(),
+            message_backlog_size=settings.message_backlog,
+        )
+
+    @property
+    def port(self) -> int:
+        return int(self.server.port)
+
+    def close(self) -> None:
+        self.server.stop()
+
+
+def _stamp(ns: int) -> Any:
+    from foxglove.messages import Timestamp
+
+    return Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+
+def _yaw(theta: float) -> Any:
+    from foxglove.messages import Quaternion
+
+    return Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2))
+
+
+def _pose3(pose: Pose2D, z: float = 0.0) -> Any:
+    from foxglove.messages import Pose, Vector3
+
+    return Pose(position=Vector3(x=pose.x, y=pose.y, z=z), orientation=_yaw(pose.theta))
+
+
+def _color(r: float, g: float, b: float, a: float = 1.0) -> Any:
+    from foxglove.messages import Color
+
+    return Color(r=r, g=g, b=b, a=a)
+
+
+DETECTED = (0.1, 0.9, 0.2)
+TAUGHT = (0.9, 0.2, 0.9)
+ERROR = (1.0, 0.85, 0.1)
+#: Each robot frame's body colour in the scene.
+BODIES = {"robot_estimate": (0.2, 0.5, 1.0), "robot_odometry": (0.6, 0.6, 0.6), "robot_true": (0.1, 0.8, 0.3)}
+
+
+def image_annotations(
+    stamp_ns: int, ids: tuple[int, ...], uv: NDArray[np.float64], taught: tuple[tuple[int, ...], NDArray[np.float64]]
+) -> Any:
+    """The detected points, the taught ones and the image error between each pair, as ImageAnnotations."""
+    from foxglove.messages import (
+        CircleAnnotation,
+        ImageAnnotations,
+        Point2,
+        PointsAnnotation,
+        PointsAnnotationType,
+        TextAnnotation,
+    )
+
+    ts = _stamp(stamp_ns)
+    taught_ids, taught_uv = taught
+    circles = [
+        CircleAnnotation(
+            timestamp=ts,
+            position=Point2(x=float(u), y=float(v)),
+            diameter=16.0,
+            thickness=2.0,
+            outline_color=_color(*TAUGHT),
+            fill_color=_color(*TAUGHT, 0.0),
+        )
+        for u, v in taught_uv
+    ]
+    circles += [
+        CircleAnnotation(
+            timestamp=ts,
+            position=Point2(x=float(u), y=float(v)),
+            diameter=8.0,
+            thickness=2.0,
+            outline_color=_color(*DETECTED),
+            fill_color=_color(*DETECTED, 0.5),
+        )
+        for u, v in uv
+    ]
+    texts = [
+        TextAnnotation(
+            timestamp=ts,
+            position=Point2(x=float(u) + 8.0, y=float(v) - 8.0),
+            text=str(i),
+            font_size=14.0,
+            text_color=_color(*DETECTED),
+            background_color=_color(0.0, 0.0, 0.0, 0.5),
+        )
+        for i, (u, v) in zip(ids, uv, strict=True)
+    ]
+    where = {i: k for k, i in enumerate(taught_ids)}
+    pairs = [
+        Point2(x=float(p[0]), y=float(p[1]))
+        for i, (u, v) in zip(ids, uv, strict=True)
+        if i in where
+        for p in (taught_uv[where[i]], (u, v))
+    ]
+    points = []
+    if pairs:
+        points.append(
+            PointsAnnotation(
+                timestamp=ts,
+                type=PointsAnnotationType.LineList,
+                points=pairs,
+                outline_color=_color(*ERROR),
+                thickness=1.5,
+            )
+        )
+    return ImageAnnotations(circles=circles, points=points, texts=texts)
+
+
+def scene_update(target: NDArray[np.float64], robot_frames: tuple[str, ...]) -> Any:
+    """The goal (an arrow along X at F*'s origin), the target's points and outline, and a body per robot frame."""
+    from foxglove.messages import (
+        ArrowPrimitive,
+        CubePrimitive,
+        LinePrimitive,
+        LinePrimitiveLineType,
+        Point3,
+        Pose,
+        Quaternion,
+        SceneEntity,
+        SceneUpdate,
+        SpherePrimitive,
+        TextPrimitive,
+        Vector3,
+    )
+
+    origin = Pose2D(0.0, 0.0, 0.0)
+    entities = [
+        SceneEntity(
+            frame_id=WORLD,
+            id="goal",
+            arrows=[
+                ArrowPrimitive(
+                    pose=_pose3(origin),
+                    shaft_length=0.25,
+                    shaft_diameter=0.02,
+                    head_length=0.08,
+                    head_diameter=0.05,
+                    color=_color(*TAUGHT),
+                )
+            ],
+            texts=[
+                TextPrimitive(
+                    pose=_pose3(origin, 0.12),
+                    billboard=True,
+                    font_size=14.0,
+                    scale_invariant=True,
+                    color=_color(*TAUGHT),
+                    text="goal",
+                )
+            ],
+        )
+    ]
+    if target.shape[0]:
+        identity = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+        spheres = [
+            SpherePrimitive(
+                pose=Pose(position=Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])), orientation=identity),
+                size=Vector3(x=0.04, y=0.04, z=0.04),
+                color=_color(1.0, 1.0, 1.0),
+            )
+            for p in target
+        ]
+        outline = [Point3(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in (*target, target[0])]
+        entities.append(
+            SceneEntity(
+                frame_id=WORLD,
+                id="target",
+                spheres=spheres,
+                lines=[
+                    LinePrimitive(
+                        type=LinePrimitiveLineType.LineStrip,
+                        pose=_pose3(origin),
+                        thickness=0.01,
+                        points=outline,
+                        color=_color(1.0, 1.0, 1.0, 0.6),
+                    )
+                ],
+            )
+        )
+    for frame in robot_frames:
+        entities.append(
+            SceneEntity(
+                frame_id=frame,
+                id=f"body/{frame}",
+                frame_locked=True,
+                cubes=[
+                    CubePrimitive(
+                        pose=_pose3(origin, 0.05), size=Vector3(x=0.3, y=0.2, z=0.1), color=_color(*BODIES[frame], 0.5)
+                    )
+                ],
+                arrows=[
+                    ArrowPrimitive(
+                        pose=_pose3(origin, 0.12),
+                        shaft_length=0.15,
+                        shaft_diameter=0.01,
+                        head_length=0.05,
+                        head_diameter=0.03,
+                        color=_color(*BODIES[frame]),
+                    )
+                ],
+            )
+        )
+    return SceneUpdate(entities=entities)
+
+
+def poses_in_frame(stamp_ns: int, poses: collections.abc.Iterable[Pose2D]) -> Any:
+    from foxglove.messages import PosesInFrame
+
+    return PosesInFrame(timestamp=_stamp(stamp_ns), frame_id=WORLD, poses=[_pose3(p) for p in poses])
+
+
+def frame_transform(stamp_ns: int, child: str, pose: Pose2D) -> Any:
+    from foxglove.messages import FrameTransform, Vector3
+
+    return FrameTransform(
+        timestamp=_stamp(stamp_ns),
+        parent_frame_id=WORLD,
+        child_frame_id=child,
+        translation=Vector3(x=pose.x, y=pose.y, z=0.0),
+        rotation=_yaw(pose.theta),
+    )
+
+
+# --- the process ------------------------------------------------------------------------------
+
+
+@dataclass
+class ProcessSeen:
+    """What the view knows of one process: its newest Health, when it came, and its liveliness."""
+
+    health: Health | None = None
+    received: float = 0.0  # monotonic s of the newest Health
+    alive: bool = False
+
+
+class LiveView:
+    """The Zenoh callbacks -> Foxglove messages. Callbacks run in Zenoh's threads; the state they
+    share with ``tick`` (the main loop's 1 Hz work) is behind ``_lock``."""
+
+    def __init__(
+        self,
+        fox: FoxgloveChannels,
+        settings: ViewSettings,
+        camera_size: tuple[int, int],
+        taught: tuple[tuple[int, ...], NDArray[np.float64]],
+        target: NDArray[np.float64],
+        depths: Mapping[int, float],
+        start: Pose2D,
+    ) -> None:
+        self.fox = fox
+        self.settings = settings
+        self.taught = taught
+        self.target = target
+        self.depths = dict(depths)
+        self.start = start
+        self.rejects = RejectCounter(log)
+        self.received = 0
+        self._lock = threading.Lock()
+        self._canvas = bytes(camera_size[0] * camera_size[1])
+        self._canvas_size = camera_size
+        self._annotations = Throttle(settings.image_rate)
+        self._wanted_seq: int | None = None  # the frame whose image goes out with its annotations
+        self._last_image = -math.inf
+        self._pose_throttles = {frame: Throttle(settings.pose_rate) for frame in BODIES}
+        self._path_throttle = Throttle(settings.path_rate)
+        self.paths = {name: PathTrace(settings.path_length) for name in ("estimated", "odometry", "true")}
+        self.processes: dict[str, ProcessSeen] = {}
+        self._robot_frames: set[str] = set()
+        self._mode: int | None = None
+        self._warned_scale = False
+
+    def _decode(self, cls: type, sample: zenoh.Sample) -> Any:
+        self.received += 1
+        return self.rejects.decode(cls, sample.payload.to_bytes(), str(sample.key_expr))
+
+    # Zenoh callbacks
+
+    def on_tracks(self, sample: zenoh.Sample) -> None:
+        msg: PointTracks | None = self._decode(PointTracks, sample)
+        if msg is None or not self._annotations.ready(time.monotonic()):
+            return
+        self.fox.annotations.log(image_annotations(msg.stamp_ns, msg.ids, msg.uv, self.taught), log_time=msg.stamp_ns)
+        stale = time.monotonic() - self._last_image > IMAGE_STALE_S
+        if self.settings.image and not stale:
+            self._wanted_seq = msg.seq  # its image follows: sent with the same stamp
+        else:
+            self._log_image(msg.stamp_ns, *self._canvas_size, self._canvas)
+
+    def on_image(self, sample: zenoh.Sample) -> None:
+        msg: ImageMsg | None = self._decode(ImageMsg, sample)
+        if msg is None:
+            return
+        first = self._last_image == -math.inf
+        self._last_image = time.monotonic()
+        if msg.seq == self._wanted_seq or first:
+            self._wanted_seq = None
+            self._log_image(msg.stamp_ns, msg.width, msg.height, msg.pixels)
+
+    def _log_image(self, stamp_ns: int, width: int, height: int, pixels: bytes) -> None:
+        from foxglove.messages import RawImage
+
+        image = RawImage(
+            timestamp=_stamp(stamp_ns),
+            frame_id="camera",
+            width=width,
+            height=height,
+            encoding="mono8",
+            step=width,
+            data=pixels,
+        )
+        self.fox.image.log(image, log_time=stamp_ns)
+
+    def on_servo_state(self, sample: zenoh.Sample) -> None:
+        msg: ServoState | None = self._decode(ServoState, sample)
+        if msg is None:
+            return
+        self.fox.json["servo_state"].log(servo_state_json(msg), log_time=msg.stamp_ns)
+        if msg.mode != self._mode:
+            if self._mode is not None:
+                self._log_line(f"servo mode {ServoModeCode(self._mode).name} -> {ServoModeCode(msg.mode).name}")
+            self._mode = msg.mode
+        x_star = self.settings.x_star or self.depths.get(msg.point, 0.0)
+        if x_star <= 0:
+            x_star = 1.0
+            if not self._warned_scale:
+                log.warning("no [target] points and no [view] x_star: the estimated path is in units of x_i*")
+                self._warned_scale = True
+        pose = estimated_pose(msg, x_star)
+        if pose is not None:
+            self._pose("robot_estimate", "estimated", msg.stamp_ns, pose)
+
+    def on_command(self, sample: zenoh.Sample) -> None:
+        msg: VelocityCommand | None = self._decode(VelocityCommand, sample)
+        if msg is not None:
+            self.fox.json["cmd_vel"].log(command_json(msg), log_time=msg.stamp_ns)
+
+    def on_odometry(self, sample: zenoh.Sample) -> None:
+        msg: Odometry | None = self._decode(Odometry, sample)
+        if msg is not None:
+            self._pose("robot_odometry", "odometry", msg.stamp_ns, compose(self.start, Pose2D(msg.x, msg.y, msg.theta)))
+
+    def on_true_pose(self, sample: zenoh.Sample) -> None:
+        msg: TruePose | None = self._decode(TruePose, sample)
+        if msg is None:
+            return
+        if self._pose("robot_true", "true", msg.stamp_ns, Pose2D(msg.x, msg.y, msg.theta)):
+            self.fox.json["true_errors"].log(true_errors(msg), log_time=msg.stamp_ns)
+
+    def _pose(self, frame: str, path: str, stamp_ns: int, pose: Pose2D) -> bool:
+        """The frame's transform (throttled) and the pose into its path; True when the transform went out."""
+        with self._lock:
+            self.paths[path].add(pose)
+            self._robot_frames.add(frame)
+        if not self._pose_throttles[frame].ready(time.monotonic()):
+            return False
+        self.fox.tf.log(frame_transform(stamp_ns, frame, pose), log_time=stamp_ns)
+        return True
+
+    def on_health(self, sample: zenoh.Sample) -> None:
+        msg: Health | None = self._decode(Health, sample)
+        if msg is None:
+            return
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            seen = self.processes.setdefault(name, ProcessSeen())
+            seen.health, seen.received = msg, time.monotonic()
+
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            seen = self.processes.setdefault(name, ProcessSeen())
+            changed, seen.alive = seen.alive != alive, alive
+        if changed:
+            self._log_line(f"{name} {'is up' if alive else 'is gone'}", warn=not alive)
+
+    def _log_line(self, text: str, warn: bool = False) -> None:
+        from foxglove.messages import Log, LogLevel
+
+        now = time.time_ns()
+        level = LogLevel.Warning if warn else LogLevel.Info
+        self.fox.log.log(Log(timestamp=_stamp(now), level=level, message=text, name="wmr-hil view"), log_time=now)
+
+    # the main loop's 1 Hz work
+
+    def health_json(self) -> dict[str, Any]:
+        """Every process seen: its level, rate and counters, the Health's age and its liveliness."""
+        now = time.monotonic()
+        out: dict[str, Any] = {}
+        with self._lock:
+            for name, seen in sorted(self.processes.items()):
+                h = seen.health
+                entry: dict[str, Any] = {"alive": seen.alive}
+                if h is not None:
+                    entry |= {
+                        "level": HealthLevel(h.level).name,
+                        "rate_hz": h.rate_hz,
+                        "received": h.received,
+                        "sent": h.sent,
+                        "rejected": h.rejected,
+                        "dropped": h.dropped,
+                        "age_s": now - seen.received,
+                    }
+                out[name] = entry
+        return {"processes": out, "alive": sorted(n for n, e in out.items() if e["alive"])}
+
+    def log_paths(self) -> None:
+        """The paths that changed since the last call (a whole path a message: throttled to path_rate)."""
+        now_ns = time.time_ns()
+        with self._lock:
+            changed = {name: tuple(p.poses) for name, p in self.paths.items() if p.changed}
+            for name in changed:
+                self.paths[name].changed = False
+        for name, poses in changed.items():
+            self.fox.paths[name].log(poses_in_frame(now_ns, poses), log_time=now_ns)
+
+    def tick(self) -> None:
+        """The scene (again each second, so a client joining late gets it) and the health."""
+        now_ns = time.time_ns()
+        with self._lock:
+            frames = tuple(sorted(self._robot_frames))
+        self.fox.scene.log(scene_update(self.target, frames), log_time=now_ns)
+        self.fox.json["health"].log(self.health_json(), log_time=now_ns)
+
+    def paths_due(self) -> bool:
+        return self._path_throttle.ready(time.monotonic())
+
+
+class ImageSubscription:
+    """The Zenoh subscriber of the camera's frames, declared only while a Foxglove client watches them
+    (``watched``, set from foxglove-sdk's thread; the camera publishes images only while somebody
+    subscribes); ``apply`` declares or undeclares it in the main loop."""
+
+    def __init__(
+        self, node: Node, key: str, callback: Callable[[zenoh.Sample], None], watched: threading.Event, enabled: bool
+    ) -> None:
+        self.node = node
+        self.key = key
+        self.callback = callback
+        self.enabled = enabled
+        self._wanted = watched
+        self._subscriber: Any = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def active(self) -> bool:
+        return self._subscriber is not None
+
+    def apply(self) -> None:
+        wanted = self.enabled and self._wanted.is_set()
+        if wanted and self._subscriber is None:
+            self._subscriber = self.node.session.declare_subscriber(self.key, zenoh.handlers.RingChannel(1))
+            self._thread = threading.Thread(target=self._drain, args=(self._subscriber.handler,), daemon=True)
+            self._thread.start()
+            log.info("a client watches the image: subscribed to %s", self.key)
+        elif not wanted and self._subscriber is not None:
+            subscriber, self._subscriber = self._subscriber, None
+            subscriber.undeclare()  # its channel closes: the thread's recv() raises and it returns
+            if self._thread is not None:
+                self._thread.join(2.0)  # not left in Zenoh's recv() at interpreter exit: that aborts
+            log.info("nobody watches the image: unsubscribed from %s", self.key)
+
+    def _drain(self, handler: Any) -> None:
+        """The newest frame only (a ring of one): a view slower than the camera skips, never queues."""
+        while True:
+            try:
+                sample = handler.recv()
+            except zenoh.ZError:  # undeclared
+                return
+            try:
+                self.callback(sample)
+            except Exception:
+                log.exception("image callback failed")
+
+    def close(self) -> None:
+        self.enabled = False
+        self.apply()
+
+
+def build_view(
+    node: Node, data: Mapping[str, Any], settings: ViewSettings, camera: str
+) -> tuple[LiveView, ImageSubscription]:
+    """The Foxglove server and the view's subscriptions on ``node``'s session."""
+    intrinsics = intrinsics_from_config(data)
+    taught = taught_points(data)
+    target = np.asarray(data.get("target", {}).get("points", []), dtype=float).reshape(-1, 3)
+    start_table = data.get("start", {})
+    start = Pose2D(
+        float(start_table.get("x", 0.0)), float(start_table.get("y", 0.0)), float(start_table.get("theta", 0.0))
+    )
+    robot = node.robot
+    fox = FoxgloveChannels(settings, robot)
+    view = LiveView(fox, settings, (intrinsics.width, intrinsics.height), taught, target, target_depths(data), start)
+    images = ImageSubscription(node, topics.image(robot, camera), view.on_image, fox.image_watched, settings.image)
+    node.subscribe(topics.tracks(robot, camera), view.on_tracks)
+    node.subscribe(topics.servo_state(robot), view.on_servo_state)
+    node.subscribe(topics.cmd_vel(robot), view.on_command)
+    node.subscribe(topics.odometry(robot), view.on_odometry)
+    node.subscribe(topics.true_pose(robot), view.on_true_pose)
+    node.subscribe(topics.health_all(robot), view.on_health)
+    return view, images
+
+
+def layout_text() -> str:
+    """The Foxglove layout shipped with the package (``deploy/foxglove-layout.json``)."""
+    return importlib.resources.files("wmr_hil.deploy").joinpath(LAYOUT_FILE).read_text(encoding="utf-8")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="wmr-hil view", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
+    )
+    parser.add_argument("--config", help="TOML config ([robot], [zenoh], [camera], [target], [start], [servo], [view])")
+    parser.add_argument("--host", help="[view] host the Foxglove WebSocket listens on")
+    parser.add_argument("--port", type=int, help="[view] port (0: any free one)")
+    parser.add_argument(
+        "--no-image",
+        dest="image",
+        action="store_false",
+        default=None,
+        help="a black canvas instead of the camera's frames ([view] image = false)",
+    )
+    parser.add_argument("--camera", default="cam0", help="camera name in the tracks and image keys")
+    parser.add_argument("--duration", type=float, default=0.0, help="seconds to serve (0: until SIGINT/SIGTERM)")
+    parser.add_argument("--layout-out", type=Path, help="write the Foxglove layout to this file and exit")
+    args = parser.parse_args(argv)
+    if args.layout_out is not None:
+        with exits_with(2, log):
+            try:
+                args.layout_out.write_text(layout_text())
+            except OSError as err:
+                raise ConfigError(f"cannot write {args.layout_out}: {err.strerror}") from err
+        return 0
+    with exits_with(2, log):
+        data = load_toml(args.config) if args.config else {}
+        robot = section(RobotSettings, data, "robot")
+        zenoh_settings = section(ZenohSettings, data, "zenoh")
+        settings = section(ViewSettings, data, "view", {"host": args.host, "port": args.port, "image": args.image})
+        topics.image(robot.name, args.camera)  # the camera name checked before anything opens
+        if args.duration < 0:
+            raise ConfigError("--duration must not be negative")
+    with exits_with(1, log, config_status=2), Node("view", robot.name, zenoh_settings) as node:
+        try:
+            view, images = build_view(node, data, settings, args.camera)
+        except (OSError, RuntimeError) as err:  # the port taken: foxglove-sdk raises RuntimeError
+            raise ConfigError(f"[view] cannot serve on {settings.host}:{settings.port}: {err}") from err
+        alive = node.session.liveliness().declare_subscriber(topics.alive_all(robot.name), view.on_alive, history=True)
+        try:
+            serve(node, view, images, args.duration)
+        finally:
+            alive.undeclare()
+            images.close()
+            view.fox.close()
+    return 0
+
+
+def serve(node: Node, view: LiveView, images: ImageSubscription, duration: float) -> None:
+    """The main loop: image subscription on demand (0.1 s), scene, paths and health (1 Hz), READY and watchdog."""
+    port = view.fox.port
+    log.info("Foxglove live view of %s on ws://%s:%d", node.robot, view.settings.host, port)
+    watchdog = sdnotify.Watchdog.from_env()
+    sdnotify.ready()
+    end = time.monotonic() + duration if duration > 0 else math.inf
+    last_tick = -math.inf
+    while not node.stopping.wait(0.1) and time.monotonic() < end:
+        images.apply()
+        now = time.monotonic()
+        if view.paths_due():
+            view.log_paths()
+        if now - last_tick >= 1.0:
+            view.tick()
+            node.counters.received = view.received
+            node.counters.rejected = view.rejects.total
+            node.publish_health(HealthLevel.OK if node.check_router() else HealthLevel.WARN)
+            watchdog.kick()
+            last_tick = now
+    sdnotify.stopping()
