@@ -45,7 +45,7 @@ from typing import Any, TextIO
 import zenoh
 
 from wmr_hil import sdnotify, topics
-from wmr_hil.command_gate import ServoRole
+from wmr_hil.command_gate import MAX_AHEAD_NS, ServoRole
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, mount_from_config, section
 from wmr_hil.control.mounted_law import mounted_servo
 from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
@@ -88,6 +88,12 @@ MAX_TRACK_AGE_RANGE = (0.02, 1.0)
 #: measured anew (a camera restarted with another clock, a forged frame stamped in the future): a
 #: stall's burst arrives within milliseconds, so it is still dropped whole.
 REBASE_AFTER = 1.0
+
+#: ns a frame's capture stamp may be ahead of the servo's clock (the driver's bound on a command's
+#: stamps, ``command_gate.MAX_AHEAD_NS``): beyond it the frame is refused and counted, before
+#: ``TrackFreshness`` sees it, so a forged frame stamped in the future neither holds the servo for a
+#: rebase nor moves the law's clock (issue 17).
+MAX_TRACK_AHEAD_NS = MAX_AHEAD_NS
 
 _SOURCE_CODES = {
     "": NormalSourceCode.NONE,
@@ -218,7 +224,8 @@ class ServoProcess:
         self.mount = mount
         self.rejects = RejectCounter(log)
         self.freshness = TrackFreshness(int(max_track_age * 1e9))
-        #: frames not answered, by why: "stale", "older" (TrackFreshness), "failed" (the step raised)
+        #: frames not answered, by why: "stale", "older" (TrackFreshness), "failed" (the step raised),
+        #: "ahead" (stamped beyond MAX_TRACK_AHEAD_NS)
         self.not_answered: Counter[str] = Counter()
         self._stale_episode = EpisodeLog(log, "tracks arrive late or out of order (a stall?): dropping them")
         self._failures = RejectCounter(log)
@@ -308,6 +315,13 @@ class ServoProcess:
             self._listened = True
         with self._lock:
             self.last_tracks_ns = time.monotonic_ns()
+            if msg.stamp_ns - received_ns > MAX_TRACK_AHEAD_NS:  # never answered, never a rebase
+                self.not_answered["ahead"] += 1
+                if self.rejects.count("tracks stamped ahead of this clock"):
+                    ahead = (msg.stamp_ns - received_ns) * 1e-9
+                    log.warning("tracks seq %d stamped %.3g s ahead of this clock: refused", msg.seq, ahead)
+                self.node.counters.rejected = self.rejects.total
+                return
             verdict = self.freshness.judge(msg.stamp_ns, received_ns)
             if verdict != "older":  # frames never seen: the gap before this one (Health saturates it)
                 if self._last_frame_seq is not None and msg.seq > self._last_frame_seq + 1:
