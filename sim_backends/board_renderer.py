@@ -39,6 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.frames import opencv_from_paper
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount, rotation_robot_from_camera
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.unicycle import Pose2D
 
@@ -136,16 +137,30 @@ class PlanarBoardRenderer:
             self.levels.append(np.clip(np.rint(level), 0, 255).astype(np.uint8))
         h, w = self.intrinsics.height, self.intrinsics.width
         self._background = round(self.look.background)
-        # G = K C^T H M (``homography_texture_to_image``) is linear in (cos theta, sin theta, 1, q_x, q_y):
-        # H = cos theta Rc + sin theta Rs + e3 e3^T + (q_x e1 + q_y e2) n*^T / d* (eqs. 6, 7, 10, q_z = 0).
+        self.mount = PAPER_MOUNT
+        self._G_basis = self._texture_basis()
+        #: the board's outer corners, level-0 texels
+        self._corners = ((-0.5, -0.5), (width - 0.5, -0.5), (width - 0.5, height - 0.5), (-0.5, height - 0.5))
+        self._super = np.empty((h * self.supersample, w * self.supersample), np.uint8)
+
+    def _texture_basis(self) -> NDArray[np.float64]:
+        """G = K C^T H M (``homography_texture_to_image``) is linear in (cos theta, sin theta, 1, q_x, q_y):
+        H = cos theta Rc + sin theta Rs + e3 e3^T + (q_x e1 + q_y e2) n*^T / d* (eqs. 6, 7, 10, q_z = 0).
+        On a mount (``set_mount``) the camera sees R_m^T (H - o n*^T / d*) of it, o its optical centre
+        in the robot frame (``geometry.mount.camera_points_from_robot``, on the plane n*^T P* = d*)."""
         KC = self.intrinsics.K @ opencv_from_paper(np.eye(3)).T  # K C^T, paper -> OpenCV -> pixels
         n_over_d = self.n_star / self.d_star
         parts = [np.diag([1.0, 1.0, 0.0]), np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])]
         parts += [np.diag([0.0, 0.0, 1.0]), np.outer([1.0, 0.0, 0.0], n_over_d), np.outer([0.0, 1.0, 0.0], n_over_d)]
-        self._G_basis = np.stack([(KC @ part @ self.M).ravel() for part in parts], axis=1)  # (9, 5)
-        #: the board's outer corners, level-0 texels
-        self._corners = ((-0.5, -0.5), (width - 0.5, -0.5), (width - 0.5, height - 0.5), (-0.5, height - 0.5))
-        self._super = np.empty((h * self.supersample, w * self.supersample), np.uint8)
+        if not self.mount.is_paper:
+            KC = KC @ rotation_robot_from_camera(self.mount).T
+            parts[2] = parts[2] - np.outer(self.mount.offset, n_over_d)
+        return np.stack([(KC @ part @ self.M).ravel() for part in parts], axis=1)  # (9, 5)
+
+    def set_mount(self, mount: Mount) -> None:
+        """Render from the camera on ``mount`` (the poses are then the robot's: ``geometry.mount``)."""
+        self.mount = mount
+        self._G_basis = self._texture_basis()
 
     def _master_texture(self) -> NDArray[np.float32]:
         raise NotImplementedError

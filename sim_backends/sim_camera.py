@@ -33,6 +33,7 @@ from wmr_hil.drivers.camera import Camera, CameraScene, GrabberSettings
 from wmr_hil.sim_backends.board_renderer import DotBoardRenderer, MarkerBoardRenderer, PlanarBoardRenderer
 
 from wmr_hil.errors import ConfigError
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount, MountSettings
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.teach import load_teach
 
@@ -52,8 +53,16 @@ class SimSettings:
     noise: float = 0.0  # Gaussian noise sigma (grey levels)
     supersample: int = 2  # samples per pixel side (1..8)
     seed: int = 0  # noise seed
+    #: the TRUE mount the camera renders from: [forward, left, up] m and [yaw, pitch, roll] deg, as
+    #: [mount]'s keys (geometry.mount); empty: the paper's camera. The servo is told [mount] (believed).
+    mount: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        if len(self.mount) not in (0, 6):
+            raise ConfigError(
+                f"[grabber.sim] mount must be [forward, left, up, yaw, pitch, roll], got {list(self.mount)}"
+            )
+        self.true_mount  # noqa: B018 - its bounds are checked where it is built
         if self.dot_radius <= 0 or self.board_margin < 0:
             raise ConfigError("[grabber.sim] dot_radius must be > 0 and board_margin >= 0")
         if self.blur < 0 or self.noise < 0:
@@ -61,9 +70,27 @@ class SimSettings:
         if not 1 <= self.supersample <= 8:
             raise ConfigError(f"[grabber.sim] supersample must be 1..8, got {self.supersample}")
 
+    @property
+    def true_mount(self) -> Mount:
+        """``mount`` as a Mount (ConfigError out of [mount]'s bounds)."""
+        if not self.mount:
+            return PAPER_MOUNT
+        try:
+            return MountSettings(*self.mount).mount
+        except ConfigError as err:
+            raise ConfigError(f"[grabber.sim] mount: {err}") from err
+
 
 def board_renderer(grabber: GrabberSettings, settings: SimSettings, scene: CameraScene) -> PlanarBoardRenderer:
-    """The renderer of [grabber] ``target`` on the scene's [target] points, drawn as [grabber.sim] says."""
+    """The renderer of [grabber] ``target`` on the scene's [target] points, drawn as [grabber.sim] says,
+    from the camera on [grabber.sim] ``mount``."""
+    renderer = _renderer(grabber, settings, scene)
+    if settings.mount:
+        renderer.set_mount(settings.true_mount)
+    return renderer
+
+
+def _renderer(grabber: GrabberSettings, settings: SimSettings, scene: CameraScene) -> PlanarBoardRenderer:
     if grabber.target == "dots":
         return DotBoardRenderer(
             scene.intrinsics,

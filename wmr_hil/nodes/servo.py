@@ -384,6 +384,7 @@ class ServoSetup:
 def build_servo(data: dict[str, Any], teach_override: str | None = None) -> ServoSetup:
     """The servo from a config document: [servo], the teach file, [controller] and maybe [camera]."""
     settings = section(ServoSettings, data, "servo", {"teach_file": teach_override})
+    mount = mount_from_config(data)
     teach = load_teach(settings.teach_file)
     intrinsics = intrinsics_from_config(data) if settings.use_config_intrinsics else teach.intrinsics
     actuator = None
@@ -396,7 +397,6 @@ def build_servo(data: dict[str, Any], teach_override: str | None = None) -> Serv
     config = servo_config_from_table(data.get("controller", {}), intrinsics, actuator)
     if config.point not in teach.ids:
         raise ConfigError(f"[controller] point {config.point} is not a taught point id {list(teach.ids)}")
-    mount = mount_from_config(data)
     # the taught points as the mount's level camera sees them; a camera off the axle: control.mounted_law
     ids, m_star = level_view(teach.ids, teach.m_star(intrinsics), mount)
     # n* measured at teach time (the teach file's n_star, if any): the servo holds or prefers it
