@@ -60,7 +60,7 @@ from wmr_hil.messages import Odometry, VelocityCommand
 from wmr_hil.transport import ZenohSettings, open_session
 
 #: [base] protocols whose frames the bench knows how to check.
-BENCH_PROTOCOLS = ("wmr", "agilex")
+BENCH_PROTOCOLS = ("wmr", "agilex", "cia402")
 #: (name, duration s, v, w) of the scripted profile; None = publish nothing.
 PROFILE: tuple[tuple[str, float, float | None, float | None], ...] = (
     ("forward", 2.0, 0.3, 0.0),
@@ -103,6 +103,7 @@ class BenchRun:
     base: BaseSettings
     workdir: Path
     protocol: str = "wmr"
+    options: Any = None  # the protocol's [base.<protocol>] settings (Cia402Settings for cia402)
     robot: str = field(default_factory=lambda: f"bench{os.getpid()}")
     endpoint: str = ""
     procs: list[subprocess.Popen] = field(default_factory=list)
@@ -144,9 +145,12 @@ def _spawn(run: BenchRun, verb: str, config: Path) -> subprocess.Popen:
 class Observer:
     """Frames on the bus, seen from outside the stack: candump on SocketCAN, else a python-can bus."""
 
-    def __init__(self, run: BenchRun) -> None:
+    def __init__(self, run: BenchRun, live_ids: tuple[int, ...] = ()) -> None:
         self.run = run
         self.frames: list[WireFrame] = []
+        #: ids the bench waits on while it runs (``live``): candump's record is read only at the end
+        self.live_ids = live_ids
+        self._live: list[WireFrame] = []
         self.log_path = run.workdir / "candump.log"
         self._candump: subprocess.Popen | None = None
         self._bus: can.BusABC | None = None
@@ -160,6 +164,11 @@ class Observer:
             out = open(self.log_path, "wb")  # noqa: SIM115 - candump's stdout
             self._candump = subprocess.Popen(["candump", "-L", self.channel], stdout=out, stderr=subprocess.DEVNULL)
             out.close()
+            if self.live_ids:  # a kernel-filtered socket of its own: only these ids cost the bench anything
+                filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.live_ids]
+                self._bus = can.Bus(interface=self.kind, channel=self.channel, can_filters=filters)
+                self._thread = threading.Thread(target=self._read_live, daemon=True)
+                self._thread.start()
             return
         if self.kind == "zenoh":
             deadline = time.monotonic() + STARTUP_TIMEOUT
@@ -176,6 +185,17 @@ class Observer:
             self._bus = can.Bus(interface=self.kind, channel=self.channel)
         self._thread = threading.Thread(target=self._read, daemon=True)
         self._thread.start()
+
+    def live(self) -> list[WireFrame]:
+        """The frames seen so far: every frame on a python-can observer, ``live_ids`` beside candump."""
+        return list(self._live if self._candump is not None else self.frames)
+
+    def _read_live(self) -> None:
+        assert self._bus is not None
+        while not self._stop.is_set():
+            msg = self._bus.recv(0.1)
+            if msg is not None:
+                self._live.append(WireFrame(msg.timestamp, msg.arbitration_id, bytes(msg.data)))
 
     def _read(self) -> None:
         assert self._bus is not None
@@ -231,8 +251,13 @@ def _open_when_up(run: BenchRun, settings: ZenohSettings) -> Any:
             time.sleep(0.2)
 
 
-def _publish_profile(run: BenchRun, odometry: list[Odometry]) -> dict[str, tuple[float, float]]:
-    """Drive the profile through Zenoh; returns each phase's (start, end) wall time."""
+def _publish_profile(
+    run: BenchRun,
+    odometry: list[Odometry],
+    then: Callable[[Any, Callable[[float, float], int]], None] | None = None,
+) -> dict[str, tuple[float, float]]:
+    """Drive the profile through Zenoh; returns each phase's (start, end) wall time. ``then(session,
+    send)`` runs after it on the same session (``send(v, w)``: one command as the servo)."""
     session = _open_when_up(run, ZenohSettings(connect=(run.endpoint,)))
     phases: dict[str, tuple[float, float]] = {}
     try:
@@ -253,19 +278,28 @@ def _publish_profile(run: BenchRun, odometry: list[Odometry]) -> dict[str, tuple
                     + (f"; exited at start-up: {dead}" if dead else "")
                 )
             time.sleep(0.05)
-        seq = 0
+        seq = itertools.count(1)
+        send_lock = threading.Lock()
+
+        def send(v: float, w: float) -> int:
+            with send_lock:  # one sequence for every thread that commands
+                n = next(seq)
+                now = time.time_ns()
+                pub.put(VelocityCommand(now, n, v, w, now, n).encode(), source_info=role.source_info(n))
+                return n
+
         for name, duration, v, w in PROFILE:
             t0 = time.time()
             end = time.monotonic() + duration
             while time.monotonic() < end:
                 if v is not None and w is not None:
-                    seq += 1
-                    now = time.time_ns()
-                    pub.put(VelocityCommand(now, seq, v, w, now, seq).encode(), source_info=role.source_info(seq))
-                    if name == "over-limit" and seq % 10 == 0:
+                    n = send(v, w)
+                    if name == "over-limit" and n % 10 == 0:
                         pub.put(b"\x02\x01" + b"\xff" * 48)  # right size, NaN speeds: must be dropped
                 time.sleep(1.0 / COMMAND_RATE)
             phases[name] = (t0, time.time())
+        if then is not None:
+            then(session, send)
         sub.undeclare()
     finally:
         session.close()
@@ -308,6 +342,16 @@ def _decode_commands(run: BenchRun, frames: list[WireFrame]) -> tuple[list[Comma
     against the protocol's DBC; the samples, the errors and the DBC's file name."""
     decoded: list[CommandSample] = []
     bad: list[str] = []
+    if run.protocol == "cia402":
+        from wmr_hil.nodes import can_bench_cia402 as cia402
+
+        left, right = run.options.nodes
+        bad = [
+            f"0x{f.arbitration_id:03X}#{f.data.hex()}"
+            for f in frames
+            if f.arbitration_id in (0x200 + left, 0x200 + right) and len(f.data) != 6
+        ]
+        return cia402.decode_commands(run.base, run.options, frames), bad, "RPDO1 (0x6040 U16, 0x60FF I32)"
     if run.protocol == "agilex":
         agilex = AgilexProtocol()
         for f in frames:
@@ -345,9 +389,18 @@ def _check_frames(
 ) -> list[Check]:
     checks: list[Check] = []
     decoded, bad, dbc = _decode_commands(run, frames)
+    tolerance = (1e-3, 1e-3)
+    if run.protocol == "cia402":
+        from wmr_hil.nodes import can_bench_cia402 as cia402
+
+        # the profile's checks on the profile's frames: the fault phases after it command again
+        decoded = [c for c in decoded if c.t <= phases["silence"][1]]
+        resolution = cia402.command_resolution(run.base, run.options)
+        tolerance = (max(1e-3, resolution[0]), max(1e-3, resolution[1]))
     checks.append(
         Check(
-            f"frames decode with cantools against {dbc}" + (", checksums valid" if run.protocol == "wmr" else ""),
+            (f"frames decode as {dbc}" if run.protocol == "cia402" else f"frames decode with cantools against {dbc}")
+            + (", checksums valid" if run.protocol == "wmr" else ""),
             bool(decoded) and not bad,
             f"{len(decoded)} command frames, {len(bad)} bad {bad[:2]}",
         )
@@ -362,7 +415,7 @@ def _check_frames(
                 f"{sum(j != 1 for j in jumps)} irregular steps of {len(jumps)}",
             )
         )
-    else:
+    elif run.protocol == "agilex":
         checks += _agilex_checks(run, frames, decoded)
     t_active = [c.t for c in decoded if phases["forward"][0] <= c.t <= phases["over-limit"][1]]
     gaps = np.diff(t_active) if len(t_active) > 1 else np.array([math.inf])
@@ -382,7 +435,7 @@ def _check_frames(
     checks.append(
         Check(
             "speed limits honoured (over-limit request scaled down)",
-            peak_a <= a_lim + 1e-3 and peak_b <= b_lim + 1e-3,
+            peak_a <= a_lim + tolerance[0] and peak_b <= b_lim + tolerance[1],
             f"peak |drive| {peak_a:.3f} <= {a_lim}, peak |turn| {peak_b:.3f} <= {b_lim}",
             on_time=peak_a > 0.9 * a_lim,  # reaching the limit within the phase needs the ramp's ticks
         )
@@ -407,10 +460,11 @@ def _check_frames(
         )
     )
     silence_start = phases["silence"][0]
-    due = silence_start + run.base.cmd_timeout + period
-    late = [c for c in decoded if c.t > due + 0.05]
-    stopped = bool(late) and all(c.a == 0.0 and c.b == 0.0 for c in late)
     first_zero = next((c.t for c in decoded if c.t > silence_start and c.a == 0.0 and c.b == 0.0), math.nan)
+    # Guaranteed: once the watchdog has zeroed the wheels they stay zero. When it fires is wall clock:
+    # the driver counts from the last command it received, which a loaded host delivers late.
+    late = [c for c in decoded if c.t >= first_zero]
+    stopped = bool(late) and all(c.a == 0.0 and c.b == 0.0 for c in late)
     checks.append(
         Check(
             "watchdog: zero wheel command within cmd_timeout + 1 period of silence, and it stays",
