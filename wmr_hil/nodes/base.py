@@ -10,6 +10,15 @@ command is sent on the bus at once (then at [base] rate_hz); commands wait in a 
 ones it skipped (sequence gaps) as ``dropped`` in its Health, with the failed sends. Each command's
 frame_stamp_ns -> CAN send time is logged as p50/p99 every ``--stats-period`` s and at exit, and with
 ``--latency-log PATH`` written per command as CSV (frame_stamp_ns,arrival_ns,sent_ns).
+
+The driver watches its base (``BaseWatch``): a base that sends no feedback for [base]
+``feedback_timeout`` while it is commanded is **silent** (a dead or frozen base, a bus with nobody
+on it): logged once per episode, counted in Health ``silent``, and every command is refused
+meanwhile, so the watchdog cuts the wheel command to zero within ``cmd_timeout`` (the safe reaction:
+nothing says what the wheels do). A base whose odometry stays unchanged for ``FROZEN_AFTER`` while
+the wheel command is non-zero is **frozen** (stalled wheels, drives disabled, a dead encoder): logged
+once per episode and counted in Health ``frozen``; commands go on (the camera still sees the robot).
+Commands refused because their sender does not hold the servo role are Health ``rejected_sender``.
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ from wmr_hil.drivers.base_driver import PROTOCOLS, BaseDriver, CommandError, bas
 from wmr_hil.drivers.can_bus import parse_bus_spec
 from wmr_hil.errors import WmrError
 from wmr_hil.fault_reset import FaultResetServer
+from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import Health, HealthLevel, Odometry, RejectCounter, VelocityCommand
 from wmr_hil.nodes.process import DefaultsFormatter, bus_opener, exits_with
 from wmr_hil.runtime import EpisodeLog, Node
@@ -41,6 +51,15 @@ log = logging.getLogger("wmr_hil.base")
 PROCESS = "base"
 #: GIL switch interval (default 5 ms): a command callback waits at most this long for the loop thread.
 SWITCH_INTERVAL = 0.0005
+#: s the base's odometry may stay unchanged while the wheel command is non-zero before it counts as
+#: frozen: longer than a base takes to start its wheels from a standstill (a Scout: ~0.1 s).
+FROZEN_AFTER = 1.0
+#: |v| (m/s) or |w| (rad/s) of the wheel command above which the odometry must change: 1 mm in FROZEN_AFTER
+#: at the slowest is 20 encoder counts of drivers/wmr_base.dbc (0.1 mm).
+MOVING_V = 0.002
+MOVING_W = 0.005
+#: why a command the gate accepted was not driven: the base is silent (BaseWatch)
+BASE_SILENT = "the base is silent"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -59,6 +78,77 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--stats-period", type=float, default=10.0, help="seconds between status logs (default 10)")
     p.add_argument("--latency-log", type=Path, help="write frame_stamp_ns,arrival_ns,sent_ns per command (CSV)")
     return p.parse_args(argv)
+
+
+class BaseWatch:
+    """Whether the base answers the driver: silent (no feedback while commanded) or frozen (odometry
+    unchanged while the wheels are commanded). Pure: the loop hands it what the driver shows, with
+    the time on the driver's clock; each kind is an episode, logged when it begins and when it ends,
+    and counted once (``silent``, ``frozen``: Health's counters of the same names).
+
+    silent: ``commanding`` (a valid command within cmd_timeout) and the last feedback (or, before any,
+    the first ``update``) more than ``feedback_timeout`` ago. It ends when feedback comes again,
+    commanded or not. ``silent_now`` tells CommandInput to refuse commands meanwhile.
+    frozen: fresh feedback, a ``moving`` wheel command, and the same pose for more than ``frozen_after``
+    (the time counts from when the command began to move or the pose last changed). It ends when the
+    pose changes or the base falls silent."""
+
+    def __init__(self, feedback_timeout: float, frozen_after: float = FROZEN_AFTER) -> None:
+        self.feedback_timeout = feedback_timeout
+        self.frozen_after = frozen_after
+        self.silent = 0
+        self.frozen = 0
+        self.silent_now = False
+        self.frozen_now = False
+        self._started: float | None = None
+        self._pose: Pose2D | None = None
+        self._still_since: float | None = None  # pose unchanged and the command moving since then
+
+    def update(
+        self, now: float, commanding: bool, last_feedback: float | None, moving: bool, pose: Pose2D | None
+    ) -> None:
+        if self._started is None:
+            self._started = now
+        since = last_feedback if last_feedback is not None else self._started
+        fresh = now - since <= self.feedback_timeout
+        if not self.silent_now and commanding and not fresh:
+            self.silent_now = True
+            self.silent += 1
+            log.warning(
+                "the base is silent: no feedback for %.3f s while commanded (%s): commands refused, wheels to zero",
+                now - since,
+                "none since the start: nobody on the bus?" if last_feedback is None else "a dead or frozen base?",
+            )
+        elif self.silent_now and fresh:
+            self.silent_now = False
+            log.info("the base answers again: commands accepted")
+        if pose != self._pose or not moving or not fresh:
+            self._pose = pose
+            self._still_since = now
+            if self.frozen_now:
+                self.frozen_now = False
+                log.info("the base's odometry moves again")
+        elif not self.frozen_now and self._still_since is not None and now - self._still_since > self.frozen_after:
+            self.frozen_now = True
+            self.frozen += 1
+            log.warning(
+                "the base's odometry is frozen: the pose unchanged for %.1f s while the wheels are commanded "
+                "(stalled wheels, drives disabled, an encoder?)",
+                now - self._still_since,
+            )
+
+    def observe(self, driver: BaseDriver, now: float) -> None:
+        """``update`` from what ``driver`` shows (``now`` on its clock: time.monotonic by default)."""
+        odometry = driver.odometry
+        out = driver.output
+        moving = abs(out.v) > MOVING_V or abs(out.w) > MOVING_W
+        self.update(
+            now,
+            not driver.timed_out,
+            None if odometry is None else odometry.stamp,
+            moving,
+            None if odometry is None else odometry.pose,
+        )
 
 
 class CommandInput:
@@ -82,6 +172,7 @@ class CommandInput:
         self.skipped = 0  # commands never applied: gaps in their sequence numbers
         self._last_seq: int | None = None
         self._key = topics.cmd_vel(node.robot)
+        self.watch: BaseWatch | None = None  # the base's watch: commands refused while it is silent
         self.stop: StationStop | None = None  # a station's stop latch: accepted commands driven as zero while held
 
     def __call__(self, sample: zenoh.Sample) -> None:
@@ -107,6 +198,10 @@ class CommandInput:
             return
         for episode in self._refusals.values():
             episode.end()
+        if self.watch is not None and self.watch.silent_now:  # logged by the watch, once per episode
+            self.node.counters.rejected += 1
+            self.rejects.count(BASE_SILENT)
+            return
         if self._last_seq is not None and cmd.seq > self._last_seq + 1:
             self.skipped += cmd.seq - self._last_seq - 1
         self._last_seq = cmd.seq
@@ -121,6 +216,11 @@ class CommandInput:
         if self.latency_log is not None and sent_ns is not None:  # a frame that was not sent has no line
             self.latency_log.write(f"{cmd.frame_stamp_ns},{arrival_ns},{sent_ns}\n")
 
+    @property
+    def rejected_sender(self) -> int:
+        """Commands refused for their sender: not the servo role's holder, or nobody holding it."""
+        return sum(self.rejects.by_reason[v.value] for v in (Verdict.WRONG_SENDER, Verdict.NO_HOLDER))
+
 
 def _health_level(driver: BaseDriver) -> HealthLevel:
     if driver.stats.send_errors or (driver.status is not None and driver.status.faults):
@@ -130,7 +230,14 @@ def _health_level(driver: BaseDriver) -> HealthLevel:
     return HealthLevel.OK
 
 
-def _status(driver: BaseDriver, seq: int, rate_hz: float, rejected_messages: int) -> Health:
+def _status(
+    driver: BaseDriver,
+    seq: int,
+    rate_hz: float,
+    rejected_messages: int,
+    rejected_sender: int = 0,
+    watch: BaseWatch | None = None,
+) -> Health:
     s = driver.stats
     return Health(
         time.time_ns(),
@@ -142,6 +249,9 @@ def _status(driver: BaseDriver, seq: int, rate_hz: float, rejected_messages: int
         s.rejected + s.feedback_rejected + rejected_messages,
         s.send_errors + s.feedback_lost,
         rate_hz,
+        rejected_sender,
+        0 if watch is None else watch.silent,
+        0 if watch is None else watch.frozen,
     )
 
 
@@ -187,6 +297,7 @@ def run(
     if commands.stop is None:
         commands.stop = StationStop(node, driver)  # wmr_hil/station_stop.py: a station's stop holds
     resets = FaultResetServer(node, driver)  # the operator's fault reset (wmr-hil drive reset-fault)
+    watch = commands.watch = BaseWatch(driver.settings.feedback_timeout)
     odom_seq = status_seq = 0
     next_status = next_log = time.monotonic()
     sent_before = 0
@@ -195,6 +306,7 @@ def run(
     while not node.stopping.is_set():
         sample = driver.spin_once(max_wait=0.05)
         resets.serve()
+        watch.observe(driver, time.monotonic())
         if alive is None or alive():
             watchdog.kick()
         if sample is not None and not ready:
@@ -211,7 +323,7 @@ def run(
             status_seq += 1
             rate = (driver.stats.frames_sent - sent_before) / 1.0 if status_seq > 1 else 0.0
             sent_before = driver.stats.frames_sent
-            health = _status(driver, status_seq, rate, commands.rejects.total)
+            health = _status(driver, status_seq, rate, commands.rejects.total, commands.rejected_sender, watch)
             status_pub.put(health.encode())
             node.counters.dropped = driver.stats.send_errors + commands.skipped
             node.publish_health(HealthLevel(health.level), rate)
