@@ -244,8 +244,9 @@ def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike) -> Le
     view's m_star. For a tilt (pitch, roll), both are leveled (C of E1), each view's planar homography
     G_k (third row [0, 0, 1]) is fitted by eqs. (15)-(17), and the residual is the measured m against
     C^-1 G_k C m* (variable projection: G_k is solved in closed form inside, the tilt outside by
-    Gauss-Newton). The residuals are image errors, so ``rms_residual`` times fy is the pixel noise
-    (a check: it should match the detector's) and the covariance (E6) weighs every point alike.
+    Gauss-Newton, from ``level_tilt_from_homographies``). The residuals are image errors, so
+    ``rms_residual`` times fy is the pixel noise (a check: it should match the detector's) and the
+    covariance (E6) weighs every point alike.
     """
     ms_raw = np.asarray(m_star, dtype=float).reshape(-1, 3)
     ms_raw = ms_raw / ms_raw[:, :1]
@@ -267,7 +268,11 @@ def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike) -> Le
             out.append((predicted[:, 1:] / predicted[:, :1] - m[:, 1:]).ravel())
         return np.concatenate(out)
 
-    fit = _gauss_newton(residuals, np.zeros(2), _TILT_STEPS, "the camera's pitch and roll", inner=6 * len(views))
+    # From the homographies' estimate: from zero tilt a camera pitched towards the target sees it at
+    # its own height (m_z* ~ 0), where eq. (15) divides by ~0 and the first steps go astray.
+    start = level_tilt_from_homographies(homographies_from_views(views, ms_raw))
+    p0 = np.array([start.pitch, start.roll])
+    fit = _gauss_newton(residuals, p0, _TILT_STEPS, "the camera's pitch and roll", inner=6 * len(views))
     return _level_tilt(fit, len(views))
 
 
@@ -432,3 +437,87 @@ def mount_from_motion(sightings: Sequence[BoardSighting], intrinsics: Intrinsics
         views=len(sightings),
         dof=fit.dof,
     )
+
+
+class PoseEffect(NamedTuple):
+    """What one calibrated value off by its std does to the pose estimate (E11)-(E12).
+
+    parameter: its name (fx, fy, cx, cy, k1, ...); std: its standard deviation (px, or unitless for
+    distortion); tilt: rad, the pitch (cy) or yaw (cx) it acts as, std / f (E4), 0 for the others;
+    theta: rad, the heading error; position: m, the position error, of the pose at the reference scene.
+    """
+
+    parameter: str
+    std: float
+    tilt: float
+    theta: float
+    position: float
+
+
+#: The reference scene of E11, in units of d*: the robot this far behind the goal, this far to its
+#: left and turned this much (rad); a square wall target of this side, centred this far below the axis.
+EFFECT_BEHIND, EFFECT_LEFT, EFFECT_THETA = 0.5, 0.1, 0.1
+EFFECT_SIDE, EFFECT_BELOW = 0.25, 0.1
+
+
+def _pose_from_views(m: NDArray[np.float64], m_star: NDArray[np.float64], d_star: float) -> tuple[float, float, float]:
+    """The pose (x, y, theta) in F* of eqs. (15)-(17) and the decomposition with the wall's n* = [1, 0, 0]."""
+    from wmr_hil.geometry.decomposition import decomposition_with_normal
+    from wmr_hil.geometry.homography import planar_homography_from_points
+
+    d = decomposition_with_normal(planar_homography_from_points(m, m_star).H, [1.0, 0.0, 0.0])
+    q = d.q_over_d_star * d_star
+    x, y, _ = -d.R.T @ q  # eq. (7): q = -R [x, y, 0]
+    return float(x), float(y), d.theta
+
+
+def pose_effects_of_intrinsics_std(
+    intrinsics: Intrinsics, fx: float, fy: float, cx: float, cy: float, dist: Sequence[float], d_star: float
+) -> list[PoseEffect]:
+    """Each calibrated value's std propagated to the pose at the teach distance ``d_star`` (m), (E11).
+
+    The reference scene: a square wall target d* ahead of the goal (side EFFECT_SIDE d*, its centre
+    EFFECT_BELOW d* below the camera), the robot EFFECT_BEHIND d* behind the goal, EFFECT_LEFT d* to its
+    left, turned EFFECT_THETA rad. Its pixels are projected with ``intrinsics`` (the calibration) and read
+    back, goal and current view alike, with one value off by its std; the pose of eqs. (15)-(17) and the
+    decomposition with the wall's known normal is compared with the true one (E12). First order: each
+    std alone, their correlations left out (OpenCV gives the stds only).
+    """
+    from wmr_hil.geometry.camera import m_from_pixels, pixels_from_m
+    from wmr_hil.geometry.planar import points_in_current_frame
+
+    if not d_star > 0:
+        raise GeometryError(f"the teach distance must be positive, got {d_star}")
+    h = EFFECT_SIDE * d_star / 2
+    z0 = -EFFECT_BELOW * d_star
+    target = np.array([[d_star, h, z0 + h], [d_star, -h, z0 + h], [d_star, -h, z0 - h], [d_star, h, z0 - h]])
+    pose = (-EFFECT_BEHIND * d_star, EFFECT_LEFT * d_star, EFFECT_THETA)
+    uv_star = pixels_from_m(target / target[:, :1], intrinsics)
+    P = points_in_current_frame(target, *pose)
+    uv = pixels_from_m(P / P[:, :1], intrinsics)
+    base = _pose_from_views(m_from_pixels(uv, intrinsics), m_from_pixels(uv_star, intrinsics), d_star)
+    stds = {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    names = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+    stds.update({name: float(s) for name, s in zip(names, dist, strict=False)})
+    out = []
+    for name, std in stds.items():
+        if name in ("fx", "fy", "cx", "cy"):
+            believed = Intrinsics(
+                **{
+                    **{k: getattr(intrinsics, k) for k in ("fx", "fy", "cx", "cy", "width", "height", "skew")},
+                    name: getattr(intrinsics, name) + std,
+                },
+                dist=intrinsics.dist,
+            )
+        else:
+            k = names.index(name)
+            dist_b = list(intrinsics.dist) + [0.0] * max(0, 5 - len(intrinsics.dist))
+            dist_b[k] += std
+            believed = Intrinsics(
+                intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, intrinsics.width, intrinsics.height,
+                intrinsics.skew, tuple(dist_b),
+            )  # fmt: skip
+        x, y, theta = _pose_from_views(m_from_pixels(uv, believed), m_from_pixels(uv_star, believed), d_star)
+        tilt = std / intrinsics.fy if name == "cy" else std / intrinsics.fx if name == "cx" else 0.0
+        out.append(PoseEffect(name, std, tilt, abs(theta - base[2]), math.hypot(x - base[0], y - base[1])))
+    return out

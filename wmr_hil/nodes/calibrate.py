@@ -4,17 +4,32 @@
         --config deploy/wmr-hil.toml
     wmr-hil calibrate --video 0 --frames 30 --every 10 --board charuco --cols 8 --rows 6 \\
         --square 0.03 --marker 0.022 --dictionary DICT_4X4_50 --config robot.toml
+    wmr-hil calibrate --check-level --images drive/ --cols 9 --rows 6 --square 0.04 --config robot.toml
+    wmr-hil calibrate --mount --odometry drive/odometry.csv --cols 9 --rows 6 --square 0.04 --config robot.toml
 
 Only the values of the [camera] table of ``--config`` are rewritten, each on its own line (its
 comments and other keys kept); the rest of the file, comments included, stays as it was. Without
-``--config`` the table is printed only.
+``--config`` the table is printed only. Each value's standard deviation is printed with what it does
+to the pose at the teach distance (``--teach-distance``, docs/mount.md eqs. E11-E12).
+
+``--check-level``: views of the board taken while the robot drives on the floor (any planar motion,
+the board anywhere in view), read with ``--config``'s [camera]: the camera's effective pitch and roll
+from how far the views are from planar motion (eqs. E3-E6), beside the [mount]'s.
+
+``--mount``: the mount from a short known motion, a straight segment and a turn on the spot, with
+the board in view (eqs. E7-E10): ``--odometry`` is a CSV file with a header ``image,x,y,theta`` and
+one row per view (the image's path relative to the file; the odometry pose in m, m, rad). The yaw,
+pitch, roll, forward and left of ``--config``'s [mount] are rewritten (``up`` is not observable from
+planar motion and kept).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import glob
 import logging
+import math
 import re
 import sys
 import tomllib
@@ -26,10 +41,27 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from wmr_hil.config import dump_toml, load_toml
+from wmr_hil.config import dump_toml, intrinsics_from_config, load_toml, mount_from_config
 from wmr_hil.errors import ConfigError, DeviceError, WmrError
+from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+from wmr_hil.geometry.mount_estimate import (
+    BoardSighting,
+    LevelTilt,
+    MountFit,
+    level_tilt_from_views,
+    mount_from_motion,
+    pose_effects_of_intrinsics_std,
+)
 from wmr_hil.nodes.process import DefaultsFormatter
-from wmr_hil.vision.calibration import BoardSpec, CalibrationResult, calibrate, camera_table, find_corners
+from wmr_hil.vision.calibration import (
+    BoardSpec,
+    CalibrationResult,
+    View,
+    calibrate,
+    camera_table,
+    find_corners,
+    upright_view,
+)
 
 log = logging.getLogger(__name__)
 
@@ -114,14 +146,19 @@ def replace_camera_table(text: str, table: dict[str, Any]) -> str:
     replaced on its own line, so the line's comment, the table's comment lines and every other key and
     table are kept verbatim; a key the table did not have is added after its last key; the table is
     appended if there is none."""
+    return replace_table(text, "camera", table)
+
+
+def replace_table(text: str, name: str, table: dict[str, Any]) -> str:
+    """``replace_camera_table`` for the table ``[name]`` (``--mount`` rewrites [mount])."""
     original = tomllib.loads(text) if text.strip() else {}
-    old = original.get("camera", {})
+    old = original.get(name, {})
     if not isinstance(old, dict):
-        raise ConfigError("[camera] is not a table")
+        raise ConfigError(f"[{name}] is not a table")
     lines = text.split("\n")
-    start = next((i for i, line in enumerate(lines) if (m := _TABLE_HEADER.match(line)) and m[1] == "camera"), None)
+    start = next((i for i, line in enumerate(lines) if (m := _TABLE_HEADER.match(line)) and m[1] == name), None)
     if start is None:
-        block = dump_toml({"camera": table}).rstrip("\n")
+        block = dump_toml({name: table}).rstrip("\n")
         out = text.rstrip("\n") + ("\n\n" if text.strip() else "") + block + "\n"
     else:
         end = next((i for i in range(start + 1, len(lines)) if lines[i].lstrip().startswith("[")), len(lines))
@@ -140,18 +177,180 @@ def replace_camera_table(text: str, table: dict[str, Any]) -> str:
         lines[last_key + 1 : last_key + 1] = added
         out = "\n".join(lines)
     check = tomllib.loads(out)
-    if {k: v for k, v in check.items() if k != "camera"} != {k: v for k, v in original.items() if k != "camera"}:
-        raise ConfigError("rewriting [camera] would change other tables (a multi-line value in [camera]?)")
-    if check.get("camera") != {**old, **table}:
-        raise ConfigError("rewriting [camera] in place failed (a multi-line value in [camera]?): edit it by hand")
+    if {k: v for k, v in check.items() if k != name} != {k: v for k, v in original.items() if k != name}:
+        raise ConfigError(f"rewriting [{name}] would change other tables (a multi-line value in [{name}]?)")
+    if check.get(name) != {**old, **table}:
+        raise ConfigError(f"rewriting [{name}] in place failed (a multi-line value in [{name}]?): edit it by hand")
     return out
+
+
+def uncertainty_lines(result: CalibrationResult, d_star: float) -> list[str]:
+    """The calibrated values' standard deviations and what each does to the pose at ``d_star`` (E11-E12)."""
+    std = result.std
+    if std is None:
+        return []
+    dist = " ".join(f"{v:.2g}" for v in std.dist)
+    lines = [
+        f"standard deviations: fx {std.fx:.3f} fy {std.fy:.3f} cx {std.cx:.3f} cy {std.cy:.3f} px; dist [{dist}]",
+        f"each alone, at the teach distance d* = {d_star:.2f} m (a square wall target of 0.25 d*, the robot 0.5 d* "
+        "behind the goal, 0.1 d* aside, turned 0.1 rad; docs/mount.md E11-E12):",
+    ]
+    for e in pose_effects_of_intrinsics_std(result.intrinsics, *std[:4], std.dist, d_star):
+        tilt = ""
+        if e.parameter in ("cx", "cy"):
+            tilt = f" acts as a {'pitch' if e.parameter == 'cy' else 'yaw'} of {math.degrees(e.tilt):.3f} deg;"
+        unit = " px" if e.parameter in ("fx", "fy", "cx", "cy") else ""
+        lines.append(
+            f"  {e.parameter:>3} +-{e.std:.3g}{unit}:{tilt} heading {math.degrees(e.theta):.3f} deg, "
+            f"position {e.position * 1000:.1f} mm"
+        )
+    return lines
+
+
+def board_views(
+    images: Iterator[tuple[str, NDArray[np.uint8]]], board: BoardSpec
+) -> tuple[list[tuple[str, View]], int]:
+    """Each image's board corners (ordered from the board's top-left, ``upright_view``) where the board
+    is found, with the image's name, and the number of images."""
+    views = []
+    n = 0
+    for name, image in images:
+        n += 1
+        view = find_corners(image, board)
+        if view is None:
+            log.info("%s: board not found", name)
+            continue
+        views.append((name, upright_view(view, board)))
+    return views, n
+
+
+def _common_points(views: list[View]) -> list[View]:
+    """The views restricted to the board points every one of them saw (a ChArUco board may be partial)."""
+    keys = [{tuple(p) for p in v.object_points.round(9).tolist()} for v in views]
+    common = set.intersection(*keys)
+    out = []
+    for v in views:
+        keep = [tuple(p) in common for p in v.object_points.round(9).tolist()]
+        order = np.lexsort(v.object_points[keep].T[::-1])
+        out.append(View(v.object_points[keep][order], v.image_points[keep][order]))
+    return out
+
+
+def check_level(views: list[View], intrinsics: Intrinsics) -> LevelTilt:
+    """The effective tilt (E3-E6) of views of the board against the first one (at least 4 points in all)."""
+    if len(views) < 3:
+        raise ConfigError(f"the board was found in {len(views)} views: --check-level needs at least 3")
+    views = _common_points(views)
+    if views[0].object_points.shape[0] < 4:
+        raise ConfigError("fewer than 4 board points are seen in every view: keep the board in view")
+    m = [m_from_pixels(v.image_points, intrinsics) for v in views]
+    return level_tilt_from_views(m[1:], m[0])
+
+
+def read_odometry(path: Path) -> list[tuple[Path, float, float, float]]:
+    """The rows (image path, x, y, theta) of an odometry CSV (header image,x,y,theta; paths relative to it)."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as err:
+        raise ConfigError(f"cannot read --odometry {path}: {err}") from err
+    out = []
+    for k, row in enumerate(rows, start=2):
+        try:
+            image = row["image"]
+            x, y, theta = float(row["x"]), float(row["y"]), float(row["theta"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise ConfigError(f"{path} line {k}: expected columns image,x,y,theta (m, m, rad), got {row}") from err
+        if not all(math.isfinite(v) for v in (x, y, theta)):
+            raise ConfigError(f"{path} line {k}: x, y, theta must be finite")
+        out.append((path.parent / image, x, y, theta))
+    if not out:
+        raise ConfigError(f"{path} has no views")
+    return out
+
+
+def mount_table(fit: MountFit) -> dict[str, float]:
+    """The [mount] table of a fit (m and deg, ``geometry.mount.MountSettings``'s keys)."""
+    m = fit.mount
+    return {
+        "forward": round(float(m.forward), 4),
+        "left": round(float(m.left), 4),
+        "up": float(m.up),
+        "yaw": round(math.degrees(m.yaw), 3),
+        "pitch": round(math.degrees(m.pitch), 3),
+        "roll": round(math.degrees(m.roll), 3),
+    }
+
+
+def _config(path: str | None, what: str) -> dict[str, Any]:
+    if not path:
+        raise ConfigError(f"{what} reads the camera's intrinsics from --config FILE ([camera], from calibrate)")
+    return load_toml(path)
+
+
+def _run_check_level(
+    args: argparse.Namespace, board: BoardSpec, images: Iterator[tuple[str, NDArray[np.uint8]]]
+) -> None:
+    data = _config(args.config, "--check-level")
+    intrinsics = intrinsics_from_config(data)
+    mount = mount_from_config(data)
+    found, n = board_views(images, board)
+    tilt = check_level([v for _, v in found], intrinsics)
+    print(f"level check: board found in {len(found)} of {n} images, {tilt.views} views against the first")
+    print(
+        f"effective pitch {math.degrees(tilt.pitch):.3f} +- {math.degrees(tilt.pitch_std):.3f} deg, roll "
+        f"{math.degrees(tilt.roll):.3f} +- {math.degrees(tilt.roll_std):.3f} deg (residual "
+        f"{tilt.rms_residual * intrinsics.fy:.3f} px; yaw and cx are not observable from planar motion)"
+    )
+    dp = tilt.pitch - mount.pitch
+    print(
+        f"[mount] pitch {math.degrees(mount.pitch):.3f} deg, roll {math.degrees(mount.roll):.3f} deg: the pitch "
+        f"differs by {math.degrees(dp):.3f} +- {math.degrees(tilt.pitch_std):.3f} deg, as a cy error of "
+        f"{dp * intrinsics.fy:.2f} +- {tilt.pitch_std * intrinsics.fy:.2f} px would (E4); roll by "
+        f"{math.degrees(tilt.roll - mount.roll):.3f} +- {math.degrees(tilt.roll_std):.3f} deg"
+    )
+
+
+def _run_mount(args: argparse.Namespace, board: BoardSpec) -> None:
+    data = _config(args.config, "--mount")
+    intrinsics = intrinsics_from_config(data)
+    up = mount_from_config(data).up
+    rows = read_odometry(Path(args.odometry))
+    sightings = []
+    for image_path, x, y, theta in rows:
+        image = cv2.imread(str(image_path), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise ConfigError(f"cannot read {image_path} (named in {args.odometry}) as an image")
+        view = find_corners(image, board)
+        if view is None:
+            log.info("%s: board not found", image_path)
+            continue
+        view = upright_view(view, board)
+        sightings.append(BoardSighting(view.object_points, view.image_points, x, y, theta))
+    fit = mount_from_motion(sightings, intrinsics, up=up)
+    m = fit.mount
+    print(f"mount from {fit.views} views (the board found in {fit.views} of {len(rows)}), RMS {fit.rms_px:.3f} px")
+    print(
+        f"yaw {math.degrees(m.yaw):.3f} +- {math.degrees(fit.yaw_std):.3f} deg, "
+        f"pitch {math.degrees(m.pitch):.3f} +- {math.degrees(fit.pitch_std):.3f} deg, "
+        f"roll {math.degrees(m.roll):.3f} +- {math.degrees(fit.roll_std):.3f} deg"
+    )
+    print(
+        f"forward {m.forward:.4f} +- {fit.forward_std:.4f} m, left {m.left:.4f} +- {fit.left_std:.4f} m "
+        f"(up {m.up} m kept from [mount]: not observable from planar motion)"
+    )
+    table = mount_table(fit)
+    print(dump_toml({"mount": table}), end="")
+    path = Path(args.config)
+    path.write_text(replace_table(path.read_text(), "mount", table))
+    print(f"updated [mount] in {path}")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="wmr-hil calibrate", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
     )
-    src = parser.add_mutually_exclusive_group(required=True)
+    src = parser.add_mutually_exclusive_group()
     src.add_argument("--images", nargs="+", help="image files, globs or directories")
     src.add_argument("--video", help="cv2.VideoCapture source: a device index or a file / URL")
     parser.add_argument("--frames", type=int, default=30, help="frames to take from --video")
@@ -166,9 +365,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-rms", type=float, default=1.0, help="largest acceptable RMS error, px")
     parser.add_argument("--fix-k3", action="store_true", help="estimate k1 k2 p1 p2 only")
     parser.add_argument("--config", help="TOML config whose [camera] table is updated (created if missing)")
+    parser.add_argument(
+        "--teach-distance", type=float, default=1.0, help="d* (m) at which the uncertainties are shown as pose errors"
+    )
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument(
+        "--check-level", action="store_true", help="the camera's effective pitch and roll from views while driving"
+    )
+    mode.add_argument(
+        "--mount", action="store_true", help="the [mount] from a straight segment and a turn (--odometry)"
+    )
+    parser.add_argument("--odometry", help="--mount: CSV image,x,y,theta (m, m, rad), one row per view")
     args = parser.parse_args(argv)
     try:
         board = BoardSpec(args.board, args.cols, args.rows, args.square, args.marker, args.dictionary)
+        if args.mount:
+            if not args.odometry:
+                raise ConfigError("--mount needs --odometry FILE (image,x,y,theta per view)")
+            _run_mount(args, board)
+            return 0
+        if not (args.images or args.video):
+            raise ConfigError("give --images or --video")
+        if not args.teach_distance > 0:
+            raise ConfigError(f"--teach-distance must be positive, got {args.teach_distance}")
         if args.images:
             files = image_files(args.images)
             if not files:
@@ -176,12 +395,16 @@ def main(argv: list[str] | None = None) -> int:
             images = _read_images(files)
         else:
             images = _read_video(args.video, args.frames, max(args.every, 1))
+        if args.check_level:
+            _run_check_level(args, board, images)
+            return 0
         result, n = calibrate_images(
             images, board, min_views=args.min_views, max_rms_px=args.max_rms, fix_k3=args.fix_k3
         )
         table = camera_table(result.intrinsics)
         print(f"RMS reprojection error {result.rms_px:.4f} px over {result.views} views (of {n} images)")
         print(dump_toml({"camera": table}), end="")
+        print("\n".join(uncertainty_lines(result, args.teach_distance)))
         if args.config:
             path = Path(args.config)
             text = path.read_text() if path.exists() else ""

@@ -3,7 +3,8 @@
 Corners: ``chessboard_corners`` (``cv2.findChessboardCornersSB``, which is subpixel by itself, falling
 back to ``findChessboardCorners`` + ``cornerSubPix``) or ``charuco_corners`` (``CharucoDetector``:
 markers identify the chessboard corners, so a partly visible board still counts). ``calibrate``
-runs ``cv2.calibrateCamera`` (pinhole, zero skew, OpenCV's k1 k2 p1 p2 k3) and refuses a result with
+runs ``cv2.calibrateCameraExtended`` (pinhole, zero skew, OpenCV's k1 k2 p1 p2 k3; with each value's
+standard deviation) and refuses a result with
 too few views or an RMS reprojection error above ``max_rms_px``, or a principal point outside the
 image, with a CalibrationError saying which.
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -117,14 +119,27 @@ def upright_view(view: View, board: BoardSpec) -> View:
     return View(view.object_points, view.image_points[::-1].copy())
 
 
+class IntrinsicsStd(NamedTuple):
+    """One standard deviation of each calibrated value (OpenCV's stdDeviationsIntrinsics: the
+    Levenberg-Marquardt covariance scaled by the reprojection residuals): fx, fy, cx, cy in px, dist as
+    ``Intrinsics.dist`` (k1, k2, p1, p2, k3; a fixed k3 has std 0)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: tuple[float, ...]
+
+
 @dataclass(frozen=True)
 class CalibrationResult:
     """The intrinsics (zero skew, dist = (k1, k2, p1, p2, k3)), the RMS reprojection error (px) over
-    all corners and each view's RMS error."""
+    all corners, each view's RMS error and the values' standard deviations (None when not known)."""
 
     intrinsics: Intrinsics
     rms_px: float
     per_view_rms_px: tuple[float, ...]
+    std: IntrinsicsStd | None = None
 
     @property
     def views(self) -> int:
@@ -154,7 +169,7 @@ def calibrate(
     img = [v.image_points.astype(np.float32).reshape(-1, 1, 2) for v in views]
     flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
+    rms, K, dist, rvecs, tvecs, std_intrinsics, _, _ = cv2.calibrateCameraExtended(
         obj, img, (width, height), None, None, flags=flags, criteria=criteria
     )
     per_view = []
@@ -172,7 +187,9 @@ def calibrate(
         raise CalibrationError(f"implausible fit: fx {fx:.1f} fy {fy:.1f} principal point ({cx:.1f}, {cy:.1f})")
     d = tuple(float(c) for c in np.asarray(dist).ravel()[:5])
     intrinsics = Intrinsics(fx, fy, cx, cy, width, height, 0.0, d)
-    return CalibrationResult(intrinsics, float(rms), tuple(per_view))
+    sd = [float(v) for v in np.asarray(std_intrinsics).ravel()]  # fx fy cx cy k1 k2 p1 p2 k3 ...
+    std = IntrinsicsStd(sd[0], sd[1], sd[2], sd[3], tuple(sd[4 : 4 + len(d)]))
+    return CalibrationResult(intrinsics, float(rms), tuple(per_view), std)
 
 
 def camera_table(intrinsics: Intrinsics) -> dict[str, float | int | list[float]]:
