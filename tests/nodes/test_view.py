@@ -309,3 +309,37 @@ def _protobuf_fields(payload: bytes) -> dict[int, int | bytes]:
         else:
             raise AssertionError(f"field {number}: wire type {wire} not expected in a RawImage")
     return fields
+
+
+@pytest.mark.slow
+def test_demo_with_the_view_converges_and_serves_every_channel(tmp_path: Path) -> None:
+    """``wmr-hil demo --view``: the whole simulated stack with the view beside it; a client sees every
+    channel (the simulated camera's images included) and the robot still converges."""
+    from wmr_hil.nodes.demo import demo_scenario_dict
+
+    port = free_tcp_port()
+    scenario = tmp_path / "scenario.toml"
+    scenario.write_text(dump_toml({**demo_scenario_dict(), "view": {"port": port}}))
+    args = ["demo", "--view", "--scenario", str(scenario), "--json", "--run-dir", str(tmp_path / "run")]
+    demo = subprocess.Popen(
+        [sys.executable, "-m", "wmr_hil.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        want = {spec.topic for spec in view.CHANNELS.values()}
+        _, schemas, first = asyncio.run(_collect(port, want, time.monotonic() + 2 * WAIT_S))
+        out, err = demo.communicate(timeout=3 * WAIT_S)
+    finally:
+        if demo.poll() is None:
+            demo.terminate()
+            demo.communicate(timeout=WAIT_S)
+    view_log = (tmp_path / "run" / "logs" / "view.log").read_text()
+    assert set(first) == want, f"no message on {sorted(want - set(first))}\n{view_log}"
+    assert all(schemas[spec.topic] == spec.schema for spec in view.CHANNELS.values())
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert demo.returncode == 0 and summary["converged"], err[-3000:]
+    assert "view" in summary["health"], summary["health"].keys()
+    image = _protobuf_fields(first["/camera/image"])
+    assert {640, 480} <= set(image.values()) and b"mono8" in image.values()

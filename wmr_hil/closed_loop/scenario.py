@@ -144,7 +144,7 @@ _START_KEYS = {"x": float, "y": float, "theta": float}
 #: [sim]'s keys and types: the fields of SimSettings.
 _SIM_KEYS = {f.name: typing.get_type_hints(SimSettings)[f.name] for f in dataclasses.fields(SimSettings)}
 #: Sections that belong to the multi-process run (``wmr-hil demo``); passed through unparsed here.
-PROCESS_SECTIONS = ("robot", "host", "zenoh", "grabber", "servo", "base", "sim_base", "demo", "record")
+PROCESS_SECTIONS = ("robot", "host", "zenoh", "grabber", "servo", "base", "sim_base", "demo", "record", "view")
 
 
 def _typed(section: str, key: str, value: Any, kind: type) -> Any:

@@ -16,6 +16,10 @@ and writes every topic, images included, to ``run.mcap`` in the run folder; it i
 the file is finished while the robot still publishes), and the summary gains ``recording``: the
 file and its message counts per key. ``wmr-hil replay run.mcap --check`` then reproduces the run.
 
+With ``--view`` (or ``[demo] view = true``) ``wmr-hil view`` runs too, right after the router: a
+Foxglove live view of the run on ws://127.0.0.1:8765 ([view] port; docs/view.md). It only listens;
+the camera sends it images only while a Foxglove client watches them.
+
 The parts are in ``wmr_hil.launch``: the supervisor of the processes, the monitor of the topics,
 the run folder and its summary; this module holds the run's scenario and config and composes them.
 """
@@ -70,6 +74,8 @@ COMPOSED_PROCESSES = ("router", "sim-base", "robot")
 LAYOUTS = ("processes", "composed")
 #: The recorder starts right after the router, to hear the camera's first frame.
 RECORDER = "record"
+#: The Foxglove live view (``--view``), started right after the router (and the recorder).
+VIEWER = "view"
 #: s the recorder has after SIGTERM to finish its file (its footer and summary) before it is killed.
 RECORDER_STOP_TIMEOUT = 10.0
 
@@ -99,6 +105,7 @@ class DemoSettings:
     startup_timeout: float = 30.0
     record: bool = False  # also run `wmr-hil record` into run.mcap
     layout: str = "processes"  # or "composed": `wmr-hil robot` instead of base, camera and servo
+    view: bool = False  # also run `wmr-hil view`, the Foxglove live view
 
     def __post_init__(self) -> None:
         if self.layout not in LAYOUTS:
@@ -142,6 +149,8 @@ def process_config(data: dict[str, Any], scenario: Scenario, run_dir: Path, robo
         "base": {"can": "zenoh:can0", **data.get("base", {})},
         "sim_base": {"can": "zenoh:can0", **data.get("sim_base", {})},
     }
+    if "view" in data:  # the live view's [view] (its port), only where the scenario has one
+        doc["view"] = dict(data["view"])
     return doc
 
 
@@ -183,9 +192,8 @@ class Demo:
     def processes(self) -> tuple[str, ...]:
         """The processes this run starts, in start order."""
         processes = COMPOSED_PROCESSES if self.settings.layout == "composed" else PROCESSES
-        if not self.settings.record:
-            return processes
-        return (processes[0], RECORDER, *processes[1:])
+        extra = (RECORDER,) * self.settings.record + (VIEWER,) * self.settings.view
+        return (processes[0], *extra, *processes[1:])
 
     def _extra_args(self, verb: str) -> list[str]:
         """A process's arguments beyond ``--config`` (a subclass adds latency logs)."""
@@ -303,6 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--record", action="store_true", default=None, help=f"also record every topic to {RECORDING_FILE}"
     )
+    parser.add_argument("--view", action="store_true", default=None, help="also run the Foxglove live view")
     parser.add_argument(
         "--protocol",
         choices=sorted(PROTOCOLS),
@@ -320,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
             data = {**data, "base": {**data.get("base", {}), "protocol": args.protocol}}
         base_config(data)  # [base] and its protocol's table, checked before a child starts
         scenario = scenario_from_dict(data)
-        overrides = {"timeout": args.timeout, "record": args.record, "layout": args.layout}
+        overrides = {"timeout": args.timeout, "record": args.record, "layout": args.layout, "view": args.view}
         settings = section(DemoSettings, data, "demo", overrides)
     folder = RunFolder(Path(args.run_dir or Path("runs") / time.strftime("%Y%m%d-%H%M%S")).resolve())
     demo = Demo(scenario, dict(data), folder.path, settings)
