@@ -137,12 +137,12 @@ if [ "$venv" = 1 ]; then
         run "$python" -m venv "$R$prefix/venv"
     fi
     # shellcheck disable=SC2086  # pip_args is a list of words
-    run "$R$prefix/venv/bin/pip" install -q --disable-pip-version-check $pip_args "$source_dir[fast]"
+    run "$R$prefix/venv/bin/pip" install -q --disable-pip-version-check $pip_args "$source_dir[fast,view]"
 fi
 
 # 3. Units, link set-up, docs.
 for unit in wmr-hil.target wmr-hil-router.service wmr-hil-camera.service wmr-hil-servo.service \
-    wmr-hil-base@.service wmr-hil-sim-base@.service wmr-hil-robot@.service; do
+    wmr-hil-base@.service wmr-hil-sim-base@.service wmr-hil-robot@.service wmr-hil-view.service; do
     put 0644 "$deploy/$unit" "$units_dir/$unit"
 done
 put 0644 "$deploy/network/80-can.link" "$network_dir/80-can.link"

@@ -67,7 +67,7 @@ else
     files=(/etc/systemd/system/wmr-hil.target /etc/systemd/system/wmr-hil-router.service
         /etc/systemd/system/wmr-hil-camera.service /etc/systemd/system/wmr-hil-servo.service
         /etc/systemd/system/wmr-hil-base@.service /etc/systemd/system/wmr-hil-sim-base@.service
-        /etc/systemd/system/wmr-hil-robot@.service
+        /etc/systemd/system/wmr-hil-robot@.service /etc/systemd/system/wmr-hil-view.service
         /etc/systemd/network/80-can.link /etc/systemd/network/80-can0.network
         /etc/systemd/network/80-vcan0.netdev /etc/systemd/network/80-vcan0.network
         /etc/sysusers.d/wmr-hil.conf)

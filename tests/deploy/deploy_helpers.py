@@ -23,6 +23,7 @@ SERVICES = (
     "wmr-hil-base@vcan0.service",
     "wmr-hil-sim-base@vcan0.service",
     "wmr-hil-robot@can0.service",
+    "wmr-hil-view.service",
 )
 UNITS = ("wmr-hil.target", *SERVICES)
 UNIT_FILES = (
@@ -33,6 +34,7 @@ UNIT_FILES = (
     "wmr-hil-base@.service",
     "wmr-hil-sim-base@.service",
     "wmr-hil-robot@.service",
+    "wmr-hil-view.service",
 )
 
 
