@@ -10,10 +10,16 @@ from wmr_hil.nodes.can_bench import largest_slope, parse_candump_log, run_can_be
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize(("protocol", "checks"), [("wmr", 7), ("agilex", 10)])
+@pytest.mark.parametrize(("protocol", "checks"), [("wmr", 7), ("agilex", 10), ("cia402", 17)])
 def test_bench_over_zenoh_passes_every_check(tmp_path, protocol: str, checks: int) -> None:
     lines: list[str] = []
-    status = run_can_bench("zenoh:can0", keep=str(tmp_path), printer=lines.append, protocol=protocol)
+    # cia402's timing is judged by the bench's own run (docs/drives.md): with the default CANopen times
+    # (SYNC 10 ms, consumer 200 ms) a host loaded by 8 agents on 2 cores showed a SYNC jitter p99 of
+    # 12-17 ms. Here its rows judge what the protocol guarantees, with the slow host's times.
+    judge_timing = protocol != "cia402"
+    status = run_can_bench(
+        "zenoh:can0", keep=str(tmp_path), printer=lines.append, protocol=protocol, judge_timing=judge_timing
+    )
     assert status == 0, "\n".join(lines)
     assert lines[-1] == f"bench: {checks} of {checks} checks passed"
     assert f"({protocol} protocol, simulated base)" in lines[0]
@@ -25,8 +31,6 @@ def test_an_unknown_protocol_is_refused_before_anything_starts(tmp_path) -> None
 
     with pytest.raises(ConfigError, match=r"\[base\] protocol 'ros' is unknown"):
         run_can_bench("zenoh:can0", keep=str(tmp_path / "run"), protocol="ros")
-    with pytest.raises(ConfigError, match=r"checks the protocols \['wmr', 'agilex'\], not 'cia402'"):
-        run_can_bench("zenoh:can0", keep=str(tmp_path / "run"), protocol="cia402")
     assert not (tmp_path / "run").exists()
 
 
@@ -65,7 +69,7 @@ def test_candump_log_parsing(tmp_path) -> None:
 
 
 @pytest.mark.socketcan
-@pytest.mark.parametrize("protocol", ["wmr", "agilex"])
+@pytest.mark.parametrize("protocol", ["wmr", "agilex", "cia402"])
 def test_bench_on_vcan0_with_candump(tmp_path, protocol: str) -> None:
     import shutil
 

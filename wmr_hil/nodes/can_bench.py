@@ -107,6 +107,7 @@ class BenchRun:
     robot: str = field(default_factory=lambda: f"bench{os.getpid()}")
     endpoint: str = ""
     procs: list[subprocess.Popen] = field(default_factory=list)
+    startup_timeout: float = 90.0  # s for the driver to subscribe and the base to answer (STARTUP_TIMEOUT)
 
 
 def _free_port() -> int:
@@ -204,7 +205,9 @@ class Observer:
                 msg = self._bus.recv(0.1)
                 if msg is None:
                     continue
-                t = time.time()
+                # the sender's stamp, as candump's: zenoh: stamps a frame when it goes on the bus (a wire
+                # has no delivery delay; the bench's own arrival time would add its process's)
+                t = msg.timestamp or time.time()
                 self.frames.append(WireFrame(t, msg.arbitration_id, bytes(msg.data)))
                 log.write(f"({t:.6f}) {self.channel} {msg.arbitration_id:03X}#{bytes(msg.data).hex().upper()}\n")
 
@@ -269,7 +272,7 @@ def _publish_profile(
         sub = session.declare_subscriber(topics.odometry(run.robot), on_odom)
         pub = session.declare_publisher(topics.cmd_vel(run.robot))
         role = ServoRole(session, run.robot, pub)  # the bench is the servo here: the driver obeys only its holder
-        deadline = time.monotonic() + STARTUP_TIMEOUT
+        deadline = time.monotonic() + run.startup_timeout
         while not (pub.matching_status.matching and odometry):
             dead = _exited(run)
             if dead or time.monotonic() > deadline:
@@ -568,27 +571,47 @@ def run_can_bench(
     workdir.mkdir(parents=True, exist_ok=True)
     run = BenchRun(spec, sim_base, base, workdir, protocol)
     run.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    tables: dict[str, Any] = {
+        "robot": {"name": run.robot},
+        "zenoh": {"mode": "client", "connect": [run.endpoint]},
+        "base": {"can": spec, "protocol": protocol},
+        "sim_base": {"can": spec},
+    }
+    sim_verb = "sim-base"
+    live_ids: tuple[int, ...] = ()
+    then = None
+    faults: list[Any] = []
+    if protocol == "cia402":
+        from wmr_hil.nodes import can_bench_cia402 as cia402
+
+        host = cia402.host_options(judge_timing)
+        run.options = cia402.Cia402Settings(**host)
+        # sim-drive's drives turn the two wheels of a differential base; [sim_base.cia402] as the defaults
+        run.base = base = BaseSettings(can=spec, protocol=protocol, kinematics="differential")
+        tables["base"] |= {"kinematics": "differential", "cia402": host}
+        # the freeze (SIGSTOP) must not outlast the frozen driver's link lease, or the router drops its session
+        tables["zenoh"]["lease_ms"] = 60_000
+        sim_verb = "sim-drive"  # its signals fault one drive and silence the other
+        live_ids = tuple(0x80 + n for n in run.options.nodes)  # the EMCYs the freeze waits for
+        liveness = 10.0 if judge_timing else 120.0
+        if not judge_timing:  # the VM: sim-drive's imports alone take tens of seconds, then the SDO walk
+            run.startup_timeout = 300.0
+        if sim_base:
+            then = lambda session, send: faults.append(  # noqa: E731
+                cia402.run_fault_phases(run, session, send, observer.live, run.options, liveness)
+            )
     config = workdir / "config.toml"
-    config.write_text(
-        dump_toml(
-            {
-                "robot": {"name": run.robot},
-                "zenoh": {"mode": "client", "connect": [run.endpoint]},
-                "base": {"can": spec, "protocol": protocol},
-                "sim_base": {"can": spec},
-            }
-        )
-    )
-    observer = Observer(run)
+    config.write_text(dump_toml(tables))
+    observer = Observer(run, live_ids)
     odometry: list[Odometry] = []
     try:
         _spawn(run, "router", config)
         time.sleep(0.3)
         if sim_base:
-            _spawn(run, "sim-base", config)
+            _spawn(run, sim_verb, config)
         observer.start()
         _spawn(run, "base", config)
-        phases = _publish_profile(run, odometry)
+        phases = _publish_profile(run, odometry, then)
         time.sleep(0.2)
     finally:
         # One at a time, the driver first: its last frames (a zero command, the AgileX's standby) travel
@@ -602,6 +625,10 @@ def run_can_bench(
                 proc.kill()
         observer.stop()
     checks = _check_frames(run, observer.frames, phases, odometry)
+    if protocol == "cia402":
+        sim_log = workdir / f"{sim_verb}.log"
+        text = sim_log.read_text(errors="replace") if sim_log.exists() else ""
+        checks += cia402.checks(run, observer.frames, phases, faults[0] if faults else None, run.options, text)
     printer(
         f"CAN bench on {spec} ({protocol} protocol, {'simulated' if sim_base else 'real'} base), observer: "
         f"{'candump' if observer._candump else 'python-can'}, log {observer.log_path}"
