@@ -219,3 +219,12 @@ def test_the_replay_camera_refuses_a_file_that_is_no_recording(
     config.write_text(f'[zenoh]\n{UNUSED_ROUTER}\n[grabber]\nteach_file = "{good_teach}"\n')
     assert _exit_status(main, ["--config", str(config), "--source", f"replay:{path}"]) == 2
     assert f"recording {path} is not an MCAP file" in caplog.text
+
+
+@pytest.mark.parametrize("argv", [["--payloads", "1"], ["--payloads", "-5"], ["--repeat", "0"]])
+def test_bench_faults_refuses_a_bad_count_before_starting_anything(argv: list[str], caplog) -> None:
+    from wmr_hil.nodes.bench import main
+
+    with caplog.at_level(logging.ERROR):
+        assert _exit_status(main, ["faults", *argv]) == 2
+    assert argv[0] in caplog.text and "Traceback" not in caplog.text

@@ -56,10 +56,107 @@ def test_never_zero_and_the_load_gap() -> None:
 
 
 def test_the_table_has_one_row_per_fault() -> None:
-    trials = [Trial("SIGKILL servo", ms, 3, True, None, None, {"base": "no valid command"}) for ms in (80, 90, 100)]
+    trials = [
+        Trial("SIGKILL servo", ms, 3, True, None, None, {"base": "no valid command"}, ramp_frames=0, stop="cut")
+        for ms in (80, 90, 100)
+    ]
     rows = summarize(trials)
     assert rows[0]["ms_to_zero"] == [80, 90, 100] and rows[0]["frames_to_zero_max"] == 3
-    assert "| SIGKILL servo | 80/90/100 | <= 3 | yes | — | base: no valid command |" in table(rows)
+    assert "| SIGKILL servo | cut: no ramp | 80/90/100 | <= 3 | yes | — | — | base: no valid command |" in table(rows)
+
+
+def _ramp(start: float, step: float, hold: int = 3) -> list[WireFrame]:
+    """Frames at the commanded speed, then ramping down by ``step`` per frame (as the driver's ramp)."""
+    speeds = [start] * hold
+    while speeds[-1] - step > 1e-9:
+        speeds.append(speeds[-1] - step)
+    speeds.append(0.0)
+    return [WireFrame(T0 + 20_000_000 * (k + 1), "cmd", v == 0.0, 1, v, v * 5) for k, v in enumerate(speeds)]
+
+
+def test_a_controlled_stop_shows_its_ramp_and_a_cut_none() -> None:
+    # from 0.32 m/s at a_max 1 m/s^2, 50 Hz: 0.02 m/s a frame, 15 frames between 0.32 and 0
+    trial = judge(_fault(), _Wire(_ramp(0.32, 0.02)), T0, T0 + 10**9, True, {}, True)  # type: ignore[arg-type]
+    assert trial.ramp_frames == 15 and trial.frames_to_zero == 3 + 15 and trial.stays_zero
+    cut = judge(_fault(), _Wire(_cmds([False] * 4 + [True] * 10)), T0, T0 + 10**9, None, {}, True)  # type: ignore[arg-type]
+    assert cut.ramp_frames == 0
+    rows = summarize([Trial("target lost", 300.0, 18, True, True, ramp_frames=15, stop="controlled")])
+    assert "| target lost | controlled: ramp 15-15 frames | 300/300/300 |" in table(rows)
+
+
+def test_every_fault_names_its_stop_and_the_payload_count_is_an_option() -> None:
+    every = fault_bench.faults(quick=False)
+    stops = {f.name: f.stop for f in every}
+    assert set(stops.values()) <= {"cut", "controlled", "the base's", "none"}
+    assert stops["target lost (out of view)"] == "controlled"
+    assert stops["camera unplugged (its files gone)"] == "cut"
+    assert stops["SIGKILL sim-base"] == "cut" and stops["SIGKILL base"] == "the base's"
+    names = [f.name for f in fault_bench.faults(quick=False, payloads=100_000)]
+    assert "bad payloads while driving (100000/topic)" in names
+    assert "bad payloads while stopped (2000/topic)" in {f.name for f in every}
+    assert "bad payloads while stopped (300/topic)" in {f.name for f in fault_bench.faults(quick=True) if f.quick}
+
+
+class _Publisher:
+    def __init__(self, sent: dict[str, list[bytes]], key: str) -> None:
+        self.sent, self.key = sent, key
+
+    def put(self, payload: bytes) -> None:
+        self.sent.setdefault(self.key, []).append(payload)
+
+    def undeclare(self) -> None:
+        pass
+
+
+def test_a_flood_puts_n_payloads_per_topic_in_batches_and_marks_its_forged_poses(monkeypatch) -> None:
+    import threading
+    from types import SimpleNamespace
+
+    from wmr_hil import topics
+
+    monkeypatch.setattr(fault_bench, "FLOOD_BATCH", 400)
+    sent: dict[str, list[bytes]] = {}
+    wire = SimpleNamespace(_lock=threading.Lock(), commands=[], tracks=[], forged=set())
+    run = SimpleNamespace(
+        session=SimpleNamespace(declare_publisher=lambda key: _Publisher(sent, key)),
+        wire=wire,
+        demo=SimpleNamespace(robot="r1"),
+        flood_s=None,
+    )
+    fault_bench._flood(run, 1001)  # type: ignore[arg-type]
+    assert sorted(sent) == sorted(
+        [topics.cmd_vel("r1"), topics.tracks("r1", "cam0"), topics.true_pose("r1"), topics.can_bus("r1", "can0")]
+    )
+    assert all(len(p) == 1001 for p in sent.values())
+    assert wire.forged == set(sent[topics.true_pose("r1")]) and run.flood_s is not None
+
+
+def test_the_image_sequence_shows_the_target_then_nothing_then_fails_then_recovers(tmp_path) -> None:
+    """The camera faults' source through the real opencv backend: what ``show`` points at is what
+    the next frame reads, and a picture that is gone is a DeviceError the camera process waits out."""
+    from wmr_hil.drivers.opencv_camera import OpenCvCamera
+
+    from wmr_hil.errors import DeviceError
+    from wmr_hil.nodes.demo import demo_scenario_dict
+
+    data = demo_scenario_dict()
+    images = fault_bench.ImageSequence(tmp_path / "images")
+    images.prepare(data)
+    assert data["grabber"]["backend"] == "opencv"
+    assert data["grabber"]["opencv"]["source"] == str(images.source)
+    camera = OpenCvCamera(str(images.source))
+    with camera:
+        assert camera.image_count == fault_bench.SEQUENCE_FRAMES
+        dots = camera.grab().image
+        assert dots.min() < 60 < dots.max()  # dark dots on the board
+        images.show("away.png")
+        away = camera.grab().image
+        assert away.min() == away.max()  # background only: no point in view
+        images.show("gone.png")
+        with pytest.raises(DeviceError):
+            camera.grab()
+        images.show("view.png")
+        assert (camera.grab().image == dots).all()
 
 
 def test_payload_generators_give_bounded_bytes() -> None:
@@ -83,3 +180,22 @@ def test_the_ci_subset_cuts_within_the_watchdog_in_frames_and_stays_zero(tmp_pat
         if fault.recover is not None:
             assert trial.recovered, trial
         assert "base" in trial.logged, trial  # the driver said why the wheels stopped
+
+
+@pytest.mark.slow
+def test_the_target_lost_ramps_and_the_camera_unplugged_cuts(tmp_path) -> None:
+    """The two camera faults on the image-sequence camera, counted in frames: a lost target is a
+    controlled stop (the driver's ramp over several frames, at most max(v_max/a_max, w_max/alpha_max)
+    of them), an unplugged camera the watchdog's cut (no ramp); both stay zero and resume."""
+    s = BaseSettings()
+    ramp_bound = math.ceil(max(s.v_max / s.a_max, s.w_max / s.alpha_max) * s.rate_hz) + 1
+    chosen = {f.name: f for f in fault_bench.faults(quick=False) if f.images}
+    lost = fault_bench.run_trial(tmp_path, chosen["target lost (out of view)"], 0)
+    assert lost.ms_to_zero is not None and lost.stays_zero and lost.recovered, lost
+    assert lost.ramp_frames is not None and fault_bench.RAMP_FRAMES <= lost.ramp_frames <= ramp_bound, lost
+    assert lost.logged.get("servo", "").startswith("mode lost"), lost
+    unplugged = fault_bench.run_trial(tmp_path, chosen["camera unplugged (its files gone)"], 0)
+    assert unplugged.ms_to_zero is not None and unplugged.stays_zero and unplugged.recovered, unplugged
+    assert unplugged.ramp_frames is not None and unplugged.ramp_frames < fault_bench.RAMP_FRAMES, unplugged
+    assert unplugged.exited == [], unplugged
+    assert "camera failing" in unplugged.logged.get("camera", ""), unplugged

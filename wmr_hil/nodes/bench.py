@@ -5,7 +5,7 @@ wmr-hil bench --can socketcan:can0 --no-sim-base    the same against the real ba
 wmr-hil bench --can zenoh:can0               where SocketCAN is missing (CAN frames over Zenoh)
 wmr-hil bench --can socketcan:vcan0 --protocol agilex    the same on the AgileX protocol
 wmr-hil bench perf [--json FILE]             timing figures: median, p99, min-max (from a checkout)
-wmr-hil bench faults [--quick] [--json FILE]  faults injected into the running stack, the wire watched
+wmr-hil bench faults [--quick] [--json FILE] [--payloads N]  faults injected into the running stack, the wire watched
 
 The CAN bench is part of the package (``wmr_hil.nodes.can_bench``): it runs on the robot. The speed
 benchmarks are the checkout's ``bench/`` folder, which is not installed: ``perf`` finds it beside the
@@ -42,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="perf: fewer samples; faults: the CI subset")
     parser.add_argument("--repeat", type=int, default=1, help="faults: trials of each fault")
     parser.add_argument("--only", help="faults: those whose name contains one of these (comma-separated)")
+    parser.add_argument("--payloads", type=int, help="faults: bad payloads per topic (default 2000; the issue: 100000)")
     args = parser.parse_args(argv)
     if args.what == "faults":
         from wmr_hil.nodes.fault_bench import run_fault_bench
@@ -49,8 +50,15 @@ def main(argv: list[str] | None = None) -> int:
         with exits_with(2, log):
             if args.repeat < 1:
                 raise ConfigError(f"--repeat must be >= 1, got {args.repeat}")
+            if args.payloads is not None and args.payloads < 2:
+                raise ConfigError(f"--payloads must be >= 2 (random and mutated ones), got {args.payloads}")
         return run_fault_bench(
-            quick=args.quick, repeat=args.repeat, json_path=args.json, keep=args.keep, only=args.only
+            quick=args.quick,
+            repeat=args.repeat,
+            json_path=args.json,
+            keep=args.keep,
+            only=args.only,
+            payloads=args.payloads,
         )
     if args.can or args.what == "can":
         from wmr_hil.nodes.can_bench import run_can_bench

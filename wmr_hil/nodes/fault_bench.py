@@ -17,10 +17,22 @@ whether non-zero commands came back after the recovery, and the first warning ea
 after the injection. ``--json`` writes every trial.
 
 Faults: SIGKILL and SIGSTOP/SIGCONT of the servo, the camera, the driver and the simulated base; the
-router killed and started again; bad payloads (random and mutated copies of real messages, per
-topic) while driving and while stopped; every core saturated by a load generator (the gap between
-command frames measured, with the driver at SCHED_OTHER and, as root, at SCHED_FIFO 20 as its unit
-sets). The CAN interface down/up and ENOBUFS need SocketCAN: the VM bench (tests/vm/).
+router killed and started again; the target lost and the camera unplugged; bad payloads (random and
+mutated copies of real messages, ``--payloads`` per topic, 2000 by default) while driving and while
+stopped; every core saturated by a load generator (the gap between command frames measured, with the
+driver at SCHED_OTHER and, as root, at SCHED_FIFO 20 as its unit sets). The CAN interface down/up
+and ENOBUFS need SocketCAN: the VM bench (tests/vm/).
+
+The target lost and the camera unplugged need a camera whose picture the bench can change while it
+runs: for those two the stack's camera is the ``opencv`` backend on an image sequence
+(``ImageSequence``) whose every file is a link to one picture, the target as the simulated camera
+draws it from the start pose. The robot drives on that one view (open loop, for the seconds of a
+trial); the bench then points the link at the same scene turned half a turn away (no point in view:
+the camera publishes tracks without points, the servo's mode LOST) or at no file at all (each read
+fails: the camera's DeviceError, "camera failing ... (retrying)"), and back to recover. Each fault's
+stop category (docs/faults.md) is in the table, and the frames bear it out: a cut goes from driving
+to zero in one frame, a controlled stop ramps (``ramp_frames``: non-zero frames each below the one
+before, ending at the first zero one).
 """
 
 from __future__ import annotations
@@ -51,7 +63,7 @@ from wmr_hil.closed_loop.scenario import scenario_from_dict
 from wmr_hil.drivers.can_protocol import BaseProtocol
 from wmr_hil.kinematics.drive import DriveKind
 from wmr_hil.launch.monitor import open_monitor_session
-from wmr_hil.messages import CanFrameMsg, MessageError
+from wmr_hil.messages import CanFrameMsg, MessageError, TruePose
 from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
 
 log = logging.getLogger("wmr_hil.bench.faults")
@@ -62,9 +74,12 @@ DRIVE_BEFORE = 1.0
 WINDOW = 1.5
 #: s a stack has to show non-zero wheel commands after its start.
 START_TIMEOUT = 30.0
-#: Payloads per topic in the bad-payload faults (the issue asks 1e5 per topic for the full run).
+#: Payloads per topic in the bad-payload faults (``--payloads``; the issue's full run is 100000).
 BAD_PAYLOADS = 2000
 BAD_PAYLOADS_QUICK = 300
+#: Frames of the image sequence the camera reads in the target and camera faults: 2 min at 30 fps,
+#: more than the stack's start, the drive and the windows take.
+SEQUENCE_FRAMES = 3600
 #: characters of each process's first warning in the table (the JSON has 100)
 LOGGED_CHARS = 60
 
@@ -77,6 +92,8 @@ class WireFrame:
     kind: str  # "cmd" | "status"
     zero: bool  # cmd: both wheel values 0 (or disabled); status: CmdTimeout set (the base stopped)
     sender: int
+    a: float = 0.0  # cmd: the two axis values (DBC units), whose magnitudes show a ramp
+    b: float = 0.0
 
 
 class WireObserver:
@@ -87,11 +104,14 @@ class WireObserver:
         self.frames: list[WireFrame] = []
         self.commands: list[tuple[int, bytes]] = []  # cmd_vel payloads seen (for mutation), newest last
         self.tracks: list[bytes] = []
+        self.poses: list[tuple[int, float, float]] = []  # the simulated base's true pose: stamp, x, y
+        self.forged: set[bytes] = set()  # what the bench itself put on the true pose's key (a flood)
         self._lock = threading.Lock()
         self._subs = [
             session.declare_subscriber(topics.can_bus(robot, channel), self._on_frame),
             session.declare_subscriber(topics.cmd_vel(robot), self._on_cmd),
             session.declare_subscriber(topics.tracks(robot, "cam0"), self._on_tracks),
+            session.declare_subscriber(topics.true_pose(robot), self._on_pose),
         ]
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
@@ -103,7 +123,8 @@ class WireObserver:
         try:
             if f.arbitration_id == self.protocol.command_id:
                 cmd = self.protocol.decode_command(msg)
-                frame = WireFrame(f.stamp_ns, "cmd", not cmd.enable or (cmd.a == 0 and cmd.b == 0), f.sender)
+                zero = not cmd.enable or (cmd.a == 0 and cmd.b == 0)
+                frame = WireFrame(f.stamp_ns, "cmd", zero, f.sender, cmd.a, cmd.b)
             elif f.arbitration_id == self.protocol.status_id:
                 frame = WireFrame(f.stamp_ns, "status", self.protocol.decode_status(msg).cmd_timeout, f.sender)
             else:
@@ -122,6 +143,25 @@ class WireObserver:
         with self._lock:
             self.tracks.append(sample.payload.to_bytes())
             del self.tracks[:-50]
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        if payload in self.forged:
+            return
+        try:
+            pose = TruePose.decode(payload)
+        except MessageError:
+            return
+        with self._lock:
+            self.poses.append((pose.stamp_ns, pose.x, pose.y))
+
+    def travelled(self, since_ns: int, until_ns: int) -> float | None:
+        """m the simulated base moved between two stamps (its true path's length); None: no pose then."""
+        with self._lock:
+            path = [(x, y) for t, x, y in self.poses if since_ns <= t < until_ns]
+        if len(path) < 2:
+            return None
+        return sum(math.dist(p, q) for p, q in itertools.pairwise(path))
 
     def snapshot(self, kind: str, since_ns: int, until_ns: int | None = None) -> list[WireFrame]:
         with self._lock:
@@ -150,6 +190,12 @@ class Trial:
     logged: dict[str, str] = field(default_factory=dict)
     note: str = ""
     nonzero_frames: int | None = None  # faults the driver does not stop for: non-zero frames in the window
+    ramp_frames: int | None = None  # non-zero frames each below the one before, ending at the first zero one
+    moved_m: float | None = None  # how far the simulated base moved from the injection to the recovery
+    payloads: int | None = None  # the bad-payload faults: per topic
+    flood_s: float | None = None  # and how long putting them took
+    exited: list[str] = field(default_factory=list)  # processes that exited, but the one at fault
+    stop: str = ""  # the fault's stop category (Fault.stop)
 
 
 @dataclass(frozen=True)
@@ -162,17 +208,70 @@ class Fault:
     judge: str = "cmd"  # "cmd": the driver's frames go to zero; "status": the base's CmdTimeout; "none"
     quick: bool = False  # in the CI subset
     target: str = ""  # the process the fault is done to (its exit is the fault, not a finding)
+    stop: str = "cut"  # its stop category (docs/faults.md): "cut", "controlled", "the base's", "none"
+    images: bool = False  # the camera on an image sequence the bench can change (ImageSequence)
+    spared: tuple[str, ...] = ("servo",)  # processes whose exit is not a finding (besides the target)
+
+
+class ImageSequence:
+    """The camera's source for the target and camera faults: ``SEQUENCE_FRAMES`` files ``f_NNNNN.png``
+    in ``folder``, each a link to ``current.png``, itself a link to one of the pictures: ``view.png``
+    (the target as the simulated camera draws it from the start pose), ``away.png`` (from the start
+    pose turned half a turn: no point in view) or a name that does not exist (every read fails). The
+    ``opencv`` backend reads one file per frame, so ``show`` changes its picture from the next frame on."""
+
+    PICTURES = ("view.png", "away.png")
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.source = folder / "f_%05d.png"
+
+    def prepare(self, data: dict[str, Any]) -> None:
+        """Draw the pictures, link the frames, and set [grabber] of the scenario ``data`` to read them."""
+        import cv2
+
+        from wmr_hil.drivers.camera import grabber_settings
+        from wmr_hil.kinematics.unicycle import Pose2D
+        from wmr_hil.nodes.camera import scene_from_config
+        from wmr_hil.nodes.demo import process_config
+        from wmr_hil.sim_backends.sim_camera import SimSettings, board_renderer
+
+        self.folder.mkdir(parents=True, exist_ok=True)
+        doc = process_config(data, scenario_from_dict(data), self.folder, "images", "tcp/127.0.0.1:0")
+        scene = scene_from_config(doc)
+        renderer = board_renderer(grabber_settings(doc), SimSettings(), scene)
+        start = scene.start
+        cv2.imwrite(str(self.folder / "view.png"), renderer.render(start))
+        cv2.imwrite(str(self.folder / "away.png"), renderer.render(Pose2D(start.x, start.y, start.theta + math.pi)))
+        self.show("view.png")
+        for k in range(SEQUENCE_FRAMES):
+            os.symlink("current.png", self.folder / f"f_{k:05d}.png")
+        data["grabber"] = {"backend": "opencv", "opencv": {"source": str(self.source)}}
+        # One view for the whole trial: the law makes no progress on it, which is not what is judged.
+        data["controller"] = {**data.get("controller", {}), "envelope_progress_time": 600.0}
+
+    def show(self, picture: str) -> None:
+        """Point ``current.png`` at ``picture`` (atomically: a read sees the old picture or the new one)."""
+        link = self.folder / "current.png.new"
+        with contextlib.suppress(FileNotFoundError):
+            link.unlink()
+        os.symlink(picture, link)
+        os.replace(link, self.folder / "current.png")
 
 
 class FaultRun:
     """One stack, driving, its wire observed."""
 
-    def __init__(self, root: Path, name: str) -> None:
+    def __init__(self, root: Path, name: str, images: bool = False) -> None:
         data = demo_scenario_dict()
+        self.images = ImageSequence(root / name / "images") if images else None
+        if self.images is not None:
+            self.images.prepare(data)
         self.demo = Demo(scenario_from_dict(data), data, root / name, DemoSettings(timeout=120.0))
         self.session: zenoh.Session | None = None
         self.wire: WireObserver | None = None
         self.config: Path | None = None
+        self.flood_s: float | None = None  # a bad-payload fault: s its flood took
         self._log_offsets: dict[str, int] = {}
 
     def __enter__(self) -> FaultRun:
@@ -221,14 +320,15 @@ class FaultRun:
         self._log_offsets = {c.verb: c.log_path.stat().st_size for c in self.demo.children if c.log_path.exists()}
 
     def logged_since_mark(self) -> dict[str, str]:
-        """The first warning or error each process logged since ``mark_logs``."""
+        """The first warning or error each process logged since ``mark_logs``, or the servo's first
+        mode change (INFO: a lost target is a mode, not a failure of the servo)."""
         out: dict[str, str] = {}
         for child in self.demo.children:
             with contextlib.suppress(OSError), open(child.log_path, "rb") as f:
                 f.seek(self._log_offsets.get(child.verb, 0))
                 for line in f.read().decode("utf-8", "replace").splitlines():
-                    if " WARNING " in line or " ERROR " in line:
-                        text = line.split(" WARNING ", 1)[-1].split(" ERROR ", 1)[-1]
+                    if " WARNING " in line or " ERROR " in line or " INFO mode " in line:
+                        text = line.split(" WARNING ", 1)[-1].split(" ERROR ", 1)[-1].split(" INFO ", 1)[-1]
                         out.setdefault(child.verb, text[:100])
                         break
         return out
@@ -247,6 +347,14 @@ def _stop(verb: str) -> Callable[[FaultRun], None]:
 
 def _cont(verb: str) -> Callable[[FaultRun], None]:
     return lambda run: run.signal(verb, signal.SIGCONT)
+
+
+def _show(picture: str) -> Callable[[FaultRun], None]:
+    def act(run: FaultRun) -> None:
+        assert run.images is not None
+        run.images.show(picture)
+
+    return act
 
 
 def _restart_router(run: FaultRun) -> None:
@@ -275,9 +383,12 @@ def mutated(payloads: list[bytes], n: int, rng: random.Random) -> list[bytes]:
 
 
 def _flood(run: FaultRun, n: int) -> None:
-    """Random and mutated payloads on cmd_vel, the tracks and the CAN bus, from the bench's own session."""
+    """Random and mutated payloads on cmd_vel, the tracks, the true pose and the CAN bus, ``n`` per
+    topic from the bench's own session, made and put in batches (1e5 per topic fit in memory, but
+    need not); the time it took goes to ``run.flood_s``."""
     assert run.session is not None and run.wire is not None
     rng = random.Random(17)
+    started = time.monotonic()
     robot = run.demo.robot
     with run.wire._lock:
         commands = [p for _t, p in run.wire.commands]
@@ -288,11 +399,22 @@ def _flood(run: FaultRun, n: int) -> None:
         topics.true_pose(robot): [],
         topics.can_bus(robot, "can0"): [],
     }
+    pose_key = topics.true_pose(robot)
     for key, real in keys.items():
         pub = run.session.declare_publisher(key)
-        for payload in random_payloads(n // 2, rng) + mutated(real, n // 2, rng):
-            pub.put(payload)
+        for done in range(0, n, FLOOD_BATCH):
+            size = min(FLOOD_BATCH, n - done)
+            batch = random_payloads(size // 2, rng) + mutated(real, size - size // 2, rng)
+            if key == pose_key:  # the observer's path of the base must not count the forged poses
+                run.wire.forged.update(batch)
+            for payload in batch:
+                pub.put(payload)
         pub.undeclare()
+    run.flood_s = time.monotonic() - started
+
+
+#: Payloads made and put at a time in a flood.
+FLOOD_BATCH = 10_000
 
 
 def _bad_payloads_stopped(n: int) -> Callable[[FaultRun], None]:
@@ -333,20 +455,52 @@ def _realtime_driver(run: FaultRun) -> bool:
     return True
 
 
-def faults(quick: bool) -> list[Fault]:
-    n = BAD_PAYLOADS_QUICK if quick else BAD_PAYLOADS
+def faults(quick: bool, payloads: int | None = None) -> list[Fault]:
+    """Every fault (``quick`` marks the CI subset); ``payloads`` per topic in the bad-payload faults
+    (default BAD_PAYLOADS, BAD_PAYLOADS_QUICK with ``quick``)."""
+    n = payloads if payloads is not None else (BAD_PAYLOADS_QUICK if quick else BAD_PAYLOADS)
     out = []
     for verb in ("servo", "camera", "base", "sim-base"):
-        judge = "status" if verb == "base" else ("none" if verb == "sim-base" else "cmd")
-        out.append(Fault(f"SIGKILL {verb}", _kill(verb), judge=judge, quick=verb in ("servo", "camera"), target=verb))
+        judge = "status" if verb == "base" else "cmd"
+        # the driver killed: the base's own timeout; the base silent: the driver's cut (its feedback watch)
+        stop = "the base's" if verb == "base" else "cut"
         out.append(
-            Fault(f"SIGSTOP/SIGCONT {verb}", _stop(verb), _cont(verb), judge=judge, quick=verb == "servo", target=verb)
+            Fault(
+                f"SIGKILL {verb}", _kill(verb), judge=judge, quick=verb in ("servo", "camera"), target=verb, stop=stop
+            )
         )
-    out.append(Fault("router SIGKILL, restarted", _kill("router"), _restart_router, judge="none", target="router"))
-    out.append(Fault(f"bad payloads while driving ({n}/topic)", lambda run: _flood(run, n), judge="none"))
-    out.append(Fault(f"bad payloads while stopped ({n}/topic)", _bad_payloads_stopped(n), quick=True))
-    out.append(Fault("every core saturated", _load(WINDOW), judge="load"))
-    out.append(Fault("every core saturated, driver SCHED_FIFO 20", _load(WINDOW), judge="load-rt"))
+        out.append(
+            Fault(
+                f"SIGSTOP/SIGCONT {verb}",
+                _stop(verb),
+                _cont(verb),
+                judge=judge,
+                quick=verb == "servo",
+                target=verb,
+                stop=stop,
+            )
+        )
+    out.append(
+        Fault("router SIGKILL, restarted", _kill("router"), _restart_router, judge="none", target="router", stop="none")
+    )
+    out.append(
+        Fault(
+            "target lost (out of view)", _show("away.png"), _show("view.png"), stop="controlled", images=True, spared=()
+        )
+    )
+    out.append(Fault("camera unplugged (its files gone)", _show("gone.png"), _show("view.png"), images=True, spared=()))
+    out.append(
+        Fault(
+            f"bad payloads while driving ({n}/topic)", lambda run: _flood(run, n), judge="none", stop="none", spared=()
+        )
+    )
+    out.append(
+        Fault(
+            f"bad payloads while stopped ({n}/topic)", _bad_payloads_stopped(n), quick=True, target="servo", spared=()
+        )
+    )
+    out.append(Fault("every core saturated", _load(WINDOW), judge="load", stop="none"))
+    out.append(Fault("every core saturated, driver SCHED_FIFO 20", _load(WINDOW), judge="load-rt", stop="none"))
     return out
 
 
@@ -355,7 +509,7 @@ def faults(quick: bool) -> list[Fault]:
 
 def run_trial(root: Path, fault: Fault, index: int) -> Trial:
     name = f"{fault.name.split()[0].replace('/', '-')}-{index}-{time.monotonic_ns() % 10**6}"
-    with FaultRun(root, name) as run:
+    with FaultRun(root, name, images=fault.images) as run:
         run.wait_driving()
         assert run.wire is not None
         realtime = fault.judge == "load-rt" and _realtime_driver(run)
@@ -372,8 +526,15 @@ def run_trial(root: Path, fault: Fault, index: int) -> Trial:
             recovered = any(not f.zero for f in later)
         time.sleep(0.2)
         logged = run.logged_since_mark()
-        alive = all(c.proc.poll() is None for c in run.demo.children if c.verb not in (fault.target, "servo"))
-        return judge(fault, run.wire, t0, t_recover, recovered, logged, alive, realtime)
+        spared = (fault.target, *fault.spared)
+        exited = [c.verb for c in run.demo.children if c.verb not in spared and c.proc.poll() is not None]
+        trial = judge(fault, run.wire, t0, t_recover, recovered, logged, not exited, realtime)
+        trial.exited = exited
+        trial.stop = fault.stop
+        trial.moved_m = run.wire.travelled(t0, t_recover)
+        if run.flood_s is not None:
+            trial.flood_s = round(run.flood_s, 2)
+        return trial
 
 
 def judge(
@@ -407,10 +568,36 @@ def judge(
     ms = (frames[first_zero].stamp_ns - t0) / 1e6
     stays = all(f.zero for f in frames[first_zero:])
     counted = first_zero if kind == "cmd" else None
-    return Trial(fault.name, round(ms, 1), counted, stays, recovered, None, logged, note)
+    ramp = ramp_frames(frames[:first_zero]) if kind == "cmd" else None
+    return Trial(fault.name, round(ms, 1), counted, stays, recovered, None, logged, note, ramp_frames=ramp)
+
+
+#: ramp_frames from which a stop counts as a ramp (a controlled stop) in the table.
+RAMP_FRAMES = 3
+
+
+def ramp_frames(before_zero: list[WireFrame]) -> int:
+    """How many of the non-zero frames before the first zero one were a ramp: the last run of frames
+    each with both axes' magnitudes at most the previous frame's and one of them below it. A cut is
+    0 or 1 (the frame before zero still drives at the commanded speed; the driver sends each command
+    and repeats it at its rate, so the servo's own slowing down repeats values); a controlled stop
+    from 0.32 m/s at 1 m/s^2 over 50 Hz frames about 16 (``RAMP_FRAMES`` or more: a ramp)."""
+    n = 0
+    for prev, cur in itertools.pairwise(before_zero):
+        down = (
+            abs(cur.a) <= abs(prev.a)
+            and abs(cur.b) <= abs(prev.b)
+            and (abs(cur.a), abs(cur.b)) != (abs(prev.a), abs(prev.b))
+        )
+        n = n + 1 if down else 0
+    return n
 
 
 # --- the table -----------------------------------------------------------------------------------------
+
+
+def _span(values: list[Any]) -> list[Any] | None:
+    return [min(values), max(values)] if values else None
 
 
 def summarize(trials: list[Trial]) -> list[dict[str, Any]]:
@@ -423,6 +610,7 @@ def summarize(trials: list[Trial]) -> list[dict[str, Any]]:
         frames = [t.frames_to_zero for t in ts if t.frames_to_zero is not None]
         gaps = [t.max_gap_periods for t in ts if t.max_gap_periods is not None]
         nonzero = [t.nonzero_frames for t in ts if t.nonzero_frames is not None]
+        moved = [t.moved_m for t in ts if t.moved_m is not None]
         logged: dict[str, str] = {}
         for t in ts:
             for k, v in t.logged.items():
@@ -430,13 +618,18 @@ def summarize(trials: list[Trial]) -> list[dict[str, Any]]:
         out.append(
             {
                 "fault": name,
+                "stop": ts[0].stop,
                 "trials": len(ts),
                 "ms_to_zero": [min(ms), statistics.median(ms), max(ms)] if ms else None,
                 "frames_to_zero_max": max(frames) if frames else None,
+                "ramp_frames": _span([t.ramp_frames for t in ts if t.ramp_frames is not None]),
                 "stays_zero": all(t.stays_zero for t in ts),
                 "recovered": None if ts[0].recovered is None else all(bool(t.recovered) for t in ts),
                 "max_gap_periods": max(gaps) if gaps else None,
-                "nonzero_frames": [min(nonzero), max(nonzero)] if nonzero else None,
+                "nonzero_frames": _span(nonzero),
+                "moved_m_max": max(moved) if moved else None,
+                "flood_s": _span([t.flood_s for t in ts if t.flood_s is not None]),
+                "exited": sorted({v for t in ts for v in t.exited}),
                 "logged": logged,
                 "notes": sorted({t.note for t in ts if t.note}),
             }
@@ -444,10 +637,20 @@ def summarize(trials: list[Trial]) -> list[dict[str, Any]]:
     return out
 
 
+def _stop_cell(r: dict[str, Any]) -> str:
+    """The stop category, and the ramp the frames showed where the driver stopped the wheels."""
+    stop = r["stop"] or "—"
+    if r["ramp_frames"] is None or r["ms_to_zero"] is None:
+        return stop
+    low, high = r["ramp_frames"]
+    return f"{stop}: ramp {low}-{high} frames" if high >= RAMP_FRAMES else f"{stop}: no ramp"
+
+
 def table(rows: list[dict[str, Any]]) -> str:
     lines = [
-        "| fault | time to zero wheel command, ms (min/median/max) | frames | stays zero | recovery | logged |",
-        "|---|---|---|---|---|---|",
+        "| fault | stop | time to zero wheel command, ms (min/median/max) | frames | stays zero | recovery | moved "
+        "| logged |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if r["max_gap_periods"] is not None:
@@ -456,17 +659,24 @@ def table(rows: list[dict[str, Any]]) -> str:
             zero = "/".join(f"{x:.0f}" for x in r["ms_to_zero"])
         elif r["nonzero_frames"] is not None:
             low, high = r["nonzero_frames"]
-            zero = f"{low}-{high} non-zero frames in the {WINDOW:g} s after (driving: ~{WINDOW * 60:.0f})"
+            zero = f"{low}-{high} non-zero frames in the window (driving: ~50 a second)"
         else:
             zero = "—"
+        if r["flood_s"] is not None:
+            zero += f"; the flood took {r['flood_s'][0]:.1f}-{r['flood_s'][1]:.1f} s"
         frames = "—" if r["frames_to_zero_max"] is None else f"<= {r['frames_to_zero_max']}"
         recovery = {None: "—", True: "resumes", False: "no"}[r["recovered"]]
+        moved = "—" if r["moved_m_max"] is None else f"<= {r['moved_m_max'] * 1000:.0f} mm"
         logged = "; ".join(f"{k}: {v[:LOGGED_CHARS]}" for k, v in r["logged"].items()) or "—"
-        notes = f" ({'; '.join(r['notes'])})" if r["notes"] else ""
+        notes = list(r["notes"]) + ([f"exited: {', '.join(r['exited'])}"] if r["exited"] else [])
+        notes_text = f" ({'; '.join(notes)})" if notes else ""
         stays = "yes" if r["stays_zero"] else "NO"
         if r["nonzero_frames"] is not None or r["max_gap_periods"] is not None:
             stays = "—"  # a fault the driver is not to stop for
-        lines.append(f"| {r['fault']}{notes} | {zero} | {frames} | {stays} | {recovery} | {logged.replace('|', '/')} |")
+        lines.append(
+            f"| {r['fault']}{notes_text} | {_stop_cell(r)} | {zero} | {frames} | {stays} | {recovery} | {moved} "
+            f"| {logged.replace('|', '/')} |"
+        )
     return "\n".join(lines)
 
 
@@ -477,12 +687,15 @@ def run_fault_bench(
     json_path: str | None = None,
     keep: str | None = None,
     only: str | None = None,
+    payloads: int | None = None,
 ) -> int:
-    """Run the faults (``quick``: the CI subset), print the table, write the JSON; 1 if a stop failed."""
-    chosen = [f for f in faults(quick) if f.quick or not quick]
+    """Run the faults (``quick``: the CI subset), print the table, write the JSON; 1 if a stop failed
+    or a process exited that the fault was not done to. ``payloads``: per topic in the bad-payload
+    faults (``faults``)."""
+    chosen = [f for f in faults(quick, payloads) if f.quick or not quick]
     if only:
         names = [s.strip() for s in only.split(",")]
-        chosen = [f for f in faults(quick) if any(n in f.name for n in names)]
+        chosen = [f for f in faults(quick, payloads) if any(n in f.name for n in names)]
     with contextlib.ExitStack() as stack:
         root = Path(keep) if keep else Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="wmr-faults-")))
         root.mkdir(parents=True, exist_ok=True)
@@ -499,4 +712,4 @@ def run_fault_bench(
     if json_path:
         with open(json_path, "w") as f:
             json.dump({"rows": rows, "trials": [asdict(t) for t in trials]}, f, indent=1)
-    return 0 if all(r["stays_zero"] for r in rows) else 1
+    return 0 if all(r["stays_zero"] and not r["exited"] for r in rows) else 1
