@@ -18,7 +18,8 @@ meanwhile, so the watchdog cuts the wheel command to zero within ``cmd_timeout``
 nothing says what the wheels do). A base whose odometry stays unchanged for ``FROZEN_AFTER`` while
 the wheel command is non-zero is **frozen** (stalled wheels, drives disabled, a dead encoder): logged
 once per episode and counted in Health ``frozen``; commands go on (the camera still sees the robot).
-Commands refused because their sender does not hold the servo role are Health ``rejected_sender``.
+Commands refused because their sender does not hold the servo role, and CAN frames on the Zenoh
+medium from a sender that does not own their identifier, are Health ``rejected_sender``.
 """
 
 from __future__ import annotations
@@ -255,6 +256,12 @@ def _status(
     )
 
 
+def _frames_rejected_sender(driver: BaseDriver) -> int:
+    """CAN frames the driver's bus dropped for their sender (the Zenoh medium: not the owner of
+    their identifier, ``ZenohCanBus.rejected_sender``); 0 on a bus that has no senders (SocketCAN)."""
+    return int(getattr(getattr(driver, "bus", None), "rejected_sender", 0))
+
+
 def log_latency(driver: BaseDriver) -> None:
     summary = driver.latency.summary()
     if summary["samples"]:
@@ -323,7 +330,8 @@ def run(
             status_seq += 1
             rate = (driver.stats.frames_sent - sent_before) / 1.0 if status_seq > 1 else 0.0
             sent_before = driver.stats.frames_sent
-            health = _status(driver, status_seq, rate, commands.rejects.total, commands.rejected_sender, watch)
+            by_sender = commands.rejected_sender + _frames_rejected_sender(driver)
+            health = _status(driver, status_seq, rate, commands.rejects.total, by_sender, watch)
             status_pub.put(health.encode())
             node.counters.dropped = driver.stats.send_errors + commands.skipped
             node.publish_health(HealthLevel(health.level), rate)
