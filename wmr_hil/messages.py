@@ -394,7 +394,8 @@ class Health(FixedMessage):
 
     Version 2 added three counters, 0 where a process has none of them (issue 17): ``rejected_sender``
     (messages refused for their sender alone: the driver's commands from a session that does not hold
-    the servo role, or with none holding it; part of ``rejected``), ``silent`` and ``frozen`` (episodes
+    the servo role, or with none holding it, part of ``rejected``, and the CAN frames on the Zenoh
+    medium from a sender that does not own their identifier), ``silent`` and ``frozen`` (episodes
     in which what the process depends on fell silent or froze: the driver's base sending no feedback
     while commanded, its odometry unchanged while the wheels are commanded). A version 1 payload
     (recordings made before) still decodes, with those three 0."""

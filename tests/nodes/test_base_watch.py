@@ -131,3 +131,11 @@ def test_the_driver_health_carries_rejected_sender_silent_and_frozen() -> None:
     health = Health.decode(_status(driver, 1, 50.0, commands.rejects.total, commands.rejected_sender, watch).encode())
     assert (health.rejected_sender, health.silent, health.frozen) == (4, 2, 1)
     assert health.rejected == 4  # rejected_sender is part of rejected
+
+
+def test_can_frames_from_a_non_owner_count_as_rejected_sender_too() -> None:
+    from wmr_hil.nodes.base import _frames_rejected_sender
+
+    _commands, driver, _node = _input()
+    assert _frames_rejected_sender(driver) == 0  # no bus with senders
+    assert _frames_rejected_sender(SimpleNamespace(bus=SimpleNamespace(rejected_sender=7))) == 7  # type: ignore[arg-type]
