@@ -87,6 +87,17 @@ def test_a_path_keeps_the_newest_poses_that_moved() -> None:
     assert [p.x for p in trace.poses] == pytest.approx([0.2, 0.3, 0.4])
 
 
+def test_a_paths_cached_encoding_equals_the_sdks() -> None:
+    """PathTrace.encode joins each pose's field encoded once; byte for byte the SDK's PosesInFrame."""
+    rng = np.random.default_rng(0)
+    trace = view.PathTrace(50)
+    trace.add(Pose2D(0.0, 0.0, 0.0))  # zeros: fields protobuf leaves out
+    for _ in range(80):  # more than the trace keeps: the oldest go from both
+        trace.add(Pose2D(*rng.uniform(-2, 2, 2), rng.uniform(-math.pi, math.pi)))
+    for stamp in (0, 1, 1_797_933_546_664_357_227):
+        assert trace.encode(stamp) == view.poses_in_frame(stamp, trace.poses).encode()
+
+
 def test_settings_refuse_a_host_beyond_loopback_unless_allowed() -> None:
     with pytest.raises(ConfigError, match=r"\[view\] host"):
         view.ViewSettings(host="0.0.0.0")

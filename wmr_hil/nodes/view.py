@@ -264,10 +264,12 @@ class Throttle:
 
 
 class PathTrace:
-    """The newest ``length`` poses of one path, a pose kept only once it moved PATH_STEP_M or turned PATH_STEP_RAD."""
+    """The newest ``length`` poses of one path, a pose kept only once it moved PATH_STEP_M or turned
+    PATH_STEP_RAD, each with its ``foxglove.PosesInFrame`` field encoded once (``encode``)."""
 
     def __init__(self, length: int) -> None:
         self.poses: collections.deque[Pose2D] = collections.deque(maxlen=length)
+        self._fields: collections.deque[bytes] = collections.deque(maxlen=length)
         self.changed = False
 
     def add(self, pose: Pose2D) -> None:
@@ -279,7 +281,14 @@ class PathTrace:
             ):
                 return
         self.poses.append(pose)
+        self._fields.append(pose_field(pose))
         self.changed = True
+
+    def encode(self, stamp_ns: int) -> bytes:
+        """The path as ``foxglove.PosesInFrame`` protobuf bytes, equal to ``poses_in_frame(stamp_ns,
+        self.poses).encode()`` (the reference): building the SDK's objects anew costs ~25 us a pose
+        (15 ms for 600, a path every 0.5 s), the cached fields a join."""
+        return poses_in_frame(stamp_ns, ()).encode() + b"".join(self._fields)
 
 
 def target_depths(data: Mapping[str, Any]) -> dict[int, float]:
@@ -321,6 +330,7 @@ class FoxgloveChannels:
         import foxglove
         from foxglove import channels as fc
         from foxglove.channel import Channel
+        from foxglove.messages import PosesInFrame
 
         self.context = foxglove.Context()
         ctx = self.context
@@ -328,8 +338,16 @@ class FoxgloveChannels:
         self.image = fc.RawImageChannel(CHANNELS["image"].topic, context=ctx, metadata=meta)
         self.annotations = fc.ImageAnnotationsChannel(CHANNELS["annotations"].topic, context=ctx, metadata=meta)
         self.tf = fc.FrameTransformChannel(CHANNELS["tf"].topic, context=ctx, metadata=meta)
+        # the paths go out as bytes (PathTrace.encode): a protobuf channel of the SDK's own schema
+        poses_schema = PosesInFrame.get_schema()
         self.paths = {
-            name: fc.PosesInFrameChannel(CHANNELS[f"path_{name}"].topic, context=ctx, metadata=meta)
+            name: Channel(
+                CHANNELS[f"path_{name}"].topic,
+                schema=poses_schema,
+                message_encoding="protobuf",
+                context=ctx,
+                metadata=meta,
+            )
             for name in ("estimated", "odometry", "true")
         }
         self.scene = fc.SceneUpdateChannel(CHANNELS["scene"].topic, context=ctx, metadata=meta)
@@ -575,9 +593,21 @@ def scene_update(target: NDArray[np.float64], robot_frames: tuple[str, ...]) -> 
 
 
 def poses_in_frame(stamp_ns: int, poses: collections.abc.Iterable[Pose2D]) -> Any:
+    """A path as the SDK's PosesInFrame in ``fstar``: the reference ``PathTrace.encode`` is held equal to."""
     from foxglove.messages import PosesInFrame
 
     return PosesInFrame(timestamp=_stamp(stamp_ns), frame_id=WORLD, poses=[_pose3(p) for p in poses])
+
+
+#: PosesInFrame's ``poses`` (field 3, length-delimited): the tag before each encoded Pose.
+_POSES_TAG = bytes([3 << 3 | 2])
+
+
+def pose_field(pose: Pose2D) -> bytes:
+    """One pose as it stands among a PosesInFrame's ``poses``: tag, length, the Pose's own encoding
+    (protobuf's repeated message field; a Pose is at most 67 bytes, so its length is one varint byte)."""
+    body = _pose3(pose).encode()
+    return _POSES_TAG + bytes([len(body)]) + body
 
 
 def frame_transform(stamp_ns: int, child: str, pose: Pose2D) -> Any:
@@ -697,7 +727,7 @@ class LiveView:
                 log.warning("no [target] points and no [view] x_star: the estimated path is in units of x_i*")
                 self._warned_scale = True
         pose = estimated_pose(msg, x_star)
-        if pose is not None:
+        if pose is not None and self._pose_due("robot_estimate"):
             self._pose("robot_estimate", "estimated", msg.stamp_ns, pose)
 
     def on_command(self, sample: zenoh.Sample) -> None:
@@ -706,26 +736,33 @@ class LiveView:
             self.fox.json["cmd_vel"].log(command_json(msg), log_time=msg.stamp_ns)
 
     def on_odometry(self, sample: zenoh.Sample) -> None:
+        if not self._pose_due("robot_odometry"):
+            self.received += 1
+            return
         msg: Odometry | None = self._decode(Odometry, sample)
         if msg is not None:
             self._pose("robot_odometry", "odometry", msg.stamp_ns, compose(self.start, Pose2D(msg.x, msg.y, msg.theta)))
 
     def on_true_pose(self, sample: zenoh.Sample) -> None:
-        msg: TruePose | None = self._decode(TruePose, sample)
-        if msg is None:
+        if not self._pose_due("robot_true"):
+            self.received += 1
             return
-        if self._pose("robot_true", "true", msg.stamp_ns, Pose2D(msg.x, msg.y, msg.theta)):
+        msg: TruePose | None = self._decode(TruePose, sample)
+        if msg is not None:
+            self._pose("robot_true", "true", msg.stamp_ns, Pose2D(msg.x, msg.y, msg.theta))
             self.fox.json["true_errors"].log(true_errors(msg), log_time=msg.stamp_ns)
 
-    def _pose(self, frame: str, path: str, stamp_ns: int, pose: Pose2D) -> bool:
-        """The frame's transform (throttled) and the pose into its path; True when the transform went out."""
+    def _pose_due(self, frame: str) -> bool:
+        """At most pose_rate poses a second of a frame are read at all (the simulated base sends 100 Hz,
+        the odometry its feedback rate): the rest are left undecoded."""
+        return self._pose_throttles[frame].ready(time.monotonic())
+
+    def _pose(self, frame: str, path: str, stamp_ns: int, pose: Pose2D) -> None:
+        """The frame's transform and the pose into its path."""
         with self._lock:
             self.paths[path].add(pose)
             self._robot_frames.add(frame)
-        if not self._pose_throttles[frame].ready(time.monotonic()):
-            return False
         self.fox.tf.log(frame_transform(stamp_ns, frame, pose), log_time=stamp_ns)
-        return True
 
     def on_health(self, sample: zenoh.Sample) -> None:
         msg: Health | None = self._decode(Health, sample)
@@ -779,11 +816,11 @@ class LiveView:
         """The paths that changed since the last call (a whole path a message: throttled to path_rate)."""
         now_ns = time.time_ns()
         with self._lock:
-            changed = {name: tuple(p.poses) for name, p in self.paths.items() if p.changed}
+            changed = {name: p.encode(now_ns) for name, p in self.paths.items() if p.changed}
             for name in changed:
                 self.paths[name].changed = False
-        for name, poses in changed.items():
-            self.fox.paths[name].log(poses_in_frame(now_ns, poses), log_time=now_ns)
+        for name, payload in changed.items():
+            self.fox.paths[name].log(payload, log_time=now_ns)
 
     def tick(self) -> None:
         """The scene (again each second, so a client joining late gets it) and the health."""
