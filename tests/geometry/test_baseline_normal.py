@@ -133,3 +133,59 @@ def test_the_simulated_teach_measures_the_yawed_wall():
     _, _, taught = teach_in_sim(noisy)
     assert taught is not None and _angle_deg(taught.n_star, true_n) <= 3.0 * taught.std_deg
     assert _angle_deg(taught.n_star, (1.0, 0.0, 0.0)) > 20.0  # not the false wall
+
+
+@pytest.mark.parametrize("tilted", [False, True])
+def test_the_motion_fit_gives_the_true_normal_and_distance_noise_free(tilted):
+    from wmr_hil.geometry.baseline_normal import normal_from_motion
+
+    rng = np.random.default_rng(21 + tilted)
+    for _ in range(40):
+        n_star, d_star, scenes = _baseline_scene(rng, tilted)
+        views = [BaselineView(s.m, s.x, s.y, s.theta) for s in scenes]
+        taught = normal_from_motion(scenes[0].m_star, views, point_std=0.0)
+        assert _angle_deg(taught.n_star, n_star) < 1e-4
+        assert taught.d_star == pytest.approx(d_star, rel=1e-5)
+        assert taught.views == len(views)
+
+
+def test_the_motion_fit_decides_straight_back_from_a_wall_and_its_error_is_reported():
+    # Straight back from a wall facing the camera (the teach's own baseline on the default wall): the
+    # two candidates of a view nearly coincide and noise pulls them apart with nearly equal motion
+    # scores, so the candidate choice may decide nothing; the fit always decides, and its reported
+    # standard error covers its error (3 sigma in 90 % of 60 draws, as for the candidate choice).
+    from wmr_hil.geometry.baseline_normal import normal_from_motion
+
+    rng = np.random.default_rng(5)
+    point_std = 0.5 / 600.0 / math.sqrt(300.0)  # 0.5 px at fx = 600, 300 frames averaged
+    wall = np.array([[0.0, 0.3, 0.2], [0.0, -0.3, 0.25], [0.0, 0.05, -0.3], [0.0, -0.2, -0.2]])  # the default's
+    errors, stds = [], []
+    while len(errors) < 60:
+        yaw = rng.uniform(-0.2, 0.2)
+        n_star = normal(yaw, 0.0)
+        turn = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        points = 2.0 * n_star + (wall + rng.normal(0.0, 0.02, wall.shape) * [0, 1, 1]) @ turn.T
+        scenes = [Scene(n_star, 2.0, points, -b, 0.0, 0.0) for b in (0.15, 0.3)]
+
+        def noisy(m):
+            return m + np.concatenate([np.zeros((len(m), 1)), rng.normal(0.0, point_std, (len(m), 2))], axis=1)
+
+        views = [BaselineView(noisy(s.m), s.x, s.y, s.theta) for s in scenes]
+        taught = normal_from_motion(noisy(scenes[0].m_star), views, point_std)
+        errors.append(_angle_deg(taught.n_star, n_star))
+        stds.append(taught.std_deg)
+    errors, stds = np.asarray(errors), np.asarray(stds)
+    assert np.mean(errors <= 3.0 * stds) >= 0.9
+    assert np.median(stds) <= 3.0  # precise enough to be held (NormalPolicy.hold_std_deg)
+
+
+def test_the_motion_fit_needs_a_baseline():
+    from wmr_hil.geometry.baseline_normal import normal_from_motion
+
+    rng = np.random.default_rng(2)
+    n_star, d_star, scenes = _baseline_scene(rng, tilted=False)
+    near = Scene(n_star, d_star, scenes[0].points_star, -0.01, 0.0, 0.0)  # |q|/d* < 0.05
+    with pytest.raises(DegenerateHomographyError, match="baseline"):
+        normal_from_motion(near.m_star, [BaselineView(near.m, near.x, near.y, near.theta)], 0.0)
+    with pytest.raises(DegenerateHomographyError, match="baseline"):
+        normal_from_motion(near.m_star, [], 0.0)

@@ -50,7 +50,7 @@ from wmr_hil.closed_loop.scenario import Scenario, SimSettings
 from wmr_hil.control.mounted_law import offset_law
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import GeometryError
-from wmr_hil.geometry.baseline_normal import BaselineView, TaughtNormal, normal_from_baseline
+from wmr_hil.geometry.baseline_normal import BaselineView, TaughtNormal, normal_from_motion
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels, pixels_from_m
 from wmr_hil.geometry.mount import PAPER_MOUNT, Mount, camera_points_from_robot, level_view
 from wmr_hil.geometry.planar import plane_from_points, points_in_current_frame, q_from_pose, wrap_angle
@@ -288,11 +288,12 @@ def _averaged_view(
 def teach_in_sim(scenario: Scenario) -> tuple[NDArray[np.int64], NDArray[np.float64], TaughtNormal | None]:
     """The teach step as the robot does it: the desired image averaged at the goal, then n* from views
     taken teach_baseline/2 and teach_baseline straight back, at the poses the odometry measured (its
-    wheel-radius error scales the distance) (``geometry.baseline_normal``, the function the teach
-    verb uses). Noise from a stream of its own (the run's image noise is unchanged). [sim] odometry =
-    false takes the odometry from the run only, not from teach (so a law that reads none runs the
-    same). n* is None when [sim] teach_baseline is 0 or the views cannot tell the decompositions
-    apart; teach_baseline = 0 also keeps the noise-free desired image of ``taught_image``."""
+    wheel-radius error scales the distance) (``geometry.baseline_normal.normal_from_motion``, the
+    function the teach verb uses). Noise from a stream of its own (the run's image noise is
+    unchanged). [sim] odometry = false takes the odometry from the run only, not from teach (so a law
+    that reads none runs the same). n* is None when [sim] teach_baseline is 0 or no plane in front of
+    the camera fits the views; teach_baseline = 0 also keeps the noise-free desired image of
+    ``taught_image``."""
     sim = scenario.sim
     if sim.teach_baseline <= 0.0:
         ids, m_star = taught_image(scenario)
@@ -306,7 +307,7 @@ def teach_in_sim(scenario: Scenario) -> tuple[NDArray[np.int64], NDArray[np.floa
             views.append(BaselineView(m, -b * (1.0 + sim.odometry_radius_error), 0.0, 0.0))
     try:
         point_std = sim.pixel_noise / np.sqrt(sim.teach_frames) / scenario.camera.fx
-        return ids, m_star, normal_from_baseline(m_star, views, point_std=point_std)
+        return ids, m_star, normal_from_motion(m_star, views, point_std)
     except GeometryError:
         return ids, m_star, None
 

@@ -14,6 +14,23 @@ the solution).
 odometry measured in F* (say, driven straight back 0.3 m during teach), picks in each view the
 candidate consistent with the motion, and returns the mean normal, its standard error and d*
 (|q| / |q/d*|, the odometry's scale). Pure.
+
+``normal_from_motion`` uses the known motion all the way instead of only to choose: with the poses
+known, the plane is the one parameter left, w = n*/d* (eq. 8: a taught ray m_i* meets it at
+m_bar_i* = m_i* / (w^T m_i*)), and every view's points are predicted by eq. (5). A least-squares fit
+of w and the taught points themselves to the taught view and all the baseline views (a small bundle
+adjustment, Gauss-Newton) has no two-fold ambiguity to resolve: the false decomposition does not
+predict the views at the measured poses. It decides where the candidate choice cannot (a view
+straight back from a wall facing the camera, whose two candidates noise pulls a few degrees apart
+with nearly equal motion scores: 5 of 48 tune-seed teaches held no normal), and its standard error
+is the fit's covariance at the points' noise, so it is small when the views agree. The teach verbs
+and the simulator's teach use it; ``normal_from_baseline`` stays as the candidate-choice reference.
+A focal-length error is not fitted: from views straight back it is not observable (the image
+scale and the normal's sideways components enter as their product), and a known turn measures it
+only as well as the odometry knows the angle (slip: about 3 % over 0.1 rad, no better than the 5 %
+it would correct); it leaves n* biased by about atan(tan(angle to the axis) * error), 1.3 deg on the
+35 deg walls at 5 %, and that bias changed no tune-seed outcome (the true normal held, or the
+normal as the mis-scaled image shows it: 22 and 23 of 32 cases).
 """
 
 from __future__ import annotations
@@ -23,13 +40,13 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.errors import DegenerateHomographyError
 from wmr_hil.geometry.decomposition import Candidate, candidate_pair
 from wmr_hil.geometry.estimate import in_front_of_target
 from wmr_hil.geometry.homography import planar_homography_top_rows, planar_target
-from wmr_hil.geometry.planar import q_from_pose, wrap_angle
+from wmr_hil.geometry.planar import points_in_current_frame, q_from_pose, wrap_angle
 
 
 class BaselineView(NamedTuple):
@@ -167,3 +184,133 @@ def _baseline_estimate(
         n_views,
         min(separations),
     )
+
+
+#: Gauss-Newton iterations of ``normal_from_motion`` (it converges in 3-5 from a candidate's normal).
+MOTION_ITERATIONS = 20
+
+
+class MotionFit(NamedTuple):
+    """``normal_from_motion``'s fit: w = n*/d* (1/m), the taught points' [y, z] (N, 2), the residuals'
+    RMS (normalized units) and the covariance of w at unit point noise (3x3)."""
+
+    w: NDArray[np.float64]
+    m_star_yz: NDArray[np.float64]
+    rms: float
+    cov_w: NDArray[np.float64]
+
+
+def predicted_views(
+    w: NDArray[np.float64], m_star_yz: NDArray[np.float64], poses: Sequence[tuple[float, float, float]]
+) -> NDArray[np.float64]:
+    """The [y, z] of the taught points seen from each pose (K, N, 2): the ray m_i* = [1, y, z] meets the
+    plane w^T m_bar = 1 at m_bar_i* = m_i* / (w^T m_i*) (eq. 8), seen from (x, y, theta) by eq. (5)."""
+    rays = np.column_stack([np.ones(len(m_star_yz)), m_star_yz])
+    points = rays / (rays @ w)[:, None]
+    out = np.empty((len(poses), len(m_star_yz), 2))
+    for k, (x, y, theta) in enumerate(poses):
+        m_bar = points_in_current_frame(points, x, y, theta)
+        out[k] = m_bar[:, 1:] / m_bar[:, :1]
+    return out
+
+
+def _motion_residuals(
+    params: NDArray[np.float64], observed: NDArray[np.float64], poses: Sequence[tuple[float, float, float]]
+) -> NDArray[np.float64]:
+    """Observed minus predicted [y, z] of the taught view (row 0 of observed) and the views."""
+    n = observed.shape[1]
+    w, m_star_yz = params[:3], params[3:].reshape(n, 2)
+    predicted = np.concatenate([m_star_yz[None], predicted_views(w, m_star_yz, poses)])
+    return (observed - predicted).ravel()
+
+
+def fit_plane_to_motion(
+    m_star: ArrayLike, views: Sequence[BaselineView], w0: ArrayLike
+) -> MotionFit:
+    """Gauss-Newton from w0 for w = n*/d* and the taught points (module docstring), a forward-difference
+    Jacobian (3 + 2N parameters: teach time, not a hot path)."""
+    def yz(m: ArrayLike) -> NDArray[np.float64]:
+        a = np.asarray(m, dtype=float).reshape(-1, 3)
+        return a[:, 1:] / a[:, :1]
+
+    observed = np.stack([yz(m_star), *(yz(v.m) for v in views)])
+    poses = [(v.x, v.y, v.theta) for v in views]
+    params = np.concatenate([np.asarray(w0, dtype=float), observed[0].ravel()])
+    r = _motion_residuals(params, observed, poses)
+    jac = np.empty((r.size, params.size))
+    for _ in range(MOTION_ITERATIONS):
+        for j in range(params.size):
+            step = 1e-7 * max(1.0, abs(params[j]))
+            shifted = params.copy()
+            shifted[j] += step
+            jac[:, j] = -(_motion_residuals(shifted, observed, poses) - r) / step
+        delta = np.linalg.lstsq(jac, r, rcond=None)[0]
+        params = params + delta
+        r = _motion_residuals(params, observed, poses)
+        if float(np.abs(delta).max()) < 1e-12:
+            break
+    cov = np.linalg.pinv(jac.T @ jac)
+    n = observed.shape[1]
+    return MotionFit(params[:3], params[3:].reshape(n, 2), float(np.sqrt(np.mean(r * r))), cov[:3, :3])
+
+
+def normal_from_motion(
+    m_star: ArrayLike,
+    views: Sequence[BaselineView],
+    point_std: float,
+    min_translation: float = 0.05,
+) -> TaughtNormal:
+    """n* and d* fitted to the taught view and views from poses the odometry measured (module docstring).
+
+    Started from both candidate normals of the view farthest from the goal and from [1, 0, 0], the
+    fit with the smallest residual is kept. point_std: the normalized points' standard deviation
+    (pixel noise / f, of the averaged frames; 0: noise-free, the fit's residual is used, at least
+    1e-9): the covariance of w at it gives std_deg (at least ``MIN_STD_DEG``). separation_deg: the
+    angle from the farthest view's other candidate normal (small: the views barely tell them
+    apart). Raises DegenerateHomographyError when no view moved |q|/d* >= min_translation (nothing
+    to fit n* to), or the best fit puts the target behind a camera.
+    """
+    target = planar_target(m_star)
+    far = max(views, key=lambda v: math.hypot(v.x, v.y), default=None)
+    if far is None or math.hypot(far.x, far.y) < 1e-9:
+        raise DegenerateHomographyError("no baseline view moved: drive a baseline to measure n*")
+    h, *_ = planar_homography_top_rows(target, far.m)
+    pair = candidate_pair(h, target.m_star_sum)
+    q = q_from_pose(far.x, far.y, far.theta)
+    starts = []
+    for c in pair:
+        t = math.hypot(c.t_x, c.t_y)
+        if t < min_translation:
+            continue
+        d = math.hypot(q[0], q[1]) / t
+        starts.append(np.array([c.n_x, c.n_y, c.n_z]) / d)
+    if not starts:
+        raise DegenerateHomographyError(
+            "no baseline view tells the two decompositions apart: drive a longer baseline, or one across the "
+            "target's normal"
+        )
+    starts.append(np.array([1.0, 0.0, 0.0]) / (math.hypot(q[0], q[1]) / math.hypot(pair[0].t_x, pair[0].t_y)))
+    fits = []
+    for w0 in starts:
+        try:
+            fit = fit_plane_to_motion(m_star, views, w0)
+        except np.linalg.LinAlgError:
+            continue
+        if np.all(np.isfinite(fit.w)):
+            fits.append(fit)
+    best = min(fits, key=lambda f: f.rms) if fits else None
+    rays = np.column_stack([np.ones(len(target.m_iy_star)), target.m_iy_star, target.m_iz_star])
+    if best is None or not np.all(rays @ best.w > 0.0):
+        raise DegenerateHomographyError("no plane in front of the goal camera fits the baseline views")
+    w = best.w
+    d_star = 1.0 / float(np.linalg.norm(w))
+    n = w * d_star
+    sigma = max(point_std, best.rms, 1e-9)
+    tangent = (np.eye(3) - np.outer(n, n)) * d_star  # d(w/|w|)/dw
+    cov_n = tangent @ best.cov_w @ tangent.T * sigma * sigma
+    std = math.degrees(math.sqrt(max(float(np.trace(cov_n)), 0.0)))
+    others = [c for c in pair if abs(np.dot([c.n_x, c.n_y, c.n_z], n)) < 1.0 - 1e-12] or list(pair)
+    other = min(others, key=lambda c: float(np.dot([c.n_x, c.n_y, c.n_z], n)))
+    separation = math.degrees(math.acos(min(1.0, abs(float(np.dot([other.n_x, other.n_y, other.n_z], n))))))
+    moved = sum(1 for v in views if math.hypot(v.x, v.y) > 1e-9)
+    return TaughtNormal((float(n[0]), float(n[1]), float(n[2])), max(std, MIN_STD_DEG), d_star, moved, separation)

@@ -17,6 +17,7 @@ and is not re-estimated at all.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -72,7 +73,14 @@ class NormalPolicy:
     hold_std_deg: a normal measured at teach time (``belief_from_taught``) is held from the start when
     its standard error is at most this, else it is only the prior, and that only when its standard
     error is at most prior_std_deg (else ``prior`` stays: a taught normal known to +-30 deg is no
-    better a tie-break between two candidates than the plane-faces-the-camera guess).
+    better a tie-break between two candidates than the plane-faces-the-camera guess). A taught normal
+    so held is fixed: the views do not refine it, they can only release it. Measured on the sweep's
+    tune seeds (0.5 px, 5 % focal error, 96 cases, envelope off): the true normal refined by the views
+    reached the tolerance in 56, held fixed in 63; a single view's normal at 1 m carries the focal
+    error's bias and its weight (|q|/d*)^2 outweighs the 300-frame baseline within a few views.
+    contradict_translation: |q|/d* below which a view neither refines nor contradicts a held n*: near
+    the goal a view's candidate normals scatter by tens of degrees at 0.5 px (the held normal of a
+    run was released there in 40 % of the tune cases), which says nothing of the normal.
     """
 
     prior: tuple[float, float, float] | None = (1.0, 0.0, 0.0)
@@ -86,6 +94,7 @@ class NormalPolicy:
     contradict_deg: float = 15.0
     hold_std_deg: float = 3.0
     prior_std_deg: float = 20.0
+    contradict_translation: float = 0.15
 
     def __post_init__(self) -> None:
         if isinstance(self.refine_every, bool) or not isinstance(self.refine_every, int) or self.refine_every < 1:
@@ -114,6 +123,7 @@ class NormalBelief:
     weight: float = 0.0
     clusters: tuple[Cluster, ...] = field(default=())
     against: float = 0.0  # contradicting views of the held n* beyond agreeing ones (NormalPolicy.contradict_deg)
+    fixed: bool = False  # a taught normal: the views may release it, never move it (belief_from_taught)
 
     @property
     def resolved(self) -> bool:
@@ -165,13 +175,13 @@ def _in_front(c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[
 
 
 def belief_from_taught(n_star: Sequence[float], std_deg: float, policy: NormalPolicy) -> NormalBelief:
-    """The belief a task starts with when n* was measured at teach time: held (with the weight of
-    min_votes views at |q|/d* = 0.1, so the first views refine it but cannot swing it) when its
-    standard error is within ``policy.hold_std_deg``, else nothing (the caller makes it the prior)."""
+    """The belief a task starts with when n* was measured at teach time: held and fixed (the views
+    release it when they contradict it, they do not refine it: ``NormalPolicy``) when its standard
+    error is within ``policy.hold_std_deg``, else nothing (the caller makes it the prior)."""
     if not std_deg <= policy.hold_std_deg:
         return NormalBelief()
     n = np.asarray(n_star, dtype=float)
-    return NormalBelief(n / np.linalg.norm(n), policy.min_votes * 0.01)
+    return NormalBelief(n / np.linalg.norm(n), policy.min_votes * 0.01, fixed=True)
 
 
 def in_front_of_target(c: Candidate, target: PlanarTarget, m_iy: list[float], m_iz: list[float]) -> bool:
@@ -230,6 +240,8 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
     """Fold one observable view's valid candidates into the belief (rules 1 and 2 of the module)."""
     cos_gate = policy.cos_cluster
     if belief.n_star is not None:
+        if _weight(valid) < policy.contradict_translation**2:
+            return belief  # too near the goal to say anything of n* (NormalPolicy.contradict_translation)
         held = belief.n_star.tolist()
         near, near_dot = valid[0], _dot(valid[0], held)
         for c in valid[1:]:
@@ -237,12 +249,14 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
             if c_dot > near_dot:
                 near, near_dot = c, c_dot
         if near_dot > cos_gate:
+            if belief.fixed:
+                return dataclasses.replace(belief, against=max(belief.against - 1.0, 0.0))
             return _merge(belief, near.n_star, _weight(valid), held)
         if near_dot < math.cos(math.radians(policy.contradict_deg)):
             against = belief.against + 1.0
             if against >= policy.min_votes:
                 return NormalBelief()  # released: the views vote again, the prior chooses meanwhile
-            return NormalBelief(belief.n_star, belief.weight, belief.clusters, against)
+            return NormalBelief(belief.n_star, belief.weight, belief.clusters, against, belief.fixed)
         return belief
     # Each view spreads one vote over its valid candidates: the true normal collects a vote from every
     # view, a false one only from the views whose false candidates happen to coincide.
