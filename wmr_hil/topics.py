@@ -75,6 +75,11 @@ def can_bus(robot: str, channel: str) -> str:
     return f"{root(robot)}/can/{_checked(channel, 'CAN channel')}"
 
 
+def can_all(robot: str) -> str:
+    """Every CAN channel carried over Zenoh (``wmr-hil record --topics can``)."""
+    return f"{root(robot)}/can/*"
+
+
 def control(robot: str, request: str) -> str:
     """A station's request to the robot ("stop", "mode"): the access control lets only commanders put here."""
     return f"{root(robot)}/control/{_checked(request, 'control request')}"

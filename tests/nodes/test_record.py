@@ -15,7 +15,7 @@ import zenoh
 
 from wmr_hil import topics
 from wmr_hil.config import dump_toml
-from wmr_hil.messages import ImageMsg, Odometry, PointTracks, VelocityCommand
+from wmr_hil.messages import CanFrameMsg, ImageMsg, Odometry, PointTracks, VelocityCommand
 from wmr_hil.recording.mcap_writer import RAW_ENCODING, iter_raw, read_messages
 from wmr_hil.transport import ZenohSettings, open_session
 
@@ -40,14 +40,17 @@ def _wait_matching(pubs, proc: subprocess.Popen) -> None:
         time.sleep(0.02)
 
 
+def _recorded(out: Path, *, unfinished: bool = True) -> list[tuple[str, bytes]]:
+    """(key, payload) of every wmr-hil message in the file: the raw channels and the images (RawImage)."""
+    return [(key, msg.encode()) for key, _t, msg in iter_raw(out, unfinished=unfinished)]
+
+
 def _wait_recorded(out: Path, count: int) -> None:
-    """Until ``count`` raw messages are flushed to the (unfinished) file."""
+    """Until ``count`` messages are flushed to the (unfinished) file."""
     deadline = time.monotonic() + WAIT
     while True:
-        if out.exists():
-            got = [r for r in read_messages(out, unfinished=True) if r.encoding == RAW_ENCODING]
-            if len(got) >= count:
-                return
+        if out.exists() and len(_recorded(out)) >= count:
+            return
         assert time.monotonic() < deadline, "the recorder did not write the messages"
         time.sleep(0.05)
 
@@ -102,11 +105,13 @@ def test_record_writes_every_message_and_sigterm_finishes_the_file(tmp_path: Pat
     finally:
         session.close()
     records = list(read_messages(out))  # the seeking reader: summary and footer were written
-    raw = [(r.key, r.data) for r in records if r.encoding == RAW_ENCODING]
+    raw = _recorded(out, unfinished=False)
     assert sorted(raw) == sorted(sent)  # Zenoh keeps order per key, not across keys
     for key in {k for k, _ in sent}:
         assert [d for k, d in raw if k == key] == [d for k, d in sent if k == key]
-    assert {r.topic for r in records if r.encoding == "json"} == {k for k, _ in sent}
+    assert {r.topic for r in records if r.encoding == "json"} == {k for k, _ in sent if not k.endswith("/image")}
+    images = [r for r in records if r.topic == topics.image(ROBOT, "cam0")]
+    assert len(images) == 20 and {r.schema for r in images} == {"foxglove.RawImage"}  # each image once
     for _key, receive_ns, msg in iter_raw(out):
         assert receive_ns >= msg.stamp_ns  # publish time is the receive time, after the capture stamp
 
@@ -139,7 +144,40 @@ def test_sigkill_leaves_a_readable_file(tmp_path: Path, zenoh_router: ZenohSetti
     with pytest.raises(Exception):  # noqa: B017 - a seeking reader needs the footer
         list(read_messages(out))
     raw = [(r.key, r.data) for r in read_messages(out, unfinished=True) if r.encoding == RAW_ENCODING]
-    assert sorted(raw) == sorted(expected)
+    assert sorted(raw) == sorted(expected) == sorted(_recorded(out))
+
+
+def test_can_is_recorded_when_asked_for(tmp_path: Path, zenoh_router: ZenohSettings):
+    session = open_session(zenoh_router)
+    key = topics.can_bus(ROBOT, "can0")
+    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    frames = [
+        CanFrameMsg(1_700_000_000_000_000_000 + k, 0x100 + k, False, False, False, bytes([k, 1, 2]), 7)
+        for k in range(10)
+    ]
+    try:
+        proc, out = _start(tmp_path, zenoh_router, "--flush-period", "0.1", "--topics", "can,cmd_vel")
+        try:
+            _wait_matching([pub], proc)
+            for frame in frames:
+                pub.put(frame.encode())
+            _wait_recorded(out, len(frames))
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(WAIT) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    finally:
+        session.close()
+    assert [(k, m) for k, _t, m in iter_raw(out)] == [(key, f) for f in frames]
+    assert {r.topic for r in read_messages(out)} == {key, "raw/" + key}  # JSON for viewers, raw for replay
+
+
+def test_can_is_not_recorded_by_default():
+    from wmr_hil.nodes.record import DEFAULT_TOPICS, TOPICS
+
+    assert "can" in TOPICS and "can" not in DEFAULT_TOPICS and set(TOPICS) - set(DEFAULT_TOPICS) == {"can"}
 
 
 def test_bad_arguments_are_refused(tmp_path: Path, caplog: pytest.LogCaptureFixture):

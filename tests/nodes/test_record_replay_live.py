@@ -29,6 +29,7 @@ from wmr_hil.closed_loop.scenario import scenario_from_dict
 from wmr_hil.config import dump_toml
 from wmr_hil.messages import ImageMsg, PointTracks, VelocityCommand
 from wmr_hil.nodes.demo import Demo, DemoSettings
+from wmr_hil.recording.foxglove_messages import decode_raw_image
 from wmr_hil.recording.mcap_writer import RAW_ENCODING, RAW_PREFIX, decode_payload, iter_raw
 from wmr_hil.transport import ZenohSettings, open_session
 
@@ -78,23 +79,29 @@ def test_channels_schemas_and_log_times(recorded_demo) -> None:
         image_topics = [t for t in by_topic if t.endswith("/camera/cam0/image") and not t.startswith(RAW_PREFIX)]
         assert len(image_topics) == 1
         image = by_topic[image_topics[0]]
-        assert image.message_encoding == "json" and schemas[image.schema_id].name == "foxglove.RawImage"
-        assert schemas[image.schema_id].encoding == "jsonschema"
+        # each image once: protobuf foxglove.RawImage, no raw copy
+        assert image.message_encoding == "protobuf" and schemas[image.schema_id].name == "foxglove.RawImage"
+        assert schemas[image.schema_id].encoding == "protobuf" and RAW_PREFIX + image.topic not in by_topic
+        foxglove = {"foxglove.RawImage", "foxglove.ImageAnnotations", "foxglove.PoseInFrame", "foxglove.Log"}
         for c in channels:
             schema = schemas[c.schema_id]
             if c.topic.startswith(RAW_PREFIX):
                 assert c.message_encoding == RAW_ENCODING and schema.encoding == RAW_ENCODING
                 assert schema.name.startswith("wmr_hil.") and c.topic[len(RAW_PREFIX) :] in by_topic
+            elif c.message_encoding == "protobuf":
+                assert schema.name in foxglove and schema.encoding == "protobuf"
             else:
                 assert c.message_encoding == "json" and schema.encoding == "jsonschema"
                 assert RAW_PREFIX + c.topic in by_topic
+        names = {schemas[c.schema_id].name for c in channels}
+        assert foxglove <= names  # the points, the poses and the health's log lines beside the image
         assert {
             schemas[c.schema_id].name
             for c in channels
             if c.topic.endswith("/servo/cmd_vel") and c.message_encoding == "json"
         } == {"wmr_hil.VelocityCommand"}
-        first = json.loads(next(m for _, c, m in reader.iter_messages(topics=[image.topic])).data)
-        assert first["encoding"] == "mono8" and first["width"] == 640 and first["height"] == 480
+        first = decode_raw_image(next(m for _, c, m in reader.iter_messages(topics=[image.topic])).data)
+        assert first.encoding == "mono8" and first.width == 640 and first.height == 480
     n = 0
     for rec in _raw_records(run_dir / "run.mcap"):
         msg = decode_payload(rec.data)
@@ -240,15 +247,15 @@ def test_the_replay_camera_drives_a_servo_to_the_recorded_commands(
 
 
 def _rewrite(src: Path, dst: Path, keep) -> None:
-    """Copy the raw messages of ``src`` that ``keep(key, msg)`` accepts, and its attachments, to ``dst``."""
+    """Copy the messages of ``src`` that ``keep(key, msg)`` accepts, and its attachments, to ``dst``."""
     from wmr_hil.recording.mcap_writer import McapRecorder, read_attachments
 
     with McapRecorder(dst) as recorder:
         for name, data in read_attachments(src).items():
             recorder.attach(name, data)
-        for rec in _raw_records(src):
-            if keep(rec.key, decode_payload(rec.data)):
-                recorder.write(rec.key, rec.data, rec.publish_time)
+        for key, receive_ns, msg in iter_raw(src):
+            if keep(key, msg):
+                recorder.write(key, msg.encode(), receive_ns)
 
 
 def test_a_recording_begun_mid_task_or_missing_images_still_checks(recorded_demo, tmp_path: Path) -> None:

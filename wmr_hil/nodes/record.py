@@ -1,6 +1,13 @@
 """wmr-hil record: subscribe to a robot's topics and write them to an MCAP file.
 
-    wmr-hil record --config deploy/wmr-hil.toml --out run.mcap [--duration 60] [--topics tracks,cmd_vel]
+    wmr-hil record --config deploy/wmr-hil.toml --out run.mcap [--duration 60] [--topics tracks,cmd_vel,can]
+
+The file's channels (wmr_hil/recording/mcap_writer.py, docs/recordings.md): each image once, as
+``foxglove.RawImage``; every other message as JSON for the viewers and raw for replay; Foxglove's
+own schemas beside them where they exist (the points as image annotations, poses, health as log
+lines). ``can`` (every CAN channel carried over Zenoh, ``[base] can = "zenoh:..."``) is recorded
+only when asked for: the bus runs at hundreds of frames a second. Needs foxglove-sdk (the
+``view`` extra): without it, exit 2 naming the extra.
 
 Images are published by the camera only while somebody subscribes: recording them costs the camera
 nothing when no recorder runs (``--no-images`` records everything else). The ``--config`` file and
@@ -43,7 +50,10 @@ TOPICS: dict[str, Callable[[str, str], str]] = {
     "base_status": lambda robot, _camera: topics.base_status(robot),
     "true_pose": lambda robot, _camera: topics.true_pose(robot),
     "health": lambda robot, _camera: topics.health_all(robot),
+    "can": lambda robot, _camera: topics.can_all(robot),
 }
+#: what ``--topics`` records by default: every topic but the CAN bus
+DEFAULT_TOPICS = tuple(name for name in TOPICS if name != "can")
 
 
 def selected_keys(robot: str, camera: str, names: list[str]) -> list[str]:
@@ -108,7 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="MCAP file to write (replaced if it exists)")
     parser.add_argument("--duration", type=float, default=0.0, help="seconds to record (default: until SIGINT)")
     parser.add_argument(
-        "--topics", default=",".join(TOPICS), help=f"comma-separated topics (default all: {','.join(TOPICS)})"
+        "--topics",
+        default=",".join(DEFAULT_TOPICS),
+        help=f"comma-separated topics, of {','.join(TOPICS)} (default all but can)",
     )
     parser.add_argument("--teach", help="teach file to store with the recording (default: [servo] teach_file)")
     parser.add_argument("--no-images", action="store_true", help="leave out the camera images")

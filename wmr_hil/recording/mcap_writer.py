@@ -1,17 +1,26 @@
-"""MCAP recordings of wmr-hil messages: a JSON channel for viewers and a raw channel for replay.
+"""MCAP recordings of wmr-hil messages: Foxglove's own schemas for viewers, the payloads for replay.
 
-Each Zenoh key gets two MCAP channels:
+Recording format 2 (the file's ``wmr-hil`` metadata record says ``recording_format``):
 
-- topic ``<key>`` (e.g. ``wmr/wmr1/camera/cam0/image``), message encoding ``json``, schema encoding
-  ``jsonschema``: images as ``foxglove.RawImage`` (mono8, ``data`` base64), which Foxglove Studio's
-  Image panel shows; every other message as a flat object of its fields (``wmr_hil.<Type>``), which
-  its Plot and Raw Message panels read.
-- topic ``raw/<key>``, message encoding ``wmr-hil``, schema ``wmr_hil.<Type>.v<version>`` with
-  encoding ``wmr-hil``: the payload exactly as received, for lossless replay (``iter_raw``).
+- **images** once, on topic ``<key>`` (e.g. ``wmr/wmr1/camera/cam0/image``) as protobuf
+  ``foxglove.RawImage`` (mono8), which Foxglove's Image panel shows; the frame's ``seq`` is the MCAP
+  message's sequence (mod 2**32) and its ``camera_id`` the channel's metadata, so ``iter_raw`` gives
+  back the ImageMsg that was received. Format 1 stored each image twice, as JSON+base64 and raw: a
+  640x480 frame cost 717 kB before compression and its JSON ~1.5 ms to encode (bench/recording.py).
+- **every other message** on two channels: topic ``<key>``, ``json`` with a ``jsonschema`` (a flat
+  object of its fields, ``wmr_hil.<Type>``: Foxglove's Plot and Raw Message panels read it), and
+  topic ``raw/<key>``, message encoding ``wmr-hil``, schema ``wmr_hil.<Type>.v<version>``: the
+  payload exactly as received, for lossless replay (``iter_raw``).
+- **Foxglove-native companions** where a schema exists (wmr_hil/recording/foxglove_messages.py):
+  the tracks' points as ``foxglove.ImageAnnotations`` on ``.../camera/<cam>/annotations``, odometry
+  and the true pose as ``foxglove.PoseInFrame`` on ``<key>/pose``, and each process's health as a
+  ``foxglove.Log`` line on ``wmr/<robot>/log`` when its level changes.
+- CAN frames (``wmr-hil record --topics can``) as any other message: JSON and raw.
 
 Log time is the message's capture stamp (``stamp_ns``), publish time the recorder's receive time
 (both CLOCK_REALTIME ns); a payload that fails validation is kept on the raw channel only, logged at
-its receive time.
+its receive time. Files of format 1 read the same through ``iter_raw`` (their images from the raw
+channel; tests/recording/data/recording_v1.mcap is one).
 
 Files can be stored with the recording (``attach``: ``wmr-hil record`` stores its config and the
 servo's teach file, which ``wmr-hil replay --check`` reuses); ``read_attachments`` reads them back.
@@ -30,9 +39,9 @@ import logging
 import threading
 import time
 from collections.abc import Generator, Iterator
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, NamedTuple
 
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
@@ -51,6 +60,20 @@ from wmr_hil.messages import (
     TruePose,
     VelocityCommand,
 )
+from wmr_hil.recording.foxglove_messages import (
+    IMAGE_ANNOTATIONS,
+    LOG,
+    POSE_IN_FRAME,
+    PROTOBUF,
+    RAW_IMAGE,
+    decode_raw_image,
+    image_annotations_message,
+    image_from_raw_image,
+    log_message,
+    pose_in_frame_message,
+    raw_image_message,
+)
+from wmr_hil.recording.foxglove_messages import schema as foxglove_schema
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +81,12 @@ RAW_ENCODING = "wmr-hil"
 RAW_PREFIX = "raw/"
 PROFILE = ""  # no ROS profile: JSON and custom channels
 LIBRARY = "wmr-hil recorder"
+#: What ``write`` stores (the module docstring); format 1 files have no metadata record saying so.
+RECORDING_FORMAT = 2
+FORMAT_METADATA = "wmr-hil"
+#: The frames the Foxglove companions' poses are in.
+ODOM_FRAME = "odom"
+WORLD_FRAME = "world"
 
 MESSAGE_CLASSES: dict[int, type] = {
     MessageType.TRACKS: PointTracks,
@@ -79,23 +108,6 @@ _TIME = {
     },
 }
 
-#: foxglove.RawImage, JSON encoding (as Foxglove's published JSON schemas define it).
-RAW_IMAGE_SCHEMA: dict[str, Any] = {
-    "title": "foxglove.RawImage",
-    "description": "A raw image",
-    "$comment": "Generated for wmr-hil after the foxglove schemas (JSON encoding)",
-    "type": "object",
-    "properties": {
-        "timestamp": {**_TIME, "description": "Timestamp of image"},
-        "frame_id": {"type": "string", "description": "Frame of reference for the image"},
-        "width": {"type": "integer", "minimum": 0, "description": "Image width"},
-        "height": {"type": "integer", "minimum": 0, "description": "Image height"},
-        "encoding": {"type": "string", "description": "Encoding of the raw image data"},
-        "step": {"type": "integer", "minimum": 0, "description": "Byte length of a single row"},
-        "data": {"type": "string", "contentEncoding": "base64", "description": "Raw image data"},
-    },
-}
-
 
 def _json_type(value: Any) -> dict[str, Any]:
     if isinstance(value, bool):
@@ -108,9 +120,7 @@ def _json_type(value: Any) -> dict[str, Any]:
 
 
 def message_schema(cls: type) -> dict[str, Any]:
-    """The JSON schema of ``to_json(cls)`` objects (flat fields, plus per-type extras)."""
-    if cls is ImageMsg:
-        return RAW_IMAGE_SCHEMA
+    """The JSON schema of ``to_json(cls)`` objects (flat fields, plus per-type extras); not for images."""
     props: dict[str, Any] = {"timestamp": _TIME}
     for f in fields(cls):
         kind = {"int": "integer", "float": "number", "bool": "boolean"}.get(str(f.type), "string")
@@ -135,18 +145,8 @@ def _timestamp(stamp_ns: int) -> dict[str, int]:
     return {"sec": stamp_ns // 1_000_000_000, "nsec": stamp_ns % 1_000_000_000}
 
 
-def to_json(msg: Any, frame_id: str = "") -> dict[str, Any]:
-    """The JSON object recorded for a decoded message (foxglove.RawImage for an image)."""
-    if isinstance(msg, ImageMsg):
-        return {
-            "timestamp": _timestamp(msg.stamp_ns),
-            "frame_id": frame_id,
-            "width": msg.width,
-            "height": msg.height,
-            "encoding": "mono8",
-            "step": msg.width,
-            "data": base64.b64encode(msg.pixels).decode("ascii"),
-        }
+def to_json(msg: Any) -> dict[str, Any]:
+    """The JSON object recorded for a decoded message (an image has none: it is a foxglove.RawImage)."""
     out: dict[str, Any] = {"timestamp": _timestamp(msg.stamp_ns)}
     for f in fields(msg):
         out[f.name] = getattr(msg, f.name)
@@ -184,18 +184,37 @@ class RecorderStats:
     flushes: int = 0
 
 
+class Companion(NamedTuple):
+    """A Foxglove-native message recorded beside a wmr-hil one: its topic, schema name and bytes."""
+
+    topic: str
+    schema: str
+    data: bytes
+
+
+def robot_root(key: str) -> str:
+    """``wmr/<robot>`` of a key (the recorder takes any robot's keys)."""
+    return "/".join(key.split("/", 2)[:2])
+
+
 class McapRecorder:
     """Writes received wmr-hil payloads to an MCAP file. Thread-safe: Zenoh callbacks may call ``write``
-    concurrently. Use as a context manager or call ``close()``; after close, writes are ignored."""
+    concurrently. Use as a context manager or call ``close()``; after close, writes are ignored.
+
+    ConfigError at once where foxglove-sdk is missing (the images are foxglove.RawImage)."""
 
     def __init__(self, output: str | Path | BinaryIO, *, chunk_size: int = 4 * 1024 * 1024) -> None:
+        names = (RAW_IMAGE, IMAGE_ANNOTATIONS, POSE_IN_FRAME, LOG)
+        self._foxglove_schemas = {name: foxglove_schema(name) for name in names}  # foxglove-sdk missing: ConfigError
         self._file: BinaryIO = open(output, "wb") if isinstance(output, str | Path) else output  # noqa: SIM115
         self._owns_file = isinstance(output, str | Path)
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library=LIBRARY)
+        self._writer.add_metadata(FORMAT_METADATA, {"recording_format": str(RECORDING_FORMAT)})
         self._lock = threading.Lock()
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, str], int] = {}
+        self._health_levels: dict[str, int] = {}  # key -> the level last logged as foxglove.Log
         self._closed = False
         self.stats = RecorderStats()
 
@@ -210,12 +229,31 @@ class McapRecorder:
             self._schemas[name] = self._writer.register_schema(name, encoding, data)
         return self._schemas[name]
 
-    def _channel_id(self, topic: str, encoding: str, schema_id: int, key: str) -> int:
+    def _channel_id(
+        self, topic: str, encoding: str, schema_id: int, key: str, metadata: dict[str, str] | None = None
+    ) -> int:
         if (topic, encoding) not in self._channels:
             self._channels[(topic, encoding)] = self._writer.register_channel(
-                topic, encoding, schema_id, metadata={"zenoh_key": key}
+                topic, encoding, schema_id, metadata={"zenoh_key": key, **(metadata or {})}
             )
         return self._channels[(topic, encoding)]
+
+    def _protobuf_channel(self, topic: str, schema_name: str, key: str, metadata: dict[str, str] | None = None) -> int:
+        s = self._foxglove_schemas[schema_name]
+        return self._channel_id(topic, PROTOBUF, self._schema_id(s.name, s.encoding, s.data), key, metadata)
+
+    def _companions(self, key: str, msg: Any) -> list[Companion]:
+        """The Foxglove-native messages recorded beside ``msg`` (encoded outside the lock)."""
+        if isinstance(msg, PointTracks):
+            topic = key.rsplit("/", 1)[0] + "/annotations"  # beside the camera's image and tracks
+            return [Companion(topic, IMAGE_ANNOTATIONS, image_annotations_message(msg))]
+        if isinstance(msg, Odometry):
+            pose = pose_in_frame_message(msg.stamp_ns, msg.x, msg.y, msg.theta, ODOM_FRAME)
+            return [Companion(f"{key}/pose", POSE_IN_FRAME, pose)]
+        if isinstance(msg, TruePose):
+            pose = pose_in_frame_message(msg.stamp_ns, msg.x, msg.y, msg.theta, WORLD_FRAME)
+            return [Companion(f"{key}/pose", POSE_IN_FRAME, pose)]
+        return []  # a Health's foxglove.Log is decided under the lock (its level against the last one)
 
     def write(self, key: str, payload: bytes, receive_ns: int) -> None:
         """Record one payload received on Zenoh key ``key`` at ``receive_ns``."""
@@ -224,10 +262,14 @@ class McapRecorder:
         except MessageError as err:
             msg = None
             reason = str(err)
+        if isinstance(msg, ImageMsg):
+            self._write_image(key, msg, receive_ns)
+            return
         json_data = None
+        companions: list[Companion] = []
         if msg is not None:
-            frame_id = key.rsplit("/", 2)[-2] if isinstance(msg, ImageMsg) else ""
-            json_data = json.dumps(to_json(msg, frame_id), separators=(",", ":")).encode()
+            json_data = json.dumps(to_json(msg), separators=(",", ":")).encode()
+            companions = self._companions(key, msg)
         with self._lock:
             if self._closed:
                 return
@@ -242,17 +284,30 @@ class McapRecorder:
             cls = type(msg)
             log_ns = int(msg.stamp_ns)
             name = f"wmr_hil.{cls.__name__}"
-            json_schema = self._schema_id(
-                RAW_IMAGE_SCHEMA["title"] if cls is ImageMsg else name,
-                "jsonschema",
-                json.dumps(message_schema(cls)).encode(),
-            )
+            json_schema = self._schema_id(name, "jsonschema", json.dumps(message_schema(cls)).encode())
             raw_schema = self._schema_id(f"{name}.v{cls.VERSION}", RAW_ENCODING, (cls.__doc__ or "").strip().encode())
             seq = int(getattr(msg, "seq", 0)) & 0xFFFFFFFF
             json_channel = self._channel_id(key, "json", json_schema, key)
             raw_channel = self._channel_id(RAW_PREFIX + key, RAW_ENCODING, raw_schema, key)
             self._writer.add_message(json_channel, log_ns, json_data, receive_ns, sequence=seq)
             self._writer.add_message(raw_channel, log_ns, payload, receive_ns, sequence=seq)
+            if isinstance(msg, Health) and self._health_levels.get(key) != msg.level:
+                self._health_levels[key] = msg.level
+                companions.append(Companion(f"{robot_root(key)}/log", LOG, log_message(msg)))
+            for companion in companions:
+                channel = self._protobuf_channel(companion.topic, companion.schema, key)
+                self._writer.add_message(channel, log_ns, companion.data, receive_ns, sequence=seq)
+            self.stats.messages += 1
+
+    def _write_image(self, key: str, msg: ImageMsg, receive_ns: int) -> None:
+        """An image's one copy: foxglove.RawImage, its seq the message's sequence, its camera_id the channel's."""
+        frame_id = key.rsplit("/", 2)[-2]  # the camera's name: wmr/<robot>/camera/<name>/image
+        data = raw_image_message(msg, frame_id)
+        with self._lock:
+            if self._closed:
+                return
+            channel = self._protobuf_channel(key, RAW_IMAGE, key, {"camera_id": str(msg.camera_id)})
+            self._writer.add_message(channel, msg.stamp_ns, data, receive_ns, sequence=msg.seq & 0xFFFFFFFF)
             self.stats.messages += 1
 
     def attach(self, name: str, data: bytes, media_type: str = "application/octet-stream") -> None:
@@ -292,6 +347,8 @@ class RecordedMessage:
     log_time: int
     publish_time: int
     data: bytes
+    sequence: int = 0
+    metadata: dict[str, str] = field(default_factory=dict, compare=False)
 
 
 def read_messages(path: str | Path, *, unfinished: bool = False) -> Iterator[RecordedMessage]:
@@ -314,6 +371,8 @@ def read_messages(path: str | Path, *, unfinished: bool = False) -> Iterator[Rec
                     message.log_time,
                     message.publish_time,
                     bytes(message.data),
+                    message.sequence,
+                    dict(channel.metadata),
                 )
         except Exception as err:  # a truncated tail fails anywhere in mcap, struct or zstd parsing
             if not unfinished:
@@ -321,15 +380,31 @@ def read_messages(path: str | Path, *, unfinished: bool = False) -> Iterator[Rec
             log.info("%s ends in a truncated record (an unfinished recording): %s", path, err)
 
 
-def iter_raw(path: str | Path, *, unfinished: bool = False) -> Iterator[tuple[str, int, Any]]:
-    """(Zenoh key, receive time ns, decoded message) of every valid raw payload, in file order."""
-    for rec in read_messages(path, unfinished=unfinished):
-        if rec.encoding != RAW_ENCODING:
-            continue
+def recorded_message(rec: RecordedMessage) -> Any:
+    """The wmr-hil message a record holds: a raw payload decoded, or an ImageMsg from a foxglove.RawImage
+    (its seq the record's sequence, its camera_id the channel's); None for the viewers' records.
+    MessageError for an invalid one."""
+    if rec.encoding == RAW_ENCODING:
+        return decode_payload(rec.data)
+    if rec.encoding == PROTOBUF and rec.schema == RAW_IMAGE:
         try:
-            yield rec.key, rec.publish_time, decode_payload(rec.data)
+            camera_id = int(rec.metadata.get("camera_id", "0"))
+        except ValueError as err:
+            raise MessageError(f"{rec.topic}: camera_id {rec.metadata.get('camera_id')!r} is not a number") from err
+        return image_from_raw_image(decode_raw_image(rec.data), rec.sequence, camera_id)
+    return None
+
+
+def iter_raw(path: str | Path, *, unfinished: bool = False) -> Iterator[tuple[str, int, Any]]:
+    """(Zenoh key, receive time ns, decoded message) of every valid wmr-hil message, in file order:
+    the raw payloads, and the images (format 2's foxglove.RawImage, format 1's raw channel)."""
+    for rec in read_messages(path, unfinished=unfinished):
+        try:
+            msg = recorded_message(rec)
         except MessageError:
             continue
+        if msg is not None:
+            yield rec.key, rec.publish_time, msg
 
 
 def read_attachments(path: str | Path) -> dict[str, bytes]:
