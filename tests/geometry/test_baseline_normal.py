@@ -189,3 +189,17 @@ def test_the_motion_fit_needs_a_baseline():
         normal_from_motion(near.m_star, [BaselineView(near.m, near.x, near.y, near.theta)], 0.0)
     with pytest.raises(DegenerateHomographyError, match="baseline"):
         normal_from_motion(near.m_star, [], 0.0)
+
+
+def test_the_run_summary_reports_the_taught_normal_and_its_error():
+    import dataclasses
+
+    from wmr_hil.closed_loop.scenario import load_scenario
+    from wmr_hil.closed_loop.simulate import run_closed_loop, summary
+
+    base = load_scenario(None)
+    sc = dataclasses.replace(base, sim=dataclasses.replace(base.sim, duration=0.1))
+    taught = summary(run_closed_loop(sc))["taught_normal"]
+    assert taught["error_deg"] < 1e-3 and taught["held"] and taught["std_deg"] >= 0.5
+    untaught = dataclasses.replace(sc, sim=dataclasses.replace(sc.sim, teach_baseline=0.0))
+    assert summary(run_closed_loop(untaught))["taught_normal"] is None

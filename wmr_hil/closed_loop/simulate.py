@@ -227,6 +227,7 @@ class SimResult:
     steps: int
     final_reason: str = ""
     final_estimate: ServoOutput | None = None
+    taught_normal: TaughtNormal | None = None  # n* as the teach measured it (teach_in_sim)
 
 
 def _measure(
@@ -405,7 +406,7 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
         w_real=a[:, 10],
         law_modes=tuple(law_modes),
     )
-    return SimResult(scenario, trace, mode.value, servo.converged, step + 1, reason, estimate)
+    return SimResult(scenario, trace, mode.value, servo.converged, step + 1, reason, estimate, taught_normal)
 
 
 def time_to_tolerance(trace: SimTrace, tol_position: float, tol_angle: float) -> float | None:
@@ -455,7 +456,9 @@ def summary(result: SimResult) -> dict[str, Any]:
     (the servo's last measurement: theta, e_tx and e_ty (e_t/x_i*), n*, and n*'s angle from the target's
     true normal in degrees; null if it measured nothing) and, for a law with modes, ``law_frames``
     (updates per law mode) and ``law_mode`` (the last one). ``odometry``: whether the servo was given
-    the wheel odometry ([sim] odometry).
+    the wheel odometry ([sim] odometry). ``taught_normal``: n* as the teach measured it (``n_star``,
+    its reported ``std_deg``, ``error_deg`` from the true normal, and ``held``: precise enough for the
+    servo to hold it from the start, ``NormalPolicy.hold_std_deg``); null when none was measured.
     """
     tr, sc = result.trace, result.scenario
     n_points = len(sc.target_points)
@@ -474,6 +477,17 @@ def summary(result: SimResult) -> dict[str, Any]:
             "e_ty": est.e_ty,
             "n_star": list(est.n_star),
             "n_star_error_deg": math.degrees(math.acos(cos_n)),
+        }
+    taught = result.taught_normal
+    taught_out = None
+    if taught is not None:
+        n_true = target_plane(sc.target_points).n_star
+        cos_t = float(np.clip(np.dot(taught.n_star, n_true) / np.linalg.norm(taught.n_star), -1.0, 1.0))
+        taught_out = {
+            "n_star": list(taught.n_star),
+            "std_deg": taught.std_deg,
+            "error_deg": math.degrees(math.acos(cos_t)),
+            "held": taught.std_deg <= sc.servo.normal.hold_std_deg and math.isfinite(sc.servo.normal.min_translation),
         }
     out = {
         "law": sc.servo.law,
@@ -498,6 +512,7 @@ def summary(result: SimResult) -> dict[str, Any]:
         "odometry": sc.sim.odometry,
         "frames": _counts(tr.modes[:-1]),
         "estimate": estimate,
+        "taught_normal": taught_out,
         "peak_v": float(np.abs(tr.v).max()),
         "peak_w": float(np.abs(tr.w).max()),
         "steps": result.steps,

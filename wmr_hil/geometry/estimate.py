@@ -79,8 +79,9 @@ class NormalPolicy:
     reached the tolerance in 56, held fixed in 63; a single view's normal at 1 m carries the focal
     error's bias and its weight (|q|/d*)^2 outweighs the 300-frame baseline within a few views.
     contradict_translation: |q|/d* below which a view neither refines nor contradicts a held n*: near
-    the goal a view's candidate normals scatter by tens of degrees at 0.5 px (the held normal of a
-    run was released there in 40 % of the tune cases), which says nothing of the normal.
+    the goal a view's candidate normals scatter by tens of degrees at 0.5 px, which says nothing of
+    the normal (tune seeds, noisy: 8 of 17 runs on the wall, three-point and off-axis targets that
+    held a right taught normal from the start released it so, and chose by the prior after).
     """
 
     prior: tuple[float, float, float] | None = (1.0, 0.0, 0.0)
