@@ -73,3 +73,25 @@ def rendered_views(
         add_noise(warp_texture(texture, camera.K, *camera_pose(mount, p, board), size), 1.5, rng, blur_sigma=0.6)
         for p in motion
     ]
+
+
+def write_drive(folder: str) -> None:
+    """The rendered views as folder/v00.png ... and folder/odometry.csv (image,x,y,theta) for
+    ``wmr-hil calibrate --mount`` (docs/first-day.md)."""
+    import pathlib
+
+    import cv2
+
+    out = pathlib.Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    lines = ["image,x,y,theta"]
+    for k, (image, (x, y, theta)) in enumerate(zip(rendered_views(), MOTION, strict=True)):
+        cv2.imwrite(str(out / f"v{k:02d}.png"), image)
+        lines.append(f"v{k:02d}.png,{x},{y},{theta}")
+    (out / "odometry.csv").write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    import sys
+
+    write_drive(sys.argv[1] if len(sys.argv) > 1 else "drive")

@@ -87,7 +87,7 @@ def test_pitch_roll_and_cy_error_at_half_a_pixel_within_the_reported_uncertainty
     # The effective pitch is the mount's plus the cy error's (E4): 3 deg + 1 px / 610 px.
     views, m_star = _views(TILTED, 1.0, 0.5, seed)
     pitch = TILTED.pitch + pitch_from_cy_error(1.0, 610.0)
-    tilt = level_tilt_from_views(views, m_star)
+    tilt = level_tilt_from_views(views, m_star, reference_frames=300)
     assert abs(tilt.pitch - pitch) < 3.0 * tilt.pitch_std
     assert abs(tilt.roll - TILTED.roll) < 3.0 * tilt.roll_std
     assert tilt.pitch_std < 0.002 and tilt.roll_std < 0.003  # 20 views at 0.5 px: ~1.1 and 1.5 mrad

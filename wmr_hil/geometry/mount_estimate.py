@@ -56,9 +56,10 @@ class LevelTilt(NamedTuple):
 
     pitch, roll: rad, the mount's signs (pitch positive down, roll positive lifting the image's left);
     the pitch is the *effective* one, the mount's pitch plus cy_error / fy (E4); pitch_std, roll_std:
-    one standard deviation of each; correlation: of pitch and roll; rms_residual: of the residuals, in
-    normalized image units (times fy: px) for ``level_tilt_from_views``, third-row units (E3) for
-    ``level_tilt_from_homographies``; views: the views used; dof: residuals minus parameters.
+    one standard deviation of each; correlation: of pitch and roll; rms_residual: the residuals'
+    noise s = sqrt(|r|^2 / dof), in normalized image units (times fy: px) for ``level_tilt_from_views``,
+    third-row units (E3) for ``level_tilt_from_homographies``; views: the views used; dof: residuals
+    minus parameters.
     """
 
     pitch: float
@@ -75,7 +76,8 @@ class MountFit(NamedTuple):
     """The mount from a known planar motion (E7)-(E10), and one standard deviation of each value.
 
     mount: yaw, pitch, roll (rad), forward, left (m) estimated, ``up`` as given (not observable);
-    *_std: their standard deviations; rms_px: the corners' RMS reprojection error; views, dof.
+    *_std: their standard deviations; rms_px: the corners' reprojection noise sqrt(|r|^2 / dof) (px);
+    views, dof.
     """
 
     mount: Mount
@@ -152,6 +154,8 @@ def third_row_residuals(H: ArrayLike, C: ArrayLike) -> tuple[float, float]:
 
 
 class _GaussNewton(NamedTuple):
+    """The parameters, their covariance, the residuals' noise s = sqrt(|r|^2 / dof) and dof."""
+
     params: NDArray[np.float64]
     covariance: NDArray[np.float64]
     rms: float
@@ -194,7 +198,7 @@ def _gauss_newton(
     if dof <= 0:
         raise GeometryError(f"{r.size} residuals for {p.size} parameters: more views are needed for {what}")
     s2 = float(r @ r) / dof
-    return _GaussNewton(p, s2 * np.linalg.inv(J.T @ J), math.sqrt(float(r @ r) / r.size), dof)
+    return _GaussNewton(p, s2 * np.linalg.inv(J.T @ J), math.sqrt(s2), dof)
 
 
 def _level_tilt(fit: _GaussNewton, views: int) -> LevelTilt:
@@ -237,43 +241,110 @@ def level_tilt_from_homographies(H: Sequence[ArrayLike]) -> LevelTilt:
     return _level_tilt(_gauss_newton(residuals, np.zeros(2), _TILT_STEPS, "the camera's pitch and roll"), len(Hs))
 
 
-def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike) -> LevelTilt:
+def _views_residuals(
+    tilt: NDArray[np.float64],
+    ref: NDArray[np.float64],
+    G: NDArray[np.float64],
+    m_star: NDArray[np.float64],
+    views: NDArray[np.float64],
+    reference_weight: float = 1.0,
+) -> NDArray[np.float64]:
+    """Eq. (E5)'s residuals, (K + 1, N, 2): the reference view's measured m* against C^-1 [1, ref]
+    (times ``reference_weight``), then view k's m against C^-1 G_k [1, ref] (ref (N, 2): the points'
+    leveled m_y*, m_z*; G (K, 6): the views' planar homographies' top rows, third row [0, 0, 1])."""
+    C_inv = level_correction(tilt[0], tilt[1]).T
+    level = np.concatenate([np.ones((ref.shape[0], 1)), ref], axis=1)  # (N, 3)
+    H = np.concatenate([G.reshape(-1, 2, 3), np.broadcast_to([[[0.0, 0.0, 1.0]]], (G.shape[0], 1, 3))], axis=1)
+    seen = np.concatenate([level[None], np.einsum("kij,nj->kni", H, level)], axis=0) @ C_inv.T  # (K + 1, N, 3)
+    observed = np.concatenate([m_star[None], views], axis=0)
+    r = seen[..., 1:] / seen[..., :1] - observed[..., 1:]
+    r[0] *= reference_weight
+    return r
+
+
+def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike, *, reference_frames: int = 1) -> LevelTilt:
     """The pitch and roll under which the views are best explained by planar motion, eqs. (E5)-(E6).
 
     m_views: each view's normalized points (N, 3), the same points in the same order as the reference
-    view's m_star. For a tilt (pitch, roll), both are leveled (C of E1), each view's planar homography
-    G_k (third row [0, 0, 1]) is fitted by eqs. (15)-(17), and the residual is the measured m against
-    C^-1 G_k C m* (variable projection: G_k is solved in closed form inside, the tilt outside by
-    Gauss-Newton, from ``level_tilt_from_homographies``). The residuals are image errors, so
-    ``rms_residual`` times fy is the pixel noise (a check: it should match the detector's) and the
-    covariance (E6) weighs every point alike.
+    view's m_star. All views, the reference one included, are measurements alike: the unknowns are the
+    tilt, the points as the level camera sees them from the reference pose and each view's planar
+    homography G_k (third row [0, 0, 1]), fitted together to the measured points (E5) by Gauss-Newton
+    from ``level_tilt_from_homographies`` and eqs. (15)-(17). The residuals are image errors, so
+    ``rms_residual`` times fy is the pixel noise (a check: it should match the detector's), and the
+    covariance (E6) includes the reference view's own noise, which every view shares: a reference
+    averaged over ``reference_frames`` frames (teach's goal image) weighs sqrt(reference_frames) times more.
     """
-    ms_raw = np.asarray(m_star, dtype=float).reshape(-1, 3)
-    ms_raw = ms_raw / ms_raw[:, :1]
-    views = [np.asarray(m, dtype=float).reshape(-1, 3) for m in m_views]
-    views = [m / m[:, :1] for m in views]
-    if any(m.shape != ms_raw.shape for m in views):
+    if reference_frames < 1:
+        raise GeometryError(f"reference_frames must be at least 1, got {reference_frames}")
+    w = math.sqrt(reference_frames)
+    ms = np.asarray(m_star, dtype=float).reshape(-1, 3)
+    ms = ms / ms[:, :1]
+    vs = np.stack([np.asarray(m, dtype=float).reshape(-1, 3) for m in m_views]) if len(m_views) else np.zeros((0, 3))
+    if vs.ndim != 3 or vs.shape[1:] != ms.shape:
         raise GeometryError("every view needs the reference view's points, in the same order")
-
-    def residuals(p: NDArray[np.float64]) -> NDArray[np.float64]:
-        C = level_correction(p[0], p[1])
-        C_inv = C.T
-        ms = ms_raw @ C.T
-        ms = ms / ms[:, :1]
-        out = []
-        for m in views:
-            ml = m @ C.T
-            G = np.vstack([homography_top_rows_reference(ml / ml[:, :1], ms), [0.0, 0.0, 1.0]])
-            predicted = ms @ G.T @ C_inv.T
-            out.append((predicted[:, 1:] / predicted[:, :1] - m[:, 1:]).ravel())
-        return np.concatenate(out)
-
+    vs = vs / vs[..., :1]
+    K, N = vs.shape[0], ms.shape[0]
     # From the homographies' estimate: from zero tilt a camera pitched towards the target sees it at
-    # its own height (m_z* ~ 0), where eq. (15) divides by ~0 and the first steps go astray.
-    start = level_tilt_from_homographies(homographies_from_views(views, ms_raw))
-    p0 = np.array([start.pitch, start.roll])
-    fit = _gauss_newton(residuals, p0, _TILT_STEPS, "the camera's pitch and roll", inner=6 * len(views))
-    return _level_tilt(fit, len(views))
+    # its own height (m_z* ~ 0), where eq. (15) divides by ~0.
+    start = level_tilt_from_homographies(homographies_from_views(list(vs), ms))
+    tilt = np.array([start.pitch, start.roll])
+    C = level_correction(tilt[0], tilt[1])
+    leveled = ms @ C.T
+    ref = leveled[:, 1:] / leveled[:, :1]
+    level_star = np.concatenate([np.ones((N, 1)), ref], axis=1)
+    G = np.empty((K, 6))
+    for k, m in enumerate(vs):
+        ml = m @ C.T
+        G[k] = homography_top_rows_reference(ml / ml[:, :1], level_star).ravel()
+    n_params = 2 + 2 * N + 6 * K
+    n_res = 2 * N * (K + 1)
+    if n_res - n_params <= 0:
+        raise GeometryError(f"{K} views of {N} points: more views are needed for the camera's pitch and roll")
+    # Columns of J: tilt (2), ref (2N, point n's y and z), G (6K, view k's six). A point's ref moves only
+    # its own residuals and a view's G only its view's, so one perturbation of every point's y (or of
+    # every view's j-th entry) at once gives all those columns: 20 evaluations make the whole J.
+    rows_of_point = np.arange(n_res).reshape(K + 1, N, 2)
+    J = np.zeros((n_res, n_params))
+    r = _views_residuals(tilt, ref, G, ms, vs, w).ravel()
+    for _ in range(GN_ITERATIONS):
+        J[:] = 0.0
+        for j in range(2):
+            e = np.zeros(2)
+            e[j] = _TILT_STEPS[j]
+            plus = _views_residuals(tilt + e, ref, G, ms, vs, w).ravel()
+            minus = _views_residuals(tilt - e, ref, G, ms, vs, w).ravel()
+            J[:, j] = (plus - minus) / (2 * e[j])
+        for j in range(2):
+            e = np.zeros((N, 2))
+            e[:, j] = 1e-6
+            d = (_views_residuals(tilt, ref + e, G, ms, vs, w) - _views_residuals(tilt, ref - e, G, ms, vs, w)) / 2e-6
+            for n in range(N):
+                J[rows_of_point[:, n].ravel(), 2 + 2 * n + j] = d[:, n].ravel()
+        for j in range(6):
+            e = np.zeros((K, 6))
+            e[:, j] = 1e-6
+            d = (_views_residuals(tilt, ref, G + e, ms, vs, w) - _views_residuals(tilt, ref, G - e, ms, vs, w)) / 2e-6
+            for k in range(K):
+                J[rows_of_point[k + 1].ravel(), 2 + 2 * N + 6 * k + j] = d[k + 1].ravel()
+        JtJ = J.T @ J
+        scale = np.sqrt(np.diag(JtJ))
+        if (scale < NO_EFFECT * math.sqrt(n_res)).any() or np.linalg.cond(
+            JtJ / np.outer(scale, scale)
+        ) > ILL_CONDITIONED:
+            raise GeometryError(
+                "the views do not determine the camera's pitch and roll (J^T J singular): docs/mount.md (E6)"
+            )
+        dp = np.linalg.solve(JtJ, -J.T @ r)
+        tilt = tilt + dp[:2]
+        ref = ref + dp[2 : 2 + 2 * N].reshape(N, 2)
+        G = G + dp[2 + 2 * N :].reshape(K, 6)
+        r = _views_residuals(tilt, ref, G, ms, vs, w).ravel()
+        if np.all(np.abs(dp[:2]) < 1e-3 * _TILT_STEPS):
+            break
+    dof = n_res - n_params
+    covariance = float(r @ r) / dof * np.linalg.inv(JtJ)[:2, :2]
+    fit = _GaussNewton(tilt, covariance, math.sqrt(float(r @ r) / dof), dof)
+    return _level_tilt(fit, K)
 
 
 def _rotvec_matrix(w: NDArray[np.float64]) -> NDArray[np.float64]:
