@@ -49,9 +49,11 @@ from wmr_hil.errors import MessageError
 from wmr_hil.fault_reset import FaultResetReply, request_reset
 from wmr_hil.messages import Health, HealthLevel
 
+# can_bench imports this module only when a run is cia402's, so this import finds it loaded
+from wmr_hil.nodes.can_bench import BenchRun, Check, CommandSample, WireFrame
+
 if TYPE_CHECKING:
     from wmr_hil.drivers.base_driver import BaseSettings
-    from wmr_hil.nodes.can_bench import BenchRun, Check, CommandSample, WireFrame
 
 NMT_ID = 0x000
 SYNC_ID = 0x080
@@ -66,7 +68,8 @@ SDO_UPLOAD_REQUEST = 0x40
 BENCH_SPEED = 0.2  # m/s, the fault phases' command
 
 #: [base.cia402] on a slow host (a VM under TCG: Python 10-15x slower): the times of
-#: tests/drivers/test_cia402_vcan.py, so the loaded host's own lateness trips nothing.
+#: tests/drivers/test_cia402_vcan.py, so the loaded host's own lateness trips nothing. Its [base]
+#: cmd_timeout is SLOW_CMD_TIMEOUT: the refused reset needs the command to stand between two arrivals.
 SLOW_HOST = {
     "heartbeat_period": 0.2,
     "consumer_time": 3.0,
@@ -78,6 +81,9 @@ SLOW_HOST = {
     "state_timeout": 6.0,
     "boot_timeout": 300.0,
 }
+
+
+SLOW_CMD_TIMEOUT = 0.5
 
 
 def host_options(judge_timing: bool) -> dict[str, float]:
@@ -163,8 +169,6 @@ def heartbeats(frames: list[WireFrame], node: int) -> list[tuple[float, int]]:
 def decode_commands(base: BaseSettings, options: Cia402Settings, frames: list[WireFrame]) -> list[CommandSample]:
     """Each RPDO1 pair (the left drive's, then the right's: ``Cia402Base._write_axes``) as the twist it
     drives, through the drives' units and polarities and the base's kinematics."""
-    from wmr_hil.nodes.can_bench import CommandSample
-
     kinematics = base.drive_kinematics()
     per_output = axis_per_output_radian(kinematics)
     left, right = options.nodes
@@ -211,10 +215,10 @@ class FaultPhases(NamedTuple):
 
 
 class StatusWatch:
-    """The host's Health on wmr/<robot>/base/status: the newest level, and when it changed."""
+    """The host's Health on wmr/<robot>/base/status (1 Hz): (its stamp, its level) as they come."""
 
     def __init__(self, session: Any, robot: str) -> None:
-        self.level: int | None = None
+        self.seen: list[tuple[float, int]] = []
         self._changed = threading.Condition()
         self._sub = session.declare_subscriber(topics.base_status(robot), self._on_status)
 
@@ -224,12 +228,19 @@ class StatusWatch:
         except MessageError:
             return
         with self._changed:
-            self.level = health.level
+            self.seen.append((health.stamp_ns * 1e-9, health.level))
             self._changed.notify_all()
 
-    def wait(self, level: HealthLevel, timeout: float) -> bool:
+    def reported(self, level: HealthLevel, after: float) -> bool:
+        """A status stamped after ``after`` (time.time) showed ``level``: one made after the event."""
         with self._changed:
-            return self._changed.wait_for(lambda: self.level == int(level), timeout)
+            return any(t > after and seen == int(level) for t, seen in self.seen)
+
+    def wait(self, level: HealthLevel, after: float, timeout: float) -> bool:
+        with self._changed:
+            return self._changed.wait_for(
+                lambda: any(t > after and seen == int(level) for t, seen in self.seen), timeout
+            )
 
     def close(self) -> None:
         self._sub.undeclare()
@@ -287,7 +298,7 @@ def run_fault_phases(
         hold(BENCH_SPEED, 0.0, 1.0)
         marks["fault"] = time.time()
         drives.send_signal(signal.SIGUSR1)
-        reported["fault"] = hold(BENCH_SPEED, 0.0, liveness, lambda: status.level == HealthLevel.ERROR)
+        reported["fault"] = hold(BENCH_SPEED, 0.0, liveness, lambda: status.reported(HealthLevel.ERROR, marks["fault"]))
         hold(BENCH_SPEED, 0.0, 0.5)
         reset("reset refused", commanding=True)
         rest()
@@ -309,7 +320,7 @@ def run_fault_phases(
         finally:
             marks["thaw"] = time.time()
             host.send_signal(signal.SIGCONT)
-        reported["thaw"] = status.wait(HealthLevel.ERROR, liveness)
+        reported["thaw"] = status.wait(HealthLevel.ERROR, marks["thaw"], liveness)
         rest()
         reset("reset after the freeze", commanding=False)
         hold(0.0, 0.0, 0.5)
@@ -318,7 +329,9 @@ def run_fault_phases(
         hold(BENCH_SPEED, 0.0, 1.0)
         marks["silence drive"] = time.time()
         drives.send_signal(signal.SIGUSR2)
-        reported["silence drive"] = hold(BENCH_SPEED, 0.0, liveness, lambda: status.level == HealthLevel.ERROR)
+        reported["silence drive"] = hold(
+            BENCH_SPEED, 0.0, liveness, lambda: status.reported(HealthLevel.ERROR, marks["silence drive"])
+        )
         hold(BENCH_SPEED, 0.0, 0.5)
         marks["end"] = time.time()
     finally:
@@ -344,25 +357,23 @@ def checks(
     options: Cia402Settings,
     sim_log: str,
 ) -> list[Check]:
-    from wmr_hil.nodes.can_bench import Check
-
     out: list[Check] = []
     nodes = options.nodes
     running = (phases["forward"][0], phases["silence"][1])
-    out.append(_startup_check(frames, nodes, Check))
-    out.append(_mode_check(frames, nodes, Check))
-    out.append(_enable_check(frames, nodes, Check))
-    out.append(_sync_check(frames, running, options, Check))
-    out.append(_tpdo_check(frames, running, nodes, Check))
-    out.append(_heartbeat_check(frames, running, options, Check))
-    out.append(_watchdog_controlword_check(frames, phases, nodes, Check))
+    out.append(_startup_check(frames, nodes))
+    out.append(_mode_check(frames, nodes))
+    out.append(_enable_check(frames, nodes))
+    out.append(_sync_check(frames, running, options))
+    out.append(_tpdo_check(frames, running, nodes))
+    out.append(_heartbeat_check(frames, running, options))
+    out.append(_watchdog_controlword_check(frames, phases, nodes))
     if faults is None:
         return out
     m = faults.marks
-    out.append(_emcy_check(frames, m, faults, nodes, Check))
-    out.append(_reset_check(frames, m, faults, nodes, Check))
-    out.append(_freeze_check(frames, m, faults, options, sim_log, Check))
-    out.append(_silence_check(frames, m, faults, options, Check))
+    out.append(_emcy_check(frames, m, faults, nodes))
+    out.append(_reset_check(frames, m, faults, nodes))
+    out.append(_freeze_check(frames, m, faults, options, sim_log))
+    out.append(_silence_check(frames, m, faults, options))
     return out
 
 
@@ -370,7 +381,7 @@ def _first(items: list[Any], after: float = -math.inf) -> Any:
     return next((i for i in items if i.t > after), None)
 
 
-def _startup_check(frames: list[WireFrame], nodes: tuple[int, int], Check: type) -> Check:
+def _startup_check(frames: list[WireFrame], nodes: tuple[int, int]) -> Check:
     """NMT reset communication -> boot-up -> SDO configuration -> NMT start -> operational heartbeats."""
     details = []
     ok = True
@@ -398,7 +409,7 @@ def _startup_check(frames: list[WireFrame], nodes: tuple[int, int], Check: type)
     )
 
 
-def _mode_check(frames: list[WireFrame], nodes: tuple[int, int], Check: type) -> Check:
+def _mode_check(frames: list[WireFrame], nodes: tuple[int, int]) -> Check:
     """0x6060 = 3 written, then 0x6061 read back as 3 (on the wire: the drive's SDO answer)."""
     details = []
     ok = True
@@ -418,7 +429,7 @@ def _mode_check(frames: list[WireFrame], nodes: tuple[int, int], Check: type) ->
     return Check("0x6060 = 3 (profile velocity) confirmed by 0x6061 by SDO", ok, "; ".join(details))
 
 
-def _enable_check(frames: list[WireFrame], nodes: tuple[int, int], Check: type) -> Check:
+def _enable_check(frames: list[WireFrame], nodes: tuple[int, int]) -> Check:
     """Every enable walk: 0x60FF = 0 before its 0x06, 0x07, 0x0F; then the TPDO1 statusword shows
     operation enabled."""
     details = []
@@ -458,7 +469,7 @@ def _enable_check(frames: list[WireFrame], nodes: tuple[int, int], Check: type) 
     )
 
 
-def _sync_check(frames: list[WireFrame], window: tuple[float, float], options: Cia402Settings, Check: type) -> Check:
+def _sync_check(frames: list[WireFrame], window: tuple[float, float], options: Cia402Settings) -> Check:
     syncs = [f.t for f in frames if f.arbitration_id == SYNC_ID and window[0] <= f.t <= window[1]]
     gaps = np.diff(syncs) if len(syncs) > 1 else np.array([math.inf])
     period = options.sync_period
@@ -475,7 +486,7 @@ def _sync_check(frames: list[WireFrame], window: tuple[float, float], options: C
     )
 
 
-def _tpdo_check(frames: list[WireFrame], window: tuple[float, float], nodes: tuple[int, int], Check: type) -> Check:
+def _tpdo_check(frames: list[WireFrame], window: tuple[float, float], nodes: tuple[int, int]) -> Check:
     """TPDO1 (6 bytes) and TPDO2 (4 bytes) of each drive on SYNC: 4 per SYNC over the profile."""
     inside = [f for f in frames if window[0] <= f.t <= window[1]]
     syncs = sum(f.arbitration_id == SYNC_ID for f in inside)
@@ -492,9 +503,7 @@ def _tpdo_check(frames: list[WireFrame], window: tuple[float, float], nodes: tup
     )
 
 
-def _heartbeat_check(
-    frames: list[WireFrame], window: tuple[float, float], options: Cia402Settings, Check: type
-) -> Check:
+def _heartbeat_check(frames: list[WireFrame], window: tuple[float, float], options: Cia402Settings) -> Check:
     beats = heartbeats(frames, options.host_node_id)
     inside = [t for t, _ in beats if window[0] <= t <= window[1]]
     gaps = np.diff(inside) if len(inside) > 1 else np.array([math.inf])
@@ -510,7 +519,7 @@ def _heartbeat_check(
 
 
 def _watchdog_controlword_check(
-    frames: list[WireFrame], phases: dict[str, tuple[float, float]], nodes: tuple[int, int], Check: type
+    frames: list[WireFrame], phases: dict[str, tuple[float, float]], nodes: tuple[int, int]
 ) -> Check:
     """In the profile's silence: the watchdog's zeros keep the drives enabled (0x0F, velocity 0)."""
     start, end = phases["silence"]
@@ -529,9 +538,7 @@ def _watchdog_controlword_check(
     return Check("watchdog: RPDO1 velocity 0 with 0x0F kept (enabled, standing)", ok, "; ".join(details))
 
 
-def _emcy_check(
-    frames: list[WireFrame], m: dict[str, float], faults: FaultPhases, nodes: tuple[int, int], Check: type
-) -> Check:
+def _emcy_check(frames: list[WireFrame], m: dict[str, float], faults: FaultPhases, nodes: tuple[int, int]) -> Check:
     """EMCY 0x2310 from drive 1 -> the host reports it and quick-stops both drives, whatever is commanded."""
     left = nodes[0]
     emcy = [t for t in emcys(frames, left, EMCY_OVER_CURRENT) if t > m["fault"]]
@@ -555,9 +562,7 @@ def _emcy_check(
     )
 
 
-def _reset_check(
-    frames: list[WireFrame], m: dict[str, float], faults: FaultPhases, nodes: tuple[int, int], Check: type
-) -> Check:
+def _reset_check(frames: list[WireFrame], m: dict[str, float], faults: FaultPhases, nodes: tuple[int, int]) -> Check:
     """The operator's reset: refused while a non-zero command stands (no 0x80 on the wire), done at rest:
     0x80 edge to the faulted drive, every drive walked again with 0x60FF = 0 first."""
     r = faults.replies
@@ -587,12 +592,7 @@ def _reset_check(
 
 
 def _freeze_check(
-    frames: list[WireFrame],
-    m: dict[str, float],
-    faults: FaultPhases,
-    options: Cia402Settings,
-    sim_log: str,
-    Check: type,
+    frames: list[WireFrame], m: dict[str, float], faults: FaultPhases, options: Cia402Settings, sim_log: str
 ) -> Check:
     """SIGSTOP of the host: after its last heartbeat each drive's consumer runs out (EMCY 0x8130) and
     quick-stops it (the simulated drives' log), then the thawed host trips rather than drive on."""
@@ -617,9 +617,7 @@ def _freeze_check(
     )
 
 
-def _silence_check(
-    frames: list[WireFrame], m: dict[str, float], faults: FaultPhases, options: Cia402Settings, Check: type
-) -> Check:
+def _silence_check(frames: list[WireFrame], m: dict[str, float], faults: FaultPhases, options: Cia402Settings) -> Check:
     """Drive 2 silenced: its heartbeats end (the last one may precede the signal by a period); only
     after it does the host stop drive 1 (RPDO1 0x02, 0, enabled 0x0F before), and it holds it there."""
     left, right = options.nodes
