@@ -94,3 +94,39 @@ def test_bench_on_vcan0_with_candump(tmp_path, protocol: str) -> None:
     print("\n".join(lines))
     assert status == 0, "\n".join(lines)
     assert "observer: candump" in lines[0]
+
+
+def test_cia402_rows_catch_what_a_wrong_driver_would_put_on_the_wire() -> None:
+    """The CANopen rows on a hand-made record: a walk without 0x60FF = 0 first, a 0x6061 that stays 1,
+    a watchdog that drops 0x0F, each fails its row; the right record passes."""
+    import struct
+
+    from wmr_hil.nodes.can_bench import WireFrame
+    from wmr_hil.nodes.can_bench_cia402 import _enable_check, _mode_check, _watchdog_controlword_check
+
+    def sdo_write(t: float, index: int, value: int, size: int) -> WireFrame:
+        command = {1: 0x2F, 2: 0x2B, 4: 0x23}[size]
+        return WireFrame(t, 0x601, struct.pack("<BHB", command, index, 0) + value.to_bytes(4, "little"))
+
+    def sdo_answer(t: float, index: int, value: int) -> WireFrame:
+        return WireFrame(t, 0x581, struct.pack("<BHB", 0x4F, index, 0) + value.to_bytes(4, "little"))
+
+    def walk(t: float, zero_first: bool) -> list[WireFrame]:
+        frames = [sdo_write(t, 0x60FF, 0, 4)] if zero_first else []
+        frames += [sdo_write(t + 0.01 * k, 0x6040, cw, 2) for k, cw in enumerate((0x06, 0x07, 0x0F), 1)]
+        return [*frames, WireFrame(t + 0.1, 0x181, struct.pack("<Hi", 0x0237, 0))]
+
+    nodes = (1,)
+    mode = [sdo_write(0.0, 0x6060, 3, 1), sdo_answer(0.01, 0x6061, 3)]
+    assert _mode_check(mode, nodes).passed
+    assert not _mode_check([mode[0], sdo_answer(0.01, 0x6061, 1)], nodes).passed
+    assert _enable_check(walk(1.0, True) + walk(2.0, True), nodes).passed
+    assert not _enable_check(walk(1.0, True) + walk(2.0, False), nodes).passed  # the reset's walk: no zero
+    phases = {"silence": (3.0, 4.0)}
+
+    def rpdo(t: float, cw: int, v: int) -> WireFrame:
+        return WireFrame(t, 0x201, struct.pack("<Hi", cw, v))
+
+    moving_then_zero = [rpdo(3.05, 0x0F, 500), rpdo(3.2, 0x0F, 0), rpdo(3.3, 0x0F, 0)]
+    assert _watchdog_controlword_check(moving_then_zero, phases, nodes).passed
+    assert not _watchdog_controlword_check([*moving_then_zero[:2], rpdo(3.3, 0x07, 0)], phases, nodes).passed
