@@ -279,7 +279,7 @@ def test_host_and_simulated_drives_on_vcan0(tmp_path: Path, vcan0: str) -> None:
     for sig, t0, t1 in (("SIGSTOP", running, marks["SIGCONT"]), ("SIGKILL", marks["SIGKILL"], marks["end"])):
         beats = [f.t for f in frames if f.can_id == 0x77F and f.t < t1]
         last_beat = max(beats)
-        emcy = _emcy_after(frames, max(t0, last_beat), math.inf if sig == "SIGKILL" else t1 + 60.0)
+        emcy = _emcy_after(frames, max(t0, last_beat), t1)  # the waits saw them before t1
         assert set(emcy) == {1, 2}, f"{sig}: a drive's heartbeat consumer did not run out"
         figures.append(f"{sig}: EMCY 0x8130 {sorted(round(1e3 * (t - last_beat)) for t in emcy.values())} ms")
         if sig == "SIGSTOP":  # the kernel's BCM task kept the SYNC going for the frozen host
