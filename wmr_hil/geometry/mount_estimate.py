@@ -306,7 +306,7 @@ def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike, *, re
     rows_of_point = np.arange(n_res).reshape(K + 1, N, 2)
     J = np.zeros((n_res, n_params))
     r = _views_residuals(tilt, ref, G, ms, vs, w).ravel()
-    for _ in range(GN_ITERATIONS):
+    for iteration in range(GN_ITERATIONS):
         J[:] = 0.0
         for j in range(2):
             e = np.zeros(2)
@@ -328,9 +328,11 @@ def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike, *, re
                 J[rows_of_point[k + 1].ravel(), 2 + 2 * N + 6 * k + j] = d[k + 1].ravel()
         JtJ = J.T @ J
         scale = np.sqrt(np.diag(JtJ))
-        if (scale < NO_EFFECT * math.sqrt(n_res)).any() or np.linalg.cond(
-            JtJ / np.outer(scale, scale)
-        ) > ILL_CONDITIONED:
+        # Checked at the start only: the condition number's SVD costs more than the step's solve.
+        if iteration == 0 and (
+            (scale < NO_EFFECT * math.sqrt(n_res)).any()
+            or np.linalg.cond(JtJ / np.outer(scale, scale)) > ILL_CONDITIONED
+        ):
             raise GeometryError(
                 "the views do not determine the camera's pitch and roll (J^T J singular): docs/mount.md (E6)"
             )
