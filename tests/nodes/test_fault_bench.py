@@ -122,6 +122,7 @@ def test_a_flood_puts_n_payloads_per_topic_in_batches_and_marks_its_forged_poses
         wire=wire,
         demo=SimpleNamespace(robot="r1"),
         flood_s=None,
+        flood_started_ns=None,
     )
     fault_bench._flood(run, 1001)  # type: ignore[arg-type]
     assert sorted(sent) == sorted(
@@ -129,6 +130,7 @@ def test_a_flood_puts_n_payloads_per_topic_in_batches_and_marks_its_forged_poses
     )
     assert all(len(p) == 1001 for p in sent.values())
     assert wire.forged == set(sent[topics.true_pose("r1")]) and run.flood_s is not None
+    assert run.flood_started_ns is not None
 
 
 def test_the_image_sequence_shows_the_target_then_nothing_then_fails_then_recovers(tmp_path) -> None:

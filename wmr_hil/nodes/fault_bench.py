@@ -191,7 +191,7 @@ class Trial:
     note: str = ""
     nonzero_frames: int | None = None  # faults the driver does not stop for: non-zero frames in the window
     ramp_frames: int | None = None  # non-zero frames each below the one before, ending at the first zero one
-    moved_m: float | None = None  # how far the simulated base moved from the injection to the recovery
+    moved_m: float | None = None  # m the simulated base moved from the injection (a flood's start) to the recovery
     payloads: int | None = None  # the bad-payload faults: per topic
     flood_s: float | None = None  # and how long putting them took
     exited: list[str] = field(default_factory=list)  # processes that exited, but the one at fault
@@ -272,6 +272,7 @@ class FaultRun:
         self.wire: WireObserver | None = None
         self.config: Path | None = None
         self.flood_s: float | None = None  # a bad-payload fault: s its flood took
+        self.flood_started_ns: int | None = None  # and when it began (CLOCK_REALTIME)
         self._log_offsets: dict[str, int] = {}
 
     def __enter__(self) -> FaultRun:
@@ -389,6 +390,7 @@ def _flood(run: FaultRun, n: int) -> None:
     assert run.session is not None and run.wire is not None
     rng = random.Random(17)
     started = time.monotonic()
+    run.flood_started_ns = time.time_ns()
     robot = run.demo.robot
     with run.wire._lock:
         commands = [p for _t, p in run.wire.commands]
@@ -531,7 +533,9 @@ def run_trial(root: Path, fault: Fault, index: int) -> Trial:
         trial = judge(fault, run.wire, t0, t_recover, recovered, logged, not exited, realtime)
         trial.exited = exited
         trial.stop = fault.stop
-        trial.moved_m = run.wire.travelled(t0, t_recover)
+        # from the flood's start where there is one: a robot stopped first (the servo killed) moves on
+        # for its stop, which is not the flood's doing
+        trial.moved_m = run.wire.travelled(run.flood_started_ns or t0, t_recover)
         if run.flood_s is not None:
             trial.flood_s = round(run.flood_s, 2)
         return trial
