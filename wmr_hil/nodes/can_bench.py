@@ -579,7 +579,7 @@ def run_can_bench(
     }
     sim_verb = "sim-base"
     live_ids: tuple[int, ...] = ()
-    then = None
+    then: Callable[[Any, Callable[[float, float], int]], None] | None = None
     faults: list[Any] = []
     if protocol == "cia402":
         from wmr_hil.nodes import can_bench_cia402 as cia402
@@ -597,10 +597,13 @@ def run_can_bench(
         liveness = 10.0 if judge_timing else 120.0
         if not judge_timing:  # the VM: sim-drive's imports alone take tens of seconds, then the SDO walk
             run.startup_timeout = 300.0
-        if sim_base:
-            then = lambda session, send: faults.append(  # noqa: E731
-                cia402.run_fault_phases(run, session, send, observer.live, run.options, liveness)
-            )
+        if sim_base:  # the fault phases need sim-drive's signals: a real drive is not faulted from here
+
+            def fault_phases(session: Any, send: Callable[[float, float], int]) -> None:
+                faults.append(cia402.run_fault_phases(run, session, send, observer.live, run.options, liveness))
+
+            then = fault_phases
+
     config = workdir / "config.toml"
     config.write_text(dump_toml(tables))
     observer = Observer(run, live_ids)
