@@ -98,6 +98,27 @@ def test_a_paths_cached_encoding_equals_the_sdks() -> None:
         assert trace.encode(stamp) == view.poses_in_frame(stamp, trace.poses).encode()
 
 
+def test_annotations_show_detected_and_taught_points_and_the_error_between_them() -> None:
+    """Field numbers of foxglove.ImageAnnotations (circles 1, points 2, texts 3), CircleAnnotation
+    (position 2) and PointsAnnotation (points 3) as the SDK encodes them; Point2 x, y are doubles."""
+    taught = ((0, 1, 2), np.array([[11.0, 21.0], [31.0, 41.0], [99.0, 99.0]]))
+    detected = np.array([[10.0, 20.0], [30.0, 40.0], [50.0, 60.0]])
+    fields = _repeated(view.image_annotations(5, (0, 1, 7), detected, taught).encode())
+    circles, lines, texts = fields[1], fields[2], fields[3]
+    assert (len(circles), len(lines), len(texts)) == (6, 1, 3)  # 3 taught + 3 detected, one line list, 3 ids
+
+    def xy(point: bytes) -> tuple[float, ...]:
+        coords = _repeated(point)
+        return tuple(struct.unpack("<d", coords[k][0])[0] if k in coords else 0.0 for k in (1, 2))
+
+    # OpenCV's pixel centres are Foxglove's (u + 0.5, v + 0.5); taught first, then detected
+    positions = [xy(_repeated(c)[2][0]) for c in circles]
+    assert positions == [(u + 0.5, v + 0.5) for u, v in (*taught[1], *detected)]
+    # the error only where an id is both taught and detected (0 and 1; 7 is not taught): 2 segments
+    ends = [xy(p) for p in _repeated(lines[0])[3]]
+    assert ends == [(11.5, 21.5), (10.5, 20.5), (31.5, 41.5), (30.5, 40.5)]
+
+
 def test_settings_refuse_a_host_beyond_loopback_unless_allowed() -> None:
     with pytest.raises(ConfigError, match=r"\[view\] host"):
         view.ViewSettings(host="0.0.0.0")
@@ -285,13 +306,19 @@ def test_the_view_serves_every_channel_to_a_foxglove_client(tmp_path: Path, zeno
     health = json.loads(first["/health"])
     assert "servo" in health["processes"]
     image = _protobuf_fields(first["/camera/image"])
-    assert {160, 120} <= set(image.values()) and b"mono8" in image.values() and bytes(160 * 120) in image.values()
+    width, height = (int.from_bytes(image[k], "little") for k in (2, 3))  # fixed32 fields
+    assert (width, height, image[4], image[6]) == (160, 120, b"mono8", bytes(160 * 120))
 
 
 def _protobuf_fields(payload: bytes) -> dict[int, int | bytes]:
-    """The top-level fields of a protobuf message (varints, fixed32 and length-delimited ones), by number:
-    enough to see a foxglove.RawImage's width, height, encoding and data without a protobuf library."""
-    fields: dict[int, int | bytes] = {}
+    """The top-level fields of a protobuf message by number, the last of a repeated one (see _repeated)."""
+    return {number: values[-1] for number, values in _repeated(payload).items()}
+
+
+def _repeated(payload: bytes) -> dict[int, list[int | bytes]]:
+    """Every top-level field of a protobuf message, by number, in order: varints as ints, fixed32,
+    fixed64 and length-delimited ones as bytes. Enough to read Foxglove's messages without protobuf."""
+    fields: dict[int, list[int | bytes]] = {}
     i = 0
 
     def varint() -> int:
@@ -308,17 +335,20 @@ def _protobuf_fields(payload: bytes) -> dict[int, int | bytes]:
     while i < len(payload):
         key = varint()
         number, wire = key >> 3, key & 7
+        value: int | bytes
         if wire == 0:
-            fields[number] = varint()
-        elif wire == 5:  # fixed32: RawImage's width, height and step
-            fields[number] = int.from_bytes(payload[i : i + 4], "little")
-            i += 4
+            value = varint()
+        elif wire in (1, 5):  # fixed64 (doubles), fixed32 (RawImage's width, height, step)
+            size = 8 if wire == 1 else 4
+            value = payload[i : i + size]
+            i += size
         elif wire == 2:
             n = varint()
-            fields[number] = payload[i : i + n]
+            value = payload[i : i + n]
             i += n
         else:
-            raise AssertionError(f"field {number}: wire type {wire} not expected in a RawImage")
+            raise AssertionError(f"field {number}: wire type {wire} not expected")
+        fields.setdefault(number, []).append(value)
     return fields
 
 
@@ -353,4 +383,5 @@ def test_demo_with_the_view_converges_and_serves_every_channel(tmp_path: Path) -
     assert demo.returncode == 0 and summary["converged"], err[-3000:]
     assert "view" in summary["health"], summary["health"].keys()
     image = _protobuf_fields(first["/camera/image"])
-    assert {640, 480} <= set(image.values()) and b"mono8" in image.values()
+    width, height = (int.from_bytes(image[k], "little") for k in (2, 3))
+    assert (width, height, image[4], len(image[6])) == (640, 480, b"mono8", 640 * 480)

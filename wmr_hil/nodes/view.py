@@ -419,6 +419,8 @@ def _color(r: float, g: float, b: float, a: float = 1.0) -> Any:
     return Color(r=r, g=g, b=b, a=a)
 
 
+#: OpenCV's pixel (0, 0) centre in Foxglove's image coordinates (``image_annotations``).
+PIXEL_CENTRE = 0.5
 DETECTED = (0.1, 0.9, 0.2)
 TAUGHT = (0.9, 0.2, 0.9)
 ERROR = (1.0, 0.85, 0.1)
@@ -429,7 +431,10 @@ BODIES = {"robot_estimate": (0.2, 0.5, 1.0), "robot_odometry": (0.6, 0.6, 0.6), 
 def image_annotations(
     stamp_ns: int, ids: tuple[int, ...], uv: NDArray[np.float64], taught: tuple[tuple[int, ...], NDArray[np.float64]]
 ) -> Any:
-    """The detected points, the taught ones and the image error between each pair, as ImageAnnotations."""
+    """The detected points, the taught ones and the image error between each pair, as ImageAnnotations.
+
+    Pixel coordinates: wmr-hil's (u, v) is OpenCV's, the top-left pixel's centre at (0, 0); Foxglove's
+    annotations put that pixel's top-left corner there, so each point is drawn at (u + 0.5, v + 0.5)."""
     from foxglove.messages import (
         CircleAnnotation,
         ImageAnnotations,
@@ -441,6 +446,8 @@ def image_annotations(
 
     ts = _stamp(stamp_ns)
     taught_ids, taught_uv = taught
+    taught_uv = np.asarray(taught_uv, dtype=float) + PIXEL_CENTRE
+    uv = np.asarray(uv, dtype=float) + PIXEL_CENTRE
     circles = [
         CircleAnnotation(
             timestamp=ts,
