@@ -89,7 +89,9 @@ class FaultResetServer:
     def __init__(self, node: Node, driver: BaseDriver) -> None:
         self.driver = driver
         self._requests: queue.SimpleQueue[str] = queue.SimpleQueue()
-        self._pub = node.publisher(reply_key(node.robot), block=True)  # an answer is not to be dropped
+        # DROP, not BLOCK: a frozen operator's session must never stall the driver's loop (and with it
+        # the host's heartbeat, which the drives' consumers would answer with a quick stop)
+        self._pub = node.publisher(reply_key(node.robot))
         node.subscribe(request_key(node.robot), self._on_request)
 
     def _on_request(self, sample: zenoh.Sample) -> None:
