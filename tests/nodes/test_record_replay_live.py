@@ -67,6 +67,26 @@ def test_the_demo_records_every_topic_into_the_run_folder(recorded_demo) -> None
     assert "image subscriber present" in (run_dir / "logs" / "camera.log").read_text()
 
 
+def test_the_run_folder_holds_a_candump_log_of_the_bus(recorded_demo) -> None:
+    """can0.log: the frames the driver and the simulated base exchanged over zenoh:can0, in candump
+    format, read back with python-can's own reader."""
+    import can
+
+    run_dir, _ = recorded_demo
+    frames = list(can.CanutilsLogReader(run_dir / "can0.log"))
+    assert len(frames) > 100 and {f.channel for f in frames} == {"can0"}
+    stamps = [f.timestamp for f in frames]
+    assert all(1.6e9 < t < 4e9 for t in stamps)  # the senders' CLOCK_REALTIME stamps, in s
+    # both sides of the bus: the driver's command frames and the base's feedback frames
+    from wmr_hil.drivers.can_protocol import BaseProtocol
+
+    from wmr_hil.kinematics.drive import DriveKind
+
+    protocol = BaseProtocol(DriveKind.SYNCHRO)  # the demo's base
+    ids = {f.arbitration_id for f in frames}
+    assert protocol.command_id in ids and set(protocol.feedback_ids.values()) <= ids
+
+
 def test_channels_schemas_and_log_times(recorded_demo) -> None:
     run_dir, _ = recorded_demo
     with open(run_dir / "run.mcap", "rb") as f:

@@ -62,6 +62,7 @@ from wmr_hil.launch.summary import (
 )
 from wmr_hil.launch.supervisor import Child, Supervisor, stop_on_signals
 from wmr_hil.nodes.process import DefaultsFormatter, exits_with
+from wmr_hil.recording.can_log import CandumpLog, zenoh_channel
 from wmr_hil.teach import TeachFile, save_teach
 from wmr_hil.transport import ROBOT_PEER_LISTEN
 
@@ -262,11 +263,14 @@ class Demo:
             self.start(config)
             with self._open_monitor_session() as session:
                 subscribers = self.monitor.subscribe(session, self.robot)
+                can_log = self._can_log(session, config)
                 try:
                     outcome = self._watch(progress, t_start)
                 finally:
                     for subscriber in subscribers:
                         subscriber.undeclare()
+                    if can_log is not None:
+                        can_log.close()
         finally:
             progress.end()
             self.stop_children()
@@ -279,6 +283,16 @@ class Demo:
             self.folder,
             recorded=self.settings.record,
         )
+
+    def _can_log(self, session: zenoh.Session, config: Path) -> CandumpLog | None:
+        """``<channel>.log`` in the run folder: the bus the driver and the simulated base share, in
+        candump format (wmr_hil/recording/can_log.py); None for a bus not carried over Zenoh."""
+        spec = load_toml(config).get("base", {}).get("can", "")
+        channel = zenoh_channel(spec)
+        if channel is None:
+            log.info("no CAN log: the bus %r is not carried over Zenoh", spec)
+            return None
+        return CandumpLog(session, self.robot, channel, self.folder.path / f"{channel}.log")
 
     def _watch(self, progress: ProgressLine, t_start: float) -> str:
         """Until convergence (held ``settle`` s), a child's exit, the timeout or ``stop``: the outcome."""
