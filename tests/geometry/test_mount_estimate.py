@@ -23,6 +23,8 @@ from wmr_hil.geometry.mount_estimate import (
     mount_from_motion_closed_form,
     pitch_from_cy_error,
     tilt_from_up_axis,
+    tilt_resolved,
+    views_with,
 )
 from wmr_hil.geometry.planar import points_in_current_frame
 from wmr_hil.vision.calibration import find_corners, upright_view
@@ -146,3 +148,17 @@ def test_a_motion_without_a_turn_or_without_a_straight_segment_is_refused():
         mount_from_motion(sightings[:4], CAMERA)  # the straight segment only
     with pytest.raises(GeometryError, match="straight segment"):
         mount_from_motion(sightings[3:], CAMERA)  # the turn only
+
+
+def test_the_online_view_set_keeps_distinct_views_and_resolves_the_tilt():
+    views, m_star = _views(TILTED, 1.0, 0.05, seed=0, n=30)
+    kept: tuple = ()
+    for m in [views[0], views[0] + 1e-4, *views]:
+        kept = views_with(kept, m, max_views=20)
+    assert len(kept) == 20  # the near-copy of views[0] was not kept, the oldest dropped past 20
+    assert all(k[:, 0].tolist() == [1.0] * 16 for k in kept)
+    tilt = level_tilt_from_views(list(kept), m_star, reference_frames=300)
+    # 20 views at 0.05 px: the pitch std is 0.14 mrad, 0.09 px of cy: the 0.66 px is resolved.
+    assert tilt_resolved(tilt, 610.0)
+    assert abs(tilt.pitch - (TILTED.pitch + pitch_from_cy_error(1.0, 610.0))) < 3 * tilt.pitch_std
+    assert not tilt_resolved(tilt._replace(pitch_std=1e-3), 610.0)  # 0.61 px of cy: not yet

@@ -594,3 +594,30 @@ def pose_effects_of_intrinsics_std(
         tilt = std / intrinsics.fy if name == "cy" else std / intrinsics.fx if name == "cx" else 0.0
         out.append(PoseEffect(name, std, tilt, abs(theta - base[2]), math.hypot(x - base[0], y - base[1])))
     return out
+
+
+#: A view is kept for the online tilt estimate when its points moved this much (normalized RMS, ~12 px
+#: at f = 600) from every kept one: views much alike add residuals and no information.
+MIN_VIEW_MOTION = 0.02
+#: The tilt counts as resolved when both stds, as pixels at the focal length, are under this (px).
+RESOLVED_PX = 0.3
+
+
+def views_with(
+    kept: tuple[NDArray[np.float64], ...], m: ArrayLike, *, max_views: int = 40
+) -> tuple[NDArray[np.float64], ...]:
+    """The views an online estimate keeps after seeing the frame's normalized points m (N, 3, the
+    reference's order): ``kept`` plus m when it moved MIN_VIEW_MOTION or more from each kept view (the
+    oldest dropped beyond ``max_views``), else ``kept`` itself."""
+    m = np.asarray(m, dtype=float).reshape(-1, 3)
+    m = m / m[:, :1]
+    for k in kept:
+        if math.sqrt(float(np.mean((k[:, 1:] - m[:, 1:]) ** 2))) < MIN_VIEW_MOTION:
+            return kept
+    return (*kept, m)[-max_views:]
+
+
+def tilt_resolved(tilt: LevelTilt, fy: float, max_px: float = RESOLVED_PX) -> bool:
+    """Whether the tilt is known well enough to correct for (and a normal to be held, issue 20 item 3):
+    its pitch and roll stds times fy under ``max_px``."""
+    return tilt.pitch_std * fy <= max_px and tilt.roll_std * fy <= max_px
