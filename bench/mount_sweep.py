@@ -7,7 +7,7 @@ the TRUE mounted camera (a start the mounted camera cannot see whole is redrawn)
 the method's, not an empty first image.
 
     .venv/bin/python -m bench.mount_sweep mounts [--n 6] [--conditions ideal,noisy] [--laws polar_fov]
-    .venv/bin/python -m bench.mount_sweep errors [--n 6] [--conditions noisy]
+    .venv/bin/python -m bench.mount_sweep errors [--n 6] [--conditions ideal,noisy] [--exact-focal]
 
 ``mounts``: the centred camera (the paper's), issue 20's realistic mount known (believed = true) with cy
 1 px off, and the same mount believed centred (not known). ``errors``: the realistic mount known, with
@@ -61,8 +61,10 @@ def mount_cases(
     n: int,
     seeds: str = "report",
     duration: float = 15.0,
+    exact_focal: bool = False,
 ) -> list[sweep.SweepCase]:
-    """The sweep's cases with [mount] = believed, [sim] true_mount = true and cy_error (px)."""
+    """The sweep's cases with [mount] = believed, [sim] true_mount = true and cy_error (px); exact_focal:
+    the condition's focal-length error left out (its pixel noise kept)."""
     true_mount = MountSettings(**true).mount
     camera = "fx600"
     cases = []
@@ -76,6 +78,8 @@ def mount_cases(
                     sc["sim"]["true_mount"] = dict(true)
                     if cy_error:
                         sc["sim"]["cy_error"] = cy_error
+                    if exact_focal:
+                        sc["sim"]["intrinsics_error"] = 0.0
                     case_id = f"{seeds}/{law}/{target}/{camera}/{condition}/{k}"
                     cases.append(sweep.SweepCase(case_id, law, target, camera, condition, k, sc))
     return cases
@@ -121,10 +125,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--targets", default=",".join(sweep.TARGETS))
     p.add_argument("--conditions", default="ideal,noisy")
     p.add_argument("--seeds", default="report")
+    p.add_argument("--exact-focal", action="store_true", help="the conditions without their focal-length error")
     args = p.parse_args(argv)
     laws, targets, conditions = (a.split(",") for a in (args.laws, args.targets, args.conditions))
     common = {"laws": laws, "targets": targets, "conditions": conditions, "n": args.n, "seeds": args.seeds}
-    print(f"laws {laws}, targets {targets}, conditions {conditions}, n {args.n}, seeds {args.seeds}\n")
+    common["exact_focal"] = args.exact_focal
+    focal = ", focal length exact" if args.exact_focal else ""
+    print(f"laws {laws}, targets {targets}, conditions {conditions}{focal}, n {args.n}, seeds {args.seeds}\n")
     print(HEADER)
     if args.table == "mounts":
         for cond in conditions:

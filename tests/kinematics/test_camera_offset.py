@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from wmr_hil.geometry.depth_ratio import depth_ratio_from_homography
 from wmr_hil.geometry.planar import plane_from_points, points_in_current_frame, q_from_pose
 from wmr_hil.kinematics.camera_offset import axle_translation_error, axle_view, camera_velocity
 from wmr_hil.kinematics.unicycle import Pose2D, integrate_unicycle_exact
@@ -55,6 +56,9 @@ def test_axle_view_is_what_a_camera_at_the_axle_sees(pose: Pose2D) -> None:
     assert view.d_ratio == pytest.approx(d_a / d_star, abs=1e-12)
     assert view.q_over_d_star[:2] == pytest.approx(q_from_pose(pose.x, pose.y, pose.theta)[:2] / d_a, abs=1e-12)
     assert n_a == pytest.approx(n_star)
+    for i in range(len(WALL)):  # eq. (28) for the virtual camera, with its own q/d_a*, gives its depth ratios
+        ratio = depth_ratio_from_homography(view.m[i], view.m_star[i], pose.theta, n_star, view.q_over_d_star)
+        assert ratio == pytest.approx(view.depth_ratio[i], abs=1e-12)
 
 
 def test_axle_error_obeys_the_papers_error_system_and_the_cameras_does_not() -> None:
