@@ -11,6 +11,11 @@ normalized points m_i* (eq. 2) are only meaningful for that camera. JSON, versio
 
 ``n_star`` is optional: the target's normal in F* measured at teach time from a short baseline of known
 motion (``geometry.baseline_normal``), so the servo can hold it from the start instead of a prior.
+
+The baseline ``wmr-hil teach`` drives (``BaselineSettings``, the [teach] table; ``baseline_step`` the
+pure rule of its motion): straight back from the goal in ``views`` equal steps to ``baseline`` m at
+most ``speed``, standing still at each stop while its view is grabbed, then forward to the goal
+again. The base driver's own limits, ramp and watchdog apply to every command as to the servo's.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +36,9 @@ from numpy.typing import NDArray
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.baseline_normal import TaughtNormal
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+from wmr_hil.geometry.planar import wrap_angle
+from wmr_hil.kinematics.limits import step_toward
+from wmr_hil.kinematics.unicycle import Pose2D
 
 FORMAT = "wmr-hil-teach"
 VERSION = 1
@@ -221,3 +229,83 @@ def average_detections(
     if std > max_std:
         raise ConfigError(f"teach: the points move by {std:.2f} px (std) over the frames, above {max_std} px")
     return ids, mean, std
+
+
+@dataclass(frozen=True)
+class BaselineSettings:
+    """[teach]: the baseline ``wmr-hil teach`` drives to measure n* (module docstring).
+
+    baseline: m straight back from the goal (0.3 m at 2 m gives n* to about 1 deg at 0.5 px over 300
+    frames: docs/regulator.md "n* on the deployed path"); views: the stops along it, evenly spaced,
+    the last at ``baseline``; speed: m/s at most; accel: m/s^2 of its ramp and of the braking toward a
+    stop; settle: s standing before a view's frames are taken; stop_tolerance: m from a stop at which
+    the robot counts as there; heading_gain: 1/s, the turn that holds the goal's heading (w = -gain *
+    heading, at most ``w_max`` rad/s); odometry_timeout: s without odometry after which the robot is
+    stopped and the teach fails; time_limit: s for the whole baseline, likewise; still_speed: m/s
+    (and rad/s) below which the base counts as standing; return_to_goal: drive back to the goal after
+    the last view.
+    """
+
+    baseline: float = 0.3
+    views: int = 2
+    speed: float = 0.1
+    accel: float = 0.2
+    settle: float = 0.5
+    stop_tolerance: float = 0.005
+    heading_gain: float = 2.0
+    w_max: float = 0.3
+    odometry_timeout: float = 0.3
+    time_limit: float = 60.0
+    still_speed: float = 0.005
+    return_to_goal: bool = True
+
+    def __post_init__(self) -> None:
+        bounds = {
+            "baseline": (0.05, 1.0), "speed": (0.01, 0.5), "accel": (0.01, 2.0), "settle": (0.0, 10.0),
+            "stop_tolerance": (0.001, 0.05), "heading_gain": (0.0, 10.0), "w_max": (0.0, 1.0),
+            "odometry_timeout": (0.05, 5.0), "time_limit": (1.0, 600.0), "still_speed": (1e-4, 0.05),
+        }  # fmt: skip
+        for key, (lo, hi) in bounds.items():
+            value = getattr(self, key)
+            if isinstance(value, bool) or not (lo <= value <= hi):
+                raise ConfigError(f"[teach] {key} must be within [{lo}, {hi}], got {value!r}")
+        if isinstance(self.views, bool) or not isinstance(self.views, int) or not 1 <= self.views <= 10:
+            raise ConfigError(f"[teach] views must be an integer within [1, 10], got {self.views!r}")
+
+    @property
+    def stops(self) -> tuple[float, ...]:
+        """x of each stop in F* (m, negative: behind the goal), nearest first."""
+        return tuple(-self.baseline * (k + 1) / self.views for k in range(self.views))
+
+
+class BaselineStep(NamedTuple):
+    """One command of the baseline drive: the twist (m/s, rad/s) and whether the robot is at its stop."""
+
+    v: float
+    w: float
+    arrived: bool
+
+
+def baseline_step(settings: BaselineSettings, stop_x: float, pose: Pose2D, v_now: float, dt: float) -> BaselineStep:
+    """The command toward the stop at x = stop_x on the goal's axis, from ``pose`` (the odometry's, in
+    F*) while the last command was v_now, dt s ago: at most ``speed``, ramped at ``accel`` and slow
+    enough to stop there (v^2 = 2 accel (remaining - stop_tolerance / 2): from the edge of the
+    tolerance the ramp down to zero ends half way in), the heading held at the goal's; within
+    ``stop_tolerance`` the ramp down, ``arrived`` once it is zero. The distance is measured along
+    the goal's axis: the baseline is a straight line of the goal frame, whatever the heading drift."""
+    remaining = stop_x - pose.x
+    if abs(remaining) <= settings.stop_tolerance:
+        v = step_toward(v_now, 0.0, settings.accel * dt)
+        return BaselineStep(v, 0.0, v == 0.0)
+    braking = math.sqrt(2.0 * settings.accel * (abs(remaining) - 0.5 * settings.stop_tolerance))
+    wanted = math.copysign(min(settings.speed, braking), remaining) / max(math.cos(pose.theta), 0.5)
+    v = step_toward(v_now, wanted, settings.accel * dt)
+    w = min(max(-settings.heading_gain * wrap_angle(pose.theta), -settings.w_max), settings.w_max)
+    return BaselineStep(v, w, False)
+
+
+def relative_pose(origin: Pose2D, pose: Pose2D) -> Pose2D:
+    """``pose`` (the odometry's frame) expressed in the frame of ``origin`` (the goal, F*)."""
+    c, s = math.cos(origin.theta), math.sin(origin.theta)
+    dx, dy = pose.x - origin.x, pose.y - origin.y
+    return Pose2D(c * dx + s * dy, -s * dx + c * dy, wrap_angle(pose.theta - origin.theta))

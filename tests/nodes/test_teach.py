@@ -66,7 +66,8 @@ def test_from_scenario_is_the_exact_projection_at_the_goal(scenario: Path, tmp_p
 
 def test_from_a_sim_camera_averages_to_the_projection(scenario: Path, tmp_path: Path) -> None:
     out = tmp_path / "teach.json"
-    assert main(["--config", str(scenario), "--out", str(out), "--frames", "12"]) == 0
+    # --no-baseline: no robot to drive here (the baseline's test: test_teach_baseline.py)
+    assert main(["--config", str(scenario), "--out", str(out), "--frames", "12", "--no-baseline"]) == 0
     teach = load_teach(out)
     exact = project_target(POINTS, GOAL, SMALL).uv
     err = np.linalg.norm(teach.uv - exact, axis=1)
@@ -148,7 +149,7 @@ def test_marker_targets_are_taught_from_a_scenario_and_a_camera(kind: str, tmp_p
     scenario.write_text(MARKER_SCENARIO.format(points=points.tolist(), kind=kind, ids=list(ids)))
     exact = project_target(points, GOAL, Intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)).uv
     corner_ids = (12, 13, 14, 15, 28, 29, 30, 31)  # 4 * marker id + corner
-    for args in (["--from-scenario", str(scenario)], ["--config", str(scenario), "--frames", "3"]):
+    for args in (["--from-scenario", str(scenario)], ["--config", str(scenario), "--frames", "3", "--no-baseline"]):
         out = tmp_path / "teach.json"
         assert main([*args, "--out", str(out)]) == 0
         teach = load_teach(out)

@@ -34,6 +34,20 @@ refuses the teach. The sim backend renders at ``--pose`` itself.
 From a scenario (``--from-scenario FILE``): no camera; the points are projected exactly at the goal
 through [camera] (rounded when [sim] quantize), and the teach file records the intrinsics the robot
 believes ([camera] with [sim] intrinsics_error applied), as the in-process simulator does.
+
+The baseline (from a camera with [target] points, not ``--no-baseline``): after the goal's frames the
+robot drives itself straight back in [teach] ``views`` steps to [teach] ``baseline`` m, over Zenoh
+as the servo would ([robot], [zenoh]; ``BaselineDrive``: the base driver's odometry in, velocity
+commands out at COMMAND_HZ holding the servo role, so the driver's limits, ramp, command gate and
+watchdog apply), grabs and averages ``--frames`` frames standing at each stop, and drives back to the
+goal. n* and d* are fitted to the goal's and the stops' views at the poses the odometry measured
+(``geometry.baseline_normal.normal_from_motion``) and stored in the teach file's ``n_star``, where
+the servo holds it from the start. The robot is stopped and the teach fails (exit 1, nothing written)
+when the odometry stops or never comes ("start wmr-hil base, or --no-baseline"), when it strays
+more than BASELINE_SLACK from the line, when the baseline outlasts [teach] time_limit, or when it
+moved while a view was grabbed. A simulated camera renders at the simulated base's true pose
+(``topics.true_pose``) throughout, as the camera process does. With a board, n* comes from the
+board's PnP instead (no baseline); an image source cannot drive one.
 """
 
 from __future__ import annotations
@@ -43,13 +57,19 @@ import dataclasses
 import logging
 import math
 import sys
+import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 
+from wmr_hil import topics
 from wmr_hil.closed_loop.scenario import load_scenario
 from wmr_hil.closed_loop.simulate import project_target
-from wmr_hil.config import load_toml, section
+from wmr_hil.command_gate import ServoRole
+from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.camera import (
     Camera,
     CameraScene,
@@ -59,12 +79,13 @@ from wmr_hil.drivers.camera import (
     camera_backend,
     grabber_settings,
 )
-from wmr_hil.errors import ConfigError, EndOfStreamError, GeometryError, WmrError
-from wmr_hil.geometry.baseline_normal import MIN_STD_DEG, TaughtNormal
-from wmr_hil.geometry.camera import Intrinsics, inside_image
+from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, GeometryError, WmrError
+from wmr_hil.geometry.baseline_normal import MIN_STD_DEG, BaselineView, TaughtNormal, normal_from_motion
+from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.geometry.pose_bound import pose_bound
 from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.messages import Odometry, TruePose, VelocityCommand
 from wmr_hil.nodes.camera import (
     GOAL,
     GRABBER_KEYS,
@@ -76,7 +97,8 @@ from wmr_hil.nodes.camera import (
 )
 from wmr_hil.nodes.process import DefaultsFormatter
 from wmr_hil.sim_backends.sim_camera import SimSettings
-from wmr_hil.teach import TeachFile, average_detections, save_teach
+from wmr_hil.teach import BaselineSettings, TeachFile, average_detections, baseline_step, relative_pose, save_teach
+from wmr_hil.transport import ZenohSettings, open_session
 from wmr_hil.vision.board import Board, BoardPose, board_pose, find_board_points, load_board
 from wmr_hil.vision.points import ImagePoints
 
@@ -147,29 +169,46 @@ def teach_from_camera(
     max_std: float,
     warmup: int = 0,
     dot_radius: float | None = None,
+    place_camera: bool = True,
 ) -> TeachFile:
     """Grab, detect, identify and average ``frames`` frames of ``camera`` (unconfigured; closed after);
     ConfigError for a partial or noisy view.
 
     The points are found by the camera process's own pipeline ([grabber] target, KLT, outlier
     rejection), identified against the [target] points as they should look from ``pose`` (a
-    simulated camera renders from there). ``dot_radius`` goes into the teach file where known.
+    simulated camera renders from there unless ``place_camera`` is False: it follows the simulated
+    base). ``dot_radius`` goes into the teach file where known.
     """
+    with camera:
+        return grab_view(settings, camera, scene, pose, frames, max_std, warmup, dot_radius, place_camera)
+
+
+def grab_view(
+    settings: GrabberSettings,
+    camera: Camera,
+    scene: CameraScene,
+    pose: Pose2D,
+    frames: int,
+    max_std: float,
+    warmup: int = 0,
+    dot_radius: float | None = None,
+    place_camera: bool = True,
+) -> TeachFile:
+    """``teach_from_camera`` on an active camera, left active (the baseline grabs a view at each stop)."""
     if frames < 1:
         raise ConfigError("teach: --frames must be at least 1")
     ids, uv = nominal_image(scene, pose, settings.target_point_ids(scene.points_star.shape[0]))
     if len(ids) < 4:
         raise ConfigError(f"teach: only {len(ids)} [target] points should be in view from {pose}; 4 are needed")
     pipeline = build_pipeline(settings, ImagePoints(ids, uv), scene.intrinsics)
-    if camera.follows_pose:
+    if camera.follows_pose and place_camera:
         camera.set_pose(pose)
     samples: list[tuple[tuple[int, ...], np.ndarray]] = []
-    with camera:
-        frames, warmup = _frame_budget(camera, frames, warmup)
-        for k, frame in enumerate(_grab_all(camera, frames, warmup)):
-            points = pipeline.update(frame.image, frame.seq).points
-            if k >= warmup:
-                samples.append((points.ids, points.uv))
+    frames, warmup = _frame_budget(camera, frames, warmup)
+    for k, frame in enumerate(_grab_all(camera, frames, warmup)):
+        points = pipeline.update(frame.image, frame.seq).points
+        if k >= warmup:
+            samples.append((points.ids, points.uv))
     frames = len(samples)
     taught_ids, mean, std = average_detections(samples, max_std, required=ids)
     log.info("taught %d points over %d frames, worst std %.3f px", len(taught_ids), frames, std)
@@ -358,6 +397,238 @@ def board_normal(
     return TaughtNormal((float(n_star[0]), float(n_star[1]), float(n_star[2])), std, float(d_star), 1, math.nan)
 
 
+#: Hz of the baseline's velocity commands (the driver's watchdog, [base] cmd_timeout 0.1 s, cuts a
+#: slower stream).
+COMMAND_HZ = 50.0
+
+#: m the robot may stray from the baseline's line (sideways, or past its ends) before it is stopped.
+BASELINE_SLACK = 0.1
+
+#: s the first odometry message may take to come.
+ODOMETRY_WAIT = 10.0
+
+
+class BaselineDrive:
+    """The baseline's link to the base over Zenoh: the driver's odometry in, velocity commands out.
+
+    A thread puts the current twist (``set``) at COMMAND_HZ on ``topics.cmd_vel`` with the servo
+    role's token and source info (``command_gate``): the driver obeys it as it would the servo,
+    through its limits, ramp and watchdog. ``close`` puts zero and gives the role back. A simulated
+    camera given as ``camera`` is kept at the simulated base's true pose (``topics.true_pose``).
+    """
+
+    def __init__(self, session: Any, robot: str, camera: Camera | None = None) -> None:
+        self._lock = threading.Lock()
+        self._odometry: tuple[Odometry, float] | None = None  # the newest and when it came (monotonic)
+        self._twist = (0.0, 0.0)
+        self._seq = 0
+        self._stop = threading.Event()
+        self._pub = session.declare_publisher(topics.cmd_vel(robot), express=True)
+        self._role = ServoRole(session, robot, self._pub)
+        self._subs = [session.declare_subscriber(topics.odometry(robot), self._on_odometry)]
+        self._camera = camera
+        if camera is not None and camera.follows_pose:
+            self._subs.append(session.declare_subscriber(topics.true_pose(robot), self._on_true_pose))
+        self._thread = threading.Thread(target=self._run, name="teach-baseline", daemon=True)
+        self._thread.start()
+
+    def _on_odometry(self, sample: Any) -> None:
+        try:
+            msg = Odometry.decode(sample.payload.to_bytes())
+        except Exception:  # a malformed message is not odometry: the timeout judges its absence
+            log.debug("odometry message refused", exc_info=True)
+            return
+        with self._lock:
+            self._odometry = (msg, time.monotonic())
+
+    def _on_true_pose(self, sample: Any) -> None:
+        try:
+            msg = TruePose.decode(sample.payload.to_bytes())
+        except Exception:
+            return
+        assert self._camera is not None
+        self._camera.set_pose(Pose2D(msg.x, msg.y, msg.theta))
+
+    def _put(self, v: float, w: float) -> None:
+        self._seq += 1
+        now = time.time_ns()
+        cmd = VelocityCommand(now, self._seq, v, w, now, self._seq)
+        self._pub.put(cmd.encode(), source_info=self._role.source_info(self._seq))
+
+    def _run(self) -> None:
+        while not self._stop.wait(1.0 / COMMAND_HZ):
+            with self._lock:
+                v, w = self._twist
+            self._put(v, w)
+
+    def set(self, v: float, w: float) -> None:
+        with self._lock:
+            self._twist = (v, w)
+
+    def odometry(self) -> tuple[Odometry, float] | None:
+        """The newest odometry message and its age (s), None before the first."""
+        with self._lock:
+            if self._odometry is None:
+                return None
+            msg, at = self._odometry
+        return msg, time.monotonic() - at
+
+    def close(self) -> None:
+        self.set(0.0, 0.0)
+        self._stop.set()
+        self._thread.join(5.0)
+        for _ in range(3):  # the zero, whatever the thread last put
+            self._put(0.0, 0.0)
+        self._role.close()
+        for sub in self._subs:
+            sub.undeclare()
+        self._pub.undeclare()
+
+
+class StopView(NamedTuple):
+    """One baseline stop: the goal-frame pose the odometry measured while its frames were grabbed and
+    the averaged view (ids, pixels, worst per-point std in px, frames)."""
+
+    pose: Pose2D
+    teach: TeachFile
+
+
+def drive_baseline(
+    drive: BaselineDrive, settings: BaselineSettings, grab: Callable[[Pose2D], TeachFile]
+) -> list[StopView]:
+    """Drive the baseline (module docstring) and grab a view at each stop with ``grab(pose)`` (pose: the
+    stop in the goal frame, as the odometry measured it). The robot is left standing at the goal (or
+    at the last stop); WmrError, the robot stopped, for anything unsafe."""
+    deadline = time.monotonic() + ODOMETRY_WAIT
+    while (first := drive.odometry()) is None:
+        if time.monotonic() > deadline:
+            raise ConfigError(
+                f"teach: no odometry from the base in {ODOMETRY_WAIT:g} s (topic {topics.odometry('<robot>')}): "
+                "start wmr-hil base, or teach with --no-baseline"
+            )
+        time.sleep(0.05)
+    msg, _ = first
+    origin = Pose2D(msg.x, msg.y, msg.theta)
+    started = time.monotonic()
+    period = 1.0 / COMMAND_HZ
+
+    def measured() -> tuple[Pose2D, Odometry]:
+        got = drive.odometry()
+        assert got is not None
+        msg, age = got
+        if age > settings.odometry_timeout:
+            raise WmrError(f"teach: the base's odometry stopped ({age:.2f} s old): the robot was stopped")
+        pose = relative_pose(origin, Pose2D(msg.x, msg.y, msg.theta))
+        if abs(pose.y) > BASELINE_SLACK or not -settings.baseline - BASELINE_SLACK < pose.x < BASELINE_SLACK:
+            raise WmrError(f"teach: the robot left the baseline (at {pose.x:.3f}, {pose.y:.3f} m): it was stopped")
+        if time.monotonic() - started > settings.time_limit:
+            raise WmrError(f"teach: the baseline took over [teach] time_limit {settings.time_limit:g} s: stopped")
+        return pose, msg
+
+    def drive_to(stop_x: float) -> None:
+        v, last = 0.0, time.monotonic()
+        while True:
+            pose, msg = measured()
+            now = time.monotonic()
+            step = baseline_step(settings, stop_x, pose, v, now - last)
+            v, last = step.v, now
+            drive.set(step.v, step.w)
+            if step.arrived and abs(msg.v) < settings.still_speed and abs(msg.w) < settings.still_speed:
+                return
+            time.sleep(period)
+
+    views = []
+    for stop_x in settings.stops:
+        drive_to(stop_x)
+        time.sleep(settings.settle)
+        before, _ = measured()
+        teach = grab(before)
+        after, _ = measured()
+        if math.hypot(after.x - before.x, after.y - before.y) > 2.0 * settings.stop_tolerance:
+            raise WmrError("teach: the robot moved while a baseline view was grabbed: stopped")
+        pose = Pose2D(0.5 * (before.x + after.x), 0.5 * (before.y + after.y), 0.5 * (before.theta + after.theta))
+        log.info("baseline view at %.3f m (odometry), %d frames, worst std %.3f px", pose.x, teach.frames,
+                 teach.pixel_std)  # fmt: skip
+        views.append(StopView(pose, teach))
+    if settings.return_to_goal:
+        drive_to(0.0)
+    drive.set(0.0, 0.0)
+    return views
+
+
+def normal_from_stops(goal: TeachFile, views: list[StopView]) -> TaughtNormal | None:
+    """n* from the goal's teach and the stops' views (``normal_from_motion``); None, with a warning,
+    when the views cannot give it (a stop missing a taught point, or no plane fits)."""
+    usable = []
+    for view in views:
+        index = {i: k for k, i in enumerate(view.teach.ids)}
+        if not set(goal.ids) <= set(index):
+            log.warning("baseline view at %.3f m misses taught points: left out", view.pose.x)
+            continue
+        uv = view.teach.uv[[index[i] for i in goal.ids]]
+        usable.append(BaselineView(m_from_pixels(uv, goal.intrinsics), view.pose.x, view.pose.y, view.pose.theta))
+    frames = max(goal.frames, 1)
+    point_std = max(goal.pixel_std, 0.05) / math.sqrt(frames) / goal.intrinsics.fx
+    try:
+        return normal_from_motion(goal.m_star(), usable, point_std)
+    except GeometryError as err:
+        log.warning("teach: no n* from the baseline: %s; the servo will estimate it from its views", err)
+        return None
+
+
+def compose(pose: Pose2D, relative: Pose2D) -> Pose2D:
+    """The pose ``relative`` (in the frame of ``pose``) in ``pose``'s own frame: where a baseline stop
+    is in the scene, for the [target] points' nominal image there."""
+    c, s = math.cos(pose.theta), math.sin(pose.theta)
+    return Pose2D(pose.x + c * relative.x - s * relative.y, pose.y + s * relative.x + c * relative.y,
+                  pose.theta + relative.theta)  # fmt: skip
+
+
+def teach_with_baseline(
+    data: dict[str, Any],
+    settings: GrabberSettings,
+    camera: Camera,
+    scene: CameraScene,
+    pose: Pose2D,
+    frames: int,
+    max_std: float,
+    warmup: int,
+    dot_radius: float | None,
+) -> TeachFile:
+    """The goal's teach, then the baseline driven over Zenoh and n* from it (module docstring)."""
+    baseline = section(BaselineSettings, data, "teach")
+    robot = section(RobotSettings, data, "robot").name
+    try:
+        session = open_session(section(ZenohSettings, data, "zenoh"), robot)
+    except DeviceError as err:
+        hint = "the baseline drives the robot over Zenoh; start its stack, or teach --no-baseline"
+        raise DeviceError(f"{err}: {hint}") from err
+    with session, camera:
+        drive = BaselineDrive(session, robot, camera)
+        try:
+            if camera.follows_pose:  # rendered where the simulated base is: wait for it to say where
+                deadline = time.monotonic() + ODOMETRY_WAIT
+                while drive.odometry() is None and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                time.sleep(0.1)  # its true pose comes with its odometry
+            goal = grab_view(settings, camera, scene, pose, frames, max_std, warmup, dot_radius, False)
+
+            def grab(at: Pose2D) -> TeachFile:
+                where = compose(pose, at)
+                return grab_view(settings, camera, scene, where, frames, max_std, warmup, dot_radius, False)
+
+            views = drive_baseline(drive, baseline, grab)
+        finally:
+            drive.close()
+    n_star = normal_from_stops(goal, views)
+    if n_star is not None:
+        log.info(
+            "n* %s +- %.2f deg, d* %.3f m, from %d baseline view(s)",
+            np.round(n_star.n_star, 4).tolist(), n_star.std_deg, n_star.d_star, n_star.views,
+        )  # fmt: skip
+    return dataclasses.replace(goal, n_star=n_star)
+
+
 def _pose(text: str, scene_start: Pose2D) -> Pose2D:
     if text == "goal":
         return GOAL
@@ -395,6 +666,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--warmup", type=int, default=3, help="frames discarded first (exposure settling; not images)")
     parser.add_argument("--max-std", type=float, default=0.5, help="refuse if a point's std exceeds this (px)")
+    parser.add_argument(
+        "--no-baseline",
+        action="store_true",
+        help="do not drive the baseline that measures n* ([teach] baseline m straight back and again, over Zenoh): "
+        "the servo then estimates n* from its views",
+    )
     checks = GoalChecks()
     parser.add_argument(
         "--precision", type=float, default=checks.precision, help="--board: the goal position wanted (m, 3 sigma)"
@@ -436,7 +713,18 @@ def main(argv: list[str] | None = None) -> int:
                     log.warning("goal image: %s", warning)
             else:
                 radius = own.dot_radius if isinstance(own, SimSettings) else None
-                teach = teach_from_camera(settings, camera, scene, pose, args.frames, args.max_std, args.warmup, radius)
+                # recorded images and videos (opencv kinds) show one place: there is no baseline to drive
+                image_source = getattr(camera, "kind", "") in ("image", "sequence", "folder", "file")
+                if args.no_baseline or image_source:
+                    if image_source and not args.no_baseline:
+                        log.info("teach: %s is an image source: no baseline to drive, no n*", camera.describe())
+                    teach = teach_from_camera(
+                        settings, camera, scene, pose, args.frames, args.max_std, args.warmup, radius
+                    )
+                else:
+                    teach = teach_with_baseline(
+                        data, settings, camera, scene, pose, args.frames, args.max_std, args.warmup, radius
+                    )
         save_teach(teach, args.out)
     except ConfigError as err:
         print(f"wmr-hil teach: {err}", file=sys.stderr)
