@@ -4,7 +4,7 @@ The ``zenoh`` python-can interface (``[base] can = "zenoh:can0"``, the demo's bu
 as a ``CanFrameMsg`` on ``topics.can_bus(robot, channel)``, the driver's and the simulated base's
 alike. ``CandumpLog`` subscribes there and writes each frame with python-can's own log writer
 (``can.CanutilsLogWriter``: ``candump -L`` lines, ``(1700000000.123456) can0 211#0A00... R``), so
-``canplayer``, ``cantools decode`` and python-can's ``can.LogReader`` read it as a log of a real bus.
+python-can's ``can.CanutilsLogReader`` reads it as a log of a real bus.
 A frame's time is its sender's stamp (CLOCK_REALTIME), not the arrival. A payload that is not a
 CanFrameMsg is counted in ``rejected`` and left out.
 """
