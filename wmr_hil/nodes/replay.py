@@ -4,7 +4,8 @@
     wmr-hil replay run.mcap --check [--config run.toml] [--teach teach.json] [--json]
 
 ``--check`` is a regression test of the vision and the law against a recording made with images
-(``wmr-hil record``): every recorded frame (ImageMsg on ``raw/<image key>``) goes through the camera
+(``wmr-hil record``): every recorded frame (a ``foxglove.RawImage`` on the image key, or the ImageMsg on
+``raw/<image key>`` in recordings of format 1: ``mcap_writer.iter_raw`` reads both) goes through the camera
 process's own pipeline (``wmr_hil.nodes.camera.build_pipeline``: the [grabber] target's detector,
 KLT, outlier rejection, identified against the same taught image), and the recomputed tracks go
 through a fresh ``VisualServo`` built as the servo process builds it (``build_servo``: [controller],
