@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import socket
 import struct
 import subprocess
 import sys
@@ -173,6 +174,23 @@ def test_bad_view_settings_exit_2_naming_the_key(tmp_path: Path) -> None:
         )
         assert done.returncode == 2, done.stderr
         assert says in done.stderr and "Traceback" not in done.stderr
+
+
+def test_a_port_taken_exits_2_before_zenoh_opens(tmp_path: Path) -> None:
+    """No router runs here: the view gives up on the port at once instead of waiting for one."""
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        config = tmp_path / "view.toml"
+        config.write_text(dump_toml({"view": {"port": taken.getsockname()[1]}}))
+        done = subprocess.run(
+            [sys.executable, "-m", "wmr_hil.cli", "view", "--config", str(config)],
+            capture_output=True,
+            text=True,
+            timeout=WAIT_S,
+        )
+    assert done.returncode == 2, done.stderr
+    assert "[view] host, port: cannot serve on 127.0.0.1" in done.stderr and "Traceback" not in done.stderr
 
 
 async def _collect(port: int, want: set[str], deadline: float) -> tuple[str, dict[str, str], dict[str, bytes]]:

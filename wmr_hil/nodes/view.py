@@ -892,20 +892,38 @@ class ImageSubscription:
         self.apply()
 
 
-def build_view(
-    node: Node, data: Mapping[str, Any], settings: ViewSettings, camera: str
-) -> tuple[LiveView, ImageSubscription]:
-    """The Foxglove server and the view's subscriptions on ``node``'s session."""
+class ViewInputs(NamedTuple):
+    """What the view draws besides the streams, read from the config before anything opens."""
+
+    camera_size: tuple[int, int]  # [camera] width, height: the canvas
+    taught: tuple[tuple[int, ...], NDArray[np.float64]]
+    target: NDArray[np.float64]  # [target] points in F*, (N, 3)
+    depths: dict[int, float]  # x_i* by point id
+    start: Pose2D  # [start]: where the odometry's 0 is
+
+
+def view_inputs(data: Mapping[str, Any]) -> ViewInputs:
+    """The config's [camera], teach file or [target], and [start] (ConfigError naming a bad key)."""
+    from wmr_hil.nodes.camera import _StartTable  # the [start] the simulated camera and base read
+
     intrinsics = intrinsics_from_config(data)
-    taught = taught_points(data)
     target = np.asarray(data.get("target", {}).get("points", []), dtype=float).reshape(-1, 3)
-    start_table = data.get("start", {})
-    start = Pose2D(
-        float(start_table.get("x", 0.0)), float(start_table.get("y", 0.0)), float(start_table.get("theta", 0.0))
+    start = section(_StartTable, data, "start") if "start" in data else Pose2D(0.0, 0.0, 0.0)
+    return ViewInputs(
+        (intrinsics.width, intrinsics.height),
+        taught_points(data),
+        target,
+        target_depths(data),
+        Pose2D(start.x, start.y, start.theta),
     )
+
+
+def build_view(
+    node: Node, fox: FoxgloveChannels, inputs: ViewInputs, settings: ViewSettings, camera: str
+) -> tuple[LiveView, ImageSubscription]:
+    """The view's Zenoh subscriptions on ``node``'s session, feeding ``fox``."""
     robot = node.robot
-    fox = FoxgloveChannels(settings, robot)
-    view = LiveView(fox, settings, (intrinsics.width, intrinsics.height), taught, target, target_depths(data), start)
+    view = LiveView(fox, settings, *inputs)
     images = ImageSubscription(node, topics.image(robot, camera), view.on_image, fox.image_watched, settings.image)
     node.subscribe(topics.tracks(robot, camera), view.on_tracks)
     node.subscribe(topics.servo_state(robot), view.on_servo_state)
@@ -954,18 +972,24 @@ def main(argv: list[str] | None = None) -> int:
         topics.image(robot.name, args.camera)  # the camera name checked before anything opens
         if args.duration < 0:
             raise ConfigError("--duration must not be negative")
-    with exits_with(1, log, config_status=2), Node("view", robot.name, zenoh_settings) as node:
-        try:
-            view, images = build_view(node, data, settings, args.camera)
-        except (OSError, RuntimeError) as err:  # the port taken: foxglove-sdk raises RuntimeError
-            raise ConfigError(f"[view] cannot serve on {settings.host}:{settings.port}: {err}") from err
-        alive = node.session.liveliness().declare_subscriber(topics.alive_all(robot.name), view.on_alive, history=True)
-        try:
-            serve(node, view, images, args.duration)
-        finally:
-            alive.undeclare()
-            images.close()
-            view.fox.close()
+        inputs = view_inputs(data)
+        try:  # the server first: a port taken is bad input (exit 2), found before Zenoh opens
+            fox = FoxgloveChannels(settings, robot.name)
+        except RuntimeError as err:  # foxglove-sdk's FoxgloveError: "Failed to bind port: ..."
+            raise ConfigError(f"[view] host, port: cannot serve on {settings.host}:{settings.port}: {err}") from err
+    try:
+        with exits_with(1, log), Node("view", robot.name, zenoh_settings) as node:
+            view, images = build_view(node, fox, inputs, settings, args.camera)
+            alive = node.session.liveliness().declare_subscriber(
+                topics.alive_all(robot.name), view.on_alive, history=True
+            )
+            try:
+                serve(node, view, images, args.duration)
+            finally:
+                alive.undeclare()
+                images.close()
+    finally:
+        fox.close()
     return 0
 
 
