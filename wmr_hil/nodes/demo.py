@@ -43,7 +43,7 @@ import zenoh
 from wmr_hil import topics
 from wmr_hil.bundled import resolve_scenario
 from wmr_hil.closed_loop.scenario import Scenario, default_scenario_dict, scenario_from_dict
-from wmr_hil.closed_loop.simulate import project_target
+from wmr_hil.closed_loop.simulate import project_target, teach_in_sim
 from wmr_hil.config import dump_toml, load_toml, section
 from wmr_hil.drivers.base_driver import PROTOCOLS, base_config
 from wmr_hil.errors import ConfigError
@@ -160,7 +160,11 @@ def write_teach_from_scenario(scenario: Scenario, path: Path) -> TeachFile:
     img = project_target(scenario.target_points, Pose2D(0.0, 0.0, 0.0), scenario.camera)
     if not img.visible.all():
         raise ConfigError("the target is not entirely in view from the goal pose: nothing to teach")
-    teach = TeachFile(tuple(range(len(img.uv))), img.uv, scenario.camera, {"kind": "dots", "source": "scenario"})
+    # n* as the simulator's teach measures it (its baseline's views at the odometry's poses), as
+    # wmr-hil teach stores it: the demo's servo holds it from the start, as the sweep's does
+    n_star = teach_in_sim(scenario)[2]
+    target = {"kind": "dots", "source": "scenario"}
+    teach = TeachFile(tuple(range(len(img.uv))), img.uv, scenario.camera, target, n_star=n_star)
     save_teach(teach, path)
     return teach
 
