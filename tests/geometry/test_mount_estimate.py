@@ -162,3 +162,29 @@ def test_the_online_view_set_keeps_distinct_views_and_resolves_the_tilt():
     assert tilt_resolved(tilt, 610.0)
     assert abs(tilt.pitch - (TILTED.pitch + pitch_from_cy_error(1.0, 610.0))) < 3 * tilt.pitch_std
     assert not tilt_resolved(tilt._replace(pitch_std=1e-3), 610.0)  # 0.61 px of cy: not yet
+
+
+def test_a_straight_baseline_gives_the_pitch_alone():
+    # teach's baseline: straight back along the heading, views averaged over 300 frames. A roll about
+    # the direction of travel keeps it horizontal: the roll is not determined, the pitch is.
+    rng = np.random.default_rng(7)
+    believed = Intrinsics(610.0, 610.0, 318.0, 244.0, 640, 480)  # cy 1 px off
+    R = rotation_robot_from_camera(TILTED)
+    sigma = 0.5 / math.sqrt(300)
+
+    def seen(x: float) -> np.ndarray:
+        P = (points_in_current_frame(WALL, x, 0.0, 0.0) - TILTED.offset) @ R
+        uv = pixels_from_m(P / P[:, :1], TRUE_CAMERA)
+        return m_from_pixels(uv + rng.normal(0.0, sigma, uv.shape), believed)
+
+    m_star = seen(0.0)
+    views = [seen(-0.1 * k) for k in range(1, 6)]
+    both = level_tilt_from_views(views, m_star, reference_frames=300)
+    assert both.roll_std > 1.0 and abs(both.correlation) > 0.99  # measured: 970 rad, -0.99996: not determined
+    tilt = level_tilt_from_views(views, m_star, reference_frames=300, roll=TILTED.roll)
+    pitch = TILTED.pitch + pitch_from_cy_error(1.0, 610.0)
+    assert abs(tilt.pitch - pitch) < 3.0 * tilt.pitch_std
+    assert tilt.pitch_std * 610.0 < 0.3  # under 0.3 px of cy from five stops 0.1 m apart
+    assert tilt.roll == TILTED.roll and math.isnan(tilt.roll_std) and not tilt_resolved(tilt, 610.0)
+    from_h = level_tilt_from_homographies(homographies_from_views(views, m_star), roll=TILTED.roll)
+    assert abs(from_h.pitch - pitch) < 3.0 * from_h.pitch_std

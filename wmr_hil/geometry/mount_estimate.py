@@ -201,14 +201,16 @@ def _gauss_newton(
     return _GaussNewton(p, s2 * np.linalg.inv(J.T @ J), math.sqrt(s2), dof)
 
 
-def _level_tilt(fit: _GaussNewton, views: int) -> LevelTilt:
+def _level_tilt(fit: _GaussNewton, views: int, roll: float | None) -> LevelTilt:
+    """The fit's LevelTilt; with the roll held (``roll`` given), its std is NaN: not estimated."""
     std = np.sqrt(np.diag(fit.covariance))
+    held = roll is not None
     return LevelTilt(
         pitch=float(fit.params[0]),
-        roll=float(fit.params[1]),
+        roll=float(roll) if held else float(fit.params[1]),
         pitch_std=float(std[0]),
-        roll_std=float(std[1]),
-        correlation=float(fit.covariance[0, 1] / (std[0] * std[1])),
+        roll_std=math.nan if held else float(std[1]),
+        correlation=0.0 if held else float(fit.covariance[0, 1] / (std[0] * std[1])),
         rms_residual=fit.rms,
         views=views,
         dof=fit.dof,
@@ -219,7 +221,7 @@ def _level_tilt(fit: _GaussNewton, views: int) -> LevelTilt:
 _TILT_STEPS = np.array([1e-5, 1e-5])
 
 
-def level_tilt_from_homographies(H: Sequence[ArrayLike]) -> LevelTilt:
+def level_tilt_from_homographies(H: Sequence[ArrayLike], *, roll: float | None = None) -> LevelTilt:
     """The pitch and roll that bring the measured homographies closest to planar motion, eqs. (E3), (E5).
 
     H: full 3x3 homographies of views against one reference view of the same camera
@@ -230,15 +232,22 @@ def level_tilt_from_homographies(H: Sequence[ArrayLike]) -> LevelTilt:
 
     Yaw and a horizontal principal-point error leave the third row as it is (not measured); a vertical
     principal-point error is measured as the pitch it acts as (E4). Raises GeometryError when the
-    views do not determine the tilt (no motion, or only translation along one direction).
+    views do not determine the tilt (no motion, or only translation along one direction: there the
+    pitch alone is measured, holding the ``roll`` given, e.g. [mount]'s).
     """
     Hs = [np.asarray(h, dtype=float).reshape(3, 3) for h in H]
 
     def residuals(p: NDArray[np.float64]) -> NDArray[np.float64]:
-        C = level_correction(p[0], p[1])
+        C = level_correction(p[0], p[1] if roll is None else roll)
         return np.array([third_row_residuals(h, C) for h in Hs]).ravel()
 
-    return _level_tilt(_gauss_newton(residuals, np.zeros(2), _TILT_STEPS, "the camera's pitch and roll"), len(Hs))
+    n = 2 if roll is None else 1
+    fit = _gauss_newton(residuals, np.zeros(n), _TILT_STEPS[:n], _tilt_name(roll))
+    return _level_tilt(fit, len(Hs), roll)
+
+
+def _tilt_name(roll: float | None) -> str:
+    return "the camera's pitch and roll" if roll is None else "the camera's pitch"
 
 
 def _views_residuals(
@@ -262,7 +271,9 @@ def _views_residuals(
     return r
 
 
-def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike, *, reference_frames: int = 1) -> LevelTilt:
+def level_tilt_from_views(
+    m_views: Sequence[ArrayLike], m_star: ArrayLike, *, reference_frames: int = 1, roll: float | None = None
+) -> LevelTilt:
     """The pitch and roll under which the views are best explained by planar motion, eqs. (E5)-(E6).
 
     m_views: each view's normalized points (N, 3), the same points in the same order as the reference
@@ -273,6 +284,8 @@ def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike, *, re
     ``rms_residual`` times fy is the pixel noise (a check: it should match the detector's), and the
     covariance (E6) includes the reference view's own noise, which every view shares: a reference
     averaged over ``reference_frames`` frames (teach's goal image) weighs sqrt(reference_frames) times more.
+    A motion along one straight line (teach's baseline) determines the pitch only (a roll about the
+    direction of travel keeps it horizontal): give ``roll`` (e.g. [mount]'s) to hold it and estimate the pitch.
     """
     if reference_frames < 1:
         raise GeometryError(f"reference_frames must be at least 1, got {reference_frames}")
@@ -286,7 +299,8 @@ def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike, *, re
     K, N = vs.shape[0], ms.shape[0]
     # From the homographies' estimate: from zero tilt a camera pitched towards the target sees it at
     # its own height (m_z* ~ 0), where eq. (15) divides by ~0.
-    start = level_tilt_from_homographies(homographies_from_views(list(vs), ms))
+    start = level_tilt_from_homographies(homographies_from_views(list(vs), ms), roll=roll)
+    T = 1 if roll is not None else 2  # tilt parameters estimated
     tilt = np.array([start.pitch, start.roll])
     C = level_correction(tilt[0], tilt[1])
     leveled = ms @ C.T
@@ -296,11 +310,11 @@ def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike, *, re
     for k, m in enumerate(vs):
         ml = m @ C.T
         G[k] = homography_top_rows_reference(ml / ml[:, :1], level_star).ravel()
-    n_params = 2 + 2 * N + 6 * K
+    n_params = T + 2 * N + 6 * K
     n_res = 2 * N * (K + 1)
     if n_res - n_params <= 0:
-        raise GeometryError(f"{K} views of {N} points: more views are needed for the camera's pitch and roll")
-    # Columns of J: tilt (2), ref (2N, point n's y and z), G (6K, view k's six). A point's ref moves only
+        raise GeometryError(f"{K} views of {N} points: more views are needed for {_tilt_name(roll)}")
+    # Columns of J: tilt (T), ref (2N, point n's y and z), G (6K, view k's six). A point's ref moves only
     # its own residuals and a view's G only its view's, so one perturbation of every point's y (or of
     # every view's j-th entry) at once gives all those columns: 20 evaluations make the whole J.
     rows_of_point = np.arange(n_res).reshape(K + 1, N, 2)
@@ -308,7 +322,7 @@ def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike, *, re
     r = _views_residuals(tilt, ref, G, ms, vs, w).ravel()
     for iteration in range(GN_ITERATIONS):
         J[:] = 0.0
-        for j in range(2):
+        for j in range(T):
             e = np.zeros(2)
             e[j] = _TILT_STEPS[j]
             plus = _views_residuals(tilt + e, ref, G, ms, vs, w).ravel()
@@ -319,13 +333,13 @@ def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike, *, re
             e[:, j] = 1e-6
             d = (_views_residuals(tilt, ref + e, G, ms, vs, w) - _views_residuals(tilt, ref - e, G, ms, vs, w)) / 2e-6
             for n in range(N):
-                J[rows_of_point[:, n].ravel(), 2 + 2 * n + j] = d[:, n].ravel()
+                J[rows_of_point[:, n].ravel(), T + 2 * n + j] = d[:, n].ravel()
         for j in range(6):
             e = np.zeros((K, 6))
             e[:, j] = 1e-6
             d = (_views_residuals(tilt, ref, G + e, ms, vs, w) - _views_residuals(tilt, ref, G - e, ms, vs, w)) / 2e-6
             for k in range(K):
-                J[rows_of_point[k + 1].ravel(), 2 + 2 * N + 6 * k + j] = d[k + 1].ravel()
+                J[rows_of_point[k + 1].ravel(), T + 2 * N + 6 * k + j] = d[k + 1].ravel()
         JtJ = J.T @ J
         scale = np.sqrt(np.diag(JtJ))
         # Checked at the start only: the condition number's SVD costs more than the step's solve.
@@ -333,20 +347,18 @@ def level_tilt_from_views(m_views: Sequence[ArrayLike], m_star: ArrayLike, *, re
             (scale < NO_EFFECT * math.sqrt(n_res)).any()
             or np.linalg.cond(JtJ / np.outer(scale, scale)) > ILL_CONDITIONED
         ):
-            raise GeometryError(
-                "the views do not determine the camera's pitch and roll (J^T J singular): docs/mount.md (E6)"
-            )
+            raise GeometryError(f"the views do not determine {_tilt_name(roll)} (J^T J singular): docs/mount.md (E6)")
         dp = np.linalg.solve(JtJ, -J.T @ r)
-        tilt = tilt + dp[:2]
-        ref = ref + dp[2 : 2 + 2 * N].reshape(N, 2)
-        G = G + dp[2 + 2 * N :].reshape(K, 6)
+        tilt[:T] += dp[:T]
+        ref = ref + dp[T : T + 2 * N].reshape(N, 2)
+        G = G + dp[T + 2 * N :].reshape(K, 6)
         r = _views_residuals(tilt, ref, G, ms, vs, w).ravel()
-        if np.all(np.abs(dp[:2]) < 1e-3 * _TILT_STEPS):
+        if np.all(np.abs(dp[:T]) < 1e-3 * _TILT_STEPS[:T]):
             break
     dof = n_res - n_params
-    covariance = float(r @ r) / dof * np.linalg.inv(JtJ)[:2, :2]
-    fit = _GaussNewton(tilt, covariance, math.sqrt(float(r @ r) / dof), dof)
-    return _level_tilt(fit, K)
+    covariance = float(r @ r) / dof * np.linalg.inv(JtJ)[:T, :T]
+    fit = _GaussNewton(tilt[:T], covariance, math.sqrt(float(r @ r) / dof), dof)
+    return _level_tilt(fit, K, roll)
 
 
 def _rotvec_matrix(w: NDArray[np.float64]) -> NDArray[np.float64]:
