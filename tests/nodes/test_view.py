@@ -305,6 +305,12 @@ def test_the_view_serves_every_channel_to_a_foxglove_client(tmp_path: Path, zeno
         assert robot.image_subscribed and not any(robot.image_subscribed)
         want = {spec.topic for spec in view.CHANNELS.values()}
         subprotocol, schemas, first = asyncio.run(_collect(port, want, deadline))
+        while_watched = list(robot.image_subscribed)
+        # then every key put under wmr/wmr1/** for a while (a subscriber that makes the images flow too)
+        keys_seen: set[str] = set()
+        with open_session(zenoh_router) as watcher:
+            watcher.declare_subscriber(topics.everything(ROBOT), lambda sample: keys_seen.add(str(sample.key_expr)))
+            time.sleep(2.5)  # the view's health goes out each second
     finally:
         robot.stop.set()
         robot.thread.join(10)
@@ -315,8 +321,19 @@ def test_the_view_serves_every_channel_to_a_foxglove_client(tmp_path: Path, zeno
         name: spec.schema for name, spec in view.CHANNELS.items()
     }, out
     assert set(first) == want, f"no message on {sorted(want - set(first))}\n{out}"
-    assert any(robot.image_subscribed), "the camera's images were never subscribed to while a client watched"
+    assert any(while_watched), "the camera's images were never subscribed to while a client watched"
     assert proc.returncode == 0, out
+    # the view puts nothing on the robot's topics but its own health: it is never in the control path
+    ours = {
+        topics.tracks(ROBOT),
+        topics.image(ROBOT),
+        topics.servo_state(ROBOT),
+        topics.cmd_vel(ROBOT),
+        topics.odometry(ROBOT),
+        topics.true_pose(ROBOT),
+        topics.health(ROBOT, "servo"),
+    }
+    assert keys_seen - ours == {topics.health(ROBOT, "view")}
     servo = json.loads(first["/servo/state"])
     assert servo["mode"] == "RUNNING" and servo["e_tx"] == pytest.approx(servo["e_tx"])
     command = json.loads(first["/servo/cmd_vel"])
