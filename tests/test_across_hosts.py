@@ -199,19 +199,34 @@ ROBOT_STAND_IN = textwrap.dedent(
     import json, sys, threading, time
     from wmr_hil import topics
     from wmr_hil.messages import Health, Odometry, ServoState, VelocityCommand
+    from wmr_hil.station_stop import StationStop
     from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session
     robot = sys.argv[1]
     peer = ZenohSettings(mode="peer", connect=("tcp/127.0.0.1:7447",), listen=ROBOT_PEER_LISTEN)
     servo, base = open_session(peer), open_session(peer)
     seen = {"servo_cmds": 0, "foreign_cmds": 0, "arbiter_cmds": 0, "modes": [], "pings": [], "router_rejected": None,
-            "bridge_level": None}
+            "bridge_level": None, "held": False, "zeroed": 0}
     lock = threading.Lock()
+    class LatchNode:  # what the motor driver's stop latch uses of its Node, on the base peer's session
+        def __init__(self):
+            self.robot, self.subs = robot, []
+        def publisher(self, key, **_):
+            return base.declare_publisher(key)
+        def subscribe(self, key, callback):
+            self.subs.append(base.declare_subscriber(key, callback))
+    class NoMotor:
+        def command(self, v, w, **_):
+            return 0
+    latch = StationStop(LatchNode(), NoMotor())  # the driver's latch, as wmr-hil base holds it
     def on_cmd(sample):
         cmd = VelocityCommand.decode(sample.payload.to_bytes())
         # the servo answers frames (frame_seq > 0); the ROS 2 bridge's arbiter does not; a station counts from 0
         kind = "servo_cmds" if cmd.frame_seq > 0 else "arbiter_cmds" if cmd.seq > 0 else "foreign_cmds"
+        if kind == "servo_cmds":
+            latch.twist(cmd.v_c, cmd.w_c)  # zero while held: counted in latch.zeroed
         with lock:
             seen[kind] += 1
+            seen["held"], seen["zeroed"] = latch.held, latch.zeroed
     def on_control(sample):
         now = time.time_ns()
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
@@ -439,15 +454,26 @@ def test_a_commander_stops_the_robot_only_a_commander_sets_it_running_again(worl
     assert after["router_rejected"] == before["router_rejected"]
     # the ROS 2 bridge's arbiter latched the stop: zero commands from it, its health WARN
     held = world.robot.wait(lambda s: s["bridge_level"] == 1 and s["arbiter_cmds"] > after["arbiter_cmds"] + 5)
+    # the driver's latch holds too: the servo's commands keep coming and are zeroed
+    held = world.robot.wait(lambda s: s["held"] and s["zeroed"] > held["zeroed"] + 5)
     # an identity outside the commanders cannot resume: its run is denied, counted, and the stop stands
     code, _, err = _finish(world.station("viewer", "--mode", "run", "--duration", "0"))
     assert code == 0, err
     denied = world.robot.wait(lambda s: s["router_rejected"] >= held["router_rejected"] + 1)
     assert denied["modes"] == held["modes"] and denied["modes"][-1] == "stop"
-    world.robot.wait(lambda s: s["bridge_level"] == 1 and s["arbiter_cmds"] > denied["arbiter_cmds"] + 5)
+    world.robot.wait(
+        lambda s: (
+            s["bridge_level"] == 1
+            and s["arbiter_cmds"] > denied["arbiter_cmds"] + 5
+            and s["held"]
+            and s["zeroed"] > denied["zeroed"] + 5
+        )
+    )
     code, _, err = _finish(world.station("station1", "--mode", "run", "--duration", "0"))
     assert code == 0, err
-    world.robot.wait(lambda s: s["modes"][-1] == "run" and s["bridge_level"] == 0)
+    resumed = world.robot.wait(lambda s: s["modes"][-1] == "run" and s["bridge_level"] == 0 and not s["held"])
+    time.sleep(0.5)
+    assert world.robot.last()["zeroed"] == resumed["zeroed"]  # the servo's commands drive again
 
 
 def test_another_robot_reads_odometry_and_not_commands(world: World) -> None:

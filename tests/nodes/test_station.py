@@ -91,3 +91,21 @@ def test_the_text_line() -> None:
     view = RobotView()
     line = format_summary(view.summary("wmr1") | {"linked": False})
     assert line == "wmr1: 0 samples"
+
+
+class _Sample:
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr = key
+        self.payload = type("Payload", (), {"to_bytes": lambda _self: payload})()
+
+
+def test_the_line_shows_the_drivers_stop_latch() -> None:
+    from wmr_hil.station_stop import HELD, RUNNING, held_key
+
+    view = RobotView()
+    assert "held" not in view.summary("wmr1")  # not heard yet
+    view.on_sample(_Sample(held_key("wmr1"), HELD))
+    summary = view.summary("wmr1")
+    assert summary["held"] is True and "HELD by a station's stop" in format_summary(summary)
+    view.on_sample(_Sample(held_key("wmr1"), RUNNING))
+    assert view.summary("wmr1")["held"] is False and "HELD" not in format_summary(view.summary("wmr1"))

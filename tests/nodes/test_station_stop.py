@@ -260,3 +260,19 @@ def test_a_station_stop_holds_against_a_running_servo_until_run(robot: tuple[Pat
             stop_servo.set()
             thread.join(5)
             role.close()
+
+
+def test_the_servo_reports_held_by_station_once_per_episode(caplog: pytest.LogCaptureFixture) -> None:
+    import logging
+
+    from wmr_hil.station_stop import HeldWatcher
+
+    node = _Node()
+    watcher = HeldWatcher(node, logging.getLogger("wmr_hil.servo"))  # type: ignore[arg-type]
+    assert held_key(ROBOT) in node.subscribed and not watcher.held
+    with caplog.at_level(logging.INFO, logger="wmr_hil.servo"):
+        for state in (HELD, HELD, HELD, RUNNING, HELD):
+            watcher.set(state)
+    assert watcher.held
+    held_lines = [r for r in caplog.records if r.levelno == logging.WARNING and "held by station" in r.getMessage()]
+    assert len(held_lines) == 2  # two episodes, one line each
