@@ -13,6 +13,7 @@ from wmr_hil.control.envelope import (
     EnvelopeState,
     EnvelopeView,
     envelope_step,
+    second_difference_spread,
     successive_spread,
 )
 from wmr_hil.errors import ConfigError
@@ -61,6 +62,23 @@ def test_moving_away_past_the_start_plus_the_margin_trips_and_latches():
     # so the envelope trips 15 views earlier (as soon as the rate is measured, after RATE_WINDOW / 2)
     early = first_trip(run(views, EnvelopeSettings(stop_time=1.0)))
     assert early is not None and early <= 8
+
+
+def test_a_noisy_estimate_at_rest_does_not_trip_and_a_noisy_runaway_does():
+    # 2 m out under 0.5 px with a held normal a few degrees off, |q|/d* scatters 0.05 d* from view to
+    # view: the medians of 3 views made a rate of it and stopped robots standing at their start. The
+    # check now asks for DISTANCE_CONFIDENCE standard errors of its own estimate beyond the limit.
+    rng = np.random.default_rng(7)
+    noise = rng.normal(0.0, 0.05, 300)
+    standing = [EnvelopeView(k * DT, 1.0 + noise[k], 0.0, 0.5, True, "approach") for k in range(300)]
+    assert not any(run(standing))
+    assert first_trip(run(standing, EnvelopeSettings(distance_margin=0.05))) is not None  # without it: trips
+    # moving away at 0.5 d*/s under the same noise: stopped before 1.5 margins past the start
+    away = [v._replace(distance=v.distance + 0.5 * v.t, law_mode="reposition") for v in standing]
+    k = first_trip(run(away))
+    assert k is not None and 1.0 + 0.5 * away[k].t < 1.0 + 1.5 * S.distance_margin
+    assert second_difference_spread(noise.tolist()) == pytest.approx(0.05, rel=0.15)
+    assert second_difference_spread([0.01 * k for k in range(30)]) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_the_start_distance_is_the_median_of_the_first_views():

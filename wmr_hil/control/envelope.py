@@ -9,7 +9,9 @@ standard deviation. It trips, and the servo then sends zero until the next task,
    units of d*, the measurement's own (no depth is measured: at d* = 2 m the default 0.15 is 0.3 m,
    at d* = 1.5 m 0.225 m; it is tested on where the robot will have stopped, ``stop_time``; the
    sweep's runaway line is 0.5 m). The start's distance is the median of
-   the first ``start_views`` measured views, so one noisy view does not set it;
+   the first ``start_views`` measured views, so one noisy view does not set it; and the check asks
+   for two standard errors of its own estimate beyond the limit (``_surely_stopping_at``: the views'
+   noise from their second differences), so a noisy estimate standing still does not trip it;
 2. one law mode lasts longer than ``mode_time`` (a law with modes: ``polar_fov``'s REPOSITION that backed
    away for 60 s), or, for a law without modes, the error |e_t|/x_i* + |theta| has not fallen below
    (1 - ``progress_fraction``) of its best within ``progress_time``;
@@ -144,6 +146,47 @@ def successive_spread(values: list[float]) -> float:
     return statistics.median(abs(b - a) for a, b in itertools.pairwise(values)) / MAD_SCALE
 
 
+#: The median |N(0, 1)| times sqrt(6): median |x_k+1 - 2 x_k + x_k-1| of white noise of std 1.
+SECOND_DIFFERENCE_SCALE = 0.6745 * math.sqrt(6.0)
+
+#: Standard errors of the distance check's own estimate that the distance must exceed the limit by.
+DISTANCE_CONFIDENCE = 2.0
+
+#: The most the noise allowance adds to distance_margin, as a fraction of it: however noisy the views,
+#: check 1 trips once the newest median is 1.5 margins past the start (0.225 d*: 0.45 m at d* = 2 m).
+MAX_ALLOWANCE = 0.5
+
+
+def second_difference_spread(values: list[float]) -> float:
+    """The noise std of a series whose trend is smooth: median |x_k+1 - 2 x_k + x_k-1| / (0.6745 sqrt(6)).
+    A motion at constant speed adds nothing to it (the successive spread adds its per-frame step), one
+    wild view moves a median of many little. 0 for fewer than 3 values."""
+    if len(values) < 3:
+        return 0.0
+    triples = zip(values, values[1:], values[2:], strict=False)  # the shorter slices end it
+    return statistics.median(abs(c - 2.0 * b + a) for a, b, c in triples) / SECOND_DIFFERENCE_SCALE
+
+
+def _surely_stopping_at(
+    state: EnvelopeState, settings: EnvelopeSettings, newest: float, rate: float, k: int, span: float
+) -> float:
+    """Check 1's stopping distance less DISTANCE_CONFIDENCE standard errors of its own estimate, from
+    the noise of the rate window's views (``second_difference_spread``): the newest median of k views
+    and the start's median of start_views (together at most MAX_ALLOWANCE distance_margin), and the
+    rate over ``span`` s (inf: none measured), which counts only past its own standard errors.
+    Noise-free it is newest + rate stop_time / 2. Under 0.5 px, 2 m out, with a held normal a few
+    degrees off, |q|/d* scatters 0.05 d* from view to view, and the medians of 3 views 0.2 s apart made
+    a rate of 0.4 d*/s of it: the envelope stopped robots that stood at their start."""
+    sigma = second_difference_spread([d for _, d in state.distances])
+    se_median = 1.2533 * sigma  # the standard error of a median is sqrt(pi/2) that of a mean
+    se_newest = se_median / math.sqrt(k)
+    se_start = se_median / math.sqrt(settings.start_views)
+    allowance = min(DISTANCE_CONFIDENCE * (se_newest + se_start), MAX_ALLOWANCE * settings.distance_margin)
+    se_rate = math.sqrt(2.0) * se_newest / span
+    surely_rate = max(rate - DISTANCE_CONFIDENCE * se_rate, 0.0)
+    return newest - allowance + surely_rate * settings.stop_time / 2.0
+
+
 def envelope_step(state: EnvelopeState, settings: EnvelopeSettings, view: EnvelopeView) -> str:
     """Fold one view into ``state``; the reason the envelope trips ("" while it holds). Latches: once
     tripped, every later call returns the same reason."""
@@ -180,14 +223,14 @@ def _measured_checks(state: EnvelopeState, settings: EnvelopeSettings, view: Env
     # Robust to a wild view (a flipped decomposition): the medians of the newest and oldest few views.
     k = min(RATE_VIEWS, len(distances))
     newest = statistics.median(d for _, d in itertools.islice(reversed(distances), k))
-    rate = 0.0
+    rate, span = 0.0, math.inf
     if len(distances) >= 2 * k:
         oldest = statistics.median(d for _, d in itertools.islice(distances, k))
         span = distances[-1 - k // 2][0] - distances[k // 2][0]  # between the two groups' middle views
         rate = (newest - oldest) / span if span >= 0.5 * RATE_WINDOW else 0.0
     stopped_at = newest + max(rate, 0.0) * settings.stop_time / 2.0
     limit = (state.start_distance if state.start_distance is not None else math.inf) + settings.distance_margin
-    if stopped_at > limit:
+    if _surely_stopping_at(state, settings, newest, rate, k, span) > limit:
         return (
             f"envelope: |q|/d* {view.distance:.3f} (stopping at {stopped_at:.3f}) past the start's "
             f"{state.start_distance:.3f} + {settings.distance_margin} (units of d*)"

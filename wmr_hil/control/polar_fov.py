@@ -53,9 +53,12 @@ class PolarFovGains:
     least survey_views views and at most survey_max s; leg_gain: k_u's factor on the last leg after a
     survey.
     reposition_reach: m, REPOSITION backs out at most this far past the larger of r* and the range at
-    which it began (``_reposition_exhausted``); then the task follows the line clamped into the box
-    instead, which decreases V, until it is within survey_z of the goal: the law never drives away
-    without bound (the sweep's runaway line is 0.5 m).
+    the task's first view (``_reposition_band``); reposition_depth: the fraction of r* by which it may
+    drive in closer than r*. Between the two it zig-zags (``_reposition_leg``), each leg along the box
+    edge that shrinks |eps|, until the line to the goal fits: the range stays in
+    [(1 - reposition_depth) r*, max(r_start, r*) + reposition_reach], so the law never drives away
+    past its start by more than the reach (the servo's envelope allows 0.15 d*, the sweep's runaway
+    line is 0.5 m).
     done_position: m, the law stops (``converged``) only while its estimate plus done_sigmas standard
     errors puts the robot within this of the goal (``_surely_at_goal``); done_sigmas: that margin.
     """
@@ -66,8 +69,8 @@ class PolarFovGains:
     fov_y_max: float = 0.5
     fov_cushion: float = 0.04
     z_align: float = 0.0025
-    z_resume: float = 0.01
-    z_min: float = 0.05
+    z_resume: float = 0.005
+    z_min: float = 0.2
     align_gate: float = 0.15
     z_latch: float = 0.05
     v_limit: float = 1.0
@@ -81,10 +84,11 @@ class PolarFovGains:
     side_hysteresis: float = 0.01
     survey_z: float = 0.05
     survey_std: float = 0.002
-    survey_max: float = 4.5
+    survey_max: float = 3.5
     survey_views: int = 30
     leg_gain: float = 2.0
-    reposition_reach: float = 1.5
+    reposition_reach: float = 0.1
+    reposition_depth: float = 0.2
     done_position: float = 0.008
     done_sigmas: float = 2.0
 
@@ -111,6 +115,8 @@ class PolarFovGains:
             raise ConfigError(f"fov_cushion must be >= 0, got {self.fov_cushion}")
         if not (math.isfinite(self.fov_y_min + self.fov_y_max) and self.fov_y_min < 0 < self.fov_y_max):
             raise ConfigError(f"need fov_y_min < 0 < fov_y_max, got {self.fov_y_min}, {self.fov_y_max}")
+        if not (math.isfinite(self.reposition_depth) and 0.0 < self.reposition_depth <= 0.5):
+            raise ConfigError(f"reposition_depth must be within (0, 0.5], got {self.reposition_depth}")
         if self.z_resume <= self.z_align:
             raise ConfigError("z_resume must exceed z_align (hysteresis)")
 
@@ -215,6 +221,15 @@ def _braked(gain: float, error: float, decel: float) -> float:
     return math.copysign(linear if math.isinf(decel) else min(linear, math.sqrt(decel * abs(error))), error)
 
 
+#: rad: APPROACH re-aims its line below z_latch while the line's standard deviation is below this.
+LATCH_LINE_STD = 0.03
+
+#: m/s^2, REPOSITION's braking profile sqrt(decel way) when the law has no ramp of its own (a_limit inf).
+REPOSITION_DECEL = 1.0
+
+#: Grid points of ``PolarFovLaw._drive_in_way``'s search for where a leg driving in lets the line fit.
+DRIVE_IN_STEPS = 40
+
 #: s, the longest gap between two images over which the law lets its twist change at its rates.
 MAX_RATE_DT = 0.1
 
@@ -243,8 +258,8 @@ class PolarFovLaw:
         self.last_state: LogPolarState | None = None
         self._line = 0.0
         self._side = 0  # REPOSITION's box edge: +1 the upper, -1 the lower, 0 not chosen yet
-        self._reposition_s0: float | None = None  # s at which REPOSITION began
-        self._out_of_reach = False  # REPOSITION backed out reposition_reach: none for the rest of the task
+        self._leg = 0  # REPOSITION's direction: +1 in (forward), -1 out (backing), 0 not chosen yet
+        self._s_start: float | None = None  # s at the task's first view: the band's outer edge
         self._pole_star: np.ndarray | None = None  # m* of the law's pole O_i (``_pole``)
         self._twist = (0.0, 0.0)  # the last twist sent (the robot starts at rest)
         self._t: float | None = None
@@ -319,6 +334,14 @@ class PolarFovLaw:
         cos_star = math.cos(st.delta_star) if st is not None else 1.0
         return (z + g.done_sigmas * se) / (self.filter.kappa * cos_star) <= g.done_position
 
+    def _line_std(self, st: LogPolarState) -> float:
+        """rad, the standard deviation of the line's bearing atan(-eps/s) from the filters' eps and s:
+        |(s sigma_eps, eps sigma_s)| / z^2."""
+        z2 = st.s * st.s + st.eps * st.eps
+        if z2 == 0.0:
+            return math.inf
+        return math.hypot(st.s * self.filter.eps_std, st.eps * self.filter.s.y_std) / z2
+
     def _precise(self) -> bool:
         return max(self.filter.eps_std, self.filter.s.y_std) <= self.gains.survey_std
 
@@ -361,7 +384,10 @@ class PolarFovLaw:
             # Not on the way out of REPOSITION's turns: eps is least trustworthy there (see above).
             return PolarFovMode.ALIGN
         if mode is PolarFovMode.APPROACH:
-            if st.z > g.z_latch:  # far out the line is well conditioned: follow it as it moves
+            if st.z > g.z_latch or self._line_std(st) < LATCH_LINE_STD:
+                # Far out, or the estimate precise enough, the line is well conditioned: follow it as
+                # it moves. Latched on a precise estimate (noise-free, 2 cm off) the ramps carried the
+                # robot off the line it had when it entered, and it cycled about the goal 1 cm off.
                 line = _line_bearing(st)
                 if lo - 0.1 <= line <= hi + 0.1:
                     self._line = line
@@ -389,19 +415,18 @@ class PolarFovLaw:
         if lo > hi:  # target wider than the box: aim at its middle
             lo = hi = 0.5 * (lo + hi)
         gradient = st.s * math.cos(st.delta) - st.eps * math.sin(st.delta)
+        if self._s_start is None:
+            self._s_start = st.s
         previous = self.mode
         self.mode = self._next_mode(st, gradient, lo, hi, t)
         if self.mode is PolarFovMode.REPOSITION:
-            if previous is not PolarFovMode.REPOSITION or self._reposition_s0 is None:
-                self._reposition_s0 = st.s
-            self._side = self._reposition_side(st, lo, hi, previous is not PolarFovMode.REPOSITION)
-            # Given up far out; near the goal (z < survey_z) a new REPOSITION is bounded by r* + reach.
-            self._out_of_reach = (self._out_of_reach and st.z >= g.survey_z) or self._reposition_exhausted(st)
-        if self.mode is PolarFovMode.REPOSITION and self._out_of_reach:
-            # Backing out further would not be bounded: follow the line clamped into the box instead,
-            # which still decreases V (v_c is built from the measured delta), and end short of the goal.
-            self.mode, self._line = PolarFovMode.APPROACH, min(max(_line_bearing(st), lo), hi)
-            gradient = st.s * math.cos(st.delta) - st.eps * math.sin(st.delta)
+            entering = previous is not PolarFovMode.REPOSITION or self._leg == 0
+            leg = self._reposition_leg(st, lo, hi, entering)
+            if leg < 0:
+                self._side = self._reposition_side(st, lo, hi, entering or self._leg > 0)
+            else:  # driving in, the edge along which |eps| shrinks is the other one: d eps / d(-s) = tan delta
+                self._side = -1 if st.eps > 0 else 1
+            self._leg = leg
         v = 0.0
         if self.mode is PolarFovMode.ALIGN:
             delta_ref = st.delta_star
@@ -414,18 +439,27 @@ class PolarFovLaw:
                 k_u = g.k_u * (g.leg_gain if self._surveyed else 1.0)
                 delta_ref, u = min(max(self._line, lo), hi), k_u * gradient
             else:
-                delta_ref, u = (hi if self._side > 0 else lo), -g.k_u * max(st.z, g.z_min)
+                delta_ref, u = (hi if self._side > 0 else lo), self._leg * g.k_u * max(st.z, g.z_min)
             v = st.rho * u * max(0.0, 1.0 - abs(st.delta - delta_ref) / g.align_gate)
             if self.mode is PolarFovMode.APPROACH:
                 # Brake in time for the goal: r* z is about the way left (r* = rho e^-s / kappa_hat).
                 way = st.z * st.rho * math.exp(-st.s) / self.filter.kappa
                 if math.isfinite(g.a_limit):
                     v = math.copysign(min(abs(v), math.sqrt(g.a_limit * way)), v)
-            elif math.isfinite(g.a_limit):
+            else:
                 # Brake in time for where the line will fit, not after it: backing out at full speed,
-                # the ramp carried the robot 0.1-0.2 m past it and the reversal cost 2-3 s.
-                way = self._reposition_way(st, lo, hi)
-                v = math.copysign(min(abs(v), math.sqrt(g.a_limit * way)), v)
+                # the ramp carried the robot 0.1-0.2 m past it and the reversal cost 2-3 s; and for the
+                # band's edge, where the leg turns. Without a ramp as well (a_limit inf: at
+                # REPOSITION_DECEL): the servo's envelope projects where the robot would stop at the
+                # base's deceleration, and a leg at full speed up to the band's edge tripped it.
+                s_lo, s_hi = self._reposition_band(st)
+                r = st.rho / self.filter.kappa
+                if self._leg < 0:
+                    way = min(self._reposition_way(st, lo, hi), max(s_hi - st.s, 0.0) * r)
+                else:
+                    way = min(self._drive_in_way(st, lo, hi, delta_ref), max(st.s - s_lo, 0.0) * r)
+                decel = g.a_limit if math.isfinite(g.a_limit) else REPOSITION_DECEL
+                v = math.copysign(min(abs(v), math.sqrt(decel * way)), v)
         self.last_state = st
         return v, _braked(g.k_delta, st.delta - delta_ref, g.alpha_limit)
 
@@ -451,13 +485,52 @@ class PolarFovLaw:
             return 1 if st.eps > 0 else -1
         return self._side
 
-    def _reposition_exhausted(self, st: LogPolarState) -> bool:
-        """True once the range to O_i has grown by reposition_reach metres past the larger of r* and
-        the range at which REPOSITION began: r = e^s r*, r* = 1/(kappa_hat cos delta*). From then on the
-        task has no REPOSITION (``command``): the law itself never runs away."""
+    def _reposition_band(self, st: LogPolarState) -> tuple[float, float]:
+        """(s_lo, s_hi): REPOSITION keeps the range r = e^s r* within [(1 - reposition_depth) r*,
+        max(r_start, r*) + reposition_reach], r* = 1/(kappa_hat cos delta*), r_start the range at the
+        task's first view. The outer edge bounds how far past its start the robot ever backs out."""
+        g = self.gains
         r_star = 1.0 / (self.filter.kappa * math.cos(st.delta_star))
-        s0 = st.s if self._reposition_s0 is None else max(self._reposition_s0, 0.0)
-        return (math.exp(st.s) - math.exp(s0)) * r_star >= self.gains.reposition_reach
+        s_start = st.s if self._s_start is None else self._s_start
+        s_hi = math.log(max(math.exp(s_start), 1.0) + g.reposition_reach / r_star)
+        return math.log(1.0 - g.reposition_depth), s_hi
+
+    def _reposition_leg(self, st: LogPolarState, lo: float, hi: float, entering: bool) -> int:
+        """REPOSITION's direction: -1 backing out, +1 driving in (closer than r* if need be).
+
+        Entering, it backs out when the line to the goal fits before the band's outer edge
+        (``_reposition_way``), else it drives in; a leg turns at the band's edge. Each leg runs along
+        the box edge that shrinks |eps| (d eps/ds = -tan delta both ways), so |eps| falls by at least
+        tan(box edge) times the band's width per leg, and after finitely many cusps the line fits:
+        the shortest paths under a field-of-view constraint have this structure (Bhattacharya,
+        Murrieta-Cid & Hutchinson 2007). Backing out alone needed up to 1-3 m past the start (fx 900)."""
+        s_lo, s_hi = self._reposition_band(st)
+        if st.s >= s_hi:
+            return 1
+        if st.s <= s_lo:
+            return -1
+        if entering or self._leg == 0:
+            r = st.rho / self.filter.kappa
+            return -1 if st.s + self._reposition_way(st, lo, hi) / r <= s_hi else 1
+        return self._leg
+
+    def _drive_in_way(self, st: LogPolarState, lo: float, hi: float, bearing: float) -> float:
+        """Metres left driving in at ``bearing`` until the line to the goal fits inside the box as
+        ``_next_mode`` asks; inf where it does not fit before the band's inner edge. eps moves by
+        tan(bearing) per unit of s driven in; the way is found on a grid of DRIVE_IN_STEPS in s."""
+        enter = min(0.02, 0.5 * (hi - lo))
+        s_lo, _ = self._reposition_band(st)
+        if st.s <= s_lo:
+            return 0.0
+        step = (st.s - s_lo) / DRIVE_IN_STEPS
+        slope = math.tan(bearing)
+        for k in range(DRIVE_IN_STEPS + 1):
+            s = st.s - k * step
+            eps = st.eps + slope * (st.s - s)
+            line = math.copysign(0.5 * math.pi, -eps) if s == 0.0 else math.atan(-eps / s)
+            if lo + enter <= line <= hi - enter:
+                return k * step * st.rho / self.filter.kappa
+        return math.inf
 
     def _reposition_way(self, st: LogPolarState, lo: float, hi: float) -> float:
         """Metres left to back out until the line to the goal, atan(-eps/s), fits inside the box as
