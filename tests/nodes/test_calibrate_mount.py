@@ -6,10 +6,19 @@ import math
 import tomllib
 
 import cv2
+import numpy as np
 import pytest
 
 from tests.geometry.mount_views import BOARD, CAMERA, MOTION, MOUNT, rendered_views
+from tests.geometry.test_mount_estimate import TILTED, TRUE_CAMERA, WALL
+from wmr_hil.geometry.camera import Intrinsics, pixels_from_m
+from wmr_hil.geometry.mount import rotation_robot_from_camera
+from wmr_hil.geometry.planar import points_in_current_frame
+from wmr_hil.messages import PointTracks
 from wmr_hil.nodes.calibrate import main
+from wmr_hil.recording.mcap_writer import McapRecorder
+from wmr_hil.teach import TeachFile, save_teach
+from wmr_hil.topics import tracks
 
 BOARD_ARGS = ["--cols", str(BOARD.cols), "--rows", str(BOARD.rows), "--square", str(BOARD.square)]
 CONFIG = f"""# robot
@@ -86,3 +95,46 @@ def test_bad_input_is_a_clear_error(drive, tmp_path, capsys):
     straight.write_text("\n".join(rows) + "\n")
     assert main(["--mount", "--odometry", str(straight), *BOARD_ARGS, "--config", str(config)]) == 1
     assert "turn on the spot" in capsys.readouterr().err
+
+
+def _recorded_approach(tmp_path, cy_error: float, sigma: float = 0.05):
+    """A recording of a pitched camera's tracks along an approach, and the teach file of its goal
+    (300 frames), read through intrinsics whose cy is ``cy_error`` px off."""
+    rng = np.random.default_rng(11)
+    R = rotation_robot_from_camera(TILTED)
+
+    def uv_at(x: float, y: float, theta: float, noise: float) -> np.ndarray:
+        P = (points_in_current_frame(WALL, x, y, theta) - TILTED.offset) @ R
+        uv = pixels_from_m(P / P[:, :1], TRUE_CAMERA)
+        return uv + rng.normal(0.0, noise, uv.shape)
+
+    ids = tuple(range(20, 36))
+    believed = Intrinsics(610.0, 610.0, 318.0, 243.0 + cy_error, 640, 480)
+    teach_path = tmp_path / "teach.json"
+    save_teach(TeachFile(ids, uv_at(0, 0, 0, sigma / math.sqrt(300)), believed, frames=300), teach_path)
+    path = tmp_path / "run.mcap"
+    with McapRecorder(path) as recorder:
+        for seq, s in enumerate(np.linspace(1.0, 0.0, 90)):  # from 0.8 m behind, 0.25 m aside, 0.2 rad
+            frame = PointTracks(
+                1_700_000_000_000_000_000 + seq, seq, 0, ids[::-1], uv_at(-0.8 * s, 0.25 * s, 0.2 * s, sigma)[::-1]
+            )
+            recorder.write(tracks("wmr1"), frame.encode(), frame.stamp_ns)
+        partial = PointTracks(1_800_000_000_000_000_000, 90, 0, ids[:3], np.zeros((3, 2)))
+        recorder.write(tracks("wmr1"), partial.encode(), partial.stamp_ns)
+    return path, teach_path
+
+
+def test_check_level_over_a_recorded_run_measures_the_cy_error(tmp_path, capsys):
+    path, teach = _recorded_approach(tmp_path, cy_error=1.0)
+    assert main(["--check-level", "--recording", str(path), "--teach", str(teach)]) == 0
+    out = capsys.readouterr().out
+    assert "level check: 90 recorded frames with every taught point" in out
+    line = next(x for x in out.splitlines() if x.startswith("effective pitch"))
+    pitch, pitch_std = float(line.split()[2]), float(line.split()[4])
+    expected = math.degrees(math.radians(3.0) + 1.0 / 610.0)  # the mount's 3 deg and the cy error's 1 px (E4)
+    assert abs(pitch - expected) < max(3 * pitch_std, 0.002)
+    assert pitch_std < 0.05  # measured 0.038 deg (0.4 px of cy) from 45 distinct views of the 90 frames
+    assert main(["--check-level", "--recording", str(path)]) == 2  # no teach file stored, none given
+    assert "stores no teach file" in capsys.readouterr().err
+    assert main(["--recording", str(path), "--teach", str(teach)]) == 2
+    assert "--recording is a source of --check-level only" in capsys.readouterr().err

@@ -608,9 +608,10 @@ def pose_effects_of_intrinsics_std(
     return out
 
 
-#: A view is kept for the online tilt estimate when its points moved this much (normalized RMS, ~12 px
-#: at f = 600) from every kept one: views much alike add residuals and no information.
-MIN_VIEW_MOTION = 0.02
+#: A view is kept for the online tilt estimate when its points moved this much (normalized RMS, ~3 px
+#: at f = 600) from every kept one: views much alike add little geometry, and the cap on the kept
+#: views (the bundle of E5 grows with them) is better spent on views apart.
+MIN_VIEW_MOTION = 0.005
 #: The tilt counts as resolved when both stds, as pixels at the focal length, are under this (px).
 RESOLVED_PX = 0.3
 

@@ -14,7 +14,9 @@ to the pose at the teach distance (``--teach-distance``, docs/mount.md eqs. E11-
 
 ``--check-level``: views of the board taken while the robot drives on the floor (any planar motion,
 the board anywhere in view), read with ``--config``'s [camera]: the camera's effective pitch and roll
-from how far the views are from planar motion (eqs. E3-E6), beside the [mount]'s.
+from how far the views are from planar motion (eqs. E3-E6), beside the [mount]'s. With
+``--recording run.mcap`` instead, the camera's recorded tracks of a servo run against the teach file
+(``--teach``, or the one stored in the recording), through the teach file's intrinsics; no board.
 
 ``--mount``: the mount from a short known motion, a straight segment and a turn on the spot, with
 the board in view (eqs. E7-E10): ``--odometry`` is a CSV file with a header ``image,x,y,theta`` and
@@ -28,12 +30,13 @@ from __future__ import annotations
 import argparse
 import csv
 import glob
+import json
 import logging
 import math
 import re
 import sys
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -51,8 +54,11 @@ from wmr_hil.geometry.mount_estimate import (
     level_tilt_from_views,
     mount_from_motion,
     pose_effects_of_intrinsics_std,
+    views_with,
 )
+from wmr_hil.messages import PointTracks
 from wmr_hil.nodes.process import DefaultsFormatter
+from wmr_hil.teach import TeachFile, load_teach, teach_from_json
 from wmr_hil.vision.calibration import (
     BoardSpec,
     CalibrationResult,
@@ -288,15 +294,71 @@ def _config(path: str | None, what: str) -> dict[str, Any]:
     return load_toml(path)
 
 
+#: Most views a recording's check keeps (``views_with``): the bundle's size grows with them.
+RECORDING_MAX_VIEWS = 60
+
+
+def level_views_from_tracks(teach: TeachFile, tracks: Iterable[PointTracks]) -> tuple[list[NDArray[np.float64]], int]:
+    """The normalized points (the teach file's order and intrinsics) of the recorded frames that saw
+    every taught point, thinned to distinct views by ``views_with``, and the number of such frames."""
+    kept: tuple[NDArray[np.float64], ...] = ()
+    complete = 0
+    for frame in tracks:
+        index = {i: k for k, i in enumerate(frame.ids)}
+        if not all(i in index for i in teach.ids):
+            continue
+        complete += 1
+        uv = np.asarray(frame.uv, dtype=float)[[index[i] for i in teach.ids]]
+        kept = views_with(kept, m_from_pixels(uv, teach.intrinsics), max_views=RECORDING_MAX_VIEWS)
+    return list(kept), complete
+
+
+def _recorded_level(args: argparse.Namespace) -> tuple[LevelTilt, Intrinsics, dict[str, Any], str]:
+    """``--check-level --recording``: the tracks against the teach file (``--teach`` or the stored one)."""
+    from wmr_hil.nodes.replay import CONFIG_ATTACHMENT, TEACH_ATTACHMENT
+    from wmr_hil.recording.mcap_writer import check_recording_file, iter_recorded, read_attachments
+
+    check_recording_file(args.recording)
+    stored = read_attachments(args.recording)
+    try:
+        if args.teach:
+            teach = load_teach(args.teach)
+        elif TEACH_ATTACHMENT in stored:
+            teach = teach_from_json(json.loads(stored[TEACH_ATTACHMENT]), f"{args.recording}'s stored teach file")
+        else:
+            raise ConfigError(f"{args.recording} stores no teach file: give --teach FILE (the servo's)")
+        if args.config:
+            data = load_toml(args.config)
+        elif CONFIG_ATTACHMENT in stored:
+            data = tomllib.loads(stored[CONFIG_ATTACHMENT].decode())
+        else:
+            data = {}
+    except (UnicodeDecodeError, json.JSONDecodeError, tomllib.TOMLDecodeError) as err:
+        raise ConfigError(f"{args.recording}: a stored file is not readable: {err}") from err
+    views, complete = level_views_from_tracks(teach, iter_recorded(args.recording, PointTracks, "/tracks"))
+    if len(views) < 2:
+        raise ConfigError(
+            f"{args.recording}: {len(views)} distinct views with every taught point ({complete} frames): "
+            "the check needs the robot to move while the target is seen"
+        )
+    tilt = level_tilt_from_views(views, teach.m_star(), reference_frames=max(teach.frames, 1))
+    what = f"{complete} recorded frames with every taught point, {tilt.views} distinct views against the teach file's"
+    return tilt, teach.intrinsics, data, what
+
+
 def _run_check_level(
-    args: argparse.Namespace, board: BoardSpec, images: Iterator[tuple[str, NDArray[np.uint8]]]
+    args: argparse.Namespace, board: BoardSpec, images: Iterator[tuple[str, NDArray[np.uint8]]] | None
 ) -> None:
-    data = _config(args.config, "--check-level")
-    intrinsics = intrinsics_from_config(data)
+    if images is None:
+        tilt, intrinsics, data, what = _recorded_level(args)
+    else:
+        data = _config(args.config, "--check-level")
+        intrinsics = intrinsics_from_config(data)
+        found, n = board_views(images, board)
+        tilt = check_level([v for _, v in found], intrinsics)
+        what = f"board found in {len(found)} of {n} images, {tilt.views} views against the first"
     mount = mount_from_config(data)
-    found, n = board_views(images, board)
-    tilt = check_level([v for _, v in found], intrinsics)
-    print(f"level check: board found in {len(found)} of {n} images, {tilt.views} views against the first")
+    print(f"level check: {what}")
     print(
         f"effective pitch {math.degrees(tilt.pitch):.3f} +- {math.degrees(tilt.pitch_std):.3f} deg, roll "
         f"{math.degrees(tilt.roll):.3f} +- {math.degrees(tilt.roll_std):.3f} deg (residual "
@@ -353,6 +415,7 @@ def main(argv: list[str] | None = None) -> int:
     src = parser.add_mutually_exclusive_group()
     src.add_argument("--images", nargs="+", help="image files, globs or directories")
     src.add_argument("--video", help="cv2.VideoCapture source: a device index or a file / URL")
+    src.add_argument("--recording", help="--check-level: a wmr-hil record MCAP; its tracks against the teach file")
     parser.add_argument("--frames", type=int, default=30, help="frames to take from --video")
     parser.add_argument("--every", type=int, default=10, help="take every n-th frame of --video")
     parser.add_argument("--board", choices=("chessboard", "charuco"), default="chessboard", help="calibration board")
@@ -376,6 +439,7 @@ def main(argv: list[str] | None = None) -> int:
         "--mount", action="store_true", help="the [mount] from a straight segment and a turn (--odometry)"
     )
     parser.add_argument("--odometry", help="--mount: CSV image,x,y,theta (m, m, rad), one row per view")
+    parser.add_argument("--teach", help="--check-level --recording: the teach file (default: the one stored in it)")
     args = parser.parse_args(argv)
     try:
         board = BoardSpec(args.board, args.cols, args.rows, args.square, args.marker, args.dictionary)
@@ -383,6 +447,11 @@ def main(argv: list[str] | None = None) -> int:
             if not args.odometry:
                 raise ConfigError("--mount needs --odometry FILE (image,x,y,theta per view)")
             _run_mount(args, board)
+            return 0
+        if args.recording:
+            if not args.check_level:
+                raise ConfigError("--recording is a source of --check-level only")
+            _run_check_level(args, board, None)
             return 0
         if not (args.images or args.video):
             raise ConfigError("give --images or --video")
