@@ -1,7 +1,7 @@
 """What calibration gets wrong about the camera as mounted, measured from the views (docs/mount.md,
 "Estimating the mount from the views", eqs. (E1)-(E12)).
 
-Two estimates, both least squares with a Gauss-Newton covariance scaled by the residuals:
+Two estimates, both least squares with a Gauss-Newton covariance scaled by the residuals (E6):
 
 * ``level_tilt_from_homographies`` / ``level_tilt_from_views`` (item 3 of issue 20): under planar
   motion the Euclidean homography of the virtual level camera has third row [0, 0, 1] (Fang et al.
@@ -19,12 +19,17 @@ Two estimates, both least squares with a Gauss-Newton covariance scaled by the r
   the turn's camera translation the offset (E8), refined on the board corners' reprojection (E9)-(E10).
   The height of the optical centre (``up``) does not change under planar motion: it is not observable.
 
+Around them: ``views_with`` and ``tilt_resolved`` for an online estimate (the views worth keeping,
+and when the tilt is known well enough to correct for), and ``pose_effects_of_intrinsics_std``, what
+each calibrated value's standard deviation does to the pose at the teach distance (E11)-(E12).
+
 Frames as in ``wmr_hil.geometry.mount``: the paper's (X forward, Y left, Z up), normalized points
 m = [1, m_y, m_z] (eq. 2); R_robot_from_camera = Rz(yaw) Ry(pitch) Rx(roll).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
@@ -34,10 +39,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.errors import GeometryError
-from wmr_hil.geometry.camera import Intrinsics, normalized_from_pixels
+from wmr_hil.geometry.camera import Intrinsics, m_from_pixels, normalized_from_pixels, pixels_from_m
+from wmr_hil.geometry.decomposition import decomposition_with_normal
 from wmr_hil.geometry.frames import C_PAPER_FROM_OPENCV
-from wmr_hil.geometry.homography import homography_from_points_dlt, homography_top_rows_reference
+from wmr_hil.geometry.homography import (
+    homography_from_points_dlt,
+    homography_top_rows_reference,
+    planar_homography_from_points,
+)
 from wmr_hil.geometry.mount import Mount, rotation_robot_from_camera
+from wmr_hil.geometry.planar import points_in_current_frame
 
 #: Relative condition number of J^T J above which the views do not determine the parameters.
 ILL_CONDITIONED = 1e12
@@ -496,7 +507,8 @@ def mount_from_motion(sightings: Sequence[BoardSighting], intrinsics: Intrinsics
     observed = np.concatenate(measured).ravel()
 
     def unpack(p: NDArray[np.float64]) -> tuple[Mount, NDArray[np.float64], NDArray[np.float64]]:
-        mount = Mount(forward=p[3], left=p[4], up=up, yaw=p[0], pitch=p[1], roll=p[2])
+        yaw, pitch, roll, forward, left = (float(v) for v in p[:5])
+        mount = Mount(forward=forward, left=left, up=up, yaw=yaw, pitch=pitch, roll=roll)
         return mount, _rotvec_matrix(p[5:8]), p[8:11]
 
     def residuals(p: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -507,8 +519,7 @@ def mount_from_motion(sightings: Sequence[BoardSighting], intrinsics: Intrinsics
         )
 
     p0 = np.concatenate([[start.yaw, start.pitch, start.roll, start.forward, start.left], w_wb.ravel(), t_wb])
-    steps = np.array([1e-6] * 3 + [1e-6] * 2 + [1e-6] * 3 + [1e-6] * 3)
-    fit = _gauss_newton(residuals, p0, steps, "the mount")
+    fit = _gauss_newton(residuals, p0, np.full(p0.size, 1e-6), "the mount")  # rad and m alike
     std = np.sqrt(np.diag(fit.covariance))
     mount, _, _ = unpack(fit.params)
     return MountFit(
@@ -547,9 +558,6 @@ EFFECT_SIDE, EFFECT_BELOW = 0.25, 0.1
 
 def _pose_from_views(m: NDArray[np.float64], m_star: NDArray[np.float64], d_star: float) -> tuple[float, float, float]:
     """The pose (x, y, theta) in F* of eqs. (15)-(17) and the decomposition with the wall's n* = [1, 0, 0]."""
-    from wmr_hil.geometry.decomposition import decomposition_with_normal
-    from wmr_hil.geometry.homography import planar_homography_from_points
-
     d = decomposition_with_normal(planar_homography_from_points(m, m_star).H, [1.0, 0.0, 0.0])
     q = d.q_over_d_star * d_star
     x, y, _ = -d.R.T @ q  # eq. (7): q = -R [x, y, 0]
@@ -568,9 +576,6 @@ def pose_effects_of_intrinsics_std(
     decomposition with the wall's known normal is compared with the true one (E12). First order: each
     std alone, their correlations left out (OpenCV gives the stds only).
     """
-    from wmr_hil.geometry.camera import m_from_pixels, pixels_from_m
-    from wmr_hil.geometry.planar import points_in_current_frame
-
     if not d_star > 0:
         raise GeometryError(f"the teach distance must be positive, got {d_star}")
     h = EFFECT_SIDE * d_star / 2
@@ -587,21 +592,11 @@ def pose_effects_of_intrinsics_std(
     out = []
     for name, std in stds.items():
         if name in ("fx", "fy", "cx", "cy"):
-            believed = Intrinsics(
-                **{
-                    **{k: getattr(intrinsics, k) for k in ("fx", "fy", "cx", "cy", "width", "height", "skew")},
-                    name: getattr(intrinsics, name) + std,
-                },
-                dist=intrinsics.dist,
-            )
+            believed = dataclasses.replace(intrinsics, **{name: getattr(intrinsics, name) + std})
         else:
-            k = names.index(name)
             dist_b = list(intrinsics.dist) + [0.0] * max(0, 5 - len(intrinsics.dist))
-            dist_b[k] += std
-            believed = Intrinsics(
-                intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, intrinsics.width, intrinsics.height,
-                intrinsics.skew, tuple(dist_b),
-            )  # fmt: skip
+            dist_b[names.index(name)] += std
+            believed = dataclasses.replace(intrinsics, dist=tuple(dist_b))
         x, y, theta = _pose_from_views(m_from_pixels(uv, believed), m_from_pixels(uv_star, believed), d_star)
         tilt = std / intrinsics.fy if name == "cy" else std / intrinsics.fx if name == "cx" else 0.0
         out.append(PoseEffect(name, std, tilt, abs(theta - base[2]), math.hypot(x - base[0], y - base[1])))
