@@ -90,7 +90,7 @@ class BaseSettings:
     rate_hz: float = 50.0
     send_retries: int = 1  # immediate retries of a failed send
     reopen_after: int = 3  # consecutive failed sends before the bus is reopened
-    feedback_timeout: float = 0.5  # no feedback for this long -> health WARN
+    feedback_timeout: float = 0.5  # no feedback for this long -> health WARN; while commanded, silent (nodes/base.py)
     #: True lets cmd_timeout, rate_hz, v_max and w_max go beyond SAFETY_BOUNDS (a warning at every start).
     unsafe_override: bool = False
 
