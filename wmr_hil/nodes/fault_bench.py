@@ -1,6 +1,6 @@
 """``wmr-hil bench faults``: the stack driving, each fault injected, the wire watched independently.
 
-    wmr-hil bench faults [--quick] [--repeat 3] [--json faults.json] [--keep DIR] [--only servo-kill,...]
+    wmr-hil bench faults [--quick] [--repeat 3] [--json faults.json] [--keep DIR] [--only NAME,...] [--payloads N]
 
 For each fault and each repetition a fresh stack (the demo's processes and config,
 ``wmr_hil.nodes.demo``, started by its supervisor) drives the simulated robot towards its goal
