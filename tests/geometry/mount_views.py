@@ -62,10 +62,15 @@ def camera_pose(mount: Mount, pose: Sequence[float], board: tuple[NDArray, NDArr
 
 
 def rendered_views(
-    mount: Mount = MOUNT, motion: Sequence[Sequence[float]] = MOTION, camera: Intrinsics = CAMERA, seed: int = 0
+    mount: Mount = MOUNT,
+    motion: Sequence[Sequence[float]] = MOTION,
+    camera: Intrinsics = CAMERA,
+    seed: int = 0,
+    texture: PlanarTexture | None = None,
 ) -> list[NDArray[np.uint8]]:
-    """The camera's images (mono8, noise 1.5 grey levels, blur 0.6 px) at each pose of ``motion``."""
-    texture = board_texture()
+    """The camera's images (mono8, noise 1.5 grey levels, blur 0.6 px) at each pose of ``motion``, of
+    ``texture`` (by default ``board_texture``, BOARD) on the wall."""
+    texture = texture or board_texture()
     board = board_in_world(texture)
     rng = np.random.default_rng(seed)
     size = (camera.width, camera.height)

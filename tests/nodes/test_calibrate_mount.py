@@ -15,10 +15,11 @@ from wmr_hil.geometry.camera import Intrinsics, pixels_from_m
 from wmr_hil.geometry.mount import rotation_robot_from_camera
 from wmr_hil.geometry.planar import points_in_current_frame
 from wmr_hil.messages import PointTracks
-from wmr_hil.nodes.calibrate import main
+from wmr_hil.nodes.calibrate import _common_points, main
 from wmr_hil.recording.mcap_writer import McapRecorder
 from wmr_hil.teach import TeachFile, save_teach
 from wmr_hil.topics import tracks
+from wmr_hil.vision.calibration import View
 
 BOARD_ARGS = ["--cols", str(BOARD.cols), "--rows", str(BOARD.rows), "--square", str(BOARD.square)]
 CONFIG = f"""# robot
@@ -138,3 +139,25 @@ def test_check_level_over_a_recorded_run_measures_the_cy_error(tmp_path, capsys)
     assert "stores no teach file" in capsys.readouterr().err
     assert main(["--recording", str(path), "--teach", str(teach)]) == 2
     assert "--recording is a source of --check-level only" in capsys.readouterr().err
+
+
+def test_check_level_on_a_charuco_board_uses_the_corners_every_view_saw(tmp_path, capsys):
+    from wmr_hil.sim_backends.planar_textures import charuco_board_texture
+
+    texture = charuco_board_texture(7, 5, square_px=80, marker_px=60, margin_px=40, texel_m=0.001)
+    for k, image in enumerate(rendered_views(texture=texture)):
+        cv2.imwrite(str(tmp_path / f"v{k:02d}.png"), image)
+    config = tmp_path / "robot.toml"
+    config.write_text(CONFIG)
+    board = ["--board", "charuco", "--cols", "7", "--rows", "5", "--square", "0.08", "--marker", "0.06"]
+    assert main(["--check-level", "--images", str(tmp_path), *board, "--config", str(config)]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("effective pitch"))
+    pitch, pitch_std = float(line.split()[2]), float(line.split()[4])
+    assert abs(pitch - math.degrees(MOUNT.pitch)) < max(3 * pitch_std, 0.01)
+    # A partial view: the views are cut to the corners all of them saw, in one order.
+    views = [View(BOARD.object_points(), np.arange(96.0).reshape(48, 2)) for _ in range(2)]
+    partial = View(views[1].object_points[::-2], views[1].image_points[::-2])
+    common = _common_points([views[0], partial])
+    assert [len(v.object_points) for v in common] == [24, 24]
+    np.testing.assert_array_equal(common[0].object_points, common[1].object_points)
+    np.testing.assert_array_equal(common[0].image_points, common[1].image_points)
