@@ -152,16 +152,21 @@ class _Watch:
 
     def __init__(self) -> None:
         self.v: list[float] = []
+        self.arrived: list[float] = []  # monotonic s, per odometry sample
         self.states: list[bytes] = []
+        self.held_at: float | None = None  # monotonic s the first "held" arrived
         self.lock = threading.Lock()
 
     def on_odom(self, sample: Any) -> None:
         with self.lock:
             self.v.append(Odometry.decode(sample.payload.to_bytes()).v)
+            self.arrived.append(time.monotonic())
 
     def on_held(self, sample: Any) -> None:
         with self.lock:
             self.states.append(sample.payload.to_bytes())
+            if self.held_at is None and self.states[-1] == HELD:
+                self.held_at = time.monotonic()
 
     def mark(self) -> int:
         with self.lock:
@@ -239,6 +244,13 @@ def test_a_station_stop_holds_against_a_running_servo_until_run(robot: tuple[Pat
             mark = watch.mark()
             watch.wait(lambda: any(abs(v) < 1e-6 for v in watch.since(mark)), 10, "the wheels reach zero")
             zero_at = mark + next(i for i, v in enumerate(watch.since(mark)) if abs(v) < 1e-6)
+            assert watch.held_at is not None
+            # A figure, printed: from the latch's first "held" to the first odometry at zero and below 0.25 m/s.
+            first = next(i for i, t in enumerate(watch.arrived) if t >= watch.held_at)
+            zero = next(i for i in range(first, len(watch.v)) if abs(watch.v[i]) < 1e-6)
+            slower = next(i for i in range(first, len(watch.v)) if watch.v[i] < 0.25)
+            after_ms = [(watch.arrived[i] - watch.held_at) * 1e3 for i in (slower, zero)]
+            print(f"\nafter 'held': odometry below 0.25 m/s in {after_ms[0]:.0f} ms, zero in {after_ms[1]:.0f} ms")
             held_from = watch.mark()
             time.sleep(2.0)  # the servo keeps putting 0.3 m/s meanwhile
             held = watch.since(zero_at)
