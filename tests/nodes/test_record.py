@@ -206,3 +206,20 @@ def test_the_recorder_keeps_zenohs_own_runtime_unless_told(table: dict, runtime:
     assert settings.runtime == runtime
     if not table:
         assert settings.zenoh_runtime == ""  # no ZENOH_RUNTIME set: Zenoh's five runtimes
+
+
+def test_without_foxglove_sdk_record_exits_2_naming_the_extra(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+):
+    from wmr_hil.nodes.record import main
+    from wmr_hil.recording import foxglove_messages
+
+    foxglove_messages._messages.cache_clear()
+    monkeypatch.setitem(sys.modules, "foxglove.messages", None)  # import foxglove.messages raises ImportError
+    try:
+        with pytest.raises(SystemExit) as exit_:
+            main(["--out", str(tmp_path / "x.mcap")])
+    finally:
+        foxglove_messages._messages.cache_clear()
+    assert exit_.value.code == 2 and "pip install 'wmr-hil[view]'" in caplog.text
+    assert not (tmp_path / "x.mcap").exists()  # refused before the file was opened

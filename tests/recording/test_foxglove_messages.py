@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from wmr_hil.errors import MessageError
 from wmr_hil.messages import ImageMsg
 from wmr_hil.recording.foxglove_messages import (
+    MAX_STAMP_NS,
     RAW_IMAGE,
     decode_raw_image,
     image_from_raw_image,
@@ -22,7 +23,7 @@ foxglove = pytest.importorskip("foxglove.messages", reason="foxglove-sdk writes 
 
 
 @given(
-    stamp_ns=st.integers(0, 2**62),
+    stamp_ns=st.integers(0, MAX_STAMP_NS - 1),
     width=st.integers(0, 40),
     height=st.integers(0, 30),
     frame_id=st.text(max_size=12),

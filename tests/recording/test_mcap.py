@@ -183,6 +183,24 @@ def test_summary_schemas_and_the_recording_format(tmp_path: Path):
         assert json.loads(schemas[name].data)["title"] == name
 
 
+def test_a_stamp_foxglove_cannot_hold_keeps_the_image_raw_and_a_message_without_companion(tmp_path: Path):
+    path = tmp_path / "run.mcap"
+    late = 2**32 * 10**9 + 5  # after 2106: foxglove.Timestamp's seconds are a uint32
+    image = ImageMsg(late, 1, 0, 4, 2, bytes(8))
+    odom = Odometry(late, 1, 1.0, 2.0, 0.0, 0.0, 0.0)
+    with McapRecorder(path) as recorder:
+        recorder.write(f"{ROBOT}/camera/cam0/image", image.encode(), 10)
+        recorder.write(f"{ROBOT}/base/odom", odom.encode(), 11)
+        assert recorder.stats.rejected == 1 and recorder.stats.messages == 1
+    records = list(read_messages(path))
+    assert [(r.topic, r.encoding) for r in records] == [
+        (f"raw/{ROBOT}/camera/cam0/image", RAW_ENCODING),  # kept, for wmr-hil only
+        (f"{ROBOT}/base/odom", "json"),
+        (f"raw/{ROBOT}/base/odom", RAW_ENCODING),
+    ]
+    assert [type(m) for _k, _t, m in iter_raw(path)] == [ImageMsg, Odometry]
+
+
 def test_invalid_payload_is_kept_raw_only(tmp_path: Path):
     path = tmp_path / "run.mcap"
     with McapRecorder(path) as recorder:

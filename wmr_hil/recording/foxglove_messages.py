@@ -70,6 +70,15 @@ def schema(name: str) -> Schema:
     return Schema(s.name, s.encoding, bytes(s.data))
 
 
+#: foxglove.Timestamp's seconds are a uint32: stamps from 1970 to 2106.
+MAX_STAMP_NS = 2**32 * 1_000_000_000
+
+
+def stamp_in_foxglove_range(stamp_ns: int) -> bool:
+    """Whether a stamp fits foxglove.Timestamp (a stamp outside raises in foxglove-sdk's encoding)."""
+    return 0 <= stamp_ns < MAX_STAMP_NS
+
+
 def _timestamp(stamp_ns: int) -> Any:
     return _messages().Timestamp(stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
 

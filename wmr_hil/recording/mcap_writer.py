@@ -72,6 +72,7 @@ from wmr_hil.recording.foxglove_messages import (
     log_message,
     pose_in_frame_message,
     raw_image_message,
+    stamp_in_foxglove_range,
 )
 from wmr_hil.recording.foxglove_messages import schema as foxglove_schema
 
@@ -263,13 +264,16 @@ class McapRecorder:
             msg = None
             reason = str(err)
         if isinstance(msg, ImageMsg):
-            self._write_image(key, msg, receive_ns)
-            return
+            if stamp_in_foxglove_range(msg.stamp_ns):
+                self._write_image(key, msg, receive_ns)
+                return
+            msg, reason = None, f"image stamp {msg.stamp_ns} ns outside foxglove.Timestamp's range"
         json_data = None
         companions: list[Companion] = []
         if msg is not None:
             json_data = json.dumps(to_json(msg), separators=(",", ":")).encode()
-            companions = self._companions(key, msg)
+            if stamp_in_foxglove_range(msg.stamp_ns):  # else no companion: the JSON and raw channels keep it
+                companions = self._companions(key, msg)
         with self._lock:
             if self._closed:
                 return
@@ -291,7 +295,8 @@ class McapRecorder:
             raw_channel = self._channel_id(RAW_PREFIX + key, RAW_ENCODING, raw_schema, key)
             self._writer.add_message(json_channel, log_ns, json_data, receive_ns, sequence=seq)
             self._writer.add_message(raw_channel, log_ns, payload, receive_ns, sequence=seq)
-            if isinstance(msg, Health) and self._health_levels.get(key) != msg.level:
+            log_line = isinstance(msg, Health) and self._health_levels.get(key) != msg.level
+            if log_line and stamp_in_foxglove_range(msg.stamp_ns):
                 self._health_levels[key] = msg.level
                 companions.append(Companion(f"{robot_root(key)}/log", LOG, log_message(msg)))
             for companion in companions:
