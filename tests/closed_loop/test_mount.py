@@ -96,6 +96,22 @@ def test_the_servos_conversion_point_is_the_simulators() -> None:
     assert plain_ids is msg.ids and np.array_equal(plain_m, m_from_pixels(img.uv, scenario.camera))
 
 
+def test_the_paper_camera_gets_the_servos_own_law() -> None:
+    from wmr_hil.control.mounted_law import mounted_servo, offset_law
+
+    scenario = _scenario("fang2002", (-1.2, 0.0, 0.0))
+    assert offset_law(scenario.servo, PAPER_MOUNT, 1.75) is None
+    assert offset_law(scenario.servo, Mount(pitch=0.2, up=0.5), 1.75) is None  # no horizontal offset: no wrapper
+    assert offset_law(scenario.servo, Mount(forward=0.2), None) is None  # no d*: the camera as the unicycle
+    servo = mounted_servo(
+        [0, 1, 2, 3],
+        [[1.0, 0.1, 0.1], [1.0, -0.1, 0.1], [1.0, 0.1, -0.1], [1.0, -0.1, -0.1]],
+        scenario.servo,
+        PAPER_MOUNT,
+    )
+    assert not isinstance(servo.law, AxleCameraLaw)
+
+
 def test_servo_config_reads_mount_and_levels_the_taught_points(tmp_path) -> None:
     mount = Mount(up=0.5, pitch=math.radians(15.0))
     scenario = _scenario("fang2002", (-1.2, 0.0, 0.0), {"up": 0.5, "pitch": 15.0})
