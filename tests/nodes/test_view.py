@@ -306,11 +306,15 @@ def test_the_view_serves_every_channel_to_a_foxglove_client(tmp_path: Path, zeno
         want = {spec.topic for spec in view.CHANNELS.values()}
         subprotocol, schemas, first = asyncio.run(_collect(port, want, deadline))
         while_watched = list(robot.image_subscribed)
-        # then every key put under wmr/wmr1/** for a while (a subscriber that makes the images flow too)
+        # then every key put under wmr/wmr1/** for 2.5 s and until the view's health came (a subscriber that
+        # makes the images flow too)
         keys_seen: set[str] = set()
         with open_session(zenoh_router) as watcher:
             watcher.declare_subscriber(topics.everything(ROBOT), lambda sample: keys_seen.add(str(sample.key_expr)))
-            time.sleep(2.5)  # the view's health goes out each second
+            view_health = topics.health(ROBOT, "view")
+            until = time.monotonic() + 2.5  # the view's health goes out each second: two of them at least
+            while (time.monotonic() < until or view_health not in keys_seen) and time.monotonic() < deadline:
+                time.sleep(0.1)
     finally:
         robot.stop.set()
         robot.thread.join(10)

@@ -26,11 +26,13 @@ Foxglove and import the layout (``docs/view.md``). Channels (``CHANNELS``):
 - ``/health`` (``wmr_hil.Health``, 1 Hz): each process's level, rate, counters and liveliness;
   ``/log`` (``foxglove.Log``): processes coming and going, servo mode changes.
 
-Why it cannot slow the control path: it is its own process and only subscribes (it publishes nothing
-but its own Health); every callback decodes, converts and hands the message to foxglove-sdk, whose
-server encodes and sends from its own threads, with a bounded backlog per client (oldest dropped);
-images and annotations are throttled; the camera's images flow only while watched. ``bench/view_cost.py``
-measures the camera's and the servo's per-frame cost with and without it.
+Why it stays out of the control path: it is its own process and only subscribes (it puts nothing but
+its own Health and liveliness token); nothing of the stack waits for it; every callback decodes,
+converts and hands the message to foxglove-sdk, whose server encodes and sends from its own threads
+with a bounded backlog per client (the oldest dropped); images, annotations and poses are throttled
+(poses beyond ``pose_rate`` are not even decoded); the camera's images flow only while watched. What
+it still costs a shared host (its CPU, the watched image's copies) is measured by
+``bench/view_cost.py``: the camera's and the servo's per-frame cost without and with it (docs/view.md).
 
 The estimated pose is p = -R(theta)^T e_t (eq. 18: e_t = q = -R p), with e_t = (e_t/x_i*) x_i*: x_i*
 is O_i's depth in F*, from the [target] points when the config has them (the demo, a bench), else
@@ -684,14 +686,21 @@ class LiveView:
     # Zenoh callbacks
 
     def on_tracks(self, sample: zenoh.Sample) -> None:
-        msg: PointTracks | None = self._decode(PointTracks, sample)
-        if msg is None or not self._annotations.ready(time.monotonic()):
+        """A frame's points, image_rate of them a second (the others are not decoded): its annotations,
+        and its image (the camera's, which follows, or the canvas), for the clients that watch them."""
+        if not self._annotations.ready(time.monotonic()):
+            self.received += 1
             return
-        self.fox.annotations.log(image_annotations(msg.stamp_ns, msg.ids, msg.uv, self.taught), log_time=msg.stamp_ns)
+        msg: PointTracks | None = self._decode(PointTracks, sample)
+        if msg is None:
+            return
+        if self.fox.annotations.has_sinks():
+            annotations = image_annotations(msg.stamp_ns, msg.ids, msg.uv, self.taught)
+            self.fox.annotations.log(annotations, log_time=msg.stamp_ns)
         stale = time.monotonic() - self._last_image > IMAGE_STALE_S
         if self.settings.image and not stale:
             self._wanted_seq = msg.seq  # its image follows: sent with the same stamp
-        else:
+        elif self.fox.image.has_sinks():
             self._log_image(msg.stamp_ns, *self._canvas_size, self._canvas)
 
     def on_image(self, sample: zenoh.Sample) -> None:
