@@ -1009,17 +1009,20 @@ def serve(node: Node, view: LiveView, images: ImageSubscription, duration: float
     watchdog = sdnotify.Watchdog.from_env()
     sdnotify.ready()
     end = time.monotonic() + duration if duration > 0 else math.inf
-    last_tick = -math.inf
+    last_tick, received_at_tick = -math.inf, 0
     while not node.stopping.wait(0.1) and time.monotonic() < end:
         images.apply()
+        watchdog.kick()  # sends only when due (half of WatchdogSec)
         now = time.monotonic()
         if view.paths_due():
             view.log_paths()
         if now - last_tick >= 1.0:
             view.tick()
-            node.counters.received = view.received
+            received = view.received
+            rate = (received - received_at_tick) / (now - last_tick) if math.isfinite(last_tick) else 0.0
+            node.counters.received = received
             node.counters.rejected = view.rejects.total
-            node.publish_health(HealthLevel.OK if node.check_router() else HealthLevel.WARN)
-            watchdog.kick()
-            last_tick = now
+            # its rate: the messages it reads a second (the layout plots it beside the loop's rates)
+            node.publish_health(HealthLevel.OK if node.check_router() else HealthLevel.WARN, rate)
+            last_tick, received_at_tick = now, received
     sdnotify.stopping()
