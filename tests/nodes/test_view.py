@@ -162,6 +162,18 @@ def test_the_layout_shows_the_views_channels(tmp_path: Path) -> None:
     assert out.read_text() == text
 
 
+def test_the_robots_config_is_accepted_and_serves_on_loopback() -> None:
+    """deploy/wmr-hil.toml (what wmr-hil-view.service reads) through the view's own checks: no [view]
+    table, so loopback; no [target] on a real robot, so no x_i* and the taught points from the teach file."""
+    from wmr_hil.config import load_toml, section
+
+    data = load_toml(Path(__file__).resolve().parents[2] / "deploy" / "wmr-hil.toml")
+    settings = section(view.ViewSettings, data, "view")
+    assert (settings.host, settings.port, settings.allow_remote) == ("127.0.0.1", 8765, False)
+    inputs = view.view_inputs(data)
+    assert inputs.camera_size == (data["camera"]["width"], data["camera"]["height"]) and inputs.depths == {}
+
+
 def test_bad_view_settings_exit_2_naming_the_key(tmp_path: Path) -> None:
     for table, says in (({"host": "0.0.0.0"}, "[view] host"), ({"portt": 1}, "[view] has unknown keys ['portt']")):
         config = tmp_path / "bad.toml"
