@@ -151,17 +151,17 @@ def test_a_motion_without_a_turn_or_without_a_straight_segment_is_refused():
 
 
 def test_the_online_view_set_keeps_distinct_views_and_resolves_the_tilt():
-    views, m_star = _views(TILTED, 1.0, 0.05, seed=0, n=30)
+    views, m_star = _views(TILTED, 1.0, 0.05, seed=0, n=45)
     kept: tuple = ()
     for m in [views[0], views[0] + 1e-4, *views]:
-        kept = views_with(kept, m, max_views=20)
-    assert len(kept) == 20  # the near-copy of views[0] was not kept, the oldest dropped past 20
+        kept = views_with(kept, m, max_views=40)
+    assert len(kept) == 40  # the near-copy of views[0] was not kept, the oldest dropped past 40
     assert all(k[:, 0].tolist() == [1.0] * 16 for k in kept)
     tilt = level_tilt_from_views(list(kept), m_star, reference_frames=300)
-    # 20 views at 0.05 px: the pitch std is 0.14 mrad, 0.09 px of cy: the 0.66 px is resolved.
+    # 40 views at 0.05 px: pitch and roll std 0.06 and 0.09 px at fy, under the 0.1 px the sweep asks.
     assert tilt_resolved(tilt, 610.0)
     assert abs(tilt.pitch - (TILTED.pitch + pitch_from_cy_error(1.0, 610.0))) < 3 * tilt.pitch_std
-    assert not tilt_resolved(tilt._replace(pitch_std=1e-3), 610.0)  # 0.61 px of cy: not yet
+    assert not tilt_resolved(tilt._replace(pitch_std=3e-4), 610.0)  # 0.18 px of cy: not yet
 
 
 def test_a_straight_baseline_gives_the_pitch_alone():
@@ -184,7 +184,7 @@ def test_a_straight_baseline_gives_the_pitch_alone():
     tilt = level_tilt_from_views(views, m_star, reference_frames=300, roll=TILTED.roll)
     pitch = TILTED.pitch + pitch_from_cy_error(1.0, 610.0)
     assert abs(tilt.pitch - pitch) < 3.0 * tilt.pitch_std
-    assert tilt.pitch_std * 610.0 < 0.3  # under 0.3 px of cy from five stops 0.1 m apart
+    assert tilt.pitch_std * 610.0 < 0.2  # 0.13 px of cy from five stops 0.1 m apart
     assert tilt.roll == TILTED.roll and math.isnan(tilt.roll_std) and not tilt_resolved(tilt, 610.0)
     from_h = level_tilt_from_homographies(homographies_from_views(views, m_star), roll=TILTED.roll)
     assert abs(from_h.pitch - pitch) < 3.0 * from_h.pitch_std

@@ -607,8 +607,10 @@ def pose_effects_of_intrinsics_std(
 #: at f = 600) from every kept one: views much alike add little geometry, and the cap on the kept
 #: views (the bundle of E5 grows with them) is better spent on views apart.
 MIN_VIEW_MOTION = 0.005
-#: The tilt counts as resolved when both stds, as pixels at the focal length, are under this (px).
-RESOLVED_PX = 0.3
+#: The tilt counts as resolved when both stds, as pixels at the focal length, are under this (px). The
+#: sweep's centred camera (ideal, 36 cases, polar_fov) succeeds 100 % with cy 0.1 px off, 86 % at 0.25
+#: px, 83 % at 0.5; a roll of 0.05 deg (0.5 px at fy 610) gives 89 % (docs/mount.md).
+RESOLVED_PX = 0.1
 
 
 def views_with(
