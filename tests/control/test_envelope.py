@@ -55,13 +55,14 @@ def test_moving_away_past_the_start_plus_the_margin_trips_and_latches():
     reasons = run(views, EnvelopeSettings(stop_time=0.0))
     k = first_trip(reasons)
     # the start: the median of the first 5 views, 0.52; + 0.15 (units of d*) is first exceeded by the
-    # median of the newest 3 views, 0.5 + 0.01 (k - 1), at k = 19
-    assert k == 19 and "past the start's 0.520" in reasons[k]
+    # median of the newest 5 views (RATE_VIEWS), 0.5 + 0.01 (k - 2), at k = 20
+    assert k == 20 and "past the start's 0.520" in reasons[k]
     assert all(r == reasons[k] for r in reasons[k:])  # latched
     # with the time to stop: at 0.3 d*/s and stop_time 1 s the robot runs 0.15 d* more before it stands,
-    # so the envelope trips 15 views earlier (as soon as the rate is measured, after RATE_WINDOW / 2)
+    # so the envelope trips 11 views earlier (as soon as the rate is measured: 2 RATE_VIEWS views
+    # spanning RATE_WINDOW / 2)
     early = first_trip(run(views, EnvelopeSettings(stop_time=1.0)))
-    assert early is not None and early <= 8
+    assert early is not None and early <= 9
 
 
 def test_a_noisy_estimate_at_rest_does_not_trip_and_a_noisy_runaway_does():
@@ -86,7 +87,7 @@ def test_the_start_distance_is_the_median_of_the_first_views():
     views = [EnvelopeView(0.0, 3.0, 0.0, 1.0)] + [EnvelopeView(k * DT, 0.5, 0.0, 1.0) for k in range(1, 10)]
     views += [EnvelopeView(k * DT, 1.0, 0.0, 1.0) for k in range(10, 13)]
     reasons = run(views, EnvelopeSettings(stop_time=0.0))
-    assert first_trip(reasons) == 11  # two views at 1.0: the newest 3 views' median is past 0.5 + 0.15
+    assert first_trip(reasons) == 12  # three views at 1.0: the newest 5 views' median is past 0.5 + 0.15
 
 
 def test_a_mode_that_lasts_trips():

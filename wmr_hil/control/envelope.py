@@ -56,8 +56,9 @@ BOUNDS: dict[str, tuple[float, float]] = {
 #: s over which the rate of |q|/d* is measured for the stopping distance (at most SPREAD_VIEWS views).
 RATE_WINDOW = 0.3
 
-#: Views whose median is the newest (and the oldest) distance of the rate window.
-RATE_VIEWS = 3
+#: Views whose median is the newest (and the oldest) distance of the rate window: 5, not 3, since a
+#: decomposition flipping on some views (a pitched wall 1.8 m out, 0.5 px) put 2 of 3 on the far one.
+RATE_VIEWS = 5
 
 
 @dataclass(frozen=True)
