@@ -217,7 +217,7 @@ ROBOT_STAND_IN = textwrap.dedent(
     class NoMotor:
         def command(self, v, w, **_):
             return 0
-    latch = StationStop(LatchNode(), NoMotor())  # the driver's latch, as wmr-hil base holds it
+    latch = StationStop(LatchNode(), NoMotor(), recall=False)  # the driver's latch, as wmr-hil base holds it
     def on_cmd(sample):
         cmd = VelocityCommand.decode(sample.payload.to_bytes())
         # the servo answers frames (frame_seq > 0); the ROS 2 bridge's arbiter does not; a station counts from 0

@@ -22,9 +22,12 @@ servo's; this decides whether they may move the robot at all):
   "held by station" once per episode, its Health is WARN) and the stations see it. Nobody from
   outside may put there (not under ``control/**``).
 
-The latch lives in the driver process: a driver restarted while held starts running again (its
-commands come from a servo that was held meanwhile, so it starts from zero and ramps), and the
-station must stop it again; docs/across-hosts.md lists this under "Open".
+The latch lives in the driver process, and the servo remembers it: ``HeldWatcher`` answers queries
+on ``held_key`` with the state it last heard, and a driver starting (``StationStop``, e.g. restarted
+by systemd while held) asks that key first and holds if any answer says ``held``. So a restart can
+re-engage a stop, never release one ("running" answers are ignored). Only the robot's own processes
+can answer: the access control lets no remote identity declare a queryable. A driver and a servo
+restarted together forget the stop (docs/across-hosts.md, "Open").
 
 ``StopLatch`` is the rule, pure (no clock, no I/O); the ROS 2 arbiter (wmr_hil/ros2_arbitration.py)
 uses the same one, so teleop and the driver agree on what a stop and a resume are.
@@ -56,6 +59,8 @@ HELD = b"held"
 RUNNING = b"running"
 #: Longest request read (a longer payload is not a request: counted as unknown).
 MAX_REQUEST = 16
+#: s a starting driver waits for the answers to "was a stop standing?"
+RECALL_TIMEOUT = 0.5
 
 
 def held_key(robot: str) -> str:
@@ -103,9 +108,10 @@ def request_text(payload: bytes) -> str:
 class StationStop:
     """The driver's side: the latch on ``node``'s session, zeroing ``driver`` while held.
 
-    ``CommandInput`` (wmr-hil base) asks ``twist(v, w)`` for each command the gate accepted."""
+    ``CommandInput`` (wmr-hil base) asks ``twist(v, w)`` for each command the gate accepted.
+    ``recall``: ask the robot's other processes whether a stop stood before this driver started."""
 
-    def __init__(self, node: Node, driver: BaseDriver) -> None:
+    def __init__(self, node: Node, driver: BaseDriver, *, recall: bool = True) -> None:
         self.node = node
         self.driver = driver
         self.latch = StopLatch()
@@ -114,6 +120,19 @@ class StationStop:
         self._episode = EpisodeLog(log, "held by a station's stop: every command sent as zero until 'run'")
         self._state = node.publisher(held_key(node.robot))
         node.subscribe(topics.control(node.robot, "mode"), self.on_mode)
+        if recall and self.recalled(node.session, node.robot):
+            log.warning("a station's stop stood before this driver started (the servo remembered it)")
+            self.request(STOP)
+
+    @staticmethod
+    def recalled(session: zenoh.Session, robot: str, timeout: float = RECALL_TIMEOUT) -> bool:
+        """Whether any of the robot's processes answers that the driver's latch was ``held``."""
+        try:
+            replies = session.get(held_key(robot), timeout=timeout)
+            return any(reply.ok is not None and reply.ok.payload.to_bytes() == HELD for reply in replies)
+        except Exception as err:  # no answer is no stop known: the driver starts running, as before
+            log.warning("could not ask whether a stop stood: %s", err)
+            return False
 
     @property
     def held(self) -> bool:
@@ -150,12 +169,18 @@ class StationStop:
 
 
 class HeldWatcher:
-    """The servo's (or a station's) view of the driver's latch: ``held``, logged once per episode."""
+    """The servo's view of the driver's latch: ``held``, logged once per episode; with ``answer``, a
+    queryable on ``held_key`` tells a starting driver what it last heard."""
 
-    def __init__(self, node: Node, logger: logging.Logger = log) -> None:
+    def __init__(self, node: Node, logger: logging.Logger = log, *, answer: bool = True) -> None:
         self.held = False
+        self._key = held_key(node.robot)
         self._episode = EpisodeLog(logger, "held by station: the driver sends zero whatever the servo commands")
-        node.subscribe(held_key(node.robot), self.on_state)
+        node.subscribe(self._key, self.on_state)
+        self._queryable = node.session.declare_queryable(self._key, self.on_query) if answer else None
+
+    def on_query(self, query: zenoh.Query) -> None:
+        query.reply(self._key, HELD if self.held else RUNNING)
 
     def on_state(self, sample: zenoh.Sample) -> None:
         self.set(sample.payload.to_bytes())

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import zenoh
 
 from wmr_hil import topics
 from wmr_hil.command_gate import IN_PROCESS, CommandGate, ServoRole
@@ -26,7 +27,18 @@ from wmr_hil.config import load_toml, section
 from wmr_hil.messages import Odometry, VelocityCommand
 from wmr_hil.ros2 import Twist
 from wmr_hil.ros2_arbitration import Arbiter, ArbitrationSettings, Driver
-from wmr_hil.station_stop import HELD, RUN, RUNNING, STOP, Change, StationStop, StopLatch, held_key, request_text
+from wmr_hil.station_stop import (
+    HELD,
+    RUN,
+    RUNNING,
+    STOP,
+    Change,
+    HeldWatcher,
+    StationStop,
+    StopLatch,
+    held_key,
+    request_text,
+)
 from wmr_hil.transport import ZenohSettings, open_session
 
 ROBOT = "wmr1"
@@ -108,7 +120,7 @@ def test_while_held_every_accepted_command_is_driven_as_zero() -> None:
 
     node, driver = _Node(), _Driver()
     commands = CommandInput(node, driver, None, CommandGate(holder=IN_PROCESS))  # type: ignore[arg-type]
-    commands.stop = StationStop(node, driver)  # type: ignore[arg-type]
+    commands.stop = StationStop(node, driver, recall=False)  # type: ignore[arg-type]
     assert topics.control(ROBOT, "mode") in node.subscribed
 
     def servo(seq: int) -> None:
@@ -185,41 +197,72 @@ class _Watch:
         raise AssertionError(f"{what}: not within {timeout} s (last speeds {self.v[-5:]}, states {self.states[-3:]})")
 
 
-@pytest.fixture
-def robot(tmp_path: Path) -> Iterator[tuple[Path, str, ZenohSettings]]:
-    from wmr_hil.closed_loop.scenario import scenario_from_dict
-    from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
-
-    data = demo_scenario_dict()
-    config = Demo(scenario_from_dict(data), data, tmp_path, DemoSettings()).prepare()
-    data = load_toml(config)
-    settings = section(ZenohSettings, data, "zenoh")
-    procs = [_spawn("router", config, tmp_path / "router.log")]
-    time.sleep(0.3)
-    procs += [_spawn(verb, config, tmp_path / f"{verb}.log") for verb in ("sim-base", "base")]
+def _stop(proc: subprocess.Popen) -> None:
+    proc.terminate()
     try:
-        yield config, data["robot"]["name"], settings
+        proc.wait(15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+class _Robot:
+    """``wmr-hil router``, ``sim-base`` and ``base`` on the demo's config; the base can be restarted."""
+
+    def __init__(self, folder: Path) -> None:
+        from wmr_hil.closed_loop.scenario import scenario_from_dict
+        from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
+
+        scenario = demo_scenario_dict()
+        self.folder = folder
+        self.config = Demo(scenario_from_dict(scenario), scenario, folder, DemoSettings()).prepare()
+        data = load_toml(self.config)
+        self.name: str = data["robot"]["name"]
+        self.settings = section(ZenohSettings, data, "zenoh")
+        self.procs = {"router": _spawn("router", self.config, folder / "router.log")}
+        time.sleep(0.3)
+        for verb in ("sim-base", "base"):
+            self.procs[verb] = _spawn(verb, self.config, folder / f"{verb}.log")
+
+    def restart_base(self) -> None:
+        _stop(self.procs["base"])
+        self.procs["base"] = _spawn("base", self.config, self.folder / "base-restarted.log")
+
+    def close(self) -> None:
+        for proc in reversed(self.procs.values()):
+            _stop(proc)
+
+
+class _SessionNode:
+    """What HeldWatcher uses of a Node, on a plain session: the servo stand-in's memory of the latch."""
+
+    def __init__(self, session: zenoh.Session, robot: str) -> None:
+        self.session, self.robot = session, robot
+
+    def subscribe(self, key: str, callback: Any) -> None:
+        self.session.declare_subscriber(key, callback)
+
+
+@pytest.fixture
+def robot(tmp_path: Path) -> Iterator[_Robot]:
+    world = _Robot(tmp_path)
+    try:
+        yield world
     finally:
-        for proc in reversed(procs):
-            proc.terminate()
-        for proc in procs:
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        world.close()
 
 
 @pytest.mark.slow
-def test_a_station_stop_holds_against_a_running_servo_until_run(robot: tuple[Path, str, ZenohSettings]) -> None:
-    config, name, settings = robot
+def test_a_station_stop_holds_against_a_running_servo_and_a_driver_restart_until_run(robot: _Robot) -> None:
+    config, name = robot.config, robot.name
     watch = _Watch()
     stop_servo = threading.Event()
-    with open_session(settings) as session:
+    with open_session(robot.settings) as session:
         session.declare_subscriber(topics.odometry(name), watch.on_odom)
         session.declare_subscriber(held_key(name), watch.on_held)
         pub = session.declare_publisher(topics.cmd_vel(name))
         role = ServoRole(session, name, pub)
+        memory = HeldWatcher(_SessionNode(session, name))  # type: ignore[arg-type]  # as the servo holds it
 
         def servo() -> None:  # the servo's stream: 0.3 m/s on every "frame", whatever happens
             seq = 0
@@ -257,6 +300,14 @@ def test_a_station_stop_holds_against_a_running_servo_until_run(robot: tuple[Pat
             assert len(watch.since(held_from)) > 10, "odometry kept coming while held"
             assert max(abs(v) for v in held) < 1e-6, "a servo command moved a held robot"
             assert watch.states[-1] == HELD  # put again with the servo's commands, zeroed
+            # the driver restarted (systemd, a crash) while held: it asks, the servo remembers, it holds
+            assert memory.held
+            robot.restart_base()
+            restarted = watch.mark()
+            watch.wait(lambda: len(watch.since(restarted)) > 50, 60, "the restarted driver's odometry")
+            time.sleep(1.0)  # the servo keeps putting 0.3 m/s
+            assert max(abs(v) for v in watch.since(restarted)) < 1e-6, "a restarted driver forgot the stop"
+            assert "stood before this driver started" in (robot.folder / "base-restarted.log").read_text()
             station = [sys.executable, "-m", "wmr_hil.cli", "station", "--config", str(config)]
             run = subprocess.run(
                 [*station, "--mode", "run", "--duration", "0"],
@@ -277,10 +328,8 @@ def test_a_station_stop_holds_against_a_running_servo_until_run(robot: tuple[Pat
 def test_the_servo_reports_held_by_station_once_per_episode(caplog: pytest.LogCaptureFixture) -> None:
     import logging
 
-    from wmr_hil.station_stop import HeldWatcher
-
     node = _Node()
-    watcher = HeldWatcher(node, logging.getLogger("wmr_hil.servo"))  # type: ignore[arg-type]
+    watcher = HeldWatcher(node, logging.getLogger("wmr_hil.servo"), answer=False)  # type: ignore[arg-type]
     assert held_key(ROBOT) in node.subscribed and not watcher.held
     with caplog.at_level(logging.INFO, logger="wmr_hil.servo"):
         for state in (HELD, HELD, HELD, RUNNING, HELD):

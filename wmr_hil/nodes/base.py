@@ -299,6 +299,7 @@ def run(
     driver.require_active("the base loop")
     if commands is None:
         commands = CommandInput(node, driver, latency_log, CommandGate())
+        commands.stop = StationStop(node, driver)  # before the first command: a stop that stood holds it
         RoleWatcher(node.session, robot, commands.gate)  # undeclared with the session
         node.subscribe_latest(topics.cmd_vel(robot), commands)
     if commands.stop is None:
