@@ -454,3 +454,18 @@ def test_a_survey_sets_the_views_noise_from_their_spread() -> None:
     assert f.s.noise == pytest.approx(0.014, rel=0.2)
     f.reset()
     assert f.eps.noise == 0.035
+
+
+def test_the_law_reports_its_estimate_std_to_the_servo() -> None:
+    # ControlLaw.estimate_std, read by the envelope (visual_servo.law_estimate_std): none before the
+    # first view, then |(sigma_eps, sigma_s)| of the filters, which shrinks as the views at the goal add up.
+    from wmr_hil.control.visual_servo import law_estimate_std
+
+    law = PolarFovLaw()
+    assert law.estimate_std is None and math.isnan(law_estimate_std(law))
+    _standing_at_goal(law, 0.035, 5)
+    early = law_estimate_std(law)
+    assert early == pytest.approx(math.hypot(law.filter.eps_std, law.filter.s.y_std))
+    later = PolarFovLaw()
+    _standing_at_goal(later, 0.035, 300)
+    assert law_estimate_std(later) < early

@@ -272,6 +272,14 @@ class PolarFovLaw:
         self.converged = False
         self.filter.reset()
 
+    @property
+    def estimate_std(self) -> float | None:
+        """The standard deviation of the law's goal estimate, |(sigma_eps, sigma_s)| of its filters
+        (units of r*, about d*: the envelope's ``ControlLaw.estimate_std``); None before its first view."""
+        if self.last_state is None:
+            return None
+        return math.hypot(self.filter.eps_std, self.filter.s.y_std)
+
     def filtered(
         self, st: LogPolarState, theta: float, t: float, odometry: OdometryIncrement | None = None
     ) -> LogPolarState:
