@@ -131,3 +131,79 @@ def test_teach_without_a_robot_says_so(tmp_path: Path, capsys: pytest.CaptureFix
     assert teach(["--config", str(config), "--frames", "3", "--out", str(tmp_path / "t.json")]) == 1
     assert "--no-baseline" in capsys.readouterr().err
     assert not (tmp_path / "t.json").exists()
+
+
+class _FakeDrive:
+    """A base on a unicycle: ``set`` twists are integrated per odometry read; ``stop_after`` reads,
+    the odometry stops coming; ``drift`` m/s sideways (a slipping wheel)."""
+
+    def __init__(self, stop_after: int | None = None, drift: float = 0.0) -> None:
+        self.pose, self.twist, self.reads = Pose2D(0.5, -0.2, 0.3), (0.0, 0.0), 0
+        self.stop_after, self.drift = stop_after, drift
+        self.last = time.monotonic()
+        self.sets: list[tuple[float, float]] = []
+
+    def set(self, v: float, w: float) -> None:
+        self.twist = (v, w)
+        self.sets.append((v, w))
+
+    def odometry(self):
+        from wmr_hil.messages import Odometry
+
+        now = time.monotonic()
+        dt, self.last = now - self.last, now
+        self.reads += 1
+        if self.stop_after is not None and self.reads > self.stop_after:
+            return Odometry(0, self.reads, self.pose.x, self.pose.y, self.pose.theta, 0.0, 0.0), 1.0
+        v, w = self.twist
+        p = integrate_unicycle_exact(self.pose, v, w, dt)
+        side = self.drift * dt
+        self.pose = Pose2D(p.x - side * math.sin(p.theta), p.y + side * math.cos(p.theta), p.theta)
+        return Odometry(0, self.reads, self.pose.x, self.pose.y, self.pose.theta, v, w), 0.0
+
+
+#: What a grab gives, as far as drive_baseline reads it.
+_VIEW = type("View", (), {"frames": 30, "pixel_std": 0.1})()
+
+
+def _fast() -> BaselineSettings:
+    return BaselineSettings(speed=0.5, accel=2.0, settle=0.0)
+
+
+def test_the_baseline_grabs_a_view_at_each_stop_and_returns() -> None:
+    from wmr_hil.nodes.teach import drive_baseline
+
+    drive, grabbed = _FakeDrive(), []
+    views = drive_baseline(drive, _fast(), lambda at: grabbed.append(at) or _VIEW)  # type: ignore[arg-type]
+    assert [round(v.pose.x, 2) for v in views] == [-0.15, -0.3] and len(grabbed) == 2
+    assert all(abs(v.pose.y) < 0.01 for v in views)
+    origin = Pose2D(0.5, -0.2, 0.3)
+    back = relative_pose(origin, drive.pose)
+    assert math.hypot(back.x, back.y) <= _fast().stop_tolerance + 1e-3 and drive.sets[-1] == (0.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("drive", "message"),
+    [(_FakeDrive(stop_after=20), "odometry stopped"), (_FakeDrive(drift=0.4), "left the baseline")],
+)
+def test_the_baseline_stops_the_robot_and_fails_when_unsafe(drive: _FakeDrive, message: str) -> None:
+    from wmr_hil.errors import WmrError
+    from wmr_hil.nodes.teach import drive_baseline
+
+    with pytest.raises(WmrError, match=message):
+        drive_baseline(drive, _fast(), lambda at: _VIEW)  # type: ignore[arg-type]
+    assert drive.sets[-1] == (0.0, 0.0)  # stopped at once (BaselineDrive.close puts zero again after)
+
+
+def test_no_odometry_is_refused_without_moving(monkeypatch: pytest.MonkeyPatch) -> None:
+    import wmr_hil.nodes.teach as node
+
+    class Silent(_FakeDrive):
+        def odometry(self):
+            return None
+
+    monkeypatch.setattr(node, "ODOMETRY_WAIT", 0.2)
+    drive = Silent()
+    with pytest.raises(ConfigError, match="no-baseline"):
+        node.drive_baseline(drive, _fast(), lambda at: _VIEW)  # type: ignore[arg-type]
+    assert all(s == (0.0, 0.0) for s in drive.sets)

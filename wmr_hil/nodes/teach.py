@@ -503,8 +503,8 @@ def drive_baseline(
     while (first := drive.odometry()) is None:
         if time.monotonic() > deadline:
             raise ConfigError(
-                f"teach: no odometry from the base in {ODOMETRY_WAIT:g} s (topic {topics.odometry('<robot>')}): "
-                "start wmr-hil base, or teach with --no-baseline"
+                f"teach: no odometry from the base in {ODOMETRY_WAIT:g} s: start wmr-hil base (and its router), "
+                "or teach with --no-baseline"
             )
         time.sleep(0.05)
     msg, _ = first
@@ -537,6 +537,21 @@ def drive_baseline(
                 return
             time.sleep(period)
 
+    try:
+        return _stops(drive, settings, grab, drive_to, measured)
+    except BaseException:
+        drive.set(0.0, 0.0)  # stop at once (close puts zero again and gives the role back)
+        raise
+
+
+def _stops(
+    drive: BaselineDrive,
+    settings: BaselineSettings,
+    grab: Callable[[Pose2D], TeachFile],
+    drive_to: Callable[[float], None],
+    measured: Callable[[], tuple[Pose2D, Odometry]],
+) -> list[StopView]:
+    """``drive_baseline``'s stops: drive to each, stand, grab; then back to the goal."""
     views = []
     for stop_x in settings.stops:
         drive_to(stop_x)
