@@ -161,3 +161,31 @@ def test_check_level_on_a_charuco_board_uses_the_corners_every_view_saw(tmp_path
     assert [len(v.object_points) for v in common] == [24, 24]
     np.testing.assert_array_equal(common[0].object_points, common[1].object_points)
     np.testing.assert_array_equal(common[0].image_points, common[1].image_points)
+
+
+def test_views_that_are_not_planar_motion_are_refused(drive, tmp_path, capsys):
+    from wmr_hil.sim_backends.planar_textures import chessboard_texture
+
+    from tests.vision.test_calibration import _rendered
+
+    # Hand-held calibration views: the board seen from anywhere, not from a robot on a floor.
+    texture = chessboard_texture(9, 7, square_px=25, margin_px=25, texel_m=0.001)
+    for k, image in enumerate(_rendered(texture, 8)):
+        cv2.imwrite(str(tmp_path / f"view{k:02d}.png"), image)
+    config = tmp_path / "robot.toml"
+    config.write_text("[camera]\nfx = 610.0\nfy = 604.0\ncx = 331.0\ncy = 236.0\n")
+    args = ["--check-level", "--images", str(tmp_path), "--cols", "9", "--rows", "7", "--square", "0.025"]
+    assert main([*args, "--config", str(config)]) == 1
+    assert "planar motion" in capsys.readouterr().err  # the residual, or the iteration leaving the model
+    # The odometry's rows swapped against their images: the views and the odometry disagree.
+    rows = (drive / "odometry.csv").read_text().splitlines()
+    names = [r.split(",")[0] for r in rows[1:]]
+    swapped = [rows[0]] + [",".join([names[-1 - k], *r.split(",")[1:]]) for k, r in enumerate(rows[1:])]
+    (drive / "swapped.csv").write_text("\n".join(swapped) + "\n")
+    mount_config = tmp_path / "mount.toml"
+    mount_config.write_text(CONFIG)
+    argv = ["--mount", "--odometry", str(drive / "swapped.csv"), *BOARD_ARGS, "--config", str(mount_config)]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "odometry" in err and ("disagree" in err or "fit no mount" in err)  # the RMS, or no mount at all
+    assert "forward" not in tomllib.loads(mount_config.read_text())["mount"]  # nothing written

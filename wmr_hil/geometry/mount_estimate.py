@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from wmr_hil.errors import GeometryError
+from wmr_hil.errors import ConfigError, GeometryError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels, normalized_from_pixels, pixels_from_m
 from wmr_hil.geometry.decomposition import decomposition_with_normal
 from wmr_hil.geometry.frames import C_PAPER_FROM_OPENCV
@@ -173,6 +173,18 @@ class _GaussNewton(NamedTuple):
     dof: int
 
 
+def _step(JtJ: NDArray[np.float64], J: NDArray[np.float64], r: NDArray[np.float64], what: str) -> NDArray[np.float64]:
+    """The Gauss-Newton step solving J^T J dp = -J^T r; GeometryError when it is not finite (the views are
+    so far from the model that the iteration left it: not planar motion, or a mismatched view)."""
+    try:
+        dp = np.linalg.solve(JtJ, -J.T @ r)
+    except np.linalg.LinAlgError as err:
+        raise GeometryError(f"the views do not fit the model of {what} ({err}): not planar motion?") from err
+    if not np.isfinite(dp).all():
+        raise GeometryError(f"the views do not fit the model of {what} (the iteration diverged): not planar motion?")
+    return dp
+
+
 def _gauss_newton(
     residuals: Callable[[NDArray[np.float64]], NDArray[np.float64]],
     start: NDArray[np.float64],
@@ -200,7 +212,7 @@ def _gauss_newton(
             JtJ / np.outer(scale, scale)
         ) > ILL_CONDITIONED:
             raise GeometryError(f"the views do not determine {what} (J^T J singular): see docs/mount.md (E6)")
-        dp = np.linalg.solve(JtJ, -J.T @ r)
+        dp = _step(JtJ, J, r, what)
         p += dp
         if np.all(np.abs(dp) < 1e-3 * steps):
             break
@@ -359,7 +371,7 @@ def level_tilt_from_views(
             or np.linalg.cond(JtJ / np.outer(scale, scale)) > ILL_CONDITIONED
         ):
             raise GeometryError(f"the views do not determine {_tilt_name(roll)} (J^T J singular): docs/mount.md (E6)")
-        dp = np.linalg.solve(JtJ, -J.T @ r)
+        dp = _step(JtJ, J, r, _tilt_name(roll))
         tilt[:T] += dp[:T]
         ref = ref + dp[T : T + 2 * N].reshape(N, 2)
         G = G + dp[T + 2 * N :].reshape(K, 6)
@@ -462,7 +474,18 @@ def mount_from_motion_closed_form(sightings: Sequence[BoardSighting], intrinsics
             "the motion does not separate the yaw from the offset: drive a straight segment as well as a turn"
         )
     cos_yaw, sin_yaw, c_x, c_y = np.linalg.lstsq(A, np.asarray(rhs), rcond=None)[0]
-    return Mount(forward=float(c_x), left=float(c_y), up=up, yaw=math.atan2(sin_yaw, cos_yaw), pitch=pitch, roll=roll)
+    return _fitted_mount(float(c_x), float(c_y), up, math.atan2(sin_yaw, cos_yaw), pitch, roll)
+
+
+def _fitted_mount(forward: float, left: float, up: float, yaw: float, pitch: float, roll: float) -> Mount:
+    """The Mount of fitted values; GeometryError (not the config's error) for one no mount can be: a
+    camera turned past 90 deg, or not finite, says the views and the odometry do not belong together."""
+    try:
+        return Mount(forward=forward, left=left, up=up, yaw=yaw, pitch=pitch, roll=roll)
+    except ConfigError as err:
+        raise GeometryError(
+            f"the views and the odometry fit no mount ({err}): are the odometry's rows those of their images?"
+        ) from err
 
 
 def board_pixels_from_motion(
@@ -508,7 +531,7 @@ def mount_from_motion(sightings: Sequence[BoardSighting], intrinsics: Intrinsics
 
     def unpack(p: NDArray[np.float64]) -> tuple[Mount, NDArray[np.float64], NDArray[np.float64]]:
         yaw, pitch, roll, forward, left = (float(v) for v in p[:5])
-        mount = Mount(forward=forward, left=left, up=up, yaw=yaw, pitch=pitch, roll=roll)
+        mount = _fitted_mount(forward, left, up, yaw, pitch, roll)
         return mount, _rotvec_matrix(p[5:8]), p[8:11]
 
     def residuals(p: NDArray[np.float64]) -> NDArray[np.float64]:

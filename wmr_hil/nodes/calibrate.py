@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmr_hil.config import dump_toml, intrinsics_from_config, load_toml, mount_from_config
-from wmr_hil.errors import ConfigError, DeviceError, WmrError
+from wmr_hil.errors import CalibrationError, ConfigError, DeviceError, WmrError
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
 from wmr_hil.geometry.mount_estimate import (
     BoardSighting,
@@ -294,6 +294,9 @@ def _config(path: str | None, what: str) -> dict[str, Any]:
     return load_toml(path)
 
 
+#: Residual noise (px) above which --check-level's views are not of planar motion, or --mount's views
+#: and odometry disagree: a detector's noise is a few tenths of a pixel.
+MAX_RESIDUAL_PX = 2.0
 #: Most views a recording's check keeps (``views_with``): the bundle's size grows with them.
 RECORDING_MAX_VIEWS = 60
 
@@ -358,6 +361,12 @@ def _run_check_level(
         tilt = check_level([v for _, v in found], intrinsics)
         what = f"board found in {len(found)} of {n} images, {tilt.views} views against the first"
     mount = mount_from_config(data)
+    if not tilt.rms_residual * intrinsics.fy <= MAX_RESIDUAL_PX:
+        raise CalibrationError(
+            f"level check: {what}: the views leave {tilt.rms_residual * intrinsics.fy:.1f} px of residual, not the "
+            f"few tenths of planar motion (above {MAX_RESIDUAL_PX} px): were they taken by the robot driving on a "
+            "flat floor, with the board fixed?"
+        )
     print(f"level check: {what}")
     print(
         f"effective pitch {math.degrees(tilt.pitch):.3f} +- {math.degrees(tilt.pitch_std):.3f} deg, roll "
@@ -390,6 +399,11 @@ def _run_mount(args: argparse.Namespace, board: BoardSpec) -> None:
         view = upright_view(view, board)
         sightings.append(BoardSighting(view.object_points, view.image_points, x, y, theta))
     fit = mount_from_motion(sightings, intrinsics, up=up)
+    if not fit.rms_px <= MAX_RESIDUAL_PX:
+        raise CalibrationError(
+            f"the views and the odometry disagree by {fit.rms_px:.1f} px RMS (above {MAX_RESIDUAL_PX} px): a wheel "
+            "slipping, the board moved, or the CSV's rows not matching their images"
+        )
     m = fit.mount
     print(f"mount from {fit.views} views (the board found in {fit.views} of {len(rows)}), RMS {fit.rms_px:.3f} px")
     print(
