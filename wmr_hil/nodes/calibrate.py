@@ -72,6 +72,11 @@ from wmr_hil.vision.calibration import (
 log = logging.getLogger(__name__)
 
 _TABLE_HEADER = re.compile(r"^\s*\[\s*([^\]\s]+)\s*\]\s*(#.*)?$")
+#: Residual noise (px) above which --check-level's views are not of planar motion, or --mount's views
+#: and odometry disagree: a detector's noise is a few tenths of a pixel.
+MAX_RESIDUAL_PX = 2.0
+#: Most views a check keeps (``views_with``): the bundle's size grows with them.
+MAX_VIEWS = 60
 
 
 def image_files(patterns: list[str]) -> list[Path]:
@@ -243,14 +248,19 @@ def _common_points(views: list[View]) -> list[View]:
 
 
 def check_level(views: list[View], intrinsics: Intrinsics) -> LevelTilt:
-    """The effective tilt (E3-E6) of views of the board against the first one (at least 4 points in all)."""
+    """The effective tilt (E3-E6) of views of the board against the first one (at least 4 points in all),
+    the others thinned to distinct views by ``views_with`` (at most MAX_VIEWS: a video's every frame
+    would make the bundle of E5 large and add little)."""
     if len(views) < 3:
         raise ConfigError(f"the board was found in {len(views)} views: --check-level needs at least 3")
     views = _common_points(views)
     if views[0].object_points.shape[0] < 4:
         raise ConfigError("fewer than 4 board points are seen in every view: keep the board in view")
     m = [m_from_pixels(v.image_points, intrinsics) for v in views]
-    return level_tilt_from_views(m[1:], m[0])
+    kept: tuple[NDArray[np.float64], ...] = ()
+    for view in m[1:]:
+        kept = views_with(kept, view, max_views=MAX_VIEWS)
+    return level_tilt_from_views(list(kept), m[0])
 
 
 def read_odometry(path: Path) -> list[tuple[Path, float, float, float]]:
@@ -294,13 +304,6 @@ def _config(path: str | None, what: str) -> dict[str, Any]:
     return load_toml(path)
 
 
-#: Residual noise (px) above which --check-level's views are not of planar motion, or --mount's views
-#: and odometry disagree: a detector's noise is a few tenths of a pixel.
-MAX_RESIDUAL_PX = 2.0
-#: Most views a recording's check keeps (``views_with``): the bundle's size grows with them.
-RECORDING_MAX_VIEWS = 60
-
-
 def level_views_from_tracks(teach: TeachFile, tracks: Iterable[PointTracks]) -> tuple[list[NDArray[np.float64]], int]:
     """The normalized points (the teach file's order and intrinsics) of the recorded frames that saw
     every taught point, thinned to distinct views by ``views_with``, and the number of such frames."""
@@ -312,7 +315,7 @@ def level_views_from_tracks(teach: TeachFile, tracks: Iterable[PointTracks]) -> 
             continue
         complete += 1
         uv = np.asarray(frame.uv, dtype=float)[[index[i] for i in teach.ids]]
-        kept = views_with(kept, m_from_pixels(uv, teach.intrinsics), max_views=RECORDING_MAX_VIEWS)
+        kept = views_with(kept, m_from_pixels(uv, teach.intrinsics), max_views=MAX_VIEWS)
     return list(kept), complete
 
 
