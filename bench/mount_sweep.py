@@ -8,6 +8,7 @@ the method's, not an empty first image.
 
     .venv/bin/python -m bench.mount_sweep mounts [--n 6] [--conditions ideal,noisy] [--laws polar_fov]
     .venv/bin/python -m bench.mount_sweep errors [--n 6] [--conditions ideal,noisy] [--exact-focal]
+    .venv/bin/python -m bench.mount_sweep fang
 
 ``mounts``: the centred camera (the paper's), issue 20's realistic mount known (believed = true) with cy
 1 px off, and the same mount believed centred (not known). ``errors``: the realistic mount known, with
@@ -117,9 +118,39 @@ def _run(label: str, cases: list[sweep.SweepCase]) -> str:
     return line
 
 
+#: near-axial starts, where the paper's law keeps the target in view with a centred camera
+FANG_STARTS = ((-1.2, 0.0, 0.0), (-1.5, 0.05, 0.0), (-1.0, -0.05, 0.05), (-0.8, 0.1, -0.05), (-1.6, -0.1, 0.0))
+
+
+def fang_table() -> int:
+    """``fang2002`` (30 s, ideal, the default wall) from FANG_STARTS: the centred camera, the realistic
+    mount with its offset accounted for, and the same with the laws taking the camera as the unicycle."""
+    from wmr_hil.closed_loop.scenario import default_scenario_dict, scenario_from_dict
+    from wmr_hil.closed_loop.simulate import run_closed_loop, summary
+
+    print("| start (x, y, theta) | centred camera | realistic mount, offset accounted | offset not accounted |")
+    print("|---|---|---|---|")
+    for start in FANG_STARTS:
+        cells = []
+        for believed in (None, REALISTIC, {**REALISTIC, "forward": 0.0}):
+            data = default_scenario_dict()
+            data["start"] = dict(zip(("x", "y", "theta"), start, strict=True))
+            data["controller"] = {"law": "fang2002"}
+            data["sim"] = {"duration": 30.0, "control_period": sweep.SWEEP_PERIOD}
+            if believed is not None:
+                data["mount"] = dict(believed)
+                data["sim"]["true_mount"] = dict(REALISTIC)
+            s = summary(run_closed_loop(scenario_from_dict(data)))
+            cells.append(
+                f"{s['e_t_norm'] * 1000:.1f} mm, {abs(s['e_o']) * 57.29577951308232:.2f} deg, {s['end_reason']}"
+            )
+        print(f"| ({start[0]:g}, {start[1]:g}, {start[2]:g}) | " + " | ".join(cells) + " |", flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("table", choices=("mounts", "errors"))
+    p.add_argument("table", choices=("mounts", "errors", "fang"))
     p.add_argument("--n", type=int, default=6)
     p.add_argument("--laws", default="polar_fov")
     p.add_argument("--targets", default=",".join(sweep.TARGETS))
@@ -132,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     common["exact_focal"] = args.exact_focal
     focal = ", focal length exact" if args.exact_focal else ""
     print(f"laws {laws}, targets {targets}, conditions {conditions}{focal}, n {args.n}, seeds {args.seeds}\n")
+    if args.table == "fang":
+        return fang_table()
     print(HEADER)
     if args.table == "mounts":
         for cond in conditions:
