@@ -469,3 +469,21 @@ def test_the_law_reports_its_estimate_std_to_the_servo() -> None:
     later = PolarFovLaw()
     _standing_at_goal(later, 0.035, 300)
     assert law_estimate_std(later) < early
+
+
+@pytest.mark.parametrize(
+    "case_id",
+    ["tune/polar_fov/wall/fx900/ideal/0", "tune/polar_fov/three/fx900/ideal/2", "tune/polar_fov/yawed35/fx900/ideal/1"],
+)
+def test_narrow_camera_starts_the_envelope_stopped_now_converge_without_backing_away(case_id: str) -> None:
+    # Through the whole servo (taught n*, envelope): REPOSITION backed out 0.2-0.3 m past the start on
+    # fx 900 and the envelope's 0.15 d* distance check stopped these runs; its band keeps the robot
+    # within the start's distance plus reposition_reach, and the line fits after a cusp in and out.
+    from wmr_hil.closed_loop.sweep import case_by_id
+
+    case = case_by_id(case_id)
+    res = run_closed_loop(scenario_from_dict(case.scenario))
+    s = summary(res)
+    assert s["end_reason"] == "converged" and not s["false_convergence"] and s["target_visible"]
+    reach = PolarFovGains().reposition_reach
+    assert float(np.max(np.hypot(res.trace.x, res.trace.y))) <= s["start_distance"] + reach
