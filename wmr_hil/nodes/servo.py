@@ -1,6 +1,7 @@
 """``wmr-hil servo``: point tracks + the taught desired image -> velocity commands and servo state.
 
-Each PointTracks message is decoded, validated, turned into normalized points (eq. 4) and handed to
+Each PointTracks message is decoded, validated, turned into normalized points (eq. 4) as the [mount]'s
+virtual level camera sees them (``level_points``, docs/mount.md; the default mount: as before) and handed to
 ``VisualServo``; the command and the state are published at once from the subscriber callback, so a
 frame's answer leaves within one hop. Every frame is answered in order by default (``replay --check``
 and a replay at full speed need that); with [servo] ``newest_only`` the tracks wait in a ring of two
