@@ -203,3 +203,22 @@ def test_the_run_summary_reports_the_taught_normal_and_its_error():
     assert taught["error_deg"] < 1e-3 and taught["held"] and taught["std_deg"] >= 0.5
     untaught = dataclasses.replace(sc, sim=dataclasses.replace(sc.sim, teach_baseline=0.0))
     assert summary(run_closed_loop(untaught))["taught_normal"] is None
+
+
+def test_the_motion_fit_takes_the_heading_from_the_views_not_the_odometry():
+    # The odometry's heading is its weak part (slip turns a differential base by ~0.005 rad over a
+    # teach leg: 3 px of image shift at f = 600, which no plane explains): each view's heading and
+    # sideways offset are fitted about the odometry's. Views from a 35 deg wall with the odometry's
+    # heading 0.005-0.01 rad off: the normal stays within 0.1 deg.
+    from wmr_hil.geometry.baseline_normal import normal_from_motion
+
+    n_star = normal(math.radians(35.0), 0.0)
+    rng = np.random.default_rng(4)
+    while True:
+        points = plane_points(rng, n_star, 2.0, 5, half_size=0.3)
+        scenes = [Scene(n_star, 2.0, points, -b, 0.0, 0.0) for b in (0.15, 0.3)]
+        if all(well_placed(s) for s in scenes):
+            break
+    views = [BaselineView(s.m, s.x, 0.002, turn) for s, turn in zip(scenes, (0.005, -0.01), strict=True)]
+    taught = normal_from_motion(scenes[0].m_star, views, point_std=0.0)
+    assert _angle_deg(taught.n_star, n_star) < 0.1

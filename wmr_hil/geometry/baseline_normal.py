@@ -214,44 +214,82 @@ def predicted_views(
     return out
 
 
+#: rad and m: the odometry's heading and sideways error over a teach baseline (the slip of a 0.15-0.3 m
+#: leg turns a differential base by about 0.005 rad: ``kinematics.odometry``'s model): the fit frees each
+#: view's heading and sideways offset about the odometry's by these (a heading error of 0.005 rad
+#: shifts the image 3 px at f = 600, beyond what any plane explains), keeping its distance, the scale.
+ODOMETRY_HEADING_STD = 0.01
+ODOMETRY_LATERAL_STD = 0.01
+
+
 def _motion_residuals(
-    params: NDArray[np.float64], observed: NDArray[np.float64], poses: Sequence[tuple[float, float, float]]
+    params: NDArray[np.float64],
+    observed: NDArray[np.float64],
+    odometry: NDArray[np.float64],
+    prior_weight: tuple[float, float],
 ) -> NDArray[np.float64]:
-    """Observed minus predicted [y, z] of the taught view (row 0 of observed) and the views."""
-    n = observed.shape[1]
-    w, m_star_yz = params[:3], params[3:].reshape(n, 2)
+    """Observed minus predicted [y, z] of the taught view (row 0 of observed) and the views, then the
+    views' headings and sideways offsets against the odometry's (x, y, theta rows), weighted."""
+    n, k = observed.shape[1], odometry.shape[0]
+    w, m_star_yz = params[:3], params[3 : 3 + 2 * n].reshape(n, 2)
+    free = params[3 + 2 * n :].reshape(k, 2)  # (theta, y) per view
+    poses = [(float(x), float(y), float(theta)) for x, (theta, y) in zip(odometry[:, 0], free, strict=True)]
     predicted = np.concatenate([m_star_yz[None], predicted_views(w, m_star_yz, poses)])
-    return (observed - predicted).ravel()
+    prior = np.concatenate(
+        [(free[:, 0] - odometry[:, 2]) * prior_weight[0], (free[:, 1] - odometry[:, 1]) * prior_weight[1]]
+    )
+    return np.concatenate([(observed - predicted).ravel(), prior])
 
 
 def fit_plane_to_motion(
-    m_star: ArrayLike, views: Sequence[BaselineView], w0: ArrayLike
+    m_star: ArrayLike, views: Sequence[BaselineView], w0: ArrayLike, point_std: float = 0.0
 ) -> MotionFit:
-    """Gauss-Newton from w0 for w = n*/d* and the taught points (module docstring), a forward-difference
-    Jacobian (3 + 2N parameters: teach time, not a hot path)."""
+    """Gauss-Newton from w0 for w = n*/d*, the taught points and each view's heading and sideways offset
+    (about the odometry's: ODOMETRY_HEADING_STD, ODOMETRY_LATERAL_STD, weighed against the points'
+    noise point_std), a forward-difference Jacobian (3 + 2N + 2K parameters: teach time, not a hot
+    path)."""
+
     def yz(m: ArrayLike) -> NDArray[np.float64]:
         a = np.asarray(m, dtype=float).reshape(-1, 3)
         return a[:, 1:] / a[:, :1]
 
     observed = np.stack([yz(m_star), *(yz(v.m) for v in views)])
-    poses = [(v.x, v.y, v.theta) for v in views]
-    params = np.concatenate([np.asarray(w0, dtype=float), observed[0].ravel()])
-    r = _motion_residuals(params, observed, poses)
+    odometry = np.array([[v.x, v.y, v.theta] for v in views], dtype=float).reshape(-1, 3)
+    params = np.concatenate([np.asarray(w0, dtype=float), observed[0].ravel(), odometry[:, [2, 1]].ravel()])
+    n = observed.shape[1]
+    sigma = max(point_std, 1e-9)
+    # Noise-free (point_std 0) the odometry's weight is set again from the residual the views show, so
+    # that the covariance weighs it as the data do.
+    for _ in range(1 if point_std > 0.0 else 2):
+        weight = (sigma / ODOMETRY_HEADING_STD, sigma / ODOMETRY_LATERAL_STD)
+        params, r, jac = _gauss_newton(params, observed, odometry, weight)
+        rms = float(np.sqrt(np.mean(r[: observed.size] ** 2)))
+        sigma = max(point_std, rms, 1e-9)
+    cov = np.linalg.pinv(jac.T @ jac)
+    return MotionFit(params[:3], params[3 : 3 + 2 * n].reshape(n, 2), rms, cov[:3, :3])
+
+
+def _gauss_newton(
+    params: NDArray[np.float64],
+    observed: NDArray[np.float64],
+    odometry: NDArray[np.float64],
+    weight: tuple[float, float],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """``fit_plane_to_motion``'s iterations: the parameters, residuals and Jacobian at the end."""
+    r = _motion_residuals(params, observed, odometry, weight)
     jac = np.empty((r.size, params.size))
     for _ in range(MOTION_ITERATIONS):
         for j in range(params.size):
             step = 1e-7 * max(1.0, abs(params[j]))
             shifted = params.copy()
             shifted[j] += step
-            jac[:, j] = -(_motion_residuals(shifted, observed, poses) - r) / step
+            jac[:, j] = -(_motion_residuals(shifted, observed, odometry, weight) - r) / step
         delta = np.linalg.lstsq(jac, r, rcond=None)[0]
         params = params + delta
-        r = _motion_residuals(params, observed, poses)
+        r = _motion_residuals(params, observed, odometry, weight)
         if float(np.abs(delta).max()) < 1e-12:
             break
-    cov = np.linalg.pinv(jac.T @ jac)
-    n = observed.shape[1]
-    return MotionFit(params[:3], params[3:].reshape(n, 2), float(np.sqrt(np.mean(r * r))), cov[:3, :3])
+    return params, r, jac
 
 
 def normal_from_motion(
@@ -293,7 +331,7 @@ def normal_from_motion(
     fits = []
     for w0 in starts:
         try:
-            fit = fit_plane_to_motion(m_star, views, w0)
+            fit = fit_plane_to_motion(m_star, views, w0, point_std)
         except np.linalg.LinAlgError:
             continue
         if np.all(np.isfinite(fit.w)):
