@@ -160,3 +160,16 @@ def test_true_mount_defaults_to_the_believed_one_key_by_key_and_cy_error_moves_t
     assert scenario.true_mount.forward == scenario.mount.forward == 0.25
     assert scenario.believed_camera.cy == scenario.camera.cy + 1.0
     assert scenario.believed_camera.fx == scenario.camera.fx
+
+
+def test_the_demo_tells_the_servo_the_believed_mount_and_the_sim_camera_the_true_one(tmp_path) -> None:
+    from wmr_hil.nodes.demo import process_config
+
+    data = {**default_scenario_dict(), "mount": REALISTIC, "sim": {"true_mount": {"pitch": 16.0}}}
+    doc = process_config(data, scenario_from_dict(data), tmp_path, "wmr1", "tcp/127.0.0.1:7447")
+    assert doc["mount"] == pytest.approx({"left": 0.0, **REALISTIC})
+    assert doc["grabber"]["sim"]["mount"] == pytest.approx([0.25, 0.0, 0.5, 1.0, 16.0, 1.0])
+    assert doc["grabber"]["teach_file"] == str(tmp_path / "teach.json")
+    plain = default_scenario_dict()
+    doc = process_config(plain, scenario_from_dict(plain), tmp_path, "wmr1", "tcp/127.0.0.1:7447")
+    assert "mount" not in doc and "sim" not in doc["grabber"] and "teach_file" not in doc["grabber"]

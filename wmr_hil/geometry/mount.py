@@ -178,3 +178,9 @@ def camera_points_from_robot(points_robot: ArrayLike, mount: Mount) -> NDArray[n
     if mount.is_paper:
         return p.copy()
     return (p - mount.offset) @ rotation_robot_from_camera(mount)
+
+
+def mount_table(mount: Mount) -> dict[str, float]:
+    """The [mount] table of ``mount`` (its keys, angles in degrees): what a process config holds."""
+    settings = MountSettings.of(mount)
+    return {name: getattr(settings, name) for name in ("forward", "left", "up", "yaw", "pitch", "roll")}

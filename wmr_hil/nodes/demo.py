@@ -47,6 +47,7 @@ from wmr_hil.closed_loop.simulate import project_target, teach_in_sim
 from wmr_hil.config import dump_toml, load_toml, section
 from wmr_hil.drivers.base_driver import PROTOCOLS, base_config
 from wmr_hil.errors import ConfigError
+from wmr_hil.geometry.mount import mount_table
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.launch.monitor import Monitor, ProgressLine, open_monitor_session, wait_for_sample
 from wmr_hil.launch.summary import (
@@ -152,12 +153,17 @@ def process_config(data: dict[str, Any], scenario: Scenario, run_dir: Path, robo
     }
     if "view" in data:  # the live view's [view] (its port), only where the scenario has one
         doc["view"] = dict(data["view"])
+    if not (scenario.mount.is_paper and scenario.true_mount.is_paper):  # docs/mount.md: believed and true
+        doc["mount"] = mount_table(scenario.mount)
+        sim = {**doc["grabber"].get("sim", {}), "mount": list(mount_table(scenario.true_mount).values())}
+        # the dots identified against the taught image (the mounted camera's), not [target] seen from F*
+        doc["grabber"] = {"teach_file": str(run_dir / "teach.json"), **doc["grabber"], "sim": sim}
     return doc
 
 
 def write_teach_from_scenario(scenario: Scenario, path: Path) -> TeachFile:
     """The desired image: the target's exact projection from the goal F* (as ``teach --from-scenario``)."""
-    img = project_target(scenario.target_points, Pose2D(0.0, 0.0, 0.0), scenario.camera)
+    img = project_target(scenario.target_points, Pose2D(0.0, 0.0, 0.0), scenario.camera, mount=scenario.true_mount)
     if not img.visible.all():
         raise ConfigError("the target is not entirely in view from the goal pose: nothing to teach")
     # n* as the simulator's teach measures it (its baseline's views at the odometry's poses), as
