@@ -59,6 +59,7 @@ from numpy.typing import NDArray
 from wmr_hil.config import section
 from wmr_hil.errors import ConfigError, DeviceError, LifecycleError
 from wmr_hil.geometry.camera import Intrinsics
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.lifecycle import HardwarePart
 
@@ -88,6 +89,7 @@ MOVED_KEYS: dict[str, tuple[str, ...]] = {
     "noise": ("sim",),
     "supersample": ("sim",),
     "seed": ("sim",),
+    "mount": ("sim",),  # never in the old table, but [grabber] mount is the simulated camera's: say where
 }
 
 #: [grabber] target kinds, and the default dictionary of each marker kind.
@@ -167,11 +169,14 @@ SHARED_KEYS = frozenset(f.name for f in dataclasses.fields(GrabberSettings))
 
 @dataclass(frozen=True)
 class CameraScene:
-    """What a simulated camera needs of the world: the camera, the target's dots in F*, the start pose."""
+    """What a simulated camera needs of the world: the camera, the target's dots in F*, the start pose;
+    and the [mount] the camera process believes (its points are identified through its level camera,
+    ``wmr_hil.vision.level_camera``; the simulated camera renders from [grabber.sim] mount, the true one)."""
 
     intrinsics: Intrinsics
     points_star: NDArray[np.float64]
     start: Pose2D
+    mount: Mount = PAPER_MOUNT
 
 
 class Frame(NamedTuple):

@@ -16,6 +16,12 @@ on ``topics.image`` only while somebody subscribes (a matching listener), so it 
 With the ``sim`` backend the camera renders at the simulated base's TruePose (``topics.true_pose``),
 the newest one winning, and at [start] until the first arrives.
 
+A camera on a [mount] (docs/mount.md) pitched or rolled is not in planar motion, its virtual level
+camera is: the dots are identified, tracked and checked against the taught image through that level
+camera (``wmr_hil.vision.level_camera``), and the tracks go out in the camera's own pixels as ever
+(the servo levels them itself, ``nodes.servo.level_points``). Without a teach file the [target] is
+seen from F* through the mount.
+
 Exit status (``wmr_hil.nodes.process.exits_with``): 2 for a bad config or option, found before the
 camera opens; 1 for a failure while running (the camera cannot be opened, the router is gone).
 """
@@ -38,7 +44,7 @@ from numpy.typing import NDArray
 
 from wmr_hil import sdnotify, topics
 from wmr_hil.closed_loop.simulate import project_target
-from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
+from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, mount_from_config, section
 from wmr_hil.drivers.camera import (
     BACKENDS,
     TARGET_KINDS,
@@ -50,7 +56,8 @@ from wmr_hil.drivers.camera import (
     grabber_settings,
 )
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError
-from wmr_hil.geometry.camera import Intrinsics
+from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount, level_view
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import HealthLevel, ImageMsg, PointTracks, RejectCounter, TruePose
@@ -91,7 +98,7 @@ class _StartTable:
 
 
 def scene_from_config(data: dict[str, Any], need_target: bool = True) -> CameraScene:
-    """[camera] intrinsics, [target] points (F*, paper frame) and [start] of a config document."""
+    """[camera] intrinsics, [target] points (F*, paper frame), [start] and [mount] of a config document."""
     intrinsics = intrinsics_from_config(data)
     points = np.array(section(_TargetTable, data, "target").points, dtype=float).reshape(-1, 3)
     if need_target:
@@ -102,15 +109,16 @@ def scene_from_config(data: dict[str, Any], need_target: bool = True) -> CameraS
         except ValueError as err:
             raise ConfigError(f"[target] points: {err}") from err
     start = section(_StartTable, data, "start")
-    return CameraScene(intrinsics, points, Pose2D(start.x, start.y, start.theta))
+    return CameraScene(intrinsics, points, Pose2D(start.x, start.y, start.theta), mount_from_config(data))
 
 
 def nominal_image(
     scene: CameraScene, pose: Pose2D = GOAL, point_ids: tuple[int, ...] | None = None
 ) -> tuple[tuple[int, ...], NDArray[np.float64]]:
-    """Ids and exact pixels of the [target] points in view from ``pose``; ids are ``point_ids`` (one
-    per [target] row, ``GrabberSettings.target_point_ids``), by default the row indices."""
-    img = project_target(scene.points_star, pose, scene.intrinsics)
+    """Ids and exact pixels of the [target] points in view from ``pose`` (the robot's, the camera on
+    the scene's [mount]); ids are ``point_ids`` (one per [target] row, ``GrabberSettings.target_point_ids``),
+    by default the row indices."""
+    img = project_target(scene.points_star, pose, scene.intrinsics, mount=scene.mount)
     ids = point_ids if point_ids is not None else tuple(range(scene.points_star.shape[0]))
     return tuple(int(ids[i]) for i in np.flatnonzero(img.visible)), img.uv[img.visible]
 
@@ -126,16 +134,27 @@ def taught_image(settings: GrabberSettings, scene: CameraScene) -> tuple[ImagePo
 
 
 def build_pipeline(
-    settings: GrabberSettings, taught: ImagePoints, intrinsics: Intrinsics, outliers: bool = True
+    settings: GrabberSettings,
+    taught: ImagePoints,
+    intrinsics: Intrinsics,
+    outliers: bool = True,
+    mount: Mount = PAPER_MOUNT,
 ) -> TargetPipeline:
-    """The [grabber] target's detector, KLT every ``detect_every`` frames, and outlier rejection."""
+    """The [grabber] target's detector, KLT every ``detect_every`` frames, and outlier rejection, their
+    planar-motion model the [mount]'s level camera's (the scene's ``mount``; module docstring)."""
+    if not mount.is_level:  # a taught point the level camera cannot see is never identified
+        seen = set(level_view(taught.ids, m_from_pixels(taught.uv, intrinsics), mount).ids)
+        if len(seen) < len(taught):
+            log.warning("taught points %s have no image point in [mount]'s level camera: not tracked",
+                        sorted(set(taught.ids) - seen))  # fmt: skip
+            taught = taught.subset([i in seen for i in taught.ids])
     detector: TargetDetector
     if settings.target == "dots":
         if len(taught) < 4:
             raise ConfigError(f"only {len(taught)} dots are taught (or in view from F*): identification needs 4")
         tracking = TrackerSettings(gate_px=settings.gate_px, identify=IdentifySettings(tol_px=settings.tol_px))
         dots = DotDetectorSettings(threshold=settings.threshold)
-        detector = DotTargetDetector(dots, DotTracker(taught.ids, taught.uv, intrinsics, tracking))
+        detector = DotTargetDetector(dots, DotTracker(taught.ids, taught.uv, intrinsics, tracking, mount))
         # numba's kernel compiled (~4 s) or loaded from its cache (~0.3 s) now, before READY=1 arms the
         # watchdog and before the first frame; once per process
         t0 = time.monotonic()
@@ -145,7 +164,8 @@ def build_pipeline(
         aruco = ArucoSettings(settings.marker_dictionary, tuple(settings.marker_ids), settings.refine)
         detector = MarkerDetector(aruco)
     rejection = OutlierSettings(threshold_px=settings.outlier_px) if outliers and settings.outlier_px > 0 else None
-    return TargetPipeline(detector, KltSettings(detect_every=settings.detect_every), taught, intrinsics, rejection)
+    klt = KltSettings(detect_every=settings.detect_every)
+    return TargetPipeline(detector, klt, taught, intrinsics, rejection, mount)
 
 
 def tracks_message(points: ImagePoints, stamp_ns: int, seq: int, camera_id: int) -> PointTracks:
@@ -323,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
         prog="wmr-hil camera", description=__doc__.splitlines()[0], formatter_class=DefaultsFormatter
     )
     parser.add_argument(
-        "--config", help="TOML config ([robot], [zenoh], [camera], [target], [start], [grabber], [grabber.<backend>])"
+        "--config",
+        help="TOML config ([robot], [zenoh], [camera], [mount], [target], [start], [grabber], [grabber.<backend>])",
     )
     add_grabber_arguments(parser)
     parser.add_argument("--frames", type=int, default=0, help="stop after this many frames (0: run until stopped)")
@@ -341,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
         own = backend_settings(settings, data, overrides)  # [grabber.<backend>]: its keys checked first too
         scene = scene_from_config(data, need_target=not settings.teach_file)
         taught, intrinsics = taught_image(settings, scene)
-        pipeline = build_pipeline(settings, taught, intrinsics)
+        pipeline = build_pipeline(settings, taught, intrinsics, mount=scene.mount)
         camera = camera_backend(settings.backend).from_settings(settings, own, scene)
     process_name = "camera" if settings.camera == "cam0" else f"camera-{settings.camera}"
     latency_log = open(args.latency_log, "w") if args.latency_log else None  # noqa: SIM115

@@ -124,7 +124,7 @@ def check_recording(
         grabber = grabber_settings(data)
     scene = scene_from_config(data, need_target=not grabber.teach_file)
     taught, intrinsics = taught_image(grabber, scene)
-    pipeline = build_pipeline(grabber, taught, intrinsics)
+    pipeline = build_pipeline(grabber, taught, intrinsics, mount=scene.mount)
     setup = build_servo(data, teach_path)
     camera = setup.settings.camera
     tracks_key, image_key = f"/camera/{camera}/tracks", f"/camera/{camera}/image"

@@ -119,7 +119,7 @@ def build_parts(data: dict[str, Any], args: argparse.Namespace) -> RobotParts:
         host=section(HostSettings, data, "host"),
         zenoh=section(ZenohSettings, data, "zenoh"),
         grabber=grabber,
-        pipeline=camera.build_pipeline(grabber, taught, intrinsics),
+        pipeline=camera.build_pipeline(grabber, taught, intrinsics, mount=scene.mount),
         servo=servo.build_servo(data, args.servo_teach),
         base=drive.settings,
         camera=camera_from_config(grabber, data, scene, overrides),

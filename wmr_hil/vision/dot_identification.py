@@ -16,6 +16,13 @@ det H > 0 (det H = d/d*: the camera stays on the board's front side; a mirrored 
 H < 0). The best candidate is refitted to all its inliers by eqs. (15)-(17)'s least squares
 (``wmr_hil.geometry.homography``, m* prepared once per set of ids by ``TaughtTargets``).
 
+A camera on a [mount] pitched or rolled (docs/mount.md) is not in planar motion itself, its virtual
+level camera is (eq. M3): with ``mount`` given, m and m* above are the level camera's
+(``vision.level_camera``), so the model, the horizon band and the triangles' orientation hold again,
+while predictions are still compared with the detections in the mounted camera's pixels. Taught
+points the level camera cannot see (a ray behind it) are left out. The default mount is the
+paper's camera: identification as before.
+
 Limits: it needs calibrated intrinsics (the model lives in normalized coordinates) and at least 4
 visible points (3 always fit exactly). With only 4 points the fourth is the only check, so clutter
 near the board can, rarely, fit a wrong assignment within ``tol_px``: more dots make it robust. The
@@ -37,8 +44,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.errors import ConfigError, GeometryError
-from wmr_hil.geometry.camera import Intrinsics, m_from_pixels, pixels_from_m
+from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.homography import planar_homography_top_rows
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount
+from wmr_hil.vision.level_camera import level_m_from_pixels, pixels_from_level_m
 from wmr_hil.vision.outliers import TaughtTargets, taught_targets
 
 #: Candidate (basis triple, detection triple) pairs solved at most, the largest taught triangles first.
@@ -152,17 +161,24 @@ def identify_dots(
     taught_uv: ArrayLike,
     intrinsics: Intrinsics,
     settings: IdentifySettings | None = None,
+    mount: Mount = PAPER_MOUNT,
 ) -> Identification | None:
-    """Which detections (K, 2) are which taught points (N, 2); None when too few or ambiguous."""
+    """Which detections (K, 2) are which taught points (N, 2), both pixels of the camera on ``mount``
+    (fitted through its level camera, module docstring); None when too few or ambiguous."""
     s = settings or IdentifySettings()
     det_uv = np.asarray(det_uv, float).reshape(-1, 2)
     taught_uv = np.asarray(taught_uv, float).reshape(-1, 2)
+    taught_ids = tuple(taught_ids)
+    m_star = level_m_from_pixels(taught_uv, intrinsics, mount)
+    seen = np.isfinite(m_star).all(axis=1)
+    if not seen.all():  # no level image point: not a point of a target in front
+        taught_ids = tuple(i for i, k in zip(taught_ids, seen, strict=True) if k)
+        taught_uv, m_star = taught_uv[seen], m_star[seen]
     k_det = min(det_uv.shape[0], s.max_detections)
     if k_det < s.min_points or taught_uv.shape[0] < s.min_points:
         return None
     det_uv = det_uv[:k_det]
-    m_star = m_from_pixels(taught_uv, intrinsics)
-    m_det = m_from_pixels(det_uv, intrinsics)
+    m_det = level_m_from_pixels(det_uv, intrinsics, mount)  # NaN rows fail every test below
     bases = _basis_triples(m_star, s.basis_triples)
     perms = np.array(list(itertools.permutations(range(k_det), 3)), dtype=np.int64)  # (P, 3)
     if not bases or perms.size == 0:
@@ -186,7 +202,7 @@ def identify_dots(
         return None
     m_pred = m_pred[phys]
     c, n = m_pred.shape[:2]
-    pred_uv = pixels_from_m(m_pred.reshape(-1, 3), intrinsics).reshape(c, n, 2)
+    pred_uv = pixels_from_level_m(m_pred.reshape(-1, 3), intrinsics, mount).reshape(c, n, 2)
     dist = np.linalg.norm(pred_uv[:, :, None, :] - det_uv[None, None, :, :], axis=-1)  # (C, N, K)
     dist = np.where(np.isfinite(dist), dist, np.inf)
     nearest = dist.min(axis=2)
@@ -205,8 +221,8 @@ def identify_dots(
     if (rivals & (nearest_det != nearest_det[best]).any(axis=1)).any():
         return None
     assignment = assign_nearest(pred_uv[best], det_uv, s.tol_px)
-    targets = taught_targets(taught_ids, taught_uv, intrinsics)
-    return _refine(assignment, tuple(taught_ids), targets, m_star, m_det, det_uv, intrinsics, s)
+    targets = taught_targets(taught_ids, taught_uv, intrinsics, mount)
+    return _refine(assignment, taught_ids, targets, m_star, m_det, det_uv, intrinsics, s)
 
 
 def _refine(
@@ -234,7 +250,7 @@ def _refine(
         m_pred, ratio = predicted_points(h, m_star)
         if not physical(h, ratio):
             return None
-        pred_uv = pixels_from_m(m_pred, intrinsics)
+        pred_uv = pixels_from_level_m(m_pred, intrinsics, targets.mount)
         assignment = assign_nearest(pred_uv, det_uv, s.tol_px)
     sel = np.flatnonzero(assignment >= 0)
     if sel.size < s.min_points:

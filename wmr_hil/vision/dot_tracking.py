@@ -12,6 +12,9 @@ taught points, ~30-50 ms for 9). ``update_near`` takes one measurement per track
 ``dots_near`` at ``predict()``'s positions): ids cannot change there, so it only checks each
 against its gate and the planar-motion model of all of them (``tol_px``), and refuses the frame
 (None) for ``update`` to handle when one fails.
+
+The planar-motion model is the [mount]'s level camera's (``mount``; ``dot_identification``'s module
+docstring); gates, tracks and tolerances stay in the mounted camera's pixels.
 """
 
 from __future__ import annotations
@@ -24,9 +27,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.errors import ConfigError
-from wmr_hil.geometry.camera import Intrinsics, m_from_pixels, pixels_from_m
+from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.homography import TopRows
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount
 from wmr_hil.vision.dot_identification import IdentifySettings, assign_nearest, identify_dots, predicted_points
+from wmr_hil.vision.level_camera import level_m_from_pixels, pixels_from_level_m
 from wmr_hil.vision.outliers import taught_targets
 
 
@@ -76,6 +81,7 @@ class DotTracker:
         taught_uv: ArrayLike,
         intrinsics: Intrinsics,
         settings: TrackerSettings | None = None,
+        mount: Mount = PAPER_MOUNT,
     ) -> None:
         self.taught_ids = tuple(int(i) for i in taught_ids)
         self.taught_uv = np.asarray(taught_uv, float).reshape(-1, 2)
@@ -83,7 +89,10 @@ class DotTracker:
             raise ConfigError("tracker: taught ids and pixels differ in number")
         self.intrinsics = intrinsics
         self.settings = settings or TrackerSettings()
-        self._m_star = m_from_pixels(self.taught_uv, intrinsics)
+        self.mount = mount  # the model is its level camera's (module docstring)
+        self._m_star = level_m_from_pixels(self.taught_uv, intrinsics, mount)
+        if not np.isfinite(self._m_star).all():
+            raise ConfigError("tracker: a taught point has no image point in the [mount]'s level camera")
         self._m_star_rows = self._m_star.tolist()
         self._index = {i: k for k, i in enumerate(self.taught_ids)}
         # each track's pixel and last frame-to-frame motion, (u, v) in plain floats: for 4-16 tracks
@@ -94,7 +103,7 @@ class DotTracker:
         self._frame = 0
         self._failed: _FailedAttempt | None = None
         # m* prepared per set of tracked ids, shared with an outlier rejector of the same taught image
-        self._targets = taught_targets(self.taught_ids, self.taught_uv, intrinsics)
+        self._targets = taught_targets(self.taught_ids, self.taught_uv, intrinsics, mount)
 
     def reset(self) -> None:
         self._uv.clear()
@@ -176,7 +185,9 @@ class DotTracker:
         return n_det != failed.detections or self._frame - failed.frame >= self.settings.retry_frames
 
     def _identify(self, det_uv: NDArray[np.float64]) -> dict[int, int]:
-        found = identify_dots(det_uv, self.taught_ids, self.taught_uv, self.intrinsics, self.settings.identify)
+        found = identify_dots(
+            det_uv, self.taught_ids, self.taught_uv, self.intrinsics, self.settings.identify, self.mount
+        )
         if found is None:
             self._failed = _FailedAttempt(self._frame, det_uv.shape[0])
             return {}
@@ -200,7 +211,7 @@ class DotTracker:
         """Reject tracks that left the model, and re-identify missing ids among unmatched detections."""
         tol = self.settings.identify.tol_px
         matched = dict(matched)
-        m_det = m_from_pixels(det_uv, self.intrinsics)
+        m_det = level_m_from_pixels(det_uv, self.intrinsics, self.mount)
         while True:
             ids = tuple(matched)
             fit = self._targets.fit(ids, m_det[list(matched.values())])
@@ -215,7 +226,7 @@ class DotTracker:
         if not missing or len(matched) == det_uv.shape[0]:
             return matched, False
         m_pred, _ = predicted_points(np.array(fit.h), self._m_star[missing])
-        pred_uv = pixels_from_m(m_pred, self.intrinsics)
+        pred_uv = pixels_from_level_m(m_pred, self.intrinsics, self.mount)
         unmatched = np.ones(det_uv.shape[0], dtype=bool)
         unmatched[list(matched.values())] = False
         free = np.flatnonzero(unmatched)

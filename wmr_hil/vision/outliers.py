@@ -15,6 +15,11 @@ inliers (least squares) and the inliers recomputed once. A frame whose fit to al
 every point within half the threshold skips RANSAC (the common case: ~50x cheaper for 24 points).
 All minimal sets are tried when there are few points, else a seeded random sample (deterministic).
 
+A camera on a [mount] (docs/mount.md) is fitted as its virtual level camera sees the points, where the
+planar model holds again: m and m* are the level camera's (``vision.level_camera``), and each transfer
+error is still measured in the mounted camera's (undistorted) pixels. The default, level mount is the
+paper's camera, every result as before.
+
 ``model="projective"`` runs the same loop over the 8-dof homography (``homography_from_points_dlt``,
 4-point sets), for a camera whose motion is not quite planar (a tilted mount). It is weaker: among
 8 points it bends to absorb a 4 px displacement with every residual under 0.6 px, which the 6-dof
@@ -38,7 +43,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.errors import ConfigError, GeometryError, TooFewPointsError
-from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.homography import (
     PlanarTarget,
     TopRows,
@@ -49,6 +54,8 @@ from wmr_hil.geometry.homography import (
     planar_homography_top_rows,
     planar_target,
 )
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount
+from wmr_hil.vision.level_camera import level_m_from_pixels, undistorted_pixels_from_level_m
 from wmr_hil.vision.points import ImagePoints
 
 
@@ -88,10 +95,18 @@ def _undistorted_pixels(m: NDArray[np.float64], K: NDArray[np.float64]) -> NDArr
     return xy @ K[:2, :2].T + K[:2, 2]
 
 
-def _transfer_errors(H: NDArray[np.float64], m: NDArray[np.float64], m_star: NDArray[np.float64], K) -> NDArray:
+def _transfer_errors(
+    H: NDArray[np.float64], m: NDArray[np.float64], m_star: NDArray[np.float64], K, mount: Mount = PAPER_MOUNT
+) -> NDArray:
+    """|K (pi(H m_i*) - pi(m_i))| (N,) in the mounted camera's undistorted pixels, m and m* the level
+    camera's; inf for a point the model puts behind the camera."""
     pred = m_star @ H.T
     with np.errstate(divide="ignore", invalid="ignore"):
-        err = np.linalg.norm(_undistorted_pixels(pred, K) - _undistorted_pixels(m, K), axis=1)
+        if mount.is_level:
+            err = np.linalg.norm(_undistorted_pixels(pred, K) - _undistorted_pixels(m, K), axis=1)
+        else:
+            pred_uv = undistorted_pixels_from_level_m(pred / pred[:, :1], K, mount)
+            err = np.linalg.norm(pred_uv - undistorted_pixels_from_level_m(m, K, mount), axis=1)
     err[~np.isfinite(err) | (pred[:, 0] <= 0)] = np.inf
     return err
 
@@ -103,15 +118,22 @@ class PlanarFit(NamedTuple):
     errors_px: list[float]
 
 
-def planar_fit_errors(target: PlanarTarget, m: NDArray[np.float64], K: NDArray[np.float64]) -> PlanarFit:
+def planar_fit_errors(
+    target: PlanarTarget, m: NDArray[np.float64], K: NDArray[np.float64], mount: Mount = PAPER_MOUNT
+) -> PlanarFit:
     """Eqs. (15)-(17) fitted to the current points m (N, 3) against a prepared m* (``planar_target``),
     and each point's transfer error in undistorted pixels, |K (pi(H m_i*) - pi(m_i))| (inf for a
     point the fit puts behind the camera): what ``planar_inliers`` computes, in plain floats (for
-    3-16 points numpy's per-call overhead costs more than the arithmetic).
+    3-16 points numpy's per-call overhead costs more than the arithmetic). With a tilted ``mount``,
+    m and m* are its level camera's and the errors are in the mounted camera's pixels
+    (``_transfer_errors``, numpy: the level camera's rotation back is the cost).
 
     Raises what ``planar_homography_from_points`` raises for a degenerate set. Fang et al. 2002,
     eqs. (10), (15)-(17)."""
     h, _, _, a = planar_homography_top_rows(target, m)
+    if not mount.is_level:
+        errors = _transfer_errors(homography_from_top_rows(h), a, target.m_star, K, mount)
+        return PlanarFit(h, errors.tolist())
     h00, h01, h02, h10, h11, h12 = h
     fx, skew, fy = float(K[0, 0]), float(K[0, 1]), float(K[1, 1])
     errors = []
@@ -144,12 +166,20 @@ def _projective_fit(m: NDArray[np.float64], m_star: NDArray[np.float64]) -> NDAr
         return None
 
 
-def planar_inliers(m: ArrayLike, m_star: ArrayLike, intrinsics: Intrinsics, settings: OutlierSettings) -> InlierResult:
+def planar_inliers(
+    m: ArrayLike,
+    m_star: ArrayLike,
+    intrinsics: Intrinsics,
+    settings: OutlierSettings,
+    mount: Mount = PAPER_MOUNT,
+) -> InlierResult:
     """MSAC-RANSAC over the planar-motion homography (or a projective one) between matched points.
 
     Args:
-        m, m_star: current and desired paper normalized points (N, 3), rows matched.
+        m, m_star: current and desired paper normalized points (N, 3), rows matched: the ``mount``'s
+            level camera's (``vision.level_camera``; the default mount: the camera's own).
         intrinsics: the camera, for the pixel threshold (K only: the points are already undistorted).
+        mount: where the errors are measured: the mounted camera's pixels.
     Raises TooFewPointsError for fewer points than a minimal set (3 planar, 4 projective), or when no
     minimal set leaves 3 points (4) within the threshold.
     """
@@ -166,7 +196,7 @@ def planar_inliers(m: ArrayLike, m_star: ArrayLike, intrinsics: Intrinsics, sett
         H = fit(m, m_star)
         if H is None:
             raise TooFewPointsError(f"the {n} points are degenerate (collinear or at camera height)")
-        errors = _transfer_errors(H, m, m_star, K)
+        errors = _transfer_errors(H, m, m_star, K, mount)
         return InlierResult(np.ones(n, dtype=bool), H, errors, identifiable=False)
 
     # Fast path (the usual frame, no outlier): the fit to every point leaves each within half the
@@ -174,7 +204,7 @@ def planar_inliers(m: ArrayLike, m_star: ArrayLike, intrinsics: Intrinsics, sett
     # near its full displacement and sends the frame to RANSAC.
     H = fit(m, m_star)
     if H is not None:
-        errors = _transfer_errors(H, m, m_star, K)
+        errors = _transfer_errors(H, m, m_star, K, mount)
         if (errors <= 0.5 * settings.threshold_px).all():
             return InlierResult(np.ones(n, dtype=bool), H, errors, identifiable=True)
     samples = list(itertools.combinations(range(n), size))
@@ -187,7 +217,7 @@ def planar_inliers(m: ArrayLike, m_star: ArrayLike, intrinsics: Intrinsics, sett
         H = fit(m[list(sample)], m_star[list(sample)])
         if H is None:
             continue
-        err = _transfer_errors(H, m, m_star, K)
+        err = _transfer_errors(H, m, m_star, K, mount)
         cost = float(np.sum(np.minimum(err, settings.threshold_px) ** 2))
         if cost < best_cost:
             best_cost, best_mask = cost, err <= settings.threshold_px
@@ -196,29 +226,39 @@ def planar_inliers(m: ArrayLike, m_star: ArrayLike, intrinsics: Intrinsics, sett
         raise TooFewPointsError(
             f"no {size} of the {n} points agree on a {settings.model} homography within {settings.threshold_px} px"
         )
-    errors = _transfer_errors(H, m, m_star, K)
+    errors = _transfer_errors(H, m, m_star, K, mount)
     inliers = errors <= settings.threshold_px
     if inliers.sum() >= size:
         refit = fit(m[inliers], m_star[inliers])
         if refit is not None:
-            H, errors = refit, _transfer_errors(refit, m, m_star, K)
+            H, errors = refit, _transfer_errors(refit, m, m_star, K, mount)
             inliers = errors <= settings.threshold_px
     return InlierResult(inliers, H, errors, identifiable=True)
 
 
 def reject_outliers(
-    current: ImagePoints, desired: ImagePoints, intrinsics: Intrinsics, settings: OutlierSettings
+    current: ImagePoints,
+    desired: ImagePoints,
+    intrinsics: Intrinsics,
+    settings: OutlierSettings,
+    mount: Mount = PAPER_MOUNT,
 ) -> tuple[ImagePoints, InlierResult]:
     """The points of ``current`` that have a desired (taught) counterpart and agree with the
-    homography between the two views; the points without a counterpart are dropped too.
+    homography between the two views; the points without a counterpart are dropped too, and so are
+    those the ``mount``'s level camera cannot see (no level image point: never the taught target's).
 
-    ``desired`` holds the taught ids and pixels; both are in the same camera (``intrinsics``).
+    ``desired`` holds the taught ids and pixels; both are in the same camera (``intrinsics``, on
+    ``mount``), and the homography is its level camera's.
     """
     found, uv_star = desired.lookup(current.ids)
+    m = level_m_from_pixels(current.uv[found], intrinsics, mount)
+    m_star = level_m_from_pixels(uv_star[found], intrinsics, mount)
+    if not mount.is_level:
+        seen = np.isfinite(m).all(axis=1) & np.isfinite(m_star).all(axis=1)
+        found[np.flatnonzero(found)[~seen]] = False
+        m, m_star = m[seen], m_star[seen]
     matched = current.subset(found)
-    m = m_from_pixels(matched.uv, intrinsics)
-    m_star = m_from_pixels(uv_star[found], intrinsics)
-    result = planar_inliers(m, m_star, intrinsics, settings)
+    result = planar_inliers(m, m_star, intrinsics, settings, mount)
     return matched.subset(result.inliers), result
 
 
@@ -237,12 +277,18 @@ class TaughtTargets:
     taught image and camera, then share it, and ``fit_pixels`` fits a frame's points once for both."""
 
     def __init__(
-        self, ids: tuple[int, ...], uv_star: NDArray[np.float64], intrinsics: Intrinsics, max_size: int = 64
+        self,
+        ids: tuple[int, ...],
+        uv_star: NDArray[np.float64],
+        intrinsics: Intrinsics,
+        max_size: int = 64,
+        mount: Mount = PAPER_MOUNT,
     ) -> None:
         self.index = {i: k for k, i in enumerate(ids)}
         self.intrinsics = intrinsics
+        self.mount = mount
         self.K = intrinsics.K
-        self._m_star = m_from_pixels(uv_star, intrinsics)
+        self._m_star = level_m_from_pixels(uv_star, intrinsics, mount)
         self._max_size = max_size
         self._targets: dict[tuple[int, ...], PlanarTarget | None] = {}
         # the last fit_pixels call and its result, one tuple: a reader never pairs a key with the wrong fit
@@ -250,13 +296,14 @@ class TaughtTargets:
 
     def usable(self, ids: tuple[int, ...]) -> PlanarTarget | None:
         """m* of ``ids`` (all taught), prepared; None if they cannot fit eqs. (15)-(17) (collinear,
-        at camera height)."""
+        at camera height, or a point the mount's level camera cannot see)."""
         target = self._targets.get(ids, False)
         if target is False:
             if len(self._targets) >= self._max_size:
                 self._targets.clear()
+            m_star = self._m_star[[self.index[i] for i in ids]]
             try:
-                target = planar_target(self._m_star[[self.index[i] for i in ids]])
+                target = planar_target(m_star) if np.isfinite(m_star).all() else None
             except GeometryError:
                 target = None
             if target is not None and (target.unusable is not None or target.collinear is not None):
@@ -265,13 +312,14 @@ class TaughtTargets:
         return target
 
     def fit(self, ids: tuple[int, ...], m: NDArray[np.float64]) -> PlanarFit | None:
-        """``planar_fit_errors`` of the points m (rows in ``ids``' order) against m* of ``ids``; None
-        where those cannot fit (``usable``) or the fit is degenerate (GeometryError)."""
+        """``planar_fit_errors`` of the points m (rows in ``ids``' order; the mount's level camera's)
+        against m* of ``ids``; None where those cannot fit (``usable``) or the fit is degenerate
+        (GeometryError, also for a point the level camera cannot see: NaN)."""
         target = self.usable(ids)
         if target is None:
             return None
         try:
-            return planar_fit_errors(target, m, self.K)
+            return planar_fit_errors(target, m, self.K, self.mount)
         except GeometryError:
             return None
 
@@ -283,22 +331,26 @@ class TaughtTargets:
         last = self._last
         if last is not None and last.key == key:
             return last.fit
-        fit = self.fit(ids, m_from_pixels(uv, self.intrinsics))
+        fit = self.fit(ids, level_m_from_pixels(uv, self.intrinsics, self.mount))
         self._last = _LastFit(key, fit)
         return fit
 
 
-def taught_targets(ids: tuple[int, ...] | list[int], uv_star: ArrayLike, intrinsics: Intrinsics) -> TaughtTargets:
-    """The process's TaughtTargets of one taught image (ids, pixels) in one camera: the same instance
-    for the same inputs (at most 16 kept), so everything built from that image shares its prepared m*
-    and its last fit. Its results are pure functions of their inputs: sharing changes no output."""
+def taught_targets(
+    ids: tuple[int, ...] | list[int], uv_star: ArrayLike, intrinsics: Intrinsics, mount: Mount = PAPER_MOUNT
+) -> TaughtTargets:
+    """The process's TaughtTargets of one taught image (ids, pixels) in one camera on one mount: the
+    same instance for the same inputs (at most 16 kept), so everything built from that image shares
+    its prepared m* and its last fit. Its results are pure functions of their inputs: sharing changes
+    no output."""
     uv = np.ascontiguousarray(uv_star, dtype=np.float64).reshape(-1, 2)
-    return _taught_targets(tuple(int(i) for i in ids), uv.tobytes(), intrinsics)
+    return _taught_targets(tuple(int(i) for i in ids), uv.tobytes(), intrinsics, mount)
 
 
 @functools.lru_cache(maxsize=16)
-def _taught_targets(ids: tuple[int, ...], uv_bytes: bytes, intrinsics: Intrinsics) -> TaughtTargets:
-    return TaughtTargets(ids, np.frombuffer(uv_bytes, dtype=np.float64).reshape(-1, 2).copy(), intrinsics)
+def _taught_targets(ids: tuple[int, ...], uv_bytes: bytes, intrinsics: Intrinsics, mount: Mount) -> TaughtTargets:
+    uv = np.frombuffer(uv_bytes, dtype=np.float64).reshape(-1, 2).copy()
+    return TaughtTargets(ids, uv, intrinsics, mount=mount)
 
 
 class OutlierRejector:
@@ -310,16 +362,19 @@ class OutlierRejector:
     ~20 us instead of ~150. Anything else goes to ``reject_outliers`` itself: the same result.
     """
 
-    def __init__(self, desired: ImagePoints, intrinsics: Intrinsics, settings: OutlierSettings) -> None:
+    def __init__(
+        self, desired: ImagePoints, intrinsics: Intrinsics, settings: OutlierSettings, mount: Mount = PAPER_MOUNT
+    ) -> None:
         self.desired = desired
         self.intrinsics = intrinsics
         self.settings = settings
-        self._targets = taught_targets(desired.ids, desired.uv, intrinsics)
+        self.mount = mount  # fitted through its level camera (module docstring)
+        self._targets = taught_targets(desired.ids, desired.uv, intrinsics, mount)
 
     def __call__(self, current: ImagePoints) -> tuple[ImagePoints, InlierResult]:
         fit = self._fast(current)
         if fit is None:
-            return reject_outliers(current, self.desired, self.intrinsics, self.settings)
+            return reject_outliers(current, self.desired, self.intrinsics, self.settings, self.mount)
         h, errors = fit
         n = len(current)
         return current, InlierResult(np.ones(n, dtype=bool), homography_from_top_rows(h), np.array(errors), n > 4)
@@ -327,7 +382,7 @@ class OutlierRejector:
     def kept(self, current: ImagePoints) -> ImagePoints:
         """``self(current)``'s points alone (raising what it raises), without building its InlierResult."""
         if self._fast(current) is None:
-            return reject_outliers(current, self.desired, self.intrinsics, self.settings)[0]
+            return reject_outliers(current, self.desired, self.intrinsics, self.settings, self.mount)[0]
         return current
 
     def _fast(self, current: ImagePoints) -> PlanarFit | None:

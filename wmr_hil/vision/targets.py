@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from wmr_hil.errors import ConfigError, TooFewPointsError
 from wmr_hil.geometry.camera import Intrinsics
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount
 from wmr_hil.vision.dot_blobs import DotDetectorSettings
 from wmr_hil.vision.dot_detection import detect_dots
 from wmr_hil.vision.dot_measurement import dots_near
@@ -143,6 +144,7 @@ class TargetPipeline:
         taught: ImagePoints,
         intrinsics: Intrinsics,
         outliers: OutlierSettings | None = None,
+        mount: Mount = PAPER_MOUNT,  # the outlier check fits its level camera's homography
     ) -> None:
         self.detector = detector
         self.tracker = Tracker(detector.detect, klt)
@@ -151,7 +153,7 @@ class TargetPipeline:
         self.outliers = outliers
         self.rejected = 0  # points dropped by outlier rejection, in total
         self._taught_ids = frozenset(taught.ids)
-        self._reject = OutlierRejector(taught, intrinsics, outliers) if outliers is not None else None
+        self._reject = OutlierRejector(taught, intrinsics, outliers, mount) if outliers is not None else None
 
     def update(self, image: NDArray[np.uint8], seq: int | None = None) -> PipelineOutput:
         out = self.tracker.update(image, seq)
