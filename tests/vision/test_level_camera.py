@@ -105,3 +105,43 @@ def test_outliers_are_rejected_in_the_level_camera_and_measured_in_pixels() -> N
     assert rejector.kept(bad).ids == kept.ids
     assert rejector.kept(current).ids == ids
     assert max(rejector(current)[1].errors_px) < 1e-6
+
+
+@pytest.mark.parametrize("kind", ["dots", "aruco"])
+def test_the_camera_process_pipeline_reads_the_mount_and_publishes_its_pixels(kind: str) -> None:
+    """Rendered from the realistic mount (the sim camera's [grabber.sim] mount), found by the pipeline
+    the camera process builds from [mount]: every point with its id, where the mounted camera sees it."""
+    from wmr_hil.drivers.camera import GrabberSettings
+    from wmr_hil.sim_backends.board_renderer import marker_wall_points
+    from wmr_hil.sim_backends.sim_camera import SimCamera, SimSettings
+
+    from wmr_hil.nodes.camera import build_pipeline, scene_from_config, taught_image
+
+    table = {"forward": 0.25, "left": 0.0, "up": 0.5, "yaw": 1.0, "pitch": 15.0, "roll": 1.0}
+    if kind == "dots":
+        points, settings = GRID9, GrabberSettings(fps=0.0)
+        sim = SimSettings(dot_radius=0.025, mount=tuple(table.values()))
+    else:
+        points, marker_ids = marker_wall_points([[0, 1, 2]], side=0.16, gap=0.08, distance=2.0)
+        settings = GrabberSettings(fps=0.0, target=kind, marker_ids=marker_ids)
+        sim = SimSettings(board_margin=0.05, mount=tuple(table.values()))
+    data = {
+        "camera": {"fx": 600.0, "fy": 600.0, "cx": 320.0, "cy": 240.0, "width": 640, "height": 480},
+        "target": {"points": points.tolist()},
+        "mount": table,
+    }
+    scene = scene_from_config(data)
+    assert scene.mount == REALISTIC
+    camera = SimCamera.from_settings(settings, sim, scene)
+    ids = settings.target_point_ids(points.shape[0])
+    for pose in POSES:
+        pipeline = build_pipeline(settings, *taught_image(settings, scene), mount=scene.mount)
+        found = pipeline.update(camera.render(pose)).points
+        true = project_target(points, pose, CAMERA, mount=REALISTIC)
+        truth = {ids[k]: true.uv[k] for k in np.flatnonzero(true.visible)}
+        assert set(found.ids) == set(truth), pose
+        assert max(np.linalg.norm(uv - truth[i]) for i, uv in zip(found.ids, found.uv, strict=True)) < 0.3
+        # the pipeline without the mount fits the mounted camera's own planar model: nothing off the goal
+        plain = build_pipeline(settings, *taught_image(settings, scene))
+        if kind == "dots":
+            assert len(plain.update(camera.render(pose)).points) == 0, pose
