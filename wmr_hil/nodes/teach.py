@@ -47,7 +47,9 @@ when the odometry stops or never comes ("start wmr-hil base, or --no-baseline"),
 more than BASELINE_SLACK from the line, when the baseline outlasts [teach] time_limit, or when it
 moved while a view was grabbed. A simulated camera renders at the simulated base's true pose
 (``topics.true_pose``) throughout, as the camera process does. With a board, n* comes from the
-board's PnP instead (no baseline); an image source cannot drive one.
+board's PnP instead (no baseline); an image source cannot drive one. With a [mount] the views are
+identified through its level camera, and n* and d* fitted to the level camera's views at the
+camera's own poses (docs/mount.md), as the simulator's teach and the servo see them.
 """
 
 from __future__ import annotations
@@ -82,6 +84,7 @@ from wmr_hil.drivers.camera import (
 from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, GeometryError, WmrError
 from wmr_hil.geometry.baseline_normal import MIN_STD_DEG, BaselineView, TaughtNormal, normal_from_motion
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels
+from wmr_hil.geometry.mount import PAPER_MOUNT, Mount, level_view
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.geometry.pose_bound import pose_bound
 from wmr_hil.kinematics.unicycle import Pose2D
@@ -118,7 +121,7 @@ def teach_from_scenario(path: str, dot_radius: float | None = None) -> TeachFile
     given = {"dot_radius": dot_radius or None}
     sim = section(SimSettings, {"grabber.sim": tables.get("sim", {})}, "grabber.sim", given)
     point_ids = settings.target_point_ids(len(scenario.target_points))
-    img = project_target(scenario.target_points, GOAL, scenario.camera)
+    img = project_target(scenario.target_points, GOAL, scenario.camera, mount=scenario.true_mount)
     uv = np.round(img.uv) if scenario.sim.quantize else img.uv
     ids = tuple(point_ids[i] for i in np.flatnonzero(img.visible))
     hidden = sorted(set(point_ids) - set(ids))
@@ -200,7 +203,7 @@ def grab_view(
     ids, uv = nominal_image(scene, pose, settings.target_point_ids(scene.points_star.shape[0]))
     if len(ids) < 4:
         raise ConfigError(f"teach: only {len(ids)} [target] points should be in view from {pose}; 4 are needed")
-    pipeline = build_pipeline(settings, ImagePoints(ids, uv), scene.intrinsics)
+    pipeline = build_pipeline(settings, ImagePoints(ids, uv), scene.intrinsics, mount=scene.mount)
     if camera.follows_pose and place_camera:
         camera.set_pose(pose)
     samples: list[tuple[tuple[int, ...], np.ndarray]] = []
@@ -571,21 +574,35 @@ def _stops(
     return views
 
 
-def normal_from_stops(goal: TeachFile, views: list[StopView]) -> TaughtNormal | None:
+def normal_from_stops(goal: TeachFile, views: list[StopView], mount: Mount = PAPER_MOUNT) -> TaughtNormal | None:
     """n* from the goal's teach and the stops' views (``normal_from_motion``); None, with a warning,
-    when the views cannot give it (a stop missing a taught point, or no plane fits)."""
+    when the views cannot give it (a stop missing a taught point, or no plane fits).
+
+    With a [mount] the views are its level camera's (``geometry.mount.level_view``, eq. M3) at the
+    camera's poses in the goal camera's frame (the odometry's axle poses moved by the offset), so n*
+    and d* are the level camera's, as the servo uses them; the default mount: as they are."""
+    ids, m_star = level_view(goal.ids, goal.m_star(), mount)
+    offset = Pose2D(mount.forward, mount.left, 0.0)
     usable = []
     for view in views:
         index = {i: k for k, i in enumerate(view.teach.ids)}
-        if not set(goal.ids) <= set(index):
+        if not set(ids) <= set(index):
             log.warning("baseline view at %.3f m misses taught points: left out", view.pose.x)
             continue
-        uv = view.teach.uv[[index[i] for i in goal.ids]]
-        usable.append(BaselineView(m_from_pixels(uv, goal.intrinsics), view.pose.x, view.pose.y, view.pose.theta))
+        uv = view.teach.uv[[index[i] for i in ids]]
+        seen, m = level_view(ids, m_from_pixels(uv, goal.intrinsics), mount)
+        if len(seen) < len(ids):
+            log.warning("baseline view at %.3f m: points out of [mount]'s level camera: left out", view.pose.x)
+            continue
+        at = view.pose
+        if offset.x or offset.y:  # the camera at the stop, in the goal camera's frame (same axes as the axle's)
+            moved = compose(view.pose, offset)
+            at = Pose2D(moved.x - offset.x, moved.y - offset.y, moved.theta)
+        usable.append(BaselineView(m, at.x, at.y, at.theta))
     frames = max(goal.frames, 1)
     point_std = max(goal.pixel_std, 0.05) / math.sqrt(frames) / goal.intrinsics.fx
     try:
-        return normal_from_motion(goal.m_star(), usable, point_std)
+        return normal_from_motion(m_star, usable, point_std)
     except GeometryError as err:
         log.warning("teach: no n* from the baseline: %s; the servo will estimate it from its views", err)
         return None
@@ -635,7 +652,7 @@ def teach_with_baseline(
             views = drive_baseline(drive, baseline, grab)
         finally:
             drive.close()
-    n_star = normal_from_stops(goal, views)
+    n_star = normal_from_stops(goal, views, scene.mount)
     if n_star is not None:
         log.info(
             "n* %s +- %.2f deg, d* %.3f m, from %d baseline view(s)",

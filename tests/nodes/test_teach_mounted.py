@@ -1,0 +1,43 @@
+"""`wmr-hil teach`'s baseline with a [mount]: n* and d* are the level camera's (docs/mount.md), as the
+simulator's teach and the servo use them, not the pitched camera's own."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from wmr_hil.closed_loop.simulate import project_target
+from wmr_hil.geometry.camera import Intrinsics
+from wmr_hil.geometry.mount import MountSettings
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.nodes.teach import StopView, normal_from_stops
+from wmr_hil.teach import TeachFile
+
+CAMERA = Intrinsics(600.0, 600.0, 320.0, 240.0, 640, 480)
+REALISTIC = MountSettings(forward=0.25, up=0.5, yaw=1.0, pitch=15.0, roll=1.0).mount
+#: the built-in wall (robot frame at the goal): the plane x = 2 m, 1.75 m ahead of the optical centre
+WALL = np.array([[2.0, 0.3, 0.2], [2.0, -0.3, 0.25], [2.0, 0.05, -0.3], [2.0, -0.2, -0.2]])
+#: where the odometry put the axle at the two stops: straight back, with the slip's heading and offset
+STOPS = (Pose2D(-0.15, 0.004, 0.01), Pose2D(-0.30, -0.006, -0.012))
+
+
+def _view(pose: Pose2D) -> TeachFile:
+    img = project_target(WALL, pose, CAMERA, mount=REALISTIC)
+    assert img.visible.all()
+    return TeachFile(tuple(range(4)), img.uv, CAMERA, {"kind": "dots"}, frames=300, pixel_std=0.0)
+
+
+def test_the_baseline_is_levelled_and_taken_at_the_camera_poses() -> None:
+    goal = _view(Pose2D(0.0, 0.0, 0.0))
+    views = [StopView(pose, _view(pose)) for pose in STOPS]
+    taught = normal_from_stops(goal, views, REALISTIC)
+    assert taught is not None and taught.views == 2
+    # the level camera's axes are the robot's: the wall's normal is X, 1.75 m from the optical centre
+    assert np.allclose(taught.n_star, [1.0, 0.0, 0.0], atol=1e-6)
+    assert taught.d_star == pytest.approx(2.0 - REALISTIC.forward, rel=1e-6)
+    # (the odometry's axle poses taken for the camera's would leave n* 0.02 deg off: 3.8e-4 in n_y)
+    # the pitched camera's own views (no [mount]) fit no plane in front of it (measured), or a tilted one
+    own = normal_from_stops(goal, views)
+    assert own is None or math.degrees(math.acos(min(1.0, abs(own.n_star[0])))) > 10.0
