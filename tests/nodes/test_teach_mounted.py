@@ -41,3 +41,62 @@ def test_the_baseline_is_levelled_and_taken_at_the_camera_poses() -> None:
     # the pitched camera's own views (no [mount]) fit no plane in front of it (measured), or a tilted one
     own = normal_from_stops(goal, views)
     assert own is None or math.degrees(math.acos(min(1.0, abs(own.n_star[0])))) > 10.0
+
+
+@pytest.mark.slow
+def test_teach_drives_the_baseline_with_the_realistic_mount(tmp_path) -> None:
+    """``wmr-hil teach`` on the demo's processes (router, sim-base, base; the sim camera rendering from
+    the mount at the simulated base's true pose): n* and d* are the level camera's at the goal."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from wmr_hil.closed_loop.scenario import scenario_from_dict
+    from wmr_hil.config import load_toml
+    from wmr_hil.geometry.planar import plane_from_points, points_in_current_frame
+    from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
+    from wmr_hil.nodes.teach import main as teach
+    from wmr_hil.teach import load_teach
+
+    data = demo_scenario_dict()
+    data["start"] = {"x": -0.4, "y": 0.1, "theta": 0.1}  # the robot stands at the goal to be taught
+    data["mount"] = {"forward": 0.25, "up": 0.5, "yaw": 1.0, "pitch": 15.0, "roll": 1.0}
+    config = Demo(scenario_from_dict(data), data, tmp_path, DemoSettings()).prepare()
+    assert load_toml(config)["grabber"]["sim"]["mount"] == pytest.approx([0.25, 0.0, 0.5, 1.0, 15.0, 1.0])
+
+    def spawn(verb: str) -> subprocess.Popen:
+        with open(tmp_path / f"{verb}.log", "w") as err:
+            return subprocess.Popen(
+                [sys.executable, "-m", "wmr_hil.cli", verb, "--config", str(config)],
+                stdout=subprocess.DEVNULL, stderr=err, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )  # fmt: skip
+
+    procs = [spawn("router")]
+    time.sleep(0.3)
+    procs += [spawn(verb) for verb in ("sim-base", "base")]
+    try:
+        out = tmp_path / "taught.json"
+        status = teach(["--config", str(config), "--pose", "start", "--frames", "30", "--out", str(out)])
+        assert status == 0, [p.read_text()[-2000:] for p in tmp_path.glob("*.log")]
+    finally:
+        for proc in reversed(procs):
+            proc.terminate()
+        for proc in procs:
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    taught = load_teach(out)
+    assert taught.n_star is not None and taught.n_star.views == 2
+    # the wall as the level camera at the goal sees it: robot axes, from the optical centre
+    start = data["start"]
+    points = np.array(data["target"]["points"])
+    seen_from = points_in_current_frame(points, start["x"], start["y"], start["theta"]) - REALISTIC.offset
+    n_true, d_true = plane_from_points(seen_from)
+    angle = math.degrees(math.acos(min(1.0, abs(float(np.dot(taught.n_star.n_star, n_true))))))
+    n_star = taught.n_star
+    print(f"\nn* {angle:.3f} deg off (std {n_star.std_deg:.3f}), d* {n_star.d_star:.4f} m, true {d_true:.4f}")
+    assert angle <= max(3.0 * taught.n_star.std_deg, 1.0)
+    assert taught.n_star.d_star == pytest.approx(d_true, rel=0.05)
