@@ -8,7 +8,7 @@ fit in the level camera's normalized points and measure in the real image's pixe
 pixels (``tol_px``, ``threshold_px``) is still one in the image the dots are found in.
 
     m_l = R m / (R m)_x                     level_m_from_pixels   (M3, R = R_robot_from_camera)
-    m   = R^T m_l / (R^T m_l)_x             camera_m_from_level   (M3 inverted)
+    m   = R^T m_l / (R^T m_l)_x             camera_m_from_level   (M11, M3 inverted)
 
 A level mount (yaw, pitch and roll zero, whatever its offset) is its own level camera: every function
 here then returns what ``m_from_pixels`` / ``pixels_from_m`` return, the same floats as before the
@@ -34,8 +34,9 @@ def level_m_from_pixels(uv: ArrayLike, intrinsics: Intrinsics, mount: Mount) -> 
 
 def camera_m_from_level(m_level: ArrayLike, mount: Mount) -> NDArray[np.float64]:
     """The level camera's normalized points m_l (N, 3) -> the mounted camera's m = [1, y/x, z/x]:
-    R^T m_l / (R^T m_l)_x, the inverse of (M3). A NaN row where the ray is at or behind the mounted
-    camera's image plane ((R^T m_l)_x <= 0: it cannot be in the image); a level mount returns m_l."""
+    R^T m_l / (R^T m_l)_x, eq. (M11), the inverse of (M3). A NaN row where the ray is at or behind
+    the mounted camera's image plane ((R^T m_l)_x <= 0: it cannot be in the image); a level mount
+    returns m_l."""
     m_level = np.asarray(m_level, dtype=float).reshape(-1, 3)
     if mount.is_level:
         return m_level
