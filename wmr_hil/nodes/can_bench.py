@@ -587,9 +587,11 @@ def run_can_bench(
         host = cia402.host_options(judge_timing)
         run.options = cia402.Cia402Settings(**host)
         # sim-drive's drives turn the two wheels of a differential base; [sim_base.cia402] as the defaults
-        slow = {} if judge_timing else {"cmd_timeout": cia402.SLOW_CMD_TIMEOUT}
+        slow: dict[str, float] = {} if judge_timing else dict(cia402.SLOW_BASE)
         run.base = base = BaseSettings(can=spec, protocol=protocol, kinematics="differential", **slow)
         tables["base"] |= {"kinematics": "differential", "cia402": host, **slow}
+        if not judge_timing:
+            tables["sim_base"] |= cia402.SLOW_SIM
         # the freeze (SIGSTOP) must not outlast the frozen driver's link lease, or the router drops its session
         tables["zenoh"]["lease_ms"] = 60_000
         sim_verb = "sim-drive"  # its signals fault one drive and silence the other

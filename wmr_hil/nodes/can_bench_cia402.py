@@ -75,7 +75,7 @@ SLOW_HOST = {
     "consumer_time": 3.0,
     "drive_heartbeat_period": 0.2,
     "drive_timeout": 3.0,
-    "sync_period": 0.02,
+    "sync_period": 0.05,  # 100 TPDOs/s: the VM's first cia402 bench (SYNC 20 ms) fell behind its frames
     "sdo_timeout": 3.0,
     "mode_timeout": 6.0,
     "state_timeout": 6.0,
@@ -84,6 +84,10 @@ SLOW_HOST = {
 
 
 SLOW_CMD_TIMEOUT = 0.5
+#: [base] and [sim_base] on a slow host: fewer frames and steps per second for an emulated CPU (the VM's
+#: first run at the defaults: commands 5 s late, 2.08 TPDOs per SYNC, the drives' heartbeats unheard 3 s)
+SLOW_BASE = {"cmd_timeout": SLOW_CMD_TIMEOUT, "rate_hz": 20.0}
+SLOW_SIM = {"step_hz": 100.0}
 
 
 def host_options(judge_timing: bool) -> dict[str, float]:
