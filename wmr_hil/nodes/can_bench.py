@@ -130,6 +130,18 @@ def _exited(run: BenchRun) -> str:
     return "; ".join(lines)
 
 
+def _wait_for_frame(run: BenchRun, observer: Observer, arbitration_id: int) -> None:
+    """Wait (a liveness bound, run.startup_timeout) until the observer has seen ``arbitration_id``."""
+    deadline = time.monotonic() + run.startup_timeout
+    while not any(f.arbitration_id == arbitration_id for f in observer.live()):
+        dead = _exited(run)
+        if dead or time.monotonic() > deadline:
+            raise RuntimeError(
+                f"the simulated base never sent 0x{arbitration_id:03X}; exited at start-up: {dead or 'none'}"
+            )
+        time.sleep(0.05)
+
+
 def _spawn(run: BenchRun, verb: str, config: Path) -> subprocess.Popen:
     log = open(run.workdir / f"{verb}.log", "wb")  # noqa: SIM115 - handed to the child
     proc = subprocess.Popen(
@@ -606,6 +618,11 @@ def run_can_bench(
 
             then = fault_phases
 
+    # The AgileX driver gives up when the base's 0x211 does not come within its mode timeout (1 s): on
+    # an emulated or loaded host the simulated base's start-up alone takes longer, so wait for it first.
+    base_up_id = SYSTEM_STATE_ID if protocol == "agilex" and sim_base else None
+    if base_up_id is not None:
+        live_ids = (*live_ids, base_up_id)
     config = workdir / "config.toml"
     config.write_text(dump_toml(tables))
     observer = Observer(run, live_ids)
@@ -616,6 +633,8 @@ def run_can_bench(
         if sim_base:
             _spawn(run, sim_verb, config)
         observer.start()
+        if base_up_id is not None:
+            _wait_for_frame(run, observer, base_up_id)
         _spawn(run, "base", config)
         phases = _publish_profile(run, odometry, then)
         time.sleep(0.2)
