@@ -138,7 +138,7 @@ class _ParsedError(Exception):
 
 
 #: verbs whose parser is not yet on the shared formatter (their files belong to other work in progress)
-NOT_YET = {"sim-drive"}
+NOT_YET: set[str] = set()
 
 
 @pytest.mark.parametrize("verb", sorted(set(VERBS) - NOT_YET))

@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("what", nargs="?", default="perf", choices=("perf", "can", "faults"), help="which bench")
     parser.add_argument("--can", help="CAN bench on this bus (socketcan:vcan0, socketcan:can0, zenoh:can0)")
     parser.add_argument("--no-sim-base", action="store_true", help="a real base answers on the bus")
-    parser.add_argument("--protocol", default="wmr", help="CAN bench: the base's protocol, wmr or agilex")
+    parser.add_argument("--protocol", default="wmr", help="CAN bench: the base's protocol, wmr, agilex or cia402")
     parser.add_argument("--keep", help="folder for the processes' logs and the candump log")
     parser.add_argument("--json", help="perf: write the figures as JSON to this file")
     parser.add_argument("--quick", action="store_true", help="perf: fewer samples; faults: the CI subset")
