@@ -68,7 +68,7 @@ class PolarFovGains:
     fov_y_min: float = -0.5
     fov_y_max: float = 0.5
     fov_cushion: float = 0.04
-    z_align: float = 0.0025
+    z_align: float = 0.0015  # 3 mm at r* 2 m: at 0.0025 ALIGN stopped the last leg 3-5 mm short
     z_resume: float = 0.005
     z_min: float = 0.2
     align_gate: float = 0.15
