@@ -14,7 +14,8 @@ are the base class's; this module adds what a CANopen drive needs::
                 TPDO2 0x606C, sent on every SYNC); NMT operational; SYNC from the host
                 (``network.sync.start``: python-can's ``send_periodic``, a kernel BCM task on SocketCAN);
                 every drive's heartbeat heard once.
-    activate    per drive: 0x60FF = 0 by SDO, then the state machine by SDO (fault: refused, see below)
+    activate    per drive: 0x60FF = 0 by SDO, then the state machine by SDO (a drive in FAULT: none is
+                walked; the driver runs tripped, every wheel in quick stop, until the operator's reset)
                 SWITCH ON DISABLED -0x06-> READY TO SWITCH ON -0x07-> SWITCHED ON -0x0F-> OPERATION ENABLED
     command     RPDO1 per drive (0x0F, velocity) at once and at rate_hz
     deactivate  RPDO1 (0x07 disable operation, 0): each drive stops by its 0x605C and stays switched on
@@ -33,7 +34,8 @@ Safety (ros2_canopen issue 288, "the robot keeps moving" when the application di
 - A trip is cleared only by the operator (``reset_fault``), refused while a non-zero command stands;
   it resets faulted drives (the 0x80 edge) and walks every drive to OPERATION ENABLED again with
   0x60FF written 0 first (ros_canopen issue 111: a leftover target velocity moved a motor on re-init).
-  Activation never resets a fault by itself.
+  Activation never resets a fault by itself: a drive found in FAULT at start-up trips the driver
+  (it keeps running, so ``wmr-hil drive reset-fault`` has a loop to reach).
 
 Units ([base.cia402], ``Cia402Wheels``): wheel rad/s (``axis_per_output_radian``) x polarity x
 gear_ratio = motor rad/s; 0x60FF is ``target_units_per_rpm`` per motor r/min, 0x606C
@@ -535,15 +537,26 @@ class Cia402Base(BaseDriver):
     def _on_activate(self) -> None:
         if self.fault is not None:
             raise DeviceError(f"the drives are stopped ({self.fault}): reset_fault() first")
-        with self._heartbeat_meanwhile():
-            for drive in self.drives:
-                self._enable(drive)
+        faulted = [d.id for d in self.drives if self._state(d) in (State402.FAULT, State402.FAULT_REACTION_ACTIVE)]
+        if faulted:
+            # A drive left in FAULT (a trip before a restart): the driver runs with every wheel held in
+            # quick stop rather than exiting, so the operator's reset (``wmr-hil drive reset-fault``) has
+            # a loop to reach; an exited driver could take none.
+            self.fault = f"drives {faulted} in FAULT at start-up"
+            log.error("starting with every wheel held stopped (%s): an operator's fault reset is needed", self.fault)
+        else:
+            with self._heartbeat_meanwhile():
+                for drive in self.drives:
+                    self._enable(drive)
         with self._rx_lock:
             self._cycle.clear()
             self._alarms.clear()  # a drive disabled while inactive left operation enabled: not a trip
             self._statusword.clear()
         super()._on_activate()
-        log.info("CiA 402 drives %s operation enabled", list(self.options.nodes))
+        if self.fault is None:
+            log.info("CiA 402 drives %s operation enabled", list(self.options.nodes))
+        else:
+            self._rx.put(self._base_status())
 
     def reset_fault(self) -> None:
         """The operator's fault reset: each faulted drive gets the 0x80 edge, every drive the walk to

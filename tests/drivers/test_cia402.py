@@ -318,8 +318,9 @@ def test_activation_never_resets_a_fault() -> None:
         r.driver.configure()
         r.sim.left.inject_fault()
         assert eventually(lambda: r.sim.left.state is State402.FAULT)
-        with pytest.raises(DeviceError, match="fault reset"):
-            r.driver.activate()
+        r.driver.activate()  # runs, holding the wheels, so the operator's reset can reach it
+        assert r.driver.fault is not None and "FAULT at start-up" in r.driver.fault
+        time.sleep(0.2)
         assert r.sim.left.state is State402.FAULT
         assert all(v & 0x80 == 0 for i, _, v in r.observer.sdo_writes(1) if i == 0x6040)
 

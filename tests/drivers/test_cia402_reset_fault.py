@@ -110,3 +110,23 @@ def test_no_driver_listening_is_exit_1(zenoh_router, tmp_path) -> None:
     with pytest.raises(SystemExit) as exc:
         drive_main(["reset-fault", "--config", str(_config(tmp_path, "nobody", zenoh_router)), "--timeout", "0.5"])
     assert exc.value.code == 1
+
+
+def test_a_drive_in_fault_at_start_up_holds_the_wheels_and_waits_for_the_reset() -> None:
+    """A drive left in FAULT before the driver starts: the driver runs (its loop is what the operator's
+    reset reaches), holds every wheel in quick stop whatever is commanded, and drives after the reset."""
+    with rig(**FAST) as r:
+        with r._sim_lock:
+            r.sim.left.inject_fault(0x2310)
+        assert eventually(lambda: r.sim.left.state is State402.FAULT, 5.0)
+        with r.driver:
+            assert r.driver.fault is not None and "FAULT at start-up" in r.driver.fault
+            r.drive(0.3, 0.0, 0.3)  # every RPDO is a quick stop at velocity 0, whatever is commanded
+            assert all(d.speed == 0.0 for d in r.sim.drives)
+            assert all(d.state is not State402.OPERATION_ENABLED for d in r.sim.drives)
+            r.drive(0.0, 0.0, 0.2)
+            r.driver.reset_fault()
+            assert r.driver.fault is None
+            assert all(d.state is State402.OPERATION_ENABLED for d in r.sim.drives)
+            r.drive(0.2, 0.0, 0.5)
+            assert eventually(lambda: r.sim.left.speed != 0.0, 2.0)
