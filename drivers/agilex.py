@@ -58,6 +58,7 @@ from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
 from wmr_hil.drivers.base_driver import ORIGIN, BaseSettings, BusDriver, WheelFeedback
 from wmr_hil.drivers.can_protocol import BaseStatus, DriveState, wrap_position_raw
+from wmr_hil.drivers.reset_rule import refuse_unless_at_rest
 
 from wmr_hil.errors import ConfigError, DeviceError, MessageError
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics
@@ -423,6 +424,15 @@ class AgilexBase(BusDriver):
     def clear_errors(self) -> None:
         """0x441 clear all errors: an operator's command, never sent by the driver on its own."""
         self._send_frame(self.protocol.encode_error_clear(0))
+
+    def reset_fault(self) -> None:
+        """The operator's fault reset (``wmr-hil drive reset-fault``): 0x441, refused while a command
+        stands or the robot moves (``reset_rule``). The base's next 0x211 says whether its errors went;
+        an emergency stop or the remote control's mode is not an error 0x441 clears."""
+        with self._lock:
+            refuse_unless_at_rest(self._target, self.odometry, self.feedback_stale())
+            self.clear_errors()
+        log.warning("0x441 clear errors sent by the operator (the base reported: %s)", self.status)
 
     # --- feedback -------------------------------------------------------------------------------------
 

@@ -69,10 +69,10 @@ from canopen.pdo.base import PdoMap
 from canopen.sdo.exceptions import SdoError
 from wmr_hil.drivers.base_driver import ORIGIN, STOP, BaseDriver, BaseSettings, WheelFeedback
 from wmr_hil.drivers.can_protocol import BaseStatus, DriveState
+from wmr_hil.drivers.reset_rule import refuse_unless_at_rest
 
-from wmr_hil.errors import CommandError, ConfigError, DeviceError
+from wmr_hil.errors import ConfigError, DeviceError
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics
-from wmr_hil.kinematics.limits import Twist2D
 from wmr_hil.kinematics.unicycle import Pose2D
 
 log = logging.getLogger(__name__)
@@ -93,10 +93,6 @@ CW_SWITCH_ON = 0x07
 CW_DISABLE_OPERATION = 0x07
 CW_ENABLE_OPERATION = 0x0F
 CW_FAULT_RESET = 0x80  # its 0 -> 1 edge
-#: The measured twist (m/s, rad/s) under which the robot stands, for the operator's fault reset: a real
-#: drive's velocity actual jitters about zero at rest, and 1 cm/s is ten steps of 0x606C's 0.1 r/min
-#: (1 mm/s at r = 0.1 m) yet far below a moving robot.
-STANDSTILL = Twist2D(0.01, 0.02)
 
 
 def eds_path() -> str:
@@ -566,16 +562,7 @@ class Cia402Base(BaseDriver):
         still ramping down). Stale feedback (a silent drive completes no cycle) does not refuse: the
         reset's SDO walk then finds out whether the drive answers."""
         with self._lock:
-            if self._target.v != 0.0 or self._target.w != 0.0:
-                raise CommandError("fault reset refused: a non-zero command stands; command zero first")
-            sample = self.odometry
-            if sample is not None and not self.feedback_stale():
-                v, w = sample.twist.v, sample.twist.w
-                if abs(v) > STANDSTILL.v or abs(w) > STANDSTILL.w:
-                    raise CommandError(
-                        f"fault reset refused: the robot still moves ({v:+.3f} m/s, {w:+.3f} rad/s); "
-                        "wait until it stands"
-                    )
+            refuse_unless_at_rest(self._target, self.odometry, self.feedback_stale())
             with self._heartbeat_meanwhile():
                 self._reset_and_walk()
             log.warning("fault reset by the operator (was: %s)", self.fault)

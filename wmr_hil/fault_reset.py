@@ -9,7 +9,8 @@ command only, never automatically while a non-zero command stands").
 - **served**: the driver process queues it (Zenoh's callback thread must not run the reset: its SDO
   walk holds the driver's lock for up to seconds) and its loop runs ``BaseDriver.reset_fault`` between
   two spins (``FaultResetServer.serve``). The driver refuses while a non-zero command stands or the
-  wheels still turn (``Cia402Base.reset_fault``); a protocol without a fault reset refuses always.
+  wheels still turn (``drivers/reset_rule.py``, for CiA 402's walk and AgileX's 0x441 alike); a
+  protocol without a fault reset refuses always.
 - **answered**: ``FaultResetReply`` (JSON: the request id, done or not, and why) on ``reply_key(robot)``,
   beside the driver's status. Nobody from outside may put there (not under ``control/**``).
 """

@@ -1,4 +1,4 @@
-"""deploy/wmr-hil.toml's commented-out tables ([teach], [view], [base.agilex], ...) say the code's defaults.
+"""deploy/wmr-hil.toml's commented-out tables ([teach], [view]) say the code's defaults.
 
 A commented table is the documentation a robot's operator reads; uncommented as shipped it must be
 accepted and give exactly the built-in defaults, or the file says something the code does not do.
@@ -43,15 +43,8 @@ def _teach_settings() -> type:
     return BaselineSettings
 
 
-def _agilex_settings() -> type:
-    from wmr_hil.drivers.agilex import AgilexSettings
-
-    return AgilexSettings
-
-
-@pytest.mark.parametrize(
-    "name, settings", [("teach", _teach_settings), ("view", _view_settings), ("base.agilex", _agilex_settings)]
-)
+# [base.agilex]'s is tests/drivers/test_agilex.py's.
+@pytest.mark.parametrize("name, settings", [("teach", _teach_settings), ("view", _view_settings)])
 def test_a_commented_table_lists_every_key_with_its_default(name: str, settings) -> None:
     cls = settings()
     table = commented_table(name)

@@ -204,3 +204,26 @@ def test_the_deployed_config_documents_every_agilex_key_with_its_default() -> No
     defaults = {f.name: f.default for f in dataclasses.fields(AgilexSettings)}
     assert table == defaults
     assert tomllib.loads(text)["base"]["protocol"] == "wmr"
+
+
+def test_the_operators_fault_reset_sends_0x441_only_at_rest(bus_pair) -> None:
+    """``wmr-hil drive reset-fault`` on an AgileX base: 0x441 (clear all), refused while a command stands."""
+    _host, base = bus_pair
+    driver = _configured(bus_pair)
+    driver.activate()
+    base.send(_state(errors=0x0100, count=1))  # a motor driver error
+    driver.spin_once(max_wait=0.05)
+    assert driver.status is not None and driver.status.faults == ("MotorDriverError",)
+    driver.command(0.2, 0.0)
+    _drain(base)
+    with pytest.raises(CommandError, match="non-zero command stands"):
+        driver.reset_fault()
+    assert not [m for m in _drain(base) if m.arbitration_id == 0x441]
+    driver.command(0.0, 0.0)
+    driver.reset_fault()
+    cleared = [m for m in _drain(base) if m.arbitration_id == 0x441]
+    assert [bytes(m.data) for m in cleared] == [bytes(PROTOCOL.encode_error_clear(0).data)]
+    base.send(_state(count=2))
+    driver.spin_once(max_wait=0.05)
+    assert driver.status.state is DriveState.ENABLED and not driver.status.faults
+    driver.close()
