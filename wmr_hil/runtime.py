@@ -53,6 +53,10 @@ class Counters:
     sent: int = 0
     rejected: int = 0
     dropped: int = 0
+    # Health version 2's (issue 17): 0 where a process has none of them (messages.Health)
+    rejected_sender: int = 0
+    silent: int = 0
+    frozen: int = 0
 
 
 class EpisodeLog:
@@ -308,5 +312,8 @@ class Node:
             c.rejected,
             c.dropped,
             float(rate_hz),
+            c.rejected_sender,
+            c.silent,
+            c.frozen,
         )
         self._health_pub.put(msg.encode())

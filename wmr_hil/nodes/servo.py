@@ -454,6 +454,7 @@ def main(argv: list[str] | None = None) -> int:
                     quiet = process.rejects.total == 0 and not missing.active and not node.router_lost
                     quiet = quiet and not process.odometry_episode.active  # "odometry: missing" is WARN
                     quiet = quiet and not process.held.held  # held by a station's stop
+                    node.counters.silent = missing.episodes  # the camera fell silent (Health v2 silent)
                     node.publish_health(HealthLevel.OK if quiet else HealthLevel.WARN)
                     last_health = now
             sdnotify.stopping()
