@@ -66,3 +66,21 @@ def test_summary_and_usage_errors(dots_run, tmp_path: Path, capsys, caplog: pyte
     with pytest.raises(SystemExit) as exit_:
         main([str(tmp_path / "missing.mcap"), "--check"])
     assert exit_.value.code == 2 and f"no recording {tmp_path / 'missing.mcap'}" in caplog.text
+
+
+def test_the_replayed_servo_gets_the_odometry_the_live_one_had() -> None:
+    """``RecordedOdometry``: the motion between two frames from the samples the recorder received before
+    the frame's command (what the live servo had when it answered), not from later ones."""
+    from wmr_hil.messages import Odometry
+    from wmr_hil.nodes.replay import RecordedOdometry
+
+    ms = 1_000_000
+    # the base drives 0.2 m/s; a sample every 20 ms, received 1 ms after its stamp
+    samples = [(k * 20 * ms + ms, Odometry(k * 20 * ms, k + 1, 0.2 * k * 0.02, 0.0, 0.0, 0.2, 0.0)) for k in range(6)]
+    track = RecordedOdometry(samples)
+    assert track.increment(10 * ms, 15 * ms) is None  # the first frame has no previous one
+    inc = track.increment(50 * ms, 52 * ms)  # answered at 52 ms: samples 0..2 (received 1, 21, 41 ms)
+    assert inc is not None and inc.ds == pytest.approx(0.2 * 0.040)
+    assert inc.dt == pytest.approx(0.040)
+    late = track.increment(100 * ms, None)  # a frame whose command was lost: every sample so far
+    assert late is not None and late.ds == pytest.approx(0.2 * 0.050)

@@ -14,7 +14,10 @@ the first frame the recorded servo answered, and fed every frame from there in s
 whose image was not recorded gets its recorded tracks: a recorder that could not keep up with the
 images costs nothing but those frames' track comparison). A recording that begins in the middle of a
 task (the recorder was started after the servo) resumes the law's clock where the recorded ServoState
-says it was (its ``t``), since eq. (27) depends on it. Frames the servo answered whose image and tracks
+says it was (its ``t``), since eq. (27) depends on it. The law gets the base's motion between two
+answered frames from the recorded odometry (``RecordedOdometry``: the samples the recorder received
+before that frame's command, which the live servo had when it answered); a sample that crossed the
+command in flight makes the two differ from that frame on, and the check says so. Frames the servo answered whose image and tracks
 were both lost are counted (``frames_unrecorded``) and skipped: a law that remembers past frames may
 then differ. Reported: per frame, the largest pixel
 difference between recomputed and recorded tracks over the ids both have, and frames whose id sets
@@ -51,7 +54,9 @@ from wmr_hil.drivers.camera import grabber_settings
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.mount import PAPER_MOUNT, Mount
-from wmr_hil.messages import ImageMsg, PointTracks, ServoState, VelocityCommand
+from wmr_hil.kinematics.odometry import OdometryIncrement, OdometrySample, OdometryTrack
+from wmr_hil.kinematics.unicycle import Pose2D
+from wmr_hil.messages import ImageMsg, Odometry, PointTracks, ServoState, VelocityCommand
 from wmr_hil.nodes.camera import build_pipeline, scene_from_config, taught_image, tracks_message
 from wmr_hil.nodes.process import DefaultsFormatter, exits_with
 from wmr_hil.nodes.servo import build_servo, level_points
@@ -104,10 +109,45 @@ class ReplayCheck:
         )
 
 
-def servo_step(servo: VisualServo, intrinsics: Intrinsics, msg: PointTracks, mount: Mount = PAPER_MOUNT) -> ServoOutput:
-    """What ``ServoProcess.handle`` computes for one tracks message (without publishing it)."""
+def servo_step(
+    servo: VisualServo,
+    intrinsics: Intrinsics,
+    msg: PointTracks,
+    mount: Mount = PAPER_MOUNT,
+    odometry: OdometryIncrement | None = None,
+) -> ServoOutput:
+    """What ``ServoProcess.handle`` computes for one tracks message (without publishing it), given the
+    base's motion since the previous answered frame as the servo process measured it."""
     ids, m = level_points(msg, intrinsics, mount)
-    return servo.update(ids, m, msg.stamp_ns * 1e-9)
+    return servo.update(ids, m, msg.stamp_ns * 1e-9, odometry)
+
+
+class RecordedOdometry:
+    """The driver's recorded odometry, handed to the replayed servo as the live one had it.
+
+    The live servo measures the motion between two answered frames' capture stamps from the samples
+    that had arrived when it answered the second (``ServoProcess.odometry_increment``). The recorder
+    received the servo's command for that frame just after, so the samples it received before that
+    command are the ones the servo had (to within the few that crossed in flight: then the command
+    differs, and the check says so)."""
+
+    def __init__(self, samples: list[tuple[int, Odometry]]) -> None:
+        self._samples = sorted(samples, key=lambda s: s[0])  # by receive time
+        self._next = 0
+        self._track = OdometryTrack()
+        self._last_stamp_ns: int | None = None
+
+    def increment(self, stamp_ns: int, received_before_ns: int | None) -> OdometryIncrement | None:
+        """The motion from the previous frame's stamp to ``stamp_ns`` from the samples received before
+        ``received_before_ns`` (None: every sample received so far, for a frame whose command is lost)."""
+        while self._next < len(self._samples) and (
+            received_before_ns is None or self._samples[self._next][0] <= received_before_ns
+        ):
+            msg = self._samples[self._next][1]
+            self._track.add(OdometrySample(msg.stamp_ns, Pose2D(msg.x, msg.y, msg.theta), msg.v, msg.w))
+            self._next += 1
+        previous, self._last_stamp_ns = self._last_stamp_ns, stamp_ns
+        return None if previous is None else self._track.increment(previous, stamp_ns)
 
 
 def _median(values: list[float]) -> float:
@@ -130,17 +170,23 @@ def check_recording(
     tracks_key, image_key = f"/camera/{camera}/tracks", f"/camera/{camera}/image"
     cmd_key = topics.cmd_vel("x").removeprefix(topics.root("x"))
     state_key = topics.servo_state("x").removeprefix(topics.root("x"))
+    odometry_key = topics.odometry("x").removeprefix(topics.root("x"))
 
     # pass 1: recorded tracks and commands (frame seq -> message), without keeping images
     recorded: dict[int, PointTracks] = {}
     commands: dict[int, VelocityCommand] = {}
+    command_received: dict[int, int] = {}  # frame seq -> when the recorder received its command (ns)
+    odometry: list[tuple[int, Odometry]] = []
     states: dict[int, ServoState] = {}  # by frame stamp
     image_seqs: set[int] = set()
-    for key, _t, msg in iter_raw(path, unfinished=True):
+    for key, t, msg in iter_raw(path, unfinished=True):
         if key.endswith(tracks_key) and isinstance(msg, PointTracks):
             recorded.setdefault(msg.seq, msg)
         elif key.endswith(cmd_key) and isinstance(msg, VelocityCommand):
             commands.setdefault(msg.frame_seq, msg)
+            command_received.setdefault(msg.frame_seq, t)
+        elif key.endswith(odometry_key) and isinstance(msg, Odometry):
+            odometry.append((t, msg))
         elif key.endswith(state_key) and isinstance(msg, ServoState):
             states.setdefault(msg.frame_stamp_ns, msg)
         elif key.endswith(image_key) and isinstance(msg, ImageMsg):
@@ -165,8 +211,11 @@ def check_recording(
     images = 0
     compare_from: int | None = None
 
+    base_motion = RecordedOdometry(odometry)
+
     def feed(msg: PointTracks) -> None:
-        out = servo_step(servo, setup.intrinsics, msg, setup.mount)
+        increment = base_motion.increment(msg.stamp_ns, command_received.get(msg.seq))
+        out = servo_step(servo, setup.intrinsics, msg, setup.mount, increment)
         rec = commands.get(msg.seq)
         if rec is not None:
             dv.append(abs(out.v_c - rec.v_c))
