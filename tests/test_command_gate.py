@@ -1,10 +1,19 @@
-"""The command gate's acceptance rule, on scripted sequences: sender, staleness, sequence."""
+"""The command gate's acceptance rule, on scripted sequences: sender, staleness, sequence, and the
+arbitration between the servo and teleop (issue 19 item 2)."""
 
 from __future__ import annotations
 
 import pytest
 
-from wmr_hil.command_gate import MAX_AHEAD_NS, MAX_FRAME_AGE_NS, CommandGate, Verdict, seq_after
+from wmr_hil.command_gate import (
+    HOLD_NS,
+    MAX_AHEAD_NS,
+    MAX_FRAME_AGE_NS,
+    TELEOP_ROLE,
+    CommandGate,
+    Verdict,
+    seq_after,
+)
 
 NOW = 1_766_390_400_000_000_000  # 2025-12-22, CLOCK_REALTIME ns
 YEAR_2200 = 7_258_118_400_000_000_000
@@ -110,3 +119,74 @@ def test_bounds_must_be_sane() -> None:
         CommandGate(max_age_ns=0)
     with pytest.raises(ValueError):
         CommandGate(max_ahead_ns=-1)
+    with pytest.raises(ValueError):
+        CommandGate(hold_ns=0)
+
+
+# --- the arbitration: the servo while servoing, teleop when it is idle ----------------------------------
+
+
+def _at(gate: CommandGate, sender: str, seq: int, now: int, idle: bool = False) -> Verdict:
+    return gate.check(sender, seq, now, now - 10_000_000, now, idle)
+
+
+def _both() -> CommandGate:
+    gate = CommandGate(holder="servo-zid")
+    gate.set_holder("bridge-zid", TELEOP_ROLE)
+    return gate
+
+
+def test_teleop_is_refused_while_the_servo_servos_and_drives_once_it_says_idle() -> None:
+    gate = _both()
+    assert _at(gate, "servo-zid", 1, NOW) is Verdict.ACCEPTED
+    assert _at(gate, "bridge-zid", 1, NOW + 1) is Verdict.SERVO_ACTIVE
+    assert _at(gate, "bridge-zid", 2, NOW + HOLD_NS - 1) is Verdict.SERVO_ACTIVE  # within the hold
+    assert _at(gate, "servo-zid", 2, NOW + HOLD_NS, idle=True) is Verdict.ACCEPTED  # nobody else drives
+    assert _at(gate, "bridge-zid", 3, NOW + HOLD_NS + 1) is Verdict.ACCEPTED  # idle: teleop at once
+    # while teleop drives, the idle servo's zeros are set aside, not driven
+    assert _at(gate, "servo-zid", 3, NOW + HOLD_NS + 2, idle=True) is Verdict.YIELDED
+    assert _at(gate, "bridge-zid", 4, NOW + HOLD_NS + 3) is Verdict.ACCEPTED
+    # the servo servoing again wins at once, and teleop waits
+    assert _at(gate, "servo-zid", 4, NOW + HOLD_NS + 4) is Verdict.ACCEPTED
+    assert _at(gate, "bridge-zid", 5, NOW + HOLD_NS + 5) is Verdict.SERVO_ACTIVE
+    assert gate.last_seq_of(TELEOP_ROLE) == 5 and gate.last_seq == 4
+
+
+def test_a_servo_that_falls_silent_or_leaves_lets_teleop_drive() -> None:
+    gate = _both()
+    assert _at(gate, "servo-zid", 1, NOW) is Verdict.ACCEPTED
+    assert _at(gate, "bridge-zid", 1, NOW + HOLD_NS) is Verdict.ACCEPTED  # silent for the hold: a hung servo
+    gate = _both()
+    assert _at(gate, "servo-zid", 1, NOW) is Verdict.ACCEPTED
+    gate.set_holder(None)  # its token went: not running
+    assert _at(gate, "bridge-zid", 1, NOW + 1) is Verdict.ACCEPTED
+    assert _at(gate, "servo-zid", 2, NOW + 2) is Verdict.WRONG_SENDER  # and its late command is nobody's
+
+
+def test_teleop_alone_drives_and_the_idle_servo_drives_again_after_teleop_s_hold() -> None:
+    gate = CommandGate()
+    gate.set_holder("bridge-zid", TELEOP_ROLE)
+    assert _at(gate, "bridge-zid", 1, NOW) is Verdict.ACCEPTED  # no servo running at all
+    gate.set_holder("servo-zid")
+    assert _at(gate, "servo-zid", 1, NOW + 1, idle=True) is Verdict.YIELDED
+    assert _at(gate, "servo-zid", 2, NOW + HOLD_NS, idle=True) is Verdict.ACCEPTED  # teleop quiet for the hold
+
+
+def test_each_role_keeps_every_defence_of_its_own() -> None:
+    gate = _both()
+    assert _at(gate, "bridge-zid", 5, NOW) is Verdict.ACCEPTED
+    assert _at(gate, "bridge-zid", 5, NOW + 1) is Verdict.NOT_NEWER  # replayed
+    assert _at(gate, "bridge-zid", 4, NOW + 2) is Verdict.NOT_NEWER  # reordered
+    stale = gate.check("bridge-zid", 6, NOW, NOW - MAX_FRAME_AGE_NS - 1, NOW)
+    ahead = gate.check("bridge-zid", 6, NOW + MAX_AHEAD_NS + 1, NOW, NOW)
+    assert (stale, ahead) == (Verdict.STALE, Verdict.AHEAD)
+    assert gate.last_seq_of(TELEOP_ROLE) == 5  # no refusal re-synchronised it
+    assert _at(gate, "servo-zid", 0, NOW + 3) is Verdict.FIRST_SEQ_ZERO  # the servo's sequence is its own
+    assert _at(gate, "servo-zid", 1, NOW + 4) is Verdict.ACCEPTED
+    assert _at(gate, "intruder", 100, NOW + 5) is Verdict.WRONG_SENDER
+    # a teleop command refused by the arbitration was authentic and in order: replayed later, it is refused
+    assert _at(gate, "bridge-zid", 6, NOW + 6) is Verdict.SERVO_ACTIVE
+    assert _at(gate, "bridge-zid", 6, NOW + HOLD_NS + 10) is Verdict.NOT_NEWER
+    assert _at(gate, "bridge-zid", 7, NOW + HOLD_NS + 11) is Verdict.ACCEPTED
+    gate.set_holder("bridge-2", TELEOP_ROLE)  # a new bridge: its sequence starts afresh
+    assert gate.last_seq_of(TELEOP_ROLE) is None and gate.last_seq == 1

@@ -1,27 +1,33 @@
-"""Who may drive the robot: the servo, teleop (a ROS 2 Twist) or nobody (a stop). Pure: no I/O, no clock.
+"""Teleop's side of who drives the robot: a ROS 2 Twist in, teleop's commands out. Pure: no I/O, no clock.
 
-The motor driver takes VelocityCommand from one topic, ``topics.cmd_vel``, and validates every one
-(``wmr-hil base``'s CommandInput: decode checks, then the driver's limits). The servo publishes
-there on every camera frame, whatever its mode (a zero command when lost, degenerate or at the
-goal). The arbiter decides what the ROS 2 side's Twist may do, and publishes its decision on the
-same topic as a VelocityCommand, so it passes the driver's validation like any other command:
+Who may drive, when, and what wins is decided where the motors are: the motor driver's command
+gate (wmr_hil/command_gate.py) and its stop latch (wmr_hil/station_stop.py). In order:
 
-1. A stop wins over everything. A station's ``stop`` mode request (``topics.control(robot,
-   "mode")``, which the robot's access control accepts only from a commander) latches it until a
-   ``run`` request: teleop is refused, and a zero command is published at every ``tick``. The
-   latch is ``station_stop.StopLatch``, the rule the motor driver holds the same requests by.
-2. The servo comes next: while it publishes (a command or a state seen within ``servo_quiet`` s),
-   teleop is refused and counted; the servo's own commands go to the driver directly.
-3. Teleop drives when nothing above holds: each valid Twist becomes one command, saturated by the
-   one policy (``kinematics.limits.saturate_twist`` into ``v_max``, ``w_max``, the [base] limits).
-   A Twist that is not finite, not planar (linear y/z, angular x/y) or beyond the wire's range
-   (``messages.MAX_ABS_V``/``MAX_ABS_W``) is refused, counted, never forwarded.
-4. Timeout to zero: ``teleop_timeout`` s after teleop's last Twist a zero command is published
-   once (teleop is then idle; the driver's own ``cmd_timeout`` would stop it too).
+1. **A station's stop** beats everything: the driver latches ``stop`` (``topics.control(robot,
+   "mode")``, which the robot's access control accepts only from a commander) until ``run`` and
+   drives every command it accepts as zero, the servo's and teleop's alike.
+2. **The servo while it is servoing**: its commands without the idle mark drive; teleop's are
+   refused meanwhile, counted and logged once per episode by the driver.
+3. **Teleop when the servo is idle**: no goal, converged, not converged, stopped by its envelope
+   (its commands then carry ``command_gate.IDLE_MARK``), or not running (no servo-role token, or
+   no active command for ``command_gate.HOLD_NS``).
 
-The arbiter does not hold the servo: the motor driver does (wmr_hil/station_stop.py). It latches
-the same ``stop`` request and, while it stands, drives every command it accepts as zero, the
-servo's included; the arbiter's zeros are then only what the ROS 2 side sees sent.
+The bridge holds the teleop role (``command_gate.TeleopRole``) and turns teleop's Twists into
+VelocityCommands on the driver's own command topic; the ``Arbiter`` here is what the bridge itself
+decides before the driver does:
+
+- **validation**: a Twist that is not finite, not planar (linear y/z, angular x/y) or beyond the
+  wire's range (``messages.MAX_ABS_V``/``MAX_ABS_W``) is refused, counted, never forwarded; a valid
+  one is saturated by the one policy (``kinematics.limits.saturate_twist`` into ``v_max``,
+  ``w_max``, the [base] limits; the driver limits it again).
+- **held, then timeout to zero**: teleop_twist_keyboard publishes on a key press and Nav2 at its
+  controller's rate, slower than the driver's ``cmd_timeout`` (0.1 s) may allow between two
+  commands; so the bridge sends teleop's last command again at every ``tick`` (its ``rate_hz``)
+  until ``teleop_timeout`` s after the Twist, then one zero command, then nothing (teleop idle).
+  ROS's twist_mux and Nav2's velocity smoother time out the same way.
+- **the stop, mirrored**: the bridge latches the same requests by the same rule
+  (``station_stop.StopLatch``): while held, teleop's Twists are refused and a zero command is sent
+  at every tick, so what the ROS side sees sent is what the driver drives.
 """
 
 from __future__ import annotations
@@ -40,10 +46,9 @@ from wmr_hil.station_stop import StopLatch
 
 
 class Driver(Enum):
-    """Who drives the robot now."""
+    """What teleop's side commands now."""
 
     NOBODY = "nobody"
-    SERVO = "servo"
     TELEOP = "teleop"
     STOP = "stop"
 
@@ -58,18 +63,15 @@ class Decision(NamedTuple):
 
 @dataclass(frozen=True)
 class ArbitrationSettings:
-    """[ros2] keys of the arbitration (s, m/s, rad/s)."""
+    """[ros2] teleop_timeout (s) and the [base] limits (m/s, rad/s)."""
 
     teleop_timeout: float = 0.5
-    servo_quiet: float = 0.5
     v_max: float = 1.0
     w_max: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("teleop_timeout", "servo_quiet"):
-            value = getattr(self, name)
-            if not 0.05 <= value <= 5.0:
-                raise ConfigError(f"[ros2] {name} must be within 0.05..5 s, got {value}")
+        if not 0.05 <= self.teleop_timeout <= 5.0:
+            raise ConfigError(f"[ros2] teleop_timeout must be within 0.05..5 s, got {self.teleop_timeout}")
         if not 0 < self.v_max <= MAX_ABS_V or not 0 < self.w_max <= MAX_ABS_W:
             raise ConfigError(f"[ros2] v_max, w_max must be within (0, {MAX_ABS_V}], (0, {MAX_ABS_W}]")
 
@@ -81,8 +83,8 @@ class Arbiter:
         self.settings = settings
         self.latch = StopLatch()
         self.refused: Counter[str] = Counter()  # reason -> teleop Twists refused
-        self._servo_seen: float | None = None
         self._teleop_seen: float | None = None
+        self._held: Decision | None = None  # teleop's last command, sent again until the timeout
 
     @property
     def stopped(self) -> bool:
@@ -91,16 +93,9 @@ class Arbiter:
     def driver(self, now: float) -> Driver:
         if self.stopped:
             return Driver.STOP
-        if self._servo_seen is not None and now - self._servo_seen < self.settings.servo_quiet:
-            return Driver.SERVO
-        if self._teleop_seen is not None:
+        if self._teleop_seen is not None and now - self._teleop_seen < self.settings.teleop_timeout:
             return Driver.TELEOP
         return Driver.NOBODY
-
-    def on_servo(self, now: float) -> None:
-        """The servo published (a command or a state)."""
-        self._servo_seen = now
-        self._teleop_seen = None  # teleop must start again once the servo is quiet
 
     def on_mode(self, mode: str, now: float) -> Decision | None:
         """A station's mode request: "stop" latches the stop (a zero command at once), "run" lifts it."""
@@ -109,7 +104,7 @@ class Arbiter:
             self.refused[f"unknown mode {mode[:16]!r}"] += 1
             return None
         if change.held:
-            self._teleop_seen = None
+            self._teleop_seen = self._held = None
             return Decision(0.0, 0.0, Driver.STOP)
         return None
 
@@ -123,24 +118,24 @@ class Arbiter:
             reason = "not planar (linear y/z or angular x/y set)"
         elif abs(twist.linear_x) > MAX_ABS_V or abs(twist.angular_z) > MAX_ABS_W:
             reason = "beyond the wire's range"
-        else:
-            driver = self.driver(now)
-            if driver is Driver.STOP:
-                reason = "stopped"
-            elif driver is Driver.SERVO:
-                reason = "the servo is driving"
+        elif self.stopped:
+            reason = "stopped"
         if reason:
             self.refused[reason] += 1
             return None
         self._teleop_seen = now
         limited = saturate_twist(twist.linear_x, twist.angular_z, self.settings.v_max, self.settings.w_max)
-        return Decision(limited.v, limited.w, Driver.TELEOP)
+        self._held = Decision(limited.v, limited.w, Driver.TELEOP)
+        return self._held
 
     def tick(self, now: float) -> Decision | None:
-        """The periodic decision: zero while stopped; one zero when teleop timed out."""
+        """The periodic decision: zero while stopped; teleop's last command again until
+        ``teleop_timeout`` after its Twist, then one zero; None when teleop is idle."""
         if self.stopped:
             return Decision(0.0, 0.0, Driver.STOP)
-        if self._teleop_seen is not None and now - self._teleop_seen >= self.settings.teleop_timeout:
-            self._teleop_seen = None
+        if self._teleop_seen is None:
+            return None
+        if now - self._teleop_seen >= self.settings.teleop_timeout:
+            self._teleop_seen = self._held = None
             return Decision(0.0, 0.0, Driver.NOBODY)
-        return None
+        return self._held

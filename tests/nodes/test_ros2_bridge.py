@@ -15,6 +15,7 @@ import pytest
 import zenoh
 
 from wmr_hil import ros2, topics
+from wmr_hil.command_gate import sample_sender
 from wmr_hil.errors import ConfigError, MessageError
 from wmr_hil.messages import Odometry, ServoState, VelocityCommand
 from wmr_hil.nodes import ros2_bridge
@@ -159,18 +160,15 @@ def test_diagnostic_status_is_byte_equal_to_rosbags(store: Any) -> None:
 
 # --- arbitration ---------------------------------------------------------------------------------------
 
-ARB = ArbitrationSettings(teleop_timeout=0.5, servo_quiet=0.5, v_max=0.5, w_max=1.0)
+ARB = ArbitrationSettings(teleop_timeout=0.5, v_max=0.5, w_max=1.0)
 
 
-def test_teleop_drives_only_when_the_servo_is_quiet_and_nothing_stopped() -> None:
+def test_teleop_is_forwarded_whatever_the_servo_does_the_driver_arbitrates() -> None:
     arb = Arbiter(ARB)
     assert arb.on_teleop(ros2.Twist(0.2, 0, 0, 0, 0, 0.1), now=0.0) == Decision(0.2, 0.1, Driver.TELEOP)
-    arb.on_servo(now=1.0)
-    assert arb.driver(1.2) is Driver.SERVO
-    assert arb.on_teleop(ros2.Twist(0.2, 0, 0, 0, 0, 0.1), now=1.2) is None
-    assert arb.refused["the servo is driving"] == 1
-    assert arb.driver(1.6) is Driver.NOBODY  # the servo quiet for servo_quiet s: teleop must start again
-    assert arb.on_teleop(ros2.Twist(0.2, 0, 0, 0, 0, 0), now=1.6) == Decision(0.2, 0.0, Driver.TELEOP)
+    assert arb.driver(0.2) is Driver.TELEOP
+    assert arb.driver(0.5) is Driver.NOBODY  # teleop_timeout after its Twist
+    assert not arb.refused
 
 
 def test_a_stop_wins_over_teleop_until_run() -> None:
@@ -179,18 +177,23 @@ def test_a_stop_wins_over_teleop_until_run() -> None:
     assert arb.on_mode("stop", now=0.1) == Decision(0.0, 0.0, Driver.STOP)
     assert arb.on_teleop(ros2.Twist(0.2, 0, 0, 0, 0, 0), now=0.2) is None and arb.refused["stopped"] == 1
     assert arb.tick(now=0.3) == Decision(0.0, 0.0, Driver.STOP)  # zero at every tick while stopped
-    arb.on_servo(now=0.35)
     assert arb.driver(0.4) is Driver.STOP
     assert arb.on_mode("run", now=1.0) is None and arb.driver(1.0) is Driver.NOBODY
+    assert arb.tick(now=1.0) is None  # the teleop command held before the stop is not resumed
     assert arb.on_mode("fly", now=1.0) is None and arb.refused["unknown mode 'fly'"] == 1
 
 
-def test_teleop_times_out_to_zero_once() -> None:
+def test_teleop_is_held_until_its_timeout_then_zero_once() -> None:
+    """Changed with issue 19 item 2: the last Twist's command is sent again at every tick until the
+    timeout (a keyboard's Twists come slower than the driver's cmd_timeout allows), then one zero."""
     arb = Arbiter(ARB)
-    arb.on_teleop(ros2.Twist(0.3, 0, 0, 0, 0, 0), now=0.0)
-    assert arb.tick(now=0.4) is None
+    held = arb.on_teleop(ros2.Twist(0.3, 0, 0, 0, 0, 0), now=0.0)
+    assert arb.tick(now=0.2) == held == Decision(0.3, 0.0, Driver.TELEOP)
+    assert arb.tick(now=0.4) == held
     assert arb.tick(now=0.5) == Decision(0.0, 0.0, Driver.NOBODY)
     assert arb.tick(now=0.6) is None and arb.driver(0.6) is Driver.NOBODY
+    newer = arb.on_teleop(ros2.Twist(-0.1, 0, 0, 0, 0, 0.2), now=1.0)  # a new Twist replaces the held one
+    assert arb.tick(now=1.3) == newer
 
 
 @pytest.mark.parametrize(
@@ -239,19 +242,21 @@ def _wait(condition: Callable[[], bool], timeout: float = 5.0) -> bool:
 class Collector:
     def __init__(self) -> None:
         self.samples: list[tuple[str, bytes, bytes | None]] = []
+        self.senders: list[str | None] = []  # the source info's session, as the driver's gate reads it
         self._lock = threading.Lock()
 
     def __call__(self, sample: zenoh.Sample) -> None:
         attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
         with self._lock:
             self.samples.append((str(sample.key_expr), sample.payload.to_bytes(), attachment))
+            self.senders.append(sample_sender(sample))
 
 
 @pytest.fixture
 def bridge(zenoh_router: ZenohSettings) -> Iterator[Bridge]:
-    settings = Ros2Settings(teleop_timeout=0.1, servo_quiet=0.3)
+    settings = Ros2Settings(teleop_timeout=0.1)
     with Node(ros2_bridge.PROCESS, "wmr1", zenoh_router, handle_signals=False) as node:
-        b = Bridge(node, settings, Arbiter(ArbitrationSettings(0.1, 0.3, 0.5, 1.0)))
+        b = Bridge(node, settings, Arbiter(ArbitrationSettings(0.1, 0.5, 1.0)))
         try:
             yield b
         finally:
@@ -322,18 +327,16 @@ def test_teleop_reaches_the_driver_topic_validated_and_arbitrated(
         assert _wait(lambda: len(commands.samples) == 2)
         assert VelocityCommand.decode(commands.samples[1][1]).v_c == 0.0
 
-        # the servo publishing: teleop refused, nothing sent
-        _put_when_matched(ros, topics.servo_state("wmr1"), _servo_state(1))
-        assert _wait(lambda: bridge.arbiter.driver(time.monotonic()) is Driver.SERVO)
-        ros.put(teleop_key, ros2.Twist(0.1).encode(), attachment=attachment)
-        assert _wait(lambda: bridge.arbiter.refused["the servo is driving"] == 1)
+        # the bridge holds the teleop role: its token, and each command's source info names its session
+        roles = [str(r.ok.key_expr) for r in ros.liveliness().get("wmr/wmr1/role/**", timeout=2.0) if r.ok]
+        assert roles == [f"wmr/wmr1/role/teleop/{bridge.session_id}"]
+        assert commands.senders == [bridge.session_id] * 2
         # an invalid CDR Twist: rejected before the arbiter
         ros.put(teleop_key, b"\x00\x01\x00\x00" + b"\x00" * 10)
-        assert _wait(lambda: bridge.node.counters.rejected == 2)
-        # a station's stop: a zero command at once, teleop refused once the servo is quiet
+        assert _wait(lambda: bridge.node.counters.rejected == 1)
+        # a station's stop: a zero command at once, teleop refused
         _put_when_matched(ros, topics.control("wmr1", "mode"), b"stop")
         assert _wait(lambda: len(commands.samples) == 3)
-        time.sleep(0.35)
         ros.put(teleop_key, ros2.Twist(0.1).encode(), attachment=attachment)
         assert _wait(lambda: bridge.arbiter.refused["stopped"] == 1)
     assert all(VelocityCommand.decode(p).v_c == 0.0 for _, p, _ in commands.samples[1:])

@@ -12,16 +12,22 @@ liveliness tokens, attachments and CDR):
   servo's mode as the message, its errors, normal and depth ratios as key/value pairs;
 
 and accepts geometry_msgs/msg/Twist on ``teleop_topic`` ("cmd_vel", where teleop_twist_keyboard and
-Nav2's controller publish) under ``wmr_hil.ros2_arbitration``'s rules: a stop wins, the servo next,
-teleop only when both are quiet, zero after ``teleop_timeout``. Its decisions go to the driver's
-own command topic as VelocityCommand, so the driver validates them as it does the servo's.
+Nav2's controller publish). Its session holds the **teleop role** (``command_gate.TeleopRole``) and
+puts teleop's commands on the driver's own command topic as VelocityCommand, each stamped with its
+source info and seq, so the driver checks them as it checks the servo's (sender, freshness,
+sequence) and arbitrates (wmr_hil/command_gate.py): a station's stop beats everything, the servo
+while it is servoing next, teleop when the servo is idle or not running. The bridge validates and
+saturates each Twist, sends teleop's last command again at ``rate_hz`` until ``teleop_timeout``
+after it, then one zero (``wmr_hil.ros2_arbitration``).
 
 Why a process of its own rather than an option of the servo or the driver: the control path stays
 free of CDR and ROS traffic (a busy Python thread in a process costs its other threads milliseconds
 of GIL, docs: shared/notes/zenoh.md), a ROS-side flood or a bug here cannot stop the servo or the
 driver (the driver's watchdog stops the robot if this process dies while teleop drives), and the
-arbitration must see the servo's stream, teleop's and the stations' requests in one place: only a
-process between them does. ROS 2 nodes using rmw_zenoh connect to the robot's router (rmw_zenohd's
+servo's commands do not pass through it: a bridge that hangs costs teleop, never the servo. The
+arbitration itself is the driver's, the one process that sees every command and touches the
+motors; a bridge that forwarded the servo's commands would put this process on the servo's path.
+ROS 2 nodes using rmw_zenoh connect to the robot's router (rmw_zenohd's
 default, tcp/localhost:7447, is ``wmr-hil router``'s), so no second router is needed.
 """
 
@@ -39,6 +45,7 @@ from typing import Any
 import zenoh
 
 from wmr_hil import ros2, sdnotify, topics
+from wmr_hil.command_gate import TeleopRole
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import base_settings
 from wmr_hil.errors import ConfigError, MessageError
@@ -73,7 +80,6 @@ class Ros2Settings:
     frame_id: str = "odom"
     child_frame_id: str = "base_link"
     teleop_timeout: float = 0.5
-    servo_quiet: float = 0.5
     rate_hz: float = 20.0
 
     def __post_init__(self) -> None:
@@ -128,6 +134,8 @@ class Bridge:
         session = node.session
         self.session_id = str(session.zid())
         self._cmd_pub = node.publisher(topics.cmd_vel(robot))
+        # The driver obeys this session's commands as teleop's, by its token and each command's source info.
+        self.role = TeleopRole(session, robot, self._cmd_pub)
         self._node_token = session.liveliness().declare_token(
             ros2.node_token(s.domain_id, self.session_id, 0, s.namespace, s.node)
         )
@@ -166,6 +174,7 @@ class Bridge:
             pub.undeclare()
         for token in (*self._tokens, self._node_token):
             token.undeclare()
+        self.role.close()
 
     # --- the robot -> ROS ---------------------------------------------------------------------------
 
@@ -187,8 +196,6 @@ class Bridge:
         state = self.rejects.decode(ServoState, payload_bytes(sample), str(sample.key_expr))
         if state is None:
             return
-        with self._lock:
-            self.arbiter.on_servo(time.monotonic())
         mode = ServoModeCode(state.mode)
         level = ros2.DIAG_OK if mode in (ServoModeCode.RUNNING, ServoModeCode.CONVERGED) else ros2.DIAG_WARN
         values = {
@@ -240,8 +247,8 @@ class Bridge:
             return
         self._seq += 1
         now = time.time_ns()
-        cmd = VelocityCommand(now, self._seq, decision.v_c, decision.w_c, now, 0)
-        self._cmd_pub.put(cmd.encode())  # encode validates: finite, within the wire's range
+        cmd = VelocityCommand(now, self._seq, decision.v_c, decision.w_c, now, 0)  # encode validates them
+        self._cmd_pub.put(cmd.encode(), source_info=self.role.source_info(self._seq))
         self.commands_sent += 1
         self.node.counters.sent += 1
         if decision.driver is Driver.NOBODY:
@@ -266,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         zenoh_settings = section(ZenohSettings, data, "zenoh")
         settings = section(Ros2Settings, data, "ros2", {"domain_id": args.domain_id})
         base = base_settings(data)
-        arbitration = ArbitrationSettings(settings.teleop_timeout, settings.servo_quiet, base.v_max, base.w_max)
+        arbitration = ArbitrationSettings(settings.teleop_timeout, base.v_max, base.w_max)
     with exits_with(1, log), Node(PROCESS, robot, zenoh_settings) as node:
         bridge = Bridge(node, settings, Arbiter(arbitration))
         try:
