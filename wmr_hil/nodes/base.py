@@ -35,7 +35,15 @@ from typing import Any, TextIO
 import zenoh
 
 from wmr_hil import sdnotify, topics
-from wmr_hil.command_gate import IN_PROCESS, CommandGate, RoleWatcher, Verdict, sample_sender
+from wmr_hil.command_gate import (
+    IN_PROCESS,
+    TELEOP_ROLE,
+    CommandGate,
+    RoleWatcher,
+    Verdict,
+    sample_idle,
+    sample_sender,
+)
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import PROTOCOLS, BaseDriver, CommandError, base_config, driver_from_settings
 from wmr_hil.drivers.can_bus import parse_bus_spec
@@ -156,8 +164,10 @@ class CommandInput:
     """Decodes VelocityCommand samples into the driver: invalid ones are counted, logged and dropped.
 
     ``gate`` (wmr_hil.command_gate) says which decoded commands are obeyed: fresh, in sequence, from
-    the servo role's holder (by default the process's own servo, ``IN_PROCESS``); a refused one is
-    counted by reason and logged once per episode (until a command is accepted again)."""
+    the servo role's holder (by default the process's own servo, ``IN_PROCESS``) or the teleop
+    role's, teleop only while the servo is idle; a refused one is counted by reason and logged once
+    per episode (until a command is accepted again). An idle servo's command set aside while teleop
+    drives (``Verdict.YIELDED``) is no refusal: counted in ``yielded`` only."""
 
     def __init__(
         self, node: Node, driver: BaseDriver, latency_log: TextIO | None, gate: CommandGate | None = None
@@ -167,8 +177,11 @@ class CommandInput:
         self.gate = gate if gate is not None else CommandGate(holder=IN_PROCESS)
         self.rejects = RejectCounter(log)
         self._refusals = {
-            v: EpisodeLog(log, f"commands dropped: {v.value}") for v in Verdict if v is not Verdict.ACCEPTED
+            v: EpisodeLog(log, f"commands dropped: {v.value}")
+            for v in Verdict
+            if v not in (Verdict.ACCEPTED, Verdict.YIELDED)
         }
+        self.yielded = 0  # an idle servo's commands set aside while teleop drove
         self.latency_log = latency_log
         self.skipped = 0  # commands never applied: gaps in their sequence numbers
         self._last_seq: int | None = None
@@ -183,15 +196,20 @@ class CommandInput:
         if cmd is None:
             self.node.counters.rejected += 1
             return
-        self.apply(cmd, arrival_ns, sample_sender(sample))
+        self.apply(cmd, arrival_ns, sample_sender(sample), idle=sample_idle(sample))
 
-    def apply(self, cmd: VelocityCommand, arrival_ns: int | None = None, sender: str | None = IN_PROCESS) -> None:
+    def apply(
+        self, cmd: VelocityCommand, arrival_ns: int | None = None, sender: str | None = IN_PROCESS, idle: bool = False
+    ) -> None:
         """Drive ``cmd`` (a decoded command, or one handed over in this process) if the gate accepts
         it; out-of-range or non-finite values are counted, logged and dropped by the driver's validation."""
         if arrival_ns is None:
             arrival_ns = time.time_ns()
             self.node.counters.received += 1
-        verdict = self.gate.check(sender, cmd.seq, cmd.stamp_ns, cmd.frame_stamp_ns, arrival_ns)
+        verdict = self.gate.check(sender, cmd.seq, cmd.stamp_ns, cmd.frame_stamp_ns, arrival_ns, idle)
+        if verdict is Verdict.YIELDED:
+            self.yielded += 1
+            return
         if verdict is not Verdict.ACCEPTED:
             self.node.counters.rejected += 1
             self.rejects.count(verdict.value)
@@ -301,6 +319,7 @@ def run(
         commands = CommandInput(node, driver, latency_log, CommandGate())
         commands.stop = StationStop(node, driver)  # before the first command: a stop that stood holds it
         RoleWatcher(node.session, robot, commands.gate)  # undeclared with the session
+        RoleWatcher(node.session, robot, commands.gate, TELEOP_ROLE)  # ros2-bridge: drives while the servo is idle
         node.subscribe_latest(topics.cmd_vel(robot), commands)
     if commands.stop is None:
         commands.stop = StationStop(node, driver)  # wmr_hil/station_stop.py: a station's stop holds

@@ -46,7 +46,7 @@ from typing import Any, TextIO
 import zenoh
 
 from wmr_hil import sdnotify, topics
-from wmr_hil.command_gate import MAX_AHEAD_NS, ServoRole
+from wmr_hil.command_gate import IDLE_MARK, MAX_AHEAD_NS, ServoRole
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, mount_from_config, section
 from wmr_hil.control.mounted_law import mounted_servo
 from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
@@ -95,6 +95,11 @@ REBASE_AFTER = 1.0
 #: ``TrackFreshness`` sees it, so a forged frame stamped in the future neither holds the servo for a
 #: rebase nor moves the law's clock (issue 17).
 MAX_TRACK_AHEAD_NS = MAX_AHEAD_NS
+
+#: The modes in which the servo is idle (no goal, at it, given up on it, stopped by its envelope): its
+#: commands carry ``IDLE_MARK`` and the driver lets teleop drive (wmr_hil/command_gate.py). Lost,
+#: degenerate and inconsistent views are not idle: the servo is on its task, holding the robot.
+IDLE_MODES = frozenset({ServoMode.IDLE, ServoMode.CONVERGED, ServoMode.NOT_CONVERGED, ServoMode.STOPPED})
 
 _SOURCE_CODES = {
     "": NormalSourceCode.NONE,
@@ -352,7 +357,8 @@ class ServoProcess:
         cmd = VelocityCommand(time.time_ns(), self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq)
         if self._on_command is not None:
             self._on_command(cmd)  # the wheels first: observers can wait a few microseconds
-        self._cmd.put(cmd.encode(), source_info=self._role.source_info(self._seq))
+        idle = IDLE_MARK if out.mode in IDLE_MODES else None  # teleop may drive while the servo is idle
+        self._cmd.put(cmd.encode(), source_info=self._role.source_info(self._seq), attachment=idle)
         self._published_ns = time.time_ns()
         self._state.put(state_message(out, self._seq, msg.stamp_ns).encode())
         self.node.counters.sent += 1
