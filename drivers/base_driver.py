@@ -26,9 +26,17 @@ the fields of its driver's ``settings_type``. ``base_config`` reads both from a 
                    ->  target;  the output ramps to it, v at a_max and w at alpha_max (policy 2)
     update()       ->  watchdog: no valid command for cmd_timeout -> target and output zero at once
                    ->  send the output when the period (1/rate_hz) is due
+    a failed send  ->  the link is down (an interface down, a full tx queue: ENETDOWN, ENOBUFS): target
+                       and output zero, commands refused, zero frames tried at the rate; the first
+                       frame that goes out again is zero, and commands are obeyed again from it
+    cut()          ->  target and output zero and a zero frame now (a caller's category-0 stop)
 
 A new command is sent at once (low latency), then the periodic rate goes on, so the base always hears
-a live host. Lifecycle (``wmr_hil.lifecycle.HardwarePart``): configure -> activate -> deactivate ->
+a live host. The link's loss is one episode (``link_down``; ``stats.link_lost`` counts them): logged
+once when the first send fails and once when a frame goes out again, never per frame; meanwhile the
+base hears nothing and stops on its own command timeout, and when the link comes back it hears a zero
+command first, never the last one from before the loss (a stale burst), and then a ramp from zero.
+Lifecycle (``wmr_hil.lifecycle.HardwarePart``): configure -> activate -> deactivate ->
 close; activating sends a zero command, deactivating a zero command with the drive disabled; commands
 are refused (LifecycleError) unless active; close is idempotent. ``with driver:`` configures and
 activates, and closes on the way out. The driver is thread-safe: Zenoh callbacks may call ``command``
@@ -149,6 +157,12 @@ class DriverStats:
     feedback: int = 0
     feedback_rejected: int = 0
     feedback_lost: int = 0
+    link_lost: int = 0  # episodes of failed sends (the link down, the tx queue full), each logged once
+    cuts: int = 0  # cut(): a caller's stop at once (the base silent)
+
+
+#: why ``command`` refuses while the link is down (the caller counts it by this reason)
+LINK_DOWN = "the CAN link is down"
 
 
 @dataclass(frozen=True)
@@ -266,6 +280,8 @@ class BaseDriver(HardwarePart, ABC):
         self._next_send = 0.0
         self._timed_out = True
         self._last_feedback_time: float | None = None
+        self._link_down_since: float | None = None  # the first failed send of the link's loss, or None
+        self._link_unsent = 0  # frames not sent in this loss
         self._axis_limits = (math.inf, math.inf)
         self._twist_limits = (math.inf, math.inf)  # a protocol that carries (v, w) itself: its range
 
@@ -346,6 +362,8 @@ class BaseDriver(HardwarePart, ABC):
         """
         with self._lock:
             self.require_active("command")
+            if self._link_down_since is not None:  # the target stays zero until a zero frame went out
+                raise CommandError(LINK_DOWN)
             try:
                 self._target = self._limited(v, w)
             except CommandError:
@@ -402,11 +420,49 @@ class BaseDriver(HardwarePart, ABC):
             self._write_axes(a, b, enable)
         except DeviceError as err:
             self.stats.send_errors += 1
-            if self.stats.send_errors <= 10 or self.stats.send_errors % 100 == 0:
-                log.error("wheel command not sent (%d so far): %s", self.stats.send_errors, err)
+            self._link_lost(err)
             return False
         self.stats.frames_sent += 1
+        if self._link_down_since is not None:
+            self._link_back()
         return True
+
+    def _link_lost(self, err: DeviceError) -> None:
+        """A send failed: the base hears nothing from here. Target and output to zero and the watchdog's
+        state tripped, so that what goes out first when the link is back is a zero frame and the next
+        command ramps from zero; the episode logged once."""
+        self._target = self._output = STOP
+        self._timed_out = True
+        self._link_unsent += 1
+        if self._link_down_since is None:
+            self._link_down_since = self._clock()
+            self.stats.link_lost += 1
+            log.error(
+                "wheel commands cannot be sent (%s): wheels to zero, commands refused until the link is back",
+                err,
+            )
+
+    def _link_back(self) -> None:
+        down = self._clock() - (self._link_down_since or 0.0)
+        log.info(
+            "the CAN link is back after %.2f s (%d frames not sent): a zero frame sent, commands obeyed again",
+            down,
+            self._link_unsent,
+        )
+        self._link_down_since = None
+        self._link_unsent = 0
+
+    def cut(self) -> bool:
+        """Stop at once (category 0): target and output zero, a zero frame sent now rather than at the
+        next period, the watchdog's state tripped until the next command (which ramps from zero). For a
+        caller that knows the wheels must stop (the base silent, ``BaseWatch``). True if it was sent."""
+        with self._lock:
+            if not self.active:
+                return False
+            self._target = self._output = STOP
+            self._timed_out = True
+            self.stats.cuts += 1
+            return self._emit(self._clock())
 
     def reset_fault(self) -> None:
         """The operator's fault reset (wmr_hil/fault_reset.py); CommandError where the protocol has none."""
@@ -420,6 +476,11 @@ class BaseDriver(HardwarePart, ABC):
     @property
     def timed_out(self) -> bool:
         return self._timed_out
+
+    @property
+    def link_down(self) -> bool:
+        """A send failed and none has succeeded since: commands are refused, the output is zero."""
+        return self._link_down_since is not None
 
     @property
     def odometry(self) -> OdometrySample | None:
@@ -470,10 +531,12 @@ class BaseDriver(HardwarePart, ABC):
 
 class BusDriver(BaseDriver):
     """What every protocol's driver on a python-can bus shares: the bus it owns, sends with immediate
-    retries (``send_retries``), the bus reopened after ``reopen_after`` consecutive failed sends
-    (``reopen``, optional; the old bus is shut down), the queued frames drained, the bus shut down on
-    close. A protocol implements ``_write_axes`` (with ``_send_frame``) and ``_read_feedback`` (with
-    ``_received``)."""
+    retries (``send_retries``), a reopen tried after every ``reopen_after`` consecutive failed sends
+    (``reopen``, optional: the new bus first, then the old one shut down; while none can be opened,
+    the old one is kept, as a SocketCAN socket outlives its interface going down and up), the queued
+    frames drained, the bus shut down on close. A failing receive is logged once until one succeeds
+    and waits out its timeout, so a broken bus cannot spin the loop. A protocol implements
+    ``_write_axes`` (with ``_send_frame``) and ``_read_feedback`` (with ``_received``)."""
 
     def __init__(
         self,
@@ -489,6 +552,8 @@ class BusDriver(BaseDriver):
         self.bus = bus
         self._reopen = reopen
         self._failures = 0
+        self._reopen_tries = 0  # in this run of failed sends: the first is logged, the others not
+        self._recv_failing = False
         self._reject_log_budget = 10
 
     def _on_configure(self) -> None:
@@ -507,26 +572,32 @@ class BusDriver(BaseDriver):
                 log.debug("CAN send failed (attempt %d): %s", attempt + 1, err)  # the caller logs the failure
                 continue
             self._failures = 0
+            self._reopen_tries = 0
             return
         self._failures += 1
         if self._reopen is not None and self._failures >= self.settings.reopen_after:
             self._reopen_bus()
+            self._failures = 0  # the next try after reopen_after more: not one per period
         raise DeviceError(f"CAN send failed {1 + self.settings.send_retries} times: {last_err}") from last_err
 
     def _reopen_bus(self) -> None:
         assert self._reopen is not None
-        log.warning("reopening the CAN bus after %d failed sends", self._failures)
+        self._reopen_tries += 1
+        first = self._reopen_tries == 1  # one line per run of failures, however many tries it takes
+        if first:
+            log.warning("reopening the CAN bus after %d failed sends", self._failures)
         try:
-            self.bus.shutdown()
+            bus = self._reopen()
+        except (can.CanError, DeviceError, OSError) as err:
+            # The old bus stays: shut down, every later send and receive would fail on it for good.
+            (log.error if first else log.debug)("reopening the CAN bus failed (kept the old one): %s", err)
+            return
+        old, self.bus = self.bus, bus
+        try:
+            old.shutdown()
         except can.CanError as err:
             log.warning("shutting the failed bus down: %s", err)
-        try:
-            self.bus = self._reopen()
-        except (can.CanError, DeviceError, OSError) as err:
-            log.error("reopening the CAN bus failed: %s", err)
-            return
         self.stats.reopens += 1
-        self._failures = 0
 
     def _reject(self, msg: can.Message, err: MessageError) -> None:
         self.stats.feedback_rejected += 1
@@ -542,10 +613,16 @@ class BusDriver(BaseDriver):
             try:
                 msg = self.bus.recv(timeout=wait)
             except can.CanError as err:
-                log.warning("CAN receive failed: %s", err)
+                if not self._recv_failing:
+                    self._recv_failing = True
+                    log.warning("CAN receive failed: %s (not logged again until a frame arrives)", err)
+                time.sleep(wait or 0.0)  # a receive that fails at once must not spin the loop
                 return
             if msg is None:
                 return
+            if self._recv_failing:
+                self._recv_failing = False
+                log.info("CAN receive works again")
             wait = 0.0  # drain what is queued, then return
             if msg.is_error_frame:
                 self.stats.feedback_rejected += 1

@@ -13,9 +13,11 @@ frame_stamp_ns -> CAN send time is logged as p50/p99 every ``--stats-period`` s 
 
 The driver watches its base (``BaseWatch``): a base that sends no feedback for [base]
 ``feedback_timeout`` while it is commanded is **silent** (a dead or frozen base, a bus with nobody
-on it): logged once per episode, counted in Health ``silent``, and every command is refused
-meanwhile, so the watchdog cuts the wheel command to zero within ``cmd_timeout`` (the safe reaction:
-nothing says what the wheels do). A base whose odometry stays unchanged for ``FROZEN_AFTER`` while
+on it): logged once per episode, counted in Health ``silent``, the wheel command cut to zero at
+once (a zero frame the same loop period, ``BaseDriver.cut``: a category-0 stop) and every command
+refused meanwhile (the safe reaction: nothing says what the wheels do). While the CAN link is down
+(a failed send: the interface down, the tx queue full) commands are refused too, counted as "the
+CAN link is down", and the Health level is ERROR. A base whose odometry stays unchanged for ``FROZEN_AFTER`` while
 the wheel command is non-zero is **frozen** (stalled wheels, drives disabled, a dead encoder): logged
 once per episode and counted in Health ``frozen``; commands go on (the camera still sees the robot).
 Commands refused because their sender does not hold the servo role, and CAN frames on the Zenoh
@@ -45,7 +47,14 @@ from wmr_hil.command_gate import (
     sample_sender,
 )
 from wmr_hil.config import RobotSettings, load_toml, section
-from wmr_hil.drivers.base_driver import PROTOCOLS, BaseDriver, CommandError, base_config, driver_from_settings
+from wmr_hil.drivers.base_driver import (
+    LINK_DOWN,
+    PROTOCOLS,
+    BaseDriver,
+    CommandError,
+    base_config,
+    driver_from_settings,
+)
 from wmr_hil.drivers.can_bus import parse_bus_spec
 from wmr_hil.errors import WmrError
 from wmr_hil.fault_reset import FaultResetServer
@@ -147,7 +156,9 @@ class BaseWatch:
             )
 
     def observe(self, driver: BaseDriver, now: float) -> None:
-        """``update`` from what ``driver`` shows (``now`` on its clock: time.monotonic by default)."""
+        """``update`` from what ``driver`` shows (``now`` on its clock: time.monotonic by default); a
+        silent episode that begins cuts the driver's wheel command at once (``BaseDriver.cut``)."""
+        was_silent = self.silent_now
         odometry = driver.odometry
         out = driver.output
         moving = abs(out.v) > MOVING_V or abs(out.w) > MOVING_W
@@ -158,6 +169,8 @@ class BaseWatch:
             moving,
             None if odometry is None else odometry.pose,
         )
+        if self.silent_now and not was_silent:
+            driver.cut()
 
 
 class CommandInput:
@@ -221,6 +234,10 @@ class CommandInput:
             self.node.counters.rejected += 1
             self.rejects.count(BASE_SILENT)
             return
+        if self.driver.link_down:  # logged by the driver, once per episode
+            self.node.counters.rejected += 1
+            self.rejects.count(LINK_DOWN)
+            return
         if self._last_seq is not None and cmd.seq > self._last_seq + 1:
             self.skipped += cmd.seq - self._last_seq - 1
         self._last_seq = cmd.seq
@@ -242,7 +259,7 @@ class CommandInput:
 
 
 def _health_level(driver: BaseDriver) -> HealthLevel:
-    if driver.stats.send_errors or (driver.status is not None and driver.status.faults):
+    if driver.link_down or (driver.status is not None and driver.status.faults):
         return HealthLevel.ERROR
     if driver.timed_out or driver.feedback_stale():
         return HealthLevel.WARN
