@@ -152,6 +152,10 @@ class CommandGate:
     def last_seq_of(self, role: str) -> int | None:
         return self._last_seq[role]
 
+    def role_of(self, sender: str | None) -> str | None:
+        """The role ``sender`` holds (None: none)."""
+        return next((r for r in ROLES if self._holders[r] is not None and sender == self._holders[r]), None)
+
     def driving(self, role: str, now_ns: int) -> bool:
         """Whether ``role`` drove (the servo: actively) within ``hold_ns`` before ``now_ns``."""
         last = self._driven_ns[role]
@@ -164,7 +168,7 @@ class CommandGate:
         ``IDLE_MARK``. ACCEPTED: drive it. A command that passes sender, staleness and sequence moves
         its role's sequence on, whatever the arbitration then says."""
         with self._lock:
-            role = next((r for r in ROLES if self._holders[r] is not None and sender == self._holders[r]), None)
+            role = self.role_of(sender)
             if role is None:
                 return Verdict.NO_HOLDER if all(h is None for h in self._holders.values()) else Verdict.WRONG_SENDER
             if frame_stamp_ns > now_ns + self.max_ahead_ns or stamp_ns > now_ns + self.max_ahead_ns:
