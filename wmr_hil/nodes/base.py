@@ -228,8 +228,11 @@ class CommandInput:
             self.rejects.count(verdict.value)
             self._refusals[verdict].start(f"first: seq {cmd.seq} from {sender}")
             return
-        for episode in self._refusals.values():
-            episode.end()
+        teleop = self.gate.role_of(sender) == TELEOP_ROLE
+        for kind, episode in self._refusals.items():
+            # teleop refused while the servo servos is one episode however many servo commands pass meanwhile
+            if teleop or kind is not Verdict.SERVO_ACTIVE:
+                episode.end()
         if self.watch is not None and self.watch.silent_now:  # logged by the watch, once per episode
             self.node.counters.rejected += 1
             self.rejects.count(BASE_SILENT)
