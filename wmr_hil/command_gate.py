@@ -154,7 +154,12 @@ class CommandGate:
 
     def role_of(self, sender: str | None) -> str | None:
         """The role ``sender`` holds (None: none)."""
-        return next((r for r in ROLES if self._holders[r] is not None and sender == self._holders[r]), None)
+        if sender is None:  # no source info: nobody's (a role with no holder has None too)
+            return None
+        holders = self._holders
+        if sender == holders[SERVO_ROLE]:
+            return SERVO_ROLE
+        return TELEOP_ROLE if sender == holders[TELEOP_ROLE] else None
 
     def driving(self, role: str, now_ns: int) -> bool:
         """Whether ``role`` drove (the servo: actively) within ``hold_ns`` before ``now_ns``."""
@@ -170,7 +175,8 @@ class CommandGate:
         with self._lock:
             role = self.role_of(sender)
             if role is None:
-                return Verdict.NO_HOLDER if all(h is None for h in self._holders.values()) else Verdict.WRONG_SENDER
+                nobody = self._holders[SERVO_ROLE] is None and self._holders[TELEOP_ROLE] is None
+                return Verdict.NO_HOLDER if nobody else Verdict.WRONG_SENDER
             if frame_stamp_ns > now_ns + self.max_ahead_ns or stamp_ns > now_ns + self.max_ahead_ns:
                 return Verdict.AHEAD
             if now_ns - frame_stamp_ns > self.max_age_ns:
