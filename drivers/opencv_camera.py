@@ -19,7 +19,13 @@ the process falls behind, older frames are overwritten, never queued, and show a
 (``Camera.dropped``). When a live source stops delivering (unplugged, stream down) the thread closes
 it and reopens it with exponential back-off (``backoff_delays``: ``reconnect_first`` doubling up to
 ``reconnect_max`` seconds) until it is back or the camera is closed; meanwhile ``grab`` raises
-DeviceError after ``frame_timeout`` s without a frame, so the caller can report it and carry on. A
+DeviceError at once (the thread saw the source go) or after ``frame_timeout`` s without a frame (a
+read that blocks: OpenCV's V4L2 read gives up after its select timeout, 10 s), so the caller can
+report it and carry on. The loss is logged once, a failed reopening when its reason is new, the
+return with the attempts and the outage's length. A V4L2 device unplugged (the kernel's vivid driver
+unbound, tests/drivers/test_v4l2_vivid.py in the VM) ends the read in progress with ENODEV: the
+grab thread saw it 51 ms after the unbind, no read blocked. The device must come back under the
+same node (``/dev/v4l/by-id/...``, udev's stable name, for a USB camera that may be renumbered). A
 video file is read in order, frame by frame (nothing dropped), paced at its own frame rate times
 ``rate`` ([grabber.opencv] ``replay_rate``; 0: as fast as asked), and raises EndOfStreamError at its end.
 
@@ -214,6 +220,7 @@ class OpenCvCamera(Camera):
         self._t0_ns = 0
         self.reconnects = 0  # successful reopenings of a lost live source
         self.losses = 0  # times a live source stopped delivering
+        self.reopen_attempts = 0  # reopenings tried, failed or not (at most one per back-off delay)
         self.connected = False
         self._images: list[Path] = []
         self._next_image = 0
@@ -389,19 +396,28 @@ class OpenCvCamera(Camera):
             self._cond.notify_all()
 
     def _reconnect(self) -> bool:
-        """Reopen a lost live source with back-off; False when stopped first."""
+        """Reopen a lost live source with back-off; False when stopped first.
+
+        A failed attempt is logged when its reason is new (the first, or the device back but
+        refusing: busy, no permission), not at every attempt: an unplugged camera is one episode,
+        whose start the grab thread logged, and its end is logged here."""
+        lost_at = time.monotonic()
+        reason = ""
         for attempt, delay in enumerate(backoff_delays(self.reconnect_first, self.reconnect_max), start=1):
             if self._stop.wait(delay):
                 return False
+            self.reopen_attempts += 1
             try:
                 self._cap = self._connect()
             except DeviceError as err:
-                if attempt == 1 or delay >= self.reconnect_max:
+                if str(err) != reason:
+                    reason = str(err)
                     log.warning("camera %s: reopen attempt %d failed: %s", self.source, attempt, err)
                 continue
             self.reconnects += 1
             self.connected = True
-            log.info("camera %s: back after %d attempt(s)", self.source, attempt)
+            self._last_stamp = None  # the outage is no run of dropped frames: seq goes on by one
+            log.info("camera %s: back after %d attempt(s), %.1f s", self.source, attempt, time.monotonic() - lost_at)
             return True
         return False  # pragma: no cover - the delays never end
 
@@ -433,6 +449,8 @@ class OpenCvCamera(Camera):
                 left = deadline - time.monotonic()
                 if self._stop.is_set():
                     raise DeviceError(f"camera {self.source!r}: stopped")
+                if not self.connected:  # the grab thread saw the source go: say so now, not after frame_timeout
+                    raise DeviceError(f"camera {self.source!r}: no frame: the source is lost (reconnecting)")
                 if left <= 0:
                     state = "reconnecting" if not self.connected else "no new frame"
                     raise DeviceError(f"camera {self.source!r}: no frame for {self.frame_timeout:g} s ({state})")

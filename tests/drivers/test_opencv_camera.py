@@ -160,16 +160,17 @@ def test_a_live_source_that_disappears_is_reopened_with_back_off(caplog) -> None
         for k in range(3):
             captures[0].release_frames(1)
             assert camera.grab().image[0, 0] == k
-        failures = 0
-        while not camera.connected or len(opened) < 4:  # the source is gone: grab says so, and returns
-            with pytest.raises(DeviceError, match="no frame for"):
+        deadline = time.monotonic() + 10.0  # liveness: the reopening takes 0.005 + 0.01 + 0.02 s of waits
+        while not camera.connected or len(opened) < 4:  # the source is gone: grab says so at once, and returns
+            with pytest.raises(DeviceError, match="no frame"):
                 camera.grab()
-            failures += 1
-            assert failures < 200
+            assert time.monotonic() < deadline
+            time.sleep(0.002)
         captures[3].release_frames(1)
         back = camera.grab()
     assert int(back.image[0, 0]) == 0  # the new capture's first frame
-    assert camera.losses == 1 and camera.reconnects == 1 and len(opened) == 4
+    assert camera.losses == 1 and camera.reconnects == 1 and len(opened) == 4 and camera.reopen_attempts == 3
+    assert caplog.text.count("reopen attempt") == 1  # the same reason twice: logged once
     assert captures[0].closed and camera.state is Lifecycle.CLOSED
     assert "reconnecting" in caplog.text and "back after 3 attempt(s)" in caplog.text
 

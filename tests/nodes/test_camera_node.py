@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 import queue
+import threading
 import time
 
 import numpy as np
@@ -13,8 +15,9 @@ from wmr_hil.sim_backends.sim_camera import SimCamera, SimSettings
 from tests.sim_backends.scenes import POINTS, SMALL
 from wmr_hil import topics
 from wmr_hil.closed_loop.simulate import project_target
+from wmr_hil.errors import DeviceError
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.messages import ImageMsg, PointTracks, TruePose
+from wmr_hil.messages import Health, HealthLevel, ImageMsg, PointTracks, TruePose
 from wmr_hil.nodes.camera import CameraProcess, CameraScene, build_pipeline, main, taught_image
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings, open_session
@@ -231,3 +234,64 @@ def test_the_demos_child_config_carries_the_sim_cameras_table(tmp_path) -> None:
     grabber = grabber_settings(child)
     assert (grabber.backend, grabber.fps) == ("sim", 50.0)
     assert backend_settings(grabber, child) == SimSettings(noise=2.0, blur=0.5)
+
+
+class _UnpluggableCamera(SimCamera):
+    """The simulated camera, whose reads fail (DeviceError, as an unplugged device's) while ``unplugged`` is set."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.unplugged = threading.Event()
+
+    def _grab(self):
+        if self.unplugged.is_set():
+            raise DeviceError("camera 'sim': no frame: the source is lost (reconnecting)")
+        return super()._grab()
+
+
+def test_a_failing_camera_is_logged_once_counted_publishes_nothing_meanwhile_and_resumes(
+    zenoh_router: ZenohSettings, caplog
+) -> None:
+    """Issue 17: the camera unplugged, as the process sees it (the real device: tests/drivers/test_v4l2_vivid.py)."""
+    from wmr_hil.nodes.camera import run
+
+    caplog.set_level(logging.INFO, logger="wmr_hil.camera")
+    settings = GrabberSettings(fps=100.0, detect_every=5)
+    camera = _UnpluggableCamera.from_settings(settings, SimSettings(), SCENE)
+    tracks: list[PointTracks] = []
+    health: list[Health] = []
+    probe = open_session(zenoh_router)
+    try:
+        probe.declare_subscriber(
+            topics.tracks("t7", "cam0"), lambda s: tracks.append(PointTracks.decode(s.payload.to_bytes()))
+        )
+        probe.declare_subscriber(
+            topics.health("t7", "camera"), lambda s: health.append(Health.decode(s.payload.to_bytes()))
+        )
+        with Node("camera", "t7", zenoh_router, handle_signals=False) as node, camera:
+            process = CameraProcess(node, camera, build_pipeline(settings, *taught_image(settings, SCENE)), settings)
+            resets = []
+            reset = process.pipeline.tracker.reset
+            process.pipeline.tracker.reset = lambda: (resets.append(len(tracks)), reset())[1]
+            loop = threading.Thread(target=run, args=(node, camera, process, 0), kwargs={"systemd": False})
+            loop.start()
+            try:
+                assert _wait(lambda: len(tracks) >= 3)
+                camera.unplugged.set()
+                assert _wait(lambda: any(h.level == HealthLevel.ERROR and h.silent == 1 for h in health), 10.0)
+                before = len(tracks)
+                time.sleep(0.3)
+                assert len(tracks) == before  # nothing published while the camera fails
+                camera.unplugged.clear()
+                assert _wait(lambda: len(tracks) > before + 2)
+                assert _wait(lambda: health[-1].level != HealthLevel.ERROR, 10.0)
+            finally:
+                node.stopping.set()
+                loop.join(timeout=10.0)
+            process.close()
+    finally:
+        probe.close()
+    seqs = [m.seq for m in tracks]
+    assert seqs == sorted(set(seqs))  # each frame once, in order
+    assert len(resets) == 1 and health[-1].silent == 1  # one episode: the tracker forgot its points once
+    assert caplog.text.count("camera failing") == 1 and caplog.text.count("camera back after") == 1

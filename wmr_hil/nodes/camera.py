@@ -10,8 +10,10 @@ AprilTag corners with their marker ids; a full detection every ``detect_every`` 
 KLT in between; points off the planar homography to the taught image dropped. The result goes out as
 PointTracks on ``topics.tracks(robot, camera)``, stamped with the frame's capture time and sequence
 number; frames the source dropped are counted in Health (``dropped``). A camera that fails (a
-device unplugged) is reported in Health at ERROR level while its backend reconnects; a source at its
-end (a video file, a recording) stops the process. The mono8 frame itself goes out as ImageMsg
+device unplugged) is logged once ("camera failing", and "camera back after" when it is), counted
+in Health ``silent`` (episodes) and reported at ERROR level while its backend reconnects; no tracks
+go out meanwhile, and the first frame back is a full detection (nothing followed from before). A
+source at its end (a video file, a recording) stops the process. The mono8 frame itself goes out as ImageMsg
 on ``topics.image`` only while somebody subscribes (a matching listener), so it costs nothing else.
 With the ``sim`` backend the camera renders at the simulated base's TruePose (``topics.true_pose``),
 the newest one winning, and at [start] until the first arrives.
@@ -423,8 +425,11 @@ def run(
             log.info("%s: stopping", err)
             break
         except DeviceError as err:
-            if failing is None:
+            if failing is None:  # an episode begins: logged once, counted (Health silent), no tracks meanwhile
                 log.warning("camera failing: %s (retrying)", err)
+                node.counters.silent += 1
+                # the first frame back is a full detection: nothing is followed from before the outage
+                process.pipeline.tracker.reset()
             failing = str(err)
             node.stopping.wait(0.05)
         else:
