@@ -7,10 +7,15 @@ normalized points m_i* (eq. 2) are only meaningful for that camera. JSON, versio
      "intrinsics": {"fx": ..., "fy": ..., "cx": ..., "cy": ..., "width": ..., "height": ..., "skew": 0,
                     "dist": []},
      "target": {"kind": "dots", ...}, "frames": N, "pixel_std": s, "created": "ISO time",
-     "n_star": {"n": [x, y, z], "std_deg": s, "d_star": m, "views": k}}
+     "n_star": {"n": [x, y, z], "std_deg": s, "d_star": m, "views": k},
+     "level_tilt": {"pitch": rad, "roll": rad, "pitch_std": rad, "roll_std": null, "views": k, ...}}
 
 ``n_star`` is optional: the target's normal in F* measured at teach time from a short baseline of known
 motion (``geometry.baseline_normal``), so the servo can hold it from the start instead of a prior.
+``level_tilt`` is optional too (a file without it reads as before): the camera's pitch left over by
+[mount] as the same baseline's views measure it (``geometry.mount_estimate.pitch_from_baseline``, the
+roll held: ``roll_std`` null), which the servo's online estimate starts its correction from when it is
+resolved (``control.online_level``).
 
 The baseline ``wmr-hil teach`` drives (``BaselineSettings``, the [teach] table; ``baseline_step`` the
 pure rule of its motion): straight back from the goal in ``views`` equal steps to ``baseline`` m at
@@ -36,6 +41,7 @@ from numpy.typing import NDArray
 from wmr_hil.errors import ConfigError
 from wmr_hil.geometry.baseline_normal import TaughtNormal
 from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+from wmr_hil.geometry.mount_estimate import LevelTilt
 from wmr_hil.geometry.planar import wrap_angle
 from wmr_hil.kinematics.limits import step_toward
 from wmr_hil.kinematics.unicycle import Pose2D
@@ -57,6 +63,8 @@ class TeachFile:
     created: str = ""
     #: n* measured at teach time (``geometry.baseline_normal.TaughtNormal``), None if not measured.
     n_star: TaughtNormal | None = None
+    #: the camera's residual pitch from the baseline's views (``LevelTilt``, roll held), None if not measured.
+    level_tilt: LevelTilt | None = None
 
     def __post_init__(self) -> None:
         uv = np.asarray(self.uv, dtype=float)
@@ -74,6 +82,12 @@ class TeachFile:
                 raise ConfigError(f"teach: n_star must be a unit normal, got {list(n.n_star)}")
             if not (math.isfinite(n.std_deg) and n.std_deg >= 0 and math.isfinite(n.d_star) and n.d_star > 0):
                 raise ConfigError(f"teach: n_star std_deg must be >= 0 and d_star > 0, got {n.std_deg}, {n.d_star}")
+        if self.level_tilt is not None:
+            t = self.level_tilt
+            if not (all(math.isfinite(v) and abs(v) < 0.5 for v in (t.pitch, t.roll)) and t.pitch_std >= 0):
+                raise ConfigError(
+                    f"teach: level_tilt pitch and roll must be finite rad under 0.5, got {t.pitch}, {t.roll}"
+                )
 
     def m_star(self, intrinsics: Intrinsics | None = None) -> NDArray[np.float64]:
         """m_i* (N, 3) through the teach file's intrinsics (or others, e.g. a newer calibration)."""
@@ -101,7 +115,37 @@ class TeachFile:
             "pixel_std": self.pixel_std,
             "created": self.created or dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
             **({} if self.n_star is None else {"n_star": taught_normal_to_json(self.n_star)}),
+            **({} if self.level_tilt is None else {"level_tilt": level_tilt_to_json(self.level_tilt)}),
         }
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def level_tilt_to_json(t: LevelTilt) -> dict[str, Any]:
+    """The teach file's "level_tilt" object: rad; a std not estimated (the held roll) is null."""
+    return {
+        "pitch": t.pitch, "roll": t.roll, "pitch_std": _finite_or_none(t.pitch_std),
+        "roll_std": _finite_or_none(t.roll_std), "correlation": t.correlation,
+        "rms_residual": t.rms_residual, "views": t.views, "dof": t.dof,
+    }  # fmt: skip
+
+
+def level_tilt_from_json(data: Any) -> LevelTilt:
+    """The teach file's "level_tilt" object (``level_tilt_to_json``); null stds are NaN."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"level_tilt must be an object, got {data!r}")
+
+    def num(key: str) -> float:
+        value = data.get(key)
+        return math.nan if value is None else float(value)
+
+    return LevelTilt(
+        pitch=float(data["pitch"]), roll=float(data["roll"]), pitch_std=num("pitch_std"), roll_std=num("roll_std"),
+        correlation=float(data.get("correlation", 0.0)), rms_residual=num("rms_residual"),
+        views=int(data.get("views", 0)), dof=int(data.get("dof", 0)),
+    )  # fmt: skip
 
 
 def taught_normal_to_json(n: TaughtNormal) -> dict[str, Any]:
@@ -151,6 +195,7 @@ def teach_from_json(data: Mapping[str, Any], source: str = "teach file") -> Teac
             pixel_std=float(data.get("pixel_std", 0.0)),
             created=str(data.get("created", "")),
             n_star=taught_normal_from_json(data["n_star"]) if data.get("n_star") is not None else None,
+            level_tilt=level_tilt_from_json(data["level_tilt"]) if data.get("level_tilt") is not None else None,
         )
     except KeyError as err:
         raise ConfigError(f"{source}: key {err} is missing") from err

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from wmr_hil.bundled import resolve_scenario
 from wmr_hil.config import section
+from wmr_hil.control.online_level import LevelSettings, level_settings_from_table
 from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
 from wmr_hil.control.visual_servo import ServoConfig
 from wmr_hil.errors import ConfigError
@@ -123,6 +124,8 @@ class Scenario:
     #: ([sim] true_mount, default the believed one)
     mount: Mount = field(default_factory=Mount)
     true_mount: Mount = field(default_factory=Mount)
+    #: [servo] level_*: the servo's online estimate of the camera's residual tilt (control.online_level)
+    level: LevelSettings = field(default_factory=LevelSettings)
 
     @property
     def believed_camera(self) -> Intrinsics:
@@ -266,7 +269,11 @@ def scenario_from_dict(data: Mapping[str, Any]) -> Scenario:
     if not 0 <= servo.point < len(points):
         raise ConfigError(f"[controller] point {servo.point} is not an index of target.points (0..{len(points) - 1})")
     extra = {k: dict(v) for k, v in data.items() if k in PROCESS_SECTIONS and isinstance(v, Mapping)}
-    return Scenario(camera, points, start_pose, servo, sim, extra, mount, true_mount)
+    servo_table = data.get("servo", {})
+    if not isinstance(servo_table, Mapping):
+        raise ConfigError("[servo] must be a table")
+    level = level_settings_from_table(servo_table)
+    return Scenario(camera, points, start_pose, servo, sim, extra, mount, true_mount, level)
 
 
 def default_scenario_dict() -> dict[str, Any]:

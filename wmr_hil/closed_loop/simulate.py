@@ -48,11 +48,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.closed_loop.scenario import Scenario, SimSettings
 from wmr_hil.control.mounted_law import offset_law
+from wmr_hil.control.online_level import LevelEstimate, OnlineLevel
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import GeometryError
 from wmr_hil.geometry.baseline_normal import BaselineView, TaughtNormal, normal_from_motion
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels, pixels_from_m
 from wmr_hil.geometry.mount import PAPER_MOUNT, Mount, camera_points_from_robot, level_view
+from wmr_hil.geometry.mount_estimate import LevelTilt, pitch_from_baseline
 from wmr_hil.geometry.planar import plane_from_points, points_in_current_frame, q_from_pose, wrap_angle
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics
 from wmr_hil.kinematics.limits import ramp_axis_with_mean
@@ -228,6 +230,8 @@ class SimResult:
     final_reason: str = ""
     final_estimate: ServoOutput | None = None
     taught_normal: TaughtNormal | None = None  # n* as the teach measured it (teach_in_sim)
+    level: LevelEstimate | None = None  # the servo's online tilt estimate at the end; None: off
+    taught_tilt: LevelTilt | None = None  # the teach baseline's pitch (simulated_teach)
 
 
 def _measure(
@@ -286,7 +290,23 @@ def _averaged_view(
     return _level(ids, m_from_pixels(uv[img.visible], scenario.believed_camera), scenario)
 
 
+class SimTeach(NamedTuple):
+    """What the simulated teach measured: the taught ids and m* (the believed level camera's), n* from the
+    baseline and the pitch its views give (``pitch_from_baseline``, the roll held at [mount]'s), or None."""
+
+    ids: NDArray[np.int64]
+    m_star: NDArray[np.float64]
+    taught_normal: TaughtNormal | None
+    tilt: LevelTilt | None
+
+
 def teach_in_sim(scenario: Scenario) -> tuple[NDArray[np.int64], NDArray[np.float64], TaughtNormal | None]:
+    """``simulated_teach``'s ids, m* and n* (the teach's tilt left out)."""
+    teach = simulated_teach(scenario)
+    return teach.ids, teach.m_star, teach.taught_normal
+
+
+def simulated_teach(scenario: Scenario) -> SimTeach:
     """The teach step as the robot does it: the desired image averaged at the goal, then n* from views
     taken teach_baseline/2 and teach_baseline straight back, at the poses the odometry measured (its
     wheel-radius error scales the distance) (``geometry.baseline_normal.normal_from_motion``, the
@@ -298,7 +318,7 @@ def teach_in_sim(scenario: Scenario) -> tuple[NDArray[np.int64], NDArray[np.floa
     sim = scenario.sim
     if sim.teach_baseline <= 0.0:
         ids, m_star = taught_image(scenario)
-        return ids, m_star, None
+        return SimTeach(ids, m_star, None, None)
     rng = np.random.default_rng([sim.seed, 16])
     ids, m_star = _averaged_view(scenario, Pose2D(0.0, 0.0, 0.0), rng)
     views = []
@@ -306,11 +326,13 @@ def teach_in_sim(scenario: Scenario) -> tuple[NDArray[np.int64], NDArray[np.floa
         seen, m = _averaged_view(scenario, Pose2D(-b, 0.0, 0.0), rng)
         if np.array_equal(seen, ids):
             views.append(BaselineView(m, -b * (1.0 + sim.odometry_radius_error), 0.0, 0.0))
+    # The views are averaged over as many frames as the goal's: the reference weighs as one of them.
+    tilt = pitch_from_baseline([v.m for v in views], m_star) if len(views) >= 2 else None
     try:
         point_std = sim.pixel_noise / np.sqrt(sim.teach_frames) / scenario.camera.fx
-        return ids, m_star, normal_from_motion(m_star, views, point_std)
+        return SimTeach(ids, m_star, normal_from_motion(m_star, views, point_std), tilt)
     except GeometryError:
-        return ids, m_star, None
+        return SimTeach(ids, m_star, None, tilt)
 
 
 def run_closed_loop(scenario: Scenario) -> SimResult:
@@ -318,12 +340,20 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
     sim = scenario.sim
     rng = np.random.default_rng(sim.seed)
     estimator_camera = scenario.believed_camera
-    ids_star, m_star, taught_normal = teach_in_sim(scenario)
+    ids_star, m_star, taught_normal, taught_tilt = simulated_teach(scenario)
     plane = target_plane(scenario.target_points)
     # A camera off the axle: the law sees the virtual level camera at the axle (control.mounted_law)
     law = offset_law(scenario.servo, scenario.mount, taught_normal.d_star if taught_normal is not None else None)
     servo = VisualServo(ids_star.tolist(), m_star, scenario.servo, law=law, taught_normal=taught_normal)
     servo.start(0.0)
+    level = None
+    if scenario.level.enabled(scenario.mount):  # the servo process's estimate, inline (control.online_level)
+        level = OnlineLevel(
+            ids_star.tolist(), m_star, estimator_camera.fy, reference_frames=sim.teach_frames,
+            period=scenario.level.level_period, max_views=scenario.level.level_views, initial=taught_tilt,
+        )  # fmt: skip
+        servo.set_taught_points(level.ids_star, level.taught_points())
+        servo.normal_hold_allowed = level.resolved
     actuator = Actuator(sim) if sim.actuated else None
     odometry_model = sim.odometry_model
     odometry_rng = np.random.default_rng([sim.seed, ODOMETRY_STREAM])
@@ -341,6 +371,8 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
     for step in range(n_steps):
         t = step * sim.control_period
         ids, m, n_true_visible = _measure(scenario.target_points, pose, scenario, estimator_camera, rng, plane)
+        if level is not None:
+            m = level.step(servo, ids.tolist(), m, t)
         out = servo.update(ids.tolist(), m, t, odometry)
         mode, reason = out.mode, out.reason
         if math.isfinite(out.e_tx):
@@ -406,7 +438,10 @@ def run_closed_loop(scenario: Scenario) -> SimResult:
         w_real=a[:, 10],
         law_modes=tuple(law_modes),
     )
-    return SimResult(scenario, trace, mode.value, servo.converged, step + 1, reason, estimate, taught_normal)
+    return SimResult(
+        scenario, trace, mode.value, servo.converged, step + 1, reason, estimate, taught_normal,
+        level.estimate() if level is not None else None, taught_tilt,
+    )  # fmt: skip
 
 
 def time_to_tolerance(trace: SimTrace, tol_position: float, tol_angle: float) -> float | None:
@@ -444,6 +479,33 @@ def _counts(labels: tuple[str, ...]) -> dict[str, int]:
     return {str(v): int(c) for v, c in zip(values, counts, strict=True)}
 
 
+def _level_summary(result: SimResult) -> dict[str, Any] | None:
+    """``summary``'s ``level`` object (see there)."""
+    level, sc = result.level, result.scenario
+    if level is None:
+        return None
+    fy = sc.believed_camera.fy
+    effective = sc.true_mount.pitch - sc.mount.pitch + sc.sim.cy_error / fy
+    tilt = result.taught_tilt
+
+    def px(std: float) -> float | None:  # NaN (not estimated: the teach's held roll) is JSON's null
+        return std * fy if math.isfinite(std) else None
+
+    return {
+        "pitch_deg": math.degrees(level.pitch),
+        "roll_deg": math.degrees(level.roll),
+        "pitch_std_px": px(level.pitch_std),
+        "roll_std_px": px(level.roll_std),
+        "resolved": level.resolved,
+        "source": level.source,
+        "views": level.views,
+        "fits": level.fits,
+        "pitch_error_deg": math.degrees(level.pitch - effective),
+        "teach_pitch_deg": math.degrees(tilt.pitch) if tilt is not None else None,
+        "teach_pitch_std_px": px(tilt.pitch_std) if tilt is not None else None,
+    }
+
+
 def summary(result: SimResult) -> dict[str, Any]:
     """The ``wmr-hil sim --json`` object (keys documented in README).
 
@@ -459,6 +521,12 @@ def summary(result: SimResult) -> dict[str, Any]:
     the wheel odometry ([sim] odometry). ``taught_normal``: n* as the teach measured it (``n_star``,
     its reported ``std_deg``, ``error_deg`` from the true normal, and ``held``: precise enough for the
     servo to hold it from the start, ``NormalPolicy.hold_std_deg``); null when none was measured.
+    ``level``: the servo's online estimate of the camera's residual tilt ([servo] level_estimate,
+    ``control.online_level``) at the end: the correction in use (``pitch_deg``, ``roll_deg``, their
+    ``pitch_std_px``, ``roll_std_px`` at f_y), ``resolved``, ``source`` ("none", "teach", "views"),
+    ``views`` kept, ``fits`` made, ``pitch_error_deg`` (the correction's pitch minus the effective
+    residual pitch the simulator knows: true minus believed mount pitch plus cy_error / f_y, E4), and
+    ``teach_pitch_deg`` / ``teach_pitch_std_px`` (the teach baseline's); null when the estimate is off.
     """
     tr, sc = result.trace, result.scenario
     n_points = len(sc.target_points)
@@ -513,6 +581,7 @@ def summary(result: SimResult) -> dict[str, Any]:
         "frames": _counts(tr.modes[:-1]),
         "estimate": estimate,
         "taught_normal": taught_out,
+        "level": _level_summary(result),
         "peak_v": float(np.abs(tr.v).max()),
         "peak_w": float(np.abs(tr.w).max()),
         "steps": result.steps,

@@ -216,6 +216,8 @@ class VisualServo:
         self._envelope = EnvelopeState()
         self._end: tuple[ServoMode, str] | None = None  # STOPPED / NOT_CONVERGED, latched for the task
         self._law_stop: tuple[float, ErrorStats] | None = None  # since when the law stopped, the views since
+        #: False while the camera's residual tilt is unresolved (control.online_level): no n* of the views held
+        self.normal_hold_allowed = True
 
     def _initial_belief(self) -> NormalBelief:
         taught = self.taught_normal
@@ -226,6 +228,18 @@ class VisualServo:
     @property
     def belief(self) -> NormalBelief:
         return self._belief
+
+    def set_taught_points(self, ids_star: Sequence[int], m_star: ArrayLike) -> None:
+        """The taught points seen anew (the same ids, a corrected level camera: control.online_level):
+        the views prepared from the old ones are forgotten, and so are the votes for n* cast on views
+        through the old camera (a held n* is kept)."""
+        m_star = as_normalized_points(m_star, "m_star")
+        if [int(i) for i in ids_star] != list(self._star) or m_star.shape[0] != len(self._star):
+            raise ConfigError("set_taught_points: the same taught ids, in the same order, are needed")
+        self._star = {int(i): m_star[k] for k, i in enumerate(ids_star)}
+        self._views.clear()
+        if self._belief.n_star is None:
+            self._belief = NormalBelief()
 
     @property
     def converged(self) -> bool:
@@ -317,7 +331,7 @@ class VisualServo:
                 chosen, source = candidate_with_held_normal(h, view.target, m_iy, m_iz, belief, policy), "held"
             else:
                 self._held_steps += belief.n_star is not None
-                choice = choose_decomposition(h, view.target, m_iy, m_iz, belief, policy)
+                choice = choose_decomposition(h, view.target, m_iy, m_iz, belief, policy, self.normal_hold_allowed)
                 self._belief, chosen, source = choice.belief, choice.chosen, choice.source
         except GeometryError as err:
             if str(err) == NOT_IN_FRONT:  # the envelope's fourth check: seen from behind, if it lasts

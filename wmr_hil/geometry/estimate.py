@@ -237,8 +237,11 @@ def _weight(valid: list[Candidate]) -> float:
     return valid[0].t_x ** 2 + valid[0].t_y ** 2 if valid else 0.0
 
 
-def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalPolicy) -> NormalBelief:
-    """Fold one observable view's valid candidates into the belief (rules 1 and 2 of the module)."""
+def _update_belief(
+    belief: NormalBelief, valid: list[Candidate], policy: NormalPolicy, may_hold: bool = True
+) -> NormalBelief:
+    """Fold one observable view's valid candidates into the belief (rules 1 and 2 of the module);
+    ``may_hold`` False: the votes are counted, the leader is not held (a held n* is kept)."""
     cos_gate = policy.cos_cluster
     if belief.n_star is not None:
         if _weight(valid) < policy.contradict_translation**2:
@@ -287,7 +290,7 @@ def _update_belief(belief: NormalBelief, valid: list[Candidate], policy: NormalP
     belief = NormalBelief(belief.n_star, belief.weight, tuple(clusters))
     leader_total, leader_votes, norm = clusters[0]
     runner_votes = clusters[1][1] if len(clusters) > 1 else 0.0
-    if leader_votes < policy.min_votes or leader_votes < policy.dominance * runner_votes:
+    if not may_hold or leader_votes < policy.min_votes or leader_votes < policy.dominance * runner_votes:
         return belief
     # Hold this view's candidate nearest the leader (exact when views are), not the cluster mean, which
     # may have absorbed a false normal within the gate; later views refine it.
@@ -319,11 +322,14 @@ def choose_decomposition(
     m_iz: list[float],
     belief: NormalBelief,
     policy: NormalPolicy,
+    may_hold: bool = True,
 ) -> PoseChoice:
     """Decomposition (eq. 10) of H's top rows and the choice of n* (module docstring), for one view.
 
     m_iy, m_iz: the current normalized points that entered H (``planar_homography_top_rows``).
-    Raises what ``estimate_planar_pose`` raises after the homography.
+    may_hold: False while the camera's residual tilt is unresolved (``control.online_level``, issue 20
+    item 3): the views' votes are counted but no normal of theirs is held (a held one, taught or
+    earlier, is kept). Raises what ``estimate_planar_pose`` raises after the homography.
     """
     candidates = candidate_pair(h, target.m_star_sum)
     best = candidates[0]
@@ -333,7 +339,7 @@ def choose_decomposition(
     if observable and not valid:
         raise DegenerateHomographyError(NOT_IN_FRONT)
     if observable:
-        belief = _update_belief(belief, valid, policy)
+        belief = _update_belief(belief, valid, policy, may_hold)
 
     source: NormalSource
     if belief.n_star is not None:

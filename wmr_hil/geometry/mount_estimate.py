@@ -654,3 +654,22 @@ def tilt_resolved(tilt: LevelTilt, fy: float, max_px: float = RESOLVED_PX) -> bo
     """Whether the tilt is known well enough to correct for (and a normal to be held, issue 20 item 3):
     its pitch and roll stds times fy under ``max_px``."""
     return tilt.pitch_std * fy <= max_px and tilt.roll_std * fy <= max_px
+
+
+def pitch_resolved(tilt: LevelTilt, fy: float, max_px: float = RESOLVED_PX) -> bool:
+    """Whether the pitch alone is known well enough to correct for: its std times fy under ``max_px``.
+    What a straight baseline (teach's) can give: its roll is held (``roll_std`` NaN), not measured."""
+    return tilt.pitch_std * fy <= max_px
+
+
+def pitch_from_baseline(
+    m_views: Sequence[ArrayLike], m_star: ArrayLike, *, reference_frames: int = 1, roll: float = 0.0
+) -> LevelTilt | None:
+    """The pitch a straight baseline's views give (teach's: straight back from the goal), the roll held
+    at ``roll`` (a straight line does not determine it: ``level_tilt_from_views``); None when the views
+    do not determine even the pitch (too few views or points, no motion). Views through [mount]'s level
+    camera give the pitch left over by [mount] (then ``roll`` = 0 holds [mount]'s own roll)."""
+    try:
+        return level_tilt_from_views(m_views, m_star, reference_frames=reference_frames, roll=roll)
+    except GeometryError:
+        return None

@@ -59,7 +59,7 @@ from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import ImageMsg, Odometry, PointTracks, ServoState, VelocityCommand
 from wmr_hil.nodes.camera import build_pipeline, scene_from_config, taught_image, tracks_message
 from wmr_hil.nodes.process import DefaultsFormatter, exits_with
-from wmr_hil.nodes.servo import build_servo, level_points
+from wmr_hil.nodes.servo import build_servo, servo_points
 from wmr_hil.recording.mcap_writer import check_recording_file, iter_raw, iter_recorded, read_attachments
 
 log = logging.getLogger("wmr_hil.replay")
@@ -115,10 +115,12 @@ def servo_step(
     msg: PointTracks,
     mount: Mount = PAPER_MOUNT,
     odometry: OdometryIncrement | None = None,
+    level: Any = None,
 ) -> ServoOutput:
     """What ``ServoProcess.handle`` computes for one tracks message (without publishing it), given the
-    base's motion since the previous answered frame as the servo process measured it."""
-    ids, m = level_points(msg, intrinsics, mount)
+    base's motion since the previous answered frame as the servo process measured it; ``level``: the
+    online tilt estimate (``ServoSetup.level``, its fits inline)."""
+    ids, m = servo_points(servo, level, msg, intrinsics, mount)
     return servo.update(ids, m, msg.stamp_ns * 1e-9, odometry)
 
 
@@ -215,7 +217,7 @@ def check_recording(
 
     def feed(msg: PointTracks) -> None:
         increment = base_motion.increment(msg.stamp_ns, command_received.get(msg.seq))
-        out = servo_step(servo, setup.intrinsics, msg, setup.mount, increment)
+        out = servo_step(servo, setup.intrinsics, msg, setup.mount, increment, setup.level)
         rec = commands.get(msg.seq)
         if rec is not None:
             dv.append(abs(out.v_c - rec.v_c))

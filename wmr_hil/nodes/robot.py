@@ -179,6 +179,7 @@ def serve(
         max_track_age=setup.settings.max_track_age,
         odometry=OdometryTrack(kinematics=parts.base.drive_kinematics()),  # the driver's odometry, via Zenoh
         mount=setup.mount,  # [mount]: the frames' points through its level camera
+        level=setup.level,  # [servo] level_estimate: the online tilt estimate, its fits on a worker thread
     )
     camera_process = camera.CameraProcess(camera_node, frames, parts.pipeline, grabber, camera_log)
     stack.callback(camera_process.close)

@@ -39,6 +39,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -49,6 +50,7 @@ from wmr_hil import sdnotify, topics
 from wmr_hil.command_gate import IDLE_MARK, MAX_AHEAD_NS, ServoRole
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, mount_from_config, section
 from wmr_hil.control.mounted_law import mounted_servo
+from wmr_hil.control.online_level import LevelSettings, OnlineLevel
 from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import ConfigError
@@ -111,8 +113,10 @@ _SOURCE_CODES = {
 
 
 @dataclass(frozen=True)
-class ServoSettings:
-    """[servo]: where the taught image is, which camera to follow, and whether to use [camera]."""
+class ServoSettings(LevelSettings):
+    """[servo]: where the taught image is, which camera to follow, and whether to use [camera]; the
+    online estimate of the camera's residual tilt (level_estimate, level_period, level_views:
+    ``control.online_level.LevelSettings``)."""
 
     teach_file: str = "/var/lib/wmr-hil/teach.json"
     camera: str = "cam0"
@@ -121,6 +125,7 @@ class ServoSettings:
     max_track_age: float = 0.2  # s a frame may arrive later than the stream's fastest; older ones are dropped
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         low, high = MAX_TRACK_AGE_RANGE
         if not low <= self.max_track_age <= high:
             raise ConfigError(f"[servo] max_track_age must be within {low}..{high} s, got {self.max_track_age}")
@@ -215,6 +220,7 @@ class ServoProcess:
         max_track_age: float = ServoSettings.max_track_age,
         odometry: OdometryTrack | None = None,
         mount: Mount = PAPER_MOUNT,
+        level: OnlineLevel | None = None,
     ) -> None:
         """``subscribe=False``: tracks come from ``handle`` calls only (a camera in this process).
         ``mount``: the camera's [mount]: each frame's points are seen through its level camera.
@@ -222,12 +228,17 @@ class ServoProcess:
         ``max_track_age``: s a frame may arrive later than the stream's fastest (TrackFreshness).
         ``odometry``: the base driver's odometry (subscribed to in either case), measured between two
         answered frames' capture stamps and given to the servo step; default an ``OdometryTrack``
-        with the default error model."""
+        with the default error model. ``level``: the online tilt estimate ([servo] level_estimate,
+        ``build_servo``), its fits moved to a worker thread here (off the frame loop)."""
         self.node = node
         self.latency_log = latency_log
         self.servo = servo
         self.intrinsics = intrinsics
         self.mount = mount
+        self.level = level
+        if level is not None and level.executor is None:
+            # One worker: a fit is never started while one runs (OnlineLevel), so one is all it needs.
+            level.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="level-fit")
         self.rejects = RejectCounter(log)
         self.freshness = TrackFreshness(int(max_track_age * 1e9))
         #: frames not answered, by why: "stale", "older" (TrackFreshness), "failed" (the step raised),
@@ -351,7 +362,7 @@ class ServoProcess:
                 self.latency_log.write(f"{msg.stamp_ns},{received_ns},{self._published_ns}\n")
 
     def handle(self, msg: PointTracks) -> ServoOutput:
-        ids, m = level_points(msg, self.intrinsics, self.mount)
+        ids, m = servo_points(self.servo, self.level, msg, self.intrinsics, self.mount)
         out = self.servo.update(ids, m, msg.stamp_ns * 1e-9, self.odometry_increment(msg.stamp_ns))
         self._seq = (self._seq + 1) & U64_MAX  # wraps after 2**64 commands (never, at any frame rate)
         cmd = VelocityCommand(time.time_ns(), self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq)
@@ -367,6 +378,17 @@ class ServoProcess:
             self._last_mode = out.mode
         self.last_output = out
         return out
+
+
+def servo_points(
+    servo: VisualServo, level: OnlineLevel | None, msg: PointTracks, intrinsics: Intrinsics, mount: Mount
+) -> tuple[list[int], Any]:
+    """``level_points`` of a frame, then (with the online tilt estimate) its correction
+    (``OnlineLevel.step``, which keeps ``servo``'s taught points and n* hold in step with it)."""
+    ids, m = level_points(msg, intrinsics, mount)
+    if level is not None:
+        m = level.step(servo, ids, m, msg.stamp_ns * 1e-9)
+    return ids, m
 
 
 def level_points(msg: PointTracks, intrinsics: Intrinsics, mount: Mount) -> tuple[list[int], Any]:
@@ -386,6 +408,7 @@ class ServoSetup:
     settings: ServoSettings
     teach: TeachFile
     mount: Mount = PAPER_MOUNT
+    level: OnlineLevel | None = None  # [servo] level_estimate on: the online tilt estimate (fits inline)
 
 
 def build_servo(data: dict[str, Any], teach_override: str | None = None) -> ServoSetup:
@@ -408,7 +431,19 @@ def build_servo(data: dict[str, Any], teach_override: str | None = None) -> Serv
     ids, m_star = level_view(teach.ids, teach.m_star(intrinsics), mount)
     # n* measured at teach time (the teach file's n_star, if any): the servo holds or prefers it
     servo = mounted_servo(ids, m_star, config, mount, taught_normal=teach.n_star)
-    return ServoSetup(servo, intrinsics, settings, teach, mount)
+    level = None
+    if settings.enabled(mount):
+        level = OnlineLevel(
+            ids, m_star, intrinsics.fy, reference_frames=max(teach.frames, 1), period=settings.level_period,
+            max_views=settings.level_views, initial=teach.level_tilt,
+        )  # fmt: skip
+        servo.set_taught_points(level.ids_star, level.taught_points())  # the teach's pitch, if resolved
+        servo.normal_hold_allowed = level.resolved
+        log.info(
+            "level: the online tilt estimate is on ([servo] level_estimate %s), the correction from %s",
+            settings.level_estimate, "the teach's pitch" if level.source == "teach" else "the views, once resolved",
+        )  # fmt: skip
+    return ServoSetup(servo, intrinsics, settings, teach, mount, level)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -440,6 +475,7 @@ def main(argv: list[str] | None = None) -> int:
                 setup.settings.newest_only,
                 max_track_age=setup.settings.max_track_age,
                 mount=setup.mount,
+                level=setup.level,
             )
             watchdog = sdnotify.Watchdog.from_env()
             sdnotify.ready()

@@ -66,6 +66,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 
 from wmr_hil import topics
 from wmr_hil.closed_loop.scenario import load_scenario
@@ -85,6 +86,7 @@ from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, GeometryE
 from wmr_hil.geometry.baseline_normal import MIN_STD_DEG, BaselineView, TaughtNormal, normal_from_motion
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels
 from wmr_hil.geometry.mount import PAPER_MOUNT, Mount, level_view
+from wmr_hil.geometry.mount_estimate import LevelTilt, pitch_from_baseline, pitch_resolved
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.geometry.pose_bound import pose_bound
 from wmr_hil.kinematics.unicycle import Pose2D
@@ -581,6 +583,44 @@ def normal_from_stops(goal: TeachFile, views: list[StopView], mount: Mount = PAP
     With a [mount] the views are its level camera's (``geometry.mount.level_view``, eq. M3) at the
     camera's poses in the goal camera's frame (the odometry's axle poses moved by the offset), so n*
     and d* are the level camera's, as the servo uses them; the default mount: as they are."""
+    m_star, usable = _levelled_stops(goal, views, mount)
+    frames = max(goal.frames, 1)
+    point_std = max(goal.pixel_std, 0.05) / math.sqrt(frames) / goal.intrinsics.fx
+    try:
+        return normal_from_motion(m_star, usable, point_std)
+    except GeometryError as err:
+        log.warning("teach: no n* from the baseline: %s; the servo will estimate it from its views", err)
+        return None
+
+
+def pitch_from_stops(goal: TeachFile, views: list[StopView], mount: Mount = PAPER_MOUNT) -> LevelTilt | None:
+    """The camera's pitch left over by [mount] from the goal's and the stops' views, as
+    ``normal_from_stops`` levels them (``geometry.mount_estimate.pitch_from_baseline``: eq. E5 with
+    the roll held at [mount]'s, which a straight baseline does not determine); logged with its std
+    as pixels of c_y (E4). None, logged, when the views do not determine it."""
+    m_star, usable = _levelled_stops(goal, views, mount)
+    stop_frames = min((v.teach.frames for v in views), default=1)
+    reference_frames = max(1, round(max(goal.frames, 1) / max(stop_frames, 1)))  # the goal's weight (E5)
+    tilt = pitch_from_baseline([v.m for v in usable], m_star, reference_frames=reference_frames)
+    fy = goal.intrinsics.fy
+    if tilt is None:
+        log.warning("teach: the baseline's %d view(s) do not determine the camera's pitch", len(usable))
+        return None
+    verdict = "resolved: the servo starts its correction from it" if pitch_resolved(tilt, fy) else (
+        "not resolved: the servo's own views must resolve it")  # fmt: skip
+    log.info(
+        "baseline pitch %+.4f +- %.4f deg beyond [mount]'s (%+.2f +- %.2f px of c_y at f_y %.0f), roll held; %s",
+        math.degrees(tilt.pitch), math.degrees(tilt.pitch_std), tilt.pitch * fy, tilt.pitch_std * fy, fy, verdict,
+    )  # fmt: skip
+    return tilt
+
+
+def _levelled_stops(
+    goal: TeachFile, views: list[StopView], mount: Mount
+) -> tuple[NDArray[np.float64], list[BaselineView]]:
+    """The goal's m* and the stops' views through [mount]'s level camera, at the camera's poses in the
+    goal camera's frame (``normal_from_stops``); stops missing a point, or with one out of the level
+    camera, left out with a warning."""
     ids, m_star = level_view(goal.ids, goal.m_star(), mount)
     offset = Pose2D(mount.forward, mount.left, 0.0)
     usable = []
@@ -599,13 +639,7 @@ def normal_from_stops(goal: TeachFile, views: list[StopView], mount: Mount = PAP
             moved = compose(view.pose, offset)
             at = Pose2D(moved.x - offset.x, moved.y - offset.y, moved.theta)
         usable.append(BaselineView(m, at.x, at.y, at.theta))
-    frames = max(goal.frames, 1)
-    point_std = max(goal.pixel_std, 0.05) / math.sqrt(frames) / goal.intrinsics.fx
-    try:
-        return normal_from_motion(m_star, usable, point_std)
-    except GeometryError as err:
-        log.warning("teach: no n* from the baseline: %s; the servo will estimate it from its views", err)
-        return None
+    return m_star, usable
 
 
 def compose(pose: Pose2D, relative: Pose2D) -> Pose2D:
@@ -658,7 +692,7 @@ def teach_with_baseline(
             "n* %s +- %.2f deg, d* %.3f m, from %d baseline view(s)",
             np.round(n_star.n_star, 4).tolist(), n_star.std_deg, n_star.d_star, n_star.views,
         )  # fmt: skip
-    return dataclasses.replace(goal, n_star=n_star)
+    return dataclasses.replace(goal, n_star=n_star, level_tilt=pitch_from_stops(goal, views, scene.mount))
 
 
 def _pose(text: str, scene_start: Pose2D) -> Pose2D:
