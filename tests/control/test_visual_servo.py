@@ -378,3 +378,107 @@ def test_a_taught_normal_is_held_from_the_start_and_released_when_the_views_cont
 
 def _angle(a, b) -> float:
     return math.degrees(math.acos(np.clip(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0)))
+
+
+class _FusedLaw:
+    """A law with a scripted fused goal estimate in polar_fov's form (a log-polar ``last_state`` and
+    ``estimate_std``, None before its first view) and a scripted twist; ``fused=False``: neither."""
+
+    name = "fused"
+
+    def __init__(self, s: float, eps: float, std: float | None, v: float = 0.0, converged: bool = False):
+        self.s, self.eps, self.std, self.v, self.converged = s, eps, std, v, converged
+        self.last_state = None
+
+    @property
+    def estimate_std(self) -> float | None:
+        return None if self.last_state is None else self.std
+
+    def reset(self) -> None:
+        self.last_state = None
+
+    def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
+        from wmr_hil.control.polar_fov import LogPolarState
+
+        self.last_state = LogPolarState(self.s, self.eps, 0.1, 0.1, 1.0, -0.5, 0.5)
+        return self.v, 0.01
+
+
+def _run_fused(law, frames: int = 45, x: float = -0.02, rate: float = 30.0, config=WIDE):
+    # 2 cm short at x* = 2 m: every view says e_t/x* = 0.01, outside the tolerance (the views' test never fires)
+    v = VisualServo([0, 1, 2, 3], scene(0.0, 0.0, 0.0).m_star, config, law=law)
+    v.start(0.0)
+    return v, [v.update([0, 1, 2, 3], scene(x, 0.0, 0.0).m, k / rate) for k in range(frames)]
+
+
+def _precise_std() -> float:
+    """Inside by confidence x FUSED_STD_INFLATION of it with s = 0.0005: 2 x 0.0004 per axis."""
+    from wmr_hil.control.convergence import FUSED_STD_INFLATION
+
+    return 0.0004 / FUSED_STD_INFLATION
+
+
+def test_a_laws_fused_estimate_inside_by_its_std_converges_after_the_hold():
+    v, outs = _run_fused(_FusedLaw(0.0005, 0.0, _precise_std()))
+    hold = WIDE.convergence.hold_time
+    first = next(k for k, o in enumerate(outs) if o.mode is ServoMode.CONVERGED)
+    assert hold - 1e-9 <= outs[first].t <= hold + 1 / 30 + 1e-9  # held from the first view
+    assert all(o.mode is ServoMode.RUNNING and o.w_c == 0.01 for o in outs[:first])  # the law drives meanwhile
+    assert outs[first].reason.startswith("goal reached (law's estimate e_t/x* (0.0005")
+    assert all(o.mode is ServoMode.CONVERGED and (o.v_c, o.w_c) == (0.0, 0.0) for o in outs[first:])
+    assert v.converged
+
+
+def test_a_fused_estimate_inside_in_mean_but_vague_does_not_converge():
+    v, outs = _run_fused(_FusedLaw(0.0005, 0.0, 0.002))  # 2 x 2 x 0.002 per axis: far from inside 0.004
+    assert all(o.mode is ServoMode.RUNNING for o in outs) and not v.converged
+
+
+def test_a_fused_estimate_decides_only_while_the_law_stands():
+    from wmr_hil.control.visual_servo import STILL_V
+
+    _, outs = _run_fused(_FusedLaw(0.0005, 0.0, _precise_std(), v=2 * STILL_V))
+    assert all(o.mode is ServoMode.RUNNING for o in outs)
+
+
+def test_a_law_without_a_fused_estimate_converges_as_before():
+    # estimate_std None (fang2002's case, or polar_fov before its first view): the views decide, exactly
+    # as for a law without the attributes at all
+    class Plain:
+        name, converged = "plain", False
+
+        def reset(self) -> None: ...
+
+        def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
+            return 0.0, 0.01
+
+    rng = np.random.default_rng(16)
+    noise = [rng.normal(0.0, 0.001, 3) for _ in range(40)]
+    runs = []
+    for law in (_FusedLaw(0.0005, 0.0, None), Plain()):
+        v = VisualServo([0, 1, 2, 3], scene(0.0, 0.0, 0.0).m_star, WIDE, law=law)
+        v.start(0.0)
+        runs.append([v.update([0, 1, 2, 3], scene(*n).m, k / 30.0) for k, n in enumerate(noise)])
+    assert [(o.mode, o.reason, o.v_c, o.w_c) for o in runs[0]] == [(o.mode, o.reason, o.v_c, o.w_c) for o in runs[1]]
+    assert runs[0][-1].reason == "goal reached"  # the views' own test, at 1 mm of noise a view
+    _, exact = _run_fused(_FusedLaw(0.0005, 0.0, None), x=0.0)  # the views at the goal: the views converge
+    assert exact[-1].mode is ServoMode.CONVERGED and exact[-1].reason == "goal reached"
+
+
+def test_a_law_stop_is_accepted_on_its_fused_estimate():
+    _, outs = _run_fused(_FusedLaw(0.0005, 0.0, _precise_std(), converged=True), frames=3)
+    assert outs[0].mode is ServoMode.CONVERGED and outs[0].reason.startswith("goal reached (law; law's estimate")
+
+
+def test_a_law_stop_neither_estimate_confirms_ends_at_the_sensor_limit_with_both():
+    rng = np.random.default_rng(5)
+    law = _FusedLaw(0.0005, 0.0, 0.002, converged=True)
+    v = VisualServo([0, 1, 2, 3], scene(0.0, 0.0, 0.0).m_star, WIDE, law=law)
+    v.start(0.0)
+    outs = [
+        v.update([0, 1, 2, 3], scene(-0.005 + rng.normal(0.0, 0.015), rng.normal(0.0, 0.015), 0.0).m, k / 30.0)
+        for k in range(100)
+    ]
+    end = next(o for o in outs if o.mode is not ServoMode.RUNNING)
+    assert end.mode is ServoMode.NOT_CONVERGED and "not converged: sensor limit: e_t/x*" in end.reason
+    assert "views; law's estimate e_t/x* (0.0005" in end.reason and "+- (0.0020, 0.0020)" in end.reason

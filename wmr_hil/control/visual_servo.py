@@ -11,7 +11,14 @@ Two ends besides the goal latch until the next task: STOPPED (the envelope tripp
 ``ConvergenceCriterion.look_time`` and the mean of the views could not be told inside the tolerance:
 "not converged: sensor limit: <estimate +- standard error>", or was outside it: "not converged: the
 law stopped off the goal: ..."). A law's own stop is accepted only when the mean of the views taken
-standing since it is inside the tolerance by ``confidence`` standard errors (issue 16, item 5).
+standing since it is inside the tolerance by ``confidence`` standard errors (issue 16, item 5), or when
+the law's own fused estimate is (below).
+
+A law that fuses its views into one estimate of the goal (polar_fov: every view of the approach,
+related by the odometry, ``law_goal_estimate``) is also taken at its word while it stands: CONVERGED
+once that estimate is inside the tolerance by ``confidence`` of its standard deviation, inflated by
+``convergence.FUSED_STD_INFLATION`` (the law's own figure is too confident, measured), for hold_time
+("goal reached (law's estimate ...)"). A law without one (fang2002) converges as before.
 """
 
 from __future__ import annotations
@@ -30,7 +37,11 @@ from wmr_hil.control.convergence import (
     ConvergenceCriterion,
     ConvergenceState,
     ErrorStats,
+    GoalEstimate,
+    goal_estimate_from_log_polar,
+    range_over_depth_bound,
     update_convergence,
+    update_fused_convergence,
 )
 from wmr_hil.control.envelope import EnvelopeSettings, EnvelopeState, EnvelopeView, envelope_step
 from wmr_hil.control.fang2002 import scaled_translation_error
@@ -173,6 +184,35 @@ def law_estimate_std(law: ControlLaw) -> float:
     return float(value) if value is not None else math.nan
 
 
+#: m/s: the law's fused estimate decides only while the law's speed is at most this (standing or
+#: turning on the spot): a robot told it is done while driving would coast on past the estimate.
+STILL_V = 1e-3
+
+
+def law_goal_estimate(
+    law: ControlLaw, m_star: NDArray[np.float64], n_star: tuple[float, float, float], point: int
+) -> GoalEstimate | None:
+    """The law's fused goal estimate in the convergence criterion's units, None when it has none.
+
+    Read where a law has them (getattr: a law without, or a wrapper that does not pass them on, gives
+    None): ``estimate_std`` and a log-polar ``last_state`` (s, eps, delta, delta_star: polar_fov's
+    filtered coordinates), turned into e_t/x_i* and theta by ``goal_estimate_from_log_polar`` with
+    the bound r*/x_i* of the taught points m_star, the view's n* and the servo's point (row).
+    """
+    std = getattr(law, "estimate_std", None)
+    st = getattr(law, "last_state", None)
+    if std is None or st is None or not math.isfinite(std):
+        return None
+    try:
+        s, eps, delta, delta_star = float(st.s), float(st.eps), float(st.delta), float(st.delta_star)
+    except (AttributeError, TypeError, ValueError):
+        return None
+    scale = range_over_depth_bound(m_star, n_star, point)
+    if not all(math.isfinite(x) for x in (s, eps, delta, delta_star, scale)):
+        return None
+    return goal_estimate_from_log_polar(s, eps, delta, delta_star, float(std), scale)
+
+
 class VisualServo:
     """Regulates the robot to the pose where the desired points were taught.
 
@@ -216,6 +256,7 @@ class VisualServo:
         self._envelope = EnvelopeState()
         self._end: tuple[ServoMode, str] | None = None  # STOPPED / NOT_CONVERGED, latched for the task
         self._law_stop: tuple[float, ErrorStats] | None = None  # since when the law stopped, the views since
+        self._law_fused: GoalEstimate | None = None  # the law's fused estimate at its stop (``_look``)
         #: False while the camera's residual tilt is unresolved (control.online_level): no n* of the views held
         self.normal_hold_allowed = True
 
@@ -255,6 +296,7 @@ class VisualServo:
         self._envelope = EnvelopeState()
         self._end = None
         self._law_stop = None
+        self._law_fused = None
         self.law.reset()
 
     @property
@@ -394,9 +436,15 @@ class VisualServo:
         v_raw, w_raw = self.law(
             ServoMeasurement(theta, q_over_d_star, n_star, ratio, e_tx, e_ty, a, view.m_star, i, t, odometry)
         )
+        # The law's fused estimate, after it took this view in; only while it stands (STILL_V).
+        fused = law_goal_estimate(law, view.m_star, n_star, i) if abs(v_raw) <= STILL_V else None
+        if fused is not None or self._convergence.fused_since is not None:
+            self._convergence = update_fused_convergence(self._convergence, cc, fused, t)
+            if fused is not None and self._convergence.converged:
+                return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, f"goal reached ({fused.describe()})", *measured)
         if law.converged:  # the law's own stop, on its filtered estimate (polar_fov): look before accepting
             self._law_stop = (t, ErrorStats())
-            return self._look(cc, t, (e_tx, e_ty, theta), measured)
+            return self._look(cc, t, (e_tx, e_ty, theta), measured, fused)
         try:
             v, w = saturate_twist(v_raw, w_raw, config.v_max, config.w_max)
         except ValueError:  # its one error: a non-finite twist
@@ -405,13 +453,26 @@ class VisualServo:
         return _running_output(v, w, measured, v_raw, w_raw)
 
     def _look(
-        self, cc: ConvergenceCriterion, t: float, errors: tuple[float, float, float], measured: Measured
+        self,
+        cc: ConvergenceCriterion,
+        t: float,
+        errors: tuple[float, float, float],
+        measured: Measured,
+        fused: GoalEstimate | None = None,
     ) -> ServoOutput:
         """One view after the law stopped: the robot stands (zero twist) while the views' mean and its
         standard error are gathered; CONVERGED once the mean is inside the tolerance by ``confidence``
-        standard errors (after MIN_LOOK_VIEWS views), NOT_CONVERGED after look_time."""
+        standard errors (after MIN_LOOK_VIEWS views), or at the stop itself when the law's fused estimate
+        (``fused``, kept from then: the law takes no views while the servo looks) is inside by its
+        inflated standard deviations; NOT_CONVERGED after look_time, with both estimates."""
         assert self._law_stop is not None
         since, stats = self._law_stop
+        if fused is not None:
+            self._law_fused = fused
+        fused = self._law_fused
+        if fused is not None and fused.verdict(cc) == "inside":
+            self._convergence = dataclasses.replace(self._convergence, converged=True)
+            return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, f"goal reached (law; {fused.describe()})", *measured)
         stats = stats.add(*errors)
         self._law_stop = (since, stats)
         verdict = stats.verdict(cc)
@@ -421,5 +482,6 @@ class VisualServo:
             return ServoOutput(0.0, 0.0, ServoMode.CONVERGED, "goal reached (law)", *measured)
         if looked >= cc.look_time:
             why = "the law stopped off the goal" if verdict == "outside" else "sensor limit"
-            return self._stop(ServoMode.NOT_CONVERGED, f"not converged: {why}: {stats.estimate().describe()}", measured)
+            estimate = stats.estimate().describe() + (f"; {fused.describe()}" if fused is not None else "")
+            return self._stop(ServoMode.NOT_CONVERGED, f"not converged: {why}: {estimate}", measured)
         return ServoOutput(0.0, 0.0, ServoMode.RUNNING, f"the law stopped; looking ({stats.n} views)", *measured)
