@@ -14,7 +14,10 @@ nothing when no recorder runs (``--no-images`` records everything else). The ``-
 the teach file its [servo] names are stored in the recording (attachments ``config.toml`` and
 ``teach.json``), so ``wmr-hil replay FILE --check`` needs nothing else. The file is flushed every
 ``--flush-period`` seconds, so a crash loses at most that much; SIGINT / SIGTERM or the end of
-``--duration`` finish the file (summary and footer).
+``--duration`` finish the file (summary and footer). The subscriptions' callbacks only queue what
+they receive: the recorder's writer thread compresses and writes (``McapRecorder``), so a 4 MB chunk
+being compressed never holds a callback; payloads dropped because that queue was full are Health
+``dropped``.
 """
 
 from __future__ import annotations
@@ -84,6 +87,7 @@ def record(node: Node, recorder: McapRecorder, keys: list[str], duration: float,
             break
         if now - last_health >= 1.0:
             node.counters.rejected = recorder.stats.rejected
+            node.counters.dropped = recorder.stats.dropped  # the writer thread's queue was full
             node.publish_health()
             last_health = now
 

@@ -29,13 +29,23 @@ Crash safety: messages go into chunks (zstd); ``flush()`` closes the chunk in pr
 file, so a recorder killed with SIGKILL leaves a file whose every flushed chunk is readable with a
 non-seeking reader (``read_messages(..., unfinished=True)``; a seeking reader needs the footer that
 ``close()`` writes). ``close()`` writes the summary and footer: a cleanly stopped file is complete.
+
+Off the callback: ``write`` (a Zenoh callback in ``wmr-hil record``) decodes the payload and builds
+its records, then queues them; one writer thread of the recorder hands them to the MCAP writer,
+which compresses each 4 MB chunk (~380 ms on this host with a camera's images: held inside the
+callback, that stalled every other subscription of the recorder and, with Zenoh's receive thread
+blocked, its session). ``flush`` and ``close`` wait for the writer to catch up, so what they
+promise still holds when they return. The queue holds at most ``MAX_BACKLOG_BYTES``; a payload
+beyond is dropped and counted (``stats.dropped``), never blocking the callback.
 """
 
 from __future__ import annotations
 
 import base64
+import functools
 import json
 import logging
+import queue
 import threading
 import time
 from collections.abc import Generator, Iterator
@@ -183,6 +193,48 @@ class RecorderStats:
     messages: int = 0
     rejected: int = 0
     flushes: int = 0
+    dropped: int = 0  # payloads not recorded: the writer's queue was full (MAX_BACKLOG_BYTES)
+    backlog_bytes: int = 0  # queued for the writer thread now
+    backlog_peak: int = 0
+
+
+#: Bytes the writer thread's queue may hold (a few seconds of a camera's images at 30 fps).
+MAX_BACKLOG_BYTES = 256 * 1024 * 1024
+
+
+class _Record(NamedTuple):
+    """One MCAP message for the writer thread, with what registering its schema and channel needs."""
+
+    topic: str
+    encoding: str
+    schema: str
+    schema_encoding: str
+    schema_data: bytes
+    key: str
+    metadata: dict[str, str] | None
+    log_time: int
+    data: bytes
+    publish_time: int
+    sequence: int
+
+
+class _Attachment(NamedTuple):
+    name: str
+    media_type: str
+    data: bytes
+    stamp_ns: int
+
+
+class _Flush(NamedTuple):
+    done: threading.Event
+
+
+_FINISH = object()
+
+
+@functools.cache
+def _json_schema_bytes(cls: type) -> bytes:
+    return json.dumps(message_schema(cls)).encode()
 
 
 class Companion(NamedTuple):
@@ -200,7 +252,9 @@ def robot_root(key: str) -> str:
 
 class McapRecorder:
     """Writes received wmr-hil payloads to an MCAP file. Thread-safe: Zenoh callbacks may call ``write``
-    concurrently. Use as a context manager or call ``close()``; after close, writes are ignored.
+    concurrently; the MCAP writer itself runs in the recorder's own thread (module docstring). Use as
+    a context manager or call ``close()``; after close, writes are ignored. A failure of the writer
+    thread (a full disk) is raised by the next ``flush`` or by ``close``.
 
     ConfigError at once where foxglove-sdk is missing (the images are foxglove.RawImage)."""
 
@@ -218,6 +272,10 @@ class McapRecorder:
         self._health_levels: dict[str, int] = {}  # key -> the level last logged as foxglove.Log
         self._closed = False
         self.stats = RecorderStats()
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
 
     def __enter__(self) -> McapRecorder:
         return self
@@ -239,9 +297,93 @@ class McapRecorder:
             )
         return self._channels[(topic, encoding)]
 
-    def _protobuf_channel(self, topic: str, schema_name: str, key: str, metadata: dict[str, str] | None = None) -> int:
+    def _protobuf_record(
+        self,
+        topic: str,
+        schema_name: str,
+        key: str,
+        log_time: int,
+        data: bytes,
+        publish_time: int,
+        sequence: int,
+        metadata: dict[str, str] | None = None,
+    ) -> _Record:
         s = self._foxglove_schemas[schema_name]
-        return self._channel_id(topic, PROTOBUF, self._schema_id(s.name, s.encoding, s.data), key, metadata)
+        return _Record(
+            topic, PROTOBUF, s.name, s.encoding, s.data, key, metadata, log_time, data, publish_time, sequence
+        )
+
+    # --- the writer thread: the only caller of the MCAP writer after __init__ ----------------------------
+
+    def _run(self) -> None:
+        while True:
+            op = self._queue.get()
+            if op is _FINISH:
+                self._finish()
+                return
+            if isinstance(op, _Flush):
+                self._guarded(self._flush_file)
+                op.done.set()
+                continue
+            if isinstance(op, list):  # one write's records, with their size in the backlog
+                size = sum(len(r.data) for r in op)
+                self._guarded(lambda records=op: self._add(records))
+                with self._lock:
+                    self.stats.backlog_bytes -= size
+            elif isinstance(op, _Attachment):
+                self._guarded(
+                    lambda a=op: self._writer.add_attachment(a.stamp_ns, a.stamp_ns, a.name, a.media_type, a.data)
+                )
+
+    def _guarded(self, action: Any) -> None:
+        """Run ``action`` unless the writer failed before; the first failure is kept for flush/close."""
+        if self._error is not None:
+            return
+        try:
+            action()
+        except Exception as err:  # a full disk, a closed file: the recording cannot go on
+            self._error = err
+            log.error("the recording failed: %s", err)
+
+    def _add(self, records: list[_Record]) -> None:
+        for r in records:
+            schema = self._schema_id(r.schema, r.schema_encoding, r.schema_data)
+            channel = self._channel_id(r.topic, r.encoding, schema, r.key, r.metadata)
+            self._writer.add_message(channel, r.log_time, r.data, r.publish_time, sequence=r.sequence)
+
+    def _flush_file(self) -> None:
+        self._writer.flush()
+        self.stats.flushes += 1
+
+    def _finish(self) -> None:
+        self._guarded(self._writer.finish)
+        try:
+            self._file.flush()
+            if self._owns_file:
+                self._file.close()
+        except Exception as err:
+            self._error = self._error or err
+
+    def _queue_records(self, records: list[_Record]) -> bool:
+        """Hand one write's records to the writer thread (called with the lock held); False when the
+        backlog is full and they are dropped (counted)."""
+        size = sum(len(r.data) for r in records)
+        if self.stats.backlog_bytes + size > MAX_BACKLOG_BYTES:
+            self.stats.dropped += 1
+            if self.stats.dropped == 1 or self.stats.dropped % 1000 == 0:
+                log.warning(
+                    "the recording falls behind: %d payloads dropped so far (%d MB queued)",
+                    self.stats.dropped, self.stats.backlog_bytes // 2**20,
+                )  # fmt: skip
+            return False
+        self.stats.backlog_bytes += size
+        self.stats.backlog_peak = max(self.stats.backlog_peak, self.stats.backlog_bytes)
+        self._queue.put(records)
+        return True
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            raise self._error
 
     def _companions(self, key: str, msg: Any) -> list[Companion]:
         """The Foxglove-native messages recorded beside ``msg`` (encoded outside the lock)."""
@@ -281,64 +423,75 @@ class McapRecorder:
                 self.stats.rejected += 1
                 if self.stats.rejected <= 5:
                     log.warning("recording an invalid payload on %s (raw channel only): %s", key, reason)
-                raw_schema = self._schema_id("wmr_hil.unknown", RAW_ENCODING, b"")
-                channel = self._channel_id(RAW_PREFIX + key, RAW_ENCODING, raw_schema, key)
-                self._writer.add_message(channel, receive_ns, payload, receive_ns)
+                self._queue_records(
+                    [_Record(RAW_PREFIX + key, RAW_ENCODING, "wmr_hil.unknown", RAW_ENCODING, b"", key, None,
+                             receive_ns, payload, receive_ns, 0)]
+                )  # fmt: skip
                 return
             cls = type(msg)
             log_ns = int(msg.stamp_ns)
             name = f"wmr_hil.{cls.__name__}"
-            json_schema = self._schema_id(name, "jsonschema", json.dumps(message_schema(cls)).encode())
-            raw_schema = self._schema_id(f"{name}.v{cls.VERSION}", RAW_ENCODING, (cls.__doc__ or "").strip().encode())
             seq = int(getattr(msg, "seq", 0)) & 0xFFFFFFFF
-            json_channel = self._channel_id(key, "json", json_schema, key)
-            raw_channel = self._channel_id(RAW_PREFIX + key, RAW_ENCODING, raw_schema, key)
-            self._writer.add_message(json_channel, log_ns, json_data, receive_ns, sequence=seq)
-            self._writer.add_message(raw_channel, log_ns, payload, receive_ns, sequence=seq)
+            raw_doc = (cls.__doc__ or "").strip().encode()
+            records = [
+                _Record(key, "json", name, "jsonschema", _json_schema_bytes(cls), key, None, log_ns, json_data or b"",
+                        receive_ns, seq),
+                _Record(RAW_PREFIX + key, RAW_ENCODING, f"{name}.v{cls.VERSION}", RAW_ENCODING, raw_doc, key, None,
+                        log_ns, payload, receive_ns, seq),
+            ]  # fmt: skip
             log_line = isinstance(msg, Health) and self._health_levels.get(key) != msg.level
             if log_line and stamp_in_foxglove_range(msg.stamp_ns):
                 self._health_levels[key] = msg.level
                 companions.append(Companion(f"{robot_root(key)}/log", LOG, log_message(msg)))
             for companion in companions:
-                channel = self._protobuf_channel(companion.topic, companion.schema, key)
-                self._writer.add_message(channel, log_ns, companion.data, receive_ns, sequence=seq)
-            self.stats.messages += 1
+                records.append(
+                    self._protobuf_record(
+                        companion.topic, companion.schema, key, log_ns, companion.data, receive_ns, seq
+                    )
+                )
+            if self._queue_records(records):
+                self.stats.messages += 1
 
     def _write_image(self, key: str, msg: ImageMsg, receive_ns: int) -> None:
         """An image's one copy: foxglove.RawImage, its seq the message's sequence, its camera_id the channel's."""
         frame_id = key.rsplit("/", 2)[-2]  # the camera's name: wmr/<robot>/camera/<name>/image
         data = raw_image_message(msg, frame_id)
+        record = self._protobuf_record(
+            key, RAW_IMAGE, key, msg.stamp_ns, data, receive_ns, msg.seq & 0xFFFFFFFF, {"camera_id": str(msg.camera_id)}
+        )
         with self._lock:
             if self._closed:
                 return
-            channel = self._protobuf_channel(key, RAW_IMAGE, key, {"camera_id": str(msg.camera_id)})
-            self._writer.add_message(channel, msg.stamp_ns, data, receive_ns, sequence=msg.seq & 0xFFFFFFFF)
-            self.stats.messages += 1
+            if self._queue_records([record]):
+                self.stats.messages += 1
 
     def attach(self, name: str, data: bytes, media_type: str = "application/octet-stream") -> None:
         """Store a file with the recording (the config and teach file a replay check reuses)."""
-        now = time.time_ns()
         with self._lock:
             if not self._closed:
-                self._writer.add_attachment(now, now, name, media_type, bytes(data))
+                self._queue.put(_Attachment(name, media_type, bytes(data), time.time_ns()))
 
     def flush(self) -> None:
-        """End the chunk in progress and flush the file: everything so far survives a crash."""
+        """End the chunk in progress and flush the file once everything written so far is in it: all
+        of it survives a crash. Raises the writer thread's failure, if any."""
+        done = threading.Event()
         with self._lock:
-            if not self._closed:
-                self._writer.flush()
-                self.stats.flushes += 1
+            if self._closed:
+                return
+            self._queue.put(_Flush(done))
+        done.wait()
+        self._raise_error()
 
     def close(self) -> None:
-        """Write the summary and footer and close the file; safe to call twice."""
+        """Write what is queued, the summary and footer, and close the file; safe to call twice.
+        Raises the writer thread's failure, if any."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-            self._writer.finish()
-            self._file.flush()
-            if self._owns_file:
-                self._file.close()
+            self._queue.put(_FINISH)
+        self._thread.join()
+        self._raise_error()
 
 
 @dataclass(frozen=True)
