@@ -28,9 +28,10 @@ any frame. Each backend's table holds its own keys; ``grabber_settings`` and ``c
 read them from a config document with the command line's overrides, each override landing in the
 table it belongs to. A key of the old single [grabber] table is refused with where it moved.
 
-A source that is over for good (a video file or a recording at its end) raises ``EndOfStreamError``; any
-other ``DeviceError`` from ``grab`` is a failure the caller may wait out (a backend that reconnects
-keeps trying behind it).
+A source that is over for good (a video file or a recording at its end) raises ``EndOfStreamError``;
+one over for good *before* its end (a recording cut short, or its medium gone, while it played)
+``SourceLostError``, an EndOfStreamError the camera process exits 1 on; any other ``DeviceError``
+from ``grab`` is a failure the caller may wait out (a backend that reconnects keeps trying behind it).
 
 Targets ([grabber] ``target``): ``dots`` (dark discs; [target] points are their centres, point id =
 row of [target] points), ``aruco`` and ``apriltag`` (square markers of ``dictionary``; [target]
@@ -57,7 +58,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmr_hil.config import section
-from wmr_hil.errors import ConfigError, DeviceError, LifecycleError
+from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, LifecycleError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.mount import PAPER_MOUNT, Mount
 from wmr_hil.kinematics.unicycle import Pose2D
@@ -177,6 +178,11 @@ class CameraScene:
     points_star: NDArray[np.float64]
     start: Pose2D
     mount: Mount = PAPER_MOUNT
+
+
+class SourceLostError(EndOfStreamError):
+    """The source is over for good before its end: a recording cut short, deleted or its medium gone
+    while it played. Nothing after it can be trusted to be the recording's, so nothing more is played."""
 
 
 class Frame(NamedTuple):

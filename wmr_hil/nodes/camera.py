@@ -25,7 +25,9 @@ camera (``wmr_hil.vision.level_camera``), and the tracks go out in the camera's 
 seen from F* through the mount.
 
 Exit status (``wmr_hil.nodes.process.exits_with``): 2 for a bad config or option, found before the
-camera opens; 1 for a failure while running (the camera cannot be opened, the router is gone).
+camera opens; 1 for a failure while running (the camera cannot be opened, the router is gone, a
+recording cut short or its medium gone while it played: ``SourceLostError``, one line naming the
+file and the last frame played); 0 at a source's end.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ from wmr_hil.drivers.camera import (
     Camera,
     CameraScene,
     GrabberSettings,
+    SourceLostError,
     backend_settings,
     camera_backend,
     grabber_settings,
@@ -421,6 +424,8 @@ def run(
     while not node.stopping.is_set():
         try:
             frame = process.measure()
+        except SourceLostError:
+            raise  # over before its end (a recording cut short, its medium gone): main exits 1 with its line
         except EndOfStreamError as err:
             log.info("%s: stopping", err)
             break
