@@ -48,13 +48,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from wmr_hil.closed_loop.scenario import Scenario, SimSettings
 from wmr_hil.control.mounted_law import offset_law
-from wmr_hil.control.online_level import LevelEstimate, OnlineLevel
+from wmr_hil.control.online_level import LevelEstimate, OnlineLevel, corrected
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import GeometryError
 from wmr_hil.geometry.baseline_normal import BaselineView, TaughtNormal, normal_from_motion
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels, pixels_from_m
 from wmr_hil.geometry.mount import PAPER_MOUNT, Mount, camera_points_from_robot, level_view
-from wmr_hil.geometry.mount_estimate import LevelTilt, pitch_from_baseline
+from wmr_hil.geometry.mount_estimate import LevelTilt, level_correction, pitch_from_baseline, pitch_resolved
 from wmr_hil.geometry.planar import plane_from_points, points_in_current_frame, q_from_pose, wrap_angle
 from wmr_hil.kinematics.drive import DriveKind, DriveKinematics
 from wmr_hil.kinematics.limits import ramp_axis_with_mean
@@ -327,10 +327,17 @@ def simulated_teach(scenario: Scenario) -> SimTeach:
         if np.array_equal(seen, ids):
             views.append(BaselineView(m, -b * (1.0 + sim.odometry_radius_error), 0.0, 0.0))
     # The views are averaged over as many frames as the goal's: the reference weighs as one of them.
+    # A resolved pitch levels the views n* is fitted to (a pitch error tilts it: 72 deg on the sweep's
+    # small target with c_y 2 px off), as ``wmr-hil teach`` does; m* stays [mount]'s (the servo's
+    # OnlineLevel corrects it itself).
     tilt = pitch_from_baseline([v.m for v in views], m_star) if len(views) >= 2 else None
+    fit_star, fit_views = m_star, views
+    if tilt is not None and pitch_resolved(tilt, scenario.believed_camera.fy):
+        C = level_correction(tilt.pitch, 0.0)
+        fit_star, fit_views = corrected(m_star, C), [v._replace(m=corrected(v.m, C)) for v in views]
     try:
         point_std = sim.pixel_noise / np.sqrt(sim.teach_frames) / scenario.camera.fx
-        return SimTeach(ids, m_star, normal_from_motion(m_star, views, point_std), tilt)
+        return SimTeach(ids, m_star, normal_from_motion(fit_star, fit_views, point_std), tilt)
     except GeometryError:
         return SimTeach(ids, m_star, None, tilt)
 

@@ -73,6 +73,7 @@ from wmr_hil.closed_loop.scenario import load_scenario
 from wmr_hil.closed_loop.simulate import project_target
 from wmr_hil.command_gate import ServoRole
 from wmr_hil.config import RobotSettings, load_toml, section
+from wmr_hil.control.online_level import corrected
 from wmr_hil.drivers.camera import (
     Camera,
     CameraScene,
@@ -86,7 +87,7 @@ from wmr_hil.errors import ConfigError, DeviceError, EndOfStreamError, GeometryE
 from wmr_hil.geometry.baseline_normal import MIN_STD_DEG, BaselineView, TaughtNormal, normal_from_motion
 from wmr_hil.geometry.camera import Intrinsics, inside_image, m_from_pixels
 from wmr_hil.geometry.mount import PAPER_MOUNT, Mount, level_view
-from wmr_hil.geometry.mount_estimate import LevelTilt, pitch_from_baseline, pitch_resolved
+from wmr_hil.geometry.mount_estimate import LevelTilt, level_correction, pitch_from_baseline, pitch_resolved
 from wmr_hil.geometry.planar import plane_from_points
 from wmr_hil.geometry.pose_bound import pose_bound
 from wmr_hil.kinematics.unicycle import Pose2D
@@ -576,14 +577,21 @@ def _stops(
     return views
 
 
-def normal_from_stops(goal: TeachFile, views: list[StopView], mount: Mount = PAPER_MOUNT) -> TaughtNormal | None:
+def normal_from_stops(
+    goal: TeachFile, views: list[StopView], mount: Mount = PAPER_MOUNT, tilt: LevelTilt | None = None
+) -> TaughtNormal | None:
     """n* from the goal's teach and the stops' views (``normal_from_motion``); None, with a warning,
     when the views cannot give it (a stop missing a taught point, or no plane fits).
 
     With a [mount] the views are its level camera's (``geometry.mount.level_view``, eq. M3) at the
     camera's poses in the goal camera's frame (the odometry's axle poses moved by the offset), so n*
-    and d* are the level camera's, as the servo uses them; the default mount: as they are."""
+    and d* are the level camera's, as the servo uses them; the default mount: as they are. ``tilt``:
+    the baseline's pitch (``pitch_from_stops``), levelling the views once more when it is resolved
+    (eq. E1: a pitch error tilts n*, 72 deg on the sweep's small target with c_y 2 px off)."""
     m_star, usable = _levelled_stops(goal, views, mount)
+    if tilt is not None and pitch_resolved(tilt, goal.intrinsics.fy):
+        C = level_correction(tilt.pitch, 0.0)
+        m_star, usable = corrected(m_star, C), [v._replace(m=corrected(v.m, C)) for v in usable]
     frames = max(goal.frames, 1)
     point_std = max(goal.pixel_std, 0.05) / math.sqrt(frames) / goal.intrinsics.fx
     try:
@@ -686,13 +694,14 @@ def teach_with_baseline(
             views = drive_baseline(drive, baseline, grab)
         finally:
             drive.close()
-    n_star = normal_from_stops(goal, views, scene.mount)
+    tilt = pitch_from_stops(goal, views, scene.mount)
+    n_star = normal_from_stops(goal, views, scene.mount, tilt)
     if n_star is not None:
         log.info(
             "n* %s +- %.2f deg, d* %.3f m, from %d baseline view(s)",
             np.round(n_star.n_star, 4).tolist(), n_star.std_deg, n_star.d_star, n_star.views,
         )  # fmt: skip
-    return dataclasses.replace(goal, n_star=n_star, level_tilt=pitch_from_stops(goal, views, scene.mount))
+    return dataclasses.replace(goal, n_star=n_star, level_tilt=tilt)
 
 
 def _pose(text: str, scene_start: Pose2D) -> Pose2D:
