@@ -7,12 +7,14 @@ the TRUE mounted camera (a start the mounted camera cannot see whole is redrawn)
 the method's, not an empty first image.
 
     .venv/bin/python -m bench.mount_sweep mounts [--n 6] [--conditions ideal,noisy] [--laws polar_fov]
-    .venv/bin/python -m bench.mount_sweep errors [--n 6] [--conditions ideal,noisy] [--exact-focal]
+    .venv/bin/python -m bench.mount_sweep errors [--n 6] [--conditions ideal,noisy] [--exact-focal] [--level off,on]
     .venv/bin/python -m bench.mount_sweep fang
 
 ``mounts``: the centred camera (the paper's), issue 20's realistic mount known (believed = true) with cy
 1 px off, and the same mount believed centred (not known). ``errors``: the realistic mount known, with
-one thing the calibration got wrong at a time: pitch 0-3 deg, cy 0-2 px, the forward offset 0-10 cm.
+one thing the calibration got wrong at a time: pitch 0-3 deg, cy 0-2 px, the forward offset 0-10 cm;
+``--level``: each row without ([servo] level_estimate off) and with the servo's online estimate of the
+residual tilt (on; ``control.online_level``), its label saying how many runs resolved it.
 One process (``--jobs`` 1): the machine is shared.
 """
 
@@ -63,9 +65,11 @@ def mount_cases(
     seeds: str = "report",
     duration: float = 15.0,
     exact_focal: bool = False,
+    level: str | None = None,
 ) -> list[sweep.SweepCase]:
     """The sweep's cases with [mount] = believed, [sim] true_mount = true and cy_error (px); exact_focal:
-    the condition's focal-length error left out (its pixel noise kept)."""
+    the condition's focal-length error left out (its pixel noise kept); level: [servo] level_estimate
+    (None: the default, auto)."""
     true_mount = MountSettings(**true).mount
     camera = "fx600"
     cases = []
@@ -81,6 +85,8 @@ def mount_cases(
                         sc["sim"]["cy_error"] = cy_error
                     if exact_focal:
                         sc["sim"]["intrinsics_error"] = 0.0
+                    if level is not None:
+                        sc["servo"] = {"level_estimate": level}
                     case_id = f"{seeds}/{law}/{target}/{camera}/{condition}/{k}"
                     cases.append(sweep.SweepCase(case_id, law, target, camera, condition, k, sc))
     return cases
@@ -110,10 +116,24 @@ HEADER = (
 )
 
 
+def level_note(records: Sequence[Mapping[str, Any]]) -> str:
+    """How the runs' online estimates ended: resolved ones, by the views or the teach's pitch alone, and
+    the median |pitch error| of the correction in use (px of c_y at the sweep's f_y 600); "" when off."""
+    levels = [r["summary"].get("level") for r in records]
+    levels = [x for x in levels if x is not None]
+    if not levels:
+        return ""
+    views = sum(x["resolved"] for x in levels)
+    teach = sum(x["source"] == "teach" for x in levels)
+    used = [abs(x["pitch_error_deg"]) * 600.0 * 0.017453292519943295 for x in levels if x["source"] != "none"]
+    error = f", |pitch error| median {statistics.median(used):.2f} px" if used else ""
+    return f" (resolved {views}/{len(levels)}, teach's pitch alone {teach}{error})"
+
+
 def _run(label: str, cases: list[sweep.SweepCase]) -> str:
     t0 = time.monotonic()
     records = sweep.run_sweep(cases, jobs=1)
-    line = row(label, records)
+    line = row(label + level_note(records), records)
     print(line, f"<!-- {len(cases)} cases, {time.monotonic() - t0:.0f} s -->", flush=True)
     return line
 
@@ -157,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--conditions", default="ideal,noisy")
     p.add_argument("--seeds", default="report")
     p.add_argument("--exact-focal", action="store_true", help="the conditions without their focal-length error")
+    p.add_argument("--level", default="", help="errors: [servo] level_estimate per row, e.g. off,on (default: auto)")
+    p.add_argument("--rows", default="pitch,cy,offset", help="errors: which rows (pitch, cy, offset)")
     args = p.parse_args(argv)
     laws, targets, conditions = (a.split(",") for a in (args.laws, args.targets, args.conditions))
     common = {"laws": laws, "targets": targets, "conditions": conditions, "n": args.n, "seeds": args.seeds}
@@ -174,16 +196,24 @@ def main(argv: list[str] | None = None) -> int:
             _run(f"{cond}: realistic mount known, true cy", mount_cases(REALISTIC, REALISTIC, 0.0, **one))
             _run(f"{cond}: realistic mount believed centred", mount_cases(CENTRED, REALISTIC, 0.0, **one))
         return 0
+    levels: list[str | None] = [v or None for v in args.level.split(",")] if args.level else [None]
+    names = {None: "", "off": ", without the estimate", "on": ", with the online estimate", "auto": ", auto"}
+    rows = args.rows.split(",")
     for cond in conditions:
         one = {**common, "conditions": [cond]}
-        for pitch in (0.0, 1.0, 2.0, 3.0):
-            true = {**REALISTIC, "pitch": REALISTIC["pitch"] + pitch}
-            _run(f"{cond}: pitch error {pitch:g} deg", mount_cases(REALISTIC, true, 0.0, **one))
-        for cy in (0.5, 1.0, 2.0):
-            _run(f"{cond}: cy error {cy:g} px", mount_cases(REALISTIC, REALISTIC, cy, **one))
-        for offset in (0.025, 0.05, 0.10):
-            true = {**REALISTIC, "forward": REALISTIC["forward"] + offset}
-            _run(f"{cond}: forward offset error {offset * 100:g} cm", mount_cases(REALISTIC, true, 0.0, **one))
+        errors: list[tuple[str, dict[str, float], float]] = []
+        if "pitch" in rows:
+            for pitch in (0.0, 0.5, 1.0, -1.0, 2.0, 3.0):
+                errors.append((f"pitch error {pitch:g} deg", {**REALISTIC, "pitch": REALISTIC["pitch"] + pitch}, 0.0))
+        if "cy" in rows:
+            errors += [(f"cy error {cy:g} px", dict(REALISTIC), cy) for cy in (0.5, 1.0, 2.0)]
+        if "offset" in rows:
+            for offset in (0.025, 0.05, 0.10):
+                true = {**REALISTIC, "forward": REALISTIC["forward"] + offset}
+                errors.append((f"forward offset error {offset * 100:g} cm", true, 0.0))
+        for what, true, cy in errors:
+            for level in levels:
+                _run(f"{cond}: {what}{names[level]}", mount_cases(REALISTIC, true, cy, **one, level=level))
     return 0
 
 
