@@ -282,6 +282,7 @@ class BaseDriver(HardwarePart, ABC):
         self._last_feedback_time: float | None = None
         self._link_down_since: float | None = None  # the first failed send of the link's loss, or None
         self._link_unsent = 0  # frames not sent in this loss
+        self._link_back_at: float | None = None  # when the last loss ended (clock)
         self._axis_limits = (math.inf, math.inf)
         self._twist_limits = (math.inf, math.inf)  # a protocol that carries (v, w) itself: its range
 
@@ -451,6 +452,7 @@ class BaseDriver(HardwarePart, ABC):
         )
         self._link_down_since = None
         self._link_unsent = 0
+        self._link_back_at = self._clock()
 
     def cut(self) -> bool:
         """Stop at once (category 0): target and output zero, a zero frame sent now rather than at the
@@ -481,6 +483,12 @@ class BaseDriver(HardwarePart, ABC):
     def link_down(self) -> bool:
         """A send failed and none has succeeded since: commands are refused, the output is zero."""
         return self._link_down_since is not None
+
+    @property
+    def link_back_at(self) -> float | None:
+        """When the last loss of the link ended (the driver's clock), None if it never failed: nothing
+        could be heard from the base before, so its silence counts from then (``BaseWatch``)."""
+        return self._link_back_at
 
     @property
     def odometry(self) -> OdometrySample | None:

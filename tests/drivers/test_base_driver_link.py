@@ -202,3 +202,26 @@ def test_a_base_falling_silent_is_cut_the_same_period(link, clock) -> None:
     assert driver.timed_out and (driver.output.v, driver.output.w) == (0.0, 0.0) and driver.stats.cuts == 1
     watch.observe(driver, clock())  # still silent: no second cut
     assert driver.stats.cuts == 1 and watch.silent == 1
+
+
+def test_the_base_is_not_silent_for_what_could_not_be_heard_while_the_link_was_down(link, clock) -> None:
+    """No feedback arrives while the link is down (nothing does, either way): when it is back and the
+    servo commands before the base's first feedback, that is not a silent base (no cut, no episode)."""
+    driver, host, base = link
+    watch = BaseWatch(SETTINGS.feedback_timeout)
+    base.send(PROTO.encode_feedback("a", 0.0, 0, 0))
+    base.send(PROTO.encode_feedback("b", 0.0, 0, 0))
+    driver.spin_once(max_wait=0.0)
+    assert driver.odometry is not None
+    host.down = "ENETDOWN"
+    for _ in range(50):  # 1 s lost
+        _drive(driver, clock, 1)
+        watch.observe(driver, clock())
+    host.down = None
+    _drive(driver, clock, 2)  # back: a zero frame, then the servo's command, no feedback yet
+    watch.observe(driver, clock())
+    assert not driver.timed_out and not watch.silent_now and watch.silent == 0
+    for _ in range(30):  # and still none 0.6 s on: now the base is silent
+        _drive(driver, clock, 1)
+        watch.observe(driver, clock())
+    assert watch.silent == 1 and driver.stats.cuts == 1

@@ -162,13 +162,11 @@ class BaseWatch:
         odometry = driver.odometry
         out = driver.output
         moving = abs(out.v) > MOVING_V or abs(out.w) > MOVING_W
-        self.update(
-            now,
-            not driver.timed_out,
-            None if odometry is None else odometry.stamp,
-            moving,
-            None if odometry is None else odometry.pose,
-        )
+        heard = None if odometry is None else odometry.stamp
+        back = driver.link_back_at  # nothing could be heard while the CAN link was down: not the base's silence
+        if back is not None and (heard is None or back > heard):
+            heard = back
+        self.update(now, not driver.timed_out, heard, moving, None if odometry is None else odometry.pose)
         if self.silent_now and not was_silent:
             driver.cut()
 
