@@ -159,9 +159,9 @@ def test_goal_estimate_from_log_polar_in_the_criterions_units():
 def test_range_over_depth_bound_from_the_taught_points_and_the_normal():
     m = [[1.0, 0.15, 0.1], [1.0, -0.15, 0.1], [1.0, 0.0, -0.1]]
     # a wall faced head-on: every point at x_i*, the farthest sideways has range sqrt(1 + 0.15^2) x_i*
-    assert range_over_depth_bound(m, [1.0, 0.0, 0.0], 0) == pytest.approx(math.sqrt(1 + 0.15**2))
+    assert range_over_depth_bound(m, (1.0, 0.0, 0.0), 0) == pytest.approx(math.sqrt(1 + 0.15**2))
     # yawed: depths d*/(n^T m_k); point 1 is the deepest, r_1*/x_0* = sqrt(1 + m_1y^2) n^T m_0 / n^T m_1
-    n = [math.cos(0.5), math.sin(0.5), 0.0]
+    n = (math.cos(0.5), math.sin(0.5), 0.0)
     proj = [n[0] + n[1] * 0.15, n[0] - n[1] * 0.15, n[0]]
     assert range_over_depth_bound(m, n, 0) == pytest.approx(math.sqrt(1 + 0.15**2) * proj[0] / proj[1])
-    assert range_over_depth_bound(m, [-1.0, 0.0, 0.0], 0) == math.inf  # no plane in front: no bound
+    assert range_over_depth_bound(m, (-1.0, 0.0, 0.0), 0) == math.inf  # no plane in front: no bound

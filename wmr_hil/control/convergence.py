@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
-
-import numpy as np
-from numpy.typing import ArrayLike
 
 from wmr_hil.errors import ConfigError
 
@@ -193,20 +191,22 @@ def goal_estimate_from_log_polar(
     )
 
 
-def range_over_depth_bound(m_star: ArrayLike, n_star: ArrayLike, point: int) -> float:
+def range_over_depth_bound(m_star: Sequence[Sequence[float]], n_star: tuple[float, float, float], point: int) -> float:
     """The largest r_k*/x_i* over the taught points k: r_k* = x_k* sqrt(1 + m_ky*^2) the horizontal
     range to point k at the goal, x_k* = d*/(n*^T m_k*) its depth (eq. 8), so
     r_k*/x_i* = sqrt(1 + m_ky*^2) n*^T m_i* / n*^T m_k* (no depth needed).
 
-    m_star: (N, 3) normalized taught points; n_star: the plane's unit normal; point: row of O_i. The
-    largest, because the servo does not know which point a law's estimate is about: an upper bound
-    keeps the test on the safe side (within a few per cent of the true factor for these targets).
+    m_star: (N, 3) normalized taught points (rows); n_star: the plane's unit normal; point: row of O_i.
+    The largest, because the servo does not know which point a law's estimate is about: an upper bound
+    keeps the test on the safe side (within a few per cent of the true factor for these targets). inf
+    when some point is not in front of the plane n*. Plain floats: the servo calls it on every view the
+    law stands (numpy's small-array calls cost 30 us of it).
     """
-    m = np.asarray(m_star, dtype=float)
-    proj = m @ np.asarray(n_star, dtype=float)
-    if not (np.isfinite(proj).all() and (proj > 0).all()):
+    n_x, n_y, n_z = n_star
+    proj = [n_x * m[0] + n_y * m[1] + n_z * m[2] for m in m_star]
+    if not all(math.isfinite(p) and p > 0 for p in proj):
         return math.inf
-    return float(np.max(np.sqrt(1.0 + m[:, 1] ** 2) * proj[point] / proj))
+    return max(math.sqrt(1.0 + m[1] * m[1]) * proj[point] / p for m, p in zip(m_star, proj, strict=True))
 
 
 @dataclass(frozen=True)

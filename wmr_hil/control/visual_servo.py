@@ -190,7 +190,7 @@ STILL_V = 1e-3
 
 
 def law_goal_estimate(
-    law: ControlLaw, m_star: NDArray[np.float64], n_star: tuple[float, float, float], point: int
+    law: ControlLaw, m_star: Sequence[Sequence[float]], n_star: tuple[float, float, float], point: int
 ) -> GoalEstimate | None:
     """The law's fused goal estimate in the convergence criterion's units, None when it has none.
 
@@ -437,7 +437,7 @@ class VisualServo:
             ServoMeasurement(theta, q_over_d_star, n_star, ratio, e_tx, e_ty, a, view.m_star, i, t, odometry)
         )
         # The law's fused estimate, after it took this view in; only while it stands (STILL_V).
-        fused = law_goal_estimate(law, view.m_star, n_star, i) if abs(v_raw) <= STILL_V else None
+        fused = law_goal_estimate(law, view.m_star_rows, n_star, i) if abs(v_raw) <= STILL_V else None
         if fused is not None or self._convergence.fused_since is not None:
             self._convergence = update_fused_convergence(self._convergence, cc, fused, t)
             if fused is not None and self._convergence.converged:
