@@ -13,17 +13,19 @@ from types import SimpleNamespace
 import pytest
 
 from wmr_hil.closed_loop.scenario import scenario_from_dict
+from wmr_hil.health_report import COUNTERS
 from wmr_hil.launch.monitor import Monitor, ProgressLine
 from wmr_hil.launch.summary import (
     CONVERGED,
     TIMEOUT,
     RunFolder,
     frame_to_can_ns,
+    health_lines,
     summarize,
     write_plot,
     write_summary,
 )
-from wmr_hil.messages import ServoModeCode, ServoState, TruePose, VelocityCommand
+from wmr_hil.messages import Health, HealthLevel, ServoModeCode, ServoState, TruePose, VelocityCommand
 from wmr_hil.nodes.demo import demo_scenario_dict
 
 T0 = 1_700_000_000_000_000_000  # ns, any realistic CLOCK_REALTIME stamp
@@ -79,6 +81,56 @@ def test_summary_has_the_sim_keys_and_the_run_figures(tmp_path: Path) -> None:
     assert "recording" not in summary and summary["run_dir"] == str(tmp_path)
     write_summary(folder, summary)
     assert json.loads(folder.summary.read_text()) == summary
+
+
+def _health(process: str, level: HealthLevel, *counters: int, rate: float = 30.0, version: int = 2) -> bytes:
+    """A synthetic Health payload of ``process`` (received, sent, rejected, dropped, rejected_sender,
+    silent, frozen); ``version=1``: as an older recording holds it (no version 2 counters)."""
+    msg = Health(T0, 1, int(level), process.encode(), *counters[:4], rate, *counters[4:])
+    payload = msg.encode()
+    if version == 1:  # the header's version byte, and the body without the three counters version 2 added
+        payload = payload[:1] + bytes([1]) + payload[2 : 2 + Health.BODY_V1.size]
+    return payload
+
+
+def test_the_summary_shows_every_health_counter_per_process_and_the_faults(tmp_path: Path) -> None:
+    """Issue 17: the counters of the loud failures where a user sees them, from synthetic Health messages."""
+    monitor = _monitor()
+    monitor.on_health(_health("camera", HealthLevel.ERROR, 0, 350, 0, 2, 0, 1, 0))  # unplugged once, 2 frames lost
+    monitor.on_health(_health("servo", HealthLevel.WARN, 350, 340, 0, 3, 0, 1, 0, rate=0.0))  # tracks missing once
+    monitor.on_health(_health("base", HealthLevel.OK, 500, 1000, 4, 1, 7, 2, 1, rate=50.0))  # refused, silent, frozen
+    monitor.on_health(_health("router", HealthLevel.OK, 0, 0, 0, 0, version=1, rate=0.0))  # an older process
+    summary = summarize(scenario_from_dict(demo_scenario_dict()), monitor, CONVERGED, 7.5, RunFolder(tmp_path))
+    assert summary["health"]["base"] == {
+        "level": "OK",
+        "received": 500,
+        "sent": 1000,
+        "rejected": 4,
+        "dropped": 1,
+        "rejected_sender": 7,
+        "silent": 2,
+        "frozen": 1,
+        "rate_hz": 50.0,
+    }
+    assert summary["health"]["router"]["silent"] == 0 and summary["health"]["camera"]["level"] == "ERROR"
+    assert summary["faults"] == {
+        "base": {"rejected": 4, "dropped": 1, "rejected_sender": 7, "silent": 2, "frozen": 1},
+        "camera": {"dropped": 2, "silent": 1},
+        "servo": {"dropped": 3, "silent": 1},
+    }  # received and sent are traffic, no fault; the router has none
+    lines = health_lines(summary)
+    assert lines[0].split() == ["process", "level", *COUNTERS]
+    rows = {line.split()[0]: line.split() for line in lines[1:]}
+    assert list(rows) == ["base", "camera", "router", "servo"]
+    assert rows["camera"] == ["camera", "ERROR!", "0", "350", "0", "2!", "0", "1!", "0"]
+    assert rows["router"] == ["router", "OK", "0", "0", "0", "0", "0", "0", "0"]  # nothing marked
+    for name in COUNTERS:  # each number ends under its header's last letter, marked or not
+        end = lines[0].index(name) + len(name) - 1
+        assert all(line[end].isdigit() and line[end + 1 : end + 2] in ("", " ", "!") for line in lines[1:]), name
+    colored = health_lines(summary, color=True)
+    assert "\x1b[1;31m1!\x1b[0m" in colored[2] and "\x1b" not in colored[3]  # the router's line: nothing marked
+    write_summary(RunFolder(tmp_path), summary)
+    assert json.loads(RunFolder(tmp_path).summary.read_text())["faults"] == summary["faults"]
 
 
 def test_no_pose_is_a_summary_saying_so(tmp_path: Path) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from wmr_hil import topics
 from wmr_hil.config import dump_toml
-from wmr_hil.messages import Health, Odometry, ServoState, VelocityCommand
+from wmr_hil.messages import Health, HealthLevel, Odometry, ServoState, VelocityCommand
 from wmr_hil.nodes.station import RobotView, format_summary
 from wmr_hil.transport import ZenohSettings, open_session
 
@@ -58,7 +58,17 @@ def test_the_station_prints_what_it_sees(tmp_path: Path, zenoh_router: ZenohSett
     last = json.loads(out.strip().splitlines()[-1])
     assert last["linked"] and last["samples"] > 10 and last["rejected"] > 0, err
     assert last["odometry"]["x"] == 0.5 and last["servo"]["mode"] == "CONVERGED"
-    assert last["health"]["base"] == {"level": "OK", "rate_hz": 50.0, "rejected": 0}
+    assert last["health"]["base"] == {  # every counter of Health version 2 (issue 17)
+        "level": "OK",
+        "received": 1,
+        "sent": 2,
+        "rejected": 0,
+        "dropped": 0,
+        "rejected_sender": 0,
+        "silent": 0,
+        "frozen": 0,
+        "rate_hz": 50.0,
+    }
 
 
 def test_stop_sends_a_zero_command_and_the_stop_mode(tmp_path: Path, zenoh_router: ZenohSettings) -> None:
@@ -109,3 +119,26 @@ def test_the_line_shows_the_drivers_stop_latch() -> None:
     assert summary["held"] is True and "HELD by a station's stop" in format_summary(summary)
     view.on_sample(_Sample(held_key("wmr1"), RUNNING))
     assert view.summary("wmr1")["held"] is False and "HELD" not in format_summary(view.summary("wmr1"))
+
+
+def test_the_line_shows_each_processs_faults_marked_and_json_every_counter() -> None:
+    """Issue 17: the loud failures' counters where the station's user sees them (synthetic Health)."""
+    view = RobotView()
+    now = time.time_ns()
+    health = {
+        "camera": Health(now, 1, int(HealthLevel.ERROR), b"camera", 0, 350, 0, 2, 30.0, 0, 1, 0),
+        "servo": Health(now, 1, int(HealthLevel.OK), b"servo", 350, 340, 0, 0, 0.0),
+        "base": Health(now, 1, int(HealthLevel.WARN), b"base", 500, 1000, 4, 0, 50.0, 7, 2, 1),
+    }
+    for name, msg in health.items():
+        view.on_sample(_Sample(topics.health("wmr1", name), msg.encode()))
+    view.on_sample(_Sample(topics.base_status("wmr1"), health["base"].encode()))
+    summary = view.summary("wmr1")
+    assert summary["health"]["camera"]["silent"] == 1 and summary["health"]["base"]["rejected_sender"] == 7
+    assert set(summary["health"]) == {"base", "base/status", "camera", "servo"}
+    line = format_summary(summary)
+    assert "camera ERROR! 30Hz dropped 2! silent 1!" in line
+    assert line.endswith(", servo OK 0Hz")  # no fault: nothing after its rate
+    assert "base WARN! 50Hz rejected 4! rejected_sender 7! silent 2! frozen 1!" in line
+    assert "received" not in line and "sent" not in line  # traffic, not faults
+    assert "\x1b[1;31m" in format_summary(summary, color=True) and "\x1b" not in line

@@ -8,8 +8,11 @@
 
 ``summary.json`` has the keys of ``wmr-hil sim --json`` (the true errors at the end, the time to
 tolerance, the target's visibility) plus ``outcome``, ``rates_hz`` per topic, the frame -> command
-and frame -> CAN latencies (p50 / p99 ms), each process's Health counters, ``wall_time`` and, with a
-recording, ``recording``. ``plot.png`` needs matplotlib (``wmr-hil[plot]``); without it the run has
+and frame -> CAN latencies (p50 / p99 ms), each process's Health (``health``: its level, every
+counter of Health version 2 and its rate, ``wmr_hil.health_report``), the non-zero fault counters
+alone (``faults``, by process: what went wrong, issue 17's loud failures), ``wall_time`` and, with a
+recording, ``recording``. ``health_lines`` is the table ``wmr-hil demo`` prints at its end, the
+non-zero faults marked. ``plot.png`` needs matplotlib (``wmr-hil[plot]``); without it the run has
 no plot and one log line says so.
 """
 
@@ -25,6 +28,7 @@ import numpy as np
 
 from wmr_hil.closed_loop.scenario import Scenario
 from wmr_hil.closed_loop.simulate import project_target, time_to_tolerance
+from wmr_hil.health_report import faults, health_row, table
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.launch.monitor import Monitor, Trace
 
@@ -162,20 +166,17 @@ def summarize(
         "rates_hz": {k: v / duration for k, v in counts.items()} if duration > 0 else {},
         "frame_to_command_latency": percentiles(cmd_latency_ns),
         "frame_to_can_latency": percentiles(frame_to_can_ns(folder.frame_to_can)),
-        "health": {
-            name: {
-                "received": h.received,
-                "sent": h.sent,
-                "rejected": h.rejected,
-                "dropped": h.dropped,
-                "rate_hz": h.rate_hz,
-            }
-            for name, h in health.items()
-        },
+        "health": {name: health_row(h) for name, h in health.items()},
+        "faults": {name: found for name, h in sorted(health.items()) if (found := faults(health_row(h)))},
         "rejected_by_monitor": rejected,
         **({"recording": recording_summary(folder.recording)} if recorded else {}),
         "run_dir": str(folder.path),
     }
+
+
+def health_lines(summary: dict[str, Any], *, color: bool = False) -> list[str]:
+    """The run's Health as a table, one line per process, its non-zero faults marked (none: no lines)."""
+    return table(summary.get("health", {}), color=color)
 
 
 def write_plot(trace: Trace, scenario: Scenario, path: Path) -> bool:

@@ -32,6 +32,7 @@ import logging
 import math
 import os
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -56,6 +57,7 @@ from wmr_hil.launch.summary import (
     RECORDING_FILE,
     TIMEOUT,
     RunFolder,
+    health_lines,
     process_failed,
     summarize,
     write_plot,
@@ -368,4 +370,6 @@ def main(argv: list[str] | None = None) -> int:
             f"|e_o| = {math.degrees(abs(summary.get('e_o', math.nan))):.2f} deg after "
             f"{summary.get('duration', 0):.1f} s; run folder {folder.path}"
         )
+        for line in health_lines(summary, color=sys.stdout.isatty()):  # each process's Health, its faults marked
+            print(line)
     return 0 if summary.get("converged") else 1

@@ -5,13 +5,14 @@
 The station is a Zenoh client of the robot's router (``[zenoh] connect = ["tls/ROBOT:7448"]``, its
 own certificate in ``tls_certificate``/``tls_private_key``: its common name is the identity the
 robot's access control knows, docs/across-hosts.md). Every ``--period`` s it prints what it saw of
-the robot: the servo's mode and errors, the odometry, each process's health (``--json``: one object a
-line). ``--stop`` sends a zero velocity command and the ``stop`` mode request, ``--mode run`` lifts
-it: the motor driver latches the stop and drives every command as zero until then, the servo's
-included (``wmr_hil.station_stop``; the ROS 2 bridge's arbiter refuses teleop the same way), and
-the line shows ``held`` while it stands. The robot's router lets them through only from a
-commander, and a denied one changes nothing but the router's denial count. ``--duration`` ends the watch (0: send and
-leave).
+the robot: the servo's mode and errors, the odometry, each process's health: its level and rate with
+its non-zero fault counters marked (``--json``: one object a line, every Health counter of each
+process, ``wmr_hil.health_report``). ``--stop`` sends a zero velocity command and the ``stop``
+mode request, ``--mode run`` lifts it: the motor driver latches the stop and drives every command
+as zero until then, the servo's included (``wmr_hil.station_stop``; the ROS 2 bridge's arbiter
+refuses teleop the same way), and the line shows ``held`` while it stands. The robot's router lets
+them through only from a commander, and a denied one changes nothing but the router's denial
+count. ``--duration`` ends the watch (0: send and leave).
 
 A lost link is logged once; the station keeps its session and Zenoh reconnects it when the robot is
 back; a session whose router stays away ``REOPEN_AFTER`` s is closed and opened again, so a station
@@ -39,9 +40,9 @@ import zenoh
 from wmr_hil import topics
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.errors import DeviceError, MessageError
+from wmr_hil.health_report import brief, health_row
 from wmr_hil.messages import (
     Health,
-    HealthLevel,
     Odometry,
     ServoModeCode,
     ServoState,
@@ -107,15 +108,13 @@ class RobotView:
             if self.servo is not None:
                 s = self.servo
                 out["servo"] = {"mode": ServoModeCode(s.mode).name, "e_tx": s.e_tx, "e_ty": s.e_ty, "theta": s.theta}
-            out["health"] = {
-                name: {"level": HealthLevel(h.level).name, "rate_hz": h.rate_hz, "rejected": h.rejected}
-                for name, h in sorted(self.health.items())
-            }
+            out["health"] = {name: health_row(h) for name, h in sorted(self.health.items())}
             return out
 
 
-def format_summary(summary: dict[str, Any]) -> str:
-    """One line for a person at the station."""
+def format_summary(summary: dict[str, Any], *, color: bool = False) -> str:
+    """One line for a person at the station: each process's level and rate with its non-zero fault
+    counters, marked (``wmr_hil.health_report.brief``; bold red with ``color``, a terminal's)."""
     parts = [f"{summary['robot']}: {summary['samples']} samples"]
     if summary.get("held"):
         parts.append("HELD by a station's stop")
@@ -130,7 +129,7 @@ def format_summary(summary: dict[str, Any]) -> str:
             f"odom ({odom['x']:+.3f}, {odom['y']:+.3f}, {odom['theta']:+.3f}) v {odom['v']:+.3f} w {odom['w']:+.3f}"
         )
     if summary["health"]:
-        parts.append(" ".join(f"{n} {h['level']} {h['rate_hz']:.0f}Hz" for n, h in summary["health"].items()))
+        parts.append(", ".join(brief(n, h, color=color) for n, h in summary["health"].items()))
     return " | ".join(parts)
 
 
@@ -255,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
                     break
                 linked = station.check_link()
                 summary = view.summary(robot) | {"linked": linked}
-                print(json.dumps(summary) if args.json else format_summary(summary), flush=True)
+                line = json.dumps(summary) if args.json else format_summary(summary, color=sys.stdout.isatty())
+                print(line, flush=True)
         finally:
             station.close()
     return 0
