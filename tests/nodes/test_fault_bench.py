@@ -97,6 +97,33 @@ def test_every_fault_names_its_stop_and_the_payload_count_is_an_option() -> None
     assert "bad payloads while stopped (300/topic)" in {f.name for f in fault_bench.faults(quick=True) if f.quick}
 
 
+def test_the_link_faults_judge_the_first_frame_after_and_are_offered_only_on_socketcan(capsys) -> None:
+    """Nothing reaches the wire while the link is lost: the row says whether a non-zero frame did all
+    the same, and whether the first one after the link was back was zero (never a stale command)."""
+    link = next(f for f in fault_bench.faults(quick=False) if f.link)
+    frames = [
+        *_cmds([False] * 3),
+        WireFrame(T0 + 2 * 10**9, "cmd", True, 1),
+        WireFrame(T0 + 2 * 10**9 + 1, "cmd", False, 1),
+    ]
+    t_lost, t_back = T0 + 70_000_000, T0 + 10**9
+    good = judge(link, _Wire(frames), T0, t_back, True, {}, True, t_injected=t_lost)  # type: ignore[arg-type]
+    assert (good.first_after_zero, good.nonzero_frames, good.stays_zero) == (True, 0, True)
+    stale = [*frames[:3], WireFrame(T0 + 2 * 10**9, "cmd", False, 1)]
+    bad = judge(link, _Wire(stale), T0, t_back, True, {}, True, t_injected=t_lost)  # type: ignore[arg-type]
+    assert bad.first_after_zero is False and not bad.stays_zero
+    rows = summarize([good, good])
+    assert "0 non-zero frames on the wire while lost; the first one after: zero | — | yes | resumes" in table(rows)
+    assert "NOT zero" in table(summarize([bad]))
+    names = {f.name for f in fault_bench.faults(quick=False)}
+    assert {"CAN interface down/up (vcan0)", "CAN tx queue full (ENOBUFS, vcan0)"} <= names
+    assert {"SIGKILL robot (composed)", "SIGSTOP/SIGCONT robot (composed)", "SIGKILL sim-base (composed)"} <= names
+    if fault_bench.link_missing() is not None:  # this host: a skip line naming why, and nothing run
+        assert fault_bench.run_fault_bench(only="CAN ") == 0
+        out = capsys.readouterr().out
+        assert out.startswith("skipped: CAN interface down/up (vcan0), CAN tx queue full (ENOBUFS, vcan0): ")
+
+
 class _Publisher:
     def __init__(self, sent: dict[str, list[bytes]], key: str) -> None:
         self.sent, self.key = sent, key

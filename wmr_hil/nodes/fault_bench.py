@@ -20,8 +20,17 @@ Faults: SIGKILL and SIGSTOP/SIGCONT of the servo, the camera, the driver and the
 router killed and started again; the target lost and the camera unplugged; bad payloads (random and
 mutated copies of real messages, ``--payloads`` per topic, 2000 by default) while driving and while
 stopped; every core saturated by a load generator (the gap between command frames measured, with the
-driver at SCHED_OTHER and, as root, at SCHED_FIFO 20 as its unit sets). The CAN interface down/up
-and ENOBUFS need SocketCAN: the VM bench (tests/vm/).
+driver at SCHED_OTHER and, as root, at SCHED_FIFO 20 as its unit sets); the composed layout (``wmr-hil
+robot``: camera, servo and driver in one process) killed and frozen, and its base killed.
+
+The CAN interface taken down and up (``ip link``) and a full tx queue (a ``pfifo`` qdisc of limit 0:
+every send fails with ENOBUFS) need SocketCAN and root: offered where vcan0 is up (the VM,
+tests/vm/README.md), a skip line naming why elsewhere. Their stack is ``LinkRun``: the driver and
+the simulated base as processes on socketcan:vcan0, the bench commanding 0.3 m/s as the servo (it
+holds the servo role), the wire read on a socket of its own (``VcanWire``). Nothing reaches the wire
+while the link is lost, so their row says what did when it came back: the first wheel command
+(zero, never the last one from before), whether non-zero ones resumed, and how far the base moved
+meanwhile (its own command timeout stops it).
 
 The target lost and the camera unplugged need a camera whose picture the bench can change while it
 runs: for those two the stack's camera is the ``opencv`` backend on an image sequence
@@ -45,25 +54,32 @@ import math
 import multiprocessing
 import os
 import random
+import shutil
 import signal
+import socket
 import statistics
+import subprocess
+import sys
 import tempfile
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 import zenoh
 
 from wmr_hil import topics
 from wmr_hil.closed_loop.scenario import scenario_from_dict
+from wmr_hil.command_gate import ServoRole
+from wmr_hil.config import dump_toml
+from wmr_hil.drivers.can_bus import socketcan_missing
 from wmr_hil.drivers.can_protocol import BaseProtocol
 from wmr_hil.kinematics.drive import DriveKind
 from wmr_hil.launch.monitor import open_monitor_session
-from wmr_hil.messages import CanFrameMsg, MessageError, TruePose
+from wmr_hil.messages import CanFrameMsg, MessageError, TruePose, VelocityCommand
 from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
 
 log = logging.getLogger("wmr_hil.bench.faults")
@@ -82,6 +98,13 @@ BAD_PAYLOADS_QUICK = 300
 SEQUENCE_FRAMES = 3600
 #: characters of each process's first warning in the table (the JSON has 100)
 LOGGED_CHARS = 60
+#: The SocketCAN interface of the link faults, and the s their stack has to drive (the VM is emulated:
+#: importing python-can alone takes seconds there).
+VCAN = "vcan0"
+LINK_START_TIMEOUT = 120.0
+#: m/s the bench commands as the servo in the link faults, and at what rate (the camera's)
+LINK_V = 0.3
+LINK_COMMAND_HZ = 30.0
 
 
 @dataclass
@@ -120,13 +143,17 @@ class WireObserver:
         except MessageError:
             return
         msg = can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=f.is_extended_id)
+        self._add(f.stamp_ns, msg, f.sender)
+
+    def _add(self, stamp_ns: int, msg: can.Message, sender: int) -> None:
+        """Record ``msg`` if it is a command or status frame (one that does not decode is not)."""
         try:
-            if f.arbitration_id == self.protocol.command_id:
+            if msg.arbitration_id == self.protocol.command_id:
                 cmd = self.protocol.decode_command(msg)
                 zero = not cmd.enable or (cmd.a == 0 and cmd.b == 0)
-                frame = WireFrame(f.stamp_ns, "cmd", zero, f.sender, cmd.a, cmd.b)
-            elif f.arbitration_id == self.protocol.status_id:
-                frame = WireFrame(f.stamp_ns, "status", self.protocol.decode_status(msg).cmd_timeout, f.sender)
+                frame = WireFrame(stamp_ns, "cmd", zero, sender, cmd.a, cmd.b)
+            elif msg.arbitration_id == self.protocol.status_id:
+                frame = WireFrame(stamp_ns, "status", self.protocol.decode_status(msg).cmd_timeout, sender)
             else:
                 return
         except MessageError:
@@ -177,6 +204,38 @@ class WireObserver:
                 sub.undeclare()
 
 
+class VcanWire(WireObserver):
+    """The observer of the link faults: the frames on SocketCAN ``channel`` from a socket of its own
+    (stamped by the kernel on receipt), the rest (the base's true pose) on Zenoh as ``WireObserver``."""
+
+    def __init__(self, session: zenoh.Session, robot: str, channel: str = VCAN) -> None:
+        super().__init__(session, robot, channel)
+        ids = (self.protocol.command_id, self.protocol.status_id)
+        self._bus = can.Bus(
+            interface="socketcan",
+            channel=channel,
+            can_filters=[{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids],
+        )
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._bus.recv(0.1)
+            except can.CanError:  # the interface went down under the socket: reported once, then it waits
+                continue
+            if msg is not None:
+                self._add(round(msg.timestamp * 1e9), msg, 0)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._reader.join(2)
+        self._bus.shutdown()
+        super().close()
+
+
 @dataclass
 class Trial:
     """One injection of one fault."""
@@ -196,6 +255,7 @@ class Trial:
     flood_s: float | None = None  # and how long putting them took
     exited: list[str] = field(default_factory=list)  # processes that exited, but the one at fault
     stop: str = ""  # the fault's stop category (Fault.stop)
+    first_after_zero: bool | None = None  # the link faults: the first wheel command after the link was back
 
 
 @dataclass(frozen=True)
@@ -211,6 +271,8 @@ class Fault:
     stop: str = "cut"  # its stop category (docs/faults.md): "cut", "controlled", "the base's", "none"
     images: bool = False  # the camera on an image sequence the bench can change (ImageSequence)
     spared: tuple[str, ...] = ("servo",)  # processes whose exit is not a finding (besides the target)
+    layout: str = "processes"  # the demo's layout ([demo] layout): "composed" is `wmr-hil robot`
+    link: bool = False  # on SocketCAN vcan0 (``LinkRun``): offered only where it is up and we are root
 
 
 class ImageSequence:
@@ -259,28 +321,93 @@ class ImageSequence:
         os.replace(link, self.folder / "current.png")
 
 
-class FaultRun:
-    """One stack, driving, its wire observed."""
+class StackRun:
+    """What every trial's stack shares: its processes (``children``: each with ``verb``, ``proc`` and
+    ``log_path``), the wire observed, the wait for driving, the logs read since the injection."""
 
-    def __init__(self, root: Path, name: str, images: bool = False) -> None:
+    start_timeout = START_TIMEOUT
+    wire: WireObserver | None = None
+
+    @property
+    def children(self) -> list[Any]:
+        raise NotImplementedError
+
+    def dead(self) -> Any:
+        """The first process that has exited, or None."""
+        return next((c for c in self.children if c.proc.poll() is not None), None)
+
+    def pid(self, verb: str) -> int:
+        return [c for c in self.children if c.verb == verb][-1].proc.pid
+
+    def signal(self, verb: str, sig: signal.Signals) -> None:
+        os.kill(self.pid(verb), sig)
+
+    def wait_driving(self) -> None:
+        """Until the wire has shown non-zero wheel commands for DRIVE_BEFORE s."""
+        assert self.wire is not None
+        deadline = time.monotonic() + self.start_timeout
+        first: int | None = None
+        while time.monotonic() < deadline:
+            dead = self.dead()
+            if dead is not None:
+                raise RuntimeError(f"{dead.verb} exited with {dead.proc.returncode} before the fault")
+            moving = [f for f in self.wire.snapshot("cmd", 0) if not f.zero]
+            if moving and first is None:
+                first = moving[0].stamp_ns
+            if first is not None and time.time_ns() - first > DRIVE_BEFORE * 1e9:
+                return
+            time.sleep(0.05)
+        raise RuntimeError("the robot never drove")
+
+    def mark_logs(self) -> None:
+        self._log_offsets = {c.verb: c.log_path.stat().st_size for c in self.children if c.log_path.exists()}
+
+    def _lines_since_mark(self, child: Any) -> list[str]:
+        with contextlib.suppress(OSError), open(child.log_path, "rb") as f:
+            f.seek(getattr(self, "_log_offsets", {}).get(child.verb, 0))
+            return f.read().decode("utf-8", "replace").splitlines()
+        return []
+
+    def logged_since_mark(self) -> dict[str, str]:
+        """The first warning or error each process logged since ``mark_logs``, or the servo's first
+        mode change (INFO: a lost target is a mode, not a failure of the servo)."""
+        out: dict[str, str] = {}
+        for child in self.children:
+            for line in self._lines_since_mark(child):
+                if " WARNING " in line or " ERROR " in line or " INFO mode " in line:
+                    text = line.split(" WARNING ", 1)[-1].split(" ERROR ", 1)[-1].split(" INFO ", 1)[-1]
+                    out.setdefault(child.verb, text[:100])
+                    break
+        return out
+
+    def count_logged(self, verb: str, text: str) -> int:
+        """Lines of ``verb``'s log since ``mark_logs`` that contain ``text``."""
+        return sum(text in line for c in self.children if c.verb == verb for line in self._lines_since_mark(c))
+
+
+class FaultRun(StackRun):
+    """One stack of the demo (``layout``: "processes" or "composed"), driving, its wire observed."""
+
+    def __init__(self, root: Path, name: str, images: bool = False, layout: str = "processes") -> None:
         data = demo_scenario_dict()
         self.images = ImageSequence(root / name / "images") if images else None
         if self.images is not None:
             self.images.prepare(data)
-        self.demo = Demo(scenario_from_dict(data), data, root / name, DemoSettings(timeout=120.0))
+        settings = DemoSettings(timeout=120.0, layout=layout)
+        self.demo = Demo(scenario_from_dict(data), data, root / name, settings)
         self.session: zenoh.Session | None = None
-        self.wire: WireObserver | None = None
         self.config: Path | None = None
         self.flood_s: float | None = None  # a bad-payload fault: s its flood took
         self.flood_started_ns: int | None = None  # and when it began (CLOCK_REALTIME)
-        self._log_offsets: dict[str, int] = {}
+
+    @property
+    def children(self) -> list[Any]:
+        return list(self.demo.children)
 
     def __enter__(self) -> FaultRun:
         self.config = self.demo.prepare()
         self.demo.start(self.config)
-        self.session = open_monitor_session(
-            self.demo.endpoint, START_TIMEOUT, lambda: self.demo._dead_child() is not None
-        )
+        self.session = open_monitor_session(self.demo.endpoint, START_TIMEOUT, lambda: self.dead() is not None)
         self.wire = WireObserver(self.session, self.demo.robot)
         return self
 
@@ -294,45 +421,136 @@ class FaultRun:
             self.session.close()
         self.demo.stop_children()
 
-    def pid(self, verb: str) -> int:
-        return [c for c in self.demo.children if c.verb == verb][-1].proc.pid
 
-    def signal(self, verb: str, sig: signal.Signals) -> None:
-        os.kill(self.pid(verb), sig)
+class Child(NamedTuple):
+    """One process of a ``LinkRun``."""
 
-    def wait_driving(self) -> None:
-        """Until the wire has shown non-zero wheel commands for DRIVE_BEFORE s."""
-        assert self.wire is not None
-        deadline = time.monotonic() + START_TIMEOUT
-        first: int | None = None
-        while time.monotonic() < deadline:
-            dead = self.demo._dead_child()
-            if dead is not None:
-                raise RuntimeError(f"{dead.verb} exited with {dead.proc.returncode} before the fault")
-            moving = [f for f in self.wire.snapshot("cmd", 0) if not f.zero]
-            if moving and first is None:
-                first = moving[0].stamp_ns
-            if first is not None and time.time_ns() - first > DRIVE_BEFORE * 1e9:
+    verb: str
+    proc: subprocess.Popen
+    log_path: Path
+
+
+def _tool(name: str) -> str | None:
+    """iproute2's ``ip`` or ``tc``: on PATH, or in the sbin folders a non-root PATH may lack."""
+    return shutil.which(name) or next((p for p in (f"/usr/sbin/{name}", f"/sbin/{name}") if os.path.exists(p)), None)
+
+
+def link_missing(channel: str = VCAN) -> str | None:
+    """Why the link faults cannot run here (no SocketCAN ``channel``, not root, no iproute2), or None."""
+    reason = socketcan_missing(channel)
+    if reason:
+        return reason
+    if os.geteuid() != 0:
+        return "not root (ip link and tc need CAP_NET_ADMIN)"
+    missing = [t for t in ("ip", "tc") if _tool(t) is None]
+    return f"no {' or '.join(missing)} (iproute2)" if missing else None
+
+
+def _iproute(*argv: str) -> None:
+    tool = _tool(argv[0])
+    if tool is None:
+        raise RuntimeError(f"no {argv[0]} (iproute2)")
+    subprocess.run([tool, *argv[1:]], check=True, capture_output=True, timeout=30)
+
+
+def restore_link(channel: str = VCAN) -> None:
+    """``channel`` up, with its default queue: whatever a link fault left."""
+    if _tool("ip") is not None:
+        subprocess.run([_tool("ip") or "ip", "link", "set", channel, "up"], capture_output=True, timeout=30)
+    if _tool("tc") is not None:
+        subprocess.run([_tool("tc") or "tc", "qdisc", "del", "dev", channel, "root"], capture_output=True, timeout=30)
+
+
+class LinkRun(StackRun):
+    """The link faults' stack: a router, the simulated base and the driver as processes on
+    socketcan:``channel``, the bench commanding LINK_V as the servo (holding its role, as ``bench
+    can`` does) at LINK_COMMAND_HZ; the wire read on SocketCAN (``VcanWire``)."""
+
+    start_timeout = LINK_START_TIMEOUT
+
+    def __init__(self, root: Path, name: str, channel: str = VCAN) -> None:
+        self.folder = root / name
+        self.channel = channel
+        self.robot = f"faults{os.getpid()}"
+        with contextlib.closing(socket.socket()) as sock:
+            sock.bind(("127.0.0.1", 0))
+            self.endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+        self._children: list[Child] = []
+        self.session: zenoh.Session | None = None
+        self._stop = threading.Event()
+        self._servo: threading.Thread | None = None
+        self.config: Path | None = None
+        self.flood_s = None
+        self.flood_started_ns = None
+
+    @property
+    def children(self) -> list[Any]:
+        return list(self._children)
+
+    def _spawn(self, verb: str) -> None:
+        log_path = self.folder / f"{verb}.log"
+        with open(log_path, "wb") as out:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "wmr_hil.cli", verb, "--config", str(self.config)],
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+            )
+        self._children.append(Child(verb, proc, log_path))
+
+    def __enter__(self) -> LinkRun:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        spec = f"socketcan:{self.channel}"
+        self.config = self.folder / "config.toml"
+        self.config.write_text(
+            dump_toml(
+                {
+                    "robot": {"name": self.robot},
+                    "zenoh": {"mode": "client", "connect": [self.endpoint]},
+                    "base": {"can": spec},
+                    "sim_base": {"can": spec},
+                }
+            )
+        )
+        try:
+            for verb in ("router", "sim-base", "base"):
+                self._spawn(verb)
+            self.session = open_monitor_session(self.endpoint, self.start_timeout, lambda: self.dead() is not None)
+            self.wire = VcanWire(self.session, self.robot, self.channel)
+            self._servo = threading.Thread(target=self._command, args=(self.session,), daemon=True)
+            self._servo.start()
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def _command(self, session: zenoh.Session) -> None:
+        pub = session.declare_publisher(topics.cmd_vel(self.robot))
+        role = ServoRole(session, self.robot, pub)  # the driver obeys only the role's holder
+        for n in itertools.count(1):
+            if self._stop.wait(1.0 / LINK_COMMAND_HZ):
                 return
-            time.sleep(0.05)
-        raise RuntimeError("the robot never drove")
+            now = time.time_ns()
+            pub.put(VelocityCommand(now, n, LINK_V, 0.0, now, n).encode(), source_info=role.source_info(n))
 
-    def mark_logs(self) -> None:
-        self._log_offsets = {c.verb: c.log_path.stat().st_size for c in self.demo.children if c.log_path.exists()}
-
-    def logged_since_mark(self) -> dict[str, str]:
-        """The first warning or error each process logged since ``mark_logs``, or the servo's first
-        mode change (INFO: a lost target is a mode, not a failure of the servo)."""
-        out: dict[str, str] = {}
-        for child in self.demo.children:
-            with contextlib.suppress(OSError), open(child.log_path, "rb") as f:
-                f.seek(self._log_offsets.get(child.verb, 0))
-                for line in f.read().decode("utf-8", "replace").splitlines():
-                    if " WARNING " in line or " ERROR " in line or " INFO mode " in line:
-                        text = line.split(" WARNING ", 1)[-1].split(" ERROR ", 1)[-1].split(" INFO ", 1)[-1]
-                        out.setdefault(child.verb, text[:100])
-                        break
-        return out
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        restore_link(self.channel)
+        if self._servo is not None:
+            self._servo.join(2)
+        for child in reversed(self._children):  # the driver first, the router last
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child.proc.pid, signal.SIGCONT)
+            if child.proc.poll() is None:
+                child.proc.terminate()
+            try:
+                child.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                child.proc.kill()
+        if self.wire is not None:
+            self.wire.close()
+        if self.session is not None:
+            self.session.close()
 
 
 # --- the faults ----------------------------------------------------------------------------------------
@@ -356,6 +574,10 @@ def _show(picture: str) -> Callable[[FaultRun], None]:
         run.images.show(picture)
 
     return act
+
+
+def _iproute_action(*argv: str) -> Callable[[StackRun], None]:
+    return lambda run: _iproute(*argv)
 
 
 def _restart_router(run: FaultRun) -> None:
@@ -503,6 +725,40 @@ def faults(quick: bool, payloads: int | None = None) -> list[Fault]:
     )
     out.append(Fault("every core saturated", _load(WINDOW), judge="load", stop="none"))
     out.append(Fault("every core saturated, driver SCHED_FIFO 20", _load(WINDOW), judge="load-rt", stop="none"))
+    # The composed layout: camera, servo and driver die or freeze together, so the base's own timeout
+    # stops it (as the driver killed); its base killed, the driver's watch cuts (as in the processes).
+    composed = {"target": "robot", "layout": "composed", "spared": ()}
+    out.append(Fault("SIGKILL robot (composed)", _kill("robot"), judge="status", stop="the base's", **composed))
+    out.append(
+        Fault(
+            "SIGSTOP/SIGCONT robot (composed)",
+            _stop("robot"),
+            _cont("robot"),
+            judge="status",
+            stop="the base's",
+            **composed,
+        )
+    )
+    out.append(Fault("SIGKILL sim-base (composed)", _kill("sim-base"), target="sim-base", layout="composed", spared=()))
+    # SocketCAN: the driver's output is zero while the link is lost, but nothing reaches the base, which
+    # stops on its own timeout; the row judges what the wire shows when the link is back.
+    link = {"judge": "link", "stop": "the base's", "link": True, "spared": ()}
+    out.append(
+        Fault(
+            f"CAN interface down/up ({VCAN})",
+            _iproute_action("ip", "link", "set", VCAN, "down"),
+            _iproute_action("ip", "link", "set", VCAN, "up"),
+            **link,
+        )
+    )
+    out.append(
+        Fault(
+            f"CAN tx queue full (ENOBUFS, {VCAN})",
+            _iproute_action("tc", "qdisc", "replace", "dev", VCAN, "root", "pfifo", "limit", "0"),
+            _iproute_action("tc", "qdisc", "del", "dev", VCAN, "root"),
+            **link,
+        )
+    )
     return out
 
 
@@ -511,13 +767,15 @@ def faults(quick: bool, payloads: int | None = None) -> list[Fault]:
 
 def run_trial(root: Path, fault: Fault, index: int) -> Trial:
     name = f"{fault.name.split()[0].replace('/', '-')}-{index}-{time.monotonic_ns() % 10**6}"
-    with FaultRun(root, name, images=fault.images) as run:
+    stack = LinkRun(root, name) if fault.link else FaultRun(root, name, images=fault.images, layout=fault.layout)
+    with stack as run:
         run.wait_driving()
         assert run.wire is not None
         realtime = fault.judge == "load-rt" and _realtime_driver(run)
         run.mark_logs()
         t0 = time.time_ns()
         fault.inject(run)
+        t_injected = time.time_ns()  # the link faults: the link is lost from here (ip and tc have returned)
         time.sleep(WINDOW)
         t_recover = time.time_ns()
         recovered = None
@@ -529,8 +787,12 @@ def run_trial(root: Path, fault: Fault, index: int) -> Trial:
         time.sleep(0.2)
         logged = run.logged_since_mark()
         spared = (fault.target, *fault.spared)
-        exited = [c.verb for c in run.demo.children if c.verb not in spared and c.proc.poll() is not None]
-        trial = judge(fault, run.wire, t0, t_recover, recovered, logged, not exited, realtime)
+        exited = [c.verb for c in run.children if c.verb not in spared and c.proc.poll() is not None]
+        trial = judge(fault, run.wire, t0, t_recover, recovered, logged, not exited, realtime, t_injected)
+        if fault.link:  # the driver logs a lost link once per episode, however many frames failed
+            episodes = run.count_logged("base", "wheel commands cannot be sent")
+            if episodes != 1:
+                trial.note = "; ".join(filter(None, [trial.note, f"the driver logged the loss {episodes} times"]))
         trial.exited = exited
         trial.stop = fault.stop
         # from the flood's start where there is one: a robot stopped first (the servo killed) moves on
@@ -550,9 +812,21 @@ def judge(
     logged: dict[str, str],
     alive: bool,
     realtime: bool = False,
+    t_injected: int | None = None,
 ) -> Trial:
-    """The trial's figures from the frames the wire showed between the injection and the recovery."""
+    """The trial's figures from the frames the wire showed between the injection and the recovery
+    (the link faults: from ``t_injected``, when the link was lost, and the first frame after)."""
     note = "" if alive else "a process exited"
+    if fault.judge == "link":
+        during = wire.snapshot("cmd", t0 if t_injected is None else t_injected, t_recover)
+        after = wire.snapshot("cmd", t_recover)
+        first_zero = after[0].zero if after else None
+        nonzero = sum(1 for f in during if not f.zero)
+        if first_zero is None:
+            note = note or "no frame after the link was back"
+        trial = Trial(fault.name, None, None, nonzero == 0 and bool(first_zero), recovered, None, logged, note)
+        trial.nonzero_frames, trial.first_after_zero = nonzero, first_zero
+        return trial
     if fault.judge in ("load", "load-rt"):
         stamps = [f.stamp_ns for f in wire.snapshot("cmd", t0, t_recover)]
         gaps = [b - a for a, b in itertools.pairwise(stamps)]
@@ -636,6 +910,9 @@ def summarize(trials: list[Trial]) -> list[dict[str, Any]]:
                 "exited": sorted({v for t in ts for v in t.exited}),
                 "logged": logged,
                 "notes": sorted({t.note for t in ts if t.note}),
+                "first_after_zero": None
+                if all(t.first_after_zero is None for t in ts)
+                else all(bool(t.first_after_zero) for t in ts),
             }
         )
     return out
@@ -657,7 +934,11 @@ def table(rows: list[dict[str, Any]]) -> str:
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        if r["max_gap_periods"] is not None:
+        if r.get("first_after_zero") is not None:
+            low, high = r["nonzero_frames"] or (0, 0)
+            first = "zero" if r["first_after_zero"] else "NOT zero"
+            zero = f"{high} non-zero frames on the wire while lost; the first one after: {first}"
+        elif r["max_gap_periods"] is not None:
             zero = f"largest gap {r['max_gap_periods']:.2f} periods"
         elif r["ms_to_zero"]:
             zero = "/".join(f"{x:.0f}" for x in r["ms_to_zero"])
@@ -675,7 +956,7 @@ def table(rows: list[dict[str, Any]]) -> str:
         notes = list(r["notes"]) + ([f"exited: {', '.join(r['exited'])}"] if r["exited"] else [])
         notes_text = f" ({'; '.join(notes)})" if notes else ""
         stays = "yes" if r["stays_zero"] else "NO"
-        if r["nonzero_frames"] is not None or r["max_gap_periods"] is not None:
+        if (r["nonzero_frames"] is not None or r["max_gap_periods"] is not None) and r.get("first_after_zero") is None:
             stays = "—"  # a fault the driver is not to stop for
         lines.append(
             f"| {r['fault']}{notes_text} | {_stop_cell(r)} | {zero} | {frames} | {stays} | {recovery} | {moved} "
@@ -700,6 +981,15 @@ def run_fault_bench(
     if only:
         names = [s.strip() for s in only.split(",")]
         chosen = [f for f in faults(quick, payloads) if any(n in f.name for n in names)]
+    skipped: list[str] = []
+    why = link_missing() if any(f.link for f in chosen) else None
+    if why is not None:
+        skipped = [f.name for f in chosen if f.link]
+        chosen = [f for f in chosen if not f.link]
+        print(
+            f"skipped: {', '.join(skipped)}: {why}; in the VM: python3 tests/vm/run_in_vm.py -- "
+            ".venv/bin/wmr-hil bench faults --only 'CAN '"
+        )
     with contextlib.ExitStack() as stack:
         root = Path(keep) if keep else Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="wmr-faults-")))
         root.mkdir(parents=True, exist_ok=True)
@@ -715,5 +1005,5 @@ def run_fault_bench(
     print(table(rows))
     if json_path:
         with open(json_path, "w") as f:
-            json.dump({"rows": rows, "trials": [asdict(t) for t in trials]}, f, indent=1)
+            json.dump({"rows": rows, "trials": [asdict(t) for t in trials], "skipped": skipped}, f, indent=1)
     return 0 if all(r["stays_zero"] and not r["exited"] for r in rows) else 1
