@@ -80,9 +80,10 @@ def test_commands_the_gate_refuses_are_counted_and_logged_once_per_episode(caplo
     with caplog.at_level(logging.WARNING, logger="wmr_hil.base"):
         for seq in range(1, 101):
             commands.apply(sender="intruder", cmd=_command(seq), arrival_ns=2 * FRAME_NS)
-        commands.apply(sender=SERVO, cmd=_command(1), arrival_ns=2 * FRAME_NS)  # the episode ends
-        commands.apply(sender=SERVO, cmd=_command(1), arrival_ns=2 * FRAME_NS)  # a replay: a new reason
-        commands.apply(sender="intruder", cmd=_command(2), arrival_ns=2 * FRAME_NS)  # a second episode
+        quiet = 2 * FRAME_NS + base_node.INTRUDER_QUIET_NS  # no intruder since for INTRUDER_QUIET_NS
+        commands.apply(sender=SERVO, cmd=_command(1), arrival_ns=quiet)  # the episode ends
+        commands.apply(sender=SERVO, cmd=_command(1), arrival_ns=quiet)  # a replay: a new reason
+        commands.apply(sender="intruder", cmd=_command(2), arrival_ns=quiet)  # a second episode
     assert driver.stats.commands == 1 and node.counters.rejected == 102
     assert commands.rejects.by_reason[Verdict.WRONG_SENDER.value] == 101
     assert commands.rejects.by_reason[reason_key(Verdict.NOT_NEWER.value)] == 1

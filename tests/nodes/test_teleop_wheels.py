@@ -88,6 +88,43 @@ def test_teleop_refused_while_the_servo_servos_is_counted_and_logged_once(caplog
     assert commands.yielded == 1 and commands.node.counters.rejected == 20
 
 
+def test_an_intruder_interleaved_with_the_servo_is_one_episode_until_it_falls_quiet(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    import logging
+
+    from wmr_hil.nodes.base import INTRUDER_QUIET_NS
+
+    driver = _Driver()
+    commands = _command_input(driver)
+    now = time.time_ns()
+    with caplog.at_level(logging.INFO, logger="wmr_hil.base"):
+        for seq in range(1, 31):  # the servo at 30 Hz, an intruder's command between each two
+            t = now + seq * 33_000_000
+            commands.apply(VelocityCommand(t, seq, 0.1, 0.0, t, seq), t)
+            commands.apply(VelocityCommand(t, seq, 0.5, 0.0, t, 0), t + 1, sender="mallory")
+        later = now + 31 * 33_000_000 + INTRUDER_QUIET_NS  # no intruder for INTRUDER_QUIET_NS: over
+        commands.apply(VelocityCommand(later, 31, 0.1, 0.0, later, 31), later)
+        commands.apply(VelocityCommand(later, 32, 0.5, 0.0, later, 0), later + 1, sender="mallory")
+    assert driver.commands == [(0.1, 0.0)] * 31
+    assert commands.rejected_sender == 31
+    wrong = Verdict.WRONG_SENDER.value
+    starts = [r for r in caplog.records if r.levelno == logging.WARNING and wrong in r.getMessage()]
+    ends = [r for r in caplog.records if r.getMessage().startswith("over after") and wrong in r.getMessage()]
+    assert len(starts) == 2 and len(ends) == 1, "one episode, then a second after it fell quiet"
+
+
+def test_each_role_counts_its_own_sequence_gaps() -> None:
+    driver = _Driver()
+    commands = _command_input(driver)
+    now = time.time_ns()
+    commands.apply(VelocityCommand(now, 500, 0.0, 0.0, now, 500), now, idle=True)  # the idle servo at seq 500
+    commands.apply(VelocityCommand(now, 1, 0.2, 0.0, now, 0), now + 1, sender="bridge")  # teleop from 1
+    commands.apply(VelocityCommand(now, 2, 0.2, 0.0, now, 0), now + 2, sender="bridge")
+    commands.apply(VelocityCommand(now, 4, 0.2, 0.0, now, 0), now + 3, sender="bridge")  # teleop's 3 missed
+    assert driver.commands[-1] == (0.2, 0.0) and commands.skipped == 1
+
+
 def test_a_switch_from_the_servo_to_teleop_goes_through_the_driver_s_ramp() -> None:
     clock = _Clock()
     settings = BaseSettings(a_max=1.0, alpha_max=4.0, rate_hz=50.0, cmd_timeout=0.5)

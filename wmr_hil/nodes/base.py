@@ -20,8 +20,12 @@ refused meanwhile (the safe reaction: nothing says what the wheels do). While th
 CAN link is down", and the Health level is ERROR. A base whose odometry stays unchanged for ``FROZEN_AFTER`` while
 the wheel command is non-zero is **frozen** (stalled wheels, drives disabled, a dead encoder): logged
 once per episode and counted in Health ``frozen``; commands go on (the camera still sees the robot).
-Commands refused because their sender does not hold the servo role, and CAN frames on the Zenoh
-medium from a sender that does not own their identifier, are Health ``rejected_sender``.
+Commands are obeyed from two roles (wmr_hil/command_gate.py): the session holding the servo role,
+and the one holding the teleop role (``wmr-hil ros2-bridge``) while the servo is idle; a station's
+stop (wmr_hil/station_stop.py) drives every accepted one as zero while held. Commands refused
+because their sender holds neither role, and CAN frames on the Zenoh medium from a sender that does
+not own their identifier, are Health ``rejected_sender``; an intruder's commands interleaved with
+the servo's are one episode in the log until none came for ``INTRUDER_QUIET_NS``.
 """
 
 from __future__ import annotations
@@ -78,6 +82,9 @@ MOVING_V = 0.002
 MOVING_W = 0.005
 #: why a command the gate accepted was not driven: the base is silent (BaseWatch)
 BASE_SILENT = "the base is silent"
+#: ns without a refused sender's command before its episode may end: the servo's commands, accepted
+#: between an intruder's, would otherwise end it and log each of its commands as a new episode.
+INTRUDER_QUIET_NS = 1_000_000_000
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -194,8 +201,9 @@ class CommandInput:
         }
         self.yielded = 0  # an idle servo's commands set aside while teleop drove
         self.latency_log = latency_log
-        self.skipped = 0  # commands never applied: gaps in their sequence numbers
-        self._last_seq: int | None = None
+        self.skipped = 0  # commands never applied: gaps in their sequence numbers (each role counts its own)
+        self._last_seq: dict[str | None, int] = {}
+        self._intruder_ns: int | None = None  # arrival of the last command refused as WRONG_SENDER
         self._key = topics.cmd_vel(node.robot)
         self.watch: BaseWatch | None = None  # the base's watch: commands refused while it is silent
         self.stop: StationStop | None = None  # a station's stop latch: accepted commands driven as zero while held
@@ -225,12 +233,18 @@ class CommandInput:
             self.node.counters.rejected += 1
             self.rejects.count(verdict.value)
             self._refusals[verdict].start(f"first: seq {cmd.seq} from {sender}")
+            if verdict is Verdict.WRONG_SENDER:
+                self._intruder_ns = arrival_ns
             return
-        teleop = self.gate.role_of(sender) == TELEOP_ROLE
+        role = self.gate.role_of(sender)
+        intruder_quiet = self._intruder_ns is None or arrival_ns - self._intruder_ns >= INTRUDER_QUIET_NS
         for kind, episode in self._refusals.items():
             # teleop refused while the servo servos is one episode however many servo commands pass meanwhile
-            if teleop or kind is not Verdict.SERVO_ACTIVE:
-                episode.end()
+            if kind is Verdict.SERVO_ACTIVE and role != TELEOP_ROLE:
+                continue
+            if kind is Verdict.WRONG_SENDER and not intruder_quiet:
+                continue
+            episode.end()
         if self.watch is not None and self.watch.silent_now:  # logged by the watch, once per episode
             self.node.counters.rejected += 1
             self.rejects.count(BASE_SILENT)
@@ -239,9 +253,10 @@ class CommandInput:
             self.node.counters.rejected += 1
             self.rejects.count(LINK_DOWN)
             return
-        if self._last_seq is not None and cmd.seq > self._last_seq + 1:
-            self.skipped += cmd.seq - self._last_seq - 1
-        self._last_seq = cmd.seq
+        last = self._last_seq.get(role)
+        if last is not None and cmd.seq > last + 1:
+            self.skipped += cmd.seq - last - 1
+        self._last_seq[role] = cmd.seq
         v_c, w_c = (cmd.v_c, cmd.w_c) if self.stop is None else self.stop.twist(cmd.v_c, cmd.w_c)
         try:
             sent_ns = self.driver.command(v_c, w_c, frame_stamp_ns=cmd.frame_stamp_ns, arrival_ns=arrival_ns)
