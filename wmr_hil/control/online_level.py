@@ -155,6 +155,11 @@ def corrected(m: ArrayLike, C: NDArray[np.float64] | None) -> NDArray[np.float64
 class OnlineLevel:
     """The online estimate of the residual tilt of the servo's level camera (module docstring).
 
+    A fit resolved after the first replaces the correction only when it moves its pitch or roll by more
+    than RESOLVED_PX at fy: each change of the taught points is a step in what the law sees (polar_fov
+    finds its pole by its taught m*, and loses it when m* moves: measured, an ideal sweep case that
+    converged in 6 s with the teach's correction wandered to NOT_CONVERGED when every fit replaced it).
+
     ids_star, m_star: the taught points as the believed [mount]'s level camera sees them (the servo's
     own); fy: px, the believed focal length (stds are judged in px); reference_frames: frames the
     taught image averages (E5's weight); period: s of frame time between fits; max_views: views kept;
@@ -295,6 +300,16 @@ class OnlineLevel:
                     tilt.views,
                 )  # fmt: skip
             return False
+        in_use = self.tilt
+        if in_use is not None and self._moved_px(in_use, tilt) <= RESOLVED_PX:
+            # the correction in use (the teach's, or an earlier fit's) agrees with this fit to the
+            # resolution: kept as it is, with this fit's stds; the views have resolved the tilt
+            if not self.resolved:
+                log.info("level: resolved from %d views, within %g px of the correction in use: the servo may "
+                         "hold n*", tilt.views, RESOLVED_PX)  # fmt: skip
+            self.tilt = in_use._replace(pitch_std=tilt.pitch_std, roll_std=tilt.roll_std, views=tilt.views)
+            self.resolved, self.source = True, "views"
+            return False
         if not self.resolved:
             log.info(
                 "level: resolved from %d views: pitch %+.4f +- %.4f deg, roll %+.4f +- %.4f deg (of [mount]): "
@@ -302,10 +317,18 @@ class OnlineLevel:
                 tilt.views, math.degrees(tilt.pitch), math.degrees(tilt.pitch_std), math.degrees(tilt.roll),
                 math.degrees(tilt.roll_std),
             )  # fmt: skip
+        elif in_use is not None:
+            log.info("level: pitch %+.4f, roll %+.4f deg (of [mount]) from %d views: the correction moved",
+                     math.degrees(tilt.pitch), math.degrees(tilt.roll), tilt.views)  # fmt: skip
         self.resolved = True
+        changed = in_use is None or self._moved_px(in_use, tilt) > 0.0
         self.tilt = tilt
         self.source = "views"
-        return True
+        return changed
+
+    def _moved_px(self, a: LevelTilt, b: LevelTilt) -> float:
+        """How far apart two tilts' corrections are: the larger of their pitch and roll differences (px at fy)."""
+        return max(abs(a.pitch - b.pitch), abs(a.roll - b.roll)) * self.fy
 
     def _keep(self, ids: Sequence[int], m: ArrayLike) -> None:
         """``views_with`` over the kept array: the frame when every taught point is in it and it moved
