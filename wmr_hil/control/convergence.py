@@ -198,9 +198,9 @@ def range_over_depth_bound(m_star: Sequence[Sequence[float]], n_star: tuple[floa
 
     m_star: (N, 3) normalized taught points (rows); n_star: the plane's unit normal; point: row of O_i.
     The largest, because the servo does not know which point a law's estimate is about: an upper bound
-    keeps the test on the safe side (within a few per cent of the true factor for these targets). inf
-    when some point is not in front of the plane n*. Plain floats: the servo calls it on every view the
-    law stands (numpy's small-array calls cost 30 us of it).
+    keeps the test on the safe side (over the law's point's own factor by up to 19 % on the sweep's
+    yawed and pitched walls, 1-5 % on its others). inf when some point is not in front of the plane n*.
+    Plain floats: the servo calls it on every view the law stands (numpy's small-array calls cost 30 us).
     """
     n_x, n_y, n_z = n_star
     proj = [n_x * m[0] + n_y * m[1] + n_z * m[2] for m in m_star]
