@@ -1,5 +1,6 @@
 """``wmr-hil robot``: camera, servo and motor driver in one process drive the simulated robot to the
-goal; a camera that hangs stops the wheels, one that fails stops the process; nobody else commands it."""
+goal; a camera that hangs stops the wheels, one that fails stops the process. Who else may command it
+(teleop while its servo is idle, nobody without a role) is tests/nodes/test_teleop_wheels.py's composed test."""
 
 from __future__ import annotations
 
@@ -18,14 +19,13 @@ import pytest
 from wmr_hil.drivers.can_protocol import BaseProtocol
 from wmr_hil.sim_backends.sim_camera import SimCamera, SimSettings
 
-from wmr_hil import topics
 from wmr_hil.closed_loop.scenario import scenario_from_dict
 from wmr_hil.config import dump_toml
 from wmr_hil.errors import EndOfStreamError
 from wmr_hil.kinematics.drive import DriveKind
 from wmr_hil.nodes import robot
-from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict, process_config, write_teach_from_scenario
-from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings, open_session
+from wmr_hil.nodes.demo import demo_scenario_dict, process_config, write_teach_from_scenario
+from wmr_hil.transport import ROBOT_PEER_LISTEN
 
 
 def _short_scenario() -> dict:
@@ -56,31 +56,6 @@ def test_composed_demo_converges_with_the_three_parts_health(tmp_path: Path) -> 
     servo = summary["health"]["servo"]
     assert servo["sent"] > 10 and servo["received"] >= servo["sent"]
     assert {p.name for p in (run_dir / "logs").iterdir()} == {"router.log", "sim-base.log", "robot.log"}
-
-
-@pytest.mark.slow
-def test_composed_robot_takes_no_commands_from_outside(tmp_path: Path) -> None:
-    """Commands come only from the process's own servo: nothing subscribes to cmd_vel (with three
-    processes the driver does: the same check sees it)."""
-
-    def cmd_vel_is_subscribed(layout: str) -> bool:
-        data = _short_scenario()
-        demo = Demo(scenario_from_dict(data), data, tmp_path / layout, DemoSettings(layout=layout))
-        config = demo.prepare()
-        try:
-            demo.start(config)
-            with open_session(ZenohSettings("peer", (demo.endpoint,), ROBOT_PEER_LISTEN)) as session:
-                publisher = session.declare_publisher(topics.cmd_vel(demo.robot))
-                tracks_seen = threading.Event()
-                session.declare_subscriber(topics.servo_state(demo.robot), lambda _s: tracks_seen.set())
-                assert tracks_seen.wait(30), "the servo never published its state"
-                time.sleep(0.5)  # declarations settle
-                return bool(publisher.matching_status.matching)
-        finally:
-            demo.stop_children()
-
-    assert cmd_vel_is_subscribed("processes")
-    assert not cmd_vel_is_subscribed("composed")
 
 
 class _FaultyCamera(SimCamera):

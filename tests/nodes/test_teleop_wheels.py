@@ -342,3 +342,78 @@ def test_a_ros2_twist_moves_the_wheels_only_when_the_servo_is_idle_and_a_stop_be
 def _settled(speeds: list[float], target: float, n: int = 10) -> bool:
     """The last ``n`` odometry speeds within 0.02 m/s of ``target``."""
     return len(speeds) >= n and all(abs(v - target) < 0.02 for v in speeds[-n:])
+
+
+# --- at the wheels, composed: ``wmr-hil robot`` (camera, servo and driver in one process) -----------------
+
+
+@pytest.mark.slow
+def test_composed_robot_teleop_drives_only_when_its_servo_is_idle_and_a_stop_beats_it(tmp_path: Path) -> None:
+    """``wmr-hil demo --layout composed``'s processes (router, sim-base, robot) and ``ros2-bridge``: the
+    robot's own servo servoes from 0.6 m behind the goal while teleop asks to reverse (refused, logged
+    once, the servo converges), then teleop reverses the converged (idle) robot, and a station's stop
+    holds it at zero. An intruder's commands meanwhile (no role) are refused and counted."""
+    from wmr_hil.closed_loop.scenario import scenario_from_dict
+    from wmr_hil.messages import ServoModeCode, ServoState
+    from wmr_hil.nodes.demo import Demo, DemoSettings, demo_scenario_dict
+    from wmr_hil.station_stop import held_key
+    from wmr_hil.transport import ROBOT_PEER_LISTEN, ZenohSettings
+
+    data = demo_scenario_dict()
+    data["start"] = {"x": -0.6, "y": 0.0, "theta": 0.0}
+    demo = Demo(scenario_from_dict(data), data, tmp_path, DemoSettings(layout="composed"))
+    config = demo.prepare()
+    modes: list[int] = []
+    watch = _Watch()
+    bridge = None
+    try:
+        demo.start(config)
+        bridge = _spawn("ros2-bridge", config, tmp_path / "ros2-bridge.log")
+        with open_session(ZenohSettings("peer", (demo.endpoint,), ROBOT_PEER_LISTEN)) as session:
+            session.declare_subscriber(topics.odometry(demo.robot), watch.on_odom)
+            session.declare_subscriber(held_key(demo.robot), watch.on_held)
+            session.declare_subscriber(
+                topics.servo_state(demo.robot),
+                lambda s: modes.append(ServoState.decode(s.payload.to_bytes()).mode),
+            )
+            rejected_sender: list[int] = []
+            session.declare_subscriber(
+                topics.base_status(demo.robot),
+                lambda s: rejected_sender.append(Health.decode(s.payload.to_bytes()).rejected_sender),
+            )
+            intruder = session.declare_publisher(topics.cmd_vel(demo.robot))
+            teleop = _Teleop(session)
+            try:
+                # Bounds on waits are liveness bounds (a loaded host takes seconds to start Python and Zenoh).
+                watch.wait(lambda: ServoModeCode.RUNNING in modes, 60, "the servo servoes")
+                teleop.v = -TELEOP_V  # reverse, where the servo drives forward
+                log = tmp_path / "logs" / "robot.log"
+                refusal = "teleop while the servo is servoing"
+                watch.wait(lambda: refusal in log.read_text(), 30, "the driver refuses teleop while the servo servoes")
+                for seq in range(1, 6):  # no role: the gate's WRONG_SENDER, in the servo's own stream
+                    now = time.time_ns()
+                    intruder.put(VelocityCommand(now, seq, 0.5, 0.0, now, seq).encode())
+                    time.sleep(0.05)
+                watch.wait(lambda: ServoModeCode.CONVERGED in modes, 60, "the servo converges despite teleop")
+                assert min(watch.since(0)) > -0.05, "teleop reversed the robot while the servo servoed"
+                warned = [line for line in log.read_text().splitlines() if "WARNING" in line and refusal in line]
+                assert len(warned) == 1, "refusals logged once per episode"
+                watch.wait(lambda: rejected_sender and rejected_sender[-1] >= 5, 10, "the intruder counted")
+
+                mark = watch.mark()  # converged: idle, teleop drives
+                watch.wait(lambda: any(v < -0.15 for v in watch.since(mark)), 20, "teleop reverses the idle robot")
+
+                _station(config, "--stop")
+                watch.wait(lambda: HELD in watch.states, 10, "the driver reports the latch")
+                mark = watch.mark()
+                watch.wait(lambda: any(abs(v) < 1e-6 for v in watch.since(mark)), 10, "the wheels reach zero")
+                zero_at = mark + next(i for i, v in enumerate(watch.since(mark)) if abs(v) < 1e-6)
+                time.sleep(1.0)
+                assert max(abs(v) for v in watch.since(zero_at)) < 1e-6, "teleop moved a held robot"
+            finally:
+                teleop.close()
+        assert demo.supervisor.dead() is None, "a process exited"
+    finally:
+        if bridge is not None:
+            _stop(bridge)
+        demo.stop_children()

@@ -16,9 +16,18 @@ more than the whole in-process path. The three processes remain the layout for p
 hosts, or a camera that may crash without taking the driver down.
 
 Safety is as with three processes: the driver's command watchdog runs in the main thread and stops
-the wheels when the frame thread stops answering (a hung camera, a lost target); commands come
-only from this process's servo (nothing subscribes to ``cmd_vel``); the systemd watchdog is kicked
-only while the frame thread is alive and not stuck in one grab.
+the wheels when the frame thread stops answering (a hung camera, a lost target); the systemd
+watchdog is kicked only while the frame thread is alive and not stuck in one grab.
+
+Who drives is decided as with three processes (wmr_hil/command_gate.py): a station's stop above all,
+this process's servo while it servoes (it holds the servo role in-process, ``IN_PROCESS``: its
+commands reach the driver as a function call, never through Zenoh), and teleop (``wmr-hil
+ros2-bridge``, the session holding the teleop role) while the servo is idle. So the driver
+subscribes to ``cmd_vel`` for teleop's commands (``ComposedCommands``): its own servo's, which it
+gets back there after publishing them, are dropped before they are decoded; any other sender's
+are the gate's to refuse (WRONG_SENDER, counted in Health ``rejected_sender``). The servo's
+commands and teleop's come from two threads (the frame thread and Zenoh's), so one lock takes them
+to the driver in turn; teleop's, at the bridge's 20 Hz, hold it for one check and one CAN send.
 """
 
 from __future__ import annotations
@@ -33,16 +42,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from wmr_hil import sdnotify
+import zenoh
+
+from wmr_hil import sdnotify, topics
+from wmr_hil.command_gate import IN_PROCESS, TELEOP_ROLE, CommandGate, RoleWatcher, sample_sender
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import BaseSettings, base_config, driver_from_settings
 from wmr_hil.drivers.camera import Camera, GrabberSettings, camera_from_config, grabber_settings
 from wmr_hil.kinematics.odometry import OdometryTrack
-from wmr_hil.messages import HealthLevel
+from wmr_hil.messages import HealthLevel, VelocityCommand
 from wmr_hil.nodes import base, camera, servo
 from wmr_hil.nodes.process import DefaultsFormatter, bus_opener, exits_with
 from wmr_hil.pm_qos import CpuLatencyRequest, HostSettings
 from wmr_hil.runtime import Node
+from wmr_hil.station_stop import StationStop
 from wmr_hil.transport import ZenohSettings
 from wmr_hil.vision.targets import TargetPipeline
 
@@ -90,6 +103,34 @@ class FrameThread:
     def alive(self) -> bool:
         """Running and not stuck in one grab for more than STUCK_AFTER s."""
         return self.thread.is_alive() and time.monotonic() - self.process.last_step < STUCK_AFTER
+
+
+class ComposedCommands:
+    """The driver's commands in one process: its own servo's handed over by the frame thread
+    (``from_servo``), teleop's from Zenoh (``on_sample``), one at a time into ``commands``."""
+
+    def __init__(self, commands: base.CommandInput, own_sender: str) -> None:
+        self.commands = commands
+        self.own_sender = own_sender  # the servo part's session: its published commands come back here
+        self.servo: servo.ServoProcess | None = None  # set once built: it says whether the servo is idle
+        self.echoes = 0  # the servo's own commands seen again on cmd_vel, dropped (driven already)
+        self._lock = threading.Lock()
+
+    def from_servo(self, cmd: VelocityCommand) -> None:
+        """The servo's command, before it is published (ServoProcess's ``on_command``); idle as the
+        servo's mode says (``servo.IDLE_MODES``: the mark its published command carries)."""
+        out = self.servo.last_output if self.servo is not None else None
+        idle = out is not None and out.mode in servo.IDLE_MODES
+        with self._lock:
+            self.commands.apply(cmd, idle=idle)
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        """A command on ``cmd_vel`` (Zenoh's thread): teleop's, or anyone's for the gate to refuse."""
+        if sample_sender(sample) == self.own_sender:
+            self.echoes += 1
+            return
+        with self._lock:
+            self.commands(sample)
 
 
 @dataclass(frozen=True)
@@ -167,20 +208,25 @@ def serve(
     driver = stack.enter_context(
         driver_from_settings(parts.base, open_can(), options=parts.base_options, reopen=open_can)
     )
-    commands = base.CommandInput(driver_node, driver, latency_log)
+    gate = CommandGate(holder=IN_PROCESS)  # the servo role: this process's servo, by function call
+    commands = base.CommandInput(driver_node, driver, latency_log, gate)
+    composed = ComposedCommands(commands, str(servo_node.session.zid()))
     setup = parts.servo
-    servo_process = servo.ServoProcess(
+    servo_process = composed.servo = servo.ServoProcess(
         servo_node,
         setup.servo,
         setup.intrinsics,
         grabber.camera,
         subscribe=False,
-        on_command=commands.apply,
+        on_command=composed.from_servo,
         max_track_age=setup.settings.max_track_age,
         odometry=OdometryTrack(kinematics=parts.base.drive_kinematics()),  # the driver's odometry, via Zenoh
         mount=setup.mount,  # [mount]: the frames' points through its level camera
         level=setup.level,  # [servo] level_estimate: the online tilt estimate, its fits on a worker thread
     )
+    commands.stop = StationStop(driver_node, driver)  # before the first command: a stop that stood holds it
+    RoleWatcher(driver_node.session, parts.robot, gate, TELEOP_ROLE)  # ros2-bridge: while the servo is idle
+    driver_node.subscribe(topics.cmd_vel(parts.robot), composed.on_sample)
     camera_process = camera.CameraProcess(camera_node, frames, parts.pipeline, grabber, camera_log)
     stack.callback(camera_process.close)
     frame_thread = FrameThread(camera_node, camera_process, servo_process)

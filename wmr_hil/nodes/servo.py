@@ -366,6 +366,7 @@ class ServoProcess:
         out = self.servo.update(ids, m, msg.stamp_ns * 1e-9, self.odometry_increment(msg.stamp_ns))
         self._seq = (self._seq + 1) & U64_MAX  # wraps after 2**64 commands (never, at any frame rate)
         cmd = VelocityCommand(time.time_ns(), self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq)
+        self.last_output = out  # before on_command: a driver in this process reads the mode (idle or not) here
         if self._on_command is not None:
             self._on_command(cmd)  # the wheels first: observers can wait a few microseconds
         idle = IDLE_MARK if out.mode in IDLE_MODES else None  # teleop may drive while the servo is idle
@@ -376,7 +377,6 @@ class ServoProcess:
         if out.mode is not self._last_mode:
             log.info("mode %s%s", out.mode.value, f": {out.reason}" if out.reason else "")
             self._last_mode = out.mode
-        self.last_output = out
         return out
 
 
