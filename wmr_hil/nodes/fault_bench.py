@@ -99,9 +99,9 @@ SEQUENCE_FRAMES = 3600
 #: characters of each process's first warning in the table (the JSON has 100)
 LOGGED_CHARS = 60
 #: The SocketCAN interface of the link faults, and the s their stack has to drive (the VM is emulated:
-#: importing python-can alone takes seconds there).
+#: its three processes starting at once on a loaded host took more than 120 s to import).
 VCAN = "vcan0"
-LINK_START_TIMEOUT = 120.0
+LINK_START_TIMEOUT = 300.0
 #: m/s the bench commands as the servo in the link faults, and at what rate (the camera's)
 LINK_V = 0.3
 LINK_COMMAND_HZ = 30.0
