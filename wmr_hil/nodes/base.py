@@ -387,8 +387,15 @@ def run(
             health = _status(driver, status_seq, rate, commands.rejects.total, by_sender, watch)
             status_pub.put(health.encode())
             node.counters.dropped = driver.stats.send_errors + commands.skipped
-            c = node.counters  # the health key carries base/status's version 2 counters too (the run summary's)
-            c.rejected_sender, c.silent, c.frozen = health.rejected_sender, health.silent, health.frozen
+            # the health key carries base/status's counts of faults too (the run summary reads it): its
+            # rejected with the CAN frames refused, and version 2's counters
+            c = node.counters
+            c.rejected, c.rejected_sender, c.silent, c.frozen = (
+                health.rejected,
+                health.rejected_sender,
+                health.silent,
+                health.frozen,
+            )
             node.publish_health(HealthLevel(health.level), rate)
             if on_status is not None:
                 on_status()
