@@ -489,14 +489,14 @@ def main(argv: list[str] | None = None) -> int:
                 node.check_router()
                 since = process.last_tracks_ns or started_ns
                 if time.monotonic_ns() - since > TRACKS_MISSING_AFTER * 1e9:
-                    missing.start(f"for {TRACKS_MISSING_AFTER} s")
+                    if missing.start(f"for {TRACKS_MISSING_AFTER} s") and process.last_tracks_ns is not None:
+                        node.counters.silent += 1  # the camera fell silent (waiting for its first tracks is none)
                 elif process.last_tracks_ns is not None:
                     missing.end()
                 if now - last_health >= 1.0:
                     quiet = process.rejects.total == 0 and not missing.active and not node.router_lost
                     quiet = quiet and not process.odometry_episode.active  # "odometry: missing" is WARN
                     quiet = quiet and not process.held.held  # held by a station's stop
-                    node.counters.silent = missing.episodes  # the camera fell silent (Health v2 silent)
                     node.publish_health(HealthLevel.OK if quiet else HealthLevel.WARN)
                     last_health = now
             sdnotify.stopping()
