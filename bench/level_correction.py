@@ -9,6 +9,7 @@ servo does not know. One process (``--jobs`` 1): the machine is shared.
     .venv/bin/python -m bench.level_correction cy --cy 2,0.5 [--condition ideal] [--mount centred] [--n 6]
     .venv/bin/python -m bench.level_correction roll --roll 0.05,0.2,0.5
     .venv/bin/python -m bench.level_correction estimate --cy 2 [--noise 0.1]
+    .venv/bin/python -m bench.level_correction online [--repeat 20]
 
 ``estimate``: the correction as the check would make it. Each case runs uncorrected; the target's
 pixels along its true trajectory (every 5th frame, ``--noise`` px, the goal's averaged over 300 frames,
@@ -16,6 +17,10 @@ seen by the true mounted camera, read through the believed intrinsics and [mount
 ``level_tilt_from_views``; the case runs again with [mount] pitch and roll moved by the estimate
 (as it was where the views give none: a three-point target has no redundancy). The rows say how many
 estimates ``tilt_resolved`` would accept, and how far their pitch is from the effective one (E4).
+
+``online``: what the servo's online estimate (``control.online_level``) costs: ``OnlineLevel.step`` a
+frame between fits (the view check and the correction), a fit of 20 views of 4, 9 and 16 points, and
+the frame step's median while a fit runs on the worker thread (the GIL is shared), medians.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from wmr_hil.closed_loop.simulate import project_target, run_closed_loop, summar
 from wmr_hil.geometry.camera import m_from_pixels
 from wmr_hil.geometry.mount import level_m
 from wmr_hil.geometry.mount_estimate import level_tilt_from_views, tilt_resolved, views_with
+from wmr_hil.geometry.planar import points_in_current_frame
 from wmr_hil.kinematics.unicycle import Pose2D
 
 #: The sweep camera's focal length (px): ``mount_cases`` runs ``fx600``.
@@ -94,9 +100,70 @@ def _estimate_rows(label: str, cases: list[sweep.SweepCase], noise: float) -> No
     print(row(f"{label}, corrected by the check's estimate ({what})", after), flush=True)
 
 
+def _fits(views: list[np.ndarray], m_star: np.ndarray, k: int) -> None:
+    from wmr_hil.control.online_level import fit_tilt
+
+    for _ in range(k):
+        fit_tilt(views, m_star, 300)
+
+
+def _online_cost(repeat: int) -> None:
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from wmr_hil.control.online_level import OnlineLevel, fit_tilt
+    from wmr_hil.control.visual_servo import ServoConfig, VisualServo
+
+    rng = np.random.default_rng(0)
+
+    def seen(grid: np.ndarray, x: float, y: float, theta: float) -> np.ndarray:
+        P = points_in_current_frame(grid, x, y, theta)
+        noise = rng.normal(0.0, 0.05 / 600, (len(grid), 2))  # 0.05 px at f 600
+        return P / P[:, :1] + np.concatenate([np.zeros((len(grid), 1)), noise], axis=1)
+
+    for n in (4, 9, 16):
+        side = math.ceil(math.sqrt(n))
+        grid = np.array([[1.5, y, z] for y in np.linspace(-0.25, 0.25, side) for z in np.linspace(-0.4, 0.0, side)])[:n]
+        m_star = seen(grid, 0.0, 0.0, 0.0)
+        poses = [(rng.uniform(-0.8, -0.1), rng.uniform(-0.3, 0.3), rng.uniform(-0.25, 0.25)) for _ in range(20)]
+        views = [seen(grid, *pose) for pose in poses]
+        fits = []
+        for _ in range(max(3, repeat // 4)):
+            t0 = time.perf_counter()
+            fit_tilt(views, m_star, 300)
+            fits.append(time.perf_counter() - t0)
+        ids = list(range(n))
+        servo = VisualServo(ids, m_star, ServoConfig(law="polar_fov", point=0))
+        level = OnlineLevel(ids, m_star, 600.0, reference_frames=300)
+        steps = []
+        for k in range(1000 * max(1, repeat // 20)):
+            m = views[k % 20]
+            t0 = time.perf_counter()
+            level.step(servo, ids, m, k / 955.0)  # the composed robot's frame rate
+            steps.append(time.perf_counter() - t0)
+        busy = []
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            future = pool.submit(_fits, views, m_star, 3)
+            level = OnlineLevel(ids, m_star, 600.0, reference_frames=300)
+            k = 0
+            while not future.done():
+                t0 = time.perf_counter()
+                level.step(servo, ids, views[k % 20], k / 955.0)
+                busy.append(time.perf_counter() - t0)
+                k += 1
+        print(
+            f"{n} points: fit of 20 views median {statistics.median(fits) * 1e3:.0f} ms; step a frame median "
+            f"{statistics.median(steps) * 1e6:.1f} us (p99 {np.percentile(steps, 99) * 1e6:.1f}); while a fit runs on "
+            f"the thread median {statistics.median(busy) * 1e6:.1f} us (p99 {np.percentile(busy, 99) * 1e6:.1f}, "
+            f"{len(busy)} frames)",
+            flush=True,
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("table", choices=("cy", "roll", "estimate"))
+    p.add_argument("table", choices=("cy", "roll", "estimate", "online"))
+    p.add_argument("--repeat", type=int, default=20, help="online: repetitions")
     p.add_argument("--cy", default="2,0.5", help="believed cy errors, px")
     p.add_argument("--roll", default="0.05,0.2,0.5", help="true rolls the servo does not know, deg")
     p.add_argument("--condition", default="ideal")
@@ -104,6 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", type=int, default=6)
     p.add_argument("--noise", type=float, default=0.1, help="estimate: the views' pixel noise, px")
     args = p.parse_args(argv)
+    if args.table == "online":
+        _online_cost(args.repeat)
+        return 0
     base = CENTRED if args.mount == "centred" else REALISTIC
     common = {"laws": ["polar_fov"], "targets": list(sweep.TARGETS), "conditions": [args.condition], "n": args.n}
     print(HEADER)

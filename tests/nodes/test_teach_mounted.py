@@ -100,3 +100,9 @@ def test_teach_drives_the_baseline_with_the_realistic_mount(tmp_path) -> None:
     print(f"\nn* {angle:.3f} deg off (std {n_star.std_deg:.3f}), d* {n_star.d_star:.4f} m, true {d_true:.4f}")
     assert angle <= max(3.0 * taught.n_star.std_deg, 1.0)
     assert taught.n_star.d_star == pytest.approx(d_true, rel=0.05)
+    # and the baseline's pitch left over by [mount], stored beside n*: the sim camera renders from the
+    # believed mount itself, so it is zero within its std (the roll held, not estimated)
+    tilt = taught.level_tilt
+    assert tilt is not None and math.isnan(tilt.roll_std)
+    print(f"baseline pitch {math.degrees(tilt.pitch):+.4f} +- {math.degrees(tilt.pitch_std):.4f} deg")
+    assert abs(tilt.pitch) <= 4.0 * tilt.pitch_std + 1e-4
