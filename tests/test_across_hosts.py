@@ -10,8 +10,10 @@ the fleet, mallory holds a certificate of another CA.
 
 Checked: the station sees the robot across the link; a commander's stop reaches the robot; an
 observer's put is denied and counted by the router and nothing of it reaches the robot; another
-robot reads odometry and not commands; a wrong certificate is refused; with the link down the
-robot's commands keep flowing on loopback and the station reconnects when it is back. Figures
+robot reads odometry and not commands; a ROS 2 node on the station's host reads the robot's ROS
+topics and drives it through the bridge only with a commander's identity; a wrong certificate is
+refused; with the link down the robot's commands keep flowing on loopback and the station
+reconnects when it is back. Figures
 (printed, never asserted): station-to-robot one-way latency across the link (median of N puts;
 both namespaces share the host's clock) and the router's CPU per denied put.
 
@@ -490,6 +492,59 @@ def test_another_robot_reads_odometry_and_not_commands(world: World) -> None:
     assert run.returncode == 0, run.stderr
     got = json.loads(run.stdout.strip().splitlines()[-1])
     assert got["odom"] > 10 and got["cmd"] == 0
+
+
+#: A ROS 2 node on the station's host, as rmw_zenoh puts it (a plain session: CDR, its key, the 33-byte
+#: attachment): reads /odom and the graph, then puts N Twists on /cmd_vel; prints what it got.
+ROS_NODE = """
+    import struct
+    from wmr_hil import ros2
+    n = int(sys.argv[1])
+    odom_key = ros2.topic_key(0, "/odom", "nav_msgs/msg/Odometry")
+    got = {"odom": 0, "graph": 0, "matched": False}
+    with open_session(settings) as s:
+        s.declare_subscriber(odom_key, lambda _: got.__setitem__("odom", got["odom"] + 1))
+        got["graph"] = sum(1 for r in s.liveliness().get("@ros2_lv/0/**", timeout=3.0) if r.ok)
+        pub = s.declare_publisher(ros2.topic_key(0, "/cmd_vel", "geometry_msgs/msg/Twist"))
+        deadline = time.monotonic() + 10
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+        got["matched"] = pub.matching_status.matching
+        for seq in range(1, n + 1):
+            attachment = struct.pack("<qqB16s", seq, time.time_ns(), 16, b"\x42" * 16)
+            pub.put(ros2.Twist(0.2).encode(), attachment=attachment)
+            time.sleep(0.05)
+        time.sleep(1.0)
+    print(json.dumps(got))
+    """
+
+
+def _ros_node(world: World, cn: str, n: int) -> dict[str, Any]:
+    run = world.client_script(cn, ROS_NODE, str(n))
+    assert run.returncode == 0, run.stderr
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def test_ros2_from_the_station_s_host_only_a_commander_s_twist_drives(world: World) -> None:
+    """The router's policy for the ROS 2 keys (``access_control_policy``: domain 0, teleop /cmd_vel): an
+    observer reads /odom and the graph and its Twists are denied and counted, never reaching the
+    bridge; a commander's reach it (the bridge's teleop commands, "arbiter_cmds"); another robot
+    reads none of the ROS topics."""
+    before = world.robot.last()
+    seen = _ros_node(world, "viewer", 5)
+    assert seen["odom"] > 10 and seen["graph"] >= 4, seen  # the bridge's node, publishers, subscription
+    assert seen["matched"], "the router told the observer of the bridge's subscription (else its put stays home)"
+    denied = world.robot.wait(lambda s: s["router_rejected"] >= before["router_rejected"] + 5)
+    assert denied["arbiter_cmds"] == before["arbiter_cmds"], "an observer's Twist reached the bridge"
+    assert "access control denied a put on 0/cmd_vel/geometry_msgs::msg::dds_::Twist_/" in world.router_log.read_text()
+
+    seen = _ros_node(world, "station1", 5)
+    assert seen["odom"] > 10 and seen["matched"]
+    # teleop: the bridge's commands, re-sent until teleop_timeout, then a zero
+    after = world.robot.wait(lambda s: s["arbiter_cmds"] >= denied["arbiter_cmds"] + 5)
+    assert after["router_rejected"] == denied["router_rejected"]
+    fleet = _ros_node(world, "wmr2", 0)
+    assert fleet["odom"] == 0 and fleet["graph"] == 0, fleet
 
 
 def test_a_wrong_certificate_is_refused(world: World) -> None:

@@ -35,9 +35,14 @@ endpoints, and only over TLS with an identity check (mutual TLS: each side's cer
 router on loopback and may do anything; a station named in ``commanders`` reads every topic of the
 robot and may put commands and control requests; one named in ``observers`` reads every topic and
 puts nothing; another robot named in ``fleet`` reads the robot's odometry, servo state, health and
-liveliness, never its commands; any other identity is denied everything. A plain ``tcp``/``udp``/
-``ws`` endpoint beyond loopback, a TLS one without certificates or identity check, is a ConfigError
-(exit 2) naming the key, unless ``allow_plain_tcp = true`` (logged as a warning).
+liveliness, never its commands; any other identity is denied everything. The ROS 2 graph of domain
+``ros2_domain_id`` (``wmr-hil ros2-bridge``, rmw_zenoh's keys ``<domain>/...`` and tokens
+``@ros2_lv/<domain>/...``): commanders and observers read its topics and its graph and may declare
+their own nodes' tokens in it; only a commander may put, and only a geometry_msgs/msg/Twist on the
+teleop topic ``ros2_teleop_topic`` (the bridge's [ros2] teleop_topic, which drives the robot while
+its servo is idle); the fleet reads none of it (it reads the same odometry on the robot's own keys).
+A plain ``tcp``/``udp``/``ws`` endpoint beyond loopback, a TLS one without certificates or identity
+check, is a ConfigError (exit 2) naming the key, unless ``allow_plain_tcp = true`` (logged as a warning).
 """
 
 from __future__ import annotations
@@ -53,7 +58,7 @@ from typing import Any
 
 import zenoh
 
-from wmr_hil import topics
+from wmr_hil import ros2, topics
 from wmr_hil.errors import ConfigError, DeviceError
 
 log = logging.getLogger(__name__)
@@ -144,6 +149,11 @@ class ZenohSettings:
     fleet: tuple[str, ...] = ()
     #: A JSON5 file holding a Zenoh ``access_control`` object, instead of the policy built from the above.
     acl_file: str = ""
+    #: The ROS 2 domain and the fully qualified teleop topic the router's policy grants (see above):
+    #: the bridge's [ros2] domain_id and teleop_topic; ``wmr-hil ros2-bridge`` refuses to start when
+    #: they differ and the router listens beyond loopback.
+    ros2_domain_id: int = 0
+    ros2_teleop_topic: str = "/cmd_vel"
 
     def __post_init__(self) -> None:
         if self.mode not in ("client", "peer", "router"):
@@ -164,6 +174,11 @@ class ZenohSettings:
             raise ConfigError(f"[zenoh] runtime must be {names} or a ZENOH_RUNTIME value '(...)', got {self.runtime!r}")
         if bool(self.auth_user) != bool(self.auth_password_file):
             raise ConfigError("[zenoh] auth_user and auth_password_file go together")
+        if not 0 <= self.ros2_domain_id <= 232:
+            raise ConfigError(f"[zenoh] ros2_domain_id must be within 0..232, got {self.ros2_domain_id}")
+        topic = self.ros2_teleop_topic
+        if not topic.startswith("/") or topic == "/" or any(c in topic for c in "*$#? "):
+            raise ConfigError(f"[zenoh] ros2_teleop_topic {topic!r} is not a fully qualified ROS topic (/cmd_vel)")
         for name in (*self.commanders, *self.observers, *self.fleet):
             if not name or any(c in name for c in '*$#?"\n'):
                 raise ConfigError(f"[zenoh] identity {name!r} in commanders/observers/fleet is empty or not plain text")
@@ -229,6 +244,11 @@ def command_keys(robot: str) -> list[str]:
     return [topics.cmd_vel(robot), topics.control_all(robot)]
 
 
+def ros2_teleop_key(settings: ZenohSettings) -> str:
+    """The one ROS 2 key a commander may put on: geometry_msgs/msg/Twist on the teleop topic (rmw_zenoh's key)."""
+    return ros2.topic_key(settings.ros2_domain_id, settings.ros2_teleop_topic, "geometry_msgs/msg/Twist")
+
+
 def _rule(rule_id: str, flows: list[str], messages: list[str], key_exprs: list[str]) -> dict[str, Any]:
     return {"id": rule_id, "permission": "allow", "flows": flows, "messages": messages, "key_exprs": key_exprs}
 
@@ -239,7 +259,9 @@ def access_control_policy(robot: str, settings: ZenohSettings) -> dict[str, Any]
     Default deny. The loopback interface ("lo": the robot's own processes) may do anything; the
     commanders read ``wmr/<robot>/**`` and put on ``command_keys``; observers read it; the fleet
     reads the state topics only, and must subscribe to them by name (a subscriber on
-    ``wmr/<robot>/**`` is wider than what it may read: denied). A subject's fields are AND-ed;
+    ``wmr/<robot>/**`` is wider than what it may read: denied). Commanders and observers read the
+    ROS 2 domain's topics and graph and declare their nodes' tokens there; commanders put a Twist
+    on ``ros2_teleop_key`` and nothing else of ROS. A subject's fields are AND-ed;
     one subject per kind of identity (certificate common name, username), so either proves who a
     station is."""
     everything = [topics.everything(robot)]
@@ -250,6 +272,7 @@ def access_control_policy(robot: str, settings: ZenohSettings) -> dict[str, Any]
         topics.health_all(robot),
         topics.alive_all(robot),
     ]
+    ros_domain = [f"{settings.ros2_domain_id}/**", f"@ros2_lv/{settings.ros2_domain_id}/**"]
     every_message = [*_READ_INGRESS, *_READ_EGRESS, "declare_queryable"]
     rules: list[dict[str, Any]] = [
         _rule("local-all", ["ingress", "egress"], every_message, ["**", "@ros2_lv/**"]),
@@ -258,12 +281,19 @@ def access_control_policy(robot: str, settings: ZenohSettings) -> dict[str, Any]
         _rule("command", ["ingress"], ["put"], command_keys(robot)),
         _rule("read-state-ask", ["ingress"], _READ_INGRESS, state),
         _rule("read-state-get", ["egress"], _READ_EGRESS, state),
+        _rule("ros2-read-ask", ["ingress"], _READ_INGRESS, ros_domain),
+        _rule("ros2-read-get", ["egress"], _READ_EGRESS, ros_domain),
+        # a ROS node's own tokens (node, publishers, subscriptions): it appears in the robot's graph,
+        # which no robot process acts on (the bridge obeys data on its teleop key, not tokens)
+        _rule("ros2-graph", ["ingress"], ["liveliness_token"], [f"@ros2_lv/{settings.ros2_domain_id}/**"]),
+        _rule("ros2-teleop", ["ingress"], ["put"], [ros2_teleop_key(settings)]),
     ]
+    ros_reader = ["ros2-read-ask", "ros2-read-get", "ros2-graph"]
     subjects: list[dict[str, Any]] = [{"id": "local", "interfaces": ["lo"]}]
     policies: list[dict[str, Any]] = [{"rules": ["local-all"], "subjects": ["local"]}]
     for kind, names, granted in (
-        ("commanders", settings.commanders, ["read-all-ask", "read-all-get", "command"]),
-        ("observers", settings.observers, ["read-all-ask", "read-all-get"]),
+        ("commanders", settings.commanders, ["read-all-ask", "read-all-get", "command", *ros_reader, "ros2-teleop"]),
+        ("observers", settings.observers, ["read-all-ask", "read-all-get", *ros_reader]),
         ("fleet", settings.fleet, ["read-state-ask", "read-state-get"]),
     ):
         if not names:
