@@ -83,6 +83,7 @@ class Arbiter:
         self.settings = settings
         self.latch = StopLatch()
         self.refused: Counter[str] = Counter()  # reason -> teleop Twists refused
+        self.last_refused = ""  # why the last teleop Twist was refused ("": it was not)
         self._teleop_seen: float | None = None
         self._held: Decision | None = None  # teleop's last command, sent again until the timeout
 
@@ -120,6 +121,7 @@ class Arbiter:
             reason = "beyond the wire's range"
         elif self.stopped:
             reason = "stopped"
+        self.last_refused = reason
         if reason:
             self.refused[reason] += 1
             return None

@@ -409,3 +409,85 @@ def test_the_verb_runs_and_stops_on_sigterm(tmp_path: Any, zenoh_router: ZenohSe
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
+
+
+def test_the_ros_side_is_told_who_drives_and_why_teleop_is_refused(zenoh_router: ZenohSettings, store: Any) -> None:
+    """diagnostic_msgs/msg/DiagnosticStatus on wmr_hil/teleop_state, byte-equal to rosbags' own: teleop
+    drives the idle robot; the servo servoing refuses it (WARN, the reason); a station's stop beats both."""
+    from wmr_hil.command_gate import ServoRole
+
+    state_key = (
+        "0/wmr_hil/teleop_state/diagnostic_msgs::msg::dds_::DiagnosticStatus_/"
+        + ros2.TYPE_HASHES["diagnostic_msgs/msg/DiagnosticStatus"]
+    )
+    teleop_key = "0/cmd_vel/geometry_msgs::msg::dds_::Twist_/" + ros2.TYPE_HASHES["geometry_msgs/msg/Twist"]
+    attachment = ros2.Attachment(1, time.time_ns(), b"\x01" * 16).encode()
+    kind = "diagnostic_msgs/msg/DiagnosticStatus"
+
+    def told() -> list[Any]:
+        messages = [store.deserialize_cdr(p, kind) for _, p, _ in got.samples]
+        for (_, payload, _), msg in zip(got.samples, messages, strict=True):
+            assert bytes(store.serialize_cdr(msg, kind)) == payload  # CDR held byte-equal to rosbags
+        return messages
+
+    def last() -> tuple[int, str, dict[str, str]]:
+        msg = told()[-1]
+        return msg.level, msg.message, {kv.key: kv.value for kv in msg.values}
+
+    with Node(ros2_bridge.PROCESS, "wmr1", zenoh_router, handle_signals=False) as node:
+        bridge = Bridge(node, Ros2Settings(), Arbiter(ArbitrationSettings(5.0, 0.5, 1.0)))
+        try:
+            with open_session(zenoh_router) as ros, open_session(zenoh_router) as servo:
+                got = Collector()
+                ros.declare_subscriber(state_key, got)
+                servo_pub = servo.declare_publisher(topics.cmd_vel("wmr1"))
+                role = ServoRole(servo, "wmr1", servo_pub)
+                assert _wait(lambda: bridge.gate.holder == role.sender), "the bridge sees the servo's role"
+                _put_when_matched(ros, teleop_key, ros2.Twist(0.2).encode(), attachment)
+                assert _wait(lambda: bool(got.samples) and last()[2]["driver"] == "teleop")
+                assert last()[:2] == (ros2.DIAG_OK, "teleop drives") and last()[2]["refused"] == ""
+
+                for seq in range(1, 4):  # the servo servoing (no idle mark): teleop's re-sends refused
+                    now = time.time_ns()
+                    cmd = VelocityCommand(now, seq, 0.05, 0.0, now, seq)
+                    servo_pub.put(cmd.encode(), source_info=role.source_info(seq))
+                    time.sleep(0.02)
+                assert _wait(lambda: last()[2]["driver"] == "servo")
+                bridge.tick()
+                assert _wait(lambda: last()[2]["refused"] == "the servo is servoing")
+                level, message, values = last()
+                assert level == ros2.DIAG_WARN and message == "servo drives; teleop refused: the servo is servoing"
+                assert int(values["teleop_refused"]) >= 1 and bridge.refused_by_servo >= 1
+
+                _put_when_matched(ros, topics.control("wmr1", "mode"), b"stop")
+                assert _wait(lambda: last()[2]["driver"] == "stop")
+                assert last()[:2] == (ros2.DIAG_WARN, "stop drives; teleop refused: stopped by a station's stop")
+                role.close()
+        finally:
+            bridge.close()
+    names = [m.name for m in told()]
+    assert set(names) == {"wmr1/teleop"} and [m.hardware_id for m in told()][-1] == "wmr1"
+
+
+def test_the_bridge_refuses_a_ros2_table_the_router_s_policy_does_not_grant(tmp_path: Any) -> None:
+    config = tmp_path / "robot.toml"
+    zenoh = (
+        '[zenoh]\nrouter_listen = ["tls/192.168.1.20:7448"]\ntls_root_ca = "ca.pem"\n'
+        'tls_certificate = "r.pem"\ntls_private_key = "r.key"\n'
+    )
+    config.write_text(zenoh + "[ros2]\ndomain_id = 3\n")
+    with pytest.raises(SystemExit) as exit_:
+        ros2_bridge.main(["--config", str(config)])
+    assert exit_.value.code == 2
+    ros2_bridge.check_router_policy(Ros2Settings(), ZenohSettings())  # loopback only: no policy to agree with
+    router = ZenohSettings(
+        router_listen=("tls/192.168.1.20:7448",), tls_root_ca="a", tls_certificate="b", tls_private_key="c",
+        ros2_domain_id=3, ros2_teleop_topic="/robot1/cmd_vel",
+    )  # fmt: skip
+    ros2_bridge.check_router_policy(Ros2Settings(domain_id=3, namespace="robot1"), router)
+    with pytest.raises(ConfigError, match="ros2_teleop_topic"):
+        ros2_bridge.check_router_policy(Ros2Settings(domain_id=3), router)
+    with pytest.raises(ConfigError, match="ros2_teleop_topic"):
+        ZenohSettings(ros2_teleop_topic="cmd_vel")
+    with pytest.raises(ConfigError, match="ros2_domain_id"):
+        ZenohSettings(ros2_domain_id=233)

@@ -10,6 +10,13 @@ liveliness tokens, attachments and CDR):
   driver, the servo's and teleop's alike, as sent;
 - diagnostic_msgs/msg/DiagnosticStatus on ``servo_state_topic`` ("wmr_hil/servo_state"): the
   servo's mode as the message, its errors, normal and depth ratios as key/value pairs;
+- diagnostic_msgs/msg/DiagnosticStatus on ``teleop_state_topic`` ("wmr_hil/teleop_state"): who
+  drives now (``driver``: stop, servo, teleop, nobody) and why teleop is refused (``refused``: the
+  servo is servoing, a station's stop, a Twist out of range), WARN while it is; sent when either
+  changes and every second. The driver decides (wmr_hil/command_gate.py); the bridge tells what
+  the same rule says of the same commands: it runs a ``CommandGate`` of its own on the servo's
+  commands it sees on the command topic (the servo-role holder by its token, active or idle by
+  ``IDLE_MARK``) and on each command it sends (``teleop_status``);
 
 and accepts geometry_msgs/msg/Twist on ``teleop_topic`` ("cmd_vel", where teleop_twist_keyboard and
 Nav2's controller publish). Its session holds the **teleop role** (``command_gate.TeleopRole``) and
@@ -40,12 +47,21 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 
 from wmr_hil import ros2, sdnotify, topics
-from wmr_hil.command_gate import TeleopRole
+from wmr_hil.command_gate import (
+    SERVO_ROLE,
+    TELEOP_ROLE,
+    CommandGate,
+    RoleWatcher,
+    TeleopRole,
+    Verdict,
+    sample_idle,
+    sample_sender,
+)
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import base_settings
 from wmr_hil.errors import ConfigError, MessageError
@@ -77,6 +93,7 @@ class Ros2Settings:
     commands_topic: str = "wmr_hil/cmd_vel"
     teleop_topic: str = "cmd_vel"
     servo_state_topic: str = "wmr_hil/servo_state"
+    teleop_state_topic: str = "wmr_hil/teleop_state"
     frame_id: str = "odom"
     child_frame_id: str = "base_link"
     teleop_timeout: float = 0.5
@@ -87,11 +104,12 @@ class Ros2Settings:
             raise ConfigError(f"[ros2] domain_id must be within 0..232, got {self.domain_id}")
         if not 1.0 <= self.rate_hz <= 200.0:
             raise ConfigError(f"[ros2] rate_hz must be within 1..200, got {self.rate_hz}")
-        names = {k: getattr(self, k) for k in ("odom_topic", "commands_topic", "teleop_topic", "servo_state_topic")}
+        keys = ("odom_topic", "commands_topic", "teleop_topic", "servo_state_topic", "teleop_state_topic")
+        names = {k: getattr(self, k) for k in keys}
         for key, name in names.items():
             if not name or any(c in name for c in "*$#? "):
                 raise ConfigError(f"[ros2] {key} {name!r} is not a ROS topic name")
-        if self.teleop_topic in (self.commands_topic, self.odom_topic):
+        if self.teleop_topic in (self.commands_topic, self.odom_topic, self.servo_state_topic, self.teleop_state_topic):
             raise ConfigError("[ros2] teleop_topic must differ from the topics the bridge publishes")
         if not self.node or "/" in self.node:
             raise ConfigError(f"[ros2] node {self.node!r} is not a ROS node name")
@@ -117,6 +135,13 @@ class RosPublisher:
         self._pub.undeclare()
 
 
+class TeleopStatus(NamedTuple):
+    """What the ROS side is told of teleop: who drives now, and why teleop is refused ("": it is not)."""
+
+    driver: str  # "stop", "servo", "teleop" or "nobody"
+    refused: str
+
+
 class Bridge:
     """The bridge's entities on ``node``'s session and what each sample does."""
 
@@ -126,6 +151,7 @@ class Bridge:
         self.arbiter = arbiter
         self.rejects = RejectCounter(log)
         self.commands_sent = 0
+        self.refused_by_servo = 0  # teleop commands the driver refuses while the servo servoes (by its rule)
         self._lock = threading.Lock()  # the arbiter and the command sequence, from several Zenoh threads
         self._seq = 0
         self._publishers: list[RosPublisher] = []
@@ -142,6 +168,14 @@ class Bridge:
         self.odom = self._ros_publisher(1, s.odom_topic, "nav_msgs/msg/Odometry")
         self.commands = self._ros_publisher(2, s.commands_topic, "geometry_msgs/msg/Twist")
         self.servo_state = self._ros_publisher(3, s.servo_state_topic, "diagnostic_msgs/msg/DiagnosticStatus")
+        self.teleop_state = self._ros_publisher(5, s.teleop_state_topic, "diagnostic_msgs/msg/DiagnosticStatus")
+        # The driver's rule on the commands the bridge sees and sends, to tell the ROS side what it decides.
+        self.gate = CommandGate()
+        self.gate.set_holder(self.session_id, TELEOP_ROLE)
+        self._servo_watch = RoleWatcher(session, robot, self.gate, SERVO_ROLE)
+        self._refused = ""  # why teleop's last command or Twist was refused
+        self._told: TeleopStatus | None = None
+        self._told_at = 0.0
         teleop_fq = ros2.fully_qualified(s.namespace, s.teleop_topic)
         self.teleop_key = ros2.topic_key(s.domain_id, teleop_fq, "geometry_msgs/msg/Twist")
         self._tokens.append(
@@ -174,6 +208,7 @@ class Bridge:
             pub.undeclare()
         for token in (*self._tokens, self._node_token):
             token.undeclare()
+        self._servo_watch.close()
         self.role.close()
 
     # --- the robot -> ROS ---------------------------------------------------------------------------
@@ -189,8 +224,15 @@ class Bridge:
 
     def on_command(self, sample: zenoh.Sample) -> None:
         cmd = self.rejects.decode(VelocityCommand, payload_bytes(sample), str(sample.key_expr))
-        if cmd is not None:
-            self.commands.publish(ros2.Twist(linear_x=cmd.v_c, angular_z=cmd.w_c).encode())
+        if cmd is None:
+            return
+        self.commands.publish(ros2.Twist(linear_x=cmd.v_c, angular_z=cmd.w_c).encode())
+        sender = sample_sender(sample)
+        if sender == self.session_id:  # its own: checked as it was sent
+            return
+        with self._lock:  # the servo's (or anyone's: the gate says whose) moves the servo's side of the rule
+            self.gate.check(sender, cmd.seq, cmd.stamp_ns, cmd.frame_stamp_ns, time.time_ns(), sample_idle(sample))
+            self._tell()
 
     def on_servo_state(self, sample: zenoh.Sample) -> None:
         state = self.rejects.decode(ServoState, payload_bytes(sample), str(sample.key_expr))
@@ -227,19 +269,55 @@ class Bridge:
             decision = self.arbiter.on_teleop(twist, time.monotonic())
             if decision is None and sum(self.arbiter.refused.values()) > before:
                 self.node.counters.rejected += 1
+                self._refused = self.arbiter.last_refused
             self._send(decision)
+            self._tell()
 
     def on_mode(self, sample: zenoh.Sample) -> None:
         mode = payload_bytes(sample).decode("ascii", "replace").strip()
         with self._lock:
             was = self.arbiter.stopped
             self._send(self.arbiter.on_mode(mode, time.monotonic()))
+            if was and not self.arbiter.stopped:
+                self._refused = ""  # the stop lifted: what it refused is refused no longer
+            self._tell()
             if self.arbiter.stopped != was:
                 log.warning("mode %s from a station: %s", mode, "stopped" if self.arbiter.stopped else "running")
 
     def tick(self) -> None:
         with self._lock:
             self._send(self.arbiter.tick(time.monotonic()))
+            self._tell()
+
+    def teleop_status(self, now_ns: int) -> TeleopStatus:
+        """Who drives by the driver's rule on what the bridge saw; why teleop is refused. Lock held."""
+        if self.arbiter.stopped:
+            driver = "stop"
+        elif self.gate.driving(SERVO_ROLE, now_ns):
+            driver = "servo"
+        elif self.gate.driving(TELEOP_ROLE, now_ns):
+            driver = "teleop"
+        else:
+            driver = "nobody"
+        return TeleopStatus(driver, "stopped by a station's stop" if self.arbiter.stopped else self._refused)
+
+    def _tell(self) -> None:
+        """Publish the teleop status when it changed, and every second (called with the lock held)."""
+        status = self.teleop_status(time.time_ns())
+        now = time.monotonic()
+        if status == self._told and now - self._told_at < 1.0:
+            return
+        self._told, self._told_at = status, now
+        level = ros2.DIAG_WARN if status.refused else ros2.DIAG_OK
+        message = f"{status.driver} drives" + (f"; teleop refused: {status.refused}" if status.refused else "")
+        values = {
+            "driver": status.driver,
+            "refused": status.refused,
+            "teleop_commands": str(self.commands_sent),
+            "teleop_refused": str(sum(self.arbiter.refused.values()) + self.refused_by_servo),
+        }
+        name = f"{self.node.robot}/teleop"
+        self.teleop_state.publish(ros2.diagnostic_status_cdr(level, name, message, self.node.robot, values))
 
     def _send(self, decision: Decision | None) -> None:
         """Publish ``decision`` on the driver's command topic (called with the lock held)."""
@@ -251,8 +329,31 @@ class Bridge:
         self._cmd_pub.put(cmd.encode(), source_info=self.role.source_info(self._seq))
         self.commands_sent += 1
         self.node.counters.sent += 1
+        verdict = self.gate.check(self.session_id, self._seq, now, now, now)  # what the driver will say of it
+        if decision.driver is Driver.TELEOP:
+            if verdict is Verdict.SERVO_ACTIVE:
+                self.refused_by_servo += 1
+                self._refused = "the servo is servoing"
+            elif verdict is Verdict.ACCEPTED:
+                self._refused = ""
+        elif decision.driver is Driver.NOBODY:
+            self._refused = ""  # teleop fell quiet: nothing to refuse
         if decision.driver is Driver.NOBODY:
             log.info("teleop quiet for %.2f s: zero command sent", self.arbiter.settings.teleop_timeout)
+
+
+def check_router_policy(settings: Ros2Settings, zenoh_settings: ZenohSettings) -> None:
+    """ConfigError when the router listens beyond loopback and its policy grants another ROS 2 teleop
+    key than this bridge's: a commander's Twist would be denied there, or another topic granted."""
+    if not zenoh_settings.router_listen:
+        return
+    teleop = ros2.fully_qualified(settings.namespace, settings.teleop_topic)
+    granted = (zenoh_settings.ros2_domain_id, zenoh_settings.ros2_teleop_topic)
+    if granted != (settings.domain_id, teleop):
+        raise ConfigError(
+            f"[zenoh] ros2_domain_id, ros2_teleop_topic {granted} are what the router's access control grants "
+            f"commanders; [ros2] domain_id and teleop_topic make ({settings.domain_id}, {teleop!r}): set them alike"
+        )
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -274,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
         settings = section(Ros2Settings, data, "ros2", {"domain_id": args.domain_id})
         base = base_settings(data)
         arbitration = ArbitrationSettings(settings.teleop_timeout, base.v_max, base.w_max)
+        check_router_policy(settings, zenoh_settings)
     with exits_with(1, log), Node(PROCESS, robot, zenoh_settings) as node:
         bridge = Bridge(node, settings, Arbiter(arbitration))
         try:
