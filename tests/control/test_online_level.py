@@ -172,3 +172,33 @@ def test_the_setting_defaults_to_a_pitched_or_rolled_mount_and_refuses_bad_value
             section(LevelSettings, {"servo": table}, "servo")
         with pytest.raises(ConfigError, match=rf"\[servo\] {key}"):
             scenario_from_dict({**default_scenario_dict(), "servo": table})
+
+
+def test_the_servo_process_path_levels_the_frames_once_resolved(tmp_path) -> None:
+    """``nodes.servo``'s path (``build_servo``, ``servo_points``: the servo process, the composed robot
+    and replay alike), inline: the frames' pixels through [mount], then the correction once resolved."""
+    from wmr_hil.messages import PointTracks
+    from wmr_hil.nodes.servo import build_servo, servo_points
+    from wmr_hil.teach import TeachFile, save_teach
+
+    rng = np.random.default_rng(5)
+
+    def pixels(x: float, y: float, theta: float, sigma: float) -> np.ndarray:
+        P = (points_in_current_frame(WALL, x, y, theta) - TRUE.offset) @ rotation_robot_from_camera(TRUE)
+        return pixels_from_m(P / P[:, :1], CAMERA) + rng.normal(0.0, sigma, (len(WALL), 2))
+
+    ids = tuple(range(len(WALL)))
+    path = tmp_path / "teach.json"
+    save_teach(TeachFile(ids, pixels(0.0, 0.0, 0.0, 0.01 / math.sqrt(300)), CAMERA, {"kind": "dots"}, frames=300), path)
+    mount = {"forward": 0.25, "up": 0.5, "yaw": 1.0, "pitch": 15.0, "roll": 1.0}  # BELIEVED
+    setup = build_servo({"servo": {"teach_file": str(path), "level_period": 2.0}, "mount": mount})
+    assert setup.level is not None and setup.level.executor is None  # inline until a ServoProcess takes it
+    seen_unresolved = False
+    for k, pose in enumerate(_approach(300)):
+        msg = PointTracks(int(1e9 + k * 1e9 / 30), k, 0, ids, pixels(*pose, 0.01))
+        _, m = servo_points(setup.servo, setup.level, msg, CAMERA, setup.mount)
+        setup.servo.update(list(ids), m, msg.stamp_ns * 1e-9)
+        seen_unresolved |= not setup.servo.normal_hold_allowed
+    est = setup.level.estimate()
+    assert seen_unresolved and est.resolved and setup.servo.normal_hold_allowed
+    assert abs(est.pitch - math.radians(1.0) * math.cos(math.radians(1.0))) < 3.0 * est.pitch_std
