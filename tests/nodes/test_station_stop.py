@@ -107,6 +107,8 @@ class _Node:
 
 
 class _Driver:
+    link_down = False  # CommandInput refuses commands while the CAN link is down (issue 17)
+
     def __init__(self) -> None:
         self.commands: list[tuple[float, float]] = []
 
