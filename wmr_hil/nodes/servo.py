@@ -501,6 +501,9 @@ def main(argv: list[str] | None = None) -> int:
                     last_health = now
             sdnotify.stopping()
     finally:
+        if setup.level is not None and setup.level.executor is not None:
+            setup.level.close()  # a fit still running is not waited for beyond its own end
+            setup.level.executor.shutdown(wait=False, cancel_futures=True)
         if latency_log is not None:
             latency_log.close()
     return 0
