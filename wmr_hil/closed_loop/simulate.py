@@ -507,6 +507,7 @@ def _level_summary(result: SimResult) -> dict[str, Any] | None:
         "source": level.source,
         "views": level.views,
         "fits": level.fits,
+        "last_fit_std_px": [v if math.isfinite(v) else None for v in (level.last_pitch_std_px, level.last_roll_std_px)],
         "pitch_error_deg": math.degrees(level.pitch - effective),
         "teach_pitch_deg": math.degrees(tilt.pitch) if tilt is not None else None,
         "teach_pitch_std_px": px(tilt.pitch_std) if tilt is not None else None,
@@ -531,7 +532,8 @@ def summary(result: SimResult) -> dict[str, Any]:
     ``level``: the servo's online estimate of the camera's residual tilt ([servo] level_estimate,
     ``control.online_level``) at the end: the correction in use (``pitch_deg``, ``roll_deg``, their
     ``pitch_std_px``, ``roll_std_px`` at f_y), ``resolved``, ``source`` ("none", "teach", "views"),
-    ``views`` kept, ``fits`` made, ``pitch_error_deg`` (the correction's pitch minus the effective
+    ``views`` kept, ``fits`` made, ``last_fit_std_px`` (the last fit's pitch and roll stds at f_y,
+    resolved or not), ``pitch_error_deg`` (the correction's pitch minus the effective
     residual pitch the simulator knows: true minus believed mount pitch plus cy_error / f_y, E4), and
     ``teach_pitch_deg`` / ``teach_pitch_std_px`` (the teach baseline's); null when the estimate is off.
     """
