@@ -25,6 +25,10 @@ from wmr_hil.kinematics.unicycle import Pose2D
 
 M_STAR_Y = np.array([0.15, -0.15, 0.025, -0.1])  # the default target seen from the goal (y/x at x = 2 m)
 
+#: The law measuring eps from theta only: the tests that feed a noisy theta with noise-free points (a
+#: view's planar fit would see the exact points, ``planar_view``).
+THETA_ONLY = PolarFovGains(fit_steps=0)
+
 
 def test_goal_is_the_origin_of_the_log_polar_coordinates() -> None:
     st = log_polar_state(0.0, 1.0, M_STAR_Y, M_STAR_Y, 0, PolarFovGains())
@@ -212,7 +216,7 @@ def test_align_looks_at_the_goal_before_it_resumes() -> None:
 
     rng = np.random.default_rng(4)
     m_star = np.column_stack([np.ones(4), M_STAR_Y, np.array([0.1, 0.12, -0.15, -0.1])])
-    law = PolarFovLaw()
+    law = PolarFovLaw(THETA_ONLY)
     modes = set()
     for k in range(300):
         meas = ServoMeasurement(
@@ -403,13 +407,13 @@ def _standing_at_goal(law: PolarFovLaw, noise: float, views: int, seed: int = 4)
 def test_the_law_stops_only_when_its_standard_error_allows() -> None:
     # 0.035 rad per view at r* = 2 m: (z + 2 SE) r* <= 8 mm needs SE below 0.002, some 300-600 views.
     # After 60 views (SE 0.0045) the law keeps looking; noise-free it stops after survey_views and done_hold.
-    law = PolarFovLaw()
+    law = PolarFovLaw(THETA_ONLY)
     _standing_at_goal(law, 0.035, 60)
     assert law.mode is PolarFovMode.ALIGN and not law.converged
-    law = PolarFovLaw()
+    law = PolarFovLaw(THETA_ONLY)
     _standing_at_goal(law, 0.035, 900)
     assert law.converged
-    law = PolarFovLaw()
+    law = PolarFovLaw(THETA_ONLY)
     _standing_at_goal(law, 0.0, 60)
     assert law.converged
 
@@ -461,12 +465,12 @@ def test_the_law_reports_its_estimate_std_to_the_servo() -> None:
     # first view, then |(sigma_eps, sigma_s)| of the filters, which shrinks as the views at the goal add up.
     from wmr_hil.control.visual_servo import law_estimate_std
 
-    law = PolarFovLaw()
+    law = PolarFovLaw(THETA_ONLY)
     assert law.estimate_std is None and math.isnan(law_estimate_std(law))
     _standing_at_goal(law, 0.035, 5)
     early = law_estimate_std(law)
     assert early == pytest.approx(math.hypot(law.filter.eps_std, law.filter.s.y_std))
-    later = PolarFovLaw()
+    later = PolarFovLaw(THETA_ONLY)
     _standing_at_goal(later, 0.035, 300)
     assert law_estimate_std(later) < early
 
@@ -487,3 +491,76 @@ def test_narrow_camera_starts_the_envelope_stopped_now_converge_without_backing_
     assert s["end_reason"] == "converged" and not s["false_convergence"] and s["target_visible"]
     reach = PolarFovGains().reposition_reach
     assert float(np.max(np.hypot(res.trace.x, res.trace.y))) <= s["start_distance"] + reach
+
+
+def _view_of(points: np.ndarray, pose: Pose2D, fx: float = 600.0, believed: float = 1.0) -> np.ndarray:
+    from wmr_hil.closed_loop.simulate import project_target
+    from wmr_hil.geometry.camera import Intrinsics, m_from_pixels
+
+    camera = Intrinsics(fx, fx, 320.0, 240.0, 640, 480)
+    return m_from_pixels(project_target(points, pose, camera).uv, camera.scaled(believed))
+
+
+def test_planar_view_fits_the_pose_from_one_view() -> None:
+    # Noise-free, n* exact: the fit returns the pose (x, y in units of d*) from a theta 0.05 rad off.
+    # With the believed focal length 5 % long (the servo's n* then as that camera sees it), lambda_hat
+    # = 1.05 maps the points back: the same heading and direction of the position (eps is an angle).
+    from wmr_hil.control.polar_fov import planar_view
+
+    along = np.array([math.sin(0.6), math.cos(0.6), 0.0])  # a plane turned 0.6 rad, through (2, 0, 0)
+    normal = np.array([math.cos(0.6), -math.sin(0.6), 0.0])
+    points = np.array([[2.0, 0.0, z] + b * along for b, z in ((-0.3, 0.2), (0.3, 0.25), (0.05, -0.3), (-0.2, -0.2))])
+    d_star = float(normal @ points[0])
+    pose = Pose2D(-0.6, 0.2, 0.15)
+    fit = planar_view(_view_of(points, pose), _view_of(points, Pose2D(0.0, 0.0, 0.0)), tuple(normal), 0.2)
+    assert fit is not None
+    assert (fit.x * d_star, fit.y * d_star, fit.theta) == pytest.approx((pose.x, pose.y, pose.theta), abs=1e-6)
+    assert fit.rss < 1e-9 and fit.dof == 5  # (the residuals before the last step)
+    seen = normal * np.array([1.0, 1.05, 1.05])
+    m, m_star = _view_of(points, pose, believed=1.05), _view_of(points, Pose2D(0.0, 0.0, 0.0), believed=1.05)
+    scaled = planar_view(m, m_star, tuple(seen / np.linalg.norm(seen)), 0.2, scale=1.05)
+    assert scaled is not None
+    assert scaled.theta == pytest.approx(pose.theta, abs=1e-6)
+    assert math.atan2(scaled.y, scaled.x) == pytest.approx(math.atan2(pose.y, pose.x), abs=1e-6)
+
+
+def test_the_fitted_eps_scatters_less_than_thetas_on_a_tilted_target() -> None:
+    # The wall turned 35 deg (the sweep's yawed35), 0.5 px, 10 cm behind the goal: eps from the view's
+    # planar fit scatters some 3 times less than eps from the decomposition's theta (docs/regulator.md R4),
+    # and the standard deviation the law gives it is within a factor 1.5 of its scatter.
+    from wmr_hil.closed_loop.sweep import TARGETS
+    from wmr_hil.control.law import ServoMeasurement
+    from wmr_hil.geometry.estimate import NormalPolicy, belief_from_taught, estimate_planar_pose
+
+    points = np.array(TARGETS["yawed35"])
+    normal = (math.cos(math.radians(35)), -math.sin(math.radians(35)), 0.0)
+    m_star = _view_of(points, Pose2D(0.0, 0.0, 0.0))
+    exact = _view_of(points, Pose2D(-0.1, 0.02, 0.0))
+    rng = np.random.default_rng(2)
+    policy = NormalPolicy()
+    belief = belief_from_taught(normal, 0.5, policy)
+    law = PolarFovLaw()
+    from_theta, fitted, stds = [], [], []
+    for _ in range(300):
+        m = exact.copy()
+        m[:, 1:] += rng.normal(0.0, 0.5 / 600.0, (len(m), 2))
+        theta = estimate_planar_pose(m, m_star, belief, policy).decomposition.theta
+        from_theta.append(theta + math.atan(m[2, 1]) - math.atan(m_star[2, 1]))
+        meas = ServoMeasurement(theta, (0.0, 0.0, 0.0), normal, 1.0, 0.0, 0.0, m, m_star, 2, 0.0)
+        view = law._fitted_eps(meas, 2)
+        fitted.append(view.eps)
+        stds.append(view.std)
+    assert np.std(fitted) < np.std(from_theta) / 2.5
+    assert np.std(fitted) / 1.5 < np.median(stds) < 1.5 * np.std(fitted)
+
+
+def test_without_a_fit_eps_is_measured_from_theta() -> None:
+    law = PolarFovLaw(THETA_ONLY)
+    from wmr_hil.control.law import ServoMeasurement
+
+    m_star = np.column_stack([np.ones(4), M_STAR_Y, np.array([0.1, 0.12, -0.15, -0.1])])
+    meas = ServoMeasurement(0.01, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 1.0, 0.0, 0.0, m_star, m_star, 2, 0.0)
+    assert law._fitted_eps(meas, 2) is None
+    law(meas)
+    assert law.filter.fitted_views == 0
+    assert law.filter.eps.y == pytest.approx(0.01)

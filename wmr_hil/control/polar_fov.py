@@ -16,11 +16,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from enum import StrEnum
+from typing import NamedTuple
 
 import numpy as np
 
 from wmr_hil.control.law import ServoMeasurement
-from wmr_hil.control.polar_state_filter import TwistFilter, TwistFilterSettings
+from wmr_hil.control.polar_state_filter import FittedEps, TwistFilter, TwistFilterSettings
 from wmr_hil.errors import ConfigError, GeometryError
 from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.depth_ratio import depth_ratio_from_homography
@@ -61,6 +62,9 @@ class PolarFovGains:
     line is 0.5 m).
     done_position: m, the law stops (``converged``) only while its estimate plus done_sigmas standard
     errors puts the robot within this of the goal (``_surely_at_goal``); done_sigmas: that margin.
+    fit_steps: Gauss-Newton steps of each view's planar fit (``planar_view``), whose eps the filters
+    measure in place of theta's; 0: eps from theta only. fit_noise_floor: the least normalized point
+    noise the fit's standard deviation assumes (its residuals say the rest; noise-free they say 0).
     """
 
     k_u: float = 2.5
@@ -91,6 +95,8 @@ class PolarFovGains:
     reposition_depth: float = 0.2
     done_position: float = 0.008
     done_sigmas: float = 2.0
+    fit_steps: int = 3
+    fit_noise_floor: float = 1e-4
 
     def __post_init__(self) -> None:
         for name in (
@@ -105,6 +111,10 @@ class PolarFovGains:
             value = getattr(self, name)
             if not value > 0:
                 raise ConfigError(f"{name} must be > 0 (inf for none), got {value}")
+        if not 0 <= self.fit_steps <= 20:
+            raise ConfigError(f"fit_steps must be within [0, 20], got {self.fit_steps}")
+        if not (math.isfinite(self.fit_noise_floor) and self.fit_noise_floor > 0):
+            raise ConfigError(f"fit_noise_floor must be a positive finite number, got {self.fit_noise_floor}")
         if self.survey_views < 3:
             raise ConfigError(f"survey_views must be at least 3, got {self.survey_views}")
         for name in ("done_hold", "settle_time", "survey_max"):
@@ -211,6 +221,119 @@ def central_point(m_y_star: np.ndarray, gains: PolarFovGains) -> int:
     return int(np.argmax(np.minimum(-lo, hi)))
 
 
+class PlanarView(NamedTuple):
+    """One view's planar pose in F* fitted to its points (``planar_view``): x, y in units of d*, theta
+    (rad); cov: their 3 x 3 covariance per unit variance of a normalized point coordinate; rss: the
+    residuals' sum of squares; dof: 2 N - 3."""
+
+    x: float
+    y: float
+    theta: float
+    cov: np.ndarray
+    rss: float
+    dof: int
+
+
+def planar_view(
+    m: np.ndarray,
+    m_star: np.ndarray,
+    n_star: tuple[float, float, float],
+    theta0: float,
+    scale: float = 1.0,
+    steps: int = 3,
+) -> PlanarView | None:
+    """The robot's pose (x, y, theta) in F* from one view: the least-squares fit of the points of ``m``
+    to the taught points placed on the plane n*, P_j = m*_j / (n*^T m*_j) (units of d*), moved by the
+    planar motion only (3 unknowns; eq. B1-B2 of ``geometry.pose_bound``: m_j = [1, b_j/a_j, z_j/a_j]).
+
+    The homography estimates 6 or more parameters from the same points and decomposes them; on a
+    tilted target its theta scattered 3 times the Cramer-Rao bound that this fit attains (docs/
+    regulator.md R4). scale: lambda_hat, the focal-length error the law learns: the points' m_y, m_z
+    (now and at the goal) are taken times it and n* mapped to match. Starts at theta0 with the
+    translation that fits it best (linear in x, y), then ``steps`` Gauss-Newton steps (3 reach 1e-9 rad
+    from the decomposition's theta). None where the fit is degenerate (fewer than 3 points, a point
+    behind either camera). Plain floats: numpy's small-array calls cost ten times as much at 4 points.
+    """
+    n = len(m)
+    if n < 3:
+        return None
+    nx, ny, nz = n_star[0], n_star[1] / scale, n_star[2] / scale
+    X, Y, Z, my, mz = [], [], [], [], []
+    for j in range(n):
+        ry, rz = scale * float(m_star[j][1]), scale * float(m_star[j][2])
+        depth = nx + ny * ry + nz * rz
+        if not depth > 0.0:
+            return None
+        X.append(1.0 / depth)
+        Y.append(ry / depth)
+        Z.append(rz / depth)
+        my.append(scale * float(m[j][1]))
+        mz.append(scale * float(m[j][2]))
+    th = theta0
+    c, s = math.cos(th), math.sin(th)
+    # m_y a = b is linear in (x, y) for a given theta: x (-m_y c - s) + y (c - m_y s) = -(m_y (c X + s Y) + s X - c Y).
+    a11 = a12 = a22 = r1 = r2 = 0.0
+    for j in range(n):
+        p, q = -my[j] * c - s, c - my[j] * s
+        rhs = -(my[j] * (c * X[j] + s * Y[j]) + s * X[j] - c * Y[j])
+        a11, a12, a22, r1, r2 = a11 + p * p, a12 + p * q, a22 + q * q, r1 + p * rhs, r2 + q * rhs
+    det = a11 * a22 - a12 * a12
+    if not abs(det) > 1e-300:
+        return None
+    x, y = (a22 * r1 - a12 * r2) / det, (a11 * r2 - a12 * r1) / det
+    cov = (math.nan,) * 7
+    rss = math.nan
+    for _ in range(max(steps, 1)):
+        c, s = math.cos(th), math.sin(th)
+        # J^T J and J^T r of the residuals m_y - b/a, m_z - z/a (d/dp of b/a, z/a as in pose_bound, B2)
+        j00 = j01 = j02 = j11 = j12 = j22 = e0 = e1 = e2 = rss = 0.0
+        for k in range(n):
+            dx, dy = X[k] - x, Y[k] - y
+            a = c * dx + s * dy
+            if not a > 0.0:
+                return None
+            u, w = (-s * dx + c * dy) / a, Z[k] / a
+            g0, g1, g2 = (s + u * c) / a, (u * s - c) / a, -1.0 - u * u
+            h0, h1, h2 = w * c / a, w * s / a, -w * u
+            ru, rw = my[k] - u, mz[k] - w
+            j00 += g0 * g0 + h0 * h0
+            j01 += g0 * g1 + h0 * h1
+            j02 += g0 * g2 + h0 * h2
+            j11 += g1 * g1 + h1 * h1
+            j12 += g1 * g2 + h1 * h2
+            j22 += g2 * g2 + h2 * h2
+            e0 += g0 * ru + h0 * rw
+            e1 += g1 * ru + h1 * rw
+            e2 += g2 * ru + h2 * rw
+            rss += ru * ru + rw * rw
+        # the inverse by cofactors (symmetric 3 x 3)
+        c00, c01, c02 = j11 * j22 - j12 * j12, j02 * j12 - j01 * j22, j01 * j12 - j02 * j11
+        det = j00 * c00 + j01 * c01 + j02 * c02
+        if not abs(det) > 1e-300:
+            return None
+        c11, c12, c22 = j00 * j22 - j02 * j02, j01 * j02 - j00 * j12, j00 * j11 - j01 * j01
+        cov = (c00, c01, c02, c11, c12, c22, det)
+        x += (c00 * e0 + c01 * e1 + c02 * e2) / det
+        y += (c01 * e0 + c11 * e1 + c12 * e2) / det
+        th += (c02 * e0 + c12 * e1 + c22 * e2) / det
+    c00, c01, c02, c11, c12, c22, det = cov
+    return PlanarView(x, y, th, np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) / det, rss, 2 * n - 3)
+
+
+def _pole_azimuth(
+    fit: PlanarView, m_star_row: np.ndarray, n_star: tuple[float, float, float], scale: float
+) -> tuple[float, np.ndarray]:
+    """(eps, d eps / d(x, y, theta)): the fitted position's azimuth about the pole O_i (taught at
+    ``m_star_row``, placed on the plane n*), less the goal's: atan2(Y_i - y, X_i - x) - atan2(Y_i, X_i)."""
+    ry, rz = scale * float(m_star_row[1]), scale * float(m_star_row[2])
+    depth = n_star[0] + n_star[1] / scale * ry + n_star[2] / scale * rz
+    px, py = 1.0 / depth, ry / depth
+    dx, dy = px - fit.x, py - fit.y
+    r2 = dx * dx + dy * dy
+    eps = math.atan2(dy, dx) - math.atan2(py, px)
+    return (eps + math.pi) % (2.0 * math.pi) - math.pi, np.array([dy / r2, -dx / r2, 0.0])
+
+
 def _braked(gain: float, error: float, decel: float) -> float:
     """gain * error, capped at sqrt(decel |error|): a speed from which braking at decel/2 covers the error.
 
@@ -270,6 +393,8 @@ class PolarFovLaw:
         self._surveyed = False
         self._goal_checked = False  # ALIGN has looked at the goal since it last stood there
         self.converged = False
+        self._eps_view: FittedEps | None = None  # this view's fitted eps (``_fitted_eps``)
+        self._fit_rss, self._fit_dof = 0.0, 0
         self.filter.reset()
 
     @property
@@ -286,7 +411,7 @@ class PolarFovLaw:
         """``st`` with s from the filter, every bearing b mapped to atan(lambda_hat tan(b)) (the focal
         error the filter learns) and eps = theta_hat + delta - delta* (``polar_state_filter``); delta, the
         precise image bearing, and rho are otherwise used raw."""
-        _, s_hat, eps_hat = self.filter.step(t, theta, st.s, st.delta, st.rho, st.delta_star, odometry)
+        _, s_hat, eps_hat = self.filter.step(t, theta, st.s, st.delta, st.rho, st.delta_star, odometry, self._eps_view)
         k = self.filter.scale
         delta, delta_star, lo, hi = (
             math.atan(k * math.tan(b)) for b in (st.delta, st.delta_star, st.delta_lo, st.delta_hi)
@@ -608,8 +733,27 @@ class PolarFovLaw:
             return meas.point, meas.depth_ratio
         return j, ratio
 
+    def _fitted_eps(self, meas: ServoMeasurement, row: int) -> FittedEps | None:
+        """The pole's eps from the view's planar fit (``planar_view``): the azimuth of the fitted position
+        about O_i, atan2(Y_i - y, X_i - x) - atan2(Y_i, X_i), with the fit's covariance times the normalized
+        point noise its residuals show (pooled over the task's views, at least fit_noise_floor). None
+        without a fit (fit_steps 0, or a degenerate view)."""
+        g = self.gains
+        if g.fit_steps == 0:
+            return None
+        k = self.filter.scale
+        fit = planar_view(meas.m, meas.m_star, meas.n_star, meas.theta, k, g.fit_steps)
+        if fit is None:
+            return None
+        self._fit_rss += fit.rss
+        self._fit_dof += fit.dof
+        eps, grad = _pole_azimuth(fit, meas.m_star[row], meas.n_star, k)
+        sigma = max(math.sqrt(self._fit_rss / self._fit_dof), g.fit_noise_floor)
+        return FittedEps(eps, sigma * math.sqrt(max(float(grad @ fit.cov @ grad), 0.0)))
+
     def __call__(self, meas: ServoMeasurement) -> tuple[float, float]:
         row, ratio = self._pole(meas)
+        self._eps_view = self._fitted_eps(meas, row)
         st = log_polar_state(meas.theta, ratio, meas.m[:, 1], meas.m_star[:, 1], row, self.gains)
         since = self._still_since
         self._settled = since is not None and meas.t - since >= self.gains.settle_time

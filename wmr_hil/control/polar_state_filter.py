@@ -4,7 +4,9 @@ One view of a small flat target fixes theta poorly: rotating by theta and transl
 about x* theta move the image almost alike (a bas-relief-like ambiguity), so 0.5 px of pixel noise
 gives theta a standard deviation of about 0.03 rad on the default 4-dot wall at 2 m. The image
 bearing delta = atan(m_iy) is 40 times more precise (0.5 px / f). The law therefore filters theta and
-s only, and forms eps = theta_hat + delta - delta* with the raw bearing.
+s only, and forms eps = theta_hat + delta - delta* with the raw bearing. Where the law fits each view's
+planar pose itself (``polar_fov.planar_view``, 3 unknowns instead of the homography's), eps is measured
+from that fit (``FittedEps``), which scatters 1.2-6 times less than theta on the sweep's targets.
 
 Both filters predict with the twist (v, w) the law commanded, which is what the robot does when the
 servo's saturation and the motor driver's acceleration ramp do not bite (the law saturates and
@@ -186,6 +188,13 @@ class _Spread:
         return math.sqrt(self._m2 / (self.n - 1)) if self.n > 1 else math.inf
 
 
+class FittedEps(NamedTuple):
+    """One view's eps from its planar fit (``polar_fov.planar_view``) and its standard deviation."""
+
+    eps: float
+    std: float
+
+
 class SurveyEstimate(NamedTuple):
     """eps and s from a survey's views (and its prior), with their standard errors."""
 
@@ -229,6 +238,7 @@ class TwistFilter:
         self._twists: list[tuple[float, float, float]] = [(-math.inf, 0.0, 0.0)]  # (from t, v, w)
         self._delta_rho = (0.0, 1.0)
         self.odometry_views = 0  # views predicted with measured odometry (the rest: with the sent twist)
+        self.fitted_views = 0  # views whose eps came from their planar fit (the rest: from theta)
 
     @property
     def scale(self) -> float:
@@ -285,6 +295,7 @@ class TwistFilter:
         rho: float,
         delta_star: float = 0.0,
         odometry: OdometryIncrement | None = None,
+        eps_view: FittedEps | None = None,
     ) -> tuple[float, float, float]:
         """Fold in one view (theta, s measured; delta, rho raw; delta* the goal's raw bearing) taken at
         time t (s); odometry: the robot's measured motion since the previous view (``_predict``).
@@ -294,6 +305,8 @@ class TwistFilter:
         filtered on its own because a turn on the spot leaves it unchanged (theta and delta move by
         opposite amounts): its prediction uses the translation only, so the views before a turn
         still count after it, where theta_hat is set back by the turn's uncertainty (turn_error).
+        eps_view: eps from the view's own planar fit (``polar_fov.planar_view``, bearings already corrected
+        by lambda_hat), measured in place of theta_m/lambda_hat + delta - delta*.
         """
         if self._t is not None and t > self._t and self.theta_m.ready:
             self._predict(t, delta, rho, odometry)
@@ -301,16 +314,22 @@ class TwistFilter:
             # s as r/r* (0.032 and 0.0067 at the goal, 0.096 and 0.0117 at r = 1.75 r*).
             r_ratio = math.exp(min(max(s, -2.0), 2.0))
             self.theta_m.update(theta, r_ratio**2)
-            s_m, eps_m = self._s_measured(s, delta, delta_star), self._eps_measured(theta, delta, delta_star)
+            s_m = self._s_measured(s, delta, delta_star)
             self.s.update(s_m, self._s_noise_scale(delta, delta_star, r_ratio))
-            self.eps.update(eps_m, self._eps_noise_scale(theta, delta, delta_star, r_ratio))
+            if eps_view is None:
+                eps_m = self._eps_measured(theta, delta, delta_star)
+                self.eps.update(eps_m, self._eps_noise_scale(theta, delta, delta_star, r_ratio))
+            else:
+                eps_m = eps_view.eps
+                self.fitted_views += 1
+                self.eps.update(eps_m, self._fit_noise_scale(theta, delta, delta_star, eps_view.std))
             if self._survey is not None:
                 self._survey[0].add(eps_m)
                 self._survey[1].add(s_m)
         elif not self.theta_m.ready:
             self.theta_m.initialise(theta)
             self.s.initialise(self._s_measured(s, delta, delta_star))
-            self.eps.initialise(self._eps_measured(theta, delta, delta_star))
+            self.eps.initialise(self._eps_measured(theta, delta, delta_star) if eps_view is None else eps_view.eps)
         self._t, self._delta_rho = t, (delta, rho)
         return self.theta_m.y / self.scale, self.s.y, self.eps.y
 
@@ -416,11 +435,10 @@ class TwistFilter:
             return
         (eps_std, eps_n), (s_std, s_n) = self._last_spread
         st = self.settings
-        for flt, std, n, configured in (
-            (self.eps, eps_std, eps_n, st.theta_noise),
-            (self.theta_m, eps_std, eps_n, st.theta_noise),
-            (self.s, s_std, s_n, st.s_noise),
-        ):
+        learnt = [(self.eps, eps_std, eps_n, st.theta_noise), (self.s, s_std, s_n, st.s_noise)]
+        if not self.fitted_views:  # a fitted eps scatters less than theta (``polar_fov.planar_view``)
+            learnt.append((self.theta_m, eps_std, eps_n, st.theta_noise))
+        for flt, std, n, configured in learnt:
             if n >= MIN_NOISE_VIEWS and math.isfinite(std):
                 flt.noise = min(max(std, configured / NOISE_RANGE), configured * NOISE_RANGE)
 
@@ -448,6 +466,12 @@ class TwistFilter:
         k = self.scale
         bias = self._lambda_std() * abs(theta / k - (delta - delta_star))
         return math.hypot(r_ratio**2 / k, bias / self.eps.noise)
+
+    def _fit_noise_scale(self, theta: float, delta: float, delta_star: float, eps_sd: float) -> float:
+        """A fitted view's eps standard deviation over eps's noise: the fit's own (``eps_view``) and
+        lambda_hat's bias as ``_eps_noise_scale`` counts it."""
+        bias = self._lambda_std() * abs(theta / self.scale - (delta - delta_star))
+        return math.hypot(eps_sd, bias) / self.eps.noise
 
     def _eps_measured(self, theta: float, delta: float, delta_star: float) -> float:
         """One view's eps = theta / lambda_hat + b(delta) - b(delta*), b(x) = atan(lambda_hat tan x)."""
