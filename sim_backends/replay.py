@@ -214,18 +214,22 @@ class ReplayCamera(Camera):
         """The next recorded frame; None at the end, with ``_lost`` set when it came early."""
         assert self._frames is not None
         try:
-            return next(self._frames, None)
+            msg = next(self._frames, None)
         except OSError as err:  # the medium gone, or the file system failing
             self._lost = SourceLostError(f"{self.path} cannot be read on ({err})")
+            return None
         except _TruncatedError as err:
             if self._complete:
                 self._lost = SourceLostError(f"{self.path} was cut short while it played ({err})")
             else:  # an unfinished recording ends in a cut record: its end, unless it was cut further
-                self._lost = self._unfinished_lost()
-        return None
+                self._lost = self._shortened()
+            return None
+        if msg is None:  # a clean end; a cut at a record's boundary ends cleanly too
+            self._lost = self._shortened()
+        return msg
 
-    def _unfinished_lost(self) -> SourceLostError | None:
-        """At an unfinished recording's end: was it its end, or was the file cut or its medium lost?"""
+    def _shortened(self) -> SourceLostError | None:
+        """At a recording's end: was it its end, or was the file cut or its medium lost meanwhile?"""
         try:
             size = self.path.stat().st_size
         except FileNotFoundError:

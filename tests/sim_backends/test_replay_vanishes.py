@@ -66,6 +66,23 @@ def test_a_complete_recording_cut_short_while_it_plays_is_lost_not_ended(tmp_pat
     assert isinstance(lost.value, EndOfStreamError)  # over for good: nothing waits for it
 
 
+def test_a_recording_cut_at_a_records_boundary_is_lost_too(tmp_path: Path) -> None:
+    """A cut between two records: the reader misses the footer a complete file had."""
+    from mcap.reader import make_reader
+
+    path = record(tmp_path / "run.mcap")
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    camera = ReplayCamera(path, rate=0.0)
+    with camera:
+        seqs = _play(camera, 5)
+        os.truncate(path, chunks[len(chunks) // 2].chunk_start_offset)
+        with pytest.raises(SourceLostError, match="cut short while it played"):
+            while True:
+                seqs.append(camera.grab().seq)
+    assert seqs == list(range(len(seqs))) and 5 <= len(seqs) < FRAMES
+
+
 def test_a_recording_deleted_while_it_plays_plays_on_to_its_end(tmp_path: Path) -> None:
     path = record(tmp_path / "run.mcap")
     camera = ReplayCamera(path, rate=0.0)
