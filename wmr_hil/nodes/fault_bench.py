@@ -796,8 +796,10 @@ def run_trial(root: Path, fault: Fault, index: int) -> Trial:
         trial.exited = exited
         trial.stop = fault.stop
         # from the flood's start where there is one: a robot stopped first (the servo killed) moves on
-        # for its stop, which is not the flood's doing
-        trial.moved_m = run.wire.travelled(run.flood_started_ns or t0, t_recover)
+        # for its stop, which is not the flood's doing; a link fault's from the loss (in the VM, ip and
+        # tc take seconds to start, and the base drives on until they have run)
+        since = run.flood_started_ns or (t_injected if fault.link else t0)
+        trial.moved_m = run.wire.travelled(since, t_recover)
         if run.flood_s is not None:
             trial.flood_s = round(run.flood_s, 2)
         return trial
