@@ -564,3 +564,22 @@ def test_without_a_fit_eps_is_measured_from_theta() -> None:
     law(meas)
     assert law.filter.fitted_views == 0
     assert law.filter.eps.y == pytest.approx(0.01)
+
+
+def test_fitted_views_aim_the_last_leg_sooner_on_a_tilted_wall() -> None:
+    # The wall turned 35 deg, 0.5 px, 5 % focal error, through the whole servo: with eps from each view's
+    # planar fit the survey short of the goal reaches survey_std and ends (about 1.8 s with its turn)
+    # instead of standing survey_max, and the run is within 1 cm / 0.5 deg seconds sooner than with
+    # eps from theta (fit_steps 0: 10.5 s).
+    from wmr_hil.closed_loop.sweep import case_by_id
+
+    times, surveys = {}, {}
+    for steps in (3, 0):
+        case = case_by_id("tune/polar_fov/yawed35/fx600/noisy/2")
+        case.scenario["controller"]["fit_steps"] = steps
+        s = summary(run_closed_loop(scenario_from_dict(case.scenario)))
+        assert s["time_to_tolerance"] is not None and not s["false_convergence"] and s["target_visible"]
+        times[steps], surveys[steps] = s["time_to_tolerance"], s["law_frames"]["survey"]
+    survey_max_frames = PolarFovGains().survey_max * 30
+    assert surveys[3] < 0.75 * survey_max_frames < surveys[0]
+    assert times[3] < times[0] - 2.0
