@@ -583,3 +583,13 @@ def test_fitted_views_aim_the_last_leg_sooner_on_a_tilted_wall() -> None:
     survey_max_frames = PolarFovGains().survey_max * 30
     assert surveys[3] < 0.75 * survey_max_frames < surveys[0]
     assert times[3] < times[0] - 2.0
+
+
+@pytest.mark.parametrize("key, value", [("fit_steps", 21), ("fit_steps", -1), ("fit_noise_floor", 0.0)])
+def test_a_fit_setting_out_of_its_bounds_is_refused_naming_it(key: str, value: float) -> None:
+    from wmr_hil.errors import ConfigError
+
+    data = default_scenario_dict()
+    data["controller"] = {"law": "polar_fov", key: value}
+    with pytest.raises(ConfigError, match=rf"\[controller\] {key} must"):
+        scenario_from_dict(data)
