@@ -24,7 +24,7 @@ read that blocks: OpenCV's V4L2 read gives up after its select timeout, 10 s), s
 report it and carry on. The loss is logged once, a failed reopening when its reason is new, the
 return with the attempts and the outage's length. A V4L2 device unplugged (the kernel's vivid driver
 unbound, tests/drivers/test_v4l2_vivid.py in the VM) ends the read in progress with ENODEV: the
-grab thread saw it 51 ms after the unbind, no read blocked. The device must come back under the
+grab thread saw it 34-51 ms after the unbind (3 runs), no read blocked. The device must come back under the
 same node (``/dev/v4l/by-id/...``, udev's stable name, for a USB camera that may be renumbered). A
 video file is read in order, frame by frame (nothing dropped), paced at its own frame rate times
 ``rate`` ([grabber.opencv] ``replay_rate``; 0: as fast as asked), and raises EndOfStreamError at its end.
