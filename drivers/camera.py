@@ -49,6 +49,7 @@ import dataclasses
 import importlib
 import json
 import logging
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -118,8 +119,11 @@ class GrabberSettings:
     refine: str = "edges"  # markers: corner refinement (wmr_hil.vision.aruco)
     detect_every: int = 1  # full detection every n-th frame, KLT in between (1: detect every frame)
     outlier_px: float = 2.0  # reject points off the planar homography to the taught image by more (0: off)
+    preview_rate: float = 10.0  # Hz, at most, of frames on the preview key (the live view's), while watched
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.preview_rate) and 0 < self.preview_rate <= 1000):
+            raise ConfigError(f"[grabber] preview_rate must be within (0, 1000] Hz, got {self.preview_rate}")
         if self.backend not in BACKENDS:
             raise ConfigError(f"[grabber] backend {self.backend!r} is unknown; known: {sorted(BACKENDS)}")
         if self.target not in TARGET_KINDS:

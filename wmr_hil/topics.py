@@ -29,6 +29,12 @@ def image(robot: str, camera: str = "cam0") -> str:
     return f"{root(robot)}/camera/{_checked(camera, 'camera name')}/image"
 
 
+def preview(robot: str, camera: str = "cam0") -> str:
+    """ImageMsg frames at most [grabber] preview_rate a second, while somebody subscribes (a live view):
+    every frame is the recorder's (``image``), a few a second are a watcher's."""
+    return f"{root(robot)}/camera/{_checked(camera, 'camera name')}/preview"
+
+
 def cmd_vel(robot: str) -> str:
     """VelocityCommand from the servo to the motor driver."""
     return f"{root(robot)}/servo/cmd_vel"

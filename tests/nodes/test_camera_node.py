@@ -82,6 +82,38 @@ def test_camera_process_publishes_tracks_and_images_only_when_watched(zenoh_rout
         probe.close()
 
 
+def test_the_preview_carries_at_most_preview_rate_frames_by_capture_stamp(zenoh_router: ZenohSettings) -> None:
+    """A live view's frames (``topics.preview``) are thinned to [grabber] preview_rate by capture stamp,
+    each exactly one published frame; the recorder's key (``topics.image``) stays unwatched and empty."""
+    settings = GrabberSettings(fps=0.0, preview_rate=10.0)
+    camera = SimCamera.from_settings(settings, SimSettings(), SCENE)
+    probe = open_session(zenoh_router)
+    try:
+        with Node("camera", "t5", zenoh_router, handle_signals=False) as node, camera:
+            process = CameraProcess(node, camera, build_pipeline(settings, *taught_image(settings, SCENE)), settings)
+            previews: queue.Queue[ImageMsg] = queue.Queue()
+            probe.declare_subscriber(
+                topics.preview("t5", "cam0"), lambda s: previews.put(ImageMsg.decode(s.payload.to_bytes()))
+            )
+            assert _wait(lambda: process._preview_wanted.is_set())
+            shown: dict[int, PointTracks] = {}
+            for _ in range(60):  # the sim camera's stamps are its own 30 Hz clock (fps 0: as fast as asked)
+                msg = process.step()
+                shown[msg.seq] = msg
+            stamps = [msg.stamp_ns for msg in shown.values()]
+            span_s = (max(stamps) - min(stamps)) * 1e-9
+            assert _wait(lambda: previews.qsize() >= process.previews_sent)
+            got = [previews.get_nowait() for _ in range(previews.qsize())]
+            assert got and all(g.seq in shown and g.stamp_ns == shown[g.seq].stamp_ns for g in got)
+            assert len(got) == process.previews_sent <= 10.0 * span_s + 1
+            gaps = np.diff([g.stamp_ns for g in got]) * 1e-9
+            assert (gaps >= 0.05 - 1e-9).all()  # half a period of slack, never closer
+            assert process.images_sent == 0  # nobody records: every frame stays local
+            process.close()
+    finally:
+        probe.close()
+
+
 def test_camera_waits_for_a_tracks_subscriber(zenoh_router: ZenohSettings) -> None:
     settings = GrabberSettings(fps=0.0)
     camera = SimCamera.from_settings(settings, SimSettings(), SCENE)

@@ -120,6 +120,45 @@ def test_annotations_show_detected_and_taught_points_and_the_error_between_them(
     assert ends == [(11.5, 21.5), (10.5, 20.5), (31.5, 41.5), (30.5, 40.5)]
 
 
+class _Sink:
+    """A Foxglove channel stand-in: every logged message and its log time."""
+
+    def __init__(self) -> None:
+        self.logged: list[tuple[Any, int]] = []
+
+    def has_sinks(self) -> bool:
+        return True
+
+    def log(self, msg: Any, log_time: int) -> None:
+        self.logged.append((msg, log_time))
+
+
+class _Sample:
+    def __init__(self, payload: bytes) -> None:
+        self.payload = type("P", (), {"to_bytes": lambda _self: payload})()
+        self.key_expr = "wmr/wmr1/camera/cam0/x"
+
+
+def test_each_preview_frame_goes_out_with_its_own_frames_annotations() -> None:
+    """The camera thins its preview frames; the view annotates each with the tracks of that frame (its
+    seq and stamp), not of whichever frame its throttle picked."""
+    fox = type("Fox", (), {})()
+    fox.annotations, fox.image = _Sink(), _Sink()
+    taught = ((0, 1, 2), np.array([[100.0, 50.0], [120.0, 50.0], [120.0, 70.0]]))
+    live = view.LiveView(fox, view.ViewSettings(image_rate=100.0), (160, 120), taught, np.zeros((3, 3)), {}, Pose2D(0.0, 0.0, 0.0))
+    t0 = 1_700_000_000_000_000_000
+    stamp = {seq: t0 + seq * 33_000_000 for seq in range(1, 13)}
+    for seq in range(1, 13):  # 30 frames/s of tracks; every third one's image follows, as the camera sends them
+        uv = taught[1] + seq
+        live.on_tracks(_Sample(PointTracks(stamp[seq], seq, 0, (0, 1, 2), uv).encode()))
+        if seq % 3 == 0:
+            live.on_image(_Sample(ImageMsg(stamp[seq], seq, 0, 160, 120, bytes(160 * 120)).encode()))
+    images = [t for _msg, t in fox.image.logged]
+    annotated = [t for _msg, t in fox.annotations.logged]
+    flowing = [stamp[seq] for seq in (6, 9, 12)]  # from the first image on, each image carries its own frame's
+    assert images[-3:] == flowing and annotated[-3:] == flowing
+
+
 def test_settings_refuse_a_host_beyond_loopback_unless_allowed() -> None:
     with pytest.raises(ConfigError, match=r"\[view\] host"):
         view.ViewSettings(host="0.0.0.0")
@@ -245,7 +284,8 @@ async def _collect(port: int, want: set[str], deadline: float) -> tuple[str, dic
 
 class _Robot:
     """Synthetic messages on every topic the view reads, as the stack would send them (20 Hz),
-    images only while somebody subscribes to them (as the camera does), and a camera that comes and goes."""
+    preview images only while somebody subscribes to them (as the camera does), and a camera that comes
+    and goes."""
 
     def __init__(self, settings: ZenohSettings) -> None:
         self.settings = settings
@@ -255,7 +295,7 @@ class _Robot:
 
     def run(self) -> None:
         with open_session(self.settings) as s:
-            image_pub = s.declare_publisher(topics.image(ROBOT))
+            image_pub = s.declare_publisher(topics.preview(ROBOT))
             seq, token = 0, None
             while not self.stop.wait(0.05):
                 seq += 1
@@ -342,7 +382,7 @@ def test_the_view_serves_every_channel_to_a_foxglove_client(tmp_path: Path, zeno
     # the view puts nothing on the robot's topics but its own health: it is never in the control path
     ours = {
         topics.tracks(ROBOT),
-        topics.image(ROBOT),
+        topics.preview(ROBOT),
         topics.servo_state(ROBOT),
         topics.cmd_vel(ROBOT),
         topics.odometry(ROBOT),

@@ -14,7 +14,10 @@ device unplugged) is logged once ("camera failing", and "camera back after" when
 in Health ``silent`` (episodes) and reported at ERROR level while its backend reconnects; no tracks
 go out meanwhile, and the first frame back is a full detection (nothing followed from before). A
 source at its end (a video file, a recording) stops the process. The mono8 frame itself goes out as ImageMsg
-on ``topics.image`` only while somebody subscribes (a matching listener), so it costs nothing else.
+on ``topics.image`` only while somebody subscribes (a matching listener: a recorder, which wants every
+frame), and on ``topics.preview`` at most [grabber] ``preview_rate`` a second while somebody subscribes
+there (a live view, which shows ten a second: a 300 kB frame put at the camera's rate cost the watched
+view 1.29x frame -> CAN), so neither costs anything unwatched.
 With the ``sim`` backend the camera renders at the simulated base's TruePose (``topics.true_pose``),
 the newest one winning, and at [start] until the first arrives.
 
@@ -216,6 +219,14 @@ class CameraProcess:
             self._image_wanted.set()
         self._listener = self._image.declare_matching_listener(self._on_matching)
         self.images_sent = 0
+        self._preview = node.publisher(topics.preview(robot, settings.camera))
+        self._preview_wanted = threading.Event()
+        if self._preview.matching_status.matching:
+            self._preview_wanted.set()
+        self._preview_listener = self._preview.declare_matching_listener(self._on_preview_matching)
+        self._preview_period_ns = int(1e9 / settings.preview_rate)
+        self._preview_due_ns = 0  # capture stamp from which the next preview frame may go
+        self.previews_sent = 0
         self.detect_seconds = 0.0  # time spent in the pipeline, for the frame-rate figures
         self.last_step = time.monotonic()  # when a grab last began: a loop stuck in one shows here
         if camera.follows_pose:
@@ -239,6 +250,14 @@ class CameraProcess:
         else:
             self._image_wanted.clear()
             log.info("no image subscriber: frames stay local")
+
+    def _on_preview_matching(self, status: zenoh.MatchingStatus) -> None:
+        if status.matching:
+            self._preview_wanted.set()
+            log.info("preview subscriber present: publishing %g frames/s", self.settings.preview_rate)
+        else:
+            self._preview_wanted.clear()
+            log.info("no preview subscriber")
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         msg = self.rejects.decode(TruePose, sample.payload.to_bytes(), str(sample.key_expr))
@@ -276,14 +295,24 @@ class CameraProcess:
             self.latency_log.write(f"{msg.stamp_ns},{frame.grabbed_ns},{handed_ns or time.time_ns()}\n")
         self.node.counters.sent += 1
         self.node.counters.dropped = self.camera.dropped
-        if self._image_wanted.is_set():
+        preview = self._preview_wanted.is_set() and msg.stamp_ns >= self._preview_due_ns
+        if self._image_wanted.is_set() or preview:
             h, w = frame.image.shape
-            image = ImageMsg(msg.stamp_ns, msg.seq, self.settings.camera_id, w, h, frame.image.tobytes())
-            self._image.put(image.encode())
-            self.images_sent += 1
+            payload = ImageMsg(msg.stamp_ns, msg.seq, self.settings.camera_id, w, h, frame.image.tobytes()).encode()
+            if self._image_wanted.is_set():
+                self._image.put(payload)
+                self.images_sent += 1
+            if preview:
+                self._preview.put(payload)
+                self.previews_sent += 1
+                # By capture stamp, so a replayed or faster-than-real-time source is thinned alike; half
+                # a period of slack keeps a jittered 30 Hz source at 10 a second, not 7.5.
+                period = self._preview_period_ns
+                self._preview_due_ns = max(self._preview_due_ns + period, msg.stamp_ns + period // 2)
 
     def close(self) -> None:
         self._listener.undeclare()
+        self._preview_listener.undeclare()
 
 
 def _marker_ids(text: str) -> tuple[int, ...]:

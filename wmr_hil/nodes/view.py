@@ -8,13 +8,15 @@ It subscribes over Zenoh to the robot's topics and serves them with foxglove-sdk
 Foxglove and import the layout (``docs/view.md``). Channels (``CHANNELS``):
 
 - ``/camera/image`` (``foxglove.RawImage``, mono8): the camera's frames, at most ``image_rate`` Hz.
-  The camera publishes images only while somebody subscribes (``wmr_hil.nodes.camera``), so the view
-  subscribes to them only while a Foxglove client watches this channel: a view nobody looks at costs
-  the camera nothing. With ``image = false`` (``--no-image``), or while no frame comes, a black canvas
+  The view takes them from the camera's preview key (``topics.preview``), which the camera fills at
+  most [grabber] ``preview_rate`` times a second and only while somebody subscribes
+  (``wmr_hil.nodes.camera``), and subscribes only while a Foxglove client watches this channel: a
+  view nobody looks at costs the camera nothing, a watched one ten frames a second, not every frame. With ``image = false`` (``--no-image``), or while no frame comes, a black canvas
   of the [camera] size stands in for it, so the annotations still have an image to sit on.
 - ``/camera/annotations`` (``foxglove.ImageAnnotations``): the detected points (green, with their ids),
   the taught points (magenta, from the teach file or [target] seen from F*) and the image error
-  between each pair (yellow), stamped with the frame's capture stamp like its image.
+  between each pair (yellow), stamped with the frame's capture stamp like its image: each image's
+  annotations are its own frame's tracks.
 - ``/tf`` (``foxglove.FrameTransform``): ``fstar`` (the goal camera frame F*, paper axes: X forward,
   Y left, Z up) to ``robot_estimate`` (from the servo's e_t/x_i* and theta), ``robot_odometry`` (the
   driver's dead reckoning from [start]) and, in simulation, ``robot_true`` (the simulated base's).
@@ -61,7 +63,7 @@ from numpy.typing import NDArray
 
 from wmr_hil import sdnotify, topics
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, section
-from wmr_hil.errors import ConfigError
+from wmr_hil.errors import ConfigError, MessageError
 from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import (
     Health,
@@ -88,6 +90,9 @@ WORLD = "fstar"
 LAYOUT_FILE = "foxglove-layout.json"
 #: s without a camera frame after which the black canvas stands in for it.
 IMAGE_STALE_S = 1.0
+#: Tracks kept for the preview frames' annotations: a frame's tracks go out before its image, and at
+#: the composed layout's ~1000 frames/s a 300 kB image crosses in a few ms.
+RECENT_TRACKS = 32
 #: A pose joins a path only this far (m) or turned this much (rad) from the last one kept.
 PATH_STEP_M = 0.002
 PATH_STEP_RAD = 0.005
@@ -668,8 +673,10 @@ class LiveView:
         self._lock = threading.Lock()
         self._canvas = bytes(camera_size[0] * camera_size[1])
         self._canvas_size = camera_size
-        self._annotations = Throttle(settings.image_rate)
-        self._wanted_seq: int | None = None  # the frame whose image goes out with its annotations
+        self._annotations = Throttle(settings.image_rate)  # on the canvas, while no frame comes
+        self._images = Throttle(settings.image_rate)
+        #: the newest tracks payloads, undecoded: a preview frame's annotations are its own frame's
+        self._recent_tracks: collections.deque[bytes] = collections.deque(maxlen=RECENT_TRACKS)
         self._last_image = -math.inf
         self._pose_throttles = {frame: Throttle(settings.pose_rate) for frame in BODIES}
         self._path_throttle = Throttle(settings.path_rate)
@@ -686,32 +693,53 @@ class LiveView:
     # Zenoh callbacks
 
     def on_tracks(self, sample: zenoh.Sample) -> None:
-        """A frame's points, image_rate of them a second (the others are not decoded): its annotations,
-        and its image (the camera's, which follows, or the canvas), for the clients that watch them."""
+        """A frame's points. While the camera's preview frames flow, each goes out with its own frame's
+        annotations (``on_image``), so the recent tracks are kept undecoded; otherwise image_rate of
+        them a second (the others are not decoded) go out as annotations on the canvas."""
+        images_flow = self.settings.image and time.monotonic() - self._last_image <= IMAGE_STALE_S
+        if images_flow:
+            self._recent_tracks.append(sample.payload.to_bytes())
+            self.received += 1
+            return
         if not self._annotations.ready(time.monotonic()):
             self.received += 1
             return
         msg: PointTracks | None = self._decode(PointTracks, sample)
         if msg is None:
             return
-        if self.fox.annotations.has_sinks():
-            annotations = image_annotations(msg.stamp_ns, msg.ids, msg.uv, self.taught)
-            self.fox.annotations.log(annotations, log_time=msg.stamp_ns)
-        stale = time.monotonic() - self._last_image > IMAGE_STALE_S
-        if self.settings.image and not stale:
-            self._wanted_seq = msg.seq  # its image follows: sent with the same stamp
-        elif self.fox.image.has_sinks():
+        self._log_annotations(msg)
+        if self.fox.image.has_sinks():
             self._log_image(msg.stamp_ns, *self._canvas_size, self._canvas)
 
     def on_image(self, sample: zenoh.Sample) -> None:
+        """A preview frame (the camera thins them to [grabber] preview_rate), image_rate of them a
+        second: the image and its own frame's annotations, with the same stamp."""
         msg: ImageMsg | None = self._decode(ImageMsg, sample)
         if msg is None:
             return
-        first = self._last_image == -math.inf
         self._last_image = time.monotonic()
-        if msg.seq == self._wanted_seq or first:
-            self._wanted_seq = None
-            self._log_image(msg.stamp_ns, msg.width, msg.height, msg.pixels)
+        if not self._images.ready(msg.stamp_ns * 1e-9):  # by capture stamp, as the camera thins them
+            return
+        self._log_image(msg.stamp_ns, msg.width, msg.height, msg.pixels)
+        tracks = self._tracks_of(msg.seq)
+        if tracks is not None:
+            self._log_annotations(tracks)
+
+    def _tracks_of(self, seq: int) -> PointTracks | None:
+        """The kept tracks of frame ``seq`` (the camera puts a frame's tracks before its image)."""
+        for payload in reversed(list(self._recent_tracks)):
+            try:
+                tracks = PointTracks.decode(payload)
+            except MessageError:
+                continue  # a malformed payload annotates nothing; the camera's own Health counts its sends
+            if tracks.seq == seq:
+                return tracks
+        return None
+
+    def _log_annotations(self, msg: PointTracks) -> None:
+        if self.fox.annotations.has_sinks():
+            annotations = image_annotations(msg.stamp_ns, msg.ids, msg.uv, self.taught)
+            self.fox.annotations.log(annotations, log_time=msg.stamp_ns)
 
     def _log_image(self, stamp_ns: int, width: int, height: int, pixels: bytes) -> None:
         from foxglove.messages import RawImage
@@ -933,7 +961,7 @@ def build_view(
     """The view's Zenoh subscriptions on ``node``'s session, feeding ``fox``."""
     robot = node.robot
     view = LiveView(fox, settings, *inputs)
-    images = ImageSubscription(node, topics.image(robot, camera), view.on_image, fox.image_watched, settings.image)
+    images = ImageSubscription(node, topics.preview(robot, camera), view.on_image, fox.image_watched, settings.image)
     node.subscribe(topics.tracks(robot, camera), view.on_tracks)
     node.subscribe(topics.servo_state(robot), view.on_servo_state)
     node.subscribe(topics.cmd_vel(robot), view.on_command)
