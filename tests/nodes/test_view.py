@@ -145,7 +145,8 @@ def test_each_preview_frame_goes_out_with_its_own_frames_annotations() -> None:
     fox = type("Fox", (), {})()
     fox.annotations, fox.image = _Sink(), _Sink()
     taught = ((0, 1, 2), np.array([[100.0, 50.0], [120.0, 50.0], [120.0, 70.0]]))
-    live = view.LiveView(fox, view.ViewSettings(image_rate=100.0), (160, 120), taught, np.zeros((3, 3)), {}, Pose2D(0.0, 0.0, 0.0))
+    settings = view.ViewSettings(image_rate=100.0)
+    live = view.LiveView(fox, settings, (160, 120), taught, np.zeros((3, 3)), {}, Pose2D(0.0, 0.0, 0.0))
     t0 = 1_700_000_000_000_000_000
     stamp = {seq: t0 + seq * 33_000_000 for seq in range(1, 13)}
     for seq in range(1, 13):  # 30 frames/s of tracks; every third one's image follows, as the camera sends them

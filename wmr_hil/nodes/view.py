@@ -11,8 +11,9 @@ Foxglove and import the layout (``docs/view.md``). Channels (``CHANNELS``):
   The view takes them from the camera's preview key (``topics.preview``), which the camera fills at
   most [grabber] ``preview_rate`` times a second and only while somebody subscribes
   (``wmr_hil.nodes.camera``), and subscribes only while a Foxglove client watches this channel: a
-  view nobody looks at costs the camera nothing, a watched one ten frames a second, not every frame. With ``image = false`` (``--no-image``), or while no frame comes, a black canvas
-  of the [camera] size stands in for it, so the annotations still have an image to sit on.
+  view nobody looks at costs the camera nothing, a watched one ten frames a second, not every frame.
+  With ``image = false`` (``--no-image``), or while no frame comes, a black canvas of the [camera]
+  size stands in for it, so the annotations still have an image to sit on.
 - ``/camera/annotations`` (``foxglove.ImageAnnotations``): the detected points (green, with their ids),
   the taught points (magenta, from the teach file or [target] seen from F*) and the image error
   between each pair (yellow), stamped with the frame's capture stamp like its image: each image's
