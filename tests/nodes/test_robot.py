@@ -130,3 +130,23 @@ def test_a_hung_camera_stops_the_wheels_and_a_failed_one_the_process(tmp_path: P
     # the driver's watchdog, not the camera's silence, stopped them: frames kept coming, zero
     assert sum(1 for _, a, b in hung if a == 0.0 and b == 0.0) >= 5
     assert seen["after"][-1][1:] == (0.0, 0.0)
+
+
+def test_a_replayed_recording_lost_mid_play_stops_the_frame_thread_with_one_line(monkeypatch, caplog) -> None:
+    """SourceLostError (a recording cut short or its medium gone) ends the composed robot's frame thread
+    with its one line, no traceback, and the process stopping (exit 1 from ``frame_thread.error``)."""
+    from wmr_hil.drivers.camera import SourceLostError
+
+    def lost(*_args, **_kwargs) -> None:
+        raise SourceLostError("run.mcap: cut short after frame 41")
+
+    monkeypatch.setattr(robot.camera, "run", lost)
+    node = type("N", (), {"stopping": threading.Event()})()
+    process = type("P", (), {"camera": None, "last_step": time.monotonic()})()
+    frames = robot.FrameThread(node, process, type("S", (), {"take": None})())  # type: ignore[arg-type]
+    with caplog.at_level("ERROR", logger="wmr_hil.robot"):
+        frames.thread.start()
+        frames.thread.join(5)
+    assert isinstance(frames.error, SourceLostError) and node.stopping.is_set()
+    assert "cut short after frame 41" in caplog.text and "Traceback" not in caplog.text
+    assert all(r.exc_info is None for r in caplog.records)

@@ -48,7 +48,7 @@ from wmr_hil import sdnotify, topics
 from wmr_hil.command_gate import IN_PROCESS, TELEOP_ROLE, CommandGate, RoleWatcher, sample_sender
 from wmr_hil.config import RobotSettings, load_toml, section
 from wmr_hil.drivers.base_driver import BaseSettings, base_config, driver_from_settings
-from wmr_hil.drivers.camera import Camera, GrabberSettings, camera_from_config, grabber_settings
+from wmr_hil.drivers.camera import Camera, GrabberSettings, SourceLostError, camera_from_config, grabber_settings
 from wmr_hil.kinematics.odometry import OdometryTrack
 from wmr_hil.messages import HealthLevel, VelocityCommand
 from wmr_hil.nodes import base, camera, servo
@@ -94,6 +94,9 @@ class FrameThread:
     def _run(self) -> None:
         try:
             camera.run(self.node, self.process.camera, self.process, 0, on_tracks=self.servo.take, systemd=False)
+        except SourceLostError as err:  # a replayed recording cut short or its medium gone: one line, exit 1
+            self.error = err
+            log.error("%s: stopping", err)
         except BaseException as err:  # the process must stop (and the wheels with it), never run on half
             self.error = err
             log.exception("the frame thread failed: stopping")
