@@ -372,6 +372,27 @@ def test_a_version_1_health_still_decodes_with_the_new_counters_zero() -> None:
         Health.decode(bytes([5, 3]) + h.encode()[2:])
 
 
+def test_a_version_1_servo_state_still_decodes_saying_nothing_of_odometry_or_tilt() -> None:
+    """Recordings made before version 2 hold version 1 ServoState: the same fields up to disagreement."""
+    from wmr_hil.messages import LevelCode, OdometryCode
+
+    body = (10, 2, 9, 1, 1, True, 4, 0, 1.5, 0.01, 0.02, 0.03, 1.0, 0.0, 0.0, 0.5, 0.4, 0.0)
+    v1 = struct.pack("<BBqQqBB?HHdddddddddd", 4, 1, *body)
+    state = ServoState.decode(v1)
+    assert (state.seq, state.t, state.e_tx) == (2, 1.5, 0.02)
+    assert (state.odometry, state.level) == (OdometryCode.UNKNOWN, LevelCode.OFF)
+    assert ServoState.decode(state.encode()) == state  # written again as version 2
+    with pytest.raises(MessageError):
+        ServoState.decode(v1[:-1])
+    measured = state.__class__(*body, OdometryCode.MEASURED, 0.01, 0.002, 0.033, 1e-4, 2e-5,
+                               LevelCode.RESOLVED, 0.01, -0.002, 1e-4, 0.0)  # fmt: skip
+    assert ServoState.decode(measured.encode()) == measured
+    wire = measured.encode()
+    k = len(wire) - (5 * 8 + 1 + 4 * 8) - 1  # the odometry code: before 5 doubles, the level code, 4 doubles
+    with pytest.raises(MessageError, match="OdometryCode"):
+        ServoState.decode(wire[:k] + bytes([7]) + wire[k + 1 :])
+
+
 def test_a_value_beyond_its_field_is_a_message_error_not_struct_error() -> None:
     with pytest.raises(MessageError, match="wire range"):
         VelocityCommand(1, 2**64, 0.0, 0.0, 1, 1).encode()

@@ -321,13 +321,36 @@ class NormalSourceCode(IntEnum):
     BEST_FIT = 4
 
 
+class OdometryCode(IntEnum):
+    """What a ServoState says of the base's motion the law got with its frame (version 2)."""
+
+    UNKNOWN = 0  # a version 1 state: not said
+    NONE = 1  # none (the first frame, odometry missing or stale): the law predicted with its twist
+    MEASURED = 2  # ds, dtheta, dt and their stds: the driver's odometry between two answered frames
+
+
+class LevelCode(IntEnum):
+    """The servo's online estimate of the camera's residual tilt (version 2; docs/mount.md)."""
+
+    OFF = 0  # no estimate ([servo] level_estimate off, or a version 1 state)
+    UNRESOLVED = 1  # estimating: no n* of the views is held, pitch/roll the correction in use (0: none)
+    RESOLVED = 2  # resolved: pitch/roll the correction the points are levelled by
+
+
 @dataclass(frozen=True)
 class ServoState(FixedMessage):
-    """What the servo measured and decided for one frame. Without an estimate the values are 0."""
+    """What the servo measured and decided for one frame. Without an estimate the values are 0.
+
+    Version 2 added the base's motion the law got with the frame (``odometry``: an OdometryCode, and
+    the increment), so ``replay --check`` hands the replayed law exactly what the live one had, and the
+    online tilt estimate (``level``: a LevelCode; pitch, roll and their stds in rad, a std 0: not
+    estimated). A version 1 payload still decodes, with ``odometry`` UNKNOWN and ``level`` OFF."""
 
     KIND: ClassVar[MessageType] = MessageType.SERVO_STATE
-    VERSION: ClassVar[int] = 1
-    BODY: ClassVar[struct.Struct] = struct.Struct("<qQqBB?HHdddddddddd")
+    VERSION: ClassVar[int] = 2
+    BODY: ClassVar[struct.Struct] = struct.Struct("<qQqBB?HHddddddddddBdddddBdddd")
+    #: the body of version 1: the same fields up to ``disagreement``
+    BODY_V1: ClassVar[struct.Struct] = struct.Struct("<qQqBB?HHdddddddddd")
 
     stamp_ns: int
     seq: int
@@ -347,6 +370,17 @@ class ServoState(FixedMessage):
     depth_ratio: float  # eq. (28)
     depth_ratio_eq15: float  # eq. (15), 0 when O_i is at camera height
     disagreement: float
+    odometry: int = OdometryCode.UNKNOWN
+    ds: float = 0.0  # m
+    dtheta: float = 0.0  # rad
+    dt: float = 0.0  # s
+    ds_std: float = 0.0
+    dtheta_std: float = 0.0
+    level: int = LevelCode.OFF
+    pitch: float = 0.0  # rad, > 0 down
+    roll: float = 0.0  # rad
+    pitch_std: float = 0.0  # 0: not estimated (level OFF, or a roll the teach held)
+    roll_std: float = 0.0
 
     def check(self) -> None:
         _check_finite(
@@ -364,6 +398,15 @@ class ServoState(FixedMessage):
                     "depth_ratio",
                     "depth_ratio_eq15",
                     "disagreement",
+                    "ds",
+                    "dtheta",
+                    "dt",
+                    "ds_std",
+                    "dtheta_std",
+                    "pitch",
+                    "roll",
+                    "pitch_std",
+                    "roll_std",
                 )
             },
         )
@@ -371,7 +414,24 @@ class ServoState(FixedMessage):
             raise MessageError(f"ServoState: mode {self.mode} is not a ServoModeCode")
         if self.normal_source not in NormalSourceCode._value2member_map_:
             raise MessageError(f"ServoState: normal_source {self.normal_source} is not a NormalSourceCode")
+        if self.odometry not in OdometryCode._value2member_map_:
+            raise MessageError(f"ServoState: odometry {self.odometry} is not an OdometryCode")
+        if self.level not in LevelCode._value2member_map_:
+            raise MessageError(f"ServoState: level {self.level} is not a LevelCode")
         _check_stamp("ServoState", stamp_ns=self.stamp_ns, frame_stamp_ns=self.frame_stamp_ns)
+
+    @classmethod
+    def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
+        """Version 2, or version 1 (odometry UNKNOWN, level OFF)."""
+        if len(payload) >= _HEADER.size and _HEADER.unpack_from(payload) == (cls.KIND, 1):
+            _check_size(payload, _HEADER.size + cls.BODY_V1.size, cls.__name__)
+            try:
+                msg = cls(*cls.BODY_V1.unpack_from(payload, _HEADER.size))
+            except (ValueError, TypeError) as err:
+                raise MessageError(f"{cls.__name__}: {err}") from err
+            msg.check()
+            return msg
+        return super().decode(payload)
 
 
 class HealthLevel(IntEnum):

@@ -300,3 +300,20 @@ def test_a_recording_begun_mid_task_or_missing_images_still_checks(recorded_demo
         print(f"\n{path.name}: {result.summary()}")
         assert result.passed and result.frames_unrecorded == 0
     assert check_recording(sparse, data, teach).images_missing > 50
+
+
+def test_a_polar_fov_run_replays_its_commands_exactly(tmp_path) -> None:
+    """polar_fov fuses the driver's odometry: the replayed law gets the motion the live one got, as its
+    version 2 ServoState says (before, it got none, and the commands replayed up to 0.16 m/s and 0.75
+    rad/s off; from the recorded odometry alone, 0.011 m/s and 0.13 rad/s: samples cross in flight)."""
+    from wmr_hil.messages import OdometryCode, ServoState
+
+    run_dir = tmp_path / "run"
+    proc = _cli("demo", "--scenario", "polar_fov", "--run-dir", str(run_dir), "--timeout", "30", "--record")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    states = [m for key, _t, m in iter_raw(run_dir / "run.mcap") if isinstance(m, ServoState)]
+    measured = sum(s.odometry == OdometryCode.MEASURED for s in states)
+    assert measured > 0.9 * len(states), f"{measured} of {len(states)} states say the law got odometry"
+    check = _cli("replay", str(run_dir / "run.mcap"), "--check", "--cmd-tol", str(CMD_TOL))
+    assert check.returncode == 0, check.stdout + check.stderr[-2000:]
+    assert "PASS" in check.stdout

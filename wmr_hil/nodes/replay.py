@@ -15,11 +15,12 @@ whose image was not recorded gets its recorded tracks: a recorder that could not
 images costs nothing but those frames' track comparison). A recording that begins in the middle of a
 task (the recorder was started after the servo) resumes the law's clock where the recorded ServoState
 says it was (its ``t``), since eq. (27) depends on it. The law gets the base's motion between two
-answered frames from the recorded odometry (``RecordedOdometry``: the samples the recorder received
-before that frame's command, which the live servo had when it answered); a sample that crossed the
-command in flight makes the two differ from that frame on, and the check says so. Frames the servo answered whose image and tracks
-were both lost are counted (``frames_unrecorded``) and skipped: a law that remembers past frames may
-then differ. Reported: per frame, the largest pixel
+answered frames as the live law got it: the recorded ServoState says it (version 2). Recordings of
+version 1 states take it from the recorded odometry (``RecordedOdometry``: the samples the recorder
+received before that frame's command, which the live servo had when it answered); a sample that
+crossed the command in flight makes the two differ from that frame on, and the check says so.
+Frames the servo answered whose image and tracks were both lost are counted (``frames_unrecorded``)
+and skipped: a law that remembers past frames may then differ. Reported: per frame, the largest pixel
 difference between recomputed and recorded tracks over the ids both have, and frames whose id sets
 differ; per command, |v_c - v_c,rec| and |w_c - w_c,rec|; max and median of each. Beyond
 ``--px-tol`` pixels, ``--cmd-tol`` (m/s, rad/s) or with any id mismatch the exit status is 1.
@@ -56,10 +57,10 @@ from wmr_hil.geometry.camera import Intrinsics
 from wmr_hil.geometry.mount import PAPER_MOUNT, Mount
 from wmr_hil.kinematics.odometry import OdometryIncrement, OdometrySample, OdometryTrack
 from wmr_hil.kinematics.unicycle import Pose2D
-from wmr_hil.messages import ImageMsg, Odometry, PointTracks, ServoState, VelocityCommand
+from wmr_hil.messages import ImageMsg, Odometry, OdometryCode, PointTracks, ServoState, VelocityCommand
 from wmr_hil.nodes.camera import build_pipeline, scene_from_config, taught_image, tracks_message
 from wmr_hil.nodes.process import DefaultsFormatter, exits_with
-from wmr_hil.nodes.servo import build_servo, servo_points
+from wmr_hil.nodes.servo import build_servo, odometry_from_state, servo_points
 from wmr_hil.recording.mcap_writer import check_recording_file, iter_raw, iter_recorded, read_attachments
 
 log = logging.getLogger("wmr_hil.replay")
@@ -216,7 +217,11 @@ def check_recording(
     base_motion = RecordedOdometry(odometry)
 
     def feed(msg: PointTracks) -> None:
-        increment = base_motion.increment(msg.stamp_ns, command_received.get(msg.seq))
+        state = states.get(msg.stamp_ns)
+        if state is not None and state.odometry != OdometryCode.UNKNOWN:
+            increment = odometry_from_state(state)  # what the live law got, as its state says
+        else:  # a recording of version 1 states: the odometry as the live servo had it, nearly
+            increment = base_motion.increment(msg.stamp_ns, command_received.get(msg.seq))
         out = servo_step(servo, setup.intrinsics, msg, setup.mount, increment, setup.level)
         rec = commands.get(msg.seq)
         if rec is not None:

@@ -50,7 +50,7 @@ from wmr_hil import sdnotify, topics
 from wmr_hil.command_gate import IDLE_MARK, MAX_AHEAD_NS, ServoRole
 from wmr_hil.config import RobotSettings, intrinsics_from_config, load_toml, mount_from_config, section
 from wmr_hil.control.mounted_law import mounted_servo
-from wmr_hil.control.online_level import LevelSettings, OnlineLevel
+from wmr_hil.control.online_level import LevelEstimate, LevelSettings, OnlineLevel
 from wmr_hil.control.settings import ActuatorModel, servo_config_from_table
 from wmr_hil.control.visual_servo import ServoMode, ServoOutput, VisualServo
 from wmr_hil.errors import ConfigError
@@ -61,8 +61,10 @@ from wmr_hil.kinematics.unicycle import Pose2D
 from wmr_hil.messages import (
     U64_MAX,
     HealthLevel,
+    LevelCode,
     NormalSourceCode,
     Odometry,
+    OdometryCode,
     PointTracks,
     RejectCounter,
     ServoModeCode,
@@ -174,8 +176,16 @@ _MEASURED_MODES = (
 )  # fmt: skip
 
 
-def state_message(out: ServoOutput, seq: int, frame_stamp_ns: int) -> ServoState:
-    """The ServoState for one servo output (zeros where nothing was measured)."""
+def state_message(
+    out: ServoOutput,
+    seq: int,
+    frame_stamp_ns: int,
+    odometry: OdometryIncrement | None = None,
+    level: LevelEstimate | None = None,
+) -> ServoState:
+    """The ServoState for one servo output (zeros where nothing was measured), with the base's motion
+    the law got with the frame (``odometry``: None, it got none) and the online tilt estimate (``level``:
+    None, there is none)."""
     has = out.mode in _MEASURED_MODES and not math.isnan(out.theta)
 
     def val(x: float) -> float:
@@ -200,7 +210,48 @@ def state_message(out: ServoOutput, seq: int, frame_stamp_ns: int) -> ServoState
         depth_ratio=val(out.depth_ratio),
         depth_ratio_eq15=val(out.depth_ratio_eq15),
         disagreement=val(out.disagreement),
+        **_odometry_fields(odometry),
+        **_level_fields(level),
     )
+
+
+def _odometry_fields(odometry: OdometryIncrement | None) -> dict[str, Any]:
+    if odometry is None:
+        return {"odometry": OdometryCode.NONE}
+    return {
+        "odometry": OdometryCode.MEASURED,
+        "ds": odometry.ds,
+        "dtheta": odometry.dtheta,
+        "dt": odometry.dt,
+        "ds_std": odometry.ds_std,
+        "dtheta_std": odometry.dtheta_std,
+    }
+
+
+def _level_fields(level: LevelEstimate | None) -> dict[str, Any]:
+    if level is None:
+        return {}
+
+    def std(x: float) -> float:
+        return 0.0 if math.isnan(x) else float(x)  # 0 on the wire: not estimated
+
+    return {
+        "level": LevelCode.RESOLVED if level.resolved else LevelCode.UNRESOLVED,
+        "pitch": float(level.pitch),
+        "roll": float(level.roll),
+        "pitch_std": std(level.pitch_std),
+        "roll_std": std(level.roll_std),
+    }
+
+
+def odometry_from_state(state: ServoState) -> OdometryIncrement | None:
+    """The base's motion a version 2 state says its law got (None: it got none); ValueError for a
+    version 1 state, which does not say."""
+    if state.odometry == OdometryCode.UNKNOWN:
+        raise ValueError("a version 1 ServoState does not say what odometry the law got")
+    if state.odometry == OdometryCode.NONE:
+        return None
+    return OdometryIncrement(state.ds, state.dtheta, state.dt, state.ds_std, state.dtheta_std)
 
 
 class ServoProcess:
@@ -363,7 +414,8 @@ class ServoProcess:
 
     def handle(self, msg: PointTracks) -> ServoOutput:
         ids, m = servo_points(self.servo, self.level, msg, self.intrinsics, self.mount)
-        out = self.servo.update(ids, m, msg.stamp_ns * 1e-9, self.odometry_increment(msg.stamp_ns))
+        odometry = self.odometry_increment(msg.stamp_ns)
+        out = self.servo.update(ids, m, msg.stamp_ns * 1e-9, odometry)
         self._seq = (self._seq + 1) & U64_MAX  # wraps after 2**64 commands (never, at any frame rate)
         cmd = VelocityCommand(time.time_ns(), self._seq, out.v_c, out.w_c, msg.stamp_ns, msg.seq)
         self.last_output = out  # before on_command: a driver in this process reads the mode (idle or not) here
@@ -372,7 +424,8 @@ class ServoProcess:
         idle = IDLE_MARK if out.mode in IDLE_MODES else None  # teleop may drive while the servo is idle
         self._cmd.put(cmd.encode(), source_info=self._role.source_info(self._seq), attachment=idle)
         self._published_ns = time.time_ns()
-        self._state.put(state_message(out, self._seq, msg.stamp_ns).encode())
+        level = self.level.estimate() if self.level is not None else None
+        self._state.put(state_message(out, self._seq, msg.stamp_ns, odometry, level).encode())
         self.node.counters.sent += 1
         if out.mode is not self._last_mode:
             log.info("mode %s%s", out.mode.value, f": {out.reason}" if out.reason else "")

@@ -70,8 +70,10 @@ from wmr_hil.messages import (
     Health,
     HealthLevel,
     ImageMsg,
+    LevelCode,
     NormalSourceCode,
     Odometry,
+    OdometryCode,
     PointTracks,
     RejectCounter,
     ServoModeCode,
@@ -207,6 +209,12 @@ def servo_state_json(state: ServoState) -> dict[str, Any]:
         "depth_ratio_eq15": state.depth_ratio_eq15,
         "disagreement": state.disagreement,
         "frame_to_state_ms": (state.stamp_ns - state.frame_stamp_ns) / 1e6,
+        "odometry": OdometryCode(state.odometry).name,
+        "level": LevelCode(state.level).name,  # the online tilt estimate (docs/mount.md)
+        "level_pitch_deg": math.degrees(state.pitch),
+        "level_roll_deg": math.degrees(state.roll),
+        "level_pitch_std_deg": math.degrees(state.pitch_std),
+        "level_roll_std_deg": math.degrees(state.roll_std),
     }
 
 
@@ -241,6 +249,12 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
         depth_ratio_eq15="number",
         disagreement="number",
         frame_to_state_ms="number",
+        odometry="string",
+        level="string",
+        level_pitch_deg="number",
+        level_roll_deg="number",
+        level_pitch_std_deg="number",
+        level_roll_std_deg="number",
     ),
     "cmd_vel": _object_schema(
         "wmr_hil.VelocityCommand",
