@@ -8,6 +8,8 @@ import sys
 import threading
 import time
 
+from wmr_hil import topics
+from wmr_hil.messages import Health
 from wmr_hil.runtime import Node
 from wmr_hil.transport import ZenohSettings, open_session
 
@@ -165,6 +167,13 @@ def test_a_lost_router_is_logged_once_and_its_return_once(caplog) -> None:
         router = open_session(client.as_router())
         until(node.check_router, "the router's return was never seen")
         assert not node.router_lost
+        # the episode is counted in Health's silent once the process can publish again (issue 17 item 7)
+        got: list[Health] = []
+        with open_session(client) as probe:
+            key = topics.health("t9", "rt")
+            probe.declare_subscriber(key, lambda s: got.append(Health.decode(s.payload.to_bytes())))
+            until(lambda: (node.publish_health(), bool(got))[1], "no health after the router came back")
+        assert got[-1].silent == 1
     router.close()
     lines = [r.getMessage() for r in caplog.records if r.name == "wmr_hil.rt"]
     assert sum("lost the Zenoh router" in line for line in lines) == 2  # its start and its end, once each

@@ -456,8 +456,9 @@ class Health(FixedMessage):
     (messages refused for their sender alone: the driver's commands from a session that does not hold
     the servo role, or with none holding it, part of ``rejected``, and the CAN frames on the Zenoh
     medium from a sender that does not own their identifier), ``silent`` and ``frozen`` (episodes
-    in which what the process depends on fell silent or froze: the driver's base sending no feedback
-    while commanded, its odometry unchanged while the wheels are commanded). A version 1 payload
+    in which what the process depends on fell silent or froze: the Zenoh router lost, for every
+    process; the driver's base sending no feedback while commanded, its odometry unchanged while the
+    wheels are commanded; the servo's tracks, the camera's device). A version 1 payload
     (recordings made before) still decodes, with those three 0."""
 
     KIND: ClassVar[MessageType] = MessageType.HEALTH

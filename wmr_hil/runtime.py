@@ -313,7 +313,7 @@ class Node:
             c.dropped,
             float(rate_hz),
             c.rejected_sender,
-            c.silent,
+            c.silent + self.router_losses,  # a lost router is what every process depends on falling silent
             c.frozen,
         )
         self._health_pub.put(msg.encode())
