@@ -130,3 +130,21 @@ def test_cia402_rows_catch_what_a_wrong_driver_would_put_on_the_wire() -> None:
     moving_then_zero = [rpdo(3.05, 0x0F, 500), rpdo(3.2, 0x0F, 0), rpdo(3.3, 0x0F, 0)]
     assert _watchdog_controlword_check(moving_then_zero, phases, nodes).passed
     assert not _watchdog_controlword_check([*moving_then_zero[:2], rpdo(3.3, 0x07, 0)], phases, nodes).passed
+
+
+def test_the_acceleration_row_allows_the_watchdogs_cut_as_late_and_fails_a_step() -> None:
+    """A command delivered past cmd_timeout (the emulated VM under load) gets the watchdog's cut to zero
+    while driving, then a ramp from zero: within the guarantee (the cut is category 0), only LATE. A
+    non-zero step beyond a_max x its interval is a FAIL on every host."""
+    from wmr_hil.nodes.can_bench import CommandSample, acceleration_check
+
+    period, a_max = 0.02, 1.0
+    ramp = [CommandSample(k * period, min(a_max * k * period, 0.3), 0.0, None) for k in range(40)]
+    cut = [*ramp[:20], CommandSample(20 * period, 0.0, 0.0, None)]
+    cut += [CommandSample((21 + k) * period, min(a_max * k * period, 0.3), 0.0, None) for k in range(20)]
+    assert acceleration_check(ramp, a_max, period).result(judge_timing=True) == "PASS"
+    cut_row = acceleration_check(cut, a_max, period)
+    assert cut_row.passed and not cut_row.on_time and "1 watchdog cuts" in cut_row.detail
+    assert cut_row.result(judge_timing=False).startswith("LATE")
+    step = [*ramp[:5], CommandSample(5 * period, 0.3, 0.0, None)]  # 0.08 -> 0.3 m/s in one 20 ms frame
+    assert not acceleration_check(step, a_max, period).passed

@@ -352,6 +352,30 @@ class CommandSample(NamedTuple):
     counter: int | None
 
 
+def acceleration_check(samples: list[CommandSample], a_max: float, period: float) -> Check:
+    """The limiter's guarantee, frame by frame: a step no larger than a_max times the time since the
+    previous frame (the observer's timestamps jitter: half a period and 2 cm/s of slack), but for the
+    watchdog's cut to exactly zero (category 0, docs/faults.md): a host that delivers the bench's
+    commands more than cmd_timeout apart (the emulated VM under load) gets one, and the ramp starts
+    again from zero. A cut while driving is the wall-clock part, with the slope over a window of
+    periods (a stalled host sends its steps bunched)."""
+    worst = largest_slope([(c.t, c.a) for c in samples], RAMP_WINDOW_PERIODS * period)
+    pairs = list(itertools.pairwise(samples))
+    jumps = [
+        abs(c2.a - c1.a) - (a_max * max(c2.t - c1.t, period) * 1.5 + 0.02)
+        for c1, c2 in pairs
+        if not (c2.a == 0.0 and c2.b == 0.0)
+    ]
+    cuts = sum(1 for c1, c2 in pairs if c2.a == c2.b == 0.0 and (c1.a or c1.b))
+    return Check(
+        "acceleration limit honoured",
+        bool(samples) and max(jumps, default=0.0) <= 0.0,
+        f"largest drive-speed slope over {RAMP_WINDOW_PERIODS} periods {worst:.2f} m/s^2 (limit {a_max}); "
+        f"{sum(j > 0.0 for j in jumps)} frame steps over a_max x their interval; {cuts} watchdog cuts while driving",
+        on_time=worst <= 1.5 * a_max + 0.2 and cuts == 0,
+    )
+
+
 def _decode_commands(run: BenchRun, frames: list[WireFrame]) -> tuple[list[CommandSample], list[str], str]:
     """The command frames of [base] protocol decoded twice, by the stack's decoder and by cantools
     against the protocol's DBC; the samples, the errors and the DBC's file name."""
@@ -456,24 +480,7 @@ def _check_frames(
         )
     )
     # The watchdog stops at once, by design: the ramp is checked before the silence.
-    ramping = [(c.t, c.a) for c in decoded if c.t < phases["silence"][0]]
-    worst = largest_slope(ramping, RAMP_WINDOW_PERIODS * period)
-    # The limiter's guarantee, frame by frame: a step no larger than a_max times the time since the
-    # previous frame (the observer's timestamps jitter: half a period and 2 cm/s of slack). The slope over
-    # a window of periods is the wall-clock part: a stalled host sends its steps bunched.
-    jumps = [
-        abs(x2 - x1) - (run.base.a_max * max(t2 - t1, period) * 1.5 + 0.02)
-        for (t1, x1), (t2, x2) in itertools.pairwise(ramping)
-    ]
-    checks.append(
-        Check(
-            "acceleration limit honoured",
-            bool(ramping) and max(jumps, default=0.0) <= 0.0,
-            f"largest drive-speed slope over {RAMP_WINDOW_PERIODS} periods {worst:.2f} m/s^2 (limit {run.base.a_max}); "
-            f"{sum(j > 0.0 for j in jumps)} frame steps over a_max x their interval",
-            on_time=worst <= 1.5 * run.base.a_max + 0.2,
-        )
-    )
+    checks.append(acceleration_check([c for c in decoded if c.t < phases["silence"][0]], run.base.a_max, period))
     silence_start = phases["silence"][0]
     first_zero = next((c.t for c in decoded if c.t > silence_start and c.a == 0.0 and c.b == 0.0), math.nan)
     # Guaranteed: once the watchdog has zeroed the wheels they stay zero. When it fires is wall clock:
