@@ -435,6 +435,22 @@ def test_odometry_is_the_prediction_when_given() -> None:
     assert f.odometry_views == 1
 
 
+def test_eps_step_takes_the_bearing_lambda_hat_corrects() -> None:
+    # d eps = kappa sin(delta) ds / rho about the true bearing; under a focal error k the image gives
+    # atan(tan(delta)/k), and lambda_hat = k maps it back (predicted with the raw one, a last leg's eps
+    # step was k - 1 off: the leg's landing error, docs/regulator.md R5).
+    from wmr_hil.kinematics.odometry import OdometryIncrement
+
+    k, raw, rho = 0.95, 0.2, math.exp(0.1)
+    f = TwistFilter()
+    f.step(0.0, 0.0, 0.1, raw, rho)
+    f.theta_m.g, f.s.g = k, 1.0
+    eps0 = f.eps.y
+    f._predict(1 / 30, raw, rho, OdometryIncrement(0.1, 0.0, 1 / 30, 0.001, 0.0))
+    assert f.eps.y - eps0 == pytest.approx(math.sin(math.atan(k * math.tan(raw))) * 0.1 / rho, rel=1e-9)
+    assert f.eps.y - eps0 != pytest.approx(math.sin(raw) * 0.1 / rho, rel=1e-3)
+
+
 def test_lambda_stays_within_three_prior_deviations() -> None:
     f = TwistFilter(TwistFilterSettings(scale_std=0.1))
     f.theta_m.g = 1.0

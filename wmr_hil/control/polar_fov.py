@@ -86,7 +86,7 @@ class PolarFovGains:
     settle_time: float = 0.3
     still_w: float = 0.05
     side_hysteresis: float = 0.01
-    survey_z: float = 0.05
+    survey_z: float = 0.04  # 8 cm at r* 2 m: a shorter last leg after the survey (0.05: 90/88, 0.03: 91/83 of 100)
     survey_std: float = 0.002
     survey_max: float = 3.5
     survey_views: int = 30

@@ -345,7 +345,10 @@ class TwistFilter:
         dt = t - self._t
         dist, turn, dv, dw = self._travelled(self._t, t)  # also drops the twists no longer needed
         delta_prev, rho_prev = self._delta_rho
-        mid_delta, mid_rho = 0.5 * (delta + delta_prev), 0.5 * (rho + rho_prev)
+        # The bearing as lambda_hat corrects it (``polar_fov``'s eps is about corrected bearings): the raw
+        # one is atan(tan(delta)/k) under a focal error k, and eps's step, kappa sin(delta) ds / rho, was
+        # then k - 1 off (5 %: 0.0025 rad over a last leg that moves eps by 0.05, the leg's landing error).
+        mid_delta, mid_rho = math.atan(self.scale * math.tan(0.5 * (delta + delta_prev))), 0.5 * (rho + rho_prev)
         gain_s = math.cos(mid_delta) / mid_rho
         gain_eps = self.kappa * math.sin(mid_delta) / mid_rho
         if odometry is None:
