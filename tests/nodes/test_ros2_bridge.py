@@ -398,7 +398,9 @@ def test_the_verb_runs_and_stops_on_sigterm(tmp_path: Any, zenoh_router: ZenohSe
                 return [str(r.ok.key_expr) for r in ros.liveliness().get("@ros2_lv/3/**", timeout=1.0) if r.ok]
 
             assert _wait(lambda: any(t.endswith("/NN/%/%wmr7/wmr_hil_bridge") for t in tokens()), timeout=20)
-            assert any("/MP/%/%wmr7/wmr_hil_bridge/%wmr7%odom/nav_msgs::msg::dds_::Odometry_/" in t for t in tokens())
+            # each entity's token is declared after the node's: seen within a liveness bound, not at once
+            odom = "/MP/%/%wmr7/wmr_hil_bridge/%wmr7%odom/nav_msgs::msg::dds_::Odometry_/"
+            assert _wait(lambda: any(odom in t for t in tokens()), timeout=20)
             commands = Collector()
             ros.declare_subscriber(topics.cmd_vel("wmr7"), commands)
             key = ros2.topic_key(3, "/wmr7/cmd_vel", "geometry_msgs/msg/Twist")
