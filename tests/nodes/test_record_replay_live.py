@@ -260,7 +260,9 @@ def test_the_replay_camera_drives_a_servo_to_the_recorded_commands(
     # than before); at the recorded rate nearly none. The first frame must arrive (it starts the task's
     # clock); the law here only remembers n* refinements between frames, so a lost frame changes nothing
     # beyond rounding: what the replay guarantees is the same command for every frame answered (above).
-    share = 0.8 if rate == "0" else 0.95
+    # A full-suite run on a host at load ~8 lost 65 of ~300 in the burst: how many a burst loses is the
+    # host's, so the burst's share is only "most of them".
+    share = 0.5 if rate == "0" else 0.95
     assert start in replayed and len(common) >= share * n_images, f"frames not answered: {missing}"
     assert all(replayed[s].frame_stamp_ns == recorded[s].frame_stamp_ns for s in common)
     assert dv <= CMD_TOL and dw <= CMD_TOL
