@@ -195,6 +195,9 @@ class FixedMessage:
     KIND: ClassVar[MessageType]
     VERSION: ClassVar[int]
     BODY: ClassVar[struct.Struct]
+    #: the body of version 1, for a message whose later version appended fields with defaults: a
+    #: version 1 payload (recordings made before) decodes with those fields at their defaults
+    BODY_V1: ClassVar[struct.Struct | None] = None
 
     def check(self) -> None:
         raise NotImplementedError
@@ -213,10 +216,14 @@ class FixedMessage:
 
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
-        _check_header(payload, cls.KIND, cls.VERSION, cls.__name__)
-        _check_size(payload, cls.size(), cls.__name__)
+        body = cls.BODY
+        if cls.BODY_V1 is not None and len(payload) >= _HEADER.size and _HEADER.unpack_from(payload) == (cls.KIND, 1):
+            body = cls.BODY_V1
+        else:
+            _check_header(payload, cls.KIND, cls.VERSION, cls.__name__)
+        _check_size(payload, _HEADER.size + body.size, cls.__name__)
         try:
-            msg = cls(*cls.BODY.unpack_from(payload, _HEADER.size))
+            msg = cls(*body.unpack_from(payload, _HEADER.size))
         except (ValueError, TypeError) as err:
             raise MessageError(f"{cls.__name__}: {err}") from err
         msg.check()
@@ -350,7 +357,7 @@ class ServoState(FixedMessage):
     VERSION: ClassVar[int] = 2
     BODY: ClassVar[struct.Struct] = struct.Struct("<qQqBB?HHddddddddddBdddddBdddd")
     #: the body of version 1: the same fields up to ``disagreement``
-    BODY_V1: ClassVar[struct.Struct] = struct.Struct("<qQqBB?HHdddddddddd")
+    BODY_V1: ClassVar[struct.Struct | None] = struct.Struct("<qQqBB?HHdddddddddd")
 
     stamp_ns: int
     seq: int
@@ -420,19 +427,6 @@ class ServoState(FixedMessage):
             raise MessageError(f"ServoState: level {self.level} is not a LevelCode")
         _check_stamp("ServoState", stamp_ns=self.stamp_ns, frame_stamp_ns=self.frame_stamp_ns)
 
-    @classmethod
-    def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
-        """Version 2, or version 1 (odometry UNKNOWN, level OFF)."""
-        if len(payload) >= _HEADER.size and _HEADER.unpack_from(payload) == (cls.KIND, 1):
-            _check_size(payload, _HEADER.size + cls.BODY_V1.size, cls.__name__)
-            try:
-                msg = cls(*cls.BODY_V1.unpack_from(payload, _HEADER.size))
-            except (ValueError, TypeError) as err:
-                raise MessageError(f"{cls.__name__}: {err}") from err
-            msg.check()
-            return msg
-        return super().decode(payload)
-
 
 class HealthLevel(IntEnum):
     OK = 0
@@ -465,7 +459,7 @@ class Health(FixedMessage):
     VERSION: ClassVar[int] = 2
     BODY: ClassVar[struct.Struct] = struct.Struct("<qQB15sQQQQdQQQ")
     #: the body of version 1: the same fields up to ``rate_hz``
-    BODY_V1: ClassVar[struct.Struct] = struct.Struct("<qQB15sQQQQd")
+    BODY_V1: ClassVar[struct.Struct | None] = struct.Struct("<qQB15sQQQQd")
 
     stamp_ns: int
     seq: int
@@ -491,16 +485,6 @@ class Health(FixedMessage):
             raise MessageError(f"Health: level {self.level} is not a HealthLevel")
         _check_finite("Health", rate_hz=self.rate_hz)
         _check_stamp("Health", stamp_ns=self.stamp_ns)
-
-    @classmethod
-    def decode(cls, payload: bytes | bytearray | memoryview) -> Self:
-        """Version 2, or version 1 (its counters that version 2 added are 0)."""
-        if len(payload) >= _HEADER.size and _HEADER.unpack_from(payload) == (cls.KIND, 1):
-            _check_size(payload, _HEADER.size + cls.BODY_V1.size, cls.__name__)
-            msg = cls(*cls.BODY_V1.unpack_from(payload, _HEADER.size))
-            msg.check()
-            return msg
-        return super().decode(payload)
 
     @property
     def process_name(self) -> str:
