@@ -51,10 +51,10 @@ from wmr_hil.messages import ImageMsg
 from wmr_hil.recording.mcap_writer import (
     MCAP_MAGIC,
     RAW_ENCODING,
-    RecordedMessage,
     check_recording_file,
     decode_payload,
     read_messages,
+    recorded_from,
     recorded_message,
 )
 
@@ -93,20 +93,9 @@ def recorded_frames(path: Path, camera: str) -> Generator[ImageMsg, None, None]:
             if item is None:
                 return
             schema, channel, message = item
-            key = channel.metadata.get("zenoh_key", channel.topic)
-            if not key.endswith(suffix):
+            if not channel.metadata.get("zenoh_key", channel.topic).endswith(suffix):
                 continue
-            rec = RecordedMessage(
-                channel.topic,
-                key,
-                channel.message_encoding,
-                schema.name if schema is not None else "",
-                message.log_time,
-                message.publish_time,
-                bytes(message.data),
-                message.sequence,
-                dict(channel.metadata),
-            )
+            rec = recorded_from(schema, channel, message)
             try:
                 msg = recorded_message(rec)
             except MessageError:

@@ -509,6 +509,21 @@ class RecordedMessage:
     metadata: dict[str, str] = field(default_factory=dict, compare=False)
 
 
+def recorded_from(schema: Any, channel: Any, message: Any) -> RecordedMessage:
+    """One record of an mcap reader's ``iter_messages`` (schema, channel, message) as a RecordedMessage."""
+    return RecordedMessage(
+        channel.topic,
+        channel.metadata.get("zenoh_key", channel.topic),
+        channel.message_encoding,
+        schema.name if schema is not None else "",
+        message.log_time,
+        message.publish_time,
+        bytes(message.data),
+        message.sequence,
+        dict(channel.metadata),
+    )
+
+
 def read_messages(path: str | Path, *, unfinished: bool = False) -> Iterator[RecordedMessage]:
     """Every message of a recording in file order.
 
@@ -521,17 +536,7 @@ def read_messages(path: str | Path, *, unfinished: bool = False) -> Iterator[Rec
         reader = NonSeekingReader(f) if unfinished else make_reader(f)
         try:
             for schema, channel, message in reader.iter_messages(log_time_order=False):
-                yield RecordedMessage(
-                    channel.topic,
-                    channel.metadata.get("zenoh_key", channel.topic),
-                    channel.message_encoding,
-                    schema.name if schema is not None else "",
-                    message.log_time,
-                    message.publish_time,
-                    bytes(message.data),
-                    message.sequence,
-                    dict(channel.metadata),
-                )
+                yield recorded_from(schema, channel, message)
         except Exception as err:  # a truncated tail fails anywhere in mcap, struct or zstd parsing
             if not unfinished:
                 raise
