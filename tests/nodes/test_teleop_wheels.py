@@ -65,6 +65,17 @@ def _command_input(driver: Any) -> Any:
     return CommandInput(_Node(), driver, None, gate)  # type: ignore[arg-type]
 
 
+
+def _a_station_stop_holds(config, watch) -> None:
+    """A station's stop: the driver reports the latch, the wheels reach zero and stay exactly zero 1 s."""
+    _station(config, "--stop")
+    watch.wait(lambda: HELD in watch.states, 10, "the driver reports the latch")
+    mark = watch.mark()
+    watch.wait(lambda: any(abs(v) < 1e-6 for v in watch.since(mark)), 10, "the wheels reach zero")
+    zero_at = mark + next(i for i, v in enumerate(watch.since(mark)) if abs(v) < 1e-6)
+    time.sleep(1.0)
+    assert max(abs(v) for v in watch.since(zero_at)) < 1e-6, "teleop moved a held robot"
+
 def test_teleop_refused_while_the_servo_servos_is_counted_and_logged_once(caplog: pytest.LogCaptureFixture) -> None:
     import logging
 
@@ -306,13 +317,7 @@ def test_a_ros2_twist_moves_the_wheels_only_when_the_servo_is_idle_and_a_stop_be
             watch.wait(lambda: any(v > 0.15 for v in watch.since(mark)), 10, "teleop drives once the servo is idle")
 
             # a station's stop beats teleop, until run
-            _station(robot.config, "--stop")
-            watch.wait(lambda: HELD in watch.states, 10, "the driver reports the latch")
-            mark = watch.mark()
-            watch.wait(lambda: any(abs(v) < 1e-6 for v in watch.since(mark)), 10, "the wheels reach zero")
-            zero_at = mark + next(i for i, v in enumerate(watch.since(mark)) if abs(v) < 1e-6)
-            time.sleep(1.0)
-            assert max(abs(v) for v in watch.since(zero_at)) < 1e-6, "teleop moved a held robot"
+            _a_station_stop_holds(robot.config, watch)
             _station(robot.config, "--mode", "run")
             mark = watch.mark()
             watch.wait(lambda: any(v > 0.15 for v in watch.since(mark)), 10, "teleop drives after run")
@@ -403,13 +408,7 @@ def test_composed_robot_teleop_drives_only_when_its_servo_is_idle_and_a_stop_bea
                 mark = watch.mark()  # converged: idle, teleop drives
                 watch.wait(lambda: any(v < -0.15 for v in watch.since(mark)), 20, "teleop reverses the idle robot")
 
-                _station(config, "--stop")
-                watch.wait(lambda: HELD in watch.states, 10, "the driver reports the latch")
-                mark = watch.mark()
-                watch.wait(lambda: any(abs(v) < 1e-6 for v in watch.since(mark)), 10, "the wheels reach zero")
-                zero_at = mark + next(i for i, v in enumerate(watch.since(mark)) if abs(v) < 1e-6)
-                time.sleep(1.0)
-                assert max(abs(v) for v in watch.since(zero_at)) < 1e-6, "teleop moved a held robot"
+                _a_station_stop_holds(config, watch)
             finally:
                 teleop.close()
         assert demo.supervisor.dead() is None, "a process exited"
