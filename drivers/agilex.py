@@ -430,7 +430,7 @@ class AgilexBase(BusDriver):
         stands or the robot moves (``reset_rule``). The base's next 0x211 says whether its errors went;
         an emergency stop or the remote control's mode is not an error 0x441 clears."""
         with self._lock:
-            refuse_unless_at_rest(self._target, self.odometry, self.feedback_stale())
+            refuse_unless_at_rest(self._target, self._output, self.odometry, self.feedback_stale())
             self.clear_errors()
         log.warning("0x441 clear errors sent by the operator (the base reported: %s)", self.status)
 

@@ -562,7 +562,7 @@ class Cia402Base(BaseDriver):
         still ramping down). Stale feedback (a silent drive completes no cycle) does not refuse: the
         reset's SDO walk then finds out whether the drive answers."""
         with self._lock:
-            refuse_unless_at_rest(self._target, self.odometry, self.feedback_stale())
+            refuse_unless_at_rest(self._target, self._output, self.odometry, self.feedback_stale())
             with self._heartbeat_meanwhile():
                 self._reset_and_walk()
             log.warning("fault reset by the operator (was: %s)", self.fault)
@@ -609,6 +609,14 @@ class Cia402Base(BaseDriver):
         self._next_heartbeat = self._clock()  # the loop's next update() sends the next one
 
     # --- commands --------------------------------------------------------------------------------------
+
+    def _send(self, *, enable: bool) -> bool:
+        if self.fault is not None:
+            # Held in quick stop: the output does not ramp toward what is commanded meanwhile (the target
+            # is kept, so a reset is refused while a non-zero command stands), and the drives enabled
+            # again by the reset start from zero, never from a speed commanded while they were held.
+            self._output = STOP
+        return super()._send(enable=enable)
 
     def _write_axes(self, a: float, b: float, enable: bool) -> None:
         o = self.options

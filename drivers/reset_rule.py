@@ -18,12 +18,21 @@ if TYPE_CHECKING:
 STANDSTILL = Twist2D(0.01, 0.02)
 
 
-def refuse_unless_at_rest(target: Twist2D, sample: OdometrySample | None, stale: bool) -> None:
-    """CommandError while a non-zero command stands (the watchdog zeroes a stale one after cmd_timeout)
-    or fresh feedback shows the robot moving faster than ``STANDSTILL`` (the drives still ramp down).
-    Stale feedback does not refuse: a silent drive completes no cycle, and the reset finds out."""
+def refuse_unless_at_rest(
+    target: Twist2D, output: Twist2D, sample: OdometrySample | None, stale: bool
+) -> None:
+    """CommandError while a non-zero command stands (the watchdog zeroes a stale one after cmd_timeout),
+    while the driver's ramped output is not yet zero (the drives, enabled again, would take it at
+    once: a wheel jumping to a speed nobody commands), or while fresh feedback shows the robot moving
+    faster than ``STANDSTILL`` (the drives still ramp down). Stale feedback does not refuse: a silent
+    drive completes no cycle, and the reset finds out."""
     if target.v != 0.0 or target.w != 0.0:
         raise CommandError("fault reset refused: a non-zero command stands; command zero first")
+    if output.v != 0.0 or output.w != 0.0:
+        raise CommandError(
+            f"fault reset refused: the driver's output is still ramping down ({output.v:+.3f} m/s, "
+            f"{output.w:+.3f} rad/s); try again once it is zero"
+        )
     if sample is not None and not stale:
         v, w = sample.twist.v, sample.twist.w
         if abs(v) > STANDSTILL.v or abs(w) > STANDSTILL.w:

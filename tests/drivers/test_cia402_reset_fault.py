@@ -130,3 +130,24 @@ def test_a_drive_in_fault_at_start_up_holds_the_wheels_and_waits_for_the_reset()
             assert all(d.state is State402.OPERATION_ENABLED for d in r.sim.drives)
             r.drive(0.2, 0.0, 0.5)
             assert eventually(lambda: r.sim.left.speed != 0.0, 2.0)
+
+
+def test_the_reset_enables_the_drives_at_zero_not_at_what_was_commanded_while_held() -> None:
+    """Commands that come while the driver is tripped do not ramp its output (the wheels are held in
+    quick stop): a zero command and a reset at once enable the drives at rest. Before, the output had
+    ramped to 0.3 m/s meanwhile and the reset enabled both drives at +-2.46 rad/s (found in review)."""
+    with rig(a_max=0.5, alpha_max=1.0) as r, r.driver:
+        r.drive(0.0, 0.0, 0.3)
+        with r._sim_lock:
+            r.sim.left.inject_fault(0x2310)
+        assert eventually(lambda: (r.driver.spin_once(max_wait=0.01) or True) and r.driver.fault is not None, 3.0)
+        r.drive(0.3, 0.0, 0.8)  # the servo goes on commanding while the wheels are held
+        assert (r.driver.output.v, r.driver.output.w) == (0.0, 0.0)
+        with pytest.raises(CommandError, match="non-zero command stands"):
+            r.driver.reset_fault()
+        r.driver.command(0.0, 0.0)
+        r.driver.reset_fault()
+        assert r.driver.fault is None
+        r.drive(0.0, 0.0, 0.1)
+        assert all(d.state is State402.OPERATION_ENABLED for d in r.sim.drives)
+        assert all(abs(d.speed) < 1e-9 for d in r.sim.drives)
