@@ -130,6 +130,11 @@ class Arbiter:
         self._held = Decision(limited.v, limited.w, Driver.TELEOP)
         return self._held
 
+    def forget_teleop(self) -> None:
+        """Teleop's last command is not sent again (the router was lost: a stop Twist put meanwhile never
+        came, so what is held may be what teleop no longer wants); teleop drives again by a new Twist."""
+        self._teleop_seen = self._held = None
+
     def tick(self, now: float) -> Decision | None:
         """The periodic decision: zero while stopped; teleop's last command again until
         ``teleop_timeout`` after its Twist, then one zero; None when teleop is idle."""

@@ -196,6 +196,17 @@ def test_teleop_is_held_until_its_timeout_then_zero_once() -> None:
     assert arb.tick(now=1.3) == newer
 
 
+def test_a_lost_router_drops_the_held_teleop_command() -> None:
+    """A stop Twist put while the router is lost never comes: what the bridge holds from before is not
+    sent again when the router is back (found in review); teleop drives again by a new Twist."""
+    arb = Arbiter(ARB)
+    arb.on_teleop(ros2.Twist(0.3, 0, 0, 0, 0, 0), now=0.0)
+    arb.forget_teleop()  # the bridge's loop, on Node.router_lost
+    assert arb.tick(now=0.2) is None and arb.driver(0.2) is Driver.NOBODY
+    again = arb.on_teleop(ros2.Twist(0.1, 0, 0, 0, 0, 0), now=0.3)
+    assert arb.tick(now=0.4) == again
+
+
 @pytest.mark.parametrize(
     ("linear", "angular", "reason"),
     [

@@ -289,6 +289,11 @@ class Bridge:
             self._send(self.arbiter.tick(time.monotonic()))
             self._tell()
 
+    def forget_teleop(self) -> None:
+        """The router is lost: teleop's held command is not sent again when it is back."""
+        with self._lock:
+            self.arbiter.forget_teleop()
+
     def teleop_status(self, now_ns: int) -> TeleopStatus:
         """Who drives by the driver's rule on what the bridge saw; why teleop is refused. Lock held."""
         if self.arbiter.stopped:
@@ -390,6 +395,9 @@ def main(argv: list[str] | None = None) -> int:
             watchdog = sdnotify.Watchdog.from_env()
             next_health = time.monotonic()
             while not node.stopping.wait(1.0 / settings.rate_hz):
+                node.check_router()
+                if node.router_lost:  # a Twist put meanwhile (a stop) is lost: hold nothing from before
+                    bridge.forget_teleop()
                 bridge.tick()
                 watchdog.kick()
                 if time.monotonic() >= next_health:
