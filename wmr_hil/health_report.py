@@ -17,7 +17,8 @@ episode by the process that counts it):
   driver's base silent (a bus with nobody on it among them);
 - ``frozen`` (episodes): the driver's base odometry unchanged while commanded.
 
-A lost Zenoh router has no counter: the process's level is WARN while it lasts (and it is logged).
+A lost Zenoh router counts in each process's ``silent`` (an episode, published once the router is back);
+the process's level is WARN while it lasts, and it is logged once.
 ``received`` and ``sent`` are traffic, not faults: never highlighted.
 """
 

@@ -297,9 +297,11 @@ class Node:
         return sub
 
     def publish_health(self, level: HealthLevel = HealthLevel.OK, rate_hz: float = 0.0) -> None:
-        """Publish this process's counters on its health key."""
+        """Publish this process's counters on its health key (after ``check_router``, so every process
+        counts a lost router in Health silent, whether or not its own loop asks for the router)."""
         if self._health_pub is None:
             return
+        self.check_router()
         self._health_seq += 1  # Health saturates it (and the counters) at the wire's 2**64 - 1
         c = self.counters
         msg = Health(
