@@ -34,8 +34,10 @@ the fields of its driver's ``settings_type``. ``base_config`` reads both from a 
 A new command is sent at once (low latency), then the periodic rate goes on, so the base always hears
 a live host. The link's loss is one episode (``link_down``; ``stats.link_lost`` counts them): logged
 once when the first send fails and once when a frame goes out again, never per frame; meanwhile the
-base hears nothing and stops on its own command timeout, and when the link comes back it hears a zero
-command first, never the last one from before the loss (a stale burst), and then a ramp from zero.
+base hears nothing and stops on its own command timeout, and when the link comes back the driver's
+first frame is a zero command, never the last one from before the loss, and then a ramp from zero.
+(Frames the kernel's tx queue or the controller still held from before the loss go out ahead of it:
+on a bus nobody acks they fill the queue before the send fails; docs/faults.md.)
 Lifecycle (``wmr_hil.lifecycle.HardwarePart``): configure -> activate -> deactivate ->
 close; activating sends a zero command, deactivating a zero command with the drive disabled; commands
 are refused (LifecycleError) unless active; close is idempotent. ``with driver:`` configures and
