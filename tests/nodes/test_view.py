@@ -120,6 +120,28 @@ def test_annotations_show_detected_and_taught_points_and_the_error_between_them(
     assert ends == [(11.5, 21.5), (10.5, 20.5), (31.5, 41.5), (30.5, 40.5)]
 
 
+def test_the_image_throttle_keeps_the_cameras_cadence_and_starts_anew_when_times_go_back() -> None:
+    """The camera thins its preview to 10 a second with half a period of slack (frames 67-99 ms apart
+    at 30 frames/s); the view's image throttle with the same slack shows all of them, a plain one
+    only about 6 a second (found in review). Stamps that go back (a replay started again) do not
+    freeze it."""
+    rng = np.random.default_rng(1)
+    due, sent = 0.0, []
+    for k in range(900):  # the camera's rule (nodes/camera.py) at 30 frames/s, 0.5 ms jitter
+        t = k / 30 + float(rng.uniform(-0.0005, 0.0005))
+        if t >= due:
+            sent.append(t)
+            due = max(due + 0.1, t + 0.05)
+    span = sent[-1] - sent[0]
+    slack = view.Throttle(10.0, slack=0.5)
+    assert len([t for t in sent if slack.ready(t)]) == len(sent) and len(sent) / span <= 10.1
+    plain = view.Throttle(10.0)
+    assert len([t for t in sent if plain.ready(t)]) / span < 7.0
+    again = view.Throttle(10.0, slack=0.5)
+    assert again.ready(100.0) and not again.ready(100.01)
+    assert again.ready(5.0) and not again.ready(5.01) and again.ready(5.1)
+
+
 class _Sink:
     """A Foxglove channel stand-in: every logged message and its log time."""
 

@@ -295,6 +295,8 @@ class CameraProcess:
             self.latency_log.write(f"{msg.stamp_ns},{frame.grabbed_ns},{handed_ns or time.time_ns()}\n")
         self.node.counters.sent += 1
         self.node.counters.dropped = self.camera.dropped
+        if msg.stamp_ns < self._preview_due_ns - 2 * self._preview_period_ns:
+            self._preview_due_ns = 0  # stamps went back (a replay started again, a clock step): anew
         preview = self._preview_wanted.is_set() and msg.stamp_ns >= self._preview_due_ns
         if self._image_wanted.is_set() or preview:
             h, w = frame.image.shape

@@ -272,16 +272,25 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
 
 
 class Throttle:
-    """At most ``rate_hz`` yeses a second: ``ready(now)`` is True when 1/rate has passed since the last."""
+    """At most ``rate_hz`` yeses a second: ``ready(now)`` is True once the next one is due.
 
-    def __init__(self, rate_hz: float) -> None:
+    ``slack`` (a fraction of the period) keeps the cadence of a source that is already thinned to the
+    rate with jitter (the camera's preview frames, 67-99 ms apart at 10 a second): the next is due a
+    period after the last due one, but at least (1 - slack) periods after now. Without it such a source
+    lost every frame that came a little early (6 images a second of 10). Times that go back by more
+    than a period (a replay started again) start the cadence anew instead of waiting for the old one."""
+
+    def __init__(self, rate_hz: float, slack: float = 0.0) -> None:
         self.period = 1.0 / rate_hz
-        self._last = -math.inf
+        self.slack = slack
+        self._due = -math.inf
 
     def ready(self, now: float) -> bool:
-        if now - self._last < self.period:
+        if now < self._due - 2 * self.period:  # went back: a new cadence
+            self._due = -math.inf
+        if now < self._due:
             return False
-        self._last = now
+        self._due = max(self._due + self.period, now + self.period * (1.0 - self.slack))
         return True
 
 
@@ -689,7 +698,7 @@ class LiveView:
         self._canvas = bytes(camera_size[0] * camera_size[1])
         self._canvas_size = camera_size
         self._annotations = Throttle(settings.image_rate)  # on the canvas, while no frame comes
-        self._images = Throttle(settings.image_rate)
+        self._images = Throttle(settings.image_rate, slack=0.5)  # the camera's own cadence (nodes/camera.py)
         #: the newest tracks payloads, undecoded: a preview frame's annotations are its own frame's
         self._recent_tracks: collections.deque[bytes] = collections.deque(maxlen=RECENT_TRACKS)
         self._last_image = -math.inf
