@@ -249,17 +249,21 @@ def test_the_replay_camera_drives_a_servo_to_the_recorded_commands(
     with lock:
         replayed = {c.frame_seq: c for c in got}
     common = sorted(set(replayed) & set(recorded))
-    dv = max(abs(replayed[s].v_c - recorded[s].v_c) for s in common)
-    dw = max(abs(replayed[s].w_c - recorded[s].w_c) for s in common)
-    print(
-        f"\nreplay camera at rate {rate}: {len(replayed)} commands, {len(common)} compared, |dv| {dv:.3g} |dw| {dw:.3g}"
-    )
     missing = sorted(s for s in recorded if s >= start and s not in replayed)
+    # The law remembers (n* refined over the views): after a frame lost on the way, its commands may
+    # differ from the recorded ones; up to the first loss they are the same command to the bit.
+    exact = [s for s in common if not missing or s < missing[0]]
+    dv = max(abs(replayed[s].v_c - recorded[s].v_c) for s in exact)
+    dw = max(abs(replayed[s].w_c - recorded[s].w_c) for s in exact)
+    print(
+        f"\nreplay camera at rate {rate}: {len(replayed)} commands, {len(common)} answered, {len(exact)} before "
+        f"the first lost frame compared, |dv| {dv:.3g} |dw| {dw:.3g}"
+    )
     # Tracks go out with DROP congestion control: a burst (rate 0) may lose frames on the way to the
     # servo, by design (a fresh-clone CI run lost 24 of 283, in runs of 2-5, the servo busier per frame
     # than before); at the recorded rate nearly none. The first frame must arrive (it starts the task's
-    # clock); the law here only remembers n* refinements between frames, so a lost frame changes nothing
-    # beyond rounding: what the replay guarantees is the same command for every frame answered (above).
+    # clock); what the replay guarantees is the same command for every frame answered up to the first one
+    # lost (above).
     # A full-suite run on a host at load ~8 lost 65 of ~300 in the burst: how many a burst loses is the
     # host's, so the burst's share is only "most of them".
     share = 0.5 if rate == "0" else 0.95
