@@ -609,3 +609,22 @@ def test_a_fit_setting_out_of_its_bounds_is_refused_naming_it(key: str, value: f
     data["controller"] = {"law": "polar_fov", key: value}
     with pytest.raises(ConfigError, match=rf"\[controller\] {key} must"):
         scenario_from_dict(data)
+
+
+def test_the_pole_is_found_again_when_the_taught_points_move_a_little() -> None:
+    """The servo's online tilt correction levels the taught points once more mid-task: the law's pole is
+    the same taught point at its new place (found in review: exact equality lost it, and the law fell
+    back to the servo's point with its filters still about the old pole)."""
+    from wmr_hil.control.law import ServoMeasurement
+
+    law = PolarFovLaw()
+    m_star = np.column_stack([np.ones(4), M_STAR_Y, np.array([0.1, 0.12, -0.15, -0.1])])
+    meas = ServoMeasurement(0.0, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 1.0, 0.0, 0.0, m_star, m_star, 0, 0.0)
+    row, _ = law._pole(meas)
+    moved = m_star.copy()
+    moved[:, 2] += 0.004  # a 0.2 deg pitch correction
+    again = ServoMeasurement(0.0, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 1.0, 0.0, 0.0, moved, moved, 0, 0.0)
+    assert law._pole(again)[0] == row
+    gone = np.delete(moved, row, axis=0)  # the pole left the view: another point is not taken for it
+    away = ServoMeasurement(0.0, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 1.0, 0.0, 0.0, gone, gone, 0, 0.0)
+    assert law._pole(away)[0] == 0  # the servo's point

@@ -356,6 +356,11 @@ DRIVE_IN_STEPS = 40
 #: s, the longest gap between two images over which the law lets its twist change at its rates.
 MAX_RATE_DT = 0.1
 
+#: Normalized image units (0.05: ~3 deg) a taught point may move and still be found as the law's pole
+#: (the online tilt correction levels the taught points once more: control/online_level.py); at most
+#: half the nearest two taught points' spacing, so a point that left the view is never mistaken.
+POLE_MOVE_MAX = 0.05
+
 
 def _line_bearing(st: LogPolarState) -> float:
     """Bearing whose straight log-polar line passes through the origin: tan(delta) = -eps/s."""
@@ -384,6 +389,7 @@ class PolarFovLaw:
         self._leg = 0  # REPOSITION's direction: +1 in (forward), -1 out (backing), 0 not chosen yet
         self._s_start: float | None = None  # s at the task's first view: the band's outer edge
         self._pole_star: np.ndarray | None = None  # m* of the law's pole O_i (``_pole``)
+        self._pole_moves = 0.0  # how far its m* may move and still be the pole (``_pole``)
         self._twist = (0.0, 0.0)  # the last twist sent (the robot starts at rest)
         self._t: float | None = None
         self._done_since: float | None = None
@@ -721,7 +727,19 @@ class PolarFovLaw:
         from the same decomposition the servo used; where that fails, the servo's point is the pole."""
         if self._pole_star is None:
             self._pole_star = meas.m_star[central_point(meas.m_star[:, 1], self.gains)].copy()
+            spacing = np.linalg.norm(meas.m_star[:, None, 1:] - meas.m_star[None, :, 1:], axis=2)
+            spacing = spacing[spacing > 0]
+            # half the nearest two taught points' spacing: a taught point that moved less is the same one
+            self._pole_moves = min(0.5 * float(spacing.min()), POLE_MOVE_MAX) if spacing.size else 0.0
         rows = np.flatnonzero((meas.m_star == self._pole_star).all(axis=1))
+        if rows.size == 0 and self._pole_moves > 0:
+            # The taught points moved (the servo's online tilt correction levels them once more,
+            # control/online_level.py): the pole is the taught point nearest its old place, if near.
+            d = np.linalg.norm(meas.m_star[:, 1:] - self._pole_star[1:], axis=1)
+            k = int(np.argmin(d))
+            if d[k] < self._pole_moves:
+                self._pole_star = meas.m_star[k].copy()
+                rows = np.array([k])
         if rows.size == 0 or rows[0] == meas.point:
             return meas.point, meas.depth_ratio
         j = int(rows[0])
