@@ -4,7 +4,8 @@ One view of a small flat target fixes theta poorly: rotating by theta and transl
 about x* theta move the image almost alike (a bas-relief-like ambiguity), so 0.5 px of pixel noise
 gives theta a standard deviation of about 0.03 rad on the default 4-dot wall at 2 m. The image
 bearing delta = atan(m_iy) is 40 times more precise (0.5 px / f). The law therefore filters theta and
-s only, and forms eps = theta_hat + delta - delta* with the raw bearing. Where the law fits each view's
+s only, and forms eps = theta_hat + delta - delta* with the bearing lambda_hat corrects (the focal
+error's estimate: atan(lambda_hat tan delta)), in the prediction's steps too. Where the law fits each view's
 planar pose itself (``polar_fov.planar_view``, 3 unknowns instead of the homography's), eps is measured
 from that fit (``FittedEps``), which scatters 1.2-6 times less than theta on the sweep's targets.
 

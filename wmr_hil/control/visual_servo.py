@@ -18,7 +18,8 @@ A law that fuses its views into one estimate of the goal (polar_fov: every view 
 related by the odometry, ``law_goal_estimate``) is also taken at its word while it stands: CONVERGED
 once that estimate is inside the tolerance by ``confidence`` of its standard deviation, inflated by
 ``convergence.FUSED_STD_INFLATION`` (the law's own figure is too confident, measured), for hold_time
-("goal reached (law's estimate ...)"). A law without one (fang2002) converges as before.
+("goal reached (law's estimate ...)"); at the law's own stop (its ``converged``, after its own
+``done_hold``) one such check suffices. A law without one (fang2002) converges as before.
 """
 
 from __future__ import annotations

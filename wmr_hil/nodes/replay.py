@@ -5,25 +5,27 @@
 
 ``--check`` is a regression test of the vision and the law against a recording made with images
 (``wmr-hil record``): every recorded frame (a ``foxglove.RawImage`` on the image key, or the ImageMsg on
-``raw/<image key>`` in recordings of format 1: ``mcap_writer.iter_raw`` reads both) goes through the camera
-process's own pipeline (``wmr_hil.nodes.camera.build_pipeline``: the [grabber] target's detector,
-KLT, outlier rejection, identified against the same taught image), and the recomputed tracks go
-through a fresh ``VisualServo`` built as the servo process builds it (``build_servo``: [controller],
-the teach file), with the frames' recorded capture stamps as the law's time. The servo is started on
-the first frame the recorded servo answered, and fed every frame from there in sequence order (a frame
-whose image was not recorded gets its recorded tracks: a recorder that could not keep up with the
-images costs nothing but those frames' track comparison). A recording that begins in the middle of a
-task (the recorder was started after the servo) resumes the law's clock where the recorded ServoState
-says it was (its ``t``), since eq. (27) depends on it. The law gets the base's motion between two
-answered frames as the live law got it: the recorded ServoState says it (version 2). Recordings of
-version 1 states take it from the recorded odometry (``RecordedOdometry``: the samples the recorder
-received before that frame's command, which the live servo had when it answered); a sample that
-crossed the command in flight makes the two differ from that frame on, and the check says so.
-Frames the servo answered whose image and tracks were both lost are counted (``frames_unrecorded``)
-and skipped: a law that remembers past frames may then differ. Reported: per frame, the largest pixel
-difference between recomputed and recorded tracks over the ids both have, and frames whose id sets
-differ; per command, |v_c - v_c,rec| and |w_c - w_c,rec|; max and median of each. Beyond
-``--px-tol`` pixels, ``--cmd-tol`` (m/s, rad/s) or with any id mismatch the exit status is 1.
+``raw/<image key>`` in recordings of format 1: ``mcap_writer.iter_raw`` reads both) goes through the
+camera process's own pipeline (``wmr_hil.nodes.camera.build_pipeline``: the [grabber] target's detector,
+KLT, outlier rejection, identified against the same taught image), and the recomputed tracks go through
+a fresh ``VisualServo`` built as the servo process builds it (``build_servo``: [controller], the teach
+file), with the frames' recorded capture stamps as the law's time. The servo is started on the first
+frame the recorded servo answered, and fed every frame from there in sequence order (a frame whose image
+was not recorded gets its recorded tracks: a recorder that could not keep up with the images costs
+nothing but those frames' track comparison); with version 2 states, only the frames the live servo
+answered. The online tilt estimate ([servo] level_estimate) starts from the teach file's tilt: a
+recording begun mid-task, after the live servo fitted its own, may then differ. A recording that begins
+in the middle of a task (the recorder was started after the servo) resumes the law's clock where the
+recorded ServoState says it was (its ``t``), since eq. (27) depends on it. The law gets the base's
+motion between two answered frames as the live law got it: the recorded ServoState says it (version 2).
+Recordings of version 1 states take it from the recorded odometry (``RecordedOdometry``: the samples the
+recorder received before that frame's command, which the live servo had when it answered); a sample that
+crossed the command in flight makes the two differ from that frame on, and the check says so. Frames the
+servo answered whose image and tracks were both lost are counted (``frames_unrecorded``) and skipped: a
+law that remembers past frames may then differ. Reported: per frame, the largest pixel difference
+between recomputed and recorded tracks over the ids both have, and frames whose id sets differ; per
+command, |v_c - v_c,rec| and |w_c - w_c,rec|; max and median of each. Beyond ``--px-tol`` pixels,
+``--cmd-tol`` (m/s, rad/s) or with any id mismatch the exit status is 1.
 
 With KLT between detections (``detect_every`` > 1) the detections are scheduled by frame sequence
 number, so the replayed tracker detects on the same frames as the live one; tracks are compared from
@@ -216,7 +218,13 @@ def check_recording(
 
     base_motion = RecordedOdometry(odometry)
 
+    # Version 2 states say what the live servo did with each frame: the frames it did not answer (stale,
+    # older, lost on the way) are not fed, or the law would see views and motion the live one never did.
+    says_odometry = any(st.odometry != OdometryCode.UNKNOWN for st in states.values())
+
     def feed(msg: PointTracks) -> None:
+        if says_odometry and msg.seq not in answered:
+            return
         state = states.get(msg.stamp_ns)
         if state is not None and state.odometry != OdometryCode.UNKNOWN:
             increment = odometry_from_state(state)  # what the live law got, as its state says
