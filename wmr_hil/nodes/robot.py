@@ -256,6 +256,9 @@ def serve(
         stopping.set()
         sdnotify.stopping()  # closing the camera, the bus and three sessions has no loop to kick the watchdog
         frame_thread.thread.join(5.0)
+        if setup.level is not None and setup.level.executor is not None:  # as ``wmr-hil servo`` does
+            setup.level.close()  # a fit still running is not waited for beyond its own end
+            setup.level.executor.shutdown(wait=False, cancel_futures=True)
         base.log_latency(driver)
         log.info("driver %s", driver.stats)
     return 1 if frame_thread.error is not None else 0
