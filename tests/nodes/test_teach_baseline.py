@@ -67,6 +67,18 @@ def _spawn(verb: str, config: Path, log: Path) -> subprocess.Popen:
         )
 
 
+def _stop_all(procs: list[subprocess.Popen]) -> None:
+    """SIGTERM the processes, the last started first, and wait for each (SIGKILL after 15 s)."""
+    for proc in reversed(procs):
+        proc.terminate()
+    for proc in procs:
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 @pytest.mark.slow
 def test_teach_drives_the_baseline_and_stores_n_star(tmp_path: Path) -> None:
     from wmr_hil import topics
@@ -110,14 +122,7 @@ def test_teach_drives_the_baseline_and_stores_n_star(tmp_path: Path) -> None:
         assert min(p.x for p in xs) < -0.28 and max(abs(p.y) for p in xs) < 0.05
         assert math.hypot(xs[-1].x, xs[-1].y) < 0.03
     finally:
-        for proc in reversed(procs):
-            proc.terminate()
-        for proc in procs:
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _stop_all(procs)
 
 
 def test_teach_without_a_robot_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

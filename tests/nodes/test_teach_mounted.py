@@ -47,11 +47,10 @@ def test_the_baseline_is_levelled_and_taken_at_the_camera_poses() -> None:
 def test_teach_drives_the_baseline_with_the_realistic_mount(tmp_path) -> None:
     """``wmr-hil teach`` on the demo's processes (router, sim-base, base; the sim camera rendering from
     the mount at the simulated base's true pose): n* and d* are the level camera's at the goal."""
-    import os
     import subprocess
-    import sys
     import time
 
+    from tests.nodes.test_teach_baseline import _spawn, _stop_all
     from wmr_hil.closed_loop.scenario import scenario_from_dict
     from wmr_hil.config import load_toml
     from wmr_hil.geometry.planar import plane_from_points, points_in_current_frame
@@ -66,11 +65,7 @@ def test_teach_drives_the_baseline_with_the_realistic_mount(tmp_path) -> None:
     assert load_toml(config)["grabber"]["sim"]["mount"] == pytest.approx([0.25, 0.0, 0.5, 1.0, 15.0, 1.0])
 
     def spawn(verb: str) -> subprocess.Popen:
-        with open(tmp_path / f"{verb}.log", "w") as err:
-            return subprocess.Popen(
-                [sys.executable, "-m", "wmr_hil.cli", verb, "--config", str(config)],
-                stdout=subprocess.DEVNULL, stderr=err, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            )  # fmt: skip
+        return _spawn(verb, config, tmp_path / f"{verb}.log")
 
     procs = [spawn("router")]
     time.sleep(0.3)
@@ -80,14 +75,7 @@ def test_teach_drives_the_baseline_with_the_realistic_mount(tmp_path) -> None:
         status = teach(["--config", str(config), "--pose", "start", "--frames", "30", "--out", str(out)])
         assert status == 0, [p.read_text()[-2000:] for p in tmp_path.glob("*.log")]
     finally:
-        for proc in reversed(procs):
-            proc.terminate()
-        for proc in procs:
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _stop_all(procs)
     taught = load_teach(out)
     assert taught.n_star is not None and taught.n_star.views == 2
     # the wall as the level camera at the goal sees it: robot axes, from the optical centre
